@@ -1,0 +1,1 @@
+"""Pure core of SHERT: numpy / torch / embreex only. Never imports bpy."""

@@ -1,0 +1,149 @@
+"""Linear blend skinning with Blender's pose-bone conventions.
+
+A skeleton is J bones in topological order (parents before children) with
+``parents`` (J,) int (-1 for the root) and rest frames ``rest`` (J, 4, 4): each
+bone's rest matrix in armature space (columns: bone X, Y (head to tail), Z axes,
+then the head position), exactly Blender's ``EditBone.matrix``.
+
+A pose is ``rotations`` (J, 3, 3), each bone's rotation in its own rest frame
+(Blender's ``PoseBone.rotation_*``), plus ``translation`` (3,): the root head's
+offset in armature space. World frames follow Blender:
+
+    W_root = T(translation) @ rest_root @ R_root
+    W_c    = W_p @ inv(rest_p) @ rest_c @ R_c
+
+and the skinning transform of a bone is ``W_c @ inv(rest_c)``.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+
+def rotvec_to_matrix(rotvec: np.ndarray) -> np.ndarray:
+    """(..., 3) axis-angle vectors (radians) -> (..., 3, 3) rotation matrices."""
+    rotvec = np.asarray(rotvec, dtype=np.float64)
+    angle = np.linalg.norm(rotvec, axis=-1, keepdims=True)
+    axis = rotvec / np.where(angle > 1e-12, angle, 1.0)
+    x, y, z = axis[..., 0], axis[..., 1], axis[..., 2]
+    zero = np.zeros_like(x)
+    k = np.stack([zero, -z, y, z, zero, -x, -y, x, zero], axis=-1).reshape(rotvec.shape[:-1] + (3, 3))
+    s = np.sin(angle)[..., None]
+    c = np.cos(angle)[..., None]
+    eye = np.broadcast_to(np.eye(3), k.shape)
+    return eye + s * k + (1.0 - c) * (k @ k)
+
+
+def matrix_to_quaternion(matrix: np.ndarray) -> np.ndarray:
+    """(..., 3, 3) rotation matrices -> (..., 4) unit quaternions (w, x, y, z), w >= 0."""
+    m = np.asarray(matrix, dtype=np.float64)
+    tr = np.trace(m, axis1=-2, axis2=-1)
+    # four candidate (unnormalised) quaternions; pick the best-conditioned one per matrix
+    cand = np.stack([
+        np.stack([1 + tr, m[..., 2, 1] - m[..., 1, 2], m[..., 0, 2] - m[..., 2, 0], m[..., 1, 0] - m[..., 0, 1]], -1),
+        np.stack([m[..., 2, 1] - m[..., 1, 2], 1 + 2 * m[..., 0, 0] - tr, m[..., 0, 1] + m[..., 1, 0], m[..., 0, 2] + m[..., 2, 0]], -1),
+        np.stack([m[..., 0, 2] - m[..., 2, 0], m[..., 0, 1] + m[..., 1, 0], 1 + 2 * m[..., 1, 1] - tr, m[..., 1, 2] + m[..., 2, 1]], -1),
+        np.stack([m[..., 1, 0] - m[..., 0, 1], m[..., 0, 2] + m[..., 2, 0], m[..., 1, 2] + m[..., 2, 1], 1 + 2 * m[..., 2, 2] - tr], -1),
+    ], axis=-2)
+    diag = np.stack([tr, m[..., 0, 0], m[..., 1, 1], m[..., 2, 2]], -1)
+    best = np.argmax(diag, axis=-1)
+    q = np.take_along_axis(cand, best[..., None, None], axis=-2)[..., 0, :]
+    q /= np.linalg.norm(q, axis=-1, keepdims=True)
+    return q * np.where(q[..., :1] < 0, -1.0, 1.0)
+
+
+def matrix_to_rotvec(matrix: np.ndarray) -> np.ndarray:
+    """(..., 3, 3) rotation matrices -> (..., 3) axis-angle vectors (angle in [0, pi])."""
+    q = matrix_to_quaternion(matrix)
+    xyz = q[..., 1:]
+    s = np.linalg.norm(xyz, axis=-1, keepdims=True)
+    angle = 2.0 * np.arctan2(s, q[..., :1])
+    return xyz * np.where(s > 1e-12, angle / np.maximum(s, 1e-300), 2.0)
+
+
+def rigid_inverse(t: np.ndarray) -> np.ndarray:
+    """(..., 4, 4) rigid transforms -> their inverses."""
+    out = np.zeros_like(t)
+    rt = np.swapaxes(t[..., :3, :3], -1, -2)
+    out[..., :3, :3] = rt
+    out[..., :3, 3] = -(rt @ t[..., :3, 3, None])[..., 0]
+    out[..., 3, 3] = 1.0
+    return out
+
+
+def _depth_order(parents: np.ndarray) -> list[np.ndarray]:
+    """Bone indices grouped by depth (roots first)."""
+    parents = np.asarray(parents)
+    depth = np.zeros(len(parents), dtype=np.int64)
+    for j in range(len(parents)):  # bones are in topological order; J ~ 100
+        depth[j] = 0 if parents[j] < 0 else depth[parents[j]] + 1
+    return [np.flatnonzero(depth == d) for d in range(depth.max() + 1)]
+
+
+def forward_kinematics(rest: np.ndarray, parents: np.ndarray, rotations: np.ndarray,
+                       translation: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Posed world frames and skinning transforms.
+
+    rest (J, 4, 4), parents (J,), rotations (J, 3, 3) or (J, 3) rotvecs, translation (3,).
+    Returns (world (J, 4, 4), skinning (J, 4, 4)).
+    """
+    rest = np.asarray(rest, dtype=np.float64)
+    parents = np.asarray(parents)
+    rotations = np.asarray(rotations, dtype=np.float64)
+    if rotations.shape[-1] == 3 and rotations.ndim == 2:
+        rotations = rotvec_to_matrix(rotations)
+    local = np.tile(np.eye(4), (len(rest), 1, 1))
+    local[:, :3, :3] = rotations
+    # offset from parent rest frame: inv(rest_p) @ rest_c (the root uses its own rest frame)
+    has_parent = parents >= 0
+    relative = rest.copy()
+    relative[has_parent] = rigid_inverse(rest[parents[has_parent]]) @ rest[has_parent]
+    if translation is not None:
+        relative[~has_parent, :3, 3] += np.asarray(translation, dtype=np.float64)
+    step = relative @ local
+    world = np.empty_like(rest)
+    for level in _depth_order(parents):
+        roots = level[parents[level] < 0]
+        kids = level[parents[level] >= 0]
+        world[roots] = step[roots]
+        world[kids] = world[parents[kids]] @ step[kids]
+    return world, world @ rigid_inverse(rest)
+
+
+def skin_vertices(vertices: np.ndarray, skin_indices: np.ndarray, skin_weights: np.ndarray,
+                  transforms: np.ndarray, chunk: int = 65536) -> np.ndarray:
+    """Apply LBS: (N, 3) rest vertices, sparse weights (N, K) over bones, transforms (J, 4, 4).
+
+    Weights are used as given (normalise them beforehand). Returns (N, 3) float64.
+    """
+    out = np.empty((len(vertices), 3), dtype=np.float64)
+    t = np.asarray(transforms, dtype=np.float64)[:, :3, :]
+    for start in range(0, len(vertices), chunk):
+        sl = slice(start, start + chunk)
+        blended = np.einsum("nk,nkij->nij", skin_weights[sl].astype(np.float64), t[skin_indices[sl]])
+        v = vertices[sl].astype(np.float64)
+        out[sl] = np.einsum("nij,nj->ni", blended[:, :, :3], v) + blended[:, :, 3]
+    return out
+
+
+def blended_transforms(skin_indices: np.ndarray, skin_weights: np.ndarray, transforms: np.ndarray) -> np.ndarray:
+    """(N, 3, 4) per-vertex blended affine transforms sum_k w_k T_k."""
+    t = np.asarray(transforms, dtype=np.float64)[:, :3, :]
+    return np.einsum("nk,nkij->nij", skin_weights.astype(np.float64), t[skin_indices])
+
+
+def unskin_vertices(posed: np.ndarray, skin_indices: np.ndarray, skin_weights: np.ndarray,
+                    transforms: np.ndarray) -> np.ndarray:
+    """Inverse LBS: rest positions that ``skin_vertices`` maps to ``posed`` (N, 3)."""
+    blended = blended_transforms(skin_indices, skin_weights, transforms)
+    a = blended[:, :, :3]
+    b = posed.astype(np.float64) - blended[:, :, 3]
+    return np.linalg.solve(a, b[..., None])[..., 0]
+
+
+def skin_directions(directions: np.ndarray, skin_indices: np.ndarray, skin_weights: np.ndarray,
+                    transforms: np.ndarray, inverse: bool = False) -> np.ndarray:
+    """Map (N, 3) direction vectors by the blended linear parts (or their inverses)."""
+    a = blended_transforms(skin_indices, skin_weights, transforms)[:, :, :3]
+    d = directions.astype(np.float64)
+    out = np.linalg.solve(a, d[..., None])[..., 0] if inverse else np.einsum("nij,nj->ni", a, d)
+    return out

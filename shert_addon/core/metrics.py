@@ -1,0 +1,439 @@
+"""Evaluation metrics for reconstructed / registered meshes.
+
+Conventions follow :mod:`mesh_ops`: vertices (N, 3) float in metres, faces
+(M, 3) int.  Distances returned by the ``*_cm`` functions are in centimetres
+(metres x 100 x ``scale``); everything else keeps the input units.
+
+Contents
+--------
+* :func:`sample_surface` - area-uniform point sampling.
+* :class:`ClosestPointIndex` / :func:`closest_points` - exact point-to-surface
+  distance (KD-tree over triangle proxies plus a provable stopping bound).
+* :func:`p2s_cm`, :func:`chamfer_cm`, :func:`chamfer_cm_outside_holes`,
+  :func:`icon_scale` - distance metrics.
+* :func:`normal_consistency` (closest-point normals) and
+  :func:`normal_image_error` (ICON-style rendered normal maps, embreex).
+* :func:`mesh_quality`, :func:`hole_fraction`, :func:`registration_metrics`.
+"""
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from . import mesh_ops
+
+ICON_HEIGHT = 1.758  # target body height (up-axis extent) of ICON's evaluation normalisation
+
+
+# ---------------------------------------------------------------------------
+# sampling
+# ---------------------------------------------------------------------------
+
+def sample_surface(vertices: np.ndarray, faces: np.ndarray, n_points: int,
+                   seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """Area-uniform random points on a triangle mesh, deterministic by ``seed``.
+
+    Returns ``points`` (n, 3) float64 and ``face_index`` (n,) int64.
+    """
+    v = np.asarray(vertices, dtype=np.float64)
+    f = np.asarray(faces, dtype=np.int64)
+    rng = np.random.default_rng(seed)
+    cdf = np.cumsum(mesh_ops.face_areas(v, f))
+    if len(f) == 0 or cdf[-1] <= 0:
+        raise ValueError("cannot sample a mesh without area")
+    face = np.searchsorted(cdf, rng.random(n_points) * cdf[-1], side="right")
+    face = np.minimum(face, len(f) - 1)
+    r1, r2 = rng.random(n_points), rng.random(n_points)
+    s = np.sqrt(r1)
+    w = np.stack([1.0 - s, s * (1.0 - r2), s * r2], axis=1)
+    points = np.einsum("nk,nkd->nd", w, v[f[face]])
+    return points, face
+
+
+# ---------------------------------------------------------------------------
+# exact point-triangle distance
+# ---------------------------------------------------------------------------
+
+def _dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Row-wise dot product over the last axis (size 3)."""
+    return a[..., 0] * b[..., 0] + a[..., 1] * b[..., 1] + a[..., 2] * b[..., 2]
+
+
+def _closest_on_segment(p, a, b):
+    """Closest points on segments a-b to p, all (..., 3); returns (q, squared distance)."""
+    ab = b - a
+    t = np.clip(_dot(p - a, ab) / np.maximum(_dot(ab, ab), 1e-300), 0.0, 1.0)
+    q = a + t[..., None] * ab
+    d = p - q
+    return q, _dot(d, d)
+
+
+def point_triangle_closest(p: np.ndarray, a: np.ndarray, b: np.ndarray,
+                           c: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Exact closest point on triangles (a, b, c) to points p, all broadcastable (..., 3).
+
+    Face region: the orthogonal projection when it lies inside the triangle;
+    otherwise the nearest of the three edge (segment) points, which covers the
+    vertex and edge regions and degenerate (zero-area) triangles.
+    Returns ``q`` (..., 3) and squared distance (...).
+    """
+    e0, e1, w = b - a, c - a, p - a
+    d00, d01, d11 = _dot(e0, e0), _dot(e0, e1), _dot(e1, e1)
+    d20, d21 = _dot(w, e0), _dot(w, e1)
+    den = d00 * d11 - d01 * d01
+    ok = den > 1e-12 * d00 * d11
+    inv = np.where(ok, 1.0 / np.where(ok, den, 1.0), 0.0)
+    bv = (d11 * d20 - d01 * d21) * inv
+    bw = (d00 * d21 - d01 * d20) * inv
+    inside = ok & (bv >= 0) & (bw >= 0) & (bv + bw <= 1)
+    q, d2 = _closest_on_segment(p, a, b)
+    for s0, s1 in ((b, c), (c, a)):
+        qe, de = _closest_on_segment(p, s0, s1)
+        better = de < d2
+        q = np.where(better[..., None], qe, q)
+        d2 = np.where(better, de, d2)
+    qf = a + bv[..., None] * e0 + bw[..., None] * e1
+    df = _dot(p - qf, p - qf)
+    q = np.where(inside[..., None], qf, q)
+    d2 = np.where(inside, df, d2)
+    return q, d2
+
+
+# ---------------------------------------------------------------------------
+# accelerated closest-point queries
+# ---------------------------------------------------------------------------
+
+def _subtriangle_centroids(s: int) -> np.ndarray:
+    """(s*s, 2) barycentric (beta, gamma) of the centroids of the s*s sub-triangles
+    obtained by cutting every edge into ``s`` equal parts."""
+    i, j = np.meshgrid(np.arange(s), np.arange(s), indexing="ij")
+    up = (i + j) <= s - 1
+    down = (i + j) <= s - 2
+    cu = np.stack([i[up] + 1 / 3, j[up] + 1 / 3], axis=1)
+    cd = np.stack([i[down] + 2 / 3, j[down] + 2 / 3], axis=1)
+    return np.concatenate([cu, cd]) / s
+
+
+def _triangle_proxies(tri: np.ndarray, max_split: int = 16) -> tuple[np.ndarray, np.ndarray, float]:
+    """KD-tree sites for triangles ``tri`` (M, 3, 3).
+
+    Triangles whose covering radius (max centroid-vertex distance) exceeds the
+    90th percentile are split into s*s congruent sub-triangles (s <= max_split),
+    whose centroids become sites with covering radius r/s.
+    Returns sites (P, 3), owning face of each site (P,), max site covering radius R.
+    """
+    centroid = tri.mean(axis=1)
+    radius = np.sqrt(_dot(tri - centroid[:, None], tri - centroid[:, None]).max(axis=1))
+    target = max(float(np.percentile(radius, 90)), 1e-12)
+    split = np.clip(np.ceil(radius / target), 1, max_split).astype(np.int64)
+    sites, owner = [centroid[split == 1]], [np.flatnonzero(split == 1)]
+    for s in np.unique(split[split > 1]):
+        idx = np.flatnonzero(split == s)
+        bary = _subtriangle_centroids(int(s))
+        t = tri[idx]
+        pts = (t[:, None, 0] + bary[None, :, :1] * (t[:, None, 1] - t[:, None, 0])
+               + bary[None, :, 1:] * (t[:, None, 2] - t[:, None, 0]))
+        sites.append(pts.reshape(-1, 3))
+        owner.append(np.repeat(idx, len(bary)))
+    return np.concatenate(sites), np.concatenate(owner), float((radius / split).max())
+
+
+class ClosestPointIndex:
+    """Exact closest-point queries against one triangle mesh.
+
+    Sites (triangle centroids, large triangles split into congruent
+    sub-triangles) go into a ``cKDTree``; every site lies within ``R`` (the
+    largest site covering radius) of all points of its (sub-)triangle.
+    A query takes the k nearest sites, computes exact distances to their
+    triangles and keeps the best ``d``.  Any triangle that is not a candidate
+    has all its sites at distance >= d_k (the k-th site distance), so each of
+    its points is at distance >= d_k - R.  The result is therefore exact
+    whenever ``d <= d_k - R``; unresolved points are re-queried with k x 4
+    until they are resolved or k covers all sites (so far-away points are
+    exact too, only slower).  Work is chunked to ``max_pairs`` point-triangle
+    pairs at a time to bound memory.
+    """
+
+    def __init__(self, vertices: np.ndarray, faces: np.ndarray, k: int = 8,
+                 max_pairs: int = 1 << 19, workers: int = -1):
+        self.tri = np.asarray(vertices, dtype=np.float64)[np.asarray(faces, dtype=np.int64)]
+        if len(self.tri) == 0:
+            raise ValueError("empty mesh")
+        sites, self.owner, self.radius = _triangle_proxies(self.tri)
+        self.tree = cKDTree(sites)
+        self.n_sites = len(sites)
+        self.k, self.max_pairs, self.workers = k, max_pairs, workers
+
+    def _candidates(self, p: np.ndarray, k: int):
+        """Best candidate among the k nearest sites; returns (d2, q, face, resolved)."""
+        k = min(k, self.n_sites)
+        dk, si = self.tree.query(p, k=k, workers=self.workers)
+        dk, si = dk.reshape(len(p), k), si.reshape(len(p), k)
+        face = self.owner[si]
+        t = self.tri[face]
+        q, d2 = point_triangle_closest(p[:, None], t[:, :, 0], t[:, :, 1], t[:, :, 2])
+        j = np.argmin(d2, axis=1)
+        rows = np.arange(len(p))
+        best = d2[rows, j]
+        bound = dk[:, -1] - self.radius * (1 + 1e-9) - 1e-12
+        resolved = (np.sqrt(best) <= bound) | (k >= self.n_sites)
+        return best, q[rows, j], face[rows, j], resolved
+
+    def query(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Exact distance (n,), closest point (n, 3) and face index (n,) for points (n, 3)."""
+        p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+        dist, close = np.empty(len(p)), np.empty((len(p), 3))
+        face = np.empty(len(p), dtype=np.int64)
+        pending, k = np.arange(len(p)), self.k
+        while len(pending):
+            step = max(1, self.max_pairs // min(k, self.n_sites))
+            left = []
+            for s in range(0, len(pending), step):
+                idx = pending[s:s + step]
+                d2, q, fi, ok = self._candidates(p[idx], k)
+                done = idx[ok]
+                dist[done], close[done], face[done] = np.sqrt(d2[ok]), q[ok], fi[ok]
+                left.append(idx[~ok])
+            pending, k = np.concatenate(left), k * 4
+        return dist, close, face
+
+
+def closest_points(points: np.ndarray, vertices: np.ndarray,
+                   faces: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Exact closest points on mesh (V, F) to ``points`` (n, 3).
+
+    Returns distance (n,), closest point (n, 3), face index (n,).  Build a
+    :class:`ClosestPointIndex` directly to reuse the tree across queries.
+    """
+    return ClosestPointIndex(vertices, faces).query(points)
+
+
+# ---------------------------------------------------------------------------
+# distance metrics
+# ---------------------------------------------------------------------------
+
+def icon_scale(vertices: np.ndarray, up_axis: int = 2) -> float:
+    """ICON evaluation normalisation: ``1.758 / extent`` of the ground-truth mesh
+    along ``up_axis`` (so the body is 1.758 units tall).  Pass it as ``scale`` to
+    the ``*_cm`` metrics to report distances comparable with ICON-style tables."""
+    h = np.ptp(np.asarray(vertices)[:, up_axis])
+    return float(ICON_HEIGHT / h)
+
+
+def _directed(src_v, src_f, dst_index: ClosestPointIndex, n_points: int, seed: int):
+    """Sample src; return (sample face (n,), distance to dst (n,), closest dst face (n,))."""
+    pts, sface = sample_surface(src_v, src_f, n_points, seed)
+    d, _, dface = dst_index.query(pts)
+    return sface, d, dface
+
+
+def p2s_cm(src_vertices, src_faces, dst_vertices, dst_faces, n_points: int = 100_000,
+           seed: int = 0, scale: float = 1.0) -> float:
+    """Mean exact distance (cm) from ``n_points`` area-uniform samples on src to surface dst."""
+    _, d, _ = _directed(src_vertices, src_faces, ClosestPointIndex(dst_vertices, dst_faces),
+                        n_points, seed)
+    return float(d.mean() * 100.0 * scale)
+
+
+def chamfer_cm(a_vertices, a_faces, b_vertices, b_faces, n_points: int = 100_000,
+               seed: int = 0, scale: float = 1.0) -> float:
+    """Symmetric point-to-surface Chamfer (cm): mean of p2s(a->b) and p2s(b->a)."""
+    ab = p2s_cm(a_vertices, a_faces, b_vertices, b_faces, n_points, seed, scale)
+    ba = p2s_cm(b_vertices, b_faces, a_vertices, a_faces, n_points, seed + 1, scale)
+    return 0.5 * (ab + ba)
+
+
+def hole_face_mask(vertex_hole_mask: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """(M,) True for faces with at least one hole vertex."""
+    return np.asarray(vertex_hole_mask, dtype=bool)[faces].any(axis=1)
+
+
+def _outside_holes_cm(res_face, d_res, gt_closest_face, d_gt, hole_faces, scale):
+    """Chamfer (cm) restricted to non-hole result faces, from directed samples."""
+    keep_r, keep_g = ~hole_faces[res_face], ~hole_faces[gt_closest_face]
+    if not keep_r.any() or not keep_g.any():
+        return float("nan")
+    return float(0.5 * (d_res[keep_r].mean() + d_gt[keep_g].mean()) * 100.0 * scale)
+
+
+def chamfer_cm_outside_holes(res_vertices, res_faces, gt_vertices, gt_faces,
+                             vertex_hole_mask, n_points: int = 100_000, seed: int = 0,
+                             scale: float = 1.0) -> float:
+    """Chamfer (cm) ignoring the hole (inpainted) part of the result.
+
+    * result -> GT: area-uniform samples of the result kept only on faces that
+      touch no hole vertex (a uniform sample of the non-hole surface), distance
+      to the whole GT surface;
+    * GT -> result: area-uniform GT samples whose closest face on the whole
+      result mesh is a non-hole face, distance to the result.
+    The value is the mean of both means (``nan`` if a side is empty).
+    ``vertex_hole_mask`` (N_res,) marks result vertices lying in scan holes.
+    """
+    gt_index = ClosestPointIndex(gt_vertices, gt_faces)
+    res_index = ClosestPointIndex(res_vertices, res_faces)
+    rf, dr, _ = _directed(res_vertices, res_faces, gt_index, n_points, seed)
+    _, dg, gf = _directed(gt_vertices, gt_faces, res_index, n_points, seed + 1)
+    return _outside_holes_cm(rf, dr, gf, dg, hole_face_mask(vertex_hole_mask, res_faces), scale)
+
+
+# ---------------------------------------------------------------------------
+# normals
+# ---------------------------------------------------------------------------
+
+def normal_consistency(src_vertices, src_faces, dst_vertices, dst_faces,
+                       n_points: int = 100_000, seed: int = 0) -> float:
+    """Point-based normal consistency in [0, 1] (1 = perfect): mean |n_src . n_dst|
+    of face normals at src samples and their exact closest points on dst.
+    Orientation-blind (a face-flipped copy scores 1); see :func:`normal_image_error`."""
+    pts, sface = sample_surface(src_vertices, src_faces, n_points, seed)
+    _, _, dface = closest_points(pts, dst_vertices, dst_faces)
+    ns = mesh_ops.face_normals(np.asarray(src_vertices, np.float64), src_faces)[sface]
+    nd = mesh_ops.face_normals(np.asarray(dst_vertices, np.float64), dst_faces)[dface]
+    return float(np.abs(_dot(ns, nd)).mean())
+
+
+def _view_frames(up_axis: int, n_views: int = 4) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Camera right, up and towards-camera unit axes, each (n_views, 3), for views
+    rotated by 0, 180, 90, 270 degrees (front, back, left, right) about ``up_axis``.
+    For Z-up (Blender) the front camera sits at -Y looking along +Y."""
+    a, b = (up_axis + 1) % 3, (up_axis + 2) % 3  # e_a x e_b = e_up
+    angles = np.radians([0.0, 180.0, 90.0, 270.0][:n_views])
+    right = np.zeros((n_views, 3))
+    back = np.zeros((n_views, 3))
+    right[:, a], right[:, b] = np.cos(angles), np.sin(angles)
+    back[:, a], back[:, b] = np.sin(angles), -np.cos(angles)
+    up = np.zeros((n_views, 3))
+    up[:, up_axis] = 1.0
+    return right, up, back
+
+
+def _view_rays(center, half, resolution, right, up, back):
+    """Orthographic ray origins / directions (V*R*R, 3) float32; row 0 is the image top."""
+    t = (np.arange(resolution) + 0.5) / resolution * 2.0 - 1.0
+    x = half * t[None, :]          # columns, left to right
+    y = -half * t[:, None]         # rows, top to bottom
+    pix = (center + 2.0 * half * back[:, None, None]
+           + x[None, ..., None] * right[:, None, None] + y[None, ..., None] * up[:, None, None])
+    dirs = np.broadcast_to(-back[:, None, None], pix.shape)
+    return pix.reshape(-1, 3).astype(np.float32), np.ascontiguousarray(dirs.reshape(-1, 3), np.float32)
+
+
+def _frame(vertex_sets) -> tuple[np.ndarray, float]:
+    """Centre of the joint bounding box and a half-size covering every view (1% margin)."""
+    allv = np.concatenate([np.asarray(v, np.float64) for v in vertex_sets])
+    center = 0.5 * (allv.min(axis=0) + allv.max(axis=0))
+    return center, float(np.linalg.norm(allv - center, axis=1).max() * 1.01)
+
+
+def render_normal_images(vertices, faces, resolution: int = 256, up_axis: int = 2,
+                         center=None, half_size=None, smooth: bool = True):
+    """Orthographic camera-space normal images from 4 views (front, back, left, right).
+
+    One embreex ``scene.run`` casts all rays.  Normals are unit (x right, y up,
+    z towards the camera), interpolated vertex normals if ``smooth`` else face
+    normals, oriented as the mesh (no flipping); misses are zero vectors.
+    ``center`` (3,) / ``half_size`` (half the image side, metres) default to the
+    mesh's own frame.  Returns normals (4, R, R, 3) float64 and hit mask (4, R, R).
+    """
+    from embreex import rtcore_scene as rtcs
+    from embreex.mesh_construction import TriangleMesh
+
+    v = np.asarray(vertices, dtype=np.float64)
+    f = np.asarray(faces, dtype=np.int64)
+    if center is None or half_size is None:
+        center, half_size = _frame([v])
+    right, up, back = _view_frames(up_axis)
+    origins, dirs = _view_rays(np.asarray(center, np.float64), half_size, resolution, right, up, back)
+    scene = rtcs.EmbreeScene()
+    TriangleMesh(scene, v.astype(np.float32), f.astype(np.int32))
+    hit = scene.run(origins, dirs, output=1)
+    prim = hit["primID"].astype(np.int64)
+    ok = prim >= 0
+    pf = prim[ok]
+    if smooth:
+        vn = mesh_ops.vertex_normals(v, f)
+        u, w = hit["u"][ok, None].astype(np.float64), hit["v"][ok, None].astype(np.float64)
+        n_ok = (1 - u - w) * vn[f[pf, 0]] + u * vn[f[pf, 1]] + w * vn[f[pf, 2]]
+        n_ok /= np.maximum(np.linalg.norm(n_ok, axis=1, keepdims=True), 1e-20)
+    else:
+        n_ok = mesh_ops.face_normals(v, f)[pf]
+    n = np.zeros((len(prim), 3))
+    n[ok] = n_ok
+    n = n.reshape(4, resolution * resolution, 3)
+    cam = np.stack([np.einsum("vpd,vd->vp", n, axis) for axis in (right, up, back)], axis=-1)
+    return cam.reshape(4, resolution, resolution, 3), ok.reshape(4, resolution, resolution)
+
+
+def normal_image_error(src_vertices, src_faces, dst_vertices, dst_faces,
+                       resolution: int = 256, up_axis: int = 2, encoding: str = "raw",
+                       smooth: bool = True) -> float:
+    """ICON / SHERT-style normal error between rendered normal images (0 = identical).
+
+    Both meshes are rendered (:func:`render_normal_images`) from the same 4
+    orthographic views framing both.  Per pixel the squared L2 difference of the
+    3-vector normals is averaged over pixels hit by either mesh; a miss counts
+    as a zero vector (rendering onto a black background).  ``encoding="raw"``
+    compares unit normals in [-1, 1] (range [0, 4]); ``"color"`` compares
+    (n + 1) / 2 colours on hits (range [0, 3] between two hits).
+    """
+    center, half = _frame([src_vertices, dst_vertices])
+    ns, hs = render_normal_images(src_vertices, src_faces, resolution, up_axis, center, half, smooth)
+    nd, hd = render_normal_images(dst_vertices, dst_faces, resolution, up_axis, center, half, smooth)
+    if encoding == "color":
+        ns, nd = np.where(hs[..., None], 0.5 * (ns + 1), 0.0), np.where(hd[..., None], 0.5 * (nd + 1), 0.0)
+    elif encoding != "raw":
+        raise ValueError("encoding must be 'raw' or 'color'")
+    union = hs | hd
+    if not union.any():
+        return 0.0
+    return float(_dot(ns - nd, ns - nd)[union].mean())
+
+
+# ---------------------------------------------------------------------------
+# mesh quality and holes
+# ---------------------------------------------------------------------------
+
+def mesh_quality(vertices: np.ndarray, faces: np.ndarray) -> dict:
+    """Triangle quality: ``g_avg`` mean G (1 = all equilateral, see
+    :func:`mesh_ops.triangle_quality`) and ``theta_lt30_pct`` percentage of faces
+    whose smallest angle is below 30 degrees."""
+    g, min_angle = mesh_ops.triangle_quality(np.asarray(vertices, np.float64), faces)
+    return {"g_avg": float(g.mean()), "theta_lt30_pct": float((min_angle < 30.0).mean() * 100.0)}
+
+
+def hole_fraction(vertex_hole_mask: np.ndarray, vertices: np.ndarray, faces: np.ndarray) -> float:
+    """Fraction in [0, 1] of the surface AREA made of faces touching a hole vertex."""
+    area = mesh_ops.face_areas(np.asarray(vertices, np.float64), faces)
+    total = area.sum()
+    return float(area[hole_face_mask(vertex_hole_mask, faces)].sum() / total) if total > 0 else 0.0
+
+
+def hole_vertex_fraction(vertex_hole_mask: np.ndarray) -> float:
+    """Fraction in [0, 1] of vertices flagged as hole vertices."""
+    return float(np.asarray(vertex_hole_mask, dtype=bool).mean())
+
+
+def registration_metrics(res_vertices, res_faces, gt_vertices, gt_faces, vertex_hole_mask=None,
+                         n_points: int = 100_000, seed: int = 0, scale: float = 1.0) -> dict:
+    """All registration metrics in one pass (one tree per mesh, two samplings).
+
+    Keys: ``p2s_cm`` (result samples -> GT surface), ``p2s_gt_to_res_cm``
+    (GT samples -> result; the direction ICON's code calls P2S), ``chamfer_cm``
+    (mean of both), ``g_avg``, ``theta_lt30_pct`` (result mesh), and with a
+    hole mask ``hole_fraction`` (area) and ``chamfer_cm_outside_holes``
+    (see :func:`chamfer_cm_outside_holes`; project target < 0.5 cm).
+    Distances are cm x ``scale`` (e.g. ``icon_scale(gt_vertices)``).
+    """
+    gt_index = ClosestPointIndex(gt_vertices, gt_faces)
+    res_index = ClosestPointIndex(res_vertices, res_faces)
+    rf, dr, _ = _directed(res_vertices, res_faces, gt_index, n_points, seed)
+    _, dg, gf = _directed(gt_vertices, gt_faces, res_index, n_points, seed + 1)
+    cm = 100.0 * scale
+    out = {"p2s_cm": float(dr.mean() * cm), "p2s_gt_to_res_cm": float(dg.mean() * cm)}
+    out["chamfer_cm"] = 0.5 * (out["p2s_cm"] + out["p2s_gt_to_res_cm"])
+    out.update(mesh_quality(res_vertices, res_faces))
+    if vertex_hole_mask is not None:
+        out["hole_fraction"] = hole_fraction(vertex_hole_mask, res_vertices, res_faces)
+        out["chamfer_cm_outside_holes"] = _outside_holes_cm(
+            rf, dr, gf, dg, hole_face_mask(vertex_hole_mask, res_faces), scale)
+    return out

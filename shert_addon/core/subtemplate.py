@@ -1,0 +1,120 @@
+"""The sub-template: a body model's mesh subdivided twice by midpoints, with
+skinning weights, UVs and part labels carried over. Cached on disk."""
+from __future__ import annotations
+
+import hashlib
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import scipy.sparse as sp
+
+from .body.base import BodyModel, Pose, PosedBody
+from . import lbs
+from .mesh_ops import vertex_normals
+from .subdivision import Subdivision, subdivide, subdivide_skin_weights
+
+CACHE_VERSION = 1
+
+
+def cache_dir() -> Path:
+    """Where derived data is cached: $SHERT_CACHE_DIR, else ~/.cache/shert."""
+    return Path(os.environ.get("SHERT_CACHE_DIR", Path.home() / ".cache" / "shert"))
+
+
+@dataclass
+class SubTemplate:
+    """A subdivided body template.
+
+    faces (M, 3) int32, corner_uvs (M, 3, 2) float32, interpolation (N, N0) sparse,
+    skin_indices / skin_weights (N, K), vertex_part (N,) int8; the first N0 vertices are
+    the base mesh's, in order.
+    """
+
+    body: BodyModel
+    subdivision: Subdivision
+    skin_indices: np.ndarray
+    skin_weights: np.ndarray
+    vertex_part: np.ndarray
+
+    @property
+    def faces(self) -> np.ndarray:
+        return self.subdivision.faces
+
+    @property
+    def corner_uvs(self) -> np.ndarray:
+        return self.subdivision.corner_uvs
+
+    @property
+    def n_vertices(self) -> int:
+        return self.subdivision.n_vertices
+
+    def rest_vertices(self, shape: np.ndarray) -> np.ndarray:
+        """(N, 3) subdivided rest vertices for shape (S,)."""
+        return self.subdivision.apply(self.body.rest_vertices(shape))
+
+    def pose(self, shape: np.ndarray, pose: Pose, rest_vertices: np.ndarray | None = None) -> PosedBody:
+        """LBS of the sub-template (or of ``rest_vertices`` (N, 3) in its topology)."""
+        rest = self.rest_vertices(shape) if rest_vertices is None else rest_vertices
+        frames = self.body.rest_frames(shape)
+        world, skinning = lbs.forward_kinematics(frames, self.body.parents, pose.matrices(), pose.translation)
+        verts = lbs.skin_vertices(rest, self.skin_indices, self.skin_weights, skinning)
+        return PosedBody(verts, world, skinning, rest, frames)
+
+    def normals(self, vertices: np.ndarray) -> np.ndarray:
+        return vertex_normals(vertices, self.faces)
+
+    def level_of_detail(self, vertices: np.ndarray, levels_down: int) -> tuple[np.ndarray, np.ndarray]:
+        """Vertices and faces of the mesh ``levels_down`` (1 or 2) subdivision levels coarser:
+        because vertex order is preserved, it is a prefix of ``vertices`` (N, 3)."""
+        if levels_down == self.subdivision.levels:
+            return vertices[: self.body.n_vertices], self.body.faces
+        sub = subdivide(self.body.faces, self.body.n_vertices, None, self.subdivision.levels - levels_down)
+        return vertices[: sub.n_vertices], sub.faces
+
+
+def _key(body: BodyModel, levels: int) -> str:
+    h = hashlib.sha1(f"v{CACHE_VERSION}:{body.name}:{levels}".encode())
+    for arr in (body.faces, body.corner_uvs, body.skin_indices, body.skin_weights, body.vertex_part):
+        h.update(np.ascontiguousarray(arr).tobytes())
+    return h.hexdigest()[:20]
+
+
+def _subdivide_parts(sub: Subdivision, part: np.ndarray) -> np.ndarray:
+    """A new vertex keeps a part label when all the base vertices it averages share it."""
+    p = sub.interpolation.tocoo()
+    labels = part[p.col].astype(np.int64)
+    lo = np.full(sub.n_vertices, 127, dtype=np.int64)
+    hi = np.full(sub.n_vertices, -1, dtype=np.int64)
+    np.minimum.at(lo, p.row, labels)
+    np.maximum.at(hi, p.row, labels)
+    return np.where(lo == hi, lo, 0).astype(np.int8)
+
+
+def build_subtemplate(body: BodyModel, levels: int = 2, use_cache: bool = True) -> SubTemplate:
+    """Subdivide ``body`` ``levels`` times (cached under ``cache_dir()``)."""
+    path = cache_dir() / f"subtemplate_{_key(body, levels)}.npz"
+    if use_cache and path.exists():
+        try:
+            z = np.load(path)
+            interp = sp.csr_matrix((z["data"], z["indices"], z["indptr"]), shape=tuple(z["shape"]))
+            sub = Subdivision(z["faces"], z["uvs"], interp, levels)
+            return SubTemplate(body, sub, z["skin_indices"], z["skin_weights"], z["vertex_part"])
+        except Exception:  # a corrupt cache entry is rebuilt
+            pass
+    sub = subdivide(body.faces, body.n_vertices, body.corner_uvs, levels)
+    skin_i, skin_w = subdivide_skin_weights(sub, body.skin_indices, body.skin_weights, body.n_bones)
+    part = _subdivide_parts(sub, body.vertex_part)
+    result = SubTemplate(body, sub, skin_i, skin_w, part)
+    if use_cache:
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            tmp = path.with_name(path.stem + f".{os.getpid()}.tmp.npz")
+            m = sub.interpolation
+            np.savez(tmp, faces=sub.faces, uvs=sub.corner_uvs, data=m.data, indices=m.indices, indptr=m.indptr,
+                     shape=np.asarray(m.shape), skin_indices=skin_i, skin_weights=skin_w, vertex_part=part)
+            os.replace(tmp, path)
+        except OSError:
+            pass  # caching is best effort (read-only home, full disk)
+    return result

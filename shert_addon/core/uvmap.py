@@ -1,0 +1,381 @@
+"""UV position maps: rasterise per-vertex / per-corner values into UV space and back.
+
+Conventions
+-----------
+* ``faces`` (M, 3) int vertex indices; ``corner_uvs`` (M, 3, 2) float UVs per face
+  corner (seams allowed: one vertex may carry several UVs), V axis up (v = 0 is
+  the bottom of the texture).
+* Images are arrays (R, R, C) (or (H, W, C) for lookups), **row 0 is the TOP** of
+  the texture (v = 1).  Texel (row, col) has its centre at
+  ``u = (col + 0.5) / W``, ``v = 1 - (row + 0.5) / H``; equivalently a UV maps to
+  continuous texel coordinates ``col = u * W - 0.5``, ``row = (1 - v) * H - 0.5``.
+  The Blender adapter flips rows when writing Blender images (whose row 0 is
+  the bottom).
+* Barycentrics (R, R, 3) weight the three corners of the covering face; empty
+  texels have ``face_id == -1`` and zero barycentrics.
+"""
+from __future__ import annotations
+
+import hashlib
+from collections import OrderedDict
+
+import numpy as np
+from scipy import ndimage
+
+from .mesh_ops import face_components
+
+_CHUNK = 1 << 21          # candidate texels processed per vectorised chunk
+_CACHE_SIZE = 4
+_RASTER_CACHE: "OrderedDict[tuple, UVRaster]" = OrderedDict()
+
+
+# ----------------------------------------------------------------------------
+# rasterisation
+# ----------------------------------------------------------------------------
+def uv_to_texel(uv: np.ndarray, height: int, width: int | None = None) -> np.ndarray:
+    """(..., 2) UVs -> (..., 2) continuous (col, row) texel coordinates (centres at integers)."""
+    width = height if width is None else width
+    uv = np.asarray(uv, dtype=np.float64)
+    return np.stack([uv[..., 0] * width - 0.5, (1.0 - uv[..., 1]) * height - 0.5], axis=-1)
+
+
+def _face_setup(pix: np.ndarray, resolution: int, tol: float):
+    """Per-face bounding boxes (clipped, inclusive) and barycentric tolerances.
+
+    ``pix`` (M, 3, 2) texel coordinates.  Returns ``lo`` (M, 2) int64 first
+    (col, row), ``size`` (M, 2) int64 box extent (0 for degenerate / outside
+    faces), ``det`` (M,) twice the signed area, ``heights`` (M, 3) texel
+    distance from each corner to its opposite edge (barycentric i times
+    heights[i] is the distance to that edge).
+    """
+    e1, e2 = pix[:, 1] - pix[:, 0], pix[:, 2] - pix[:, 0]
+    det = e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0]
+    lo = np.clip(np.ceil(pix.min(axis=1) - tol), 0, resolution).astype(np.int64)
+    hi = np.clip(np.floor(pix.max(axis=1) + tol), -1, resolution - 1).astype(np.int64)
+    size = np.maximum(hi - lo + 1, 0)
+    size[np.abs(det) < 1e-12] = 0
+    opposite = pix[:, [2, 0, 1]] - pix[:, [1, 2, 0]]          # edge opposite corner i
+    heights = np.abs(det)[:, None] / np.maximum(np.linalg.norm(opposite, axis=2), 1e-300)
+    return lo, size, det, heights
+
+
+def _chunk_bounds(counts: np.ndarray, chunk: int) -> np.ndarray:
+    """Face index boundaries (K+1,) splitting faces into runs of about ``chunk`` candidates."""
+    block = (np.cumsum(counts) - counts) // chunk
+    inner = np.flatnonzero(np.diff(block)) + 1
+    return np.concatenate([[0], inner, [counts.size]]).astype(np.int64)
+
+
+def _candidates(f0: int, f1: int, lo, size, pix, det, heights, resolution: int, tol: float):
+    """Inside test of every candidate texel of faces ``f0:f1``.
+
+    Returns hits: flat texel index (T,) int64, face (T,) int64, barycentrics
+    (T, 3) float64 (clipped to >= 0 and renormalised), score (T,) signed texel
+    distance to the nearest edge (larger = deeper inside).
+    """
+    w, h = size[f0:f1, 0], size[f0:f1, 1]
+    n = w * h
+    face = np.repeat(np.arange(f0, f1), n)
+    start = np.repeat(np.cumsum(n) - n, n)
+    k = np.arange(face.size) - start
+    wf = np.repeat(w, n)
+    col = lo[face, 0] + k % wf
+    row = lo[face, 1] + k // wf
+    d = np.stack([col, row], axis=1) - pix[face, 0]
+    e1, e2 = pix[face, 1] - pix[face, 0], pix[face, 2] - pix[face, 0]
+    b1 = (d[:, 0] * e2[:, 1] - d[:, 1] * e2[:, 0]) / det[face]
+    b2 = (e1[:, 0] * d[:, 1] - e1[:, 1] * d[:, 0]) / det[face]
+    bary = np.stack([1.0 - b1 - b2, b1, b2], axis=1)
+    score = np.min(bary * heights[face], axis=1)
+    keep = score >= -tol
+    bary, score, face = bary[keep], score[keep], face[keep]
+    bary = np.maximum(bary, 0.0)
+    bary /= bary.sum(axis=1, keepdims=True)
+    texel = row[keep] * resolution + col[keep]
+    return texel, face, bary, score
+
+
+def _resolve(texel, face, bary, score, best_face, best_bary, best_score) -> None:
+    """Write hits into the flat best_* buffers; highest score wins, ties -> lowest face.
+
+    Hits arrive face-ascending and earlier chunks hold lower faces, so strict
+    ``>`` against the buffer keeps the lowest face on ties.
+    """
+    shared = np.bincount(texel, minlength=best_face.size)[texel] > 1
+    order = np.lexsort((face[shared], -score[shared], texel[shared]))
+    multi = np.flatnonzero(shared)[order]
+    first = np.ones(multi.size, dtype=bool)
+    first[1:] = texel[multi[1:]] != texel[multi[:-1]]
+    pick = np.concatenate([np.flatnonzero(~shared), multi[first]])
+    texel, face, bary, score = texel[pick], face[pick], bary[pick], score[pick]
+    win = score > best_score[texel]
+    t = texel[win]
+    best_face[t], best_bary[t], best_score[t] = face[win], bary[win], score[win]
+
+
+def rasterize_face_ids(corner_uvs: np.ndarray, resolution: int, tol: float = 1e-6
+                       ) -> tuple[np.ndarray, np.ndarray]:
+    """Rasterise UV triangles: which face covers each texel centre.
+
+    ``corner_uvs`` (M, 3, 2).  A texel is covered when its centre lies inside a
+    triangle or within ``tol`` texels of it (so shared edges never crack).
+    Overlaps: the face whose nearest edge is farthest from the centre (in
+    texels) wins, ties go to the lowest face index.  Degenerate (zero UV area)
+    faces cover nothing.  Returns ``face_id`` (R, R) int32 (-1 empty) and
+    ``barycentrics`` (R, R, 3) float32 (corner weights, zeros where empty).
+    """
+    pix = uv_to_texel(np.asarray(corner_uvs, dtype=np.float64).reshape(-1, 3, 2), resolution)
+    lo, size, det, heights = _face_setup(pix, resolution, tol)
+    n_tex = resolution * resolution
+    best_face = np.full(n_tex, -1, dtype=np.int64)
+    best_bary = np.zeros((n_tex, 3), dtype=np.float32)
+    best_score = np.full(n_tex, -np.inf)
+    bounds = _chunk_bounds(size[:, 0] * size[:, 1], _CHUNK)
+    for f0, f1 in zip(bounds[:-1], bounds[1:]):
+        if f1 <= f0:
+            continue
+        hits = _candidates(f0, f1, lo, size, pix, det, heights, resolution, tol)
+        _resolve(*hits, best_face, best_bary, best_score)
+    return (best_face.reshape(resolution, resolution).astype(np.int32),
+            best_bary.reshape(resolution, resolution, 3))
+
+
+def _digest(array: np.ndarray) -> tuple:
+    """Hashable content key of an array (dtype, shape, blake2b of its bytes)."""
+    a = np.ascontiguousarray(array)
+    return a.dtype.str, a.shape, hashlib.blake2b(a.tobytes(), digest_size=16).hexdigest()
+
+
+class UVRaster:
+    """One rasterisation of a UV layout, reused by every map of that layout.
+
+    Attributes: ``resolution`` R, ``face_id`` (R, R) int32 (-1 empty),
+    ``barycentrics`` (R, R, 3) float32, ``mask`` (R, R) bool covered texels,
+    ``texels`` (T,) int64 flat row-major indices of covered texels,
+    ``texel_faces`` (T,) int64 and ``texel_bary`` (T, 3) float32 their face and
+    weights.  Build with :meth:`from_uvs` (memoised) or directly.
+    """
+
+    def __init__(self, face_id: np.ndarray, barycentrics: np.ndarray):
+        self.face_id = face_id
+        self.barycentrics = barycentrics
+        self.resolution = int(face_id.shape[0])
+        self.mask = face_id >= 0
+        self.texels = np.flatnonzero(self.mask)
+        self.texel_faces = face_id.reshape(-1)[self.texels].astype(np.int64)
+        self.texel_bary = barycentrics.reshape(-1, 3)[self.texels]
+        self._islands: tuple | None = None
+
+    def islands(self, faces: np.ndarray, corner_uvs: np.ndarray) -> np.ndarray:
+        """(M,) :func:`uv_islands` labels, memoised for the last (faces, corner_uvs)."""
+        key = tuple(_digest(a) for a in (faces, corner_uvs))
+        if self._islands is None or self._islands[0] != key:
+            self._islands = (key, uv_islands(faces, corner_uvs))
+        return self._islands[1]
+
+    @classmethod
+    def from_uvs(cls, corner_uvs: np.ndarray, resolution: int, use_cache: bool = True) -> "UVRaster":
+        """Rasterise ``corner_uvs`` (M, 3, 2) at ``resolution``; memoised on (UV bytes, R)."""
+        uvs = np.asarray(corner_uvs, dtype=np.float64)
+        key = (_digest(uvs), int(resolution))
+        if use_cache and key in _RASTER_CACHE:
+            _RASTER_CACHE.move_to_end(key)
+            return _RASTER_CACHE[key]
+        raster = cls(*rasterize_face_ids(uvs, resolution))
+        if use_cache:
+            _RASTER_CACHE[key] = raster
+            while len(_RASTER_CACHE) > _CACHE_SIZE:
+                _RASTER_CACHE.popitem(last=False)
+        return raster
+
+
+def clear_raster_cache() -> None:
+    """Drop every memoised :class:`UVRaster`."""
+    _RASTER_CACHE.clear()
+
+
+# ----------------------------------------------------------------------------
+# maps
+# ----------------------------------------------------------------------------
+def _corner_values(values: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """(M, 3, C) corner values from per-vertex (N,) / (N, C) or per-corner (M, 3, C) values."""
+    values = np.asarray(values)
+    if values.ndim == 3:
+        if values.shape[:2] != faces.shape:
+            raise ValueError(f"per-corner values {values.shape} do not match faces {faces.shape}")
+        return values
+    values = values.reshape(values.shape[0], -1)
+    return values[faces]
+
+
+def rasterize(values: np.ndarray, faces: np.ndarray, raster: UVRaster
+              ) -> tuple[np.ndarray, np.ndarray]:
+    """Barycentric UV map of per-vertex (N,)/(N, C) or per-corner (M, 3, C) values.
+
+    Returns ``image`` (R, R, C) float32 (C = 1 for (N,) input; zeros where
+    empty) and ``mask`` (R, R) bool covered texels.
+    """
+    corner = _corner_values(values, np.asarray(faces))
+    R, C = raster.resolution, corner.shape[2]
+    picked = corner[raster.texel_faces].astype(np.float64)               # (T, 3, C)
+    texel_values = np.einsum("tk,tkc->tc", raster.texel_bary.astype(np.float64), picked)
+    image = np.zeros((R * R, C), dtype=np.float32)
+    image[raster.texels] = texel_values
+    return image.reshape(R, R, C), raster.mask.copy()
+
+
+def rasterize_vertex_mask(mask: np.ndarray, faces: np.ndarray, raster: UVRaster,
+                          threshold: float | None = 0.5) -> np.ndarray:
+    """UV image of a per-vertex bool mask (N,), interpolated over faces.
+
+    The mask is rasterised as 0/1 barycentric weights: a texel's value is the
+    summed weight of its face's masked corners (1 inside faces whose three
+    vertices are masked, fading to 0 towards unmasked vertices, 0 on empty
+    texels).  ``threshold=None`` returns that (R, R) float32 image; otherwise
+    the (R, R) bool image ``value >= threshold`` (default 0.5: the texels
+    nearer to masked than to unmasked corners).
+    """
+    image, _ = rasterize(np.asarray(mask, dtype=np.float32), faces, raster)
+    value = image[..., 0]
+    return value if threshold is None else value >= threshold
+
+
+def pad_islands(image: np.ndarray, mask: np.ndarray, n_pixels: float | None = 2
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """Fill empty texels near islands with the value of the nearest covered texel.
+
+    ``image`` (H, W) or (H, W, C), ``mask`` (H, W) bool covered texels.  Empty
+    texels whose Euclidean distance (in texels) to the nearest covered texel is
+    ``<= n_pixels`` are filled; ``n_pixels=None`` fills every texel (textures).
+    Nearest-texel ties follow scipy's ``distance_transform_edt``.  Returns the
+    padded copy and its (H, W) bool mask.  With no covered texel, returns copies.
+    """
+    mask = np.asarray(mask, dtype=bool)
+    if not mask.any() or mask.all():
+        return image.copy(), mask.copy()
+    dist, (rows, cols) = ndimage.distance_transform_edt(~mask, return_indices=True)
+    fill = ~mask if n_pixels is None else (~mask) & (dist <= n_pixels)
+    out = image.copy()
+    out[fill] = image[rows[fill], cols[fill]]
+    return out, mask | fill
+
+
+def dilate_mask(mask: np.ndarray, n_pixels: float) -> np.ndarray:
+    """(H, W) bool mask grown by a Euclidean disc of radius ``n_pixels`` texels."""
+    mask = np.asarray(mask, dtype=bool)
+    if not mask.any():
+        return mask.copy()
+    return ndimage.distance_transform_edt(~mask) <= n_pixels
+
+
+def erode_mask(mask: np.ndarray, n_pixels: float) -> np.ndarray:
+    """(H, W) bool mask shrunk: keeps texels farther than ``n_pixels`` from any empty texel.
+
+    Texels outside the image count as covered (the border does not erode).
+    """
+    mask = np.asarray(mask, dtype=bool)
+    if mask.all():
+        return mask.copy()
+    return ndimage.distance_transform_edt(mask) > n_pixels
+
+
+# ----------------------------------------------------------------------------
+# lookups
+# ----------------------------------------------------------------------------
+def _bilinear_taps(height: int, width: int, uv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Flat texel indices (K, 4) int64 and weights (K, 4) float64 of bilinear lookups at uv (K, 2)."""
+    xy = uv_to_texel(np.asarray(uv).reshape(-1, 2), height, width)
+    x = np.clip(xy[:, 0], 0.0, width - 1)
+    y = np.clip(xy[:, 1], 0.0, height - 1)
+    x0 = np.minimum(np.floor(x).astype(np.int64), width - 1)
+    y0 = np.minimum(np.floor(y).astype(np.int64), height - 1)
+    x1, y1 = np.minimum(x0 + 1, width - 1), np.minimum(y0 + 1, height - 1)
+    fx, fy = x - x0, y - y0
+    idx = np.stack([y0 * width + x0, y0 * width + x1, y1 * width + x0, y1 * width + x1], axis=1)
+    w = np.stack([(1 - fx) * (1 - fy), fx * (1 - fy), (1 - fx) * fy, fx * fy], axis=1)
+    return idx, w
+
+
+def sample_bilinear(image: np.ndarray, uv: np.ndarray) -> np.ndarray:
+    """Bilinear lookups of ``image`` (H, W, C) or (H, W) at ``uv`` (K, 2).
+
+    Same texel convention as the module (row 0 = top, centres at half texels);
+    coordinates are clamped to the outermost texel centres.  Returns (K, C)
+    (or (K,) for a 2-D image) in the image's float dtype (float32 at least).
+    """
+    img = np.asarray(image)
+    flat = img.reshape(img.shape[0] * img.shape[1], -1)
+    idx, w = _bilinear_taps(img.shape[0], img.shape[1], uv)
+    out = np.einsum("kt,ktc->kc", w, flat[idx]).astype(np.result_type(img.dtype, np.float32))
+    return out if img.ndim == 3 else out[:, 0]
+
+
+def uv_islands(faces: np.ndarray, corner_uvs: np.ndarray) -> np.ndarray:
+    """(M,) int64 UV island label per face: faces joined by an edge with equal UVs at both ends.
+
+    Corners are "the same UV vertex" when they share the vertex index and their
+    UVs agree to about 1e-6.
+    """
+    faces = np.asarray(faces)
+    q = np.round(np.asarray(corner_uvs, dtype=np.float64).reshape(-1, 2) * 2.0 ** 20).astype(np.int64)
+    vid = faces.reshape(-1).astype(np.int64)
+    order = np.lexsort((q[:, 1], q[:, 0], vid))
+    new = np.ones(vid.size, dtype=bool)
+    new[1:] = (np.diff(vid[order]) != 0) | np.any(np.diff(q[order], axis=0) != 0, axis=1)
+    uv_vertex = np.empty(vid.size, dtype=np.int64)
+    uv_vertex[order] = np.cumsum(new) - 1
+    return face_components(uv_vertex.reshape(faces.shape))
+
+
+def _island_corner_samples(image, faces, corner_uvs, raster):
+    """Corner samples (3M, C) using only texels of each corner's own UV island, and validity (3M,).
+
+    Weights of the 2x2 bilinear footprint are restricted to texels whose
+    covering face lies in the corner's island and renormalised; a corner with
+    no such texel is invalid and gets the plain bilinear value.
+    """
+    if raster.face_id.shape != image.shape[:2]:
+        raise ValueError("raster resolution does not match the image")
+    island = raster.islands(faces, corner_uvs)
+    texel_island = np.where(raster.face_id >= 0, island[np.maximum(raster.face_id, 0)], -1).reshape(-1)
+    idx, w = _bilinear_taps(image.shape[0], image.shape[1], np.asarray(corner_uvs).reshape(-1, 2))
+    own = texel_island[idx] == np.repeat(island, 3)[:, None]
+    w_own = w * own
+    total = w_own.sum(axis=1)
+    valid = total > 1e-6
+    w = np.where(valid[:, None], w_own / np.maximum(total, 1e-12)[:, None], w)
+    flat = np.asarray(image, dtype=np.float64).reshape(image.shape[0] * image.shape[1], -1)
+    return np.einsum("kt,ktc->kc", w, flat[idx]), valid
+
+
+def resample_to_vertices(image: np.ndarray, faces: np.ndarray, corner_uvs: np.ndarray,
+                         n_vertices: int, raster: UVRaster | None = None) -> np.ndarray:
+    """Per-vertex values (N, C) float64 read back from a UV map (H, W, C) or (H, W).
+
+    Samples bilinearly at every corner UV, then averages each vertex over all
+    its corners (so a seam vertex averages its UV copies, each weighted by its
+    number of corners).  Vertices referenced by no face get 0.  A 2-D image
+    gives (N,).  Without ``raster``, pad the map first (:func:`pad_islands`)
+    so lookups near island borders do not read empty texels; padding copies
+    the *nearest* island, which in a tightly packed atlas may be another body
+    part.  With ``raster`` (the :class:`UVRaster` the map was made with)
+    lookups only use texels of the corner's own UV island, and corners whose
+    footprint holds none (acute UV tips) are left out of the vertex average
+    unless all of that vertex's corners are.
+    """
+    img = np.asarray(image)
+    faces = np.asarray(faces)
+    flat_faces = faces.reshape(-1)
+    if raster is None:
+        samples = sample_bilinear(img, np.asarray(corner_uvs).reshape(-1, 2)).astype(np.float64)
+        weight = np.ones(flat_faces.size)
+    else:
+        samples, valid = _island_corner_samples(img, faces, corner_uvs, raster)
+        n_valid = np.bincount(flat_faces, weights=valid, minlength=n_vertices)
+        weight = (valid | (n_valid[flat_faces] == 0)).astype(np.float64)
+    samples = samples.reshape(flat_faces.size, -1)
+    counts = np.bincount(flat_faces, weights=weight, minlength=n_vertices)
+    sums = np.stack([np.bincount(flat_faces, weights=samples[:, c] * weight, minlength=n_vertices)
+                     for c in range(samples.shape[1])], axis=1)
+    out = sums / np.maximum(counts, 1e-12)[:, None]
+    return out if img.ndim == 3 else out[:, 0]
