@@ -17,6 +17,7 @@ and the skinning transform of a bone is ``W_c @ inv(rest_c)``.
 from __future__ import annotations
 
 import numpy as np
+import scipy.sparse as sp
 
 
 def rotvec_to_matrix(rotvec: np.ndarray) -> np.ndarray:
@@ -109,26 +110,31 @@ def forward_kinematics(rest: np.ndarray, parents: np.ndarray, rotations: np.ndar
     return world, world @ rigid_inverse(rest)
 
 
-def skin_vertices(vertices: np.ndarray, skin_indices: np.ndarray, skin_weights: np.ndarray,
-                  transforms: np.ndarray, chunk: int = 65536) -> np.ndarray:
-    """Apply LBS: (N, 3) rest vertices, sparse weights (N, K) over bones, transforms (J, 4, 4).
-
-    Weights are used as given (normalise them beforehand). Returns (N, 3) float64.
-    """
-    out = np.empty((len(vertices), 3), dtype=np.float64)
-    t = np.asarray(transforms, dtype=np.float64)[:, :3, :]
-    for start in range(0, len(vertices), chunk):
-        sl = slice(start, start + chunk)
-        blended = np.einsum("nk,nkij->nij", skin_weights[sl].astype(np.float64), t[skin_indices[sl]])
-        v = vertices[sl].astype(np.float64)
-        out[sl] = np.einsum("nij,nj->ni", blended[:, :, :3], v) + blended[:, :, 3]
-    return out
+def skin_matrix(skin_indices: np.ndarray, skin_weights: np.ndarray, n_bones: int) -> sp.csr_matrix:
+    """(N, J) sparse weight matrix from sparse per-vertex weights (N, K), rows renormalised
+    in float64 so they sum to 1 exactly (float32 weights are off by ~1e-7)."""
+    n, k = skin_indices.shape
+    w = skin_weights.astype(np.float64)
+    w /= np.maximum(w.sum(axis=1, keepdims=True), 1e-300)
+    rows = np.repeat(np.arange(n), k)
+    return sp.csr_matrix((w.ravel(), (rows, skin_indices.ravel())), shape=(n, n_bones))
 
 
 def blended_transforms(skin_indices: np.ndarray, skin_weights: np.ndarray, transforms: np.ndarray) -> np.ndarray:
     """(N, 3, 4) per-vertex blended affine transforms sum_k w_k T_k."""
-    t = np.asarray(transforms, dtype=np.float64)[:, :3, :]
-    return np.einsum("nk,nkij->nij", skin_weights.astype(np.float64), t[skin_indices])
+    t = np.asarray(transforms, dtype=np.float64)[:, :3, :].reshape(len(transforms), 12)
+    w = skin_matrix(skin_indices, skin_weights, len(transforms))
+    return np.asarray(w @ t).reshape(-1, 3, 4)
+
+
+def skin_vertices(vertices: np.ndarray, skin_indices: np.ndarray, skin_weights: np.ndarray,
+                  transforms: np.ndarray) -> np.ndarray:
+    """Apply LBS: (N, 3) rest vertices, sparse weights (N, K) over bones, transforms (J, 4, 4).
+
+    Returns (N, 3) float64.
+    """
+    a = blended_transforms(skin_indices, skin_weights, transforms)
+    return np.einsum("nij,nj->ni", a[:, :, :3], vertices.astype(np.float64)) + a[:, :, 3]
 
 
 def unskin_vertices(posed: np.ndarray, skin_indices: np.ndarray, skin_weights: np.ndarray,

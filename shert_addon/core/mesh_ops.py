@@ -26,11 +26,13 @@ def face_areas(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
 def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     """(N, 3) area-weighted unit vertex normals (zero for unreferenced vertices)."""
     fn = face_normals(vertices, faces, normalize=False)
-    n = np.zeros_like(vertices, dtype=np.float64)
-    for i in range(3):
-        np.add.at(n, faces[:, i], fn)
-    length = np.linalg.norm(n, axis=1, keepdims=True)
-    return (n / np.maximum(length, 1e-20)).astype(vertices.dtype, copy=False)
+    n = len(vertices)
+    idx = faces.ravel()
+    out = np.empty((n, 3), dtype=np.float64)
+    for c in range(3):
+        out[:, c] = np.bincount(idx, weights=np.repeat(fn[:, c], 3), minlength=n)
+    length = np.linalg.norm(out, axis=1, keepdims=True)
+    return (out / np.maximum(length, 1e-20)).astype(vertices.dtype, copy=False)
 
 
 def edge_lengths(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
@@ -62,18 +64,20 @@ def unique_edges(faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return edges, rank[inverse].reshape(-1, 3)
 
 
-def vertex_adjacency(faces: np.ndarray, n_vertices: int) -> sp.csr_matrix:
-    """(N, N) symmetric 0/1 vertex adjacency matrix."""
-    edges, _ = unique_edges(faces)
+def vertex_adjacency(faces: np.ndarray, n_vertices: int, edges: np.ndarray | None = None) -> sp.csr_matrix:
+    """(N, N) symmetric 0/1 vertex adjacency matrix (pass ``edges`` from unique_edges to reuse them)."""
+    if edges is None:
+        edges, _ = unique_edges(faces)
     data = np.ones(2 * len(edges))
     rows = np.concatenate([edges[:, 0], edges[:, 1]])
     cols = np.concatenate([edges[:, 1], edges[:, 0]])
     return sp.csr_matrix((data, (rows, cols)), shape=(n_vertices, n_vertices))
 
 
-def uniform_laplacian(faces: np.ndarray, n_vertices: int) -> sp.csr_matrix:
+def uniform_laplacian(faces: np.ndarray, n_vertices: int, adjacency: sp.csr_matrix | None = None) -> sp.csr_matrix:
     """(N, N) graph Laplacian L = D - A (positive semi-definite)."""
-    adjacency = vertex_adjacency(faces, n_vertices)
+    if adjacency is None:
+        adjacency = vertex_adjacency(faces, n_vertices)
     degree = np.asarray(adjacency.sum(axis=1)).ravel()
     return (sp.diags(degree) - adjacency).tocsr()
 

@@ -114,13 +114,13 @@ def _subtriangle_centroids(s: int) -> np.ndarray:
     return np.concatenate([cu, cd]) / s
 
 
-def _triangle_proxies(tri: np.ndarray, max_split: int = 16) -> tuple[np.ndarray, np.ndarray, float]:
+def _triangle_proxies(tri: np.ndarray, max_split: int = 16) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """KD-tree sites for triangles ``tri`` (M, 3, 3).
 
     Triangles whose covering radius (max centroid-vertex distance) exceeds the
     90th percentile are split into s*s congruent sub-triangles (s <= max_split),
     whose centroids become sites with covering radius r/s.
-    Returns sites (P, 3), owning face of each site (P,), max site covering radius R.
+    Returns sites (P, 3), owning face (P,) and covering radius (P,) of each site.
     """
     centroid = tri.mean(axis=1)
     radius = np.sqrt(_dot(tri - centroid[:, None], tri - centroid[:, None]).max(axis=1))
@@ -135,67 +135,108 @@ def _triangle_proxies(tri: np.ndarray, max_split: int = 16) -> tuple[np.ndarray,
                + bary[None, :, 1:] * (t[:, None, 2] - t[:, None, 0]))
         sites.append(pts.reshape(-1, 3))
         owner.append(np.repeat(idx, len(bary)))
-    return np.concatenate(sites), np.concatenate(owner), float((radius / split).max())
+    owner = np.concatenate(owner)
+    return np.concatenate(sites), owner, radius[owner] / split[owner]
 
 
 class ClosestPointIndex:
     """Exact closest-point queries against one triangle mesh.
 
-    Sites (triangle centroids, large triangles split into congruent
-    sub-triangles) go into a ``cKDTree``; every site lies within ``R`` (the
-    largest site covering radius) of all points of its (sub-)triangle.
-    A query takes the k nearest sites, computes exact distances to their
-    triangles and keeps the best ``d``.  Any triangle that is not a candidate
-    has all its sites at distance >= d_k (the k-th site distance), so each of
-    its points is at distance >= d_k - R.  The result is therefore exact
-    whenever ``d <= d_k - R``; unresolved points are re-queried with k x 4
-    until they are resolved or k covers all sites (so far-away points are
-    exact too, only slower).  Work is chunked to ``max_pairs`` point-triangle
-    pairs at a time to bound memory.
+    Sites (triangle centroids; large triangles split into congruent
+    sub-triangles) go into a ``cKDTree``.  Site s lies in the plane of its
+    triangle and has a covering radius r_s (every point of its sub-triangle is
+    within r_s of it); R = max r_s.  For a query point p at height h above that
+    plane, every point of the sub-triangle is at least
+    ``lb_s = sqrt(h**2 + max(0, sqrt(|p-s|**2 - h**2) - r_s)**2)`` away.
+
+    Query, per point: take the k nearest sites, start from the exact distance u
+    to the nearest site's triangle, and compute exact distances only for the
+    candidates with lb_s < u (u shrinks as better triangles are found).  Every
+    site not among the k has |p - s| >= d_k, so its sub-triangle is at least
+    d_k - R away: the answer is proven exact once d_k >= u + R.  Points that
+    fail this test are redone with k x 4 (until k covers all sites), so far
+    away points are exact too, only slower.  Work is chunked to about
+    ``max_pairs`` point-site pairs at a time to bound memory.
     """
 
-    def __init__(self, vertices: np.ndarray, faces: np.ndarray, k: int = 8,
+    def __init__(self, vertices: np.ndarray, faces: np.ndarray, k: int = 32,
                  max_pairs: int = 1 << 19, workers: int = -1):
         self.tri = np.asarray(vertices, dtype=np.float64)[np.asarray(faces, dtype=np.int64)]
         if len(self.tri) == 0:
             raise ValueError("empty mesh")
-        sites, self.owner, self.radius = _triangle_proxies(self.tri)
+        sites, self.owner, self.site_radius = _triangle_proxies(self.tri)
+        n = np.cross(self.tri[:, 1] - self.tri[:, 0], self.tri[:, 2] - self.tri[:, 0])
+        length = np.linalg.norm(n, axis=1, keepdims=True)
+        # degenerate triangles get a zero normal: h = 0 keeps the bound valid
+        self.site_normal = np.where(length > 0, n / np.maximum(length, 1e-300), 0.0)[self.owner]
+        self.sites = sites
+        self.radius = float(self.site_radius.max())
         self.tree = cKDTree(sites)
         self.n_sites = len(sites)
         self.k, self.max_pairs, self.workers = k, max_pairs, workers
 
-    def _candidates(self, p: np.ndarray, k: int):
-        """Best candidate among the k nearest sites; returns (d2, q, face, resolved)."""
-        k = min(k, self.n_sites)
-        dk, si = self.tree.query(p, k=k, workers=self.workers)
-        dk, si = dk.reshape(len(p), k), si.reshape(len(p), k)
-        face = self.owner[si]
+    def _best(self, p: np.ndarray, site: np.ndarray, mask: np.ndarray):
+        """Best exact hit per row among sites ``site`` (n, k) where ``mask`` (n, k).
+
+        Returns squared distance (n,) (inf for rows without candidates),
+        closest point (n, 3) and face (n,)."""
+        rows, cols = np.nonzero(mask)
+        face = self.owner[site[rows, cols]]
         t = self.tri[face]
-        q, d2 = point_triangle_closest(p[:, None], t[:, :, 0], t[:, :, 1], t[:, :, 2])
-        j = np.argmin(d2, axis=1)
-        rows = np.arange(len(p))
-        best = d2[rows, j]
-        bound = dk[:, -1] - self.radius * (1 + 1e-9) - 1e-12
-        resolved = (np.sqrt(best) <= bound) | (k >= self.n_sites)
-        return best, q[rows, j], face[rows, j], resolved
+        q, d2 = point_triangle_closest(p[rows], t[:, 0], t[:, 1], t[:, 2])
+        dense = np.full(mask.shape, np.inf)
+        dense[rows, cols] = d2
+        slot = np.zeros(mask.shape, dtype=np.int64)
+        slot[rows, cols] = np.arange(len(rows))
+        r = np.arange(len(p))
+        j = np.argmin(dense, axis=1)
+        best, pick = dense[r, j], slot[r, j]
+        if len(rows) == 0:
+            return best, np.zeros((len(p), 3)), np.zeros(len(p), dtype=np.int64)
+        return best, q[pick], face[pick]
+
+    def _lower_bound(self, p: np.ndarray, dist: np.ndarray, site: np.ndarray) -> np.ndarray:
+        """(n, k) lower bounds on the distance from p (n, 3) to the sub-triangles of ``site``."""
+        h = _dot(p[:, None] - self.sites[site], self.site_normal[site])
+        h2 = h * h
+        radial = np.sqrt(np.maximum(dist * dist - h2, 0.0)) - self.site_radius[site]
+        return np.sqrt(h2 + np.maximum(radial, 0.0) ** 2)
+
+    def _pass(self, p: np.ndarray, k: int, d2: np.ndarray, q: np.ndarray, face: np.ndarray) -> np.ndarray:
+        """One k-nearest pass; improves (d2, q, face) in place, returns the resolved mask."""
+        k = min(k, self.n_sites)
+        dist, site = self.tree.query(p, k=k, workers=self.workers)
+        dist, site = dist.reshape(len(p), k), site.reshape(len(p), k)
+        first = np.zeros(site.shape, dtype=bool)
+        first[:, 0] = True
+        for mask in (first, None):
+            if mask is None:
+                mask = self._lower_bound(p, dist, site) < np.sqrt(d2)[:, None]
+                mask[:, 0] = False
+            b, bq, bf = self._best(p, site, mask)
+            better = b < d2
+            d2[better], q[better], face[better] = b[better], bq[better], bf[better]
+        if k >= self.n_sites:
+            return np.ones(len(p), dtype=bool)
+        return dist[:, -1] >= np.sqrt(d2) + self.radius * (1 + 1e-9) + 1e-12
 
     def query(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Exact distance (n,), closest point (n, 3) and face index (n,) for points (n, 3)."""
         p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
-        dist, close = np.empty(len(p)), np.empty((len(p), 3))
-        face = np.empty(len(p), dtype=np.int64)
+        d2, q = np.full(len(p), np.inf), np.zeros((len(p), 3))
+        face = np.zeros(len(p), dtype=np.int64)
         pending, k = np.arange(len(p)), self.k
         while len(pending):
             step = max(1, self.max_pairs // min(k, self.n_sites))
             left = []
             for s in range(0, len(pending), step):
-                idx = pending[s:s + step]
-                d2, q, fi, ok = self._candidates(p[idx], k)
-                done = idx[ok]
-                dist[done], close[done], face[done] = np.sqrt(d2[ok]), q[ok], fi[ok]
-                left.append(idx[~ok])
+                i = pending[s:s + step]
+                sub = (d2[i], q[i], face[i])
+                ok = self._pass(p[i], k, *sub)
+                d2[i], q[i], face[i] = sub
+                left.append(i[~ok])
             pending, k = np.concatenate(left), k * 4
-        return dist, close, face
+        return np.sqrt(d2), q, face
 
 
 def closest_points(points: np.ndarray, vertices: np.ndarray,

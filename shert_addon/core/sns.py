@@ -90,8 +90,9 @@ class MeshTarget:
 class SDFGrid:
     """Signed distance sampled on a regular grid, trilinearly interpolated.
 
-    values (X, Y, Z) (negative inside), origin (3,) = position of values[0,0,0],
-    spacing float (metres).  Queries outside the grid are clamped to its border.
+    values (X, Y, Z) (negative inside, each size >= 2), origin (3,) = position
+    of values[0,0,0], spacing float (metres).  Queries outside the grid are
+    clamped to its border.
     """
 
     def __init__(self, values: np.ndarray, origin, spacing: float):
@@ -107,9 +108,8 @@ class SDFGrid:
         g = np.clip(g, 0.0, self._shape - 1.0)
         i0 = np.minimum(np.floor(g).astype(np.int64), self._shape - 2)
         f = (g - i0).astype(_F32)
-        sx, sy, _ = self._shape
-        sy_, sz_ = self._shape[1] * self._shape[2], self._shape[2]
-        base = i0[:, 0] * sy_ + i0[:, 1] * sz_ + i0[:, 2]
+        stride_x, stride_y = self._shape[1] * self._shape[2], self._shape[2]
+        base = i0[:, 0] * stride_x + i0[:, 1] * stride_y + i0[:, 2]
         fx, fy, fz = f[:, 0], f[:, 1], f[:, 2]
         out = np.zeros(len(g), _F32)
         for dx in (0, 1):
@@ -118,7 +118,7 @@ class SDFGrid:
                 wxy = wx * (fy if dy else 1 - fy)
                 for dz in (0, 1):
                     w = wxy * (fz if dz else 1 - fz)
-                    out += w * self._flat[base + dx * sy_ + dy * sz_ + dz]
+                    out += w * self._flat[base + dx * stride_x + dy * stride_y + dz]
         return out
 
 
@@ -341,7 +341,7 @@ def _cull_with(geom: FaceGeometry, sampled: np.ndarray, faces_t: np.ndarray,
 def _nan_invalid(V: np.ndarray, valid: np.ndarray) -> np.ndarray:
     """(N, 3) float32 copy of V with NaN rows where not valid."""
     out = np.array(V, dtype=_F32)
-    pass
+    out[~valid] = np.nan
     return out
 
 
@@ -382,10 +382,11 @@ class FaceAdjacency:
     np.unique is needed per call.
     """
 
-    def __init__(self, faces: np.ndarray):
+    def __init__(self, faces: np.ndarray, face_edges: Optional[np.ndarray] = None):
         m = len(faces)
         self.n_faces = m
-        _, face_edges = unique_edges(np.asarray(faces))
+        if face_edges is None:
+            _, face_edges = unique_edges(np.asarray(faces))
         e = face_edges.ravel()
         f = np.repeat(np.arange(m, dtype=np.int32), 3)
         order = np.argsort(e, kind="stable")
@@ -468,18 +469,20 @@ class SNSTemplate:
     """Everything SNS needs that depends only on the template, built once.
 
     faces (M, 3); star vertices / unit normals (N, 3); optional posed vertices
-    / unit normals (N, 3) (set_posed to change them per scan).  Holds the
+    / unit normals (N, 3) (set_posed to change them per scan); optional
+    face_edges (M, 3) from mesh_ops.unique_edges to skip recomputing them.  Holds the
     face adjacency and per-face geometry (FaceGeometry) in both spaces.
     """
 
-    def __init__(self, faces, star_vertices, star_normals, posed_vertices=None, posed_normals=None):
+    def __init__(self, faces, star_vertices, star_normals, posed_vertices=None, posed_normals=None,
+                 face_edges=None):
         self.faces = np.ascontiguousarray(faces, dtype=np.int32)
         self.faces_t = _transpose_faces(self.faces)
         self.n_vertices = len(star_vertices)
         self.star_vertices = np.asarray(star_vertices, _F32)
         self.star_normals = np.asarray(star_normals, _F32)
         self.star_geom = FaceGeometry.of(self.star_vertices, self.faces_t)
-        self.adjacency = FaceAdjacency(self.faces)
+        self.adjacency = FaceAdjacency(self.faces, face_edges)
         self.posed_vertices = self.posed_normals = self.posed_geom = None
         if posed_vertices is not None:
             self.set_posed(posed_vertices, posed_normals)

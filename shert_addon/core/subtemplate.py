@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import hashlib
 import os
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from functools import cached_property
 from pathlib import Path
 
 import numpy as np
@@ -12,10 +13,10 @@ import scipy.sparse as sp
 
 from .body.base import BodyModel, Pose, PosedBody
 from . import lbs
-from .mesh_ops import vertex_normals
+from .mesh_ops import uniform_laplacian, unique_edges, vertex_adjacency, vertex_normals
 from .subdivision import Subdivision, subdivide, subdivide_skin_weights
 
-CACHE_VERSION = 1
+CACHE_VERSION = 2
 
 
 def cache_dir() -> Path:
@@ -28,8 +29,8 @@ class SubTemplate:
     """A subdivided body template.
 
     faces (M, 3) int32, corner_uvs (M, 3, 2) float32, interpolation (N, N0) sparse,
-    skin_indices / skin_weights (N, K), vertex_part (N,) int8; the first N0 vertices are
-    the base mesh's, in order.
+    skin_indices / skin_weights (N, K), vertex_part (N,) int8; edges (E, 2) and face_edges
+    (M, 3) as from mesh_ops.unique_edges. The first N0 vertices are the base mesh's, in order.
     """
 
     body: BodyModel
@@ -37,6 +38,18 @@ class SubTemplate:
     skin_indices: np.ndarray
     skin_weights: np.ndarray
     vertex_part: np.ndarray
+    edges: np.ndarray = field(repr=False)
+    face_edges: np.ndarray = field(repr=False)
+
+    @cached_property
+    def adjacency(self) -> sp.csr_matrix:
+        """(N, N) vertex adjacency."""
+        return vertex_adjacency(self.faces, self.n_vertices, self.edges)
+
+    @cached_property
+    def laplacian(self) -> sp.csr_matrix:
+        """(N, N) uniform graph Laplacian."""
+        return uniform_laplacian(self.faces, self.n_vertices, self.adjacency)
 
     @property
     def faces(self) -> np.ndarray:
@@ -100,20 +113,23 @@ def build_subtemplate(body: BodyModel, levels: int = 2, use_cache: bool = True) 
             z = np.load(path)
             interp = sp.csr_matrix((z["data"], z["indices"], z["indptr"]), shape=tuple(z["shape"]))
             sub = Subdivision(z["faces"], z["uvs"], interp, levels)
-            return SubTemplate(body, sub, z["skin_indices"], z["skin_weights"], z["vertex_part"])
+            return SubTemplate(body, sub, z["skin_indices"], z["skin_weights"], z["vertex_part"], z["edges"],
+                               z["face_edges"])
         except Exception:  # a corrupt cache entry is rebuilt
             pass
     sub = subdivide(body.faces, body.n_vertices, body.corner_uvs, levels)
     skin_i, skin_w = subdivide_skin_weights(sub, body.skin_indices, body.skin_weights, body.n_bones)
     part = _subdivide_parts(sub, body.vertex_part)
-    result = SubTemplate(body, sub, skin_i, skin_w, part)
+    edges, face_edges = unique_edges(sub.faces)
+    result = SubTemplate(body, sub, skin_i, skin_w, part, edges.astype(np.int32), face_edges.astype(np.int32))
     if use_cache:
         try:
             path.parent.mkdir(parents=True, exist_ok=True)
             tmp = path.with_name(path.stem + f".{os.getpid()}.tmp.npz")
             m = sub.interpolation
             np.savez(tmp, faces=sub.faces, uvs=sub.corner_uvs, data=m.data, indices=m.indices, indptr=m.indptr,
-                     shape=np.asarray(m.shape), skin_indices=skin_i, skin_weights=skin_w, vertex_part=part)
+                     shape=np.asarray(m.shape), skin_indices=skin_i, skin_weights=skin_w, vertex_part=part,
+                     edges=result.edges, face_edges=result.face_edges)
             os.replace(tmp, path)
         except OSError:
             pass  # caching is best effort (read-only home, full disk)

@@ -172,11 +172,9 @@ def clothing_displacement(vertices: np.ndarray, faces: np.ndarray, seed: int = 0
     centres = v[rng.integers(0, len(v), size=n_bumps)]
     widths = rng.uniform(0.04, 0.15, size=n_bumps)
     heights = rng.uniform(0.3, 1.0, size=n_bumps)
-    sq = ((v[:, None, :] - centres[None]) ** 2).sum(-1) if len(v) * n_bumps < 5e7 else None
     bumps = np.zeros(len(v))
-    for j in range(n_bumps):  # loop over bumps only; each step is vectorised
-        d2 = sq[:, j] if sq is not None else ((v - centres[j]) ** 2).sum(1)
-        bumps += heights[j] * np.exp(-0.5 * d2 / widths[j] ** 2)
+    for c, w, h in zip(centres, widths, heights):  # loop over bumps; vectorised over vertices
+        bumps += h * np.exp(-0.5 * ((v - c) ** 2).sum(axis=1) / w ** 2)
     d = 0.6 * folds + np.minimum(bumps, 1.0)
     d = _laplacian_smooth(d, faces, len(v), smooth_iterations)
     d -= d.min()

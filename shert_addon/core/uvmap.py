@@ -40,23 +40,35 @@ def uv_to_texel(uv: np.ndarray, height: int, width: int | None = None) -> np.nda
 
 
 def _face_setup(pix: np.ndarray, resolution: int, tol: float):
-    """Per-face bounding boxes (clipped, inclusive) and barycentric tolerances.
+    """Per-face bounding boxes (clipped, inclusive) and edge distance planes.
 
-    ``pix`` (M, 3, 2) texel coordinates.  Returns ``lo`` (M, 2) int64 first
-    (col, row), ``size`` (M, 2) int64 box extent (0 for degenerate / outside
-    faces), ``det`` (M,) twice the signed area, ``heights`` (M, 3) texel
-    distance from each corner to its opposite edge (barycentric i times
-    heights[i] is the distance to that edge).
+    ``pix`` (M, 3, 2) texel coordinates (col, row).  Returns ``lo`` (M, 2)
+    int64 first (col, row) of the box, ``size`` (M, 2) int64 box extent (0 for
+    degenerate / off-texture faces), ``planes`` (M, 3, 3): signed texel
+    distance to the edge opposite corner i (positive inside) is
+    ``planes[:, i] @ (col - lo_col, row - lo_row, 1)``, and ``heights`` (M, 3)
+    the distance of corner i to that edge (barycentric = distance / height).
     """
-    e1, e2 = pix[:, 1] - pix[:, 0], pix[:, 2] - pix[:, 0]
-    det = e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0]
-    lo = np.clip(np.ceil(pix.min(axis=1) - tol), 0, resolution).astype(np.int64)
+    lo = _box_lo(pix, resolution, tol)
+    local = pix - lo[:, None, :]
+    a, b = local[:, [1, 2, 0]], local[:, [2, 0, 1]]
+    e = b - a
+    length = np.maximum(np.linalg.norm(e, axis=2), 1e-300)
+    det = (local[:, 1, 0] - local[:, 0, 0]) * (local[:, 2, 1] - local[:, 0, 1]) \
+        - (local[:, 1, 1] - local[:, 0, 1]) * (local[:, 2, 0] - local[:, 0, 0])
+    sign = np.where(det < 0, -1.0, 1.0)[:, None] / length
+    planes = np.stack([-e[..., 1] * sign, e[..., 0] * sign,
+                       (e[..., 1] * a[..., 0] - e[..., 0] * a[..., 1]) * sign], axis=2)
     hi = np.clip(np.floor(pix.max(axis=1) + tol), -1, resolution - 1).astype(np.int64)
     size = np.maximum(hi - lo + 1, 0)
     size[np.abs(det) < 1e-12] = 0
-    opposite = pix[:, [2, 0, 1]] - pix[:, [1, 2, 0]]          # edge opposite corner i
-    heights = np.abs(det)[:, None] / np.maximum(np.linalg.norm(opposite, axis=2), 1e-300)
-    return lo, size, det, heights
+    heights = np.abs(det)[:, None] / length
+    return lo, size, planes, heights
+
+
+def _box_lo(pix: np.ndarray, resolution: int, tol: float) -> np.ndarray:
+    """(M, 2) int64 first texel (col, row) whose centre can be inside each face's box."""
+    return np.clip(np.ceil(pix.min(axis=1) - tol), 0, resolution).astype(np.int64)
 
 
 def _chunk_bounds(counts: np.ndarray, chunk: int) -> np.ndarray:
@@ -66,33 +78,27 @@ def _chunk_bounds(counts: np.ndarray, chunk: int) -> np.ndarray:
     return np.concatenate([[0], inner, [counts.size]]).astype(np.int64)
 
 
-def _candidates(f0: int, f1: int, lo, size, pix, det, heights, resolution: int, tol: float):
+def _candidates(f0: int, f1: int, lo, size, planes, heights, resolution: int, tol: float):
     """Inside test of every candidate texel of faces ``f0:f1``.
 
     Returns hits: flat texel index (T,) int64, face (T,) int64, barycentrics
-    (T, 3) float64 (clipped to >= 0 and renormalised), score (T,) signed texel
+    (T, 3) float32 (clipped to >= 0 and renormalised), score (T,) signed texel
     distance to the nearest edge (larger = deeper inside).
     """
     w, h = size[f0:f1, 0], size[f0:f1, 1]
     n = w * h
     face = np.repeat(np.arange(f0, f1), n)
-    start = np.repeat(np.cumsum(n) - n, n)
-    k = np.arange(face.size) - start
-    wf = np.repeat(w, n)
-    col = lo[face, 0] + k % wf
-    row = lo[face, 1] + k // wf
-    d = np.stack([col, row], axis=1) - pix[face, 0]
-    e1, e2 = pix[face, 1] - pix[face, 0], pix[face, 2] - pix[face, 0]
-    b1 = (d[:, 0] * e2[:, 1] - d[:, 1] * e2[:, 0]) / det[face]
-    b2 = (e1[:, 0] * d[:, 1] - e1[:, 1] * d[:, 0]) / det[face]
-    bary = np.stack([1.0 - b1 - b2, b1, b2], axis=1)
-    score = np.min(bary * heights[face], axis=1)
+    k = np.arange(face.size) - np.repeat(np.cumsum(n) - n, n)
+    r, c = np.divmod(k, np.repeat(w, n))
+    p = planes[face]                                              # (T, 3, 3)
+    dist = p[..., 0] * c[:, None] + p[..., 1] * r[:, None] + p[..., 2]
+    score = dist.min(axis=1)
     keep = score >= -tol
-    bary, score, face = bary[keep], score[keep], face[keep]
-    bary = np.maximum(bary, 0.0)
+    face, score = face[keep], score[keep]
+    bary = np.maximum(dist[keep], 0.0) / heights[face]
     bary /= bary.sum(axis=1, keepdims=True)
-    texel = row[keep] * resolution + col[keep]
-    return texel, face, bary, score
+    texel = (lo[face, 1] + r[keep]) * resolution + lo[face, 0] + c[keep]
+    return texel, face, bary.astype(np.float32), score
 
 
 def _resolve(texel, face, bary, score, best_face, best_bary, best_score) -> None:
@@ -125,7 +131,7 @@ def rasterize_face_ids(corner_uvs: np.ndarray, resolution: int, tol: float = 1e-
     ``barycentrics`` (R, R, 3) float32 (corner weights, zeros where empty).
     """
     pix = uv_to_texel(np.asarray(corner_uvs, dtype=np.float64).reshape(-1, 3, 2), resolution)
-    lo, size, det, heights = _face_setup(pix, resolution, tol)
+    lo, size, planes, heights = _face_setup(pix, resolution, tol)
     n_tex = resolution * resolution
     best_face = np.full(n_tex, -1, dtype=np.int64)
     best_bary = np.zeros((n_tex, 3), dtype=np.float32)
@@ -134,7 +140,7 @@ def rasterize_face_ids(corner_uvs: np.ndarray, resolution: int, tol: float = 1e-
     for f0, f1 in zip(bounds[:-1], bounds[1:]):
         if f1 <= f0:
             continue
-        hits = _candidates(f0, f1, lo, size, pix, det, heights, resolution, tol)
+        hits = _candidates(f0, f1, lo, size, planes, heights, resolution, tol)
         _resolve(*hits, best_face, best_bary, best_score)
     return (best_face.reshape(resolution, resolution).astype(np.int32),
             best_bary.reshape(resolution, resolution, 3))

@@ -1,0 +1,252 @@
+"""Scan import and result export through Blender's own file operators.
+
+Axis convention of ``import_mesh_file``: by default (``file_axes=True``) the arrays hold
+the coordinates exactly as stored in the file, for every format: OBJ is imported with
+forward Y / up Z (no conversion), PLY and STL likewise, and the glTF importer's fixed
+Y-up to Z-up rotation is undone. The pipeline detects the scan's up axis itself.
+``file_axes=False`` keeps each importer's default conversion (OBJ and glTF: Y up ->
+Blender's Z up), i.e. what File > Import would show.
+
+Export uses each exporter's usual conventions (OBJ, glTF and FBX: Y up in the file).
+"""
+from __future__ import annotations
+
+import os
+import shutil
+import tempfile
+from pathlib import Path
+
+import bpy
+import numpy as np
+
+from .mesh import mesh_arrays
+
+SCAN_FORMATS = (".obj", ".ply", ".stl", ".glb", ".gltf")
+EXPORT_FORMATS = (".blend", ".glb", ".gltf", ".obj", ".fbx")
+_SINGLE_FILE = (".blend", ".glb", ".fbx")
+# data-block collections an importer may fill; anything new in them is removed afterwards
+_DATA = ("objects", "meshes", "materials", "images", "textures", "node_groups", "collections", "armatures",
+         "actions", "cameras", "lights", "curves", "pointclouds", "worlds")
+_GLTF_TO_FILE = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]])  # Blender (x, y, z) -> glTF (x, z, -y)
+
+
+class ScanFileError(ValueError):
+    """A scan file cannot be used; the message is one line saying what to do."""
+
+
+class ExportFileError(ValueError):
+    """A result could not be written; the message is one line saying what to do."""
+
+
+def operator_available(module: str, name: str) -> bool:
+    """Whether ``bpy.ops.<module>.<name>`` is registered (bpy.ops attributes always exist)."""
+    try:
+        getattr(getattr(bpy.ops, module), name).get_rna_type()
+        return True
+    except (AttributeError, KeyError, RuntimeError):
+        return False
+
+
+def _one_line(err: Exception) -> str:
+    lines = [s.strip() for s in str(err).splitlines() if s.strip()]
+    text = lines[0] if lines else type(err).__name__
+    return text[len("Error: "):] if text.startswith("Error: ") else text
+
+
+def _run_importer(path: Path, file_axes: bool) -> None:
+    ext = path.suffix.lower()
+    fp = str(path)
+    if ext == ".obj":
+        axes = dict(forward_axis="Y", up_axis="Z") if file_axes else {}
+        result = bpy.ops.wm.obj_import(filepath=fp, **axes)
+    elif ext == ".ply":
+        result = bpy.ops.wm.ply_import(filepath=fp, forward_axis="Y", up_axis="Z")
+    elif ext == ".stl":
+        result = bpy.ops.wm.stl_import(filepath=fp, forward_axis="Y", up_axis="Z")
+    else:
+        result = bpy.ops.import_scene.gltf(filepath=fp)
+    if "FINISHED" not in result:
+        raise RuntimeError("the importer was cancelled")
+
+
+def _snapshot() -> dict:
+    return {name: set(getattr(bpy.data, name)) for name in _DATA if hasattr(bpy.data, name)}
+
+
+def _remove_new(before: dict) -> None:
+    """Remove every data-block created since ``before`` (objects first)."""
+    for name in before:
+        new = [idb for idb in getattr(bpy.data, name) if idb not in before[name]]
+        if new:
+            bpy.data.batch_remove(new)
+
+
+def _join(parts: list[dict]) -> dict:
+    """Concatenate mesh_arrays dicts into one mesh."""
+    offsets = np.cumsum([0] + [len(p["vertices"]) for p in parts])
+    out = dict(vertices=np.concatenate([p["vertices"] for p in parts]),
+               faces=np.concatenate([p["faces"] + o for p, o in zip(parts, offsets)]).astype(np.int32))
+    out["corner_uvs"] = (np.concatenate([p["corner_uvs"] for p in parts])
+                         if all(p["corner_uvs"] is not None for p in parts) else None)
+    if any(p["vertex_colors"] is not None for p in parts):  # parts without colours read as white
+        out["vertex_colors"] = np.concatenate([p["vertex_colors"] if p["vertex_colors"] is not None
+                                               else np.ones((len(p["vertices"]), 4)) for p in parts])
+    else:
+        out["vertex_colors"] = None
+    return out
+
+
+def import_mesh_file(path, file_axes: bool = True) -> dict:
+    """Read a scan (OBJ, PLY, STL, GLB/GLTF) as one triangle mesh in world space:
+    dict(vertices (N, 3) float64, faces (M, 3) int32, corner_uvs (M, 3, 2) or None,
+    vertex_colors (N, 4) sRGB or None), all mesh objects in the file joined. The scene
+    is left as it was. Raises ScanFileError with a one-line message."""
+    path = Path(path)
+    if not path.is_file():
+        raise ScanFileError(f"scan file not found: {path}" if not path.exists() else f"not a file: {path}")
+    ext = path.suffix.lower()
+    if ext not in SCAN_FORMATS:
+        raise ScanFileError(f"unsupported scan format {ext or '(no extension)'!r} for {path.name}: "
+                            f"use OBJ, PLY, STL, GLB or GLTF")
+    if bpy.context.object is not None and bpy.context.mode != "OBJECT":
+        bpy.ops.object.mode_set(mode="OBJECT")
+    selected = [o.name for o in bpy.context.selected_objects]
+    active = bpy.context.view_layer.objects.active
+    active_name = active.name if active is not None else None
+    before = _snapshot()
+    try:
+        try:
+            _run_importer(path, file_axes)
+        except RuntimeError as err:
+            raise ScanFileError(f"Blender could not read {path.name}: {_one_line(err)}") from None
+        objs = [o for o in bpy.data.objects if o not in before["objects"]]
+        meshes = [o for o in objs if o.type == "MESH"]
+        if not meshes:
+            raise ScanFileError(f"{path.name} contains no mesh: export the scan as a triangle or polygon mesh")
+        parts = [mesh_arrays(o, world=True, evaluated=True) for o in meshes]
+        parts = [p for p in parts if len(p["faces"])]
+        if not parts:
+            raise ScanFileError(f"{path.name} has vertices but no faces (a point cloud?): "
+                                f"reconstruct a surface mesh first (e.g. Poisson reconstruction)")
+        out = _join(parts)
+    finally:
+        _remove_new(before)
+        _restore_selection(selected, active_name)
+    if file_axes and ext in (".glb", ".gltf"):
+        out["vertices"] = out["vertices"] @ _GLTF_TO_FILE.T
+    return out
+
+
+def _restore_selection(selected: list[str], active_name: str | None) -> None:
+    view_layer = bpy.context.view_layer
+    for o in view_layer.objects:
+        o.select_set(o.name in selected)
+    view_layer.objects.active = view_layer.objects.get(active_name) if active_name else None
+
+
+def _select_only(objects) -> list:
+    """Select ``objects`` and their descendants only; returns that list."""
+    chosen = {o for obj in objects for o in (obj, *obj.children_recursive)}
+    view_layer = bpy.context.view_layer
+    for o in view_layer.objects:
+        o.select_set(o in chosen)
+    view_layer.objects.active = next(iter(objects), None)
+    return list(chosen)
+
+
+def _pack_unsaved_images() -> None:
+    """Pack generated or modified images so a saved .blend carries its textures."""
+    for img in bpy.data.images:
+        if img.packed_file is None and img.source in {"GENERATED", "FILE"} and img.has_data and (
+                img.is_dirty or img.source == "GENERATED" or not os.path.exists(bpy.path.abspath(img.filepath))):
+            img.pack()
+
+
+def _write(ext: str, target: Path) -> None:
+    fp = str(target)
+    if ext == ".blend":
+        _pack_unsaved_images()
+        bpy.ops.wm.save_as_mainfile(filepath=fp, copy=True, check_existing=False)
+    elif ext in (".glb", ".gltf"):
+        bpy.ops.export_scene.gltf(filepath=fp, export_format="GLB" if ext == ".glb" else "GLTF_SEPARATE",
+                                  use_selection=True, export_skins=True, export_materials="EXPORT",
+                                  export_image_format="AUTO", export_yup=True, export_apply=False)
+    elif ext == ".obj":
+        bpy.ops.wm.obj_export(filepath=fp, export_selected_objects=True, export_uv=True, export_normals=True,
+                              export_materials=True, path_mode="COPY", apply_modifiers=True, check_existing=False)
+    else:
+        bpy.ops.export_scene.fbx(filepath=fp, use_selection=True, add_leaf_bones=False, path_mode="COPY",
+                                 embed_textures=True, object_types={"MESH", "ARMATURE"}, check_existing=False)
+
+
+def _write_single(ext: str, path: Path) -> None:
+    """Write beside the target under a temporary name (relative paths stay valid), then rename."""
+    tmp = path.with_name(f".{path.stem}.{os.getpid()}.tmp{path.suffix}")
+    try:
+        try:
+            _write(ext, tmp)
+        except RuntimeError as err:
+            raise ExportFileError(f"could not write {path.name}: {_one_line(err)}") from None
+        if not tmp.is_file():
+            raise ExportFileError(f"the exporter wrote no {path.name}")
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+
+
+def _write_staged(ext: str, path: Path) -> None:
+    """Write a multi-file format (.gltf + .bin + textures, .obj + .mtl) into a temporary
+    folder beside the target, then move the files out, the main file last."""
+    staging = Path(tempfile.mkdtemp(prefix=f".{path.stem}.", suffix=".tmp", dir=path.parent))
+    try:
+        try:
+            _write(ext, staging / path.name)
+        except RuntimeError as err:
+            raise ExportFileError(f"could not write {path.name}: {_one_line(err)}") from None
+        produced = sorted(staging.iterdir(), key=lambda p: p.name == path.name)
+        if not any(p.name == path.name for p in produced):
+            raise ExportFileError(f"the exporter wrote no {path.name}")
+        for item in produced:
+            dest = path.parent / item.name
+            if dest.is_dir() and item.is_dir():
+                shutil.rmtree(dest)
+            os.replace(item, dest)
+    finally:
+        shutil.rmtree(staging, ignore_errors=True)
+
+
+def export_objects(objects, path) -> Path:
+    """Write ``objects`` (and their children) to ``path`` by extension: .glb/.gltf (with
+    skins and textures), .obj (posed shape, textures copied beside it), .fbx (textures
+    embedded, no leaf bones) or .blend (a copy of the whole current file, images packed;
+    the open file keeps its own path). Files appear only when complete: they are written
+    under temporary names in the same folder, then renamed. Returns the path."""
+    path = Path(path)
+    ext = path.suffix.lower()
+    if ext not in EXPORT_FORMATS:
+        raise ExportFileError(f"cannot export to {ext or '(no extension)'!r}: use .blend, .glb, .gltf, .obj or .fbx")
+    if ext == ".fbx" and not operator_available("export_scene", "fbx"):
+        raise ExportFileError("the FBX exporter is not available: enable the bundled 'FBX format' add-on")
+    if not path.parent.is_dir():
+        raise ExportFileError(f"folder does not exist: {path.parent}")
+    if bpy.context.object is not None and bpy.context.mode != "OBJECT":
+        bpy.ops.object.mode_set(mode="OBJECT")
+    selected = [o.name for o in bpy.context.selected_objects]
+    active = bpy.context.view_layer.objects.active
+    active_name = active.name if active is not None else None
+    try:
+        if ext != ".blend":
+            _select_only(list(objects))
+        if ext in _SINGLE_FILE:
+            _write_single(ext, path)
+        else:
+            _write_staged(ext, path)
+    finally:
+        _restore_selection(selected, active_name)
+    return path
+
+
+def reset_scene() -> None:
+    """An empty scene with factory settings (for the command line and tests)."""
+    bpy.ops.wm.read_factory_settings(use_empty=True)

@@ -1,0 +1,100 @@
+"""Command line: ``python -m shert_addon <command>`` (bpy module) or
+``blender -b -P shert_addon/cli.py -- <command>``. Same arguments, same pipeline."""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+
+EXIT_ERROR = 2
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="shert", description="SHERT: register a human scan to a parametric body's "
+                                "subdivided topology (rigged, UV-mapped result).")
+    sub = p.add_subparsers(dest="command", required=True)
+
+    d = sub.add_parser("demo", help="synthetic scan of the embedded body -> registered, rigged result")
+    d.add_argument("--out", required=True, help="output folder (result.blend, result.glb, preview.png, report.json)")
+    d.add_argument("--seed", type=int, default=0)
+    d.add_argument("--scan-triangles", type=int, default=200_000)
+
+    r = sub.add_parser("register", help="register a scan file (OBJ, PLY, GLB/GLTF, STL)")
+    r.add_argument("scan")
+    r.add_argument("--out", required=True, help="result file: .blend, .glb, .gltf, .obj or .fbx")
+    r.add_argument("--body", choices=("anny", "smplx"), default="anny")
+    r.add_argument("--smplx-model", help="your SMPLX_NEUTRAL.npz (or its folder); never bundled")
+    r.add_argument("--body-params", help="body parameters matched to the scan (.json, .npz, .pkl)")
+    r.add_argument("--report", help="write a JSON report here")
+    r.add_argument("--units", choices=("auto", "m", "cm", "mm"), default="auto")
+    r.add_argument("--up", choices=("auto", "Y", "Z"), default="auto")
+    r.add_argument("--overwrite", action="store_true", help="replace an existing output file")
+    r.add_argument("--query-range", type=float, help="SNS query range as a fraction of body height (default 0.059)")
+    r.add_argument("--t-angle", type=float, help="culling: max normal angle, radians (default 2)")
+    r.add_argument("--t-area", type=float, help="culling: max area ratio (default 3)")
+    r.add_argument("--t-edge", type=float, help="culling: max edge ratio (default 3)")
+    r.add_argument("--t-connect", type=int, help="culling: min faces per component (default 500)")
+    r.add_argument("--no-replace", action="store_true", help="keep scan data on face, hands and feet")
+    r.add_argument("--dilate", type=int, help="hole-mask dilation in vertex rings (default 2)")
+
+    b = sub.add_parser("bench", help="time SNS and registration on a >=500k-triangle synthetic scan")
+    b.add_argument("--json", help="write the figures here")
+    b.add_argument("--scan-triangles", type=int, default=520_000)
+    return p
+
+
+def _settings(args):
+    from .core.pipeline import RegistrationSettings
+
+    s = RegistrationSettings()
+    for flag, attr in (("query_range", "query_range_rel"), ("t_angle", "t_angle"), ("t_area", "t_area"),
+                       ("t_edge", "t_edge"), ("t_connect", "t_connect")):
+        value = getattr(args, flag)
+        if value is not None:
+            setattr(s.sns, attr, value)
+    if args.no_replace:
+        s.completion.replace = ()
+    if args.dilate is not None:
+        s.completion.dilate_rings = args.dilate
+    return s
+
+
+def run(argv: list[str]) -> int:
+    args = build_parser().parse_args(argv)
+    from . import workflows
+
+    t = time.perf_counter()
+    try:
+        if args.command == "demo":
+            report = workflows.demo(args.out, seed=args.seed, scan_triangles=args.scan_triangles)
+        elif args.command == "register":
+            report = workflows.register_file(args.scan, args.out, args.body, args.smplx_model, args.body_params,
+                                             args.report, _settings(args), args.units, args.up, args.overwrite)
+        else:
+            report = workflows.bench(args.json, scan_triangles=args.scan_triangles)
+    except (ValueError, OSError) as exc:  # our error types are ValueErrors with one-line messages
+        print(f"shert: error: {exc}", file=sys.stderr)
+        return EXIT_ERROR
+    print(json.dumps(report, indent=1))
+    print(f"shert: {args.command} done in {time.perf_counter() - t:.1f} s", file=sys.stderr)
+    return 0
+
+
+def main() -> None:
+    argv = sys.argv[1:]
+    if "--" in argv:  # blender -b -P cli.py -- <command> ...
+        argv = argv[argv.index("--") + 1:]
+    sys.exit(run(argv))
+
+
+if __name__ == "__main__":
+    if __package__ in (None, ""):  # run as a script by Blender: make the package importable
+        from pathlib import Path
+
+        sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+        from shert_addon.cli import main as _main
+
+        _main()
+    else:
+        main()

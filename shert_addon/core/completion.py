@@ -1,0 +1,192 @@
+"""Completion of SNS holes: fill the scalar normal displacement where sampling failed.
+
+The classical completer solves a smooth interpolation on the mesh with the known
+vertices fixed (harmonic: L d = 0; biharmonic: L^2 d = 0, L the graph Laplacian),
+optionally after dilating the hole mask (the rim of a hole is unreliable), and can
+replace face / hands / feet by the template (displacement 0) with a smooth
+transition. A learned completer (a torch network in UV space) implements the same
+``Completer`` protocol and plugs in unchanged.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+from scipy.sparse.csgraph import connected_components
+
+from .mesh_ops import uniform_laplacian, vertex_adjacency
+
+REPLACEABLE_PARTS = {"face": ("face",), "hands": ("hand.L", "hand.R"), "feet": ("foot.L", "foot.R")}
+
+
+@dataclass
+class CompletionSettings:
+    """method: "biharmonic" or "harmonic"; dilate_rings: grow the hole mask by this many
+    vertex rings; replace: parts taken from the template ("face", "hands", "feet");
+    blend_rings: rings of free vertices between a replaced part and the scan data."""
+
+    method: str = "biharmonic"
+    dilate_rings: int = 2
+    replace: tuple[str, ...] = ("face", "hands", "feet")
+    blend_rings: int = 3
+
+
+@dataclass
+class CompletionInput:
+    """What a completer sees (all in the sub-template's topology, N vertices, M faces).
+
+    faces (M, 3); corner_uvs (M, 3, 2); star_vertices / star_normals (N, 3): the canonical
+    star-pose template; displacement (N,) metres along the normal, valid where ``known``;
+    known (N,) bool; vertex_part (N,) int8 into part_labels; optional precomputed
+    laplacian / adjacency (N, N) sparse.
+    """
+
+    faces: np.ndarray
+    corner_uvs: np.ndarray
+    star_vertices: np.ndarray
+    star_normals: np.ndarray
+    displacement: np.ndarray
+    known: np.ndarray
+    vertex_part: np.ndarray
+    part_labels: list[str] = field(default_factory=list)
+    laplacian: sp.csr_matrix | None = None
+    adjacency: sp.csr_matrix | None = None
+
+    def operators(self) -> tuple[sp.csr_matrix, sp.csr_matrix]:
+        """(Laplacian, adjacency), computed here when not given."""
+        n = len(self.displacement)
+        adjacency = self.adjacency if self.adjacency is not None else vertex_adjacency(self.faces, n)
+        laplacian = self.laplacian if self.laplacian is not None else uniform_laplacian(self.faces, n, adjacency)
+        return laplacian, adjacency
+
+
+class Completer(Protocol):
+    def complete(self, data: CompletionInput) -> np.ndarray:
+        """(N,) completed displacement; known vertices keep theirs unless replaced."""
+
+
+def dilate_mask(mask: np.ndarray, adjacency: sp.csr_matrix, rings: int) -> np.ndarray:
+    """Grow a (N,) bool vertex mask by ``rings`` edge rings."""
+    out = mask.copy()
+    for _ in range(rings):
+        out = out | (adjacency @ out.astype(np.float32) > 0)
+    return out
+
+
+def part_mask(vertex_part: np.ndarray, part_labels: list[str], replace: tuple[str, ...]) -> np.ndarray:
+    """(N,) True on the vertices of the parts named in ``replace``."""
+    ids = [part_labels.index(p) for group in replace for p in REPLACEABLE_PARTS.get(group, (group,)) if p in part_labels]
+    unknown = [g for g in replace if g not in REPLACEABLE_PARTS]
+    if unknown:
+        raise ValueError(f"unknown part(s) to replace: {unknown}; choose from {sorted(REPLACEABLE_PARTS)}")
+    return np.isin(vertex_part, ids)
+
+
+def smooth_fill(laplacian: sp.csr_matrix, values: np.ndarray, fixed: np.ndarray, order: int = 2) -> np.ndarray:
+    """Solve L^order x = 0 on the free vertices with x = values on ``fixed`` (N,) bool.
+
+    Free vertices in a connected component with no fixed vertex get 0.
+    """
+    free = ~fixed
+    x = np.where(fixed, values, 0.0).astype(np.float64)
+    if not free.any():
+        return x
+    op = laplacian if order == 1 else (laplacian @ laplacian).tocsr()
+    a = op[free][:, free].tocsc()
+    rhs = -(op[free][:, fixed] @ x[fixed])
+    # components of free vertices with no fixed neighbour make ``a`` singular: pin them to 0
+    n_comp, labels = connected_components(laplacian[free][:, free], directed=False)
+    touches = np.zeros(n_comp, dtype=bool)
+    boundary = np.asarray(abs(laplacian[free][:, fixed]).sum(axis=1)).ravel() > 0
+    touches[labels[boundary]] = True
+    isolated = ~touches[labels]
+    if isolated.any():
+        a = a + sp.diags(isolated.astype(np.float64)).tocsc()
+        rhs[isolated] = 0.0
+    x[free] = spla.spsolve(a, rhs)
+    return x
+
+
+class ClassicalCompleter:
+    """Harmonic / biharmonic hole filling with optional template replacement of parts."""
+
+    def __init__(self, settings: CompletionSettings | None = None):
+        self.settings = settings or CompletionSettings()
+
+    def complete(self, data: CompletionInput) -> np.ndarray:
+        """(N,) completed displacement; known vertices keep theirs unless replaced."""
+
+
+def dilate_mask(mask: np.ndarray, adjacency: sp.csr_matrix, rings: int) -> np.ndarray:
+    """Grow a (N,) bool vertex mask by ``rings`` edge rings."""
+    out = mask.copy()
+    for _ in range(rings):
+        out = out | (adjacency @ out.astype(np.float32) > 0)
+    return out
+
+
+def part_mask(vertex_part: np.ndarray, part_labels: list[str], replace: tuple[str, ...]) -> np.ndarray:
+    """(N,) True on the vertices of the parts named in ``replace``."""
+    ids = [part_labels.index(p) for group in replace for p in REPLACEABLE_PARTS.get(group, (group,)) if p in part_labels]
+    unknown = [g for g in replace if g not in REPLACEABLE_PARTS]
+    if unknown:
+        raise ValueError(f"unknown part(s) to replace: {unknown}; choose from {sorted(REPLACEABLE_PARTS)}")
+    return np.isin(vertex_part, ids)
+
+
+def smooth_fill(laplacian: sp.csr_matrix, values: np.ndarray, fixed: np.ndarray, order: int = 2) -> np.ndarray:
+    """Solve L^order x = 0 on the free vertices with x = values on ``fixed`` (N,) bool.
+
+    Free vertices in a connected component with no fixed vertex get 0.
+    """
+    free = ~fixed
+    x = np.where(fixed, values, 0.0).astype(np.float64)
+    if not free.any():
+        return x
+    op = laplacian if order == 1 else (laplacian @ laplacian).tocsr()
+    a = op[free][:, free].tocsc()
+    rhs = -(op[free][:, fixed] @ x[fixed])
+    # components of free vertices with no fixed neighbour make ``a`` singular: pin them to 0
+    n_comp, labels = connected_components(laplacian[free][:, free], directed=False)
+    touches = np.zeros(n_comp, dtype=bool)
+    boundary = np.asarray(abs(laplacian[free][:, fixed]).sum(axis=1)).ravel() > 0
+    touches[labels[boundary]] = True
+    isolated = ~touches[labels]
+    if isolated.any():
+        a = a + sp.diags(isolated.astype(np.float64)).tocsc()
+        rhs[isolated] = 0.0
+    x[free] = spla.spsolve(a, rhs)
+    return x
+
+
+class ClassicalCompleter:
+    """Harmonic / biharmonic hole filling with optional template replacement of parts."""
+
+    def __init__(self, settings: CompletionSettings | None = None):
+        self.settings = settings or CompletionSettings()
+        self._cache: dict[int, tuple[sp.csr_matrix, sp.csr_matrix]] = {}
+
+    def _operators(self, faces: np.ndarray, n: int) -> tuple[sp.csr_matrix, sp.csr_matrix]:
+        key = id(faces)
+        if key not in self._cache:
+            self._cache = {key: (uniform_laplacian(faces, n), vertex_adjacency(faces, n))}
+        return self._cache[key]
+
+    def complete(self, data: CompletionInput) -> np.ndarray:
+        s = self.settings
+        lap, adj = data.operators()
+        known = data.known & ~dilate_mask(~data.known, adj, s.dilate_rings)
+        values = np.where(known, data.displacement, 0.0)
+        if s.replace:
+            parts = part_mask(data.vertex_part, data.part_labels, tuple(s.replace))
+            # the part itself is the template (d = 0); a band around it blends freely
+            band = dilate_mask(parts, adj, s.blend_rings) & ~parts
+            known = (known & ~band) | parts
+            values = np.where(parts, 0.0, values)
+        order = 2 if s.method == "biharmonic" else 1
+        if s.method not in ("biharmonic", "harmonic"):
+            raise ValueError(f"unknown completion method {s.method!r}: use 'biharmonic' or 'harmonic'")
+        return smooth_fill(lap, values, known, order)

@@ -1,0 +1,138 @@
+"""The registration pipeline: posed sub-template -> SNS -> completion -> result.
+
+One function, ``register``, used by the command line, the Blender operators and
+batch workers alike. Inputs and outputs are arrays (metres, Z up).
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+
+from . import lbs
+from .completion import ClassicalCompleter, CompletionInput, CompletionSettings, Completer
+from .mesh_ops import face_areas, vertex_normals
+from .params import BodyParams
+from .sns import MeshTarget, SNSSettings, SNSTemplate, run_sns
+from .subtemplate import SubTemplate
+
+Progress = Callable[[float, str], None]
+
+
+class RegistrationError(ValueError):
+    """Registration cannot produce a usable result (message says what to fix)."""
+
+
+@dataclass
+class RegistrationSettings:
+    """SNS and completion settings plus the refusal threshold on uncovered surface."""
+
+    sns: SNSSettings = field(default_factory=SNSSettings)
+    completion: CompletionSettings = field(default_factory=CompletionSettings)
+    max_hole_fraction: float = 0.6
+
+
+@dataclass
+class RegistrationResult:
+    """The registered mesh in the sub-template's topology (N vertices, M faces).
+
+    posed_vertices (N, 3): on the scan, in the scan's pose; rest_vertices (N, 3): the same
+    surface unposed by inverse LBS (what a Blender mesh bound to the armature stores);
+    displacement (N,) metres along the posed template normal; hole_mask (N,) SNS holes;
+    completed_mask (N,) vertices whose displacement came from completion or template
+    replacement; hole_fraction: share of template surface area in SNS holes.
+    """
+
+    subtemplate: SubTemplate
+    params: BodyParams
+    posed_vertices: np.ndarray
+    rest_vertices: np.ndarray
+    template_posed: np.ndarray
+    displacement: np.ndarray
+    hole_mask: np.ndarray
+    completed_mask: np.ndarray
+    hole_fraction: float
+    timings: dict[str, float]
+    sns_timings: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def faces(self) -> np.ndarray:
+        return self.subtemplate.faces
+
+
+def area_hole_fraction(vertices: np.ndarray, faces: np.ndarray, hole_mask: np.ndarray) -> float:
+    """Share of surface area on faces touching a hole vertex."""
+    area = face_areas(vertices, faces)
+    return float(area[hole_mask[faces].any(axis=1)].sum() / max(area.sum(), 1e-30))
+
+
+class Registrar:
+    """Registers scans to one sub-template; keeps per-template precomputation between scans."""
+
+    def __init__(self, subtemplate: SubTemplate, settings: RegistrationSettings | None = None,
+                 completer: Completer | None = None):
+        self.subtemplate = subtemplate
+        self.settings = settings or RegistrationSettings()
+        self.completer = completer or ClassicalCompleter(self.settings.completion)
+        self._sns_template: SNSTemplate | None = None
+        self._star_key = None
+
+    def _star(self, shape: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        st = self.subtemplate
+        star = st.pose(shape, st.body.star_pose(shape)).vertices
+        return star, vertex_normals(star, st.faces)
+
+    def register(self, scan_vertices: np.ndarray, scan_faces: np.ndarray, params: BodyParams,
+                 progress: Progress | None = None) -> RegistrationResult:
+        """Register a scan (metres, Z up, aligned with the posed body ``params``)."""
+        report = progress or (lambda f, m: None)
+        t_start = time.perf_counter()
+        timings: dict[str, float] = {}
+        st = self.subtemplate
+        report(0.05, "posing the sub-template")
+        t = time.perf_counter()
+        posed = st.pose(params.shape, params.pose)
+        normals = vertex_normals(posed.vertices, st.faces)
+        key = (tuple(np.round(params.shape, 9)),)
+        if self._sns_template is None or self._star_key != key:
+            star, star_normals = self._star(params.shape)
+            self._sns_template = SNSTemplate(st.faces, star, star_normals, face_edges=st.face_edges)
+            self._star_key = key
+        timings["template_s"] = time.perf_counter() - t
+
+        report(0.2, "SNS: casting rays onto the scan")
+        t = time.perf_counter()
+        target = MeshTarget(scan_vertices, scan_faces)
+        height = float(np.ptp(posed.rest_vertices[:, 2]))
+        sns = run_sns(target, posed.vertices, normals, faces=st.faces, settings=self.settings.sns,
+                      height=height, template=self._sns_template)
+        timings["sns_s"] = time.perf_counter() - t
+        hole = sns.hole_mask
+        fraction = area_hole_fraction(posed.vertices, st.faces, hole)
+        if fraction > self.settings.max_hole_fraction:
+            raise RegistrationError(
+                f"the scan covers only {100 * (1 - fraction):.0f}% of the body surface (holes {100 * fraction:.0f}% > "
+                f"{100 * self.settings.max_hole_fraction:.0f}% allowed): check that the body parameters match the "
+                "scan's pose, position and scale")
+
+        report(0.5, "completing holes")
+        t = time.perf_counter()
+        sns_template = self._sns_template
+        data = CompletionInput(st.faces, st.corner_uvs, sns_template.star_vertices, sns_template.star_normals,
+                               sns.displacement, sns.vertex_valid, st.vertex_part, st.body.part_labels,
+                               st.laplacian, st.adjacency)
+        displacement = self.completer.complete(data)
+        completed = hole | (np.abs(displacement - sns.displacement) > 1e-6)
+        timings["completion_s"] = time.perf_counter() - t
+
+        report(0.85, "unposing the result")
+        t = time.perf_counter()
+        final = posed.vertices + displacement[:, None] * normals
+        rest = lbs.unskin_vertices(final, st.skin_indices, st.skin_weights, posed.skinning)
+        timings["unpose_s"] = time.perf_counter() - t
+        timings["total_s"] = time.perf_counter() - t_start
+        report(1.0, "registered")
+        return RegistrationResult(st, params, final, rest, posed.vertices, displacement, hole, completed,
+                                  fraction, timings, dict(sns.timings))

@@ -1,0 +1,212 @@
+"""End-to-end workflows shared by the command line and the Blender operators:
+load a scan file, register it, write the result and a report; the demo; the benchmark.
+
+Everything here runs inside Blender (or with the ``bpy`` module): files go through
+Blender's own importers and exporters.
+"""
+from __future__ import annotations
+
+import json
+import resource
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .core import metrics
+from .core.body import BodyModel, load_body_model
+from .core.params import BodyParams, load_body_params, save_body_params
+from .core.pipeline import Registrar, RegistrationResult, RegistrationSettings
+from .core.scan_checks import ScanFrame, normalize_scan
+from .core.subtemplate import SubTemplate, build_subtemplate
+
+OUTPUT_SUFFIXES = (".blend", ".glb", ".gltf", ".obj", ".fbx")
+
+
+class UsageError(ValueError):
+    """Bad command-line input (one line, no traceback)."""
+
+
+def console_progress(fraction: float, message: str) -> None:
+    """Progress line on stderr (background mode has no progress bar)."""
+    print(f"[shert {100 * fraction:5.1f}%] {message}", file=sys.stderr, flush=True)
+
+
+@dataclass
+class LoadedScan:
+    vertices: np.ndarray  # (S, 3) metres, Z up
+    faces: np.ndarray  # (T, 3)
+    colors: np.ndarray | None  # (S, 4) or None
+    frame: ScanFrame
+
+
+def load_scan(path: Path | str, units: str = "auto", up: str = "auto") -> LoadedScan:
+    """Import a scan file through Blender and bring it to metres / Z up."""
+    from .blender.io import import_mesh_file
+
+    data = import_mesh_file(Path(path))
+    vertices, frame = normalize_scan(data["vertices"], data["faces"], units, up)
+    return LoadedScan(vertices, np.asarray(data["faces"]), data.get("vertex_colors"), frame)
+
+
+def prepare_body(kind: str = "anny", smplx_model: str | Path | None = None, gender: str = "neutral"
+                 ) -> tuple[BodyModel, SubTemplate]:
+    body = load_body_model(kind, smplx_model, gender)
+    return body, build_subtemplate(body)
+
+
+def peak_rss_mb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def build_report(result: RegistrationResult, scan_faces: int, reference: tuple[np.ndarray, np.ndarray],
+                 reference_name: str, frame: ScanFrame | None = None, n_points: int = 50_000) -> dict:
+    """report.json content: sizes, timings, metrics against ``reference`` (V, F)."""
+    st = result.subtemplate
+    m = metrics.registration_metrics(result.posed_vertices, st.faces, reference[0], reference[1],
+                                     result.hole_mask, n_points=n_points)
+    template_quality = metrics.mesh_quality(result.template_posed, st.faces)
+    report = {
+        "body_model": st.body.name,
+        "template_vertices": int(st.n_vertices),
+        "template_faces": int(len(st.faces)),
+        "scan_faces": int(scan_faces),
+        "timings": {k: round(float(v), 4) for k, v in result.timings.items()},
+        "sns_timings": {k: round(float(v), 4) for k, v in result.sns_timings.items()},
+        "metrics_reference": reference_name,
+        "metrics": {
+            "p2s_cm": m["p2s_cm"], "chamfer_cm": m["chamfer_cm"], "chamfer_cm_outside_holes": m["chamfer_cm_outside_holes"],
+            "g_avg": m["g_avg"], "theta_lt30_pct": m["theta_lt30_pct"],
+            "hole_fraction": float(result.hole_fraction),
+        },
+        "template_quality": template_quality,
+        "peak_rss_mb": round(peak_rss_mb(), 1),
+    }
+    if frame is not None:
+        report["scan_frame"] = {"units": frame.units, "up": frame.up, "notes": frame.notes}
+    return report
+
+
+def write_outputs(objects, out_path: Path) -> None:
+    from .blender.io import export_objects
+
+    export_objects(objects, out_path)
+
+
+def register_file(scan_path: str | Path, out_path: str | Path, body_kind: str = "anny",
+                  smplx_model: str | Path | None = None, body_params: str | Path | None = None,
+                  report_path: str | Path | None = None, settings: RegistrationSettings | None = None,
+                  units: str = "auto", up: str = "auto", overwrite: bool = False, progress=console_progress) -> dict:
+    """Register one scan file and write OUT (.blend/.glb/.obj/.fbx) and optionally a report."""
+    out_path = Path(out_path)
+    if out_path.suffix.lower() not in OUTPUT_SUFFIXES:
+        raise UsageError(f"output {out_path.name}: use one of {', '.join(OUTPUT_SUFFIXES)}")
+    if out_path.exists() and not overwrite:
+        raise UsageError(f"{out_path} exists: pass --overwrite to replace it")
+    if not out_path.parent.exists():
+        raise UsageError(f"output folder {out_path.parent} does not exist")
+    body, st = prepare_body(body_kind, smplx_model)
+    if body_params is None:
+        raise UsageError("no --body-params given: automatic body fitting is not available yet (it comes with the "
+                         "fitting feature); pass --body-params FILE (SHERT .json, or SMPL-X .npz/.pkl/.json)")
+    params = load_body_params(body_params, body)
+    progress(0.0, f"loading {Path(scan_path).name}")
+    scan = load_scan(scan_path, units, up)
+    for note in scan.frame.notes:
+        progress(0.02, note)
+    result = Registrar(st, settings).register(scan.vertices, scan.faces, params, progress)
+    report = build_report(result, len(scan.faces), (scan.vertices, scan.faces), "scan", scan.frame)
+    from .blender.io import reset_scene
+    from .blender.result import build_result_objects
+
+    reset_scene()
+    rig, obj = build_result_objects(result, Path(scan_path).stem)
+    write_outputs([rig, obj], out_path)
+    if report_path:
+        Path(report_path).write_text(json.dumps(report, indent=1))
+    return report
+
+
+def demo(out_dir: str | Path, seed: int = 0, scan_triangles: int = 200_000, progress=console_progress) -> dict:
+    """Synthetic scan of the embedded body -> registration -> result.blend, result.glb,
+    preview.png, report.json and the body parameters in ``out_dir``."""
+    from .core.subjects import make_subject
+    from .blender.io import export_objects, reset_scene
+    from .blender.mesh import new_mesh_object, set_vertex_colors
+    from .blender.render import render_preview
+    from .blender.result import build_result_objects
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    body, st = prepare_body("anny")
+    progress(0.0, f"virtual scanner: {scan_triangles} triangles, seed {seed}")
+    t = time.perf_counter()
+    subject = make_subject(body, seed=seed, scan_triangles=scan_triangles)
+    scan_s = time.perf_counter() - t
+    result = Registrar(st).register(subject.scan.vertices, subject.scan.faces, subject.params, progress)
+    progress(0.9, "metrics against the ground truth")
+    report = build_report(result, len(subject.scan.faces), (subject.gt_vertices, subject.gt_faces), "ground_truth")
+    report["timings"]["virtual_scan_s"] = round(scan_s, 3)
+    progress(0.95, "writing result.blend, result.glb, preview.png")
+    reset_scene()
+    t = time.perf_counter()
+    rig, obj = build_result_objects(result, "demo")
+    report["timings"]["blender_objects_s"] = round(time.perf_counter() - t, 3)
+    scan_obj = new_mesh_object("demo_scan", subject.scan.vertices, subject.scan.faces)
+    if subject.scan.colors is not None:
+        set_vertex_colors(scan_obj, subject.scan.colors)
+    export_objects([rig, obj, scan_obj], out / "result.blend")
+    export_objects([rig, obj], out / "result.glb")
+    render_preview(out / "preview.png", scan_obj, obj)
+    save_body_params(out / "body_params.json", result.params, body)
+    (out / "report.json").write_text(json.dumps(report, indent=1))
+    return report
+
+
+def bench(json_path: str | Path | None = None, scan_triangles: int = 520_000, seed: int = 1,
+          progress=console_progress) -> dict:
+    """SNS and registration timings for the embedded sub-template against a large synthetic
+    scan, plus Blender's Shrinkwrap on the same pair for comparison."""
+    from .core.subjects import make_subject
+    from .core.sns import MeshTarget, run_sns, SNSTemplate
+    from .core.mesh_ops import vertex_normals
+
+    body, st = prepare_body("anny")
+    progress(0.0, f"building a {scan_triangles}-triangle synthetic scan")
+    subject = make_subject(body, seed=seed, scan_triangles=scan_triangles)
+    scan = subject.scan
+    params = subject.params
+    posed = st.pose(params.shape, params.pose)
+    normals = vertex_normals(posed.vertices, st.faces)
+    star = st.pose(params.shape, body.star_pose(params.shape)).vertices
+    template = SNSTemplate(st.faces, star, vertex_normals(star, st.faces), face_edges=st.face_edges)
+    progress(0.3, "timing SNS (BVH build + rays + both cullings + components)")
+    sns_runs = []
+    for _ in range(3):
+        t = time.perf_counter()
+        target = MeshTarget(scan.vertices, scan.faces)
+        run_sns(target, posed.vertices, normals, template=template, height=float(np.ptp(posed.rest_vertices[:, 2])))
+        sns_runs.append(time.perf_counter() - t)
+    progress(0.5, "timing the whole registration (fresh registrar, no file I/O)")
+    t = time.perf_counter()
+    Registrar(st).register(scan.vertices, scan.faces, params)
+    register_s = time.perf_counter() - t
+    progress(0.8, "timing Blender Shrinkwrap on the same pair")
+    from .blender.shrinkwrap import time_shrinkwrap
+
+    shrink_s = time_shrinkwrap(posed.vertices, st.faces, scan.vertices, scan.faces)
+    out = {
+        "sns_s": round(min(sns_runs), 4),
+        "sns_runs_s": [round(x, 4) for x in sns_runs],
+        "register_s": round(register_s, 4),
+        "shrinkwrap_s": round(shrink_s, 4),
+        "sns_over_shrinkwrap": round(min(sns_runs) / shrink_s, 3),
+        "peak_rss_mb": round(peak_rss_mb(), 1),
+        "template_vertices": int(st.n_vertices),
+        "scan_faces": int(len(scan.faces)),
+    }
+    if json_path:
+        Path(json_path).write_text(json.dumps(out, indent=1))
+    return out
