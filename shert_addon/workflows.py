@@ -159,7 +159,8 @@ def demo(out_dir: str | Path, seed: int = 0, scan_triangles: int = 200_000, prog
         set_vertex_colors(scan_obj, subject.scan.colors)
     export_objects([rig, obj, scan_obj], out / "result.blend")
     export_objects([rig, obj], out / "result.glb")
-    render_preview(out / "preview.png", scan_obj, obj)
+    hole_colours = np.where(result.hole_mask[:, None], [[0.85, 0.15, 0.1]], [[0.75, 0.75, 0.78]])
+    render_preview(out / "preview.png", [(scan_obj, None), (obj, (0.8, 0.68, 0.58)), (obj, hole_colours)])
     save_body_params(out / "body_params.json", result.params, body)
     (out / "report.json").write_text(json.dumps(report, indent=1))
     return report

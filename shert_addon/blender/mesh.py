@@ -86,26 +86,31 @@ def set_vertex_groups(obj, names, skin_indices: np.ndarray, skin_weights: np.nda
             _grouped_adds(vg, rows[a:b], total[a:b])
 
 
-def set_point_attribute(obj, name: str, values: np.ndarray, vertex_group: bool = False):
-    """Store per-vertex values (N,) float or bool as a POINT attribute (replacing one of the
-    same name); with ``vertex_group`` also as a vertex group of the same name (weight =
-    value, zero-valued vertices left out). Returns the attribute."""
+def set_point_attribute(obj, name: str, values: np.ndarray, vertex_group: str | None = None):
+    """Store per-vertex values (N,) float or bool as a POINT attribute ``name`` (replacing
+    one of that name); with ``vertex_group`` also as a vertex group of that other name
+    (weight = value, zero-valued vertices left out). Blender 5 keeps vertex groups and
+    attributes in one namespace, so the two names must differ. Returns the attribute."""
     me = obj.data
     values = np.asarray(values)
     if values.shape != (len(me.vertices),):
         raise ValueError(f"expected {len(me.vertices)} values, got shape {values.shape}")
+    if name in obj.vertex_groups or vertex_group == name:
+        raise ValueError(f"{name!r} is (or would be) a vertex group name: give the attribute another name")
     old = me.attributes.get(name)
     if old is not None:
         me.attributes.remove(old)
     is_bool = values.dtype == bool
     attr = me.attributes.new(name, "BOOLEAN" if is_bool else "FLOAT", "POINT")
+    if attr is None:
+        raise ValueError(f"Blender refused a point attribute named {name!r}")
     attr.data.foreach_set("value", np.ascontiguousarray(values, dtype=bool if is_bool else np.float32))
     if vertex_group:
         w = values.astype(np.float32)
-        old_vg = obj.vertex_groups.get(name)
+        old_vg = obj.vertex_groups.get(vertex_group)
         if old_vg is not None:
             obj.vertex_groups.remove(old_vg)
-        vg = obj.vertex_groups.new(name=name)
+        vg = obj.vertex_groups.new(name=vertex_group)
         ids = np.flatnonzero(w > 0)
         if len(ids):
             _grouped_adds(vg, ids, w[ids])

@@ -139,103 +139,103 @@ def _triangle_proxies(tri: np.ndarray, max_split: int = 16) -> tuple[np.ndarray,
     return np.concatenate(sites), owner, radius[owner] / split[owner]
 
 
+class _SiteTree:
+    """KD-tree over sites of one covering-radius class (see :class:`ClosestPointIndex`)."""
+
+    def __init__(self, sites, owner, radius, normal):
+        self.tree, self.sites, self.owner = cKDTree(sites), sites, owner
+        self.site_radius, self.normal = radius, normal
+        self.radius = float(radius.max())
+        self.n = len(sites)
+
+
 class ClosestPointIndex:
     """Exact closest-point queries against one triangle mesh.
 
-    Sites (triangle centroids; large triangles split into congruent
-    sub-triangles) go into a ``cKDTree``.  Site s lies in the plane of its
-    triangle and has a covering radius r_s (every point of its sub-triangle is
-    within r_s of it); R = max r_s.  For a query point p at height h above that
-    plane, every point of the sub-triangle is at least
+    Sites are triangle centroids (large triangles are split into congruent
+    sub-triangles, one site each).  Site s lies in the plane of its triangle
+    and covers it within radius r_s.  Sites are grouped into classes of
+    similar r_s (factor 2 apart, R_c = class maximum), one ``cKDTree`` each.
+    For a point p at height h above a site's plane the sub-triangle is at least
     ``lb_s = sqrt(h**2 + max(0, sqrt(|p-s|**2 - h**2) - r_s)**2)`` away.
 
-    Query, per point: take the k nearest sites, start from the exact distance u
-    to the nearest site's triangle, and compute exact distances only for the
-    candidates with lb_s < u (u shrinks as better triangles are found).  Every
-    site not among the k has |p - s| >= d_k, so its sub-triangle is at least
-    d_k - R away: the answer is proven exact once d_k >= u + R.  Points that
-    fail this test are redone with k x 4 (until k covers all sites), so far
-    away points are exact too, only slower.  Work is chunked to about
-    ``max_pairs`` point-site pairs at a time to bound memory.
+    Per point and class: take the k nearest sites and compute exact distances
+    for candidates with lb_s < u, the best distance so far (seeded with the
+    nearest site's triangle).  Sites beyond the k-th (distance d_k) cover
+    nothing closer than d_k - R_c, so the class is settled once
+    d_k >= u + R_c; otherwise it is redone with k x 4 (until k spans the
+    class).  When all classes are settled the answer is exact (up to float
+    rounding) for any point, including far-away ones, which only cost more
+    candidates.  Work is chunked to about ``max_pairs`` point-site pairs.
     """
 
-    def __init__(self, vertices: np.ndarray, faces: np.ndarray, k: int = 32,
-                 max_pairs: int = 1 << 19, workers: int = -1):
+    def __init__(self, vertices: np.ndarray, faces: np.ndarray, k: int = 16,
+                 max_pairs: int = 1 << 19, workers: int = -1, n_classes: int = 4):
         self.tri = np.asarray(vertices, dtype=np.float64)[np.asarray(faces, dtype=np.int64)]
         if len(self.tri) == 0:
             raise ValueError("empty mesh")
-        sites, self.owner, self.site_radius = _triangle_proxies(self.tri)
+        sites, owner, radius = _triangle_proxies(self.tri)
         n = np.cross(self.tri[:, 1] - self.tri[:, 0], self.tri[:, 2] - self.tri[:, 0])
         length = np.linalg.norm(n, axis=1, keepdims=True)
-        # degenerate triangles get a zero normal: h = 0 keeps the bound valid
-        self.site_normal = np.where(length > 0, n / np.maximum(length, 1e-300), 0.0)[self.owner]
-        self.sites = sites
-        self.radius = float(self.site_radius.max())
-        self.tree = cKDTree(sites)
-        self.n_sites = len(sites)
+        normal = np.where(length > 0, n / np.maximum(length, 1e-300), 0.0)  # 0: h = 0, still valid
+        level = np.floor(np.log2(radius.max() / np.maximum(radius, 1e-300)))
+        level = np.minimum(level, n_classes - 1).astype(np.int64)
+        self.classes = [_SiteTree(sites[m], owner[m], radius[m], normal[owner[m]])
+                        for m in (level == c for c in range(n_classes)) if m.any()]
         self.k, self.max_pairs, self.workers = k, max_pairs, workers
 
-    def _best(self, p: np.ndarray, site: np.ndarray, mask: np.ndarray):
-        """Best exact hit per row among sites ``site`` (n, k) where ``mask`` (n, k).
+    def _exact(self, p, cls, rows, sites, state) -> None:
+        """Exact distances for pairs (point rows, sites of ``cls``); keeps per-row minima in ``state``."""
+        d2, q, face = state
+        f = cls.owner[sites]
+        t = self.tri[f]
+        qq, dd = point_triangle_closest(p[rows], t[:, 0], t[:, 1], t[:, 2])
+        order = np.lexsort((dd, rows))
+        rows, qq, dd, f = rows[order], qq[order], dd[order], f[order]
+        first = np.ones(len(rows), dtype=bool)
+        first[1:] = rows[1:] != rows[:-1]
+        r, qq, dd, f = rows[first], qq[first], dd[first], f[first]
+        better = dd < d2[r]
+        r = r[better]
+        d2[r], q[r], face[r] = dd[better], qq[better], f[better]
 
-        Returns squared distance (n,) (inf for rows without candidates),
-        closest point (n, 3) and face (n,)."""
-        rows, cols = np.nonzero(mask)
-        face = self.owner[site[rows, cols]]
-        t = self.tri[face]
-        q, d2 = point_triangle_closest(p[rows], t[:, 0], t[:, 1], t[:, 2])
-        dense = np.full(mask.shape, np.inf)
-        dense[rows, cols] = d2
-        slot = np.zeros(mask.shape, dtype=np.int64)
-        slot[rows, cols] = np.arange(len(rows))
-        r = np.arange(len(p))
-        j = np.argmin(dense, axis=1)
-        best, pick = dense[r, j], slot[r, j]
-        if len(rows) == 0:
-            return best, np.zeros((len(p), 3)), np.zeros(len(p), dtype=np.int64)
-        return best, q[pick], face[pick]
-
-    def _lower_bound(self, p: np.ndarray, dist: np.ndarray, site: np.ndarray) -> np.ndarray:
-        """(n, k) lower bounds on the distance from p (n, 3) to the sub-triangles of ``site``."""
-        h = _dot(p[:, None] - self.sites[site], self.site_normal[site])
-        h2 = h * h
-        radial = np.sqrt(np.maximum(dist * dist - h2, 0.0)) - self.site_radius[site]
-        return np.sqrt(h2 + np.maximum(radial, 0.0) ** 2)
-
-    def _pass(self, p: np.ndarray, k: int, d2: np.ndarray, q: np.ndarray, face: np.ndarray) -> np.ndarray:
-        """One k-nearest pass; improves (d2, q, face) in place, returns the resolved mask."""
-        k = min(k, self.n_sites)
-        dist, site = self.tree.query(p, k=k, workers=self.workers)
+    def _pass(self, p: np.ndarray, cls: _SiteTree, k: int, state) -> np.ndarray:
+        """One k-nearest pass in class ``cls``; improves ``state`` in place, returns settled mask."""
+        k = min(k, cls.n)
+        dist, site = cls.tree.query(p, k=k, workers=self.workers)
         dist, site = dist.reshape(len(p), k), site.reshape(len(p), k)
-        first = np.zeros(site.shape, dtype=bool)
-        first[:, 0] = True
-        for mask in (first, None):
-            if mask is None:
-                mask = self._lower_bound(p, dist, site) < np.sqrt(d2)[:, None]
-                mask[:, 0] = False
-            b, bq, bf = self._best(p, site, mask)
-            better = b < d2
-            d2[better], q[better], face[better] = b[better], bq[better], bf[better]
-        if k >= self.n_sites:
+        seed = np.flatnonzero(~np.isfinite(state[0]))
+        if len(seed):
+            self._exact(p, cls, seed, site[seed, 0], state)
+        u = np.sqrt(state[0])
+        rows, cols = np.nonzero(dist - cls.site_radius[site] < u[:, None])
+        s = site[rows, cols]
+        h2 = _dot(p[rows] - cls.sites[s], cls.normal[s]) ** 2
+        radial = np.sqrt(np.maximum(dist[rows, cols] ** 2 - h2, 0.0)) - cls.site_radius[s]
+        keep = h2 + np.maximum(radial, 0.0) ** 2 < u[rows] ** 2
+        if keep.any():
+            self._exact(p, cls, rows[keep], s[keep], state)
+        if k >= cls.n:
             return np.ones(len(p), dtype=bool)
-        return dist[:, -1] >= np.sqrt(d2) + self.radius * (1 + 1e-9) + 1e-12
+        return dist[:, -1] >= np.sqrt(state[0]) + cls.radius * (1 + 1e-9) + 1e-12
 
     def query(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Exact distance (n,), closest point (n, 3) and face index (n,) for points (n, 3)."""
         p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
         d2, q = np.full(len(p), np.inf), np.zeros((len(p), 3))
         face = np.zeros(len(p), dtype=np.int64)
-        pending, k = np.arange(len(p)), self.k
-        while len(pending):
-            step = max(1, self.max_pairs // min(k, self.n_sites))
-            left = []
-            for s in range(0, len(pending), step):
-                i = pending[s:s + step]
-                sub = (d2[i], q[i], face[i])
-                ok = self._pass(p[i], k, *sub)
-                d2[i], q[i], face[i] = sub
-                left.append(i[~ok])
-            pending, k = np.concatenate(left), k * 4
+        for cls in self.classes:
+            pending, k = np.arange(len(p)), self.k
+            while len(pending):
+                step = max(1, self.max_pairs // min(k, cls.n))
+                left = []
+                for s in range(0, len(pending), step):
+                    i = pending[s:s + step]
+                    state = (d2[i], q[i], face[i])
+                    ok = self._pass(p[i], cls, k, state)
+                    d2[i], q[i], face[i] = state
+                    left.append(i[~ok])
+                pending, k = np.concatenate(left), k * 4
         return np.sqrt(d2), q, face
 
 

@@ -59,6 +59,24 @@ def random_params(body: BodyModel, seed: int, pose_scale: float = 1.0) -> BodyPa
     return BodyParams(body.name, shape, pose)
 
 
+SKIN_PARTS = ("head", "face", "hand.L", "hand.R")  # bare skin: no clothing displacement
+
+
+def _clothed_weight(body: BodyModel, sub) -> np.ndarray:
+    """(N,) 0 on bare skin (head, hands), 1 on clothes, smoothed over a few rings."""
+    from .subtemplate import _subdivide_parts
+    from .mesh_ops import vertex_adjacency
+
+    part = _subdivide_parts(sub, body.vertex_part)
+    skin = np.isin(part, [body.part_labels.index(p) for p in SKIN_PARTS if p in body.part_labels])
+    w = (~skin).astype(np.float64)
+    adjacency = vertex_adjacency(sub.faces, sub.n_vertices)
+    degree = np.maximum(np.asarray(adjacency.sum(axis=1)).ravel(), 1)
+    for _ in range(6):
+        w = 0.5 * w + 0.5 * (adjacency @ w) / degree
+    return np.where(skin, 0.0, w)
+
+
 def make_subject(body: BodyModel, seed: int = 0, scan_triangles: int = 150_000, clothing: float = 0.012,
                  noise_std: float = 0.001, params: BodyParams | None = None) -> Subject:
     """Build a clothed posed body (the body mesh subdivided once) and scan it."""
@@ -70,7 +88,7 @@ def make_subject(body: BodyModel, seed: int = 0, scan_triangles: int = 150_000, 
     from .subdivision import subdivide_skin_weights
     si, sw = subdivide_skin_weights(sub, body.skin_indices, body.skin_weights, body.n_bones)
     posed = lbs.skin_vertices(rest, si, sw, skinning)
-    d = clothing_displacement(posed, sub.faces, seed=seed, amplitude=clothing)
+    d = clothing_displacement(posed, sub.faces, seed=seed, amplitude=clothing) * _clothed_weight(body, sub)
     gt = posed + d[:, None] * vertex_normals(posed, sub.faces)
     voxel = voxel_size_for_triangles(gt, sub.faces, scan_triangles)
     scan = virtual_scan(gt, sub.faces, voxel_size=voxel, depth_noise_std=noise_std, seed=seed)

@@ -1,0 +1,85 @@
+import numpy as np
+import pytest
+
+from shert_addon.core.completion import (ClassicalCompleter, CompletionInput, CompletionSettings, dilate_mask,
+                                         part_mask, smooth_fill)
+from shert_addon.core.mesh_ops import uniform_laplacian, vertex_adjacency, vertex_normals
+
+
+@pytest.fixture(scope="module")
+def star(anny_subtemplate, anny_body):
+    shape = anny_body.default_shape()
+    v = anny_subtemplate.pose(shape, anny_body.star_pose(shape)).vertices
+    return v, vertex_normals(v, anny_subtemplate.faces)
+
+
+def blob_holes(vertices, n=12, radius=0.04, seed=0):
+    rng = np.random.default_rng(seed)
+    centres = vertices[rng.choice(len(vertices), n, replace=False)]
+    return (np.linalg.norm(vertices[:, None] - centres[None], axis=2) < radius).any(axis=1)
+
+
+def make_input(st, body, star, d, known):
+    return CompletionInput(st.faces, st.corner_uvs, star[0], star[1], np.where(known, d, 0.0), known,
+                           st.vertex_part, body.part_labels, st.laplacian, st.adjacency)
+
+
+@pytest.mark.parametrize("method", ["harmonic", "biharmonic"])
+def test_fill_recovers_smooth_displacement(method, anny_subtemplate, anny_body, star):
+    v = star[0]
+    d_true = 0.01 * np.sin(4 * v[:, 2]) + 0.004 * np.cos(6 * v[:, 0])
+    hole = blob_holes(v)
+    assert 0.01 < hole.mean() < 0.4
+    c = ClassicalCompleter(CompletionSettings(method=method, dilate_rings=0, replace=()))
+    d = c.complete(make_input(anny_subtemplate, anny_body, star, d_true, ~hole))
+    np.testing.assert_array_equal(d[~hole], d_true[~hole])  # known vertices untouched
+    err = np.abs(d - d_true)[hole]
+    assert err.mean() < 1.5e-3 and err.max() < 8e-3
+    naive = np.abs(d_true[hole]).mean()  # filling with zeros
+    assert err.mean() < 0.3 * naive
+
+
+def test_biharmonic_is_smoother_than_harmonic(anny_subtemplate, anny_body, star):
+    v = star[0]
+    d_true = 0.01 * np.sin(4 * v[:, 2])
+    hole = blob_holes(v, n=8, radius=0.05, seed=1)
+    errs = {}
+    for m in ("harmonic", "biharmonic"):
+        c = ClassicalCompleter(CompletionSettings(method=m, dilate_rings=0, replace=()))
+        errs[m] = np.abs(c.complete(make_input(anny_subtemplate, anny_body, star, d_true, ~hole)) - d_true)[hole].mean()
+    assert errs["biharmonic"] < errs["harmonic"]
+
+
+def test_part_replacement_gives_template_on_hands(anny_subtemplate, anny_body, star):
+    d_true = np.full(anny_subtemplate.n_vertices, 0.01)
+    known = np.ones(anny_subtemplate.n_vertices, dtype=bool)
+    c = ClassicalCompleter(CompletionSettings(replace=("hands",), dilate_rings=0, blend_rings=3))
+    d = c.complete(make_input(anny_subtemplate, anny_body, star, d_true, known))
+    hands = part_mask(anny_subtemplate.vertex_part, anny_body.part_labels, ("hands",))
+    assert hands.sum() > 1000
+    np.testing.assert_array_equal(d[hands], 0.0)
+    far = ~dilate_mask(hands, anny_subtemplate.adjacency, 3)
+    np.testing.assert_allclose(d[far], 0.01)
+    band = dilate_mask(hands, anny_subtemplate.adjacency, 3) & ~hands
+    assert np.all((d[band] > 0) & (d[band] < 0.01))  # a smooth transition, not a step
+    with pytest.raises(ValueError, match="unknown part"):
+        part_mask(anny_subtemplate.vertex_part, anny_body.part_labels, ("tail",))
+
+
+def test_dilation_grows_by_rings():
+    # a path graph 0-1-2-3-4-5 as a strip of triangles
+    faces = np.array([[0, 1, 2], [1, 3, 2], [2, 3, 4], [3, 5, 4]])
+    adj = vertex_adjacency(faces, 6)
+    m = np.zeros(6, bool)
+    m[0] = True
+    assert dilate_mask(m, adj, 1).sum() == 3  # 0 touches 1 and 2
+    assert dilate_mask(m, adj, 0).sum() == 1
+
+
+def test_isolated_free_component_is_zero():
+    # two separate triangles: the second has no fixed vertex
+    faces = np.array([[0, 1, 2], [3, 4, 5]])
+    lap = uniform_laplacian(faces, 6)
+    fixed = np.array([True, True, False, False, False, False])
+    x = smooth_fill(lap, np.array([1.0, 1.0, 0, 0, 0, 0]), fixed, order=1)
+    np.testing.assert_allclose(x, [1, 1, 1, 0, 0, 0])

@@ -1,0 +1,72 @@
+"""End-to-end core registration on synthetic scans with known ground truth."""
+import numpy as np
+import pytest
+
+from shert_addon.core import lbs, metrics
+from shert_addon.core.body import Pose
+from shert_addon.core.params import BodyParams
+from shert_addon.core.pipeline import Registrar, RegistrationError, RegistrationSettings
+from shert_addon.core.subjects import make_subject
+
+
+@pytest.fixture(scope="module")
+def subject(anny_body):
+    return make_subject(anny_body, seed=3, scan_triangles=120_000)
+
+
+@pytest.fixture(scope="module")
+def result(anny_subtemplate, subject):
+    return Registrar(anny_subtemplate).register(subject.scan.vertices, subject.scan.faces, subject.params)
+
+
+def test_scan_is_its_own_topology(subject, anny_subtemplate):
+    assert len(subject.scan.faces) > 80_000
+    assert len(subject.scan.vertices) != anny_subtemplate.n_vertices
+
+
+def test_registration_matches_ground_truth_outside_holes(result, subject, anny_subtemplate):
+    m = metrics.registration_metrics(result.posed_vertices, anny_subtemplate.faces, subject.gt_vertices,
+                                     subject.gt_faces, result.hole_mask, n_points=30_000)
+    assert m["chamfer_cm_outside_holes"] < 0.5  # the project target
+    assert m["chamfer_cm"] < 1.0
+    assert 0.01 < result.hole_fraction < 0.3  # soles, top of the head, ... are unseen
+    # against the bare posed template the result is much closer to the truth
+    t = metrics.registration_metrics(result.template_posed, anny_subtemplate.faces, subject.gt_vertices,
+                                     subject.gt_faces, result.hole_mask, n_points=30_000)
+    assert m["chamfer_cm_outside_holes"] < 0.5 * t["chamfer_cm_outside_holes"]
+    q_template = metrics.mesh_quality(result.template_posed, anny_subtemplate.faces)
+    assert m["g_avg"] > q_template["g_avg"] - 0.03  # SNS keeps the template's triangles
+
+
+def test_result_is_template_plus_normal_displacement(result, anny_subtemplate):
+    from shert_addon.core.mesh_ops import vertex_normals
+
+    n = vertex_normals(result.template_posed, anny_subtemplate.faces)
+    np.testing.assert_allclose(result.posed_vertices, result.template_posed + result.displacement[:, None] * n,
+                               atol=1e-9)
+    assert np.isfinite(result.displacement).all()
+    hands = np.isin(anny_subtemplate.vertex_part, [anny_subtemplate.body.part_labels.index(p)
+                                                   for p in ("hand.L", "hand.R")])
+    np.testing.assert_array_equal(result.displacement[hands], 0.0)  # replaced by the template
+    assert result.completed_mask[result.hole_mask].all()
+
+
+def test_rest_result_poses_back_onto_the_scan(result, anny_subtemplate):
+    p = result.params
+    posed = anny_subtemplate.pose(p.shape, p.pose, rest_vertices=result.rest_vertices)
+    np.testing.assert_allclose(posed.vertices, result.posed_vertices, atol=1e-8)
+
+
+def test_misaligned_body_is_refused(anny_subtemplate, subject):
+    shifted = BodyParams(subject.params.body_model, subject.params.shape,
+                         Pose(subject.params.pose.rotations, subject.params.pose.translation + [0.6, 0.0, 0.0]))
+    with pytest.raises(RegistrationError, match="covers only"):
+        Registrar(anny_subtemplate).register(subject.scan.vertices, subject.scan.faces, shifted)
+
+
+def test_settings_change_the_outcome(anny_subtemplate, subject, result):
+    strict = RegistrationSettings()
+    strict.sns.t_connect = 200_000  # only components this large survive: far more holes
+    strict.max_hole_fraction = 1.0
+    r = Registrar(anny_subtemplate, strict).register(subject.scan.vertices, subject.scan.faces, subject.params)
+    assert r.hole_fraction > result.hole_fraction
