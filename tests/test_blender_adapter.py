@@ -312,6 +312,10 @@ def test_export_rig_formats(rig, tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["result.blend", "result.fbx", "result.glb"]
     assert sorted(o.name for o in bpy.context.selected_objects) == selected
     assert not bpy.data.filepath  # the open file kept its own (empty) path
+    posed = bm.mesh_arrays(rig["mesh"], evaluated=True)["vertices"]
+    back = bio.import_mesh_file(tmp_path / "result.glb", file_axes=False)  # skinned glTF, Y up undone
+    assert np.abs(back["vertices"].min(0) - posed.min(0)).max() < 1e-4  # carries the current pose
+    assert np.abs(back["vertices"].max(0) - posed.max(0)).max() < 1e-4
     with bpy.data.libraries.load(str(tmp_path / "result.blend")) as (data_from, _):
         assert {"body", "rig"} <= set(data_from.objects)
     with pytest.raises(bio.ExportFileError, match="cannot export to '.txt'"):

@@ -64,7 +64,7 @@ def _run_importer(path: Path, file_axes: bool) -> None:
     elif ext == ".stl":
         result = bpy.ops.wm.stl_import(filepath=fp, forward_axis="Y", up_axis="Z")
     else:
-        result = bpy.ops.import_scene.gltf(filepath=fp)
+        result = bpy.ops.import_scene.gltf(filepath=fp, disable_bone_shape=True)
     if "FINISHED" not in result:
         raise RuntimeError("the importer was cancelled")
 
@@ -79,6 +79,7 @@ def _remove_new(before: dict) -> None:
         new = [idb for idb in getattr(bpy.data, name) if idb not in before[name]]
         if new:
             bpy.data.batch_remove(new)
+    bpy.context.view_layer.update()  # resync the view layer, else it lists removed objects as None
 
 
 def _join(parts: list[dict]) -> dict:

@@ -136,6 +136,7 @@ def render_preview(path, items, resolution=(1200, 800), background=(0.92, 0.92, 
         elapsed = time.perf_counter() - start
     finally:
         bpy.data.batch_remove(created)
+        bpy.context.view_layer.update()  # resync the view layer after removing objects
     if not path.is_file():
         raise RuntimeError(f"the preview render wrote no image at {path}")
     return elapsed

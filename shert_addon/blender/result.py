@@ -9,8 +9,10 @@ from ..core.pipeline import RegistrationResult
 from . import armature as arm
 from . import mesh
 
-HOLE_ATTRIBUTE = "shert_hole"
+HOLE_ATTRIBUTE = "shert_hole"  # float point attribute (1 = SNS hole)
 COMPLETED_ATTRIBUTE = "shert_completed"
+HOLE_GROUP = "SHERT holes"  # the same masks as vertex groups, for selection and masking in Blender
+COMPLETED_GROUP = "SHERT completed"
 
 
 def build_body_armature(body, shape: np.ndarray, pose, name: str, collection=None):
@@ -32,8 +34,8 @@ def build_result_objects(result: RegistrationResult, name: str = "SHERT", collec
         rig = build_body_armature(st.body, params.shape, params.pose, f"{name}_rig", collection)
     obj = mesh.new_mesh_object(f"{name}_mesh", result.rest_vertices, st.faces, st.corner_uvs, collection)
     mesh.set_vertex_groups(obj, st.body.bone_names, st.skin_indices, st.skin_weights)
-    mesh.set_point_attribute(obj, HOLE_ATTRIBUTE, result.hole_mask, vertex_group=True)
-    mesh.set_point_attribute(obj, COMPLETED_ATTRIBUTE, result.completed_mask, vertex_group=True)
+    mesh.set_point_attribute(obj, HOLE_ATTRIBUTE, result.hole_mask, vertex_group=HOLE_GROUP)
+    mesh.set_point_attribute(obj, COMPLETED_ATTRIBUTE, result.completed_mask, vertex_group=COMPLETED_GROUP)
     arm.bind_mesh(obj, rig)
     obj["shert_body_model"] = st.body.name
     obj["shert_shape"] = [float(x) for x in params.shape]
