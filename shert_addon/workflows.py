@@ -53,8 +53,10 @@ def load_scan(path: Path | str, units: str = "auto", up: str = "auto") -> Loaded
 
 def prepare_body(kind: str = "anny", smplx_model: str | Path | None = None, gender: str = "neutral"
                  ) -> tuple[BodyModel, SubTemplate]:
-    body = load_body_model(kind, smplx_model, gender)
-    return body, build_subtemplate(body)
+    from . import bodies
+
+    body = bodies.get_body(kind, str(smplx_model or ""), gender)
+    return body, bodies.get_subtemplate(body)
 
 
 def peak_rss_mb() -> float:
@@ -95,11 +97,33 @@ def write_outputs(objects, out_path: Path) -> None:
     export_objects(objects, out_path)
 
 
+def register_scene(scan_vertices: np.ndarray, scan_faces: np.ndarray, scan_colors, body_kind: str,
+                   smplx_model, params: BodyParams, settings: RegistrationSettings | None, name: str,
+                   progress=console_progress, texture=None):
+    """The buttons' path from arrays: a scan object, a body armature posed by ``params``,
+    then ``scene_ops.register_objects``. Returns (rig, result object, scan object, result)."""
+    from . import scene_ops
+    from .blender.mesh import new_mesh_object, set_vertex_colors
+
+    scan_obj = new_mesh_object(name, scan_vertices, scan_faces)
+    if scan_colors is not None:
+        set_vertex_colors(scan_obj, scan_colors)
+    rig = scene_ops.add_body(body_kind, str(smplx_model or ""), "neutral", with_mesh=False)
+    scene_ops.apply_params(rig, params)
+    obj, result = scene_ops.register_objects(scan_obj, rig, settings, progress, texture=texture)
+    return rig, obj, scan_obj, result
+
+
 def register_file(scan_path: str | Path, out_path: str | Path, body_kind: str = "anny",
                   smplx_model: str | Path | None = None, body_params: str | Path | None = None,
                   report_path: str | Path | None = None, settings: RegistrationSettings | None = None,
-                  units: str = "auto", up: str = "auto", overwrite: bool = False, progress=console_progress) -> dict:
+                  units: str = "auto", up: str = "auto", overwrite: bool = False, progress=console_progress,
+                  texture_resolution: int = 1024) -> dict:
     """Register one scan file and write OUT (.blend/.glb/.obj/.fbx) and optionally a report."""
+    from . import scene_ops
+    from .blender.io import export_objects, reset_scene
+    from .blender.result import remove_objects
+
     out_path = Path(out_path)
     if out_path.suffix.lower() not in OUTPUT_SUFFIXES:
         raise UsageError(f"output {out_path.name}: use one of {', '.join(OUTPUT_SUFFIXES)}")
@@ -116,14 +140,14 @@ def register_file(scan_path: str | Path, out_path: str | Path, body_kind: str = 
     scan = load_scan(scan_path, units, up)
     for note in scan.frame.notes:
         progress(0.02, note)
-    result = Registrar(st, settings).register(scan.vertices, scan.faces, params, progress)
-    report = build_report(result, len(scan.faces), (scan.vertices, scan.faces), "scan", scan.frame)
-    from .blender.io import reset_scene
-    from .blender.result import build_result_objects
-
     reset_scene()
-    rig, obj = build_result_objects(result, Path(scan_path).stem)
-    write_outputs([rig, obj], out_path)
+    texture = scene_ops.TextureOptions(texture_resolution, pack=out_path.suffix.lower() != ".obj",
+                                       directory=str(out_path.parent))
+    rig, obj, scan_obj, result = register_scene(scan.vertices, scan.faces, scan.colors, body_kind, smplx_model,
+                                                params, settings, Path(scan_path).stem, progress, texture)
+    report = build_report(result, len(scan.faces), (scan.vertices, scan.faces), "scan", scan.frame)
+    remove_objects([scan_obj])
+    export_objects([rig], out_path)
     if report_path:
         Path(report_path).write_text(json.dumps(report, indent=1))
     return report
@@ -134,9 +158,7 @@ def demo(out_dir: str | Path, seed: int = 0, scan_triangles: int = 200_000, prog
     preview.png, report.json and the body parameters in ``out_dir``."""
     from .core.subjects import make_subject
     from .blender.io import export_objects, reset_scene
-    from .blender.mesh import new_mesh_object, set_vertex_colors
     from .blender.render import render_preview
-    from .blender.result import build_result_objects
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -145,22 +167,20 @@ def demo(out_dir: str | Path, seed: int = 0, scan_triangles: int = 200_000, prog
     t = time.perf_counter()
     subject = make_subject(body, seed=seed, scan_triangles=scan_triangles)
     scan_s = time.perf_counter() - t
-    result = Registrar(st).register(subject.scan.vertices, subject.scan.faces, subject.params, progress)
+    reset_scene()
+    t = time.perf_counter()
+    rig, obj, scan_obj, result = register_scene(subject.scan.vertices, subject.scan.faces, subject.scan.colors,
+                                                "anny", None, subject.params, None, "demo_scan", progress)
+    click_to_rig_s = time.perf_counter() - t
     progress(0.9, "metrics against the ground truth")
     report = build_report(result, len(subject.scan.faces), (subject.gt_vertices, subject.gt_faces), "ground_truth")
     report["timings"]["virtual_scan_s"] = round(scan_s, 3)
+    report["timings"]["register_to_rigged_object_s"] = round(click_to_rig_s, 3)
     progress(0.95, "writing result.blend, result.glb, preview.png")
-    reset_scene()
-    t = time.perf_counter()
-    rig, obj = build_result_objects(result, "demo")
-    report["timings"]["blender_objects_s"] = round(time.perf_counter() - t, 3)
-    scan_obj = new_mesh_object("demo_scan", subject.scan.vertices, subject.scan.faces)
-    if subject.scan.colors is not None:
-        set_vertex_colors(scan_obj, subject.scan.colors)
-    export_objects([rig, obj, scan_obj], out / "result.blend")
-    export_objects([rig, obj], out / "result.glb")
+    export_objects([rig, scan_obj], out / "result.blend")
+    export_objects([rig], out / "result.glb")
     hole_colours = np.where(result.hole_mask[:, None], [[0.85, 0.15, 0.1]], [[0.75, 0.75, 0.78]])
-    render_preview(out / "preview.png", [(scan_obj, None), (obj, (0.8, 0.68, 0.58)), (obj, hole_colours)])
+    render_preview(out / "preview.png", [(scan_obj, None), (obj, None), (obj, hole_colours)])
     save_body_params(out / "body_params.json", result.params, body)
     (out / "report.json").write_text(json.dumps(report, indent=1))
     return report
@@ -174,7 +194,16 @@ def bench(json_path: str | Path | None = None, scan_triangles: int = 520_000, se
     from .core.sns import MeshTarget, run_sns, SNSTemplate
     from .core.mesh_ops import vertex_normals
 
-    body, st = prepare_body("anny")
+    t = time.perf_counter()
+    body = load_body_model("anny")
+    load_body_s = time.perf_counter() - t
+    t = time.perf_counter()
+    build_subtemplate(body, use_cache=False)
+    subtemplate_build_s = time.perf_counter() - t
+    build_subtemplate(body)  # make sure the cache exists
+    t = time.perf_counter()
+    st = build_subtemplate(body)
+    subtemplate_cached_s = time.perf_counter() - t
     progress(0.0, f"building a {scan_triangles}-triangle synthetic scan")
     subject = make_subject(body, seed=seed, scan_triangles=scan_triangles)
     scan = subject.scan
@@ -207,6 +236,9 @@ def bench(json_path: str | Path | None = None, scan_triangles: int = 520_000, se
         "peak_rss_mb": round(peak_rss_mb(), 1),
         "template_vertices": int(st.n_vertices),
         "scan_faces": int(len(scan.faces)),
+        "load_body_s": round(load_body_s, 4),
+        "subtemplate_build_s": round(subtemplate_build_s, 4),
+        "subtemplate_cached_s": round(subtemplate_cached_s, 4),
     }
     if json_path:
         Path(json_path).write_text(json.dumps(out, indent=1))

@@ -68,6 +68,22 @@ def new_armature(name: str, bone_names, parents, rest_frames: np.ndarray, length
     return obj
 
 
+def set_rest_frames(arm_obj, names, rest_frames: np.ndarray, lengths: np.ndarray) -> None:
+    """Move existing bones' rest matrices to ``rest_frames`` (J, 4, 4) with display
+    ``lengths`` (J,) in one Edit-mode pass (e.g. after a shape change)."""
+    rest_frames = np.asarray(rest_frames, dtype=np.float64)
+    with _ActiveObject(arm_obj):
+        bpy.ops.object.mode_set(mode="EDIT")
+        edit_bones = arm_obj.data.edit_bones
+        for j, bone_name in enumerate(names):  # J ~ 100 bones
+            eb = edit_bones[bone_name]
+            eb.head = (0.0, 0.0, 0.0)
+            eb.tail = (0.0, float(lengths[j]), 0.0)
+            eb.roll = 0.0
+            eb.matrix = Matrix(rest_frames[j].tolist())
+        bpy.ops.object.mode_set(mode="OBJECT")
+
+
 def bone_names(arm_obj) -> list[str]:
     """Bone order of a Pose for this armature: as created by ``new_armature``, else Blender's."""
     stored = arm_obj.get(BONE_ORDER_KEY)

@@ -22,6 +22,7 @@ def _copy_evaluated(obj, depsgraph, scene):
     ob_eval = obj.evaluated_get(depsgraph)
     me = bpy.data.meshes.new_from_object(ob_eval, preserve_all_data_layers=True, depsgraph=depsgraph)
     me.transform(ob_eval.matrix_world)
+    me.shade_smooth()  # a preview reads better smooth (the copy only)
     copy = bpy.data.objects.new(f"preview {obj.name}", me)
     scene.collection.objects.link(copy)
     return copy
@@ -72,8 +73,10 @@ def _frame(scene, bounds, resolution, margin: float = 1.08):
     aspect = resolution[0] / resolution[1]
     cam_data = bpy.data.cameras.new("preview camera")
     cam_data.type = "ORTHO"
-    cam_data.ortho_scale = margin * max(size[0], size[2] * aspect) if aspect >= 1 else margin * max(size[0] / aspect, size[2])
-    cam_data.clip_end = size[1] + 20.0
+    # the ortho scale spans the image's longer side
+    wide = max(size[0], size[2] * aspect) if aspect >= 1 else max(size[0] / aspect, size[2])
+    cam_data.ortho_scale = margin * wide
+    cam_data.clip_end = 2.0 * size[1] + 10.0
     cam = bpy.data.objects.new("preview camera", cam_data)
     cam.location = (centre[0], lo[1] - size[1] - 5.0, centre[2])
     cam.rotation_euler = (math.pi / 2, 0.0, 0.0)
@@ -103,7 +106,8 @@ def _setup(scene, path: Path, resolution, background) -> None:
     scene.world = world
 
 
-def render_preview(path, items, resolution=(1200, 800), background=(0.92, 0.92, 0.92), gap: float | None = None) -> float:
+def render_preview(path, items, resolution=(1200, 800), background=(0.92, 0.92, 0.92),
+                   gap: float | None = None) -> float:
     """Render a front view of objects side by side to a PNG at ``path``.
 
     items: (object, colour) or (object, offset_x, colour) tuples. colour: None (the

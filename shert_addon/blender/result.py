@@ -24,7 +24,7 @@ def build_body_armature(body, shape: np.ndarray, pose, name: str, collection=Non
 
 
 def build_result_objects(result: RegistrationResult, name: str = "SHERT", collection=None, rig=None):
-    """Create (or reuse ``rig``) the armature and the registered mesh bound to it.
+    """Create (or reuse ``rig``) the armature and the registered mesh ``<name>_shert`` bound to it.
 
     The mesh stores the unposed surface (``rest_vertices``) so that the armature,
     posed as the scan, deforms it onto the scan. Returns (armature, mesh object).
@@ -32,8 +32,8 @@ def build_result_objects(result: RegistrationResult, name: str = "SHERT", collec
     st, params = result.subtemplate, result.params
     if rig is None:
         rig = build_body_armature(st.body, params.shape, params.pose, f"{name}_rig", collection)
-    obj = mesh.new_mesh_object(f"{name}_mesh", result.rest_vertices, st.faces, st.corner_uvs, collection)
-    mesh.set_vertex_groups(obj, st.body.bone_names, st.skin_indices, st.skin_weights)
+    obj = mesh.new_mesh_object(f"{name}_shert", result.rest_vertices, st.faces, st.corner_uvs, collection)
+    mesh.set_vertex_groups(obj, st.body.bone_names, st.skin_indices, st.skin_weights, quantize=None)
     mesh.set_point_attribute(obj, HOLE_ATTRIBUTE, result.hole_mask, vertex_group=HOLE_GROUP)
     mesh.set_point_attribute(obj, COMPLETED_ATTRIBUTE, result.completed_mask, vertex_group=COMPLETED_GROUP)
     arm.bind_mesh(obj, rig)

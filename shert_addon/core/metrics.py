@@ -139,10 +139,24 @@ def _triangle_proxies(tri: np.ndarray, max_split: int = 16) -> tuple[np.ndarray,
     return np.concatenate(sites), owner, radius[owner] / split[owner]
 
 
+def _morton_order(points: np.ndarray, bits: int = 10) -> np.ndarray:
+    """(n,) permutation sorting points (n, 3) along a Z-order curve (cache-friendly queries)."""
+    lo = points.min(axis=0)
+    span = max(float((points.max(axis=0) - lo).max()), 1e-30)
+    grid = ((points - lo) / span * (2 ** bits - 1)).astype(np.uint64)
+    code = np.zeros(len(points), dtype=np.uint64)
+    for b in range(bits):
+        for a in range(3):
+            code |= ((grid[:, a] >> np.uint64(b)) & np.uint64(1)) << np.uint64(3 * b + a)
+    return np.argsort(code, kind="stable")
+
+
 class _SiteTree:
     """KD-tree over sites of one covering-radius class (see :class:`ClosestPointIndex`)."""
 
     def __init__(self, sites, owner, radius, normal):
+        o = _morton_order(sites)
+        sites, owner, radius, normal = sites[o], owner[o], radius[o], normal[o]
         self.tree, self.sites, self.owner = cKDTree(sites), sites, owner
         self.site_radius, self.normal = radius, normal
         self.radius = float(radius.max())
@@ -163,10 +177,11 @@ class ClosestPointIndex:
     for candidates with lb_s < u, the best distance so far (seeded with the
     nearest site's triangle).  Sites beyond the k-th (distance d_k) cover
     nothing closer than d_k - R_c, so the class is settled once
-    d_k >= u + R_c; otherwise it is redone with k x 4 (until k spans the
+    d_k >= u + R_c; otherwise it is redone with k x 2 (until k spans the
     class).  When all classes are settled the answer is exact (up to float
     rounding) for any point, including far-away ones, which only cost more
-    candidates.  Work is chunked to about ``max_pairs`` point-site pairs.
+    candidates.  Query points are processed in Z-order for cache locality and
+    in chunks of about ``max_pairs`` point-site pairs to bound memory.
     """
 
     def __init__(self, vertices: np.ndarray, faces: np.ndarray, k: int = 16,
@@ -180,8 +195,9 @@ class ClosestPointIndex:
         normal = np.where(length > 0, n / np.maximum(length, 1e-300), 0.0)  # 0: h = 0, still valid
         level = np.floor(np.log2(radius.max() / np.maximum(radius, 1e-300)))
         level = np.minimum(level, n_classes - 1).astype(np.int64)
-        self.classes = [_SiteTree(sites[m], owner[m], radius[m], normal[owner[m]])
-                        for m in (level == c for c in range(n_classes)) if m.any()]
+        classes = [_SiteTree(sites[m], owner[m], radius[m], normal[owner[m]])
+                   for m in (level == c for c in range(n_classes)) if m.any()]
+        self.classes = sorted(classes, key=lambda c: -c.n)
         self.k, self.max_pairs, self.workers = k, max_pairs, workers
 
     def _exact(self, p, cls, rows, sites, state) -> None:
@@ -217,26 +233,59 @@ class ClosestPointIndex:
             self._exact(p, cls, rows[keep], s[keep], state)
         if k >= cls.n:
             return np.ones(len(p), dtype=bool)
-        return dist[:, -1] >= np.sqrt(state[0]) + cls.radius * (1 + 1e-9) + 1e-12
+        return dist[:, -1] >= self._reach(cls, np.sqrt(state[0]))
+
+    @staticmethod
+    def _reach(cls: _SiteTree, u: np.ndarray) -> np.ndarray:
+        """Radius u + R_c (with rounding slack) that must be searched to settle class ``cls``."""
+        return u + cls.radius * (1 + 1e-9) + 1e-12
+
+    def _run(self, p, cls, idx, k, arrays) -> np.ndarray:
+        """Passes for points ``idx`` with per-point k (n,), in chunks; returns (n,) unsettled mask."""
+        unsettled = np.zeros(len(idx), dtype=bool)
+        for kk in np.unique(k):
+            sel = np.flatnonzero(k == kk)
+            step = max(1, self.max_pairs // int(kk))
+            for s in range(0, len(sel), step):
+                j = sel[s:s + step]
+                i = idx[j]
+                state = tuple(a[i] for a in arrays)
+                unsettled[j] = ~self._pass(p[i], cls, int(kk), state)
+                for a, b in zip(arrays, state):
+                    a[i] = b
+        return unsettled
+
+    def _ball_k(self, p, cls, u, last_k):
+        """Per-point k that surely spans the ball of radius u + R_c (0 where it is empty)."""
+        count = cls.tree.query_ball_point(p, self._reach(cls, u) * (1 + 1e-7), workers=self.workers,
+                                          return_length=True)
+        k = 2 ** np.ceil(np.log2(count + 1.0))
+        k = np.where(count > 0, np.maximum(k, 2 * last_k), 0)
+        return np.minimum(k, cls.n).astype(np.int64)
 
     def query(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Exact distance (n,), closest point (n, 3) and face index (n,) for points (n, 3)."""
         p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
-        d2, q = np.full(len(p), np.inf), np.zeros((len(p), 3))
-        face = np.zeros(len(p), dtype=np.int64)
-        for cls in self.classes:
-            pending, k = np.arange(len(p)), self.k
-            while len(pending):
-                step = max(1, self.max_pairs // min(k, cls.n))
-                left = []
-                for s in range(0, len(pending), step):
-                    i = pending[s:s + step]
-                    state = (d2[i], q[i], face[i])
-                    ok = self._pass(p[i], cls, k, state)
-                    d2[i], q[i], face[i] = state
-                    left.append(i[~ok])
-                pending, k = np.concatenate(left), k * 4
-        return np.sqrt(d2), q, face
+        if len(p) == 0:
+            return np.zeros(0), np.zeros((0, 3)), np.zeros(0, dtype=np.int64)
+        order = _morton_order(p)
+        p = p[order]
+        arrays = (np.full(len(p), np.inf), np.zeros((len(p), 3)), np.zeros(len(p), dtype=np.int64))
+        for c, cls in enumerate(self.classes):
+            todo = np.arange(len(p))
+            k = np.full(len(p), min(self.k, cls.n) if c == 0 else 0)
+            if c == 0:  # the largest class seeds the upper bound u with a plain k-nearest pass
+                left = self._run(p, cls, todo, k, arrays)
+                todo, k = todo[left], k[left]
+            while len(todo):  # then search exactly the ball u + R_c (k doubles if rounding bites)
+                k = self._ball_k(p[todo], cls, np.sqrt(arrays[0][todo]), k)
+                todo, k = todo[k > 0], k[k > 0]
+                left = self._run(p, cls, todo, k, arrays)
+                todo, k = todo[left], k[left]
+        out = np.empty_like(order)
+        out[order] = np.arange(len(order))
+        d2, q, face = arrays
+        return np.sqrt(d2)[out], q[out], face[out]
 
 
 def closest_points(points: np.ndarray, vertices: np.ndarray,

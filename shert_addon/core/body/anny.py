@@ -13,7 +13,9 @@ import numpy as np
 
 from .base import BodyModel, BodyModelError
 
-ASSET = Path(__file__).resolve().parents[3] / "assets" / "anny_body.npz"
+# <package>/assets (an installed extension) first, then the repository's top-level assets/
+ASSET = next((p for p in (r / "assets" / "anny_body.npz" for r in Path(__file__).resolve().parents[2:4])
+              if p.exists()), Path(__file__).resolve().parents[2] / "assets" / "anny_body.npz")
 _ANCHORS = {"age": np.linspace(-1.0 / 3.0, 1.0, 5)}
 
 

@@ -1,0 +1,207 @@
+"""Scene-level steps shared by the operators and the command line: add a body,
+read/write its parameters, register a scan object, make levels of detail.
+Each step either completes or leaves the scene as it was."""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import bpy
+import numpy as np
+
+from . import bodies
+from .blender import armature as arm
+from .blender import mesh
+from .blender.result import build_body_armature, build_result_objects, remove_objects
+from .core.body import BodyModel, Pose
+from .core.params import BodyParams
+from .core.pipeline import Registrar, RegistrationError, RegistrationResult, RegistrationSettings
+from .core.scan_checks import ScanError, check_mesh
+from .core.subdivision import subdivide
+
+SHAPE_KEY = "shert_shape"
+BODY_MESH_KEY = "shert_body_mesh"
+RESULT_KEY = "shert_result"
+
+
+@dataclass
+class TextureOptions:
+    """Texture of a result: resolution (texels per side), pack into the .blend or save a PNG
+    in ``directory``; enabled=False skips texturing."""
+
+    resolution: int = 1024
+    pack: bool = True
+    directory: str | None = None
+    enabled: bool = True
+
+
+def add_body(kind: str = "anny", smplx_path: str = "", gender: str = "neutral", collection=None,
+             with_mesh: bool = True):
+    """An armature for the body model (with its skinned base mesh as a child). Returns the armature."""
+    body = bodies.get_body(kind, smplx_path, gender)
+    shape = body.default_shape()
+    name = "SMPL-X" if body.name == "smplx" else "Body"
+    rig = build_body_armature(body, shape, Pose.zero(body.n_bones), name, collection)
+    created = [rig]
+    try:
+        if with_mesh:
+            body_mesh = mesh.new_mesh_object(f"{name}_mesh", body.rest_vertices(shape), body.faces,
+                                             body.corner_uvs, collection)
+            created.append(body_mesh)
+            mesh.set_vertex_groups(body_mesh, body.bone_names, body.skin_indices, body.skin_weights, quantize=None)
+            arm.bind_mesh(body_mesh, rig)
+            body_mesh[BODY_MESH_KEY] = True
+        bodies.tag_rig(rig, body)
+        rig[SHAPE_KEY] = [float(x) for x in shape]
+        sync_shape_sliders(rig, body)
+    except Exception:
+        remove_objects(created)
+        raise
+    return rig
+
+
+def rig_shape(rig, body: BodyModel) -> np.ndarray:
+    shape = np.asarray(rig.get(SHAPE_KEY, body.default_shape()), dtype=np.float64).ravel()
+    return shape if len(shape) == len(body.shape_names) else body.default_shape()
+
+
+def rig_params(rig) -> BodyParams:
+    """Shape and current pose of a SHERT body armature."""
+    body = bodies.body_of_rig(rig)
+    return BodyParams(body.name, rig_shape(rig, body), arm.get_pose(rig, body.bone_names))
+
+
+def body_meshes(rig):
+    return [c for c in rig.children if c.type == "MESH" and c.get(BODY_MESH_KEY)]
+
+
+def set_rig_shape(rig, shape: np.ndarray) -> None:
+    """Change a body's shape: its bones' rest frames and its body mesh follow; the pose is kept."""
+    body = bodies.body_of_rig(rig)
+    shape = np.asarray(shape, dtype=np.float64)
+    pose = arm.get_pose(rig, body.bone_names)
+    frames = body.rest_frames(shape)
+    arm.set_rest_frames(rig, body.bone_names, frames, body.bone_lengths(frames))
+    for child in body_meshes(rig):
+        co = np.ascontiguousarray(body.rest_vertices(shape), dtype=np.float32)
+        child.data.vertices.foreach_set("co", co.ravel())
+        child.data.update()
+    rig[SHAPE_KEY] = [float(x) for x in shape]
+    sync_shape_sliders(rig, body)
+    arm.set_pose(rig, pose, body.bone_names)
+
+
+def sync_shape_sliders(rig, body: BodyModel) -> None:
+    """Mirror the shape into the panel's sliders (when the add-on's properties are registered)."""
+    settings = getattr(rig, "shert_body", None)
+    if settings is None:
+        return
+    settings.updating = True
+    try:
+        shape = rig_shape(rig, body)
+        if [s.name for s in settings.shape] != list(body.shape_names):
+            settings.shape.clear()
+            for name in body.shape_names:
+                settings.shape.add().name = name
+        for item, value in zip(settings.shape, shape):
+            item.value = float(value)
+    finally:
+        settings.updating = False
+
+
+def apply_params(rig, params: BodyParams) -> None:
+    body = bodies.body_of_rig(rig)
+    if params.body_model != body.name:
+        raise ValueError(f"parameters are for {params.body_model!r}, the selected body is {body.name!r}")
+    set_rig_shape(rig, params.shape)
+    arm.set_pose(rig, params.pose, body.bone_names)
+
+
+def scan_in_rig_space(scan_obj, rig) -> dict:
+    """The scan's arrays (and texture image, if any) with vertices in the armature's local space."""
+    from .texturing import scan_arrays_of
+
+    if scan_obj is None or scan_obj.type != "MESH":
+        raise ScanError("select the scan: a mesh object")
+    data = scan_arrays_of(scan_obj)
+    check_mesh(data["vertices"], data["faces"], repr(scan_obj.name))
+    inv = np.array(rig.matrix_world.inverted(), dtype=np.float64)
+    data["vertices"] = data["vertices"] @ inv[:3, :3].T + inv[:3, 3]
+    return data
+
+
+def check_scale(scan_vertices: np.ndarray, result_posed_height: float) -> None:
+    """Refuse a scan at another scale than the body (e.g. cm in a metre scene)."""
+    h = float(np.ptp(scan_vertices, axis=0).max())
+    ratio = h / max(result_posed_height, 1e-9)
+    if not 0.3 < ratio < 3.0:
+        raise ScanError(f"the scan is {h:.3g} units tall but the body {result_posed_height:.3g}: scale the scan "
+                        "(or the body) so both use the same units, then fit the body to it")
+
+
+def register_objects(scan_obj, rig, settings: RegistrationSettings | None = None, progress=None,
+                     collection=None, texture: TextureOptions | None = None) -> tuple[object, RegistrationResult]:
+    """Register ``scan_obj`` to the body ``rig``: a new textured mesh ``<scan>_shert`` parented
+    to the rig. Returns (result object, core result); on failure nothing new is left."""
+    body = bodies.body_of_rig(rig)
+    st = bodies.get_subtemplate(body)
+    params = rig_params(rig)
+    scan = scan_in_rig_space(scan_obj, rig)
+    check_scale(scan["vertices"], body.height(params.shape))
+    result = Registrar(st, settings).register(scan["vertices"], scan["faces"], params, progress)
+    t = time.perf_counter()
+    _, obj = build_result_objects(result, scan_obj.name, collection or rig.users_collection[0], rig=rig)
+    try:
+        obj[RESULT_KEY] = True
+        obj["shert_settings"] = _settings_record(settings or RegistrationSettings())
+        obj["shert_params"] = {"rotations": params.pose.rotations.ravel().tolist(),
+                               "translation": params.pose.translation.tolist()}
+        result.timings["blender_objects_s"] = time.perf_counter() - t
+        texture = texture or TextureOptions()
+        if texture.enabled:
+            from .texturing import apply_texture
+
+            if progress:
+                progress(0.92, "texturing")
+            t = time.perf_counter()
+            apply_texture(obj, result, scan, texture.resolution, texture.pack, texture.directory)
+            result.timings["texture_s"] = time.perf_counter() - t
+    except Exception:
+        remove_objects([obj])
+        raise
+    return obj, result
+
+
+def _settings_record(settings: RegistrationSettings) -> dict:
+    s, c = settings.sns, settings.completion
+    return {"query_range_rel": float(s.query_range_rel), "t_angle": float(s.t_angle), "t_area": float(s.t_area),
+            "t_edge": float(s.t_edge), "t_connect": int(s.t_connect), "completion": c.method,
+            "dilate_rings": int(c.dilate_rings), "replace": ",".join(c.replace)}
+
+
+def make_lods(result_obj) -> list:
+    """Base-resolution and once-subdivided copies of a registered mesh, sharing its rig,
+    vertex groups and UVs (a prefix of its vertices, thanks to the preserved order)."""
+    rig = result_obj.parent
+    body = bodies.body_of_rig(rig)
+    st = bodies.get_subtemplate(body)
+    data = mesh.mesh_arrays(result_obj, world=False)
+    if len(data["vertices"]) != st.n_vertices:
+        raise RegistrationError(f"{result_obj.name!r} does not have the sub-template's {st.n_vertices} vertices")
+    created = []
+    try:
+        for levels_down, label in ((2, "LOD2"), (1, "LOD1")):
+            verts, faces = st.level_of_detail(data["vertices"], levels_down)
+            uvs = subdivide(body.faces, body.n_vertices, body.corner_uvs, 2 - levels_down).corner_uvs
+            obj = mesh.new_mesh_object(f"{result_obj.name}_{label}", verts, faces, uvs, result_obj.users_collection[0])
+            created.append(obj)
+            n = len(verts)
+            mesh.set_vertex_groups(obj, body.bone_names, st.skin_indices[:n], st.skin_weights[:n], quantize=None)
+            arm.bind_mesh(obj, rig)
+            for mat in result_obj.data.materials:
+                obj.data.materials.append(mat)
+            obj[RESULT_KEY] = True
+    except Exception:
+        remove_objects(created)
+        raise
+    return created

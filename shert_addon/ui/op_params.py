@@ -1,0 +1,62 @@
+"""Load / Save Body Parameters (SHERT .json, SMPL-X .npz / .pkl / .json)."""
+from __future__ import annotations
+
+import bpy
+from bpy.props import StringProperty
+from bpy_extras.io_utils import ExportHelper, ImportHelper
+
+from .common import active_body
+
+
+class SHERT_OT_load_body_params(bpy.types.Operator, ImportHelper):
+    """Load shape and pose onto the active body (SHERT .json or SMPL-X .npz/.pkl/.json with betas, global_orient, body_pose, transl, ...)"""
+
+    bl_idname = "shert.load_body_params"
+    bl_label = "Load Body Parameters"
+    bl_options = {"REGISTER", "UNDO"}
+    filter_glob: StringProperty(default="*.json;*.npz;*.pkl", options={"HIDDEN"})
+
+    def execute(self, context):
+        from .. import bodies, scene_ops
+        from ..core.params import load_body_params
+
+        rig = active_body(context)
+        if rig is None:
+            self.report({"ERROR"}, "Make a SHERT body armature active first (Add Body)")
+            return {"CANCELLED"}
+        try:
+            params = load_body_params(self.filepath, bodies.body_of_rig(rig))
+            scene_ops.apply_params(rig, params)
+        except (ValueError, OSError) as exc:
+            self.report({"ERROR"}, str(exc))
+            return {"CANCELLED"}
+        self.report({"INFO"}, f"Loaded {bpy.path.basename(self.filepath)} onto {rig.name}")
+        return {"FINISHED"}
+
+
+class SHERT_OT_save_body_params(bpy.types.Operator, ExportHelper):
+    """Save the active body's shape and pose (.json; SMPL-X bodies also .npz / .pkl with SMPL-X keys)"""
+
+    bl_idname = "shert.save_body_params"
+    bl_label = "Save Body Parameters"
+    filename_ext = ".json"
+    filter_glob: StringProperty(default="*.json;*.npz;*.pkl", options={"HIDDEN"})
+
+    def execute(self, context):
+        from .. import bodies, scene_ops
+        from ..core.params import save_body_params
+
+        rig = active_body(context)
+        if rig is None:
+            self.report({"ERROR"}, "Make a SHERT body armature active first (Add Body)")
+            return {"CANCELLED"}
+        try:
+            save_body_params(self.filepath, scene_ops.rig_params(rig), bodies.body_of_rig(rig))
+        except (ValueError, OSError) as exc:
+            self.report({"ERROR"}, str(exc))
+            return {"CANCELLED"}
+        self.report({"INFO"}, f"Saved {bpy.path.basename(self.filepath)}")
+        return {"FINISHED"}
+
+
+CLASSES = (SHERT_OT_load_body_params, SHERT_OT_save_body_params)

@@ -1,0 +1,64 @@
+"""The "SHERT" tab of the 3D viewport's N-panel."""
+from __future__ import annotations
+
+import bpy
+
+from .common import active_body
+
+
+class SHERT_PT_main(bpy.types.Panel):
+    bl_label = "SHERT"
+    bl_idname = "SHERT_PT_main"
+    bl_space_type = "VIEW_3D"
+    bl_region_type = "UI"
+    bl_category = "SHERT"
+
+    def draw(self, context):
+        layout = self.layout
+        settings = context.scene.shert
+        rig = active_body(context)
+
+        box = layout.box()
+        box.label(text="Body", icon="ARMATURE_DATA")
+        box.prop(settings, "body_model", text="")
+        if settings.body_model == "SMPLX":
+            box.prop(settings, "gender")
+        box.operator("shert.add_body", icon="ADD")
+        if rig is not None:
+            col = box.column(align=True)
+            col.label(text=f"{rig.name}: shape")
+            for item in rig.shert_body.shape:
+                col.prop(item, "value", text=item.name, slider=True)
+            row = box.row(align=True)
+            row.operator("shert.load_body_params", text="Load Params", icon="IMPORT")
+            row.operator("shert.save_body_params", text="Save Params", icon="EXPORT")
+
+        box = layout.box()
+        box.label(text="Register", icon="MOD_SHRINKWRAP")
+        label = "Register to SMPL-X" if rig is not None and rig.get("shert_body_model") == "smplx" else "Register to Body"
+        box.operator("shert.register_scan", text=label, icon="PLAY")
+        col = box.column(align=True)
+        col.prop(settings, "query_range")
+        col.prop(settings, "t_angle")
+        col.prop(settings, "t_area")
+        col.prop(settings, "t_edge")
+        col.prop(settings, "t_connect")
+        col = box.column(align=True)
+        col.prop(settings, "completion")
+        col.prop(settings, "dilate")
+        row = box.row(align=True)
+        row.label(text="Template for:")
+        row.prop(settings, "replace_face", toggle=True)
+        row.prop(settings, "replace_hands", toggle=True)
+        row.prop(settings, "replace_feet", toggle=True)
+        row = box.row(align=True)
+        row.prop(settings, "texture_resolution")
+        row.prop(settings, "pack_texture")
+
+        box = layout.box()
+        box.label(text="Result", icon="OUTLINER_OB_MESH")
+        box.operator("shert.make_lods", icon="MOD_DECIM")
+        box.operator("shert.export_result", icon="EXPORT")
+
+
+CLASSES = (SHERT_PT_main,)

@@ -1,0 +1,28 @@
+"""Add-on preferences: where the user's own SMPL-X model files are."""
+from __future__ import annotations
+
+import bpy
+from bpy.props import StringProperty
+
+from .common import ADDON_ID
+
+
+class SHERT_AP_preferences(bpy.types.AddonPreferences):
+    bl_idname = ADDON_ID
+
+    smplx_folder: StringProperty(name="SMPL-X folder", subtype="DIR_PATH",
+                                 description="Folder with your SMPLX_NEUTRAL.npz / SMPLX_FEMALE.npz / SMPLX_MALE.npz "
+                                 "(download them from the SMPL-X website under its licence; never bundled)")
+
+    def draw(self, context):
+        layout = self.layout
+        layout.prop(self, "smplx_folder")
+        try:
+            import torch  # noqa: F401
+            layout.label(text=f"PyTorch {torch.__version__} found: learned features available", icon="CHECKMARK")
+        except ImportError:
+            layout.label(text="PyTorch not installed: registration works; see the README for the one-step "
+                         "install that enables learned completion and body fitting", icon="INFO")
+
+
+CLASSES = (SHERT_AP_preferences,)

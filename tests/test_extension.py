@@ -1,0 +1,191 @@
+"""The packaged extension: build the zip, install it with Blender's own extension installer
+into a throw-away user config, and drive the operators as an artist would."""
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import tomllib
+import zipfile
+from pathlib import Path
+
+import pytest
+
+import build
+
+ROOT = Path(__file__).resolve().parents[1]
+PKG = "bl_ext.user_default.shert"
+
+# Runs in a fresh Python with the isolated user config; prints one "RESULT {json}" line.
+DRIVER = r'''
+import json, sys, time
+from pathlib import Path
+import numpy as np
+import bpy, addon_utils
+
+zip_path, tmp = sys.argv[1], Path(sys.argv[2]).resolve()
+out = {}
+
+def under_tmp(p):
+    return Path(p).resolve().is_relative_to(tmp)
+
+# 1. the user config really is the temporary one
+ext_dir = bpy.utils.user_resource("EXTENSIONS")
+repo = next(r for r in bpy.context.preferences.extensions.repos if r.module == "user_default")
+assert under_tmp(ext_dir) and under_tmp(repo.directory), (ext_dir, repo.directory)
+assert under_tmp(bpy.utils.user_resource("CONFIG")) and under_tmp(bpy.utils.user_resource("SCRIPTS"))
+assert "shert_addon" not in sys.modules
+out["online_access"] = bpy.app.online_access
+
+# 2. install from disk with Blender's installer, enabled on install
+t = time.perf_counter()
+res = bpy.ops.extensions.package_install_files(filepath=zip_path, repo="user_default", enable_on_install=True)
+out["install_s"] = time.perf_counter() - t
+assert res == {"FINISHED"}, res
+assert "PKG" in bpy.context.preferences.addons, [a.module for a in bpy.context.preferences.addons]
+assert addon_utils.check("PKG") == (True, True), addon_utils.check("PKG")
+mod = sys.modules["PKG"]
+assert under_tmp(mod.__file__), mod.__file__
+site = Path(ext_dir) / ".local" / "lib" / "python{}.{}".format(*sys.version_info[:2]) / "site-packages"
+for name in ("scipy", "embreex"):  # unpacked by Blender from the zip's wheels
+    assert (site / name).is_dir(), sorted(p.name for p in site.glob("*"))
+assert not (site / "numpy").exists()
+print(f"STEP installed and enabled in {out['install_s']:.1f} s", flush=True)
+
+# 3. settings and Add Body
+scene = bpy.context.scene
+assert {"ANNY", "SMPLX"} <= set(scene.shert.bl_rna.properties["body_model"].enum_items.keys())
+scene.shert.body_model = "ANNY"
+assert bpy.ops.shert.add_body() == {"FINISHED"}
+rig = bpy.context.view_layer.objects.active
+assert rig is not None and rig.type == "ARMATURE" and rig.select_get()
+skins = [c for c in rig.children if c.type == "MESH"
+         and any(m.type == "ARMATURE" and m.object == rig for m in c.modifiers)]
+assert skins, [c.name for c in rig.children]
+body = skins[0]
+print("STEP body added", flush=True)
+
+def world_mesh(obj):
+    """Evaluated vertices (world), vertex normals (world) and triangles of ``obj``."""
+    ev = obj.evaluated_get(bpy.context.evaluated_depsgraph_get())
+    me = ev.to_mesh()
+    me.calc_loop_triangles()
+    n = len(me.vertices)
+    co, nor = np.empty(n * 3, np.float32), np.empty(n * 3, np.float32)
+    me.vertices.foreach_get("co", co)
+    me.vertices.foreach_get("normal", nor)
+    tris = np.empty(len(me.loop_triangles) * 3, np.int32)
+    me.loop_triangles.foreach_get("vertices", tris)
+    ev.to_mesh_clear()
+    m = np.array(ev.matrix_world, dtype=np.float64)
+    co = co.reshape(-1, 3) @ m[:3, :3].T + m[:3, 3]
+    nor = nor.reshape(-1, 3) @ np.linalg.inv(m[:3, :3])
+    nor /= np.linalg.norm(nor, axis=1, keepdims=True)
+    return co, nor, tris.reshape(-1, 3)
+
+# 4. a synthetic scan: the body inflated 5 mm along its normals, cut by a plane at the feet
+co, nor, tris = world_mesh(body)
+co = co + 0.005 * nor
+keep = co[:, 2] > co[:, 2].min() + 0.01
+tris = tris[keep[tris].all(axis=1)]
+used = np.unique(tris)
+remap = np.full(len(co), -1, np.int64)
+remap[used] = np.arange(len(used))
+scan_me = bpy.data.meshes.new("scan")
+scan_me.from_pydata(co[used].tolist(), [], remap[tris].tolist())
+scan_me.validate()
+scan = bpy.data.objects.new("scan", scan_me)
+scene.collection.objects.link(scan)
+scan_pts, _, scan_tris = world_mesh(scan)
+out["scan_vertices"] = len(scan_pts)
+
+# 5. Register: scan selected, body armature active
+for o in bpy.context.selected_objects:
+    o.select_set(False)
+scan.select_set(True)
+rig.select_set(True)
+bpy.context.view_layer.objects.active = rig
+before = set(bpy.data.objects)
+t = time.perf_counter()
+res = bpy.ops.shert.register_scan()
+out["register_s"] = time.perf_counter() - t
+print(f"STEP registered in {out['register_s']:.1f} s", flush=True)
+assert res == {"FINISHED"}, res
+new = [o for o in bpy.data.objects if o not in before]
+results = [o for o in new if o.type == "MESH" and o.name.endswith("_shert")]
+assert len(results) == 1, [o.name for o in new]
+obj = results[0]
+assert obj.parent == rig
+assert any(m.type == "ARMATURE" and m.object == rig for m in obj.modifiers), [m.type for m in obj.modifiers]
+assert len(obj.data.uv_layers) >= 1
+groups = [g.name for g in obj.vertex_groups]
+assert sorted(groups) == sorted(b.name for b in rig.data.bones), (len(groups), len(rig.data.bones))
+
+# 6. the result lies on the scan: nearest point among scan vertices, edge midpoints, centroids
+from scipy.spatial import cKDTree
+tri_pts = scan_pts[scan_tris]
+samples = np.concatenate([scan_pts, tri_pts.mean(axis=1),
+                          0.5 * (tri_pts + np.roll(tri_pts, 1, axis=1)).reshape(-1, 3)])
+res_pts = world_mesh(obj)[0]
+d = cKDTree(samples).query(res_pts)[0]
+out.update(result_vertices=len(res_pts), dist_median_mm=1e3 * float(np.median(d)),
+           dist_p95_mm=1e3 * float(np.percentile(d, 95)), dist_max_mm=1e3 * float(d.max()))
+assert out["dist_p95_mm"] < 10.0, out
+print("RESULT " + json.dumps(out))
+'''.replace("PKG", PKG)
+
+
+@pytest.fixture(scope="module")
+def zip_path(tmp_path_factory) -> Path:
+    return build.main(["--out", str(tmp_path_factory.mktemp("dist"))])
+
+
+def test_zip_layout(zip_path):
+    assert zip_path.name == "shert-0.1.0-linux_x64.zip"
+    with zipfile.ZipFile(zip_path) as z:
+        names = set(z.namelist())
+        manifest = tomllib.loads(z.read("blender_manifest.toml").decode())
+    assert {"blender_manifest.toml", "__init__.py", "LICENSE", "assets/anny_body.npz",
+            "core/body/anny.py"} <= names
+    assert not any("__pycache__" in n or n.endswith(".pyc") or n.startswith("tests/") for n in names)
+    assert manifest["id"] == "shert" and manifest["version"] == "0.1.0" and manifest["type"] == "add-on"
+    assert len(manifest["tagline"]) <= 64 and manifest["platforms"] == ["linux-x64"]
+    assert set(manifest["permissions"]) == {"files"}
+    wheels = manifest["wheels"]
+    assert {Path(w).name.split("-")[0] for w in wheels} == {"embreex", "scipy"}
+    assert all(w.removeprefix("./") in names for w in wheels)
+    # Blender's own validator accepts the archive
+    packer = build.blender_packer()
+    assert packer is not None
+    subprocess.run([sys.executable, str(packer), "validate", str(zip_path)], check=True)
+
+
+def test_rebuild_is_offline(zip_path, monkeypatch):
+    real_run = subprocess.run
+
+    def no_pip(cmd, *args, **kwargs):
+        assert "pip" not in cmd, "second build must use build/wheel-cache"
+        return real_run(cmd, *args, **kwargs)
+
+    monkeypatch.setattr(build.subprocess, "run", no_pip)
+    assert build.main(["--out", str(zip_path.parent)]) == zip_path
+
+
+def test_install_and_register(zip_path, tmp_path):
+    cfg = tmp_path / "blender"
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
+    # bpy 5.0.1 honours these; RESOURCES alone moves config/scripts/extensions/datafiles too
+    for name in ("RESOURCES", "CONFIG", "SCRIPTS", "EXTENSIONS", "DATAFILES"):
+        env[f"BLENDER_USER_{name}"] = str(cfg / name.lower())
+    driver = tmp_path / "driver.py"
+    driver.write_text(DRIVER)
+    proc = subprocess.run([sys.executable, str(driver), str(zip_path), str(cfg)], env=env, cwd=tmp_path,
+                          capture_output=True, text=True, timeout=200)
+    log = proc.stdout[-6000:] + proc.stderr[-6000:]
+    assert proc.returncode == 0, log
+    result = json.loads(next(ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT "))[7:])
+    print(f"\ninstall {result['install_s']:.1f} s, register {result['register_s']:.1f} s, "
+          f"scan {result['scan_vertices']} -> result {result['result_vertices']} vertices, "
+          f"distance to scan median {result['dist_median_mm']:.2f} mm, p95 {result['dist_p95_mm']:.2f} mm, "
+          f"max {result['dist_max_mm']:.2f} mm, online_access {result['online_access']}")

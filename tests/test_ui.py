@@ -1,0 +1,148 @@
+"""The artist's workflow through the operators (add-on registered in the bpy module)."""
+from pathlib import Path
+
+import bpy
+import numpy as np
+import pytest
+
+import shert_addon
+from shert_addon.blender.io import reset_scene
+from shert_addon.blender.mesh import mesh_arrays, new_mesh_object, set_vertex_colors
+from shert_addon.core import lbs
+from shert_addon.core.body import Pose
+from shert_addon.core.subjects import make_subject
+
+
+@pytest.fixture(scope="module")
+def addon():
+    reset_scene()
+    shert_addon.register()
+    yield
+    shert_addon.unregister()
+    reset_scene()
+
+
+@pytest.fixture(scope="module")
+def subject(anny_body):
+    return make_subject(anny_body, seed=7, scan_triangles=80_000)
+
+
+def add_body():
+    assert bpy.ops.shert.add_body() == {"FINISHED"}
+    rig = bpy.context.view_layer.objects.active
+    assert rig.type == "ARMATURE" and rig.select_get()
+    return rig
+
+
+def select_scan_and_body(scan, rig):
+    for o in bpy.context.view_layer.objects:
+        o.select_set(False)
+    scan.select_set(True)
+    rig.select_set(True)
+    bpy.context.view_layer.objects.active = rig
+
+
+def test_add_body_and_shape_sliders(addon, anny_body):
+    rig = add_body()
+    body_mesh = [c for c in rig.children if c.type == "MESH"]
+    assert len(body_mesh) == 1 and len(body_mesh[0].data.vertices) == anny_body.n_vertices
+    assert len(body_mesh[0].vertex_groups) == anny_body.n_bones
+    sliders = rig.shert_body.shape
+    assert [s.name for s in sliders] == anny_body.shape_names
+    height_before = np.ptp(mesh_arrays(body_mesh[0])["vertices"][:, 2])
+    head_before = np.array(rig.data.bones["head"].head_local)
+    sliders[anny_body.shape_names.index("height")].value = 1.0  # the update callback reshapes the body
+    height_after = np.ptp(mesh_arrays(body_mesh[0])["vertices"][:, 2])
+    assert height_after > height_before + 0.05
+    assert rig.data.bones["head"].head_local.z > head_before[2] + 0.05  # the joints follow
+    expected = anny_body.rest_frames(np.asarray(rig["shert_shape"]))
+    got = np.array([np.array(b.matrix_local) for b in rig.data.bones])
+    order = [rig.data.bones.find(n) for n in anny_body.bone_names]
+    np.testing.assert_allclose(got[order], expected, atol=2e-5)
+
+
+def test_register_operator_makes_a_rigged_textured_result(addon, anny_body, anny_subtemplate, subject, tmp_path):
+    from shert_addon import scene_ops
+
+    rig = add_body()
+    scene_ops.apply_params(rig, subject.params)
+    scan = new_mesh_object("scan", subject.scan.vertices, subject.scan.faces)
+    set_vertex_colors(scan, subject.scan.colors)
+    select_scan_and_body(scan, rig)
+    n_before = len(bpy.data.objects)
+    assert bpy.ops.shert.register_scan() == {"FINISHED"}
+    assert len(bpy.data.objects) == n_before + 1
+    res = bpy.context.view_layer.objects.active
+    assert res.name == "scan_shert" and res.parent is rig
+    assert len(res.data.vertices) == anny_subtemplate.n_vertices
+    assert any(m.type == "ARMATURE" and m.object is rig for m in res.modifiers)
+    assert res.data.uv_layers.active is not None
+    assert {g.name for g in res.vertex_groups} >= set(anny_body.bone_names) | {"SHERT holes"}
+    assert res["shert_body_model"] == "anny" and "shert_settings" in res
+    mats = [m for m in res.data.materials if m is not None]
+    assert mats, "the result has no material"
+    images = [n.image for n in mats[0].node_tree.nodes if n.type == "TEX_IMAGE" and n.image is not None]
+    assert images and images[0].size[0] == 1024
+
+    # posing parity: Blender's armature deformation equals the core's LBS for a new pose
+    rng = np.random.default_rng(0)
+    pose = Pose(rng.normal(scale=0.3, size=(anny_body.n_bones, 3)), np.array([0.1, 0.2, -0.05]))
+    from shert_addon.blender.armature import set_pose
+
+    set_pose(rig, pose, anny_body.bone_names)
+    blender = mesh_arrays(res, world=False, evaluated=True)["vertices"]
+    rest = mesh_arrays(res, world=False)["vertices"]
+    core = anny_subtemplate.pose(np.asarray(rig["shert_shape"]), pose, rest_vertices=rest).vertices
+    assert np.abs(blender - core).max() < 1e-5
+
+    # levels of detail share the rig and UVs
+    bpy.context.view_layer.objects.active = res
+    assert bpy.ops.shert.make_lods() == {"FINISHED"}
+    lods = sorted((o for o in rig.children if o.name.startswith("scan_shert_LOD")), key=lambda o: len(o.data.vertices))
+    counts = [len(o.data.vertices) for o in lods]
+    assert counts[0] == anny_body.n_vertices and anny_body.n_vertices < counts[1] < anny_subtemplate.n_vertices
+    for lod in lods:  # a LOD is a prefix of the result's vertices, bound to the same rig
+        np.testing.assert_allclose(mesh_arrays(lod, world=False)["vertices"], rest[: len(lod.data.vertices)], atol=1e-6)
+        assert lod.parent is rig and lod.data.uv_layers.active is not None
+
+
+def test_failed_register_leaves_the_scene_as_it_was(addon, subject):
+    rig = add_body()  # default shape, rest pose: moved far from the scan
+    rig.location = (5.0, 0.0, 0.0)
+    scan = new_mesh_object("far_scan", subject.scan.vertices, subject.scan.faces)
+    select_scan_and_body(scan, rig)
+    names = {o.name for o in bpy.data.objects}
+    meshes = len(bpy.data.meshes)
+    with pytest.raises(RuntimeError, match="covers only"):
+        bpy.ops.shert.register_scan()
+    assert {o.name for o in bpy.data.objects} == names and len(bpy.data.meshes) == meshes
+
+
+def test_register_errors_say_what_to_fix(addon):
+    for o in bpy.context.view_layer.objects:
+        o.select_set(False)
+    bpy.context.view_layer.objects.active = None
+    with pytest.raises(RuntimeError, match="Add Body"):
+        bpy.ops.shert.register_scan()
+    rig = add_body()
+    with pytest.raises(RuntimeError, match="Select exactly one scan"):
+        bpy.ops.shert.register_scan()
+    assert "UNDO" in bpy.types.SHERT_OT_register_scan.bl_options
+
+
+def test_params_round_trip_through_operators(addon, anny_body, tmp_path):
+    rig = add_body()
+    rng = np.random.default_rng(1)
+    from shert_addon import scene_ops
+    from shert_addon.core.params import BodyParams
+
+    params = BodyParams("anny", rng.uniform(0.2, 0.8, 6), Pose(rng.normal(scale=0.2, size=(104, 3)), np.zeros(3)))
+    scene_ops.apply_params(rig, params)
+    path = tmp_path / "p.json"
+    assert bpy.ops.shert.save_body_params(filepath=str(path)) == {"FINISHED"}
+    other = add_body()
+    assert bpy.ops.shert.load_body_params(filepath=str(path)) == {"FINISHED"}
+    back = scene_ops.rig_params(other)
+    np.testing.assert_allclose(back.shape, params.shape, atol=1e-6)
+    np.testing.assert_allclose(lbs.rotvec_to_matrix(back.pose.rotations), params.pose.matrices(), atol=1e-5)
+    assert [s.value for s in other.shert_body.shape] == pytest.approx(list(params.shape), abs=1e-6)
