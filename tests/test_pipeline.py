@@ -66,7 +66,14 @@ def test_misaligned_body_is_refused(anny_subtemplate, subject):
 
 def test_settings_change_the_outcome(anny_subtemplate, subject, result):
     strict = RegistrationSettings()
-    strict.sns.t_connect = 200_000  # only components this large survive: far more holes
+    strict.sns.t_angle = 0.15  # cull any triangle turned more than ~9 degrees: far more holes
     strict.max_hole_fraction = 1.0
     r = Registrar(anny_subtemplate, strict).register(subject.scan.vertices, subject.scan.faces, subject.params)
     assert r.hole_fraction > result.hole_fraction
+
+
+def test_hole_mask_in_uv(result):
+    uv = result.hole_mask_uv(256)
+    assert uv.shape == (256, 256) and uv.dtype == bool
+    covered = uv.mean()
+    assert 0.0 < covered < 0.5  # some texels are holes, most are not

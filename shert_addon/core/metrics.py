@@ -195,9 +195,10 @@ class ClosestPointIndex:
         normal = np.where(length > 0, n / np.maximum(length, 1e-300), 0.0)  # 0: h = 0, still valid
         level = np.floor(np.log2(radius.max() / np.maximum(radius, 1e-300)))
         level = np.minimum(level, n_classes - 1).astype(np.int64)
-        classes = [_SiteTree(sites[m], owner[m], radius[m], normal[owner[m]])
-                   for m in (level == c for c in range(n_classes)) if m.any()]
-        self.classes = sorted(classes, key=lambda c: -c.n)
+        self.all = _SiteTree(sites, owner, radius, normal[owner])
+        masks = [m for m in (level == c for c in range(n_classes)) if m.any()]
+        self.classes = [self.all] if len(masks) == 1 else [
+            _SiteTree(sites[m], owner[m], radius[m], normal[owner[m]]) for m in masks]
         self.k, self.max_pairs, self.workers = k, max_pairs, workers
 
     def _exact(self, p, cls, rows, sites, state) -> None:
@@ -271,17 +272,16 @@ class ClosestPointIndex:
         order = _morton_order(p)
         p = p[order]
         arrays = (np.full(len(p), np.inf), np.zeros((len(p), 3)), np.zeros(len(p), dtype=np.int64))
-        for c, cls in enumerate(self.classes):
-            todo = np.arange(len(p))
-            k = np.full(len(p), min(self.k, cls.n) if c == 0 else 0)
-            if c == 0:  # the largest class seeds the upper bound u with a plain k-nearest pass
-                left = self._run(p, cls, todo, k, arrays)
-                todo, k = todo[left], k[left]
-            while len(todo):  # then search exactly the ball u + R_c (k doubles if rounding bites)
+        todo = np.arange(len(p))
+        k = np.full(len(p), min(self.k, self.all.n))
+        left = self._run(p, self.all, todo, k, arrays)  # seeds the upper bound u
+        for cls in self.classes:
+            todo, k = np.flatnonzero(left), np.zeros(int(left.sum()), dtype=np.int64)
+            while len(todo):  # search exactly the ball u + R_c (k doubles if rounding bites)
                 k = self._ball_k(p[todo], cls, np.sqrt(arrays[0][todo]), k)
                 todo, k = todo[k > 0], k[k > 0]
-                left = self._run(p, cls, todo, k, arrays)
-                todo, k = todo[left], k[left]
+                unsettled = self._run(p, cls, todo, k, arrays)
+                todo, k = todo[unsettled], k[unsettled]
         out = np.empty_like(order)
         out[order] = np.arange(len(order))
         d2, q, face = arrays

@@ -61,6 +61,13 @@ class RegistrationResult:
     def faces(self) -> np.ndarray:
         return self.subtemplate.faces
 
+    def hole_mask_uv(self, resolution: int = 1024) -> np.ndarray:
+        """(R, R) bool: the SNS hole mask rasterised in the body's UV layout (row 0 = top)."""
+        from .uvmap import UVRaster, rasterize_vertex_mask
+
+        raster = UVRaster.from_uvs(self.subtemplate.corner_uvs, resolution)
+        return rasterize_vertex_mask(self.hole_mask, self.faces, raster)
+
 
 def area_hole_fraction(vertices: np.ndarray, faces: np.ndarray, hole_mask: np.ndarray) -> float:
     """Share of surface area on faces touching a hole vertex."""

@@ -1,0 +1,244 @@
+"""Colour textures in the result's fixed UV layout (SHERT section 5), pure numpy/embreex.
+
+* :func:`transfer_texture` copies the scan's colour (per-vertex colours or an image
+  texture) onto every texel of the result whose surface point lies on the scan.
+* :func:`inpaint` fills the rest by push-pull (a classical stand-in for the paper's
+  diffusion inpainting).
+
+Colours are sRGB values in [0, 1] throughout (what files and colour pickers hold);
+they are interpolated as stored, like Blender's vertex-colour and texture lookups.
+Images follow :mod:`uvmap`: (H, W, C) arrays, row 0 = top (v = 1).
+"""
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from .mesh_ops import vertex_normals
+from .sns import MeshTarget
+from .uvmap import UVRaster, dilate_mask, sample_bilinear
+
+NEUTRAL_SKIN = np.array([0.80, 0.62, 0.52], dtype=np.float32)  # sRGB, a mid light skin tone
+
+
+def neutral_texture(resolution: int, color=NEUTRAL_SKIN) -> np.ndarray:
+    """(R, R, 3) float32 sRGB image of one flat colour (default :data:`NEUTRAL_SKIN`)."""
+    rgb = np.asarray(color, dtype=np.float32).reshape(-1)[:3]
+    return np.broadcast_to(rgb, (resolution, resolution, 3)).copy()
+
+
+def _float_colors(values) -> np.ndarray:
+    """RGB channels of colours (..., 3|4) as float32 in [0, 1] (integer input: / 255)."""
+    a = np.asarray(values)
+    rgb = a[..., :3]
+    if np.issubdtype(a.dtype, np.integer):
+        return rgb.astype(np.float32) / np.float32(255.0)
+    return rgb.astype(np.float32)
+
+
+def triangle_barycentrics(points: np.ndarray, tri: np.ndarray) -> np.ndarray:
+    """(K, 3) float64 barycentrics of points (K, 3) projected into triangles (K, 3, 3),
+    clipped to the triangle (>= 0, sum 1); degenerate triangles give (1/3, 1/3, 1/3)."""
+    p, t = np.asarray(points, np.float64), np.asarray(tri, np.float64)
+    e1, e2, q = t[:, 1] - t[:, 0], t[:, 2] - t[:, 0], p - t[:, 0]
+    d11, d12, d22 = (e1 * e1).sum(1), (e1 * e2).sum(1), (e2 * e2).sum(1)
+    q1, q2 = (q * e1).sum(1), (q * e2).sum(1)
+    det = d11 * d22 - d12 * d12
+    ok = det > 1e-30 * np.maximum(d11 * d22, 1e-300)
+    det = np.where(ok, det, 1.0)
+    b1, b2 = (d22 * q1 - d12 * q2) / det, (d11 * q2 - d12 * q1) / det
+    bary = np.maximum(np.stack([1.0 - b1 - b2, b1, b2], axis=1), 0.0)
+    bary /= np.maximum(bary.sum(1, keepdims=True), 1e-300)
+    bary[~ok] = 1.0 / 3.0
+    return bary
+
+
+def texel_surface(raster: UVRaster, vertices: np.ndarray, faces: np.ndarray
+                  ) -> tuple[np.ndarray, np.ndarray]:
+    """3D point (T, 3) and unit smooth normal (T, 3) float32 of every covered texel of
+    ``raster`` (order of ``raster.texels``), interpolated over the mesh (N, 3) / (M, 3)."""
+    v = np.asarray(vertices, np.float32)
+    f = np.asarray(faces)[raster.texel_faces]
+    w = raster.texel_bary.astype(np.float32)
+    points = np.einsum("tk,tkd->td", w, v[f])
+    normals = np.einsum("tk,tkd->td", w, vertex_normals(v, np.asarray(faces)).astype(np.float32)[f])
+    normals /= np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-20)
+    return points, normals
+
+
+def _nearest_vertex_fallback(target: MeshTarget, points: np.ndarray, max_distance: float):
+    """Scan points for query points (K, 3) whose normal rays missed: a ray toward the nearest
+    scan vertex (k-d tree) hits the surface no farther than that vertex, so any hit within
+    ``max_distance`` is a scan point that close (not always the closest one).
+    Returns distance (K,) (inf where none), face (K,) int64 (-1), point (K, 3) float32.
+    """
+    gap, vid = cKDTree(target.vertices).query(points, distance_upper_bound=max_distance, workers=-1)
+    dist = np.full(len(points), np.inf)
+    face = np.full(len(points), -1, np.int64)
+    where = np.asarray(points, np.float32).copy()
+    cand = np.flatnonzero(np.isfinite(gap))
+    if cand.size:
+        to_vertex = target.vertices[vid[cand]] - where[cand]
+        length = np.linalg.norm(to_vertex, axis=1)
+        ahead = length > 1e-9
+        cand, to_vertex, length = cand[ahead], to_vertex[ahead], length[ahead]
+        # scalar range: MeshTarget.cast cannot take a per-ray (K,) range (read-only buffer)
+        t, f, _ = target.cast(where[cand], to_vertex / length[:, None], max_dist=max_distance)
+        hit = (f >= 0) & (t <= length * 1.0001 + 1e-7)
+        c = cand[hit]
+        dist[c], face[c] = t[hit], f[hit]
+        where[c] += t[hit][:, None] * (to_vertex[hit] / length[hit][:, None])
+    return dist, face, where
+
+
+def locate_on_scan(points: np.ndarray, normals: np.ndarray, scan_vertices: np.ndarray,
+                   scan_faces: np.ndarray, max_distance: float, closest_fallback: bool = True,
+                   target: MeshTarget | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Scan surface point of each query point (K, 3) with unit normal (K, 3).
+
+    One batched Embree cast along +n and -n (range ``max_distance`` metres) takes the
+    nearer hit; misses optionally fall back to a ray toward the nearest scan vertex
+    (grazing surfaces, rims).  Returns
+    scan face (K,) int64 (-1 where nothing lies within max_distance), barycentrics
+    (K, 3) float64 on that face and distance (K,) metres (inf where none).
+    """
+    p = np.asarray(points, np.float32)
+    n = np.asarray(normals, np.float32)
+    target = target or MeshTarget(scan_vertices, scan_faces)
+    k = len(p)
+    t, face, _ = target.cast(np.concatenate([p, p]), np.concatenate([n, -n]), max_dist=max_distance)
+    t, face = t.reshape(2, k), face.reshape(2, k).astype(np.int64)
+    side = (t[1] < t[0]).astype(np.int64)
+    rows = np.arange(k)
+    dist, face = t[side, rows].astype(np.float64), face[side, rows]
+    hit_point = p + (np.where(side == 1, -1.0, 1.0) * np.where(np.isfinite(dist), dist, 0.0))[:, None] * n
+    miss = np.flatnonzero(~(dist <= max_distance))
+    dist[miss], face[miss] = np.inf, -1
+    if closest_fallback and miss.size:
+        d, f, q = _nearest_vertex_fallback(target, p[miss], max_distance)
+        ok = d <= max_distance
+        dist[miss[ok]], face[miss[ok]], hit_point[miss[ok]] = d[ok], f[ok], q[ok]
+    bary = np.zeros((k, 3))
+    found = face >= 0
+    tri = np.asarray(scan_vertices, np.float64)[np.asarray(scan_faces)[face[found]]]
+    bary[found] = triangle_barycentrics(hit_point[found], tri)
+    return face, bary, dist
+
+
+def scan_colors_at(face: np.ndarray, bary: np.ndarray, scan_faces: np.ndarray, *,
+                   scan_vertex_colors=None, scan_corner_uvs=None, scan_image=None) -> np.ndarray:
+    """(K, 3) float32 sRGB scan colour at points given by scan face (K,) and barycentrics (K, 3).
+
+    With ``scan_image`` (H, W, 3|4) and ``scan_corner_uvs`` (T, 3, 2): bilinear lookup at
+    the interpolated UV (UVs outside [0, 1] wrap, as glTF's default REPEAT); else
+    barycentric interpolation of ``scan_vertex_colors`` (S, 3|4).  Faces whose UVs are not
+    finite give NaN.
+    """
+    face = np.asarray(face, np.int64)
+    w = np.asarray(bary, np.float64)
+    if scan_image is not None:
+        uv = np.einsum("kc,kcd->kd", w, np.asarray(scan_corner_uvs, np.float64)[face])
+        uv = np.where((uv < 0.0) | (uv > 1.0), np.mod(uv, 1.0), uv)
+        return sample_bilinear(_float_colors(scan_image), uv).astype(np.float32)
+    colors = _float_colors(scan_vertex_colors)
+    corner = colors[np.asarray(scan_faces)[face]]
+    return np.einsum("kc,kcd->kd", w, corner).astype(np.float32)
+
+
+def transfer_texture(result_vertices: np.ndarray, faces: np.ndarray, corner_uvs: np.ndarray,
+                     scan_vertices: np.ndarray, scan_faces: np.ndarray, *, scan_vertex_colors=None,
+                     scan_corner_uvs=None, scan_image=None, resolution: int = 1024,
+                     max_distance: float = 0.01, rim_texels: float = 1.5,
+                     closest_fallback: bool = True) -> tuple[np.ndarray, np.ndarray]:
+    """The scan's colour in the result's UV layout.
+
+    result_vertices (N, 3) metres lying on the scan, faces (M, 3), corner_uvs (M, 3, 2);
+    scan (S, 3) / (T, 3) in the same frame with ``scan_vertex_colors`` (S, 3|4) or
+    ``scan_image`` (H, W, 3|4) + ``scan_corner_uvs`` (T, 3, 2), all sRGB (the image wins
+    when both are given).  A covered texel is known when a scan point lies within
+    ``max_distance`` metres of its 3D point; known texels within ``rim_texels`` of an
+    unknown covered texel are dropped (unreliable rim; island borders do not erode).
+    Returns texture (R, R, 3) float32 sRGB (zeros where unknown) and known (R, R) bool.
+    """
+    R = int(resolution)
+    texture = np.zeros((R * R, 3), np.float32)
+    known = np.zeros(R * R, bool)
+    has_color = scan_image is not None or scan_vertex_colors is not None
+    if scan_image is not None and scan_corner_uvs is None:
+        raise ValueError("scan_image needs scan_corner_uvs")
+    raster = UVRaster.from_uvs(corner_uvs, R)
+    if not has_color or raster.texels.size == 0:
+        return texture.reshape(R, R, 3), known.reshape(R, R)
+    points, normals = texel_surface(raster, result_vertices, faces)
+    face, bary, _ = locate_on_scan(points, normals, scan_vertices, scan_faces, max_distance, closest_fallback)
+    found = np.flatnonzero(face >= 0)
+    colors = scan_colors_at(face[found], bary[found], scan_faces, scan_vertex_colors=scan_vertex_colors,
+                            scan_corner_uvs=scan_corner_uvs, scan_image=scan_image)
+    ok = np.isfinite(colors).all(axis=1)
+    texture[raster.texels[found[ok]]] = np.clip(colors[ok], 0.0, 1.0)
+    known[raster.texels[found[ok]]] = True
+    known = known.reshape(R, R)
+    if rim_texels > 0:
+        known &= ~dilate_mask(raster.mask & ~known, rim_texels)
+    texture = texture.reshape(R, R, 3)
+    texture[~known] = 0.0
+    return texture, known
+
+
+# ----------------------------------------------------------------------------
+# push-pull inpainting
+# ----------------------------------------------------------------------------
+def _sum2(a: np.ndarray) -> np.ndarray:
+    """2x2 block sums over the first two axes of (H, W, ...) (odd sizes zero-padded)."""
+    pad = [(0, a.shape[0] % 2), (0, a.shape[1] % 2)] + [(0, 0)] * (a.ndim - 2)
+    a = np.pad(a, pad) if pad[0][1] or pad[1][1] else a
+    h, w = a.shape[0] // 2, a.shape[1] // 2
+    return a.reshape((h, 2, w, 2) + a.shape[2:]).sum(axis=(1, 3))
+
+
+def _axis_taps(n_fine: int, n_coarse: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Linear-interpolation taps (i0, i1, f) along one axis from a half-resolution grid."""
+    x = np.clip((np.arange(n_fine) + 0.5) / 2.0 - 0.5, 0.0, n_coarse - 1)
+    i0 = np.minimum(np.floor(x).astype(np.int64), n_coarse - 1)
+    return i0, np.minimum(i0 + 1, n_coarse - 1), (x - i0).astype(np.float32)
+
+
+def _upsample(image: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+    """Bilinear 2x upsampling of (h, w, C) to (shape[0], shape[1], C) (texel centres aligned)."""
+    r0, r1, fr = _axis_taps(shape[0], image.shape[0])
+    c0, c1, fc = _axis_taps(shape[1], image.shape[1])
+    rows = image[r0] * (1 - fr)[:, None, None] + image[r1] * fr[:, None, None]
+    return rows[:, c0] * (1 - fc)[None, :, None] + rows[:, c1] * fc[None, :, None]
+
+
+def inpaint(texture: np.ndarray, known: np.ndarray, fill_color=None) -> np.ndarray:
+    """Fill every unknown texel of texture (H, W, C) from the known ones (H, W) bool.
+
+    Push-pull: known texels are averaged down a 2x pyramid (with their count as weight)
+    to 1x1, then each level is blended back up, a coarse texel's mean weighted by the
+    fraction of it that is known and the bilinearly upsampled coarser level filling the
+    rest.  Known texels are kept exactly; a region of one constant known colour fills with
+    that colour.  With no known texel the result is ``fill_color`` (default
+    :data:`NEUTRAL_SKIN`, C = 3; else zeros) everywhere.  Returns float32 (H, W, C).
+    """
+    tex = np.asarray(texture, np.float32)
+    squeeze = tex.ndim == 2
+    tex = tex[..., None] if squeeze else tex
+    known = np.asarray(known, bool)
+    if not known.any():
+        fill = NEUTRAL_SKIN if fill_color is None and tex.shape[2] == 3 else fill_color
+        fill = np.zeros(tex.shape[2], np.float32) if fill is None else np.asarray(fill, np.float32)
+        out = np.broadcast_to(fill.reshape(-1)[:tex.shape[2]], tex.shape).astype(np.float32)
+        return out[..., 0] if squeeze else out
+    w0 = known.astype(np.float32)
+    levels = [(np.where(known[..., None], tex, 0.0).astype(np.float32), w0, np.ones_like(w0))]
+    while max(levels[-1][1].shape) > 1:
+        levels.append(tuple(_sum2(a) for a in levels[-1]))
+    c, w, _ = levels[-1]
+    out = c / np.maximum(w, 1e-30)[..., None]
+    for c, w, area in reversed(levels[:-1]):
+        frac = (w / np.maximum(area, 1e-30))[..., None]
+        mean = c / np.maximum(w, 1e-30)[..., None]
+        out = frac * mean + (1.0 - frac) * _upsample(out, w.shape)
+    out[known] = tex[known]
+    return out[..., 0] if squeeze else out
