@@ -77,3 +77,19 @@ def test_hole_mask_in_uv(result):
     assert uv.shape == (256, 256) and uv.dtype == bool
     covered = uv.mean()
     assert 0.0 < covered < 0.5  # some texels are holes, most are not
+
+
+def test_smplx_path_registers_a_synthetic_scan(smplx_body):
+    """The whole pipeline on the self-made SMPL-X-format model (paper topology)."""
+    from shert_addon.core.subjects import random_params
+    from shert_addon.core.subtemplate import build_subtemplate
+
+    st = build_subtemplate(smplx_body)
+    assert (st.n_vertices, len(st.faces)) == (149_921, 299_712)
+    params = random_params(smplx_body, seed=2, pose_scale=0.5)
+    subject = make_subject(smplx_body, seed=2, scan_triangles=100_000, params=params)
+    r = Registrar(st).register(subject.scan.vertices, subject.scan.faces, subject.params)
+    m = metrics.registration_metrics(r.posed_vertices, st.faces, subject.gt_vertices, subject.gt_faces, r.hole_mask,
+                                     n_points=20_000)
+    assert m["chamfer_cm_outside_holes"] < 0.5
+    assert r.hole_fraction < 0.4

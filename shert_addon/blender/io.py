@@ -19,6 +19,7 @@ from pathlib import Path
 import bpy
 import numpy as np
 
+from .material import scan_texture
 from .mesh import mesh_arrays
 
 SCAN_FORMATS = (".obj", ".ply", ".stl", ".glb", ".gltf")
@@ -97,11 +98,27 @@ def _join(parts: list[dict]) -> dict:
     return out
 
 
-def import_mesh_file(path, file_axes: bool = True) -> dict:
+def _join_textures(parts: list[dict], textures: list) -> dict:
+    """texture_image (H, W, 4) sRGB of the textured part with most faces (or None) and
+    texture_uvs (M, 3, 2) into it for the joined mesh (NaN on faces of other parts)."""
+    textured = [i for i, t in enumerate(textures) if t is not None]
+    if not textured:
+        return dict(texture_image=None, texture_uvs=None)
+    best = max(textured, key=lambda i: len(parts[i]["faces"]))
+    uvs = [textures[i]["corner_uvs"] if i == best else np.full((len(p["faces"]), 3, 2), np.nan, np.float32)
+           for i, p in enumerate(parts)]
+    return dict(texture_image=textures[best]["image"], texture_uvs=np.concatenate(uvs))
+
+
+def import_mesh_file(path, file_axes: bool = True, with_texture: bool = False) -> dict:
     """Read a scan (OBJ, PLY, STL, GLB/GLTF) as one triangle mesh in world space:
     dict(vertices (N, 3) float64, faces (M, 3) int32, corner_uvs (M, 3, 2) or None,
     vertex_colors (N, 4) sRGB or None), all mesh objects in the file joined. The scene
-    is left as it was. Raises ScanFileError with a one-line message."""
+    is left as it was. Raises ScanFileError with a one-line message.
+
+    ``with_texture`` adds texture_image ((H, W, 4) sRGB, row 0 = top, or None: the image
+    feeding Base Color of the largest textured part, see material.scan_texture) and
+    texture_uvs ((M, 3, 2) UVs into it, NaN on faces of other parts, or None)."""
     path = Path(path)
     if not path.is_file():
         raise ScanFileError(f"scan file not found: {path}" if not path.exists() else f"not a file: {path}")
@@ -125,11 +142,15 @@ def import_mesh_file(path, file_axes: bool = True) -> dict:
         if not meshes:
             raise ScanFileError(f"{path.name} contains no mesh: export the scan as a triangle or polygon mesh")
         parts = [mesh_arrays(o, world=True, evaluated=True) for o in meshes]
+        textures = [scan_texture(o, evaluated=True) if with_texture else None for o in meshes]
+        textures = [t for p, t in zip(parts, textures) if len(p["faces"])]
         parts = [p for p in parts if len(p["faces"])]
         if not parts:
             raise ScanFileError(f"{path.name} has vertices but no faces (a point cloud?): "
                                 f"reconstruct a surface mesh first (e.g. Poisson reconstruction)")
         out = _join(parts)
+        if with_texture:
+            out.update(_join_textures(parts, textures))
     finally:
         _remove_new(before)
         _restore_selection(selected, active_name)

@@ -168,20 +168,28 @@ class ClosestPointIndex:
 
     Sites are triangle centroids (large triangles are split into congruent
     sub-triangles, one site each).  Site s lies in the plane of its triangle
-    and covers it within radius r_s.  Sites are grouped into classes of
-    similar r_s (factor 2 apart, R_c = class maximum), one ``cKDTree`` each.
-    For a point p at height h above a site's plane the sub-triangle is at least
+    and covers its (sub-)triangle within radius r_s.  For a point p at height
+    h above that plane the sub-triangle is at least
     ``lb_s = sqrt(h**2 + max(0, sqrt(|p-s|**2 - h**2) - r_s)**2)`` away.
 
-    Per point and class: take the k nearest sites and compute exact distances
-    for candidates with lb_s < u, the best distance so far (seeded with the
-    nearest site's triangle).  Sites beyond the k-th (distance d_k) cover
-    nothing closer than d_k - R_c, so the class is settled once
-    d_k >= u + R_c; otherwise it is redone with k x 2 (until k spans the
-    class).  When all classes are settled the answer is exact (up to float
-    rounding) for any point, including far-away ones, which only cost more
-    candidates.  Query points are processed in Z-order for cache locality and
-    in chunks of about ``max_pairs`` point-site pairs to bound memory.
+    Query (per point p):
+
+    1. k nearest sites of a KD-tree over all sites; u = exact distance to the
+       nearest site's triangle, then exact distances for candidates with
+       lb_s < u (u shrinks as better triangles are found).  Sites beyond the
+       k-th one (distance d_k) cover nothing closer than d_k - R (R = max r_s),
+       so p is settled - its answer proven exact - when d_k >= u + R.
+    2. Unsettled points: sites are also grouped in classes of similar r_s
+       (factor 2 apart, R_c = class maximum, one tree each).  Per class, all
+       sites within u + R_c are counted (ball query) and fetched (k-nearest
+       with k > count), and those with lb_s < u are evaluated exactly.  Any
+       triangle closer than u has its closest point in a sub-triangle whose
+       site lies in that ball, so after all classes the answer is exact (up
+       to float rounding) for any point, far-away ones included (they only
+       cost more candidates).
+
+    Query points are processed in Z-order for cache locality and in chunks of
+    about ``max_pairs`` point-site pairs to bound memory.
     """
 
     def __init__(self, vertices: np.ndarray, faces: np.ndarray, k: int = 16,
