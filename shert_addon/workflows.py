@@ -36,19 +36,25 @@ def console_progress(fraction: float, message: str) -> None:
 
 @dataclass
 class LoadedScan:
-    vertices: np.ndarray  # (S, 3) metres, Z up
-    faces: np.ndarray  # (T, 3)
-    colors: np.ndarray | None  # (S, 4) or None
+    """A scan file's content in metres, Z up: vertices (S, 3), faces (T, 3), colors (S, 4)
+    sRGB or None, texture_image (H, W, 4) sRGB and texture_uvs (T, 3, 2) or None."""
+
+    vertices: np.ndarray
+    faces: np.ndarray
+    colors: np.ndarray | None
     frame: ScanFrame
+    texture_image: np.ndarray | None = None
+    texture_uvs: np.ndarray | None = None
 
 
 def load_scan(path: Path | str, units: str = "auto", up: str = "auto") -> LoadedScan:
     """Import a scan file through Blender and bring it to metres / Z up."""
     from .blender.io import import_mesh_file
 
-    data = import_mesh_file(Path(path))
+    data = import_mesh_file(Path(path), with_texture=True)
     vertices, frame = normalize_scan(data["vertices"], data["faces"], units, up)
-    return LoadedScan(vertices, np.asarray(data["faces"]), data.get("vertex_colors"), frame)
+    return LoadedScan(vertices, np.asarray(data["faces"]), data.get("vertex_colors"), frame,
+                      data.get("texture_image"), data.get("texture_uvs"))
 
 
 def prepare_body(kind: str = "anny", smplx_model: str | Path | None = None, gender: str = "neutral"
@@ -99,15 +105,19 @@ def write_outputs(objects, out_path: Path) -> None:
 
 def register_scene(scan_vertices: np.ndarray, scan_faces: np.ndarray, scan_colors, body_kind: str,
                    smplx_model, params: BodyParams, settings: RegistrationSettings | None, name: str,
-                   progress=console_progress, texture=None):
-    """The buttons' path from arrays: a scan object, a body armature posed by ``params``,
-    then ``scene_ops.register_objects``. Returns (rig, result object, scan object, result)."""
+                   progress=console_progress, texture=None, scan_image=None, scan_uvs=None):
+    """The buttons' path from arrays: a scan object (with its vertex colours or image
+    texture), a body armature posed by ``params``, then ``scene_ops.register_objects``.
+    Returns (rig, result object, scan object, result)."""
     from . import scene_ops
+    from .blender.material import make_texture_material
     from .blender.mesh import new_mesh_object, set_vertex_colors
 
-    scan_obj = new_mesh_object(name, scan_vertices, scan_faces)
+    scan_obj = new_mesh_object(name, scan_vertices, scan_faces, scan_uvs if scan_image is not None else None)
     if scan_colors is not None:
         set_vertex_colors(scan_obj, scan_colors)
+    if scan_image is not None:
+        make_texture_material(scan_obj, scan_image, f"{name}_texture", pack=True)
     rig = scene_ops.add_body(body_kind, str(smplx_model or ""), "neutral", with_mesh=False)
     scene_ops.apply_params(rig, params)
     obj, result = scene_ops.register_objects(scan_obj, rig, settings, progress, texture=texture)
@@ -144,7 +154,8 @@ def register_file(scan_path: str | Path, out_path: str | Path, body_kind: str = 
     texture = scene_ops.TextureOptions(texture_resolution, pack=out_path.suffix.lower() != ".obj",
                                        directory=str(out_path.parent))
     rig, obj, scan_obj, result = register_scene(scan.vertices, scan.faces, scan.colors, body_kind, smplx_model,
-                                                params, settings, Path(scan_path).stem, progress, texture)
+                                                params, settings, Path(scan_path).stem, progress, texture,
+                                                scan.texture_image, scan.texture_uvs)
     report = build_report(result, len(scan.faces), (scan.vertices, scan.faces), "scan", scan.frame)
     remove_objects([scan_obj])
     export_objects([rig], out_path)

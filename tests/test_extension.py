@@ -120,17 +120,22 @@ assert obj.parent == rig
 assert any(m.type == "ARMATURE" and m.object == rig for m in obj.modifiers), [m.type for m in obj.modifiers]
 assert len(obj.data.uv_layers) >= 1
 groups = [g.name for g in obj.vertex_groups]
-assert sorted(groups) == sorted(b.name for b in rig.data.bones), (len(groups), len(rig.data.bones))
+bones = {b.name for b in rig.data.bones}
+assert sorted(g for g in groups if g in bones) == sorted(bones), (len(groups), len(bones))
+out["extra_vertex_groups"] = [g for g in groups if g not in bones]  # e.g. the hole / completed masks
+assert len(out["extra_vertex_groups"]) <= 4, out["extra_vertex_groups"]
 
-# 6. the result lies on the scan: nearest point among scan vertices, edge midpoints, centroids
+# 6. the result lies on the scan: nearest of a dense sampling of the scan triangles
+#    (a barycentric grid, 4 steps per edge: spacing ~3 mm)
 from scipy.spatial import cKDTree
-tri_pts = scan_pts[scan_tris]
-samples = np.concatenate([scan_pts, tri_pts.mean(axis=1),
-                          0.5 * (tri_pts + np.roll(tri_pts, 1, axis=1)).reshape(-1, 3)])
+bary = np.array([(i, j, 4 - i - j) for i in range(5) for j in range(5 - i)], np.float32) / 4
+samples = np.einsum("sk,tkd->tsd", bary, scan_pts[scan_tris]).reshape(-1, 3)
 res_pts = world_mesh(obj)[0]
 d = cKDTree(samples).query(res_pts)[0]
 out.update(result_vertices=len(res_pts), dist_median_mm=1e3 * float(np.median(d)),
-           dist_p95_mm=1e3 * float(np.percentile(d, 95)), dist_max_mm=1e3 * float(d.max()))
+           dist_p95_mm=1e3 * float(np.percentile(d, 95)), dist_max_mm=1e3 * float(d.max()),
+           dist_max_at=[round(float(x), 3) for x in res_pts[d.argmax()]],
+           far_fraction=float(np.mean(d > 0.01)), scan_min_z=round(float(scan_pts[:, 2].min()), 3))
 assert out["dist_p95_mm"] < 10.0, out
 print("RESULT " + json.dumps(out))
 '''.replace("PKG", PKG)
@@ -188,4 +193,6 @@ def test_install_and_register(zip_path, tmp_path):
     print(f"\ninstall {result['install_s']:.1f} s, register {result['register_s']:.1f} s, "
           f"scan {result['scan_vertices']} -> result {result['result_vertices']} vertices, "
           f"distance to scan median {result['dist_median_mm']:.2f} mm, p95 {result['dist_p95_mm']:.2f} mm, "
-          f"max {result['dist_max_mm']:.2f} mm, online_access {result['online_access']}")
+          f"max {result['dist_max_mm']:.2f} mm, online_access {result['online_access']}, "
+          f"non-bone vertex groups {result['extra_vertex_groups']}, worst vertex at {result['dist_max_at']} "
+          f"(scan lowest z {result['scan_min_z']}), {100 * result['far_fraction']:.2f}% of vertices > 1 cm")

@@ -58,7 +58,7 @@ def test_add_body_and_shape_sliders(addon, anny_body):
     expected = anny_body.rest_frames(np.asarray(rig["shert_shape"]))
     got = np.array([np.array(b.matrix_local) for b in rig.data.bones])
     order = [rig.data.bones.find(n) for n in anny_body.bone_names]
-    np.testing.assert_allclose(got[order], expected, atol=2e-5)
+    np.testing.assert_allclose(got[order], expected, atol=5e-5)  # Blender keeps bones in float32
 
 
 def test_register_operator_makes_a_rigged_textured_result(addon, anny_body, anny_subtemplate, subject, tmp_path):

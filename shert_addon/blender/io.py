@@ -192,7 +192,10 @@ def _write(ext: str, target: Path) -> None:
     elif ext in (".glb", ".gltf"):
         bpy.ops.export_scene.gltf(filepath=fp, export_format="GLB" if ext == ".glb" else "GLTF_SEPARATE",
                                   use_selection=True, export_skins=True, export_materials="EXPORT",
-                                  export_image_format="AUTO", export_yup=True, export_apply=False)
+                                  export_image_format="AUTO", export_yup=True, export_apply=False,
+                                  # all 9 influences, and the current pose as the joints' node transforms
+                                  export_all_influences=True, export_rest_position_armature=False,
+                                  export_reset_pose_bones=False)
     elif ext == ".obj":
         bpy.ops.wm.obj_export(filepath=fp, export_selected_objects=True, export_uv=True, export_normals=True,
                               export_materials=True, path_mode="COPY", apply_modifiers=True, check_existing=False)

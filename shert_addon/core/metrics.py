@@ -392,8 +392,8 @@ def normal_consistency(src_vertices, src_faces, dst_vertices, dst_faces,
 
 def _view_frames(up_axis: int, n_views: int = 4) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Camera right, up and towards-camera unit axes, each (n_views, 3), for views
-    rotated by 0, 180, 90, 270 degrees (front, back, left, right) about ``up_axis``.
-    For Z-up (Blender) the front camera sits at -Y looking along +Y."""
+    rotated by 0, 180, 90, 270 degrees about ``up_axis``.  For Z-up (Blender)
+    the cameras sit at -Y, +Y, +X, -X (front, back, right, left views)."""
     a, b = (up_axis + 1) % 3, (up_axis + 2) % 3  # e_a x e_b = e_up
     angles = np.radians([0.0, 180.0, 90.0, 270.0][:n_views])
     right = np.zeros((n_views, 3))
@@ -425,7 +425,7 @@ def _frame(vertex_sets) -> tuple[np.ndarray, float]:
 
 def render_normal_images(vertices, faces, resolution: int = 256, up_axis: int = 2,
                          center=None, half_size=None, smooth: bool = True):
-    """Orthographic camera-space normal images from 4 views (front, back, left, right).
+    """Orthographic camera-space normal images from 4 views (front, back, right, left).
 
     One embreex ``scene.run`` casts all rays.  Normals are unit (x right, y up,
     z towards the camera), interpolated vertex normals if ``smooth`` else face

@@ -63,7 +63,7 @@ class MeshTarget:
         d = np.ascontiguousarray(dirs, dtype=_F32)
         kw = {}
         if max_dist is not None:
-            kw["dists"] = np.ascontiguousarray(np.broadcast_to(
+            kw["dists"] = np.array(np.broadcast_to(
                 np.asarray(max_dist, _F32), (len(o),)))
         res = self._scene.run(o, d, output=1, **kw)
         face = res["primID"]

@@ -92,15 +92,15 @@ def _nearest_vertex_fallback(target: MeshTarget, points: np.ndarray, max_distanc
 
 
 def locate_on_scan(points: np.ndarray, normals: np.ndarray, scan_vertices: np.ndarray,
-                   scan_faces: np.ndarray, max_distance: float, closest_fallback: bool = True,
+                   scan_faces: np.ndarray, max_distance: float, vertex_fallback: bool = True,
                    target: MeshTarget | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Scan surface point of each query point (K, 3) with unit normal (K, 3).
 
     One batched Embree cast along +n and -n (range ``max_distance`` metres) takes the
     nearer hit; misses optionally fall back to a ray toward the nearest scan vertex
-    (grazing surfaces, rims).  Returns
-    scan face (K,) int64 (-1 where nothing lies within max_distance), barycentrics
-    (K, 3) float64 on that face and distance (K,) metres (inf where none).
+    (grazing surfaces, rims).  Returns scan face (K,) int64 (-1 where nothing lies
+    within max_distance), barycentrics (K, 3) float64 on that face and distance (K,)
+    metres (inf where none).
     """
     p = np.asarray(points, np.float32)
     n = np.asarray(normals, np.float32)
@@ -114,7 +114,7 @@ def locate_on_scan(points: np.ndarray, normals: np.ndarray, scan_vertices: np.nd
     hit_point = p + (np.where(side == 1, -1.0, 1.0) * np.where(np.isfinite(dist), dist, 0.0))[:, None] * n
     miss = np.flatnonzero(~(dist <= max_distance))
     dist[miss], face[miss] = np.inf, -1
-    if closest_fallback and miss.size:
+    if vertex_fallback and miss.size:
         d, f, q = _nearest_vertex_fallback(target, p[miss], max_distance)
         ok = d <= max_distance
         dist[miss[ok]], face[miss[ok]], hit_point[miss[ok]] = d[ok], f[ok], q[ok]
@@ -138,8 +138,12 @@ def scan_colors_at(face: np.ndarray, bary: np.ndarray, scan_faces: np.ndarray, *
     w = np.asarray(bary, np.float64)
     if scan_image is not None:
         uv = np.einsum("kc,kcd->kd", w, np.asarray(scan_corner_uvs, np.float64)[face])
+        bad = ~np.isfinite(uv).all(axis=1)
         uv = np.where((uv < 0.0) | (uv > 1.0), np.mod(uv, 1.0), uv)
-        return sample_bilinear(_float_colors(scan_image), uv).astype(np.float32)
+        uv[bad] = 0.0
+        colors = sample_bilinear(_float_colors(scan_image), uv).astype(np.float32)
+        colors[bad] = np.nan
+        return colors
     colors = _float_colors(scan_vertex_colors)
     corner = colors[np.asarray(scan_faces)[face]]
     return np.einsum("kc,kcd->kd", w, corner).astype(np.float32)
@@ -149,7 +153,7 @@ def transfer_texture(result_vertices: np.ndarray, faces: np.ndarray, corner_uvs:
                      scan_vertices: np.ndarray, scan_faces: np.ndarray, *, scan_vertex_colors=None,
                      scan_corner_uvs=None, scan_image=None, resolution: int = 1024,
                      max_distance: float = 0.01, rim_texels: float = 1.5,
-                     closest_fallback: bool = True) -> tuple[np.ndarray, np.ndarray]:
+                     vertex_fallback: bool = True) -> tuple[np.ndarray, np.ndarray]:
     """The scan's colour in the result's UV layout.
 
     result_vertices (N, 3) metres lying on the scan, faces (M, 3), corner_uvs (M, 3, 2);
@@ -158,6 +162,8 @@ def transfer_texture(result_vertices: np.ndarray, faces: np.ndarray, corner_uvs:
     when both are given).  A covered texel is known when a scan point lies within
     ``max_distance`` metres of its 3D point; known texels within ``rim_texels`` of an
     unknown covered texel are dropped (unreliable rim; island borders do not erode).
+    Texels are located by rays along +/- their normal, then (``vertex_fallback``) toward
+    the nearest scan vertex; scan faces with NaN UVs count as uncoloured.
     Returns texture (R, R, 3) float32 sRGB (zeros where unknown) and known (R, R) bool.
     """
     R = int(resolution)
@@ -170,7 +176,7 @@ def transfer_texture(result_vertices: np.ndarray, faces: np.ndarray, corner_uvs:
     if not has_color or raster.texels.size == 0:
         return texture.reshape(R, R, 3), known.reshape(R, R)
     points, normals = texel_surface(raster, result_vertices, faces)
-    face, bary, _ = locate_on_scan(points, normals, scan_vertices, scan_faces, max_distance, closest_fallback)
+    face, bary, _ = locate_on_scan(points, normals, scan_vertices, scan_faces, max_distance, vertex_fallback)
     found = np.flatnonzero(face >= 0)
     colors = scan_colors_at(face[found], bary[found], scan_faces, scan_vertex_colors=scan_vertex_colors,
                             scan_corner_uvs=scan_corner_uvs, scan_image=scan_image)

@@ -37,6 +37,9 @@ class SHERT_OT_register_scan(bpy.types.Operator):
         if context.mode != "OBJECT":
             bpy.ops.object.mode_set(mode="OBJECT")
         settings = context.scene.shert
+        if not settings.pack_texture and not bpy.data.filepath:
+            self.report({"ERROR"}, "Save the .blend first (the texture is saved beside it), or enable Pack texture")
+            return {"CANCELLED"}
         progress = Progress(context, "SHERT register")
         before = set(bpy.data.objects)
         try:
