@@ -38,6 +38,10 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--no-replace", action="store_true", help="keep scan data on face, hands and feet")
     r.add_argument("--dilate", type=int, help="hole-mask dilation in vertex rings (default 2)")
 
+    w = sub.add_parser("walkthrough", help="render the README's walkthrough images")
+    w.add_argument("--out", default="docs/images")
+    w.add_argument("--seed", type=int, default=0)
+
     b = sub.add_parser("bench", help="time SNS and registration on a >=500k-triangle synthetic scan")
     b.add_argument("--json", help="write the figures here")
     b.add_argument("--scan-triangles", type=int, default=520_000)
@@ -71,6 +75,8 @@ def run(argv: list[str]) -> int:
         elif args.command == "register":
             report = workflows.register_file(args.scan, args.out, args.body, args.smplx_model, args.body_params,
                                              args.report, _settings(args), args.units, args.up, args.overwrite)
+        elif args.command == "walkthrough":
+            report = workflows.walkthrough(args.out, seed=args.seed)
         else:
             report = workflows.bench(args.json, scan_triangles=args.scan_triangles)
     except (ValueError, OSError) as exc:  # our error types are ValueErrors with one-line messages

@@ -143,6 +143,7 @@ def register_objects(scan_obj, rig, settings: RegistrationSettings | None = None
                      collection=None, texture: TextureOptions | None = None) -> tuple[object, RegistrationResult]:
     """Register ``scan_obj`` to the body ``rig``: a new textured mesh ``<scan>_shert`` parented
     to the rig. Returns (result object, core result); on failure nothing new is left."""
+    t_click = time.perf_counter()
     body = bodies.body_of_rig(rig)
     st = bodies.get_subtemplate(body)
     params = rig_params(rig)
@@ -166,6 +167,7 @@ def register_objects(scan_obj, rig, settings: RegistrationSettings | None = None
             t = time.perf_counter()
             apply_texture(obj, result, scan, texture.resolution, texture.pack, texture.directory)
             result.timings["texture_s"] = time.perf_counter() - t
+        result.timings["register_to_rigged_object_s"] = time.perf_counter() - t_click
     except Exception:
         remove_objects([obj])
         raise

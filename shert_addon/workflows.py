@@ -179,22 +179,74 @@ def demo(out_dir: str | Path, seed: int = 0, scan_triangles: int = 200_000, prog
     subject = make_subject(body, seed=seed, scan_triangles=scan_triangles)
     scan_s = time.perf_counter() - t
     reset_scene()
-    t = time.perf_counter()
     rig, obj, scan_obj, result = register_scene(subject.scan.vertices, subject.scan.faces, subject.scan.colors,
                                                 "anny", None, subject.params, None, "demo_scan", progress)
-    click_to_rig_s = time.perf_counter() - t
     progress(0.9, "metrics against the ground truth")
     report = build_report(result, len(subject.scan.faces), (subject.gt_vertices, subject.gt_faces), "ground_truth")
     report["timings"]["virtual_scan_s"] = round(scan_s, 3)
-    report["timings"]["register_to_rigged_object_s"] = round(click_to_rig_s, 3)
     progress(0.95, "writing result.blend, result.glb, preview.png")
     export_objects([rig, scan_obj], out / "result.blend")
     export_objects([rig], out / "result.glb")
     hole_colours = np.where(result.hole_mask[:, None], [[0.85, 0.15, 0.1]], [[0.75, 0.75, 0.78]])
-    render_preview(out / "preview.png", [(scan_obj, None), (obj, None), (obj, hole_colours)])
+    render_preview(out / "preview.png", [(scan_obj, None), (obj, texture_vertex_colours(obj)), (obj, hole_colours)])
     save_body_params(out / "body_params.json", result.params, body)
     (out / "report.json").write_text(json.dumps(report, indent=1))
     return report
+
+
+def texture_vertex_colours(obj) -> np.ndarray | None:
+    """(N, 4) sRGB colours of a result's texture at its vertices (for previews), or None."""
+    from .blender.material import image_pixels
+    from .blender.mesh import mesh_arrays
+    from .core.uvmap import resample_to_vertices
+
+    images = [n.image for m in obj.data.materials if m and m.node_tree for n in m.node_tree.nodes
+              if n.type == "TEX_IMAGE" and n.image is not None]
+    if not images:
+        return None
+    data = mesh_arrays(obj, world=False)
+    return resample_to_vertices(image_pixels(images[0]), data["faces"], data["corner_uvs"], len(data["vertices"]))
+
+
+WALKTHROUGH_POSE = {  # bone: world-axis rotation (radians) for the re-posed render (visible from the front)
+    "upperarm01.L": (0.0, -1.9, 0.0), "lowerarm01.L": (0.0, -0.4, 0.0), "upperarm01.R": (0.0, 0.35, 0.0),
+    "lowerarm01.R": (0.0, 0.9, 0.0), "upperleg01.L": (0.0, -0.35, 0.0), "lowerleg01.L": (0.0, 0.5, 0.0),
+    "neck01": (0.0, 0.25, 0.0), "spine01": (0.0, 0.1, 0.0),
+}
+
+
+def walkthrough(out_dir: str | Path, seed: int = 0, progress=console_progress) -> dict:
+    """Renders for the README: the registration (scan | textured result | hole mask) and the
+    result re-posed by Blender's armature next to its levels of detail."""
+    from . import scene_ops
+    from .blender.armature import set_pose
+    from .blender.io import reset_scene
+    from .blender.render import render_preview
+    from .core import lbs
+    from .core.body import Pose
+    from .core.subjects import make_subject
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    body, _ = prepare_body("anny")
+    subject = make_subject(body, seed=seed, scan_triangles=200_000)
+    reset_scene()
+    rig, obj, scan_obj, result = register_scene(subject.scan.vertices, subject.scan.faces, subject.scan.colors,
+                                                "anny", None, subject.params, None, "scan", progress)
+    colours = texture_vertex_colours(obj)
+    holes = np.where(result.hole_mask[:, None], [[0.85, 0.15, 0.1]], [[0.75, 0.75, 0.78]])
+    times = {"register_render_s": render_preview(out / "walkthrough_register.png",
+                                                 [(scan_obj, None), (obj, colours), (obj, holes)])}
+    lods = scene_ops.make_lods(obj)
+    frames = body.rest_frames(result.params.shape)
+    rot = result.params.pose.rotations.copy()
+    for name, world in WALKTHROUGH_POSE.items():
+        j = body.bone_index(name)
+        rot[j] = lbs.matrix_to_rotvec(frames[j, :3, :3].T @ lbs.rotvec_to_matrix(np.asarray(world)) @ frames[j, :3, :3])
+    set_pose(rig, Pose(rot, result.params.pose.translation), body.bone_names)
+    items = [(obj, colours)] + [(lod, colours[: len(lod.data.vertices)]) for lod in lods]
+    times["posed_render_s"] = render_preview(out / "walkthrough_posed.png", items)
+    return {"images": sorted(p.name for p in out.glob("walkthrough_*.png")), **times}
 
 
 def bench(json_path: str | Path | None = None, scan_triangles: int = 520_000, seed: int = 1,
