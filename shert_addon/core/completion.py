@@ -117,66 +117,10 @@ class ClassicalCompleter:
         self.settings = settings or CompletionSettings()
 
     def complete(self, data: CompletionInput) -> np.ndarray:
-        """(N,) completed displacement; known vertices keep theirs unless replaced."""
-
-
-def dilate_mask(mask: np.ndarray, adjacency: sp.csr_matrix, rings: int) -> np.ndarray:
-    """Grow a (N,) bool vertex mask by ``rings`` edge rings."""
-    out = mask.copy()
-    for _ in range(rings):
-        out = out | (adjacency @ out.astype(np.float32) > 0)
-    return out
-
-
-def part_mask(vertex_part: np.ndarray, part_labels: list[str], replace: tuple[str, ...]) -> np.ndarray:
-    """(N,) True on the vertices of the parts named in ``replace``."""
-    ids = [part_labels.index(p) for group in replace for p in REPLACEABLE_PARTS.get(group, (group,)) if p in part_labels]
-    unknown = [g for g in replace if g not in REPLACEABLE_PARTS]
-    if unknown:
-        raise ValueError(f"unknown part(s) to replace: {unknown}; choose from {sorted(REPLACEABLE_PARTS)}")
-    return np.isin(vertex_part, ids)
-
-
-def smooth_fill(laplacian: sp.csr_matrix, values: np.ndarray, fixed: np.ndarray, order: int = 2) -> np.ndarray:
-    """Solve L^order x = 0 on the free vertices with x = values on ``fixed`` (N,) bool.
-
-    Free vertices in a connected component with no fixed vertex get 0.
-    """
-    free = ~fixed
-    x = np.where(fixed, values, 0.0).astype(np.float64)
-    if not free.any():
-        return x
-    op = laplacian if order == 1 else (laplacian @ laplacian).tocsr()
-    a = op[free][:, free].tocsc()
-    rhs = -(op[free][:, fixed] @ x[fixed])
-    # components of free vertices with no fixed neighbour make ``a`` singular: pin them to 0
-    n_comp, labels = connected_components(laplacian[free][:, free], directed=False)
-    touches = np.zeros(n_comp, dtype=bool)
-    boundary = np.asarray(abs(laplacian[free][:, fixed]).sum(axis=1)).ravel() > 0
-    touches[labels[boundary]] = True
-    isolated = ~touches[labels]
-    if isolated.any():
-        a = a + sp.diags(isolated.astype(np.float64)).tocsc()
-        rhs[isolated] = 0.0
-    x[free] = spla.spsolve(a, rhs)
-    return x
-
-
-class ClassicalCompleter:
-    """Harmonic / biharmonic hole filling with optional template replacement of parts."""
-
-    def __init__(self, settings: CompletionSettings | None = None):
-        self.settings = settings or CompletionSettings()
-        self._cache: dict[int, tuple[sp.csr_matrix, sp.csr_matrix]] = {}
-
-    def _operators(self, faces: np.ndarray, n: int) -> tuple[sp.csr_matrix, sp.csr_matrix]:
-        key = id(faces)
-        if key not in self._cache:
-            self._cache = {key: (uniform_laplacian(faces, n), vertex_adjacency(faces, n))}
-        return self._cache[key]
-
-    def complete(self, data: CompletionInput) -> np.ndarray:
+        """(N,) completed displacement; known vertices keep theirs unless dilated away or replaced."""
         s = self.settings
+        if s.method not in ("biharmonic", "harmonic"):
+            raise ValueError(f"unknown completion method {s.method!r}: use 'biharmonic' or 'harmonic'")
         lap, adj = data.operators()
         known = data.known & ~dilate_mask(~data.known, adj, s.dilate_rings)
         values = np.where(known, data.displacement, 0.0)
@@ -186,7 +130,4 @@ class ClassicalCompleter:
             band = dilate_mask(parts, adj, s.blend_rings) & ~parts
             known = (known & ~band) | parts
             values = np.where(parts, 0.0, values)
-        order = 2 if s.method == "biharmonic" else 1
-        if s.method not in ("biharmonic", "harmonic"):
-            raise ValueError(f"unknown completion method {s.method!r}: use 'biharmonic' or 'harmonic'")
-        return smooth_fill(lap, values, known, order)
+        return smooth_fill(lap, values, known, 2 if s.method == "biharmonic" else 1)

@@ -50,3 +50,19 @@ def active_body(context):
         if cand is not None and cand.type == "ARMATURE" and "shert_body_model" in cand:
             return cand
     return None
+
+
+def select_only(context, obj) -> None:
+    """Make ``obj`` the only selected object and the active one."""
+    for other in context.selected_objects:
+        other.select_set(False)
+    obj.select_set(True)
+    context.view_layer.objects.active = obj
+
+
+def require_body(operator, context):
+    """The active SHERT body armature, or None after reporting what to do."""
+    rig = active_body(context)
+    if rig is None:
+        operator.report({"ERROR"}, "Make a SHERT body armature active first (Add Body)")
+    return rig

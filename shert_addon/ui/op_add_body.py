@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import bpy
 
-from .common import Progress, smplx_folder
+from .common import Progress, select_only, smplx_folder
 
 
 class SHERT_OT_add_body(bpy.types.Operator):
@@ -33,10 +33,7 @@ class SHERT_OT_add_body(bpy.types.Operator):
             return {"CANCELLED"}
         finally:
             elapsed = progress.end()
-        for obj in context.selected_objects:
-            obj.select_set(False)
-        rig.select_set(True)
-        context.view_layer.objects.active = rig
+        select_only(context, rig)
         self.report({"INFO"}, f"Added {rig.name} in {elapsed:.1f} s")
         return {"FINISHED"}
 

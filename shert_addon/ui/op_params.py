@@ -5,7 +5,7 @@ import bpy
 from bpy.props import StringProperty
 from bpy_extras.io_utils import ExportHelper, ImportHelper
 
-from .common import active_body
+from .common import require_body
 
 
 class SHERT_OT_load_body_params(bpy.types.Operator, ImportHelper):
@@ -20,9 +20,8 @@ class SHERT_OT_load_body_params(bpy.types.Operator, ImportHelper):
         from .. import bodies, scene_ops
         from ..core.params import load_body_params
 
-        rig = active_body(context)
+        rig = require_body(self, context)
         if rig is None:
-            self.report({"ERROR"}, "Make a SHERT body armature active first (Add Body)")
             return {"CANCELLED"}
         try:
             params = load_body_params(self.filepath, bodies.body_of_rig(rig))
@@ -46,9 +45,8 @@ class SHERT_OT_save_body_params(bpy.types.Operator, ExportHelper):
         from .. import bodies, scene_ops
         from ..core.params import save_body_params
 
-        rig = active_body(context)
+        rig = require_body(self, context)
         if rig is None:
-            self.report({"ERROR"}, "Make a SHERT body armature active first (Add Body)")
             return {"CANCELLED"}
         try:
             save_body_params(self.filepath, scene_ops.rig_params(rig), bodies.body_of_rig(rig))

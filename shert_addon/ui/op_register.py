@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import bpy
 
-from .common import Progress, active_body
+from .common import Progress, active_body, select_only
 
 
 def _scan_of(context, rig):
@@ -57,10 +57,7 @@ class SHERT_OT_register_scan(bpy.types.Operator):
             return {"CANCELLED"}
         finally:
             elapsed = progress.end()
-        for o in context.selected_objects:
-            o.select_set(False)
-        obj.select_set(True)
-        context.view_layer.objects.active = obj
+        select_only(context, obj)
         self.report({"INFO"}, f"Registered {scan.name} -> {obj.name} in {elapsed:.1f} s "
                     f"(holes {100 * result.hole_fraction:.1f}% completed)")
         return {"FINISHED"}
