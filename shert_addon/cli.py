@@ -19,13 +19,19 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--out", required=True, help="output folder (result.blend, result.glb, preview.png, report.json)")
     d.add_argument("--seed", type=int, default=0)
     d.add_argument("--scan-triangles", type=int, default=200_000)
+    d.add_argument("--no-fit", action="store_true", help="use the scan's true body parameters instead of fitting")
 
     r = sub.add_parser("register", help="register a scan file (OBJ, PLY, GLB/GLTF, STL)")
     r.add_argument("scan")
     r.add_argument("--out", required=True, help="result file: .blend, .glb, .gltf, .obj or .fbx")
     r.add_argument("--body", choices=("anny", "smplx"), default="anny")
     r.add_argument("--smplx-model", help="your SMPLX_NEUTRAL.npz (or its folder); never bundled")
-    r.add_argument("--body-params", help="body parameters matched to the scan (.json, .npz, .pkl)")
+    r.add_argument("--body-params", help="body parameters matched to the scan (.json, .npz, .pkl); "
+                   "without them the body is fitted automatically (--fit auto)")
+    r.add_argument("--fit", choices=("auto", "none"), default="auto",
+                   help="fit the body to the scan when no --body-params are given (default auto)")
+    r.add_argument("--facing", default="auto", help="fitting: direction the person faces (auto, -Y, +X, +Y, -X)")
+    r.add_argument("--landmarks", help="fitting: JSON {bone name: [x, y, z]} in the scan's coordinates")
     r.add_argument("--report", help="write a JSON report here")
     r.add_argument("--units", choices=("auto", "m", "cm", "mm"), default="auto")
     r.add_argument("--up", choices=("auto", "Y", "Z"), default="auto")
@@ -37,6 +43,17 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--t-connect", type=int, help="culling: min faces per component (default 500)")
     r.add_argument("--no-replace", action="store_true", help="keep scan data on face, hands and feet")
     r.add_argument("--dilate", type=int, help="hole-mask dilation in vertex rings (default 2)")
+
+    f = sub.add_parser("fit", help="fit the body model to a scan and save its parameters")
+    f.add_argument("scan")
+    f.add_argument("--out", required=True, help="parameters: .json (or .npz / .pkl for SMPL-X)")
+    f.add_argument("--body", choices=("anny", "smplx"), default="anny")
+    f.add_argument("--smplx-model", help="your SMPLX_NEUTRAL.npz (or its folder)")
+    f.add_argument("--units", choices=("auto", "m", "cm", "mm"), default="auto")
+    f.add_argument("--up", choices=("auto", "Y", "Z"), default="auto")
+    f.add_argument("--facing", default="auto", help="auto, -Y, +X, +Y, -X or degrees about up")
+    f.add_argument("--landmarks", help="JSON {bone name: [x, y, z]} in the scan's coordinates")
+    f.add_argument("--overwrite", action="store_true")
 
     w = sub.add_parser("walkthrough", help="render the README's walkthrough images")
     w.add_argument("--out", default="docs/images")
@@ -71,10 +88,14 @@ def run(argv: list[str]) -> int:
     t = time.perf_counter()
     try:
         if args.command == "demo":
-            report = workflows.demo(args.out, seed=args.seed, scan_triangles=args.scan_triangles)
+            report = workflows.demo(args.out, seed=args.seed, scan_triangles=args.scan_triangles, fit=not args.no_fit)
         elif args.command == "register":
             report = workflows.register_file(args.scan, args.out, args.body, args.smplx_model, args.body_params,
-                                             args.report, _settings(args), args.units, args.up, args.overwrite)
+                                             args.report, _settings(args), args.units, args.up, args.overwrite,
+                                             fit_mode=args.fit, facing=args.facing, landmarks=args.landmarks)
+        elif args.command == "fit":
+            report = workflows.fit_file(args.scan, args.out, args.body, args.smplx_model, args.units, args.up,
+                                        args.facing, args.landmarks, args.overwrite)
         elif args.command == "walkthrough":
             report = workflows.walkthrough(args.out, seed=args.seed)
         else:

@@ -207,3 +207,45 @@ def make_lods(result_obj) -> list:
         remove_objects(created)
         raise
     return created
+
+
+def frame_matrix(frame) -> np.ndarray:
+    """(4, 4) armature world matrix that puts a body fitted in a scan's normalised frame
+    (``normalised = scale * R @ world``) back onto the scan in world space."""
+    m = np.eye(4)
+    m[:3, :3] = frame.rotation.T / frame.scale
+    return m
+
+
+def place_fitted_body(fit, rig=None, kind: str = "anny", smplx_path: str = "", gender: str = "neutral",
+                      collection=None):
+    """Shape and pose ``rig`` (or a new body armature) by a FitResult and place it on the scan
+    in world space. Returns the armature; a new one is removed again on failure."""
+    from mathutils import Matrix
+
+    created = rig is None
+    if created:
+        rig = add_body(kind, smplx_path, gender, collection)
+    try:
+        rig.matrix_world = Matrix(frame_matrix(fit.frame).tolist())
+        apply_params(rig, fit.params)
+        rig["shert_fit_score"] = float(fit.score)
+        rig["shert_fit_warnings"] = "; ".join(fit.warnings)
+    except Exception:
+        if created:
+            remove_objects([*rig.children, rig])
+        raise
+    return rig
+
+
+def fit_objects(scan_obj, rig=None, kind: str = "anny", smplx_path: str = "", gender: str = "neutral",
+                facing: str = "auto", landmarks: dict | None = None, progress=None, collection=None):
+    """Fit a body to ``scan_obj`` (world space): reuse the body armature ``rig`` or add one.
+    Returns (rig, FitResult)."""
+    from .core.fitting import fit_body
+
+    data = mesh.mesh_arrays(scan_obj, world=True)
+    check_mesh(data["vertices"], data["faces"], repr(scan_obj.name))
+    body = bodies.body_of_rig(rig) if rig is not None else bodies.get_body(kind, smplx_path, gender)
+    fit = fit_body(data["vertices"], data["faces"], body, facing=facing, landmarks=landmarks, progress=progress)
+    return place_fitted_body(fit, rig, body.name, smplx_path, gender, collection), fit

@@ -103,6 +103,59 @@ def write_outputs(objects, out_path: Path) -> None:
     export_objects(objects, out_path)
 
 
+def fit_scan_arrays(raw_vertices: np.ndarray, faces: np.ndarray, body: BodyModel, units: str = "auto",
+                    up: str = "auto", facing: str = "auto", landmarks: dict | None = None, progress=console_progress):
+    """Automatic body fitting (needs torch). Returns the FitResult (params in the scan's
+    normalised frame: ``result.frame.apply(raw_vertices)``)."""
+    try:
+        from .core.fitting import fit_body
+    except ImportError as exc:
+        raise UsageError(f"automatic body fitting needs PyTorch ({exc}): install torch==2.13.0 (see the README) "
+                         "or pass --body-params") from None
+    result = fit_body(raw_vertices, faces, body, units=units, up=up, facing=facing, landmarks=landmarks,
+                      progress=progress)
+    for warning in result.warnings:
+        progress(1.0, f"fit: {warning}")
+    return result
+
+
+def fit_report(fit) -> dict:
+    return {"score": round(float(fit.score), 3), "warnings": list(fit.warnings),
+            "frame": {"units": fit.frame.units, "up": fit.frame.up, "scale": fit.frame.scale},
+            "timings": {k: round(float(v), 3) for k, v in fit.timings.items()}}
+
+
+def load_landmarks(path) -> dict | None:
+    """A JSON of {bone name: [x, y, z]} in the scan file's coordinates, or None."""
+    if not path:
+        return None
+    try:
+        data = json.loads(Path(path).read_text())
+    except (OSError, ValueError) as exc:
+        raise UsageError(f"cannot read landmarks {path}: {exc}") from None
+    if not isinstance(data, dict):
+        raise UsageError(f"landmarks {path}: expected a JSON object {{bone name: [x, y, z]}}")
+    return {str(k): np.asarray(v, dtype=np.float64).reshape(3) for k, v in data.items()}
+
+
+def fit_file(scan_path, out_path, body_kind: str = "anny", smplx_model=None, units: str = "auto", up: str = "auto",
+             facing: str = "auto", landmarks_path=None, overwrite: bool = False, progress=console_progress) -> dict:
+    """Fit the body to a scan file and save the parameters (the formats Load Body Parameters reads)."""
+    from .blender.io import import_mesh_file
+
+    out_path = Path(out_path)
+    if out_path.suffix.lower() not in (".json", ".npz", ".pkl"):
+        raise UsageError(f"parameters file {out_path.name}: use .json (or .npz / .pkl for SMPL-X)")
+    if out_path.exists() and not overwrite:
+        raise UsageError(f"{out_path} exists: pass --overwrite to replace it")
+    body, _ = prepare_body(body_kind, smplx_model)
+    data = import_mesh_file(Path(scan_path))
+    fit = fit_scan_arrays(data["vertices"], data["faces"], body, units, up, facing, load_landmarks(landmarks_path),
+                          progress)
+    save_body_params(out_path, fit.params, body)
+    return {"params": str(out_path), "fit": fit_report(fit)}
+
+
 def register_scene(scan_vertices: np.ndarray, scan_faces: np.ndarray, scan_colors, body_kind: str,
                    smplx_model, params: BodyParams, settings: RegistrationSettings | None, name: str,
                    progress=console_progress, texture=None, scan_image=None, scan_uvs=None):
@@ -128,7 +181,8 @@ def register_file(scan_path: str | Path, out_path: str | Path, body_kind: str = 
                   smplx_model: str | Path | None = None, body_params: str | Path | None = None,
                   report_path: str | Path | None = None, settings: RegistrationSettings | None = None,
                   units: str = "auto", up: str = "auto", overwrite: bool = False, progress=console_progress,
-                  texture_resolution: int = 1024) -> dict:
+                  texture_resolution: int = 1024, fit_mode: str = "auto", facing: str = "auto",
+                  landmarks=None) -> dict:
     """Register one scan file and write OUT (.blend/.glb/.obj/.fbx) and optionally a report."""
     from . import scene_ops
     from .blender.io import export_objects, reset_scene
@@ -142,12 +196,27 @@ def register_file(scan_path: str | Path, out_path: str | Path, body_kind: str = 
     if not out_path.parent.exists():
         raise UsageError(f"output folder {out_path.parent} does not exist")
     body, st = prepare_body(body_kind, smplx_model)
+    fit = None
     if body_params is None:
-        raise UsageError("no --body-params given: automatic body fitting is not available yet (it comes with the "
-                         "fitting feature); pass --body-params FILE (SHERT .json, or SMPL-X .npz/.pkl/.json)")
-    params = load_body_params(body_params, body)
-    progress(0.0, f"loading {Path(scan_path).name}")
-    scan = load_scan(scan_path, units, up)
+        if fit_mode != "auto":
+            raise UsageError("no --body-params given and --fit none: pass body parameters matched to the scan")
+        from .blender.io import import_mesh_file
+
+        progress(0.0, f"loading {Path(scan_path).name}")
+        raw = import_mesh_file(Path(scan_path), with_texture=True)
+        progress(0.01, "no --body-params: fitting the body to the scan")
+        fit = fit_scan_arrays(raw["vertices"], raw["faces"], body, units, up, facing, load_landmarks(landmarks),
+                              progress)
+        params = fit.params
+        scan = LoadedScan(fit.frame.apply(raw["vertices"]), np.asarray(raw["faces"]), raw.get("vertex_colors"),
+                          fit.frame, raw.get("texture_image"), raw.get("texture_uvs"))
+        params_path = out_path.with_name(out_path.stem + "_params.json")
+        save_body_params(params_path, params, body)
+        progress(0.02, f"fitted body parameters saved to {params_path.name}")
+    else:
+        params = load_body_params(body_params, body)
+        progress(0.0, f"loading {Path(scan_path).name}")
+        scan = load_scan(scan_path, units, up)
     for note in scan.frame.notes:
         progress(0.02, note)
     reset_scene()
@@ -157,6 +226,8 @@ def register_file(scan_path: str | Path, out_path: str | Path, body_kind: str = 
                                                 params, settings, Path(scan_path).stem, progress, texture,
                                                 scan.texture_image, scan.texture_uvs)
     report = build_report(result, len(scan.faces), (scan.vertices, scan.faces), "scan", scan.frame)
+    if fit is not None:
+        report["fit"] = fit_report(fit)
     remove_objects([scan_obj])
     export_objects([rig], out_path)
     if report_path:
@@ -164,9 +235,12 @@ def register_file(scan_path: str | Path, out_path: str | Path, body_kind: str = 
     return report
 
 
-def demo(out_dir: str | Path, seed: int = 0, scan_triangles: int = 200_000, progress=console_progress) -> dict:
-    """Synthetic scan of the embedded body -> registration -> result.blend, result.glb,
-    preview.png, report.json and the body parameters in ``out_dir``."""
+def demo(out_dir: str | Path, seed: int = 0, scan_triangles: int = 200_000, fit: bool = True,
+         progress=console_progress) -> dict:
+    """The whole chain on a synthetic scan of the embedded body: scan -> automatic fit ->
+    registration -> rigged, textured result. Writes result.blend, result.glb, preview.png,
+    report.json and body_params.json (the fitted parameters) in ``out_dir``. With
+    ``fit=False`` the scan's true body parameters are used instead of fitting."""
     from .core.subjects import make_subject
     from .blender.io import export_objects, reset_scene
     from .blender.render import render_preview
@@ -178,12 +252,20 @@ def demo(out_dir: str | Path, seed: int = 0, scan_triangles: int = 200_000, prog
     t = time.perf_counter()
     subject = make_subject(body, seed=seed, scan_triangles=scan_triangles)
     scan_s = time.perf_counter() - t
+    scan_vertices, params, fit_result = subject.scan.vertices, subject.params, None
+    if fit:
+        fit_result = fit_scan_arrays(subject.scan.vertices, subject.scan.faces, body, progress=progress)
+        scan_vertices, params = fit_result.frame.apply(subject.scan.vertices), fit_result.params
     reset_scene()
-    rig, obj, scan_obj, result = register_scene(subject.scan.vertices, subject.scan.faces, subject.scan.colors,
-                                                "anny", None, subject.params, None, "demo_scan", progress)
+    rig, obj, scan_obj, result = register_scene(scan_vertices, subject.scan.faces, subject.scan.colors,
+                                                "anny", None, params, None, "demo_scan", progress)
     progress(0.9, "metrics against the ground truth")
-    report = build_report(result, len(subject.scan.faces), (subject.gt_vertices, subject.gt_faces), "ground_truth")
+    gt = fit_result.frame.apply(subject.gt_vertices) if fit_result else subject.gt_vertices
+    report = build_report(result, len(subject.scan.faces), (gt, subject.gt_faces), "ground_truth")
     report["timings"]["virtual_scan_s"] = round(scan_s, 3)
+    if fit_result is not None:
+        report["fit"] = fit_report(fit_result)
+        report["fit"].update(fit_accuracy(body, subject.params, fit_result, subject.scan.vertices, subject.scan.faces))
     progress(0.95, "writing result.blend, result.glb, preview.png")
     export_objects([rig, scan_obj], out / "result.blend")
     export_objects([rig], out / "result.glb")
@@ -192,6 +274,21 @@ def demo(out_dir: str | Path, seed: int = 0, scan_triangles: int = 200_000, prog
     save_body_params(out / "body_params.json", result.params, body)
     (out / "report.json").write_text(json.dumps(report, indent=1))
     return report
+
+
+def fit_accuracy(body: BodyModel, true_params: BodyParams, fit, scan_vertices, scan_faces) -> dict:
+    """Joint position error (cm; the main body joints) and scan-to-fitted-body P2S (cm,
+    before SNS) of a fit against known true parameters (raw scan frame)."""
+    from .core.fitting.priors import joint_indices
+
+    ji = joint_indices(body)
+    true_joints = body.pose(true_params.shape, true_params.pose).joints[ji]
+    fitted = body.pose(fit.params.shape, fit.params.pose)
+    fitted_joints = fit.frame.invert(fitted.joints[ji])
+    err = 100.0 * np.linalg.norm(fitted_joints - true_joints, axis=1)
+    p2s = metrics.p2s_cm(scan_vertices, scan_faces, fit.frame.invert(fitted.vertices), body.faces, n_points=20_000)
+    return {"joint_error_mean_cm": round(float(err.mean()), 3), "joint_error_max_cm": round(float(err.max()), 3),
+            "p2s_scan_to_body_cm": round(float(p2s), 3)}
 
 
 def texture_vertex_colours(obj) -> np.ndarray | None:

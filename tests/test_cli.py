@@ -86,7 +86,7 @@ def test_bad_inputs_fail_cleanly(scan_files, tmp_path):
     assert_one_line_error(shert("register", tmp_path / "empty.obj", "--out", out, "--body-params", params), "")
     (tmp_path / "points.obj").write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\n")
     assert_one_line_error(shert("register", tmp_path / "points.obj", "--out", out, "--body-params", params), "")
-    assert_one_line_error(shert("register", scan_files / "scan.obj", "--out", out), "automatic body fitting")
+    assert_one_line_error(shert("register", scan_files / "scan.obj", "--out", out, "--fit", "none"), "--fit none")
     assert_one_line_error(shert("register", scan_files / "scan.obj", "--out", out, "--body", "smplx",
                                 "--body-params", params), "smplx-model")
     assert_one_line_error(shert("register", scan_files / "scan.obj", "--out", out, "--body", "smplx",
@@ -114,3 +114,52 @@ def test_blender_script_entry_takes_the_same_arguments(scan_files, tmp_path):
                            str(scan_files / "params.json")], capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr
     assert out.exists() and out.stat().st_size > 1_000_000
+
+
+@pytest.fixture(scope="module")
+def raw_scan(tmp_path_factory, anny_body):
+    """A scan as a user might export it: millimetres, turned 120 degrees, moved off the origin."""
+    from shert_addon.core.lbs import rotvec_to_matrix
+
+    d = tmp_path_factory.mktemp("raw")
+    subject = make_subject(anny_body, seed=21, scan_triangles=60_000)
+    rot = rotvec_to_matrix(np.array([0.0, 0.0, np.radians(120.0)]))
+    raw = (subject.scan.vertices @ rot.T + [0.4, -1.2, 0.0]) * 1000.0
+    write_obj(d / "raw.obj", raw, subject.scan.faces)
+    true_joints = anny_body.pose(subject.params.shape, subject.params.pose).joints
+    return d, (true_joints @ rot.T + [0.4, -1.2, 0.0]) * 1000.0
+
+
+def test_fit_command_writes_loadable_parameters(raw_scan, anny_body):
+    from shert_addon.core.fitting.priors import joint_indices
+    from shert_addon.core.params import load_body_params
+
+    d, true_joints_mm = raw_scan
+    proc = shert("fit", d / "raw.obj", "--out", d / "fit.json")
+    assert proc.returncode == 0, proc.stderr
+    assert "units mm" in proc.stderr
+    params = load_body_params(d / "fit.json", anny_body)
+    # the parameters live in the scan's normalised frame: metres, Z up (this scan is Z up)
+    joints = anny_body.pose(params.shape, params.pose).joints
+    ji = joint_indices(anny_body)
+    err_cm = 100 * np.linalg.norm(joints[ji] - true_joints_mm[ji] / 1000.0, axis=1)
+    assert np.median(err_cm) < 3.0 and err_cm.max() < 12.0
+
+
+def test_register_fits_automatically_without_parameters(raw_scan):
+    d, _ = raw_scan
+    proc = shert("register", d / "raw.obj", "--out", d / "auto.glb", "--report", d / "auto.json")
+    assert proc.returncode == 0, proc.stderr
+    r = json.loads((d / "auto.json").read_text())
+    assert r["fit"]["score"] < 2.0 and r["scan_frame"]["units"] == "mm"
+    assert r["metrics"]["chamfer_cm_outside_holes"] < 0.5
+    assert (d / "auto_params.json").exists()  # the fitted parameters are saved beside the result
+
+
+def test_fit_refuses_a_non_person(tmp_path):
+    v = np.array([[x, y, z] for x in (0, 1) for y in (0, 1) for z in (0, 1)], float) * 0.8
+    f = np.array([[0, 1, 3], [0, 3, 2], [4, 6, 7], [4, 7, 5], [0, 4, 5], [0, 5, 1],
+                  [2, 3, 7], [2, 7, 6], [0, 2, 6], [0, 6, 4], [1, 5, 7], [1, 7, 3]])
+    write_obj(tmp_path / "cube.obj", v, f)
+    assert_one_line_error(shert("fit", tmp_path / "cube.obj", "--out", tmp_path / "p.json"), "")
+    assert not (tmp_path / "p.json").exists()

@@ -146,3 +146,29 @@ def test_params_round_trip_through_operators(addon, anny_body, tmp_path):
     np.testing.assert_allclose(back.shape, params.shape, atol=1e-6)
     np.testing.assert_allclose(lbs.rotvec_to_matrix(back.pose.rotations), params.pose.matrices(), atol=1e-5)
     assert [s.value for s in other.shert_body.shape] == pytest.approx(list(params.shape), abs=1e-6)
+
+
+def test_fit_then_register_through_the_operators(addon, anny_body, subject):
+    """Scan in, rigged result out: Fit Body to Scan, then Register, with no hand-made fit."""
+    from shert_addon.core.fitting.priors import joint_indices
+
+    scan = new_mesh_object("fit_scan", subject.scan.vertices, subject.scan.faces)
+    scan.location = (2.0, 1.0, 0.0)  # anywhere in the scene
+    bpy.context.view_layer.update()
+    for o in bpy.context.view_layer.objects:
+        o.select_set(False)
+    scan.select_set(True)
+    bpy.context.view_layer.objects.active = scan
+    assert bpy.ops.shert.fit_body() == {"FINISHED"}
+    rig = bpy.context.view_layer.objects.active
+    assert rig.type == "ARMATURE" and "shert_fit_score" in rig and scan.select_get()
+    # the fitted body's joints sit on the true joints, moved with the scan
+    true = anny_body.pose(subject.params.shape, subject.params.pose).joints + [2.0, 1.0, 0.0]
+    world = np.array(rig.matrix_world)
+    heads = np.array([np.array(rig.pose.bones[n].head) for n in anny_body.bone_names])
+    fitted = heads @ world[:3, :3].T + world[:3, 3]
+    ji = joint_indices(anny_body)
+    assert np.median(np.linalg.norm(fitted[ji] - true[ji], axis=1)) < 0.03
+    assert bpy.ops.shert.register_scan() == {"FINISHED"}
+    res = bpy.context.view_layer.objects.active
+    assert res.parent is rig and res.name == "fit_scan_shert"

@@ -34,6 +34,14 @@ class SHERT_PT_main(bpy.types.Panel):
             row.operator("shert.save_body_params", text="Save Params", icon="EXPORT")
 
         box = layout.box()
+        box.label(text="Fit", icon="CON_ARMATURE")
+        box.operator("shert.fit_body", icon="ORIENTATION_GIMBAL")
+        if rig is not None and "shert_fit_score" in rig:
+            box.label(text=f"fit score {rig['shert_fit_score']:.2f} (lower is better)")
+            if rig.get("shert_fit_warnings"):
+                box.label(text=str(rig["shert_fit_warnings"])[:80], icon="ERROR")
+
+        box = layout.box()
         box.label(text="Register", icon="MOD_SHRINKWRAP")
         label = "Register to SMPL-X" if rig is not None and rig.get("shert_body_model") == "smplx" else "Register to Body"
         box.operator("shert.register_scan", text=label, icon="PLAY")

@@ -60,15 +60,17 @@ def _frames_from_directions(heads: torch.Tensor, directions: torch.Tensor) -> to
 class TorchBody:
     """Autograd twin of a ``BodyModel``; build once per model (holds its arrays as tensors)."""
 
-    def __init__(self, body: BodyModel):
+    def __init__(self, body: BodyModel, dtype: torch.dtype = DTYPE):
         self.body = body
+        self.dtype = dtype
+        self._subsets: dict[bytes, tuple] = {}
         self.name = body.name
         self.parents = np.asarray(body.parents)
         self.n_bones = body.n_bones
         self.faces = torch.as_tensor(np.asarray(body.faces, dtype=np.int64))
         w = body.skin_weights.astype(np.float64)
         self.skin_idx = torch.as_tensor(body.skin_indices.astype(np.int64))
-        self.skin_w = torch.as_tensor(w / w.sum(1, keepdims=True))
+        self.skin_w = torch.as_tensor(w / w.sum(1, keepdims=True), dtype=dtype)
         depth = np.zeros(self.n_bones, dtype=np.int64)
         for j in range(self.n_bones):  # J ~ 100 bones: metadata
             depth[j] = 0 if self.parents[j] < 0 else depth[self.parents[j]] + 1
@@ -83,7 +85,7 @@ class TorchBody:
 
     # -- shape -> rest -------------------------------------------------------------
     def _init_anny(self, body) -> None:
-        t = lambda a: torch.as_tensor(np.asarray(a, dtype=np.float64))  # noqa: E731
+        t = lambda a: torch.as_tensor(np.asarray(a, dtype=np.float64), dtype=self.dtype)  # noqa: E731
         self.template = t(body.template)
         self.blend = t(body._blend)  # (K, N*3)
         self.heads0, self.heads_blend = t(body._heads), t(body._heads_blend)
@@ -116,7 +118,7 @@ class TorchBody:
         return weights @ self.projection
 
     def _init_smplx(self, body) -> None:
-        t = lambda a: torch.as_tensor(np.asarray(a, dtype=np.float64))  # noqa: E731
+        t = lambda a: torch.as_tensor(np.asarray(a, dtype=np.float64), dtype=self.dtype)  # noqa: E731
         n = body._keep_n
         self.template = t(body._template[:n])
         self.shapedirs = t(body._shapedirs)  # (N*3, B)
@@ -135,11 +137,26 @@ class TorchBody:
         self._dir_from = torch.as_tensor(np.array([j if j in primary else parents[j] for j in range(len(parents))]))
         self._dir_child = torch.as_tensor(np.array([j in primary for j in range(len(parents))]))
 
-    def rest(self, shape: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """(S,) shape -> rest vertices (N, 3), rest frames (J, 4, 4) (rotations without grad)."""
+    def _subset(self, sub: np.ndarray | None) -> tuple:
+        """(template (n, 3), shape basis, skin indices, skin weights) for vertices ``sub``."""
+        if sub is None:
+            basis = self.blend if self.name == "anny" else self.shapedirs
+            return self.template, basis, self.skin_idx, self.skin_w
+        key = np.asarray(sub, dtype=np.int64).tobytes()
+        if key not in self._subsets:
+            st = torch.as_tensor(np.asarray(sub, dtype=np.int64))
+            cols = (3 * st[:, None] + torch.arange(3)).reshape(-1)
+            basis = self.blend[:, cols] if self.name == "anny" else self.shapedirs[cols]
+            self._subsets[key] = (self.template[st], basis, self.skin_idx[st], self.skin_w[st])
+        return self._subsets[key]
+
+    def rest(self, shape: torch.Tensor, sub: np.ndarray | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """(S,) shape -> rest vertices (N, 3) (or only vertices ``sub``), rest frames (J, 4, 4)
+        (rotations without grad)."""
+        template, basis = self._subset(sub)[:2]
         if self.name == "anny":
             c = self._anny_coeffs(shape)
-            verts = self.template + (c @ self.blend).reshape(-1, 3)
+            verts = template + (c @ basis).reshape(-1, 3)
             heads = self.heads0 + torch.einsum("k,kjd->jd", c, self.heads_blend)
             with torch.no_grad():
                 m = self.orient0 + torch.einsum("k,kjab->jab", c, self.orient_blend)
@@ -147,18 +164,18 @@ class TorchBody:
                 d = torch.sign(torch.linalg.det(u @ vt))
                 u[:, :, 2] *= d[:, None]
                 rot = u @ vt
-            frames = torch.zeros(self.n_bones, 4, 4, dtype=DTYPE)
+            frames = torch.zeros(self.n_bones, 4, 4, dtype=self.dtype)
             frames[:, :3, :3], frames[:, :3, 3], frames[:, 3, 3] = rot, heads, 1.0
             return verts, frames
         b = shape[: self.shapedirs.shape[1]]
-        verts = self.template + (self.shapedirs @ b).reshape(-1, 3)
+        verts = template + (basis @ b).reshape(-1, 3)
         heads = self.joints0 + torch.einsum("jak,k->ja", self.joint_dirs, b)
         with torch.no_grad():
             d = torch.where(self._dir_child[:, None], heads[self._dir_to] - heads,
                             heads - heads[self._dir_from])
-            d[d.norm(dim=1) < 1e-6] = torch.tensor([0.0, 0.0, 1.0], dtype=DTYPE)
+            d[d.norm(dim=1) < 1e-6] = torch.tensor([0.0, 0.0, 1.0], dtype=self.dtype)
             rot = _frames_from_directions(heads, d)[:, :3, :3]
-        frames = torch.zeros(self.n_bones, 4, 4, dtype=DTYPE)
+        frames = torch.zeros(self.n_bones, 4, 4, dtype=self.dtype)
         frames[:, :3, :3], frames[:, :3, 3], frames[:, 3, 3] = rot, heads, 1.0
         return verts, frames
 
@@ -186,18 +203,20 @@ class TorchBody:
                 out = out.index_copy(0, level, out[par] @ step[level])
         return out, out @ _rigid_inverse(frames)
 
-    def skin(self, rest_vertices: torch.Tensor, skinning: torch.Tensor) -> torch.Tensor:
-        """LBS: rest (N, 3), skinning transforms (J, 4, 4) -> posed (N, 3)."""
-        a = (self.skin_w[..., None, None] * skinning[self.skin_idx, :3, :]).sum(1)  # (N, 3, 4)
+    def skin(self, rest_vertices: torch.Tensor, skinning: torch.Tensor, sub: np.ndarray | None = None) -> torch.Tensor:
+        """LBS: rest (N, 3) (or of vertices ``sub``), skinning transforms (J, 4, 4) -> posed (N, 3)."""
+        _, _, idx, w = self._subset(sub)
+        a = (w[..., None, None] * skinning[idx, :3, :]).sum(1)  # (N, 3, 4)
         return (a[:, :, :3] @ rest_vertices[..., None])[..., 0] + a[:, :, 3]
 
-    def pose(self, shape: torch.Tensor, rotations: torch.Tensor, translation: torch.Tensor | None = None
-             ) -> tuple[torch.Tensor, torch.Tensor]:
-        """-> posed vertices (N, 3), world frames (J, 4, 4) (``BodyModel.pose`` with autograd)."""
-        verts, frames = self.rest(shape.to(DTYPE))
-        translation = None if translation is None else translation.to(DTYPE)
-        world, skinning = self.forward_kinematics(frames, rotations.to(DTYPE), translation)
-        return self.skin(verts, skinning), world
+    def pose(self, shape: torch.Tensor, rotations: torch.Tensor, translation: torch.Tensor | None = None,
+             sub: np.ndarray | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """-> posed vertices (N, 3) (or only vertices ``sub``), world frames (J, 4, 4):
+        ``BodyModel.pose`` with autograd."""
+        verts, frames = self.rest(shape.to(self.dtype), sub)
+        translation = None if translation is None else translation.to(self.dtype)
+        world, skinning = self.forward_kinematics(frames, rotations.to(self.dtype), translation)
+        return self.skin(verts, skinning, sub), world
 
 
 def vertex_normals(vertices: torch.Tensor, faces: torch.Tensor) -> torch.Tensor:

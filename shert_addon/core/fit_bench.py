@@ -1,0 +1,154 @@
+"""Benchmark of automatic body fitting on synthetic subjects (held-out seeds >= 1000).
+
+    python -m shert_addon.core.fit_bench --n 20 --seed 1000 [--smplx N] [--json FILE]
+
+Each subject (``subjects.make_subject``: random shape, random pose, clothing, holes,
+noise) is scanned, then moved by a random rotation about up (any angle), a small tilt
+(<= 6 deg), a random translation (<= 1 m), a random unit (m / cm / mm) and, one time
+in four, a Y-up export. The fit sees only that raw scan. Reported per subject:
+joint error (cm; bone heads of the body joints in ``fitting.priors.joint_bones``:
+pelvis, spine, chest, neck, head, hips, knees, ankles, shoulders, elbows, wrists),
+compared in the raw scan frame; P2S scan -> fitted body (cm, before SNS); seconds;
+the fit's warnings; whether units / up were detected correctly.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from .body.base import BodyModel
+from .metrics import p2s_cm
+from .scan_checks import UNIT_SCALES, Y_UP_TO_Z_UP
+from .subjects import make_subject, random_params
+
+JOINT_TARGET_CM, WORST_TARGET_CM, P2S_TARGET_CM, TIME_TARGET_S = 3.0, 8.0, 1.5, 30.0
+
+
+def _rot(axis: np.ndarray, deg: float) -> np.ndarray:
+    from .lbs import rotvec_to_matrix
+
+    a = np.asarray(axis, float)
+    return rotvec_to_matrix(a / np.linalg.norm(a) * np.radians(deg))
+
+
+def raw_transform(seed: int) -> dict:
+    """A random export transform: raw = (M @ p + t) / unit_scale, M = [C^T] tilt Rz."""
+    rng = np.random.default_rng(seed + 77_777)
+    rz = _rot([0, 0, 1], rng.uniform(-180, 180))
+    tilt_axis = np.r_[rng.normal(size=2), 0.0]
+    tilt = _rot(tilt_axis, rng.uniform(0, 6))
+    m = tilt @ rz
+    y_up = bool(rng.random() < 0.25)
+    if y_up:
+        m = Y_UP_TO_Z_UP.T @ m
+    unit = str(rng.choice(list(UNIT_SCALES)))
+    return {"m": m, "t": rng.uniform(-1, 1, 3), "unit": unit, "scale": UNIT_SCALES[unit], "y_up": y_up}
+
+
+def to_raw(points: np.ndarray, tf: dict) -> np.ndarray:
+    return (points @ tf["m"].T + tf["t"]) / tf["scale"]
+
+
+def run_subject(body: BodyModel, seed: int, scan_triangles: int = 100_000, pose_scale: float = 1.0) -> dict:
+    """Make, transform and fit one subject; returns its row of figures."""
+    from .fitting import FitError, fit_body
+    from .fitting.priors import joint_indices
+
+    params = random_params(body, seed, pose_scale=pose_scale)
+    subject = make_subject(body, seed, scan_triangles=scan_triangles, params=params)
+    tf = raw_transform(seed)
+    raw = to_raw(subject.scan.vertices, tf)
+    row = {"seed": seed, "unit": tf["unit"], "y_up": tf["y_up"]}
+    t = time.perf_counter()
+    try:
+        res = fit_body(raw, subject.scan.faces, body, seed=seed)
+    except FitError as exc:
+        row.update(error=str(exc), seconds=time.perf_counter() - t, flagged=True)
+        return row
+    row["seconds"] = time.perf_counter() - t
+    ji = joint_indices(body)
+    gt_j = to_raw(body.pose(params.shape, params.pose).joints[ji], tf)
+    fit = body.pose(res.params.shape, res.params.pose)
+    fit_j = res.frame.invert(fit.joints[ji])
+    err = np.linalg.norm(fit_j - gt_j, axis=1) * tf["scale"] * 100.0
+    scan_n = res.frame.apply(raw)
+    row.update(joint_mean_cm=float(err.mean()), joint_max_cm=float(err.max()),
+               p2s_cm=p2s_cm(scan_n, subject.scan.faces, fit.vertices, body.faces, n_points=20_000),
+               score=res.score, warnings=res.warnings, units_ok=res.frame.units == tf["unit"],
+               up_ok=(res.frame.up == "Y") == tf["y_up"], start=res.details.get("start"),
+               flagged=any(("poor" in w or "ambiguous" in w or "far from" in w) for w in res.warnings),
+               timings={k: round(v, 2) for k, v in res.timings.items()})
+    return row
+
+
+def summarise(rows: list[dict]) -> dict:
+    ok = [r for r in rows if "joint_mean_cm" in r]
+    je = np.array([r["joint_mean_cm"] for r in ok]) if ok else np.zeros(0)
+    fails = [r for r in ok if r["joint_mean_cm"] > WORST_TARGET_CM]
+    out = {"n": len(rows), "fitted": len(ok), "refused": len(rows) - len(ok)}
+    if ok:
+        out.update(joint_median_cm=float(np.median(je)), joint_worst_cm=float(je.max()),
+                   joint_max_single_cm=float(max(r["joint_max_cm"] for r in ok)),
+                   p2s_median_cm=float(np.median([r["p2s_cm"] for r in ok])),
+                   seconds_median=float(np.median([r["seconds"] for r in ok])),
+                   seconds_max=float(max(r["seconds"] for r in ok)),
+                   units_ok=sum(r["units_ok"] for r in ok), up_ok=sum(r["up_ok"] for r in ok),
+                   failures=len(fails), failures_flagged=sum(r["flagged"] for r in fails),
+                   false_flags=sum(r["flagged"] for r in ok if r["joint_mean_cm"] <= WORST_TARGET_CM))
+    return out
+
+
+def print_table(name: str, rows: list[dict], summary: dict) -> None:
+    print(f"\n== {name} ==")
+    print(f"{'seed':>6} {'unit':>4} {'Yup':>3} {'joint':>6} {'jmax':>6} {'p2s':>5} {'score':>5} {'sec':>5}  warnings")
+    for r in rows:
+        if "error" in r:
+            print(f"{r['seed']:>6} {r['unit']:>4} {int(r['y_up']):>3}  REFUSED: {r['error']}")
+            continue
+        print(f"{r['seed']:>6} {r['unit']:>4} {int(r['y_up']):>3} {r['joint_mean_cm']:6.2f} {r['joint_max_cm']:6.2f} "
+              f"{r['p2s_cm']:5.2f} {r['score']:5.2f} {r['seconds']:5.1f}  {'; '.join(r['warnings'])}")
+    print("summary:", json.dumps({k: (round(v, 3) if isinstance(v, float) else v) for k, v in summary.items()}))
+
+
+def main(argv=None) -> dict:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--n", type=int, default=20)
+    ap.add_argument("--seed", type=int, default=1000)
+    ap.add_argument("--smplx", type=int, default=5, help="subjects for the SMPL-X fixture path (0: skip)")
+    ap.add_argument("--scan-triangles", type=int, default=100_000)
+    ap.add_argument("--pose-scale", type=float, default=1.0)
+    ap.add_argument("--json", type=str, default=None)
+    args = ap.parse_args(argv)
+    import torch
+
+    torch.set_num_threads(2)
+    from .body import load_body_model
+
+    report = {}
+    anny = load_body_model("anny")
+    rows = [run_subject(anny, args.seed + i, args.scan_triangles, args.pose_scale) for i in range(args.n)]
+    report["anny"] = {"rows": rows, "summary": summarise(rows)}
+    print_table("anny", rows, report["anny"]["summary"])
+    if args.smplx > 0:
+        import sys
+
+        sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "tests"))
+        from smplx_fixture import make_smplx_file
+
+        path = make_smplx_file(Path(tempfile.mkdtemp()) / "SMPLX_NEUTRAL.npz")
+        smplx = load_body_model("smplx", path)
+        rows = [run_subject(smplx, args.seed + i, args.scan_triangles, args.pose_scale) for i in range(args.smplx)]
+        report["smplx_fixture"] = {"rows": rows, "summary": summarise(rows)}
+        print_table("smplx (fixture)", rows, report["smplx_fixture"]["summary"])
+    if args.json:
+        Path(args.json).write_text(json.dumps(report, indent=1, default=float))
+    return report
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,175 @@
+"""Automatic body fitting: raw scan mesh -> body shape, pose, orientation, translation.
+
+``fit_body(scan_vertices, scan_faces, body)`` returns a ``FitResult`` whose params live
+in the normalised scan frame (metres, Z up; ``result.frame.apply(raw)`` gives it).
+Non-people (cubes, planes, point clouds, several people) raise ``FitError``.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+import torch
+
+from ..body.base import BodyModel, Pose
+from ..lbs import matrix_to_rotvec
+from ..params import BodyParams
+from ..scan_checks import ScanFrame
+from .initialise import FitError, PreparedScan, hypotheses, prepare
+from .optimise import FitState, Objective, StageSettings
+from .quality import assess
+from .torch_body import TorchBody
+
+Progress = Callable[[float, str], None]
+_TORCH_BODIES: dict[int, TorchBody] = {}
+
+
+@dataclass
+class FitResult:
+    """params: BodyParams in the normalised scan frame; frame: raw -> normalised; score:
+    robust mean scan-to-body distance (cm) plus penalties (lower is better, < ~1.5 good);
+    warnings: what to check; timings: seconds per stage; details: per-part figures."""
+
+    params: BodyParams
+    frame: ScanFrame
+    score: float
+    warnings: list[str] = field(default_factory=list)
+    timings: dict[str, float] = field(default_factory=dict)
+    details: dict = field(default_factory=dict)
+
+
+def torch_body(body: BodyModel) -> TorchBody:
+    """Cached differentiable (float32) twin of ``body``."""
+    key = id(body)
+    if key not in _TORCH_BODIES:
+        _TORCH_BODIES[key] = TorchBody(body, dtype=torch.float32)
+    return _TORCH_BODIES[key]
+
+
+def state_to_params(body: BodyModel, state: FitState) -> BodyParams:
+    """Fold the global rotation/translation into the root bone's pose (Blender convention)."""
+    shape = np.asarray(state.shape, dtype=np.float64)
+    rest_root = body.rest_frames(shape)[int(np.flatnonzero(np.asarray(body.parents) < 0)[0])]
+    rr, head = rest_root[:3, :3], rest_root[:3, 3]
+    r = state.rotation()
+    rotations = state.rotations.copy()
+    root = int(np.flatnonzero(np.asarray(body.parents) < 0)[0])
+    rotations[root] = matrix_to_rotvec(rr.T @ r @ rr)
+    translation = r @ head + state.t - head
+    return BodyParams(body.name, shape, Pose(rotations, translation))
+
+
+def _landmark_targets(body, landmarks, frame: ScanFrame) -> dict[int, np.ndarray] | None:
+    if not landmarks:
+        return None
+    out = {}
+    for name, p in landmarks.items():
+        if name not in body.bone_names:
+            raise FitError(f"unknown landmark bone {name!r} for body model {body.name}")
+        out[body.bone_index(name)] = frame.apply(np.asarray(p, dtype=np.float64).reshape(1, 3))[0]
+    return out
+
+
+def _facing_override(facing) -> tuple[float, ...] | None:
+    """'auto' -> None (four facings square to the torso); else a direction the subject faces in the normalised frame
+    ('-Y' (default front), '+X', '+Y', '-X') or an angle in degrees about up."""
+    if facing in (None, "auto"):
+        return None
+    table = {"-Y": 0.0, "+X": 90.0, "+Y": 180.0, "-X": 270.0}
+    if isinstance(facing, str) and facing.upper() in table:
+        return (table[facing.upper()],)
+    try:
+        return (float(facing),)
+    except (TypeError, ValueError):
+        raise FitError(f"unknown facing {facing!r}: use auto, -Y, +X, +Y, -X or an angle in degrees") from None
+
+
+def _diverse(states: list[FitState], k: int) -> list[FitState]:
+    """The best state per facing (sorted), best k facings: keeps front and back contenders."""
+    seen, out = set(), []
+    for s in states:
+        key = s.name.split(",")[0]
+        if key not in seen:
+            seen.add(key)
+            out.append(s)
+    return out[:k]
+
+
+def fit_body(scan_vertices, scan_faces, body: BodyModel, *, units: str = "auto", up: str = "auto",
+             facing="auto", landmarks: dict | None = None, progress: Progress | None = None,
+             seed: int = 0) -> FitResult:
+    """Fit ``body`` to a raw scan (S, 3) / (T, 3). Returns a FitResult; raises FitError.
+
+    Runs torch single-threaded (the tensors are small: on 2 cores, 2 OpenMP threads were
+    ~8x slower than 1 here); the caller's thread count is restored afterwards."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        return _fit(scan_vertices, scan_faces, body, units, up, facing, landmarks, progress, seed)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _fit(scan_vertices, scan_faces, body, units, up, facing, landmarks, progress, seed) -> FitResult:
+    report = progress or (lambda f, m: None)
+    timings: dict[str, float] = {}
+    t0 = time.perf_counter()
+    report(0.0, "checking the scan")
+    scan: PreparedScan = prepare(scan_vertices, scan_faces, units, up, seed=seed)
+    timings["prepare"] = time.perf_counter() - t0
+    tb = torch_body(body)
+    lm = _landmark_targets(body, landmarks, scan.frame)
+    obj = Objective(tb, scan.points, scan.normals, partial=scan.partial, landmarks=lm, seed=seed)
+    b2s_w = 0.25 if scan.partial else 0.5
+
+    # 1. hypotheses: rigid alignment of every facing x arm start
+    t = time.perf_counter()
+    report(0.05, "trying start poses")
+    starts = []
+    for h in hypotheses(body, scan, facings=_facing_override(facing)):
+        s = FitState(h.rotation, np.zeros(3), h.translation, h.rotations, h.shape, h.name)
+        s = obj.run(s, StageSettings(iters=30, n_points=1500, sigma_cm=6.0, b2s_weight=b2s_w, b2s_gate_cm=8.0,
+                                     n_body=2500, lr=2.0))
+        s.energy = obj.evaluate(s, sigma_cm=4.0, n_points=1500)
+        starts.append(s)
+    starts.sort(key=lambda s: s.energy)
+    starts = _diverse(starts, 3)
+    timings["hypotheses"] = time.perf_counter() - t
+
+    # 2. torso + limb roots + shape on the best few
+    t = time.perf_counter()
+    report(0.35, "coarse fit")
+    coarse = []
+    for s in starts:
+        for sigma, gate in ((8.0, 12.0), (4.0, 6.0)):
+            s = obj.run(s, StageSettings(iters=30, n_points=3000, sigma_cm=sigma, bones=0, shape=True,
+                                         b2s_weight=0.0, b2s_gate_cm=gate, n_body=3000))
+        s.energy = obj.evaluate(s, sigma_cm=3.0, n_points=3000)
+        coarse.append(s)
+    coarse.sort(key=lambda s: s.energy)
+    best = coarse[0]
+    timings["coarse"] = time.perf_counter() - t
+
+    # 3. all body bones + shape, shrinking robust scale
+    t = time.perf_counter()
+    report(0.6, "fine fit")
+    for sigma, iters, n in ((3.0, 50, 6000), (1.5, 60, 10000), (1.0, 40, 12000)):
+        best = obj.run(best, StageSettings(iters=iters, n_points=n, sigma_cm=sigma, bones=1, shape=True,
+                                           lr=0.6 if sigma < 2 else 1.0, b2s_weight=b2s_w,
+                                           b2s_gate_cm=max(2.0 * sigma, 2.5), n_body=7000))
+    timings["fine"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    report(0.9, "checking the fit")
+    params = state_to_params(body, best)
+    score, warnings, details = assess(body, params, scan, best, coarse)
+    timings["assess"] = time.perf_counter() - t
+    timings["total"] = time.perf_counter() - t0
+    details["start"] = best.name
+    report(1.0, f"fitted (score {score:.2f})")
+    return FitResult(params, scan.frame, score, scan.notes + warnings, timings, details)
+
+
+__all__ = ["FitError", "FitResult", "fit_body", "state_to_params", "torch_body"]

@@ -1,0 +1,69 @@
+"""Fit quality: a score, warnings for likely failures, FitError for non-people."""
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from ..metrics import ClosestPointIndex
+from .initialise import FitError
+
+FAR_M = 0.08  # a scan point this far from the fitted body is unexplained
+POOR_SCORE_CM = 2.0
+REFUSE_SCORE_CM = 5.0
+
+
+def assess(body, params, scan, best, contenders) -> tuple[float, list[str], dict]:
+    """(score (cm), warnings, details) of a fitted body against the prepared scan.
+
+    score = mean of min(d, 10 cm) over scan samples (exact point-to-mesh, cm)
+            + 10 * the fraction of samples farther than 8 cm.
+    """
+    posed = body.pose(params.shape, params.pose).vertices
+    d, _, face = ClosestPointIndex(posed, body.faces).query(scan.points)
+    far = float(np.mean(d > FAR_M))
+    robust = float(np.mean(np.minimum(d, 0.10)) * 100.0)
+    score = robust + 10.0 * far
+    warnings: list[str] = []
+    details = {"robust_cm": robust, "far_fraction": far, "median_cm": float(np.median(d) * 100.0)}
+    if score > REFUSE_SCORE_CM or far > 0.3:
+        raise FitError(f"the scan does not look like one person: the best body fit leaves {100 * far:.0f}% "
+                       f"of it unexplained (mean distance {robust:.1f} cm)")
+    if score > POOR_SCORE_CM:
+        warnings.append(f"fit quality poor (score {score:.2f}): check facing / limbs")
+    if far > 0.08:
+        warnings.append(f"{100 * far:.0f}% of the scan is far from the body (loose clothing, props or a second person?)")
+    # per-part residual: scan points labelled by the part of the nearest body face's first vertex
+    part = body.vertex_part[body.faces[face, 0]]
+    per_part = {}
+    for k, label in enumerate(body.part_labels):
+        sel = part == k
+        if sel.sum() >= 30:
+            per_part[label] = float(np.mean(np.minimum(d[sel], 0.10)) * 100.0)
+    details["part_cm"] = per_part
+    bad = [p for p, v in per_part.items() if v > 3.0]
+    if bad:
+        warnings.append(f"poor fit at {', '.join(bad)}: check limbs")
+    # coverage: body vertices with scan nearby, per part (missing legs -> partial scan)
+    near, _ = cKDTree(scan.points).query(posed, k=1)
+    covered = near < 0.04
+    cover = {label: float(covered[body.vertex_part == k].mean()) for k, label in enumerate(body.part_labels)
+             if (body.vertex_part == k).any()}
+    details["coverage"] = cover
+    feet = [v for p, v in cover.items() if p.startswith("foot")]
+    if not scan.partial and feet and max(feet) < 0.2:
+        warnings.append("partial scan: the feet / lower legs are missing")
+    # facing ambiguity: a clearly different facing nearly as good after the coarse stage
+    ref = contenders[0]  # the coarse state the fine fit started from
+    alt = [c for c in contenders[1:] if _angle_between(c.rotation(), ref.rotation()) > 60]
+    details["facing_margin"] = (min(c.energy for c in alt) / max(ref.energy, 1e-9)) if alt else None
+    if alt and details["facing_margin"] < 1.15:
+        warnings.append("facing ambiguous: another facing fits almost as well; check the result or pass facing")
+    return score, warnings, details
+
+
+def _angle_between(a: np.ndarray, b: np.ndarray) -> float:
+    """Degrees between the bodies' forward directions (rotations (3, 3) of -Y) about up."""
+    fa, fb = a @ np.array([0.0, -1.0, 0.0]), b @ np.array([0.0, -1.0, 0.0])
+    fa[2] = fb[2] = 0.0
+    c = float(fa @ fb / max(np.linalg.norm(fa) * np.linalg.norm(fb), 1e-9))
+    return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))

@@ -1,0 +1,165 @@
+"""Automatic body fitting (shert_addon.core.fitting): differentiable body, fits of
+synthetic scans (rotated, rescaled, with a floor, partial) and refusals of non-people."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from shert_addon.core.body.base import Pose
+from shert_addon.core.fitting import FitError, fit_body
+from shert_addon.core.fitting.priors import joint_indices
+from shert_addon.core.fitting.torch_body import TorchBody
+from shert_addon.core.subjects import make_subject, random_params
+
+torch.set_num_threads(2)
+JOINT_TARGET_CM = 3.0
+
+
+@pytest.fixture(scope="module")
+def subject(anny_body):
+    return make_subject(anny_body, seed=2, scan_triangles=60_000)
+
+
+def _joint_error_cm(body, subject, result, raw_from_metric=lambda p: p, scale=1.0, joints=None) -> np.ndarray:
+    """(K,) cm between true posed joints (mapped like the scan) and the fitted ones (mapped back)."""
+    ji = joint_indices(body) if joints is None else joints
+    truth = raw_from_metric(body.pose(subject.params.shape, subject.params.pose).joints[ji])
+    fitted = result.frame.invert(body.pose(result.params.shape, result.params.pose).joints[ji])
+    return np.linalg.norm(truth - fitted, axis=1) * scale * 100.0
+
+
+def _random_pose(body, seed):
+    rng = np.random.default_rng(seed)
+    shape = body.default_shape() + (rng.uniform(-0.3, 0.3, len(body.shape_names)) if body.name == "anny"
+                                    else rng.normal(size=len(body.shape_names)))
+    return shape, Pose(rng.normal(scale=0.3, size=(body.n_bones, 3)), rng.normal(scale=0.5, size=3))
+
+
+@pytest.mark.parametrize("model", ["anny", "smplx"])
+def test_torch_body_matches_numpy(model, anny_body, smplx_body):
+    body = anny_body if model == "anny" else smplx_body
+    shape, pose = _random_pose(body, 3)
+    ref = body.pose(shape, pose)
+    tb = TorchBody(body, dtype=torch.float64)
+    v, world = tb.pose(torch.as_tensor(shape), torch.as_tensor(pose.rotations), torch.as_tensor(pose.translation))
+    assert np.abs(v.numpy() - ref.vertices).max() < 1e-5
+    assert np.abs(world.numpy()[:, :3, 3] - ref.joints).max() < 1e-5
+    sub = np.arange(0, body.n_vertices, 7)
+    vs, _ = tb.pose(torch.as_tensor(shape), torch.as_tensor(pose.rotations), torch.as_tensor(pose.translation), sub=sub)
+    assert np.abs(vs.numpy() - ref.vertices[sub]).max() < 1e-5
+    # gradients flow to shape and pose
+    s = torch.tensor(shape, requires_grad=True)
+    r = torch.tensor(pose.rotations, requires_grad=True)
+    tb.pose(s, r)[0].sum().backward()
+    assert torch.isfinite(s.grad).all() and s.grad.abs().sum() > 0 and r.grad.abs().sum() > 0
+
+
+def test_fit_known_pose(anny_body, subject):
+    res = fit_body(subject.scan.vertices, subject.scan.faces, anny_body)
+    err = _joint_error_cm(anny_body, subject, res)
+    assert err.mean() < JOINT_TARGET_CM, err
+    assert err.max() < 8.0, err
+    assert res.frame.units == "m" and res.frame.up == "Z"
+    assert res.score < 1.5 and not any("poor" in w for w in res.warnings), res.warnings
+    assert set(res.timings) >= {"prepare", "hypotheses", "coarse", "fine", "total"}
+    # params reproduce the body the fit found (root rotation + translation folded in)
+    assert res.params.body_model == "anny" and res.params.pose.rotations.shape == (anny_body.n_bones, 3)
+
+
+def test_fit_rotated_mm_scan(anny_body, subject):
+    rz = np.array([[-1.0, 0.0, 0.0], [0.0, -1.0, 0.0], [0.0, 0.0, 1.0]])  # now facing +Y
+    to_raw = lambda p: (p @ rz.T + np.array([0.3, -0.2, 0.1])) * 1000.0  # noqa: E731
+    res = fit_body(to_raw(subject.scan.vertices), subject.scan.faces, anny_body)
+    assert res.frame.units == "mm" and any("mm" in n for n in res.frame.notes)
+    err = _joint_error_cm(anny_body, subject, res, to_raw, scale=0.001)
+    assert err.mean() < JOINT_TARGET_CM, err
+    frames = anny_body.rest_frames(res.params.shape)
+    from shert_addon.core.lbs import rotvec_to_matrix
+
+    world = frames[0, :3, :3] @ rotvec_to_matrix(res.params.pose.rotations[0]) @ frames[0, :3, :3].T
+    assert (world @ np.array([0.0, -1.0, 0.0]))[1] > 0.9  # the fitted body faces +Y
+
+
+def _grid(n: int, size: float, z: float) -> tuple[np.ndarray, np.ndarray]:
+    """A flat square (size m) of 2 n^2 triangles at height z, normal +Z."""
+    u = np.linspace(-size / 2, size / 2, n + 1)
+    x, y = np.meshgrid(u, u, indexing="ij")
+    v = np.stack([x.ravel(), y.ravel(), np.full(x.size, z)], 1)
+    i = np.arange(n)[:, None] * (n + 1) + np.arange(n)[None]
+    a, b, c, d = i, i + n + 1, i + n + 2, i + 1
+    f = np.concatenate([np.stack([a, b, c], -1).reshape(-1, 3), np.stack([a, c, d], -1).reshape(-1, 3)])
+    return v, f
+
+
+def _cube(size: float) -> tuple[np.ndarray, np.ndarray]:
+    v = (np.array([[x, y, z] for x in (0, 1) for y in (0, 1) for z in (0, 1)], float) - 0.5) * size
+    f = np.array([[0, 1, 3], [0, 3, 2], [4, 6, 7], [4, 7, 5], [0, 4, 5], [0, 5, 1],
+                  [2, 3, 7], [2, 7, 6], [0, 2, 6], [0, 6, 4], [1, 5, 7], [1, 7, 3]])
+    return v, f
+
+
+@pytest.mark.parametrize("kind", ["cube", "plane", "points", "tiny"])
+def test_refuses_non_people(anny_body, kind):
+    if kind == "cube":
+        v, f = _cube(1.0)
+        match = "not look like one person"
+    elif kind == "plane":
+        v, f = _grid(20, 2.0, 0.0)
+        match = "flat plane"
+    elif kind == "points":
+        v, f = np.random.default_rng(0).normal(size=(500, 3)), np.zeros((0, 3), int)
+        match = "point cloud"
+    else:
+        v, f = _cube(0.05)
+        match = "units"
+    with pytest.raises(FitError, match=match) as info:
+        fit_body(v, f, anny_body)
+    assert "\n" not in str(info.value)
+
+
+def test_refuses_two_people(anny_body, subject):
+    v, f = subject.scan.vertices, subject.scan.faces
+    two_v = np.concatenate([v, v + np.array([1.0, 0.0, 0.0])])
+    two_f = np.concatenate([f, f + len(v)])
+    with pytest.raises(FitError, match="several people"):
+        fit_body(two_v, two_f, anny_body)
+
+
+def test_floor_plane_removed(anny_body, subject):
+    gv, gf = _grid(40, 3.0, subject.scan.vertices[:, 2].min() - 0.004)
+    v = np.concatenate([subject.scan.vertices, gv])
+    f = np.concatenate([subject.scan.faces, gf + len(subject.scan.vertices)])
+    res = fit_body(v, f, anny_body)
+    assert any("floor" in n for n in res.frame.notes), res.frame.notes
+    assert _joint_error_cm(anny_body, subject, res).mean() < JOINT_TARGET_CM
+
+
+def test_partial_upper_body(anny_body, subject):
+    v, f = subject.scan.vertices, subject.scan.faces
+    z = v[:, 2]
+    keep = (z[f] > z.min() + 0.5 * np.ptp(z)).all(axis=1)
+    used = np.unique(f[keep])
+    remap = np.full(len(v), -1)
+    remap[used] = np.arange(len(used))
+    res = fit_body(v[used], remap[f[keep]], anny_body)
+    assert any("partial scan" in w for w in res.warnings), res.warnings
+    upper = np.array([anny_body.bone_index(b) for b in ("neck01", "head", "upperarm01.L", "upperarm01.R",
+                                                       "lowerarm01.L", "lowerarm01.R", "spine01")])
+    err = _joint_error_cm(anny_body, subject, res, joints=upper)
+    assert err.mean() < 5.0, err
+
+
+def test_landmarks_checked(anny_body, subject):
+    with pytest.raises(FitError, match="unknown landmark"):
+        fit_body(subject.scan.vertices, subject.scan.faces, anny_body, landmarks={"nose_tip": np.zeros(3)})
+
+
+def test_landmarks_pull_joints(anny_body, subject):
+    truth = anny_body.pose(subject.params.shape, subject.params.pose).joints
+    names = ("wrist.L", "wrist.R")
+    lm = {n: truth[anny_body.bone_index(n)] for n in names}
+    res = fit_body(subject.scan.vertices, subject.scan.faces, anny_body, landmarks=lm)
+    fitted = anny_body.pose(res.params.shape, res.params.pose).joints
+    for n in names:
+        assert np.linalg.norm(fitted[anny_body.bone_index(n)] - lm[n]) < 0.03
