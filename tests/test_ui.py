@@ -154,6 +154,11 @@ def test_fit_then_register_through_the_operators(addon, anny_body, subject):
 
     scan = new_mesh_object("fit_scan", subject.scan.vertices, subject.scan.faces)
     scan.location = (2.0, 1.0, 0.0)  # anywhere in the scene
+    true = anny_body.pose(subject.params.shape, subject.params.pose).joints + [2.0, 1.0, 0.0]
+    for name in ("wrist.L", "wrist.R"):  # landmarks: empties named after bones
+        empty = bpy.data.objects.new(name, None)
+        empty.location = tuple(true[anny_body.bone_index(name)])
+        bpy.context.scene.collection.objects.link(empty)
     bpy.context.view_layer.update()
     for o in bpy.context.view_layer.objects:
         o.select_set(False)
@@ -163,12 +168,14 @@ def test_fit_then_register_through_the_operators(addon, anny_body, subject):
     rig = bpy.context.view_layer.objects.active
     assert rig.type == "ARMATURE" and "shert_fit_score" in rig and scan.select_get()
     # the fitted body's joints sit on the true joints, moved with the scan
-    true = anny_body.pose(subject.params.shape, subject.params.pose).joints + [2.0, 1.0, 0.0]
     world = np.array(rig.matrix_world)
     heads = np.array([np.array(rig.pose.bones[n].head) for n in anny_body.bone_names])
     fitted = heads @ world[:3, :3].T + world[:3, 3]
     ji = joint_indices(anny_body)
     assert np.median(np.linalg.norm(fitted[ji] - true[ji], axis=1)) < 0.03
+    for name in ("wrist.L", "wrist.R"):
+        j = anny_body.bone_index(name)
+        assert np.linalg.norm(fitted[j] - true[j]) < 0.03, name
     assert bpy.ops.shert.register_scan() == {"FINISHED"}
     res = bpy.context.view_layer.objects.active
     assert res.parent is rig and res.name == "fit_scan_shert"

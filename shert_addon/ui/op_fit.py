@@ -14,7 +14,7 @@ class FitCancelled(Exception):
 
 
 class SHERT_OT_fit_body(bpy.types.Operator):
-    """Fit the body model to the selected scan (shape, pose, orientation, units); the fitted body appears posed on the scan"""
+    """Fit the body model to the selected scan (shape, pose, orientation, units); the fitted body appears posed on the scan. Empties named after bones pin those joints"""
 
     bl_idname = "shert.fit_body"
     bl_label = "Fit Body to Scan"
@@ -38,6 +38,16 @@ class SHERT_OT_fit_body(bpy.types.Operator):
             self.report({"ERROR"}, "Set the SMPL-X folder in the add-on preferences first")
             return None
         return scans[0], rig, kind, folder, settings.gender
+
+    @staticmethod
+    def _landmarks(context, kind, folder, gender) -> dict | None:
+        """Empties named after the body's bones pin those joints (world positions)."""
+        from .. import bodies
+
+        names = set(bodies.get_body(kind, folder, gender).bone_names)
+        marks = {o.name: tuple(o.matrix_world.translation) for o in context.scene.objects
+                 if o.type == "EMPTY" and o.name in names}
+        return marks or None
 
     def _finish(self, context, scan, fit_call):
         from ..blender.result import remove_objects
@@ -65,8 +75,10 @@ class SHERT_OT_fit_body(bpy.types.Operator):
         scan, rig, kind, folder, gender = inputs
         progress = Progress(context, "SHERT fit")
         try:
+            landmarks = self._landmarks(context, kind, folder, gender)
             return self._finish(context, scan, lambda: scene_ops.fit_objects(
-                scan, rig, kind, folder, gender, progress=progress, collection=context.collection))
+                scan, rig, kind, folder, gender, landmarks=landmarks, progress=progress,
+                collection=context.collection))
         finally:
             progress.end()
 
@@ -81,6 +93,7 @@ class SHERT_OT_fit_body(bpy.types.Operator):
         from ..blender.mesh import mesh_arrays
 
         self._data = mesh_arrays(scan, world=True)
+        self._marks = self._landmarks(context, *inputs[2:])
         self._cancel = threading.Event()
         self._state = {"fraction": 0.0, "message": "starting"}
         self._thread = threading.Thread(target=self._work, daemon=True)
@@ -105,7 +118,8 @@ class SHERT_OT_fit_body(bpy.types.Operator):
 
         try:
             body = bodies.get_body(kind, folder, gender)
-            self._state["result"] = fit_body(self._data["vertices"], self._data["faces"], body, progress=progress)
+            self._state["result"] = fit_body(self._data["vertices"], self._data["faces"], body,
+                                             landmarks=self._marks, progress=progress)
         except BaseException as exc:  # noqa: BLE001 - handed back to the main thread
             self._state["error"] = exc
 
