@@ -6,7 +6,6 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass
 
-import bpy
 import numpy as np
 
 from . import bodies

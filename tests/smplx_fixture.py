@@ -7,9 +7,6 @@ from pathlib import Path
 
 import numpy as np
 
-TEMPLATE_OBJ = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "smplx_template_ccby" / "human_neutral.obj"
-
-
 def find_template_obj() -> Path:
     for base in (Path(__file__).resolve().parents[1], Path.cwd()):
         for up in (base, *base.parents):

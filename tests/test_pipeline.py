@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from shert_addon.core import lbs, metrics
+from shert_addon.core import metrics
 from shert_addon.core.body import Pose
 from shert_addon.core.params import BodyParams
 from shert_addon.core.pipeline import Registrar, RegistrationError, RegistrationSettings

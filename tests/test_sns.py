@@ -3,7 +3,6 @@ import numpy as np
 import pytest
 
 from shert_addon.core import sns
-from shert_addon.core.mesh_ops import vertex_normals
 
 
 @pytest.fixture(scope="module")

@@ -1,8 +1,7 @@
 import numpy as np
-import pytest
 
 from shert_addon.core.mesh_ops import unique_edges
-from shert_addon.core.subdivision import subdivide, subdivide_once, subdivide_skin_weights
+from shert_addon.core.subdivision import subdivide, subdivide_skin_weights
 from shert_addon.core.subtemplate import build_subtemplate
 from smplx_fixture import find_template_obj, read_obj
 

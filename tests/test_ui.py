@@ -1,5 +1,4 @@
 """The artist's workflow through the operators (add-on registered in the bpy module)."""
-from pathlib import Path
 
 import bpy
 import numpy as np
@@ -124,7 +123,7 @@ def test_register_errors_say_what_to_fix(addon):
     bpy.context.view_layer.objects.active = None
     with pytest.raises(RuntimeError, match="Add Body"):
         bpy.ops.shert.register_scan()
-    rig = add_body()
+    add_body()
     with pytest.raises(RuntimeError, match="Select exactly one scan"):
         bpy.ops.shert.register_scan()
     assert "UNDO" in bpy.types.SHERT_OT_register_scan.bl_options

@@ -17,7 +17,6 @@ What is exported (all float32 / int32, metres, Z up, facing -Y):
 """
 from __future__ import annotations
 
-import os
 import sys
 from pathlib import Path
 

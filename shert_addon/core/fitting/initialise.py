@@ -225,7 +225,6 @@ def hypotheses(body, scan: PreparedScan, facings=None, arms=None) -> list[Hypoth
         base = torso_axis_deg(scan)
         facings = tuple((base + k * 90.0) % 360.0 for k in range(4))
     shape = initial_shape(body, scan)
-    rest = body.rest_vertices(shape)
     out = []
     arms = ARM_ELEVATIONS_DEG if arms is None else {a: ARM_ELEVATIONS_DEG[a] for a in arms}
     for arm, elevation in arms.items():
