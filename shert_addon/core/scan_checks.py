@@ -10,7 +10,7 @@ import numpy as np
 
 UNIT_SCALES = {"m": 1.0, "cm": 0.01, "mm": 0.001}
 HUMAN_HEIGHT_M = (0.4, 2.6)  # plausible extents of a (possibly partial) human scan in metres
-Y_UP_TO_Z_UP = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])
+Y_UP_TO_Z_UP = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])  # (x, y, z) -> (x, -z, y)
 
 
 class ScanError(ValueError):

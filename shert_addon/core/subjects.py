@@ -11,7 +11,7 @@ from .body.base import BodyModel, Pose
 from .mesh_ops import vertex_normals
 from .params import BodyParams
 from .subdivision import subdivide
-from .synthetic import Scan, clothing_displacement, virtual_scan, voxel_size_for_triangles
+from .synthetic import Scan, laplacian_smooth, clothing_displacement, virtual_scan, voxel_size_for_triangles
 from . import lbs
 
 # bones moved by random poses (anny names; SMPL-X names map below), with max angles in radians
@@ -65,15 +65,10 @@ SKIN_PARTS = ("head", "face", "hand.L", "hand.R")  # bare skin: no clothing disp
 def _clothed_weight(body: BodyModel, sub) -> np.ndarray:
     """(N,) 0 on bare skin (head, hands), 1 on clothes, smoothed over a few rings."""
     from .subtemplate import _subdivide_parts
-    from .mesh_ops import vertex_adjacency
 
     part = _subdivide_parts(sub, body.vertex_part)
     skin = np.isin(part, [body.part_labels.index(p) for p in SKIN_PARTS if p in body.part_labels])
-    w = (~skin).astype(np.float64)
-    adjacency = vertex_adjacency(sub.faces, sub.n_vertices)
-    degree = np.maximum(np.asarray(adjacency.sum(axis=1)).ravel(), 1)
-    for _ in range(6):
-        w = 0.5 * w + 0.5 * (adjacency @ w) / degree
+    w = laplacian_smooth((~skin).astype(np.float64), sub.faces, sub.n_vertices, iterations=6)
     return np.where(skin, 0.0, w)
 
 

@@ -176,12 +176,12 @@ def clothing_displacement(vertices: np.ndarray, faces: np.ndarray, seed: int = 0
     for c, w, h in zip(centres, widths, heights):  # loop over bumps; vectorised over vertices
         bumps += h * np.exp(-0.5 * ((v - c) ** 2).sum(axis=1) / w ** 2)
     d = 0.6 * folds + np.minimum(bumps, 1.0)
-    d = _laplacian_smooth(d, faces, len(v), smooth_iterations)
+    d = laplacian_smooth(d, faces, len(v), smooth_iterations)
     d -= d.min()
     return amplitude * d / max(d.max(), 1e-12)
 
 
-def _laplacian_smooth(values: np.ndarray, faces: np.ndarray, n: int, iterations: int,
+def laplacian_smooth(values: np.ndarray, faces: np.ndarray, n: int, iterations: int,
                       step: float = 0.5) -> np.ndarray:
     """(N,) values after ``iterations`` explicit uniform-Laplacian smoothing steps."""
     if iterations <= 0:

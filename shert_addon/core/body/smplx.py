@@ -19,11 +19,11 @@ from pathlib import Path
 import numpy as np
 
 from .. import lbs
+from ..scan_checks import Y_UP_TO_Z_UP
 from .base import BodyModel, BodyModelError, Pose, orthonormal_frames
 
 EYEBALL_START = 9383
 SMPLX_VERTEX_COUNT = 10475
-Y_UP_TO_Z_UP = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])  # (x, y, z) -> (x, -z, y)
 
 JOINT_NAMES = [
     "pelvis", "left_hip", "right_hip", "spine1", "left_knee", "right_knee", "spine2",
