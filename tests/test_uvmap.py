@@ -333,3 +333,21 @@ def test_sub_smplx_300k_faces_rasterise_fast(smplx_body):
           f"map+pad {t2 - t1:.2f}s, resample {t3 - t2:.2f}s")
     assert t1 - t0 < 10.0
     assert np.median(np.linalg.norm(out - v, axis=1)) < 2e-4
+
+
+def test_large_rasterisations_are_cached_on_disk(anny_subtemplate, tmp_path, monkeypatch):
+    from shert_addon.core import uvmap
+
+    monkeypatch.setenv("SHERT_CACHE_DIR", str(tmp_path))
+    uvmap.clear_raster_cache()
+    fresh = uvmap.UVRaster.from_uvs(anny_subtemplate.corner_uvs, 256)
+    files = list(tmp_path.glob("uvraster_*_256.npz"))
+    assert len(files) == 1
+    uvmap.clear_raster_cache()  # forget the in-memory copy: the next one comes from disk
+    cached = uvmap.UVRaster.from_uvs(anny_subtemplate.corner_uvs, 256)
+    np.testing.assert_array_equal(cached.face_id, fresh.face_id)
+    np.testing.assert_array_equal(cached.barycentrics, fresh.barycentrics)
+    files[0].write_bytes(b"broken")  # a corrupt entry is rebuilt
+    uvmap.clear_raster_cache()
+    np.testing.assert_array_equal(uvmap.UVRaster.from_uvs(anny_subtemplate.corner_uvs, 256).face_id, fresh.face_id)
+    uvmap.clear_raster_cache()

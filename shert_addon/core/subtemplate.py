@@ -3,25 +3,19 @@ skinning weights, UVs and part labels carried over. Cached on disk."""
 from __future__ import annotations
 
 import hashlib
-import os
 from dataclasses import dataclass, field
 from functools import cached_property
-from pathlib import Path
 
 import numpy as np
 import scipy.sparse as sp
 
 from .body.base import BodyModel, Pose, PosedBody
+from .cache import cache_dir, load_arrays, save_arrays
 from . import lbs
 from .mesh_ops import uniform_laplacian, unique_edges, vertex_adjacency, vertex_normals
 from .subdivision import Subdivision, subdivide, subdivide_skin_weights
 
 CACHE_VERSION = 2
-
-
-def cache_dir() -> Path:
-    """Where derived data is cached: $SHERT_CACHE_DIR, else ~/.cache/shert."""
-    return Path(os.environ.get("SHERT_CACHE_DIR", Path.home() / ".cache" / "shert"))
 
 
 @dataclass
@@ -108,29 +102,20 @@ def _subdivide_parts(sub: Subdivision, part: np.ndarray) -> np.ndarray:
 def build_subtemplate(body: BodyModel, levels: int = 2, use_cache: bool = True) -> SubTemplate:
     """Subdivide ``body`` ``levels`` times (cached under ``cache_dir()``)."""
     path = cache_dir() / f"subtemplate_{_key(body, levels)}.npz"
-    if use_cache and path.exists():
-        try:
-            z = np.load(path)
-            interp = sp.csr_matrix((z["data"], z["indices"], z["indptr"]), shape=tuple(z["shape"]))
-            sub = Subdivision(z["faces"], z["uvs"], interp, levels)
-            return SubTemplate(body, sub, z["skin_indices"], z["skin_weights"], z["vertex_part"], z["edges"],
-                               z["face_edges"])
-        except Exception:  # a corrupt cache entry is rebuilt
-            pass
+    z = load_arrays(path) if use_cache else None
+    if z is not None:
+        interp = sp.csr_matrix((z["data"], z["indices"], z["indptr"]), shape=tuple(z["shape"]))
+        sub = Subdivision(z["faces"], z["uvs"], interp, levels)
+        return SubTemplate(body, sub, z["skin_indices"], z["skin_weights"], z["vertex_part"], z["edges"],
+                           z["face_edges"])
     sub = subdivide(body.faces, body.n_vertices, body.corner_uvs, levels)
     skin_i, skin_w = subdivide_skin_weights(sub, body.skin_indices, body.skin_weights, body.n_bones)
     part = _subdivide_parts(sub, body.vertex_part)
     edges, face_edges = unique_edges(sub.faces)
     result = SubTemplate(body, sub, skin_i, skin_w, part, edges.astype(np.int32), face_edges.astype(np.int32))
     if use_cache:
-        try:
-            path.parent.mkdir(parents=True, exist_ok=True)
-            tmp = path.with_name(path.stem + f".{os.getpid()}.tmp.npz")
-            m = sub.interpolation
-            np.savez(tmp, faces=sub.faces, uvs=sub.corner_uvs, data=m.data, indices=m.indices, indptr=m.indptr,
-                     shape=np.asarray(m.shape), skin_indices=skin_i, skin_weights=skin_w, vertex_part=part,
-                     edges=result.edges, face_edges=result.face_edges)
-            os.replace(tmp, path)
-        except OSError:
-            pass  # caching is best effort (read-only home, full disk)
+        m = sub.interpolation
+        save_arrays(path, faces=sub.faces, uvs=sub.corner_uvs, data=m.data, indices=m.indices, indptr=m.indptr,
+                    shape=np.asarray(m.shape), skin_indices=skin_i, skin_weights=skin_w, vertex_part=part,
+                    edges=result.edges, face_edges=result.face_edges)
     return result

@@ -22,6 +22,7 @@ from collections import OrderedDict
 import numpy as np
 from scipy import ndimage
 
+from .cache import cache_dir, load_arrays, save_arrays
 from .mesh_ops import face_components
 
 _CHUNK = 1 << 21          # candidate texels processed per vectorised chunk
@@ -152,6 +153,9 @@ def _digest(array: np.ndarray) -> tuple:
     return a.dtype.str, a.shape, hashlib.blake2b(a.tobytes(), digest_size=16).hexdigest()
 
 
+_DISK_CACHE_MIN_FACES = 50_000  # small layouts rasterise faster than they load
+
+
 class UVRaster:
     """One rasterisation of a UV layout, reused by every map of that layout.
 
@@ -181,13 +185,22 @@ class UVRaster:
 
     @classmethod
     def from_uvs(cls, corner_uvs: np.ndarray, resolution: int, use_cache: bool = True) -> "UVRaster":
-        """Rasterise ``corner_uvs`` (M, 3, 2) at ``resolution``; memoised on (UV bytes, R)."""
+        """Rasterise ``corner_uvs`` (M, 3, 2) at ``resolution``; memoised on (UV bytes, R) in
+        memory and, for large layouts, on disk under ``cache.cache_dir()``."""
         uvs = np.asarray(corner_uvs, dtype=np.float64)
         key = (_digest(uvs), int(resolution))
         if use_cache and key in _RASTER_CACHE:
             _RASTER_CACHE.move_to_end(key)
             return _RASTER_CACHE[key]
-        raster = cls(*rasterize_face_ids(uvs, resolution))
+        path = cache_dir() / f"uvraster_{key[0][2]}_{int(resolution)}.npz"
+        on_disk = use_cache and len(uvs) >= _DISK_CACHE_MIN_FACES
+        z = load_arrays(path) if on_disk else None
+        if z is not None:
+            raster = cls(z["face_id"], z["barycentrics"])
+        else:
+            raster = cls(*rasterize_face_ids(uvs, resolution))
+            if on_disk:
+                save_arrays(path, face_id=raster.face_id, barycentrics=raster.barycentrics)
         if use_cache:
             _RASTER_CACHE[key] = raster
             while len(_RASTER_CACHE) > _CACHE_SIZE:

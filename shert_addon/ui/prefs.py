@@ -1,6 +1,8 @@
 """Add-on preferences: where the user's own SMPL-X model files are."""
 from __future__ import annotations
 
+import importlib.util
+
 import bpy
 from bpy.props import StringProperty
 
@@ -17,12 +19,11 @@ class SHERT_AP_preferences(bpy.types.AddonPreferences):
     def draw(self, context):
         layout = self.layout
         layout.prop(self, "smplx_folder")
-        try:
-            import torch  # noqa: F401
-            layout.label(text=f"PyTorch {torch.__version__} found: learned features available", icon="CHECKMARK")
-        except ImportError:
+        if importlib.util.find_spec("torch") is not None:  # no import: torch takes seconds to load
+            layout.label(text="PyTorch found: Fit Body to Scan is available", icon="CHECKMARK")
+        else:
             layout.label(text="PyTorch not installed: registration works; see the README for the one-step "
-                         "install that enables learned completion and body fitting", icon="INFO")
+                         "install that enables Fit Body to Scan", icon="INFO")
 
 
 CLASSES = (SHERT_AP_preferences,)
