@@ -104,6 +104,14 @@ def test_register_operator_makes_a_rigged_textured_result(addon, anny_body, anny
         np.testing.assert_allclose(mesh_arrays(lod, world=False)["vertices"], rest[: len(lod.data.vertices)], atol=1e-6)
         assert lod.parent is rig and lod.data.uv_layers.active is not None
 
+    # Export Result writes the rigged result (its round trip is tests/test_export.py)
+    bpy.context.view_layer.objects.active = res
+    assert bpy.ops.shert.export_result(filepath=str(tmp_path / "result.glb")) == {"FINISHED"}
+    assert (tmp_path / "result.glb").stat().st_size > 1_000_000
+    bpy.context.view_layer.objects.active = rig
+    with pytest.raises(RuntimeError, match="registered SHERT result"):
+        bpy.ops.shert.make_lods()
+
 
 def test_failed_register_leaves_the_scene_as_it_was(addon, subject):
     rig = add_body()  # default shape, rest pose: moved far from the scan

@@ -144,12 +144,3 @@ def unskin_vertices(posed: np.ndarray, skin_indices: np.ndarray, skin_weights: n
     a = blended[:, :, :3]
     b = posed.astype(np.float64) - blended[:, :, 3]
     return np.linalg.solve(a, b[..., None])[..., 0]
-
-
-def skin_directions(directions: np.ndarray, skin_indices: np.ndarray, skin_weights: np.ndarray,
-                    transforms: np.ndarray, inverse: bool = False) -> np.ndarray:
-    """Map (N, 3) direction vectors by the blended linear parts (or their inverses)."""
-    a = blended_transforms(skin_indices, skin_weights, transforms)[:, :, :3]
-    d = directions.astype(np.float64)
-    out = np.linalg.solve(a, d[..., None])[..., 0] if inverse else np.einsum("nij,nj->ni", a, d)
-    return out

@@ -13,7 +13,8 @@ import numpy as np
 
 from . import lbs
 from .completion import ClassicalCompleter, CompletionInput, CompletionSettings, Completer
-from .mesh_ops import face_areas, vertex_normals
+from .metrics import hole_fraction
+from .mesh_ops import vertex_normals
 from .params import BodyParams
 from .sns import MeshTarget, SNSSettings, SNSTemplate, run_sns
 from .subtemplate import SubTemplate
@@ -69,12 +70,6 @@ class RegistrationResult:
         return rasterize_vertex_mask(self.hole_mask, self.faces, raster)
 
 
-def area_hole_fraction(vertices: np.ndarray, faces: np.ndarray, hole_mask: np.ndarray) -> float:
-    """Share of surface area on faces touching a hole vertex."""
-    area = face_areas(vertices, faces)
-    return float(area[hole_mask[faces].any(axis=1)].sum() / max(area.sum(), 1e-30))
-
-
 class Registrar:
     """Registers scans to one sub-template; keeps per-template precomputation between scans."""
 
@@ -117,7 +112,7 @@ class Registrar:
                       height=height, template=self._sns_template)
         timings["sns_s"] = time.perf_counter() - t
         hole = sns.hole_mask
-        fraction = area_hole_fraction(posed.vertices, st.faces, hole)
+        fraction = hole_fraction(hole, posed.vertices, st.faces)
         if fraction > self.settings.max_hole_fraction:
             raise RegistrationError(
                 f"the scan covers only {100 * (1 - fraction):.0f}% of the body surface (holes {100 * fraction:.0f}% > "

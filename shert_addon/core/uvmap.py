@@ -287,17 +287,6 @@ def dilate_mask(mask: np.ndarray, n_pixels: float) -> np.ndarray:
     return ndimage.distance_transform_edt(~mask) <= n_pixels
 
 
-def erode_mask(mask: np.ndarray, n_pixels: float) -> np.ndarray:
-    """(H, W) bool mask shrunk: keeps texels farther than ``n_pixels`` from any empty texel.
-
-    Texels outside the image count as covered (the border does not erode).
-    """
-    mask = np.asarray(mask, dtype=bool)
-    if mask.all():
-        return mask.copy()
-    return ndimage.distance_transform_edt(mask) > n_pixels
-
-
 # ----------------------------------------------------------------------------
 # lookups
 # ----------------------------------------------------------------------------

@@ -66,3 +66,16 @@ def require_body(operator, context):
     if rig is None:
         operator.report({"ERROR"}, "Make a SHERT body armature active first (Add Body)")
     return rig
+
+
+def run_reported(operator, work) -> set:
+    """Run ``work()`` (returns the success message): an INFO report and {'FINISHED'}, or the
+    error's one-line message as an ERROR report and {'CANCELLED'} for bad input (ValueError /
+    OSError: our error types)."""
+    try:
+        message = work()
+    except (ValueError, OSError) as exc:
+        operator.report({"ERROR"}, str(exc))
+        return {"CANCELLED"}
+    operator.report({"INFO"}, message)
+    return {"FINISHED"}

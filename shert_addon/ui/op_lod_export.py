@@ -5,10 +5,16 @@ import bpy
 from bpy.props import EnumProperty, StringProperty
 from bpy_extras.io_utils import ExportHelper
 
+from .common import run_reported
 
-def _result(context):
+
+def _result(operator, context):
+    """The active registered result (bound to its armature), or None after reporting."""
     obj = context.active_object
-    return obj if obj is not None and obj.get("shert_result") else None
+    if obj is None or not obj.get("shert_result") or obj.parent is None:
+        operator.report({"ERROR"}, "Make a registered SHERT result active first")
+        return None
+    return obj
 
 
 class SHERT_OT_make_lods(bpy.types.Operator):
@@ -21,17 +27,15 @@ class SHERT_OT_make_lods(bpy.types.Operator):
     def execute(self, context):
         from .. import scene_ops
 
-        obj = _result(context)
+        obj = _result(self, context)
         if obj is None:
-            self.report({"ERROR"}, "Make a registered SHERT result active first")
             return {"CANCELLED"}
-        try:
+
+        def make():
             made = scene_ops.make_lods(obj)
-        except (ValueError, OSError) as exc:
-            self.report({"ERROR"}, str(exc))
-            return {"CANCELLED"}
-        self.report({"INFO"}, "Made " + ", ".join(f"{o.name} ({len(o.data.vertices)} vertices)" for o in made))
-        return {"FINISHED"}
+            return "Made " + ", ".join(f"{o.name} ({len(o.data.vertices)} vertices)" for o in made)
+
+        return run_reported(self, make)
 
 
 class SHERT_OT_export_result(bpy.types.Operator, ExportHelper):
@@ -49,18 +53,16 @@ class SHERT_OT_export_result(bpy.types.Operator, ExportHelper):
 
         from ..blender.io import export_objects
 
-        obj = _result(context)
-        if obj is None or obj.parent is None:
-            self.report({"ERROR"}, "Make a registered SHERT result active first")
+        obj = _result(self, context)
+        if obj is None:
             return {"CANCELLED"}
         path = Path(bpy.path.abspath(self.filepath)).with_suffix(".fbx" if self.file_format == "FBX" else ".glb")
-        try:
+
+        def export():
             export_objects([obj.parent, obj], path)
-        except (ValueError, OSError) as exc:
-            self.report({"ERROR"}, str(exc))
-            return {"CANCELLED"}
-        self.report({"INFO"}, f"Exported {path.name}")
-        return {"FINISHED"}
+            return f"Exported {path.name}"
+
+        return run_reported(self, export)
 
 
 CLASSES = (SHERT_OT_make_lods, SHERT_OT_export_result)

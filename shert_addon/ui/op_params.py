@@ -5,7 +5,7 @@ import bpy
 from bpy.props import StringProperty
 from bpy_extras.io_utils import ExportHelper, ImportHelper
 
-from .common import require_body
+from .common import require_body, run_reported
 
 
 class SHERT_OT_load_body_params(bpy.types.Operator, ImportHelper):
@@ -23,14 +23,12 @@ class SHERT_OT_load_body_params(bpy.types.Operator, ImportHelper):
         rig = require_body(self, context)
         if rig is None:
             return {"CANCELLED"}
-        try:
-            params = load_body_params(self.filepath, bodies.body_of_rig(rig))
-            scene_ops.apply_params(rig, params)
-        except (ValueError, OSError) as exc:
-            self.report({"ERROR"}, str(exc))
-            return {"CANCELLED"}
-        self.report({"INFO"}, f"Loaded {bpy.path.basename(self.filepath)} onto {rig.name}")
-        return {"FINISHED"}
+
+        def load():
+            scene_ops.apply_params(rig, load_body_params(self.filepath, bodies.body_of_rig(rig)))
+            return f"Loaded {bpy.path.basename(self.filepath)} onto {rig.name}"
+
+        return run_reported(self, load)
 
 
 class SHERT_OT_save_body_params(bpy.types.Operator, ExportHelper):
@@ -48,13 +46,12 @@ class SHERT_OT_save_body_params(bpy.types.Operator, ExportHelper):
         rig = require_body(self, context)
         if rig is None:
             return {"CANCELLED"}
-        try:
+
+        def save():
             save_body_params(self.filepath, scene_ops.rig_params(rig), bodies.body_of_rig(rig))
-        except (ValueError, OSError) as exc:
-            self.report({"ERROR"}, str(exc))
-            return {"CANCELLED"}
-        self.report({"INFO"}, f"Saved {bpy.path.basename(self.filepath)}")
-        return {"FINISHED"}
+            return f"Saved {bpy.path.basename(self.filepath)}"
+
+        return run_reported(self, save)
 
 
 CLASSES = (SHERT_OT_load_body_params, SHERT_OT_save_body_params)
