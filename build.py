@@ -28,7 +28,8 @@ WHEELS = ["embreex==4.4.0.post1", "scipy==1.17.1"]
 PLATFORM = "linux-x64"
 # Blender 4.2+ needs glibc 2.28, and both pinned releases only publish manylinux_2_28 wheels.
 PIP_PLATFORMS = ["manylinux_2_28_x86_64", "manylinux_2_17_x86_64", "manylinux2014_x86_64"]
-EXCLUDE = shutil.ignore_patterns("__pycache__", "*.pyc", "tests")
+# devkit (virtual scanner, demo, benchmarks) is development tooling: the add-on never imports it.
+EXCLUDE = shutil.ignore_patterns("__pycache__", "*.pyc", "tests", "devkit")
 
 
 def cached_wheel(req: str) -> Path | None:

@@ -65,8 +65,22 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _devkit():
+    """The development tooling (demo, walkthrough, bench): in the source checkout, not in
+    the extension zip."""
+    import importlib.util
+
+    if importlib.util.find_spec(f"{__package__}.devkit") is None:
+        raise ValueError("demo, walkthrough and bench need the source checkout (shert_addon/devkit is not "
+                         "part of the installed extension): run them from a clone, see the README")
+    from . import devkit
+    from .devkit import bench, demo  # noqa: F401
+
+    return devkit
+
+
 def _settings(args):
-    from .core.pipeline import RegistrationSettings
+    from .services.settings import RegistrationSettings
 
     s = RegistrationSettings()
     for flag, attr in (("query_range", "query_range_rel"), ("t_angle", "t_angle"), ("t_area", "t_area"),
@@ -83,23 +97,27 @@ def _settings(args):
 
 def run(argv: list[str]) -> int:
     args = build_parser().parse_args(argv)
-    from . import workflows
-
     t = time.perf_counter()
     try:
-        if args.command == "demo":
-            report = workflows.demo(args.out, seed=args.seed, scan_triangles=args.scan_triangles, fit=not args.no_fit)
-        elif args.command == "register":
-            report = workflows.register_file(args.scan, args.out, args.body, args.smplx_model, args.body_params,
+        if args.command in ("register", "fit"):
+            from .services import files
+
+            if args.command == "register":
+                report = files.register_file(args.scan, args.out, args.body, args.smplx_model, args.body_params,
                                              args.report, _settings(args), args.units, args.up, args.overwrite,
                                              fit_mode=args.fit, facing=args.facing, landmarks=args.landmarks)
-        elif args.command == "fit":
-            report = workflows.fit_file(args.scan, args.out, args.body, args.smplx_model, args.units, args.up,
+            else:
+                report = files.fit_file(args.scan, args.out, args.body, args.smplx_model, args.units, args.up,
                                         args.facing, args.landmarks, args.overwrite)
-        elif args.command == "walkthrough":
-            report = workflows.walkthrough(args.out, seed=args.seed)
         else:
-            report = workflows.bench(args.json, scan_triangles=args.scan_triangles)
+            devkit = _devkit()
+            if args.command == "demo":
+                report = devkit.demo.demo(args.out, seed=args.seed, scan_triangles=args.scan_triangles,
+                                          fit=not args.no_fit)
+            elif args.command == "walkthrough":
+                report = devkit.demo.walkthrough(args.out, seed=args.seed)
+            else:
+                report = devkit.bench.bench(args.json, scan_triangles=args.scan_triangles)
     except (ValueError, OSError) as exc:  # our error types are ValueErrors with one-line messages
         print(f"shert: error: {exc}", file=sys.stderr)
         return EXIT_ERROR

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from shert_addon.core.params import save_body_params
-from shert_addon.core.subjects import make_subject
+from shert_addon.devkit.subjects import make_subject
 
 ROOT = Path(__file__).resolve().parents[1]
 

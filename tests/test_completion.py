@@ -1,9 +1,8 @@
 import numpy as np
 import pytest
 
-from shert_addon.core.completion import (ClassicalCompleter, CompletionInput, CompletionSettings, dilate_mask,
-                                         part_mask, smooth_fill)
-from shert_addon.core.mesh_ops import uniform_laplacian, vertex_adjacency, vertex_normals
+from shert_addon.core.completion import ClassicalCompleter, CompletionInput, CompletionSettings, part_mask, smooth_fill
+from shert_addon.core.mesh_ops import dilate_vertex_mask, uniform_laplacian, vertex_adjacency, vertex_normals
 
 
 @pytest.fixture(scope="module")
@@ -58,9 +57,9 @@ def test_part_replacement_gives_template_on_hands(anny_subtemplate, anny_body, s
     hands = part_mask(anny_subtemplate.vertex_part, anny_body.part_labels, ("hands",))
     assert hands.sum() > 1000
     np.testing.assert_array_equal(d[hands], 0.0)
-    far = ~dilate_mask(hands, anny_subtemplate.adjacency, 3)
+    far = ~dilate_vertex_mask(hands, anny_subtemplate.adjacency, 3)
     np.testing.assert_allclose(d[far], 0.01)
-    band = dilate_mask(hands, anny_subtemplate.adjacency, 3) & ~hands
+    band = dilate_vertex_mask(hands, anny_subtemplate.adjacency, 3) & ~hands
     assert np.all((d[band] > 0) & (d[band] < 0.01))  # a smooth transition, not a step
     with pytest.raises(ValueError, match="unknown part"):
         part_mask(anny_subtemplate.vertex_part, anny_body.part_labels, ("tail",))
@@ -72,8 +71,8 @@ def test_dilation_grows_by_rings():
     adj = vertex_adjacency(faces, 6)
     m = np.zeros(6, bool)
     m[0] = True
-    assert dilate_mask(m, adj, 1).sum() == 3  # 0 touches 1 and 2
-    assert dilate_mask(m, adj, 0).sum() == 1
+    assert dilate_vertex_mask(m, adj, 1).sum() == 3  # 0 touches 1 and 2
+    assert dilate_vertex_mask(m, adj, 0).sum() == 1
 
 
 def test_isolated_free_component_is_zero():

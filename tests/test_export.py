@@ -6,8 +6,8 @@ import pytest
 
 from shert_addon.blender.io import export_objects, reset_scene
 from shert_addon.blender.mesh import mesh_arrays
-from shert_addon.core.subjects import make_subject
-from shert_addon.workflows import register_scene
+from shert_addon.devkit.subjects import make_subject
+from shert_addon.devkit.demo import register_scene
 
 
 @pytest.fixture(scope="module")

@@ -154,6 +154,7 @@ def test_zip_layout(zip_path):
     assert {"blender_manifest.toml", "__init__.py", "LICENSE", "assets/anny_body.npz",
             "core/body/anny.py"} <= names
     assert not any("__pycache__" in n or n.endswith(".pyc") or n.startswith("tests/") for n in names)
+    assert "services/scene.py" in names and not any(n.startswith("devkit/") for n in names)  # tooling left out
     assert manifest["id"] == "shert" and manifest["version"] == "0.1.0" and manifest["type"] == "add-on"
     assert len(manifest["tagline"]) <= 64 and manifest["platforms"] == ["linux-x64"]
     assert set(manifest["permissions"]) == {"files"}

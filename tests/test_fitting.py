@@ -10,7 +10,7 @@ from shert_addon.core.body.base import Pose
 from shert_addon.core.fitting import FitError, fit_body
 from shert_addon.core.fitting.priors import joint_indices
 from shert_addon.core.fitting.torch_body import TorchBody
-from shert_addon.core.subjects import make_subject
+from shert_addon.devkit.subjects import make_subject
 
 torch.set_num_threads(2)
 JOINT_TARGET_CM = 3.0

@@ -6,7 +6,8 @@ from shert_addon.core import metrics
 from shert_addon.core.body import Pose
 from shert_addon.core.params import BodyParams
 from shert_addon.core.pipeline import Registrar, RegistrationError, RegistrationSettings
-from shert_addon.core.subjects import make_subject
+from shert_addon.core.targets import MeshTarget
+from shert_addon.devkit.subjects import make_subject
 
 
 @pytest.fixture(scope="module")
@@ -16,7 +17,7 @@ def subject(anny_body):
 
 @pytest.fixture(scope="module")
 def result(anny_subtemplate, subject):
-    return Registrar(anny_subtemplate).register(subject.scan.vertices, subject.scan.faces, subject.params)
+    return Registrar(anny_subtemplate).register(MeshTarget(subject.scan.vertices, subject.scan.faces), subject.params)
 
 
 def test_scan_is_its_own_topology(subject, anny_subtemplate):
@@ -61,14 +62,14 @@ def test_misaligned_body_is_refused(anny_subtemplate, subject):
     shifted = BodyParams(subject.params.body_model, subject.params.shape,
                          Pose(subject.params.pose.rotations, subject.params.pose.translation + [0.6, 0.0, 0.0]))
     with pytest.raises(RegistrationError, match="covers only"):
-        Registrar(anny_subtemplate).register(subject.scan.vertices, subject.scan.faces, shifted)
+        Registrar(anny_subtemplate).register(MeshTarget(subject.scan.vertices, subject.scan.faces), shifted)
 
 
 def test_settings_change_the_outcome(anny_subtemplate, subject, result):
     strict = RegistrationSettings()
     strict.sns.t_angle = 0.15  # cull any triangle turned more than ~9 degrees: far more holes
     strict.max_hole_fraction = 1.0
-    r = Registrar(anny_subtemplate, strict).register(subject.scan.vertices, subject.scan.faces, subject.params)
+    r = Registrar(anny_subtemplate, strict).register(MeshTarget(subject.scan.vertices, subject.scan.faces), subject.params)
     assert r.hole_fraction > result.hole_fraction
 
 
@@ -81,14 +82,14 @@ def test_hole_mask_in_uv(result):
 
 def test_smplx_path_registers_a_synthetic_scan(smplx_body):
     """The whole pipeline on the self-made SMPL-X-format model (paper topology)."""
-    from shert_addon.core.subjects import random_params
+    from shert_addon.devkit.subjects import random_params
     from shert_addon.core.subtemplate import build_subtemplate
 
     st = build_subtemplate(smplx_body)
     assert (st.n_vertices, len(st.faces)) == (149_921, 299_712)
     params = random_params(smplx_body, seed=2, pose_scale=0.5)
     subject = make_subject(smplx_body, seed=2, scan_triangles=100_000, params=params)
-    r = Registrar(st).register(subject.scan.vertices, subject.scan.faces, subject.params)
+    r = Registrar(st).register(MeshTarget(subject.scan.vertices, subject.scan.faces), subject.params)
     m = metrics.registration_metrics(r.posed_vertices, st.faces, subject.gt_vertices, subject.gt_faces, r.hole_mask,
                                      n_points=20_000)
     assert m["chamfer_cm_outside_holes"] < 0.5

@@ -2,23 +2,24 @@
 import numpy as np
 import pytest
 
-from shert_addon.core import sns
+from shert_addon.core import sns, targets
+from shert_addon.devkit.sns_bench import uv_sphere
 
 
 @pytest.fixture(scope="module")
 def template():
     """Unit UV sphere (30 rings x 60 segments) with exact radial normals."""
-    P, F = sns.uv_sphere(30, 60)
+    P, F = uv_sphere(30, 60)
     return P, P.copy(), F
 
 
 def sphere_target(radius, flip=False, keep=None, oriented=True):
-    V, F = sns.uv_sphere(200, 400, radius)
+    V, F = uv_sphere(200, 400, radius)
     if keep is not None:
         F = F[keep(V[F].mean(axis=1))]
     if flip:
         F = F[:, ::-1]
-    return sns.MeshTarget(V, F, oriented=oriented)
+    return targets.MeshTarget(V, F, oriented=oriented)
 
 
 def settings(**kw):
@@ -34,7 +35,7 @@ def run(target, P, N, F, **kw):
 # ------------------------------------------------------------------ mesh targets
 
 def test_cast_single_triangle():
-    tgt = sns.MeshTarget(np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0]]), np.array([[0, 1, 2]]))
+    tgt = targets.MeshTarget(np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0]]), np.array([[0, 1, 2]]))
     o = np.array([[0.2, 0.2, 1.0], [0.2, 0.2, -2.0], [2.0, 2.0, 1.0]])
     d = np.array([[0, 0, -1.0], [0, 0, 1.0], [0, 0, -1.0]])
     t, face, n = tgt.cast(o, d)
@@ -112,7 +113,7 @@ def test_normal_agreement_picks_correct_side():
     quad = np.array([[-1, -1, 0], [1, -1, 0], [1, 1, 0], [-1, 1, 0]], float)
     up = np.array([[0, 1, 2], [0, 2, 3]])
     V = np.concatenate([quad + [0, 0, -0.03], quad + [0, 0, 0.02]])
-    tgt = sns.MeshTarget(V, np.concatenate([up, up[:, ::-1] + 4]))
+    tgt = targets.MeshTarget(V, np.concatenate([up, up[:, ::-1] + 4]))
     P = np.array([[0.1, 0.2, 0.0], [-0.3, 0.1, 0.0]])
     N = np.tile([0.0, 0.0, 1.0], (2, 1))
     _, d, valid = sns.sample_along_normals(tgt, P, N, 0.1, normal_agreement=0.0)
@@ -130,7 +131,7 @@ def sphere_sdf(radius):
 @pytest.mark.parametrize("radius", [1.05, 0.95])
 def test_implicit_callable(template, radius):
     P, N, _ = template
-    _, d, valid = sns.sample_along_normals(sns.ImplicitTarget(sphere_sdf(radius), step=0.01),
+    _, d, valid = sns.sample_along_normals(targets.ImplicitTarget(sphere_sdf(radius), step=0.01),
                                            P, N, 0.1)
     assert valid.all()
     assert np.abs(d - (radius - 1.0)).max() < 1e-4  # linear along radial rays
@@ -140,7 +141,7 @@ def test_sdf_grid_trilinear_exact_for_linear():
     h = 0.1
     g = np.stack(np.meshgrid(*[np.arange(12) * h - 0.5] * 3, indexing="ij"), -1)
     f = lambda x: x[..., 0] + 2 * x[..., 1] - 3 * x[..., 2] + 0.5
-    grid = sns.SDFGrid(f(g), origin=[-0.5, -0.5, -0.5], spacing=h)
+    grid = targets.SDFGrid(f(g), origin=[-0.5, -0.5, -0.5], spacing=h)
     q = np.random.default_rng(1).uniform(-0.5, 0.5, (200, 3))
     assert np.allclose(grid(q), f(q), atol=1e-5)
 
@@ -150,8 +151,8 @@ def test_implicit_grid(template):
     h = 0.02
     ax = np.arange(-1.3, 1.3 + h / 2, h)
     g = np.stack(np.meshgrid(ax, ax, ax, indexing="ij"), -1)
-    grid = sns.SDFGrid(np.linalg.norm(g, axis=-1) - 1.05, origin=[ax[0]] * 3, spacing=h)
-    tgt = sns.ImplicitTarget(grid)
+    grid = targets.SDFGrid(np.linalg.norm(g, axis=-1) - 1.05, origin=[ax[0]] * 3, spacing=h)
+    tgt = targets.ImplicitTarget(grid)
     assert tgt._step(0.1) == h
     res = sns.run_sns(tgt, P, N, P, N, F, settings())
     assert res.vertex_valid.all()
@@ -162,17 +163,17 @@ def test_implicit_without_sign_change(template):
     """Unsigned distance: no crossing, fall back to the sample of smallest |f|."""
     P, N, _ = template
     step = 0.01
-    tgt = sns.ImplicitTarget(lambda x: np.abs(np.linalg.norm(x, axis=1) - 1.05), step=step)
+    tgt = targets.ImplicitTarget(lambda x: np.abs(np.linalg.norm(x, axis=1) - 1.05), step=step)
     _, d, valid = sns.sample_along_normals(tgt, P, N, 0.1, normal_agreement=None)
     assert valid.all() and np.abs(d - 0.05).max() <= step / 2 + 1e-6
-    _, _, valid = sns.sample_along_normals(sns.ImplicitTarget(sphere_sdf(1.5), step=step),
+    _, _, valid = sns.sample_along_normals(targets.ImplicitTarget(sphere_sdf(1.5), step=step),
                                            P, N, 0.1)
     assert not valid.any()
 
 
 def test_implicit_normal_agreement(template):
     P, N, _ = template
-    inside_out = sns.ImplicitTarget(lambda x: 1.05 - np.linalg.norm(x, axis=1), step=0.01)
+    inside_out = targets.ImplicitTarget(lambda x: 1.05 - np.linalg.norm(x, axis=1), step=0.01)
     _, _, valid = sns.sample_along_normals(inside_out, P, N, 0.1, normal_agreement=0.0)
     assert not valid.any()
 

@@ -3,7 +3,8 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
-from shert_addon.core import mesh_ops, synthetic
+from shert_addon.core import mesh_ops
+from shert_addon.devkit import synthetic
 
 SMALL_TRIANGLES = 80_000  # fast test setting (~1 s per scan on 2 cores)
 

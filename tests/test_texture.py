@@ -8,7 +8,8 @@ import pytest
 from shert_addon.core import uvmap
 from shert_addon.core.metrics import closest_points
 from shert_addon.core.pipeline import Registrar
-from shert_addon.core.subjects import make_subject
+from shert_addon.core.targets import MeshTarget
+from shert_addon.devkit.subjects import make_subject
 from shert_addon.core.texture import NEUTRAL_SKIN, inpaint, transfer_texture
 
 RES = 1024
@@ -32,7 +33,7 @@ def barycentric(points, tri):
 def case(anny_body, anny_subtemplate):
     subject = make_subject(anny_body, seed=3, scan_triangles=120_000)
     scan = subject.scan
-    result = Registrar(anny_subtemplate).register(scan.vertices, scan.faces, subject.params)
+    result = Registrar(anny_subtemplate).register(MeshTarget(scan.vertices, scan.faces), subject.params)
     st = anny_subtemplate
     _, point, face = timed("exact closest scan points of the result's vertices", closest_points,
                            result.posed_vertices, scan.vertices, scan.faces)
@@ -170,7 +171,7 @@ def test_rim_of_the_known_region_is_eroded(case):
     _, eroded = transfer_texture(*args, scan_vertex_colors=scan.colors, resolution=256, rim_texels=1.5)
     assert not (eroded & ~raw).any() and eroded.sum() < raw.sum()
     covered = uvmap.UVRaster.from_uvs(case["uvs"], 256).mask
-    rim = uvmap.dilate_mask(covered & ~raw, 1.5)
+    rim = uvmap.dilate_pixel_mask(covered & ~raw, 1.5)
     assert not (eroded & rim).any()
     assert (eroded == (raw & ~rim)).all()  # island borders themselves do not erode
 
@@ -328,7 +329,14 @@ def test_apply_texture_and_textured_scan_file(blender, case, image_scan, tmp_pat
     from shert_addon.blender import io as bio
     from shert_addon.blender.material import make_texture_material
     from shert_addon.blender.mesh import new_mesh_object
-    from shert_addon.texturing import apply_texture, result_texture, scan_arrays_of
+    from shert_addon.core.scan import ScanData
+    from shert_addon.core.texture import texture_from_scan
+    from shert_addon.services.texturing import apply_texture, scan_arrays_of
+
+    def result_texture(result, scan_dict, resolution):
+        st = result.subtemplate
+        return texture_from_scan(result.posed_vertices, st.faces, st.corner_uvs, ScanData.from_arrays(scan_dict),
+                                 resolution)
 
     r = case["result"]
     # an image-textured scan object: arrays read back with its texture
@@ -345,19 +353,19 @@ def test_apply_texture_and_textured_scan_file(blender, case, image_scan, tmp_pat
     assert "texture_image" not in bio.import_mesh_file(path)  # default behaviour unchanged
 
     res_obj = new_mesh_object("res", r.posed_vertices, case["faces"], case["uvs"])
-    img = timed("apply_texture 512 (image scan)", apply_texture, res_obj, r, scan, 512)
+    want, _, source = timed("texture_from_scan 512 (image scan)", result_texture, r, scan, 512)
+    img = apply_texture(res_obj, want, source)
     assert res_obj["shert_texture_source"] == "image" and tuple(img.size) == (512, 512) and img.packed_file
-    want, _, _ = result_texture(r, scan, 512)
     np.testing.assert_allclose(image_array(img)[..., :3], want, atol=1 / 255 + 1e-6)
     # the file's scan (own vertex order, file axes undone) gives the same texture
     from_file, _, _ = result_texture(r, data, 512)
     assert np.abs(from_file - want).mean() < 0.005
 
     bare = dict(vertices=image_scan["vertices"], faces=image_scan["faces"], vertex_colors=None, corner_uvs=None)
-    img = apply_texture(res_obj, r, bare, 128)
+    img = apply_texture(res_obj, *result_texture(r, bare, 128)[::2])
     assert res_obj["shert_texture_source"] == "none"
     np.testing.assert_allclose(image_array(img)[..., :3], np.broadcast_to(NEUTRAL_SKIN, (128, 128, 3)),
                                atol=1 / 255)
     coloured = dict(bare, vertex_colors=case["scan"].colors)
-    apply_texture(res_obj, r, coloured, 128)
+    apply_texture(res_obj, *result_texture(r, coloured, 128)[::2])
     assert res_obj["shert_texture_source"] == "vertex_colors"

@@ -9,7 +9,7 @@ from shert_addon.blender.io import reset_scene
 from shert_addon.blender.mesh import mesh_arrays, new_mesh_object, set_vertex_colors
 from shert_addon.core import lbs
 from shert_addon.core.body import Pose
-from shert_addon.core.subjects import make_subject
+from shert_addon.devkit.subjects import make_subject
 
 
 @pytest.fixture(scope="module")
@@ -61,7 +61,7 @@ def test_add_body_and_shape_sliders(addon, anny_body):
 
 
 def test_register_operator_makes_a_rigged_textured_result(addon, anny_body, anny_subtemplate, subject, tmp_path):
-    from shert_addon import scene_ops
+    from shert_addon.services import scene as scene_ops
 
     rig = add_body()
     scene_ops.apply_params(rig, subject.params)
@@ -140,7 +140,7 @@ def test_register_errors_say_what_to_fix(addon):
 def test_params_round_trip_through_operators(addon, anny_body, tmp_path):
     rig = add_body()
     rng = np.random.default_rng(1)
-    from shert_addon import scene_ops
+    from shert_addon.services import scene as scene_ops
     from shert_addon.core.params import BodyParams
 
     params = BodyParams("anny", rng.uniform(0.2, 0.8, 6), Pose(rng.normal(scale=0.2, size=(104, 3)), np.zeros(3)))

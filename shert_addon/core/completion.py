@@ -17,7 +17,7 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 from scipy.sparse.csgraph import connected_components
 
-from .mesh_ops import uniform_laplacian, vertex_adjacency
+from .mesh_ops import dilate_vertex_mask, uniform_laplacian, vertex_adjacency
 
 REPLACEABLE_PARTS = {"face": ("face",), "hands": ("hand.L", "hand.R"), "feet": ("foot.L", "foot.R")}
 
@@ -68,14 +68,6 @@ class Completer(Protocol):
         """(N,) completed displacement; known vertices keep theirs unless replaced."""
 
 
-def dilate_mask(mask: np.ndarray, adjacency: sp.csr_matrix, rings: int) -> np.ndarray:
-    """Grow a (N,) bool vertex mask by ``rings`` edge rings."""
-    out = mask.copy()
-    for _ in range(rings):
-        out = out | (adjacency @ out.astype(np.float32) > 0)
-    return out
-
-
 def part_mask(vertex_part: np.ndarray, part_labels: list[str], replace: tuple[str, ...]) -> np.ndarray:
     """(N,) True on the vertices of the parts named in ``replace``."""
     ids = [part_labels.index(p) for group in replace for p in REPLACEABLE_PARTS.get(group, (group,)) if p in part_labels]
@@ -122,12 +114,12 @@ class ClassicalCompleter:
         if s.method not in ("biharmonic", "harmonic"):
             raise ValueError(f"unknown completion method {s.method!r}: use 'biharmonic' or 'harmonic'")
         lap, adj = data.operators()
-        known = data.known & ~dilate_mask(~data.known, adj, s.dilate_rings)
+        known = data.known & ~dilate_vertex_mask(~data.known, adj, s.dilate_rings)
         values = np.where(known, data.displacement, 0.0)
         if s.replace:
             parts = part_mask(data.vertex_part, data.part_labels, tuple(s.replace))
             # the part itself is the template (d = 0); a band around it blends freely
-            band = dilate_mask(parts, adj, s.blend_rings) & ~parts
+            band = dilate_vertex_mask(parts, adj, s.blend_rings) & ~parts
             known = (known & ~band) | parts
             values = np.where(parts, 0.0, values)
         return smooth_fill(lap, values, known, 2 if s.method == "biharmonic" else 1)

@@ -120,3 +120,11 @@ def triangle_quality(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarra
                     (a**2 + b**2 - c**2) / np.maximum(2 * a * b, 1e-30)], axis=1)
     min_angle = np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))).min(axis=1)
     return g, min_angle
+
+
+def dilate_vertex_mask(mask: np.ndarray, adjacency: sp.csr_matrix, rings: int) -> np.ndarray:
+    """(N,) bool vertex mask grown by ``rings`` edge rings over the (N, N) vertex adjacency."""
+    out = np.asarray(mask, bool).copy()
+    for _ in range(rings):
+        out = out | (adjacency @ out.astype(np.float32) > 0)
+    return out

@@ -1,7 +1,9 @@
 """The registration pipeline: posed sub-template -> SNS -> completion -> result.
 
-One function, ``register``, used by the command line, the Blender operators and
-batch workers alike. Inputs and outputs are arrays (metres, Z up).
+One function, ``Registrar.register``, used by the command line, the Blender operators
+and batch workers alike. The target surface and the completer are injected objects
+(``targets.Target``: a mesh, an SDF grid, a callable SDF; ``completion.Completer``).
+Inputs and outputs are arrays (metres, Z up).
 """
 from __future__ import annotations
 
@@ -16,8 +18,9 @@ from .completion import ClassicalCompleter, CompletionInput, CompletionSettings,
 from .metrics import hole_fraction
 from .mesh_ops import vertex_normals
 from .params import BodyParams
-from .sns import MeshTarget, SNSSettings, SNSTemplate, run_sns
+from .sns import SNSSettings, SNSTemplate, run_sns
 from .subtemplate import SubTemplate
+from .targets import Target
 
 Progress = Callable[[float, str], None]
 
@@ -71,7 +74,9 @@ class RegistrationResult:
 
 
 class Registrar:
-    """Registers scans to one sub-template; keeps per-template precomputation between scans."""
+    """Registers targets to one sub-template; keeps per-template precomputation between
+    targets. ``completer`` fills SNS holes (default: the classical fill of
+    ``settings.completion``); each ``register`` call takes its target."""
 
     def __init__(self, subtemplate: SubTemplate, settings: RegistrationSettings | None = None,
                  completer: Completer | None = None):
@@ -86,9 +91,10 @@ class Registrar:
         star = st.pose(shape, st.body.star_pose(shape)).vertices
         return star, vertex_normals(star, st.faces)
 
-    def register(self, scan_vertices: np.ndarray, scan_faces: np.ndarray, params: BodyParams,
-                 progress: Progress | None = None) -> RegistrationResult:
-        """Register a scan (metres, Z up, aligned with the posed body ``params``)."""
+    def register(self, target: Target, params: BodyParams, progress: Progress | None = None
+                 ) -> RegistrationResult:
+        """Register ``target`` (a ``targets.Target`` in metres, Z up, aligned with the body
+        posed by ``params``; e.g. ``MeshTarget(V, F)`` or ``ScanData.target``)."""
         report = progress or (lambda f, m: None)
         t_start = time.perf_counter()
         timings: dict[str, float] = {}
@@ -106,7 +112,6 @@ class Registrar:
 
         report(0.2, "SNS: casting rays onto the scan")
         t = time.perf_counter()
-        target = MeshTarget(scan_vertices, scan_faces)
         height = float(np.ptp(posed.rest_vertices[:, 2]))
         sns = run_sns(target, posed.vertices, normals, faces=st.faces, settings=self.settings.sns,
                       height=height, template=self._sns_template)

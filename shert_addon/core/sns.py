@@ -14,198 +14,16 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
-from typing import Callable, Optional, Union
+from typing import Optional
 
 import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components
 
 from .mesh_ops import face_components, unique_edges, vertex_mask_from_faces
+from .targets import Target, nearest_along_normals
 
 _F32 = np.float32
-
-
-# --------------------------------------------------------------------------- targets
-
-class MeshTarget:
-    """Triangle-mesh target with one Embree BVH, built (and committed) once.
-
-    vertices (V, 3) metres, faces (T, 3) int.  ``oriented`` says whether face
-    winding is consistent (CCW seen from outside); if False, normal agreement
-    tests use |cos|.
-    """
-
-    def __init__(self, vertices: np.ndarray, faces: np.ndarray, oriented: bool = True):
-        from embreex import rtcore_scene as rtcs
-        from embreex.mesh_construction import TriangleMesh
-
-        t0 = time.perf_counter()
-        self.vertices = np.ascontiguousarray(vertices, dtype=_F32)
-        self.faces = np.ascontiguousarray(faces, dtype=np.int32)
-        self.oriented = oriented
-        self._scene = rtcs.EmbreeScene()
-        self._mesh = TriangleMesh(self._scene, self.vertices, self.faces)
-        # Embree commits lazily on the first query: force it so build time is honest.
-        self._scene.run(np.zeros((1, 3), _F32), np.array([[0, 0, 1]], _F32),
-                        dists=np.zeros(1, _F32), output=1)
-        self.build_time = time.perf_counter() - t0
-
-    def cast(self, origins: np.ndarray, dirs: np.ndarray,
-             max_dist: Optional[Union[float, np.ndarray]] = None):
-        """Nearest hits of K rays in one batched call.
-
-        origins, dirs (K, 3) (dirs unit); max_dist scalar or (K,) limits the
-        search (much faster for misses).  Returns t (K,) float32 (inf on miss),
-        face (K,) int32 (-1 on miss), unit geometric hit normal (K, 3) float32
-        (outward for CCW faces, zero on miss).
-        """
-        o = np.ascontiguousarray(origins, dtype=_F32)
-        d = np.ascontiguousarray(dirs, dtype=_F32)
-        kw = {}
-        if max_dist is not None:
-            kw["dists"] = np.array(np.broadcast_to(
-                np.asarray(max_dist, _F32), (len(o),)))
-        res = self._scene.run(o, d, output=1, **kw)
-        face = res["primID"]
-        hit = face >= 0
-        t = np.where(hit, res["tfar"], np.inf).astype(_F32, copy=False)
-        ng = res["Ng"]
-        ng /= np.maximum(np.sqrt(np.einsum("ij,ij->i", ng, ng)), 1e-30)[:, None]
-        return t, face, ng
-
-    def cast_pair(self, points: np.ndarray, normals: np.ndarray, query_range: float):
-        """First hit along +n and -n of each point, within query_range.
-
-        Returns t (2, N) unsigned distances (inf = none; row 0: +n, row 1: -n)
-        and unit hit normals (2, N, 3).
-        """
-        n = len(points)
-        o = np.concatenate([points, points]).astype(_F32, copy=False)
-        nf = np.asarray(normals, dtype=_F32)
-        d = np.concatenate([nf, -nf])
-        t, _, ng = self.cast(o, d, max_dist=query_range)
-        return t.reshape(2, n), ng.reshape(2, n, 3)
-
-
-class SDFGrid:
-    """Signed distance sampled on a regular grid, trilinearly interpolated.
-
-    values (X, Y, Z) (negative inside, each size >= 2), origin (3,) = position
-    of values[0,0,0], spacing float (metres).  Queries outside the grid are
-    clamped to its border.
-    """
-
-    def __init__(self, values: np.ndarray, origin, spacing: float):
-        self.values = np.ascontiguousarray(values, dtype=_F32)
-        self.origin = np.asarray(origin, dtype=np.float64).reshape(3)
-        self.spacing = float(spacing)
-        self._flat = self.values.ravel()
-        self._shape = np.array(self.values.shape)
-
-    def __call__(self, points: np.ndarray) -> np.ndarray:
-        """(K,) interpolated SDF at points (K, 3)."""
-        g = (np.asarray(points, np.float64) - self.origin) / self.spacing
-        g = np.clip(g, 0.0, self._shape - 1.0)
-        i0 = np.minimum(np.floor(g).astype(np.int64), self._shape - 2)
-        f = (g - i0).astype(_F32)
-        stride_x, stride_y = self._shape[1] * self._shape[2], self._shape[2]
-        base = i0[:, 0] * stride_x + i0[:, 1] * stride_y + i0[:, 2]
-        fx, fy, fz = f[:, 0], f[:, 1], f[:, 2]
-        out = np.zeros(len(g), _F32)
-        for dx in (0, 1):
-            wx = fx if dx else 1 - fx
-            for dy in (0, 1):
-                wxy = wx * (fy if dy else 1 - fy)
-                for dz in (0, 1):
-                    w = wxy * (fz if dz else 1 - fz)
-                    out += w * self._flat[base + dx * stride_x + dy * stride_y + dz]
-        return out
-
-
-class ImplicitTarget:
-    """Implicit target: constant-step ray marching of a signed distance.
-
-    sdf: callable f(points (K, 3)) -> (K,) signed distance (negative inside) or
-    an SDFGrid.  step (metres): marching step; None -> grid spacing for an
-    SDFGrid, else query_range / 50.  chunk: max points evaluated per batch.
-    """
-
-    oriented = True
-
-    def __init__(self, sdf: Union[Callable, SDFGrid], step: Optional[float] = None,
-                 chunk: int = 2_000_000):
-        self.sdf = sdf
-        self.step = step
-        self.chunk = int(chunk)
-
-    def _step(self, query_range: float) -> float:
-        if self.step is not None:
-            return float(self.step)
-        if isinstance(self.sdf, SDFGrid):
-            return self.sdf.spacing
-        return query_range / 50.0
-
-    def _march(self, points, normals, ts):
-        """SDF values (N, S) at points + ts[None, :, None] * normals, chunked."""
-        n, s = len(points), len(ts)
-        out = np.empty((n, s), _F32)
-        rows = max(1, self.chunk // s)
-        for a in range(0, n, rows):
-            b = min(n, a + rows)
-            q = points[a:b, None, :] + ts[None, :, None] * normals[a:b, None, :]
-            out[a:b] = np.asarray(self.sdf(q.reshape(-1, 3)), _F32).reshape(b - a, s)
-        return out
-
-    def _gradient(self, x: np.ndarray, h: float) -> np.ndarray:
-        """(K, 3) unit SDF gradient by central differences of half-width h."""
-        off = np.concatenate([np.eye(3), -np.eye(3)]) * h
-        f = np.asarray(self.sdf((x[:, None, :] + off[None]).reshape(-1, 3)), np.float64)
-        f = f.reshape(len(x), 6)
-        g = f[:, :3] - f[:, 3:]
-        return (g / np.maximum(np.linalg.norm(g, axis=1, keepdims=True), 1e-30)).astype(_F32)
-
-    def cast_pair(self, points: np.ndarray, normals: np.ndarray, query_range: float):
-        """Nearest zero crossing along +n and -n within query_range.
-
-        Returns t (2, N) unsigned distances (inf = none) and unit hit normals
-        (2, N, 3) (SDF gradient).  Crossings are refined linearly between the
-        bracketing samples; without a crossing the sample of smallest |sdf| is
-        taken only if |sdf| < step.
-        """
-        step = self._step(query_range)
-        k = max(1, int(np.floor(query_range / step + 1e-6)))
-        ts = (np.arange(-k, k + 1) * step).astype(_F32)
-        p = np.asarray(points, _F32)
-        nrm = np.asarray(normals, _F32)
-        f = self._march(p, nrm, ts)
-        t = np.stack([_first_crossing(f[:, k:], step), _first_crossing(f[:, k::-1], step)])
-        t[t > query_range] = np.inf
-        ng = np.zeros((2,) + p.shape, _F32)
-        for side, sign in ((0, 1.0), (1, -1.0)):
-            ok = np.isfinite(t[side])
-            x = p[ok] + (sign * t[side, ok])[:, None] * nrm[ok]
-            ng[side, ok] = self._gradient(x, 0.5 * step)
-        return t, ng
-
-
-def _first_crossing(f: np.ndarray, step: float) -> np.ndarray:
-    """Distance of the first sign change along rows of samples f (N, S) taken
-    at 0, step, 2 step, ... (linear refinement); fallback: argmin |f| if
-    |f| < step; inf otherwise.  (N,) float32."""
-    neg = f < 0
-    change = neg[:, :-1] != neg[:, 1:]
-    has = change.any(axis=1)
-    j = change.argmax(axis=1)
-    rows = np.arange(len(f))
-    fa, fb = f[rows, j], f[rows, j + 1]
-    frac = fa / np.where(fa != fb, fa - fb, 1.0)
-    t = (j + np.clip(frac, 0.0, 1.0)) * step
-    jm = np.abs(f).argmin(axis=1)
-    near = np.abs(f[rows, jm]) < step
-    return np.where(has, t, np.where(near, jm * step, np.inf)).astype(_F32)
-
-
-Target = Union[MeshTarget, ImplicitTarget]
 
 
 # --------------------------------------------------------------------------- sampling
@@ -213,43 +31,15 @@ Target = Union[MeshTarget, ImplicitTarget]
 def sample_along_normals(target: Target, P: np.ndarray, NP: np.ndarray, query_range: float,
                          normal_agreement: Optional[float] = 0.0,
                          cast_mask: Optional[np.ndarray] = None):
-    """Move each vertex along its normal to the nearest acceptable target hit.
+    """Move each vertex along its normal to the nearest acceptable target hit
+    (``targets.nearest_along_normals``; by default hits must face the template normal's way).
 
     P, NP (N, 3) template vertices and unit normals; query_range metres.
-    A hit is acceptable if within query_range and (unless normal_agreement is
-    None) cos(hit normal, template normal) >= normal_agreement (|cos| for
-    unoriented targets).  cast_mask (N,) bool: False -> not cast, invalid.
     Returns positions (N, 3) = P + d * NP, d (N,) float32 metres (0 where
     invalid), valid (N,) bool.
     """
-    P = np.asarray(P)
-    NP = np.asarray(NP)
-    idx = None
-    if cast_mask is not None:
-        idx = np.flatnonzero(cast_mask)
-        t, ng = target.cast_pair(P[idx], NP[idx], query_range)
-        nsub = NP[idx]
-    else:
-        t, ng = target.cast_pair(P, NP, query_range)
-        nsub = NP
-    ok = np.isfinite(t) & (t <= query_range)
-    if normal_agreement is not None:
-        cos = np.einsum("snk,nk->sn", ng, nsub.astype(_F32, copy=False))
-        if not getattr(target, "oriented", True):
-            cos = np.abs(cos)
-        ok &= cos >= normal_agreement
-    t = np.where(ok, t, np.inf)
-    use_neg = t[1] < t[0]
-    dsub = np.where(use_neg, -t[1], t[0])
-    vsub = np.isfinite(dsub)
-    dsub = np.where(vsub, dsub, 0.0).astype(_F32)
-    if idx is None:
-        d, valid = dsub, vsub
-    else:
-        d = np.zeros(len(P), _F32)
-        valid = np.zeros(len(P), bool)
-        d[idx], valid[idx] = dsub, vsub
-    return displace(P, NP, d), d, valid
+    hits = nearest_along_normals(target, P, NP, query_range, normal_agreement, cast_mask)
+    return displace(P, NP, hits.distance), hits.distance, hits.valid
 
 
 def displace(V: np.ndarray, N: np.ndarray, d: np.ndarray) -> np.ndarray:
@@ -567,74 +357,3 @@ def _resolve_template(template, P, NP, S, NS, F) -> SNSTemplate:
     if template.posed_vertices is None:
         raise ValueError("template has no posed vertices")
     return template
-
-
-# --------------------------------------------------------------------------- benchmark
-
-def uv_sphere(n_rings: int, n_segments: int, radius: float = 1.0):
-    """UV sphere with single pole vertices: vertices ((n_rings-1)*n_segments+2, 3),
-    faces (2*n_segments*(n_rings-1), 3) CCW outward."""
-    th = np.linspace(0, np.pi, n_rings + 1)[1:-1]
-    ph = np.linspace(0, 2 * np.pi, n_segments, endpoint=False)
-    st, ct = np.sin(th)[:, None], np.cos(th)[:, None]
-    ring = np.stack([st * np.cos(ph), st * np.sin(ph),
-                     np.broadcast_to(ct, (len(th), n_segments))], -1)
-    V = np.concatenate([[[0, 0, 1]], ring.reshape(-1, 3), [[0, 0, -1]]]) * radius
-    j = np.arange(n_segments)
-    jn = (j + 1) % n_segments
-    top = np.stack([np.zeros_like(j), 1 + j, 1 + jn], 1)
-    nb = len(V) - 1
-    last = 1 + (len(th) - 1) * n_segments
-    bottom = np.stack([np.full_like(j, nb), last + jn, last + j], 1)
-    i = np.arange(len(th) - 1)[:, None]
-    a, b = 1 + i * n_segments + j, 1 + i * n_segments + jn
-    c, dd = a + n_segments, b + n_segments
-    quads = np.concatenate([np.stack([a, c, b], -1).reshape(-1, 3),
-                            np.stack([b, c, dd], -1).reshape(-1, 3)])
-    return V, np.concatenate([top, quads, bottom]).astype(np.int64)
-
-
-def bench_sns(n_template: int = 213_000, n_target_faces: int = 500_000, repeats: int = 3,
-              seed: int = 0) -> dict:
-    """Print and return stage timings (s) of SNS at production size.
-
-    Template: unit UV sphere (~n_template vertices, ~2x faces); star copy =
-    the same sphere stretched along z.  Target: noisy, bumpy sphere of radius
-    ~1.03 with ~n_target_faces triangles and a cap cut away.
-    """
-    from .mesh_ops import vertex_normals
-
-    rng = np.random.default_rng(seed)
-    seg = int(np.sqrt(2 * n_template))
-    P, F = uv_sphere(seg // 2 + 1, seg)
-    NP = P / np.linalg.norm(P, axis=1, keepdims=True)
-    S = P * np.array([1.0, 1.0, 1.3])
-    NS = vertex_normals(S, F)
-    tseg = int(np.sqrt(n_target_faces / 0.79))  # the cap cut removes ~21 % of the faces
-    TV, TF = uv_sphere(tseg // 2 + 1, tseg)
-    u = TV / np.linalg.norm(TV, axis=1, keepdims=True)
-    TV = u * (1.03 + 0.01 * np.sin(7 * u[:, :1]) * np.cos(5 * u[:, 1:2])
-              + rng.normal(0, 2e-4, (len(TV), 1)))
-    TF = TF[TV[TF].mean(axis=1)[:, 2] < 0.8]
-    t0 = time.perf_counter()
-    tpl = SNSTemplate(F, S, NS, P, NP)
-    t_tpl = time.perf_counter() - t0
-    settings = SNSSettings(query_range=0.1)
-    best = None
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        target = MeshTarget(TV, TF)
-        res = run_sns(target, settings=settings, template=tpl)
-        wall = time.perf_counter() - t0
-        tm = dict(build_target=target.build_time, **res.timings, wall=wall)
-        best = tm if best is None or wall < best["wall"] else best
-    print(f"SNS bench: template {len(P)} v / {len(F)} f, target {len(TF)} f, "
-          f"template precompute {t_tpl:.3f} s, valid {res.vertex_valid.mean():.3f}")
-    for k, v in best.items():
-        print(f"  {k:14s} {v * 1000:8.1f} ms")
-    best["template_precompute"] = t_tpl
-    return best
-
-
-if __name__ == "__main__":
-    bench_sns()

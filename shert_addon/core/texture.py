@@ -15,8 +15,9 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from .mesh_ops import vertex_normals
-from .sns import MeshTarget
-from .uvmap import UVRaster, dilate_mask, sample_bilinear
+from .scan import ScanData
+from .targets import MeshTarget, nearest_along_normals
+from .uvmap import UVRaster, dilate_pixel_mask, sample_bilinear
 
 NEUTRAL_SKIN = np.array([0.80, 0.62, 0.52], dtype=np.float32)  # sRGB, a mid light skin tone
 
@@ -91,36 +92,31 @@ def _nearest_vertex_fallback(target: MeshTarget, points: np.ndarray, max_distanc
     return dist, face, where
 
 
-def locate_on_scan(points: np.ndarray, normals: np.ndarray, scan_vertices: np.ndarray,
-                   scan_faces: np.ndarray, max_distance: float, vertex_fallback: bool = True,
-                   target: MeshTarget | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def locate_on_scan(points: np.ndarray, normals: np.ndarray, target: MeshTarget, max_distance: float,
+                   vertex_fallback: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Scan surface point of each query point (K, 3) with unit normal (K, 3).
 
-    One batched Embree cast along +n and -n (range ``max_distance`` metres) takes the
-    nearer hit; misses optionally fall back to a ray toward the nearest scan vertex
-    (grazing surfaces, rims).  Returns scan face (K,) int64 (-1 where nothing lies
-    within max_distance), barycentrics (K, 3) float64 on that face and distance (K,)
+    The shared +/-normal query (``targets.nearest_along_normals``, range ``max_distance``
+    metres) takes the nearer hit; misses optionally fall back to a ray toward the nearest
+    scan vertex (grazing surfaces, rims).  Returns scan face (K,) int64 (-1 where nothing
+    lies within max_distance), barycentrics (K, 3) float64 on that face and distance (K,)
     metres (inf where none).
     """
     p = np.asarray(points, np.float32)
     n = np.asarray(normals, np.float32)
-    target = target or MeshTarget(scan_vertices, scan_faces)
     k = len(p)
-    t, face, _ = target.cast(np.concatenate([p, p]), np.concatenate([n, -n]), max_dist=max_distance)
-    t, face = t.reshape(2, k), face.reshape(2, k).astype(np.int64)
-    side = (t[1] < t[0]).astype(np.int64)
-    rows = np.arange(k)
-    dist, face = t[side, rows].astype(np.float64), face[side, rows]
-    hit_point = p + (np.where(side == 1, -1.0, 1.0) * np.where(np.isfinite(dist), dist, 0.0))[:, None] * n
-    miss = np.flatnonzero(~(dist <= max_distance))
-    dist[miss], face[miss] = np.inf, -1
+    hits = nearest_along_normals(target, p, n, max_distance)
+    face = hits.face
+    dist = np.where(hits.valid, np.abs(hits.distance), np.inf).astype(np.float64)
+    hit_point = p + hits.distance[:, None] * n
+    miss = np.flatnonzero(~hits.valid)
     if vertex_fallback and miss.size:
         d, f, q = _nearest_vertex_fallback(target, p[miss], max_distance)
         ok = d <= max_distance
         dist[miss[ok]], face[miss[ok]], hit_point[miss[ok]] = d[ok], f[ok], q[ok]
     bary = np.zeros((k, 3))
     found = face >= 0
-    tri = np.asarray(scan_vertices, np.float64)[np.asarray(scan_faces)[face[found]]]
+    tri = target.vertices.astype(np.float64)[target.faces[face[found]]]
     bary[found] = triangle_barycentrics(hit_point[found], tri)
     return face, bary, dist
 
@@ -153,7 +149,8 @@ def transfer_texture(result_vertices: np.ndarray, faces: np.ndarray, corner_uvs:
                      scan_vertices: np.ndarray, scan_faces: np.ndarray, *, scan_vertex_colors=None,
                      scan_corner_uvs=None, scan_image=None, resolution: int = 1024,
                      max_distance: float = 0.01, rim_texels: float = 1.5,
-                     vertex_fallback: bool = True) -> tuple[np.ndarray, np.ndarray]:
+                     vertex_fallback: bool = True, target: MeshTarget | None = None
+                     ) -> tuple[np.ndarray, np.ndarray]:
     """The scan's colour in the result's UV layout.
 
     result_vertices (N, 3) metres lying on the scan, faces (M, 3), corner_uvs (M, 3, 2);
@@ -163,7 +160,8 @@ def transfer_texture(result_vertices: np.ndarray, faces: np.ndarray, corner_uvs:
     ``max_distance`` metres of its 3D point; known texels within ``rim_texels`` of an
     unknown covered texel are dropped (unreliable rim; island borders do not erode).
     Texels are located by rays along +/- their normal, then (``vertex_fallback``) toward
-    the nearest scan vertex; scan faces with NaN UVs count as uncoloured.
+    the nearest scan vertex; scan faces with NaN UVs count as uncoloured.  ``target``: the
+    scan's MeshTarget if the caller has one (its BVH is reused), else one is built.
     Returns texture (R, R, 3) float32 sRGB (zeros where unknown) and known (R, R) bool.
     """
     R = int(resolution)
@@ -176,7 +174,8 @@ def transfer_texture(result_vertices: np.ndarray, faces: np.ndarray, corner_uvs:
     if not has_color or raster.texels.size == 0:
         return texture.reshape(R, R, 3), known.reshape(R, R)
     points, normals = texel_surface(raster, result_vertices, faces)
-    face, bary, _ = locate_on_scan(points, normals, scan_vertices, scan_faces, max_distance, vertex_fallback)
+    target = target or MeshTarget(scan_vertices, scan_faces)
+    face, bary, _ = locate_on_scan(points, normals, target, max_distance, vertex_fallback)
     found = np.flatnonzero(face >= 0)
     colors = scan_colors_at(face[found], bary[found], scan_faces, scan_vertex_colors=scan_vertex_colors,
                             scan_corner_uvs=scan_corner_uvs, scan_image=scan_image)
@@ -185,7 +184,7 @@ def transfer_texture(result_vertices: np.ndarray, faces: np.ndarray, corner_uvs:
     known[raster.texels[found[ok]]] = True
     known = known.reshape(R, R)
     if rim_texels > 0:
-        known &= ~dilate_mask(raster.mask & ~known, rim_texels)
+        known &= ~dilate_pixel_mask(raster.mask & ~known, rim_texels)
     texture = texture.reshape(R, R, 3)
     texture[~known] = 0.0
     return texture, known
@@ -248,3 +247,20 @@ def inpaint(texture: np.ndarray, known: np.ndarray, fill_color=None) -> np.ndarr
         out = frac * mean + (1.0 - frac) * _upsample(out, w.shape)
     out[known] = tex[known]
     return out[..., 0] if squeeze else out
+
+
+def texture_from_scan(vertices: np.ndarray, faces: np.ndarray, corner_uvs: np.ndarray, scan: ScanData,
+                      resolution: int = 1024, max_distance: float = 0.01) -> tuple[np.ndarray, np.ndarray, str]:
+    """Full (R, R, 3) float32 sRGB texture of a mesh (vertices (N, 3) lying on ``scan``, in
+    its frame; faces (M, 3); corner_uvs (M, 3, 2)): transferred where the scan lies within
+    ``max_distance`` m (the scan's own BVH is reused), inpainted elsewhere; neutral skin
+    without scan colour. Returns (texture, known (R, R) bool, ``scan.colour_source()``)."""
+    source = scan.colour_source()
+    if source == "none":
+        return neutral_texture(resolution), np.zeros((resolution, resolution), bool), source
+    colours = dict(scan_image=scan.texture_image, scan_corner_uvs=scan.texture_uvs) if source == "image" \
+        else dict(scan_vertex_colors=scan.colors)
+    texture, known = transfer_texture(vertices, faces, corner_uvs, scan.vertices, scan.faces,
+                                      resolution=resolution, max_distance=max_distance, target=scan.target,
+                                      **colours)
+    return inpaint(texture, known), known, source

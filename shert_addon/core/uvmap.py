@@ -279,7 +279,7 @@ def pad_islands(image: np.ndarray, mask: np.ndarray, n_pixels: float | None = 2
     return out, mask | fill
 
 
-def dilate_mask(mask: np.ndarray, n_pixels: float) -> np.ndarray:
+def dilate_pixel_mask(mask: np.ndarray, n_pixels: float) -> np.ndarray:
     """(H, W) bool mask grown by a Euclidean disc of radius ``n_pixels`` texels."""
     mask = np.asarray(mask, dtype=bool)
     if not mask.any():

@@ -1,5 +1,5 @@
 """Blender UI: properties, preferences, operators and the N-panel (thin: they gather
-settings and call ``scene_ops``)."""
+settings and call ``services``)."""
 from __future__ import annotations
 
 import bpy

@@ -68,14 +68,41 @@ def require_body(operator, context):
     return rig
 
 
+def snapshot_objects() -> set:
+    from ..services.scene import objects_snapshot
+
+    return objects_snapshot()
+
+
+def remove_new_objects(before: set) -> None:
+    from ..services.scene import remove_objects_since
+
+    remove_objects_since(before)
+
+
+def report_error(operator, exc: BaseException, title: str = "SHERT") -> set:
+    """Report ``exc`` in one line and return {'CANCELLED'}: our error types (ValueError /
+    OSError) as their message, anything else as '<title> failed: <type>: <message>' with the
+    traceback on the console."""
+    if isinstance(exc, (ValueError, OSError)):
+        operator.report({"ERROR"}, str(exc))
+    else:
+        import traceback
+
+        traceback.print_exception(exc)
+        operator.report({"ERROR"}, f"{title} failed: {exc.__class__.__name__}: {exc}")
+    return {"CANCELLED"}
+
+
 def run_reported(operator, work) -> set:
     """Run ``work()`` (returns the success message): an INFO report and {'FINISHED'}, or the
-    error's one-line message as an ERROR report and {'CANCELLED'} for bad input (ValueError /
-    OSError: our error types)."""
+    error reported in one line (``report_error``) and {'CANCELLED'}; whatever a failed
+    ``work`` created is removed."""
+    before = snapshot_objects()
     try:
         message = work()
-    except (ValueError, OSError) as exc:
-        operator.report({"ERROR"}, str(exc))
-        return {"CANCELLED"}
+    except Exception as exc:  # noqa: BLE001 - reported, never raised into Blender
+        remove_new_objects(before)
+        return report_error(operator, exc)
     operator.report({"INFO"}, message)
     return {"FINISHED"}

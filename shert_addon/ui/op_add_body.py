@@ -14,7 +14,7 @@ class SHERT_OT_add_body(bpy.types.Operator):
     bl_options = {"REGISTER", "UNDO"}
 
     def execute(self, context):
-        from .. import scene_ops
+        from ..services import scene
 
         settings = context.scene.shert
         kind = settings.body_model.lower()
@@ -27,7 +27,7 @@ class SHERT_OT_add_body(bpy.types.Operator):
         try:
             if context.mode != "OBJECT":
                 bpy.ops.object.mode_set(mode="OBJECT")
-            rig = scene_ops.add_body(kind, folder, settings.gender, context.collection)
+            rig = scene.add_body(kind, folder, settings.gender, context.collection)
         except (ValueError, OSError) as exc:
             self.report({"ERROR"}, str(exc))
             return {"CANCELLED"}

@@ -25,14 +25,14 @@ class SHERT_OT_make_lods(bpy.types.Operator):
     bl_options = {"REGISTER", "UNDO"}
 
     def execute(self, context):
-        from .. import scene_ops
+        from ..services import scene
 
         obj = _result(self, context)
         if obj is None:
             return {"CANCELLED"}
 
         def make():
-            made = scene_ops.make_lods(obj)
+            made = scene.make_lods(obj)
             return "Made " + ", ".join(f"{o.name} ({len(o.data.vertices)} vertices)" for o in made)
 
         return run_reported(self, make)
@@ -51,7 +51,7 @@ class SHERT_OT_export_result(bpy.types.Operator, ExportHelper):
     def execute(self, context):
         from pathlib import Path
 
-        from ..blender.io import export_objects
+        from ..services import scene
 
         obj = _result(self, context)
         if obj is None:
@@ -59,7 +59,7 @@ class SHERT_OT_export_result(bpy.types.Operator, ExportHelper):
         path = Path(bpy.path.abspath(self.filepath)).with_suffix(".fbx" if self.file_format == "FBX" else ".glb")
 
         def export():
-            export_objects([obj.parent, obj], path)
+            scene.export_result(obj, path)
             return f"Exported {path.name}"
 
         return run_reported(self, export)

@@ -17,15 +17,14 @@ class SHERT_OT_load_body_params(bpy.types.Operator, ImportHelper):
     filter_glob: StringProperty(default="*.json;*.npz;*.pkl", options={"HIDDEN"})
 
     def execute(self, context):
-        from .. import bodies, scene_ops
-        from ..core.params import load_body_params
+        from ..services import scene
 
         rig = require_body(self, context)
         if rig is None:
             return {"CANCELLED"}
 
         def load():
-            scene_ops.apply_params(rig, load_body_params(self.filepath, bodies.body_of_rig(rig)))
+            scene.load_params_file(rig, self.filepath)
             return f"Loaded {bpy.path.basename(self.filepath)} onto {rig.name}"
 
         return run_reported(self, load)
@@ -40,15 +39,14 @@ class SHERT_OT_save_body_params(bpy.types.Operator, ExportHelper):
     filter_glob: StringProperty(default="*.json;*.npz;*.pkl", options={"HIDDEN"})
 
     def execute(self, context):
-        from .. import bodies, scene_ops
-        from ..core.params import save_body_params
+        from ..services import scene
 
         rig = require_body(self, context)
         if rig is None:
             return {"CANCELLED"}
 
         def save():
-            save_body_params(self.filepath, scene_ops.rig_params(rig), bodies.body_of_rig(rig))
+            scene.save_params_file(rig, self.filepath)
             return f"Saved {bpy.path.basename(self.filepath)}"
 
         return run_reported(self, save)

@@ -1,9 +1,13 @@
-"""Register: SNS, culling and completion of the selected scan onto the active body."""
+"""Register: SNS, culling, completion and texture of the selected scan onto the active body,
+in a worker thread (Esc cancels); the result object is built when it is done."""
 from __future__ import annotations
+
+import time
 
 import bpy
 
-from .common import Progress, active_body, select_only
+from .common import active_body, select_only
+from .worker import WorkerOperator
 
 
 def _scan_of(context, rig):
@@ -11,56 +15,55 @@ def _scan_of(context, rig):
     return scans[0] if len(scans) == 1 else None
 
 
-class SHERT_OT_register_scan(bpy.types.Operator):
+class SHERT_OT_register_scan(WorkerOperator, bpy.types.Operator):
     """Register the selected scan mesh to the active body: a new rigged, UV-mapped mesh in the body's topology"""
 
     bl_idname = "shert.register_scan"
     bl_label = "Register to Body"
     bl_options = {"REGISTER", "UNDO"}
+    work_title = "SHERT register"
 
     @classmethod
     def description(cls, context, properties):
         return cls.__doc__
 
-    def execute(self, context):
-        from .. import scene_ops
-        from ..blender.result import remove_objects
+    def prepare(self, context):
+        from ..services import bodies, registration, scene
 
         rig = active_body(context)
         if rig is None:
             self.report({"ERROR"}, "Make a SHERT body armature active (Add Body), and select the scan too")
-            return {"CANCELLED"}
-        scan = _scan_of(context, rig)
-        if scan is None:
+            return None
+        scan_obj = _scan_of(context, rig)
+        if scan_obj is None:
             self.report({"ERROR"}, "Select exactly one scan mesh besides the body (Ctrl+click the body last)")
-            return {"CANCELLED"}
+            return None
         if context.mode != "OBJECT":
             bpy.ops.object.mode_set(mode="OBJECT")
-        settings = context.scene.shert
-        if not settings.pack_texture and not bpy.data.filepath:
+        props = context.scene.shert
+        if not props.pack_texture and not bpy.data.filepath:
             self.report({"ERROR"}, "Save the .blend first (the texture is saved beside it), or enable Pack texture")
-            return {"CANCELLED"}
-        progress = Progress(context, "SHERT register")
-        before = set(bpy.data.objects)
-        try:
-            texture = scene_ops.TextureOptions(int(settings.texture_resolution), settings.pack_texture,
-                                               bpy.path.abspath("//") or None)
-            obj, result = scene_ops.register_objects(scan, rig, settings.registration_settings(), progress,
-                                                     context.collection, texture)
-        except (ValueError, OSError) as exc:
-            remove_objects([o for o in bpy.data.objects if o not in before])
-            self.report({"ERROR"}, str(exc))
-            return {"CANCELLED"}
-        except Exception as exc:  # unexpected: still leave the scene as it was
-            remove_objects([o for o in bpy.data.objects if o not in before])
-            self.report({"ERROR"}, f"Registration failed: {exc.__class__.__name__}: {exc}")
-            return {"CANCELLED"}
-        finally:
-            elapsed = progress.end()
+            return None
+        self._start = time.perf_counter()
+        self._rig, self._scan_name = rig, scan_obj.name
+        self._settings = props.registration_settings()
+        self._texture = scene.TextureOptions(int(props.texture_resolution), props.pack_texture,
+                                             bpy.path.abspath("//") or None)
+        body = bodies.body_of_rig(rig)
+        scan = scene.scan_in_rig_space(scan_obj, rig)
+        st, params, settings = bodies.get_subtemplate(body), scene.rig_params(rig), self._settings
+        resolution = self._texture.resolution
+        return lambda progress: registration.register_scan(scan, st, params, settings, resolution, progress)
+
+    def finish(self, context, registered) -> str:
+        from ..services import scene
+
+        obj = scene.make_result_object(registered, self._rig, self._scan_name, context.collection, self._texture,
+                                       self._settings)
         select_only(context, obj)
-        self.report({"INFO"}, f"Registered {scan.name} -> {obj.name} in {elapsed:.1f} s "
-                    f"(holes {100 * result.hole_fraction:.1f}% completed)")
-        return {"FINISHED"}
+        result = registered.result
+        return (f"Registered {self._scan_name} -> {obj.name} in {time.perf_counter() - self._start:.1f} s "
+                f"(holes {100 * result.hole_fraction:.1f}% completed)")
 
 
 CLASSES = (SHERT_OT_register_scan,)

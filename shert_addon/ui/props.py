@@ -6,23 +6,21 @@ import bpy
 from bpy.props import (BoolProperty, CollectionProperty, EnumProperty, FloatProperty, IntProperty,
                        PointerProperty, StringProperty)
 
-from ..core.completion import CompletionSettings
-from ..core.pipeline import RegistrationSettings
-from ..core.sns import SNSSettings
+from ..services.settings import CompletionSettings, RegistrationSettings, SNSSettings
 
 _DEFAULT_SNS = SNSSettings()
 _DEFAULT_COMPLETION = CompletionSettings()
 
 
 def _shape_changed(item, context):
-    from .. import scene_ops
+    from ..services import scene
 
     rig = item.id_data
     if getattr(rig, "type", None) != "ARMATURE" or rig.shert_body.updating:
         return
     values = [s.value for s in rig.shert_body.shape]
     try:
-        scene_ops.set_rig_shape(rig, values)
+        scene.set_rig_shape(rig, values)
     except Exception as exc:  # noqa: BLE001 - an update callback must not raise
         print(f"SHERT: could not update the body shape: {exc}")
 

@@ -7,12 +7,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .body.base import BodyModel, Pose
-from .mesh_ops import vertex_normals
-from .params import BodyParams
-from .subdivision import subdivide
+from ..core.body.base import BodyModel, Pose
+from ..core.mesh_ops import vertex_normals
+from ..core.params import BodyParams
+from ..core.subdivision import subdivide
 from .synthetic import Scan, laplacian_smooth, clothing_displacement, virtual_scan, voxel_size_for_triangles
-from . import lbs
+from ..core import lbs
 
 # bones moved by random poses (anny names; SMPL-X names map below), with max angles in radians
 POSE_BONES = {
@@ -64,7 +64,7 @@ SKIN_PARTS = ("head", "face", "hand.L", "hand.R")  # bare skin: no clothing disp
 
 def _clothed_weight(body: BodyModel, sub) -> np.ndarray:
     """(N,) 0 on bare skin (head, hands), 1 on clothes, smoothed over a few rings."""
-    from .subtemplate import _subdivide_parts
+    from ..core.subtemplate import _subdivide_parts
 
     part = _subdivide_parts(sub, body.vertex_part)
     skin = np.isin(part, [body.part_labels.index(p) for p in SKIN_PARTS if p in body.part_labels])
@@ -80,7 +80,7 @@ def make_subject(body: BodyModel, seed: int = 0, scan_triangles: int = 150_000, 
     rest = sub.apply(body.rest_vertices(params.shape))
     frames = body.rest_frames(params.shape)
     _, skinning = lbs.forward_kinematics(frames, body.parents, params.pose.matrices(), params.pose.translation)
-    from .subdivision import subdivide_skin_weights
+    from ..core.subdivision import subdivide_skin_weights
     si, sw = subdivide_skin_weights(sub, body.skin_indices, body.skin_weights, body.n_bones)
     posed = lbs.skin_vertices(rest, si, sw, skinning)
     d = clothing_displacement(posed, sub.faces, seed=seed, amplitude=clothing) * _clothed_weight(body, sub)

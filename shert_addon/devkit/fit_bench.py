@@ -1,6 +1,6 @@
 """Benchmark of automatic body fitting on synthetic subjects (held-out seeds >= 1000).
 
-    python -m shert_addon.core.fit_bench --n 20 --seed 1000 [--smplx N] [--json FILE]
+    python -m shert_addon.devkit.fit_bench --n 20 --seed 1000 [--smplx N] [--json FILE]
 
 Each subject (``subjects.make_subject``: random shape, random pose, clothing, holes,
 noise) is scanned, then moved by a random rotation about up (any angle), a small tilt
@@ -21,16 +21,16 @@ from pathlib import Path
 
 import numpy as np
 
-from .body.base import BodyModel
-from .metrics import p2s_cm
-from .scan_checks import UNIT_SCALES, Y_UP_TO_Z_UP
+from ..core.body.base import BodyModel
+from ..core.metrics import p2s_cm
+from ..core.scan_checks import UNIT_SCALES, Y_UP_TO_Z_UP
 from .subjects import make_subject, random_params
 
 JOINT_TARGET_CM, WORST_TARGET_CM, P2S_TARGET_CM, TIME_TARGET_S = 3.0, 8.0, 1.5, 30.0
 
 
 def _rot(axis: np.ndarray, deg: float) -> np.ndarray:
-    from .lbs import rotvec_to_matrix
+    from ..core.lbs import rotvec_to_matrix
 
     a = np.asarray(axis, float)
     return rotvec_to_matrix(a / np.linalg.norm(a) * np.radians(deg))
@@ -56,8 +56,8 @@ def to_raw(points: np.ndarray, tf: dict) -> np.ndarray:
 
 def run_subject(body: BodyModel, seed: int, scan_triangles: int = 100_000, pose_scale: float = 1.0) -> dict:
     """Make, transform and fit one subject; returns its row of figures."""
-    from .fitting import FitError, fit_body
-    from .fitting.priors import joint_indices
+    from ..core.fitting import FitError, fit_body
+    from ..core.fitting.priors import joint_indices
 
     params = random_params(body, seed, pose_scale=pose_scale)
     subject = make_subject(body, seed, scan_triangles=scan_triangles, params=params)
@@ -127,7 +127,7 @@ def main(argv=None) -> dict:
     import torch
 
     torch.set_num_threads(2)
-    from .body import load_body_model
+    from ..core.body import load_body_model
 
     report = {}
     anny = load_body_model("anny")

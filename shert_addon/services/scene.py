@@ -1,6 +1,6 @@
 """Scene-level steps shared by the operators and the command line: add a body,
-read/write its parameters, register a scan object, make levels of detail.
-Each step either completes or leaves the scene as it was."""
+read/write its parameters, turn a registration into a result object, make levels of
+detail, place a fitted body. Each step either completes or leaves the scene as it was."""
 from __future__ import annotations
 
 import time
@@ -8,15 +8,19 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..blender import armature as arm
+from ..blender import mesh
+from ..blender.result import build_body_armature, build_result_objects, remove_objects
+from ..core.body import BodyModel, Pose
+from ..core.params import BodyParams
+from ..core.pipeline import RegistrationError, RegistrationResult, RegistrationSettings
+from ..core.scan import ScanData
+from ..core.scan_checks import ScanError, check_mesh
+from ..core.subdivision import subdivide
 from . import bodies
-from .blender import armature as arm
-from .blender import mesh
-from .blender.result import build_body_armature, build_result_objects, remove_objects
-from .core.body import BodyModel, Pose
-from .core.params import BodyParams
-from .core.pipeline import Registrar, RegistrationError, RegistrationResult, RegistrationSettings
-from .core.scan_checks import ScanError, check_mesh
-from .core.subdivision import subdivide
+from .fitting import fit_scan_arrays
+from .registration import Registered, register_scan
+from .texturing import apply_texture, scan_arrays_of
 
 SHAPE_KEY = "shert_shape"
 BODY_MESH_KEY = "shert_body_mesh"
@@ -116,61 +120,65 @@ def apply_params(rig, params: BodyParams) -> None:
     arm.set_pose(rig, params.pose, body.bone_names)
 
 
-def scan_in_rig_space(scan_obj, rig) -> dict:
-    """The scan's arrays (and texture image, if any) with vertices in the armature's local space."""
-    from .texturing import scan_arrays_of
+def posed_body_rig(kind: str, smplx_path: str, params: BodyParams, gender: str = "neutral", collection=None):
+    """A new body armature (no body mesh) shaped and posed by ``params``; removed again on failure."""
+    rig = add_body(kind, smplx_path, gender, collection, with_mesh=False)
+    try:
+        apply_params(rig, params)
+    except Exception:
+        remove_objects([rig])
+        raise
+    return rig
 
+
+def scan_in_rig_space(scan_obj, rig) -> ScanData:
+    """The scan object's arrays (``texturing.scan_arrays_of``: after modifiers) with its
+    vertices in the armature's local space, checked."""
     if scan_obj is None or scan_obj.type != "MESH":
         raise ScanError("select the scan: a mesh object")
     data = scan_arrays_of(scan_obj)
     check_mesh(data["vertices"], data["faces"], repr(scan_obj.name))
     inv = np.array(rig.matrix_world.inverted(), dtype=np.float64)
     data["vertices"] = data["vertices"] @ inv[:3, :3].T + inv[:3, 3]
-    return data
+    return ScanData.from_arrays(data)
 
 
-def check_scale(scan_vertices: np.ndarray, result_posed_height: float) -> None:
-    """Refuse a scan at another scale than the body (e.g. cm in a metre scene)."""
-    h = float(np.ptp(scan_vertices, axis=0).max())
-    ratio = h / max(result_posed_height, 1e-9)
-    if not 0.3 < ratio < 3.0:
-        raise ScanError(f"the scan is {h:.3g} units tall but the body {result_posed_height:.3g}: scale the scan "
-                        "(or the body) so both use the same units, then fit the body to it")
-
-
-def register_objects(scan_obj, rig, settings: RegistrationSettings | None = None, progress=None,
-                     collection=None, texture: TextureOptions | None = None) -> tuple[object, RegistrationResult]:
-    """Register ``scan_obj`` to the body ``rig``: a new textured mesh ``<scan>_shert`` parented
-    to the rig. Returns (result object, core result); on failure nothing new is left."""
-    t_click = time.perf_counter()
-    body = bodies.body_of_rig(rig)
-    st = bodies.get_subtemplate(body)
-    params = rig_params(rig)
-    scan = scan_in_rig_space(scan_obj, rig)
-    check_scale(scan["vertices"], body.height(params.shape))
-    result = Registrar(st, settings).register(scan["vertices"], scan["faces"], params, progress)
+def make_result_object(registered: Registered, rig, name: str, collection=None,
+                       texture: TextureOptions | None = None, settings: RegistrationSettings | None = None):
+    """The registered mesh ``<name>_shert`` bound to ``rig`` (posed as the scan), with its
+    texture material (``registered.texture``: packed or saved per ``texture``) and custom
+    properties. Returns the object; on failure nothing new is left."""
+    result, params = registered.result, registered.result.params
     t = time.perf_counter()
-    _, obj = build_result_objects(result, scan_obj.name, collection or rig.users_collection[0], rig=rig)
+    _, obj = build_result_objects(result, name, collection or rig.users_collection[0], rig=rig)
     try:
         obj[RESULT_KEY] = True
         obj["shert_settings"] = _settings_record(settings or RegistrationSettings())
         obj["shert_params"] = {"rotations": params.pose.rotations.ravel().tolist(),
                                "translation": params.pose.translation.tolist()}
-        result.timings["blender_objects_s"] = time.perf_counter() - t
         texture = texture or TextureOptions()
-        if texture.enabled:
-            from .texturing import apply_texture
-
-            if progress:
-                progress(0.92, "texturing")
-            t = time.perf_counter()
-            apply_texture(obj, result, scan, texture.resolution, texture.pack, texture.directory)
-            result.timings["texture_s"] = time.perf_counter() - t
-        result.timings["register_to_rigged_object_s"] = time.perf_counter() - t_click
+        if texture.enabled and registered.texture is not None:
+            apply_texture(obj, registered.texture, registered.texture_source, texture.pack, texture.directory)
+        result.timings["blender_objects_s"] = time.perf_counter() - t
     except Exception:
         remove_objects([obj])
         raise
-    return obj, result
+    return obj
+
+
+def register_objects(scan_obj, rig, settings: RegistrationSettings | None = None, progress=None,
+                     collection=None, texture: TextureOptions | None = None) -> tuple[object, RegistrationResult]:
+    """Register ``scan_obj`` to the body ``rig`` in one go (the synchronous Register): a new
+    textured mesh ``<scan>_shert`` parented to the rig. Returns (result object, core result);
+    on failure nothing new is left."""
+    t_click = time.perf_counter()
+    body = bodies.body_of_rig(rig)
+    texture = texture or TextureOptions()
+    registered = register_scan(scan_in_rig_space(scan_obj, rig), bodies.get_subtemplate(body), rig_params(rig),
+                               settings, texture.resolution if texture.enabled else None, progress)
+    obj = make_result_object(registered, rig, scan_obj.name, collection, texture, settings)
+    registered.result.timings["register_to_rigged_object_s"] = time.perf_counter() - t_click
+    return obj, registered.result
 
 
 def _settings_record(settings: RegistrationSettings) -> dict:
@@ -241,10 +249,53 @@ def fit_objects(scan_obj, rig=None, kind: str = "anny", smplx_path: str = "", ge
                 facing: str = "auto", landmarks: dict | None = None, progress=None, collection=None):
     """Fit a body to ``scan_obj`` (world space): reuse the body armature ``rig`` or add one.
     Returns (rig, FitResult)."""
-    from .core.fitting import fit_body
-
-    data = mesh.mesh_arrays(scan_obj, world=True)
-    check_mesh(data["vertices"], data["faces"], repr(scan_obj.name))
+    data = fit_scan_arrays_of(scan_obj)
     body = bodies.body_of_rig(rig) if rig is not None else bodies.get_body(kind, smplx_path, gender)
-    fit = fit_body(data["vertices"], data["faces"], body, facing=facing, landmarks=landmarks, progress=progress)
+    fit = fit_scan_arrays(data["vertices"], data["faces"], body, facing=facing, landmarks=landmarks,
+                          progress=progress or (lambda f, m: None))
     return place_fitted_body(fit, rig, body.name, smplx_path, gender, collection), fit
+
+
+def fit_scan_arrays_of(scan_obj) -> dict:
+    """What Fit reads of a scan object: world-space arrays after modifiers, exactly as
+    Register reads it (``texturing.scan_arrays_of``), checked."""
+    if scan_obj is None or scan_obj.type != "MESH":
+        raise ScanError("select the scan: a mesh object")
+    data = scan_arrays_of(scan_obj)
+    check_mesh(data["vertices"], data["faces"], repr(scan_obj.name))
+    return data
+
+
+def load_params_file(rig, path) -> None:
+    """Shape and pose ``rig`` from a parameters file (SHERT .json, SMPL-X .npz / .pkl / .json)."""
+    from ..core.params import load_body_params
+
+    apply_params(rig, load_body_params(path, bodies.body_of_rig(rig)))
+
+
+def save_params_file(rig, path) -> None:
+    """Write ``rig``'s shape and pose (.json; SMPL-X bodies also .npz / .pkl)."""
+    from ..core.params import save_body_params
+
+    save_body_params(path, rig_params(rig), bodies.body_of_rig(rig))
+
+
+def export_result(result_obj, path):
+    """Write a result with its armature and texture (.glb / .gltf / .fbx / .obj / .blend)."""
+    from ..blender.io import export_objects
+
+    return export_objects([result_obj.parent, result_obj], path)
+
+
+def objects_snapshot() -> set:
+    """The scene's objects now (for ``remove_objects_since``)."""
+    import bpy
+
+    return set(bpy.data.objects)
+
+
+def remove_objects_since(before: set) -> None:
+    """Remove every object created since ``objects_snapshot()`` returned ``before``."""
+    import bpy
+
+    remove_objects([o for o in bpy.data.objects if o not in before])

@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy import ndimage
 
-from . import mesh_ops
+from ..core import mesh_ops
 
 # Triangles per (area / voxel^2) of marching cubes on a body-like surface,
 # calibrated on the stick figure (see voxel_size_for_triangles).

@@ -1,0 +1,254 @@
+"""Targets of the registration: the surfaces that template vertices are moved onto.
+
+A target answers one query, ``cast_pair``: the nearest surface point along +n and -n of
+each query point within a range.  ``MeshTarget`` (a triangle mesh in one Embree BVH),
+``ImplicitTarget`` (ray marching of a signed distance: a callable or an ``SDFGrid``).
+``nearest_along_normals`` is the one +/-normal query that SNS and the texture lookup share.
+
+Pure numpy / embreex; never imports bpy.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from typing import Callable, Optional, Protocol, Union
+
+import numpy as np
+
+_F32 = np.float32
+
+
+class Target(Protocol):
+    """What the registration needs of a target surface (see ``MeshTarget``)."""
+
+    oriented: bool
+
+    def cast_pair(self, points: np.ndarray, normals: np.ndarray, query_range: float
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        ...
+
+
+class MeshTarget:
+    """Triangle-mesh target with one Embree BVH, built (and committed) once.
+
+    vertices (V, 3) metres, faces (T, 3) int.  ``oriented`` says whether face
+    winding is consistent (CCW seen from outside); if False, normal agreement
+    tests use |cos|.
+    """
+
+    def __init__(self, vertices: np.ndarray, faces: np.ndarray, oriented: bool = True):
+        from embreex import rtcore_scene as rtcs
+        from embreex.mesh_construction import TriangleMesh
+
+        t0 = time.perf_counter()
+        self.vertices = np.ascontiguousarray(vertices, dtype=_F32)
+        self.faces = np.ascontiguousarray(faces, dtype=np.int32)
+        self.oriented = oriented
+        self._scene = rtcs.EmbreeScene()
+        self._mesh = TriangleMesh(self._scene, self.vertices, self.faces)
+        # Embree commits lazily on the first query: force it so build time is honest.
+        self._scene.run(np.zeros((1, 3), _F32), np.array([[0, 0, 1]], _F32),
+                        dists=np.zeros(1, _F32), output=1)
+        self.build_time = time.perf_counter() - t0
+
+    def cast(self, origins: np.ndarray, dirs: np.ndarray,
+             max_dist: Optional[Union[float, np.ndarray]] = None):
+        """Nearest hits of K rays in one batched call.
+
+        origins, dirs (K, 3) (dirs unit); max_dist scalar or (K,) limits the
+        search (much faster for misses).  Returns t (K,) float32 (inf on miss),
+        face (K,) int32 (-1 on miss), unit geometric hit normal (K, 3) float32
+        (outward for CCW faces, zero on miss).
+        """
+        o = np.ascontiguousarray(origins, dtype=_F32)
+        d = np.ascontiguousarray(dirs, dtype=_F32)
+        kw = {}
+        if max_dist is not None:
+            kw["dists"] = np.array(np.broadcast_to(
+                np.asarray(max_dist, _F32), (len(o),)))
+        res = self._scene.run(o, d, output=1, **kw)
+        face = res["primID"]
+        hit = face >= 0
+        t = np.where(hit, res["tfar"], np.inf).astype(_F32, copy=False)
+        ng = res["Ng"]
+        ng /= np.maximum(np.sqrt(np.einsum("ij,ij->i", ng, ng)), 1e-30)[:, None]
+        return t, face, ng
+
+    def cast_pair(self, points: np.ndarray, normals: np.ndarray, query_range: float):
+        """First hit along +n and -n of each point, within query_range.
+
+        Returns t (2, N) unsigned distances (inf = none; row 0: +n, row 1: -n),
+        hit face (2, N) int32 (-1 = none) and unit hit normals (2, N, 3).
+        """
+        n = len(points)
+        o = np.concatenate([points, points]).astype(_F32, copy=False)
+        nf = np.asarray(normals, dtype=_F32)
+        d = np.concatenate([nf, -nf])
+        t, face, ng = self.cast(o, d, max_dist=query_range)
+        return t.reshape(2, n), face.reshape(2, n), ng.reshape(2, n, 3)
+
+
+class SDFGrid:
+    """Signed distance sampled on a regular grid, trilinearly interpolated.
+
+    values (X, Y, Z) (negative inside, each size >= 2), origin (3,) = position
+    of values[0,0,0], spacing float (metres).  Queries outside the grid are
+    clamped to its border.
+    """
+
+    def __init__(self, values: np.ndarray, origin, spacing: float):
+        self.values = np.ascontiguousarray(values, dtype=_F32)
+        self.origin = np.asarray(origin, dtype=np.float64).reshape(3)
+        self.spacing = float(spacing)
+        self._flat = self.values.ravel()
+        self._shape = np.array(self.values.shape)
+
+    def __call__(self, points: np.ndarray) -> np.ndarray:
+        """(K,) interpolated SDF at points (K, 3)."""
+        g = (np.asarray(points, np.float64) - self.origin) / self.spacing
+        g = np.clip(g, 0.0, self._shape - 1.0)
+        i0 = np.minimum(np.floor(g).astype(np.int64), self._shape - 2)
+        f = (g - i0).astype(_F32)
+        stride_x, stride_y = self._shape[1] * self._shape[2], self._shape[2]
+        base = i0[:, 0] * stride_x + i0[:, 1] * stride_y + i0[:, 2]
+        fx, fy, fz = f[:, 0], f[:, 1], f[:, 2]
+        out = np.zeros(len(g), _F32)
+        for dx in (0, 1):
+            wx = fx if dx else 1 - fx
+            for dy in (0, 1):
+                wxy = wx * (fy if dy else 1 - fy)
+                for dz in (0, 1):
+                    w = wxy * (fz if dz else 1 - fz)
+                    out += w * self._flat[base + dx * stride_x + dy * stride_y + dz]
+        return out
+
+
+class ImplicitTarget:
+    """Implicit target: constant-step ray marching of a signed distance.
+
+    sdf: callable f(points (K, 3)) -> (K,) signed distance (negative inside) or
+    an SDFGrid.  step (metres): marching step; None -> grid spacing for an
+    SDFGrid, else query_range / 50.  chunk: max points evaluated per batch.
+    """
+
+    oriented = True
+
+    def __init__(self, sdf: Union[Callable, SDFGrid], step: Optional[float] = None,
+                 chunk: int = 2_000_000):
+        self.sdf = sdf
+        self.step = step
+        self.chunk = int(chunk)
+
+    def _step(self, query_range: float) -> float:
+        if self.step is not None:
+            return float(self.step)
+        if isinstance(self.sdf, SDFGrid):
+            return self.sdf.spacing
+        return query_range / 50.0
+
+    def _march(self, points, normals, ts):
+        """SDF values (N, S) at points + ts[None, :, None] * normals, chunked."""
+        n, s = len(points), len(ts)
+        out = np.empty((n, s), _F32)
+        rows = max(1, self.chunk // s)
+        for a in range(0, n, rows):
+            b = min(n, a + rows)
+            q = points[a:b, None, :] + ts[None, :, None] * normals[a:b, None, :]
+            out[a:b] = np.asarray(self.sdf(q.reshape(-1, 3)), _F32).reshape(b - a, s)
+        return out
+
+    def _gradient(self, x: np.ndarray, h: float) -> np.ndarray:
+        """(K, 3) unit SDF gradient by central differences of half-width h."""
+        off = np.concatenate([np.eye(3), -np.eye(3)]) * h
+        f = np.asarray(self.sdf((x[:, None, :] + off[None]).reshape(-1, 3)), np.float64)
+        f = f.reshape(len(x), 6)
+        g = f[:, :3] - f[:, 3:]
+        return (g / np.maximum(np.linalg.norm(g, axis=1, keepdims=True), 1e-30)).astype(_F32)
+
+    def cast_pair(self, points: np.ndarray, normals: np.ndarray, query_range: float):
+        """Nearest zero crossing along +n and -n within query_range.
+
+        Returns t (2, N) unsigned distances (inf = none), face (2, N) (always -1:
+        an implicit surface has no faces) and unit hit normals (2, N, 3) (SDF gradient).  Crossings are refined linearly between the
+        bracketing samples; without a crossing the sample of smallest |sdf| is
+        taken only if |sdf| < step.
+        """
+        step = self._step(query_range)
+        k = max(1, int(np.floor(query_range / step + 1e-6)))
+        ts = (np.arange(-k, k + 1) * step).astype(_F32)
+        p = np.asarray(points, _F32)
+        nrm = np.asarray(normals, _F32)
+        f = self._march(p, nrm, ts)
+        t = np.stack([_first_crossing(f[:, k:], step), _first_crossing(f[:, k::-1], step)])
+        t[t > query_range] = np.inf
+        ng = np.zeros((2,) + p.shape, _F32)
+        for side, sign in ((0, 1.0), (1, -1.0)):
+            ok = np.isfinite(t[side])
+            x = p[ok] + (sign * t[side, ok])[:, None] * nrm[ok]
+            ng[side, ok] = self._gradient(x, 0.5 * step)
+        return t, np.full(t.shape, -1, np.int32), ng
+
+
+def _first_crossing(f: np.ndarray, step: float) -> np.ndarray:
+    """Distance of the first sign change along rows of samples f (N, S) taken
+    at 0, step, 2 step, ... (linear refinement); fallback: argmin |f| if
+    |f| < step; inf otherwise.  (N,) float32."""
+    neg = f < 0
+    change = neg[:, :-1] != neg[:, 1:]
+    has = change.any(axis=1)
+    j = change.argmax(axis=1)
+    rows = np.arange(len(f))
+    fa, fb = f[rows, j], f[rows, j + 1]
+    frac = fa / np.where(fa != fb, fa - fb, 1.0)
+    t = (j + np.clip(frac, 0.0, 1.0)) * step
+    jm = np.abs(f).argmin(axis=1)
+    near = np.abs(f[rows, jm]) < step
+    return np.where(has, t, np.where(near, jm * step, np.inf)).astype(_F32)
+
+
+@dataclass
+class NormalHits:
+    """Nearest acceptable hits along +/- the query normals.
+
+    distance (N,) float32 signed metres (positive along +n; 0 where none), valid (N,) bool,
+    face (N,) int64 hit face of a mesh target (-1 where none, or for implicit targets).
+    """
+
+    distance: np.ndarray
+    valid: np.ndarray
+    face: np.ndarray
+
+
+def nearest_along_normals(target: Target, points: np.ndarray, normals: np.ndarray, query_range: float,
+                          normal_agreement: Optional[float] = None,
+                          cast_mask: Optional[np.ndarray] = None) -> NormalHits:
+    """One batched query: for each point (N, 3) with unit normal (N, 3), the nearer target
+    hit along +n or -n within ``query_range`` metres (ties go to +n).
+
+    With ``normal_agreement`` a hit counts only if cos(hit normal, query normal) >= it
+    (|cos| for unoriented targets).  ``cast_mask`` (N,) bool: False -> not cast, invalid.
+    """
+    points = np.asarray(points)
+    normals = np.asarray(normals)
+    n_all = len(points)
+    idx = None if cast_mask is None else np.flatnonzero(cast_mask)
+    if idx is not None:
+        points, normals = points[idx], normals[idx]
+    t, face, ng = target.cast_pair(points, normals, query_range)
+    ok = np.isfinite(t) & (t <= query_range)
+    if normal_agreement is not None:
+        cos = np.einsum("snk,nk->sn", ng, normals.astype(_F32, copy=False))
+        if not getattr(target, "oriented", True):
+            cos = np.abs(cos)
+        ok &= cos >= normal_agreement
+    t = np.where(ok, t, np.inf)
+    use_neg = t[1] < t[0]
+    d = np.where(use_neg, -t[1], t[0])
+    valid = np.isfinite(d)
+    d = np.where(valid, d, 0.0).astype(_F32)
+    f = np.where(valid, np.where(use_neg, face[1], face[0]), -1).astype(np.int64)
+    if idx is None:
+        return NormalHits(d, valid, f)
+    out = NormalHits(np.zeros(n_all, _F32), np.zeros(n_all, bool), np.full(n_all, -1, np.int64))
+    out.distance[idx], out.valid[idx], out.face[idx] = d, valid, f
+    return out

@@ -1,0 +1,101 @@
+"""Scan arrays -> registered, textured arrays: the array half of Register, shared by the
+command line and the operators (which run it in a worker thread: nothing here touches bpy).
+Then ``scene.make_result_object`` turns the outcome into Blender objects."""
+from __future__ import annotations
+
+import resource
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..core import metrics
+from ..core.completion import Completer
+from ..core.params import BodyParams
+from ..core.pipeline import Registrar, RegistrationResult, RegistrationSettings
+from ..core.scan import ScanData
+from ..core.scan_checks import ScanFrame, ScanError
+from ..core.subtemplate import SubTemplate
+from ..core.texture import texture_from_scan
+from .progress import Progress
+
+
+@dataclass
+class Registered:
+    """A registration and its texture: texture (R, R, 3) float32 sRGB or None (texturing
+    off), texture_source "image" / "vertex_colors" / "none"."""
+
+    result: RegistrationResult
+    texture: np.ndarray | None
+    texture_source: str
+
+
+def check_scale(scan_vertices: np.ndarray, body_height: float) -> None:
+    """Refuse a scan at another scale than the body (e.g. cm in a metre scene)."""
+    h = float(np.ptp(scan_vertices, axis=0).max())
+    ratio = h / max(body_height, 1e-9)
+    if not 0.3 < ratio < 3.0:
+        raise ScanError(f"the scan is {h:.3g} units tall but the body {body_height:.3g}: scale the scan "
+                        "(or the body) so both use the same units, then fit the body to it")
+
+
+def register_scan(scan: ScanData, subtemplate: SubTemplate, params: BodyParams,
+                  settings: RegistrationSettings | None = None, texture_resolution: int | None = 1024,
+                  progress: Progress | None = None, completer: Completer | None = None) -> Registered:
+    """Register ``scan`` (metres, Z up, aligned with the body posed by ``params``) and texture
+    the result from the scan's colours (``texture_resolution`` None: no texture). The scan's
+    BVH is built once and shared by SNS and the texture lookup."""
+    check_scale(scan.vertices, subtemplate.body.height(params.shape))
+    t = time.perf_counter()
+    target = scan.target
+    bvh_s = time.perf_counter() - t
+    result = Registrar(subtemplate, settings, completer).register(target, params, progress)
+    result.timings["bvh_build_s"] = bvh_s
+    texture, source = None, scan.colour_source()
+    if texture_resolution:
+        if progress:
+            progress(0.92, "texturing")
+        t = time.perf_counter()
+        st = subtemplate
+        texture, _, source = texture_from_scan(result.posed_vertices, st.faces, st.corner_uvs, scan,
+                                               int(texture_resolution))
+        result.timings["texture_s"] = time.perf_counter() - t
+    return Registered(result, texture, source)
+
+
+def peak_rss_mb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def build_report(result: RegistrationResult, scan_faces: int, reference: tuple[np.ndarray, np.ndarray],
+                 reference_name: str, frame: ScanFrame | None = None, n_points: int = 50_000) -> dict:
+    """report.json content: sizes, timings, metrics against ``reference`` (V, F)."""
+    st = result.subtemplate
+    m = metrics.registration_metrics(result.posed_vertices, st.faces, reference[0], reference[1],
+                                     result.hole_mask, n_points=n_points)
+    template_quality = metrics.mesh_quality(result.template_posed, st.faces)
+    report = {
+        "body_model": st.body.name,
+        "template_vertices": int(st.n_vertices),
+        "template_faces": int(len(st.faces)),
+        "scan_faces": int(scan_faces),
+        "timings": {k: round(float(v), 4) for k, v in result.timings.items()},
+        "sns_timings": {k: round(float(v), 4) for k, v in result.sns_timings.items()},
+        "metrics_reference": reference_name,
+        "metrics": {
+            "p2s_cm": m["p2s_cm"], "chamfer_cm": m["chamfer_cm"], "chamfer_cm_outside_holes": m["chamfer_cm_outside_holes"],
+            "g_avg": m["g_avg"], "theta_lt30_pct": m["theta_lt30_pct"],
+            "hole_fraction": float(result.hole_fraction),
+        },
+        "template_quality": template_quality,
+        "peak_rss_mb": round(peak_rss_mb(), 1),
+    }
+    if frame is not None:
+        report["scan_frame"] = {"units": frame.units, "up": frame.up, "notes": frame.notes}
+    return report
+
+
+def fit_report(fit) -> dict:
+    return {"score": round(float(fit.score), 3), "warnings": list(fit.warnings),
+            "frame": {"units": fit.frame.units, "up": fit.frame.up, "scale": fit.frame.scale},
+            "timings": {k: round(float(v), 3) for k, v in fit.timings.items()}}

@@ -1,0 +1,32 @@
+"""Scene-level texturing, shared by the operator and the command line: read a scan
+object's colour source, and show a result's texture (``core.texture.texture_from_scan``)
+through a material on the result object."""
+from __future__ import annotations
+
+import numpy as np
+
+from ..blender.material import make_texture_material, scan_texture
+from ..blender.mesh import mesh_arrays
+
+TEXTURE_SOURCE_KEY = "shert_texture_source"  # custom property: "image", "vertex_colors" or "none"
+
+
+def scan_arrays_of(scan_obj) -> dict:
+    """How every operator reads a scan object: ``mesh_arrays`` in world space AFTER its
+    modifiers (what the viewport shows), plus its image texture: texture_image (H, W, 4)
+    sRGB, row 0 = top, and texture_uvs (M, 3, 2), both None without one."""
+    data = mesh_arrays(scan_obj, world=True, evaluated=True)
+    tex = scan_texture(scan_obj, evaluated=True)
+    data["texture_image"] = None if tex is None else tex["image"]
+    data["texture_uvs"] = None if tex is None else tex["corner_uvs"]
+    return data
+
+
+def apply_texture(result_obj, texture: np.ndarray, source: str, pack: bool = True, directory=None):
+    """Show ``texture`` (R, R, 3) sRGB on ``result_obj`` through a material; the image is
+    packed (``pack``) or saved as a PNG in ``directory``. Records ``source`` ("image",
+    "vertex_colors" or "none") on the object. Returns the Blender image."""
+    _, image = make_texture_material(result_obj, texture, f"{result_obj.name}_texture", pack=pack,
+                                     directory=directory)
+    result_obj[TEXTURE_SOURCE_KEY] = source
+    return image
