@@ -1,7 +1,8 @@
 import numpy as np
 import pytest
 
-from shert_addon.core.completion import ClassicalCompleter, CompletionInput, CompletionSettings, part_mask, smooth_fill
+from shert_addon.core.completion import (ClassicalCompleter, CompletionInput, CompletionSettings, part_mask, relax_shards,
+                                         smooth_fill)
 from shert_addon.core.mesh_ops import dilate_vertex_mask, uniform_laplacian, vertex_adjacency, vertex_normals
 
 
@@ -82,3 +83,29 @@ def test_isolated_free_component_is_zero():
     fixed = np.array([True, True, False, False, False, False])
     x = smooth_fill(lap, np.array([1.0, 1.0, 0, 0, 0, 0]), fixed, order=1)
     np.testing.assert_allclose(x, [1, 1, 1, 0, 0, 0])
+
+
+def test_relax_shards_unfolds_a_completed_fold_and_keeps_known_vertices():
+    """A fill that folds a strip of a flat grid (alternate columns pushed up and down) is
+    pulled back until no shard is left; known vertices keep their displacement exactly."""
+    from shert_addon.core.mesh_ops import distorted_face_mask, face_pairs, pair_cosines, unit_columns
+    from shert_addon.core.mesh_ops import face_geometry_columns
+
+    n = 24
+    x, y = np.meshgrid(np.arange(n) * 0.01, np.arange(n) * 0.01, indexing="ij")
+    V = np.stack([x.ravel(), y.ravel(), np.zeros(n * n)], 1)
+    i = (np.arange(n - 1)[:, None] * n + np.arange(n - 1)[None]).ravel()
+    F = np.concatenate([np.stack([i, i + n, i + 1], 1), np.stack([i + 1, i + n, i + n + 1], 1)])
+    N = np.tile([0.0, 0.0, 1.0], (len(V), 1))
+    col = np.round(V[:, 0] / 0.01).astype(int)
+    strip = (col >= 8) & (col <= 14)
+    d = 0.003 + np.where(strip, np.where(col % 2 == 0, 0.0125, -0.0125), 0.0)
+    pairs = face_pairs(F)
+    assert distorted_face_mask(V, V + d[:, None] * N, F, pairs).sum() > 50
+    ft = np.ascontiguousarray(F.T.astype(np.int32))
+    tn, tsq = face_geometry_columns(V, ft)
+    longest = np.maximum(np.maximum(tsq[0], tsq[1]), tsq[2])
+    relaxed, left = relax_shards(d, strip, V, N, ft, pairs, longest, pair_cosines(unit_columns(tn), pairs),
+                                 vertex_adjacency(F, len(V)))
+    assert left == 0 and not distorted_face_mask(V, V + relaxed[:, None] * N, F, pairs).any()
+    np.testing.assert_array_equal(relaxed[~strip], d[~strip])

@@ -295,3 +295,58 @@ def test_template_reuse_matches_fresh_build(template):
     assert reused.timings["template"] >= 0
     with pytest.raises(ValueError):
         sns.run_sns(target, P, N)
+
+
+def _grid(n=20, h=0.01):
+    """A flat (n x n)-vertex grid in z = 0 (spacing h m), CCW faces seen from +z."""
+    x, y = np.meshgrid(np.arange(n) * h, np.arange(n) * h, indexing="ij")
+    V = np.stack([x.ravel(), y.ravel(), np.zeros(n * n)], 1)
+    i = (np.arange(n - 1)[:, None] * n + np.arange(n - 1)[None]).ravel()
+    F = np.concatenate([np.stack([i, i + n, i + 1], 1), np.stack([i + 1, i + n, i + n + 1], 1)])
+    return V, F
+
+
+def test_distortion_detects_a_constructed_fold_and_a_stretch():
+    from shert_addon.core.mesh_ops import distorted_face_mask, face_pairs, vertex_normals
+
+    V, F = _grid()
+    pairs = face_pairs(F)
+    assert not distorted_face_mask(V, V + [0, 0, 0.003], F, pairs).any()  # a rigid offset is no shard
+    # a fold: one column of vertices pushed far along the normal makes a sharp ridge, folding
+    # the faces beside it over their neighbours; a sheared row stretches its edges
+    folded = V.copy()
+    col = np.isclose(V[:, 0], 0.10)
+    folded[col, 2] += 0.05
+    mask = distorted_face_mask(V, folded, F, pairs)
+    touched = col[F].any(axis=1)
+    assert mask[touched].mean() > 0.5 and not mask[~touched & ~(np.abs(V[F][:, :, 0] - 0.10) < 0.015).any(1)].any()
+    gentle = V.copy()
+    gentle[:, 2] = 0.02 * np.sin(V[:, 0] * 10)  # a smooth wave: neither stretched 3x nor folded
+    assert not distorted_face_mask(V, gentle, F, pairs).any()
+    flipped = V.copy()
+    flipped[F[50]] = flipped[F[50]][[0, 2, 1]]  # swap two vertices of one face: it turns over
+    assert distorted_face_mask(V, flipped, F, pairs)[50]
+    assert vertex_normals(V, F).shape == V.shape
+
+
+def test_sns_sends_folded_shards_to_completion():
+    """A target folded like an accordion over a strip (columns alternately 12.5 mm above and
+    below a flat 1 cm grid): each face alone passes the paper's culling (tilt 68 deg < 2 rad,
+    area ratio 2.7 < 3, edge ratio < 3), but neighbours fold over each other. The fold test
+    makes them holes; the flat rest is kept."""
+    V, F = _grid(30)
+    N = np.tile([0.0, 0.0, 1.0], (len(V), 1))
+    col = np.round(V[:, 0] / 0.01).astype(int)
+    strip = (col >= 10) & (col <= 20)
+    target_v = V + (0.002 + np.where(strip, np.where(col % 2 == 0, 0.0125, -0.0125), 0.0))[:, None] * N
+    target_v[:, 1] += 1e-4  # keep rays off the target's vertices and edges (the y = 0 row misses)
+    tpl = sns.SNSTemplate(F, V, N, V, N)
+    target = targets.MeshTarget(target_v, F)
+    settings = dict(query_range=0.05, t_connect=0, cull_canonical=False)
+    on = sns.run_sns(target, settings=sns.SNSSettings(**settings), template=tpl)
+    off = sns.run_sns(target, settings=sns.SNSSettings(**settings, t_stretch=None), template=tpl)
+    inside = strip[F].all(axis=1)
+    interior = ((V[F][:, :, :2] > 0.005) & (V[F][:, :, :2] < 0.285)).all(axis=(1, 2))  # rays at the rims miss
+    flat = ~strip[F].any(axis=1) & interior
+    assert off.face_keep[inside].mean() > 0.9  # the classic culling keeps the accordion
+    assert on.face_keep[inside].mean() < 0.1 and off.face_keep[flat].all() and on.face_keep[flat].all()

@@ -17,7 +17,7 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 from scipy.sparse.csgraph import connected_components
 
-from .mesh_ops import dilate_vertex_mask, uniform_laplacian, vertex_adjacency
+from .mesh_ops import dilate_vertex_mask, face_geometry_columns, shard_mask, uniform_laplacian, vertex_adjacency
 
 REPLACEABLE_PARTS = {"face": ("face",), "hands": ("hand.L", "hand.R"), "feet": ("foot.L", "foot.R")}
 
@@ -123,3 +123,46 @@ class ClassicalCompleter:
             known = (known & ~band) | parts
             values = np.where(parts, 0.0, values)
         return smooth_fill(lap, values, known, 2 if s.method == "biharmonic" else 1)
+
+
+def relax_shards(displacement: np.ndarray, free: np.ndarray, posed_vertices: np.ndarray, normals: np.ndarray,
+                 faces_t: np.ndarray, pairs: np.ndarray, template_longest_sq: np.ndarray,
+                 template_pair_cos: np.ndarray, adjacency: sp.csr_matrix, max_stretch: float = 3.0,
+                 iterations: int = 8) -> tuple[np.ndarray, int]:
+    """Pull completed displacement back toward the template where it still makes shards.
+
+    A smooth fill can fold thin template parts (an ear under hair: both sides pushed the
+    same way). For up to ``iterations`` rounds, the faces of ``posed_vertices + d * normals``
+    that are shards (``mesh_ops.shard_mask`` against the posed template's geometry:
+    ``template_longest_sq`` (M,), ``template_pair_cos`` (P,) over ``pairs`` (P, 2)) get
+    the displacement of their ``free`` (N,) vertices, and one ring around, halved
+    (d = 0 is the template itself, which has no shards). Known scan samples never move;
+    only faces near free, displaced vertices are examined. Returns the displacement (N,)
+    and the number of shard faces left there.
+    """
+    d = np.asarray(displacement, np.float64).copy()
+    free = np.asarray(free, bool) & (d != 0)
+    movable = free[faces_t].any(axis=0)  # (M,) faces a relaxation can change
+    near = movable[pairs].any(axis=1)
+    sub_pairs = pairs[near]
+    faces = np.union1d(np.flatnonzero(movable), sub_pairs.ravel())
+    if faces.size == 0:
+        return d, 0
+    local_t = np.ascontiguousarray(faces_t[:, faces])
+    local_pairs = np.searchsorted(faces, sub_pairs).astype(np.int32)
+    longest, pair_cos = template_longest_sq[faces], template_pair_cos[near]
+    bad = np.zeros(len(faces), bool)
+    for round_ in range(iterations + 1):
+        verts = posed_vertices + d[:, None] * normals
+        with np.errstate(invalid="ignore"):
+            n, sq = face_geometry_columns(verts, local_t)
+            bad = shard_mask(longest, pair_cos, n, sq, local_pairs, max_stretch)
+        if not bad.any() or round_ == iterations:
+            break
+        touched = np.zeros(len(d), bool)
+        touched[local_t[:, bad].ravel()] = True
+        touched = dilate_vertex_mask(touched, adjacency, 1) & free
+        if not touched.any():
+            break
+        d[touched] *= 0.5
+    return d, int(bad.sum())

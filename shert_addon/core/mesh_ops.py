@@ -128,3 +128,81 @@ def dilate_vertex_mask(mask: np.ndarray, adjacency: sp.csr_matrix, rings: int) -
     for _ in range(rings):
         out = out | (adjacency @ out.astype(np.float32) > 0)
     return out
+
+
+def face_pairs(faces: np.ndarray, face_edges: np.ndarray | None = None) -> np.ndarray:
+    """(P, 2) int32 pairs of faces sharing an edge (a non-manifold edge chains its faces).
+    ``face_edges`` (M, 3) from ``unique_edges`` is reused when given."""
+    if face_edges is None:
+        _, face_edges = unique_edges(np.asarray(faces))
+    e = np.asarray(face_edges).ravel()
+    f = np.repeat(np.arange(len(face_edges), dtype=np.int32), 3)
+    order = np.argsort(e, kind="stable")
+    e, f = e[order], f[order]
+    same = e[1:] == e[:-1]
+    return np.stack([f[:-1][same], f[1:][same]], axis=1)
+
+
+def face_geometry_columns(vertices: np.ndarray, faces_t: np.ndarray):
+    """Per-face geometry from vertices (N, 3) and transposed faces (3, M), as coordinate
+    columns (about 2x faster than (M, 3) gathers and np.cross): the unnormalised normal
+    components (nx, ny, nz) (length = twice the area) and the squared edge lengths
+    (|v1-v0|^2, |v2-v1|^2, |v0-v2|^2), each (M,) float32."""
+    vt = np.ascontiguousarray(np.asarray(vertices, np.float32).T)
+    c = [[np.take(vt[k], faces_t[i]) for k in range(3)] for i in range(3)]
+    e0 = [c[1][k] - c[0][k] for k in range(3)]
+    e1 = [c[2][k] - c[1][k] for k in range(3)]
+    e2 = [c[2][k] - c[0][k] for k in range(3)]
+    n = (e0[1] * e2[2] - e0[2] * e2[1],
+         e0[2] * e2[0] - e0[0] * e2[2],
+         e0[0] * e2[1] - e0[1] * e2[0])
+    sq = tuple(e[0] * e[0] + e[1] * e[1] + e[2] * e[2] for e in (e0, e1, e2))
+    return n, sq
+
+
+def unit_columns(n) -> tuple:
+    """Unit vectors of (x, y, z) column arrays (zero-length stays NaN-free: 0)."""
+    length = np.sqrt(n[0] * n[0] + n[1] * n[1] + n[2] * n[2])
+    inv = 1.0 / np.maximum(length, np.float32(1e-30))
+    return tuple(c * inv for c in n)
+
+
+def pair_cosines(unit, pairs: np.ndarray) -> np.ndarray:
+    """(P,) cosine between the unit normals (column arrays) of each face pair (P, 2)."""
+    a, b = pairs[:, 0], pairs[:, 1]
+    return unit[0][a] * unit[0][b] + unit[1][a] * unit[1][b] + unit[2][a] * unit[2][b]
+
+
+def shard_mask(template_longest_sq: np.ndarray, template_pair_cos: np.ndarray, normals, edges_sq,
+               pairs: np.ndarray, max_stretch: float = 3.0, fold_cos: float = -0.2,
+               fold_margin: float = 0.8) -> np.ndarray:
+    """(M,) bool shards from precomputed geometry (see ``distorted_face_mask``): the face's
+    longest edge (``edges_sq``: 3 squared-length columns) above ``max_stretch`` x the
+    template face's longest (``template_longest_sq`` (M,)), or a fold across a face pair
+    (``normals``: unnormalised normal columns; ``template_pair_cos`` (P,))."""
+    longest = np.maximum(np.maximum(edges_sq[0], edges_sq[1]), edges_sq[2])
+    out = longest > np.float32(max_stretch) ** 2 * template_longest_sq
+    cv = pair_cosines(unit_columns(normals), pairs)
+    fold = (cv < fold_cos) & (cv < template_pair_cos - fold_margin)
+    out[pairs[fold, 0]] = True
+    out[pairs[fold, 1]] = True
+    return out
+
+
+def distorted_face_mask(template_vertices: np.ndarray, vertices: np.ndarray, faces: np.ndarray,
+                        pairs: np.ndarray, max_stretch: float = 3.0, fold_cos: float = -0.2,
+                        fold_margin: float = 0.8) -> np.ndarray:
+    """(M,) bool: faces of ``vertices`` (N, 3) that are shards against the same faces of
+    ``template_vertices`` (N, 3): the longest edge more than ``max_stretch`` times the
+    template face's longest (so template slivers do not count), or a fold against an
+    edge neighbour (``pairs`` (P, 2) from ``face_pairs``): the two unit normals' cosine
+    below ``fold_cos`` and below the template's by more than ``fold_margin`` (creases the
+    template has, between fingers, are not folds). Faces with a NaN vertex are not
+    flagged (they are holes already)."""
+    ft = np.ascontiguousarray(np.asarray(faces, np.int32).T)
+    tn, tsq = face_geometry_columns(template_vertices, ft)
+    n, sq = face_geometry_columns(vertices, ft)
+    t_longest = np.maximum(np.maximum(tsq[0], tsq[1]), tsq[2])
+    with np.errstate(invalid="ignore"):
+        return shard_mask(t_longest, pair_cosines(unit_columns(tn), pairs), n, sq, pairs, max_stretch, fold_cos,
+                          fold_margin)

@@ -511,6 +511,17 @@ def hole_vertex_fraction(vertex_hole_mask: np.ndarray) -> float:
     return float(np.asarray(vertex_hole_mask, dtype=bool).mean())
 
 
+def distortion_fraction(template_vertices: np.ndarray, vertices: np.ndarray, faces: np.ndarray,
+                        face_edges: np.ndarray | None = None, max_stretch: float = 3.0) -> float:
+    """Share in [0, 1] of faces of ``vertices`` (N, 3) that are shards against the same
+    topology's ``template_vertices`` (N, 3): stretched more than ``max_stretch`` x or
+    folded against a neighbour (``mesh_ops.distorted_face_mask``)."""
+    from .mesh_ops import distorted_face_mask, face_pairs
+
+    pairs = face_pairs(faces, face_edges)
+    return float(distorted_face_mask(template_vertices, vertices, faces, pairs, max_stretch).mean())
+
+
 def registration_metrics(res_vertices, res_faces, gt_vertices, gt_faces, vertex_hole_mask=None,
                          n_points: int = 100_000, seed: int = 0, scale: float = 1.0) -> dict:
     """All registration metrics in one pass (one tree per mesh, two samplings).

@@ -14,7 +14,7 @@ from typing import Callable
 import numpy as np
 
 from . import lbs
-from .completion import ClassicalCompleter, CompletionInput, CompletionSettings, Completer
+from .completion import ClassicalCompleter, CompletionInput, CompletionSettings, Completer, relax_shards
 from .metrics import hole_fraction
 from .mesh_ops import vertex_normals
 from .params import BodyParams
@@ -133,6 +133,12 @@ class Registrar:
         displacement = self.completer.complete(data)
         completed = hole | (np.abs(displacement - sns.displacement) > 1e-6)
         timings["completion_s"] = time.perf_counter() - t
+        if self.settings.sns.t_stretch is not None:
+            t = time.perf_counter()
+            displacement, _ = relax_shards(displacement, completed, posed.vertices, normals, sns_template.faces_t,
+                                           sns_template.adjacency.pairs, sns_template.posed_geom.longest_sq,
+                                           sns_template.posed_pair_cos, st.adjacency, self.settings.sns.t_stretch)
+            timings["relax_shards_s"] = time.perf_counter() - t
 
         report(0.85, "unposing the result")
         t = time.perf_counter()

@@ -20,7 +20,8 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components
 
-from .mesh_ops import face_components, unique_edges, vertex_mask_from_faces
+from .mesh_ops import (face_components, face_geometry_columns, face_pairs, pair_cosines, shard_mask,
+                       vertex_mask_from_faces)
 from .targets import Target, nearest_along_normals
 
 _F32 = np.float32
@@ -49,24 +50,7 @@ def displace(V: np.ndarray, N: np.ndarray, d: np.ndarray) -> np.ndarray:
 
 # --------------------------------------------------------------------------- culling
 
-def _tri_geometry(V: np.ndarray, faces_t: np.ndarray):
-    """Per-face geometry from vertices V (N, 3) and transposed faces (3, M).
-
-    Returns the unnormalised normal components (nx, ny, nz) (length = twice
-    the area) and squared edge lengths (|v1-v0|^2, |v2-v1|^2, |v0-v2|^2), each
-    (M,) float32.  Works on contiguous coordinate columns (about 2x faster
-    than (M, 3) gathers and np.cross).
-    """
-    vt = np.ascontiguousarray(np.asarray(V, _F32).T)
-    c = [[np.take(vt[k], faces_t[i]) for k in range(3)] for i in range(3)]
-    e0 = [c[1][k] - c[0][k] for k in range(3)]
-    e1 = [c[2][k] - c[1][k] for k in range(3)]
-    e2 = [c[2][k] - c[0][k] for k in range(3)]
-    n = (e0[1] * e2[2] - e0[2] * e2[1],
-         e0[2] * e2[0] - e0[0] * e2[2],
-         e0[0] * e2[1] - e0[1] * e2[0])
-    sq = tuple(e[0] * e[0] + e[1] * e[1] + e[2] * e[2] for e in (e0, e1, e2))
-    return n, sq
+_tri_geometry = face_geometry_columns
 
 
 def _norm3(x, y, z):
@@ -82,11 +66,13 @@ class FaceGeometry:
     """Per-face template quantities for culling, float32 (M,) arrays.
 
     unit_normal: tuple of the 3 normal components; area2: twice the area
-    (m^2); edge_ratio: longest / shortest edge (inf for a zero edge).
+    (m^2); edge_ratio: longest / shortest edge (inf for a zero edge);
+    longest_sq: squared longest edge (m^2).
     """
     unit_normal: tuple
     area2: np.ndarray
     edge_ratio: np.ndarray
+    longest_sq: np.ndarray
 
     @classmethod
     def of(cls, V: np.ndarray, faces_t: np.ndarray) -> "FaceGeometry":
@@ -98,7 +84,7 @@ class FaceGeometry:
             ratio = np.sqrt(np.maximum(np.maximum(*sq[:2]), sq[2])
                             / np.minimum(np.minimum(*sq[:2]), sq[2]))
         ratio[~np.isfinite(ratio)] = np.inf
-        return cls(tuple(c * inv for c in n), area2, ratio.astype(_F32))
+        return cls(tuple(c * inv for c in n), area2, ratio.astype(_F32), np.maximum(np.maximum(*sq[:2]), sq[2]))
 
     def edge_threshold_sq(self, t_edge: float, relative: bool, tolerance: float):
         """Squared admissible sampled edge ratio: scalar, or (M,) if relative."""
@@ -108,14 +94,14 @@ class FaceGeometry:
         return thr * thr
 
 
-def _cull_with(geom: FaceGeometry, sampled: np.ndarray, faces_t: np.ndarray,
-               t_angle: float, t_area: float, edge_thr_sq) -> np.ndarray:
-    """(M,) keep mask of sampled (N, 3) against precomputed template geometry.
+def _cull_with(geom: FaceGeometry, sampled_geometry, t_angle: float, t_area: float, edge_thr_sq) -> np.ndarray:
+    """(M,) keep mask of the sampled faces' geometry (``_tri_geometry`` of the sampled
+    vertices) against precomputed template geometry.
 
     Invalid vertices must be NaN in sampled: every comparison with NaN is
     False, so their faces are culled without a separate gather.
     """
-    (nx, ny, nz), (a, b, c) = _tri_geometry(sampled, faces_t)
+    (nx, ny, nz), (a, b, c) = sampled_geometry
     area2 = _norm3(nx, ny, nz)
     ux, uy, uz = geom.unit_normal
     cos_area = nx * ux + ny * uy + nz * uz             # = area2 * cos(angle)
@@ -159,7 +145,7 @@ def cull_faces(template_vertices: np.ndarray, sampled_vertices: np.ndarray, face
     geom = FaceGeometry.of(template_vertices, ft)
     thr = geom.edge_threshold_sq(t_edge, edge_ratio_relative, edge_ratio_tolerance)
     sampled = _nan_invalid(sampled_vertices, np.asarray(valid, bool))
-    return _cull_with(geom, sampled, ft, t_angle, t_area, thr)
+    return _cull_with(geom, _tri_geometry(sampled, ft), t_angle, t_area, thr)
 
 
 # --------------------------------------------------------------------------- components
@@ -175,14 +161,8 @@ class FaceAdjacency:
     def __init__(self, faces: np.ndarray, face_edges: Optional[np.ndarray] = None):
         m = len(faces)
         self.n_faces = m
-        if face_edges is None:
-            _, face_edges = unique_edges(np.asarray(faces))
-        e = face_edges.ravel()
-        f = np.repeat(np.arange(m, dtype=np.int32), 3)
-        order = np.argsort(e, kind="stable")
-        e, f = e[order], f[order]
-        same = e[1:] == e[:-1]
-        a, b = f[:-1][same], f[1:][same]
+        self.pairs = face_pairs(faces, face_edges)
+        a, b = self.pairs[:, 0], self.pairs[:, 1]
         rows = np.concatenate([a, b, np.arange(m, dtype=np.int32)])
         cols = np.concatenate([b, a, np.arange(m, dtype=np.int32)])
         g = sp.csr_matrix((np.ones(len(rows), np.int8), (rows, cols)), shape=(m, m))
@@ -231,7 +211,9 @@ class SNSSettings:
     t_connect minimum component size (faces); normal_agreement: min cos between
     hit and template normals (None = off); edge_ratio_relative /
     edge_ratio_tolerance: see cull_faces; cull_canonical: repeat culling in
-    star space.
+    star space; t_stretch: also cull shards (``mesh_ops.distorted_face_mask``: an
+    edge stretched more than t_stretch x its template length, or a fold against a
+    neighbour) in posed space (None = off).
     """
     query_range_rel: float = 0.1 / 1.7
     query_range: Optional[float] = None
@@ -244,6 +226,7 @@ class SNSSettings:
     edge_ratio_relative: bool = True
     edge_ratio_tolerance: float = 2.0
     cull_canonical: bool = True
+    t_stretch: Optional[float] = 3.0
 
     def range_for(self, P: np.ndarray, height: Optional[float] = None) -> float:
         """Ray range in metres for posed vertices P (N, 3)."""
@@ -282,6 +265,7 @@ class SNSTemplate:
         self.posed_vertices = np.asarray(posed_vertices, _F32)
         self.posed_normals = np.asarray(posed_normals, _F32)
         self.posed_geom = FaceGeometry.of(self.posed_vertices, self.faces_t)
+        self.posed_pair_cos = pair_cosines(self.posed_geom.unit_normal, self.adjacency.pairs)
 
 
 @dataclass
@@ -328,13 +312,19 @@ def run_sns(target: Target, posed_vertices=None, posed_normals=None, star_vertic
     lap("sample")
     nan_d = np.where(valid, d, np.nan).astype(_F32)  # NaN culls faces of invalid vertices
     thr = tpl.posed_geom.edge_threshold_sq(s.t_edge, s.edge_ratio_relative, s.edge_ratio_tolerance)
-    keep = _cull_with(tpl.posed_geom, displace(P, NP, nan_d), tpl.faces_t, s.t_angle, s.t_area, thr)
+    sampled = _tri_geometry(displace(P, NP, nan_d), tpl.faces_t)
+    keep = _cull_with(tpl.posed_geom, sampled, s.t_angle, s.t_area, thr)
     lap("cull_posed")
+    if s.t_stretch is not None:
+        with np.errstate(invalid="ignore"):
+            keep &= ~shard_mask(tpl.posed_geom.longest_sq, tpl.posed_pair_cos, sampled[0], sampled[1],
+                                tpl.adjacency.pairs, s.t_stretch)
+    lap("cull_distortion")
     if s.cull_canonical:
         thr = tpl.star_geom.edge_threshold_sq(s.t_edge, s.edge_ratio_relative,
                                               s.edge_ratio_tolerance)
         star = displace(tpl.star_vertices, tpl.star_normals, nan_d)
-        keep &= _cull_with(tpl.star_geom, star, tpl.faces_t, s.t_angle, s.t_area, thr)
+        keep &= _cull_with(tpl.star_geom, _tri_geometry(star, tpl.faces_t), s.t_angle, s.t_area, thr)
     lap("cull_star")
     keep = remove_small_components(F, keep, s.t_connect, tpl.adjacency)
     lap("components")

@@ -86,6 +86,8 @@ def build_report(result: RegistrationResult, scan_faces: int, reference: tuple[n
             "p2s_cm": m["p2s_cm"], "chamfer_cm": m["chamfer_cm"], "chamfer_cm_outside_holes": m["chamfer_cm_outside_holes"],
             "g_avg": m["g_avg"], "theta_lt30_pct": m["theta_lt30_pct"],
             "hole_fraction": float(result.hole_fraction),
+            "distortion": metrics.distortion_fraction(result.template_posed, result.posed_vertices, st.faces,
+                                                      st.face_edges),
         },
         "template_quality": template_quality,
         "peak_rss_mb": round(peak_rss_mb(), 1),
