@@ -333,7 +333,7 @@ def test_sns_sends_folded_shards_to_completion():
     """A target folded like an accordion over a strip (columns alternately 12.5 mm above and
     below a flat 1 cm grid): each face alone passes the paper's culling (tilt 68 deg < 2 rad,
     area ratio 2.7 < 3, edge ratio < 3), but neighbours fold over each other. The fold test
-    makes them holes; the flat rest is kept."""
+    makes their vertices holes; the flat rest is kept."""
     V, F = _grid(30)
     N = np.tile([0.0, 0.0, 1.0], (len(V), 1))
     col = np.round(V[:, 0] / 0.01).astype(int)
@@ -347,6 +347,7 @@ def test_sns_sends_folded_shards_to_completion():
     off = sns.run_sns(target, settings=sns.SNSSettings(**settings, t_stretch=None), template=tpl)
     inside = strip[F].all(axis=1)
     interior = ((V[F][:, :, :2] > 0.005) & (V[F][:, :, :2] < 0.285)).all(axis=(1, 2))  # rays at the rims miss
-    flat = ~strip[F].any(axis=1) & interior
+    near = (col >= 9) & (col <= 21)  # the strip and the ring of vertices its shard faces reach
+    flat = ~near[F].any(axis=1) & interior
     assert off.face_keep[inside].mean() > 0.9  # the classic culling keeps the accordion
     assert on.face_keep[inside].mean() < 0.1 and off.face_keep[flat].all() and on.face_keep[flat].all()

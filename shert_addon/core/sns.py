@@ -211,9 +211,9 @@ class SNSSettings:
     t_connect minimum component size (faces); normal_agreement: min cos between
     hit and template normals (None = off); edge_ratio_relative /
     edge_ratio_tolerance: see cull_faces; cull_canonical: repeat culling in
-    star space; t_stretch: also cull shards (``mesh_ops.distorted_face_mask``: an
-    edge stretched more than t_stretch x its template length, or a fold against a
-    neighbour) in posed space (None = off).
+    star space; t_stretch: also make holes of shards (``mesh_ops.distorted_face_mask``:
+    the longest edge stretched more than t_stretch x the template face's, or a fold
+    against a neighbour; posed space): every vertex of a shard face is invalid (None = off).
     """
     query_range_rel: float = 0.1 / 1.7
     query_range: Optional[float] = None
@@ -315,10 +315,13 @@ def run_sns(target: Target, posed_vertices=None, posed_normals=None, star_vertic
     sampled = _tri_geometry(displace(P, NP, nan_d), tpl.faces_t)
     keep = _cull_with(tpl.posed_geom, sampled, s.t_angle, s.t_area, thr)
     lap("cull_posed")
-    if s.t_stretch is not None:
+    if s.t_stretch is not None:  # shards: their vertices become holes, so completion redoes them
         with np.errstate(invalid="ignore"):
-            keep &= ~shard_mask(tpl.posed_geom.longest_sq, tpl.posed_pair_cos, sampled[0], sampled[1],
-                                tpl.adjacency.pairs, s.t_stretch)
+            shard = shard_mask(tpl.posed_geom.longest_sq, tpl.posed_pair_cos, sampled[0], sampled[1],
+                               tpl.adjacency.pairs, s.t_stretch)
+        shard_vertices = vertex_mask_from_faces(F, shard, len(P))
+        keep &= ~shard_vertices[F].any(axis=1)
+        nan_d[shard_vertices] = np.nan
     lap("cull_distortion")
     if s.cull_canonical:
         thr = tpl.star_geom.edge_threshold_sq(s.t_edge, s.edge_ratio_relative,

@@ -1,15 +1,21 @@
-"""Benchmark of automatic body fitting on synthetic subjects (held-out seeds >= 1000).
+"""Benchmark of automatic body fitting (and registration) on synthetic subjects (held-out
+seeds >= 1000).
 
     python -m shert_addon.devkit.fit_bench --n 20 --seed 1000 [--smplx N] [--json FILE]
+    python -m shert_addon.devkit.fit_bench --family realistic --n 20 --seed 2000 --register
 
-Each subject (``subjects.make_subject``: random shape, random pose, clothing, holes,
-noise) is scanned, then moved by a random rotation about up (any angle), a small tilt
-(<= 6 deg), a random translation (<= 1 m), a random unit (m / cm / mm) and, one time
-in four, a Y-up export. The fit sees only that raw scan. Reported per subject:
-joint error (cm; bone heads of the body joints in ``fitting.priors.joint_bones``:
-pelvis, spine, chest, neck, head, hips, knees, ankles, shoulders, elbows, wrists),
-compared in the raw scan frame; P2S scan -> fitted body (cm, before SNS); seconds;
-the fit's warnings; whether units / up were detected correctly.
+Family ``tight`` (``subjects.make_subject``: random shape, random pose, tight clothing,
+holes, noise; bare-skin heads and hands) or ``realistic`` (``realistic.make_realistic_subject``:
+fists, hair, baggy sleeves / trousers, hoods, skirts, 10k-300k triangles, more noise, cut
+holes). Each scan is moved by a random rotation about up (any angle), a small tilt
+(<= 6 deg), a random translation (<= 1 m), a random unit (m / cm / mm) and, one time in
+four, a Y-up export. The fit sees only that raw scan. Reported per subject: joint error
+(cm; bone heads of the body joints in ``fitting.priors.joint_bones``: pelvis, spine,
+chest, neck, head, hips, knees, ankles, shoulders, elbows, wrists), compared in the raw
+scan frame; P2S scan -> fitted body (cm, before SNS); seconds; the fit's warnings;
+whether units / up were detected correctly. With ``--register``: the registration on the
+fitted body too, its scan -> result distance (cm), distortion (share of shard faces),
+hole fraction and the fit + register time.
 """
 from __future__ import annotations
 
@@ -54,16 +60,24 @@ def to_raw(points: np.ndarray, tf: dict) -> np.ndarray:
     return (points @ tf["m"].T + tf["t"]) / tf["scale"]
 
 
-def run_subject(body: BodyModel, seed: int, scan_triangles: int = 100_000, pose_scale: float = 1.0) -> dict:
-    """Make, transform and fit one subject; returns its row of figures."""
+def run_subject(body: BodyModel, seed: int, scan_triangles: int = 100_000, pose_scale: float = 1.0,
+                family: str = "tight", register: bool = False) -> dict:
+    """Make, transform and fit (and with ``register``, register) one subject; returns its row."""
     from ..core.fitting import FitError, fit_body
     from ..core.fitting.priors import joint_indices
 
-    params = random_params(body, seed, pose_scale=pose_scale)
-    subject = make_subject(body, seed, scan_triangles=scan_triangles, params=params)
+    if family == "realistic":
+        from .realistic import make_realistic_subject
+
+        subject = make_realistic_subject(body, seed)
+        params = subject.params
+    else:
+        params = random_params(body, seed, pose_scale=pose_scale)
+        subject = make_subject(body, seed, scan_triangles=scan_triangles, params=params)
     tf = raw_transform(seed)
     raw = to_raw(subject.scan.vertices, tf)
-    row = {"seed": seed, "unit": tf["unit"], "y_up": tf["y_up"]}
+    row = {"seed": seed, "unit": tf["unit"], "y_up": tf["y_up"], "tags": list(getattr(subject, "tags", [])),
+           "scan_faces": int(len(subject.scan.faces))}
     t = time.perf_counter()
     try:
         res = fit_body(raw, subject.scan.faces, body, seed=seed)
@@ -83,7 +97,30 @@ def run_subject(body: BodyModel, seed: int, scan_triangles: int = 100_000, pose_
                up_ok=(res.frame.up == "Y") == tf["y_up"], start=res.details.get("start"),
                flagged=any(("poor" in w or "ambiguous" in w or "far from" in w) for w in res.warnings),
                timings={k: round(v, 2) for k, v in res.timings.items()})
+    if register:
+        row.update(register_figures(body, scan_n, subject.scan.faces, res.params))
+        row["fit_register_s"] = row["seconds"] + row["register_s"]
     return row
+
+
+def register_figures(body: BodyModel, scan_vertices: np.ndarray, scan_faces: np.ndarray, params) -> dict:
+    """Register a scan (metres, Z up) on fitted ``params``: scan -> result distance (cm, the
+    figure real captures are judged by), distortion, hole fraction, seconds (no texture)."""
+    from ..core.metrics import distortion_fraction
+    from ..core.scan import ScanData
+    from ..services.bodies import get_subtemplate
+    from ..services.registration import register_scan
+
+    st = get_subtemplate(body)
+    t = time.perf_counter()
+    try:
+        r = register_scan(ScanData(scan_vertices, scan_faces), st, params, texture_resolution=None).result
+    except ValueError as exc:
+        return {"register_error": str(exc), "register_s": time.perf_counter() - t}
+    seconds = time.perf_counter() - t
+    return {"register_s": seconds, "hole_fraction": float(r.hole_fraction),
+            "scan_to_result_cm": p2s_cm(scan_vertices, scan_faces, r.posed_vertices, st.faces, n_points=20_000),
+            "distortion": distortion_fraction(r.template_posed, r.posed_vertices, st.faces, st.face_edges)}
 
 
 def summarise(rows: list[dict]) -> dict:
@@ -100,18 +137,31 @@ def summarise(rows: list[dict]) -> dict:
                    units_ok=sum(r["units_ok"] for r in ok), up_ok=sum(r["up_ok"] for r in ok),
                    failures=len(fails), failures_flagged=sum(r["flagged"] for r in fails),
                    false_flags=sum(r["flagged"] for r in ok if r["joint_mean_cm"] <= WORST_TARGET_CM))
+    reg = [r for r in ok if "scan_to_result_cm" in r]
+    if reg:
+        out.update(scan_to_result_median_cm=float(np.median([r["scan_to_result_cm"] for r in reg])),
+                   scan_to_result_worst_cm=float(max(r["scan_to_result_cm"] for r in reg)),
+                   distortion_median=float(np.median([r["distortion"] for r in reg])),
+                   distortion_worst=float(max(r["distortion"] for r in reg)),
+                   fit_register_median_s=float(np.median([r["fit_register_s"] for r in reg])),
+                   fit_register_max_s=float(max(r["fit_register_s"] for r in reg)),
+                   register_refused=sum("register_error" in r for r in ok))
     return out
 
 
 def print_table(name: str, rows: list[dict], summary: dict) -> None:
     print(f"\n== {name} ==")
-    print(f"{'seed':>6} {'unit':>4} {'Yup':>3} {'joint':>6} {'jmax':>6} {'p2s':>5} {'score':>5} {'sec':>5}  warnings")
+    print(f"{'seed':>6} {'unit':>4} {'Yup':>3} {'joint':>6} {'jmax':>6} {'p2s':>5} {'score':>5} {'sec':>5} "
+          f"{'s2r':>5} {'dist%':>5} {'tags':<24} warnings")
     for r in rows:
+        tags = ",".join(r.get("tags", []))
         if "error" in r:
-            print(f"{r['seed']:>6} {r['unit']:>4} {int(r['y_up']):>3}  REFUSED: {r['error']}")
+            print(f"{r['seed']:>6} {r['unit']:>4} {int(r['y_up']):>3}  REFUSED ({tags}): {r['error']}")
             continue
+        reg = (f"{r['scan_to_result_cm']:5.2f} {100 * r['distortion']:5.2f}" if "scan_to_result_cm" in r
+               else f"{'-':>5} {'-':>5}")
         print(f"{r['seed']:>6} {r['unit']:>4} {int(r['y_up']):>3} {r['joint_mean_cm']:6.2f} {r['joint_max_cm']:6.2f} "
-              f"{r['p2s_cm']:5.2f} {r['score']:5.2f} {r['seconds']:5.1f}  {'; '.join(r['warnings'])}")
+              f"{r['p2s_cm']:5.2f} {r['score']:5.2f} {r['seconds']:5.1f} {reg} {tags:<24} {'; '.join(r['warnings'])}")
     print("summary:", json.dumps({k: (round(v, 3) if isinstance(v, float) else v) for k, v in summary.items()}))
 
 
@@ -123,6 +173,8 @@ def main(argv=None) -> dict:
     ap.add_argument("--scan-triangles", type=int, default=100_000)
     ap.add_argument("--pose-scale", type=float, default=1.0)
     ap.add_argument("--json", type=str, default=None)
+    ap.add_argument("--family", choices=("tight", "realistic"), default="tight")
+    ap.add_argument("--register", action="store_true", help="also register each fitted scan")
     args = ap.parse_args(argv)
     import torch
 
@@ -131,9 +183,12 @@ def main(argv=None) -> dict:
 
     report = {}
     anny = load_body_model("anny")
-    rows = [run_subject(anny, args.seed + i, args.scan_triangles, args.pose_scale) for i in range(args.n)]
-    report["anny"] = {"rows": rows, "summary": summarise(rows)}
-    print_table("anny", rows, report["anny"]["summary"])
+    rows = []
+    for i in range(args.n):
+        rows.append(run_subject(anny, args.seed + i, args.scan_triangles, args.pose_scale, args.family, args.register))
+        print_table(f"anny ({args.family}), so far", rows[-1:], {})
+    report["anny"] = {"family": args.family, "rows": rows, "summary": summarise(rows)}
+    print_table(f"anny ({args.family})", rows, report["anny"]["summary"])
     if args.smplx > 0:
         import sys
 

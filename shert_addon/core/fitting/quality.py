@@ -1,17 +1,24 @@
-"""Fit quality: a score, warnings for likely failures, FitError for non-people."""
+"""Fit quality: a score, warnings for likely failures, FitError for non-people.
+
+Both directions are measured: scan -> body (scan far from the body: loose clothing,
+props, a second person) and body -> scan (a body part far from the scan: a limb fitted in
+the air). Only input that is not one person is refused: a scan whose far part the body
+explains nowhere (the body is not covered by the scan either) or that is mostly far."""
 from __future__ import annotations
 
 import numpy as np
 from scipy.spatial import cKDTree
 
+from ..limbs import vertex_limbs
 from ..metrics import ClosestPointIndex
 from .initialise import FitError
 
 FAR_M = 0.08  # a scan point this far from the fitted body is unexplained
 POOR_SCORE_CM = 2.0
 REFUSE_SCORE_CM = 5.0
-
-
+COVERED_M = 0.06  # a body vertex with scan this close is covered by the scan
+LIMB_AWAY_M = 0.07  # a limb whose median body -> scan distance exceeds this lies away from the scan
+MIN_COVERAGE = 0.55  # below: the body is not where the scan is (not a person, or not this one)
 def assess(body, params, scan, best, contenders) -> tuple[float, list[str], dict]:
     """(score (cm), warnings, details) of a fitted body against the prepared scan.
 
@@ -25,12 +32,33 @@ def assess(body, params, scan, best, contenders) -> tuple[float, list[str], dict
     score = robust + 10.0 * far
     warnings: list[str] = []
     details = {"robust_cm": robust, "far_fraction": far, "median_cm": float(np.median(d) * 100.0)}
-    if score > REFUSE_SCORE_CM or far > 0.3:
+    # body -> scan: which of the body the scan covers (only where a partial scan has data)
+    near, _ = cKDTree(scan.points).query(posed, k=1)
+    seen = posed[:, 2] >= scan.points[:, 2].min() - 0.02 if scan.partial else np.ones(len(posed), bool)
+    coverage = float(np.mean(near[seen] < COVERED_M)) if seen.any() else 0.0
+    details["body_coverage"] = coverage
+    if far > 0.6 or ((score > REFUSE_SCORE_CM or far > 0.3) and coverage < MIN_COVERAGE):
         raise FitError(f"the scan does not look like one person: the best body fit leaves {100 * far:.0f}% "
-                       f"of it unexplained (mean distance {robust:.1f} cm)")
+                       f"of it unexplained (mean distance {robust:.1f} cm) and only {100 * coverage:.0f}% of the "
+                       "body near the scan")
+    loose = far > 0.3 or score > REFUSE_SCORE_CM
+    if loose:
+        warnings.append(f"{100 * far:.0f}% of the scan is far from the body, but the body is covered: loose "
+                        "clothing, a hood or a skirt? registered with the template under the garment")
+    limb, limb_names = vertex_limbs(body.bone_names, body.skin_indices, body.skin_weights)
+    away = {}
+    for k, name in enumerate(limb_names):
+        sel = (limb == k) & seen
+        if sel.sum() >= 30:
+            away[name] = float(np.median(near[sel]))
+    details["limb_away_cm"] = {k: round(100 * v, 2) for k, v in away.items()}
+    off = [f"{k} ({100 * v:.0f} cm)" for k, v in away.items() if v > LIMB_AWAY_M]
+    if off:
+        warnings.append(f"body part away from the scan: {', '.join(off)}: the fitted pose is likely wrong there "
+                        "(or that part is inside loose clothing); check it, or pin it with landmarks")
     if score > POOR_SCORE_CM:
         warnings.append(f"fit quality poor (score {score:.2f}): check facing / limbs")
-    if far > 0.08:
+    if far > 0.08 and not loose:
         warnings.append(f"{100 * far:.0f}% of the scan is far from the body (loose clothing, props or a second person?)")
     # per-part residual: scan points labelled by the part of the nearest body face's first vertex
     part = body.vertex_part[body.faces[face, 0]]
@@ -44,7 +72,6 @@ def assess(body, params, scan, best, contenders) -> tuple[float, list[str], dict
     if bad:
         warnings.append(f"poor fit at {', '.join(bad)}: check limbs")
     # coverage: body vertices with scan nearby, per part (missing legs -> partial scan)
-    near, _ = cKDTree(scan.points).query(posed, k=1)
     covered = near < 0.04
     cover = {label: float(covered[body.vertex_part == k].mean()) for k, label in enumerate(body.part_labels)
              if (body.vertex_part == k).any()}

@@ -1,0 +1,121 @@
+"""Loose garments that hide the body: detection of a skirt or dress on an upright scan.
+
+A skirt shows in horizontal cross-sections between the knees and the hips as one outline
+whose convex hull is larger than the waist's, where trousers (even baggy) give one
+outline per leg, each smaller than it. Detection works on surface samples of a scan in metres,
+Z up (the fitter's frame and the registration's). What follows from it is a setting
+(``RegistrationSettings.garment``): "template" fits and registers the legs under the
+garment from the body model (the garment is flagged, not followed); "follow" samples the
+garment like any surface (the paper's behaviour: legs balloon into the skirt).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import ndimage
+from scipy.spatial import ConvexHull, Delaunay
+
+CELL_M = 0.01  # cross-section raster
+SLICE_M = 0.02  # slice spacing (each slice takes points within half of it)
+BAND = (0.26, 0.42)  # searched heights (fractions of the height above the lowest point): below the
+# crotch, where legs always make separate outlines unless they touch
+WAIST = (0.56, 0.64)
+AREA_RATIO = 1.5  # a skirt slice's hull area > this x the waist's (seen: skirts 3-5x, hips 1.1-1.4x)
+
+
+@dataclass
+class SkirtBand:
+    """A detected skirt: heights z_bottom (the hem) .. z_top (metres), and per slice the
+    filled outline on a raster (slices (K, H, W) bool, slice k at ``z0 + k * SLICE_M``,
+    cell (i, j) at ``origin + (i, j) * CELL_M``) to tell garment samples from a hand."""
+
+    z_bottom: float
+    z_top: float
+    z0: float
+    origin: np.ndarray
+    slices: np.ndarray
+
+    def contains(self, points: np.ndarray, margin_cells: int = 2) -> np.ndarray:
+        """(P,) bool: points (P, 3) on or inside the garment (within ``margin_cells``)."""
+        p = np.asarray(points, np.float64)
+        k = np.rint((p[:, 2] - self.z0) / SLICE_M).astype(np.int64)
+        ij = np.rint((p[:, :2] - self.origin) / CELL_M).astype(np.int64)
+        in_plane = np.zeros((3, 3, 3), bool)
+        in_plane[1] = ndimage.generate_binary_structure(2, 1)  # grow within each slice only
+        grown = ndimage.binary_dilation(self.slices, in_plane, iterations=margin_cells) if margin_cells \
+            else self.slices
+        ok = (k >= 0) & (k < len(self.slices)) & (ij >= 0).all(1) & (ij[:, 0] < self.slices.shape[1]) & \
+            (ij[:, 1] < self.slices.shape[2]) & (p[:, 2] >= self.z_bottom - SLICE_M) & (p[:, 2] <= self.z_top)
+        out = np.zeros(len(p), bool)
+        out[ok] = grown[k[ok], ij[ok, 0], ij[ok, 1]]
+        return out
+
+
+def _filled_outline(points_2d: np.ndarray, origin: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+    """(H, W) bool: the convex hull of the largest connected outline of a slice's points
+    (robust to gaps: a ring with a hole still spans its hull; two separate legs do not)."""
+    grid = np.zeros(shape, bool)
+    ij = np.rint((points_2d - origin) / CELL_M).astype(np.int64)
+    ok = (ij >= 0).all(1) & (ij[:, 0] < shape[0]) & (ij[:, 1] < shape[1])
+    grid[ij[ok, 0], ij[ok, 1]] = True
+    grid = ndimage.binary_closing(grid, iterations=1, border_value=0)
+    labels, n = ndimage.label(grid, structure=np.ones((3, 3), bool))
+    out = np.zeros(shape, bool)
+    if n == 0:
+        return out
+    sizes = np.bincount(labels.ravel())[1:]
+    cells = np.argwhere(labels == (1 + int(np.argmax(sizes))))
+    if len(cells) < 4 or np.linalg.matrix_rank(cells - cells.mean(0)) < 2:
+        out[cells[:, 0], cells[:, 1]] = True
+        return out
+    lo, hi = cells.min(0), cells.max(0) + 1
+    box = np.stack(np.meshgrid(np.arange(lo[0], hi[0]), np.arange(lo[1], hi[1]), indexing="ij"), -1).reshape(-1, 2)
+    inside = Delaunay(cells[ConvexHull(cells).vertices]).find_simplex(box) >= 0
+    out[box[inside, 0], box[inside, 1]] = True
+    return out
+
+
+def detect_skirt(vertices: np.ndarray, faces: np.ndarray, n_points: int = 40_000, seed: int = 0
+                 ) -> SkirtBand | None:
+    """A skirt or dress on an upright person's scan (vertices (S, 3) metres, Z up; faces
+    (T, 3)), or None.
+
+    Samples the scan densely between 20 % and 70 % of its height, slices it every 2 cm
+    between 26 % and 42 %; a slice is "skirt" when the hull of its largest outline exceeds
+    1.5x the waist's (median of 5 slices at 56-64 %). At least half of them (and 3) make a
+    skirt, whose band runs from the lowest skirt slice (the hem) up to the hips."""
+    from .metrics import sample_surface
+
+    v = np.asarray(vertices, np.float64)
+    f = np.asarray(faces)
+    if len(f) < 100:
+        return None
+    z_min, height = float(v[:, 2].min()), float(np.ptp(v[:, 2]))
+    if height < 1.0:  # a partial or a child's scan: not judged
+        return None
+    mid = v[f].mean(axis=1)[:, 2]
+    band = f[(mid > z_min + 0.2 * height) & (mid < z_min + 0.7 * height)]
+    if len(band) < 100:
+        return None
+    p, _ = sample_surface(v, band, n_points, seed)
+    origin = p[:, :2].min(axis=0) - 3 * CELL_M
+    shape = tuple(np.ceil((p[:, :2].max(axis=0) - origin) / CELL_M).astype(int) + 4)
+
+    def outline(z: float) -> np.ndarray:
+        sel = np.abs(p[:, 2] - z) <= SLICE_M / 2
+        return _filled_outline(p[sel, :2], origin, shape)
+
+    waist = float(np.median([outline(z_min + f * height).sum() for f in np.linspace(*WAIST, 5)]))
+    if waist == 0:
+        return None
+    zs = np.arange(z_min + BAND[0] * height, z_min + BAND[1] * height, SLICE_M)
+    outlines = [outline(z) for z in zs]
+    skirt = np.array([o.sum() > AREA_RATIO * waist for o in outlines])
+    if skirt.sum() < max(3, 0.5 * len(skirt)):
+        return None
+    a = int(np.argmax(skirt))  # the lowest skirt slice: the hem
+    z_top = z_min + BAND[1] * height + 0.06  # the garment joins the body at the hips
+    top = int(np.ceil((z_top - zs[a]) / SLICE_M)) + 1
+    stack = [outlines[k] if k < len(outlines) else outline(zs[a] + (k - a) * SLICE_M) for k in range(a, a + top)]
+    return SkirtBand(float(zs[a]), float(z_top), float(zs[a]), origin, np.stack(stack))
