@@ -31,11 +31,13 @@ class RegistrationError(ValueError):
 
 @dataclass
 class RegistrationSettings:
-    """SNS and completion settings plus the refusal threshold on uncovered surface."""
+    """SNS and completion settings, the refusal threshold on uncovered surface, and what a
+    detected skirt or dress does (``garment``)."""
 
     sns: SNSSettings = field(default_factory=SNSSettings)
     completion: CompletionSettings = field(default_factory=CompletionSettings)
     max_hole_fraction: float = 0.6
+    garment: str = "template"  # a detected skirt: "template" legs under it, or "follow" it (core/garments.py)
 
 
 @dataclass
@@ -60,6 +62,7 @@ class RegistrationResult:
     hole_fraction: float
     timings: dict[str, float]
     sns_timings: dict[str, float] = field(default_factory=dict)
+    garment: str | None = None  # set by the caller when a detected garment hid template parts
 
     @property
     def faces(self) -> np.ndarray:
@@ -91,10 +94,12 @@ class Registrar:
         star = st.pose(shape, st.body.star_pose(shape)).vertices
         return star, vertex_normals(star, st.faces)
 
-    def register(self, target: Target, params: BodyParams, progress: Progress | None = None
-                 ) -> RegistrationResult:
+    def register(self, target: Target, params: BodyParams, progress: Progress | None = None,
+                 exclude: np.ndarray | None = None) -> RegistrationResult:
         """Register ``target`` (a ``targets.Target`` in metres, Z up, aligned with the body
-        posed by ``params``; e.g. ``MeshTarget(V, F)`` or ``ScanData.target``)."""
+        posed by ``params``; e.g. ``MeshTarget(V, F)`` or ``ScanData.target``). ``exclude``
+        (N,) bool: sub-template vertices not sampled (holes for completion: legs under a
+        skirt, regions a user masked)."""
         report = progress or (lambda f, m: None)
         t_start = time.perf_counter()
         timings: dict[str, float] = {}
@@ -114,7 +119,8 @@ class Registrar:
         t = time.perf_counter()
         height = float(np.ptp(posed.rest_vertices[:, 2]))
         sns = run_sns(target, posed.vertices, normals, faces=st.faces, settings=self.settings.sns,
-                      height=height, template=self._sns_template)
+                      height=height, template=self._sns_template,
+                      cast_mask=None if exclude is None else ~np.asarray(exclude, bool))
         timings["sns_s"] = time.perf_counter() - t
         hole = sns.hole_mask
         fraction = hole_fraction(hole, posed.vertices, st.faces)

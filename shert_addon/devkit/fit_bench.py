@@ -91,7 +91,10 @@ def run_subject(body: BodyModel, seed: int, scan_triangles: int = 100_000, pose_
     fit_j = res.frame.invert(fit.joints[ji])
     err = np.linalg.norm(fit_j - gt_j, axis=1) * tf["scale"] * 100.0
     scan_n = res.frame.apply(raw)
+    from ..core.fitting.priors import joint_bones
+
     row.update(joint_mean_cm=float(err.mean()), joint_max_cm=float(err.max()),
+               joint_worst=list(joint_bones(body))[int(np.argmax(err))],
                p2s_cm=p2s_cm(scan_n, subject.scan.faces, fit.vertices, body.faces, n_points=20_000),
                score=res.score, warnings=res.warnings, units_ok=res.frame.units == tf["unit"],
                up_ok=(res.frame.up == "Y") == tf["y_up"], start=res.details.get("start"),

@@ -11,11 +11,14 @@ import numpy as np
 
 from ..core import metrics
 from ..core.completion import Completer
+from ..core.garments import detect_skirt
+from ..core.limbs import limb_mask, vertex_limbs
 from ..core.params import BodyParams
 from ..core.pipeline import Registrar, RegistrationResult, RegistrationSettings
 from ..core.scan import ScanData
 from ..core.scan_checks import ScanFrame, ScanError
 from ..core.subtemplate import SubTemplate
+from ..core.targets import MeshTarget
 from ..core.texture import texture_from_scan
 from .progress import Progress
 
@@ -46,11 +49,21 @@ def register_scan(scan: ScanData, subtemplate: SubTemplate, params: BodyParams,
     the result from the scan's colours (``texture_resolution`` None: no texture). The scan's
     BVH is built once and shared by SNS and the texture lookup."""
     check_scale(scan.vertices, subtemplate.body.height(params.shape))
+    settings = settings or RegistrationSettings()
     t = time.perf_counter()
     target = scan.target
     bvh_s = time.perf_counter() - t
-    result = Registrar(subtemplate, settings, completer).register(target, params, progress)
+    exclude, garment = None, None
+    if settings.garment == "template":
+        exclude, garment_faces = legs_under_garment(scan, subtemplate, params)
+        if exclude is not None:
+            garment = "skirt"
+            if progress:
+                progress(0.15, "a skirt or dress: the legs under it come from the body model")
+            target = MeshTarget(scan.vertices, scan.faces[~garment_faces])  # the body without the garment
+    result = Registrar(subtemplate, settings, completer).register(target, params, progress, exclude)
     result.timings["bvh_build_s"] = bvh_s
+    result.garment = garment
     texture, source = None, scan.colour_source()
     if texture_resolution:
         if progress:
@@ -61,6 +74,24 @@ def register_scan(scan: ScanData, subtemplate: SubTemplate, params: BodyParams,
                                                int(texture_resolution))
         result.timings["texture_s"] = time.perf_counter() - t
     return Registered(result, texture, source)
+
+
+def legs_under_garment(scan: ScanData, subtemplate: SubTemplate, params: BodyParams
+                       ) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """What a detected skirt or dress hides: (N,) bool sub-template vertices inside its
+    outline (legs and hips; arms and hands beside it stay sampled) and (T,) bool scan faces
+    on the garment, or (None, None) without one."""
+    band = detect_skirt(scan.vertices, scan.faces)
+    if band is None:
+        return None, None
+    st = subtemplate
+    posed = st.pose(params.shape, params.pose).vertices
+    limbs, names = vertex_limbs(st.body.bone_names, st.skin_indices, st.skin_weights)
+    arms = limb_mask(limbs, names, ("arm", "hand"))
+    hidden = ~arms & band.contains(posed, margin_cells=4)
+    if not hidden.any():
+        return None, None
+    return hidden, band.contains(scan.vertices[scan.faces].mean(axis=1), margin_cells=2)
 
 
 def peak_rss_mb() -> float:
@@ -94,6 +125,8 @@ def build_report(result: RegistrationResult, scan_faces: int, reference: tuple[n
     }
     if frame is not None:
         report["scan_frame"] = {"units": frame.units, "up": frame.up, "notes": frame.notes}
+    if result.garment:
+        report["garment"] = {"detected": result.garment, "legs": "body model under the garment (holes completed)"}
     return report
 
 

@@ -99,20 +99,44 @@ def _diverse(states: list[FitState], k: int) -> list[FitState]:
 
 def fit_body(scan_vertices, scan_faces, body: BodyModel, *, units: str = "auto", up: str = "auto",
              facing="auto", landmarks: dict | None = None, progress: Progress | None = None,
-             seed: int = 0) -> FitResult:
+             seed: int = 0, keypoints: str = "auto") -> FitResult:
     """Fit ``body`` to a raw scan (S, 3) / (T, 3). Returns a FitResult; raises FitError.
+
+    ``keypoints``: landmarks detected on renders of the scan ("auto": when the detector is
+    installed, "mediapipe", "none"; ``core.keypoints``) join ``landmarks`` (bone name ->
+    point in the raw scan's coordinates, which win and weigh most) as a loss term and in
+    ranking the starts. ``details["landmarks"]`` has them (normalised frame) and the path.
 
     Runs torch single-threaded (the tensors are small: on 2 cores, 2 OpenMP threads were
     ~8x slower than 1 here); the caller's thread count is restored afterwards."""
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
-        return _fit(scan_vertices, scan_faces, body, units, up, facing, landmarks, progress, seed)
+        return _fit(scan_vertices, scan_faces, body, units, up, facing, landmarks, progress, seed, keypoints)
     finally:
         torch.set_num_threads(threads)
 
 
-def _fit(scan_vertices, scan_faces, body, units, up, facing, landmarks, progress, seed) -> FitResult:
+def _detected_landmarks(body, scan: PreparedScan, keypoints: str) -> tuple[dict, dict, dict]:
+    """(bone index -> point, bone index -> weight, report) from ``core.keypoints``."""
+    from ..keypoints import find_landmarks
+    from .priors import joint_bones
+
+    found = find_landmarks(scan.vertices, scan.faces, keypoints)
+    bones = joint_bones(body)
+    targets, weights = {}, {}
+    for joint, point in found.points.items():
+        if joint in bones:
+            j = body.bone_index(bones[joint])
+            # the detector's hip sits higher and wider than the skeleton's: it weighs less
+            targets[j], weights[j] = point, found.confidence[joint] * (0.3 if joint.startswith("hip") else 1.0)
+    record = {"method": found.method, "notes": found.notes,
+              "points": {k: [round(float(x), 4) for x in v] for k, v in found.points.items()},
+              "confidence": {k: round(v, 3) for k, v in found.confidence.items()}}
+    return targets, weights, record
+
+
+def _fit(scan_vertices, scan_faces, body, units, up, facing, landmarks, progress, seed, keypoints) -> FitResult:
     report = progress or (lambda f, m: None)
     timings: dict[str, float] = {}
     t0 = time.perf_counter()
@@ -120,8 +144,15 @@ def _fit(scan_vertices, scan_faces, body, units, up, facing, landmarks, progress
     scan: PreparedScan = prepare(scan_vertices, scan_faces, units, up, seed=seed)
     timings["prepare"] = time.perf_counter() - t0
     tb = torch_body(body)
-    lm = _landmark_targets(body, landmarks, scan.frame)
-    obj = Objective(tb, scan.points, scan.normals, partial=scan.partial, landmarks=lm, seed=seed)
+    t = time.perf_counter()
+    report(0.02, "finding landmarks on the scan")
+    lm, lm_w, lm_record = _detected_landmarks(body, scan, keypoints)
+    timings["landmarks"] = time.perf_counter() - t
+    user = _landmark_targets(body, landmarks, scan.frame) or {}
+    lm.update(user)
+    lm_w.update({j: 1.0 for j in user})  # the user's own landmarks weigh most (detections: confidence <= 1)
+    obj = Objective(tb, scan.points, scan.normals, partial=scan.partial, landmarks=lm or None, seed=seed,
+                    landmark_weights=lm_w)
     b2s_w = 0.25 if scan.partial else 0.5
 
     # 1. hypotheses: rigid alignment of every facing x arm start
@@ -168,8 +199,9 @@ def _fit(scan_vertices, scan_faces, body, units, up, facing, landmarks, progress
     timings["assess"] = time.perf_counter() - t
     timings["total"] = time.perf_counter() - t0
     details["start"] = best.name
+    details["landmarks"] = lm_record
     report(1.0, f"fitted (score {score:.2f})")
-    return FitResult(params, scan.frame, score, scan.notes + warnings, timings, details)
+    return FitResult(params, scan.frame, score, scan.notes + lm_record["notes"] + warnings, timings, details)
 
 
 __all__ = ["FitError", "FitResult", "fit_body", "state_to_params", "torch_body"]

@@ -8,6 +8,7 @@ import numpy as np
 
 from .. import mesh_ops
 from ..body.base import Pose
+from ..garments import SkirtBand, detect_skirt
 from ..metrics import sample_surface
 from ..scan_checks import ScanError, ScanFrame, Y_UP_TO_Z_UP, detect_frame
 from .priors import arm_pose, height_shape_index
@@ -33,6 +34,7 @@ class PreparedScan:
     frame: ScanFrame
     partial: bool
     notes: list[str] = field(default_factory=list)
+    garment: SkirtBand | None = None
 
 
 @dataclass
@@ -174,7 +176,13 @@ def prepare(vertices, faces, units="auto", up="auto", n_points: int = 12_000, se
     notes = list(frame.notes)
     if partial:
         notes.append(f"partial scan: only {height:.2f} m tall, treated as the upper body")
-    return PreparedScan(v, f, pts, normals, frame, partial, notes)
+    garment = None if partial else detect_skirt(v, f, seed=seed)
+    if garment is not None:  # the skirt says nothing about the legs under it: fit them from the rest
+        on = garment.contains(pts)
+        pts, normals = pts[~on], normals[~on]
+        notes.append(f"skirt or dress detected (hem {garment.z_bottom - v[:, 2].min():.2f} m above the feet): "
+                     "legs fitted under it from the hips and lower legs")
+    return PreparedScan(v, f, pts, normals, frame, partial, notes, garment)
 
 
 def _rz(deg: float) -> np.ndarray:

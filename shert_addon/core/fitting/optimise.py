@@ -58,7 +58,8 @@ class Objective:
     """Scan data (normalised frame) + model + priors; evaluates and minimises the energy."""
 
     def __init__(self, tbody: TorchBody, points: np.ndarray, normals: np.ndarray, partial: bool = False,
-                 landmarks: dict[int, np.ndarray] | None = None, seed: int = 0):
+                 landmarks: dict[int, np.ndarray] | None = None, seed: int = 0,
+                 landmark_weights: dict[int, float] | None = None):
         self.tb, self.body = tbody, tbody.body
         self.prior = PosePrior(self.body)
         self.points, self.normals = points, normals
@@ -73,6 +74,8 @@ class Objective:
         self._subsets: dict[int, np.ndarray] = {}
         if self.lm_pts is not None:
             self.lm_pts = self.lm_pts.to(self.dtype)
+            w = landmark_weights or {}
+            self.lm_w = torch.as_tensor([float(w.get(int(i), 1.0)) for i in self.lm_idx], dtype=self.dtype)
 
     # -- parametrisation -------------------------------------------------------------
     def shape_from_param(self, z: torch.Tensor) -> torch.Tensor:
@@ -133,13 +136,14 @@ class Objective:
         return e
 
     def landmark_energy(self, world: torch.Tensor, r: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
-        """0.05 * mean Cauchy(landmark distance, 10 cm) in cm^2: strong near, bounded far
-        (a landmark on a wrong-armed start must not drag the whole body)."""
+        """0.05 * weighted mean Cauchy(landmark distance, 10 cm) in cm^2: strong near,
+        bounded far (a landmark on a wrong-armed start must not drag the whole body).
+        Weights: detection confidence (<= 1) or 1 (the user's own)."""
         if self.lm_pts is None:
             return torch.zeros((), dtype=self.dtype)
         j = world[self.lm_idx, :3, 3] @ r.T + t
         d2 = (((j - self.lm_pts) * 100.0) ** 2).sum(1)
-        return 0.05 * (100.0 * torch.log1p(d2 / 100.0)).mean()
+        return 0.05 * (self.lm_w * 100.0 * torch.log1p(d2 / 100.0)).sum() / max(len(self.lm_idx), 1)
 
     # -- one stage -------------------------------------------------------------------
     def run(self, state: FitState, cfg: StageSettings) -> FitState:

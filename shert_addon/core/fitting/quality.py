@@ -48,6 +48,8 @@ def assess(body, params, scan, best, contenders) -> tuple[float, list[str], dict
     limb, limb_names = vertex_limbs(body.bone_names, body.skin_indices, body.skin_weights)
     away = {}
     for k, name in enumerate(limb_names):
+        if scan.garment is not None and ("thigh" in name or "shin" in name):
+            continue  # under a skirt: not seen by the scan, fitted from the hips and lower legs
         sel = (limb == k) & seen
         if sel.sum() >= 30:
             away[name] = float(np.median(near[sel]))

@@ -1,0 +1,235 @@
+"""3D body landmarks from the scan itself: render it from views around the up axis (Embree,
+orthographic, grey shading), detect 2D body keypoints in each view with a pinned detector
+(MediaPipe Pose, optional; its model ships inside its wheel), and triangulate them with
+left/right resolved across views and a confidence per landmark.
+
+Without the detector the fit keeps its geometric start (torso axis x facings x arm
+poses); ``find_landmarks`` says which path ran. Pure numpy / embreex; never imports bpy.
+"""
+from __future__ import annotations
+
+import importlib.util
+import itertools
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .targets import MeshTarget
+
+# MediaPipe Pose landmark indices of the body joints we use (the person's left / right)
+MP_JOINTS = {"shoulder": (11, 12), "elbow": (13, 14), "wrist": (15, 16), "hip": (23, 24), "knee": (25, 26),
+             "ankle": (27, 28)}
+MP_NOSE = 0
+INSTALL_HINT = ("pip install --no-deps mediapipe==0.10.14 absl-py==2.5.1 attrs flatbuffers "
+                "'protobuf>=4.25.3,<5' opencv-python-headless==4.11.0.86 matplotlib==3.9.2 (see the README)")
+
+
+@dataclass
+class View:
+    """An orthographic camera around the up axis: rays leave ``origin + x * right + y * up``
+    (x, y metres from the image centre) along ``direction``; ``pixel`` metres per pixel,
+    ``size`` pixels per side."""
+
+    origin: np.ndarray
+    right: np.ndarray
+    up: np.ndarray
+    direction: np.ndarray
+    pixel: float
+    size: int
+
+    def ray(self, px: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Ray origins (K, 3) for pixel coordinates px (K, 2) = (column, row), and the direction."""
+        x = (px[:, 0] + 0.5 - self.size / 2) * self.pixel
+        y = (self.size / 2 - px[:, 1] - 0.5) * self.pixel
+        return self.origin + x[:, None] * self.right + y[:, None] * self.up, self.direction
+
+    def project(self, points: np.ndarray) -> np.ndarray:
+        """Pixel coordinates (K, 2) of 3D points (K, 3)."""
+        rel = points - self.origin
+        return np.stack([rel @ self.right / self.pixel + self.size / 2 - 0.5,
+                         self.size / 2 - rel @ self.up / self.pixel - 0.5], 1)
+
+
+def ring_views(vertices: np.ndarray, n_views: int = 8, size: int = 512) -> list[View]:
+    """``n_views`` cameras at equal yaw steps around the up (Z) axis; view 0 looks along +Y
+    (it sees a body facing -Y from the front)."""
+    lo, hi = vertices.min(axis=0), vertices.max(axis=0)
+    centre = 0.5 * (lo + hi)
+    extent = 1.1 * float(max(hi[2] - lo[2], np.linalg.norm(hi[:2] - lo[:2])))
+    views = []
+    for k in range(n_views):
+        phi = 2 * np.pi * k / n_views
+        back = np.array([np.sin(phi), -np.cos(phi), 0.0])  # from the centre toward the camera
+        right = np.array([np.cos(phi), np.sin(phi), 0.0])
+        views.append(View(centre + 2 * extent * back, right, np.array([0.0, 0.0, 1.0]), -back, extent / size, size))
+    return views
+
+
+def render_views(target: MeshTarget, views: list[View]) -> list[np.ndarray]:
+    """(S, S, 3) uint8 grey renders of the target (headlight shading |n . view|, white background)."""
+    images = []
+    for view in views:
+        rows, cols = np.mgrid[0:view.size, 0:view.size]
+        px = np.stack([cols.ravel(), rows.ravel()], 1).astype(np.float64)
+        origins, direction = view.ray(px)
+        t, face, normal = target.cast(origins, np.broadcast_to(direction, origins.shape))
+        shade = np.where(face >= 0, 0.25 + 0.7 * np.abs(normal @ direction), 1.0)
+        grey = (255 * shade.reshape(view.size, view.size)).astype(np.uint8)
+        images.append(np.repeat(grey[..., None], 3, axis=2))
+    return images
+
+
+def detector_available() -> bool:
+    return importlib.util.find_spec("mediapipe") is not None
+
+
+class MediapipePose:
+    """MediaPipe's legacy Pose solution (0.10.x wheels carry its .tflite models)."""
+
+    def __init__(self):
+        if not detector_available():
+            raise ImportError(f"the keypoint detector (mediapipe) is not installed: {INSTALL_HINT}")
+        from mediapipe.python.solutions import pose
+
+        self._pose = pose.Pose(static_image_mode=True, model_complexity=1)
+
+    def __call__(self, image: np.ndarray) -> np.ndarray | None:
+        """(33, 3) keypoints (column px, row px, visibility) of one person, or None."""
+        res = self._pose.process(image)
+        if res.pose_landmarks is None:
+            return None
+        lm = res.pose_landmarks.landmark
+        h, w = image.shape[:2]
+        return np.array([[p.x * w, p.y * h, p.visibility] for p in lm])
+
+
+@dataclass
+class Landmarks:
+    """Triangulated landmarks: points {joint: (3,)} (metres, the scan's frame; joints like
+    "shoulder.L", "knee.R", "nose"), confidence {joint: 0..1}, the path that made them
+    ("mediapipe" or "geometric") and notes."""
+
+    points: dict[str, np.ndarray] = field(default_factory=dict)
+    confidence: dict[str, float] = field(default_factory=dict)
+    method: str = "geometric"
+    notes: list[str] = field(default_factory=list)
+
+
+def triangulate(views: list[View], pixels: np.ndarray, weights: np.ndarray, inlier_m: float = 0.04
+                ) -> tuple[np.ndarray, np.ndarray, float]:
+    """Least-squares 3D point from its pixel positions (V, 2) in ``views`` with weights (V,)
+    (0 = not seen), re-solved on the inliers (line distance < ``inlier_m``). Returns the
+    point (3,), the inlier mask (V,) and the inliers' RMS line distance (metres)."""
+    seen = weights > 0
+    if seen.sum() < 2:
+        return np.full(3, np.nan), np.zeros(len(views), bool), np.inf
+    anchors = np.array([v.ray(p[None])[0][0] for v, p in zip(views, pixels)])
+    dirs = np.array([v.direction for v in views])
+    use = seen.copy()
+    for _ in range(2):
+        proj = np.eye(3)[None] - dirs[:, :, None] * dirs[:, None, :]  # (V, 3, 3) off-line projectors
+        w = np.where(use, weights, 0.0)
+        a = np.einsum("v,vij->ij", w, proj)
+        b = np.einsum("v,vij,vj->i", w, proj, anchors)
+        if np.linalg.matrix_rank(a, tol=1e-9) < 3:
+            return np.full(3, np.nan), np.zeros(len(views), bool), np.inf
+        point = np.linalg.solve(a, b)
+        dist = np.linalg.norm(np.einsum("vij,vj->vi", proj, point - anchors), axis=1)
+        inliers = seen & (dist < inlier_m)
+        if inliers.sum() < 2 or (inliers == use).all():
+            break
+        use = inliers
+    rms = float(np.sqrt(np.mean(dist[use] ** 2))) if use.any() else np.inf
+    return point, use, rms
+
+
+def resolve_sides(views: list[View], detections: list[np.ndarray | None], min_visibility: float = 0.5
+                  ) -> list[bool]:
+    """Per view, whether its left / right labels are swapped (a detector cannot tell a back
+    view from a front view): the assignment (view 0 fixed, others brute-forced) whose
+    paired joints triangulate with the smallest residual."""
+    used = [k for k, d in enumerate(detections) if d is not None]
+    best, best_cost = [False] * len(views), np.inf
+    if not used:
+        return best
+    for flips in itertools.product((False, True), repeat=len(used) - 1):
+        swap = dict(zip(used, (False,) + flips))
+        cost = 0.0
+        for left, right in MP_JOINTS.values():
+            for joint in (left, right):
+                px, w = _observations(views, detections, swap, joint, left, right, min_visibility)
+                _, inl, rms = triangulate(views, px, w)
+                cost += (rms if np.isfinite(rms) else 0.1) + 0.02 * (w > 0).sum() - 0.02 * inl.sum()
+        if cost < best_cost:
+            best_cost, best = cost, [swap.get(k, False) for k in range(len(views))]
+    return best
+
+
+def _observations(views, detections, swap, joint, left, right, min_visibility):
+    """(V, 2) pixels and (V,) weights of one joint across views, with per-view L/R swaps."""
+    px = np.zeros((len(views), 2))
+    w = np.zeros(len(views))
+    for k, det in enumerate(detections):
+        if det is None:
+            continue
+        j = (right if joint == left else left) if swap.get(k, False) else joint
+        if det[j, 2] >= min_visibility:
+            px[k], w[k] = det[j, :2], det[j, 2]
+    return px, w
+
+
+def landmarks_from_detections(views: list[View], detections: list[np.ndarray | None],
+                              min_visibility: float = 0.5) -> Landmarks:
+    """Triangulate the body joints from per-view detections (33, 3) (or None), resolve the
+    person's left / right from the facing (nose in front of the shoulders), and give each
+    a confidence (share of views agreeing x mean visibility)."""
+    out = Landmarks(method="mediapipe")
+    seen = sum(d is not None for d in detections)
+    if seen < 2:
+        out.notes.append(f"keypoints: a person was found in {seen} of {len(views)} views: not used")
+        return out
+    swap = dict(enumerate(resolve_sides(views, detections, min_visibility)))
+    for name, (left, right) in MP_JOINTS.items():
+        for side, joint in ((".L", left), (".R", right)):
+            px, w = _observations(views, detections, swap, joint, left, right, min_visibility)
+            point, inliers, rms = triangulate(views, px, w)
+            if np.isfinite(point).all() and inliers.sum() >= 2:
+                out.points[name + side] = point
+                out.confidence[name + side] = float(inliers.sum() / max(seen, 1) * w[inliers].mean())
+    nose_px, nose_w = _observations(views, detections, {}, MP_NOSE, -1, -1, min_visibility)
+    nose, inl, _ = triangulate(views, nose_px, nose_w)
+    if "shoulder.L" in out.points and "shoulder.R" in out.points and np.isfinite(nose).all():
+        mid = 0.5 * (out.points["shoulder.L"] + out.points["shoulder.R"])
+        forward = (nose - mid) * [1.0, 1.0, 0.0]
+        body_left = np.cross([0.0, 0.0, 1.0], forward)  # a person facing f has their left at up x f
+        if (out.points["shoulder.L"] - out.points["shoulder.R"]) @ body_left < 0:  # mirrored: swap all
+            for name in MP_JOINTS:
+                for key in ("points", "confidence"):
+                    d = getattr(out, key)
+                    d[name + ".L"], d[name + ".R"] = d.get(name + ".R"), d.get(name + ".L")
+            out.points = {k: v for k, v in out.points.items() if v is not None}
+            out.confidence = {k: v for k, v in out.confidence.items() if v is not None}
+            out.notes.append("keypoints: left / right taken from the facing (nose in front of the shoulders)")
+        out.points["nose"], out.confidence["nose"] = nose, float(inl.sum() / seen)
+    else:
+        out.notes.append("keypoints: facing not seen (no nose): left / right as the detector said")
+    out.notes.append(f"keypoints: {len(out.points)} landmarks from a person found in {seen} of {len(views)} views")
+    return out
+
+
+def find_landmarks(vertices: np.ndarray, faces: np.ndarray, detector: str = "auto", n_views: int = 8,
+                   size: int = 512, target: MeshTarget | None = None) -> Landmarks:
+    """Landmarks of an upright scan (vertices (S, 3) metres, Z up; faces (T, 3)).
+
+    detector: "auto" (MediaPipe when installed, else the geometric path), "mediapipe"
+    (ImportError with the install line when missing) or "none" (the geometric path: no
+    landmarks; the fit starts from the torso axis and its arm hypotheses)."""
+    if detector == "none" or (detector == "auto" and not detector_available()):
+        note = "keypoints: no detector installed, geometric start (torso axis, facings x arm poses)" \
+            if detector == "auto" else "keypoints: off, geometric start"
+        return Landmarks(method="geometric", notes=[note])
+    pose = MediapipePose()
+    target = target or MeshTarget(vertices, faces)
+    views = ring_views(np.asarray(vertices), n_views, size)
+    detections = [pose(image) for image in render_views(target, views)]
+    return landmarks_from_detections(views, detections)
