@@ -32,6 +32,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="fit the body to the scan when no --body-params are given (default auto)")
     r.add_argument("--facing", default="auto", help="fitting: direction the person faces (auto, -Y, +X, +Y, -X)")
     r.add_argument("--landmarks", help="fitting: JSON {bone name: [x, y, z]} in the scan's coordinates")
+    r.add_argument("--keypoints", choices=("auto", "mediapipe", "none"), default="auto",
+                   help="fitting: detect body keypoints on renders of the scan (auto: when mediapipe is installed)")
+    r.add_argument("--garment", choices=("template", "follow"), default="template",
+                   help="a detected skirt or dress: legs from the body model under it (template) or follow it")
     r.add_argument("--report", help="write a JSON report here")
     r.add_argument("--units", choices=("auto", "m", "cm", "mm"), default="auto")
     r.add_argument("--up", choices=("auto", "Y", "Z"), default="auto")
@@ -53,6 +57,8 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--up", choices=("auto", "Y", "Z"), default="auto")
     f.add_argument("--facing", default="auto", help="auto, -Y, +X, +Y, -X or degrees about up")
     f.add_argument("--landmarks", help="JSON {bone name: [x, y, z]} in the scan's coordinates")
+    f.add_argument("--keypoints", choices=("auto", "mediapipe", "none"), default="auto",
+                   help="detect body keypoints on renders of the scan (auto: when mediapipe is installed)")
     f.add_argument("--overwrite", action="store_true")
 
     w = sub.add_parser("walkthrough", help="render the README's walkthrough images")
@@ -88,6 +94,7 @@ def _settings(args):
         value = getattr(args, flag)
         if value is not None:
             setattr(s.sns, attr, value)
+    s.garment = args.garment
     if args.no_replace:
         s.completion.replace = ()
     if args.dilate is not None:
@@ -105,10 +112,11 @@ def run(argv: list[str]) -> int:
             if args.command == "register":
                 report = files.register_file(args.scan, args.out, args.body, args.smplx_model, args.body_params,
                                              args.report, _settings(args), args.units, args.up, args.overwrite,
-                                             fit_mode=args.fit, facing=args.facing, landmarks=args.landmarks)
+                                             fit_mode=args.fit, facing=args.facing, landmarks=args.landmarks,
+                                             keypoints=args.keypoints)
             else:
                 report = files.fit_file(args.scan, args.out, args.body, args.smplx_model, args.units, args.up,
-                                        args.facing, args.landmarks, args.overwrite)
+                                        args.facing, args.landmarks, args.overwrite, keypoints=args.keypoints)
         else:
             devkit = _devkit()
             if args.command == "demo":

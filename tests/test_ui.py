@@ -186,3 +186,26 @@ def test_fit_then_register_through_the_operators(addon, anny_body, subject):
     assert bpy.ops.shert.register_scan() == {"FINISHED"}
     res = bpy.context.view_layer.objects.active
     assert res.parent is rig and res.name == "fit_scan_shert"
+
+
+def test_show_landmarks_makes_editable_empties_and_keeps_edited_ones(addon):
+    """The fit's detected landmarks become empties named after bones (what Fit reads back);
+    an empty the user already placed is left where it is."""
+    import json
+
+    rig = add_body()
+    assert not bpy.ops.shert.show_landmarks.poll()  # nothing detected yet: greyed out
+    record = {"method": "mediapipe", "landmarks": {"wrist.L": [0.5, -0.1, 0.9], "knee.R": [-0.1, 0.0, 0.5]},
+              "confidence": {"wrist.L": 0.9, "knee.R": 0.8}}
+    rig["shert_landmarks"] = json.dumps(record)
+    moved = bpy.data.objects.new("knee.R", None)  # the user's own, moved by hand
+    moved.location = (-0.12, 0.02, 0.48)
+    bpy.context.scene.collection.objects.link(moved)
+    bpy.context.view_layer.objects.active = rig
+    assert bpy.ops.shert.show_landmarks() == {"FINISHED"}
+    wrist = bpy.data.objects["wrist.L"]
+    assert wrist.type == "EMPTY" and np.allclose(wrist.location, (0.5, -0.1, 0.9))
+    assert wrist["shert_confidence"] == pytest.approx(0.9)
+    assert np.allclose(bpy.data.objects["knee.R"].location, (-0.12, 0.02, 0.48))
+    for name in ("wrist.L", "knee.R"):
+        bpy.data.objects.remove(bpy.data.objects[name])

@@ -115,53 +115,92 @@ class Landmarks:
     notes: list[str] = field(default_factory=list)
 
 
+def _solve_lines(anchors: np.ndarray, dirs: np.ndarray, w: np.ndarray) -> np.ndarray | None:
+    """Weighted least-squares point (3,) nearest to lines (anchors, unit dirs (V, 3)), or
+    None when they do not fix one (all parallel)."""
+    proj = np.eye(3)[None] - dirs[:, :, None] * dirs[:, None, :]
+    a = np.einsum("v,vij->ij", w, proj)
+    if np.linalg.matrix_rank(a, tol=1e-9) < 3:
+        return None
+    return np.linalg.solve(a, np.einsum("v,vij,vj->i", w, proj, anchors))
+
+
+def _line_distances(point: np.ndarray, anchors: np.ndarray, dirs: np.ndarray) -> np.ndarray:
+    rel = point - anchors
+    return np.linalg.norm(rel - np.einsum("vd,vd->v", rel, dirs)[:, None] * dirs, axis=1)
+
+
 def triangulate(views: list[View], pixels: np.ndarray, weights: np.ndarray, inlier_m: float = 0.04
                 ) -> tuple[np.ndarray, np.ndarray, float]:
-    """Least-squares 3D point from its pixel positions (V, 2) in ``views`` with weights (V,)
-    (0 = not seen), re-solved on the inliers (line distance < ``inlier_m``). Returns the
-    point (3,), the inlier mask (V,) and the inliers' RMS line distance (metres)."""
-    seen = weights > 0
-    if seen.sum() < 2:
-        return np.full(3, np.nan), np.zeros(len(views), bool), np.inf
+    """3D point from its pixel positions (V, 2) in ``views`` with weights (V,) (0 = not
+    seen): every pair of non-parallel views proposes a point, the one most views agree with
+    (line distance < ``inlier_m``) wins, then a weighted least-squares fit on those inliers.
+    Returns the point (3,) (NaN when none), the inlier mask (V,) and their RMS line distance."""
+    seen = np.flatnonzero(weights > 0)
+    none = (np.full(3, np.nan), np.zeros(len(views), bool), np.inf)
+    if len(seen) < 2:
+        return none
     anchors = np.array([v.ray(p[None])[0][0] for v, p in zip(views, pixels)])
     dirs = np.array([v.direction for v in views])
-    use = seen.copy()
-    for _ in range(2):
-        proj = np.eye(3)[None] - dirs[:, :, None] * dirs[:, None, :]  # (V, 3, 3) off-line projectors
-        w = np.where(use, weights, 0.0)
-        a = np.einsum("v,vij->ij", w, proj)
-        b = np.einsum("v,vij,vj->i", w, proj, anchors)
-        if np.linalg.matrix_rank(a, tol=1e-9) < 3:
-            return np.full(3, np.nan), np.zeros(len(views), bool), np.inf
-        point = np.linalg.solve(a, b)
-        dist = np.linalg.norm(np.einsum("vij,vj->vi", proj, point - anchors), axis=1)
-        inliers = seen & (dist < inlier_m)
-        if inliers.sum() < 2 or (inliers == use).all():
-            break
-        use = inliers
-    rms = float(np.sqrt(np.mean(dist[use] ** 2))) if use.any() else np.inf
-    return point, use, rms
+    best, best_score = None, -np.inf
+    for i, j in itertools.combinations(seen, 2):
+        if np.linalg.norm(np.cross(dirs[i], dirs[j])) < 0.3:
+            continue
+        point = _solve_lines(anchors[[i, j]], dirs[[i, j]], np.ones(2))
+        dist = _line_distances(point, anchors[seen], dirs[seen])
+        inliers = dist < inlier_m
+        score = weights[seen][inliers].sum() - float(np.mean(np.minimum(dist, inlier_m))) / inlier_m
+        if score > best_score:
+            best, best_score = seen[inliers], score
+    if best is None or len(best) < 2:
+        return none
+    point = _solve_lines(anchors[best], dirs[best], weights[best])
+    if point is None:
+        return none
+    use = np.zeros(len(views), bool)
+    use[best] = True
+    dist = _line_distances(point, anchors, dirs)
+    return point, use, float(np.sqrt(np.mean(dist[use] ** 2)))
 
 
 def resolve_sides(views: list[View], detections: list[np.ndarray | None], min_visibility: float = 0.5
                   ) -> list[bool]:
     """Per view, whether its left / right labels are swapped (a detector cannot tell a back
-    view from a front view): the assignment (view 0 fixed, others brute-forced) whose
-    paired joints triangulate with the smallest residual."""
+    view from a front view): the assignment (view 0 fixed, the others brute-forced) whose
+    paired joints' lines meet best (truncated least-squares residual)."""
     used = [k for k, d in enumerate(detections) if d is not None]
-    best, best_cost = [False] * len(views), np.inf
-    if not used:
+    best = [False] * len(views)
+    if len(used) < 2:
         return best
-    for flips in itertools.product((False, True), repeat=len(used) - 1):
-        swap = dict(zip(used, (False,) + flips))
+    dirs = np.array([views[k].direction for k in used])
+    joints = [j for pair in MP_JOINTS.values() for j in pair]
+    partner = {l: r for l, r in MP_JOINTS.values()} | {r: l for l, r in MP_JOINTS.values()}
+    # anchors (J, 2, U, 3) and weights (J, 2, U) of each joint as labelled / as its partner
+    anchors = np.zeros((len(joints), 2, len(used), 3))
+    weights = np.zeros((len(joints), 2, len(used)))
+    for u, k in enumerate(used):
+        det = detections[k]
+        for a_, j in enumerate(joints):
+            for flip, src in enumerate((j, partner[j])):
+                anchors[a_, flip, u] = views[k].ray(det[src, None, :2])[0][0]
+                weights[a_, flip, u] = det[src, 2] if det[src, 2] >= min_visibility else 0.0
+    best_cost = np.inf
+    for flips in itertools.product((0, 1), repeat=len(used) - 1):
+        f = np.array((0,) + flips)
         cost = 0.0
-        for left, right in MP_JOINTS.values():
-            for joint in (left, right):
-                px, w = _observations(views, detections, swap, joint, left, right, min_visibility)
-                _, inl, rms = triangulate(views, px, w)
-                cost += (rms if np.isfinite(rms) else 0.1) + 0.02 * (w > 0).sum() - 0.02 * inl.sum()
+        for a_ in range(len(joints)):
+            anc, w = anchors[a_, f, np.arange(len(used))], weights[a_, f, np.arange(len(used))]
+            point = _solve_lines(anc, dirs, w) if (w > 0).sum() >= 2 else None
+            if point is None:
+                cost += 0.1
+                continue
+            d = np.minimum(_line_distances(point, anc, dirs), 0.1)
+            cost += float((w * d).sum() / max(w.sum(), 1e-9))
         if cost < best_cost:
-            best_cost, best = cost, [swap.get(k, False) for k in range(len(views))]
+            best_cost = cost
+            best = [False] * len(views)
+            for u, k in enumerate(used):
+                best[k] = bool(f[u])
     return best
 
 

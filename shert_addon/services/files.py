@@ -18,7 +18,7 @@ from ..core.subtemplate import SubTemplate
 from . import bodies
 from .errors import UsageError
 from .progress import console_progress
-from .fitting import fit_scan_arrays
+from .fitting import fit_scan_arrays, landmarks_record
 from .registration import build_report, fit_report, register_scan
 
 OUTPUT_SUFFIXES = (".blend", ".glb", ".gltf", ".obj", ".fbx")
@@ -46,21 +46,33 @@ def prepare_body(kind: str = "anny", smplx_model: str | Path | None = None, gend
 
 
 def load_landmarks(path) -> dict | None:
-    """A JSON of {bone name: [x, y, z]} in the scan file's coordinates, or None."""
+    """A JSON of {bone name: [x, y, z]} in the scan file's coordinates (or a saved
+    ``*_landmarks.json``, whose "landmarks" entry is that), or None."""
     if not path:
         return None
     try:
         data = json.loads(Path(path).read_text())
     except (OSError, ValueError) as exc:
         raise UsageError(f"cannot read landmarks {path}: {exc}") from None
+    if isinstance(data, dict) and isinstance(data.get("landmarks"), dict):
+        data = data["landmarks"]
     if not isinstance(data, dict):
         raise UsageError(f"landmarks {path}: expected a JSON object {{bone name: [x, y, z]}}")
     return {str(k): np.asarray(v, dtype=np.float64).reshape(3) for k, v in data.items()}
 
 
+def save_landmarks(path: Path, fit, body: BodyModel) -> None:
+    """Write the fit's detected landmarks beside its parameters (``fitting.landmarks_record``)."""
+    from ..core.fitting.priors import joint_bones
+
+    Path(path).write_text(json.dumps(landmarks_record(fit, joint_bones(body)), indent=1))
+
+
 def fit_file(scan_path, out_path, body_kind: str = "anny", smplx_model=None, units: str = "auto", up: str = "auto",
-             facing: str = "auto", landmarks_path=None, overwrite: bool = False, progress=console_progress) -> dict:
-    """Fit the body to a scan file and save the parameters (the formats Load Body Parameters reads)."""
+             facing: str = "auto", landmarks_path=None, overwrite: bool = False, progress=console_progress,
+             keypoints: str = "auto") -> dict:
+    """Fit the body to a scan file and save the parameters (the formats Load Body Parameters
+    reads) and, when keypoints were detected, ``<out>_landmarks.json`` beside them."""
     out_path = Path(out_path)
     if out_path.suffix.lower() not in (".json", ".npz", ".pkl"):
         raise UsageError(f"parameters file {out_path.name}: use .json (or .npz / .pkl for SMPL-X)")
@@ -69,9 +81,14 @@ def fit_file(scan_path, out_path, body_kind: str = "anny", smplx_model=None, uni
     body, _ = prepare_body(body_kind, smplx_model)
     data = read_scan_file(scan_path)
     fit = fit_scan_arrays(data["vertices"], data["faces"], body, units, up, facing, load_landmarks(landmarks_path),
-                          progress)
+                          progress, keypoints)
     save_body_params(out_path, fit.params, body)
-    return {"params": str(out_path), "fit": fit_report(fit)}
+    out = {"params": str(out_path), "fit": fit_report(fit)}
+    if fit.details.get("landmarks", {}).get("points"):
+        lm_path = out_path.with_name(out_path.stem + "_landmarks.json")
+        save_landmarks(lm_path, fit, body)
+        out["landmarks"] = str(lm_path)
+    return out
 
 
 def register_file(scan_path: str | Path, out_path: str | Path, body_kind: str = "anny",
@@ -79,7 +96,7 @@ def register_file(scan_path: str | Path, out_path: str | Path, body_kind: str = 
                   report_path: str | Path | None = None, settings: RegistrationSettings | None = None,
                   units: str = "auto", up: str = "auto", overwrite: bool = False, progress=console_progress,
                   texture_resolution: int = 1024, fit_mode: str = "auto", facing: str = "auto",
-                  landmarks=None) -> dict:
+                  landmarks=None, keypoints: str = "auto") -> dict:
     """Register one scan file and write OUT (.blend/.glb/.obj/.fbx) and optionally a report.
 
     Arrays first (read, fit, register, texture), then Blender objects for the result only
@@ -103,12 +120,14 @@ def register_file(scan_path: str | Path, out_path: str | Path, body_kind: str = 
         raw = read_scan_file(scan_path)
         progress(0.01, "no --body-params: fitting the body to the scan")
         fit = fit_scan_arrays(raw["vertices"], raw["faces"], body, units, up, facing, load_landmarks(landmarks),
-                              progress)
+                              progress, keypoints)
         params = fit.params
         scan = ScanData.from_arrays({**raw, "vertices": fit.frame.apply(raw["vertices"])}, fit.frame)
         params_path = out_path.with_name(out_path.stem + "_params.json")
         save_body_params(params_path, params, body)
         progress(0.02, f"fitted body parameters saved to {params_path.name}")
+        if fit.details.get("landmarks", {}).get("points"):
+            save_landmarks(out_path.with_name(out_path.stem + "_landmarks.json"), fit, body)
     else:
         params = load_body_params(body_params, body)
         scan = load_scan(scan_path, units, up)

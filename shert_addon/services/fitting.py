@@ -9,16 +9,35 @@ from .progress import console_progress
 
 
 def fit_scan_arrays(raw_vertices: np.ndarray, faces: np.ndarray, body: BodyModel, units: str = "auto",
-                    up: str = "auto", facing: str = "auto", landmarks: dict | None = None, progress=console_progress):
+                    up: str = "auto", facing: str = "auto", landmarks: dict | None = None, progress=console_progress,
+                    keypoints: str = "auto"):
     """Automatic body fitting (needs torch). Returns the FitResult (params in the scan's
-    normalised frame: ``result.frame.apply(raw_vertices)``)."""
+    normalised frame: ``result.frame.apply(raw_vertices)``). ``keypoints``: "auto" (the
+    detector when installed), "mediapipe" or "none" (``core.keypoints``)."""
     try:
         from ..core.fitting import fit_body
     except ImportError as exc:
         raise UsageError(f"automatic body fitting needs PyTorch ({exc}): install torch==2.13.0 (see the README) "
                          "or pass --body-params") from None
+    if keypoints == "mediapipe":
+        from ..core.keypoints import INSTALL_HINT, detector_available
+
+        if not detector_available():
+            raise UsageError(f"--keypoints mediapipe: the detector is not installed: {INSTALL_HINT}")
     result = fit_body(raw_vertices, faces, body, units=units, up=up, facing=facing, landmarks=landmarks,
-                      progress=progress)
+                      progress=progress, keypoints=keypoints)
     for warning in result.warnings:
         progress(1.0, f"fit: {warning}")
     return result
+
+
+def landmarks_record(fit, bones: dict[str, str]) -> dict:
+    """The fit's detected landmarks for a JSON file, in the scan file's own coordinates:
+    {"method", "notes", "landmarks": {bone name: [x, y, z]}, "joints": {bone: joint},
+    "confidence": {bone: 0..1}} (the landmarks dict is what --landmarks reads back)."""
+    found = fit.details.get("landmarks", {})
+    points = {bones[j]: fit.frame.invert(np.asarray(p, float)[None])[0].round(5).tolist()
+              for j, p in found.get("points", {}).items() if j in bones}
+    return {"method": found.get("method", "geometric"), "notes": found.get("notes", []), "landmarks": points,
+            "joints": {bones[j]: j for j in found.get("points", {}) if j in bones},
+            "confidence": {bones[j]: c for j, c in found.get("confidence", {}).items() if j in bones}}

@@ -131,6 +131,8 @@ def build_report(result: RegistrationResult, scan_faces: int, reference: tuple[n
 
 
 def fit_report(fit) -> dict:
+    lm = fit.details.get("landmarks", {})
     return {"score": round(float(fit.score), 3), "warnings": list(fit.warnings),
             "frame": {"units": fit.frame.units, "up": fit.frame.up, "scale": fit.frame.scale},
+            "landmarks": {"method": lm.get("method", "geometric"), "count": len(lm.get("points", {}))},
             "timings": {k: round(float(v), 3) for k, v in fit.timings.items()}}

@@ -3,6 +3,7 @@ read/write its parameters, turn a registration into a result object, make levels
 detail, place a fitted body. Each step either completes or leaves the scene as it was."""
 from __future__ import annotations
 
+import json
 import time
 from dataclasses import dataclass
 
@@ -18,13 +19,14 @@ from ..core.scan import ScanData
 from ..core.scan_checks import ScanError, check_mesh
 from ..core.subdivision import subdivide
 from . import bodies
-from .fitting import fit_scan_arrays
+from .fitting import fit_scan_arrays, landmarks_record
 from .registration import Registered, register_scan
 from .texturing import apply_texture, scan_arrays_of
 
 SHAPE_KEY = "shert_shape"
 BODY_MESH_KEY = "shert_body_mesh"
 RESULT_KEY = "shert_result"
+LANDMARKS_KEY = "shert_landmarks"  # JSON: the fit's detected landmarks (services.fitting.landmarks_record)
 
 
 @dataclass
@@ -238,6 +240,9 @@ def place_fitted_body(fit, rig=None, kind: str = "anny", smplx_path: str = "", g
         apply_params(rig, fit.params)
         rig["shert_fit_score"] = float(fit.score)
         rig["shert_fit_warnings"] = "; ".join(fit.warnings)
+        from ..core.fitting.priors import joint_bones
+
+        rig[LANDMARKS_KEY] = json.dumps(landmarks_record(fit, joint_bones(bodies.body_of_rig(rig))))
     except Exception:
         if created:
             remove_objects([*rig.children, rig])
@@ -299,3 +304,38 @@ def remove_objects_since(before: set) -> None:
     import bpy
 
     remove_objects([o for o in bpy.data.objects if o not in before])
+
+
+def landmark_empties(rig, collection=None) -> tuple[list, int]:
+    """Empties named after the bones at the fit's detected landmarks (world space), in a
+    collection "<rig> landmarks": move one and fit again to pin that joint (Fit reads empties
+    named after bones). An empty of that name that already exists (perhaps moved by the
+    user) is kept as it is. Returns (new empties, how many were kept)."""
+    import bpy
+
+    record = json.loads(rig.get(LANDMARKS_KEY, "{}") or "{}")
+    points = record.get("landmarks", {})
+    if not points:
+        raise ValueError(f"{rig.name} has no detected landmarks: fit it with the keypoint detector installed "
+                         "(see the README), or add empties named after bones by hand")
+    coll = bpy.data.collections.get(f"{rig.name} landmarks")
+    if coll is None:
+        coll = bpy.data.collections.new(f"{rig.name} landmarks")
+        (collection or bpy.context.scene.collection).children.link(coll)
+    made, kept = [], 0
+    try:
+        for bone, position in points.items():
+            if bone in bpy.data.objects:
+                kept += 1
+                continue
+            empty = bpy.data.objects.new(bone, None)
+            empty.empty_display_type = "SPHERE"
+            empty.empty_display_size = 0.02
+            empty.location = position
+            empty["shert_confidence"] = float(record.get("confidence", {}).get(bone, 0.0))
+            coll.objects.link(empty)
+            made.append(empty)
+    except Exception:
+        remove_objects(made)
+        raise
+    return made, kept

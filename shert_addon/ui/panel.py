@@ -36,6 +36,7 @@ class SHERT_PT_main(bpy.types.Panel):
         box = layout.box()
         box.label(text="Fit", icon="CON_ARMATURE")
         box.operator("shert.fit_body", icon="ORIENTATION_GIMBAL")
+        box.operator("shert.show_landmarks", icon="EMPTY_AXIS")
         if rig is not None and "shert_fit_score" in rig:
             box.label(text=f"fit score {rig['shert_fit_score']:.2f} (lower is better)")
             if rig.get("shert_fit_warnings"):
