@@ -1,5 +1,6 @@
 #!/usr/bin/env bash
 # Create .venv in the repo root and install the pinned dependencies (idempotent).
+# --with-keypoints also installs the optional body keypoint detector (requirements-keypoints.txt).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PY=${PYTHON:-python3.11}
@@ -13,4 +14,7 @@ if [ "$(cat "$stamp" 2>/dev/null)" != "$want" ]; then
   .venv/bin/python -m pip install -q --upgrade pip
   .venv/bin/python -m pip install -q -r requirements.txt
   echo "$want" > "$stamp"
+fi
+if [ "${1:-}" = "--with-keypoints" ]; then
+  .venv/bin/python -m pip install -q --no-deps -r requirements-keypoints.txt
 fi
