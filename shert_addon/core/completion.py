@@ -129,20 +129,24 @@ def relax_shards(displacement: np.ndarray, free: np.ndarray, posed_vertices: np.
                  faces_t: np.ndarray, pairs: np.ndarray, template_longest_sq: np.ndarray,
                  template_pair_cos: np.ndarray, adjacency: sp.csr_matrix, max_stretch: float = 3.0,
                  iterations: int = 8) -> tuple[np.ndarray, int]:
-    """Pull completed displacement back toward the template where it still makes shards.
+    """Smooth the displacement where the result still makes shards, toward the template.
 
     A smooth fill can fold thin template parts (an ear under hair: both sides pushed the
-    same way). For up to ``iterations`` rounds, the faces of ``posed_vertices + d * normals``
-    that are shards (``mesh_ops.shard_mask`` against the posed template's geometry:
-    ``template_longest_sq`` (M,), ``template_pair_cos`` (P,) over ``pairs`` (P, 2)) get
-    the displacement of their ``free`` (N,) vertices, and one ring around, halved
-    (d = 0 is the template itself, which has no shards). Known scan samples never move;
-    only faces near free, displaced vertices are examined. Returns the displacement (N,)
-    and the number of shard faces left there.
+    same way), and a fill meets sampled offsets at a step. For up to ``iterations`` rounds,
+    the faces of ``posed_vertices + d * normals`` that are shards (``mesh_ops.shard_mask``
+    against the posed template's geometry: ``template_longest_sq`` (M,),
+    ``template_pair_cos`` (P,) over ``pairs`` (P, 2)) have the displacement of their
+    vertices (a shard is redone even where sampled) and of the ``free`` (N,) completed
+    vertices one ring around moved halfway to their neighbours' mean, then halved
+    (smoothing removes folds without a sheer cliff against known samples; d = 0, the
+    template, has none). Only faces near free, displaced vertices are examined: a sample
+    far from every completed region never moves. Returns the displacement (N,) and the
+    number of shard faces left there.
     """
     d = np.asarray(displacement, np.float64).copy()
     free = np.asarray(free, bool) & (d != 0)
-    movable = free[faces_t].any(axis=0)  # (M,) faces a relaxation can change
+    degree = np.asarray(adjacency.sum(axis=1)).ravel()
+    movable = dilate_vertex_mask(free, adjacency, 1)[faces_t].any(axis=0)  # (M,) faces it may change
     near = movable[pairs].any(axis=1)
     sub_pairs = pairs[near]
     faces = np.union1d(np.flatnonzero(movable), sub_pairs.ravel())
@@ -159,10 +163,14 @@ def relax_shards(displacement: np.ndarray, free: np.ndarray, posed_vertices: np.
             bad = shard_mask(longest, pair_cos, n, sq, local_pairs, max_stretch)
         if not bad.any() or round_ == iterations:
             break
-        touched = np.zeros(len(d), bool)
-        touched[local_t[:, bad].ravel()] = True
-        touched = dilate_vertex_mask(touched, adjacency, 1) & free
+        on_shard = np.zeros(len(d), bool)
+        on_shard[local_t[:, bad].ravel()] = True
+        # a shard's own vertices move even if sampled (a shard is sent to completion); one ring
+        # more where completed
+        touched = on_shard | (dilate_vertex_mask(on_shard, adjacency, 1) & free)
         if not touched.any():
             break
-        d[touched] *= 0.5
+        # toward the neighbours' mean (no cliff against known samples) and a little toward 0
+        mean = (adjacency @ d) / np.maximum(degree, 1.0)
+        d[touched] = 0.5 * (0.5 * d[touched] + 0.5 * mean[touched])
     return d, int(bad.sum())
