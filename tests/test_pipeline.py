@@ -94,3 +94,31 @@ def test_smplx_path_registers_a_synthetic_scan(smplx_body):
                                      n_points=20_000)
     assert m["chamfer_cm_outside_holes"] < 0.5
     assert r.hole_fraction < 0.4
+
+
+def test_shared_buffer_bvh_gives_the_same_registration(anny_subtemplate, subject, result, monkeypatch):
+    """MeshTarget hands Embree the arrays in place (and sets the scene options); with that
+    path switched off it falls back to embreex's copying TriangleMesh: same registration."""
+    from shert_addon.core import targets
+
+    assert MeshTarget(subject.scan.vertices, subject.scan.faces).build_options["shared_buffers"]
+    monkeypatch.setattr(targets, "_scene_pointer", lambda scene, robust: None)
+    plain = MeshTarget(subject.scan.vertices, subject.scan.faces)
+    assert not plain.build_options["shared_buffers"]
+    again = Registrar(anny_subtemplate).register(plain, subject.params)
+    np.testing.assert_array_equal(again.posed_vertices, result.posed_vertices)
+    np.testing.assert_array_equal(again.hole_mask, result.hole_mask)
+
+
+def test_a_registration_indexes_the_scan_once(anny_subtemplate, subject):
+    """SNS and the texture lookup (rays and its nearest-vertex fallback) share one BVH."""
+    from shert_addon.core.scan import ScanData
+    from shert_addon.core.targets import index_builds
+    from shert_addon.services.registration import index_builds_since, register_scan
+
+    before = index_builds()
+    scan = ScanData(subject.scan.vertices, subject.scan.faces, subject.scan.colors)
+    register_scan(scan, anny_subtemplate, subject.params, texture_resolution=256)
+    built = index_builds_since(before)
+    assert built["embree_bvh"] == 1
+    assert built.get("scan_kdtree", 0) <= 1 and "closest_point_index" not in built

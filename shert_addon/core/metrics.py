@@ -21,6 +21,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from . import mesh_ops
+from .targets import count_index_build
 
 ICON_HEIGHT = 1.758  # target body height (up-axis extent) of ICON's evaluation normalisation
 
@@ -208,6 +209,7 @@ class ClosestPointIndex:
         self.classes = [self.all] if len(masks) == 1 else [
             _SiteTree(sites[m], owner[m], radius[m], normal[owner[m]]) for m in masks]
         self.k, self.max_pairs, self.workers = k, max_pairs, workers
+        count_index_build("closest_point_index")
 
     def _exact(self, p, cls, rows, sites, state) -> None:
         """Exact distances for pairs (point rows, sites of ``cls``); keeps per-row minima in ``state``."""

@@ -28,15 +28,110 @@ class Target(Protocol):
         ...
 
 
+# Embree 4 enums (rtcore_common.h / rtcore_scene.h).
+BUILD_QUALITY = {"low": 0, "medium": 1, "high": 2}
+SCENE_FLAG_COMPACT, SCENE_FLAG_ROBUST = 2, 4
+
+#: How many scan acceleration structures this process has built, by kind ("embree_bvh",
+#: "closest_point_index", "kdtree"): ``index_builds()`` reads it, the report records it.
+INDEX_BUILDS: dict[str, int] = {}
+
+
+def count_index_build(kind: str) -> None:
+    INDEX_BUILDS[kind] = INDEX_BUILDS.get(kind, 0) + 1
+
+
+def index_builds() -> dict[str, int]:
+    """A copy of the per-kind build counts (compare two copies to count one run's builds)."""
+    return dict(INDEX_BUILDS)
+
+
+def auto_build(n_faces: int) -> tuple[str, bool, bool]:
+    """(quality, robust, compact) for a scan of ``n_faces`` triangles.  Measured on 10k-2.1M
+    triangle scans (docs/benchmarks.md, "Embree build options"): build quality and the robust
+    flag changed build and SNS-query times by less than the run-to-run noise, and compact
+    slowed the queries by 30-50 %; so every size keeps Embree's default medium quality with
+    the robust (watertight) traversal embreex has always used: same hits as before."""
+    return "medium", True, False
+
+
+def _scene_pointer(scene, robust: bool):
+    """The RTCScene handle inside an ``embreex`` EmbreeScene (the first field after the
+    object header), checked by reading its flags back; None where that check fails."""
+    import ctypes
+
+    lib = _embree_lib()
+    if lib is None or type(scene).__basicsize__ < 32:
+        return None
+    ptr = ctypes.c_void_p.from_address(id(scene) + 16).value
+    if not ptr or lib.rtcGetSceneFlags(ptr) != (SCENE_FLAG_ROBUST if robust else 0):
+        return None
+    return ptr
+
+
+_LIB: list = []
+
+
+def _embree_lib():
+    """ctypes handle of the Embree library that embreex links (None if not found)."""
+    if not _LIB:
+        import ctypes
+        import glob
+        import os
+
+        import embreex
+
+        found = sorted(glob.glob(os.path.join(os.path.dirname(embreex.__file__) + ".libs", "libembree4*.so*")))
+        lib = None
+        if found:
+            lib = ctypes.CDLL(found[0])
+            vp, i, sz = ctypes.c_void_p, ctypes.c_int, ctypes.c_size_t
+            for name, res, args in (("rtcGetSceneFlags", i, [vp]), ("rtcSetSceneFlags", None, [vp, i]),
+                                    ("rtcSetSceneBuildQuality", None, [vp, i]), ("rtcGetSceneDevice", vp, [vp]),
+                                    ("rtcReleaseDevice", None, [vp]), ("rtcGetDeviceError", i, [vp]),
+                                    ("rtcNewGeometry", vp, [vp, i]), ("rtcCommitGeometry", None, [vp]),
+                                    ("rtcSetSharedGeometryBuffer", None, [vp, i, ctypes.c_uint, i, vp, sz, sz, sz]),
+                                    ("rtcAttachGeometry", ctypes.c_uint, [vp, vp]), ("rtcReleaseGeometry", None, [vp])):
+                fn = getattr(lib, name)
+                fn.restype, fn.argtypes = res, args
+        _LIB.append(lib)
+    return _LIB[0]
+
+
+def _attach_shared_triangles(scene_ptr, vertices: np.ndarray, faces: np.ndarray) -> bool:
+    """Attach a triangle geometry that reads ``vertices`` (V + 1, 3) float32 (one padding
+    row: Embree reads 16 bytes per vertex) and ``faces`` (T, 3) uint32 in place (no copy;
+    the caller keeps both alive).  embreex's own TriangleMesh copies element by element
+    through Python indexing (0.4 s per 500k triangles).  Returns False on an Embree error."""
+    lib = _embree_lib()
+    device = lib.rtcGetSceneDevice(scene_ptr)
+    try:
+        geom = lib.rtcNewGeometry(device, 0)  # RTC_GEOMETRY_TYPE_TRIANGLE
+        if not geom:
+            return False
+        lib.rtcSetSharedGeometryBuffer(geom, 1, 0, 0x9003, vertices.ctypes.data, 0, 12, len(vertices) - 1)  # VERTEX, FLOAT3
+        lib.rtcSetSharedGeometryBuffer(geom, 0, 0, 0x5003, faces.ctypes.data, 0, 12, len(faces))  # INDEX, UINT3
+        lib.rtcCommitGeometry(geom)
+        lib.rtcAttachGeometry(scene_ptr, geom)
+        lib.rtcReleaseGeometry(geom)
+        return lib.rtcGetDeviceError(device) == 0
+    finally:
+        lib.rtcReleaseDevice(device)
+
+
 class MeshTarget:
     """Triangle-mesh target with one Embree BVH, built (and committed) once.
 
     vertices (V, 3) metres, faces (T, 3) int.  ``oriented`` says whether face
     winding is consistent (CCW seen from outside); if False, normal agreement
-    tests use |cos|.
+    tests use |cos|.  quality "low" / "medium" / "high" / "auto" (per size, ``auto_build``),
+    robust / compact: Embree's scene flags (None: as ``auto_build``).  ``build_options``
+    says what was applied (quality and compact need the scene handle: where it cannot be
+    read safely, Embree's defaults stay).
     """
 
-    def __init__(self, vertices: np.ndarray, faces: np.ndarray, oriented: bool = True):
+    def __init__(self, vertices: np.ndarray, faces: np.ndarray, oriented: bool = True,
+                 quality: str = "auto", robust: Optional[bool] = None, compact: Optional[bool] = None):
         from embreex import rtcore_scene as rtcs
         from embreex.mesh_construction import TriangleMesh
 
@@ -44,12 +139,38 @@ class MeshTarget:
         self.vertices = np.ascontiguousarray(vertices, dtype=_F32)
         self.faces = np.ascontiguousarray(faces, dtype=np.int32)
         self.oriented = oriented
-        self._scene = rtcs.EmbreeScene()
-        self._mesh = TriangleMesh(self._scene, self.vertices, self.faces)
+        q, r, c = auto_build(len(self.faces))
+        quality = q if quality == "auto" else quality
+        robust = r if robust is None else bool(robust)
+        compact = c if compact is None else bool(compact)
+        self._scene = rtcs.EmbreeScene(robust=robust)
+        self.build_options = {"quality": "medium", "robust": robust, "compact": False, "shared_buffers": False}
+        ptr = _scene_pointer(self._scene, robust)
+        if ptr is not None:
+            lib = _embree_lib()
+            lib.rtcSetSceneBuildQuality(ptr, BUILD_QUALITY[quality])
+            lib.rtcSetSceneFlags(ptr, (SCENE_FLAG_ROBUST if robust else 0) | (SCENE_FLAG_COMPACT if compact else 0))
+            self.build_options.update(quality=quality, compact=compact)
+            self._shared = (np.concatenate([self.vertices, np.zeros((1, 3), _F32)]), self.faces.view(np.uint32))
+            self.build_options["shared_buffers"] = _attach_shared_triangles(ptr, *self._shared)
+        if not self.build_options["shared_buffers"]:
+            self._mesh = TriangleMesh(self._scene, self.vertices, self.faces)
         # Embree commits lazily on the first query: force it so build time is honest.
         self._scene.run(np.zeros((1, 3), _F32), np.array([[0, 0, 1]], _F32),
                         dists=np.zeros(1, _F32), output=1)
         self.build_time = time.perf_counter() - t0
+        self._vertex_tree = None
+        count_index_build("embree_bvh")
+
+    @property
+    def vertex_tree(self):
+        """scipy cKDTree of ``vertices``, built on first use (the texture lookup's fallback)."""
+        if self._vertex_tree is None:
+            from scipy.spatial import cKDTree
+
+            self._vertex_tree = cKDTree(self.vertices)
+            count_index_build("scan_kdtree")
+        return self._vertex_tree
 
     def cast(self, origins: np.ndarray, dirs: np.ndarray,
              max_dist: Optional[Union[float, np.ndarray]] = None):

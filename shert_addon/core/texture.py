@@ -12,7 +12,6 @@ Images follow :mod:`uvmap`: (H, W, C) arrays, row 0 = top (v = 1).
 from __future__ import annotations
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from .mesh_ops import vertex_normals
 from .scan import ScanData
@@ -73,7 +72,7 @@ def _nearest_vertex_fallback(target: MeshTarget, points: np.ndarray, max_distanc
     ``max_distance`` is a scan point that close (not always the closest one).
     Returns distance (K,) (inf where none), face (K,) int64 (-1), point (K, 3) float32.
     """
-    gap, vid = cKDTree(target.vertices).query(points, distance_upper_bound=max_distance, workers=-1)
+    gap, vid = target.vertex_tree.query(points, distance_upper_bound=max_distance, workers=-1)
     dist = np.full(len(points), np.inf)
     face = np.full(len(points), -1, np.int64)
     where = np.asarray(points, np.float32).copy()

@@ -12,6 +12,7 @@ from ..core import metrics
 from ..core.body import BodyModel
 from ..core.params import BodyParams, save_body_params
 from ..core.pipeline import RegistrationSettings
+from ..core.targets import index_builds
 from ..services import scene
 from ..services.files import prepare_body
 from ..services.fitting import fit_scan_arrays
@@ -51,6 +52,7 @@ def demo(out_dir: str | Path, seed: int = 0, scan_triangles: int = 200_000, fit:
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     body, st = prepare_body("anny")
+    index_before = index_builds()
     progress(0.0, f"virtual scanner: {scan_triangles} triangles, seed {seed}")
     t = time.perf_counter()
     subject = make_subject(body, seed=seed, scan_triangles=scan_triangles)
@@ -64,7 +66,8 @@ def demo(out_dir: str | Path, seed: int = 0, scan_triangles: int = 200_000, fit:
                                                 "anny", None, params, None, "demo_scan", progress)
     progress(0.9, "metrics against the ground truth")
     gt = fit_result.frame.apply(subject.gt_vertices) if fit_result else subject.gt_vertices
-    report = build_report(result, len(subject.scan.faces), (gt, subject.gt_faces), "ground_truth")
+    report = build_report(result, len(subject.scan.faces), (gt, subject.gt_faces), "ground_truth",
+                          index_builds_before=index_before)
     report["timings"]["virtual_scan_s"] = round(scan_s, 3)
     if fit_result is not None:
         report["fit"] = fit_report(fit_result)

@@ -15,6 +15,7 @@ from ..core.pipeline import RegistrationSettings
 from ..core.scan import ScanData
 from ..core.scan_checks import normalize_scan
 from ..core.subtemplate import SubTemplate
+from ..core.targets import index_builds
 from . import bodies
 from .errors import UsageError
 from .progress import console_progress
@@ -94,6 +95,7 @@ def register_file(scan_path: str | Path, out_path: str | Path, body_kind: str = 
         raise UsageError(f"{out_path} exists: pass --overwrite to replace it")
     if not out_path.parent.exists():
         raise UsageError(f"output folder {out_path.parent} does not exist")
+    index_before = index_builds()
     body, st = prepare_body(body_kind, smplx_model)
     fit = None
     progress(0.0, f"loading {Path(scan_path).name}")
@@ -120,7 +122,8 @@ def register_file(scan_path: str | Path, out_path: str | Path, body_kind: str = 
     texture = scene.TextureOptions(texture_resolution, pack=out_path.suffix.lower() != ".obj",
                                    directory=str(out_path.parent))
     scene.make_result_object(registered, rig, Path(scan_path).stem, texture=texture, settings=settings)
-    report = build_report(registered.result, len(scan.faces), (scan.vertices, scan.faces), "scan", scan.frame)
+    report = build_report(registered.result, len(scan.faces), (scan.vertices, scan.faces), "scan", scan.frame,
+                          index_builds_before=index_before)
     if fit is not None:
         report["fit"] = fit_report(fit)
     export_objects([rig], out_path)

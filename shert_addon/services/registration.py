@@ -16,6 +16,7 @@ from ..core.pipeline import Registrar, RegistrationResult, RegistrationSettings
 from ..core.scan import ScanData
 from ..core.scan_checks import ScanFrame, ScanError
 from ..core.subtemplate import SubTemplate
+from ..core.targets import index_builds
 from ..core.texture import texture_from_scan
 from .progress import Progress
 
@@ -67,13 +68,27 @@ def peak_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
+def index_builds_since(before: dict[str, int]) -> dict[str, int]:
+    """Acceleration structures built since ``before`` (a ``targets.index_builds()`` copy), by
+    kind: embree_bvh (scan ray casting), scan_kdtree (k-d trees of scan points: the fit's
+    samples, the texture lookup's fallback), closest_point_index (exact distances: metrics,
+    fit check; these index the reference / result / fitted body as well as the scan)."""
+    now = index_builds()
+    return {k: now[k] - before.get(k, 0) for k in sorted(now) if now[k] - before.get(k, 0)}
+
+
 def build_report(result: RegistrationResult, scan_faces: int, reference: tuple[np.ndarray, np.ndarray],
-                 reference_name: str, frame: ScanFrame | None = None, n_points: int = 50_000) -> dict:
-    """report.json content: sizes, timings, metrics against ``reference`` (V, F)."""
+                 reference_name: str, frame: ScanFrame | None = None, n_points: int = 50_000,
+                 index_builds_before: dict[str, int] | None = None) -> dict:
+    """report.json content: sizes, timings, metrics against ``reference`` (V, F); with
+    ``index_builds_before`` (``targets.index_builds()`` at the start of the run) also
+    ``scan_index_builds``, the acceleration structures the run built (metrics included)."""
     st = result.subtemplate
+    t_metrics = time.perf_counter()
     m = metrics.registration_metrics(result.posed_vertices, st.faces, reference[0], reference[1],
                                      result.hole_mask, n_points=n_points)
     template_quality = metrics.mesh_quality(result.template_posed, st.faces)
+    result.timings["metrics_s"] = time.perf_counter() - t_metrics
     report = {
         "body_model": st.body.name,
         "template_vertices": int(st.n_vertices),
@@ -90,6 +105,8 @@ def build_report(result: RegistrationResult, scan_faces: int, reference: tuple[n
         "template_quality": template_quality,
         "peak_rss_mb": round(peak_rss_mb(), 1),
     }
+    if index_builds_before is not None:
+        report["scan_index_builds"] = index_builds_since(index_builds_before)
     if frame is not None:
         report["scan_frame"] = {"units": frame.units, "up": frame.up, "notes": frame.notes}
     return report

@@ -121,7 +121,8 @@ def _fit(scan_vertices, scan_faces, body, units, up, facing, landmarks, progress
     timings["prepare"] = time.perf_counter() - t0
     tb = torch_body(body)
     lm = _landmark_targets(body, landmarks, scan.frame)
-    obj = Objective(tb, scan.points, scan.normals, partial=scan.partial, landmarks=lm, seed=seed)
+    obj = Objective(tb, scan.points, scan.normals, partial=scan.partial, landmarks=lm, seed=seed,
+                    tree=scan.point_tree)
     b2s_w = 0.25 if scan.partial else 0.5
 
     # 1. hypotheses: rigid alignment of every facing x arm start

@@ -3,12 +3,15 @@ metres / Z up, sample it, and build the starting hypotheses (facing x arm pose).
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import cached_property
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from .. import mesh_ops
 from ..body.base import Pose
 from ..metrics import sample_surface
+from ..targets import count_index_build
 from ..scan_checks import ScanError, ScanFrame, Y_UP_TO_Z_UP, detect_frame
 from .priors import arm_pose, height_shape_index
 
@@ -33,6 +36,12 @@ class PreparedScan:
     frame: ScanFrame
     partial: bool
     notes: list[str] = field(default_factory=list)
+
+    @cached_property
+    def point_tree(self) -> cKDTree:
+        """k-d tree of ``points``, built once and shared by the optimiser and the fit check."""
+        count_index_build("scan_kdtree")
+        return cKDTree(self.points)
 
 
 @dataclass

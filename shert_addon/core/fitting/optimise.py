@@ -58,11 +58,11 @@ class Objective:
     """Scan data (normalised frame) + model + priors; evaluates and minimises the energy."""
 
     def __init__(self, tbody: TorchBody, points: np.ndarray, normals: np.ndarray, partial: bool = False,
-                 landmarks: dict[int, np.ndarray] | None = None, seed: int = 0):
+                 landmarks: dict[int, np.ndarray] | None = None, seed: int = 0, tree: cKDTree | None = None):
         self.tb, self.body = tbody, tbody.body
         self.prior = PosePrior(self.body)
         self.points, self.normals = points, normals
-        self.tree = cKDTree(points)
+        self.tree = cKDTree(points) if tree is None else tree  # tree: of ``points``, if the caller has one
         self.partial = partial
         self.rng = np.random.default_rng(seed)
         self.order = self.rng.permutation(len(points))

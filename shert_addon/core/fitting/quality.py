@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from ..metrics import ClosestPointIndex
 from .initialise import FitError
@@ -44,7 +43,7 @@ def assess(body, params, scan, best, contenders) -> tuple[float, list[str], dict
     if bad:
         warnings.append(f"poor fit at {', '.join(bad)}: check limbs")
     # coverage: body vertices with scan nearby, per part (missing legs -> partial scan)
-    near, _ = cKDTree(scan.points).query(posed, k=1)
+    near, _ = scan.point_tree.query(posed, k=1)
     covered = near < 0.04
     cover = {label: float(covered[body.vertex_part == k].mean()) for k, label in enumerate(body.part_labels)
              if (body.vertex_part == k).any()}
