@@ -349,3 +349,34 @@ def test_preview_render(rig, tmp_path):
     reddish = (rgb[:, 0] > 0.5) & (rgb[:, 1] < 0.3) & (rgb[:, 2] < 0.3)
     bluish = (rgb[:, 2] > 0.4) & (rgb[:, 0] < 0.3)
     assert reddish.sum() > 500 and bluish.sum() > 500  # the mask colours show
+
+
+def test_skinned_template_mesh_is_built_once_and_cached_exactly(scene, tmp_path, monkeypatch):
+    """Result meshes copy one skinned template mesh: built with exact weights, then reused
+    from memory, then (after Blender forgot it) from the .blend cache, same weights."""
+    from types import SimpleNamespace
+
+    from shert_addon.blender.result import skinned_template_mesh
+
+    monkeypatch.setenv("SHERT_CACHE_DIR", str(tmp_path))
+    st = SimpleNamespace(n_vertices=4, faces=np.array([[0, 1, 2], [0, 2, 3]]),
+                         corner_uvs=np.arange(12, dtype=np.float32).reshape(2, 3, 2) / 12,
+                         skin_indices=np.array([[0, 1], [1, 0], [0, 1], [1, 1]]),
+                         skin_weights=np.array([[0.3, 0.7], [1.0, 0.0], [0.123456, 0.876544], [0.25, 0.5]]),
+                         body=SimpleNamespace(bone_names=["a", "b"]))
+
+    def weights(me):
+        obj = bpy.data.objects.new("probe", me)
+        out = {(v.index, obj.vertex_groups[g.group].name): g.weight for v in me.vertices for g in v.groups}
+        bpy.data.objects.remove(obj)
+        return out
+
+    expected = {(0, "a"): np.float32(0.3), (0, "b"): np.float32(0.7), (1, "b"): 1.0, (2, "a"): np.float32(0.123456),
+                (2, "b"): np.float32(0.876544), (3, "b"): 0.75}
+    built = skinned_template_mesh(st)
+    assert skinned_template_mesh(st) == built and built.users == 0
+    got = weights(built)
+    assert got == expected and len(built.uv_layers) == 1
+    bpy.data.meshes.remove(built)
+    assert len(list(tmp_path.glob("skinned_*.blend"))) == 1
+    assert weights(skinned_template_mesh(st)) == got

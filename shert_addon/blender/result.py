@@ -2,9 +2,13 @@
 registered mesh bound to it (UVs, one vertex group per bone, hole attributes)."""
 from __future__ import annotations
 
+import hashlib
+import os
+
 import bpy
 import numpy as np
 
+from ..core.cache import cache_dir
 from ..core.pipeline import RegistrationResult
 from . import armature as arm
 from . import mesh
@@ -32,8 +36,12 @@ def build_result_objects(result: RegistrationResult, name: str = "SHERT", collec
     st, params = result.subtemplate, result.params
     if rig is None:
         rig = build_body_armature(st.body, params.shape, params.pose, f"{name}_rig", collection)
-    obj = mesh.new_mesh_object(f"{name}_shert", result.rest_vertices, st.faces, st.corner_uvs, collection)
-    mesh.set_vertex_groups(obj, st.body.bone_names, st.skin_indices, st.skin_weights, quantize=None)
+    me = skinned_template_mesh(st).copy()
+    me.name = f"{name}_shert"
+    me.vertices.foreach_set("co", np.ascontiguousarray(result.rest_vertices, dtype=np.float32).ravel())
+    me.update()
+    obj = bpy.data.objects.new(me.name, me)
+    (collection or bpy.context.scene.collection).objects.link(obj)
     mesh.set_point_attribute(obj, HOLE_ATTRIBUTE, result.hole_mask, vertex_group=HOLE_GROUP)
     mesh.set_point_attribute(obj, COMPLETED_ATTRIBUTE, result.completed_mask, vertex_group=COMPLETED_GROUP)
     arm.bind_mesh(obj, rig)
@@ -41,6 +49,56 @@ def build_result_objects(result: RegistrationResult, name: str = "SHERT", collec
     obj["shert_shape"] = [float(x) for x in params.shape]
     obj["shert_hole_fraction"] = float(result.hole_fraction)
     return rig, obj
+
+
+SKINNED_CACHE_VERSION = 1
+
+
+def _skinned_key(st) -> str:
+    """Content key of a sub-template's skinned mesh (~20 ms for the anny sub-template)."""
+    h = hashlib.blake2b(f"v{SKINNED_CACHE_VERSION}:{bpy.app.version_string}:{list(st.body.bone_names)}".encode(),
+                        digest_size=12)
+    for arr in (st.faces, st.corner_uvs, st.skin_indices, st.skin_weights):
+        h.update(np.ascontiguousarray(arr).tobytes())
+    return h.hexdigest()
+
+
+def skinned_template_mesh(st) -> "bpy.types.Mesh":
+    """The sub-template's mesh (vertices at the origin, to be overwritten) with its UVs and
+    one vertex group per bone (exact float32 weights), for result meshes to copy.
+
+    Writing ~550k weights through ``VertexGroup.add`` takes 1.9-2.6 s (one call per distinct
+    weight); a copy takes microseconds.  Kept in ``bpy.data`` without users (so never saved
+    in the user's file) and cached on disk as a .blend under ``cache_dir()`` (0.2 s to load);
+    rebuilt when missing, changed or unreadable."""
+    key = _skinned_key(st)
+    name = f".shert_skinned_{key}"
+    me = bpy.data.meshes.get(name)
+    if me is not None and len(me.vertices) == st.n_vertices and me.get("shert_key") == key:
+        return me
+    path = cache_dir() / f"skinned_{key}.blend"
+    if path.exists():
+        try:
+            with bpy.data.libraries.load(str(path), link=False) as (src, dst):
+                dst.meshes = [m for m in src.meshes if m == name]
+            if dst.meshes and dst.meshes[0] is not None and len(dst.meshes[0].vertices) == st.n_vertices:
+                dst.meshes[0].name = name
+                return dst.meshes[0]
+        except (OSError, RuntimeError):
+            pass  # an unreadable cache entry is rebuilt
+    obj = mesh.new_mesh_object(name, np.zeros((st.n_vertices, 3), np.float32), st.faces, st.corner_uvs)
+    mesh.set_vertex_groups(obj, st.body.bone_names, st.skin_indices, st.skin_weights, quantize=None)
+    me = obj.data
+    bpy.data.objects.remove(obj, do_unlink=True)
+    me["shert_key"] = key
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(path.stem + f".{os.getpid()}.tmp.blend")
+        bpy.data.libraries.write(str(tmp), {me}, compress=False)
+        os.replace(tmp, path)
+    except (OSError, RuntimeError):
+        pass  # a read-only or full disk only costs the cache
+    return me
 
 
 def remove_objects(objects) -> None:
