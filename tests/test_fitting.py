@@ -163,3 +163,34 @@ def test_landmarks_pull_joints(anny_body, subject):
     fitted = anny_body.pose(res.params.shape, res.params.pose).joints
     for n in names:
         assert np.linalg.norm(fitted[anny_body.bone_index(n)] - lm[n]) < 0.03
+
+
+def test_own_adam_matches_torch_optim_step_for_step():
+    """The fit's Adam (no torch.optim import) gives torch.optim.Adam + LambdaLR's iterates exactly."""
+    import torch
+
+    from shert_addon.core.fitting.optimise import Adam
+
+    def run(make):
+        torch.manual_seed(0)
+        a = torch.randn(5, 3, requires_grad=True)
+        b = torch.randn(4, dtype=torch.float64, requires_grad=True)
+        unused = torch.randn(2, requires_grad=True)
+        opt, sched = make([{"params": [a], "lr": 0.03}, {"params": [b], "lr": 0.01}, {"params": [unused], "lr": 0.5}])
+        for _ in range(30):
+            e = (a ** 4).sum() + 3 * torch.cos(b).sum() + (a.sum() * b.sum()).float()
+            opt.zero_grad()
+            e.backward()
+            opt.step()
+            if sched is not None:
+                sched.step()
+        return [x.detach().numpy().copy() for x in (a, b, unused)]
+
+    lam = lambda i: 1.0 - 0.7 * i / 30  # noqa: E731
+
+    def with_torch(groups):
+        opt = torch.optim.Adam(groups)
+        return opt, torch.optim.lr_scheduler.LambdaLR(opt, lam)
+
+    for ours, theirs in zip(run(lambda g: (Adam(g, lam), None)), run(with_torch)):
+        np.testing.assert_array_equal(ours, theirs)

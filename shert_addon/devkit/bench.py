@@ -43,15 +43,19 @@ def bench(json_path: str | Path | None = None, scan_triangles: int = 520_000, se
     star = st.pose(params.shape, body.star_pose(params.shape)).vertices
     template = SNSTemplate(st.faces, star, vertex_normals(star, st.faces), face_edges=st.face_edges)
     progress(0.3, "timing SNS (BVH build + rays + both cullings + components)")
-    sns_runs = []
+    sns_runs, stages = [], []
     for _ in range(3):
         t = time.perf_counter()
         target = MeshTarget(scan.vertices, scan.faces)
-        run_sns(target, posed.vertices, normals, template=template, height=float(np.ptp(posed.rest_vertices[:, 2])))
+        sns = run_sns(target, posed.vertices, normals, template=template,
+                      height=float(np.ptp(posed.rest_vertices[:, 2])))
         sns_runs.append(time.perf_counter() - t)
+        stages.append({"bvh_build": target.build_time, **sns.timings})
+    best = stages[int(np.argmin(sns_runs))]
     progress(0.5, "timing the whole registration (fresh registrar, no file I/O)")
     t = time.perf_counter()
-    Registrar(st).register(MeshTarget(scan.vertices, scan.faces), params)
+    target = MeshTarget(scan.vertices, scan.faces)
+    registration = Registrar(st).register(target, params)
     register_s = time.perf_counter() - t
     progress(0.8, "timing Blender Shrinkwrap on the same pair")
     from ..blender.shrinkwrap import time_shrinkwrap
@@ -63,6 +67,10 @@ def bench(json_path: str | Path | None = None, scan_triangles: int = 520_000, se
         "register_s": round(register_s, 4),
         "shrinkwrap_s": round(shrink_s, 4),
         "sns_over_shrinkwrap": round(min(sns_runs) / shrink_s, 3),
+        "sns_stages_s": {k: round(float(v), 4) for k, v in best.items()},
+        "register_stages_s": {"bvh_build_s": round(target.build_time, 4),
+                              **{k: round(float(v), 4) for k, v in registration.timings.items()}},
+        "bvh_options": target.build_options,
         "peak_rss_mb": round(peak_rss_mb(), 1),
         "template_vertices": int(st.n_vertices),
         "scan_faces": int(len(scan.faces)),

@@ -54,6 +54,40 @@ class StageSettings:
     n_body: int | None = 4000
 
 
+class Adam:
+    """``torch.optim.Adam`` with its defaults (betas 0.9 / 0.999, eps 1e-8; the single-tensor
+    update, operation for operation) and each group's lr = its base lr x ``schedule(step)``
+    (as ``LambdaLR``), without torch.optim: its first use imports torch._dynamo (1.6 s of a
+    10 s fit).  groups: [{"params": [tensor], "lr": float}]."""
+
+    def __init__(self, groups, schedule=lambda i: 1.0):
+        self.groups = [(list(g["params"]), float(g["lr"])) for g in groups]
+        self.schedule, self.i = schedule, 0
+        self.state = {id(p): [0.0, torch.zeros_like(p), torch.zeros_like(p)] for ps, _ in self.groups for p in ps}
+
+    def zero_grad(self) -> None:
+        for params, _ in self.groups:
+            for p in params:
+                p.grad = None
+
+    @torch.no_grad()
+    def step(self) -> None:
+        b1, b2 = 0.9, 0.999
+        for params, base_lr in self.groups:
+            lr = base_lr * self.schedule(self.i)
+            for p in params:
+                if p.grad is None:
+                    continue
+                st = self.state[id(p)]
+                st[0] += 1.0
+                step, m, v = st
+                m.lerp_(p.grad, 1 - b1)
+                v.mul_(b2).addcmul_(p.grad, p.grad, value=1 - b2)
+                denom = (v.sqrt() / (1 - b2 ** step) ** 0.5).add_(1e-8)
+                p.addcdiv_(m, denom, value=-(lr / (1 - b1 ** step)))
+        self.i += 1
+
+
 class Objective:
     """Scan data (normalised frame) + model + priors; evaluates and minimises the energy."""
 
@@ -162,8 +196,7 @@ class Objective:
             groups.append({"params": [var], "lr": 0.03 * cfg.lr})
         if cfg.shape:
             groups.append({"params": [z], "lr": (0.05 if self.anny else 0.1) * cfg.lr})
-        opt = torch.optim.Adam(groups)
-        sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda i: 1.0 - 0.7 * i / max(cfg.iters, 1))
+        opt = Adam(groups, lambda i: 1.0 - 0.7 * i / max(cfg.iters, 1))
         static = None
         if not free.any() and not cfg.shape:  # rigid: the body in its own frame is fixed
             with torch.no_grad():
@@ -201,7 +234,6 @@ class Objective:
             opt.zero_grad()
             energy.backward()
             opt.step()
-            sched.step()
         d64 = lambda a: a.detach().double().numpy().copy()  # noqa: E731
         return FitState(state.r0, d64(delta), d64(t), d64(base_rot + mask * var),
                         d64(self.shape_from_param(z)), state.name, float(energy.detach()))
@@ -213,4 +245,4 @@ class Objective:
             return self.run(state, cfg).energy
 
 
-__all__ = ["FitState", "StageSettings", "Objective"]
+__all__ = ["Adam", "FitState", "StageSettings", "Objective"]
