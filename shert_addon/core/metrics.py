@@ -145,6 +145,14 @@ def _morton_order(points: np.ndarray, bits: int = 10) -> np.ndarray:
     lo = points.min(axis=0)
     span = max(float((points.max(axis=0) - lo).max()), 1e-30)
     grid = ((points - lo) / span * (2 ** bits - 1)).astype(np.uint64)
+    if bits <= 10:  # bit b of axis a -> bit 3 b + a, by the usual magic-number spreading
+        code = np.zeros(len(points), dtype=np.uint64)
+        for a in range(3):
+            x = grid[:, a].copy()
+            for shift, mask in ((16, 0x030000FF), (8, 0x0300F00F), (4, 0x030C30C3), (2, 0x09249249)):
+                x = (x | (x << np.uint64(shift))) & np.uint64(mask)
+            code |= x << np.uint64(a)
+        return np.argsort(code, kind="stable")
     code = np.zeros(len(points), dtype=np.uint64)
     for b in range(bits):
         for a in range(3):

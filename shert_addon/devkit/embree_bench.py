@@ -4,7 +4,9 @@
 For each scan: build seconds (shared buffers + commit; and embreex's own TriangleMesh copy
 for reference) and seconds for the SNS query (2 rays per sub-template vertex, posed by the
 subject's true parameters), with the fraction of hits identical to the default build
-(medium quality, robust)."""
+(medium quality, robust).  ``near_template``: the fraction of scan triangles whose centroid
+lies in a voxel (edge = query range) next to one the posed sub-template occupies, i.e. what
+culling the scan to the rays' reach before the build would keep (and the seconds it costs)."""
 from __future__ import annotations
 
 import argparse
@@ -21,6 +23,23 @@ from ..core.targets import MeshTarget
 
 CONFIGS = [("medium", True, False), ("low", True, False), ("high", True, False), ("medium", False, False),
            ("low", False, False), ("medium", True, True), ("low", True, True)]
+
+
+def near_template_fraction(template_vertices, scan_vertices, scan_faces, cell: float) -> tuple[float, float]:
+    """(fraction of scan triangles within about one ``cell`` of the template, seconds)."""
+    from scipy.ndimage import binary_dilation
+
+    t = time.perf_counter()
+    lo = template_vertices.min(0) - 2 * cell
+    dims = np.ceil((template_vertices.max(0) + 2 * cell - lo) / cell).astype(int) + 1
+    occ = np.zeros(dims, bool)
+    occ[tuple(((template_vertices - lo) / cell).astype(int).T)] = True
+    occ = binary_dilation(occ)
+    ic = np.floor((scan_vertices[scan_faces].mean(1) - lo) / cell).astype(int)
+    inside = np.all((ic >= 0) & (ic < dims), 1)
+    keep = np.zeros(len(ic), bool)
+    keep[inside] = occ[tuple(ic[inside].T)]
+    return float(keep.mean()), time.perf_counter() - t
 
 
 def _time_query(target, points, normals, query_range, repeat=2):
@@ -44,6 +63,7 @@ def embree_bench(sizes=(10_000, 200_000, 536_606, 2_000_000), seed: int = 1) -> 
         posed = st.pose(subject.params.shape, subject.params.pose)
         normals = vertex_normals(posed.vertices, st.faces)
         qr = SNSSettings().range_for(posed.vertices, float(np.ptp(posed.rest_vertices[:, 2])))
+        near, near_s = near_template_fraction(posed.vertices, V, F, qr)
         ref = None
         t = time.perf_counter()
         from embreex import rtcore_scene as rtcs
@@ -65,7 +85,8 @@ def embree_bench(sizes=(10_000, 200_000, 536_606, 2_000_000), seed: int = 1) -> 
                          "build_plus_query_s": round(min(builds) + q_s, 4),
                          "same_hits": round(float((face == ref[1]).mean()), 6),
                          "embreex_trianglemesh_build_s": round(embreex_s, 4), "rays": int(2 * len(normals)),
-                         "shared_buffers": target.build_options["shared_buffers"]})
+                         "shared_buffers": target.build_options["shared_buffers"],
+                         "near_template": round(near, 4), "near_template_s": round(near_s, 3)})
             print(json.dumps(rows[-1]), flush=True)
         del subject, target
     return rows
