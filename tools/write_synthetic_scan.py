@@ -1,0 +1,44 @@
+"""Write a synthetic subject's virtual scan as a binary PLY with vertex colours, and its true
+body parameters beside it (developers only; used for docs/benchmarks.md):
+
+    python tools/write_synthetic_scan.py 2000000 1 /tmp/scan2m.ply   # -> scan2m.ply, scan2m_params.json
+"""
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from shert_addon.core.body import load_body_model  # noqa: E402
+from shert_addon.core.params import save_body_params  # noqa: E402
+from shert_addon.devkit.subjects import make_subject  # noqa: E402
+
+
+def write_ply(path, vertices: np.ndarray, faces: np.ndarray, colors: np.ndarray | None) -> None:
+    """Binary little-endian PLY: vertices (S, 3), faces (T, 3), colours (S, 3|4) in [0, 1] or None."""
+    rgb = np.full((len(vertices), 3), 200, np.uint8) if colors is None else \
+        (np.clip(np.asarray(colors)[:, :3], 0, 1) * 255).astype(np.uint8)
+    vert = np.zeros(len(vertices), dtype=[("p", "<f4", (3,)), ("c", "u1", (3,))])
+    vert["p"], vert["c"] = vertices, rgb
+    face = np.zeros(len(faces), dtype=[("n", "u1"), ("v", "<i4", (3,))])
+    face["n"], face["v"] = 3, faces
+    head = (f"ply\nformat binary_little_endian 1.0\nelement vertex {len(vertices)}\n"
+            "property float x\nproperty float y\nproperty float z\n"
+            "property uchar red\nproperty uchar green\nproperty uchar blue\n"
+            f"element face {len(faces)}\nproperty list uchar int vertex_indices\nend_header\n")
+    with open(path, "wb") as f:
+        f.write(head.encode())
+        f.write(vert.tobytes())
+        f.write(face.tobytes())
+
+
+if __name__ == "__main__":
+    triangles, seed, out = int(sys.argv[1]), int(sys.argv[2]), Path(sys.argv[3])
+    body = load_body_model("anny")
+    subject = make_subject(body, seed=seed, scan_triangles=triangles)
+    write_ply(out, subject.scan.vertices, subject.scan.faces, subject.scan.colors)
+    save_body_params(out.with_name(out.stem + "_params.json"), subject.params, body)
+    print(out, len(subject.scan.vertices), "vertices", len(subject.scan.faces), "triangles")
