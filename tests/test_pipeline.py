@@ -102,7 +102,7 @@ def test_shared_buffer_bvh_gives_the_same_registration(anny_subtemplate, subject
     from shert_addon.core import targets
 
     assert MeshTarget(subject.scan.vertices, subject.scan.faces).build_options["shared_buffers"]
-    monkeypatch.setattr(targets, "_scene_pointer", lambda scene, robust: None)
+    monkeypatch.setattr(targets, "_scene_pointer", lambda *args: None)
     plain = MeshTarget(subject.scan.vertices, subject.scan.faces)
     assert not plain.build_options["shared_buffers"]
     again = Registrar(anny_subtemplate).register(plain, subject.params)

@@ -55,13 +55,18 @@ def auto_build(n_faces: int) -> tuple[str, bool, bool]:
     return "medium", True, False
 
 
-def _scene_pointer(scene, robust: bool):
-    """The RTCScene handle inside an ``embreex`` EmbreeScene (the first field after the
-    object header), checked by reading its flags back; None where that check fails."""
+def _scene_pointer(scene, robust: bool, device):
+    """The RTCScene handle inside an ``embreex`` EmbreeScene made with ``device``, or None.
+
+    embreex 4.4 lays the object out as header (16 bytes), RTCScene, int, EmbreeDevice
+    object (40 bytes).  The handle is read only when that layout is confirmed without
+    following any pointer (object size, and ``device``'s address in the last field), then
+    checked once more by reading the scene's flags back."""
     import ctypes
 
     lib = _embree_lib()
-    if lib is None or type(scene).__basicsize__ < 32:
+    if lib is None or type(scene).__basicsize__ != 40 or \
+            ctypes.c_void_p.from_address(id(scene) + 32).value != id(device):
         return None
     ptr = ctypes.c_void_p.from_address(id(scene) + 16).value
     if not ptr or lib.rtcGetSceneFlags(ptr) != (SCENE_FLAG_ROBUST if robust else 0):
@@ -132,6 +137,7 @@ class MeshTarget:
 
     def __init__(self, vertices: np.ndarray, faces: np.ndarray, oriented: bool = True,
                  quality: str = "auto", robust: Optional[bool] = None, compact: Optional[bool] = None):
+        from embreex import rtcore as rtc
         from embreex import rtcore_scene as rtcs
         from embreex.mesh_construction import TriangleMesh
 
@@ -143,9 +149,10 @@ class MeshTarget:
         quality = q if quality == "auto" else quality
         robust = r if robust is None else bool(robust)
         compact = c if compact is None else bool(compact)
-        self._scene = rtcs.EmbreeScene(robust=robust)
+        self._device = rtc.EmbreeDevice()
+        self._scene = rtcs.EmbreeScene(self._device, robust=robust)
         self.build_options = {"quality": "medium", "robust": robust, "compact": False, "shared_buffers": False}
-        ptr = _scene_pointer(self._scene, robust)
+        ptr = _scene_pointer(self._scene, robust, self._device)
         if ptr is not None:
             lib = _embree_lib()
             lib.rtcSetSceneBuildQuality(ptr, BUILD_QUALITY[quality])
