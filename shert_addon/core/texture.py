@@ -40,15 +40,25 @@ def triangle_barycentrics(points: np.ndarray, tri: np.ndarray) -> np.ndarray:
     """(K, 3) float64 barycentrics of points (K, 3) projected into triangles (K, 3, 3),
     clipped to the triangle (>= 0, sum 1); degenerate triangles give (1/3, 1/3, 1/3)."""
     p, t = np.asarray(points, np.float64), np.asarray(tri, np.float64)
-    e1, e2, q = t[:, 1] - t[:, 0], t[:, 2] - t[:, 0], p - t[:, 0]
-    d11, d12, d22 = (e1 * e1).sum(1), (e1 * e2).sum(1), (e2 * e2).sum(1)
-    q1, q2 = (q * e1).sum(1), (q * e2).sum(1)
+    # per coordinate column (no (K, 3) temporaries; same operations in the same order)
+    t0 = [t[:, 0, c] for c in range(3)]
+    e1 = [t[:, 1, c] - t0[c] for c in range(3)]
+    e2 = [t[:, 2, c] - t0[c] for c in range(3)]
+    q = [p[:, c] - t0[c] for c in range(3)]
+
+    def dot(a, b):
+        return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+
+    d11, d12, d22 = dot(e1, e1), dot(e1, e2), dot(e2, e2)
+    q1, q2 = dot(q, e1), dot(q, e2)
     det = d11 * d22 - d12 * d12
     ok = det > 1e-30 * np.maximum(d11 * d22, 1e-300)
     det = np.where(ok, det, 1.0)
     b1, b2 = (d22 * q1 - d12 * q2) / det, (d11 * q2 - d12 * q1) / det
-    bary = np.maximum(np.stack([1.0 - b1 - b2, b1, b2], axis=1), 0.0)
-    bary /= np.maximum(bary.sum(1, keepdims=True), 1e-300)
+    bary = np.empty((len(p), 3))
+    bary[:, 0], bary[:, 1], bary[:, 2] = 1.0 - b1 - b2, b1, b2
+    np.maximum(bary, 0.0, out=bary)
+    bary /= np.maximum(bary[:, 0] + bary[:, 1] + bary[:, 2], 1e-300)[:, None]
     bary[~ok] = 1.0 / 3.0
     return bary
 
