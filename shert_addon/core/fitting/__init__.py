@@ -152,7 +152,7 @@ def _fit(scan_vertices, scan_faces, body, units, up, facing, landmarks, progress
     lm.update(user)
     lm_w.update({j: 1.0 for j in user})  # the user's own landmarks weigh most (detections: confidence <= 1)
     obj = Objective(tb, scan.points, scan.normals, partial=scan.partial, landmarks=lm or None, seed=seed,
-                    landmark_weights=lm_w)
+                    landmark_weights=lm_w, tree=scan.point_tree)
     b2s_w = 0.25 if scan.partial else 0.5
 
     # 1. hypotheses: rigid alignment of every facing x arm start

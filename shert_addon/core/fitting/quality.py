@@ -7,7 +7,6 @@ explains nowhere (the body is not covered by the scan either) or that is mostly 
 from __future__ import annotations
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from ..limbs import vertex_limbs
 from ..metrics import ClosestPointIndex
@@ -33,7 +32,7 @@ def assess(body, params, scan, best, contenders) -> tuple[float, list[str], dict
     warnings: list[str] = []
     details = {"robust_cm": robust, "far_fraction": far, "median_cm": float(np.median(d) * 100.0)}
     # body -> scan: which of the body the scan covers (only where a partial scan has data)
-    near, _ = cKDTree(scan.points).query(posed, k=1)
+    near, _ = scan.point_tree.query(posed, k=1)
     seen = posed[:, 2] >= scan.points[:, 2].min() - 0.02 if scan.partial else np.ones(len(posed), bool)
     coverage = float(np.mean(near[seen] < COVERED_M)) if seen.any() else 0.0
     details["body_coverage"] = coverage
