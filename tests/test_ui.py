@@ -193,6 +193,9 @@ def test_show_landmarks_makes_editable_empties_and_keeps_edited_ones(addon):
     an empty the user already placed is left where it is."""
     import json
 
+    for name in ("wrist.L", "knee.R"):  # left by an earlier test
+        if name in bpy.data.objects:
+            bpy.data.objects.remove(bpy.data.objects[name])
     rig = add_body()
     assert not bpy.ops.shert.show_landmarks.poll()  # nothing detected yet: greyed out
     record = {"method": "mediapipe", "landmarks": {"wrist.L": [0.5, -0.1, 0.9], "knee.R": [-0.1, 0.0, 0.5]},
