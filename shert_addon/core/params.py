@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import json
 import pickle
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -32,11 +32,13 @@ class ParamsFileError(ValueError):
 
 @dataclass
 class BodyParams:
-    """shape (S,) and pose for a named body model."""
+    """shape (S,) and pose for a named body model; notes: what loading changed (e.g. clamped
+    shape values), for the user."""
 
     body_model: str
     shape: np.ndarray
     pose: Pose
+    notes: list[str] = field(default_factory=list, compare=False)
 
     def to_json_dict(self, body: BodyModel) -> dict:
         return {
@@ -65,7 +67,11 @@ def _read_mapping(path: Path) -> dict:
     suffix = path.suffix.lower()
     try:
         if suffix == ".json":
-            return json.loads(path.read_text())
+            data = json.loads(path.read_text())
+            if not isinstance(data, dict):
+                raise ParamsFileError(f"{path.name}: expected a JSON object {{\"body_model\": ..., \"shape\": ..., "
+                                      f"\"rotations\": ..., \"translation\": [x, y, z]}}, got {_brief(data)}")
+            return data
         if suffix == ".npz":
             with np.load(path, allow_pickle=False) as z:
                 return {k: z[k] for k in z.files}
@@ -82,18 +88,46 @@ def _read_mapping(path: Path) -> dict:
     raise ParamsFileError(f"unsupported body-parameter file {path.name}: use .json, .npz or .pkl")
 
 
-def _vector(data: dict, key: str, size: int) -> np.ndarray:
-    if key not in data or data[key] is None:
-        return np.zeros(size)
-    v = np.asarray(data[key], dtype=np.float64).reshape(-1)
-    if v.size != size:
-        hint = " (PCA hand poses are not supported: save full 45-value hand poses)" if "hand" in key else ""
-        raise ParamsFileError(f"{key} has {v.size} values, expected {size}{hint}")
+def _numbers(value, size: int | None, name: str, form: str) -> np.ndarray:
+    """``value`` as finite float64 numbers (size of them unless None), else ParamsFileError
+    naming the field ``name`` and its expected ``form``."""
+    try:
+        v = np.asarray(value, dtype=np.float64).reshape(-1)
+    except (TypeError, ValueError):
+        raise ParamsFileError(f"{name}: expected {form}, got {_brief(value)}") from None
+    if size is not None and v.size != size:
+        hint = " (PCA hand poses are not supported: save full 45-value hand poses)" if "hand" in name else ""
+        raise ParamsFileError(f"{name} has {v.size} values, expected {form}{hint}")
+    if not np.isfinite(v).all():
+        raise ParamsFileError(f"{name}: values must be finite numbers (found NaN or infinity)")
     return v
 
 
+def _brief(value) -> str:
+    text = json.dumps(value) if isinstance(value, (dict, list, str, int, float, type(None))) else type(value).__name__
+    return text if len(text) <= 40 else text[:37] + "..."
+
+
+def _vector(data: dict, key: str, size: int, form: str | None = None) -> np.ndarray:
+    if key not in data or data[key] is None:
+        return np.zeros(size)
+    return _numbers(data[key], size, key, form or f"{size} numbers")
+
+
+def _clamp_shape(shape: np.ndarray, body: BodyModel) -> tuple[np.ndarray, list[str]]:
+    """Shape values clamped to the body's range (``body.shape_limits()``), and a note per clamped value."""
+    limits = body.shape_limits()
+    if limits is None:
+        return shape, []
+    lo, hi = limits
+    clamped = np.clip(shape, lo, hi)
+    notes = [f"shape {name}={value:g} is outside [{a:g}, {b:g}]: clamped to {c:g}"
+             for name, value, a, b, c in zip(body.shape_names, shape, lo, hi, clamped) if value != c]
+    return clamped, notes
 def body_params_from_mapping(data: dict, body: BodyModel) -> BodyParams:
     """Interpret a parameter mapping for ``body`` (SHERT JSON or SMPL-X keys)."""
+    if not isinstance(data, dict):
+        raise ParamsFileError(f"expected a mapping of body parameters, got {type(data).__name__}")
     if "rotations" in data or "body_model" in data:
         model = str(data.get("body_model", body.name))
         if model != body.name:
@@ -103,8 +137,12 @@ def body_params_from_mapping(data: dict, body: BodyModel) -> BodyParams:
             unknown = set(shape) - set(body.shape_names)
             if unknown:
                 raise ParamsFileError(f"unknown shape parameters {sorted(unknown)}; {body.name} has {body.shape_names}")
-            shape = [shape.get(n, d) for n, d in zip(body.shape_names, body.default_shape())]
-        shape = body.default_shape() if shape is None else np.asarray(shape, dtype=np.float64)
+            shape = [_numbers(shape.get(n, d), 1, f"shape {n}", "a number")[0]
+                     for n, d in zip(body.shape_names, body.default_shape())]
+        n_shape = len(body.default_shape())
+        shape = body.default_shape() if shape is None else _numbers(
+            shape, n_shape, "shape", f"{n_shape} numbers or {{name: number}} with names {body.shape_names}")
+        shape, notes = _clamp_shape(shape, body)
         rot = data.get("rotations", {})
         rotations = np.zeros((body.n_bones, 3))
         if isinstance(rot, dict):
@@ -112,14 +150,16 @@ def body_params_from_mapping(data: dict, body: BodyModel) -> BodyParams:
             if unknown:
                 raise ParamsFileError(f"unknown bones {sorted(unknown)[:5]} for body model {body.name}")
             for name, value in rot.items():
-                rotations[body.bone_index(name)] = np.asarray(value, dtype=np.float64).reshape(3)
-        else:
-            rotations = np.asarray(rot, dtype=np.float64).reshape(body.n_bones, 3)
-        return BodyParams(body.name, shape, Pose(rotations, _vector(data, "translation", 3)))
+                rotations[body.bone_index(name)] = _numbers(value, 3, f"rotations {name}", "[rx, ry, rz] (radians)")
+        elif rot is not None:
+            rotations = _numbers(rot, 3 * body.n_bones, "rotations",
+                                 f"{{bone: [rx, ry, rz]}} or {body.n_bones} x [rx, ry, rz]").reshape(body.n_bones, 3)
+        return BodyParams(body.name, shape, Pose(rotations, _vector(data, "translation", 3, "[x, y, z] (metres)")),
+                          notes)
     if any(k in data for k, _ in SMPLX_POSE_KEYS) or "betas" in data:
         if body.name != "smplx":
             raise ParamsFileError("this is an SMPL-X parameter file: select the SMPL-X body model (--body smplx)")
-        betas = np.asarray(data.get("betas", np.zeros(0)), dtype=np.float64).reshape(-1)
+        betas = _numbers(data.get("betas", np.zeros(0)), None, "betas", "a list of numbers")
         full = np.concatenate([_vector(data, k, 3 * n) for k, n in SMPLX_POSE_KEYS]).reshape(-1, 3)
         pose = body.pose_from_smplx(betas, full, _vector(data, "transl", 3))
         return BodyParams("smplx", body._check(betas), pose)
@@ -131,7 +171,11 @@ def load_body_params(path: Path | str, body: BodyModel) -> BodyParams:
     path = Path(path)
     if not path.exists():
         raise ParamsFileError(f"body-parameter file not found: {path}")
-    return body_params_from_mapping(_read_mapping(path), body)
+    data = _read_mapping(path)
+    try:
+        return body_params_from_mapping(data, body)
+    except ParamsFileError as exc:
+        raise ParamsFileError(f"body parameters {path.name}: {exc}") from None
 
 
 def save_body_params(path: Path | str, params: BodyParams, body: BodyModel) -> None:

@@ -62,6 +62,12 @@ class AnnyBody(BodyModel):
     def default_shape(self) -> np.ndarray:
         return np.full(len(self.shape_names), 0.5)
 
+    def shape_limits(self) -> tuple[np.ndarray, np.ndarray]:
+        """Each phenotype's anchor range (what ``blendshape_coefficients`` clamps to)."""
+        lo = np.array([_ANCHORS[n][0] if n in _ANCHORS else 0.0 for n in self.shape_names])
+        hi = np.array([_ANCHORS[n][-1] if n in _ANCHORS else 1.0 for n in self.shape_names])
+        return lo, hi
+
     def blendshape_coefficients(self, shape: np.ndarray) -> np.ndarray:
         """(K,) compact-basis coefficients for phenotypes (S,) in [0, 1]."""
         shape = np.asarray(shape, dtype=np.float64)

@@ -85,6 +85,10 @@ class BodyModel(ABC):
     def default_shape(self) -> np.ndarray:
         """(S,) the neutral shape parameters."""
 
+    def shape_limits(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """(low (S,), high (S,)) beyond which the model clamps shape values, or None (unbounded)."""
+        return None
+
     @abstractmethod
     def rest_vertices(self, shape: np.ndarray) -> np.ndarray:
         """(N, 3) rest-pose vertices for shape parameters (S,)."""
