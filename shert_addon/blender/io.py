@@ -19,6 +19,7 @@ from pathlib import Path
 import bpy
 import numpy as np
 
+from ..core.scan_files import check_file_finite
 from .material import scan_texture
 from .mesh import mesh_arrays
 
@@ -126,6 +127,7 @@ def import_mesh_file(path, file_axes: bool = True, with_texture: bool = False) -
     if ext not in SCAN_FORMATS:
         raise ScanFileError(f"unsupported scan format {ext or '(no extension)'!r} for {path.name}: "
                             f"use OBJ, PLY, STL, GLB or GLTF")
+    check_file_finite(path)  # the importers would turn NaN / inf coordinates into (0, 0, 0)
     if bpy.context.object is not None and bpy.context.mode != "OBJECT":
         bpy.ops.object.mode_set(mode="OBJECT")
     selected = [o.name for o in bpy.context.selected_objects]

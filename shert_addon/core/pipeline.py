@@ -73,6 +73,15 @@ class RegistrationResult:
         return rasterize_vertex_mask(self.hole_mask, self.faces, raster)
 
 
+def check_params(params: BodyParams) -> None:
+    """RegistrationError unless shape, rotations and translation are all finite numbers."""
+    for name, value in (("shape", params.shape), ("rotations", params.pose.rotations),
+                        ("translation", params.pose.translation)):
+        if not np.isfinite(np.asarray(value, dtype=np.float64)).all():
+            raise RegistrationError(f"the body parameters' {name} contain NaN or infinite values: "
+                                    "load or fit valid parameters")
+
+
 class Registrar:
     """Registers targets to one sub-template; keeps per-template precomputation between
     targets. ``completer`` fills SNS holes (default: the classical fill of
@@ -96,6 +105,7 @@ class Registrar:
         """Register ``target`` (a ``targets.Target`` in metres, Z up, aligned with the body
         posed by ``params``; e.g. ``MeshTarget(V, F)`` or ``ScanData.target``)."""
         report = progress or (lambda f, m: None)
+        check_params(params)
         t_start = time.perf_counter()
         timings: dict[str, float] = {}
         st = self.subtemplate

@@ -7,7 +7,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .scan_checks import ScanFrame
+from .scan_checks import ScanFrame, orient_faces
 from .targets import MeshTarget
 
 
@@ -15,7 +15,8 @@ from .targets import MeshTarget
 class ScanData:
     """vertices (S, 3) metres, Z up; faces (T, 3) int; colors (S, 4) sRGB or None;
     texture_image (H, W, 4) sRGB (row 0 = top) and texture_uvs (T, 3, 2), or None;
-    frame: how the file's coordinates were brought here."""
+    frame: how the file's coordinates were brought here; oriented: whether the face winding
+    is consistent (else normals are compared unoriented); repairs: what was fixed on the way in."""
 
     vertices: np.ndarray
     faces: np.ndarray
@@ -23,20 +24,30 @@ class ScanData:
     frame: ScanFrame = field(default_factory=ScanFrame)
     texture_image: np.ndarray | None = None
     texture_uvs: np.ndarray | None = None
+    oriented: bool = True
+    repairs: list[str] = field(default_factory=list)
     _target: MeshTarget | None = field(default=None, init=False, repr=False, compare=False)
 
     @classmethod
-    def from_arrays(cls, data: dict, frame: ScanFrame | None = None) -> "ScanData":
+    def from_arrays(cls, data: dict, frame: ScanFrame | None = None, orient: bool = True) -> "ScanData":
         """From the adapter's dict (``vertices``, ``faces``, ``vertex_colors``,
-        ``texture_image``, ``texture_uvs``)."""
-        return cls(np.asarray(data["vertices"], np.float64), np.asarray(data["faces"]), data.get("vertex_colors"),
-                   frame or ScanFrame(), data.get("texture_image"), data.get("texture_uvs"))
+        ``texture_image``, ``texture_uvs``). ``orient``: make the face winding consistent and
+        outward first (``scan_checks.orient_faces``; texture corners follow their faces)."""
+        vertices, faces, uvs = np.asarray(data["vertices"], np.float64), np.asarray(data["faces"]), data.get("texture_uvs")
+        oriented, repairs = True, []
+        if orient:
+            faces, flipped, oriented, repairs = orient_faces(vertices, faces)
+            if uvs is not None and flipped.any():
+                uvs = np.array(uvs)
+                uvs[flipped] = uvs[flipped][:, ::-1]
+        return cls(vertices, faces, data.get("vertex_colors"), frame or ScanFrame(), data.get("texture_image"), uvs,
+                   oriented, repairs)
 
     @property
     def target(self) -> MeshTarget:
         """The scan's Embree BVH, built once."""
         if self._target is None:
-            self._target = MeshTarget(self.vertices, self.faces)
+            self._target = MeshTarget(self.vertices, self.faces, oriented=self.oriented)
         return self._target
 
     def colour_source(self) -> str:

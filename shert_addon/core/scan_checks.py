@@ -84,4 +84,88 @@ def normalize_scan(vertices: np.ndarray, faces: np.ndarray, units: str = "auto",
     return frame.apply(vertices), frame
 
 
-__all__ = ["ScanError", "ScanFrame", "check_mesh", "detect_frame", "normalize_scan"]
+
+
+
+# --------------------------------------------------------------------------- face winding
+
+def _edge_pairs(faces: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Faces sharing a manifold edge (exactly two faces on it): (face a (P,), face b (P,),
+    consistent (P,) bool: the edge runs in opposite directions, i.e. the same winding)."""
+    f = np.asarray(faces, dtype=np.int64)
+    start, end = f.ravel(), f[:, [1, 2, 0]].ravel()
+    n = int(f.max()) + 1
+    key = np.minimum(start, end) * n + np.maximum(start, end)
+    order = np.argsort(key, kind="stable")
+    same = key[order][1:] == key[order][:-1]
+    del key
+    pad = np.concatenate([[False], same, [False]])
+    first = np.flatnonzero(pad[1:-1] & ~pad[:-2] & ~pad[2:])  # runs of exactly two
+    e1, e2 = order[first], order[first + 1]
+    return e1 // 3, e2 // 3, start[e1] != start[e2]
+
+
+def orient_faces(vertices: np.ndarray, faces: np.ndarray, min_region: float = 0.01
+                 ) -> tuple[np.ndarray, np.ndarray, bool, list[str]]:
+    """Make the winding consistent and outward: ``(faces (T, 3), reversed (T,) bool, oriented, notes)``.
+
+    Faces joined through consistently wound manifold edges form regions. A region of at
+    least ``min_region`` of the area is reversed when its outward flux about its piece's
+    centroid, sum((c_f - c0) . n_f a_f) / (a * rms radius), is below -0.1 (it faces
+    inward); a smaller region follows the larger regions it borders (majority of its
+    border edges), else the flux rule. ``oriented`` is False when small regions decided by
+    flux alone hold over 1 % of the area: then normals should be compared unoriented."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    v = np.asarray(vertices, dtype=np.float64)
+    f = np.asarray(faces, dtype=np.int64)
+    m = len(f)
+    if m == 0:
+        return f, np.zeros(0, bool), True, []
+    fa, fb, consistent = _edge_pairs(f)
+
+    def labels_of(sel):
+        graph = coo_matrix((np.ones(int(sel.sum()), np.int8), (fa[sel], fb[sel])), shape=(m, m))
+        return connected_components(graph, directed=False)[1]
+
+    piece, region = labels_of(np.ones(len(fa), bool)), labels_of(consistent)
+    cross = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
+    area = np.linalg.norm(cross, axis=1)
+    centre = v[f].mean(axis=1)
+    piece_area = np.maximum(np.bincount(piece, area), 1e-300)
+    c0 = np.stack([np.bincount(piece, area * centre[:, k]) for k in range(3)], 1) / piece_area[:, None]
+    rel = centre - c0[piece]
+    radius = np.sqrt(np.bincount(piece, area * np.einsum("ij,ij->i", rel, rel)) / piece_area)
+    n_region = int(region.max()) + 1
+    region_area = np.bincount(region, area, n_region)
+    flux = np.bincount(region, np.einsum("ij,ij->i", rel, cross), n_region)
+    region_piece = np.zeros(n_region, np.int64)
+    region_piece[region] = piece
+    flux /= np.maximum(region_area * radius[region_piece], 1e-300)
+    big = region_area >= min_region * area.sum()
+    flip = big & (flux < -0.1)
+    # small regions: follow the big regions they border (border edges are inconsistent by definition)
+    ra, rb = region[fa[~consistent]], region[fb[~consistent]]
+    votes, total = np.zeros(n_region), np.zeros(n_region)
+    for mine, other in ((ra, rb), (rb, ra)):
+        sel = ~big[mine] & big[other]
+        np.add.at(votes, mine[sel], ~flip[other[sel]])
+        np.add.at(total, mine[sel], 1.0)
+    bordered = ~big & (total > 0)
+    flip[bordered] = votes[bordered] > 0.5 * total[bordered]
+    alone = ~big & ~bordered
+    flip[alone] = flux[alone] < -0.1
+    oriented = region_area[alone].sum() <= 0.01 * area.sum()
+    reversed_faces = flip[region]
+    notes = []
+    if reversed_faces.any():
+        f = f.copy()
+        f[reversed_faces] = f[reversed_faces][:, ::-1]
+        share = 100.0 * area[reversed_faces].sum() / max(area.sum(), 1e-300)
+        notes.append(f"reversed the winding of {int(reversed_faces.sum())} inward-facing faces "
+                     f"({share:.1f}% of the surface)")
+    if not oriented:
+        notes.append("the scan's face winding is inconsistent in places: normals are compared unoriented")
+    return f, reversed_faces, bool(oriented), notes
+__all__ = ["ScanError", "ScanFrame", "check_mesh", "detect_frame", "normalize_scan", "orient_faces"]

@@ -56,16 +56,25 @@ class MeshTarget:
         """Nearest hits of K rays in one batched call.
 
         origins, dirs (K, 3) (dirs unit); max_dist scalar or (K,) limits the
-        search (much faster for misses).  Returns t (K,) float32 (inf on miss),
+        search (much faster for misses).  Rays with a non-finite origin, direction or
+        limit are not cast (misses).  Returns t (K,) float32 (inf on miss),
         face (K,) int32 (-1 on miss), unit geometric hit normal (K, 3) float32
         (outward for CCW faces, zero on miss).
         """
         o = np.ascontiguousarray(origins, dtype=_F32)
         d = np.ascontiguousarray(dirs, dtype=_F32)
-        kw = {}
-        if max_dist is not None:
-            kw["dists"] = np.array(np.broadcast_to(
-                np.asarray(max_dist, _F32), (len(o),)))
+        k = len(o)
+        limit = None if max_dist is None else np.array(np.broadcast_to(np.asarray(max_dist, _F32), (k,)))
+        # Embree may never return on a non-finite ray: such rays (and non-finite or negative limits) miss
+        good = np.isfinite(o).all(axis=1) & np.isfinite(d).all(axis=1)
+        if limit is not None:
+            good &= np.isfinite(limit) & (limit >= 0)
+        if not good.all():
+            t, face, ng = np.full(k, np.inf, _F32), np.full(k, -1, np.int32), np.zeros((k, 3), _F32)
+            if good.any():
+                t[good], face[good], ng[good] = self.cast(o[good], d[good], None if limit is None else limit[good])
+            return t, face, ng
+        kw = {} if limit is None else {"dists": limit}
         res = self._scene.run(o, d, output=1, **kw)
         face = res["primID"]
         hit = face >= 0

@@ -5,7 +5,10 @@ result is turned into Blender objects."""
 from __future__ import annotations
 
 import json
+import os
+import tempfile
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 
@@ -39,6 +42,51 @@ def load_scan(path: Path | str, units: str = "auto", up: str = "auto") -> ScanDa
     return ScanData.from_arrays({**data, "vertices": vertices}, frame)
 
 
+def check_output_file(path: Path | str, overwrite: bool, what: str = "output") -> Path:
+    """``path`` if a file may be written there: not a folder, not an existing file (unless
+    ``overwrite``), in an existing, writable folder. Else UsageError, before any work."""
+    path = Path(path)
+    if path.is_dir():
+        raise UsageError(f"{what} {path} is a folder: give a file name")
+    if path.exists() and not overwrite:
+        raise UsageError(f"{path} exists: pass --overwrite to replace it")
+    folder = path.parent
+    if not folder.is_dir():
+        raise UsageError(f"output folder {folder} does not exist: create it first")
+    try:
+        with tempfile.TemporaryFile(dir=folder):
+            pass
+    except OSError as exc:
+        raise UsageError(f"cannot write into {folder}: {exc.strerror or type(exc).__name__}") from None
+    return path
+
+
+def write_all(last: tuple[Path, Callable[[Path], None]] | None, others: list[tuple[Path, Callable[[Path], None]]]
+              ) -> None:
+    """Write several files all or nothing: ``others`` (path, write(path)) under temporary
+    names beside them, then ``last`` (its writer is atomic itself, e.g. ``export_objects``)
+    at its own path, then the others renamed into place. On failure no new file is left."""
+    staged: list[tuple[Path, Path]] = []
+    last_existed = last is not None and last[0].exists()
+    try:
+        for path, write in others:
+            tmp = path.with_name(f".{path.stem}.{os.getpid()}.tmp{path.suffix}")
+            staged.append((tmp, path))
+            write(tmp)
+        if last is not None:
+            last[1](last[0])
+        try:
+            for tmp, path in staged:
+                os.replace(tmp, path)
+        except OSError:
+            if last is not None and not last_existed:
+                last[0].unlink(missing_ok=True)
+            raise
+    finally:
+        for tmp, _ in staged:
+            tmp.unlink(missing_ok=True)
+
+
 def prepare_body(kind: str = "anny", smplx_model: str | Path | None = None, gender: str = "neutral"
                  ) -> tuple[BodyModel, SubTemplate]:
     body = bodies.get_body(kind, str(smplx_model or ""), gender)
@@ -51,11 +99,23 @@ def load_landmarks(path) -> dict | None:
         return None
     try:
         data = json.loads(Path(path).read_text())
-    except (OSError, ValueError) as exc:
-        raise UsageError(f"cannot read landmarks {path}: {exc}") from None
+    except OSError as exc:
+        raise UsageError(f"cannot read landmarks {path}: {exc.strerror or type(exc).__name__}") from None
+    except ValueError as exc:
+        raise UsageError(f"cannot read landmarks {path}: not valid JSON ({exc})") from None
     if not isinstance(data, dict):
         raise UsageError(f"landmarks {path}: expected a JSON object {{bone name: [x, y, z]}}")
-    return {str(k): np.asarray(v, dtype=np.float64).reshape(3) for k, v in data.items()}
+    out = {}
+    for name, value in data.items():
+        try:
+            p = np.asarray(value, dtype=np.float64).reshape(-1)
+        except (TypeError, ValueError):
+            p = np.zeros(0)
+        if p.size != 3 or not np.isfinite(p).all():
+            raise UsageError(f"landmarks {Path(path).name}: {name!r} must be [x, y, z] (3 finite numbers), "
+                             f"got {json.dumps(value)[:40]}")
+        out[str(name)] = p
+    return out
 
 
 def fit_file(scan_path, out_path, body_kind: str = "anny", smplx_model=None, units: str = "auto", up: str = "auto",
@@ -64,13 +124,12 @@ def fit_file(scan_path, out_path, body_kind: str = "anny", smplx_model=None, uni
     out_path = Path(out_path)
     if out_path.suffix.lower() not in (".json", ".npz", ".pkl"):
         raise UsageError(f"parameters file {out_path.name}: use .json (or .npz / .pkl for SMPL-X)")
-    if out_path.exists() and not overwrite:
-        raise UsageError(f"{out_path} exists: pass --overwrite to replace it")
+    check_output_file(out_path, overwrite, "parameters file")
+    landmarks = load_landmarks(landmarks_path)
     body, _ = prepare_body(body_kind, smplx_model)
     data = read_scan_file(scan_path)
-    fit = fit_scan_arrays(data["vertices"], data["faces"], body, units, up, facing, load_landmarks(landmarks_path),
-                          progress)
-    save_body_params(out_path, fit.params, body)
+    fit = fit_scan_arrays(data["vertices"], data["faces"], body, units, up, facing, landmarks, progress)
+    write_all(None, [(out_path, lambda p: save_body_params(p, fit.params, body))])
     return {"params": str(out_path), "fit": fit_report(fit)}
 
 
@@ -80,39 +139,43 @@ def register_file(scan_path: str | Path, out_path: str | Path, body_kind: str = 
                   units: str = "auto", up: str = "auto", overwrite: bool = False, progress=console_progress,
                   texture_resolution: int = 1024, fit_mode: str = "auto", facing: str = "auto",
                   landmarks=None) -> dict:
-    """Register one scan file and write OUT (.blend/.glb/.obj/.fbx) and optionally a report.
+    """Register one scan file and write OUT (.blend/.glb/.obj/.fbx), ``OUT_params.json``
+    when the body was fitted, and optionally a report.
 
-    Arrays first (read, fit, register, texture), then Blender objects for the result only
-    (the body armature and the result mesh; no scan object), then the file."""
+    Every input and output is checked first (nothing is written when any is wrong); then
+    arrays (read, fit, register, texture), then Blender objects for the result only (the
+    body armature and the result mesh; no scan object); the files are written last, all or
+    none (``write_all``)."""
     from ..blender.io import export_objects, reset_scene
     from . import scene
 
     out_path = Path(out_path)
     if out_path.suffix.lower() not in OUTPUT_SUFFIXES:
         raise UsageError(f"output {out_path.name}: use one of {', '.join(OUTPUT_SUFFIXES)}")
-    if out_path.exists() and not overwrite:
-        raise UsageError(f"{out_path} exists: pass --overwrite to replace it")
-    if not out_path.parent.exists():
-        raise UsageError(f"output folder {out_path.parent} does not exist")
+    check_output_file(out_path, overwrite)
+    if body_params is None and fit_mode != "auto":
+        raise UsageError("no --body-params given and --fit none: pass body parameters matched to the scan")
+    params_path = out_path.with_name(out_path.stem + "_params.json") if body_params is None else None
+    if params_path is not None:
+        check_output_file(params_path, overwrite, "fitted parameters file")
+    if report_path is not None:
+        report_path = check_output_file(report_path, overwrite, "report")
+        if report_path.resolve() in (out_path.resolve(), params_path and params_path.resolve()):
+            raise UsageError(f"report {report_path}: use another file than the result")
+    landmark_points = load_landmarks(landmarks)
     body, st = prepare_body(body_kind, smplx_model)
+    params = None if body_params is None else load_body_params(body_params, body)
     fit = None
     progress(0.0, f"loading {Path(scan_path).name}")
-    if body_params is None:
-        if fit_mode != "auto":
-            raise UsageError("no --body-params given and --fit none: pass body parameters matched to the scan")
+    if params is None:
         raw = read_scan_file(scan_path)
         progress(0.01, "no --body-params: fitting the body to the scan")
-        fit = fit_scan_arrays(raw["vertices"], raw["faces"], body, units, up, facing, load_landmarks(landmarks),
-                              progress)
+        fit = fit_scan_arrays(raw["vertices"], raw["faces"], body, units, up, facing, landmark_points, progress)
         params = fit.params
         scan = ScanData.from_arrays({**raw, "vertices": fit.frame.apply(raw["vertices"])}, fit.frame)
-        params_path = out_path.with_name(out_path.stem + "_params.json")
-        save_body_params(params_path, params, body)
-        progress(0.02, f"fitted body parameters saved to {params_path.name}")
     else:
-        params = load_body_params(body_params, body)
         scan = load_scan(scan_path, units, up)
-    for note in scan.frame.notes:
+    for note in dict.fromkeys(params.notes + scan.frame.notes + scan.repairs):
         progress(0.02, note)
     registered = register_scan(scan, st, params, settings, texture_resolution, progress)
     reset_scene()
@@ -120,10 +183,18 @@ def register_file(scan_path: str | Path, out_path: str | Path, body_kind: str = 
     texture = scene.TextureOptions(texture_resolution, pack=out_path.suffix.lower() != ".obj",
                                    directory=str(out_path.parent))
     scene.make_result_object(registered, rig, Path(scan_path).stem, texture=texture, settings=settings)
-    report = build_report(registered.result, len(scan.faces), (scan.vertices, scan.faces), "scan", scan.frame)
+    report = build_report(registered.result, len(scan.faces), (scan.vertices, scan.faces), "scan", scan.frame,
+                          repairs=scan.repairs)
+    if params.notes:
+        report["params_notes"] = list(params.notes)
     if fit is not None:
         report["fit"] = fit_report(fit)
-    export_objects([rig], out_path)
-    if report_path:
-        Path(report_path).write_text(json.dumps(report, indent=1))
+    others = []
+    if params_path is not None:
+        others.append((params_path, lambda p: save_body_params(p, params, body)))
+    if report_path is not None:
+        others.append((report_path, lambda p: p.write_text(json.dumps(report, indent=1))))
+    write_all((out_path, lambda p: export_objects([rig], p)), others)
+    if params_path is not None:
+        progress(1.0, f"fitted body parameters saved to {params_path.name}")
     return report

@@ -68,8 +68,10 @@ def peak_rss_mb() -> float:
 
 
 def build_report(result: RegistrationResult, scan_faces: int, reference: tuple[np.ndarray, np.ndarray],
-                 reference_name: str, frame: ScanFrame | None = None, n_points: int = 50_000) -> dict:
-    """report.json content: sizes, timings, metrics against ``reference`` (V, F)."""
+                 reference_name: str, frame: ScanFrame | None = None, n_points: int = 50_000,
+                 repairs: list[str] | None = None) -> dict:
+    """report.json content: sizes, timings, metrics against ``reference`` (V, F); ``repairs``:
+    what was fixed on the scan (``ScanData.repairs``)."""
     st = result.subtemplate
     m = metrics.registration_metrics(result.posed_vertices, st.faces, reference[0], reference[1],
                                      result.hole_mask, n_points=n_points)
@@ -92,6 +94,8 @@ def build_report(result: RegistrationResult, scan_faces: int, reference: tuple[n
     }
     if frame is not None:
         report["scan_frame"] = {"units": frame.units, "up": frame.up, "notes": frame.notes}
+    if repairs is not None:
+        report["scan_repairs"] = list(repairs)
     return report
 
 

@@ -9,7 +9,7 @@ import numpy as np
 from .. import mesh_ops
 from ..body.base import Pose
 from ..metrics import sample_surface
-from ..scan_checks import ScanError, ScanFrame, Y_UP_TO_Z_UP, detect_frame
+from ..scan_checks import ScanError, ScanFrame, Y_UP_TO_Z_UP, detect_frame, orient_faces
 from .priors import arm_pose, height_shape_index
 
 FACINGS_DEG = (0.0, 90.0, 180.0, 270.0)  # rotation about up of the body (0: facing -Y)
@@ -147,7 +147,9 @@ def check_single_person(v: np.ndarray, f: np.ndarray) -> None:
 def normalise(vertices, faces, units: str = "auto", up: str = "auto") -> tuple[np.ndarray, np.ndarray, ScanFrame]:
     """Validated, floor-free scan in metres / Z up plus the frame (``frame.apply(raw)``)."""
     v, f = check_input(vertices, faces)
+    f, _, _, winding_notes = orient_faces(v, f)  # the fit compares normals: inward-facing faces reversed
     v, f, notes, plane = remove_floor(v, f)
+    notes = winding_notes + notes
     if plane is not None:
         up = _frame_from_plane(plane, up)
     try:
