@@ -3,23 +3,59 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
+import math
+import os
 import sys
 import time
 
 EXIT_ERROR = 2
 
 
+class OptionError(ValueError):
+    """A command-line argument is wrong (argparse's message, one line)."""
+
+
+class _Parser(argparse.ArgumentParser):
+    """Raises OptionError instead of printing usage and exiting, so every error is one line."""
+
+    def error(self, message):
+        raise OptionError(f"{message} (see: {self.prog} --help)")
+
+
+def number(low: float | None = None, high: float | None = None, integer: bool = False, above: bool = False):
+    """argparse type: a finite number (an integer if ``integer``) >= ``low`` (> if ``above``)
+    and <= ``high``; the message says the expected form."""
+    kind = "an integer" if integer else "a number"
+    form = kind + ("" if low is None else f" {'>' if above else '>='} {low:g}") + (
+        "" if high is None else f"{' and' if low is not None else ''} <= {high:g}")
+
+    def parse(text: str):
+        try:
+            value = int(text) if integer else float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected {form}, got {text!r}") from None
+        if not math.isfinite(value) or (low is not None and (value <= low if above else value < low)) or (
+                high is not None and value > high):
+            raise argparse.ArgumentTypeError(f"expected {form}, got {text!r}")
+        return value
+
+    parse.__name__ = kind
+    return parse
+
+
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="shert", description="SHERT: register a human scan to a parametric body's "
-                                "subdivided topology (rigged, UV-mapped result).")
+    p = _Parser(prog="shert", description="SHERT: register a human scan to a parametric body's "
+                "subdivided topology (rigged, UV-mapped result).")
     sub = p.add_subparsers(dest="command", required=True)
 
     d = sub.add_parser("demo", help="synthetic scan of the embedded body -> registered, rigged result")
     d.add_argument("--out", required=True, help="output folder (result.blend, result.glb, preview.png, report.json)")
-    d.add_argument("--seed", type=int, default=0)
-    d.add_argument("--scan-triangles", type=int, default=200_000)
+    d.add_argument("--seed", type=number(0, integer=True), default=0)
+    d.add_argument("--scan-triangles", type=number(1000, 5_000_000, integer=True), default=200_000)
     d.add_argument("--no-fit", action="store_true", help="use the scan's true body parameters instead of fitting")
+    d.add_argument("--overwrite", action="store_true", help="replace the demo files already in the folder")
 
     r = sub.add_parser("register", help="register a scan file (OBJ, PLY, GLB/GLTF, STL)")
     r.add_argument("scan")
@@ -32,17 +68,18 @@ def build_parser() -> argparse.ArgumentParser:
                    help="fit the body to the scan when no --body-params are given (default auto)")
     r.add_argument("--facing", default="auto", help="fitting: direction the person faces (auto, -Y, +X, +Y, -X)")
     r.add_argument("--landmarks", help="fitting: JSON {bone name: [x, y, z]} in the scan's coordinates")
-    r.add_argument("--report", help="write a JSON report here")
+    r.add_argument("--report", help="write a JSON report here ('-': only the JSON printed on stdout)")
     r.add_argument("--units", choices=("auto", "m", "cm", "mm"), default="auto")
     r.add_argument("--up", choices=("auto", "Y", "Z"), default="auto")
     r.add_argument("--overwrite", action="store_true", help="replace an existing output file")
-    r.add_argument("--query-range", type=float, help="SNS query range as a fraction of body height (default 0.059)")
-    r.add_argument("--t-angle", type=float, help="culling: max normal angle, radians (default 2)")
-    r.add_argument("--t-area", type=float, help="culling: max area ratio (default 3)")
-    r.add_argument("--t-edge", type=float, help="culling: max edge ratio (default 3)")
-    r.add_argument("--t-connect", type=int, help="culling: min faces per component (default 500)")
+    r.add_argument("--query-range", type=number(0, 1, above=True),
+                   help="SNS query range as a fraction of body height (default 0.059)")
+    r.add_argument("--t-angle", type=number(0, math.pi, above=True), help="culling: max normal angle, radians (default 2)")
+    r.add_argument("--t-area", type=number(1), help="culling: max area ratio (default 3)")
+    r.add_argument("--t-edge", type=number(1), help="culling: max edge ratio (default 3)")
+    r.add_argument("--t-connect", type=number(0, integer=True), help="culling: min faces per component (default 500)")
     r.add_argument("--no-replace", action="store_true", help="keep scan data on face, hands and feet")
-    r.add_argument("--dilate", type=int, help="hole-mask dilation in vertex rings (default 2)")
+    r.add_argument("--dilate", type=number(0, 50, integer=True), help="hole-mask dilation in vertex rings (default 2)")
 
     f = sub.add_parser("fit", help="fit the body model to a scan and save its parameters")
     f.add_argument("scan")
@@ -57,11 +94,11 @@ def build_parser() -> argparse.ArgumentParser:
 
     w = sub.add_parser("walkthrough", help="render the README's walkthrough images")
     w.add_argument("--out", default="docs/images")
-    w.add_argument("--seed", type=int, default=0)
+    w.add_argument("--seed", type=number(0, integer=True), default=0)
 
     b = sub.add_parser("bench", help="time SNS and registration on a >=500k-triangle synthetic scan")
     b.add_argument("--json", help="write the figures here")
-    b.add_argument("--scan-triangles", type=int, default=520_000)
+    b.add_argument("--scan-triangles", type=number(1000, 5_000_000, integer=True), default=520_000)
     return p
 
 
@@ -95,35 +132,72 @@ def _settings(args):
     return s
 
 
+@contextlib.contextmanager
+def _stdout_to_stderr():
+    """Send everything written to file descriptor 1 (Blender's importer and saver lines
+    included) to stderr, so that stdout carries the JSON report alone."""
+    sys.stdout.flush()
+    try:
+        saved = os.dup(1)
+        os.dup2(2, 1)
+    except OSError:  # no usable descriptors (e.g. an embedding host): leave them alone
+        yield
+        return
+    try:
+        yield
+    finally:
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os.dup2(saved, 1)
+        os.close(saved)
+
+
+def _message(exc: Exception) -> str:
+    """One line for the user: our errors carry it; OS errors give the file and the reason
+    (no "[Errno N]"); anything else is an internal error to report."""
+    if isinstance(exc, OSError):
+        where = f"{exc.filename}: " if exc.filename else ""
+        return f"{where}{exc.strerror or type(exc).__name__}"
+    if isinstance(exc, ValueError):  # our error types are ValueErrors with one-line messages
+        return " ".join(str(exc).split()) or type(exc).__name__
+    return f"internal error: {type(exc).__name__}: {' '.join(str(exc).split())[:200]} (please report)"
+
+
 def run(argv: list[str]) -> int:
-    args = build_parser().parse_args(argv)
+    """Run one command; returns the exit code (0, or 2 after one ``shert: error:`` line).
+    On success the report is printed as JSON, alone on stdout."""
     t = time.perf_counter()
     try:
-        if args.command in ("register", "fit"):
-            from .services import files
-
-            if args.command == "register":
-                report = files.register_file(args.scan, args.out, args.body, args.smplx_model, args.body_params,
-                                             args.report, _settings(args), args.units, args.up, args.overwrite,
-                                             fit_mode=args.fit, facing=args.facing, landmarks=args.landmarks)
-            else:
-                report = files.fit_file(args.scan, args.out, args.body, args.smplx_model, args.units, args.up,
-                                        args.facing, args.landmarks, args.overwrite)
-        else:
-            devkit = _devkit()
-            if args.command == "demo":
-                report = devkit.demo.demo(args.out, seed=args.seed, scan_triangles=args.scan_triangles,
-                                          fit=not args.no_fit)
-            elif args.command == "walkthrough":
-                report = devkit.demo.walkthrough(args.out, seed=args.seed)
-            else:
-                report = devkit.bench.bench(args.json, scan_triangles=args.scan_triangles)
-    except (ValueError, OSError) as exc:  # our error types are ValueErrors with one-line messages
-        print(f"shert: error: {exc}", file=sys.stderr)
+        args = build_parser().parse_args(argv)
+        with _stdout_to_stderr():
+            report = _dispatch(args)
+    except Exception as exc:  # noqa: BLE001 - every failure ends as one line and exit code 2
+        print(f"shert: error: {_message(exc)}", file=sys.stderr)
         return EXIT_ERROR
     print(json.dumps(report, indent=1))
+    sys.stdout.flush()
     print(f"shert: {args.command} done in {time.perf_counter() - t:.1f} s", file=sys.stderr)
     return 0
+
+
+def _dispatch(args) -> dict:
+    if args.command in ("register", "fit"):
+        from .services import files
+
+        if args.command == "register":
+            return files.register_file(args.scan, args.out, args.body, args.smplx_model, args.body_params,
+                                       None if args.report == "-" else args.report, _settings(args), args.units,
+                                       args.up, args.overwrite, fit_mode=args.fit, facing=args.facing,
+                                       landmarks=args.landmarks)
+        return files.fit_file(args.scan, args.out, args.body, args.smplx_model, args.units, args.up,
+                              args.facing, args.landmarks, args.overwrite)
+    devkit = _devkit()
+    if args.command == "demo":
+        return devkit.demo.demo(args.out, seed=args.seed, scan_triangles=args.scan_triangles, fit=not args.no_fit,
+                                overwrite=args.overwrite)
+    if args.command == "walkthrough":
+        return devkit.demo.walkthrough(args.out, seed=args.seed)
+    return devkit.bench.bench(args.json, scan_triangles=args.scan_triangles)
 
 
 def main() -> None:

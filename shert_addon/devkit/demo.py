@@ -3,6 +3,7 @@ services the buttons and the command line use (``python -m shert_addon demo|walk
 from __future__ import annotations
 
 import json
+import shutil
 import time
 from pathlib import Path
 
@@ -13,7 +14,8 @@ from ..core.body import BodyModel
 from ..core.params import BodyParams, save_body_params
 from ..core.pipeline import RegistrationSettings
 from ..services import scene
-from ..services.files import prepare_body
+from ..services.errors import UsageError
+from ..services.files import check_output_file, prepare_body, write_all
 from ..services.fitting import fit_scan_arrays
 from ..services.progress import console_progress
 from ..services.registration import build_report, fit_report
@@ -38,18 +40,42 @@ def register_scene(scan_vertices: np.ndarray, scan_faces: np.ndarray, scan_color
     return rig, obj, scan_obj, result
 
 
+DEMO_FILES = ("result.blend", "result.glb", "preview.png", "body_params.json", "report.json")
+
+
 def demo(out_dir: str | Path, seed: int = 0, scan_triangles: int = 200_000, fit: bool = True,
-         progress=console_progress) -> dict:
+         progress=console_progress, overwrite: bool = False) -> dict:
     """The whole chain on a synthetic scan of the embedded body: scan -> automatic fit ->
-    registration -> rigged, textured result. Writes result.blend, result.glb, preview.png,
-    report.json and body_params.json (the fitted parameters) in ``out_dir``. With
-    ``fit=False`` the scan's true body parameters are used instead of fitting."""
+    registration -> rigged, textured result. Writes ``DEMO_FILES`` (result.blend,
+    result.glb, preview.png, body_params.json: the fitted parameters, report.json) in
+    ``out_dir``, all or none; existing ones only with ``overwrite``. With ``fit=False``
+    the scan's true body parameters are used instead of fitting."""
+    out = Path(out_dir)
+    if out.exists() and not out.is_dir():
+        raise UsageError(f"--out {out} is a file: give a folder")
+    top = out  # the outermost folder this run creates (removed again on failure), or None
+    while not top.parent.exists():
+        top = top.parent
+    if out.exists():
+        top = None
+        for name in DEMO_FILES:
+            check_output_file(out / name, overwrite)
+    else:
+        check_output_file(top, overwrite=False, what="output folder")  # its parent is writable
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        return _demo(out, seed, scan_triangles, fit, progress)
+    except BaseException:
+        if top is not None:
+            shutil.rmtree(top, ignore_errors=True)
+        raise
+
+
+def _demo(out: Path, seed: int, scan_triangles: int, fit: bool, progress) -> dict:
     from .subjects import make_subject
     from ..blender.io import export_objects, reset_scene
     from ..blender.render import render_preview
 
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
     body, st = prepare_body("anny")
     progress(0.0, f"virtual scanner: {scan_triangles} triangles, seed {seed}")
     t = time.perf_counter()
@@ -70,12 +96,13 @@ def demo(out_dir: str | Path, seed: int = 0, scan_triangles: int = 200_000, fit:
         report["fit"] = fit_report(fit_result)
         report["fit"].update(fit_accuracy(body, subject.params, fit_result, subject.scan.vertices, subject.scan.faces))
     progress(0.95, "writing result.blend, result.glb, preview.png")
-    export_objects([rig, scan_obj], out / "result.blend")
-    export_objects([rig], out / "result.glb")
     hole_colours = np.where(result.hole_mask[:, None], [[0.85, 0.15, 0.1]], [[0.75, 0.75, 0.78]])
-    render_preview(out / "preview.png", [(scan_obj, None), (obj, texture_vertex_colours(obj)), (obj, hole_colours)])
-    save_body_params(out / "body_params.json", result.params, body)
-    (out / "report.json").write_text(json.dumps(report, indent=1))
+    write_all((out / "result.blend", lambda p: export_objects([rig, scan_obj], p)), [
+        (out / "result.glb", lambda p: export_objects([rig], p)),
+        (out / "preview.png", lambda p: render_preview(p, [(scan_obj, None), (obj, texture_vertex_colours(obj)),
+                                                           (obj, hole_colours)])),
+        (out / "body_params.json", lambda p: save_body_params(p, result.params, body)),
+        (out / "report.json", lambda p: p.write_text(json.dumps(report, indent=1)))])
     return report
 
 

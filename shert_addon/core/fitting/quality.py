@@ -51,7 +51,11 @@ def assess(body, params, scan, best, contenders) -> tuple[float, list[str], dict
     details["coverage"] = cover
     feet = [v for p, v in cover.items() if p.startswith("foot")]
     if not scan.partial and feet and max(feet) < 0.2:
-        warnings.append("partial scan: the feet / lower legs are missing")
+        thighs = _thigh_vertices(body, params.shape)
+        thigh_cover = float(covered[thighs].mean()) if thighs.any() else 1.0
+        details["coverage"]["thighs"] = thigh_cover
+        missing = "the legs are" if thigh_cover < 0.2 else "the feet / lower legs are"
+        warnings.append(f"partial scan: {missing} missing")
     # facing ambiguity: a clearly different facing nearly as good after the coarse stage
     ref = contenders[0]  # the coarse state the fine fit started from
     alt = [c for c in contenders[1:] if _angle_between(c.rotation(), ref.rotation()) > 60]
@@ -59,6 +63,26 @@ def assess(body, params, scan, best, contenders) -> tuple[float, list[str], dict
     if alt and details["facing_margin"] < 1.15:
         warnings.append("facing ambiguous: another facing fits almost as well; check the result or pass facing")
     return score, warnings, details
+
+
+def _thigh_vertices(body, shape) -> np.ndarray:
+    """(N,) bool: the upper half (rest height) of the legs: vertices skinned mostly to a bone
+    in a hip bone's subtree, feet excluded."""
+    parents = np.asarray(body.parents)
+    in_leg = np.zeros(body.n_bones, bool)
+    in_leg[[body.bone_index(b) for b in body.hip_bones]] = True
+    for _ in range(body.n_bones):  # propagate down the tree (J ~ 100 bones)
+        grown = in_leg | (parents >= 0) & in_leg[np.maximum(parents, 0)]
+        if (grown == in_leg).all():
+            break
+        in_leg = grown
+    dominant = body.skin_indices[np.arange(body.n_vertices), np.argmax(body.skin_weights, axis=1)]
+    feet = np.isin(body.vertex_part, [k for k, label in enumerate(body.part_labels) if label.startswith("foot")])
+    leg = in_leg[dominant] & ~feet
+    if not leg.any():
+        return leg
+    z = body.rest_vertices(shape)[:, 2]
+    return leg & (z > np.median(z[leg]))
 
 
 def _angle_between(a: np.ndarray, b: np.ndarray) -> float:
