@@ -28,8 +28,9 @@ def number(low: float | None = None, high: float | None = None, integer: bool = 
     """argparse type: a finite number (an integer if ``integer``) >= ``low`` (> if ``above``)
     and <= ``high``; the message says the expected form."""
     kind = "an integer" if integer else "a number"
-    form = kind + ("" if low is None else f" {'>' if above else '>='} {low:g}") + (
-        "" if high is None else f"{' and' if low is not None else ''} <= {high:g}")
+    show = lambda x: str(int(x)) if float(x).is_integer() else f"{x:.6g}"  # noqa: E731
+    form = kind + ("" if low is None else f" {'>' if above else '>='} {show(low)}") + (
+        "" if high is None else f"{' and' if low is not None else ''} <= {show(high)}")
 
     def parse(text: str):
         try:

@@ -83,6 +83,8 @@ def _read_mapping(path: Path) -> dict:
             return data
     except ParamsFileError:
         raise
+    except UnicodeDecodeError:
+        raise ParamsFileError(f"cannot read body parameters {path.name}: not a JSON text file") from None
     except Exception as exc:  # noqa: BLE001 - any parse failure becomes one clear line
         raise ParamsFileError(f"cannot read body parameters {path.name}: {exc}") from None
     raise ParamsFileError(f"unsupported body-parameter file {path.name}: use .json, .npz or .pkl")

@@ -104,7 +104,7 @@ def load_landmarks(path) -> dict | None:
     except ValueError as exc:
         raise UsageError(f"cannot read landmarks {path}: not valid JSON ({exc})") from None
     if not isinstance(data, dict):
-        raise UsageError(f"landmarks {path}: expected a JSON object {{bone name: [x, y, z]}}")
+        raise UsageError(f"landmarks {Path(path).name}: expected a JSON object {{bone name: [x, y, z]}}")
     out = {}
     for name, value in data.items():
         try:

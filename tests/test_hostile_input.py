@@ -1,0 +1,328 @@
+"""Hostile input on the command line (issue 9): every case ends either with exit code 2 and
+one ``shert: error:`` line (no traceback, no output file, no existing file changed) or
+with exit code 0 and a correct result; none hangs. The inputs are generated here.
+
+Cases run in batches through ``tests/hostile_runner.py`` (one process per batch, a
+watchdog per case), so a hang fails its case instead of stalling the suite."""
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from shert_addon.core.params import save_body_params
+from shert_addon.devkit.subjects import make_subject
+from test_cli import ROOT, write_obj
+
+REFUSAL_TIMEOUT_S = 60
+WORK_TIMEOUT_S = 120
+
+
+# --------------------------------------------------------------------------- generated inputs
+
+def write_ply(path: Path, vertices: np.ndarray, faces: np.ndarray, binary: bool) -> None:
+    fmt = "binary_little_endian" if binary else "ascii"
+    header = (f"ply\nformat {fmt} 1.0\ncomment made by test_hostile_input\nelement vertex {len(vertices)}\n"
+              "property float x\nproperty float y\nproperty float z\n"
+              f"element face {len(faces)}\nproperty list uchar int vertex_indices\nend_header\n")
+    if binary:
+        rec = np.zeros(len(faces), [("n", "u1"), ("i", "<i4", 3)])
+        rec["n"], rec["i"] = 3, faces
+        path.write_bytes(header.encode() + vertices.astype("<f4").tobytes() + rec.tobytes())
+    else:
+        body = "\n".join(f"{x:.6f} {y:.6f} {z:.6f}" for x, y, z in vertices)
+        path.write_text(header + body + "\n" + "\n".join(f"3 {a} {b} {c}" for a, b, c in faces) + "\n")
+
+
+@pytest.fixture(scope="module")
+def subject(anny_body):
+    return make_subject(anny_body, seed=7, scan_triangles=20_000)
+
+
+@pytest.fixture(scope="module")
+def inputs(tmp_path_factory, subject, anny_body):
+    """A folder with a good small scan and its true parameters, bad variants of both, and
+    files that already exist (which no refused run may change)."""
+    d = tmp_path_factory.mktemp("hostile")
+    v, f = subject.scan.vertices, subject.scan.faces
+    write_obj(d / "scan.obj", v, f)
+    save_body_params(d / "params.json", subject.params, anny_body)
+    good = json.loads((d / "params.json").read_text())
+    bone = anny_body.bone_names[0]
+    params = {
+        "number": "5", "null": "null", "list": "[1, 2, 3]", "truncated": '{"body_model": "anny", "shape": [',
+        "translation_dict": {**good, "translation": {"x": 0.0, "y": 0.0, "z": 0.0}},
+        "translation_nan": {**good, "translation": [float("nan"), 0.0, 0.0]},
+        "translation_short": {**good, "translation": [0.0, 0.0]},
+        "height_inf": {**good, "shape": {**good["shape"], "height": float("inf")}},
+        "rotation_text": {**good, "rotations": {bone: "abc"}},
+    }
+    for name, content in params.items():
+        (d / f"params_{name}.json").write_text(content if isinstance(content, str) else json.dumps(content))
+    (d / "params_binary.json").write_bytes(bytes(range(256)))
+    for name, content in {"dict": {"wrist.L": {"x": 1.0}}, "short": {"wrist.L": [1.0, 2.0]},
+                          "nan": {"wrist.L": [float("nan"), 0.0, 1.0]}, "list": [1, 2, 3]}.items():
+        (d / f"landmarks_{name}.json").write_text(json.dumps(content))
+    bad = v.copy()
+    bad[[10, 500]] = np.nan
+    write_obj(d / "scan_nan.obj", bad, f)
+    bad[[10, 500]] = np.inf
+    write_obj(d / "scan_inf.obj", bad, f)
+    write_ply(d / "scan_nan_ascii.ply", bad, f, binary=False)
+    write_ply(d / "scan_nan_binary.ply", bad, f, binary=True)
+    (d / "scan_garbage.obj").write_bytes(np.random.default_rng(0).integers(0, 256, 4096, dtype=np.uint8).tobytes())
+    (d / "folder.glb").mkdir()
+    (d / "report_folder.json").mkdir()
+    (d / "fit_folder.json").mkdir()
+    (d / "existing.glb").write_bytes(b"an earlier result")
+    (d / "existing_report.json").write_text('{"earlier": true}')
+    (d / "fitted_params.json").write_text('{"earlier": true}')  # what register --out fitted.blend would write
+    (d / "demo").mkdir()
+    (d / "demo" / "report.json").write_text('{"earlier demo": true}')
+    return d
+
+
+def digest(folder: Path) -> dict[str, str]:
+    return {str(p.relative_to(folder)): hashlib.sha256(p.read_bytes()).hexdigest()
+            for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
+def run_batch(folder: Path, cases: list[dict], name: str) -> dict:
+    """Run ``cases`` ({name, argv, timeout}) in one process; returns {name: result}."""
+    cases_path, results_path = folder / f".{name}_cases.json", folder / f".{name}_results.json"
+    cases_path.write_text(json.dumps(cases))
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    proc = subprocess.run([sys.executable, str(ROOT / "tests" / "hostile_runner.py"), str(cases_path),
+                           str(results_path)], capture_output=True, text=True, errors="replace", env=env, cwd=ROOT,
+                          timeout=sum(c["timeout"] for c in cases) + 60)
+    results = json.loads(results_path.read_text()) if results_path.exists() else {}
+    cases_path.unlink()
+    results_path.unlink(missing_ok=True)
+    for case in cases:  # a case the watchdog ended, and every case after it
+        results.setdefault(case["name"], {"code": "hung", "stdout": "", "stderr": proc.stderr[-3000:],
+                                          "seconds": None})
+    return results
+
+
+def assert_refused(result: dict, pattern: str) -> None:
+    assert result["code"] == 2, result
+    lines = [line for line in result["stderr"].splitlines() if line.startswith("shert: error:")]
+    assert len(lines) == 1, result["stderr"]
+    assert "Traceback" not in result["stderr"], result["stderr"]
+    assert "Errno" not in lines[0] and "reshape" not in lines[0], lines[0]
+    assert pattern.lower() in lines[0].lower(), lines[0]
+
+
+# --------------------------------------------------------------------------- refusals
+
+REG = ["register", "{d}/scan.obj", "--out", "{d}/never.blend"]
+PARAMS = ["--body-params", "{d}/params.json"]
+REFUSALS = [  # (name, argv, expected part of the error line, outputs that must not appear)
+    *[(f"params_{n}", REG + ["--body-params", f"{{d}}/params_{n}.json"], p, []) for n, p in [
+        ("number", "expected a JSON object"), ("null", "expected a JSON object"), ("list", "expected a JSON object"),
+        ("truncated", "cannot read body parameters"), ("binary", "cannot read body parameters"),
+        ("translation_dict", "translation: expected [x, y, z]"), ("translation_nan", "translation"),
+        ("translation_short", "translation has 2 values"), ("height_inf", "shape height"),
+        ("rotation_text", "rotations")]],
+    *[(f"landmarks_{n}", REG + ["--landmarks", f"{{d}}/landmarks_{n}.json"], p, []) for n, p in [
+        ("dict", "'wrist.L' must be [x, y, z]"), ("short", "'wrist.L' must be [x, y, z]"),
+        ("nan", "3 finite numbers"), ("list", "expected a JSON object")]],
+    *[(f"option{flag}={value}", REG + PARAMS + [flag, value], f"argument {flag}: expected", []) for flag, value in [
+        ("--query-range", "0"), ("--query-range", "-0.05"), ("--query-range", "nan"), ("--query-range", "abc"),
+        ("--query-range", "2"), ("--t-angle", "-1"), ("--t-area", "0.5"), ("--t-edge", "inf"),
+        ("--t-connect", "-5"), ("--t-connect", "1.5"), ("--dilate", "-1")]],
+    *[(f"scan_{n}", ["register", f"{{d}}/scan_{n}", "--out", "{d}/never.blend"] + PARAMS, p, []) for n, p in [
+        ("nan.obj", "NaN or infinite vertex coordinates (line 11)"), ("inf.obj", "NaN or infinite"),
+        ("nan_ascii.ply", "NaN or infinite"), ("nan_binary.ply", "NaN or infinite"), ("garbage.obj", "")]],
+    ("out_is_folder", ["register", "{d}/scan.obj", "--out", "{d}/folder.glb"] + PARAMS, "is a folder", []),
+    ("out_folder_missing", ["register", "{d}/scan.obj", "--out", "{d}/nope/r.glb"] + PARAMS, "does not exist",
+     ["nope"]),
+    ("report_folder_missing", REG + PARAMS + ["--report", "{d}/nope/r.json"], "does not exist", ["nope"]),
+    ("report_is_folder", REG + PARAMS + ["--report", "{d}/report_folder.json"], "is a folder", []),
+    ("report_exists", REG + PARAMS + ["--report", "{d}/existing_report.json"], "--overwrite", []),
+    ("report_is_out", REG + PARAMS + ["--report", "{d}/never.blend"], "another file", []),
+    ("out_exists", ["register", "{d}/scan.obj", "--out", "{d}/existing.glb"] + PARAMS, "--overwrite", []),
+    ("fitted_params_exist", ["register", "{d}/scan.obj", "--out", "{d}/fitted.blend"], "--overwrite",
+     ["fitted.blend"]),
+    ("out_suffix", ["register", "{d}/scan.obj", "--out", "{d}/r.txt"] + PARAMS, ".txt", ["r.txt"]),
+    ("fit_out_folder", ["fit", "{d}/scan.obj", "--out", "{d}/fit_folder.json"], "is a folder", []),
+    ("fit_landmarks", ["fit", "{d}/scan.obj", "--out", "{d}/fit.json", "--landmarks", "{d}/landmarks_dict.json"],
+     "landmarks", ["fit.json"]),
+    ("demo_exists", ["demo", "--out", "{d}/demo", "--scan-triangles", "1000", "--no-fit"], "--overwrite",
+     ["demo/result.blend"]),
+    ("demo_out_file", ["demo", "--out", "{d}/scan.obj"], "is a file", []),
+    ("demo_scan_triangles", ["demo", "--out", "{d}/demo2", "--scan-triangles", "0"], "--scan-triangles", ["demo2"]),
+    ("missing_argument", ["register"], "required", []),
+    ("unknown_option", REG + PARAMS + ["--frobnicate"], "unrecognized arguments", []),
+]
+
+
+@pytest.fixture(scope="module")
+def refusals(inputs):
+    before = digest(inputs)
+    cases = [{"name": name, "argv": [a.format(d=inputs) for a in argv], "timeout": REFUSAL_TIMEOUT_S}
+             for name, argv, _, _ in REFUSALS]
+    results = run_batch(inputs, cases, "refusals")
+    return results, before, digest(inputs)
+
+
+@pytest.mark.parametrize("name,pattern,outputs", [(n, p, o) for n, _, p, o in REFUSALS], ids=[r[0] for r in REFUSALS])
+def test_hostile_input_is_refused_cleanly(refusals, inputs, name, pattern, outputs):
+    results, _, _ = refusals
+    assert_refused(results[name], pattern)
+    assert results[name]["seconds"] < 20, results[name]  # refused before the work, not after it
+    for rel in ["never.blend", *outputs]:
+        assert not (inputs / rel).exists(), rel
+
+
+def test_refusals_change_no_existing_file(refusals):
+    _, before, after = refusals
+    assert after == before  # nothing written, nothing replaced, nothing left behind
+
+
+# --------------------------------------------------------------------------- repaired or worked
+
+def corrupt(rng: np.random.Generator, v: np.ndarray, f: np.ndarray) -> tuple[np.ndarray, np.ndarray, list[str]]:
+    """One random corruption mix of a scan: NaN rows, duplicated and degenerate faces,
+    flipped face subsets, a huge offset of the whole scan or of a few vertices."""
+    v, f, what = v.copy(), f.copy(), []
+    for kind in rng.choice(["nan", "duplicate", "degenerate", "flip", "offset", "spike"], size=2, replace=False):
+        if kind == "nan":
+            v[rng.choice(len(v), 3, replace=False)] = np.nan
+        elif kind == "duplicate":
+            f = np.concatenate([f, f[rng.choice(len(f), len(f) // 20)]])
+        elif kind == "degenerate":
+            bad = f[rng.choice(len(f), len(f) // 50)]
+            bad[:, 1] = bad[:, 0]
+            f = np.concatenate([f, bad])
+        elif kind == "flip":
+            axis = v[f].mean(axis=1)[:, int(rng.integers(3))]
+            sel = axis < np.nanmedian(axis) if rng.random() < 0.5 else rng.random(len(f)) < 0.1
+            f[sel] = f[sel][:, ::-1]
+        elif kind == "offset":
+            v += rng.uniform(-1e3, 1e3, 3)
+        else:
+            v[rng.choice(len(v), 2, replace=False)] *= 1e4
+        what.append(str(kind))
+    return v, f, what
+
+
+N_CORRUPTIONS = 6
+
+
+@pytest.fixture(scope="module")
+def worked(inputs, subject):
+    """Runs that must succeed (reversed windings) next to random corruptions."""
+    v, f = subject.scan.vertices, subject.scan.faces
+    write_obj(inputs / "reversed.obj", v, f[:, ::-1])
+    half = f.copy()
+    left = v[f].mean(axis=1)[:, 0] < 0.0
+    half[left] = half[left][:, ::-1]
+    write_obj(inputs / "half_reversed.obj", v, half)
+    kinds = {}
+    rng = np.random.default_rng(2026)
+    for k in range(N_CORRUPTIONS):
+        cv, cf, kinds[f"corrupt{k}"] = corrupt(rng, v, f)
+        write_obj(inputs / f"corrupt{k}.obj", cv, cf)
+    names = ["scan", "reversed", "half_reversed"] + list(kinds)
+    cases = [{"name": n, "argv": ["register", str(inputs / f"{n}.obj"), "--out", str(inputs / f"{n}_out.blend"),
+                                  "--body-params", str(inputs / "params.json"), "--report",
+                                  str(inputs / f"{n}_report.json")], "timeout": WORK_TIMEOUT_S} for n in names]
+    return run_batch(inputs, cases, "worked"), kinds
+
+
+def outcome(inputs: Path, name: str, result: dict) -> dict | None:
+    """The report of a successful run (None after a clean refusal); asserts one or the other."""
+    assert result["code"] in (0, 2), result
+    assert "Traceback" not in result["stderr"], result["stderr"]
+    out, report = inputs / f"{name}_out.blend", inputs / f"{name}_report.json"
+    if result["code"] == 2:
+        assert_refused(result, "")
+        assert not out.exists() and not report.exists()
+        return None
+    assert out.exists() and report.exists()
+    return json.loads(report.read_text())
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ["reversed", "half_reversed"])
+def test_inside_out_scans_are_repaired_and_said(worked, inputs, name):
+    results, _ = worked
+    base, r = outcome(inputs, "scan", results["scan"]), outcome(inputs, name, results[name])
+    assert base is not None and r is not None, results[name]
+    assert base["scan_repairs"] == []
+    assert any("reversed the winding" in note for note in r["scan_repairs"]), r["scan_repairs"]
+    assert "reversed the winding" in results[name]["stderr"]
+    assert r["metrics"]["hole_fraction"] < base["metrics"]["hole_fraction"] + 0.01
+    assert r["metrics"]["chamfer_cm_outside_holes"] < 0.5
+
+
+@pytest.mark.slow
+def test_random_corruptions_end_clearly(worked, inputs):
+    results, kinds = worked
+    outcomes = {}
+    for name, what in kinds.items():
+        r = outcome(inputs, name, results[name])
+        if "nan" in what:
+            assert r is None and "NaN" in results[name]["stderr"], (what, results[name])
+        if r is not None:
+            assert r["metrics"]["hole_fraction"] < 0.3 and r["metrics"]["chamfer_cm_outside_holes"] < 1.0, (what, r)
+        outcomes[name] = (what, "refused" if r is None else "registered")
+    assert {o for _, o in outcomes.values()} == {"refused", "registered"}, outcomes  # both kinds of outcome seen
+
+
+@pytest.mark.slow
+def test_report_dash_prints_the_json_alone(worked, inputs, tmp_path):
+    """``--report -``: stdout is the JSON report only (Blender's own lines go to stderr)."""
+    proc = subprocess.run([sys.executable, "-m", "shert_addon", "register", str(inputs / "scan.obj"), "--out",
+                           str(tmp_path / "r.glb"), "--body-params", str(inputs / "params.json"), "--report", "-"],
+                          capture_output=True, text=True, timeout=WORK_TIMEOUT_S, cwd=ROOT,
+                          env=dict(os.environ, PYTHONPATH=str(ROOT)))
+    assert proc.returncode == 0, proc.stderr
+    report = json.loads(proc.stdout)
+    assert report["metrics"]["chamfer_cm_outside_holes"] < 0.5
+    assert "glTF" in proc.stderr and not (tmp_path / "-").exists()
+
+
+# --------------------------------------------------------------------------- units behind the boundary
+
+def test_rays_with_non_finite_origins_miss_instead_of_hanging():
+    code = ("import numpy as np; from shert_addon.core.targets import MeshTarget; "
+            "t = MeshTarget(np.array([[0, 0, 1], [1, 0, 1], [0, 1, 1.0]]), np.array([[0, 1, 2]])); "
+            "o = np.array([[0.2, 0.2, 0], [np.nan, 0, 0], [0.2, np.inf, 0], [0.2, 0.2, 0]]); "
+            "d = np.tile([0, 0, 1.0], (4, 1)); "
+            "r = t.cast(o, d, max_dist=np.array([5, 5, 5, np.nan])); print(r[0].tolist(), r[1].tolist())")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60,
+                          env=dict(os.environ, PYTHONPATH=str(ROOT)))
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.split("]")[1].strip() == "[0, -1, -1, -1", proc.stdout
+
+
+def test_non_finite_parameters_are_refused_by_the_registrar(anny_subtemplate, anny_body, subject):
+    from shert_addon.core.body import Pose
+    from shert_addon.core.params import BodyParams
+    from shert_addon.core.pipeline import Registrar, RegistrationError
+    from shert_addon.core.targets import MeshTarget
+
+    p = subject.params
+    bad = BodyParams("anny", p.shape, Pose(p.pose.rotations, np.array([np.nan, 0.0, 0.0])))
+    with pytest.raises(RegistrationError, match="translation"):
+        Registrar(anny_subtemplate).register(MeshTarget(subject.scan.vertices, subject.scan.faces), bad)
+
+
+def test_absurd_shape_values_are_clamped_and_said(tmp_path, anny_body, subject):
+    from shert_addon.core.params import load_body_params
+
+    save_body_params(tmp_path / "p.json", subject.params, anny_body)
+    data = json.loads((tmp_path / "p.json").read_text())
+    data["shape"]["height"] = 50
+    (tmp_path / "p.json").write_text(json.dumps(data))
+    params = load_body_params(tmp_path / "p.json", anny_body)
+    assert params.shape[anny_body.shape_names.index("height")] == 1.0
+    assert params.notes == ["shape height=50 is outside [0, 1]: clamped to 1"]
