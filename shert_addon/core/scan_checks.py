@@ -96,7 +96,7 @@ def _edge_pairs(faces: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     start, end = f.ravel(), f[:, [1, 2, 0]].ravel()
     n = int(f.max()) + 1
     key = np.minimum(start, end) * n + np.maximum(start, end)
-    order = np.argsort(key, kind="stable")
+    order = np.argsort(key)
     same = key[order][1:] == key[order][:-1]
     del key
     pad = np.concatenate([[False], same, [False]])
@@ -129,10 +129,16 @@ def orient_faces(vertices: np.ndarray, faces: np.ndarray, min_region: float = 0.
         graph = coo_matrix((np.ones(int(sel.sum()), np.int8), (fa[sel], fb[sel])), shape=(m, m))
         return connected_components(graph, directed=False)[1]
 
-    piece, region = labels_of(np.ones(len(fa), bool)), labels_of(consistent)
-    cross = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
-    area = np.linalg.norm(cross, axis=1)
-    centre = v[f].mean(axis=1)
+    piece = labels_of(np.ones(len(fa), bool))
+    region = piece if consistent.all() else labels_of(consistent)
+    a, b, c = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
+    centre = (a + b + c) / 3.0
+    b -= a
+    c -= a
+    cross = np.stack([b[:, 1] * c[:, 2] - b[:, 2] * c[:, 1], b[:, 2] * c[:, 0] - b[:, 0] * c[:, 2],
+                      b[:, 0] * c[:, 1] - b[:, 1] * c[:, 0]], axis=1)
+    del a, b, c
+    area = np.sqrt(np.einsum("ij,ij->i", cross, cross))
     piece_area = np.maximum(np.bincount(piece, area), 1e-300)
     c0 = np.stack([np.bincount(piece, area * centre[:, k]) for k in range(3)], 1) / piece_area[:, None]
     rel = centre - c0[piece]
