@@ -40,6 +40,12 @@ def write_ply(path: Path, vertices: np.ndarray, faces: np.ndarray, binary: bool)
         path.write_text(header + body + "\n" + "\n".join(f"3 {a} {b} {c}" for a, b, c in faces) + "\n")
 
 
+def write_stl(path: Path, vertices: np.ndarray, faces: np.ndarray) -> None:
+    rec = np.zeros(len(faces), [("normal", "<f4", 3), ("corners", "<f4", 9), ("attr", "<u2")])
+    rec["corners"] = vertices[faces].reshape(len(faces), 9)
+    path.write_bytes(b"\0" * 80 + np.uint32(len(faces)).tobytes() + rec.tobytes())
+
+
 @pytest.fixture(scope="module")
 def subject(anny_body):
     return make_subject(anny_body, seed=7, scan_triangles=20_000)
@@ -76,6 +82,7 @@ def inputs(tmp_path_factory, subject, anny_body):
     write_obj(d / "scan_inf.obj", bad, f)
     write_ply(d / "scan_nan_ascii.ply", bad, f, binary=False)
     write_ply(d / "scan_nan_binary.ply", bad, f, binary=True)
+    write_stl(d / "scan_nan.stl", bad, f)
     (d / "scan_garbage.obj").write_bytes(np.random.default_rng(0).integers(0, 256, 4096, dtype=np.uint8).tobytes())
     (d / "folder.glb").mkdir()
     (d / "report_folder.json").mkdir()
@@ -139,7 +146,8 @@ REFUSALS = [  # (name, argv, expected part of the error line, outputs that must 
         ("--t-connect", "-5"), ("--t-connect", "1.5"), ("--dilate", "-1")]],
     *[(f"scan_{n}", ["register", f"{{d}}/scan_{n}", "--out", "{d}/never.blend"] + PARAMS, p, []) for n, p in [
         ("nan.obj", "NaN or infinite vertex coordinates (line 11)"), ("inf.obj", "NaN or infinite"),
-        ("nan_ascii.ply", "NaN or infinite"), ("nan_binary.ply", "NaN or infinite"), ("garbage.obj", "")]],
+        ("nan_ascii.ply", "NaN or infinite"), ("nan_binary.ply", "NaN or infinite"), ("nan.stl", "NaN or infinite"),
+        ("garbage.obj", "")]],
     ("out_is_folder", ["register", "{d}/scan.obj", "--out", "{d}/folder.glb"] + PARAMS, "is a folder", []),
     ("out_folder_missing", ["register", "{d}/scan.obj", "--out", "{d}/nope/r.glb"] + PARAMS, "does not exist",
      ["nope"]),
@@ -302,6 +310,25 @@ def test_rays_with_non_finite_origins_miss_instead_of_hanging():
                           env=dict(os.environ, PYTHONPATH=str(ROOT)))
     assert proc.returncode == 0, proc.stderr
     assert proc.stdout.split("]")[1].strip() == "[0, -1, -1, -1", proc.stdout
+
+
+def test_winding_is_made_consistent_and_outward(subject):
+    from shert_addon.core.scan_checks import orient_faces
+
+    v, f = subject.scan.vertices, subject.scan.faces
+    rng = np.random.default_rng(1)
+    left = v[f].mean(axis=1)[:, 0] < 0.0
+    for sel in (np.ones(len(f), bool), left, rng.random(len(f)) < 0.05):
+        bad = f.copy()
+        bad[sel] = bad[sel][:, ::-1]
+        fixed, flipped, oriented, notes = orient_faces(v, bad)
+        assert oriented and np.mean((fixed == f).all(axis=1)) > 0.999 and flipped.sum() >= 0.99 * sel.sum()
+        assert notes and "reversed the winding" in notes[0]
+    same, flipped, oriented, notes = orient_faces(v, f)
+    assert (same == f).all() and not flipped.any() and oriented and notes == []
+    # a tenth of the faces doubled: non-manifold edges everywhere, so the winding is not trusted
+    _, _, oriented, notes = orient_faces(v, np.concatenate([f, f[rng.choice(len(f), len(f) // 10)]]))
+    assert not oriented and "unoriented" in notes[-1]
 
 
 def test_non_finite_parameters_are_refused_by_the_registrar(anny_subtemplate, anny_body, subject):
