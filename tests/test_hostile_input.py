@@ -353,3 +353,43 @@ def test_absurd_shape_values_are_clamped_and_said(tmp_path, anny_body, subject):
     params = load_body_params(tmp_path / "p.json", anny_body)
     assert params.shape[anny_body.shape_names.index("height")] == 1.0
     assert params.notes == ["shape height=50 is outside [0, 1]: clamped to 1"]
+
+
+def test_unwritable_folder_is_noticed_before_the_work(tmp_path, monkeypatch):
+    import tempfile
+
+    from shert_addon.services.errors import UsageError
+    from shert_addon.services.files import check_output_file
+
+    def refuse(*args, **kwargs):
+        raise PermissionError(13, "Permission denied")
+
+    monkeypatch.setattr(tempfile, "TemporaryFile", refuse)  # what a read-only folder does (even to root)
+    with pytest.raises(UsageError, match="cannot write into .*: Permission denied$"):
+        check_output_file(tmp_path / "r.glb", overwrite=False)
+
+
+def test_outputs_are_written_all_or_none(tmp_path):
+    from shert_addon.services.files import write_all
+
+    def fail(path):
+        raise ValueError("the exporter failed")
+
+    params = tmp_path / "r_params.json"
+    with pytest.raises(ValueError, match="exporter failed"):
+        write_all((tmp_path / "r.glb", fail), [(params, lambda p: p.write_text("{}"))])
+    assert list(tmp_path.iterdir()) == []  # the fitted parameters are not left behind either
+    write_all((tmp_path / "r.glb", lambda p: p.write_text("glb")), [(params, lambda p: p.write_text("{}"))])
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["r.glb", "r_params.json"]
+
+
+def test_an_unexpected_failure_is_still_one_line(monkeypatch, capsys):
+    from shert_addon import cli
+
+    def boom(args):
+        raise KeyError("something nobody validated")
+
+    monkeypatch.setattr(cli, "_dispatch", boom)
+    assert cli.run(["walkthrough"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == ["shert: error: internal error: KeyError: 'something nobody validated' (please report)"]
