@@ -75,7 +75,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--overwrite", action="store_true", help="replace an existing output file")
     r.add_argument("--query-range", type=number(0, 1, above=True),
                    help="SNS query range as a fraction of body height (default 0.059)")
-    r.add_argument("--t-angle", type=number(0, math.pi, above=True), help="culling: max normal angle, radians (default 2)")
+    r.add_argument("--t-angle", type=number(0, math.pi, above=True),
+                   help="culling: max normal angle, radians (default 2)")
     r.add_argument("--t-area", type=number(1), help="culling: max area ratio (default 3)")
     r.add_argument("--t-edge", type=number(1), help="culling: max edge ratio (default 3)")
     r.add_argument("--t-connect", type=number(0, integer=True), help="culling: min faces per component (default 500)")

@@ -33,7 +33,8 @@ class ScanData:
         """From the adapter's dict (``vertices``, ``faces``, ``vertex_colors``,
         ``texture_image``, ``texture_uvs``). ``orient``: make the face winding consistent and
         outward first (``scan_checks.orient_faces``; texture corners follow their faces)."""
-        vertices, faces, uvs = np.asarray(data["vertices"], np.float64), np.asarray(data["faces"]), data.get("texture_uvs")
+        vertices, faces = np.asarray(data["vertices"], np.float64), np.asarray(data["faces"])
+        uvs = data.get("texture_uvs")
         oriented, repairs = True, []
         if orient:
             faces, flipped, oriented, repairs = orient_faces(vertices, faces)

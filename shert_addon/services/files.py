@@ -175,7 +175,7 @@ def register_file(scan_path: str | Path, out_path: str | Path, body_kind: str = 
         scan = ScanData.from_arrays({**raw, "vertices": fit.frame.apply(raw["vertices"])}, fit.frame)
     else:
         scan = load_scan(scan_path, units, up)
-    for note in dict.fromkeys(params.notes + scan.frame.notes + scan.repairs):
+    for note in params.notes + scan.frame.notes:
         progress(0.02, note)
     registered = register_scan(scan, st, params, settings, texture_resolution, progress)
     reset_scene()

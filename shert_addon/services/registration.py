@@ -44,8 +44,11 @@ def register_scan(scan: ScanData, subtemplate: SubTemplate, params: BodyParams,
                   progress: Progress | None = None, completer: Completer | None = None) -> Registered:
     """Register ``scan`` (metres, Z up, aligned with the body posed by ``params``) and texture
     the result from the scan's colours (``texture_resolution`` None: no texture). The scan's
-    BVH is built once and shared by SNS and the texture lookup."""
+    BVH is built once and shared by SNS and the texture lookup. What was repaired on the
+    scan (``scan.repairs``, e.g. reversed faces) is said through ``progress``."""
     check_scale(scan.vertices, subtemplate.body.height(params.shape))
+    for note in scan.repairs if progress else ():
+        progress(0.02, note)
     t = time.perf_counter()
     target = scan.target
     bvh_s = time.perf_counter() - t
