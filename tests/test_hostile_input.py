@@ -393,3 +393,25 @@ def test_an_unexpected_failure_is_still_one_line(monkeypatch, capsys):
     assert cli.run(["walkthrough"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert err == ["shert: error: internal error: KeyError: 'something nobody validated' (please report)"]
+
+
+@pytest.mark.parametrize("cut,missing", [("knees", "the feet / lower legs are"), ("hips", "the legs are")])
+def test_partial_scan_warning_names_what_is_missing(anny_body, subject, cut, missing):
+    """A scan of the fitted body itself, cut below the knees or at the hips (taller than a
+    partial upper-body scan): the warning says which part of the legs is missing."""
+    from types import SimpleNamespace
+
+    from shert_addon.core.fitting.quality import assess
+    from shert_addon.core.metrics import sample_surface
+
+    p = subject.params
+    posed = anny_body.pose(p.shape, p.pose).vertices
+    points, _ = sample_surface(posed, anny_body.faces, 30_000, 0)
+    hips = np.mean([anny_body.pose(p.shape, p.pose).joints[anny_body.bone_index(b)] for b in anny_body.hip_bones],
+                   axis=0)[2]
+    floor = posed[:, 2].min()
+    z_cut = floor + 0.3 * (hips - floor) if cut == "knees" else hips + 0.02
+    scan = SimpleNamespace(points=points[points[:, 2] > z_cut], partial=False)
+    start = SimpleNamespace(rotation=lambda: np.eye(3), energy=1.0)
+    _, warnings, _ = assess(anny_body, p, scan, start, [start])
+    assert f"partial scan: {missing} missing" in warnings, warnings
