@@ -92,12 +92,16 @@ def normalize_scan(vertices: np.ndarray, faces: np.ndarray, units: str = "auto",
 def _edge_pairs(faces: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Faces sharing a manifold edge (exactly two faces on it): (face a (P,), face b (P,),
     consistent (P,) bool: the edge runs in opposite directions, i.e. the same winding)."""
-    f = np.asarray(faces, dtype=np.int64)
-    start, end = f.ravel(), f[:, [1, 2, 0]].ravel()
+    f = np.asarray(faces)
+    start, end = f.ravel().astype(np.int64), f[:, [1, 2, 0]].ravel().astype(np.int64)
     n = int(f.max()) + 1
-    key = np.minimum(start, end) * n + np.maximum(start, end)
+    key = np.minimum(start, end)
+    key *= n
+    key += np.maximum(start, end)
+    del end
     order = np.argsort(key)
-    same = key[order][1:] == key[order][:-1]
+    key = key[order]
+    same = key[1:] == key[:-1]
     del key
     pad = np.concatenate([[False], same, [False]])
     first = np.flatnonzero(pad[1:-1] & ~pad[:-2] & ~pad[2:])  # runs of exactly two
@@ -131,21 +135,22 @@ def orient_faces(vertices: np.ndarray, faces: np.ndarray, min_region: float = 0.
 
     piece = labels_of(np.ones(len(fa), bool))
     region = piece if consistent.all() else labels_of(consistent)
-    a, b, c = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
-    centre = (a + b + c) / 3.0
+    # float32 geometry about the bounding-box centre: enough for the signs taken here, half the traffic
+    v32 = (v - 0.5 * (v.min(axis=0) + v.max(axis=0))).astype(np.float32)
+    a, b, c = v32[f[:, 0]].T, v32[f[:, 1]].T, v32[f[:, 2]].T  # (3, T) each
+    centre = (a + b + c) / np.float32(3.0)
     b -= a
     c -= a
-    cross = np.stack([b[:, 1] * c[:, 2] - b[:, 2] * c[:, 1], b[:, 2] * c[:, 0] - b[:, 0] * c[:, 2],
-                      b[:, 0] * c[:, 1] - b[:, 1] * c[:, 0]], axis=1)
+    cross = (b[1] * c[2] - b[2] * c[1], b[2] * c[0] - b[0] * c[2], b[0] * c[1] - b[1] * c[0])
     del a, b, c
-    area = np.sqrt(np.einsum("ij,ij->i", cross, cross))
+    area = np.sqrt(cross[0] ** 2 + cross[1] ** 2 + cross[2] ** 2).astype(np.float64)
     piece_area = np.maximum(np.bincount(piece, area), 1e-300)
-    c0 = np.stack([np.bincount(piece, area * centre[:, k]) for k in range(3)], 1) / piece_area[:, None]
-    rel = centre - c0[piece]
-    radius = np.sqrt(np.bincount(piece, area * np.einsum("ij,ij->i", rel, rel)) / piece_area)
+    rel = [centre[k] - (np.bincount(piece, area * centre[k]) / piece_area)[piece] for k in range(3)]
+    radius = np.sqrt(np.bincount(piece, area * (rel[0] ** 2 + rel[1] ** 2 + rel[2] ** 2)) / piece_area)
     n_region = int(region.max()) + 1
     region_area = np.bincount(region, area, n_region)
-    flux = np.bincount(region, np.einsum("ij,ij->i", rel, cross), n_region)
+    flux = np.bincount(region, rel[0] * cross[0] + rel[1] * cross[1] + rel[2] * cross[2], n_region)
+    del rel, cross, centre
     region_piece = np.zeros(n_region, np.int64)
     region_piece[region] = piece
     flux /= np.maximum(region_area * radius[region_piece], 1e-300)
@@ -156,8 +161,8 @@ def orient_faces(vertices: np.ndarray, faces: np.ndarray, min_region: float = 0.
     votes, total = np.zeros(n_region), np.zeros(n_region)
     for mine, other in ((ra, rb), (rb, ra)):
         sel = ~big[mine] & big[other]
-        np.add.at(votes, mine[sel], ~flip[other[sel]])
-        np.add.at(total, mine[sel], 1.0)
+        votes += np.bincount(mine[sel], ~flip[other[sel]], n_region)
+        total += np.bincount(mine[sel], None, n_region)
     bordered = ~big & (total > 0)
     flip[bordered] = votes[bordered] > 0.5 * total[bordered]
     alone = ~big & ~bordered
