@@ -196,11 +196,16 @@ def test_refusals_change_no_existing_file(refusals):
 
 # --------------------------------------------------------------------------- repaired or worked
 
-def corrupt(rng: np.random.Generator, v: np.ndarray, f: np.ndarray) -> tuple[np.ndarray, np.ndarray, list[str]]:
-    """One random corruption mix of a scan: NaN rows, duplicated and degenerate faces,
-    flipped face subsets, a huge offset of the whole scan or of a few vertices."""
+REPAIRABLE = ("duplicate", "degenerate", "flip")  # the scan is still usable
+FATAL = ("nan", "offset", "spike")  # it must be refused
+
+
+def corrupt(rng: np.random.Generator, v: np.ndarray, f: np.ndarray, kinds) -> tuple[np.ndarray, np.ndarray, list[str]]:
+    """A scan corrupted by ``kinds`` (of ``REPAIRABLE`` and ``FATAL``: NaN rows, duplicated and degenerate
+    faces, a flipped half or random tenth of the faces, a huge offset of the whole scan or
+    of a few vertices), at random places."""
     v, f, what = v.copy(), f.copy(), []
-    for kind in rng.choice(["nan", "duplicate", "degenerate", "flip", "offset", "spike"], size=2, replace=False):
+    for kind in kinds:
         if kind == "nan":
             v[rng.choice(len(v), 3, replace=False)] = np.nan
         elif kind == "duplicate":
@@ -221,7 +226,6 @@ def corrupt(rng: np.random.Generator, v: np.ndarray, f: np.ndarray) -> tuple[np.
     return v, f, what
 
 
-N_CORRUPTIONS = 6
 
 
 @pytest.fixture(scope="module")
@@ -235,10 +239,12 @@ def worked(inputs, subject):
     write_obj(inputs / "half_reversed.obj", v, half)
     kinds = {}
     rng = np.random.default_rng(2026)
-    for k in range(N_CORRUPTIONS):
-        cv, cf, kinds[f"corrupt{k}"] = corrupt(rng, v, f)
+    mixes = [rng.choice(REPAIRABLE, 2, replace=False) for _ in range(2)] + \
+        [(a, b) for a, b in zip(rng.permutation(FATAL), rng.permutation(REPAIRABLE))]
+    for k, mix in enumerate(mixes):
+        cv, cf, kinds[f"corrupt{k}"] = corrupt(rng, v, f, mix)
         write_obj(inputs / f"corrupt{k}.obj", cv, cf)
-    names = ["scan", "reversed", "half_reversed"] + list(kinds)
+    names = ["reversed", "half_reversed"] + list(kinds)
     cases = [{"name": n, "argv": ["register", str(inputs / f"{n}.obj"), "--out", str(inputs / f"{n}_out.blend"),
                                   "--body-params", str(inputs / "params.json"), "--report",
                                   str(inputs / f"{n}_report.json")], "timeout": WORK_TIMEOUT_S} for n in names]
@@ -258,16 +264,35 @@ def outcome(inputs: Path, name: str, result: dict) -> dict | None:
     return json.loads(report.read_text())
 
 
+@pytest.fixture(scope="module")
+def baseline(inputs, tmp_path_factory) -> dict:
+    """The good scan registered with ``--report -``: stdout must be the JSON report alone
+    (Blender's own lines go to stderr)."""
+    out = tmp_path_factory.mktemp("baseline") / "r.glb"
+    proc = subprocess.run([sys.executable, "-m", "shert_addon", "register", str(inputs / "scan.obj"), "--out",
+                           str(out), "--body-params", str(inputs / "params.json"), "--report", "-"],
+                          capture_output=True, text=True, timeout=WORK_TIMEOUT_S, cwd=ROOT,
+                          env=dict(os.environ, PYTHONPATH=str(ROOT)))
+    assert proc.returncode == 0, proc.stderr
+    assert "glTF" in proc.stderr and out.exists() and not (out.parent / "-").exists()
+    return json.loads(proc.stdout)
+
+
+@pytest.mark.slow
+def test_report_dash_prints_the_json_alone(baseline):
+    assert baseline["scan_repairs"] == []
+    assert baseline["metrics"]["chamfer_cm_outside_holes"] < 0.5
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("name", ["reversed", "half_reversed"])
-def test_inside_out_scans_are_repaired_and_said(worked, inputs, name):
+def test_inside_out_scans_are_repaired_and_said(worked, inputs, baseline, name):
     results, _ = worked
-    base, r = outcome(inputs, "scan", results["scan"]), outcome(inputs, name, results[name])
-    assert base is not None and r is not None, results[name]
-    assert base["scan_repairs"] == []
+    r = outcome(inputs, name, results[name])
+    assert r is not None, results[name]
     assert any("reversed the winding" in note for note in r["scan_repairs"]), r["scan_repairs"]
     assert "reversed the winding" in results[name]["stderr"]
-    assert r["metrics"]["hole_fraction"] < base["metrics"]["hole_fraction"] + 0.01
+    assert r["metrics"]["hole_fraction"] < baseline["metrics"]["hole_fraction"] + 0.01
     assert r["metrics"]["chamfer_cm_outside_holes"] < 0.5
 
 
@@ -277,25 +302,14 @@ def test_random_corruptions_end_clearly(worked, inputs):
     outcomes = {}
     for name, what in kinds.items():
         r = outcome(inputs, name, results[name])
+        if set(what) & set(FATAL):
+            assert r is None, (what, r)
         if "nan" in what:
-            assert r is None and "NaN" in results[name]["stderr"], (what, results[name])
+            assert "NaN" in results[name]["stderr"], (what, results[name])
         if r is not None:
             assert r["metrics"]["hole_fraction"] < 0.3 and r["metrics"]["chamfer_cm_outside_holes"] < 1.0, (what, r)
         outcomes[name] = (what, "refused" if r is None else "registered")
     assert {o for _, o in outcomes.values()} == {"refused", "registered"}, outcomes  # both kinds of outcome seen
-
-
-@pytest.mark.slow
-def test_report_dash_prints_the_json_alone(worked, inputs, tmp_path):
-    """``--report -``: stdout is the JSON report only (Blender's own lines go to stderr)."""
-    proc = subprocess.run([sys.executable, "-m", "shert_addon", "register", str(inputs / "scan.obj"), "--out",
-                           str(tmp_path / "r.glb"), "--body-params", str(inputs / "params.json"), "--report", "-"],
-                          capture_output=True, text=True, timeout=WORK_TIMEOUT_S, cwd=ROOT,
-                          env=dict(os.environ, PYTHONPATH=str(ROOT)))
-    assert proc.returncode == 0, proc.stderr
-    report = json.loads(proc.stdout)
-    assert report["metrics"]["chamfer_cm_outside_holes"] < 0.5
-    assert "glTF" in proc.stderr and not (tmp_path / "-").exists()
 
 
 # --------------------------------------------------------------------------- units behind the boundary
