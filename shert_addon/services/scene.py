@@ -266,11 +266,14 @@ def fit_scan_arrays_of(scan_obj) -> dict:
     return data
 
 
-def load_params_file(rig, path) -> None:
-    """Shape and pose ``rig`` from a parameters file (SHERT .json, SMPL-X .npz / .pkl / .json)."""
+def load_params_file(rig, path) -> list[str]:
+    """Shape and pose ``rig`` from a parameters file (SHERT .json, SMPL-X .npz / .pkl / .json).
+    Returns what loading changed (e.g. clamped shape values), for the user."""
     from ..core.params import load_body_params
 
-    apply_params(rig, load_body_params(path, bodies.body_of_rig(rig)))
+    params = load_body_params(path, bodies.body_of_rig(rig))
+    apply_params(rig, params)
+    return params.notes
 
 
 def save_params_file(rig, path) -> None:

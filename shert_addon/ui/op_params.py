@@ -24,8 +24,9 @@ class SHERT_OT_load_body_params(bpy.types.Operator, ImportHelper):
             return {"CANCELLED"}
 
         def load():
-            scene.load_params_file(rig, self.filepath)
-            return f"Loaded {bpy.path.basename(self.filepath)} onto {rig.name}"
+            notes = scene.load_params_file(rig, self.filepath)
+            said = f" ({'; '.join(notes)})" if notes else ""
+            return f"Loaded {bpy.path.basename(self.filepath)} onto {rig.name}{said}"
 
         return run_reported(self, load)
 
