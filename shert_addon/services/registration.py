@@ -47,9 +47,12 @@ def register_scan(scan: ScanData, subtemplate: SubTemplate, params: BodyParams,
                   progress: Progress | None = None, completer: Completer | None = None) -> Registered:
     """Register ``scan`` (metres, Z up, aligned with the body posed by ``params``) and texture
     the result from the scan's colours (``texture_resolution`` None: no texture). The scan's
-    BVH is built once and shared by SNS and the texture lookup."""
+    BVH is built once and shared by SNS and the texture lookup. What was repaired on the
+    scan (``scan.repairs``, e.g. reversed faces) is said through ``progress``."""
     check_scale(scan.vertices, subtemplate.body.height(params.shape))
     settings = settings or RegistrationSettings()
+    for note in scan.repairs if progress else ():
+        progress(0.02, note)
     t = time.perf_counter()
     target = scan.target
     bvh_s = time.perf_counter() - t
@@ -60,7 +63,7 @@ def register_scan(scan: ScanData, subtemplate: SubTemplate, params: BodyParams,
             garment = "skirt"
             if progress:
                 progress(0.15, "a skirt or dress: the legs under it come from the body model")
-            target = MeshTarget(scan.vertices, scan.faces[~garment_faces])  # the body without the garment
+            target = MeshTarget(scan.vertices, scan.faces[~garment_faces], oriented=scan.oriented)  # without it
     result = Registrar(subtemplate, settings, completer).register(target, params, progress, exclude)
     result.timings["bvh_build_s"] = bvh_s
     result.garment = garment
@@ -109,10 +112,11 @@ def index_builds_since(before: dict[str, int]) -> dict[str, int]:
 
 def build_report(result: RegistrationResult, scan_faces: int, reference: tuple[np.ndarray, np.ndarray],
                  reference_name: str, frame: ScanFrame | None = None, n_points: int = 50_000,
-                 index_builds_before: dict[str, int] | None = None) -> dict:
-    """report.json content: sizes, timings, metrics against ``reference`` (V, F); with
-    ``index_builds_before`` (``targets.index_builds()`` at the start of the run) also
-    ``scan_index_builds``, the acceleration structures the run built (metrics included)."""
+                 repairs: list[str] | None = None, index_builds_before: dict[str, int] | None = None) -> dict:
+    """report.json content: sizes, timings, metrics against ``reference`` (V, F); ``repairs``:
+    what was fixed on the scan (``ScanData.repairs``); with ``index_builds_before``
+    (``targets.index_builds()`` at the start of the run) also ``scan_index_builds``, the
+    acceleration structures the run built (metrics included)."""
     st = result.subtemplate
     t_metrics = time.perf_counter()
     m = metrics.registration_metrics(result.posed_vertices, st.faces, reference[0], reference[1],
@@ -143,6 +147,8 @@ def build_report(result: RegistrationResult, scan_faces: int, reference: tuple[n
         report["scan_frame"] = {"units": frame.units, "up": frame.up, "notes": frame.notes}
     if result.garment:
         report["garment"] = {"detected": result.garment, "legs": "body model under the garment (holes completed)"}
+    if repairs is not None:
+        report["scan_repairs"] = list(repairs)
     return report
 
 
