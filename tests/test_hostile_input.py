@@ -425,7 +425,10 @@ def test_partial_scan_warning_names_what_is_missing(anny_body, subject, cut, mis
                    axis=0)[2]
     floor = posed[:, 2].min()
     z_cut = floor + 0.3 * (hips - floor) if cut == "knees" else hips + 0.02
-    scan = SimpleNamespace(points=points[points[:, 2] > z_cut], partial=False)
+    from scipy.spatial import cKDTree
+
+    kept = points[points[:, 2] > z_cut]
+    scan = SimpleNamespace(points=kept, partial=False, point_tree=cKDTree(kept), garment=None)
     start = SimpleNamespace(rotation=lambda: np.eye(3), energy=1.0)
     _, warnings, _ = assess(anny_body, p, scan, start, [start])
     assert f"partial scan: {missing} missing" in warnings, warnings
