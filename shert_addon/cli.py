@@ -21,8 +21,13 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--scan-triangles", type=int, default=200_000)
     d.add_argument("--no-fit", action="store_true", help="use the scan's true body parameters instead of fitting")
 
-    r = sub.add_parser("register", help="register a scan file (OBJ, PLY, GLB/GLTF, STL)")
-    r.add_argument("scan")
+    r = sub.add_parser("register", help="register a scan file (OBJ, PLY, GLB/GLTF, STL), an SDF grid or a mesh as an SDF")
+    r.add_argument("scan", nargs="?", help="the scan mesh (or give --sdf / --sdf-mesh instead)")
+    r.add_argument("--sdf", metavar="GRID.npz", help="target: a signed distance grid (values (X, Y, Z), bounds or "
+                   "origin + voxel_size; metres, Z up, negative inside) instead of a scan mesh")
+    r.add_argument("--sdf-mesh", metavar="MESH", help="target: this mesh file turned into a signed distance grid "
+                   "(colours still come from the mesh)")
+    r.add_argument("--sdf-voxel", type=float, default=0.005, help="--sdf-mesh grid spacing in metres (default 0.005)")
     r.add_argument("--out", required=True, help="result file: .blend, .glb, .gltf, .obj or .fbx")
     r.add_argument("--body", choices=("anny", "smplx"), default="anny")
     r.add_argument("--smplx-model", help="your SMPLX_NEUTRAL.npz (or its folder); never bundled")
@@ -103,9 +108,13 @@ def run(argv: list[str]) -> int:
             from .services import files
 
             if args.command == "register":
-                report = files.register_file(args.scan, args.out, args.body, args.smplx_model, args.body_params,
+                if sum(x is not None for x in (args.scan, args.sdf, args.sdf_mesh)) != 1:
+                    raise ValueError("give exactly one target: a SCAN file, --sdf GRID.npz or --sdf-mesh MESH")
+                report = files.register_file(args.scan or args.sdf_mesh, args.out, args.body, args.smplx_model, args.body_params,
                                              args.report, _settings(args), args.units, args.up, args.overwrite,
-                                             fit_mode=args.fit, facing=args.facing, landmarks=args.landmarks)
+                                             fit_mode=args.fit, facing=args.facing, landmarks=args.landmarks,
+                                             sdf=args.sdf, sdf_mesh=args.sdf_mesh is not None,
+                                             sdf_voxel=args.sdf_voxel)
             else:
                 report = files.fit_file(args.scan, args.out, args.body, args.smplx_model, args.units, args.up,
                                         args.facing, args.landmarks, args.overwrite)

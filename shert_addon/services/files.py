@@ -15,7 +15,7 @@ from ..core.pipeline import RegistrationSettings
 from ..core.scan import ScanData
 from ..core.scan_checks import normalize_scan
 from ..core.subtemplate import SubTemplate
-from . import bodies
+from . import bodies, inputs
 from .errors import UsageError
 from .progress import console_progress
 from .fitting import fit_scan_arrays
@@ -32,9 +32,9 @@ def read_scan_file(path: Path | str) -> dict:
     return import_mesh_file(Path(path), with_texture=True)
 
 
-def load_scan(path: Path | str, units: str = "auto", up: str = "auto") -> ScanData:
-    """Import a scan file and bring it to metres / Z up (detected unless given)."""
-    data = read_scan_file(path)
+def load_scan(path: Path | str, units: str = "auto", up: str = "auto", data: dict | None = None) -> ScanData:
+    """Import a scan file (or take its arrays ``data``) and bring it to metres / Z up (detected unless given)."""
+    data = read_scan_file(path) if data is None else data
     vertices, frame = normalize_scan(data["vertices"], data["faces"], units, up)
     return ScanData.from_arrays({**data, "vertices": vertices}, frame)
 
@@ -79,10 +79,13 @@ def register_file(scan_path: str | Path, out_path: str | Path, body_kind: str = 
                   report_path: str | Path | None = None, settings: RegistrationSettings | None = None,
                   units: str = "auto", up: str = "auto", overwrite: bool = False, progress=console_progress,
                   texture_resolution: int = 1024, fit_mode: str = "auto", facing: str = "auto",
-                  landmarks=None) -> dict:
+                  landmarks=None, sdf=None, sdf_mesh: bool = False, sdf_voxel: float = inputs.DEFAULT_SDF_VOXEL
+                  ) -> dict:
     """Register one scan file and write OUT (.blend/.glb/.obj/.fbx) and optionally a report.
 
-    Arrays first (read, fit, register, texture), then Blender objects for the result only
+    The target SNS casts onto is the scan mesh; with ``sdf`` an SDF grid file instead (metres,
+    Z up; ``scan_path`` may then be None), with ``sdf_mesh`` the scan turned into an SDF grid
+    of ``sdf_voxel`` metres. Arrays first (read, fit, register, texture), then Blender objects for the result only
     (the body armature and the result mesh; no scan object), then the file."""
     from ..blender.io import export_objects, reset_scene
     from . import scene
@@ -94,13 +97,17 @@ def register_file(scan_path: str | Path, out_path: str | Path, body_kind: str = 
         raise UsageError(f"{out_path} exists: pass --overwrite to replace it")
     if not out_path.parent.exists():
         raise UsageError(f"output folder {out_path.parent} does not exist")
+    grid = None
+    if sdf is not None:
+        grid, units, up = inputs.read_sdf_grid(sdf), "m", "Z"
+        scan_path = scan_path or sdf
     body, st = prepare_body(body_kind, smplx_model)
     fit = None
     progress(0.0, f"loading {Path(scan_path).name}")
+    raw = read_scan_file(scan_path) if grid is None else inputs.sdf_scan_arrays(grid)
     if body_params is None:
         if fit_mode != "auto":
             raise UsageError("no --body-params given and --fit none: pass body parameters matched to the scan")
-        raw = read_scan_file(scan_path)
         progress(0.01, "no --body-params: fitting the body to the scan")
         fit = fit_scan_arrays(raw["vertices"], raw["faces"], body, units, up, facing, load_landmarks(landmarks),
                               progress)
@@ -111,16 +118,21 @@ def register_file(scan_path: str | Path, out_path: str | Path, body_kind: str = 
         progress(0.02, f"fitted body parameters saved to {params_path.name}")
     else:
         params = load_body_params(body_params, body)
-        scan = load_scan(scan_path, units, up)
+        scan = load_scan(scan_path, units, up, raw)
     for note in scan.frame.notes:
         progress(0.02, note)
-    registered = register_scan(scan, st, params, settings, texture_resolution, progress)
+    target = None
+    if grid is not None or sdf_mesh:
+        progress(0.03, "target: the SDF grid" if grid is not None else f"target: the scan as an SDF ({sdf_voxel} m voxels)")
+        target = inputs.implicit_target(grid, scan.vertices, scan.faces, sdf_voxel)
+    registered = register_scan(scan, st, params, settings, texture_resolution, progress, target=target)
     reset_scene()
     rig = scene.posed_body_rig(body_kind, str(smplx_model or ""), params)
     texture = scene.TextureOptions(texture_resolution, pack=out_path.suffix.lower() != ".obj",
                                    directory=str(out_path.parent))
     scene.make_result_object(registered, rig, Path(scan_path).stem, texture=texture, settings=settings)
     report = build_report(registered.result, len(scan.faces), (scan.vertices, scan.faces), "scan", scan.frame)
+    report["target"] = "sdf_grid" if grid is not None else "mesh_as_sdf" if sdf_mesh else "mesh"
     if fit is not None:
         report["fit"] = fit_report(fit)
     export_objects([rig], out_path)

@@ -16,6 +16,7 @@ from ..core.pipeline import Registrar, RegistrationResult, RegistrationSettings
 from ..core.scan import ScanData
 from ..core.scan_checks import ScanFrame, ScanError
 from ..core.subtemplate import SubTemplate
+from ..core.targets import Target
 from ..core.texture import texture_from_scan
 from .progress import Progress
 
@@ -41,13 +42,15 @@ def check_scale(scan_vertices: np.ndarray, body_height: float) -> None:
 
 def register_scan(scan: ScanData, subtemplate: SubTemplate, params: BodyParams,
                   settings: RegistrationSettings | None = None, texture_resolution: int | None = 1024,
-                  progress: Progress | None = None, completer: Completer | None = None) -> Registered:
+                  progress: Progress | None = None, completer: Completer | None = None,
+                  target: Target | None = None) -> Registered:
     """Register ``scan`` (metres, Z up, aligned with the body posed by ``params``) and texture
     the result from the scan's colours (``texture_resolution`` None: no texture). The scan's
-    BVH is built once and shared by SNS and the texture lookup."""
+    BVH is built once and shared by SNS and the texture lookup. ``target``: what SNS casts
+    onto instead of the scan mesh (e.g. an ``ImplicitTarget`` SDF); colours still come from ``scan``."""
     check_scale(scan.vertices, subtemplate.body.height(params.shape))
     t = time.perf_counter()
-    target = scan.target
+    target = scan.target if target is None else target
     bvh_s = time.perf_counter() - t
     result = Registrar(subtemplate, settings, completer).register(target, params, progress)
     result.timings["bvh_build_s"] = bvh_s

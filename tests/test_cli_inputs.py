@@ -1,0 +1,46 @@
+"""Command-line inputs other than a scan mesh: an SDF grid file, a mesh registered as an SDF."""
+import json
+
+import numpy as np
+import pytest
+
+from shert_addon.core import sdf
+from shert_addon.core.params import save_body_params
+from shert_addon.devkit.subjects import make_subject
+from test_cli import assert_one_line_error, shert, write_obj
+
+
+@pytest.fixture(scope="module")
+def sdf_files(tmp_path_factory, anny_body):
+    d = tmp_path_factory.mktemp("cli_sdf")
+    subject = make_subject(anny_body, seed=5, scan_triangles=60_000)
+    write_obj(d / "scan.obj", subject.scan.vertices, subject.scan.faces)
+    sdf.save_sdf_npz(d / "grid.npz", sdf.mesh_to_sdf(subject.scan.vertices, subject.scan.faces, 0.008))
+    save_body_params(d / "params.json", subject.params, anny_body)
+    return d, subject
+
+
+def test_register_an_sdf_grid(sdf_files):
+    d, _ = sdf_files
+    out, report = d / "sdf.obj", d / "sdf.json"
+    proc = shert("register", "--sdf", d / "grid.npz", "--out", out, "--body-params", d / "params.json",
+                 "--report", report)
+    assert proc.returncode == 0, proc.stderr
+    r = json.loads(report.read_text())
+    assert r["target"] == "sdf_grid" and r["template_vertices"] == 194_075
+    assert out.stat().st_size > 1_000_000
+    # against the grid's own zero level set (marching cubes)
+    assert r["metrics"]["chamfer_cm_outside_holes"] < 0.5
+
+
+def test_sdf_inputs_are_checked(sdf_files, tmp_path):
+    d, _ = sdf_files
+    out = tmp_path / "never.obj"
+    assert_one_line_error(shert("register", d / "scan.obj", "--sdf", d / "grid.npz", "--out", out), "exactly one")
+    np.savez(tmp_path / "bad.npz", values=np.ones((3, 3, 3)))
+    assert_one_line_error(shert("register", "--sdf", tmp_path / "bad.npz", "--out", out,
+                                "--body-params", d / "params.json"), "no sign change")
+    # --sdf-mesh reads the mesh, then checks the grid spacing (the registration itself: test_sdf_targets)
+    assert_one_line_error(shert("register", "--sdf-mesh", d / "scan.obj", "--sdf-voxel", "0.5", "--out", out,
+                                "--body-params", d / "params.json"), "--sdf-voxel")
+    assert not out.exists()
