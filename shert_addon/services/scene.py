@@ -10,6 +10,7 @@ import numpy as np
 
 from ..blender import armature as arm
 from ..blender import mesh
+from ..blender.volume import SCAN_TYPES
 from ..blender.result import build_body_armature, build_result_objects, remove_objects
 from ..core.body import BodyModel, Pose
 from ..core.params import BodyParams
@@ -134,8 +135,8 @@ def posed_body_rig(kind: str, smplx_path: str, params: BodyParams, gender: str =
 def scan_in_rig_space(scan_obj, rig) -> ScanData:
     """The scan object's arrays (``texturing.scan_arrays_of``: after modifiers) with its
     vertices in the armature's local space, checked."""
-    if scan_obj is None or scan_obj.type != "MESH":
-        raise ScanError("select the scan: a mesh object")
+    if scan_obj is None or scan_obj.type not in SCAN_TYPES:
+        raise ScanError("select the scan: a mesh or volume object")
     data = scan_arrays_of(scan_obj)
     check_mesh(data["vertices"], data["faces"], repr(scan_obj.name))
     inv = np.array(rig.matrix_world.inverted(), dtype=np.float64)
@@ -259,8 +260,8 @@ def fit_objects(scan_obj, rig=None, kind: str = "anny", smplx_path: str = "", ge
 def fit_scan_arrays_of(scan_obj) -> dict:
     """What Fit reads of a scan object: world-space arrays after modifiers, exactly as
     Register reads it (``texturing.scan_arrays_of``), checked."""
-    if scan_obj is None or scan_obj.type != "MESH":
-        raise ScanError("select the scan: a mesh object")
+    if scan_obj is None or scan_obj.type not in SCAN_TYPES:
+        raise ScanError("select the scan: a mesh or volume object")
     data = scan_arrays_of(scan_obj)
     check_mesh(data["vertices"], data["faces"], repr(scan_obj.name))
     return data

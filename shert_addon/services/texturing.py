@@ -7,6 +7,7 @@ import numpy as np
 
 from ..blender.material import make_texture_material, scan_texture
 from ..blender.mesh import mesh_arrays
+from ..blender.volume import volume_mesh_arrays
 
 TEXTURE_SOURCE_KEY = "shert_texture_source"  # custom property: "image", "vertex_colors" or "none"
 
@@ -14,7 +15,10 @@ TEXTURE_SOURCE_KEY = "shert_texture_source"  # custom property: "image", "vertex
 def scan_arrays_of(scan_obj) -> dict:
     """How every operator reads a scan object: ``mesh_arrays`` in world space AFTER its
     modifiers (what the viewport shows), plus its image texture: texture_image (H, W, 4)
-    sRGB, row 0 = top, and texture_uvs (M, 3, 2), both None without one."""
+    sRGB, row 0 = top, and texture_uvs (M, 3, 2), both None without one. A Volume object gives
+    its surface (``blender.volume``: Volume to Mesh), without colours."""
+    if scan_obj.type == "VOLUME":
+        return {**volume_mesh_arrays(scan_obj), "texture_image": None, "texture_uvs": None}
     data = mesh_arrays(scan_obj, world=True, evaluated=True)
     tex = scan_texture(scan_obj, evaluated=True)
     data["texture_image"] = None if tex is None else tex["image"]

@@ -22,7 +22,7 @@ class SHERT_OT_fit_body(WorkerOperator, bpy.types.Operator):
         from ..services import bodies, fitting, scene
 
         rig = active_body(context)
-        scans = [o for o in context.selected_objects if o.type == "MESH" and (rig is None or o.parent is not rig)]
+        scans = [o for o in context.selected_objects if o.type in ("MESH", "VOLUME") and (rig is None or o.parent is not rig)]
         if len(scans) != 1:
             self.report({"ERROR"}, "Select exactly one scan mesh (and optionally the body armature to fit)")
             return None

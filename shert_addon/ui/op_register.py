@@ -11,7 +11,7 @@ from .worker import WorkerOperator
 
 
 def _scan_of(context, rig):
-    scans = [o for o in context.selected_objects if o.type == "MESH" and o.parent is not rig]
+    scans = [o for o in context.selected_objects if o.type in ("MESH", "VOLUME") and o.parent is not rig]
     return scans[0] if len(scans) == 1 else None
 
 
