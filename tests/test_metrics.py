@@ -203,6 +203,17 @@ def test_sample_surface_area_weighted_and_deterministic():
     assert np.allclose(p[fi == 1].mean(axis=0), v[3:].mean(axis=0), atol=0.02)
 
 
+def test_p2s_direction_ground_truth_to_result():
+    """A result covering only half of the ground truth: its own surface lies on the GT
+    (result -> GT = 0) but half the GT is far from it, which the paper's P2S counts."""
+    v, f = icosphere(4)
+    half = f[(v[f][:, :, 2] > 0).all(axis=1)]
+    m = metrics.registration_metrics(v, half, v, f, n_points=20_000)
+    assert m["p2s_result_to_gt_cm"] < 1e-6
+    assert m["p2s_cm"] > 20.0  # the lower half is ~0.5-1 m from the upper one (unit sphere)
+    assert np.isclose(m["chamfer_cm"], 0.5 * (m["p2s_cm"] + m["p2s_result_to_gt_cm"]))
+
+
 def test_sphere_p2s_is_one_centimetre():
     v, f = icosphere(4)
     assert abs(metrics.p2s_cm(v, f, v * 1.01, f, n_points=20_000) - 1.0) < 0.02
@@ -260,9 +271,11 @@ def test_registration_metrics_and_outside_holes():
     res_v[hole] *= 1.05
     m = metrics.registration_metrics(res_v, f, gt_v, f, hole, n_points=20_000)
     assert set(m) >= {"p2s_cm", "chamfer_cm", "g_avg", "theta_lt30_pct", "hole_fraction",
-                      "chamfer_cm_outside_holes", "p2s_gt_to_res_cm"}
+                      "chamfer_cm_outside_holes", "p2s_result_to_gt_cm"}
     assert np.isclose(m["chamfer_cm"], metrics.chamfer_cm(res_v, f, gt_v, f, n_points=20_000))
-    assert np.isclose(m["p2s_cm"], metrics.p2s_cm(res_v, f, gt_v, f, n_points=20_000))
+    # P2S in the paper's (ICON's) direction: ground-truth samples -> result surface
+    assert np.isclose(m["p2s_cm"], metrics.p2s_cm(gt_v, f, res_v, f, n_points=20_000, seed=1))
+    assert np.isclose(m["p2s_result_to_gt_cm"], metrics.p2s_cm(res_v, f, gt_v, f, n_points=20_000))
     assert np.isclose(m["chamfer_cm_outside_holes"],
                       metrics.chamfer_cm_outside_holes(res_v, f, gt_v, f, hole, n_points=20_000))
     assert m["chamfer_cm"] > 0.3 and m["chamfer_cm_outside_holes"] < 0.05

@@ -327,7 +327,8 @@ def _directed(src_v, src_f, dst_index: ClosestPointIndex, n_points: int, seed: i
 
 def p2s_cm(src_vertices, src_faces, dst_vertices, dst_faces, n_points: int = 100_000,
            seed: int = 0, scale: float = 1.0) -> float:
-    """Mean exact distance (cm) from ``n_points`` area-uniform samples on src to surface dst."""
+    """Mean exact distance (cm) from ``n_points`` area-uniform samples on src to surface dst
+    (the paper's P2S is ``p2s_cm(ground truth, result)``)."""
     _, d, _ = _directed(src_vertices, src_faces, ClosestPointIndex(dst_vertices, dst_faces),
                         n_points, seed)
     return float(d.mean() * 100.0 * scale)
@@ -526,9 +527,9 @@ def registration_metrics(res_vertices, res_faces, gt_vertices, gt_faces, vertex_
                          n_points: int = 100_000, seed: int = 0, scale: float = 1.0) -> dict:
     """All registration metrics in one pass (one tree per mesh, two samplings).
 
-    Keys: ``p2s_cm`` (result samples -> GT surface), ``p2s_gt_to_res_cm``
-    (GT samples -> result; the direction ICON's code calls P2S), ``chamfer_cm``
-    (mean of both), ``g_avg``, ``theta_lt30_pct`` (result mesh), and with a
+    Keys: ``p2s_cm`` (GT samples -> result surface: P2S as ICON and the SHERT paper
+    define it), ``p2s_result_to_gt_cm`` (result samples -> GT surface, the other
+    direction), ``chamfer_cm`` (mean of both), ``g_avg``, ``theta_lt30_pct`` (result mesh), and with a
     hole mask ``hole_fraction`` (area) and ``chamfer_cm_outside_holes``
     (see :func:`chamfer_cm_outside_holes`; project target < 0.5 cm).
     Distances are cm x ``scale`` (e.g. ``icon_scale(gt_vertices)``).
@@ -538,8 +539,8 @@ def registration_metrics(res_vertices, res_faces, gt_vertices, gt_faces, vertex_
     rf, dr, _ = _directed(res_vertices, res_faces, gt_index, n_points, seed)
     _, dg, gf = _directed(gt_vertices, gt_faces, res_index, n_points, seed + 1)
     cm = 100.0 * scale
-    out = {"p2s_cm": float(dr.mean() * cm), "p2s_gt_to_res_cm": float(dg.mean() * cm)}
-    out["chamfer_cm"] = 0.5 * (out["p2s_cm"] + out["p2s_gt_to_res_cm"])
+    out = {"p2s_cm": float(dg.mean() * cm), "p2s_result_to_gt_cm": float(dr.mean() * cm)}
+    out["chamfer_cm"] = 0.5 * (out["p2s_cm"] + out["p2s_result_to_gt_cm"])
     out.update(mesh_quality(res_vertices, res_faces))
     if vertex_hole_mask is not None:
         out["hole_fraction"] = hole_fraction(vertex_hole_mask, res_vertices, res_faces)
