@@ -27,7 +27,7 @@ def test_register_an_sdf_grid(sdf_files):
                  "--report", report)
     assert proc.returncode == 0, proc.stderr
     r = json.loads(report.read_text())
-    assert r["target"] == "sdf_grid" and r["template_vertices"] == 194_075
+    assert r["target"] == "sdf_grid" and r["template_vertices"] == 194_075 and r["uv_source"] == "anny asset"
     assert out.stat().st_size > 1_000_000
     # against the grid's own zero level set (marching cubes)
     assert r["metrics"]["chamfer_cm_outside_holes"] < 0.5

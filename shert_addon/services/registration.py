@@ -79,6 +79,7 @@ def build_report(result: RegistrationResult, scan_faces: int, reference: tuple[n
     template_quality = metrics.mesh_quality(result.template_posed, st.faces)
     report = {
         "body_model": st.body.name,
+        "uv_source": st.body.uv_source,
         "template_vertices": int(st.n_vertices),
         "template_faces": int(len(st.faces)),
         "scan_faces": int(scan_faces),

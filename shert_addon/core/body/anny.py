@@ -31,6 +31,7 @@ def _interpolation_weights(value: float, anchors: np.ndarray) -> np.ndarray:
 
 class AnnyBody(BodyModel):
     name = "anny"
+    uv_source = "anny asset"
     hip_bones = ("upperleg01.L", "upperleg01.R")
 
     def __init__(self, path: Path | str = ASSET):

@@ -58,7 +58,8 @@ class BodyModel(ABC):
       skin_indices (N, K) int, skin_weights (N, K) float32 (rows sum to 1),
       bone_names (list[str], J), parents (J,) int (-1 root, parents first),
       shape_names (list[str], S), vertex_part (N,) int8 into part_labels,
-      hip_bones (left, right) bone names used by the star pose.
+      hip_bones (left, right) bone names used by the star pose;
+      uv_source (str): where corner_uvs came from (what report.json says).
     """
 
     name: str
@@ -72,6 +73,7 @@ class BodyModel(ABC):
     vertex_part: np.ndarray
     part_labels: list[str]
     hip_bones: tuple[str, str]
+    uv_source: str = "model file"
 
     @property
     def n_vertices(self) -> int:

@@ -2,7 +2,8 @@
 
 SMPL-X is licensed per user: nothing of it is bundled. The file's arrays
 (v_template, f, vt, ft, shapedirs, J_regressor, weights, kintree_table) are read
-with numpy (no pickle). Eyeballs (vertices >= 9,383) are dropped, the mesh is
+with numpy (no pickle). Without vt / ft the UVs come from ``smplx_uv.obj`` beside the
+file, else from an xatlas atlas of the base mesh (``uv_source`` says which). Eyeballs (vertices >= 9,383) are dropped, the mesh is
 converted from SMPL-X's Y-up frame to Blender's Z-up frame, and the rest frames
 point each bone at its child so the Blender armature looks natural. Pose
 conversion to and from SMPL-X axis-angle parameters is exact.
@@ -20,6 +21,7 @@ import numpy as np
 
 from .. import lbs
 from ..scan_checks import Y_UP_TO_Z_UP
+from ..uv_atlas import read_obj_uvs, xatlas_uvs
 from .base import BodyModel, BodyModelError, Pose, orthonormal_frames
 
 EYEBALL_START = 9383
@@ -35,6 +37,7 @@ JOINT_NAMES = [
 BODY_JOINTS = 21  # body_pose covers joints 1..21
 REQUIRED_KEYS = ("v_template", "f", "shapedirs", "J_regressor", "weights", "kintree_table")
 PART_LABELS = ["body", "head", "face", "hand.L", "hand.R", "foot.L", "foot.R"]
+UV_FILE_NAME = "smplx_uv.obj"  # SMPL-X's official UV file, read when the model npz has no vt / ft
 FILE_NAMES = {"neutral": "SMPLX_NEUTRAL.npz", "female": "SMPLX_FEMALE.npz", "male": "SMPLX_MALE.npz"}
 
 
@@ -87,12 +90,7 @@ class SMPLXBody(BodyModel):
         keep_n = EYEBALL_START if n == SMPLX_VERTEX_COUNT else n
         keep_face = (f < keep_n).all(axis=1)
         self.faces = f[keep_face].astype(np.int32)
-        if "vt" in z and "ft" in z and len(z["ft"]) == len(f):
-            uv = np.asarray(z["vt"], dtype=np.float32)[np.asarray(z["ft"], dtype=np.int64)]
-        else:
-            uv = np.zeros((len(f), 3, 2), dtype=np.float32)  # no UVs in the file
-        self.corner_uvs = uv[keep_face]
-        self.has_uvs = "vt" in z
+        self.corner_uvs, self.uv_source = self._uvs(z, path, v[:keep_n], f, keep_face)
         c = Y_UP_TO_Z_UP
         self._template = v @ c.T
         self._regressor = regressor
@@ -113,6 +111,22 @@ class SMPLXBody(BodyModel):
         self._keep_n = keep_n
         self.part_labels = PART_LABELS
         self.vertex_part = self._parts_from_weights(idx[:keep_n, 0])
+
+    @staticmethod
+    def _uvs(z: dict, path: Path, base_vertices: np.ndarray, f: np.ndarray, keep_face: np.ndarray
+             ) -> tuple[np.ndarray, str]:
+        """Corner UVs of the kept faces and their source: the model file's vt/ft, else
+        ``smplx_uv.obj`` beside it, else an xatlas atlas of the eyeball-free base mesh."""
+        if "vt" in z and "ft" in z and np.shape(z["ft"]) == f.shape:
+            uv = np.asarray(z["vt"], dtype=np.float32)[np.asarray(z["ft"], dtype=np.int64)]
+            return uv[keep_face], "model file"
+        uv_file = path.parent / UV_FILE_NAME
+        if uv_file.exists():
+            try:
+                return read_obj_uvs(uv_file, f)[keep_face], UV_FILE_NAME
+            except (OSError, ValueError) as exc:
+                raise BodyModelError(f"cannot use {uv_file}: {exc}") from None
+        return xatlas_uvs(base_vertices, f[keep_face]), "xatlas"
 
     @staticmethod
     def _bone_part(name: str) -> int:
