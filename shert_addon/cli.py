@@ -28,6 +28,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--sdf-mesh", metavar="MESH", help="target: this mesh file turned into a signed distance grid "
                    "(colours still come from the mesh)")
     r.add_argument("--sdf-voxel", type=float, default=0.005, help="--sdf-mesh grid spacing in metres (default 0.005)")
+    r.add_argument("--econ", metavar="FOLDER", help="target: an ECON or ICON output folder (clothed mesh + SMPL-X "
+                   "parameters; registered without fitting; needs --body smplx)")
+    r.add_argument("--econ-name", help="--econ: which image's reconstruction when the folder holds several")
     r.add_argument("--out", required=True, help="result file: .blend, .glb, .gltf, .obj or .fbx")
     r.add_argument("--body", choices=("anny", "smplx"), default="anny")
     r.add_argument("--smplx-model", help="your SMPLX_NEUTRAL.npz (or its folder); never bundled")
@@ -108,13 +111,14 @@ def run(argv: list[str]) -> int:
             from .services import files
 
             if args.command == "register":
-                if sum(x is not None for x in (args.scan, args.sdf, args.sdf_mesh)) != 1:
-                    raise ValueError("give exactly one target: a SCAN file, --sdf GRID.npz or --sdf-mesh MESH")
+                if sum(x is not None for x in (args.scan, args.sdf, args.sdf_mesh, args.econ)) != 1:
+                    raise ValueError("give exactly one target: a SCAN file, --sdf GRID.npz, --sdf-mesh MESH or "
+                                     "--econ FOLDER")
                 report = files.register_file(args.scan or args.sdf_mesh, args.out, args.body, args.smplx_model, args.body_params,
                                              args.report, _settings(args), args.units, args.up, args.overwrite,
                                              fit_mode=args.fit, facing=args.facing, landmarks=args.landmarks,
                                              sdf=args.sdf, sdf_mesh=args.sdf_mesh is not None,
-                                             sdf_voxel=args.sdf_voxel)
+                                             sdf_voxel=args.sdf_voxel, econ=args.econ, econ_name=args.econ_name)
             else:
                 report = files.fit_file(args.scan, args.out, args.body, args.smplx_model, args.units, args.up,
                                         args.facing, args.landmarks, args.overwrite)

@@ -79,13 +79,14 @@ def register_file(scan_path: str | Path, out_path: str | Path, body_kind: str = 
                   report_path: str | Path | None = None, settings: RegistrationSettings | None = None,
                   units: str = "auto", up: str = "auto", overwrite: bool = False, progress=console_progress,
                   texture_resolution: int = 1024, fit_mode: str = "auto", facing: str = "auto",
-                  landmarks=None, sdf=None, sdf_mesh: bool = False, sdf_voxel: float = inputs.DEFAULT_SDF_VOXEL
-                  ) -> dict:
+                  landmarks=None, sdf=None, sdf_mesh: bool = False, sdf_voxel: float = inputs.DEFAULT_SDF_VOXEL,
+                  econ=None, econ_name: str | None = None) -> dict:
     """Register one scan file and write OUT (.blend/.glb/.obj/.fbx) and optionally a report.
 
     The target SNS casts onto is the scan mesh; with ``sdf`` an SDF grid file instead (metres,
     Z up; ``scan_path`` may then be None), with ``sdf_mesh`` the scan turned into an SDF grid
-    of ``sdf_voxel`` metres. Arrays first (read, fit, register, texture), then Blender objects for the result only
+    of ``sdf_voxel`` metres. ``econ``: an ECON / ICON output folder (its mesh and SMPL-X parameters,
+    no fitting; ``core.econ``). Arrays first (read, fit, register, texture), then Blender objects for the result only
     (the body armature and the result mesh; no scan object), then the file."""
     from ..blender.io import export_objects, reset_scene
     from . import scene
@@ -103,22 +104,29 @@ def register_file(scan_path: str | Path, out_path: str | Path, body_kind: str = 
         scan_path = scan_path or sdf
     body, st = prepare_body(body_kind, smplx_model)
     fit = None
-    progress(0.0, f"loading {Path(scan_path).name}")
-    raw = read_scan_file(scan_path) if grid is None else inputs.sdf_scan_arrays(grid)
-    if body_params is None:
-        if fit_mode != "auto":
-            raise UsageError("no --body-params given and --fit none: pass body parameters matched to the scan")
-        progress(0.01, "no --body-params: fitting the body to the scan")
-        fit = fit_scan_arrays(raw["vertices"], raw["faces"], body, units, up, facing, load_landmarks(landmarks),
-                              progress)
-        params = fit.params
-        scan = ScanData.from_arrays({**raw, "vertices": fit.frame.apply(raw["vertices"])}, fit.frame)
-        params_path = out_path.with_name(out_path.stem + "_params.json")
-        save_body_params(params_path, params, body)
-        progress(0.02, f"fitted body parameters saved to {params_path.name}")
+    if econ is not None:
+        if body_params is not None:
+            raise UsageError("--econ brings its own SMPL-X parameters: drop --body-params")
+        progress(0.0, f"loading the reconstruction in {econ}")
+        scan, params, source = inputs.read_reconstruction(econ, body, econ_name)
+        scan_path = source.mesh
     else:
-        params = load_body_params(body_params, body)
-        scan = load_scan(scan_path, units, up, raw)
+        progress(0.0, f"loading {Path(scan_path).name}")
+        raw = read_scan_file(scan_path) if grid is None else inputs.sdf_scan_arrays(grid)
+        if body_params is None:
+            if fit_mode != "auto":
+                raise UsageError("no --body-params given and --fit none: pass body parameters matched to the scan")
+            progress(0.01, "no --body-params: fitting the body to the scan")
+            fit = fit_scan_arrays(raw["vertices"], raw["faces"], body, units, up, facing, load_landmarks(landmarks),
+                                  progress)
+            params = fit.params
+            scan = ScanData.from_arrays({**raw, "vertices": fit.frame.apply(raw["vertices"])}, fit.frame)
+            params_path = out_path.with_name(out_path.stem + "_params.json")
+            save_body_params(params_path, params, body)
+            progress(0.02, f"fitted body parameters saved to {params_path.name}")
+        else:
+            params = load_body_params(body_params, body)
+            scan = load_scan(scan_path, units, up, raw)
     for note in scan.frame.notes:
         progress(0.02, note)
     target = None
@@ -133,6 +141,8 @@ def register_file(scan_path: str | Path, out_path: str | Path, body_kind: str = 
     scene.make_result_object(registered, rig, Path(scan_path).stem, texture=texture, settings=settings)
     report = build_report(registered.result, len(scan.faces), (scan.vertices, scan.faces), "scan", scan.frame)
     report["target"] = "sdf_grid" if grid is not None else "mesh_as_sdf" if sdf_mesh else "mesh"
+    if econ is not None:
+        report["reconstruction"] = {"kind": source.kind, "mesh": str(source.mesh), "params": str(source.params)}
     if fit is not None:
         report["fit"] = fit_report(fit)
     export_objects([rig], out_path)

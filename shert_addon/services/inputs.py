@@ -1,11 +1,15 @@
 """Inputs other than a plain scan mesh: SDF grids and meshes registered as SDFs (the target
-SNS casts onto). The scan arrays still drive fitting, the scale check, texture and the
+SNS casts onto), and ECON / ICON output folders (mesh + SMPL-X parameters, no fitting). The scan arrays still drive fitting, the scale check, texture and the
 report; only the target changes."""
 from __future__ import annotations
 
 from pathlib import Path
 
-from ..core import sdf
+from ..core import econ, sdf
+from ..core.body import BodyModel
+from ..core.params import BodyParams, body_params_from_mapping
+from ..core.scan import ScanData
+from ..core.scan_checks import ScanFrame, check_mesh
 from ..core.targets import ImplicitTarget, SDFGrid, Target
 from .errors import UsageError
 
@@ -35,3 +39,22 @@ def implicit_target(grid: SDFGrid | None = None, vertices=None, faces=None,
             raise UsageError(f"--sdf-voxel {voxel_size}: use 0.0005-0.05 m (default {DEFAULT_SDF_VOXEL})")
         grid = sdf.mesh_to_sdf(vertices, faces, voxel_size)
     return ImplicitTarget(grid)
+
+
+def read_reconstruction(folder: str | Path, body: BodyModel, name: str | None = None
+                        ) -> tuple[ScanData, BodyParams, econ.ReconstructionFiles]:
+    """An ECON / ICON output folder (``core.econ``) as a scan in the body's frame with its given
+    SMPL-X parameters. ``body`` must be the SMPL-X model they were made with."""
+    from ..blender.io import import_mesh_file
+
+    if body.name != "smplx":
+        raise UsageError("ECON / ICON results are SMPL-X: pass --body smplx --smplx-model <your SMPL-X folder>")
+    files = econ.find_reconstruction(folder, name)
+    data = econ.read_params_file(files.params)
+    params = body_params_from_mapping(econ.smplx_mapping(data, files.kind), body)
+    posed = body.pose(params.shape, params.pose).vertices
+    raw = import_mesh_file(files.mesh, with_texture=True)
+    check_mesh(raw["vertices"], raw["faces"], files.mesh.name)
+    body_mesh = econ.read_obj_vertices(files.body_mesh) if files.body_mesh is not None else None
+    v, f, note = econ.to_body_frame(raw["vertices"], raw["faces"], posed, body_mesh, data, files.kind)
+    return ScanData.from_arrays({**raw, "vertices": v, "faces": f}, ScanFrame(notes=[note])), params, files
