@@ -63,6 +63,14 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--landmarks", help="JSON {bone name: [x, y, z]} in the scan's coordinates")
     f.add_argument("--overwrite", action="store_true")
 
+    sp = sub.add_parser("swap-parts", help="put the face and/or hands of one result onto another (same body model)")
+    sp.add_argument("target", help="result .blend that receives the parts")
+    sp.add_argument("donor", help="result .blend that gives them")
+    sp.add_argument("--out", required=True, help="output: .blend, .glb, .gltf, .obj or .fbx")
+    sp.add_argument("--parts", default="face", help="comma-separated: face, hands (default face)")
+    sp.add_argument("--rings", type=int, default=6, help="vertex rings the seam is blended over (default 6)")
+    sp.add_argument("--overwrite", action="store_true")
+
     w = sub.add_parser("walkthrough", help="render the README's walkthrough images")
     w.add_argument("--out", default="docs/images")
     w.add_argument("--seed", type=int, default=0)
@@ -122,6 +130,12 @@ def run(argv: list[str]) -> int:
             else:
                 report = files.fit_file(args.scan, args.out, args.body, args.smplx_model, args.units, args.up,
                                         args.facing, args.landmarks, args.overwrite)
+        elif args.command == "swap-parts":
+            from .services import part_swap
+
+            report = part_swap.swap_parts_files(args.target, args.donor, args.out,
+                                                tuple(p.strip() for p in args.parts.split(",") if p.strip()),
+                                                args.rings, args.overwrite)
         else:
             devkit = _devkit()
             if args.command == "demo":

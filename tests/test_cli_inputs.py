@@ -44,3 +44,9 @@ def test_sdf_inputs_are_checked(sdf_files, tmp_path):
     assert_one_line_error(shert("register", "--sdf-mesh", d / "scan.obj", "--sdf-voxel", "0.5", "--out", out,
                                 "--body-params", d / "params.json"), "--sdf-voxel")
     assert not out.exists()
+
+
+def test_swap_parts_command_checks_its_files(tmp_path):
+    (tmp_path / "a.obj").write_text("")
+    assert_one_line_error(shert("swap-parts", tmp_path / "a.obj", tmp_path / "b.blend", "--out", tmp_path / "o.blend"),
+                          "result .blend")

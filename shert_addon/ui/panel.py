@@ -67,6 +67,7 @@ class SHERT_PT_main(bpy.types.Panel):
         box.label(text="Result", icon="OUTLINER_OB_MESH")
         box.operator("shert.make_lods", icon="MOD_DECIM")
         box.operator("shert.export_result", icon="EXPORT")
+        box.operator("shert.swap_parts", icon="MOD_MESHDEFORM")
 
 
 CLASSES = (SHERT_PT_main,)

@@ -1,0 +1,109 @@
+"""Part substitution between two registered results in the scene or in .blend files
+(``core.part_swap``): a new result object, bound to the target's rig, with the donor's face
+and/or hands (geometry, and texture when both have one of one size)."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from ..blender import mesh
+from ..blender.material import make_texture_material, scan_texture
+from ..blender.result import remove_objects
+from ..core.part_swap import DEFAULT_RINGS, PartSwapError, blend_textures, part_weights, swap_offsets
+from . import bodies
+from .errors import UsageError
+from .scene import RESULT_KEY
+
+
+def _check_result(obj, role: str):
+    if obj is None or obj.type != "MESH" or not obj.get(RESULT_KEY) or obj.parent is None:
+        raise PartSwapError(f"the {role} must be a registered SHERT result bound to its body armature")
+    return bodies.body_of_rig(obj.parent)
+
+
+def swap_parts(target, donor, parts=("face",), rings: int = DEFAULT_RINGS, collection=None):
+    """A copy of result ``target`` with ``donor``'s parts (``core.part_swap.PART_GROUPS`` keys),
+    blended over ``rings`` vertex rings; named ``<target>_swap``, bound to the target's rig.
+    Returns the new object; on failure nothing new is left."""
+    body = _check_result(target, "target")
+    donor_body = _check_result(donor, "donor")
+    if target == donor:
+        raise PartSwapError("pick two different results (the donor is the target)")
+    if body.name != donor_body.name:
+        raise PartSwapError(f"the results come from different body models ({body.name}, {donor_body.name}): "
+                            "parts swap only within one topology")
+    st = bodies.get_subtemplate(body)
+    t_rest = mesh.mesh_arrays(target, world=False)["vertices"]
+    d_rest = mesh.mesh_arrays(donor, world=False)["vertices"]
+    if len(t_rest) != st.n_vertices or len(d_rest) != st.n_vertices:
+        raise PartSwapError(f"both results need the sub-template's {st.n_vertices} vertices (a level of detail?)")
+    w = part_weights(st.vertex_part, body.part_labels, tuple(parts), st.adjacency, rings)
+    new = swap_offsets(t_rest, st.rest_vertices(np.asarray(target["shert_shape"])), d_rest,
+                       st.rest_vertices(np.asarray(donor["shert_shape"])), w)
+    obj = target.copy()
+    obj.data = target.data.copy()
+    obj.name = f"{target.name}_swap"
+    try:
+        (collection or target.users_collection[0]).objects.link(obj)
+        obj.data.vertices.foreach_set("co", np.ascontiguousarray(new, np.float32).ravel())
+        obj.data.update()
+        obj["shert_swapped"] = {"donor": donor.name, "parts": ",".join(parts), "rings": int(rings)}
+        t_tex, d_tex = scan_texture(target), scan_texture(donor)
+        if t_tex is not None and d_tex is not None and t_tex["image"].shape == d_tex["image"].shape:
+            faces = mesh.mesh_arrays(target, world=False)["faces"]
+            image = blend_textures(t_tex["image"], d_tex["image"], w, faces, t_tex["corner_uvs"])
+            make_texture_material(obj, image[..., :3], f"{obj.name}_texture", pack=True)
+            obj["shert_swapped"]["texture"] = True
+    except Exception:
+        remove_objects([obj])
+        raise
+    return obj
+
+
+def _result_objects():
+    import bpy
+
+    return [o for o in bpy.data.objects if o.type == "MESH" and o.get(RESULT_KEY) and o.parent is not None
+            and len(o.data.vertices) > 0 and not o.name.rsplit("_", 1)[-1].startswith("LOD")]
+
+
+def swap_parts_files(target_path, donor_path, out_path, parts=("face",), rings: int = DEFAULT_RINGS,
+                     overwrite: bool = False) -> dict:
+    """Open result file ``target_path`` (.blend), take the result of ``donor_path`` (.blend),
+    write the target's rig with the swapped result (instead of the target's) to ``out_path``."""
+    import bpy
+
+    from ..blender.io import export_objects
+
+    out_path = Path(out_path)
+    for p in (target_path, donor_path):
+        if Path(p).suffix.lower() != ".blend" or not Path(p).is_file():
+            raise UsageError(f"{p}: give a result .blend (as written by register --out X.blend)")
+    if out_path.exists() and not overwrite:
+        raise UsageError(f"{out_path} exists: pass --overwrite to replace it")
+    bpy.ops.wm.open_mainfile(filepath=str(target_path))
+    targets = _result_objects()
+    if len(targets) != 1:
+        raise UsageError(f"{target_path}: expected one SHERT result, found {len(targets)}")
+    target = targets[0]
+    before = set(bpy.data.objects)
+    with bpy.data.libraries.load(str(donor_path)) as (src, dst):
+        dst.objects = list(src.objects)
+    appended = [o for o in bpy.data.objects if o not in before]
+    donors = [o for o in appended if o in _result_objects()]
+    if len(donors) != 1:
+        remove_objects(appended)
+        raise UsageError(f"{donor_path}: expected one SHERT result, found {len(donors)}")
+    donor = donors[0]
+    try:
+        swapped = swap_parts(target, donor, parts, rings)
+    finally:
+        donor_name = donor.name
+        remove_objects(appended)
+    target_name, rig = target.name, target.parent
+    remove_objects([target])
+    swapped.name = target_name  # the file keeps its object names
+    export_objects([rig], out_path)
+    return {"out": str(out_path), "target": target_name, "donor": donor_name, "parts": list(parts),
+            "rings": int(rings), "texture_blended": bool(swapped["shert_swapped"].get("texture", False))}
