@@ -71,6 +71,13 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--rings", type=int, default=6, help="vertex rings the seam is blended over (default 6)")
     sp.add_argument("--overwrite", action="store_true")
 
+    an = sub.add_parser("animate", help="key an AMASS-style SMPL-X motion on a result's armature")
+    an.add_argument("result", help="result .blend")
+    an.add_argument("motion", help="motion .npz: poses (T, 165) or split keys, trans, mocap_frame_rate")
+    an.add_argument("--out", required=True, help="animated output: .blend, .glb, .gltf or .fbx")
+    an.add_argument("--up", choices=("Z", "Y"), default="Z", help="the motion's world up axis (AMASS: Z)")
+    an.add_argument("--overwrite", action="store_true")
+
     w = sub.add_parser("walkthrough", help="render the README's walkthrough images")
     w.add_argument("--out", default="docs/images")
     w.add_argument("--seed", type=int, default=0)
@@ -130,6 +137,10 @@ def run(argv: list[str]) -> int:
             else:
                 report = files.fit_file(args.scan, args.out, args.body, args.smplx_model, args.units, args.up,
                                         args.facing, args.landmarks, args.overwrite)
+        elif args.command == "animate":
+            from .services import animation
+
+            report = animation.animate_file(args.result, args.motion, args.out, args.up, args.overwrite)
         elif args.command == "swap-parts":
             from .services import part_swap
 

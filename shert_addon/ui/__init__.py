@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import bpy
 
-from . import op_add_body, op_fit, op_lod_export, op_params, op_part_swap, op_register, panel, prefs, props
+from . import op_add_body, op_animate, op_fit, op_lod_export, op_params, op_part_swap, op_register, panel, prefs, props
 
-_MODULES = (prefs, op_add_body, op_fit, op_register, op_params, op_lod_export, op_part_swap, panel)
+_MODULES = (prefs, op_add_body, op_fit, op_register, op_params, op_lod_export, op_part_swap, op_animate, panel)
 
 
 def register():
