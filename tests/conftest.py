@@ -37,3 +37,16 @@ def smplx_body(smplx_file):
     from shert_addon.core.body import load_body_model
 
     return load_body_model("smplx", smplx_file.parent)
+
+
+@pytest.fixture(scope="module")
+def addon():
+    """The add-on registered in the bpy module, on an empty scene (emptied again after the module)."""
+    import shert_addon
+    from shert_addon.blender.io import reset_scene
+
+    reset_scene()
+    shert_addon.register()
+    yield
+    shert_addon.unregister()
+    reset_scene()

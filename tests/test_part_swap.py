@@ -3,7 +3,6 @@ import bpy
 import numpy as np
 import pytest
 
-import shert_addon
 from shert_addon.blender.io import export_objects, reset_scene
 from shert_addon.blender.material import make_texture_material, scan_texture
 from shert_addon.blender.mesh import mesh_arrays, new_mesh_object
@@ -12,15 +11,6 @@ from shert_addon.services import part_swap as swap_service
 from shert_addon.services import scene
 
 RINGS = 4
-
-
-@pytest.fixture(scope="module")
-def addon():
-    reset_scene()
-    shert_addon.register()
-    yield
-    shert_addon.unregister()
-    reset_scene()
 
 
 def offsets(st, seed):

@@ -7,7 +7,7 @@ import pytest
 
 from shert_addon.core import sdf
 from shert_addon.core.pipeline import Registrar
-from shert_addon.core.targets import ImplicitTarget, MeshTarget, SDFGrid
+from shert_addon.core.targets import ImplicitTarget, MeshTarget
 from shert_addon.devkit.sns_bench import uv_sphere
 from shert_addon.devkit.subjects import make_subject
 

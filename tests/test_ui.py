@@ -4,21 +4,10 @@ import bpy
 import numpy as np
 import pytest
 
-import shert_addon
-from shert_addon.blender.io import reset_scene
 from shert_addon.blender.mesh import mesh_arrays, new_mesh_object, set_vertex_colors
 from shert_addon.core import lbs
 from shert_addon.core.body import Pose
 from shert_addon.devkit.subjects import make_subject
-
-
-@pytest.fixture(scope="module")
-def addon():
-    reset_scene()
-    shert_addon.register()
-    yield
-    shert_addon.unregister()
-    reset_scene()
 
 
 @pytest.fixture(scope="module")

@@ -3,22 +3,11 @@ import bpy
 import numpy as np
 import pytest
 
-import shert_addon
-from shert_addon.blender.io import reset_scene
 from shert_addon.blender.mesh import mesh_arrays, new_mesh_object
 from shert_addon.core.metrics import ClosestPointIndex
 from shert_addon.devkit.sns_bench import uv_sphere
 from shert_addon.devkit.subjects import make_subject
 from shert_addon.services.texturing import scan_arrays_of
-
-
-@pytest.fixture(scope="module")
-def addon():
-    reset_scene()
-    shert_addon.register()
-    yield
-    shert_addon.unregister()
-    reset_scene()
 
 
 def volume_of(mesh_obj, voxel: float):

@@ -29,7 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from .body.smplx import SMPLX_VERTEX_COUNT
-from .lbs import rotvec_to_matrix, matrix_to_rotvec
+from .lbs import matrix_to_rotvec
 from .scan_checks import Y_UP_TO_Z_UP
 
 ECON_FLIP = np.diag([1.0, -1.0, -1.0])  # ECON's saved meshes: SMPL-X frame -> theirs (a rotation)
