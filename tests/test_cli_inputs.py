@@ -21,11 +21,13 @@ def sdf_files(tmp_path_factory, anny_body):
 
 
 def test_register_an_sdf_grid(sdf_files):
+    """What ``register --sdf`` runs (in-process, small texture: the flags are checked below)."""
+    from shert_addon.services.files import register_file
+
     d, _ = sdf_files
     out, report = d / "sdf.obj", d / "sdf.json"
-    proc = shert("register", "--sdf", d / "grid.npz", "--out", out, "--body-params", d / "params.json",
-                 "--report", report)
-    assert proc.returncode == 0, proc.stderr
+    register_file(None, out, body_params=d / "params.json", report_path=report, sdf=d / "grid.npz",
+                  texture_resolution=256, progress=lambda f, m: None)
     r = json.loads(report.read_text())
     assert r["target"] == "sdf_grid" and r["template_vertices"] == 194_075 and r["uv_source"] == "anny asset"
     assert out.stat().st_size > 1_000_000

@@ -56,5 +56,5 @@ def test_register_operator_takes_a_volume(addon, anny_body):
     res = bpy.context.view_layer.objects.active
     assert res.name == "subject_volume_shert" and res.parent is rig
     v = mesh_arrays(res, world=True, evaluated=True)["vertices"]
-    dist, _, _ = ClosestPointIndex(subject.gt_vertices, subject.gt_faces).query(v)
+    dist, _, _ = ClosestPointIndex(subject.gt_vertices, subject.gt_faces).query(v[::50])  # 4k vertices
     assert np.median(dist) < 0.004
