@@ -24,9 +24,9 @@ CACHE = ROOT / "build" / "wheel-cache"
 STAGING = ROOT / "build" / "staging"
 # Runtime wheels for linux-x64 / CPython 3.11. Not numpy (Blender ships it), not torch
 # (optional, installed by the user), not bpy or pytest.
-WHEELS = ["embreex==4.4.0.post1", "scipy==1.17.1"]
+WHEELS = ["embreex==4.4.0.post1", "scipy==1.17.1", "xatlas==0.0.11"]  # xatlas: UVs of SMPL-X files without any
 PLATFORM = "linux-x64"
-# Blender 4.2+ needs glibc 2.28, and both pinned releases only publish manylinux_2_28 wheels.
+# Blender 4.2+ needs glibc 2.28, and embreex / scipy only publish manylinux_2_28 wheels (xatlas: 2_17).
 PIP_PLATFORMS = ["manylinux_2_28_x86_64", "manylinux_2_17_x86_64", "manylinux2014_x86_64"]
 # devkit (virtual scanner, demo, benchmarks) is development tooling: the add-on never imports it.
 EXCLUDE = shutil.ignore_patterns("__pycache__", "*.pyc", "tests", "devkit")

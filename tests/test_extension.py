@@ -48,8 +48,8 @@ assert addon_utils.check("PKG") == (True, True), addon_utils.check("PKG")
 mod = sys.modules["PKG"]
 assert under_tmp(mod.__file__), mod.__file__
 site = Path(ext_dir) / ".local" / "lib" / "python{}.{}".format(*sys.version_info[:2]) / "site-packages"
-for name in ("scipy", "embreex"):  # unpacked by Blender from the zip's wheels
-    assert (site / name).is_dir(), sorted(p.name for p in site.glob("*"))
+for name in ("scipy", "embreex", "xatlas"):  # unpacked by Blender from the zip's wheels
+    assert (site / name).is_dir() or any(site.glob(name + ".cpython-*.so")), sorted(p.name for p in site.glob("*"))
 assert not (site / "numpy").exists()
 print(f"STEP installed and enabled in {out['install_s']:.1f} s", flush=True)
 
@@ -159,7 +159,7 @@ def test_zip_layout(zip_path):
     assert len(manifest["tagline"]) <= 64 and manifest["platforms"] == ["linux-x64"]
     assert set(manifest["permissions"]) == {"files"}
     wheels = manifest["wheels"]
-    assert {Path(w).name.split("-")[0] for w in wheels} == {"embreex", "scipy"}
+    assert {Path(w).name.split("-")[0] for w in wheels} == {"embreex", "scipy", "xatlas"}
     assert all(w.removeprefix("./") in names for w in wheels)
     # Blender's own validator accepts the archive
     packer = build.blender_packer()

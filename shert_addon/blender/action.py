@@ -1,5 +1,5 @@
-"""Poses over time -> a Blender Action on an armature (Blender 5 layered actions: one layer,
-one keyframe strip, one slot), written with ``foreach_set`` per F-curve."""
+"""Poses over time -> a Blender Action on an armature (layered actions, Blender 4.4+: one layer,
+one keyframe strip, one slot; legacy F-curves before), written with ``foreach_set`` per F-curve."""
 from __future__ import annotations
 
 import bpy
@@ -28,12 +28,15 @@ def pose_action(arm_obj, rotations: np.ndarray, translations: np.ndarray, fps: f
     roots = np.flatnonzero(_roots(arm_obj, names))
     loc = np.einsum("jba,tb->tja", rest[roots, :3, :3], np.asarray(translations, np.float64))  # (T, R, 3)
     action = bpy.data.actions.new(name)
-    slot = action.slots.new(id_type="OBJECT", name=arm_obj.name)
-    bag = action.layers.new("Layer").strips.new(type="KEYFRAME").channelbag(slot, ensure=True)
+    layered = hasattr(action, "slots")  # Blender 4.4+; 4.2-4.3 have the legacy action.fcurves
+    if layered:
+        slot = action.slots.new(id_type="OBJECT", name=arm_obj.name)
+        bag = action.layers.new("Layer").strips.new(type="KEYFRAME").channelbag(slot, ensure=True)
     frames = frame_start + np.arange(t, dtype=np.float64)
 
     def curve(path: str, index: int, values: np.ndarray, group: str) -> None:
-        fc = bag.fcurves.new(path, index=index, group_name=group)
+        fc = (bag.fcurves.new(path, index=index, group_name=group) if layered
+              else action.fcurves.new(path, index=index, action_group=group))
         fc.keyframe_points.add(t)
         fc.keyframe_points.foreach_set("co", np.stack([frames, values], axis=1).astype(np.float32).ravel())
         fc.keyframe_points.foreach_set("interpolation", np.full(t, 1, np.int32))  # LINEAR
@@ -52,7 +55,8 @@ def pose_action(arm_obj, rotations: np.ndarray, translations: np.ndarray, fps: f
     if arm_obj.animation_data is None:
         arm_obj.animation_data_create()
     arm_obj.animation_data.action = action
-    arm_obj.animation_data.action_slot = slot
+    if layered:
+        arm_obj.animation_data.action_slot = slot
     scene = bpy.context.scene
     scene.render.fps, scene.render.fps_base = max(1, int(round(fps))), max(1, int(round(fps))) / fps
     scene.frame_start, scene.frame_end = frame_start, frame_start + t - 1
