@@ -52,3 +52,8 @@ def test_swap_parts_command_checks_its_files(tmp_path):
     (tmp_path / "a.obj").write_text("")
     assert_one_line_error(shert("swap-parts", tmp_path / "a.obj", tmp_path / "b.blend", "--out", tmp_path / "o.blend"),
                           "result .blend")
+
+
+def test_animate_command_checks_its_files(tmp_path):
+    assert_one_line_error(shert("animate", tmp_path / "r.blend", tmp_path / "m.npz", "--out", tmp_path / "a.glb"),
+                          "result .blend")
