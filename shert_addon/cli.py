@@ -58,8 +58,16 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--no-fit", action="store_true", help="use the scan's true body parameters instead of fitting")
     d.add_argument("--overwrite", action="store_true", help="replace the demo files already in the folder")
 
-    r = sub.add_parser("register", help="register a scan file (OBJ, PLY, GLB/GLTF, STL)")
-    r.add_argument("scan")
+    r = sub.add_parser("register", help="register a scan file (OBJ, PLY, GLB/GLTF, STL), an SDF grid or a mesh as an SDF")
+    r.add_argument("scan", nargs="?", help="the scan mesh (or give --sdf / --sdf-mesh instead)")
+    r.add_argument("--sdf", metavar="GRID.npz", help="target: a signed distance grid (values (X, Y, Z), bounds or "
+                   "origin + voxel_size; metres, Z up, negative inside) instead of a scan mesh")
+    r.add_argument("--sdf-mesh", metavar="MESH", help="target: this mesh file turned into a signed distance grid "
+                   "(colours still come from the mesh)")
+    r.add_argument("--sdf-voxel", type=float, default=0.005, help="--sdf-mesh grid spacing in metres (default 0.005)")
+    r.add_argument("--econ", metavar="FOLDER", help="target: an ECON or ICON output folder (clothed mesh + SMPL-X "
+                   "parameters; registered without fitting; needs --body smplx)")
+    r.add_argument("--econ-name", help="--econ: which image's reconstruction when the folder holds several")
     r.add_argument("--out", required=True, help="result file: .blend, .glb, .gltf, .obj or .fbx")
     r.add_argument("--body", choices=("anny", "smplx"), default="anny")
     r.add_argument("--smplx-model", help="your SMPLX_NEUTRAL.npz (or its folder); never bundled")
@@ -99,6 +107,21 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--keypoints", choices=("auto", "mediapipe", "none"), default="auto",
                    help="detect body keypoints on renders of the scan (auto: when mediapipe is installed)")
     f.add_argument("--overwrite", action="store_true")
+
+    sp = sub.add_parser("swap-parts", help="put the face and/or hands of one result onto another (same body model)")
+    sp.add_argument("target", help="result .blend that receives the parts")
+    sp.add_argument("donor", help="result .blend that gives them")
+    sp.add_argument("--out", required=True, help="output: .blend, .glb, .gltf, .obj or .fbx")
+    sp.add_argument("--parts", default="face", help="comma-separated: face, hands (default face)")
+    sp.add_argument("--rings", type=int, default=6, help="vertex rings the seam is blended over (default 6)")
+    sp.add_argument("--overwrite", action="store_true")
+
+    an = sub.add_parser("animate", help="key an AMASS-style SMPL-X motion on a result's armature")
+    an.add_argument("result", help="result .blend")
+    an.add_argument("motion", help="motion .npz: poses (T, 165) or split keys, trans, mocap_frame_rate")
+    an.add_argument("--out", required=True, help="animated output: .blend, .glb, .gltf or .fbx")
+    an.add_argument("--up", choices=("Z", "Y"), default="Z", help="the motion's world up axis (AMASS: Z)")
+    an.add_argument("--overwrite", action="store_true")
 
     w = sub.add_parser("walkthrough", help="render the README's walkthrough images")
     w.add_argument("--out", default="docs/images")
@@ -194,12 +217,27 @@ def _dispatch(args) -> dict:
         from .services import files
 
         if args.command == "register":
-            return files.register_file(args.scan, args.out, args.body, args.smplx_model, args.body_params,
-                                       None if args.report == "-" else args.report, _settings(args), args.units,
-                                       args.up, args.overwrite, fit_mode=args.fit, facing=args.facing,
-                                       landmarks=args.landmarks, keypoints=args.keypoints)
+            if sum(x is not None for x in (args.scan, args.sdf, args.sdf_mesh, args.econ)) != 1:
+                raise ValueError("give exactly one target: a SCAN file, --sdf GRID.npz, --sdf-mesh MESH or "
+                                 "--econ FOLDER")
+            return files.register_file(args.scan or args.sdf_mesh, args.out, args.body, args.smplx_model,
+                                       args.body_params, None if args.report == "-" else args.report,
+                                       _settings(args), args.units, args.up, args.overwrite, fit_mode=args.fit,
+                                       facing=args.facing, landmarks=args.landmarks, keypoints=args.keypoints,
+                                       sdf=args.sdf, sdf_mesh=args.sdf_mesh is not None, sdf_voxel=args.sdf_voxel,
+                                       econ=args.econ, econ_name=args.econ_name)
         return files.fit_file(args.scan, args.out, args.body, args.smplx_model, args.units, args.up,
                               args.facing, args.landmarks, args.overwrite, keypoints=args.keypoints)
+    if args.command == "animate":
+        from .services import animation
+
+        return animation.animate_file(args.result, args.motion, args.out, args.up, args.overwrite)
+    if args.command == "swap-parts":
+        from .services import part_swap
+
+        return part_swap.swap_parts_files(args.target, args.donor, args.out,
+                                          tuple(p.strip() for p in args.parts.split(",") if p.strip()),
+                                          args.rings, args.overwrite)
     devkit = _devkit()
     if args.command == "demo":
         return devkit.demo.demo(args.out, seed=args.seed, scan_triangles=args.scan_triangles, fit=not args.no_fit,

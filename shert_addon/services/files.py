@@ -19,7 +19,7 @@ from ..core.scan import ScanData
 from ..core.scan_checks import normalize_scan
 from ..core.subtemplate import SubTemplate
 from ..core.targets import index_builds
-from . import bodies
+from . import bodies, inputs
 from .errors import UsageError
 from .progress import console_progress
 from .fitting import fit_scan_arrays, landmarks_record
@@ -36,9 +36,9 @@ def read_scan_file(path: Path | str) -> dict:
     return import_mesh_file(Path(path), with_texture=True)
 
 
-def load_scan(path: Path | str, units: str = "auto", up: str = "auto") -> ScanData:
-    """Import a scan file and bring it to metres / Z up (detected unless given)."""
-    data = read_scan_file(path)
+def load_scan(path: Path | str, units: str = "auto", up: str = "auto", data: dict | None = None) -> ScanData:
+    """Import a scan file (or take its arrays ``data``) and bring it to metres / Z up (detected unless given)."""
+    data = read_scan_file(path) if data is None else data
     vertices, frame = normalize_scan(data["vertices"], data["faces"], units, up)
     return ScanData.from_arrays({**data, "vertices": vertices}, frame)
 
@@ -165,20 +165,24 @@ def fit_file(scan_path, out_path, body_kind: str = "anny", smplx_model=None, uni
     return out
 
 
-def register_file(scan_path: str | Path, out_path: str | Path, body_kind: str = "anny",
+def register_file(scan_path: str | Path | None, out_path: str | Path, body_kind: str = "anny",
                   smplx_model: str | Path | None = None, body_params: str | Path | None = None,
                   report_path: str | Path | None = None, settings: RegistrationSettings | None = None,
                   units: str = "auto", up: str = "auto", overwrite: bool = False, progress=console_progress,
                   texture_resolution: int = 1024, fit_mode: str = "auto", facing: str = "auto",
-                  landmarks=None, keypoints: str = "auto") -> dict:
+                  landmarks=None, keypoints: str = "auto", sdf=None, sdf_mesh: bool = False,
+                  sdf_voxel: float = inputs.DEFAULT_SDF_VOXEL, econ=None, econ_name: str | None = None) -> dict:
     """Register one scan file and write OUT (.blend/.glb/.obj/.fbx), ``OUT_params.json``
     (and ``OUT_landmarks.json`` with the keypoint detector) when the body was fitted, and
     optionally a report.
 
-    Every input and output is checked first (nothing is written when any is wrong); then
-    arrays (read, fit, register, texture), then Blender objects for the result only (the
-    body armature and the result mesh; no scan object); the files are written last, all or
-    none (``write_all``)."""
+    The target SNS casts onto is the scan mesh; with ``sdf`` an SDF grid file instead (metres,
+    Z up; ``scan_path`` may then be None), with ``sdf_mesh`` the scan turned into an SDF grid
+    of ``sdf_voxel`` metres. ``econ``: an ECON / ICON output folder (its mesh and SMPL-X
+    parameters, no fitting; ``core.econ``). Every input and output is checked first (nothing
+    is written when any is wrong); then arrays (read, fit, register, texture), then Blender
+    objects for the result only (the body armature and the result mesh; no scan object);
+    the files are written last, all or none (``write_all``)."""
     from ..blender.io import export_objects, reset_scene
     from . import scene
 
@@ -186,9 +190,12 @@ def register_file(scan_path: str | Path, out_path: str | Path, body_kind: str = 
     if out_path.suffix.lower() not in OUTPUT_SUFFIXES:
         raise UsageError(f"output {out_path.name}: use one of {', '.join(OUTPUT_SUFFIXES)}")
     check_output_file(out_path, overwrite)
-    if body_params is None and fit_mode != "auto":
+    if econ is not None and body_params is not None:
+        raise UsageError("--econ brings its own SMPL-X parameters: drop --body-params")
+    fitting = body_params is None and econ is None
+    if fitting and fit_mode != "auto":
         raise UsageError("no --body-params given and --fit none: pass body parameters matched to the scan")
-    params_path = out_path.with_name(out_path.stem + "_params.json") if body_params is None else None
+    params_path = out_path.with_name(out_path.stem + "_params.json") if fitting else None
     lm_path = None
     if params_path is not None:
         check_output_file(params_path, overwrite, "fitted parameters file")
@@ -199,22 +206,35 @@ def register_file(scan_path: str | Path, out_path: str | Path, body_kind: str = 
             raise UsageError(f"report {report_path}: use another file than the result")
     landmark_points = load_landmarks(landmarks)
     index_before = index_builds()
+    grid = None
+    if sdf is not None:
+        grid, units, up = inputs.read_sdf_grid(sdf), "m", "Z"
+        scan_path = scan_path or sdf
     body, st = prepare_body(body_kind, smplx_model)
-    params = None if body_params is None else load_body_params(body_params, body)
     fit = None
-    progress(0.0, f"loading {Path(scan_path).name}")
-    if params is None:
-        raw = read_scan_file(scan_path)
-        progress(0.01, "no --body-params: fitting the body to the scan")
-        fit = fit_scan_arrays(raw["vertices"], raw["faces"], body, units, up, facing, landmark_points, progress,
-                              keypoints)
-        params = fit.params
-        scan = ScanData.from_arrays({**raw, "vertices": fit.frame.apply(raw["vertices"])}, fit.frame)
+    if econ is not None:
+        progress(0.0, f"loading the reconstruction in {econ}")
+        scan, params, source = inputs.read_reconstruction(econ, body, econ_name)
+        scan_path = source.mesh
     else:
-        scan = load_scan(scan_path, units, up)
+        params = None if body_params is None else load_body_params(body_params, body)
+        progress(0.0, f"loading {Path(scan_path).name}")
+        raw = read_scan_file(scan_path) if grid is None else inputs.sdf_scan_arrays(grid)
+        if params is None:
+            progress(0.01, "no --body-params: fitting the body to the scan")
+            fit = fit_scan_arrays(raw["vertices"], raw["faces"], body, units, up, facing, landmark_points, progress,
+                                  keypoints)
+            params = fit.params
+            scan = ScanData.from_arrays({**raw, "vertices": fit.frame.apply(raw["vertices"])}, fit.frame)
+        else:
+            scan = load_scan(scan_path, units, up, raw)
     for note in params.notes + scan.frame.notes:
         progress(0.02, note)
-    registered = register_scan(scan, st, params, settings, texture_resolution, progress)
+    target = None
+    if grid is not None or sdf_mesh:
+        progress(0.03, "target: the SDF grid" if grid is not None else f"target: the scan as an SDF ({sdf_voxel} m voxels)")
+        target = inputs.implicit_target(grid, scan.vertices, scan.faces, sdf_voxel)
+    registered = register_scan(scan, st, params, settings, texture_resolution, progress, target=target)
     reset_scene()
     rig = scene.posed_body_rig(body_kind, str(smplx_model or ""), params)
     texture = scene.TextureOptions(texture_resolution, pack=out_path.suffix.lower() != ".obj",
@@ -222,6 +242,9 @@ def register_file(scan_path: str | Path, out_path: str | Path, body_kind: str = 
     scene.make_result_object(registered, rig, Path(scan_path).stem, texture=texture, settings=settings)
     report = build_report(registered.result, len(scan.faces), (scan.vertices, scan.faces), "scan", scan.frame,
                           repairs=scan.repairs, index_builds_before=index_before)
+    report["target"] = "sdf_grid" if grid is not None else "mesh_as_sdf" if sdf_mesh else "mesh"
+    if econ is not None:
+        report["reconstruction"] = {"kind": source.kind, "mesh": str(source.mesh), "params": str(source.params)}
     if params.notes:
         report["params_notes"] = list(params.notes)
     if fit is not None:

@@ -18,7 +18,7 @@ from ..core.pipeline import Registrar, RegistrationResult, RegistrationSettings
 from ..core.scan import ScanData
 from ..core.scan_checks import ScanFrame, ScanError
 from ..core.subtemplate import SubTemplate
-from ..core.targets import MeshTarget, index_builds
+from ..core.targets import MeshTarget, Target, index_builds
 from ..core.texture import texture_from_scan
 from .progress import Progress
 
@@ -44,20 +44,23 @@ def check_scale(scan_vertices: np.ndarray, body_height: float) -> None:
 
 def register_scan(scan: ScanData, subtemplate: SubTemplate, params: BodyParams,
                   settings: RegistrationSettings | None = None, texture_resolution: int | None = 1024,
-                  progress: Progress | None = None, completer: Completer | None = None) -> Registered:
+                  progress: Progress | None = None, completer: Completer | None = None,
+                  target: Target | None = None) -> Registered:
     """Register ``scan`` (metres, Z up, aligned with the body posed by ``params``) and texture
     the result from the scan's colours (``texture_resolution`` None: no texture). The scan's
-    BVH is built once and shared by SNS and the texture lookup. What was repaired on the
-    scan (``scan.repairs``, e.g. reversed faces) is said through ``progress``."""
+    BVH is built once and shared by SNS and the texture lookup. ``target``: what SNS casts
+    onto instead of the scan mesh (e.g. an ``ImplicitTarget`` SDF); colours still come from ``scan``.
+    What was repaired on the scan (``scan.repairs``, e.g. reversed faces) is said through ``progress``."""
     check_scale(scan.vertices, subtemplate.body.height(params.shape))
     settings = settings or RegistrationSettings()
     for note in scan.repairs if progress else ():
         progress(0.02, note)
+    on_scan_mesh = target is None
     t = time.perf_counter()
-    target = scan.target
+    target = scan.target if target is None else target
     bvh_s = time.perf_counter() - t
     exclude, garment = None, None
-    if settings.garment == "template":
+    if settings.garment == "template" and on_scan_mesh:  # (an SDF target has no garment faces to leave out)
         exclude, garment_faces = legs_under_garment(scan, subtemplate, params)
         if exclude is not None:
             garment = "skirt"
@@ -125,6 +128,7 @@ def build_report(result: RegistrationResult, scan_faces: int, reference: tuple[n
     result.timings["metrics_s"] = time.perf_counter() - t_metrics
     report = {
         "body_model": st.body.name,
+        "uv_source": st.body.uv_source,
         "template_vertices": int(st.n_vertices),
         "template_faces": int(len(st.faces)),
         "scan_faces": int(scan_faces),
@@ -132,7 +136,7 @@ def build_report(result: RegistrationResult, scan_faces: int, reference: tuple[n
         "sns_timings": {k: round(float(v), 4) for k, v in result.sns_timings.items()},
         "metrics_reference": reference_name,
         "metrics": {
-            "p2s_cm": m["p2s_cm"], "chamfer_cm": m["chamfer_cm"], "chamfer_cm_outside_holes": m["chamfer_cm_outside_holes"],
+            "p2s_cm": m["p2s_cm"], "p2s_result_to_gt_cm": m["p2s_result_to_gt_cm"], "chamfer_cm": m["chamfer_cm"], "chamfer_cm_outside_holes": m["chamfer_cm_outside_holes"],
             "g_avg": m["g_avg"], "theta_lt30_pct": m["theta_lt30_pct"],
             "hole_fraction": float(result.hole_fraction),
             "distortion": metrics.distortion_fraction(result.template_posed, result.posed_vertices, st.faces,
