@@ -15,12 +15,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..core import lbs, mesh_ops
+from ..core import mesh_ops
 from ..core.body.base import BodyModel
 from ..core.limbs import limb_mask, vertex_limbs
 from ..core.params import BodyParams
-from ..core.subdivision import subdivide, subdivide_skin_weights
-from .subjects import Subject, _clothed_weight, random_params
+from .subjects import Subject, _clothed_weight, posed_subdivided_body, random_params
 from .synthetic import (Scan, clean_mesh, clothing_colors, clothing_displacement, laplacian_smooth, virtual_scan,
                         voxel_size_for_triangles)
 
@@ -140,12 +139,7 @@ def make_realistic_subject(body: BodyModel, seed: int, scan_triangles: int | Non
     tags = []
     if body.name == "anny" and rng.random() < 0.5:
         params, tags = fist_pose(body, params), ["fists"]
-    sub = subdivide(body.faces, body.n_vertices, None, 1)
-    rest = sub.apply(body.rest_vertices(params.shape))
-    frames = body.rest_frames(params.shape)
-    _, skinning = lbs.forward_kinematics(frames, body.parents, params.pose.matrices(), params.pose.translation)
-    si, sw = subdivide_skin_weights(sub, body.skin_indices, body.skin_weights, body.n_bones)
-    posed = lbs.skin_vertices(rest, si, sw, skinning)
+    sub, posed = posed_subdivided_body(body, params)
     body_limbs, names = vertex_limbs(body.bone_names, body.skin_indices, body.skin_weights)
     limbs = body_limbs[np.asarray(sub.interpolation.argmax(axis=1)).ravel()]  # a midpoint: an endpoint's limb
     n, faces = sub.n_vertices, sub.faces

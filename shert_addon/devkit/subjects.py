@@ -72,17 +72,23 @@ def _clothed_weight(body: BodyModel, sub) -> np.ndarray:
     return np.where(skin, 0.0, w)
 
 
-def make_subject(body: BodyModel, seed: int = 0, scan_triangles: int = 150_000, clothing: float = 0.012,
-                 noise_std: float = 0.001, params: BodyParams | None = None) -> Subject:
-    """Build a clothed posed body (the body mesh subdivided once) and scan it."""
-    params = params or random_params(body, seed)
+def posed_subdivided_body(body: BodyModel, params: BodyParams):
+    """The body mesh subdivided once (``Subdivision``) and posed by ``params``: (sub, vertices (N', 3))."""
+    from ..core.subdivision import subdivide_skin_weights
+
     sub = subdivide(body.faces, body.n_vertices, None, 1)
     rest = sub.apply(body.rest_vertices(params.shape))
     frames = body.rest_frames(params.shape)
     _, skinning = lbs.forward_kinematics(frames, body.parents, params.pose.matrices(), params.pose.translation)
-    from ..core.subdivision import subdivide_skin_weights
     si, sw = subdivide_skin_weights(sub, body.skin_indices, body.skin_weights, body.n_bones)
-    posed = lbs.skin_vertices(rest, si, sw, skinning)
+    return sub, lbs.skin_vertices(rest, si, sw, skinning)
+
+
+def make_subject(body: BodyModel, seed: int = 0, scan_triangles: int = 150_000, clothing: float = 0.012,
+                 noise_std: float = 0.001, params: BodyParams | None = None) -> Subject:
+    """Build a clothed posed body (the body mesh subdivided once) and scan it."""
+    params = params or random_params(body, seed)
+    sub, posed = posed_subdivided_body(body, params)
     d = clothing_displacement(posed, sub.faces, seed=seed, amplitude=clothing) * _clothed_weight(body, sub)
     gt = posed + d[:, None] * vertex_normals(posed, sub.faces)
     voxel = voxel_size_for_triangles(gt, sub.faces, scan_triangles)
