@@ -351,3 +351,20 @@ def test_sns_sends_folded_shards_to_completion():
     flat = ~near[F].any(axis=1) & interior
     assert off.face_keep[inside].mean() > 0.9  # the classic culling keeps the accordion
     assert on.face_keep[inside].mean() < 0.1 and off.face_keep[flat].all() and on.face_keep[flat].all()
+
+
+def test_large_ray_batches_split_over_threads_give_the_same_hits(monkeypatch):
+    V, F = uv_sphere(200, 400)
+    target = targets.MeshTarget(V, F)
+    rng = np.random.default_rng(0)
+    o = rng.normal(size=(120_000, 3))
+    o *= rng.uniform(0.85, 1.15, (len(o), 1)) / np.linalg.norm(o, axis=1, keepdims=True)  # near the unit sphere
+    d = rng.normal(size=(120_000, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    monkeypatch.setattr(targets, "_CAST_THREADS", 2)
+    split = target.cast(o, d, max_dist=0.2)
+    monkeypatch.setattr(targets, "_CAST_THREADS", 1)
+    whole = target.cast(o, d, max_dist=0.2)
+    assert (split[1] >= 0).mean() > 0.2
+    for a, b in zip(split, whole):
+        np.testing.assert_array_equal(a, b)

@@ -9,7 +9,9 @@ Pure numpy / embreex; never imports bpy.
 """
 from __future__ import annotations
 
+import os
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Callable, Optional, Protocol, Union
 
@@ -26,6 +28,18 @@ class Target(Protocol):
     def cast_pair(self, points: np.ndarray, normals: np.ndarray, query_range: float
                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         ...
+
+
+_CAST_THREADS = max(1, min(4, os.cpu_count() or 1))
+_RAYS_PER_THREAD = 50_000
+_POOL: ThreadPoolExecutor | None = None
+
+
+def _cast_pool() -> ThreadPoolExecutor:
+    global _POOL
+    if _POOL is None:
+        _POOL = ThreadPoolExecutor(_CAST_THREADS, thread_name_prefix="shert-rays")
+    return _POOL
 
 
 # Embree 4 enums (rtcore_common.h / rtcore_scene.h).
@@ -202,14 +216,28 @@ class MeshTarget:
             if good.any():
                 t[good], face[good], ng[good] = self.cast(o[good], d[good], None if limit is None else limit[good])
             return t, face, ng
-        kw = {} if limit is None else {"dists": limit}
-        res = self._scene.run(o, d, output=1, **kw)
+        res = self._run(o, d, limit)
         face = res["primID"]
         hit = face >= 0
         t = np.where(hit, res["tfar"], np.inf).astype(_F32, copy=False)
         ng = res["Ng"]
         ng /= np.maximum(np.sqrt(np.einsum("ij,ij->i", ng, ng)), 1e-30)[:, None]
         return t, face, ng
+
+    def _run(self, o: np.ndarray, d: np.ndarray, limit: np.ndarray | None) -> dict:
+        """embreex's ``scene.run`` (output=1), split over the cores for large batches: it
+        casts one ray at a time but releases the GIL, and Embree queries a committed scene
+        from any thread. Same hits as one call."""
+        k = len(o)
+        n = min(_CAST_THREADS, k // _RAYS_PER_THREAD)
+        if n < 2:
+            return self._scene.run(o, d, output=1, **({} if limit is None else {"dists": limit}))
+        bounds = np.linspace(0, k, n + 1).astype(int)
+        chunks = [slice(a, b) for a, b in zip(bounds[:-1], bounds[1:])]
+        parts = list(_cast_pool().map(
+            lambda c: self._scene.run(o[c], d[c], output=1, **({} if limit is None else {"dists": limit[c]})),
+            chunks))
+        return {key: np.concatenate([p[key] for p in parts]) for key in ("primID", "tfar", "Ng")}
 
     def cast_pair(self, points: np.ndarray, normals: np.ndarray, query_range: float):
         """First hit along +n and -n of each point, within query_range.
