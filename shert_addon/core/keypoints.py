@@ -242,18 +242,19 @@ def landmarks_from_detections(views: list[View], detections: list[np.ndarray | N
         forward = (nose - mid) * [1.0, 1.0, 0.0]
         body_left = np.cross([0.0, 0.0, 1.0], forward)  # a person facing f has their left at up x f
         if (out.points["shoulder.L"] - out.points["shoulder.R"]) @ body_left < 0:  # mirrored: swap all
-            for name in MP_JOINTS:
-                for key in ("points", "confidence"):
-                    d = getattr(out, key)
-                    d[name + ".L"], d[name + ".R"] = d.get(name + ".R"), d.get(name + ".L")
-            out.points = {k: v for k, v in out.points.items() if v is not None}
-            out.confidence = {k: v for k, v in out.confidence.items() if v is not None}
+            out.points, out.confidence = _swap_sides(out.points), _swap_sides(out.confidence)
             out.notes.append("keypoints: left / right taken from the facing (nose in front of the shoulders)")
         out.points["nose"], out.confidence["nose"] = nose, float(inl.sum() / seen)
     else:
         out.notes.append("keypoints: facing not seen (no nose): left / right as the detector said")
     out.notes.append(f"keypoints: {len(out.points)} landmarks from a person found in {seen} of {len(views)} views")
     return out
+
+
+def _swap_sides(d: dict) -> dict:
+    """``d`` with the ".L" and ".R" joints exchanged."""
+    other = {".L": ".R", ".R": ".L"}
+    return {k[:-2] + other[k[-2:]] if k[-2:] in other else k: v for k, v in d.items()}
 
 
 def find_landmarks(vertices: np.ndarray, faces: np.ndarray, detector: str = "auto", n_views: int = 8,

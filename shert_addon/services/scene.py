@@ -20,7 +20,7 @@ from ..core.scan import ScanData
 from ..core.scan_checks import ScanError, check_mesh
 from ..core.subdivision import subdivide
 from . import bodies
-from .fitting import fit_scan_arrays, landmarks_record
+from .fitting import landmarks_record
 from .registration import Registered, register_scan
 from .texturing import apply_texture, scan_arrays_of
 
@@ -249,17 +249,6 @@ def place_fitted_body(fit, rig=None, kind: str = "anny", smplx_path: str = "", g
             remove_objects([*rig.children, rig])
         raise
     return rig
-
-
-def fit_objects(scan_obj, rig=None, kind: str = "anny", smplx_path: str = "", gender: str = "neutral",
-                facing: str = "auto", landmarks: dict | None = None, progress=None, collection=None):
-    """Fit a body to ``scan_obj`` (world space): reuse the body armature ``rig`` or add one.
-    Returns (rig, FitResult)."""
-    data = fit_scan_arrays_of(scan_obj)
-    body = bodies.body_of_rig(rig) if rig is not None else bodies.get_body(kind, smplx_path, gender)
-    fit = fit_scan_arrays(data["vertices"], data["faces"], body, facing=facing, landmarks=landmarks,
-                          progress=progress or (lambda f, m: None))
-    return place_fitted_body(fit, rig, body.name, smplx_path, gender, collection), fit
 
 
 def fit_scan_arrays_of(scan_obj) -> dict:

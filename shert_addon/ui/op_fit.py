@@ -50,9 +50,9 @@ class SHERT_OT_fit_body(WorkerOperator, bpy.types.Operator):
         rig = scene.place_fitted_body(fit, self._rig, self._kind, self._folder, self._gender, context.collection)
         select_only(context, rig)
         self._scan.select_set(True)  # scan + active body: ready for Register
-        self._warn = bool(fit.warnings)
-        return (f"Fitted {rig.name} to {self._scan.name}: score {fit.score:.2f}"
-                + (f" ({'; '.join(fit.warnings)})" if fit.warnings else "") + " - now Register")
+        message = (f"Fitted {rig.name} to {self._scan.name}: score {fit.score:.2f}"
+                   + (f" ({'; '.join(fit.warnings)})" if fit.warnings else "") + " - now Register")
+        return ("WARNING", message) if fit.warnings else message
 
 
 CLASSES = (SHERT_OT_fit_body,)

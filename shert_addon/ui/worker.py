@@ -4,7 +4,8 @@ In background mode (no events, no timers) it runs synchronously.
 
 An operator mixes in ``WorkerOperator`` and defines ``prepare(context)`` (main thread:
 read the scene; return a job ``work(progress) -> payload`` or None after reporting) and
-``finish(context, payload)`` (main thread: build objects; return the INFO message).
+``finish(context, payload)`` (main thread: build objects; return the INFO message, or
+("WARNING", message)).
 Errors are reported in one line; whatever a failed ``finish`` created is removed.
 """
 from __future__ import annotations
@@ -113,6 +114,6 @@ class WorkerOperator:
         except Exception as exc:  # noqa: BLE001
             remove_new_objects(before)
             return report_error(self, exc, self.work_title)
-        level = {"WARNING"} if getattr(self, "_warn", False) else {"INFO"}
-        self.report(level, message)
+        level, message = message if isinstance(message, tuple) else ("INFO", message)
+        self.report({level}, message)
         return {"FINISHED"}
