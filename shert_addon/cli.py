@@ -81,6 +81,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="fitting: detect body keypoints on renders of the scan (auto: when mediapipe is installed)")
     r.add_argument("--garment", choices=("template", "follow"), default="template",
                    help="a detected skirt or dress: legs from the body model under it (template) or follow it")
+    r.add_argument("--refit", type=number(0, 5, integer=True),
+                   help="fit <-> SNS rounds: refit the body to the SNS pairs and sample again (default 2 when "
+                        "the body is fitted here, 0 with --body-params / --econ)")
     r.add_argument("--report", help="write a JSON report here ('-': only the JSON printed on stdout)")
     r.add_argument("--units", choices=("auto", "m", "cm", "mm"), default="auto")
     r.add_argument("--up", choices=("auto", "Y", "Z"), default="auto")
@@ -225,7 +228,7 @@ def _dispatch(args) -> dict:
                                        _settings(args), args.units, args.up, args.overwrite, fit_mode=args.fit,
                                        facing=args.facing, landmarks=args.landmarks, keypoints=args.keypoints,
                                        sdf=args.sdf, sdf_mesh=args.sdf_mesh is not None, sdf_voxel=args.sdf_voxel,
-                                       econ=args.econ, econ_name=args.econ_name)
+                                       econ=args.econ, econ_name=args.econ_name, refit=args.refit)
         return files.fit_file(args.scan, args.out, args.body, args.smplx_model, args.units, args.up,
                               args.facing, args.landmarks, args.overwrite, keypoints=args.keypoints)
     if args.command == "animate":

@@ -38,6 +38,7 @@ class RegistrationSettings:
     completion: CompletionSettings = field(default_factory=CompletionSettings)
     max_hole_fraction: float = 0.6
     garment: str = "template"  # a detected skirt: "template" legs under it, or "follow" it (core/garments.py)
+    refit_rounds: int = 0  # fit <-> SNS alternation rounds (services.registration.alternate; needs torch)
 
 
 @dataclass
@@ -63,6 +64,7 @@ class RegistrationResult:
     timings: dict[str, float]
     sns_timings: dict[str, float] = field(default_factory=dict)
     garment: str | None = None  # set by the caller when a detected garment hid template parts
+    refit: list[dict] = field(default_factory=list)  # fit <-> SNS rounds run after this SNS (services.registration)
 
     @property
     def faces(self) -> np.ndarray:

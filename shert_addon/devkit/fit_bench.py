@@ -61,7 +61,7 @@ def to_raw(points: np.ndarray, tf: dict) -> np.ndarray:
 
 
 def run_subject(body: BodyModel, seed: int, scan_triangles: int = 100_000, pose_scale: float = 1.0,
-                family: str = "tight", register: bool = False) -> dict:
+                family: str = "tight", register: bool = False, refit: int = 2) -> dict:
     """Make, transform and fit (and with ``register``, register) one subject; returns its row."""
     from ..core.fitting import FitError, fit_body
     from ..core.fitting.priors import joint_indices
@@ -101,14 +101,19 @@ def run_subject(body: BodyModel, seed: int, scan_triangles: int = 100_000, pose_
                flagged=any(("poor" in w or "ambiguous" in w or "far from" in w) for w in res.warnings),
                timings={k: round(v, 2) for k, v in res.timings.items()})
     if register:
-        row.update(register_figures(body, scan_n, subject.scan.faces, res.params))
+        row.update(register_figures(body, scan_n, subject.scan.faces, res.params, refit, res.frame.apply(gt_j)))
         row["fit_register_s"] = row["seconds"] + row["register_s"]
     return row
 
 
-def register_figures(body: BodyModel, scan_vertices: np.ndarray, scan_faces: np.ndarray, params) -> dict:
-    """Register a scan (metres, Z up) on fitted ``params``: scan -> result distance (cm, the
-    figure real captures are judged by), distortion, hole fraction, seconds (no texture)."""
+def register_figures(body: BodyModel, scan_vertices: np.ndarray, scan_faces: np.ndarray, params,
+                     refit: int = 2, true_joints: np.ndarray | None = None) -> dict:
+    """Register a scan (metres, Z up) on fitted ``params`` with ``refit`` fit <-> SNS rounds:
+    scan -> result distance (cm, the figure real captures are judged by), distortion, hole
+    fraction, seconds (no texture); with ``true_joints`` (K, 3) (same frame, the bench's
+    joints) the mean joint error after the rounds (cm)."""
+    from ..core.fitting.priors import joint_indices
+    from ..core.pipeline import RegistrationSettings
     from ..core.metrics import distortion_fraction
     from ..core.scan import ScanData
     from ..services.bodies import get_subtemplate
@@ -117,11 +122,16 @@ def register_figures(body: BodyModel, scan_vertices: np.ndarray, scan_faces: np.
     st = get_subtemplate(body)
     t = time.perf_counter()
     try:
-        r = register_scan(ScanData(scan_vertices, scan_faces), st, params, texture_resolution=None).result
+        r = register_scan(ScanData(scan_vertices, scan_faces), st, params, RegistrationSettings(refit_rounds=refit),
+                          texture_resolution=None).result
     except ValueError as exc:
         return {"register_error": str(exc), "register_s": time.perf_counter() - t}
     seconds = time.perf_counter() - t
-    return {"register_s": seconds, "hole_fraction": float(r.hole_fraction),
+    out = {}
+    if true_joints is not None:
+        joints = body.pose(r.params.shape, r.params.pose).joints[joint_indices(body)]
+        out["joint_after_refit_cm"] = float(np.linalg.norm(joints - true_joints, axis=1).mean() * 100.0)
+    return {**out, "register_s": seconds, "hole_fraction": float(r.hole_fraction), "refit_rounds": len(r.refit),
             "scan_to_result_cm": p2s_cm(scan_vertices, scan_faces, r.posed_vertices, st.faces, n_points=20_000),
             "distortion": distortion_fraction(r.template_posed, r.posed_vertices, st.faces, st.face_edges)}
 
@@ -142,6 +152,9 @@ def summarise(rows: list[dict]) -> dict:
                    false_flags=sum(r["flagged"] for r in ok if r["joint_mean_cm"] <= WORST_TARGET_CM))
     reg = [r for r in ok if "scan_to_result_cm" in r]
     if reg:
+        if "joint_after_refit_cm" in reg[0]:
+            after = np.array([r["joint_after_refit_cm"] for r in reg])
+            out.update(joint_after_refit_median_cm=float(np.median(after)), joint_after_refit_worst_cm=float(after.max()))
         out.update(scan_to_result_median_cm=float(np.median([r["scan_to_result_cm"] for r in reg])),
                    scan_to_result_worst_cm=float(max(r["scan_to_result_cm"] for r in reg)),
                    distortion_median=float(np.median([r["distortion"] for r in reg])),
@@ -155,14 +168,14 @@ def summarise(rows: list[dict]) -> dict:
 def print_table(name: str, rows: list[dict], summary: dict) -> None:
     print(f"\n== {name} ==")
     print(f"{'seed':>6} {'unit':>4} {'Yup':>3} {'joint':>6} {'jmax':>6} {'p2s':>5} {'score':>5} {'sec':>5} "
-          f"{'s2r':>5} {'dist%':>5} {'tags':<24} warnings")
+          f"{'s2r':>5} {'dist%':>5} {'j-ref':>5} {'tags':<24} warnings")
     for r in rows:
         tags = ",".join(r.get("tags", []))
         if "error" in r:
             print(f"{r['seed']:>6} {r['unit']:>4} {int(r['y_up']):>3}  REFUSED ({tags}): {r['error']}")
             continue
-        reg = (f"{r['scan_to_result_cm']:5.2f} {100 * r['distortion']:5.2f}" if "scan_to_result_cm" in r
-               else f"{'-':>5} {'-':>5}")
+        reg = (f"{r['scan_to_result_cm']:5.2f} {100 * r['distortion']:5.2f} {r.get('joint_after_refit_cm', 0):5.2f}"
+               if "scan_to_result_cm" in r else f"{'-':>5} {'-':>5} {'-':>5}")
         print(f"{r['seed']:>6} {r['unit']:>4} {int(r['y_up']):>3} {r['joint_mean_cm']:6.2f} {r['joint_max_cm']:6.2f} "
               f"{r['p2s_cm']:5.2f} {r['score']:5.2f} {r['seconds']:5.1f} {reg} {tags:<24} {'; '.join(r['warnings'])}")
     print("summary:", json.dumps({k: (round(v, 3) if isinstance(v, float) else v) for k, v in summary.items()}))
@@ -178,6 +191,7 @@ def main(argv=None) -> dict:
     ap.add_argument("--json", type=str, default=None)
     ap.add_argument("--family", choices=("tight", "realistic"), default="tight")
     ap.add_argument("--register", action="store_true", help="also register each fitted scan")
+    ap.add_argument("--refit", type=int, default=2, help="fit <-> SNS rounds in the registration (default 2)")
     args = ap.parse_args(argv)
     import torch
 
@@ -188,7 +202,8 @@ def main(argv=None) -> dict:
     anny = load_body_model("anny")
     rows = []
     for i in range(args.n):
-        rows.append(run_subject(anny, args.seed + i, args.scan_triangles, args.pose_scale, args.family, args.register))
+        rows.append(run_subject(anny, args.seed + i, args.scan_triangles, args.pose_scale, args.family, args.register,
+                                args.refit))
         print_table(f"anny ({args.family}), so far", rows[-1:], {})
     report["anny"] = {"family": args.family, "rows": rows, "summary": summarise(rows)}
     print_table(f"anny ({args.family})", rows, report["anny"]["summary"])

@@ -4,6 +4,7 @@ the registration itself runs on arrays (``registration.register_scan``) and only
 result is turned into Blender objects."""
 from __future__ import annotations
 
+import copy
 import json
 import os
 import tempfile
@@ -26,6 +27,7 @@ from .fitting import fit_scan_arrays, landmarks_record
 from .registration import build_report, fit_report, register_scan
 
 OUTPUT_SUFFIXES = (".blend", ".glb", ".gltf", ".obj", ".fbx")
+REFIT_ROUNDS = 2  # fit <-> SNS rounds after an automatic fit (docs/benchmarks.md: the realistic family)
 
 
 def read_scan_file(path: Path | str) -> dict:
@@ -171,14 +173,16 @@ def register_file(scan_path: str | Path | None, out_path: str | Path, body_kind:
                   units: str = "auto", up: str = "auto", overwrite: bool = False, progress=console_progress,
                   texture_resolution: int = 1024, fit_mode: str = "auto", facing: str = "auto",
                   landmarks=None, keypoints: str = "auto", sdf=None, sdf_mesh: bool = False,
-                  sdf_voxel: float = inputs.DEFAULT_SDF_VOXEL, econ=None, econ_name: str | None = None) -> dict:
+                  sdf_voxel: float = inputs.DEFAULT_SDF_VOXEL, econ=None, econ_name: str | None = None,
+                  refit: int | None = None) -> dict:
     """Register one scan file and write OUT (.blend/.glb/.obj/.fbx), ``OUT_params.json``
     (and ``OUT_landmarks.json`` with the keypoint detector) when the body was fitted, and
     optionally a report.
 
     The target SNS casts onto is the scan mesh; with ``sdf`` an SDF grid file instead (metres,
     Z up; ``scan_path`` may then be None), with ``sdf_mesh`` the scan turned into an SDF grid
-    of ``sdf_voxel`` metres. ``econ``: an ECON / ICON output folder (its mesh and SMPL-X
+    of ``sdf_voxel`` metres. ``refit``: fit <-> SNS rounds (None: ``REFIT_ROUNDS`` when the body
+    is fitted here, else 0: given parameters are kept as they are). ``econ``: an ECON / ICON output folder (its mesh and SMPL-X
     parameters, no fitting; ``core.econ``). Every input and output is checked first (nothing
     is written when any is wrong); then arrays (read, fit, register, texture), then Blender
     objects for the result only (the body armature and the result mesh; no scan object);
@@ -234,7 +238,10 @@ def register_file(scan_path: str | Path | None, out_path: str | Path, body_kind:
     if grid is not None or sdf_mesh:
         progress(0.03, "target: the SDF grid" if grid is not None else f"target: the scan as an SDF ({sdf_voxel} m voxels)")
         target = inputs.implicit_target(grid, scan.vertices, scan.faces, sdf_voxel)
+    settings = copy.deepcopy(settings or RegistrationSettings())
+    settings.refit_rounds = (REFIT_ROUNDS if fitting else 0) if refit is None else int(refit)
     registered = register_scan(scan, st, params, settings, texture_resolution, progress, target=target)
+    params = registered.result.params  # refined by the fit <-> SNS rounds
     reset_scene()
     rig = scene.posed_body_rig(body_kind, str(smplx_model or ""), params)
     texture = scene.TextureOptions(texture_resolution, pack=out_path.suffix.lower() != ".obj",

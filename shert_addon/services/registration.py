@@ -59,17 +59,26 @@ def register_scan(scan: ScanData, subtemplate: SubTemplate, params: BodyParams,
     t = time.perf_counter()
     target = scan.target if target is None else target
     bvh_s = time.perf_counter() - t
-    exclude, garment = None, None
-    if settings.garment == "template" and on_scan_mesh:  # (an SDF target has no garment faces to leave out)
-        exclude, garment_faces = legs_under_garment(scan, subtemplate, params)
-        if exclude is not None:
-            garment = "skirt"
-            if progress:
-                progress(0.15, "a skirt or dress: the legs under it come from the body model")
-            target = MeshTarget(scan.vertices, scan.faces[~garment_faces], oriented=scan.oriented)  # without it
-    result = Registrar(subtemplate, settings, completer).register(target, params, progress, exclude)
+    band = detect_skirt(scan.vertices, scan.faces) if settings.garment == "template" and on_scan_mesh else None
+    registrar = Registrar(subtemplate, settings, completer)
+    without_garment: list[MeshTarget] = []  # the scan without the garment's faces, built once when needed
+
+    def sample(p: BodyParams) -> RegistrationResult:
+        exclude = None if band is None else legs_under(band, subtemplate, p)
+        if exclude is None:
+            return registrar.register(target, p, progress)
+        if not without_garment:
+            on_garment = band.contains(scan.vertices[scan.faces].mean(axis=1), margin_cells=2)
+            without_garment.append(MeshTarget(scan.vertices, scan.faces[~on_garment], oriented=scan.oriented))
+        r = registrar.register(without_garment[0], p, progress, exclude)
+        r.garment = "skirt"
+        return r
+
+    result = sample(params)
+    if result.garment and progress:
+        progress(0.15, "a skirt or dress: the legs under it come from the body model")
+    result = alternate(result, sample, settings.refit_rounds, progress)
     result.timings["bvh_build_s"] = bvh_s
-    result.garment = garment
     texture, source = None, scan.colour_source()
     if texture_resolution:
         if progress:
@@ -82,22 +91,63 @@ def register_scan(scan: ScanData, subtemplate: SubTemplate, params: BodyParams,
     return Registered(result, texture, source)
 
 
-def legs_under_garment(scan: ScanData, subtemplate: SubTemplate, params: BodyParams
-                       ) -> tuple[np.ndarray | None, np.ndarray | None]:
-    """What a detected skirt or dress hides: (N,) bool sub-template vertices inside its
-    outline (legs and hips; arms and hands beside it stay sampled) and (T,) bool scan faces
-    on the garment, or (None, None) without one."""
-    band = detect_skirt(scan.vertices, scan.faces)
-    if band is None:
-        return None, None
+def legs_under(band, subtemplate: SubTemplate, params: BodyParams) -> np.ndarray | None:
+    """(N,) bool: the sub-template vertices a detected skirt or dress (``garments.SkirtBand``)
+    hides, legs and hips inside its outline (arms and hands beside it stay sampled), or None."""
     st = subtemplate
     posed = st.pose(params.shape, params.pose).vertices
     limbs, names = vertex_limbs(st.body.bone_names, st.skin_indices, st.skin_weights)
     arms = limb_mask(limbs, names, ("arm", "hand"))
     hidden = ~arms & band.contains(posed, margin_cells=4)
-    if not hidden.any():
-        return None, None
-    return hidden, band.contains(scan.vertices[scan.faces].mean(axis=1), margin_cells=2)
+    return hidden if hidden.any() else None
+
+
+def alternate(first: RegistrationResult, sample, rounds: int, progress: Progress | None = None
+              ) -> RegistrationResult:
+    """Fit <-> SNS alternation: refit the body to the SNS pairs of the latest result
+    (``fitting.refit``), ``sample`` again (params -> RegistrationResult), keep the new result
+    unless the covered surface shrinks (by > 0.5 % of the body surface); stop when it grows by
+    less than 0.3 %, or after ``rounds``. Needs torch (skipped, and said, without it). The
+    returned result's ``refit`` lists the rounds (pairs, mean pair distance before the
+    refit in cm, hole fraction after, kept) and its timings hold every round's."""
+    history: list[dict] = []
+    if rounds <= 0:
+        return first
+    try:
+        from ..core.fitting import torch_body
+        from ..core.fitting.refit import refit_to_pairs
+    except ImportError as exc:
+        if progress:
+            progress(0.5, f"refit skipped: it needs PyTorch ({exc})")
+        first.refit = [{"skipped": "needs PyTorch"}]
+        return first
+    best = first
+    for k in range(rounds):
+        t = time.perf_counter()
+        st = best.subtemplate
+        n0 = st.body.n_vertices
+        pairs = np.flatnonzero(~best.completed_mask[:n0])
+        normals = st.normals(best.template_posed)[:n0]
+        if progress:
+            progress(0.5, f"refit {k + 1}: the body to {len(pairs)} SNS pairs")
+        params, info = refit_to_pairs(torch_body(st.body), best.params, pairs, best.posed_vertices[pairs],
+                                      normals[pairs])
+        refit_s = time.perf_counter() - t
+        candidate = sample(params)
+        gain = best.hole_fraction - candidate.hole_fraction
+        kept = gain > -0.005
+        history.append({"round": k + 1, "pairs": int(len(pairs)), "pair_cm": info["start_cm"],
+                        "hole_fraction": round(float(candidate.hole_fraction), 4), "kept": bool(kept),
+                        "refit_s": round(refit_s, 3), "sns_s": round(candidate.timings["total_s"], 3)})
+        timings = {**best.timings, f"round{k + 1}_refit_s": refit_s,
+                   **{f"round{k + 1}_{key}": v for key, v in candidate.timings.items()}}
+        if kept:
+            best = candidate
+        best.timings = timings
+        if not kept or gain < 0.003:
+            break
+    best.refit = history
+    return best
 
 
 def peak_rss_mb() -> float:
@@ -149,6 +199,8 @@ def build_report(result: RegistrationResult, scan_faces: int, reference: tuple[n
         report["scan_index_builds"] = index_builds_since(index_builds_before)
     if frame is not None:
         report["scan_frame"] = {"units": frame.units, "up": frame.up, "notes": frame.notes}
+    if result.refit:
+        report["refit"] = result.refit
     if result.garment:
         report["garment"] = {"detected": result.garment, "legs": "body model under the garment (holes completed)"}
     if repairs is not None:

@@ -150,11 +150,17 @@ def make_result_object(registered: Registered, rig, name: str, collection=None,
                        texture: TextureOptions | None = None, settings: RegistrationSettings | None = None):
     """The registered mesh ``<name>_shert`` bound to ``rig`` (posed as the scan), with its
     texture material (``registered.texture``: packed or saved per ``texture``) and custom
-    properties. Returns the object; on failure nothing new is left."""
+    properties. When the fit <-> SNS rounds refined the body (``result.refit``), ``rig`` takes
+    the refined shape and pose first. Returns the object; on failure nothing new is left and
+    the rig is as it was."""
     result, params = registered.result, registered.result.params
     t = time.perf_counter()
-    _, obj = build_result_objects(result, name, collection or rig.users_collection[0], rig=rig)
+    before = rig_params(rig) if any(r.get("kept") for r in result.refit) else None
+    obj = None
     try:
+        if before is not None:
+            apply_params(rig, params)
+        _, obj = build_result_objects(result, name, collection or rig.users_collection[0], rig=rig)
         obj[RESULT_KEY] = True
         obj["shert_settings"] = _settings_record(settings or RegistrationSettings())
         obj["shert_params"] = {"rotations": params.pose.rotations.ravel().tolist(),
@@ -164,7 +170,10 @@ def make_result_object(registered: Registered, rig, name: str, collection=None,
             apply_texture(obj, registered.texture, registered.texture_source, texture.pack, texture.directory)
         result.timings["blender_objects_s"] = time.perf_counter() - t
     except Exception:
-        remove_objects([obj])
+        if obj is not None:
+            remove_objects([obj])
+        if before is not None:
+            apply_params(rig, before)
         raise
     return obj
 

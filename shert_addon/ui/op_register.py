@@ -58,12 +58,14 @@ class SHERT_OT_register_scan(WorkerOperator, bpy.types.Operator):
     def finish(self, context, registered) -> str:
         from ..services import scene
 
+        result = registered.result
+        refined = any(r.get("kept") for r in result.refit)  # the armature takes the refined pose (make_result_object)
         obj = scene.make_result_object(registered, self._rig, self._scan_name, context.collection, self._texture,
                                        self._settings)
         select_only(context, obj)
-        result = registered.result
+        note = "; body pose refined by the refit" if refined else ""
         return (f"Registered {self._scan_name} -> {obj.name} in {time.perf_counter() - self._start:.1f} s "
-                f"(holes {100 * result.hole_fraction:.1f}% completed)")
+                f"(holes {100 * result.hole_fraction:.1f}% completed{note})")
 
 
 CLASSES = (SHERT_OT_register_scan,)

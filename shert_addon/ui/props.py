@@ -57,6 +57,15 @@ class SHERT_PG_settings(bpy.types.PropertyGroup):
     replace_face: BoolProperty(name="Face", default="face" in _DEFAULT_COMPLETION.replace)
     replace_hands: BoolProperty(name="Hands", default="hands" in _DEFAULT_COMPLETION.replace)
     replace_feet: BoolProperty(name="Feet", default="feet" in _DEFAULT_COMPLETION.replace)
+    garment: EnumProperty(name="Skirt / dress", items=[
+        ("template", "Legs from the body", "A detected skirt or dress is left out: the legs under it come from the "
+         "body model (animatable legs; the garment is not in the result)"),
+        ("follow", "Follow the garment", "Sample the skirt or dress like any surface (the legs take its shape)")],
+        default="template")
+    refit_rounds: IntProperty(name="Refit rounds", description="Fit <-> SNS alternation: after sampling, refit the "
+                              "body's pose and shape to the sampled surface and sample again (needs PyTorch). The "
+                              "body armature takes the refined pose and shape (Ctrl+Z undoes); 0 keeps it exactly "
+                              "as posed", default=2, min=0, max=5)
     texture_resolution: EnumProperty(name="Texture", items=[("512", "512", ""), ("1024", "1024", ""),
                                                             ("2048", "2048", "")], default="1024")
     pack_texture: BoolProperty(name="Pack texture", description="Pack the texture into the .blend (else save "
@@ -67,6 +76,7 @@ class SHERT_PG_settings(bpy.types.PropertyGroup):
         s = RegistrationSettings()
         s.sns.query_range_rel = self.query_range
         s.sns.t_angle, s.sns.t_area, s.sns.t_edge, s.sns.t_connect = self.t_angle, self.t_area, self.t_edge, self.t_connect
+        s.garment, s.refit_rounds = self.garment, int(self.refit_rounds)
         s.completion.method = self.completion
         s.completion.dilate_rings = self.dilate
         s.completion.replace = tuple(p for p, on in (("face", self.replace_face), ("hands", self.replace_hands),

@@ -1,0 +1,101 @@
+"""Fit <-> SNS alternation: the refit to SNS pairs, the rounds in register_scan, the rig update."""
+import sys
+
+import numpy as np
+import pytest
+
+from shert_addon.core.fitting import torch_body
+from shert_addon.core.fitting.priors import joint_indices
+from shert_addon.core.fitting.refit import refit_to_pairs
+from shert_addon.core.params import BodyParams, Pose
+from shert_addon.core.pipeline import RegistrationSettings
+from shert_addon.core.scan import ScanData
+from shert_addon.devkit.subjects import make_subject, random_params
+from shert_addon.services.registration import build_report, register_scan
+
+
+def _perturbed(body, params: BodyParams) -> BodyParams:
+    """The left arm swung off, the body shifted 3 cm sideways: a fit off by a few cm."""
+    rot = params.pose.rotations.copy()
+    rot[body.bone_index("upperarm01.L")] += [0.0, 0.0, 0.25]
+    rot[body.bone_index("lowerarm01.L")] += [0.2, 0.0, 0.0]
+    return BodyParams(params.body_model, params.shape.copy(), Pose(rot, params.pose.translation + [0.03, 0.0, 0.0]))
+
+
+def _joint_error_cm(body, a: BodyParams, b: BodyParams) -> float:
+    ji = joint_indices(body)
+    ja, jb = body.pose(a.shape, a.pose).joints[ji], body.pose(b.shape, b.pose).joints[ji]
+    return float(np.linalg.norm(ja - jb, axis=1).mean() * 100.0)
+
+
+def test_refit_pulls_a_misfitted_body_to_clothed_pairs(anny_body):
+    """Pairs 1.5 cm outside the true body (clothing): the refit corrects pose and position
+    without inflating the body onto the clothes (the per-bone offsets take the clothing)."""
+    body = anny_body
+    truth = random_params(body, 11)
+    posed = body.pose(truth.shape, truth.pose)
+    from shert_addon.core.mesh_ops import vertex_normals
+
+    normals = vertex_normals(posed.vertices, body.faces)
+    labels = np.array([body.part_labels[k] for k in body.vertex_part])
+    idx = np.flatnonzero(~np.char.startswith(labels.astype(str), "hand"))[::2]
+    points = posed.vertices[idx] + 0.015 * normals[idx]
+    start = _perturbed(body, truth)
+    refined, info = refit_to_pairs(torch_body(body), start, idx, points, normals[idx])
+    before, after = _joint_error_cm(body, start, truth), _joint_error_cm(body, refined, truth)
+    assert after < 0.4 * before, (before, after)
+    assert abs(body.height(refined.shape) - body.height(truth.shape)) < 0.01
+    assert info["start_cm"] > 1.5
+
+
+@pytest.fixture(scope="module")
+def misfit(anny_body):
+    subject = make_subject(anny_body, seed=5, scan_triangles=60_000)
+    return subject, _perturbed(anny_body, subject.params)
+
+
+def test_rounds_grow_the_covered_surface_and_are_reported(anny_body, anny_subtemplate, misfit):
+    subject, start = misfit
+    scan = ScanData(subject.scan.vertices, subject.scan.faces)
+    plain = register_scan(scan, anny_subtemplate, start, RegistrationSettings(), texture_resolution=None).result
+    assert plain.refit == [] and plain.params is start
+    alt = register_scan(scan, anny_subtemplate, start, RegistrationSettings(refit_rounds=2),
+                        texture_resolution=None).result
+    kept = [r for r in alt.refit if r["kept"]]
+    assert kept and 1 <= len(alt.refit) <= 2
+    assert alt.hole_fraction < plain.hole_fraction - 0.01
+    assert _joint_error_cm(anny_body, alt.params, subject.params) < 0.6 * _joint_error_cm(anny_body, start,
+                                                                                          subject.params)
+    assert "round1_refit_s" in alt.timings and "sns_s" in alt.timings
+    report = build_report(alt, len(scan.faces), (scan.vertices, scan.faces), "scan", n_points=5000)
+    assert report["refit"] == alt.refit
+
+
+def test_rounds_without_torch_are_skipped_and_said(anny_subtemplate, misfit, monkeypatch):
+    subject, start = misfit
+    monkeypatch.setitem(sys.modules, "shert_addon.core.fitting.refit", None)  # import fails as without torch
+    notes = []
+    r = register_scan(ScanData(subject.scan.vertices, subject.scan.faces), anny_subtemplate, start,
+                      RegistrationSettings(refit_rounds=2), texture_resolution=None,
+                      progress=lambda f, m: notes.append(m)).result
+    assert r.refit == [{"skipped": "needs PyTorch"}] and r.params is start
+    assert any("refit skipped" in m for m in notes)
+
+
+def test_blender_rig_takes_the_refined_pose(addon, anny_body, misfit):
+    """Register in Blender with refit rounds: the armature is re-posed to the refined
+    parameters, so the result (bound to it) sits on the scan."""
+    from shert_addon.blender import mesh as bmesh
+    from shert_addon.services import scene
+
+    subject, start = misfit
+    rig = scene.posed_body_rig("anny", "", start)
+    scan_obj = bmesh.new_mesh_object("scan", subject.scan.vertices, subject.scan.faces)
+    obj, result = scene.register_objects(scan_obj, rig, RegistrationSettings(refit_rounds=1),
+                                         texture=scene.TextureOptions(enabled=False))
+    assert any(r["kept"] for r in result.refit)
+    now = scene.rig_params(rig)
+    np.testing.assert_allclose(now.pose.rotations, result.params.pose.rotations, atol=1e-5)
+    np.testing.assert_allclose(now.shape, result.params.shape, atol=1e-6)
+    deformed = bmesh.mesh_arrays(obj, evaluated=True)["vertices"]  # posed by the armature (rig at the origin)
+    assert np.abs(deformed - result.posed_vertices).max() < 1e-3
