@@ -17,6 +17,7 @@ def _joints():
         pts[left] = [x, 0.02, z]
         pts[right] = [-x, -0.01, z]
     pts[kp.MP_NOSE] = [0.0, -0.1, 1.65]
+    pts[kp.MP_FACE["ear"][0]], pts[kp.MP_FACE["ear"][1]] = [0.075, 0.0, 1.66], [-0.075, 0.0, 1.66]
     return pts
 
 
@@ -26,7 +27,7 @@ def _detections(views, pts, swap_views=(), mirror=False, hide=()):
         px = view.project(pts)
         det = np.concatenate([px, np.ones((33, 1))], 1)
         if (k in swap_views) != mirror:  # the detector mixed up left and right in this view
-            for left, right in kp.MP_JOINTS.values():
+            for left, right in (*kp.MP_JOINTS.values(), *kp.MP_FACE.values()):
                 det[[left, right]] = det[[right, left]]
         for j in hide:
             det[j, 2] = 0.1
@@ -52,8 +53,8 @@ def test_triangulation_recovers_known_joints_with_swapped_views(views):
     pts = _joints()
     # back views (3, 4, 5) labelled as if seen from the front: left and right swapped there
     lm = kp.landmarks_from_detections(views, _detections(views, pts, swap_views=(3, 4, 5)))
-    assert lm.method == "mediapipe" and len(lm.points) == 13
-    for name, (left, right) in kp.MP_JOINTS.items():
+    assert lm.method == "mediapipe" and len(lm.points) == 15  # 12 joints, the nose and the ears
+    for name, (left, right) in {**kp.MP_JOINTS, **kp.MP_FACE}.items():
         assert np.linalg.norm(lm.points[name + ".L"] - pts[left]) < 1e-6
         assert np.linalg.norm(lm.points[name + ".R"] - pts[right]) < 1e-6
         assert lm.confidence[name + ".L"] > 0.9

@@ -20,6 +20,7 @@ from .targets import MeshTarget
 MP_JOINTS = {"shoulder": (11, 12), "elbow": (13, 14), "wrist": (15, 16), "hip": (23, 24), "knee": (25, 26),
              "ankle": (27, 28)}
 MP_NOSE = 0
+MP_FACE = {"ear": (7, 8)}  # with the nose, they give the head's orientation (core/fitting: face_vertices)
 INSTALL_HINT = ("pip install --no-deps mediapipe==0.10.14 absl-py==2.5.1 attrs flatbuffers "
                 "'protobuf>=4.25.3,<5' opencv-python-headless==4.11.0.86 matplotlib==3.9.2 (see the README)")
 
@@ -228,7 +229,7 @@ def landmarks_from_detections(views: list[View], detections: list[np.ndarray | N
         out.notes.append(f"keypoints: a person was found in {seen} of {len(views)} views: not used")
         return out
     swap = dict(enumerate(resolve_sides(views, detections, min_visibility)))
-    for name, (left, right) in MP_JOINTS.items():
+    for name, (left, right) in {**MP_JOINTS, **MP_FACE}.items():
         for side, joint in ((".L", left), (".R", right)):
             px, w = _observations(views, detections, swap, joint, left, right, min_visibility)
             point, inliers, rms = triangulate(views, px, w)

@@ -93,6 +93,8 @@ def run_subject(body: BodyModel, seed: int, scan_triangles: int = 100_000, pose_
     scan_n = res.frame.apply(raw)
     from ..core.fitting.priors import joint_bones
 
+    true_v = to_raw(body.pose(params.shape, params.pose).vertices, tf)
+    row["head_angle_deg"] = head_angle_deg(body, res.frame.apply(true_v), fit.vertices)
     row.update(joint_mean_cm=float(err.mean()), joint_max_cm=float(err.max()),
                joint_worst=list(joint_bones(body))[int(np.argmax(err))],
                p2s_cm=p2s_cm(scan_n, subject.scan.faces, fit.vertices, body.faces, n_points=20_000),
@@ -102,13 +104,32 @@ def run_subject(body: BodyModel, seed: int, scan_triangles: int = 100_000, pose_
                timings={k: round(v, 2) for k, v in res.timings.items()})
     if register:
         row.update(register_figures(body, scan_n, subject.scan.faces, res.params, refit, res.frame.apply(gt_j)))
-        row["fit_register_s"] = row["seconds"] + row["register_s"]
+        row["fit_register_s"] = row["seconds"] + row.get("register_s", 0.0)
     return row
+
+
+def head_angle_deg(body: BodyModel, true_vertices: np.ndarray, fitted_vertices: np.ndarray) -> float:
+    """Head orientation error (degrees) between two posed bodies (V, 3) in one frame: the
+    larger angle between their ear-to-ear axes and their ears-to-nose directions."""
+    from ..core.fitting.priors import face_vertices
+
+    f = face_vertices(body)
+    if len(f) < 3:
+        return float("nan")
+
+    def axes(v):
+        ears = v[f["ear.L"]] - v[f["ear.R"]]
+        fwd = v[f["nose"]] - 0.5 * (v[f["ear.L"]] + v[f["ear.R"]])
+        return [a / np.linalg.norm(a) for a in (ears, fwd)]
+
+    return float(max(np.degrees(np.arccos(np.clip(a @ b, -1, 1)))
+                     for a, b in zip(axes(true_vertices), axes(fitted_vertices))))
 
 
 def register_figures(body: BodyModel, scan_vertices: np.ndarray, scan_faces: np.ndarray, params,
                      refit: int = 2, true_joints: np.ndarray | None = None) -> dict:
-    """Register a scan (metres, Z up) on fitted ``params`` with ``refit`` fit <-> SNS rounds:
+    """Register a scan (metres, Z up) on fitted ``params`` without and with ``refit`` fit <-> SNS
+    rounds (the plain figures get the suffix ``_no_refit``):
     scan -> result distance (cm, the figure real captures are judged by), distortion, hole
     fraction, seconds (no texture); with ``true_joints`` (K, 3) (same frame, the bench's
     joints) the mean joint error after the rounds (cm)."""
@@ -120,20 +141,26 @@ def register_figures(body: BodyModel, scan_vertices: np.ndarray, scan_faces: np.
     from ..services.registration import register_scan
 
     st = get_subtemplate(body)
-    t = time.perf_counter()
-    try:
-        r = register_scan(ScanData(scan_vertices, scan_faces), st, params, RegistrationSettings(refit_rounds=refit),
-                          texture_resolution=None).result
-    except ValueError as exc:
-        return {"register_error": str(exc), "register_s": time.perf_counter() - t}
-    seconds = time.perf_counter() - t
+    scan = ScanData(scan_vertices, scan_faces)
     out = {}
-    if true_joints is not None:
-        joints = body.pose(r.params.shape, r.params.pose).joints[joint_indices(body)]
-        out["joint_after_refit_cm"] = float(np.linalg.norm(joints - true_joints, axis=1).mean() * 100.0)
-    return {**out, "register_s": seconds, "hole_fraction": float(r.hole_fraction), "refit_rounds": len(r.refit),
-            "scan_to_result_cm": p2s_cm(scan_vertices, scan_faces, r.posed_vertices, st.faces, n_points=20_000),
-            "distortion": distortion_fraction(r.template_posed, r.posed_vertices, st.faces, st.face_edges)}
+    for rounds in sorted({0, refit}):  # without the rounds first: the same fit, side by side
+        t = time.perf_counter()
+        try:
+            r = register_scan(scan, st, params, RegistrationSettings(refit_rounds=rounds), texture_resolution=None).result
+        except ValueError as exc:
+            return {"register_error": str(exc), "register_s": time.perf_counter() - t}
+        seconds = time.perf_counter() - t
+        tag = "" if rounds == refit else "_no_refit"
+        if true_joints is not None:
+            joints = body.pose(r.params.shape, r.params.pose).joints[joint_indices(body)]
+            out["joint_after_refit_cm" + tag] = float(np.linalg.norm(joints - true_joints, axis=1).mean() * 100.0)
+        out.update({"register_s" + tag: seconds, "hole_fraction" + tag: float(r.hole_fraction),
+                    "scan_to_result_cm" + tag: p2s_cm(scan_vertices, scan_faces, r.posed_vertices, st.faces,
+                                                      n_points=20_000),
+                    "distortion" + tag: distortion_fraction(r.template_posed, r.posed_vertices, st.faces,
+                                                            st.face_edges)})
+    out["refit_rounds"] = sum(bool(x.get("kept")) for x in r.refit)
+    return out
 
 
 def summarise(rows: list[dict]) -> dict:
@@ -145,6 +172,8 @@ def summarise(rows: list[dict]) -> dict:
         out.update(joint_median_cm=float(np.median(je)), joint_worst_cm=float(je.max()),
                    joint_max_single_cm=float(max(r["joint_max_cm"] for r in ok)),
                    p2s_median_cm=float(np.median([r["p2s_cm"] for r in ok])),
+                   head_angle_median_deg=float(np.nanmedian([r.get("head_angle_deg", np.nan) for r in ok])),
+                   head_angle_worst_deg=float(np.nanmax([r.get("head_angle_deg", np.nan) for r in ok])),
                    seconds_median=float(np.median([r["seconds"] for r in ok])),
                    seconds_max=float(max(r["seconds"] for r in ok)),
                    units_ok=sum(r["units_ok"] for r in ok), up_ok=sum(r["up_ok"] for r in ok),
@@ -155,6 +184,11 @@ def summarise(rows: list[dict]) -> dict:
         if "joint_after_refit_cm" in reg[0]:
             after = np.array([r["joint_after_refit_cm"] for r in reg])
             out.update(joint_after_refit_median_cm=float(np.median(after)), joint_after_refit_worst_cm=float(after.max()))
+        if "scan_to_result_cm_no_refit" in reg[0]:
+            out.update(scan_to_result_no_refit_median_cm=float(np.median([r["scan_to_result_cm_no_refit"] for r in reg])),
+                       distortion_no_refit_median=float(np.median([r["distortion_no_refit"] for r in reg])),
+                       hole_no_refit_median=float(np.median([r["hole_fraction_no_refit"] for r in reg])),
+                       hole_median=float(np.median([r["hole_fraction"] for r in reg])))
         out.update(scan_to_result_median_cm=float(np.median([r["scan_to_result_cm"] for r in reg])),
                    scan_to_result_worst_cm=float(max(r["scan_to_result_cm"] for r in reg)),
                    distortion_median=float(np.median([r["distortion"] for r in reg])),
@@ -168,7 +202,7 @@ def summarise(rows: list[dict]) -> dict:
 def print_table(name: str, rows: list[dict], summary: dict) -> None:
     print(f"\n== {name} ==")
     print(f"{'seed':>6} {'unit':>4} {'Yup':>3} {'joint':>6} {'jmax':>6} {'p2s':>5} {'score':>5} {'sec':>5} "
-          f"{'s2r':>5} {'dist%':>5} {'j-ref':>5} {'tags':<24} warnings")
+          f"{'s2r':>5} {'dist%':>5} {'j-ref':>5} {'head':>5} {'tags':<24} warnings")
     for r in rows:
         tags = ",".join(r.get("tags", []))
         if "error" in r:
@@ -177,7 +211,8 @@ def print_table(name: str, rows: list[dict], summary: dict) -> None:
         reg = (f"{r['scan_to_result_cm']:5.2f} {100 * r['distortion']:5.2f} {r.get('joint_after_refit_cm', 0):5.2f}"
                if "scan_to_result_cm" in r else f"{'-':>5} {'-':>5} {'-':>5}")
         print(f"{r['seed']:>6} {r['unit']:>4} {int(r['y_up']):>3} {r['joint_mean_cm']:6.2f} {r['joint_max_cm']:6.2f} "
-              f"{r['p2s_cm']:5.2f} {r['score']:5.2f} {r['seconds']:5.1f} {reg} {tags:<24} {'; '.join(r['warnings'])}")
+              f"{r['p2s_cm']:5.2f} {r['score']:5.2f} {r['seconds']:5.1f} {reg} {r.get('head_angle_deg', 0):5.1f} "
+              f"{tags:<24} {'; '.join(r['warnings'])}")
     print("summary:", json.dumps({k: (round(v, 3) if isinstance(v, float) else v) for k, v in summary.items()}))
 
 

@@ -117,15 +117,22 @@ def fit_body(scan_vertices, scan_faces, body: BodyModel, *, units: str = "auto",
         torch.set_num_threads(threads)
 
 
-def _detected_landmarks(body, scan: PreparedScan, keypoints: str) -> tuple[dict, dict, dict]:
-    """(bone index -> point, bone index -> weight, report) from ``core.keypoints``."""
+FACE_WEIGHTS = {"nose": 1.0, "ear.L": 0.5, "ear.R": 0.5}  # the detector's ear sits inside the ear's rim
+
+
+def _detected_landmarks(body, scan: PreparedScan, keypoints: str) -> tuple[dict, dict, dict, dict]:
+    """(bone index -> point, bone index -> weight, body vertex -> (point, weight) for the
+    face landmarks, report) from ``core.keypoints``."""
     from ..keypoints import find_landmarks
-    from .priors import joint_bones
+    from .priors import face_vertices, joint_bones
 
     found = find_landmarks(scan.vertices, scan.faces, keypoints)
     bones = joint_bones(body)
-    targets, weights = {}, {}
+    face = face_vertices(body)
+    targets, weights, vertex_targets = {}, {}, {}
     for joint, point in found.points.items():
+        if joint in face:
+            vertex_targets[face[joint]] = (point, found.confidence[joint] * FACE_WEIGHTS.get(joint, 0.5))
         if joint in bones:
             j = body.bone_index(bones[joint])
             # the detector's hip sits higher and wider than the skeleton's: it weighs less
@@ -133,7 +140,7 @@ def _detected_landmarks(body, scan: PreparedScan, keypoints: str) -> tuple[dict,
     record = {"method": found.method, "notes": found.notes,
               "points": {k: [round(float(x), 4) for x in v] for k, v in found.points.items()},
               "confidence": {k: round(v, 3) for k, v in found.confidence.items()}}
-    return targets, weights, record
+    return targets, weights, vertex_targets, record
 
 
 def _fit(scan_vertices, scan_faces, body, units, up, facing, landmarks, progress, seed, keypoints) -> FitResult:
@@ -146,13 +153,13 @@ def _fit(scan_vertices, scan_faces, body, units, up, facing, landmarks, progress
     tb = torch_body(body)
     t = time.perf_counter()
     report(0.02, "finding landmarks on the scan")
-    lm, lm_w, lm_record = _detected_landmarks(body, scan, keypoints)
+    lm, lm_w, face_lm, lm_record = _detected_landmarks(body, scan, keypoints)
     timings["landmarks"] = time.perf_counter() - t
     user = _landmark_targets(body, landmarks, scan.frame) or {}
     lm.update(user)
     lm_w.update({j: 1.0 for j in user})  # the user's own landmarks weigh most (detections: confidence <= 1)
     obj = Objective(tb, scan.points, scan.normals, partial=scan.partial, landmarks=lm or None, seed=seed,
-                    landmark_weights=lm_w, tree=scan.point_tree)
+                    landmark_weights=lm_w, tree=scan.point_tree, vertex_landmarks=face_lm)
     b2s_w = 0.25 if scan.partial else 0.5
 
     # 1. hypotheses: rigid alignment of every facing x arm start

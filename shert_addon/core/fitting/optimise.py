@@ -93,7 +93,8 @@ class Objective:
 
     def __init__(self, tbody: TorchBody, points: np.ndarray, normals: np.ndarray, partial: bool = False,
                  landmarks: dict[int, np.ndarray] | None = None, seed: int = 0,
-                 landmark_weights: dict[int, float] | None = None, tree: cKDTree | None = None):
+                 landmark_weights: dict[int, float] | None = None, tree: cKDTree | None = None,
+                 vertex_landmarks: dict[int, tuple[np.ndarray, float]] | None = None):
         self.tb, self.body = tbody, tbody.body
         self.prior = PosePrior(self.body)
         self.points, self.normals = points, normals
@@ -106,6 +107,11 @@ class Objective:
         self.anny = self.body.name == "anny"
         self.dtype = tbody.dtype
         self._subsets: dict[int, np.ndarray] = {}
+        # body vertex -> (point, weight): face landmarks (nose, ears) that orient the head
+        vl = vertex_landmarks or {}
+        self.vlm_idx = np.array(sorted(vl), dtype=np.int64)
+        self.vlm_pts = torch.as_tensor(np.array([vl[i][0] for i in self.vlm_idx]).reshape(-1, 3), dtype=self.dtype)
+        self.vlm_w = torch.as_tensor([float(vl[i][1]) for i in self.vlm_idx], dtype=self.dtype)
         if self.lm_pts is not None:
             self.lm_pts = self.lm_pts.to(self.dtype)
             w = landmark_weights or {}
@@ -128,14 +134,16 @@ class Objective:
 
     # -- correspondences -------------------------------------------------------------
     def vertex_subset(self, n: int | None) -> np.ndarray | None:
-        """A fixed subset of ~n body vertices (head and hands thinned 3x), or None for all."""
+        """A fixed subset of ~n body vertices (head and hands thinned 3x; the face landmarks'
+        vertices always in), or None for all."""
         if n is None or n >= self.body.n_vertices:
             return None
         if n not in self._subsets:
             labels = [self.body.part_labels[k] for k in self.body.vertex_part]
             thin = np.array([l.startswith(("head", "face", "hand")) for l in labels])
             w = np.where(thin, 1.0, 3.0)
-            self._subsets[n] = np.sort(self.rng.choice(self.body.n_vertices, size=n, replace=False, p=w / w.sum()))
+            pick = self.rng.choice(self.body.n_vertices, size=n, replace=False, p=w / w.sum())
+            self._subsets[n] = np.union1d(pick, self.vlm_idx)
         return self._subsets[n]
 
     def correspond(self, x: np.ndarray, nb: np.ndarray, pts: np.ndarray, pn: np.ndarray, gate_cm: float):
@@ -178,6 +186,15 @@ class Objective:
         j = world[self.lm_idx, :3, 3] @ r.T + t
         d2 = (((j - self.lm_pts) * 100.0) ** 2).sum(1)
         return 0.05 * (self.lm_w * 100.0 * torch.log1p(d2 / 100.0)).sum() / max(len(self.lm_idx), 1)
+
+    def vertex_landmark_energy(self, x: torch.Tensor, sub: np.ndarray | None) -> torch.Tensor:
+        """The landmark term for the face landmarks' vertices, read from ``x`` (posed vertices of
+        ``sub``, or all): the same bounded Cauchy as ``landmark_energy`` (cm^2)."""
+        if not len(self.vlm_idx):
+            return torch.zeros((), dtype=self.dtype)
+        at = self.vlm_idx if sub is None else np.searchsorted(sub, self.vlm_idx)
+        d2 = (((x[torch.as_tensor(at)] - self.vlm_pts) * 100.0) ** 2).sum(1)
+        return 0.05 * (self.vlm_w * 100.0 * torch.log1p(d2 / 100.0)).sum() / len(self.vlm_idx)
 
     # -- one stage -------------------------------------------------------------------
     def run(self, state: FitState, cfg: StageSettings) -> FitState:
@@ -228,7 +245,8 @@ class Objective:
                         nb = vertex_normals(full, self.tb.faces)
                         nb = nb if sub is None else nb[torch.as_tensor(sub)]
                 s2b, b2s = self.correspond(x.detach().double().numpy(), nb.double().numpy(), pts, pn, cfg.b2s_gate_cm)
-            energy = self.data_energy(x, nb, pts_t, s2b, b2s, cfg) + self.landmark_energy(world, r, t)
+            energy = (self.data_energy(x, nb, pts_t, s2b, b2s, cfg) + self.landmark_energy(world, r, t)
+                      + self.vertex_landmark_energy(x, sub))
             if free.any():
                 energy = energy + self.prior.energy(rotations)
             if cfg.shape:

@@ -104,6 +104,31 @@ def joint_indices(body) -> np.ndarray:
     return np.array([body.bone_index(b) for b in joint_bones(body).values()])
 
 
+def face_vertices(body) -> dict[str, int]:
+    """Body vertices under the detector's face landmarks ("nose": the nose tip, "ear.L" /
+    "ear.R": the outermost point of each ear), found on the rest mesh from the eye bones
+    (the body faces -Y, its left at +X); {} for a body without eye bones."""
+    names = {"anny": ("eye.L", "eye.R"), "smplx": ("left_eye_smplhf", "right_eye_smplhf")}.get(body.name)
+    if names is None or any(n not in body.bone_names for n in names):
+        return {}
+    shape = body.default_shape()
+    v = body.rest_vertices(shape)
+    frames = body.rest_frames(shape)
+    left, right = (frames[body.bone_index(n), :3, 3] for n in names)
+    io = float(np.linalg.norm(left - right))  # interocular distance, the face's scale
+    mid = 0.5 * (left + right)
+    labels = np.array([body.part_labels[k] for k in body.vertex_part])
+    head = np.isin(labels, ("head", "face"))
+    front = np.flatnonzero(head & (np.abs(v[:, 0] - mid[0]) < 0.1 * io) & (np.abs(v[:, 2] - mid[2]) < 1.5 * io))
+    out = {}
+    if len(front):
+        out["nose"] = int(front[np.argmin(v[front, 1])])
+    side = np.flatnonzero(head & (np.abs(v[:, 2] - (mid[2] - 0.2 * io)) < 0.35 * io) & (v[:, 1] > mid[1] + 0.5 * io))
+    if len(side):
+        out["ear.L"], out["ear.R"] = int(side[np.argmax(v[side, 0])]), int(side[np.argmin(v[side, 0])])
+    return out
+
+
 def arm_pose(body, shape: np.ndarray, elevation_deg: float) -> np.ndarray:
     """(J, 3) rest-frame rotvecs that swing both upper arms (about the body's forward axis)
     so shoulder->elbow points ``elevation_deg`` above horizontal (-90 arms down, 0 T-pose)."""
@@ -127,4 +152,4 @@ def height_shape_index(body) -> int | None:
     return 0 if len(body.shape_names) else None
 
 
-__all__ = ["PosePrior", "joint_bones", "joint_indices", "arm_pose", "height_shape_index"]
+__all__ = ["PosePrior", "joint_bones", "joint_indices", "face_vertices", "arm_pose", "height_shape_index"]
