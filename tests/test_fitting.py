@@ -194,3 +194,21 @@ def test_own_adam_matches_torch_optim_step_for_step():
 
     for ours, theirs in zip(run(lambda g: (Adam(g, lam), None)), run(with_torch)):
         np.testing.assert_array_equal(ours, theirs)
+
+
+def test_self_contact_is_flagged_by_name(anny_body):
+    """A hand laid on the belly is named; a body at rest touches nothing."""
+    from shert_addon.core.body import Pose
+    from shert_addon.core.fitting.quality import self_contacts
+    from shert_addon.core.limbs import vertex_limbs
+
+    b = anny_body
+    limb, names = vertex_limbs(b.bone_names, b.skin_indices, b.skin_weights)
+    posed = b.pose(b.default_shape(), Pose.zero(b.n_bones)).vertices
+    assert self_contacts(posed, limb, names) == {}
+    hand = np.flatnonzero(limb == names.index("left hand"))
+    torso = np.flatnonzero(limb < 0)
+    belly = torso[np.argsort(posed[torso, 1])[:300]]  # the front-most torso vertices
+    moved = posed.copy()
+    moved[hand] = posed[belly[np.arange(len(hand)) % len(belly)]] + [0.0, -0.005, 0.0]  # 5 mm in front of the belly
+    assert self_contacts(moved, limb, names) == {"left hand": "torso"}

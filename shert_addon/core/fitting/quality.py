@@ -18,6 +18,7 @@ REFUSE_SCORE_CM = 5.0
 COVERED_M = 0.06  # a body vertex with scan this close is covered by the scan
 LIMB_AWAY_M = 0.07  # a limb whose median body -> scan distance exceeds this lies away from the scan
 MIN_COVERAGE = 0.55  # below: the body is not where the scan is (not a person, or not this one)
+CONTACT_M = 0.015  # a hand / forearm vertex this close to another part of the body touches it
 def assess(body, params, scan, best, contenders) -> tuple[float, list[str], dict]:
     """(score (cm), warnings, details) of a fitted body against the prepared scan.
 
@@ -57,6 +58,12 @@ def assess(body, params, scan, best, contenders) -> tuple[float, list[str], dict
     if off:
         warnings.append(f"body part away from the scan: {', '.join(off)}: the fitted pose is likely wrong there "
                         "(or that part is inside loose clothing); check it, or pin it with landmarks")
+    contacts = self_contacts(posed, limb, limb_names)
+    details["self_contact"] = contacts
+    if contacts:
+        said = ", ".join(f"the {a} touches the {b}" for a, b in contacts.items())
+        warnings.append(f"self-contact: {said}: fitted as seen, but the registration cannot sample touching "
+                        "surfaces apart (the template fills them in); check the result there")
     if score > POOR_SCORE_CM:
         warnings.append(f"fit quality poor (score {score:.2f}): check facing / limbs")
     if far > 0.08 and not loose:
@@ -91,6 +98,32 @@ def assess(body, params, scan, best, contenders) -> tuple[float, list[str], dict
     if alt and details["facing_margin"] < 1.15:
         warnings.append("facing ambiguous: another facing fits almost as well; check the result or pass facing")
     return score, warnings, details
+
+
+def self_contacts(posed: np.ndarray, limb: np.ndarray, limb_names: list[str]) -> dict[str, str]:
+    """Hands and forearms that touch another part of the fitted body (V, 3): {"left hand":
+    "torso", ...} for those with 20 or more vertices within ``CONTACT_M`` of a vertex of a
+    part other than their own arm (hands on the belly, arms crossed, a hand on the head)."""
+    from scipy.spatial import cKDTree
+
+    out = {}
+    for k, name in enumerate(limb_names):
+        if not name.endswith(("hand", "forearm")):
+            continue
+        side = name.split()[0]
+        own_arm = np.isin(limb, [i for i, n in enumerate(limb_names)
+                                 if n.startswith(side) and ("arm" in n or n.endswith("hand"))])
+        others = np.flatnonzero(~own_arm)
+        mine = np.flatnonzero(limb == k)
+        if len(mine) < 20 or not len(others):
+            continue
+        d, j = cKDTree(posed[others]).query(posed[mine], k=1, distance_upper_bound=CONTACT_M)
+        touching = np.isfinite(d)
+        if touching.sum() >= 20:
+            hit = limb[others[j[touching]]]
+            part = np.bincount(hit + 1, minlength=len(limb_names) + 1).argmax() - 1
+            out[name] = "torso" if part < 0 else limb_names[part]
+    return out
 
 
 def _thigh_vertices(body, shape) -> np.ndarray:
