@@ -154,6 +154,13 @@ def test_register_fits_automatically_without_parameters(raw_scan):
     assert r["fit"]["score"] < 2.0 and r["scan_frame"]["units"] == "mm"
     assert r["metrics"]["chamfer_cm_outside_holes"] < 0.5
     assert (d / "auto_params.json").exists()  # the fitted parameters are saved beside the result
+    # after an automatic fit, the fit <-> SNS rounds ran, and the saved parameters are the refined ones
+    assert 1 <= len(r["refit"]) <= 2 and all("hole_fraction" in x for x in r["refit"])
+
+
+def test_refit_option_is_checked(scan_files, tmp_path):
+    assert_one_line_error(shert("register", scan_files / "scan.obj", "--out", tmp_path / "r.blend", "--body-params",
+                                scan_files / "params.json", "--refit", "9"), "--refit")
 
 
 def test_fit_refuses_a_non_person(tmp_path):

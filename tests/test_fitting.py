@@ -212,3 +212,25 @@ def test_self_contact_is_flagged_by_name(anny_body):
     moved = posed.copy()
     moved[hand] = posed[belly[np.arange(len(hand)) % len(belly)]] + [0.0, -0.005, 0.0]  # 5 mm in front of the belly
     assert self_contacts(moved, limb, names) == {"left hand": "torso"}
+
+
+def test_hand_closure_follows_fists_and_open_hands(anny_body):
+    """A scan with closed fists gets curled fingers; an open-handed scan keeps them open."""
+    from shert_addon.core.fitting.hands import fit_hand_closure
+    from shert_addon.devkit.realistic import fist_pose
+    from shert_addon.devkit.subjects import random_params
+
+    b = anny_body
+    open_params = random_params(b, 3)
+    fists = fist_pose(b, open_params)
+    for scan_params, expect_closed in ((fists, True), (open_params, False)):
+        scan = b.pose(scan_params.shape, scan_params.pose).vertices
+        fitted, closure = fit_hand_closure(b, open_params, scan, b.faces)
+        assert set(closure) == {"hand.L", "hand.R"}
+        if expect_closed:
+            assert min(closure.values()) >= 0.75, closure
+            finger = b.bone_index("finger3-2.L")
+            assert fitted.pose.rotations[finger, 0] > 0.8
+        else:
+            assert max(closure.values()) == 0.0, closure
+            np.testing.assert_array_equal(fitted.pose.rotations, open_params.pose.rotations)

@@ -213,4 +213,5 @@ def fit_report(fit) -> dict:
     return {"score": round(float(fit.score), 3), "warnings": list(fit.warnings),
             "frame": {"units": fit.frame.units, "up": fit.frame.up, "scale": fit.frame.scale},
             "landmarks": {"method": lm.get("method", "geometric"), "count": len(lm.get("points", {}))},
+            "hand_closure": fit.details.get("hand_closure", {}),
             "timings": {k: round(float(v), 3) for k, v in fit.timings.items()}}

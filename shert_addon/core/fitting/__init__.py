@@ -17,6 +17,7 @@ from ..body.base import BodyModel, Pose
 from ..lbs import matrix_to_rotvec
 from ..params import BodyParams
 from ..scan_checks import ScanFrame
+from .hands import fit_hand_closure
 from .initialise import FitError, PreparedScan, hypotheses, prepare
 from .optimise import FitState, Objective, StageSettings
 from .quality import assess
@@ -202,7 +203,11 @@ def _fit(scan_vertices, scan_faces, body, units, up, facing, landmarks, progress
     t = time.perf_counter()
     report(0.9, "checking the fit")
     params = state_to_params(body, best)
+    params, closure = fit_hand_closure(body, params, scan.vertices, scan.faces, seed=seed)
+    timings["hands"] = time.perf_counter() - t
+    t = time.perf_counter()
     score, warnings, details = assess(body, params, scan, best, coarse)
+    details["hand_closure"] = closure
     timings["assess"] = time.perf_counter() - t
     timings["total"] = time.perf_counter() - t0
     details["start"] = best.name
