@@ -97,6 +97,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--t-connect", type=number(0, integer=True), help="culling: min faces per component (default 500)")
     r.add_argument("--no-replace", action="store_true", help="keep scan data on face, hands and feet")
     r.add_argument("--dilate", type=number(0, 50, integer=True), help="hole-mask dilation in vertex rings (default 2)")
+    r.add_argument("--exclude-attribute", metavar="NAME", help="leave out scan faces whose vertices this attribute "
+                   "marks (> 0.5): hair, props (PLY vertex property, glTF _NAME attribute, colour channel NAME.r)")
 
     f = sub.add_parser("fit", help="fit the body model to a scan and save its parameters")
     f.add_argument("scan")
@@ -110,6 +112,8 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--keypoints", choices=("auto", "mediapipe", "none"), default="auto",
                    help="detect body keypoints on renders of the scan (auto: when mediapipe is installed)")
     f.add_argument("--overwrite", action="store_true")
+    f.add_argument("--exclude-attribute", metavar="NAME", help="leave out scan faces whose vertices this attribute "
+                   "marks (> 0.5)")
 
     sp = sub.add_parser("swap-parts", help="put the face and/or hands of one result onto another (same body model)")
     sp.add_argument("target", help="result .blend that receives the parts")
@@ -228,9 +232,11 @@ def _dispatch(args) -> dict:
                                        _settings(args), args.units, args.up, args.overwrite, fit_mode=args.fit,
                                        facing=args.facing, landmarks=args.landmarks, keypoints=args.keypoints,
                                        sdf=args.sdf, sdf_mesh=args.sdf_mesh is not None, sdf_voxel=args.sdf_voxel,
-                                       econ=args.econ, econ_name=args.econ_name, refit=args.refit)
+                                       econ=args.econ, econ_name=args.econ_name, refit=args.refit,
+                                       exclude_attribute=args.exclude_attribute)
         return files.fit_file(args.scan, args.out, args.body, args.smplx_model, args.units, args.up,
-                              args.facing, args.landmarks, args.overwrite, keypoints=args.keypoints)
+                              args.facing, args.landmarks, args.overwrite, keypoints=args.keypoints,
+                              exclude_attribute=args.exclude_attribute)
     if args.command == "animate":
         from .services import animation
 

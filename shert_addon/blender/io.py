@@ -96,6 +96,11 @@ def _join(parts: list[dict]) -> dict:
                                                else np.ones((len(p["vertices"]), 4)) for p in parts])
     else:
         out["vertex_colors"] = None
+    if "values" in parts[0]:  # parts without the attribute read as 0 (not excluded)
+        out["values"] = (None if all(p["values"] is None for p in parts) else
+                         np.concatenate([np.zeros(len(p["vertices"])) if p["values"] is None else p["values"]
+                                         for p in parts]))
+        out["attribute_names"] = sorted({n for p in parts for n in p["attribute_names"]})
     return out
 
 
@@ -111,7 +116,7 @@ def _join_textures(parts: list[dict], textures: list) -> dict:
     return dict(texture_image=textures[best]["image"], texture_uvs=np.concatenate(uvs))
 
 
-def import_mesh_file(path, file_axes: bool = True, with_texture: bool = False) -> dict:
+def import_mesh_file(path, file_axes: bool = True, with_texture: bool = False, values: str | None = None) -> dict:
     """Read a scan (OBJ, PLY, STL, GLB/GLTF) as one triangle mesh in world space:
     dict(vertices (N, 3) float64, faces (M, 3) int32, corner_uvs (M, 3, 2) or None,
     vertex_colors (N, 4) sRGB or None), all mesh objects in the file joined. The scene
@@ -119,7 +124,11 @@ def import_mesh_file(path, file_axes: bool = True, with_texture: bool = False) -
 
     ``with_texture`` adds texture_image ((H, W, 4) sRGB, row 0 = top, or None: the image
     feeding Base Color of the largest textured part, see material.scan_texture) and
-    texture_uvs ((M, 3, 2) UVs into it, NaN on faces of other parts, or None)."""
+    texture_uvs ((M, 3, 2) UVs into it, NaN on faces of other parts, or None).
+
+    ``values``: also ``values`` (N,) float64, the per-vertex values of the attribute of that name
+    (``mesh.point_values``: a PLY vertex property, a glTF ``_NAME`` attribute, a colour channel
+    ``Color.r`` ...; 0 on parts without it); ScanFileError when no part has it."""
     path = Path(path)
     if not path.is_file():
         raise ScanFileError(f"scan file not found: {path}" if not path.exists() else f"not a file: {path}")
@@ -143,7 +152,10 @@ def import_mesh_file(path, file_axes: bool = True, with_texture: bool = False) -
         meshes = [o for o in objs if o.type == "MESH"]
         if not meshes:
             raise ScanFileError(f"{path.name} contains no mesh: export the scan as a triangle or polygon mesh")
-        parts = [mesh_arrays(o, world=True, evaluated=True) for o in meshes]
+        try:
+            parts = [mesh_arrays(o, world=True, evaluated=True, values=values) for o in meshes]
+        except ValueError as err:  # the attribute exists but is not per vertex / not numeric
+            raise ScanFileError(f"{path.name}: {err}") from None
         textures = [scan_texture(o, evaluated=True) if with_texture else None for o in meshes]
         textures = [t for p, t in zip(parts, textures) if len(p["faces"])]
         parts = [p for p in parts if len(p["faces"])]
@@ -151,6 +163,9 @@ def import_mesh_file(path, file_axes: bool = True, with_texture: bool = False) -
             raise ScanFileError(f"{path.name} has vertices but no faces (a point cloud?): "
                                 f"reconstruct a surface mesh first (e.g. Poisson reconstruction)")
         out = _join(parts)
+        if values is not None and out["values"] is None:
+            raise ScanFileError(f"{path.name} has no per-vertex attribute {values!r} (it has: "
+                                f"{', '.join(out['attribute_names']) or 'none'}; a colour channel is NAME.r/.g/.b/.a)")
         if with_texture:
             out.update(_join_textures(parts, textures))
     finally:

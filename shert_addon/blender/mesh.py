@@ -5,6 +5,8 @@ Colours are sRGB values in [0, 1] (what a file or a colour picker holds).
 """
 from __future__ import annotations
 
+from contextlib import contextmanager
+
 import bpy
 import numpy as np
 
@@ -158,6 +160,59 @@ def _read_colors(me, tri_loops: np.ndarray) -> np.ndarray | None:
     return out / np.maximum(count, 1.0)[:, None]
 
 
+_CHANNELS = {"r": 0, "g": 1, "b": 2, "a": 3}
+_SCALAR = {"FLOAT": "value", "INT": "value", "INT8": "value", "BOOLEAN": "value"}
+_COLOR = ("FLOAT_COLOR", "BYTE_COLOR")
+
+
+def _per_vertex(me, buf: np.ndarray, domain: str) -> np.ndarray:
+    """(N,) per-vertex values of a POINT or CORNER attribute buffer (corners averaged)."""
+    if domain == "POINT":
+        return buf.astype(np.float64)
+    loop_verts = np.empty(len(me.loops), dtype=np.int32)
+    me.loops.foreach_get("vertex_index", loop_verts)
+    n = len(me.vertices)
+    return np.bincount(loop_verts, weights=buf, minlength=n) / np.maximum(np.bincount(loop_verts, minlength=n), 1)
+
+
+def point_values(me, spec: str) -> np.ndarray | None:
+    """(N,) float64 per-vertex values of the attribute ``spec`` of mesh ``me`` (POINT or
+    CORNER domain; corners averaged): a float / int / bool attribute, or a colour attribute
+    (sRGB; ``NAME.r`` / ``.g`` / ``.b`` / ``.a`` one channel, a bare NAME the largest of R, G, B).
+    None when ``me`` has no such attribute; ValueError (one line) for a face / edge attribute
+    or another type."""
+    attr, channel = me.attributes.get(spec), None
+    if attr is None and len(spec) > 2 and spec[-2] == "." and spec[-1].lower() in _CHANNELS:
+        attr, channel = me.attributes.get(spec[:-2]), _CHANNELS[spec[-1].lower()]
+        if attr is not None and attr.data_type not in _COLOR:
+            raise ValueError(f"attribute {spec[:-2]!r} is not a colour attribute: drop the channel suffix")
+    if attr is None:
+        return None
+    if attr.domain not in ("POINT", "CORNER"):
+        raise ValueError(f"attribute {attr.name!r} is stored per {attr.domain.lower()}: use a per-vertex (point) "
+                         "or face-corner attribute")
+    count = len(attr.data)
+    if attr.data_type in _SCALAR:
+        buf = np.empty(count, dtype=bool if attr.data_type == "BOOLEAN" else np.float32 if
+                       attr.data_type == "FLOAT" else np.int32)
+        attr.data.foreach_get("value", buf)
+        return _per_vertex(me, buf.astype(np.float64), attr.domain)
+    if attr.data_type in _COLOR:
+        buf = np.empty(count * 4, dtype=np.float32)
+        attr.data.foreach_get("color_srgb", buf)
+        buf = buf.reshape(-1, 4)
+        value = buf[:, :3].max(axis=1) if channel is None else buf[:, channel]
+        return _per_vertex(me, value.astype(np.float64), attr.domain)
+    raise ValueError(f"attribute {attr.name!r} holds {attr.data_type.lower()} values: use a float, integer, "
+                     "boolean or colour attribute")
+
+
+def attribute_names(me) -> list[str]:
+    """The mesh's user-visible attribute names (for messages)."""
+    return sorted(a.name for a in me.attributes if not a.name.startswith(".") and a.name not in
+                  ("position", "sharp_face", "sharp_edge", "material_index", "custom_normal"))
+
+
 def _arrays(me, matrix) -> dict:
     n = len(me.vertices)
     co = np.empty(n * 3, dtype=np.float32)
@@ -181,19 +236,66 @@ def _arrays(me, matrix) -> dict:
     return dict(vertices=verts, faces=faces.reshape(m_tris, 3), corner_uvs=uvs, vertex_colors=_read_colors(me, loops))
 
 
-def mesh_arrays(obj, world: bool = True, evaluated: bool = False) -> dict:
+def mesh_arrays(obj, world: bool = True, evaluated: bool = False, values: str | None = None) -> dict:
     """Read an object's mesh: vertices (N, 3) float64 (world space if ``world``), faces
     (M, 3) int32 (triangulated), corner_uvs (M, 3, 2) float32 of the active UV map or
     None, vertex_colors (N, 4) sRGB of the active colour attribute or None.
-    ``evaluated`` reads the mesh after modifiers (e.g. an armature pose)."""
+    ``evaluated`` reads the mesh after modifiers (e.g. an armature pose). ``values``: also
+    ``values`` (N,) float64, that attribute's per-vertex values (``point_values``) or None,
+    and ``attribute_names``, the names the mesh has."""
     if not evaluated:
         if obj.type != "MESH":
             raise ValueError(f"{obj.name!r} is a {obj.type.lower()}, not a mesh")
-        return _arrays(obj.data, obj.matrix_world if world else None)
+        return _with_values(obj.data, obj.matrix_world if world else None, values)
     depsgraph = bpy.context.evaluated_depsgraph_get()
     ob_eval = obj.evaluated_get(depsgraph)
     me = ob_eval.to_mesh()
     try:
-        return _arrays(me, ob_eval.matrix_world if world else None)
+        return _with_values(me, ob_eval.matrix_world if world else None, values)
     finally:
         ob_eval.to_mesh_clear()
+
+
+def _with_values(me, matrix, values: str | None) -> dict:
+    out = _arrays(me, matrix)
+    if values is not None:
+        out["values"], out["attribute_names"] = point_values(me, values), attribute_names(me)
+    return out
+
+
+GROUP_VALUES = "shert_tmp_group_values"
+
+
+@contextmanager
+def group_as_attribute(obj, group: str):
+    """While open, the evaluated mesh of ``obj`` (after its modifiers) carries the weights of
+    vertex group ``group`` as the point attribute ``GROUP_VALUES`` (0 outside the group), for
+    ``mesh_arrays(obj, evaluated=True, values=GROUP_VALUES)``: Python sees vertex groups only
+    vertex by vertex, so a temporary Geometry Nodes modifier (last in the stack) copies them in
+    bulk. Yields whether the group exists; the modifier and its node group are removed after."""
+    if obj.type != "MESH" or obj.vertex_groups.get(group) is None:
+        yield False
+        return
+    ng = bpy.data.node_groups.new(GROUP_VALUES, "GeometryNodeTree")
+    mod = None
+    try:
+        ng.interface.new_socket("Geometry", in_out="INPUT", socket_type="NodeSocketGeometry")
+        ng.interface.new_socket("Geometry", in_out="OUTPUT", socket_type="NodeSocketGeometry")
+        gin, gout = ng.nodes.new("NodeGroupInput"), ng.nodes.new("NodeGroupOutput")
+        named = ng.nodes.new("GeometryNodeInputNamedAttribute")
+        named.data_type = "FLOAT"
+        named.inputs["Name"].default_value = group
+        store = ng.nodes.new("GeometryNodeStoreNamedAttribute")
+        store.data_type, store.domain = "FLOAT", "POINT"
+        store.inputs["Name"].default_value = GROUP_VALUES
+        ng.links.new(gin.outputs[0], store.inputs["Geometry"])
+        ng.links.new(named.outputs["Attribute"], store.inputs["Value"])
+        ng.links.new(store.outputs["Geometry"], gout.inputs[0])
+        mod = obj.modifiers.new(GROUP_VALUES, "NODES")
+        mod.node_group = ng
+        mod.show_viewport = True
+        yield True
+    finally:
+        if mod is not None:
+            obj.modifiers.remove(mod)
+        bpy.data.node_groups.remove(ng)

@@ -31,7 +31,8 @@ class ScanData:
     @classmethod
     def from_arrays(cls, data: dict, frame: ScanFrame | None = None, orient: bool = True) -> "ScanData":
         """From the adapter's dict (``vertices``, ``faces``, ``vertex_colors``,
-        ``texture_image``, ``texture_uvs``). ``orient``: make the face winding consistent and
+        ``texture_image``, ``texture_uvs``; ``notes``: what was done to it on the way, e.g.
+        faces left out by an exclusion mask, kept in ``repairs``). ``orient``: make the face winding consistent and
         outward first (``scan_checks.orient_faces``; texture corners follow their faces)."""
         vertices, faces = np.asarray(data["vertices"], np.float64), np.asarray(data["faces"])
         uvs = data.get("texture_uvs")
@@ -41,6 +42,7 @@ class ScanData:
             if uvs is not None and flipped.any():
                 uvs = np.array(uvs)
                 uvs[flipped] = uvs[flipped][:, ::-1]
+        repairs = list(data.get("notes", [])) + repairs  # e.g. faces left out by an exclusion mask
         return cls(vertices, faces, data.get("vertex_colors"), frame or ScanFrame(), data.get("texture_image"), uvs,
                    oriented, repairs)
 

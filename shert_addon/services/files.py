@@ -30,12 +30,16 @@ OUTPUT_SUFFIXES = (".blend", ".glb", ".gltf", ".obj", ".fbx")
 REFIT_ROUNDS = 2  # fit <-> SNS rounds after an automatic fit (docs/benchmarks.md: the realistic family)
 
 
-def read_scan_file(path: Path | str) -> dict:
+def read_scan_file(path: Path | str, exclude_attribute: str | None = None) -> dict:
     """A scan file's arrays in the file's own coordinates (Blender's importers), with its
-    vertex colours and image texture if any."""
+    vertex colours and image texture if any. ``exclude_attribute``: the faces whose vertices
+    that attribute marks (``core.scan_mask``; > 0.5) are left out, and ``excluded_faces``
+    says how many."""
     from ..blender.io import import_mesh_file
+    from ..core.scan_mask import apply_exclusion
 
-    return import_mesh_file(Path(path), with_texture=True)
+    data = import_mesh_file(Path(path), with_texture=True, values=exclude_attribute)
+    return apply_exclusion(data, exclude_attribute) if exclude_attribute else {**data, "excluded_faces": 0}
 
 
 def load_scan(path: Path | str, units: str = "auto", up: str = "auto", data: dict | None = None) -> ScanData:
@@ -145,9 +149,10 @@ def landmarks_writer(fit, body: BodyModel):
 
 def fit_file(scan_path, out_path, body_kind: str = "anny", smplx_model=None, units: str = "auto", up: str = "auto",
              facing: str = "auto", landmarks_path=None, overwrite: bool = False, progress=console_progress,
-             keypoints: str = "auto") -> dict:
+             keypoints: str = "auto", exclude_attribute: str | None = None) -> dict:
     """Fit the body to a scan file and save the parameters (the formats Load Body Parameters
-    reads) and, when keypoints are detected, ``<out>_landmarks.json`` beside them."""
+    reads) and, when keypoints are detected, ``<out>_landmarks.json`` beside them.
+    ``exclude_attribute``: scan faces marked by that vertex attribute are not fitted."""
     out_path = Path(out_path)
     if out_path.suffix.lower() not in (".json", ".npz", ".pkl"):
         raise UsageError(f"parameters file {out_path.name}: use .json (or .npz / .pkl for SMPL-X)")
@@ -155,13 +160,15 @@ def fit_file(scan_path, out_path, body_kind: str = "anny", smplx_model=None, uni
     lm_path = landmarks_output(out_path, keypoints, overwrite)
     landmarks = load_landmarks(landmarks_path)
     body, _ = prepare_body(body_kind, smplx_model)
-    data = read_scan_file(scan_path)
+    data = read_scan_file(scan_path, exclude_attribute)
     fit = fit_scan_arrays(data["vertices"], data["faces"], body, units, up, facing, landmarks, progress, keypoints)
     files = [(out_path, lambda p: save_body_params(p, fit.params, body))]
     if lm_path is not None:
         files.append((lm_path, landmarks_writer(fit, body)))
     write_all(None, files)
     out = {"params": str(out_path), "fit": fit_report(fit)}
+    if exclude_attribute:
+        out["excluded_faces"] = data["excluded_faces"]
     if lm_path is not None:
         out["landmarks"] = str(lm_path)
     return out
@@ -174,7 +181,7 @@ def register_file(scan_path: str | Path | None, out_path: str | Path, body_kind:
                   texture_resolution: int = 1024, fit_mode: str = "auto", facing: str = "auto",
                   landmarks=None, keypoints: str = "auto", sdf=None, sdf_mesh: bool = False,
                   sdf_voxel: float = inputs.DEFAULT_SDF_VOXEL, econ=None, econ_name: str | None = None,
-                  refit: int | None = None) -> dict:
+                  refit: int | None = None, exclude_attribute: str | None = None) -> dict:
     """Register one scan file and write OUT (.blend/.glb/.obj/.fbx), ``OUT_params.json``
     (and ``OUT_landmarks.json`` with the keypoint detector) when the body was fitted, and
     optionally a report.
@@ -183,7 +190,8 @@ def register_file(scan_path: str | Path | None, out_path: str | Path, body_kind:
     Z up; ``scan_path`` may then be None), with ``sdf_mesh`` the scan turned into an SDF grid
     of ``sdf_voxel`` metres. ``refit``: fit <-> SNS rounds (None: ``REFIT_ROUNDS`` when the body
     is fitted here, else 0: given parameters are kept as they are). ``econ``: an ECON / ICON output folder (its mesh and SMPL-X
-    parameters, no fitting; ``core.econ``). Every input and output is checked first (nothing
+    parameters, no fitting; ``core.econ``). ``exclude_attribute``: scan faces marked by that vertex
+    attribute (> 0.5; ``core.scan_mask``) are left out of the fit and of SNS. Every input and output is checked first (nothing
     is written when any is wrong); then arrays (read, fit, register, texture), then Blender
     objects for the result only (the body armature and the result mesh; no scan object);
     the files are written last, all or none (``write_all``)."""
@@ -196,6 +204,8 @@ def register_file(scan_path: str | Path | None, out_path: str | Path, body_kind:
     check_output_file(out_path, overwrite)
     if econ is not None and body_params is not None:
         raise UsageError("--econ brings its own SMPL-X parameters: drop --body-params")
+    if exclude_attribute is not None and (econ is not None or sdf is not None):
+        raise UsageError("--exclude-attribute needs a scan mesh (SCAN or --sdf-mesh), not --sdf / --econ")
     fitting = body_params is None and econ is None
     if fitting and fit_mode != "auto":
         raise UsageError("no --body-params given and --fit none: pass body parameters matched to the scan")
@@ -223,7 +233,7 @@ def register_file(scan_path: str | Path | None, out_path: str | Path, body_kind:
     else:
         params = None if body_params is None else load_body_params(body_params, body)
         progress(0.0, f"loading {Path(scan_path).name}")
-        raw = read_scan_file(scan_path) if grid is None else inputs.sdf_scan_arrays(grid)
+        raw = read_scan_file(scan_path, exclude_attribute) if grid is None else inputs.sdf_scan_arrays(grid)
         if params is None:
             progress(0.01, "no --body-params: fitting the body to the scan")
             fit = fit_scan_arrays(raw["vertices"], raw["faces"], body, units, up, facing, landmark_points, progress,
@@ -250,6 +260,8 @@ def register_file(scan_path: str | Path | None, out_path: str | Path, body_kind:
     report = build_report(registered.result, len(scan.faces), (scan.vertices, scan.faces), "scan", scan.frame,
                           repairs=scan.repairs, index_builds_before=index_before)
     report["target"] = "sdf_grid" if grid is not None else "mesh_as_sdf" if sdf_mesh else "mesh"
+    if exclude_attribute is not None:
+        report["excluded"] = {"attribute": exclude_attribute, "faces": int(raw["excluded_faces"])}
     if econ is not None:
         report["reconstruction"] = {"kind": source.kind, "mesh": str(source.mesh), "params": str(source.params)}
     if params.notes:

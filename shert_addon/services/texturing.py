@@ -6,7 +6,8 @@ from __future__ import annotations
 import numpy as np
 
 from ..blender.material import make_texture_material, scan_texture
-from ..blender.mesh import mesh_arrays
+from ..blender.mesh import GROUP_VALUES, group_as_attribute, mesh_arrays
+from ..core.scan_mask import EXCLUDE_NAME, apply_exclusion
 from ..blender.volume import volume_mesh_arrays
 
 TEXTURE_SOURCE_KEY = "shert_texture_source"  # custom property: "image", "vertex_colors" or "none"
@@ -16,14 +17,17 @@ def scan_arrays_of(scan_obj) -> dict:
     """How every operator reads a scan object: ``mesh_arrays`` in world space AFTER its
     modifiers (what the viewport shows), plus its image texture: texture_image (H, W, 4)
     sRGB, row 0 = top, and texture_uvs (M, 3, 2), both None without one. A Volume object gives
-    its surface (``blender.volume``: Volume to Mesh), without colours."""
+    its surface (``blender.volume``: Volume to Mesh), without colours. Faces painted in the
+    exclusion mask (vertex group or attribute ``SHERT exclude``, ``core.scan_mask``) are left
+    out; ``notes`` says how many."""
     if scan_obj.type == "VOLUME":
         return {**volume_mesh_arrays(scan_obj), "texture_image": None, "texture_uvs": None}
-    data = mesh_arrays(scan_obj, world=True, evaluated=True)
+    with group_as_attribute(scan_obj, EXCLUDE_NAME) as is_group:  # the exclusion mask: a vertex group ...
+        data = mesh_arrays(scan_obj, world=True, evaluated=True, values=GROUP_VALUES if is_group else EXCLUDE_NAME)
     tex = scan_texture(scan_obj, evaluated=True)
     data["texture_image"] = None if tex is None else tex["image"]
     data["texture_uvs"] = None if tex is None else tex["corner_uvs"]
-    return data
+    return apply_exclusion(data, EXCLUDE_NAME)  # ... or an attribute: those faces are left out
 
 
 def apply_texture(result_obj, texture: np.ndarray, source: str, pack: bool = True, directory=None):
