@@ -41,3 +41,36 @@ def landmarks_record(fit, bones: dict[str, str]) -> dict:
     return {"method": found.get("method", "geometric"), "notes": found.get("notes", []), "landmarks": points,
             "joints": {bones[j]: j for j in found.get("points", {}) if j in bones},
             "confidence": {bones[j]: c for j, c in found.get("confidence", {}).items() if j in bones}}
+
+
+def refit_scan_arrays(vertices: np.ndarray, faces: np.ndarray, body: BodyModel, start, landmarks: dict | None,
+                      weights: dict | None = None, progress=console_progress):
+    """Fit again from ``start`` (BodyParams) with the scan (S, 3) / (T, 3) in the parameters'
+    own frame (metres, Z up: a fitted rig's local space) and ``landmarks`` {bone: (3,)} in it,
+    weighted by ``weights`` {bone: weight} (``core.fitting.EDITED_WEIGHT`` for edited ones).
+    Needs torch. Returns the FitResult (identity frame)."""
+    try:
+        from ..core.fitting import refit_body
+    except ImportError as exc:
+        raise UsageError(f"refitting needs PyTorch ({exc}): install torch==2.13.0 (see the README)") from None
+    result = refit_body(vertices, faces, body, start, landmarks=landmarks, landmark_weights=weights,
+                        progress=progress)
+    for warning in result.warnings:
+        progress(1.0, f"refit: {warning}")
+    return result
+
+
+def landmark_weights(points: dict, recorded: dict, confidence: dict, edited_weight: float,
+                     tolerance: float = 1e-3) -> tuple[dict, list[str]]:
+    """Weights of landmarks {bone: (3,)} for a refit, and the edited ones: a landmark more than
+    ``tolerance`` (same units) away from where the fit recorded it (``recorded`` {bone: (3,)}),
+    or not recorded at all (placed by hand), is edited and weighs ``edited_weight``; one left
+    where it was keeps its detection ``confidence`` (default 1)."""
+    weights, edited = {}, []
+    for name, p in points.items():
+        before = recorded.get(name)
+        moved = before is None or float(np.linalg.norm(np.asarray(p, float) - np.asarray(before, float))) > tolerance
+        if moved:
+            edited.append(name)
+        weights[name] = edited_weight if moved else float(confidence.get(name, 1.0))
+    return weights, sorted(edited)

@@ -20,7 +20,7 @@ from ..core.scan import ScanData
 from ..core.scan_checks import ScanError, check_mesh
 from ..core.subdivision import subdivide
 from . import bodies
-from .fitting import landmarks_record
+from .fitting import landmark_weights, landmarks_record
 from .registration import Registered, register_scan
 from .texturing import apply_texture, scan_arrays_of
 
@@ -341,3 +341,30 @@ def landmark_empties(rig, collection=None) -> tuple[list, int]:
         remove_objects(made)
         raise
     return made, kept
+
+
+def refit_landmarks(rig, objects) -> tuple[dict, dict, list[str]]:
+    """What Refit pins: the empties among ``objects`` named after ``rig``'s bones, as points
+    {bone: (3,)} in the rig's local space (the frame of its parameters), their weights and
+    the edited ones (moved away from the fit's recorded landmark, or placed by hand: they weigh
+    most, ``core.fitting.EDITED_WEIGHT``; see ``fitting.landmark_weights``)."""
+    from ..core.fitting import EDITED_WEIGHT
+
+    names = set(bodies.body_of_rig(rig).bone_names)
+    world = {o.name: np.array(o.matrix_world.translation, dtype=np.float64) for o in objects
+             if o.type == "EMPTY" and o.name in names}
+    record = json.loads(rig.get(LANDMARKS_KEY, "{}") or "{}")
+    scale = float(np.linalg.norm(np.array(rig.matrix_world, dtype=np.float64)[:3, 0]))  # 1 mm in world units
+    weights, edited = landmark_weights(world, record.get("landmarks", {}), record.get("confidence", {}),
+                                       EDITED_WEIGHT, tolerance=1e-3 * scale)
+    inv = np.array(rig.matrix_world.inverted(), dtype=np.float64)
+    local = {n: inv[:3, :3] @ p + inv[:3, 3] for n, p in world.items()}
+    return local, weights, edited
+
+
+def apply_refit(rig, fit) -> None:
+    """Pose and shape ``rig`` by a refit (parameters in its own space: it stays where it is)
+    and record the new score and warnings."""
+    apply_params(rig, fit.params)
+    rig["shert_fit_score"] = float(fit.score)
+    rig["shert_fit_warnings"] = "; ".join(fit.warnings)

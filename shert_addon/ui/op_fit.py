@@ -55,4 +55,46 @@ class SHERT_OT_fit_body(WorkerOperator, bpy.types.Operator):
         return ("WARNING", message) if fit.warnings else message
 
 
-CLASSES = (SHERT_OT_fit_body,)
+class SHERT_OT_refit_body(WorkerOperator, bpy.types.Operator):
+    """Fit the active body again from its current pose and shape, pinned by the landmark empties: the ones you moved (or added) weigh most"""
+
+    bl_idname = "shert.refit_body"
+    bl_label = "Refit"
+    bl_options = {"REGISTER", "UNDO"}
+    work_title = "SHERT refit"
+
+    def prepare(self, context):
+        from ..services import bodies, fitting, scene
+
+        rig = active_body(context)
+        if rig is None:
+            self.report({"ERROR"}, "Make the fitted body armature active, with the scan selected")
+            return None
+        scans = [o for o in context.selected_objects if o.type in ("MESH", "VOLUME") and o.parent is not rig]
+        if len(scans) != 1:
+            self.report({"ERROR"}, "Select exactly one scan mesh besides the body (Ctrl+click the body last)")
+            return None
+        if importlib.util.find_spec("torch") is None:
+            self.report({"ERROR"}, "Refit needs PyTorch in Blender's Python: see the README (one-step install)")
+            return None
+        body = bodies.body_of_rig(rig)
+        scan = scene.scan_in_rig_space(scans[0], rig)
+        start = scene.rig_params(rig)
+        points, weights, self._edited = scene.refit_landmarks(rig, context.scene.objects)
+        self._rig, self._scan, self._n = rig, scans[0], len(points)
+        return lambda progress: fitting.refit_scan_arrays(scan.vertices, scan.faces, body, start, points or None,
+                                                          weights, progress)
+
+    def finish(self, context, fit) -> str:
+        from ..services import scene
+
+        scene.apply_refit(self._rig, fit)
+        select_only(context, self._rig)
+        self._scan.select_set(True)
+        edited = ", ".join(self._edited) or "none"
+        message = (f"Refitted {self._rig.name}: score {fit.score:.2f}, {self._n} landmarks (edited: {edited})"
+                   + (f" ({'; '.join(fit.warnings)})" if fit.warnings else ""))
+        return ("WARNING", message) if fit.warnings else message
+
+
+CLASSES = (SHERT_OT_fit_body, SHERT_OT_refit_body)

@@ -36,7 +36,15 @@ class SHERT_PT_main(bpy.types.Panel):
         box = layout.box()
         box.label(text="Fit", icon="CON_ARMATURE")
         box.operator("shert.fit_body", icon="ORIENTATION_GIMBAL")
-        box.operator("shert.show_landmarks", icon="EMPTY_AXIS")
+        row = box.row(align=True)
+        row.operator("shert.show_landmarks", icon="EMPTY_AXIS")
+        row.operator("shert.refit_body", icon="FILE_REFRESH")
+        from ..services.texturing import EXCLUDE_NAME
+
+        masked = [o.name for o in context.selected_objects if o.type == "MESH" and EXCLUDE_NAME in (
+            *o.vertex_groups.keys(), *o.data.attributes.keys())]
+        box.label(text=f"{masked[0]}: '{EXCLUDE_NAME}' left out" if masked else
+                  f"Hair, props: paint a vertex group '{EXCLUDE_NAME}'", icon="MOD_MASK")
         if rig is not None and "shert_fit_score" in rig:
             box.label(text=f"fit score {rig['shert_fit_score']:.2f} (lower is better)")
             if rig.get("shert_fit_warnings"):

@@ -14,7 +14,7 @@ import numpy as np
 import torch
 
 from ..body.base import BodyModel, Pose
-from ..lbs import matrix_to_rotvec
+from ..lbs import matrix_to_rotvec, rotvec_to_matrix
 from ..params import BodyParams
 from ..scan_checks import ScanFrame
 from .initialise import FitError, PreparedScan, hypotheses, prepare
@@ -59,6 +59,61 @@ def state_to_params(body: BodyModel, state: FitState) -> BodyParams:
     rotations[root] = matrix_to_rotvec(rr.T @ r @ rr)
     translation = r @ head + state.t - head
     return BodyParams(body.name, shape, Pose(rotations, translation))
+
+
+def params_to_state(body: BodyModel, params: BodyParams, name: str = "current") -> FitState:
+    """The inverse of ``state_to_params``: the root bone's rotation becomes the global
+    rotation R0 (delta zero, root held at zero as the fit wants it) and the translation t."""
+    shape = np.asarray(params.shape, dtype=np.float64)
+    root = int(np.flatnonzero(np.asarray(body.parents) < 0)[0])
+    rest_root = body.rest_frames(shape)[root]
+    rr, head = rest_root[:3, :3], rest_root[:3, 3]
+    rotations = np.asarray(params.pose.rotations, dtype=np.float64).copy()
+    r = rr @ rotvec_to_matrix(rotations[root]) @ rr.T
+    rotations[root] = 0.0
+    t = np.asarray(params.pose.translation, dtype=np.float64) - r @ head + head
+    return FitState(r, np.zeros(3), t, rotations, shape.copy(), name)
+
+
+EDITED_WEIGHT = 10.0  # a landmark the user moved, against <= 1 for detections and untouched ones
+
+
+def refit_body(scan_vertices, scan_faces, body: BodyModel, start: BodyParams, *,
+               landmarks: dict | None = None, landmark_weights: dict | None = None,
+               progress: Progress | None = None, seed: int = 0) -> FitResult:
+    """Fit again from ``start`` (BodyParams in the scan's frame: metres, Z up, as a first
+    fit returns them), e.g. after the user moved a landmark: no start hypotheses, no coarse
+    stage, the fine stages only, with ``landmarks`` (bone name -> point (3,), same frame)
+    weighted by ``landmark_weights`` (bone name -> weight; default 1; ``EDITED_WEIGHT`` for
+    the ones the user edited). Returns a FitResult (identity frame); raises FitError."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        report = progress or (lambda f, m: None)
+        t0 = time.perf_counter()
+        report(0.0, "checking the scan")
+        scan = prepare(scan_vertices, scan_faces, "m", "Z", seed=seed)
+        targets = _landmark_targets(body, landmarks, scan.frame) or {}
+        weights = {body.bone_index(n): float(w) for n, w in (landmark_weights or {}).items() if n in (landmarks or {})}
+        obj = Objective(torch_body(body), scan.points, scan.normals, partial=scan.partial, landmarks=targets or None,
+                        seed=seed, landmark_weights=weights, tree=scan.point_tree)
+        state = params_to_state(body, start)
+        b2s_w = 0.25 if scan.partial else 0.5
+        report(0.1, "refitting from the current pose")
+        for k, (sigma, iters, n) in enumerate(((3.0, 40, 6000), (1.5, 50, 10000), (1.0, 30, 12000))):
+            state = obj.run(state, StageSettings(iters=iters, n_points=n, sigma_cm=sigma, bones=1, shape=True,
+                                                 lr=0.6 if sigma < 2 else 1.0, b2s_weight=b2s_w,
+                                                 b2s_gate_cm=max(2.0 * sigma, 2.5), n_body=7000))
+            report(0.1 + 0.25 * (k + 1), "refitting")
+        params = state_to_params(body, state)
+        score, warnings, details = assess(body, params, scan, state, [state])
+        details["start"] = "refit"
+        details["landmarks"] = {"method": "user", "notes": [], "points": {}, "confidence": {}}
+        report(1.0, f"refitted (score {score:.2f})")
+        return FitResult(params, scan.frame, score, scan.notes + warnings, {"total": time.perf_counter() - t0},
+                         details)
+    finally:
+        torch.set_num_threads(threads)
 
 
 def _landmark_targets(body, landmarks, frame: ScanFrame) -> dict[int, np.ndarray] | None:
@@ -204,4 +259,5 @@ def _fit(scan_vertices, scan_faces, body, units, up, facing, landmarks, progress
     return FitResult(params, scan.frame, score, scan.notes + lm_record["notes"] + warnings, timings, details)
 
 
-__all__ = ["FitError", "FitResult", "fit_body", "state_to_params", "torch_body"]
+__all__ = ["EDITED_WEIGHT", "FitError", "FitResult", "fit_body", "params_to_state", "refit_body",
+           "state_to_params", "torch_body"]
