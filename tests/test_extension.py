@@ -19,7 +19,7 @@ PKG = "bl_ext.user_default.shert"
 
 # Runs in a fresh Python with the isolated user config; prints one "RESULT {json}" line.
 DRIVER = r'''
-import json, sys, time
+import json, os, sys, time
 from pathlib import Path
 import numpy as np
 import bpy, addon_utils
@@ -137,13 +137,41 @@ out.update(result_vertices=len(res_pts), dist_median_mm=1e3 * float(np.median(d)
            dist_max_at=[round(float(x), 3) for x in res_pts[d.argmax()]],
            far_fraction=float(np.mean(d > 0.01)), scan_min_z=round(float(scan_pts[:, 2].min()), 3))
 assert out["dist_p95_mm"] < 10.0, out
-print("RESULT " + json.dumps(out))
+print("RESULT " + json.dumps(out), flush=True)
+# Leave without interpreter teardown: the bpy module of Blender 4.2 segfaults at exit once any
+# property has an update callback (five lines reproduce it without the add-on; 5.0 does not;
+# README "Supported platforms and versions"). Everything above has run and been checked.
+sys.stderr.flush()
+os._exit(0)
 '''.replace("PKG", PKG)
 
 
+PLATFORM_TAGS = {  # Blender platform -> what its wheels' platform tags must look like
+    "linux-x64": lambda t: t.startswith("manylinux") and t.endswith("_x86_64"),
+    "windows-x64": lambda t: t == "win_amd64",
+    "macos-arm64": lambda t: t.startswith("macosx_") and t.endswith(("_arm64", "_universal2")),
+    "macos-x64": lambda t: t.startswith("macosx_") and t.endswith(("_x86_64", "_universal2")),
+}
+
+
 @pytest.fixture(scope="module")
-def zip_path(tmp_path_factory) -> Path:
-    return build.main(["--out", str(tmp_path_factory.mktemp("dist"))])
+def zips(tmp_path_factory) -> dict[str, Path]:
+    """Every platform's zip, from one build. Offline without cached wheels for the other
+    platforms, only linux-x64 is built (and the other platforms' checks skip, saying so)."""
+    out = tmp_path_factory.mktemp("dist")
+    try:
+        paths = build.main(["--out", str(out)])
+    except SystemExit as exc:
+        if "wheel download failed" not in str(exc):
+            raise
+        paths = build.main(["--out", str(out), "--platforms", build.PLATFORM])
+    return {p: out / f"shert-0.1.0-{p.replace('-', '_')}.zip" for p in build.PLATFORMS
+            if (out / f"shert-0.1.0-{p.replace('-', '_')}.zip") in paths}
+
+
+@pytest.fixture(scope="module")
+def zip_path(zips) -> Path:
+    return zips[build.PLATFORM]
 
 
 def test_zip_layout(zip_path):
@@ -156,15 +184,42 @@ def test_zip_layout(zip_path):
     assert not any("__pycache__" in n or n.endswith(".pyc") or n.startswith("tests/") for n in names)
     assert "services/scene.py" in names and not any(n.startswith("devkit/") for n in names)  # tooling left out
     assert manifest["id"] == "shert" and manifest["version"] == "0.1.0" and manifest["type"] == "add-on"
-    assert len(manifest["tagline"]) <= 64 and manifest["platforms"] == ["linux-x64"]
+    assert len(manifest["tagline"]) <= 64 and manifest["build"]["generated"]["platforms"] == ["linux-x64"]
     assert set(manifest["permissions"]) == {"files"}
-    wheels = manifest["wheels"]
+    wheels = manifest["build"]["generated"]["wheels"]
     assert {Path(w).name.split("-")[0] for w in wheels} == {"embreex", "scipy", "xatlas"}
     assert all(w.removeprefix("./") in names for w in wheels)
     # Blender's own validator accepts the archive
     packer = build.blender_packer()
     assert packer is not None
     subprocess.run([sys.executable, str(packer), "validate", str(zip_path)], check=True)
+
+
+@pytest.mark.parametrize("platform", list(build.PLATFORMS))
+def test_every_platform_zip_has_its_own_wheels(zips, platform):
+    """One zip per platform (Blender's --split-platforms): its generated manifest names that
+    platform and exactly the zip's wheels, one per runtime dependency, each a CPython 3.11
+    wheel whose platform tag fits; Blender's validator accepts it."""
+    if platform not in zips:
+        pytest.skip(f"offline: no cached {platform} wheels (build/wheel-cache/{platform})")
+    path = zips[platform]
+    with zipfile.ZipFile(path) as z:
+        names = set(z.namelist())
+        manifest = tomllib.loads(z.read("blender_manifest.toml").decode())
+    generated = manifest["build"]["generated"]
+    assert generated["platforms"] == [platform]
+    assert manifest["blender_version_min"] == "4.2.0"
+    in_zip = sorted("./" + n for n in names if n.startswith("wheels/"))
+    assert sorted(generated["wheels"]) == in_zip
+    pins = {r.split("==")[0]: r.split("==")[1] for r in build.WHEELS}
+    assert sorted(Path(w).name.split("-")[0] for w in in_zip) == sorted(pins)  # one of each
+    for w in in_zip:
+        name, version, python, abi, tags = Path(w).name[:-4].split("-")
+        assert version == pins[name] and python == "cp311" and abi == "cp311", w
+        assert any(PLATFORM_TAGS[platform](t) for t in tags.split(".")), w
+        assert not any(PLATFORM_TAGS[other](t) for other in PLATFORM_TAGS if other != platform
+                       and not (platform.startswith("macos") and other.startswith("macos")) for t in tags.split("."))
+    subprocess.run([sys.executable, str(build.blender_packer()), "validate", str(path)], check=True)
 
 
 def test_rebuild_is_offline(zip_path, monkeypatch):
@@ -175,22 +230,29 @@ def test_rebuild_is_offline(zip_path, monkeypatch):
         return real_run(cmd, *args, **kwargs)
 
     monkeypatch.setattr(build.subprocess, "run", no_pip)
-    assert build.main(["--out", str(zip_path.parent)]) == zip_path
+    assert zip_path in build.main(["--out", str(zip_path.parent)])
 
 
-def test_install_and_register(zip_path, tmp_path):
+def run_driver(python: str, zip_path: Path, tmp_path: Path, timeout: float = 200) -> dict:
+    """Install ``zip_path`` with the Blender (bpy module) of ``python`` into a throw-away user
+    config under ``tmp_path`` and run DRIVER (Add Body, Register); returns its RESULT dict.
+    AssertionError with the log's tail when it fails. Also used by scripts/check_blender42.sh."""
     cfg = tmp_path / "blender"
     env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
-    # bpy 5.0.1 honours these; RESOURCES alone moves config/scripts/extensions/datafiles too
+    # bpy 4.2 and 5.0 honour these; RESOURCES alone moves config/scripts/extensions/datafiles too
     for name in ("RESOURCES", "CONFIG", "SCRIPTS", "EXTENSIONS", "DATAFILES"):
         env[f"BLENDER_USER_{name}"] = str(cfg / name.lower())
     driver = tmp_path / "driver.py"
     driver.write_text(DRIVER)
-    proc = subprocess.run([sys.executable, str(driver), str(zip_path), str(cfg)], env=env, cwd=tmp_path,
-                          capture_output=True, text=True, timeout=200)
+    proc = subprocess.run([python, str(driver), str(zip_path), str(cfg)], env=env, cwd=tmp_path,
+                          capture_output=True, text=True, timeout=timeout)
     log = proc.stdout[-6000:] + proc.stderr[-6000:]
-    assert proc.returncode == 0, log
-    result = json.loads(next(ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT "))[7:])
+    assert proc.returncode == 0, f"exit code {proc.returncode}\n{log}"
+    return json.loads(next(ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT "))[7:])
+
+
+def test_install_and_register(zip_path, tmp_path):
+    result = run_driver(sys.executable, zip_path, tmp_path)
     print(f"\ninstall {result['install_s']:.1f} s, register {result['register_s']:.1f} s, "
           f"scan {result['scan_vertices']} -> result {result['result_vertices']} vertices, "
           f"distance to scan median {result['dist_median_mm']:.2f} mm, p95 {result['dist_p95_mm']:.2f} mm, "
