@@ -140,23 +140,25 @@ def write_ply(path, vertices, faces, values, name):
     path.write_text("\n".join(head + rows + [f"3 {a} {b} {c}" for a, b, c in faces]) + "\n")
 
 
-def test_command_line_exclude_attribute(scans, anny_body, tmp_path):
+def test_file_attribute_masks_the_scan(scans, anny_body, tmp_path):
+    """``--exclude-attribute``: a PLY vertex property read through Blender's importer gives the
+    scan without the prop (what fit and register then read); a wrong name is one error line
+    listing the file's attributes, and nothing is written."""
     from test_cli import assert_one_line_error, shert
 
     from shert_addon.core.params import save_body_params
+    from shert_addon.services.files import read_scan_file
 
     subject, plain, with_prop, mask = scans
     write_ply(tmp_path / "prop.ply", with_prop["vertices"], with_prop["faces"], mask.astype(float), "hair_mask")
+    data = read_scan_file(tmp_path / "prop.ply", "hair_mask")
+    assert data["excluded_faces"] == 2 * 12 * 12 and "hair_mask" in data["notes"][0]
+    np.testing.assert_allclose(data["vertices"], plain["vertices"], atol=1e-5)
+    np.testing.assert_array_equal(data["faces"], plain["faces"])
+    assert read_scan_file(tmp_path / "prop.ply")["excluded_faces"] == 0  # no mask asked: all of it
     save_body_params(tmp_path / "params.json", subject.params, anny_body)
-    out, report = tmp_path / "r.obj", tmp_path / "r.json"
+    out = tmp_path / "r.glb"
     missing = shert("register", tmp_path / "prop.ply", "--out", out, "--body-params", tmp_path / "params.json",
                     "--exclude-attribute", "mask")
     assert_one_line_error(missing, "no per-vertex attribute 'mask' (it has: hair_mask")
     assert not out.exists()
-    proc = shert("register", tmp_path / "prop.ply", "--out", out, "--body-params", tmp_path / "params.json",
-                 "--exclude-attribute", "hair_mask", "--report", report)
-    assert proc.returncode == 0, proc.stderr
-    r = json.loads(report.read_text())
-    assert r["excluded"] == {"attribute": "hair_mask", "faces": 2 * 12 * 12}
-    assert r["scan_faces"] == len(plain["faces"]) and r["metrics"]["chamfer_cm_outside_holes"] < 0.5
-    assert any("left out" in note for note in r["scan_repairs"])

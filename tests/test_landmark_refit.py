@@ -38,7 +38,7 @@ def test_edited_landmarks_weigh_most():
     assert weights == {"wrist.L": 0.7, "knee.R": 10.0, "head": 10.0}
 
 
-@pytest.mark.slow
+@pytest.mark.slow  # one refit: ~15 s
 def test_refit_with_a_corrected_wrist_lowers_the_wrist_error(addon, anny_body):
     import bpy
 
