@@ -222,6 +222,22 @@ def test_every_platform_zip_has_its_own_wheels(zips, platform):
     subprocess.run([sys.executable, str(build.blender_packer()), "validate", str(path)], check=True)
 
 
+def test_hand_written_zip_matches_blenders(zips, tmp_path, monkeypatch):
+    """Without bpy, build.py writes the same per-platform layout itself: same files, same
+    generated platform and wheels, and Blender's validator accepts it."""
+    packer = build.blender_packer()
+    monkeypatch.setattr(build, "blender_packer", lambda: None)
+    mine = build.main(["--out", str(tmp_path), "--platforms", "linux-x64,macos-arm64"])
+    for path in mine:
+        platform = next(p for p in build.PLATFORMS if path.name.endswith(p.replace("-", "_") + ".zip"))
+        with zipfile.ZipFile(path) as a, zipfile.ZipFile(zips.get(platform, path)) as b:
+            assert sorted(a.namelist()) == sorted(b.namelist())
+            ga = tomllib.loads(a.read("blender_manifest.toml").decode())["build"]["generated"]
+            gb = tomllib.loads(b.read("blender_manifest.toml").decode())["build"]["generated"]
+            assert ga == gb and ga["platforms"] == [platform]
+        subprocess.run([sys.executable, str(packer), "validate", str(path)], check=True)
+
+
 def test_rebuild_is_offline(zip_path, monkeypatch):
     real_run = subprocess.run
 
