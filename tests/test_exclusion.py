@@ -129,7 +129,8 @@ def test_scan_object_mask_is_read_after_modifiers(scans, kind):
     np.testing.assert_allclose(data["vertices"], plain["vertices"], atol=1e-6)
     np.testing.assert_array_equal(data["faces"], plain["faces"])
     assert len(obj.modifiers) == n_mods and len(bpy.data.node_groups) == n_groups  # temporary helpers gone
-    assert "notes" in data and ScanData.from_arrays(data).repairs[0] == data["notes"][0]
+    scan = ScanData.from_arrays(data)
+    assert scan.repairs[0] == data["notes"][0] and scan.excluded_faces == 2 * 12 * 12
 
 
 def write_ply(path, vertices, faces, values, name):

@@ -16,7 +16,8 @@ class ScanData:
     """vertices (S, 3) metres, Z up; faces (T, 3) int; colors (S, 4) sRGB or None;
     texture_image (H, W, 4) sRGB (row 0 = top) and texture_uvs (T, 3, 2), or None;
     frame: how the file's coordinates were brought here; oriented: whether the face winding
-    is consistent (else normals are compared unoriented); repairs: what was fixed on the way in."""
+    is consistent (else normals are compared unoriented); repairs: what was fixed on the way in;
+    excluded_faces: how many faces an exclusion mask left out (``core.scan_mask``)."""
 
     vertices: np.ndarray
     faces: np.ndarray
@@ -26,6 +27,7 @@ class ScanData:
     texture_uvs: np.ndarray | None = None
     oriented: bool = True
     repairs: list[str] = field(default_factory=list)
+    excluded_faces: int = 0  # faces an exclusion mask left out on the way in (core.scan_mask)
     _target: MeshTarget | None = field(default=None, init=False, repr=False, compare=False)
 
     @classmethod
@@ -44,7 +46,7 @@ class ScanData:
                 uvs[flipped] = uvs[flipped][:, ::-1]
         repairs = list(data.get("notes", [])) + repairs  # e.g. faces left out by an exclusion mask
         return cls(vertices, faces, data.get("vertex_colors"), frame or ScanFrame(), data.get("texture_image"), uvs,
-                   oriented, repairs)
+                   oriented, repairs, int(data.get("excluded_faces", 0)))
 
     @property
     def target(self) -> MeshTarget:

@@ -38,6 +38,7 @@ class SHERT_OT_fit_body(WorkerOperator, bpy.types.Operator):
         body = bodies.body_of_rig(rig) if rig is not None else bodies.get_body(kind, folder, props.gender)
         self._scan, self._rig, self._kind, self._folder, self._gender = scans[0], rig, kind, folder, props.gender
         data = scene.fit_scan_arrays_of(scans[0])
+        self._excluded = int(data.get("excluded_faces", 0))  # painted out ("SHERT exclude"): said when done
         names = set(body.bone_names)  # empties named after the body's bones pin those joints (world positions)
         landmarks = {o.name: tuple(o.matrix_world.translation) for o in context.scene.objects
                      if o.type == "EMPTY" and o.name in names} or None
@@ -51,6 +52,7 @@ class SHERT_OT_fit_body(WorkerOperator, bpy.types.Operator):
         select_only(context, rig)
         self._scan.select_set(True)  # scan + active body: ready for Register
         message = (f"Fitted {rig.name} to {self._scan.name}: score {fit.score:.2f}"
+                   + (f", {self._excluded} scan faces left out (SHERT exclude)" if self._excluded else "")
                    + (f" ({'; '.join(fit.warnings)})" if fit.warnings else "") + " - now Register")
         return ("WARNING", message) if fit.warnings else message
 

@@ -51,6 +51,7 @@ class SHERT_OT_register_scan(WorkerOperator, bpy.types.Operator):
                                              bpy.path.abspath("//") or None)
         body = bodies.body_of_rig(rig)
         scan = scene.scan_in_rig_space(scan_obj, rig)
+        self._excluded = scan.excluded_faces  # painted out ("SHERT exclude"): said when done
         st, params, settings = bodies.get_subtemplate(body), scene.rig_params(rig), self._settings
         resolution = self._texture.resolution
         return lambda progress: registration.register_scan(scan, st, params, settings, resolution, progress)
@@ -64,6 +65,7 @@ class SHERT_OT_register_scan(WorkerOperator, bpy.types.Operator):
                                        self._settings)
         select_only(context, obj)
         note = "; body pose refined by the refit" if refined else ""
+        note += f"; {self._excluded} scan faces left out (SHERT exclude)" if self._excluded else ""
         return (f"Registered {self._scan_name} -> {obj.name} in {time.perf_counter() - self._start:.1f} s "
                 f"(holes {100 * result.hole_fraction:.1f}% completed{note})")
 
