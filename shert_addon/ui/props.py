@@ -62,7 +62,7 @@ class SHERT_PG_settings(bpy.types.PropertyGroup):
          "body model (animatable legs; the garment is not in the result)"),
         ("follow", "Follow the garment", "Sample the skirt or dress like any surface (the legs take its shape)")],
         default="template")
-    refit_rounds: IntProperty(name="Refit rounds", description="Fit <-> SNS alternation: after sampling, refit the "
+    refit_rounds: IntProperty(name="Fit-SNS rounds", description="Fit <-> SNS alternation: after sampling, refit the "
                               "body's pose and shape to the sampled surface and sample again (needs PyTorch). The "
                               "body armature takes the refined pose and shape (Ctrl+Z undoes); 0 keeps it exactly "
                               "as posed", default=2, min=0, max=5)
