@@ -51,9 +51,12 @@ def _joint_seeds() -> np.ndarray:
     return np.asarray(seeds)
 
 
-def make_smplx_file(path: Path, n_betas: int = 10, seed: int = 0) -> Path:
+def make_smplx_file(path: Path, n_betas: int = 10, seed: int = 0, expressions: int = 0,
+                    correctives: bool = False) -> Path:
     """Write an SMPL-X-format .npz (v_template, f, vt, ft, shapedirs, J_regressor, weights,
-    kintree_table, posedirs) at ``path``; returns the path."""
+    kintree_table, posedirs) at ``path``; returns the path. ``expressions`` > 0 adds that many
+    made-up expression components as shapedirs columns 300.. (the release's layout, compressed
+    float32); ``correctives`` makes posedirs non-zero (smooth, for the elbow, knee and jaw)."""
     from scipy.spatial import cKDTree
     from shert_addon.core.body.smplx import JOINT_NAMES
 
@@ -92,6 +95,24 @@ def make_smplx_file(path: Path, n_betas: int = 10, seed: int = 0) -> Path:
     kintree[0, 0] = 4294967295
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    np.savez(path, v_template=v, f=f.astype(np.uint32), vt=vt, ft=ft.astype(np.uint32), shapedirs=dirs,
-             J_regressor=regressor, weights=w, kintree_table=kintree, posedirs=np.zeros((n, 3, 486)))
+    if not (expressions or correctives):
+        np.savez(path, v_template=v, f=f.astype(np.uint32), vt=vt, ft=ft.astype(np.uint32), shapedirs=dirs,
+                 J_regressor=regressor, weights=w, kintree_table=kintree, posedirs=np.zeros((n, 3, 486)))
+        return path
+    if expressions:
+        full = np.zeros((n, 3, 300 + expressions), np.float32)
+        full[:, :, :n_betas] = dirs
+        face = np.exp(-(((v - (0.0, 1.6, 0.08)) / 0.08) ** 2).sum(axis=1))  # around the mouth
+        for k in range(expressions):
+            full[:, k % 3, 300 + k] = 0.01 * face * np.cos(v[:, 0] * 40 + k)
+        dirs = full
+    posedirs = np.zeros((n, 3, 486), np.float32)
+    if correctives:
+        for name in ("left_elbow", "right_knee", "jaw"):
+            j = JOINT_NAMES.index(name) - 1
+            near_joint = np.exp(-((np.linalg.norm(v - joints[j + 1], axis=1) / 0.08) ** 2))
+            for k in range(9):
+                posedirs[:, k % 3, 9 * j + k] = 0.02 * near_joint * np.sin(3 * k + v[:, 1] * 10)
+    np.savez_compressed(path, v_template=v, f=f.astype(np.uint32), vt=vt, ft=ft.astype(np.uint32),
+                        shapedirs=dirs, J_regressor=regressor, weights=w, kintree_table=kintree, posedirs=posedirs)
     return path

@@ -62,3 +62,26 @@ def pose_action(arm_obj, rotations: np.ndarray, translations: np.ndarray, fps: f
     scene.frame_start, scene.frame_end = frame_start, frame_start + t - 1
     scene.frame_set(frame_start)
     return action
+
+
+def action_fcurves(action) -> list:
+    """Every F-curve of an Action (all layers, strips and slots; legacy ``action.fcurves`` before 4.4)."""
+    if not hasattr(action, "layers"):
+        return list(action.fcurves)
+    return [fc for layer in action.layers for strip in layer.strips for bag in getattr(strip, "channelbags", ())
+            for fc in bag.fcurves]
+
+
+def scale_locations(action, factor: float) -> None:
+    """Multiply the values (and handles) of an Action's ``location`` F-curves by ``factor``
+    (unit change of an armature that moves with its Action)."""
+    for fc in action_fcurves(action):  # ~ a few curves per root bone; keys move in bulk
+        if not fc.data_path.endswith(".location"):
+            continue
+        points = fc.keyframe_points
+        for prop in ("co", "handle_left", "handle_right"):
+            xy = np.empty(len(points) * 2, dtype=np.float32)
+            points.foreach_get(prop, xy)
+            xy[1::2] *= factor
+            points.foreach_set(prop, xy)
+        fc.update()

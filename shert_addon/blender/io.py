@@ -186,32 +186,36 @@ def _pack_unsaved_images() -> None:
             img.pack()
 
 
-def _write(ext: str, target: Path) -> None:
+def _write(ext: str, target: Path, options: dict | None = None) -> None:
+    """Run the exporter for ``ext``; ``options`` override its keyword arguments (presets)."""
     fp = str(target)
+    options = options or {}
     if ext == ".blend":
         _pack_unsaved_images()
         bpy.ops.wm.save_as_mainfile(filepath=fp, copy=True, check_existing=False)
     elif ext in (".glb", ".gltf"):
-        bpy.ops.export_scene.gltf(filepath=fp, export_format="GLB" if ext == ".glb" else "GLTF_SEPARATE",
-                                  use_selection=True, export_skins=True, export_materials="EXPORT",
-                                  export_image_format="AUTO", export_yup=True, export_apply=False,
-                                  # all 9 influences, and the current pose as the joints' node transforms
-                                  export_all_influences=True, export_rest_position_armature=False,
-                                  export_reset_pose_bones=False)
+        kwargs = dict(export_format="GLB" if ext == ".glb" else "GLTF_SEPARATE",
+                      use_selection=True, export_skins=True, export_materials="EXPORT",
+                      export_image_format="AUTO", export_yup=True, export_apply=False,
+                      # all 9 influences, and the current pose as the joints' node transforms
+                      export_all_influences=True, export_rest_position_armature=False,
+                      export_reset_pose_bones=False)
+        bpy.ops.export_scene.gltf(filepath=fp, **{**kwargs, **options})
     elif ext == ".obj":
         bpy.ops.wm.obj_export(filepath=fp, export_selected_objects=True, export_uv=True, export_normals=True,
                               export_materials=True, path_mode="COPY", apply_modifiers=True, check_existing=False)
     else:
-        bpy.ops.export_scene.fbx(filepath=fp, use_selection=True, add_leaf_bones=False, path_mode="COPY",
-                                 embed_textures=True, object_types={"MESH", "ARMATURE"}, check_existing=False)
+        kwargs = dict(use_selection=True, add_leaf_bones=False, path_mode="COPY", embed_textures=True,
+                      object_types={"MESH", "ARMATURE"}, check_existing=False)
+        bpy.ops.export_scene.fbx(filepath=fp, **{**kwargs, **options})
 
 
-def _write_single(ext: str, path: Path) -> None:
+def _write_single(ext: str, path: Path, options: dict | None = None) -> None:
     """Write beside the target under a temporary name (relative paths stay valid), then rename."""
     tmp = path.with_name(f".{path.stem}.{os.getpid()}.tmp{path.suffix}")
     try:
         try:
-            _write(ext, tmp)
+            _write(ext, tmp, options)
         except RuntimeError as err:
             raise ExportFileError(f"could not write {path.name}: {_one_line(err)}") from None
         if not tmp.is_file():
@@ -222,13 +226,13 @@ def _write_single(ext: str, path: Path) -> None:
             tmp.unlink()
 
 
-def _write_staged(ext: str, path: Path) -> None:
+def _write_staged(ext: str, path: Path, options: dict | None = None) -> None:
     """Write a multi-file format (.gltf + .bin + textures, .obj + .mtl) into a temporary
     folder beside the target, then move the files out, the main file last."""
     staging = Path(tempfile.mkdtemp(prefix=f".{path.stem}.", suffix=".tmp", dir=path.parent))
     try:
         try:
-            _write(ext, staging / path.name)
+            _write(ext, staging / path.name, options)
         except RuntimeError as err:
             raise ExportFileError(f"could not write {path.name}: {_one_line(err)}") from None
         produced = sorted(staging.iterdir(), key=lambda p: p.name == path.name)
@@ -243,12 +247,13 @@ def _write_staged(ext: str, path: Path) -> None:
         shutil.rmtree(staging, ignore_errors=True)
 
 
-def export_objects(objects, path) -> Path:
+def export_objects(objects, path, options: dict | None = None) -> Path:
     """Write ``objects`` (and their children) to ``path`` by extension: .glb/.gltf (with
     skins and textures), .obj (posed shape, textures copied beside it), .fbx (textures
     embedded, no leaf bones) or .blend (a copy of the whole current file, images packed;
     the open file keeps its own path). Files appear only when complete: they are written
-    under temporary names in the same folder, then renamed. Returns the path."""
+    under temporary names in the same folder, then renamed. ``options`` override the
+    exporter's keyword arguments (``export_presets``). Returns the path."""
     path = Path(path)
     ext = path.suffix.lower()
     if ext not in EXPORT_FORMATS:
@@ -266,9 +271,9 @@ def export_objects(objects, path) -> Path:
         if ext != ".blend":
             _select_only(list(objects))
         if ext in _SINGLE_FILE:
-            _write_single(ext, path)
+            _write_single(ext, path, options)
         else:
-            _write_staged(ext, path)
+            _write_staged(ext, path, options)
     finally:
         _restore_selection(selected, active_name)
     return path

@@ -19,7 +19,7 @@ from ..core.pipeline import RegistrationError, RegistrationResult, RegistrationS
 from ..core.scan import ScanData
 from ..core.scan_checks import ScanError, check_mesh
 from ..core.subdivision import subdivide
-from . import bodies
+from . import bodies, shape_keys
 from .fitting import landmarks_record
 from .registration import Registered, register_scan
 from .texturing import apply_texture, scan_arrays_of
@@ -162,6 +162,7 @@ def make_result_object(registered: Registered, rig, name: str, collection=None,
         texture = texture or TextureOptions()
         if texture.enabled and registered.texture is not None:
             apply_texture(obj, registered.texture, registered.texture_source, texture.pack, texture.directory)
+        shape_keys.add_model_keys(obj, result.subtemplate.body, params.shape)
         result.timings["blender_objects_s"] = time.perf_counter() - t
     except Exception:
         remove_objects([obj])
@@ -213,6 +214,8 @@ def make_lods(result_obj) -> list:
             for mat in result_obj.data.materials:
                 obj.data.materials.append(mat)
             obj[RESULT_KEY] = True
+            if result_obj.data.shape_keys is not None:
+                shape_keys.add_model_keys(obj, body, rig_shape(rig, body))
     except Exception:
         remove_objects(created)
         raise
@@ -278,10 +281,16 @@ def save_params_file(rig, path) -> None:
     save_body_params(path, rig_params(rig), bodies.body_of_rig(rig))
 
 
-def export_result(result_obj, path):
-    """Write a result with its armature and texture (.glb / .gltf / .fbx / .obj / .blend)."""
+def export_result(result_obj, path, preset: str | None = None):
+    """Write a result with its armature and texture (.glb / .gltf / .fbx / .obj / .blend), or
+    with ``preset`` (unreal, unity, fbx-generic, gltf-web: ``blender.export_presets``) the
+    result alone on its armature, as that engine takes it."""
     from ..blender.io import export_objects
 
+    if preset:
+        from ..blender.export_presets import export_with_preset
+
+        return export_with_preset(result_obj.parent, result_obj, path, preset)
     return export_objects([result_obj.parent, result_obj], path)
 
 

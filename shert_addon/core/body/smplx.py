@@ -8,9 +8,12 @@ converted from SMPL-X's Y-up frame to Blender's Z-up frame, and the rest frames
 point each bone at its child so the Blender armature looks natural. Pose
 conversion to and from SMPL-X axis-angle parameters is exact.
 
-Pose-corrective blend shapes (posedirs) are not applied: Blender's armature cannot
-reproduce them, and plain LBS keeps the result's armature posing identical to the
-core's.
+Pose-corrective blend shapes (posedirs) are not applied by ``pose``: Blender's armature
+cannot reproduce them, and plain LBS keeps the result's armature posing identical to the
+core's. They are read on request (``pose_corrective_offsets``) to bake the correctives of
+one pose as a shape key. Expression blend shapes are the columns of ``shapedirs`` from
+``EXPRESSION_START`` on (the SMPL-X release: 300 shape + 100 expression components);
+``expression_offsets`` gives the first ``n_expressions`` of them.
 """
 from __future__ import annotations
 
@@ -34,6 +37,8 @@ JOINT_NAMES = [
     "left_wrist", "right_wrist", "jaw", "left_eye_smplhf", "right_eye_smplhf",
 ] + [f"{side}_{finger}{i}" for side in ("left", "right")
      for finger in ("index", "middle", "pinky", "ring", "thumb") for i in (1, 2, 3)]
+EXPRESSION_START = 300  # shapedirs columns from here on are expression components
+POSE_BASIS = 9 * 54  # posedirs: (R_j - I) of joints 1..54, row-major
 BODY_JOINTS = 21  # body_pose covers joints 1..21
 REQUIRED_KEYS = ("v_template", "f", "shapedirs", "J_regressor", "weights", "kintree_table")
 PART_LABELS = ["body", "head", "face", "hand.L", "hand.R", "foot.L", "foot.R"]
@@ -58,7 +63,7 @@ def _load_npz(path: Path) -> dict:
             missing = [k for k in REQUIRED_KEYS if k not in z.files]
             if missing:
                 raise BodyModelError(f"{path.name} is not an SMPL-X model file: missing {', '.join(missing)}")
-            return {k: z[k] for k in z.files if k in REQUIRED_KEYS + ("vt", "ft", "posedirs")}
+            return {k: z[k] for k in z.files if k in REQUIRED_KEYS + ("vt", "ft")}
     except (OSError, ValueError, zipfile.BadZipFile, EOFError) as exc:
         if isinstance(exc, BodyModelError):
             raise
@@ -70,7 +75,7 @@ class SMPLXBody(BodyModel):
     name = "smplx"
     hip_bones = ("left_hip", "right_hip")
 
-    def __init__(self, path: Path | str, gender: str = "neutral", n_betas: int = 10):
+    def __init__(self, path: Path | str, gender: str = "neutral", n_betas: int = 10, n_expressions: int = 10):
         path = resolve_model_path(path, gender)
         z = _load_npz(path)
         v = np.asarray(z["v_template"], dtype=np.float64)
@@ -97,6 +102,9 @@ class SMPLXBody(BodyModel):
         self.n_betas = min(n_betas, shapedirs.shape[2])
         self._shapedirs = np.einsum("ab,nbk->nak", c, shapedirs[:, :, : self.n_betas])[:keep_n].reshape(keep_n * 3, -1)
         self._full_shapedirs = np.einsum("ab,nbk->nak", c, shapedirs[:, :, : self.n_betas])  # for the joints
+        expr = shapedirs[:keep_n, :, EXPRESSION_START: EXPRESSION_START + max(int(n_expressions), 0)]
+        self._expression_dirs = np.einsum("ab,nbk->kna", c, expr).astype(np.float32)  # (E, N, 3), Z up
+        self._posedirs = None  # read on demand (pose_corrective_dirs): ~120 MB as float64
         top = min(8, j)
         idx = np.argsort(-weights, axis=1)[:, :top]
         w = np.take_along_axis(weights, idx, axis=1)
@@ -152,6 +160,42 @@ class SMPLXBody(BodyModel):
 
     def default_shape(self) -> np.ndarray:
         return np.zeros(self.n_betas)
+
+    @property
+    def n_expressions(self) -> int:
+        return len(self._expression_dirs)
+
+    def expression_offsets(self) -> np.ndarray:
+        """(E, N, 3) metres, Z up: each expression component's vertex offsets at coefficient 1
+        (E = 0 when the model file has no expression columns)."""
+        return self._expression_dirs
+
+    def pose_corrective_dirs(self) -> np.ndarray:
+        """(N, 3, 486) float32 pose-corrective directions in SMPL-X's Y-up frame (the model
+        file's ``posedirs``, eyeballs dropped), read from the file on first use."""
+        if self._posedirs is None:
+            try:
+                with np.load(self.path, allow_pickle=False) as z:
+                    raw = np.asarray(z["posedirs"], dtype=np.float32) if "posedirs" in z.files else None
+            except (OSError, ValueError, zipfile.BadZipFile, EOFError) as exc:
+                raise BodyModelError(f"cannot read posedirs from {self.path}: {exc}") from None
+            n = len(self._template)
+            if raw is not None and raw.shape == (POSE_BASIS, n * 3):
+                raw = raw.T.reshape(n, 3, POSE_BASIS)
+            if raw is None or raw.shape != (n, 3, POSE_BASIS):
+                raise BodyModelError(f"{self.path.name} has no pose correctives (posedirs of shape ({n}, 3, "
+                                     f"{POSE_BASIS})): cannot bake them")
+            self._posedirs = np.ascontiguousarray(raw[: self._keep_n])
+        return self._posedirs
+
+    def pose_corrective_offsets(self, shape: np.ndarray, pose: Pose) -> np.ndarray:
+        """(N, 3) metres, Z up: SMPL-X's pose-corrective offsets of the rest mesh for ``pose``
+        (added before skinning; zero for the zero pose)."""
+        full_pose, _ = self.pose_to_smplx(self._check(shape), pose)
+        r = lbs.rotvec_to_matrix(full_pose)[1:]  # (54, 3, 3): every joint but the root
+        feature = (r - np.eye(3)).reshape(-1).astype(np.float32)
+        offsets = np.einsum("nak,k->na", self.pose_corrective_dirs(), feature).astype(np.float64)
+        return offsets @ Y_UP_TO_Z_UP.T
 
     def _check(self, shape: np.ndarray) -> np.ndarray:
         shape = np.asarray(shape, dtype=np.float64).ravel()
