@@ -123,6 +123,15 @@ def build_parser() -> argparse.ArgumentParser:
     an.add_argument("--up", choices=("Z", "Y"), default="Z", help="the motion's world up axis (AMASS: Z)")
     an.add_argument("--overwrite", action="store_true")
 
+    ex = sub.add_parser("export", help="write a result .blend for a game engine (unreal, unity, fbx-generic, gltf-web)")
+    ex.add_argument("result", help="result .blend")
+    ex.add_argument("--out", required=True, help="output: .fbx (unreal, unity, fbx-generic) or .glb (gltf-web)")
+    ex.add_argument("--preset", required=True, choices=("unreal", "unity", "fbx-generic", "gltf-web"))
+    ex.add_argument("--object", help="which result in the file (default: the one with most vertices)")
+    ex.add_argument("--bake-pose-correctives", action="store_true",
+                    help="SMPL-X: add the current pose's pose correctives as a shape key first")
+    ex.add_argument("--overwrite", action="store_true")
+
     w = sub.add_parser("walkthrough", help="render the README's walkthrough images")
     w.add_argument("--out", default="docs/images")
     w.add_argument("--seed", type=number(0, integer=True), default=0)
@@ -232,6 +241,11 @@ def _dispatch(args) -> dict:
         from .services import animation
 
         return animation.animate_file(args.result, args.motion, args.out, args.up, args.overwrite)
+    if args.command == "export":
+        from .services import engine_export
+
+        return engine_export.export_file(args.result, args.out, args.preset, args.overwrite, args.object,
+                                         args.bake_pose_correctives)
     if args.command == "swap-parts":
         from .services import part_swap
 

@@ -38,8 +38,16 @@ class SHERT_OT_make_lods(bpy.types.Operator):
         return run_reported(self, make)
 
 
+# the presets of blender.export_presets (tests/test_export_presets.py checks they match)
+PRESET_ITEMS = [("NONE", "None", "The chosen format with Blender's exporter defaults, the whole rig"),
+                ("unreal", "Unreal Engine", "FBX, centimetres, Z up, every node at scale 1, 8 weights per vertex"),
+                ("unity", "Unity", "FBX, metres, Y up, 4 weights per vertex"),
+                ("fbx-generic", "Generic FBX", "FBX, metres, Y up, 8 weights per vertex"),
+                ("gltf-web", "glTF for the web", "GLB, metres, Y up, 4 weights per vertex, morph targets")]
+
+
 class SHERT_OT_export_result(bpy.types.Operator, ExportHelper):
-    """Export the active result with its rig and texture (FBX or glTF binary)"""
+    """Export the active result with its rig and texture (FBX or glTF binary), optionally with a game-engine preset"""
 
     bl_idname = "shert.export_result"
     bl_label = "Export Result"
@@ -47,6 +55,8 @@ class SHERT_OT_export_result(bpy.types.Operator, ExportHelper):
     filter_glob: StringProperty(default="*.glb;*.fbx", options={"HIDDEN"})
     file_format: EnumProperty(name="Format", items=[("GLB", "glTF binary (.glb)", ""), ("FBX", "FBX (.fbx)", "")],
                               default="GLB")
+    preset: EnumProperty(name="Preset", items=PRESET_ITEMS, default="NONE",
+                         description="Units, axes and weights per vertex for an engine (sets the format)")
 
     def execute(self, context):
         from pathlib import Path
@@ -56,13 +66,31 @@ class SHERT_OT_export_result(bpy.types.Operator, ExportHelper):
         obj = _result(self, context)
         if obj is None:
             return {"CANCELLED"}
-        path = Path(bpy.path.abspath(self.filepath)).with_suffix(".fbx" if self.file_format == "FBX" else ".glb")
+        preset = None if self.preset == "NONE" else self.preset
+        fbx = self.file_format == "FBX" if preset is None else preset != "gltf-web"
+        path = Path(bpy.path.abspath(self.filepath)).with_suffix(".fbx" if fbx else ".glb")
 
         def export():
-            scene.export_result(obj, path)
-            return f"Exported {path.name}"
+            scene.export_result(obj, path, preset)
+            return f"Exported {path.name}" + (f" for {preset}" if preset else "")
 
         return run_reported(self, export)
 
 
-CLASSES = (SHERT_OT_make_lods, SHERT_OT_export_result)
+class SHERT_OT_bake_pose_correctives(bpy.types.Operator):
+    """Add SMPL-X's pose correctives of the armature's current pose to the active SMPL-X result as a shape key (value 1); the armature alone poses it as before"""
+
+    bl_idname = "shert.bake_pose_correctives"
+    bl_label = "Bake Pose Correctives"
+    bl_options = {"REGISTER", "UNDO"}
+
+    def execute(self, context):
+        from ..services import shape_keys
+
+        obj = _result(self, context)
+        if obj is None:
+            return {"CANCELLED"}
+        return run_reported(self, lambda: shape_keys.bake_pose_correctives(obj).capitalize())
+
+
+CLASSES = (SHERT_OT_make_lods, SHERT_OT_export_result, SHERT_OT_bake_pose_correctives)

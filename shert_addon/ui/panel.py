@@ -68,6 +68,7 @@ class SHERT_PT_main(bpy.types.Panel):
         box.label(text="Result", icon="OUTLINER_OB_MESH")
         box.operator("shert.make_lods", icon="MOD_DECIM")
         box.operator("shert.export_result", icon="EXPORT")
+        box.operator("shert.bake_pose_correctives", icon="SHAPEKEY_DATA")
         box.operator("shert.swap_parts", icon="MOD_MESHDEFORM")
         box.operator("shert.animate", icon="ARMATURE_DATA")
 
