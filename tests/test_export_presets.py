@@ -190,3 +190,32 @@ def test_preset_refuses_the_wrong_suffix_and_writes_nothing(lod, tmp_path):
     with pytest.raises(ExportFileError, match="unknown export preset"):
         scene.export_result(obj, tmp_path / "body.fbx", "godot")
     assert not list(tmp_path.iterdir())
+
+
+def test_ui_preset_items_are_the_presets():
+    from shert_addon.ui.op_lod_export import PRESET_ITEMS
+
+    assert [i[0] for i in PRESET_ITEMS[1:]] == list(PRESETS)
+
+
+def test_export_command_writes_the_preset_file_or_nothing(lod, tmp_path, capsys):
+    """Last in the module: the command opens the saved file in place of the scene."""
+    from shert_addon import cli
+
+    name = lod[1].name
+    blend = tmp_path / "result.blend"
+    bpy.ops.wm.save_as_mainfile(filepath=str(blend), copy=True)
+    out = tmp_path / "body.fbx"
+    assert cli.run(["export", str(blend), "--out", str(tmp_path / "body.glb"), "--preset", "unity"]) == 2
+    assert cli.run(["export", str(blend), "--out", str(out), "--preset", "unity", "--object", "nope"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert [l for l in err if l.startswith("shert: error:")] == [
+        "shert: error: preset unity writes .fbx files: name the output body.fbx",
+        "shert: error: no SHERT result named 'nope' in the file"]
+    assert not out.exists() and not (tmp_path / "body.glb").exists()
+    assert cli.run(["export", str(blend), "--out", str(out), "--preset", "unity", "--object", name]) == 0
+    text = capsys.readouterr().out  # (capsys also catches the exporter's prints, which the CLI sends to fd 2)
+    report = json.loads(text[text.index('{\n "out"'):])
+    assert report["max_influences"] == 4 and report["object"] == name and "weight max" in report["shape_keys"]
+    assert out.is_file() and fbx_header(out)[0]["UnitScaleFactor"] == pytest.approx(100.0)
+    assert cli.run(["export", str(blend), "--out", str(out), "--preset", "unity", "--object", name]) == 2  # exists
