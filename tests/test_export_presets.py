@@ -21,13 +21,14 @@ from shert_addon.services.registration import Registered
 MOVED_BONE = "upperarm01.L"
 
 
-def make_result(body_kind="anny", smplx_path="", seed=3, texture=True):
+def make_result(body_kind="anny", smplx_path="", seed=3, texture=True, rig=None, params=None):
     """A result object made exactly as Register makes one, from the body's own posed
-    sub-template standing in for a registration (no scan needed). Returns (rig, result)."""
+    sub-template standing in for a registration (no scan needed), on ``rig`` (default: a
+    new armature posed by ``params``, default random). Returns (rig, result)."""
     body = bodies.get_body(body_kind, smplx_path)
     st = bodies.get_subtemplate(body)
-    params = random_params(body, seed=seed, pose_scale=0.4)
-    rig = scene.posed_body_rig(body_kind, smplx_path, params)
+    params = random_params(body, seed=seed, pose_scale=0.4) if params is None else params
+    rig = scene.posed_body_rig(body_kind, smplx_path, params) if rig is None else rig
     rest = st.rest_vertices(params.shape)
     posed = st.pose(params.shape, params.pose).vertices
     none = np.zeros(st.n_vertices, bool)
@@ -44,10 +45,29 @@ def lod(anny_body):
     vertices, so four exports stay fast), its rig moved and scaled in the world."""
     reset_scene()
     rig, obj = make_result()
-    lod2 = scene.make_lods(obj)[0]
     rig.matrix_world = Matrix.Translation((0.4, -0.2, 0.1)) @ Matrix.Scale(1000.0, 4)  # as if placed on a mm scan
     bpy.context.view_layer.update()
+    lod2 = scene.make_lods(obj)[0]
     return rig, lod2
+
+
+def test_results_and_lods_sit_on_a_placed_rig(anny_body):
+    """A result made on a placed, turned and scaled armature (a fitted body on a mm or Y-up
+    scan) and its levels of detail land on the armature: world = rig matrix @ posed."""
+    reset_scene()
+    placement = Matrix.Translation((0.4, -0.2, 0.1)) @ Matrix.Rotation(0.5, 4, "X") @ Matrix.Scale(1000.0, 4)
+    body = bodies.get_body("anny")
+    params = random_params(body, seed=3, pose_scale=0.4)
+    rig = scene.posed_body_rig("anny", "", params)
+    rig.matrix_world = placement
+    bpy.context.view_layer.update()
+    _, obj = make_result(rig=rig, params=params, texture=False)
+    lods = scene.make_lods(obj)
+    m = np.array(placement)
+    posed = bodies.get_subtemplate(body).pose(params.shape, params.pose).vertices @ m[:3, :3].T + m[:3, 3]
+    for o in (obj, *lods):
+        got = mesh_arrays(o, world=True, evaluated=True)["vertices"]
+        np.testing.assert_allclose(got, posed[: len(got)], atol=1e-3 * 1000.0 * 0.01)  # 0.01 mm at mm scale
 
 
 def posed_in_rig_space(rig, obj) -> np.ndarray:

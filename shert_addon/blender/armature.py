@@ -163,8 +163,10 @@ def get_pose(arm_obj, names=None) -> Pose:
 
 def bind_mesh(mesh_obj, arm_obj, modifier_name: str = "Armature"):
     """Deform ``mesh_obj`` by ``arm_obj`` through its vertex groups (Armature modifier:
-    no envelopes, no preserve volume) and parent it to the armature without moving it
-    in the world. Returns the modifier."""
+    no envelopes, no preserve volume) and parent it to the armature. The mesh's
+    coordinates are taken in the armature's space (as every body mesh, result and level of
+    detail stores them), so it lands where the armature is, placed, turned or scaled (a
+    fitted body on a mm or Y-up scan). Returns the modifier."""
     mod = mesh_obj.modifiers.get(modifier_name)
     if mod is None or mod.type != "ARMATURE":
         mod = mesh_obj.modifiers.new(modifier_name, "ARMATURE")
@@ -172,10 +174,9 @@ def bind_mesh(mesh_obj, arm_obj, modifier_name: str = "Armature"):
     mod.use_vertex_groups = True
     mod.use_bone_envelopes = False
     mod.use_deform_preserve_volume = False
-    bpy.context.view_layer.update()  # fresh matrix_world for new objects
-    world = mesh_obj.matrix_world.copy()
     mesh_obj.parent = arm_obj
     mesh_obj.parent_type = "OBJECT"
-    mesh_obj.matrix_parent_inverse = arm_obj.matrix_world.inverted()
-    mesh_obj.matrix_basis = world
+    mesh_obj.matrix_parent_inverse = Matrix.Identity(4)
+    mesh_obj.matrix_basis = Matrix.Identity(4)
+    bpy.context.view_layer.update()
     return mod
