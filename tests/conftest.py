@@ -33,6 +33,15 @@ def smplx_file(tmp_path_factory) -> Path:
 
 
 @pytest.fixture(scope="session")
+def smplx_expr_dir(tmp_path_factory) -> Path:
+    """A folder with a self-made SMPL-X file that has expression columns and non-zero posedirs."""
+    from smplx_fixture import make_smplx_file
+
+    return make_smplx_file(tmp_path_factory.mktemp("smplx_expr") / "SMPLX_NEUTRAL.npz", expressions=10,
+                           correctives=True).parent
+
+
+@pytest.fixture(scope="session")
 def smplx_body(smplx_file):
     from shert_addon.core.body import load_body_model
 

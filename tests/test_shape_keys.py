@@ -18,9 +18,8 @@ from test_export_presets import make_result, reimport
 
 
 @pytest.fixture(scope="module")
-def smplx_dir(tmp_path_factory):
-    return make_smplx_file(tmp_path_factory.mktemp("smplx_expr") / "SMPLX_NEUTRAL.npz", expressions=10,
-                           correctives=True).parent
+def smplx_dir(smplx_expr_dir):
+    return smplx_expr_dir
 
 
 def test_smplx_targets_expressions_and_correctives(smplx_dir):
