@@ -16,7 +16,8 @@ sum 1), the texture inside the file (FBX embedded media, GLB buffer), shape keys
   *Bake Axis Conversion* is ticked), 4 influences (Unity's default Skin Weights).
 - ``fbx-generic``: FBX in metres, Y up, 8 influences (DCC tools, MotionBuilder, Godot's FBX).
 - ``gltf-web``: binary glTF (metres, Y up by the spec), 4 influences (one JOINTS_0 /
-  WEIGHTS_0 set: what three.js and Babylon.js read), morph targets for the shape keys.
+  WEIGHTS_0 set: what three.js and Babylon.js read), morph targets for the shape keys
+  (positions only: morph normals would double their size; the base normals shade them).
 """
 from __future__ import annotations
 
@@ -62,7 +63,7 @@ PRESETS = {p.name: p for p in (
                  dict(_FBX_COMMON, axis_forward="-Z", axis_up="Y")),
     ExportPreset("gltf-web", "glTF for the web (GLB, m, Y up, 4 weights)", ".glb", 1.0, "Y", 4,
                  dict(export_format="GLB", export_influence_nb=4, export_all_influences=False, export_morph=True,
-                      export_morph_normal=True, export_def_bones=True)),
+                      export_morph_normal=False, export_def_bones=True)),
 )}
 
 

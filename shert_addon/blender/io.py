@@ -199,7 +199,9 @@ def _write(ext: str, target: Path, options: dict | None = None) -> None:
                       export_image_format="AUTO", export_yup=True, export_apply=False,
                       # all 9 influences, and the current pose as the joints' node transforms
                       export_all_influences=True, export_rest_position_armature=False,
-                      export_reset_pose_bones=False)
+                      export_reset_pose_bones=False,
+                      # shape keys as morph targets, positions only (normals would double their size)
+                      export_morph=True, export_morph_normal=False)
         bpy.ops.export_scene.gltf(filepath=fp, **{**kwargs, **options})
     elif ext == ".obj":
         bpy.ops.wm.obj_export(filepath=fp, export_selected_objects=True, export_uv=True, export_normals=True,
