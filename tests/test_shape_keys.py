@@ -119,3 +119,22 @@ def test_shape_keys_survive_the_presets_outside_0_1(smplx_lod, preset, tmp_path)
     got = mesh_arrays(mesh_obj, world=True, evaluated=True)["vertices"]
     assert cKDTree(posed).query(got)[0].max() < 1e-4  # the keyed face comes back where it was
     bpy.data.batch_remove(new)
+
+
+def test_export_command_bakes_pose_correctives_on_request(smplx_result, smplx_lod, tmp_path, capsys):
+    """Last in the module: the command opens the saved file in place of the scene."""
+    import json
+
+    from shert_addon import cli
+
+    name = smplx_lod.name
+    assert POSE_CORRECTIVES_KEY not in smplx_lod.data.shape_keys.key_blocks
+    blend, out = tmp_path / "result.blend", tmp_path / "lod.fbx"
+    bpy.ops.wm.save_as_mainfile(filepath=str(blend), copy=True)
+    assert cli.run(["export", str(blend), "--out", str(out), "--preset", "fbx-generic", "--object", name,
+                    "--bake-pose-correctives"]) == 0
+    text = capsys.readouterr().out
+    report = json.loads(text[text.index('{\n "out"'):])
+    assert report["notes"][0].startswith("baked SMPL-X pose correctives") and POSE_CORRECTIVES_KEY in report["shape_keys"]
+    new, mesh_obj, _ = reimport(out)
+    assert mesh_obj.data.shape_keys.key_blocks[POSE_CORRECTIVES_KEY].value == pytest.approx(1.0)
