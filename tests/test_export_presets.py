@@ -212,6 +212,46 @@ def test_preset_refuses_the_wrong_suffix_and_writes_nothing(lod, tmp_path):
     assert not list(tmp_path.iterdir())
 
 
+@pytest.mark.parametrize("name", ["unreal", "gltf-web"])
+def test_preset_carries_the_armature_action(lod, name, tmp_path):
+    """An Action (Apply Motion) goes along, scaled with the rig (Unreal: cm), one take."""
+    from shert_addon.blender.action import pose_action
+
+    rig, obj = lod
+    body = bodies.body_of_rig(rig)
+    saved = arm_pose(rig, body)
+    rot = np.zeros((4, body.n_bones, 3))
+    rot[:, body.bone_index(MOVED_BONE), 1] = np.linspace(0.0, 1.0, 4)
+    move = np.stack([np.linspace(0.0, 0.3, 4), np.zeros(4), np.zeros(4)], axis=1)
+    action = pose_action(rig, rot, move, 30, "walk")
+    try:
+        bpy.context.scene.frame_set(4)
+        want = posed_in_rig_space(rig, obj)
+        path = tmp_path / f"walk{PRESETS[name].suffix}"
+        actions = set(bpy.data.actions)
+        scene.export_result(obj, path, name)
+        assert set(bpy.data.actions) == actions and bpy.context.scene.frame_start == 1  # copy removed, range back
+        new, mesh_obj, rig2 = reimport(path)
+        assert rig2.animation_data is not None and rig2.animation_data.action is not None
+        bpy.context.scene.frame_set(4)
+        got = mesh_arrays(mesh_obj, world=True, evaluated=True)["vertices"]
+        d, _ = cKDTree(want).query(got)
+        assert np.median(d) < 2e-4 and d.max() < 0.02  # gltf-web: 4 weights on a raised arm
+        bpy.data.batch_remove(new + [a for a in bpy.data.actions if a is not action])
+    finally:
+        rig.animation_data.action = None
+        bpy.data.actions.remove(action)
+        from shert_addon.blender.armature import set_pose
+
+        set_pose(rig, saved, body.bone_names)
+
+
+def arm_pose(rig, body):
+    from shert_addon.blender.armature import get_pose
+
+    return get_pose(rig, body.bone_names)
+
+
 def test_ui_preset_items_are_the_presets():
     from shert_addon.ui.op_lod_export import PRESET_ITEMS
 

@@ -85,3 +85,15 @@ def scale_locations(action, factor: float) -> None:
             xy[1::2] *= factor
             points.foreach_set(prop, xy)
         fc.update()
+
+
+def shift_frames(action, offset: float) -> None:
+    """Move every key (and its handles) of an Action by ``offset`` frames."""
+    for fc in action_fcurves(action):
+        points = fc.keyframe_points
+        for prop in ("co", "handle_left", "handle_right"):
+            xy = np.empty(len(points) * 2, dtype=np.float32)
+            points.foreach_get(prop, xy)
+            xy[0::2] += offset
+            points.foreach_set(prop, xy)
+        fc.update()

@@ -7,7 +7,9 @@ rig placed on a mm scan still exports a body in metres), no leaf bones, bones ke
 Blender has them (+Y along each bone, pointing at its child: what Unreal's IK Retargeter and
 Unity's Humanoid map by name and world direction), deform bones only, at most
 ``max_influences`` bone weights per vertex (the smallest dropped, the rest renormalised to
-sum 1), the texture inside the file (FBX embedded media, GLB buffer), shape keys kept.
+sum 1), the texture inside the file (FBX embedded media, GLB buffer), shape keys kept, the
+armature's current Action as the one take (FBX: the scene's frame range, starting at time 0;
+glTF: the active Action only).
 
 - ``unreal``: FBX in centimetres with every node at scale 1 (the data is scaled x100 and the
   file's UnitScaleFactor is 1), Z up, no axis rotation on any node, 8 influences.
@@ -29,7 +31,7 @@ import numpy as np
 from mathutils import Matrix
 
 from . import armature as arm
-from .action import scale_locations
+from .action import scale_locations, shift_frames
 from .io import ExportFileError, export_objects
 from .result import remove_objects
 from .shape_keys import scale_shape_keys
@@ -37,7 +39,8 @@ from .shape_keys import scale_shape_keys
 _FBX_COMMON = dict(add_leaf_bones=False, primary_bone_axis="Y", secondary_bone_axis="X", use_armature_deform_only=True,
                    path_mode="COPY", embed_textures=True, object_types={"MESH", "ARMATURE"}, apply_unit_scale=True,
                    apply_scale_options="FBX_SCALE_ALL", bake_space_transform=False, use_mesh_modifiers=True,
-                   mesh_smooth_type="FACE", bake_anim=True, bake_anim_use_all_actions=False)
+                   mesh_smooth_type="FACE", bake_anim=True, bake_anim_use_nla_strips=False,
+                   bake_anim_use_all_actions=False)  # one take: the armature's current Action (scaled with it)
 
 
 @dataclass(frozen=True)
@@ -63,7 +66,8 @@ PRESETS = {p.name: p for p in (
                  dict(_FBX_COMMON, axis_forward="-Z", axis_up="Y")),
     ExportPreset("gltf-web", "glTF for the web (GLB, m, Y up, 4 weights)", ".glb", 1.0, "Y", 4,
                  dict(export_format="GLB", export_influence_nb=4, export_all_influences=False, export_morph=True,
-                      export_morph_normal=False, export_def_bones=True)),
+                      export_morph_normal=False, export_def_bones=True,
+                      export_animation_mode="ACTIVE_ACTIONS")),
 )}
 
 
@@ -136,14 +140,20 @@ def export_with_preset(rig, mesh_obj, path, name: str) -> Path:
     if path.suffix.lower() != p.suffix:
         raise ExportFileError(f"preset {p.name} writes {p.suffix} files: name the output {path.stem}{p.suffix}")
     factor = p.units_per_metre if p.suffix == ".fbx" else 1.0
-    units = bpy.context.scene.unit_settings
+    sc = bpy.context.scene
+    units = sc.unit_settings
     saved_units = (units.system, units.scale_length)
+    saved_frames = (sc.frame_start, sc.frame_end, sc.frame_current)
     names = (rig.name, mesh_obj.name)
     made, action = [], None
     try:
         rig_copy, action = _copy_rig(rig, factor)
         made.append(rig_copy)
         made.append(_copy_mesh(mesh_obj, rig_copy, factor, p.max_influences))
+        if action is not None:  # the take starts at time 0, as Blender writes one Action (Apply Motion: frame 1)
+            shift_frames(action, -sc.frame_start)
+            sc.frame_start, sc.frame_end = 0, sc.frame_end - sc.frame_start
+            sc.frame_set(max(0, saved_frames[2] - saved_frames[0]))
         rig.name, mesh_obj.name = names[0] + ".shert_export", names[1] + ".shert_export"
         made[0].name, made[1].name = names
         # the FBX exporter writes UnitScaleFactor = 100 * scale_length (cm per unit)
@@ -152,6 +162,9 @@ def export_with_preset(rig, mesh_obj, path, name: str) -> Path:
         export_objects([made[0]], path, options=p.options)
     finally:
         units.system, units.scale_length = saved_units
+        if action is not None:
+            sc.frame_start, sc.frame_end = saved_frames[:2]
+            sc.frame_set(saved_frames[2])
         remove_objects(made)
         if action is not None and action.users == 0:
             bpy.data.actions.remove(action)
