@@ -57,13 +57,6 @@ def test_anny_keeps_only_phenotypes_that_leave_the_skeleton_in_place(anny_body):
             assert joints > 0.015  # the skeleton would have to move with the key: left out
 
 
-def test_anny_has_no_pose_correctives(anny_body):
-    reset_scene()
-    rig, obj = make_result(texture=False)
-    with pytest.raises(ValueError, match="only SMPL-X"):
-        shape_keys.bake_pose_correctives(obj)
-
-
 @pytest.fixture(scope="module")
 def smplx_result(smplx_dir):
     reset_scene()

@@ -16,9 +16,16 @@ def activate(obj):
     bpy.context.view_layer.objects.active = obj
 
 
-def test_export_result_operator_with_a_preset(addon, tmp_path):
-    rig, obj = make_result(texture=False)
+@pytest.fixture(scope="module")
+def anny_result(addon):
+    return make_result(texture=False)
+
+
+def test_export_result_operator_with_a_preset(anny_result, tmp_path):
+    rig, obj = anny_result
     activate(obj)
+    assert bpy.ops.shert.make_lods() == {"FINISHED"}
+    activate(min((c for c in rig.children if c.get("shert_result")), key=lambda c: len(c.data.vertices)))  # fast
     # the preset decides the format: an Unreal FBX even with the GLB format left selected
     assert bpy.ops.shert.export_result(filepath=str(tmp_path / "hero.glb"), preset="unreal") == {"FINISHED"}
     assert not (tmp_path / "hero.glb").exists()
@@ -29,9 +36,8 @@ def test_export_result_operator_with_a_preset(addon, tmp_path):
         bpy.ops.shert.export_result(filepath=str(tmp_path / "x.fbx"), preset="unity")
 
 
-def test_bake_pose_correctives_button(addon, smplx_expr_dir):
-    rig, obj = make_result(texture=False)
-    activate(obj)
+def test_bake_pose_correctives_button(anny_result, smplx_expr_dir):
+    activate(anny_result[1])
     with pytest.raises(RuntimeError, match="only SMPL-X"):
         bpy.ops.shert.bake_pose_correctives()
     rig, obj = make_result("smplx", str(smplx_expr_dir), texture=False)
