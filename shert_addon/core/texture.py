@@ -3,7 +3,12 @@
 * :func:`transfer_texture` copies the scan's colour (per-vertex colours or an image
   texture) onto every texel of the result whose surface point lies on the scan.
 * :func:`inpaint` fills the rest by push-pull (a classical stand-in for the paper's
-  diffusion inpainting).
+  diffusion inpainting); :func:`texture_fill.seam_aware_fill` fills through the mesh
+  instead (continuous across UV seams, no bleeding between islands), the default of
+  :func:`texture_from_scan`.
+* Lookups can be normal-checked (``normal_agreement``): a scan point counts only where
+  the scan's surface faces the same way as the texel's, so a texel on the torso next to
+  an arm does not take the arm's colour.
 
 Colours are sRGB values in [0, 1] throughout (what files and colour pickers hold);
 they are interpolated as stored, like Blender's vertex-colour and texture lookups.
@@ -76,10 +81,13 @@ def texel_surface(raster: UVRaster, vertices: np.ndarray, faces: np.ndarray
     return points, normals
 
 
-def _nearest_vertex_fallback(target: MeshTarget, points: np.ndarray, max_distance: float):
+def _nearest_vertex_fallback(target: MeshTarget, points: np.ndarray, max_distance: float,
+                             normals: np.ndarray | None = None, normal_agreement: float | None = None):
     """Scan points for query points (K, 3) whose normal rays missed: a ray toward the nearest
     scan vertex (k-d tree) hits the surface no farther than that vertex, so any hit within
     ``max_distance`` is a scan point that close (not always the closest one).
+    With ``normal_agreement`` a hit counts only if cos(hit normal, query normal (K, 3)) >= it
+    (|cos| on unoriented scans).
     Returns distance (K,) (inf where none), face (K,) int64 (-1), point (K, 3) float32.
     """
     gap, vid = target.vertex_tree.query(points, distance_upper_bound=max_distance, workers=-1)
@@ -93,8 +101,12 @@ def _nearest_vertex_fallback(target: MeshTarget, points: np.ndarray, max_distanc
         ahead = length > 1e-9
         cand, to_vertex, length = cand[ahead], to_vertex[ahead], length[ahead]
         # scalar range: MeshTarget.cast cannot take a per-ray (K,) range (read-only buffer)
-        t, f, _ = target.cast(where[cand], to_vertex / length[:, None], max_dist=max_distance)
+        t, f, ng = target.cast(where[cand], to_vertex / length[:, None], max_dist=max_distance)
         hit = (f >= 0) & (t <= length * 1.0001 + 1e-7)
+        if normal_agreement is not None and normals is not None:
+            cos = np.einsum("kd,kd->k", ng, np.asarray(normals, np.float32)[cand])
+            cos = cos if getattr(target, "oriented", True) else np.abs(cos)
+            hit &= cos >= normal_agreement
         c = cand[hit]
         dist[c], face[c] = t[hit], f[hit]
         where[c] += t[hit][:, None] * (to_vertex[hit] / length[hit][:, None])
@@ -102,25 +114,28 @@ def _nearest_vertex_fallback(target: MeshTarget, points: np.ndarray, max_distanc
 
 
 def locate_on_scan(points: np.ndarray, normals: np.ndarray, target: MeshTarget, max_distance: float,
-                   vertex_fallback: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                   vertex_fallback: bool = True, normal_agreement: float | None = None
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Scan surface point of each query point (K, 3) with unit normal (K, 3).
 
     The shared +/-normal query (``targets.nearest_along_normals``, range ``max_distance``
     metres) takes the nearer hit; misses optionally fall back to a ray toward the nearest
-    scan vertex (grazing surfaces, rims).  Returns scan face (K,) int64 (-1 where nothing
+    scan vertex (grazing surfaces, rims).  ``normal_agreement``: hits whose scan face normal
+    makes cos < it with the query normal are dropped (|cos| on unoriented scans), on both
+    paths.  Returns scan face (K,) int64 (-1 where nothing
     lies within max_distance), barycentrics (K, 3) float64 on that face and distance (K,)
     metres (inf where none).
     """
     p = np.asarray(points, np.float32)
     n = np.asarray(normals, np.float32)
     k = len(p)
-    hits = nearest_along_normals(target, p, n, max_distance)
+    hits = nearest_along_normals(target, p, n, max_distance, normal_agreement=normal_agreement)
     face = hits.face
     dist = np.where(hits.valid, np.abs(hits.distance), np.inf).astype(np.float64)
     hit_point = p + hits.distance[:, None] * n
     miss = np.flatnonzero(~hits.valid)
     if vertex_fallback and miss.size:
-        d, f, q = _nearest_vertex_fallback(target, p[miss], max_distance)
+        d, f, q = _nearest_vertex_fallback(target, p[miss], max_distance, n[miss], normal_agreement)
         ok = d <= max_distance
         dist[miss[ok]], face[miss[ok]], hit_point[miss[ok]] = d[ok], f[ok], q[ok]
     bary = np.zeros((k, 3))
@@ -158,8 +173,8 @@ def transfer_texture(result_vertices: np.ndarray, faces: np.ndarray, corner_uvs:
                      scan_vertices: np.ndarray, scan_faces: np.ndarray, *, scan_vertex_colors=None,
                      scan_corner_uvs=None, scan_image=None, resolution: int = 1024,
                      max_distance: float = 0.01, rim_texels: float = 1.5,
-                     vertex_fallback: bool = True, target: MeshTarget | None = None
-                     ) -> tuple[np.ndarray, np.ndarray]:
+                     vertex_fallback: bool = True, target: MeshTarget | None = None,
+                     normal_agreement: float | None = None) -> tuple[np.ndarray, np.ndarray]:
     """The scan's colour in the result's UV layout.
 
     result_vertices (N, 3) metres lying on the scan, faces (M, 3), corner_uvs (M, 3, 2);
@@ -169,7 +184,9 @@ def transfer_texture(result_vertices: np.ndarray, faces: np.ndarray, corner_uvs:
     ``max_distance`` metres of its 3D point; known texels within ``rim_texels`` of an
     unknown covered texel are dropped (unreliable rim; island borders do not erode).
     Texels are located by rays along +/- their normal, then (``vertex_fallback``) toward
-    the nearest scan vertex; scan faces with NaN UVs count as uncoloured.  ``target``: the
+    the nearest scan vertex; scan faces with NaN UVs count as uncoloured.  ``normal_agreement``
+    (cosine, e.g. 0.3): only scan points whose surface faces the texel's way (see
+    :func:`locate_on_scan`).  ``target``: the
     scan's MeshTarget if the caller has one (its BVH is reused), else one is built.
     Returns texture (R, R, 3) float32 sRGB (zeros where unknown) and known (R, R) bool.
     """
@@ -184,7 +201,7 @@ def transfer_texture(result_vertices: np.ndarray, faces: np.ndarray, corner_uvs:
         return texture.reshape(R, R, 3), known.reshape(R, R)
     points, normals = texel_surface(raster, result_vertices, faces)
     target = target or MeshTarget(scan_vertices, scan_faces)
-    face, bary, _ = locate_on_scan(points, normals, target, max_distance, vertex_fallback)
+    face, bary, _ = locate_on_scan(points, normals, target, max_distance, vertex_fallback, normal_agreement)
     found = np.flatnonzero(face >= 0)
     colors = scan_colors_at(face[found], bary[found], scan_faces, scan_vertex_colors=scan_vertex_colors,
                             scan_corner_uvs=scan_corner_uvs, scan_image=scan_image)
@@ -258,12 +275,32 @@ def inpaint(texture: np.ndarray, known: np.ndarray, fill_color=None) -> np.ndarr
     return out[..., 0] if squeeze else out
 
 
+#: cos(scan normal, texel normal) a colour lookup needs by default (about 72 degrees)
+NORMAL_AGREEMENT = 0.3
+FILLS = ("seam", "pushpull")
+
+
+def fill_unknown(texture: np.ndarray, known: np.ndarray, faces: np.ndarray, corner_uvs: np.ndarray,
+                 n_vertices: int, fill: str = "seam") -> np.ndarray:
+    """Fill the unknown texels: ``"seam"`` (``texture_fill.seam_aware_fill``, through the
+    mesh) or ``"pushpull"`` (:func:`inpaint`, in the atlas).  Returns (R, R, 3) float32."""
+    if fill == "pushpull":
+        return inpaint(texture, known)
+    if fill != "seam":
+        raise ValueError(f"unknown fill {fill!r}: use one of {FILLS}")
+    from .texture_fill import seam_aware_fill
+
+    return seam_aware_fill(texture, known, faces, corner_uvs, n_vertices)
+
+
 def texture_from_scan(vertices: np.ndarray, faces: np.ndarray, corner_uvs: np.ndarray, scan: ScanData,
-                      resolution: int = 1024, max_distance: float = 0.01) -> tuple[np.ndarray, np.ndarray, str]:
+                      resolution: int = 1024, max_distance: float = 0.01, fill: str = "seam",
+                      normal_agreement: float | None = NORMAL_AGREEMENT) -> tuple[np.ndarray, np.ndarray, str]:
     """Full (R, R, 3) float32 sRGB texture of a mesh (vertices (N, 3) lying on ``scan``, in
     its frame; faces (M, 3); corner_uvs (M, 3, 2)): transferred where the scan lies within
-    ``max_distance`` m (the scan's own BVH is reused), inpainted elsewhere; neutral skin
-    without scan colour. Returns (texture, known (R, R) bool, ``scan.colour_source()``)."""
+    ``max_distance`` m and faces the same way (``normal_agreement``; the scan's own BVH is
+    reused), filled elsewhere (:func:`fill_unknown`); neutral skin without scan colour.
+    Returns (texture, known (R, R) bool, ``scan.colour_source()``)."""
     source = scan.colour_source()
     if source == "none":
         return neutral_texture(resolution), np.zeros((resolution, resolution), bool), source
@@ -271,5 +308,5 @@ def texture_from_scan(vertices: np.ndarray, faces: np.ndarray, corner_uvs: np.nd
         else dict(scan_vertex_colors=scan.colors)
     texture, known = transfer_texture(vertices, faces, corner_uvs, scan.vertices, scan.faces,
                                       resolution=resolution, max_distance=max_distance, target=scan.target,
-                                      **colours)
-    return inpaint(texture, known), known, source
+                                      normal_agreement=normal_agreement, **colours)
+    return fill_unknown(texture, known, faces, corner_uvs, len(vertices), fill), known, source
