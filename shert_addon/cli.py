@@ -123,6 +123,17 @@ def build_parser() -> argparse.ArgumentParser:
     an.add_argument("--up", choices=("Z", "Y"), default="Z", help="the motion's world up axis (AMASS: Z)")
     an.add_argument("--overwrite", action="store_true")
 
+    tx = sub.add_parser("texture", help="texture a result from photographs (calibrated cameras, occlusion-tested)")
+    tx.add_argument("result", help="result .blend")
+    tx.add_argument("--out", required=True, help="output: .blend, .glb, .gltf, .obj or .fbx (texture embedded)")
+    tx.add_argument("--cameras", help="camera JSON (intrinsics and extrinsics, see README); default: the "
+                    ".blend's cameras that carry a background image")
+    tx.add_argument("--images", nargs="+", help="photographs in the JSON's camera order (else the JSON names them)")
+    tx.add_argument("--inpaint", choices=("classical", "keep"), default="classical",
+                    help="unseen texels: classical (seam-aware fill) or keep (the result's existing texture)")
+    tx.add_argument("--resolution", type=number(16, 8192, integer=True), default=1024)
+    tx.add_argument("--overwrite", action="store_true")
+
     w = sub.add_parser("walkthrough", help="render the README's walkthrough images")
     w.add_argument("--out", default="docs/images")
     w.add_argument("--seed", type=number(0, integer=True), default=0)
@@ -238,6 +249,11 @@ def _dispatch(args) -> dict:
         return part_swap.swap_parts_files(args.target, args.donor, args.out,
                                           tuple(p.strip() for p in args.parts.split(",") if p.strip()),
                                           args.rings, args.overwrite)
+    if args.command == "texture":
+        from .services import photo_texturing
+
+        return photo_texturing.texture_file(args.result, args.out, args.images, args.cameras, args.inpaint,
+                                            args.resolution, args.overwrite)
     devkit = _devkit()
     if args.command == "demo":
         return devkit.demo.demo(args.out, seed=args.seed, scan_triangles=args.scan_triangles, fit=not args.no_fit,

@@ -1,0 +1,123 @@
+"""Texture a registered result from photographs (``core.photo_texture``), for the operator and
+the ``texture`` command: calibrated views from Blender cameras or a camera JSON, projected
+with the occlusion test, unseen texels filled (``classical``: the seam-aware fill) or left
+to the result's existing texture (``keep``). The texture is computed first and applied
+last, so a failure leaves the result's texture as it was."""
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+
+from ..blender.camera import camera_view, image_file_pixels
+from ..blender.material import scan_texture
+from ..blender.mesh import mesh_arrays
+from ..core.photo_texture import CameraError, project_photos, read_cameras_json
+from ..core.texture_fill import seam_aware_fill
+from .errors import UsageError
+from .scene import RESULT_KEY
+from .texturing import apply_texture
+
+INPAINT_MODES = ("classical", "keep")
+
+
+def camera_objects(objects) -> list:
+    """The camera objects among ``objects`` that carry a photograph."""
+    from ..blender.camera import camera_image
+
+    return [o for o in objects if o.type == "CAMERA" and camera_image(o) is not None]
+
+
+def views_from_cameras(cameras) -> list:
+    """[(image (H, W, 4) sRGB, Camera)] of Blender camera objects (each must carry an image)."""
+    if not cameras:
+        raise UsageError("no camera with a photograph: give each camera a background image (or the custom "
+                         "property 'shert_image' = image file), or pass --cameras CAMERAS.json")
+    return [camera_view(c) for c in cameras]
+
+
+def views_from_json(cameras_json, images=None) -> list:
+    """Views of a camera JSON (``core.photo_texture.read_cameras_json``); ``images`` (paths, in
+    the cameras' order) replace the files the JSON names."""
+    cams = read_cameras_json(cameras_json)
+    if images:
+        if len(images) != len(cams):
+            raise UsageError(f"{len(images)} image(s) for {len(cams)} camera(s) in {Path(cameras_json).name}")
+        paths = [str(p) for p in images]
+    else:
+        paths = [p for p, _ in cams]
+        if any(p is None for p in paths):
+            raise CameraError(f"{Path(cameras_json).name}: every camera needs \"image\" (a file beside the "
+                              "JSON) unless --images are given")
+    return [(image_file_pixels(p), cam) for p, (_, cam) in zip(paths, cams)]
+
+
+def photo_texture(result_obj, views, resolution: int = 1024, inpaint: str = "classical") -> dict:
+    """Texture arrays of ``result_obj`` (its posed, world-space mesh and active UV map) from
+    ``views``: dict(texture (R, R, 3) float32 sRGB, known (R, R) bool, seen_share, seconds).
+    Nothing in the scene changes."""
+    if inpaint not in INPAINT_MODES:
+        raise UsageError(f"--inpaint {inpaint}: choose one of {', '.join(INPAINT_MODES)}")
+    if result_obj is None or result_obj.type != "MESH":
+        raise UsageError("select a mesh (a SHERT result) to texture")
+    t = time.perf_counter()
+    data = mesh_arrays(result_obj, world=True, evaluated=True)
+    if data["corner_uvs"] is None:
+        raise UsageError(f"{result_obj.name}: the mesh has no UV map")
+    v, f, uv = data["vertices"], data["faces"], data["corner_uvs"]
+    texture, known, _ = project_photos(v, f, uv, views, int(resolution))
+    if not known.any():
+        raise UsageError("no texel of the result is seen by the cameras: check that they look at it "
+                         "(same frame as the scene, OpenCV axes in the JSON)")
+    old = scan_texture(result_obj) if inpaint == "keep" else None
+    if old is not None and old["image"].shape[:2] == known.shape:
+        texture = np.where(known[..., None], texture, old["image"][..., :3]).astype(np.float32)
+    else:
+        texture = seam_aware_fill(texture, known, f, uv, len(v))
+    return dict(texture=texture, known=known, seen_share=float(known.mean()), seconds=time.perf_counter() - t)
+
+
+def texture_from_photos(result_obj, views, resolution: int = 1024, inpaint: str = "classical",
+                        pack: bool = True, directory=None) -> dict:
+    """Compute (:func:`photo_texture`), then show the texture on ``result_obj`` (packed or saved
+    as a PNG in ``directory``). Returns a small report."""
+    out = photo_texture(result_obj, views, resolution, inpaint)
+    apply_texture(result_obj, out["texture"], "photos", pack=pack, directory=directory)
+    return {"result": result_obj.name, "views": len(views), "resolution": int(resolution), "inpaint": inpaint,
+            "seen_share_of_atlas": round(out["seen_share"], 4), "texture_s": round(out["seconds"], 3)}
+
+
+def texture_file(result_path, out_path, images=None, cameras=None, inpaint: str = "classical",
+                 resolution: int = 1024, overwrite: bool = False) -> dict:
+    """The ``texture`` command: open result .blend ``result_path``, texture its result from
+    photographs (``cameras`` JSON, else the file's cameras that carry images) and write the
+    rig with it to ``out_path`` (texture packed). Everything is checked before any work."""
+    import bpy
+
+    from ..blender.io import export_objects
+
+    result_path, out_path = Path(result_path), Path(out_path)
+    if result_path.suffix.lower() != ".blend" or not result_path.is_file():
+        raise UsageError(f"{result_path}: give a result .blend (as written by register --out X.blend)")
+    if out_path.exists() and not overwrite:
+        raise UsageError(f"{out_path} exists: pass --overwrite to replace it")
+    if out_path.is_dir() or not out_path.parent.is_dir():
+        raise UsageError(f"{out_path}: the output must be a file in an existing folder")
+    if images and not cameras:
+        raise UsageError("--images need --cameras CAMERAS.json (their intrinsics and extrinsics)")
+    if inpaint not in INPAINT_MODES:
+        raise UsageError(f"--inpaint {inpaint}: choose one of {', '.join(INPAINT_MODES)}")
+    for p in images or ():
+        if not Path(p).is_file():
+            raise UsageError(f"{p}: image file not found")
+    bpy.ops.wm.open_mainfile(filepath=str(result_path))
+    results = [o for o in bpy.data.objects if o.type == "MESH" and o.get(RESULT_KEY) and o.parent is not None
+               and not o.name.rsplit("_", 1)[-1].startswith("LOD")]
+    if len(results) != 1:
+        raise UsageError(f"{result_path}: expected one SHERT result, found {len(results)}")
+    obj = results[0]
+    views = views_from_json(cameras, images) if cameras else views_from_cameras(camera_objects(bpy.data.objects))
+    report = texture_from_photos(obj, views, resolution, inpaint)
+    export_objects([obj.parent], out_path)
+    return {"out": str(out_path), **report}
