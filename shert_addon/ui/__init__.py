@@ -5,10 +5,10 @@ from __future__ import annotations
 import bpy
 
 from . import (op_add_body, op_animate, op_fit, op_landmarks, op_lod_export, op_params, op_part_swap, op_register,
-               panel, prefs, props)
+               op_texture, panel, prefs, props)
 
 _MODULES = (prefs, op_add_body, op_fit, op_landmarks, op_register, op_params, op_lod_export, op_part_swap, op_animate,
-            panel)
+            op_texture, panel)
 
 
 def register():

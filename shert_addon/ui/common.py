@@ -19,6 +19,12 @@ def smplx_folder() -> str:
     return bpy.path.abspath(prefs.smplx_folder) if prefs and prefs.smplx_folder else ""
 
 
+def diffusion_folder() -> str:
+    prefs = preferences()
+    folder = getattr(prefs, "diffusion_folder", "") if prefs else ""
+    return bpy.path.abspath(folder) if folder else ""
+
+
 class Progress:
     """``window_manager.progress_*`` in the UI, a console line in background mode; a callable
     (fraction, message) as the core expects."""

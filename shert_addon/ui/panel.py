@@ -70,6 +70,17 @@ class SHERT_PT_main(bpy.types.Panel):
         box.operator("shert.export_result", icon="EXPORT")
         box.operator("shert.swap_parts", icon="MOD_MESHDEFORM")
         box.operator("shert.animate", icon="ARMATURE_DATA")
+        col = box.column(align=True)
+        col.operator("shert.texture_from_cameras", icon="OUTLINER_OB_CAMERA")
+        col.operator("shert.repaint_mask", icon="BRUSH_DATA")
+        col.prop(settings, "repaint_prompt")
+        col.prop(settings, "repaint_negative")
+        row = col.row(align=True)
+        row.prop(settings, "repaint_seed")
+        row.prop(settings, "repaint_steps")
+        col.prop(settings, "repaint_strength", slider=True)
+        col.prop(settings, "repaint_region", text="")
+        col.operator("shert.repaint_texture", icon="SHADERFX")
 
 
 CLASSES = (SHERT_PT_main,)

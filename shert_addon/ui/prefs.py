@@ -15,10 +15,14 @@ class SHERT_AP_preferences(bpy.types.AddonPreferences):
     smplx_folder: StringProperty(name="SMPL-X folder", subtype="DIR_PATH",
                                  description="Folder with your SMPLX_NEUTRAL.npz / SMPLX_FEMALE.npz / SMPLX_MALE.npz "
                                  "(download them from the SMPL-X website under its licence; never bundled)")
+    diffusion_folder: StringProperty(name="Diffusion weights", subtype="DIR_PATH",
+                                     description="Local folder in diffusers' layout: unet/, vae/, text_encoder/, "
+                                     "tokenizer/, controlnet/ (nothing is downloaded)")
 
     def draw(self, context):
         layout = self.layout
         layout.prop(self, "smplx_folder")
+        layout.prop(self, "diffusion_folder")
         if importlib.util.find_spec("torch") is not None:  # no import: torch takes seconds to load
             layout.label(text="PyTorch found: Fit Body to Scan is available", icon="CHECKMARK")
         else:

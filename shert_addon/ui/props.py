@@ -62,6 +62,16 @@ class SHERT_PG_settings(bpy.types.PropertyGroup):
     pack_texture: BoolProperty(name="Pack texture", description="Pack the texture into the .blend (else save "
                                "it next to the .blend)", default=True)
     params_path: StringProperty(name="Parameters", subtype="FILE_PATH")
+    # texture from photographs and diffusion repaint (op_texture)
+    repaint_prompt: StringProperty(name="Prompt", description="What the repainted texture shows")
+    repaint_negative: StringProperty(name="Negative", description="What it must not show")
+    repaint_seed: IntProperty(name="Seed", default=0, min=0)
+    repaint_steps: IntProperty(name="Steps", description="DDIM steps", default=30, min=1, max=200)
+    repaint_strength: FloatProperty(name="Strength", description="1: from noise; lower keeps more of the texture",
+                                    default=1.0, min=0.01, max=1.0)
+    repaint_region: EnumProperty(name="Region", items=[
+        ("painted", "Painted Mask", "only where the repaint mask is painted white (Paint Repaint Mask)"),
+        ("all", "Whole Texture", "text-only: repaint everything")], default="painted")
 
     def registration_settings(self) -> RegistrationSettings:
         s = RegistrationSettings()

@@ -1,0 +1,118 @@
+"""Diffusion repaint of a result's texture (``core.diffusion``), for the operator: read the
+texture and the region to repaint on the main thread, run the model in the worker thread
+(progress, cancel), write the texture back on the main thread. A failure or a cancel
+happens before anything is written, so the texture stays as it was.
+
+Regions: ``painted`` (the mask image ``<result>_repaint_mask`` the user painted white in
+Texture Paint; see :func:`add_mask_image`), ``all`` (text-only: the whole texture)."""
+from __future__ import annotations
+
+import numpy as np
+
+from ..blender.material import image_pixels, scan_texture
+from ..core.diffusion import DiffusionOptions, check_weights, repaint
+from .errors import UsageError
+
+MASK_SUFFIX = "_repaint_mask"
+REGIONS = ("painted", "all")
+
+
+def options(prompt: str = "", negative_prompt: str = "", seed: int = 0, steps: int = 30, strength: float = 1.0
+            ) -> DiffusionOptions:
+    """The repaint options the operator and the command line pass (checked)."""
+    opts = DiffusionOptions(prompt=prompt, negative_prompt=negative_prompt, seed=int(seed), steps=int(steps),
+                            strength=float(strength))
+    opts.check()
+    return opts
+
+
+def _texture_node(obj):
+    """The result material's Image Texture node feeding Base Color, or UsageError."""
+    mat = obj.active_material if obj is not None and obj.type == "MESH" else None
+    if mat is None or mat.node_tree is None:
+        raise UsageError("select a textured SHERT result (it has no material)")
+    for node in mat.node_tree.nodes:
+        if node.type == "TEX_IMAGE" and node.image is not None and node.outputs["Color"].is_linked:
+            return node
+    raise UsageError(f"{obj.name}: no image texture to repaint")
+
+
+def add_mask_image(obj):
+    """Create (or reuse) the black mask image ``<result>_repaint_mask`` at the texture's size,
+    as an unconnected Image Texture node of the result's material made active, so Texture
+    Paint paints into it. Returns the image."""
+    import bpy
+
+    tex = _texture_node(obj)
+    name = obj.name + MASK_SUFFIX
+    w, h = tex.image.size
+    img = bpy.data.images.get(name)
+    if img is None or tuple(img.size) != (w, h):
+        if img is not None:
+            bpy.data.images.remove(img)
+        img = bpy.data.images.new(name, w, h, alpha=False)
+        img.generated_color = (0.0, 0.0, 0.0, 1.0)
+    nodes = obj.active_material.node_tree.nodes
+    node = next((n for n in nodes if n.type == "TEX_IMAGE" and n.image == img), None)
+    if node is None:
+        node = nodes.new("ShaderNodeTexImage")
+        node.image = img
+        node.location = (tex.location.x, tex.location.y - 300)
+    nodes.active = node
+    return img
+
+
+def _mask_of(obj, region: str, shape) -> np.ndarray:
+    import bpy
+
+    if region == "all":
+        return np.ones(shape, bool)
+    img = bpy.data.images.get(obj.name + MASK_SUFFIX)
+    if img is None:
+        raise UsageError(f"{obj.name}: paint a repaint mask first (Paint Repaint Mask), or choose Whole Texture")
+    m = image_pixels(img)[..., 0] > 0.5
+    if m.shape != shape:
+        raise UsageError(f"{img.name}: the mask is {m.shape[1]}x{m.shape[0]}, the texture {shape[1]}x{shape[0]}")
+    if not m.any():
+        raise UsageError(f"{img.name}: nothing painted (paint white where the texture is to be repainted)")
+    return m
+
+
+def prepare_repaint(obj, weights_folder, options: DiffusionOptions, region: str = "painted"):
+    """Main thread: check the weights folder, read the texture and the region. Returns the job
+    ``work(progress) -> texture`` for the worker thread (no bpy in it)."""
+    if region not in REGIONS:
+        raise UsageError(f"region {region!r}: choose one of {', '.join(REGIONS)}")
+    options.check()
+    weights = check_weights(weights_folder)
+    node = _texture_node(obj)
+    texture = image_pixels(node.image)[..., :3].copy()
+    mask = _mask_of(obj, region, texture.shape[:2])
+
+    def work(progress):
+        progress(0.0, "loading the diffusion models")
+        return repaint(texture, mask, weights, options, progress)
+
+    return work
+
+
+def apply_repaint(obj, texture: np.ndarray) -> None:
+    """Main thread: write ``texture`` (R, R, 3) sRGB into the result's texture image (same size)."""
+    node = _texture_node(obj)
+    img = node.image
+    w, h = img.size
+    if texture.shape[:2] != (h, w):
+        raise UsageError(f"{img.name}: the texture changed size while repainting")
+    rgba = np.concatenate([np.clip(texture, 0, 1), np.ones(texture.shape[:2] + (1,), np.float32)], axis=2)
+    img.pixels.foreach_set(np.ascontiguousarray(rgba[::-1], np.float32).ravel())
+    img.update()
+    if img.packed_file is not None or not img.filepath:
+        img.pack()
+    else:
+        img.save()
+
+
+def current_texture(obj) -> np.ndarray | None:
+    """(R, R, 3) sRGB of the result's texture, or None (for checks)."""
+    tex = scan_texture(obj)
+    return None if tex is None else tex["image"][..., :3]
