@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # Create .venv in the repo root and install the pinned dependencies (idempotent).
 # --with-keypoints also installs the optional body keypoint detector (requirements-keypoints.txt).
+# requirements-diffusion.txt (diffusion inpainting; the tests use it) is always installed.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PY=${PYTHON:-python3.11}
@@ -9,10 +10,11 @@ if [ ! -x .venv/bin/python ]; then
   "$PY" -m venv .venv
 fi
 stamp=.venv/.requirements.sha
-want=$(sha1sum requirements.txt | cut -d' ' -f1)
+want=$(cat requirements.txt requirements-diffusion.txt | sha1sum | cut -d' ' -f1)
 if [ "$(cat "$stamp" 2>/dev/null)" != "$want" ]; then
   .venv/bin/python -m pip install -q --upgrade pip
   .venv/bin/python -m pip install -q -r requirements.txt
+  .venv/bin/python -m pip install -q -r requirements-diffusion.txt
   echo "$want" > "$stamp"
 fi
 if [ "${1:-}" = "--with-keypoints" ]; then

@@ -129,9 +129,21 @@ def build_parser() -> argparse.ArgumentParser:
     tx.add_argument("--cameras", help="camera JSON (intrinsics and extrinsics, see README); default: the "
                     ".blend's cameras that carry a background image")
     tx.add_argument("--images", nargs="+", help="photographs in the JSON's camera order (else the JSON names them)")
-    tx.add_argument("--inpaint", choices=("classical", "keep"), default="classical",
-                    help="unseen texels: classical (seam-aware fill) or keep (the result's existing texture)")
+    tx.add_argument("--inpaint", choices=("classical", "keep", "diffusion"), default="classical",
+                    help="unseen texels: classical (seam-aware fill), keep (the result's existing texture) or "
+                    "diffusion (the model in --weights repaints them)")
     tx.add_argument("--resolution", type=number(16, 8192, integer=True), default=1024)
+    tx.add_argument("--repaint", choices=("unseen", "all"), default="unseen",
+                    help="diffusion: repaint the unseen texels, or all (text-only; photographs optional)")
+    tx.add_argument("--weights", default=os.environ.get("SHERT_DIFFUSION_WEIGHTS"),
+                    help="local diffusers-layout folder: unet/ vae/ text_encoder/ tokenizer/ controlnet/ "
+                    "(default $SHERT_DIFFUSION_WEIGHTS; nothing is downloaded)")
+    tx.add_argument("--prompt", default="")
+    tx.add_argument("--negative-prompt", default="")
+    tx.add_argument("--seed", type=number(0, integer=True), default=0)
+    tx.add_argument("--steps", type=number(1, 1000, integer=True), default=30, help="DDIM steps (default 30)")
+    tx.add_argument("--strength", type=number(0, 1, above=True), default=1.0,
+                    help="(0, 1]: 1 starts from noise, lower keeps more of the texture")
     tx.add_argument("--overwrite", action="store_true")
 
     w = sub.add_parser("walkthrough", help="render the README's walkthrough images")
@@ -252,8 +264,13 @@ def _dispatch(args) -> dict:
     if args.command == "texture":
         from .services import photo_texturing
 
-        return photo_texturing.texture_file(args.result, args.out, args.images, args.cameras, args.inpaint,
-                                            args.resolution, args.overwrite)
+        from .services.progress import console_progress
+
+        return photo_texturing.texture_file(
+            args.result, args.out, args.images, args.cameras, args.inpaint, args.resolution, args.overwrite,
+            args.repaint, args.weights, dict(prompt=args.prompt, negative_prompt=args.negative_prompt,
+                                             seed=args.seed, steps=args.steps, strength=args.strength),
+            console_progress)
     devkit = _devkit()
     if args.command == "demo":
         return devkit.demo.demo(args.out, seed=args.seed, scan_triangles=args.scan_triangles, fit=not args.no_fit,

@@ -13,6 +13,17 @@ from shert_addon.devkit.tiny_diffusion import make_tiny_weights  # noqa: E402
 R = 64
 
 
+@pytest.fixture(scope="module", autouse=True)
+def one_torch_thread():
+    """Tiny models: torch's thread pool only adds overhead (and stalls badly on a loaded machine)."""
+    import torch
+
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
 @pytest.fixture(scope="module")
 def weights(tmp_path_factory):
     d = tmp_path_factory.mktemp("diffusion")
@@ -141,3 +152,30 @@ def test_cancel_or_failure_leaves_the_texture_untouched(weights, textured):
     # text-only: the whole texture
     job_all = srv.prepare_repaint(obj, weights["control"], srv.options(prompt="x", steps=2), region="all")
     assert np.abs(job_all(lambda f, m: None) - after).mean() > 0.01
+
+
+def test_texture_command_with_diffusion(weights, textured, tmp_path, capsys):
+    from test_photo_texture_blender import write_result_blend
+
+    from shert_addon import cli
+    from shert_addon.blender.io import reset_scene
+    from shert_addon.blender.material import scan_texture
+
+    bpy = textured[0]
+    reset_scene()
+    d = write_result_blend(tmp_path)
+    base = ["texture", str(d / "result.blend"), "--cameras", str(d / "cams.json"), "--resolution", "64"]
+    out_missing = d / "missing.blend"
+    capsys.readouterr()
+    assert cli.run(base + ["--inpaint", "diffusion", "--weights", str(d / "nope"), "--out", str(out_missing)]) == 2
+    assert "not a folder" in capsys.readouterr().err and not out_missing.exists()
+    textures = {}
+    for mode in ("classical", "diffusion"):
+        out = d / f"{mode}.blend"
+        assert cli.run(base + ["--inpaint", mode, "--weights", str(weights["control"]), "--steps", "2",
+                               "--prompt", "skin", "--out", str(out)]) == 0
+        bpy.ops.wm.open_mainfile(filepath=str(out))
+        textures[mode] = scan_texture(bpy.data.objects["person_shert"])["image"][..., :3]
+    diff = np.abs(textures["classical"] - textures["diffusion"]).max(axis=2)
+    assert (diff < 1.5 / 255).mean() > 0.3          # the photographed texels are kept
+    assert (diff > 0.02).mean() > 0.05              # the unseen ones are repainted

@@ -59,8 +59,12 @@ def save_png(path, image):
 
 @pytest.fixture
 def result_blend(blender, tmp_path):
+    return write_result_blend(tmp_path)
+
+
+def write_result_blend(tmp_path):
     """A stand-in result (the thigh and hand of test_photo_texture, flagged as a SHERT result on a
-    rig) saved as a .blend, its photograph as a PNG and the camera JSON."""
+    rig) saved as ``result.blend``, its photograph as ``front.png`` and the camera JSON ``cams.json``."""
     from test_photo_texture import scene as scene_fixture
 
     from shert_addon.blender.mesh import new_mesh_object

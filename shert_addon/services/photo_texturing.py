@@ -19,7 +19,7 @@ from .errors import UsageError
 from .scene import RESULT_KEY
 from .texturing import apply_texture
 
-INPAINT_MODES = ("classical", "keep")
+INPAINT_MODES = ("classical", "keep", "diffusion")
 
 
 def camera_objects(objects) -> list:
@@ -70,7 +70,7 @@ def photo_texture(result_obj, views, resolution: int = 1024, inpaint: str = "cla
     if not known.any():
         raise UsageError("no texel of the result is seen by the cameras: check that they look at it "
                          "(same frame as the scene, OpenCV axes in the JSON)")
-    old = scan_texture(result_obj) if inpaint == "keep" else None
+    old = scan_texture(result_obj) if inpaint == "keep" else None  # "diffusion": classical first, see texture_file
     if old is not None and old["image"].shape[:2] == known.shape:
         texture = np.where(known[..., None], texture, old["image"][..., :3]).astype(np.float32)
     else:
@@ -88,26 +88,45 @@ def texture_from_photos(result_obj, views, resolution: int = 1024, inpaint: str 
             "seen_share_of_atlas": round(out["seen_share"], 4), "texture_s": round(out["seconds"], 3)}
 
 
-def texture_file(result_path, out_path, images=None, cameras=None, inpaint: str = "classical",
-                 resolution: int = 1024, overwrite: bool = False) -> dict:
-    """The ``texture`` command: open result .blend ``result_path``, texture its result from
-    photographs (``cameras`` JSON, else the file's cameras that carry images) and write the
-    rig with it to ``out_path`` (texture packed). Everything is checked before any work."""
-    import bpy
-
-    from ..blender.io import export_objects
-
-    result_path, out_path = Path(result_path), Path(out_path)
+def _check_outputs(result_path: Path, out_path: Path, overwrite: bool) -> None:
     if result_path.suffix.lower() != ".blend" or not result_path.is_file():
         raise UsageError(f"{result_path}: give a result .blend (as written by register --out X.blend)")
     if out_path.exists() and not overwrite:
         raise UsageError(f"{out_path} exists: pass --overwrite to replace it")
     if out_path.is_dir() or not out_path.parent.is_dir():
         raise UsageError(f"{out_path}: the output must be a file in an existing folder")
+
+
+def texture_file(result_path, out_path, images=None, cameras=None, inpaint: str = "classical",
+                 resolution: int = 1024, overwrite: bool = False, repaint_region: str = "unseen",
+                 weights=None, diffusion: dict | None = None, progress=None) -> dict:
+    """The ``texture`` command: open result .blend ``result_path``, texture its result from
+    photographs (``cameras`` JSON, else the file's cameras that carry images) and write the
+    rig with it to ``out_path`` (texture packed). ``inpaint="diffusion"`` repaints the unseen
+    texels (``repaint_region="unseen"``) or the whole texture (``"all"``, text-only: photographs
+    optional, else the result's current texture) with the model in ``weights`` and the
+    ``diffusion`` options (prompt, negative_prompt, seed, steps, strength). Everything is
+    checked before any work; the output is written last."""
+    import bpy
+
+    from ..blender.io import export_objects
+    from ..core.diffusion import check_weights, repaint
+    from .repaint import options as diffusion_options
+
+    result_path, out_path = Path(result_path), Path(out_path)
+    _check_outputs(result_path, out_path, overwrite)
     if images and not cameras:
         raise UsageError("--images need --cameras CAMERAS.json (their intrinsics and extrinsics)")
     if inpaint not in INPAINT_MODES:
         raise UsageError(f"--inpaint {inpaint}: choose one of {', '.join(INPAINT_MODES)}")
+    if repaint_region not in ("unseen", "all"):
+        raise UsageError(f"--repaint {repaint_region}: choose unseen or all")
+    if repaint_region == "all" and inpaint != "diffusion":
+        raise UsageError("--repaint all (text-only repaint) needs --inpaint diffusion")
+    opts = None
+    if inpaint == "diffusion":
+        opts = diffusion_options(**(diffusion or {}))
+        weights = check_weights(weights)
     for p in images or ():
         if not Path(p).is_file():
             raise UsageError(f"{p}: image file not found")
@@ -117,7 +136,30 @@ def texture_file(result_path, out_path, images=None, cameras=None, inpaint: str 
     if len(results) != 1:
         raise UsageError(f"{result_path}: expected one SHERT result, found {len(results)}")
     obj = results[0]
-    views = views_from_json(cameras, images) if cameras else views_from_cameras(camera_objects(bpy.data.objects))
-    report = texture_from_photos(obj, views, resolution, inpaint)
+    file_cameras = camera_objects(bpy.data.objects)
+    text_only = repaint_region == "all" and not cameras and not file_cameras
+    report = {"result": obj.name, "inpaint": inpaint, "resolution": int(resolution)}
+    if text_only:
+        old = scan_texture(obj)
+        if old is None:
+            raise UsageError(f"{obj.name}: no texture to repaint (give --cameras, or register with colours)")
+        texture = old["image"][..., :3].copy()
+        known = np.zeros(texture.shape[:2], bool)
+        report.update(views=0)
+    else:
+        views = views_from_json(cameras, images) if cameras else views_from_cameras(file_cameras)
+        out = photo_texture(obj, views, resolution, "keep" if inpaint == "keep" else "classical")
+        texture, known = out["texture"], out["known"]
+        report.update(views=len(views), seen_share_of_atlas=round(out["seen_share"], 4),
+                      texture_s=round(out["seconds"], 3))
+    if opts is not None:
+        import time
+
+        t = time.perf_counter()
+        mask = np.ones(texture.shape[:2], bool) if repaint_region == "all" else ~known
+        texture = repaint(texture, mask, weights, opts, progress)
+        report.update(repaint=repaint_region, diffusion_s=round(time.perf_counter() - t, 3), steps=opts.steps,
+                      seed=opts.seed)
+    apply_texture(obj, texture, "photos" if not text_only else str(obj.get("shert_texture_source", "none")))
     export_objects([obj.parent], out_path)
     return {"out": str(out_path), **report}
