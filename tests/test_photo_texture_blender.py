@@ -121,3 +121,36 @@ def test_texture_command_errors_write_nothing(result_blend, capsys):
         err = capsys.readouterr().err.strip().splitlines()
         assert len([e for e in err if e.startswith("shert: error:")]) == 1 and message in err[-1], err
         assert not out.exists()
+
+
+def test_operators_texture_from_a_blender_camera_and_refuse_repaint_without_weights(addon, tmp_path):
+    """The panel's buttons: Texture from Cameras with a Blender camera whose background image is
+    the photograph (same calibration as the JSON test), Paint Repaint Mask, and Repaint Texture
+    refused without a weights folder, leaving the texture as it was."""
+    from shert_addon.blender.material import scan_texture
+
+    d = write_result_blend(tmp_path)
+    obj = bpy.data.objects["person_shert"]
+    data = bpy.data.cameras.new("front")
+    data.sensor_fit, data.sensor_width = "AUTO", 36.0
+    data.lens = 600.0 / 256 * 36.0                                  # f = 600 px at 256 px
+    cam = bpy.data.objects.new("front", data)
+    bpy.context.scene.collection.objects.link(cam)
+    cam.location, cam.rotation_euler = (0.0, -2.0, 0.0), (np.pi / 2, 0.0, 0.0)
+    bg = data.background_images.new()
+    bg.image = bpy.data.images.load(str(d / "front.png"))
+    bpy.context.view_layer.update()
+    bpy.context.view_layer.objects.active = obj
+    assert bpy.ops.shert.texture_from_cameras() == {"FINISHED"}
+    tex = scan_texture(obj)["image"][..., :3]
+    R = int(bpy.context.scene.shert.texture_resolution)
+    assert tex.shape[0] == R
+    thigh, shadow = thigh_texels(R) & ~behind_hand(R), behind_hand(R)
+    assert np.abs(np.median(tex[thigh], axis=0) - BLUE).max() < 0.03
+    assert tex[shadow][:, 1].max() < 0.5
+    assert bpy.ops.shert.repaint_mask() == {"FINISHED"}
+    assert bpy.data.images.get("person_shert_repaint_mask") is not None
+    bpy.context.scene.shert.repaint_region = "all"
+    with pytest.raises(RuntimeError, match="diffusion weights: .not set.*preferences"):
+        bpy.ops.shert.repaint_texture()                        # no weights folder in the preferences
+    assert np.array_equal(scan_texture(obj)["image"][..., :3], tex)
