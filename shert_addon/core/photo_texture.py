@@ -11,7 +11,8 @@ a ray from p toward the camera centre c reaches it without hitting the mesh (Emb
 occluder: by default the textured mesh itself, so a hand in front of a thigh hides it).
 Each view's visible set loses a rim of ``rim_texels`` at its borders (silhouettes and
 occlusion edges, where calibration errors paint the wrong surface) and its weight ramps
-up over ``feather_texels`` from there; the weight is (cos * f / z)^2, i.e. how many image
+up over ``feather_rings`` vertex rings from the view's visibility border, measured on the
+mesh so that both sides of a UV seam blend the views alike; the weight is (cos * f / z)^2, i.e. how many image
 pixels the texel covers (viewing angle and resolution), and the views are blended as the
 weighted mean.  Pure numpy / embreex.
 """
@@ -22,8 +23,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from scipy import ndimage
-
+from .mesh_ops import vertex_adjacency
 from .targets import MeshTarget
 from .texture import texel_surface
 from .uvmap import UVRaster, dilate_pixel_mask, sample_bilinear
@@ -123,8 +123,29 @@ def read_cameras_json(path) -> list[tuple[str | None, Camera]]:
     return out
 
 
+def _vertex_ramp(raster: UVRaster, seen_texels: np.ndarray, faces: np.ndarray, adjacency, rings: int) -> np.ndarray:
+    """(T,) feather weight in [0, 1] of the covered texels from one view's visibility (T,) bool,
+    defined on the mesh so both sides of a UV seam get the same: a vertex is clear when all
+    of its texel weight is seen; the ramp is its ring distance to an unclear vertex / ``rings``
+    (0 on and next to unclear vertices), interpolated over each texel's face."""
+    n = adjacency.shape[0]
+    vid = faces[raster.texel_faces].reshape(-1)
+    w = raster.texel_bary.astype(np.float64).reshape(-1)
+    total = np.bincount(vid, weights=w, minlength=n)
+    seen_w = np.bincount(vid, weights=w * np.repeat(seen_texels, 3), minlength=n)
+    unclear = seen_w < 0.999 * total
+    dist = np.where(unclear, 0.0, np.inf)
+    front = unclear.copy()
+    for r in range(1, rings + 2):
+        front = (adjacency @ front.astype(np.float32) > 0) & ~np.isfinite(dist)
+        dist[front] = r
+        front = np.isfinite(dist)
+    ramp_v = np.clip((dist - 1.0) / max(rings, 1), 0.0, 1.0)
+    return np.einsum("tk,tk->t", raster.texel_bary.astype(np.float64), ramp_v[faces[raster.texel_faces]])
+
+
 def _view_weight(raster: UVRaster, points, normals, image, cam: Camera, occluder: MeshTarget,
-                 min_cos: float, rim_texels: float, feather_texels: float):
+                 min_cos: float, rim_texels: float, mesh: tuple, feather_rings: int):
     """One view: colour (T, 3) and weight (T,) of every covered texel (0 where unusable)."""
     R = raster.resolution
     c = cam.centre
@@ -159,18 +180,17 @@ def _view_weight(raster: UVRaster, points, normals, image, cam: Camera, occluder
     invisible = raster.mask & ~seen
     if rim_texels > 0:
         seen &= ~dilate_pixel_mask(invisible, rim_texels)
-    ramp = np.ones(R * R)
-    if feather_texels > 0 and invisible.any():
-        d = ndimage.distance_transform_edt(~invisible).reshape(-1)
-        ramp = np.clip((d - rim_texels) / feather_texels, 0.05, 1.0)
     keep = seen.reshape(-1)[raster.texels]
     weight = np.where(keep, (np.clip(cos, 0, 1) * cam.focal * max(sx, sy) / np.maximum(z, 1e-9)) ** 2, 0.0)
-    return colors, weight * ramp[raster.texels]
+    if feather_rings > 0 and invisible.any():
+        # a small floor keeps rim texels that only this view sees
+        weight *= np.maximum(_vertex_ramp(raster, ok, mesh[0], mesh[1], feather_rings), 1e-3)
+    return colors, weight
 
 
 def project_photos(vertices: np.ndarray, faces: np.ndarray, corner_uvs: np.ndarray, views, resolution: int = 1024,
                    occluder: MeshTarget | None = None, min_cos: float = 0.1, rim_texels: float = 1.5,
-                   feather_texels: float = 4.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                   feather_rings: int = 2) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Blend photographs into the UV texture of a mesh (vertices (N, 3) m, faces (M, 3),
     corner_uvs (M, 3, 2)).  ``views``: [(image (H, W, 3|4) sRGB, :class:`Camera`)], cameras in
     the mesh's frame.  ``occluder``: what can hide a texel from a camera (default: this mesh).
@@ -183,11 +203,13 @@ def project_photos(vertices: np.ndarray, faces: np.ndarray, corner_uvs: np.ndarr
     if raster.texels.size and views:
         points, normals = texel_surface(raster, vertices, faces)
         occluder = occluder or MeshTarget(vertices, faces)
+        faces = np.asarray(faces)
+        mesh = (faces, vertex_adjacency(faces, len(vertices)))
         acc = np.zeros((raster.texels.size, 3))
         wsum = np.zeros(raster.texels.size)
         for image, cam in views:
             colors, weight = _view_weight(raster, points, normals, np.asarray(image, np.float32), cam, occluder,
-                                          min_cos, rim_texels, feather_texels)
+                                          min_cos, rim_texels, mesh, feather_rings)
             acc += weight[:, None] * colors
             wsum += weight
         has = wsum > 0
