@@ -194,3 +194,43 @@ def test_own_adam_matches_torch_optim_step_for_step():
 
     for ours, theirs in zip(run(lambda g: (Adam(g, lam), None)), run(with_torch)):
         np.testing.assert_array_equal(ours, theirs)
+
+
+def test_self_contact_is_flagged_by_name(anny_body):
+    """A hand laid on the belly is named; a body at rest touches nothing."""
+    from shert_addon.core.body import Pose
+    from shert_addon.core.fitting.quality import self_contacts
+    from shert_addon.core.limbs import vertex_limbs
+
+    b = anny_body
+    limb, names = vertex_limbs(b.bone_names, b.skin_indices, b.skin_weights)
+    posed = b.pose(b.default_shape(), Pose.zero(b.n_bones)).vertices
+    assert self_contacts(posed, limb, names) == {}
+    hand = np.flatnonzero(limb == names.index("left hand"))
+    torso = np.flatnonzero(limb < 0)
+    belly = torso[np.argsort(posed[torso, 1])[:300]]  # the front-most torso vertices
+    moved = posed.copy()
+    moved[hand] = posed[belly[np.arange(len(hand)) % len(belly)]] + [0.0, -0.005, 0.0]  # 5 mm in front of the belly
+    assert self_contacts(moved, limb, names) == {"left hand": "torso"}
+
+
+def test_hand_closure_follows_fists_and_open_hands(anny_body):
+    """A scan with closed fists gets curled fingers; an open-handed scan keeps them open."""
+    from shert_addon.core.fitting.hands import fit_hand_closure
+    from shert_addon.devkit.realistic import fist_pose
+    from shert_addon.devkit.subjects import random_params
+
+    b = anny_body
+    open_params = random_params(b, 3)
+    fists = fist_pose(b, open_params)
+    for scan_params, expect_closed in ((fists, True), (open_params, False)):
+        scan = b.pose(scan_params.shape, scan_params.pose).vertices
+        fitted, closure = fit_hand_closure(b, open_params, scan, b.faces)
+        assert set(closure) == {"hand.L", "hand.R"}
+        if expect_closed:
+            assert min(closure.values()) >= 0.75, closure
+            finger = b.bone_index("finger3-2.L")
+            assert fitted.pose.rotations[finger, 0] > 0.8
+        else:
+            assert max(closure.values()) == 0.0, closure
+            np.testing.assert_array_equal(fitted.pose.rotations, open_params.pose.rotations)

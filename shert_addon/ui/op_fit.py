@@ -38,6 +38,7 @@ class SHERT_OT_fit_body(WorkerOperator, bpy.types.Operator):
         body = bodies.body_of_rig(rig) if rig is not None else bodies.get_body(kind, folder, props.gender)
         self._scan, self._rig, self._kind, self._folder, self._gender = scans[0], rig, kind, folder, props.gender
         data = scene.fit_scan_arrays_of(scans[0])
+        self._excluded = int(data.get("excluded_faces", 0))  # painted out ("SHERT exclude"): said when done
         names = set(body.bone_names)  # empties named after the body's bones pin those joints (world positions)
         landmarks = {o.name: tuple(o.matrix_world.translation) for o in context.scene.objects
                      if o.type == "EMPTY" and o.name in names} or None
@@ -51,8 +52,51 @@ class SHERT_OT_fit_body(WorkerOperator, bpy.types.Operator):
         select_only(context, rig)
         self._scan.select_set(True)  # scan + active body: ready for Register
         message = (f"Fitted {rig.name} to {self._scan.name}: score {fit.score:.2f}"
+                   + (f", {self._excluded} scan faces left out (SHERT exclude)" if self._excluded else "")
                    + (f" ({'; '.join(fit.warnings)})" if fit.warnings else "") + " - now Register")
         return ("WARNING", message) if fit.warnings else message
 
 
-CLASSES = (SHERT_OT_fit_body,)
+class SHERT_OT_refit_body(WorkerOperator, bpy.types.Operator):
+    """Fit the active body again from its current pose and shape, pinned by the landmark empties: the ones you moved (or added) weigh most"""
+
+    bl_idname = "shert.refit_body"
+    bl_label = "Refit"
+    bl_options = {"REGISTER", "UNDO"}
+    work_title = "SHERT refit"
+
+    def prepare(self, context):
+        from ..services import bodies, fitting, scene
+
+        rig = active_body(context)
+        if rig is None:
+            self.report({"ERROR"}, "Make the fitted body armature active, with the scan selected")
+            return None
+        scans = [o for o in context.selected_objects if o.type in ("MESH", "VOLUME") and o.parent is not rig]
+        if len(scans) != 1:
+            self.report({"ERROR"}, "Select exactly one scan mesh besides the body (Ctrl+click the body last)")
+            return None
+        if importlib.util.find_spec("torch") is None:
+            self.report({"ERROR"}, "Refit needs PyTorch in Blender's Python: see the README (one-step install)")
+            return None
+        body = bodies.body_of_rig(rig)
+        scan = scene.scan_in_rig_space(scans[0], rig)
+        start = scene.rig_params(rig)
+        points, weights, self._edited = scene.refit_landmarks(rig, context.scene.objects)
+        self._rig, self._scan, self._n = rig, scans[0], len(points)
+        return lambda progress: fitting.refit_scan_arrays(scan.vertices, scan.faces, body, start, points or None,
+                                                          weights, progress)
+
+    def finish(self, context, fit) -> str:
+        from ..services import scene
+
+        scene.apply_refit(self._rig, fit)
+        select_only(context, self._rig)
+        self._scan.select_set(True)
+        edited = ", ".join(self._edited) or "none"
+        message = (f"Refitted {self._rig.name}: score {fit.score:.2f}, {self._n} landmarks (edited: {edited})"
+                   + (f" ({'; '.join(fit.warnings)})" if fit.warnings else ""))
+        return ("WARNING", message) if fit.warnings else message
+
+
+CLASSES = (SHERT_OT_fit_body, SHERT_OT_refit_body)

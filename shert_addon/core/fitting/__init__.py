@@ -14,9 +14,10 @@ import numpy as np
 import torch
 
 from ..body.base import BodyModel, Pose
-from ..lbs import matrix_to_rotvec
+from ..lbs import matrix_to_rotvec, rotvec_to_matrix
 from ..params import BodyParams
 from ..scan_checks import ScanFrame
+from .hands import fit_hand_closure
 from .initialise import FitError, PreparedScan, hypotheses, prepare
 from .optimise import FitState, Objective, StageSettings
 from .quality import assess
@@ -59,6 +60,61 @@ def state_to_params(body: BodyModel, state: FitState) -> BodyParams:
     rotations[root] = matrix_to_rotvec(rr.T @ r @ rr)
     translation = r @ head + state.t - head
     return BodyParams(body.name, shape, Pose(rotations, translation))
+
+
+def params_to_state(body: BodyModel, params: BodyParams, name: str = "current") -> FitState:
+    """The inverse of ``state_to_params``: the root bone's rotation becomes the global
+    rotation R0 (delta zero, root held at zero as the fit wants it) and the translation t."""
+    shape = np.asarray(params.shape, dtype=np.float64)
+    root = int(np.flatnonzero(np.asarray(body.parents) < 0)[0])
+    rest_root = body.rest_frames(shape)[root]
+    rr, head = rest_root[:3, :3], rest_root[:3, 3]
+    rotations = np.asarray(params.pose.rotations, dtype=np.float64).copy()
+    r = rr @ rotvec_to_matrix(rotations[root]) @ rr.T
+    rotations[root] = 0.0
+    t = np.asarray(params.pose.translation, dtype=np.float64) - r @ head + head
+    return FitState(r, np.zeros(3), t, rotations, shape.copy(), name)
+
+
+EDITED_WEIGHT = 10.0  # a landmark the user moved, against <= 1 for detections and untouched ones
+
+
+def refit_body(scan_vertices, scan_faces, body: BodyModel, start: BodyParams, *,
+               landmarks: dict | None = None, landmark_weights: dict | None = None,
+               progress: Progress | None = None, seed: int = 0) -> FitResult:
+    """Fit again from ``start`` (BodyParams in the scan's frame: metres, Z up, as a first
+    fit returns them), e.g. after the user moved a landmark: no start hypotheses, no coarse
+    stage, the fine stages only, with ``landmarks`` (bone name -> point (3,), same frame)
+    weighted by ``landmark_weights`` (bone name -> weight; default 1; ``EDITED_WEIGHT`` for
+    the ones the user edited). Returns a FitResult (identity frame); raises FitError."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        report = progress or (lambda f, m: None)
+        t0 = time.perf_counter()
+        report(0.0, "checking the scan")
+        scan = prepare(scan_vertices, scan_faces, "m", "Z", seed=seed)
+        targets = _landmark_targets(body, landmarks, scan.frame) or {}
+        weights = {body.bone_index(n): float(w) for n, w in (landmark_weights or {}).items() if n in (landmarks or {})}
+        obj = Objective(torch_body(body), scan.points, scan.normals, partial=scan.partial, landmarks=targets or None,
+                        seed=seed, landmark_weights=weights, tree=scan.point_tree)
+        state = params_to_state(body, start)
+        b2s_w = 0.25 if scan.partial else 0.5
+        report(0.1, "refitting from the current pose")
+        for k, (sigma, iters, n) in enumerate(((3.0, 40, 6000), (1.5, 50, 10000), (1.0, 30, 12000))):
+            state = obj.run(state, StageSettings(iters=iters, n_points=n, sigma_cm=sigma, bones=1, shape=True,
+                                                 lr=0.6 if sigma < 2 else 1.0, b2s_weight=b2s_w,
+                                                 b2s_gate_cm=max(2.0 * sigma, 2.5), n_body=7000))
+            report(0.1 + 0.25 * (k + 1), "refitting")
+        params = state_to_params(body, state)
+        score, warnings, details = assess(body, params, scan, state, [state])
+        details["start"] = "refit"
+        details["landmarks"] = {"method": "user", "notes": [], "points": {}, "confidence": {}}
+        report(1.0, f"refitted (score {score:.2f})")
+        return FitResult(params, scan.frame, score, scan.notes + warnings, {"total": time.perf_counter() - t0},
+                         details)
+    finally:
+        torch.set_num_threads(threads)
 
 
 def _landmark_targets(body, landmarks, frame: ScanFrame) -> dict[int, np.ndarray] | None:
@@ -117,15 +173,22 @@ def fit_body(scan_vertices, scan_faces, body: BodyModel, *, units: str = "auto",
         torch.set_num_threads(threads)
 
 
-def _detected_landmarks(body, scan: PreparedScan, keypoints: str) -> tuple[dict, dict, dict]:
-    """(bone index -> point, bone index -> weight, report) from ``core.keypoints``."""
+FACE_WEIGHTS = {"nose": 1.0, "ear.L": 0.5, "ear.R": 0.5}  # the detector's ear sits inside the ear's rim
+
+
+def _detected_landmarks(body, scan: PreparedScan, keypoints: str) -> tuple[dict, dict, dict, dict]:
+    """(bone index -> point, bone index -> weight, body vertex -> (point, weight) for the
+    face landmarks, report) from ``core.keypoints``."""
     from ..keypoints import find_landmarks
-    from .priors import joint_bones
+    from .priors import face_vertices, joint_bones
 
     found = find_landmarks(scan.vertices, scan.faces, keypoints)
     bones = joint_bones(body)
-    targets, weights = {}, {}
+    face = face_vertices(body)
+    targets, weights, vertex_targets = {}, {}, {}
     for joint, point in found.points.items():
+        if joint in face:
+            vertex_targets[face[joint]] = (point, found.confidence[joint] * FACE_WEIGHTS.get(joint, 0.5))
         if joint in bones:
             j = body.bone_index(bones[joint])
             # the detector's hip sits higher and wider than the skeleton's: it weighs less
@@ -133,7 +196,7 @@ def _detected_landmarks(body, scan: PreparedScan, keypoints: str) -> tuple[dict,
     record = {"method": found.method, "notes": found.notes,
               "points": {k: [round(float(x), 4) for x in v] for k, v in found.points.items()},
               "confidence": {k: round(v, 3) for k, v in found.confidence.items()}}
-    return targets, weights, record
+    return targets, weights, vertex_targets, record
 
 
 def _fit(scan_vertices, scan_faces, body, units, up, facing, landmarks, progress, seed, keypoints) -> FitResult:
@@ -146,13 +209,13 @@ def _fit(scan_vertices, scan_faces, body, units, up, facing, landmarks, progress
     tb = torch_body(body)
     t = time.perf_counter()
     report(0.02, "finding landmarks on the scan")
-    lm, lm_w, lm_record = _detected_landmarks(body, scan, keypoints)
+    lm, lm_w, face_lm, lm_record = _detected_landmarks(body, scan, keypoints)
     timings["landmarks"] = time.perf_counter() - t
     user = _landmark_targets(body, landmarks, scan.frame) or {}
     lm.update(user)
     lm_w.update({j: 1.0 for j in user})  # the user's own landmarks weigh most (detections: confidence <= 1)
     obj = Objective(tb, scan.points, scan.normals, partial=scan.partial, landmarks=lm or None, seed=seed,
-                    landmark_weights=lm_w, tree=scan.point_tree)
+                    landmark_weights=lm_w, tree=scan.point_tree, vertex_landmarks=face_lm)
     b2s_w = 0.25 if scan.partial else 0.5
 
     # 1. hypotheses: rigid alignment of every facing x arm start
@@ -195,7 +258,11 @@ def _fit(scan_vertices, scan_faces, body, units, up, facing, landmarks, progress
     t = time.perf_counter()
     report(0.9, "checking the fit")
     params = state_to_params(body, best)
+    params, closure = fit_hand_closure(body, params, scan.vertices, scan.faces, seed=seed)
+    timings["hands"] = time.perf_counter() - t
+    t = time.perf_counter()
     score, warnings, details = assess(body, params, scan, best, coarse)
+    details["hand_closure"] = closure
     timings["assess"] = time.perf_counter() - t
     timings["total"] = time.perf_counter() - t0
     details["start"] = best.name
@@ -204,4 +271,5 @@ def _fit(scan_vertices, scan_faces, body, units, up, facing, landmarks, progress
     return FitResult(params, scan.frame, score, scan.notes + lm_record["notes"] + warnings, timings, details)
 
 
-__all__ = ["FitError", "FitResult", "fit_body", "state_to_params", "torch_body"]
+__all__ = ["EDITED_WEIGHT", "FitError", "FitResult", "fit_body", "params_to_state", "refit_body",
+           "state_to_params", "torch_body"]
