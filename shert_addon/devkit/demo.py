@@ -16,7 +16,7 @@ from ..core.pipeline import RegistrationSettings
 from ..core.targets import index_builds
 from ..services import scene
 from ..services.errors import UsageError
-from ..services.files import check_output_file, prepare_body, write_all
+from ..services.files import REFIT_ROUNDS, check_output_file, prepare_body, write_all
 from ..services.fitting import fit_scan_arrays
 from ..services.progress import console_progress
 from ..services.registration import build_report, fit_report
@@ -88,8 +88,9 @@ def _demo(out: Path, seed: int, scan_triangles: int, fit: bool, progress) -> dic
         fit_result = fit_scan_arrays(subject.scan.vertices, subject.scan.faces, body, progress=progress)
         scan_vertices, params = fit_result.frame.apply(subject.scan.vertices), fit_result.params
     reset_scene()
+    settings = RegistrationSettings(refit_rounds=REFIT_ROUNDS if fit else 0)  # as the command line after a fit
     rig, obj, scan_obj, result = register_scene(scan_vertices, subject.scan.faces, subject.scan.colors,
-                                                "anny", None, params, None, "demo_scan", progress)
+                                                "anny", None, params, settings, "demo_scan", progress)
     progress(0.9, "metrics against the ground truth")
     gt = fit_result.frame.apply(subject.gt_vertices) if fit_result else subject.gt_vertices
     report = build_report(result, len(subject.scan.faces), (gt, subject.gt_faces), "ground_truth",
