@@ -15,6 +15,14 @@ if [ "$(cat "$stamp" 2>/dev/null)" != "$want" ]; then
   .venv/bin/python -m pip install -q -r requirements.txt
   echo "$want" > "$stamp"
 fi
+# Optional batch extras (ray, matplotlib): the tests start a local Ray cluster, so installed by default;
+# SHERT_NO_BATCH=1 skips them.
+bstamp=.venv/.requirements-batch.sha
+bwant=$(sha1sum requirements-batch.txt | cut -d' ' -f1)
+if [ -z "${SHERT_NO_BATCH:-}" ] && [ "$(cat "$bstamp" 2>/dev/null)" != "$bwant" ]; then
+  .venv/bin/python -m pip install -q -r requirements-batch.txt
+  echo "$bwant" > "$bstamp"
+fi
 if [ "${1:-}" = "--with-keypoints" ]; then
   .venv/bin/python -m pip install -q --no-deps -r requirements-keypoints.txt
 fi

@@ -127,6 +127,31 @@ def build_parser() -> argparse.ArgumentParser:
     w.add_argument("--out", default="docs/images")
     w.add_argument("--seed", type=number(0, integer=True), default=0)
 
+    bt = sub.add_parser("batch", help="register every scan of a manifest (CSV / JSONL): resumable, on worker "
+                        "processes or a Ray cluster; summary CSV and PNG")
+    bt.add_argument("manifest", help="CSV (header row) or JSONL: a 'scan' column, optional id, params, body, "
+                    "smplx_model, units, up, fit, format, texture and register's settings per row")
+    bt.add_argument("--out", required=True, help="output folder: OUT/<id>/ per scan, summary.csv / .png / .json")
+    bt.add_argument("--workers", type=number(1, 256, integer=True),
+                    help="local worker processes (each loads the body model once; default 1)")
+    bt.add_argument("--ray", metavar="ADDRESS", help="run the scans on this Ray cluster (auto or HOST:PORT) "
+                    "instead of local workers (needs ray: requirements-batch.txt)")
+    bt.add_argument("--ray-cpus", type=number(0, above=True), default=1.0, help="CPUs per scan task (default 1)")
+    bt.add_argument("--ray-memory-gb", type=number(0, above=True), default=3.0,
+                    help="memory per scan task, GiB (default 3)")
+    bt.add_argument("--ray-transfer", choices=("path", "object-store"), default="path",
+                    help="inputs / outputs through the shared path (default) or Ray's object store")
+    bt.add_argument("--retries", type=number(0, 10, integer=True), default=1,
+                    help="retries of a scan whose worker died or failed unexpectedly (default 1)")
+    bt.add_argument("--force", action="store_true", help="redo the scans already done")
+    for flag, choices in (("--body", ("anny", "smplx")), ("--units", ("auto", "m", "cm", "mm")),
+                          ("--up", ("auto", "Y", "Z")), ("--fit", ("auto", "none")),
+                          ("--format", ("glb", "blend", "obj", "fbx", "gltf")),
+                          ("--keypoints", ("auto", "mediapipe", "none"))):
+        bt.add_argument(flag, choices=choices, help="default for rows that leave it empty")
+    bt.add_argument("--smplx-model", help="default SMPL-X model file or folder")
+    bt.add_argument("--texture", type=number(64, 8192, integer=True), help="texture size (default 1024)")
+
     b = sub.add_parser("bench", help="time SNS and registration on a >=500k-triangle synthetic scan")
     b.add_argument("--json", help="write the figures here")
     b.add_argument("--scan-triangles", type=number(1000, 5_000_000, integer=True), default=520_000)
@@ -228,6 +253,15 @@ def _dispatch(args) -> dict:
                                        econ=args.econ, econ_name=args.econ_name)
         return files.fit_file(args.scan, args.out, args.body, args.smplx_model, args.units, args.up,
                               args.facing, args.landmarks, args.overwrite, keypoints=args.keypoints)
+    if args.command == "batch":
+        from .services.batch import run_batch
+
+        if args.ray is not None and args.workers is not None:
+            raise ValueError("give --workers or --ray, not both (a Ray cluster has its own workers)")
+        defaults = {k: getattr(args, k) for k in ("body", "units", "up", "fit", "format", "keypoints", "smplx_model",
+                                                  "texture")}
+        return run_batch(args.manifest, args.out, args.workers or 1, args.ray, defaults, args.force, args.retries,
+                         args.ray_cpus, args.ray_memory_gb, args.ray_transfer)
     if args.command == "animate":
         from .services import animation
 

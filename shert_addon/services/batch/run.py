@@ -1,0 +1,105 @@
+"""``shert batch``: register every scan of a manifest into OUT, resumably, on local worker
+processes or a Ray cluster, then write the summary (``summary.csv``, ``summary.png``,
+``summary.json``)."""
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+from ..errors import UsageError
+from . import summary
+from .manifest import read_manifest
+from .pool import Interrupted, run_local
+from .progress import ProgressBar
+from .task import clear_folder, done_record, item_inputs, write_atomic
+
+
+def _out_folder(out) -> Path:
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise UsageError(f"--out {out} is a file: give a folder")
+    if not out.parent.is_dir():
+        raise UsageError(f"output folder {out.parent} does not exist: create it first")
+    out.mkdir(exist_ok=True)
+    return out
+
+
+def run_batch(manifest, out, workers: int = 1, ray_address: str | None = None, defaults: dict | None = None,
+              force: bool = False, retries: int = 1, ray_cpus: float = 1.0, ray_memory_gb: float = 3.0,
+              ray_transfer: str = "path", stream=None) -> dict:
+    """Register the manifest's scans into ``out/<id>/`` and summarise. Scans whose report
+    holds the same input key are skipped (``force``: redone); a failing scan is recorded and
+    the rest go on. Returns the batch summary (also ``out/summary.json``). Ctrl+C: the
+    summary of what finished is written, then UsageError("interrupted ...")."""
+    t0 = time.perf_counter()
+    items = read_manifest(manifest, defaults)
+    if ray_address is None and workers < 1:
+        raise UsageError(f"--workers {workers}: use 1 or more")
+    if ray_address is not None:
+        from .ray_runner import TRANSFERS, import_ray
+
+        if ray_transfer not in TRANSFERS:
+            raise UsageError(f"--ray-transfer {ray_transfer}: use one of {', '.join(TRANSFERS)}")
+        import_ray()  # before any work: a missing package is one line
+    out = _out_folder(out)
+    records: dict[str, dict] = {}
+    jobs = []
+    for it in items:
+        folder = out / it.id
+        if force:
+            clear_folder(folder)
+        key, digests = item_inputs(it, folder)
+        rec = None if force else done_record(folder, key)
+        if rec is not None:
+            records[it.id] = rec
+        else:
+            jobs.append({"item": it.to_dict(), "key": key, "digests": digests})
+    bar = ProgressBar(len(items), len(records), stream)
+
+    def done(index: int, record: dict) -> None:
+        records[jobs[index]["item"]["id"]] = record
+        bar.update(record)
+
+    interrupted, cluster = False, None
+    t_run = time.perf_counter()
+    try:
+        if jobs and ray_address is not None:
+            from .ray_runner import run_ray
+
+            cluster = run_ray(jobs, str(out), done, ray_address, ray_cpus, ray_memory_gb, retries, ray_transfer,
+                              say=bar.say)
+        elif jobs:
+            run_local(jobs, str(out), workers, done, out / "logs", retries, say=bar.say)
+    except Interrupted:
+        interrupted = True
+    finally:
+        bar.close()
+    run_s = time.perf_counter() - t_run
+    ordered = [records[it.id] for it in items if it.id in records]
+    ran = [r for r in ordered if r["status"] != "skipped"]
+    result = {
+        "manifest": str(manifest), "out": str(out), "scans": len(items),
+        "ok": sum(r["status"] == "ok" for r in ordered), "skipped": sum(r["status"] == "skipped" for r in ordered),
+        "failed": sum(r["status"] == "failed" for r in ordered), "not_run": len(items) - len(ordered),
+        "runner": "ray" if ray_address is not None else f"local x{workers}",
+        "run_seconds": round(run_s, 2), "total_seconds": round(time.perf_counter() - t0, 2),
+        "scans_per_hour": round(3600 * len(ran) / run_s, 1) if ran and run_s > 0 else None,
+        "peak_rss_mb_per_worker": max((r.get("peak_rss_mb") or 0 for r in ran), default=None) or None,
+        "summary_csv": str(out / "summary.csv"), "summary_png": str(out / "summary.png"),
+        "failures": {r["id"]: r.get("error") for r in ordered if r["status"] == "failed"},
+    }
+    if cluster is not None:
+        result["ray_cluster"] = cluster
+    summary.write_csv(out / "summary.csv", ordered)
+    note = summary.write_png(out / "summary.png", ordered,
+                             f"SHERT batch: {result['ok'] + result['skipped']} registered, {result['failed']} failed, "
+                             f"{result['not_run']} not run, of {len(items)}")
+    if note:
+        result["summary_png"] = None
+        result["notes"] = [note]
+    write_atomic(out / "summary.json", json.dumps(result, indent=1))
+    if interrupted:
+        raise UsageError(f"interrupted: {len(ordered)} of {len(items)} scans done (summary written); run the same "
+                         "command again to continue")
+    return result
