@@ -144,6 +144,8 @@ def build_parser() -> argparse.ArgumentParser:
     bt.add_argument("--retries", type=number(0, 10, integer=True), default=1,
                     help="retries of a scan whose worker died or failed unexpectedly (default 1)")
     bt.add_argument("--force", action="store_true", help="redo the scans already done")
+    bt.add_argument("--retry-failed", action="store_true",
+                    help="try again the scans that failed on bad input (by default skipped while unchanged)")
     for flag, choices in (("--body", ("anny", "smplx")), ("--units", ("auto", "m", "cm", "mm")),
                           ("--up", ("auto", "Y", "Z")), ("--fit", ("auto", "none")),
                           ("--format", ("glb", "blend", "obj", "fbx", "gltf")),
@@ -261,7 +263,7 @@ def _dispatch(args) -> dict:
         defaults = {k: getattr(args, k) for k in ("body", "units", "up", "fit", "format", "keypoints", "smplx_model",
                                                   "texture")}
         return run_batch(args.manifest, args.out, args.workers or 1, args.ray, defaults, args.force, args.retries,
-                         args.ray_cpus, args.ray_memory_gb, args.ray_transfer)
+                         args.retry_failed, args.ray_cpus, args.ray_memory_gb, args.ray_transfer)
     if args.command == "animate":
         from .services import animation
 

@@ -18,7 +18,7 @@ class ProgressBar:
     def __init__(self, total: int, skipped: int, stream=None, width: int = 28):
         self.total, self.skipped, self.width = total, skipped, width
         self.ok = self.failed = 0
-        self.stream = stream or sys.stderr
+        self.stream = stream if stream is not None else sys.stderr
         self.tty = bool(getattr(self.stream, "isatty", lambda: False)())
         self.start = time.perf_counter()
         self.draw()

@@ -26,11 +26,12 @@ def _out_folder(out) -> Path:
 
 
 def run_batch(manifest, out, workers: int = 1, ray_address: str | None = None, defaults: dict | None = None,
-              force: bool = False, retries: int = 1, ray_cpus: float = 1.0, ray_memory_gb: float = 3.0,
+              force: bool = False, retries: int = 1, retry_failed: bool = False, ray_cpus: float = 1.0, ray_memory_gb: float = 3.0,
               ray_transfer: str = "path", stream=None) -> dict:
     """Register the manifest's scans into ``out/<id>/`` and summarise. Scans whose report
-    holds the same input key are skipped (``force``: redone); a failing scan is recorded and
-    the rest go on. Returns the batch summary (also ``out/summary.json``). Ctrl+C: the
+    holds the same input key are skipped (``force``: redone), and so are scans that failed on
+    bad input with the same key (``retry_failed``: tried again); a failing scan is recorded
+    and the rest go on. Returns the batch summary (also ``out/summary.json``). Ctrl+C: the
     summary of what finished is written, then UsageError("interrupted ...")."""
     t0 = time.perf_counter()
     items = read_manifest(manifest, defaults)
@@ -50,7 +51,7 @@ def run_batch(manifest, out, workers: int = 1, ray_address: str | None = None, d
         if force:
             clear_folder(folder)
         key, digests = item_inputs(it, folder)
-        rec = None if force else done_record(folder, key)
+        rec = None if force else done_record(folder, key, retry_failed)
         if rec is not None:
             records[it.id] = rec
         else:
@@ -71,7 +72,7 @@ def run_batch(manifest, out, workers: int = 1, ray_address: str | None = None, d
                               say=bar.say)
         elif jobs:
             run_local(jobs, str(out), workers, done, out / "logs", retries, say=bar.say)
-    except Interrupted:
+    except (Interrupted, KeyboardInterrupt):
         interrupted = True
     finally:
         bar.close()

@@ -7,6 +7,7 @@ from __future__ import annotations
 import csv
 import io
 import math
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -48,10 +49,13 @@ def write_csv(path: Path, records: list[dict]) -> None:
 def write_png(path: Path, records: list[dict], title: str) -> str | None:
     """The summary plot; returns None, or why it was not drawn (matplotlib missing)."""
     try:
-        import matplotlib
+        with warnings.catch_warnings():  # matplotlib 3.9 with pyparsing 3.3: deprecation notices only
+            warnings.simplefilter("ignore", DeprecationWarning)
+            import matplotlib
 
-        matplotlib.use("Agg")
-        from matplotlib.figure import Figure
+            matplotlib.use("Agg")
+            from matplotlib.figure import Figure
+            import matplotlib.mathtext  # noqa: F401 - imported here, under the filter
     except ImportError:
         return "summary.png not drawn: matplotlib is not installed (pip install -r requirements-batch.txt)"
     fig = Figure(figsize=(12, 8), dpi=100)

@@ -80,18 +80,28 @@ def item_inputs(item: BatchItem, folder: Path) -> tuple[str | None, dict]:
     return input_key(item, digests), digests
 
 
-def done_record(folder: Path, key: str | None) -> dict | None:
+def _read_json(path: Path) -> dict:
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return {}
+    return data if isinstance(data, dict) else {}
+
+
+def done_record(folder: Path, key: str | None, retry_failed: bool = False) -> dict | None:
     """The summary record of a scan already done with these inputs (its report's key is
-    ``key``), else None."""
+    ``key``), or that failed on bad input with these inputs (its failed.json's key; unless
+    ``retry_failed``: the same input fails the same way), else None."""
     if key is None:
         return None
-    try:
-        report = json.loads((folder / REPORT).read_text())
-    except (OSError, ValueError):
-        return None
-    if not isinstance(report, dict) or report.get("batch", {}).get("key") != key:
-        return None
-    return summary_record(report, "skipped")
+    report = _read_json(folder / REPORT)
+    if report.get("batch", {}).get("key") == key:
+        return summary_record(report, "skipped")
+    failed = _read_json(folder / FAILED)
+    if not retry_failed and failed.get("key") == key and failed.get("error"):
+        return {"id": failed.get("id"), "status": "failed", "scan": failed.get("scan"), "worker": failed.get("worker"),
+                "error": failed["error"], "earlier_run": True}
+    return None
 
 
 def summary_record(report: dict, status: str) -> dict:

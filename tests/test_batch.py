@@ -1,0 +1,211 @@
+"""``shert batch``: the manifest, the resume key, the summary (in-process, fast), and one
+run as a user makes it: interrupted with Ctrl+C, rerun on 2 worker processes, a broken
+scan recorded while the others go on."""
+import csv
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from shert_addon.core.params import save_body_params
+from shert_addon.devkit.subjects import make_subject
+from shert_addon.services.batch import manifest as mf
+from shert_addon.services.batch import summary, task
+from shert_addon.services.batch.progress import ProgressBar
+from shert_addon.services.errors import UsageError
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def write_obj(path, vertices, faces):
+    lines = [f"v {x:.6f} {y:.6f} {z:.6f}" for x, y, z in vertices] + [f"f {a} {b} {c}" for a, b, c in faces + 1]
+    Path(path).write_text("\n".join(lines) + "\n")
+
+
+@pytest.fixture(scope="session")
+def batch_scans(tmp_path_factory, anny_body):
+    """Small scans of two subjects with their true parameters, and a broken scan (NaN)."""
+    d = tmp_path_factory.mktemp("batch_scans")
+    for seed in (3, 4):
+        s = make_subject(anny_body, seed=seed, scan_triangles=15_000)
+        write_obj(d / f"p{seed}.obj", s.scan.vertices, s.scan.faces)
+        save_body_params(d / f"p{seed}.json", s.params, anny_body)
+    text = (d / "p3.obj").read_text().splitlines()
+    text[5] = "v nan 0.1 0.2"
+    (d / "broken.obj").write_text("\n".join(text) + "\n")
+    return d
+
+
+def test_manifest_csv_and_jsonl(tmp_path):
+    (tmp_path / "scans").mkdir()
+    (tmp_path / "m.csv").write_text("scan,params,units,t_angle,no_replace,id\n"
+                                    "scans/a.obj,scans/a.json,cm,1.5,yes,\n"
+                                    "scans/a.obj,,,,,\n"
+                                    "other/a.ply,,,,,custom\n")
+    items = mf.read_manifest(tmp_path / "m.csv", {"format": "obj", "units": "mm"})
+    assert [i.id for i in items] == ["a", "a-3", "custom"]
+    a = items[0]
+    assert a.scan == str(tmp_path / "scans" / "a.obj") and a.params == str(tmp_path / "scans" / "a.json")
+    assert a.units == "cm" and items[1].units == "mm" and a.format == "obj"
+    assert a.settings == {"t_angle": 1.5, "no_replace": True} and items[1].settings == {}
+    (tmp_path / "m.jsonl").write_text('{"scan": "x.glb", "t_connect": 10, "fit": "none"}\n\n'
+                                      '{"scan": "y.glb", "body": "smplx"}\n')
+    j = mf.read_manifest(tmp_path / "m.jsonl")
+    assert [(i.id, i.fit, i.body, i.settings) for i in j] == [("x", "none", "anny", {"t_connect": 10}),
+                                                             ("y", "auto", "smplx", {})]
+
+
+@pytest.mark.parametrize("text,pattern", [
+    ("path_to_scan\nx.obj\n", "unknown column 'path_to_scan'"),
+    ("scan,t_angle\nx.obj,9\n", "line 2: t_angle: expected a number > 0 and <= 3.14159"),
+    ("scan,units\nx.obj,inch\n", "units: expected one of auto, m, cm, mm"),
+    ("scan,dilate\nx.obj,1.5\n", "dilate: expected an integer"),
+    ("scan,id\nx.obj,a\ny.obj,a\n", "id 'a' is used on line 2 too"),
+    ("scan,id\nx.obj,../up\n", "id '../up'"),
+    ("scan,params\n,p.json\n", "line 2: no scan path"),
+    ("scan\n", "no rows"),
+])
+def test_manifest_errors_name_the_line_and_column(tmp_path, text, pattern):
+    (tmp_path / "m.csv").write_text(text)
+    with pytest.raises(UsageError, match=pattern.replace("(", r"\(").replace(".", r"\.")):
+        mf.read_manifest(tmp_path / "m.csv")
+
+
+def test_bad_jsonl_and_missing_manifest(tmp_path):
+    (tmp_path / "m.jsonl").write_text('{"scan": "a.obj"}\n{"scan": \n')
+    with pytest.raises(UsageError, match="line 2: not valid JSON"):
+        mf.read_manifest(tmp_path / "m.jsonl")
+    with pytest.raises(UsageError, match="does not exist"):
+        mf.read_manifest(tmp_path / "none.csv")
+
+
+def test_resume_key_follows_contents_and_settings(tmp_path):
+    scan = tmp_path / "a.obj"
+    scan.write_text("v 0 0 0\n")
+    item = mf.BatchItem(id="a", scan=str(scan))
+    key, digests = task.item_inputs(item, tmp_path / "out")
+    assert key and digests["scan"]["sha256"]
+    moved = tmp_path / "b.obj"
+    moved.write_text("v 0 0 0\n")
+    assert task.item_inputs(mf.BatchItem(id="b", scan=str(moved)), tmp_path)[0] == key  # same content
+    assert task.item_inputs(mf.BatchItem(id="a", scan=str(scan), settings={"t_angle": 1.0}), tmp_path)[0] != key
+    assert task.item_inputs(mf.BatchItem(id="a", scan=str(scan), texture=512), tmp_path)[0] != key
+    # a report with this key marks the scan done; edited contents (same size) do not match it any more
+    folder = tmp_path / "out" / "a"
+    folder.mkdir(parents=True)
+    task.write_atomic(folder / "report.json", json.dumps({"batch": {"id": "a", "key": key, "inputs": digests},
+                                                         "metrics": {"p2s_cm": 0.2}}))
+    assert task.done_record(folder, task.item_inputs(item, folder)[0])["status"] == "skipped"
+    scan.write_text("v 0 0 1\n")
+    assert task.done_record(folder, task.item_inputs(item, folder)[0]) is None
+    assert task.item_inputs(mf.BatchItem(id="m", scan=str(tmp_path / "missing.obj")), tmp_path)[0] is None
+    assert not list(folder.glob(".*tmp*"))
+
+
+def test_summary_csv_and_png(tmp_path):
+    records = [{"id": f"s{i}", "status": "ok", "scan_to_result_cm": 0.1 * i, "hole_fraction": 0.05,
+                "seconds": 3.0 + i, "fit_score": 0.5 if i % 2 else None} for i in range(5)]
+    records.append({"id": "bad", "status": "failed", "error": "scan x.obj line 6: NaN coordinates"})
+    summary.write_csv(tmp_path / "s.csv", records)
+    rows = list(csv.DictReader((tmp_path / "s.csv").open()))
+    assert [r["id"] for r in rows][:3] == ["bad", "s4", "s3"] and rows[0]["error"].startswith("scan x.obj")
+    assert [r["id"] for r in summary.worst(records, 2)] == ["s4", "s3"]
+    assert summary.write_png(tmp_path / "s.png", records, "t") is None
+    assert (tmp_path / "s.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_progress_bar_gives_an_eta():
+    class Out(list):
+        write = list.append
+
+        def flush(self):
+            pass
+
+    out = Out()
+    bar = ProgressBar(4, 1, out)
+    bar.update({"status": "ok"})
+    bar.update({"status": "failed", "id": "x", "error": "boom"})
+    text = "".join(out)
+    assert "3/4 (ok 1, failed 1, skipped 1)" in text and "ETA 0:00:0" in text and "x: failed: boom" in text
+
+
+def test_ray_missing_is_one_clear_line(monkeypatch):
+    from shert_addon.services.batch import ray_runner
+
+    monkeypatch.setitem(sys.modules, "ray", None)
+    with pytest.raises(UsageError, match="requirements-batch.txt"):
+        ray_runner.import_ray()
+
+
+def shert(*args, **kw):
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    return subprocess.run([sys.executable, "-m", "shert_addon", *map(str, args)], capture_output=True, text=True,
+                          env=env, cwd=ROOT, timeout=400, **kw)
+
+
+def one_error_line(proc) -> str:
+    lines = [l for l in proc.stderr.splitlines() if l.startswith("shert: error:")]
+    assert len(lines) == 1 and "Traceback" not in proc.stderr, proc.stderr
+    return lines[0]
+
+
+def test_batch_cli_errors_write_nothing(tmp_path):
+    (tmp_path / "m.csv").write_text("scan,t_area\nx.obj,0.5\n")
+    proc = shert("batch", tmp_path / "m.csv", "--out", tmp_path / "out")
+    assert proc.returncode == 2 and "t_area" in one_error_line(proc)
+    proc = shert("batch", tmp_path / "m.csv", "--out", tmp_path / "out", "--ray", "auto", "--workers", "2")
+    assert proc.returncode == 2 and "not both" in one_error_line(proc)
+    assert not (tmp_path / "out").exists()
+
+
+def test_batch_interrupt_resume_and_a_broken_scan(batch_scans, tmp_path):
+    d = batch_scans
+    rows = ["scan,params,id", f"{d}/p3.obj,{d}/p3.json,first", f"{d}/p4.obj,{d}/p4.json,second",
+            f"{d}/broken.obj,{d}/p3.json,broken"]
+    (tmp_path / "m.csv").write_text("\n".join(rows) + "\n")
+    out = tmp_path / "out"
+    args = ["batch", tmp_path / "m.csv", "--out", out, "--fit", "none", "--texture", "64", "--format", "obj"]
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    # 1. one worker; Ctrl+C once the first scan is done: the running scan finishes, the rest waits
+    proc = subprocess.Popen([sys.executable, "-m", "shert_addon", *map(str, args)], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, env=env, cwd=ROOT)
+    try:
+        deadline = time.time() + 240
+        while not (out / "first" / "report.json").exists() and proc.poll() is None and time.time() < deadline:
+            time.sleep(0.1)
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=240)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 2, err
+    assert "interrupted" in one_error_line(subprocess.CompletedProcess([], 2, "", err))
+    first = json.loads((out / "first" / "report.json").read_text())
+    assert first["batch"]["key"] and first["metrics"]["p2s_cm"] < 1.0
+    assert not (out / "broken" / "failed.json").exists()  # never started
+    assert not list(out.rglob(".*.tmp*"))  # nothing half-written
+    assert (out / "summary.csv").exists()
+    mtime = (out / "first" / "result.obj").stat().st_mtime_ns
+    # 2. rerun on two workers: the finished scan is skipped, the broken one recorded, the rest done
+    proc = shert(*args, "--workers", "2")
+    assert proc.returncode == 0, proc.stderr
+    result = json.loads(proc.stdout)
+    assert result["scans"] == 3 and result["failed"] == 1 and result["ok"] + result["skipped"] == 2
+    assert result["skipped"] >= 1 and (out / "first" / "result.obj").stat().st_mtime_ns == mtime
+    assert "nan" in result["failures"]["broken"].lower() and "line 6" in result["failures"]["broken"]
+    assert json.loads((out / "broken" / "failed.json").read_text())["error"] == result["failures"]["broken"]
+    r = json.loads((out / "second" / "report.json").read_text())
+    assert r["metrics"]["chamfer_cm_outside_holes"] < 0.5 and (out / "second" / "result.obj").exists()
+    assert r["batch"]["worker_peak_rss_mb"] > 100
+    rows = {r["id"]: r for r in csv.DictReader((out / "summary.csv").open())}
+    assert set(rows) == {"first", "broken", "second"} and rows["broken"]["status"] == "failed"
+    assert (out / "summary.png").read_bytes()[:4] == b"\x89PNG"
+    # 3. nothing changed: nothing runs (the broken scan fails the same way: not retried)
+    again = shert(*args, "--workers", "2")
+    summary3 = json.loads(again.stdout)
+    assert summary3["skipped"] == 2 and summary3["failed"] == 1 and summary3["run_seconds"] < 1.0
