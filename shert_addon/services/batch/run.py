@@ -56,6 +56,8 @@ def run_batch(manifest, out, workers: int = 1, ray_address: str | None = None, d
             records[it.id] = rec
         else:
             jobs.append({"item": it.to_dict(), "key": key, "digests": digests})
+    # longest first (scans to fit take several times longer): fewer idle workers at the end
+    jobs.sort(key=lambda j: not (j["item"]["params"] is None and j["item"]["fit"] == "auto"))
     bar = ProgressBar(len(items), len(records), stream)
 
     def done(index: int, record: dict) -> None:
