@@ -163,6 +163,7 @@ def test_batch_cli_errors_write_nothing(tmp_path):
     assert not (tmp_path / "out").exists()
 
 
+@pytest.mark.slow
 def test_batch_interrupt_resume_and_a_broken_scan(batch_scans, tmp_path):
     d = batch_scans
     rows = ["scan,params,id", f"{d}/p3.obj,{d}/p3.json,first", f"{d}/p4.obj,{d}/p4.json,second",

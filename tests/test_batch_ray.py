@@ -4,93 +4,23 @@ broken, one fitted), then one through Ray's object store."""
 import csv
 import json
 import os
-import signal
-import socket
-import subprocess
-import sys
-import tempfile
-import time
-from pathlib import Path
 
 import pytest
 
+from shert_addon.devkit.ray_local import local_cluster
 from test_batch import ROOT, batch_scans, shert  # noqa: F401 - the fixture is shared
 
 pytest.importorskip("ray")
-RAY = str(Path(sys.executable).with_name("ray"))
-
-
-def free_ports(n: int) -> list[int]:
-    socks = []
-    for _ in range(n):
-        s = socket.socket()
-        s.bind(("127.0.0.1", 0))
-        socks.append(s)
-    ports = [s.getsockname()[1] for s in socks]
-    for s in socks:
-        s.close()
-    return ports
-
-
-def start_node(args: list[str], log: Path, env: dict) -> subprocess.Popen:
-    """``ray start ... --block`` in its own session: every Ray process it starts stays in its
-    process group, which the teardown ends."""
-    return subprocess.Popen([RAY, "start", "--block", "--node-ip-address", "127.0.0.1", "--num-cpus", "1",
-                             "--memory", str(3 * 2**30), "--object-store-memory", str(200 * 2**20),
-                             "--disable-usage-stats", *args], env=env, start_new_session=True,
-                            stdout=log.open("w"), stderr=subprocess.STDOUT)
-
-
-def stop_node(proc: subprocess.Popen) -> None:
-    for sig, wait in ((signal.SIGTERM, 3), (signal.SIGKILL, 5)):
-        try:
-            os.killpg(proc.pid, sig)
-        except ProcessLookupError:
-            return
-        try:
-            proc.wait(wait)
-            time.sleep(0.5)
-        except subprocess.TimeoutExpired:
-            pass
-
-
-def wait_started(proc: subprocess.Popen, log: Path, deadline: float) -> None:
-    """Until ``ray start`` says the node runs (cheaper than polling ``ray status``)."""
-    while "Ray runtime started" not in log.read_text():
-        assert proc.poll() is None and time.time() < deadline, log.read_text()[-2000:]
-        time.sleep(0.2)
 
 
 @pytest.fixture(scope="module")
 def ray_cluster(tmp_path_factory):
-    logs = tmp_path_factory.mktemp("ray_logs")
-    temp = tempfile.mkdtemp(prefix="shr", dir="/tmp")  # short: Ray's socket paths must fit 107 bytes
-    env = dict(os.environ, PYTHONPATH=str(ROOT), RAY_USAGE_STATS_ENABLED="0")
-    gcs, *p = free_ports(16)
-    address = f"127.0.0.1:{gcs}"
-    nodes = []
-    try:
-        nodes.append(start_node(["--head", "--port", str(gcs), "--include-dashboard=false", "--temp-dir", temp,
-                                 "--node-manager-port", str(p[0]), "--object-manager-port", str(p[1]),
-                                 "--runtime-env-agent-port", str(p[2]), "--dashboard-agent-listen-port", str(p[3]),
-                                 "--dashboard-agent-grpc-port", str(p[4]), "--metrics-export-port", str(p[5]),
-                                 "--min-worker-port", str(20000), "--max-worker-port", str(20100)],
-                                logs / "head.log", env))
-        deadline = time.time() + 90
-        wait_started(nodes[0], logs / "head.log", deadline)
-        nodes.append(start_node(["--address", address, "--node-manager-port", str(p[6]),
-                                 "--object-manager-port", str(p[7]), "--runtime-env-agent-port", str(p[8]),
-                                 "--dashboard-agent-listen-port", str(p[9]), "--dashboard-agent-grpc-port", str(p[10]),
-                                 "--metrics-export-port", str(p[11]), "--min-worker-port", str(20101),
-                                 "--max-worker-port", str(20200)], logs / "worker.log", env))
-        wait_started(nodes[1], logs / "worker.log", deadline)
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    with local_cluster(tmp_path_factory.mktemp("ray_logs"), workers=1, cpus=1, memory_gb=3.0, env=env) as address:
         yield address
-    finally:
-        for proc in reversed(nodes):
-            stop_node(proc)
-        subprocess.run(["rm", "-rf", temp])
 
 
+@pytest.mark.slow
 def test_batch_on_a_local_ray_cluster(ray_cluster, batch_scans, tmp_path):
     d = batch_scans
     rows = ["scan,params,fit,keypoints,id"] + [f"{d}/p{3 + i % 2}.obj,{d}/p{3 + i % 2}.json,none,,s{i}"
