@@ -210,3 +210,39 @@ def test_batch_interrupt_resume_and_a_broken_scan(batch_scans, tmp_path):
     again = shert(*args, "--workers", "2")
     summary3 = json.loads(again.stdout)
     assert summary3["skipped"] == 2 and summary3["failed"] == 1 and summary3["run_seconds"] < 1.0
+
+
+def test_a_worker_that_dies_is_replaced_and_its_scan_recorded(tmp_path, batch_scans):
+    """A worker killed mid-scan (as by the OOM killer): its scan is retried up to --retries,
+    then recorded as failed; the pool goes on with a new worker."""
+    import multiprocessing
+    import threading
+
+    from shert_addon.services.batch.pool import run_local
+
+    d = batch_scans
+    item = mf.BatchItem(id="a", scan=str(d / "p3.obj"), params=str(d / "p3.json"), fit="none", texture=64,
+                        format="obj")
+    key, digests = task.item_inputs(item, tmp_path / "a")
+    jobs = [{"item": item.to_dict(), "key": key, "digests": digests}]
+    killed = []
+
+    def kill_workers():  # every worker, as soon as it is up (before it can finish)
+        deadline = time.time() + 60
+        while time.time() < deadline and len(killed) < 2:
+            for child in multiprocessing.active_children():
+                if child.pid not in killed:
+                    time.sleep(0.5)
+                    os.kill(child.pid, signal.SIGKILL)
+                    killed.append(child.pid)
+            time.sleep(0.05)
+
+    killer = threading.Thread(target=kill_workers, daemon=True)
+    killer.start()
+    records, said = {}, []
+    run_local(jobs, str(tmp_path), 1, lambda i, r: records.setdefault(i, r), tmp_path / "logs", retries=1,
+              say=said.append)
+    killer.join(5)
+    assert len(killed) == 2 and "retrying" in said[0]
+    assert records[0]["status"] == "failed" and "worker process died" in records[0]["error"]
+    assert "after 2 tries" in records[0]["error"] and not (tmp_path / "a" / "report.json").exists()
