@@ -8,7 +8,6 @@ import multiprocessing as mp
 import os
 import signal
 import sys
-import time
 from multiprocessing.connection import wait
 from pathlib import Path
 from typing import Callable
@@ -27,6 +26,15 @@ def _worker_main(conn, log_path: str, out_root: str, warm: list[tuple[str, str]]
     fd = os.open(log_path, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o644)
     os.dup2(fd, 1)  # Blender's importer / exporter lines and warnings go to the worker's log
     os.dup2(fd, 2)
+    try:
+        import bpy  # noqa: F401 - a fresh interpreter: Blender's own Python has no bpy module
+    except ImportError:
+        missing = ("worker processes need the bpy module: run `python -m shert_addon batch` with the bpy package "
+                   f"installed ({sys.executable} cannot import bpy)")
+        while (msg := conn.recv()) is not None:
+            conn.send((msg[0], "ok", {"id": msg[1]["item"]["id"], "status": "failed", "scan": msg[1]["item"]["scan"],
+                                      "error": missing}))
+        return
     from .. import bodies
 
     for kind, smplx in warm:  # the body model and sub-template, once per process

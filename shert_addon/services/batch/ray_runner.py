@@ -12,7 +12,6 @@ PLY). Ray's worker processes are reused, so the body model loads once per worker
 from __future__ import annotations
 
 import os
-import time
 from pathlib import Path
 from typing import Callable
 
