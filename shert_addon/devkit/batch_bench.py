@@ -49,6 +49,7 @@ def make_scans(folder: Path, n: int, triangles: int) -> Path:
 
 def run(manifest: Path, out: Path, extra: list[str], slots: int, label: str) -> dict:
     env = dict(os.environ, PYTHONPATH=str(ROOT))
+    load_before = os.getloadavg()[0]
     proc = subprocess.run([sys.executable, "-m", "shert_addon", "batch", str(manifest), "--out", str(out), *extra],
                           capture_output=True, text=True, env=env, cwd=ROOT)
     if proc.returncode != 0:
@@ -61,7 +62,8 @@ def run(manifest: Path, out: Path, extra: list[str], slots: int, label: str) -> 
             "scans_per_hour": s["scans_per_hour"], "mean_task_s": round(sum(inside) / n, 2),
             "overhead_per_scan_s": round((s["run_seconds"] * slots - sum(inside)) / n, 2),
             "peak_rss_mb_per_worker": max(r["batch"]["worker_peak_rss_mb"] for r in reports),
-            "workers_seen": len({r["batch"]["worker"] for r in reports})}
+            "workers_seen": len({r["batch"]["worker"] for r in reports}),
+            "load_average_1min": [round(load_before, 1), round(os.getloadavg()[0], 1)]}
 
 
 def main(argv=None) -> list[dict]:
@@ -82,8 +84,8 @@ def main(argv=None) -> list[dict]:
                 print(json.dumps(rows[-1]), flush=True)
         if "ray" in runs:
             env = dict(os.environ, PYTHONPATH=str(ROOT))
-            with local_cluster(tmp / "ray_logs", workers=1, cpus=1, env=env) as address:
-                rows.append(run(manifest, tmp / "ray", ["--ray", address], 2, "ray (2 nodes x 1 CPU)"))
+            with local_cluster(tmp / "ray_logs", workers=1, cpus=1, env=env) as cluster:
+                rows.append(run(manifest, tmp / "ray", ["--ray", cluster.address], 2, "ray (2 nodes x 1 CPU)"))
                 print(json.dumps(rows[-1]), flush=True)
     return rows
 

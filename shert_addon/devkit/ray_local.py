@@ -12,6 +12,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 NODE_PORTS = ("--node-manager-port", "--object-manager-port", "--runtime-env-agent-port",
@@ -63,10 +64,19 @@ def _stop(proc: subprocess.Popen) -> None:
             pass
 
 
+@dataclass
+class LocalCluster:
+    """``address``: the head's "127.0.0.1:PORT"; ``groups``: the process group of each node
+    (every Ray process of the cluster, its workers included, is in one of them)."""
+
+    address: str
+    groups: list[int]
+
+
 @contextlib.contextmanager
 def local_cluster(log_dir: Path, workers: int = 1, cpus: int = 1, memory_gb: float = 3.0, env: dict | None = None,
                   timeout: float = 120.0):
-    """Yields the head's address "127.0.0.1:PORT" of a cluster with one head and ``workers``
+    """Yields a LocalCluster: a cluster with one head and ``workers``
     worker nodes, ``cpus`` CPUs and ``memory_gb`` of schedulable memory each. ``env``: the
     nodes' environment (their worker processes inherit it: PYTHONPATH, SHERT_CACHE_DIR)."""
     log_dir = Path(log_dir)
@@ -92,7 +102,7 @@ def local_cluster(log_dir: Path, workers: int = 1, cpus: int = 1, memory_gb: flo
                                 memory_gb))
         for n in range(1, workers + 1):
             _wait_started(nodes[n], log_dir / f"worker{n}.log", deadline)
-        yield address
+        yield LocalCluster(address, [p.pid for p in nodes])
     finally:
         for proc in reversed(nodes):
             _stop(proc)

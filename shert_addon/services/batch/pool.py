@@ -19,10 +19,17 @@ class Interrupted(Exception):
     """Ctrl+C: the batch stopped (finished scans are kept; rerunning continues)."""
 
 
-def _worker_main(conn, log_path: str, out_root: str, warm: list[tuple[str, str]]) -> None:
+THREAD_VARIABLES = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
+
+
+def _worker_main(conn, log_path: str, out_root: str, warm: list[tuple[str, str]], threads: int = 0) -> None:
     """A worker process: jobs in (index, job) over ``conn``, (index, "ok", record) or
-    (index, "internal", message) back; None ends it. Ctrl+C is the parent's to handle."""
+    (index, "internal", message) back; None ends it. Ctrl+C is the parent's to handle.
+    ``threads``: the OpenMP / BLAS threads of this worker (its share of the cores, as Ray
+    gives its tasks), set before numpy loads unless the user set them."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    for name in THREAD_VARIABLES if threads else ():
+        os.environ.setdefault(name, str(threads))
     fd = os.open(log_path, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o644)
     os.dup2(fd, 1)  # Blender's importer / exporter lines and warnings go to the worker's log
     os.dup2(fd, 2)
@@ -56,9 +63,10 @@ def _worker_main(conn, log_path: str, out_root: str, warm: list[tuple[str, str]]
 
 
 class _Worker:
-    def __init__(self, ctx, log_path: Path, out_root: str, warm):
+    def __init__(self, ctx, log_path: Path, out_root: str, warm, threads: int):
         self.conn, child = ctx.Pipe()
-        self.proc = ctx.Process(target=_worker_main, args=(child, str(log_path), out_root, warm), daemon=True)
+        self.proc = ctx.Process(target=_worker_main, args=(child, str(log_path), out_root, warm, threads),
+                                daemon=True)
         self.proc.start()
         child.close()
         self.index: int | None = None
@@ -89,7 +97,9 @@ def run_local(jobs: list[dict], out_root: str, workers: int, done: Callable[[int
     queue = list(range(len(jobs)))[::-1]
     tries = [0] * len(jobs)
     log_dir.mkdir(parents=True, exist_ok=True)
-    pool = [_Worker(ctx, log_dir / f"worker-{n}.log", out_root, warm) for n in range(min(workers, len(jobs)))]
+    threads = max(1, (os.cpu_count() or 1) // workers)
+    pool = [_Worker(ctx, log_dir / f"worker-{n}.log", out_root, warm, threads)
+            for n in range(min(workers, len(jobs)))]
     stopping, force = False, False
     try:
         while True:
@@ -112,7 +122,7 @@ def run_local(jobs: list[dict], out_root: str, workers: int, done: Callable[[int
                     except (EOFError, OSError):
                         status, value = "died", f"worker process died (exit code {w.proc.exitcode})"
                         w.stop(force=True)
-                        pool[n] = _Worker(ctx, log_dir / f"worker-{n}.log", out_root, warm)
+                        pool[n] = _Worker(ctx, log_dir / f"worker-{n}.log", out_root, warm, threads)
                     if status == "ok":
                         done(index, value)
                     elif tries[index] <= retries:
