@@ -1,6 +1,9 @@
 """A throwaway local Ray cluster for tests and benchmarks: a head node and worker nodes on
-127.0.0.1 (``ray start --block``, each in its own session, so that ending its process group
-ends every Ray process it started), torn down on exit even after a failure."""
+127.0.0.1 (``ray start --block``, each in its own process group, so that ending the group
+ends every Ray process it started), torn down on exit even after a failure. The nodes stay
+in the caller's session: with the kernel's autogroup scheduling (a fair CPU share per
+session), nodes in sessions of their own would get more of a shared machine's CPU than
+local workers do, and benchmarks would compare shares rather than runners."""
 from __future__ import annotations
 
 import contextlib
@@ -40,7 +43,7 @@ def _start(args: list[str], log: Path, env: dict, cpus: int, memory_gb: float) -
     return subprocess.Popen([ray_executable(), "start", "--block", "--node-ip-address", "127.0.0.1",
                              "--num-cpus", str(cpus), "--memory", str(int(memory_gb * 2**30)),
                              "--object-store-memory", str(200 * 2**20), "--disable-usage-stats", *args],
-                            env=env, start_new_session=True, stdout=log.open("w"), stderr=subprocess.STDOUT)
+                            env=env, process_group=0, stdout=log.open("w"), stderr=subprocess.STDOUT)
 
 
 def _wait_started(proc: subprocess.Popen, log: Path, deadline: float) -> None:
