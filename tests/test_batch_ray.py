@@ -52,13 +52,6 @@ def test_batch_on_a_local_ray_cluster(ray_cluster, batch_scans, tmp_path):
     assert r["batch"]["inputs"]["scan"]["path"] == f"{d}/p3.obj" and (tmp_path / "store" / "via_store" / "result.obj").exists()
 
 
-def _group(pid: int) -> int | None:
-    try:
-        return os.getpgid(pid)
-    except ProcessLookupError:
-        return None
-
-
 @pytest.mark.slow
 def test_ray_retries_a_task_whose_worker_died(ray_cluster, batch_scans, tmp_path):
     """The worker process running the task is killed (as by the OOM killer): Ray runs the task
@@ -70,15 +63,18 @@ def test_ray_retries_a_task_whose_worker_died(ray_cluster, batch_scans, tmp_path
 
     d = batch_scans
     (tmp_path / "m.csv").write_text(f"scan,params,fit\n{d}/p3.obj,{d}/p3.json,none\n")
-    killed = []
+    killed, seen = [], set()
 
     def kill_running_task():
         deadline = time.time() + 120
         while not killed and time.time() < deadline:
             ps = subprocess.run(["ps", "-eo", "pid=,args="], capture_output=True, text=True).stdout
+            ours = ray_cluster.processes()
             for line in ps.splitlines():
                 pid, _, args = line.strip().partition(" ")
-                if args.startswith("ray::ray_task_path") and _group(int(pid)) in ray_cluster.groups:
+                if args.startswith("ray::"):
+                    seen.add(args[:40])
+                if args.startswith("ray::ray_task_path") and int(pid) in ours:
                     time.sleep(1.0)  # inside the scan
                     os.kill(int(pid), signal.SIGKILL)
                     killed.append(int(pid))
@@ -91,7 +87,7 @@ def test_ray_retries_a_task_whose_worker_died(ray_cluster, batch_scans, tmp_path
                  "--retries", "1", "--texture", "64", "--format", "obj")
     killer.join(5)
     assert proc.returncode == 0, proc.stderr[-3000:]
-    assert killed, "no running task was found to kill"
+    assert killed, f"no running task was found to kill among {sorted(seen)}"
     result = json.loads(proc.stdout)
     assert result["ok"] == 1 and result["failed"] == 0, result
     report = json.loads((tmp_path / "out" / "p3" / "report.json").read_text())

@@ -67,13 +67,32 @@ def _stop(proc: subprocess.Popen) -> None:
             pass
 
 
+def _processes() -> dict[int, tuple[int, int]]:
+    """pid -> (parent pid, process group) of every process (from /proc)."""
+    out = {}
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        out[int(stat.parent.name)] = (int(fields[1]), int(fields[2]))
+    return out
+
+
 @dataclass
 class LocalCluster:
     """``address``: the head's "127.0.0.1:PORT"; ``groups``: the process group of each node
-    (every Ray process of the cluster, its workers included, is in one of them)."""
+    (its daemons: GCS, raylet, agents). Ray's worker processes get process groups of their
+    own, as children of a raylet: ``processes()`` finds both."""
 
     address: str
     groups: list[int]
+
+    def processes(self) -> set[int]:
+        """The pids of this cluster's processes now: the nodes' groups and their children."""
+        procs = _processes()
+        mine = {pid for pid, (_, group) in procs.items() if group in self.groups}
+        return mine | {pid for pid, (parent, _) in procs.items() if parent in mine}
 
 
 @contextlib.contextmanager
@@ -107,6 +126,11 @@ def local_cluster(log_dir: Path, workers: int = 1, cpus: int = 1, memory_gb: flo
             _wait_started(nodes[n], log_dir / f"worker{n}.log", deadline)
         yield LocalCluster(address, [p.pid for p in nodes])
     finally:
+        workers = LocalCluster(address, [p.pid for p in nodes]).processes()
         for proc in reversed(nodes):
             _stop(proc)
+        for pid in workers:  # Ray's workers (own process groups) that outlived their raylet
+            with contextlib.suppress(ProcessLookupError, PermissionError):
+                if pid in _processes():
+                    os.kill(pid, signal.SIGKILL)
         shutil.rmtree(temp, ignore_errors=True)
