@@ -46,16 +46,19 @@ def run_batch(manifest, out, workers: int = 1, ray_address: str | None = None, d
     out = _out_folder(out)
     records: dict[str, dict] = {}
     jobs = []
-    for it in items:
-        folder = out / it.id
-        if force:
-            clear_folder(folder)
-        key, digests = item_inputs(it, folder)
-        rec = None if force else done_record(folder, key, retry_failed)
-        if rec is not None:
-            records[it.id] = rec
-        else:
-            jobs.append({"item": it.to_dict(), "key": key, "digests": digests})
+    try:
+        for it in items:
+            folder = out / it.id
+            if force:
+                clear_folder(folder)
+            key, digests = item_inputs(it, folder)
+            rec = None if force else done_record(folder, key, retry_failed)
+            if rec is not None:
+                records[it.id] = rec
+            else:
+                jobs.append({"item": it.to_dict(), "key": key, "digests": digests})
+    except KeyboardInterrupt:
+        raise UsageError("interrupted while checking which scans are done (nothing was run)") from None
     # longest first (scans to fit take several times longer): fewer idle workers at the end
     jobs.sort(key=lambda j: not (j["item"]["params"] is None and j["item"]["fit"] == "auto"))
     bar = ProgressBar(len(items), len(records), stream)
