@@ -228,14 +228,21 @@ def test_a_worker_that_dies_is_replaced_and_its_scan_recorded(tmp_path, batch_sc
     killed = []
 
     def kill_workers():  # every worker, as soon as it is up (before it can finish)
-        deadline = time.time() + 60
+        deadline, tried = time.time() + 60, set()
         while time.time() < deadline and len(killed) < 2:
             for child in multiprocessing.active_children():
-                if child.pid not in killed:
-                    time.sleep(0.5)
+                if child.pid in tried or child.name in seen_before:
+                    continue
+                tried.add(child.pid)
+                time.sleep(0.5)
+                try:
                     os.kill(child.pid, signal.SIGKILL)
                     killed.append(child.pid)
+                except ProcessLookupError:  # gone already
+                    pass
             time.sleep(0.05)
+
+    seen_before = {c.name for c in multiprocessing.active_children()}  # not ours
 
     killer = threading.Thread(target=kill_workers, daemon=True)
     killer.start()
