@@ -7,6 +7,7 @@ from __future__ import annotations
 import csv
 import io
 import math
+import textwrap
 import warnings
 from pathlib import Path
 
@@ -81,7 +82,7 @@ def write_png(path: Path, records: list[dict], title: str) -> str | None:
     lines += ["", f"failed ({len(failed)}):"]
     for r in failed[:12]:
         lines.append(f"  {r['id'][:36]}")
-        lines.append(f"    {str(r.get('error', ''))[:44]}")
+        lines += [f"    {part}" for part in textwrap.wrap(str(r.get("error", "")), 44, max_lines=3)]
     if len(failed) > 12:
         lines.append(f"  ... and {len(failed) - 12} more (summary.csv)")
     ax.text(0.0, 1.0, "\n".join(lines), va="top", ha="left", family="monospace", fontsize=8.5,
