@@ -81,6 +81,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="fitting: detect body keypoints on renders of the scan (auto: when mediapipe is installed)")
     r.add_argument("--garment", choices=("template", "follow"), default="template",
                    help="a detected skirt or dress: legs from the body model under it (template) or follow it")
+    r.add_argument("--refit", type=number(0, 5, integer=True),
+                   help="fit <-> SNS rounds: refit the body to the SNS pairs and sample again (default 2 when "
+                        "the body is fitted here, 0 with --body-params / --econ)")
     r.add_argument("--report", help="write a JSON report here ('-': only the JSON printed on stdout)")
     r.add_argument("--units", choices=("auto", "m", "cm", "mm"), default="auto")
     r.add_argument("--up", choices=("auto", "Y", "Z"), default="auto")
@@ -94,6 +97,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--t-connect", type=number(0, integer=True), help="culling: min faces per component (default 500)")
     r.add_argument("--no-replace", action="store_true", help="keep scan data on face, hands and feet")
     r.add_argument("--dilate", type=number(0, 50, integer=True), help="hole-mask dilation in vertex rings (default 2)")
+    r.add_argument("--exclude-attribute", metavar="NAME", help="leave out scan faces whose vertices this attribute "
+                   "marks (> 0.5): hair, props (PLY vertex property, glTF _NAME attribute, colour channel NAME.r)")
 
     f = sub.add_parser("fit", help="fit the body model to a scan and save its parameters")
     f.add_argument("scan")
@@ -107,6 +112,8 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--keypoints", choices=("auto", "mediapipe", "none"), default="auto",
                    help="detect body keypoints on renders of the scan (auto: when mediapipe is installed)")
     f.add_argument("--overwrite", action="store_true")
+    f.add_argument("--exclude-attribute", metavar="NAME", help="leave out scan faces whose vertices this attribute "
+                   "marks (> 0.5)")
 
     sp = sub.add_parser("swap-parts", help="put the face and/or hands of one result onto another (same body model)")
     sp.add_argument("target", help="result .blend that receives the parts")
@@ -122,6 +129,38 @@ def build_parser() -> argparse.ArgumentParser:
     an.add_argument("--out", required=True, help="animated output: .blend, .glb, .gltf or .fbx")
     an.add_argument("--up", choices=("Z", "Y"), default="Z", help="the motion's world up axis (AMASS: Z)")
     an.add_argument("--overwrite", action="store_true")
+
+    ex = sub.add_parser("export", help="write a result .blend for a game engine (unreal, unity, fbx-generic, gltf-web)")
+    ex.add_argument("result", help="result .blend")
+    ex.add_argument("--out", required=True, help="output: .fbx (unreal, unity, fbx-generic) or .glb (gltf-web)")
+    ex.add_argument("--preset", required=True, choices=("unreal", "unity", "fbx-generic", "gltf-web"))
+    ex.add_argument("--object", help="which result in the file (default: the one with most vertices)")
+    ex.add_argument("--bake-pose-correctives", action="store_true",
+                    help="SMPL-X: add the current pose's pose correctives as a shape key first")
+    ex.add_argument("--overwrite", action="store_true")
+
+    tx = sub.add_parser("texture", help="texture a result from photographs (calibrated cameras, occlusion-tested)")
+    tx.add_argument("result", help="result .blend")
+    tx.add_argument("--out", required=True, help="output: .blend, .glb, .gltf, .obj or .fbx (texture embedded)")
+    tx.add_argument("--cameras", help="camera JSON (intrinsics and extrinsics, see README); default: the "
+                    ".blend's cameras that carry a background image")
+    tx.add_argument("--images", nargs="+", help="photographs in the JSON's camera order (else the JSON names them)")
+    tx.add_argument("--inpaint", choices=("classical", "keep", "diffusion"), default="classical",
+                    help="unseen texels: classical (seam-aware fill), keep (the result's existing texture) or "
+                    "diffusion (the model in --weights repaints them)")
+    tx.add_argument("--resolution", type=number(16, 8192, integer=True), default=1024)
+    tx.add_argument("--repaint", choices=("unseen", "all"), default="unseen",
+                    help="diffusion: repaint the unseen texels, or all (text-only; photographs optional)")
+    tx.add_argument("--weights", default=os.environ.get("SHERT_DIFFUSION_WEIGHTS"),
+                    help="local diffusers-layout folder: unet/ vae/ text_encoder/ tokenizer/ controlnet/ "
+                    "(default $SHERT_DIFFUSION_WEIGHTS; nothing is downloaded)")
+    tx.add_argument("--prompt", default="")
+    tx.add_argument("--negative-prompt", default="")
+    tx.add_argument("--seed", type=number(0, integer=True), default=0)
+    tx.add_argument("--steps", type=number(1, 1000, integer=True), default=30, help="DDIM steps (default 30)")
+    tx.add_argument("--strength", type=number(0, 1, above=True), default=1.0,
+                    help="(0, 1]: 1 starts from noise, lower keeps more of the texture")
+    tx.add_argument("--overwrite", action="store_true")
 
     w = sub.add_parser("walkthrough", help="render the README's walkthrough images")
     w.add_argument("--out", default="docs/images")
@@ -252,9 +291,11 @@ def _dispatch(args) -> dict:
                                        _settings(args), args.units, args.up, args.overwrite, fit_mode=args.fit,
                                        facing=args.facing, landmarks=args.landmarks, keypoints=args.keypoints,
                                        sdf=args.sdf, sdf_mesh=args.sdf_mesh is not None, sdf_voxel=args.sdf_voxel,
-                                       econ=args.econ, econ_name=args.econ_name)
+                                       econ=args.econ, econ_name=args.econ_name, refit=args.refit,
+                                       exclude_attribute=args.exclude_attribute)
         return files.fit_file(args.scan, args.out, args.body, args.smplx_model, args.units, args.up,
-                              args.facing, args.landmarks, args.overwrite, keypoints=args.keypoints)
+                              args.facing, args.landmarks, args.overwrite, keypoints=args.keypoints,
+                              exclude_attribute=args.exclude_attribute)
     if args.command == "batch":
         from .services.batch import run_batch
 
@@ -268,12 +309,27 @@ def _dispatch(args) -> dict:
         from .services import animation
 
         return animation.animate_file(args.result, args.motion, args.out, args.up, args.overwrite)
+    if args.command == "export":
+        from .services import engine_export
+
+        return engine_export.export_file(args.result, args.out, args.preset, args.overwrite, args.object,
+                                         args.bake_pose_correctives)
     if args.command == "swap-parts":
         from .services import part_swap
 
         return part_swap.swap_parts_files(args.target, args.donor, args.out,
                                           tuple(p.strip() for p in args.parts.split(",") if p.strip()),
                                           args.rings, args.overwrite)
+    if args.command == "texture":
+        from .services import photo_texturing
+
+        from .services.progress import console_progress
+
+        return photo_texturing.texture_file(
+            args.result, args.out, args.images, args.cameras, args.inpaint, args.resolution, args.overwrite,
+            args.repaint, args.weights, dict(prompt=args.prompt, negative_prompt=args.negative_prompt,
+                                             seed=args.seed, steps=args.steps, strength=args.strength),
+            console_progress)
     devkit = _devkit()
     if args.command == "demo":
         return devkit.demo.demo(args.out, seed=args.seed, scan_triangles=args.scan_triangles, fit=not args.no_fit,

@@ -96,6 +96,11 @@ def _join(parts: list[dict]) -> dict:
                                                else np.ones((len(p["vertices"]), 4)) for p in parts])
     else:
         out["vertex_colors"] = None
+    if "values" in parts[0]:  # parts without the attribute read as 0 (not excluded)
+        out["values"] = (None if all(p["values"] is None for p in parts) else
+                         np.concatenate([np.zeros(len(p["vertices"])) if p["values"] is None else p["values"]
+                                         for p in parts]))
+        out["attribute_names"] = sorted({n for p in parts for n in p["attribute_names"]})
     return out
 
 
@@ -111,7 +116,7 @@ def _join_textures(parts: list[dict], textures: list) -> dict:
     return dict(texture_image=textures[best]["image"], texture_uvs=np.concatenate(uvs))
 
 
-def import_mesh_file(path, file_axes: bool = True, with_texture: bool = False) -> dict:
+def import_mesh_file(path, file_axes: bool = True, with_texture: bool = False, values: str | None = None) -> dict:
     """Read a scan (OBJ, PLY, STL, GLB/GLTF) as one triangle mesh in world space:
     dict(vertices (N, 3) float64, faces (M, 3) int32, corner_uvs (M, 3, 2) or None,
     vertex_colors (N, 4) sRGB or None), all mesh objects in the file joined. The scene
@@ -119,7 +124,11 @@ def import_mesh_file(path, file_axes: bool = True, with_texture: bool = False) -
 
     ``with_texture`` adds texture_image ((H, W, 4) sRGB, row 0 = top, or None: the image
     feeding Base Color of the largest textured part, see material.scan_texture) and
-    texture_uvs ((M, 3, 2) UVs into it, NaN on faces of other parts, or None)."""
+    texture_uvs ((M, 3, 2) UVs into it, NaN on faces of other parts, or None).
+
+    ``values``: also ``values`` (N,) float64, the per-vertex values of the attribute of that name
+    (``mesh.point_values``: a PLY vertex property, a glTF ``_NAME`` attribute, a colour channel
+    ``Color.r`` ...; 0 on parts without it); ScanFileError when no part has it."""
     path = Path(path)
     if not path.is_file():
         raise ScanFileError(f"scan file not found: {path}" if not path.exists() else f"not a file: {path}")
@@ -143,7 +152,10 @@ def import_mesh_file(path, file_axes: bool = True, with_texture: bool = False) -
         meshes = [o for o in objs if o.type == "MESH"]
         if not meshes:
             raise ScanFileError(f"{path.name} contains no mesh: export the scan as a triangle or polygon mesh")
-        parts = [mesh_arrays(o, world=True, evaluated=True) for o in meshes]
+        try:
+            parts = [mesh_arrays(o, world=True, evaluated=True, values=values) for o in meshes]
+        except ValueError as err:  # the attribute exists but is not per vertex / not numeric
+            raise ScanFileError(f"{path.name}: {err}") from None
         textures = [scan_texture(o, evaluated=True) if with_texture else None for o in meshes]
         textures = [t for p, t in zip(parts, textures) if len(p["faces"])]
         parts = [p for p in parts if len(p["faces"])]
@@ -151,6 +163,9 @@ def import_mesh_file(path, file_axes: bool = True, with_texture: bool = False) -
             raise ScanFileError(f"{path.name} has vertices but no faces (a point cloud?): "
                                 f"reconstruct a surface mesh first (e.g. Poisson reconstruction)")
         out = _join(parts)
+        if values is not None and out["values"] is None:
+            raise ScanFileError(f"{path.name} has no per-vertex attribute {values!r} (it has: "
+                                f"{', '.join(out['attribute_names']) or 'none'}; a colour channel is NAME.r/.g/.b/.a)")
         if with_texture:
             out.update(_join_textures(parts, textures))
     finally:
@@ -186,32 +201,38 @@ def _pack_unsaved_images() -> None:
             img.pack()
 
 
-def _write(ext: str, target: Path) -> None:
+def _write(ext: str, target: Path, options: dict | None = None) -> None:
+    """Run the exporter for ``ext``; ``options`` override its keyword arguments (presets)."""
     fp = str(target)
+    options = options or {}
     if ext == ".blend":
         _pack_unsaved_images()
         bpy.ops.wm.save_as_mainfile(filepath=fp, copy=True, check_existing=False)
     elif ext in (".glb", ".gltf"):
-        bpy.ops.export_scene.gltf(filepath=fp, export_format="GLB" if ext == ".glb" else "GLTF_SEPARATE",
-                                  use_selection=True, export_skins=True, export_materials="EXPORT",
-                                  export_image_format="AUTO", export_yup=True, export_apply=False,
-                                  # all 9 influences, and the current pose as the joints' node transforms
-                                  export_all_influences=True, export_rest_position_armature=False,
-                                  export_reset_pose_bones=False)
+        kwargs = dict(export_format="GLB" if ext == ".glb" else "GLTF_SEPARATE",
+                      use_selection=True, export_skins=True, export_materials="EXPORT",
+                      export_image_format="AUTO", export_yup=True, export_apply=False,
+                      # all 9 influences, and the current pose as the joints' node transforms
+                      export_all_influences=True, export_rest_position_armature=False,
+                      export_reset_pose_bones=False,
+                      # shape keys as morph targets, positions only (normals would double their size)
+                      export_morph=True, export_morph_normal=False)
+        bpy.ops.export_scene.gltf(filepath=fp, **{**kwargs, **options})
     elif ext == ".obj":
         bpy.ops.wm.obj_export(filepath=fp, export_selected_objects=True, export_uv=True, export_normals=True,
                               export_materials=True, path_mode="COPY", apply_modifiers=True, check_existing=False)
     else:
-        bpy.ops.export_scene.fbx(filepath=fp, use_selection=True, add_leaf_bones=False, path_mode="COPY",
-                                 embed_textures=True, object_types={"MESH", "ARMATURE"}, check_existing=False)
+        kwargs = dict(use_selection=True, add_leaf_bones=False, path_mode="COPY", embed_textures=True,
+                      object_types={"MESH", "ARMATURE"}, check_existing=False)
+        bpy.ops.export_scene.fbx(filepath=fp, **{**kwargs, **options})
 
 
-def _write_single(ext: str, path: Path) -> None:
+def _write_single(ext: str, path: Path, options: dict | None = None) -> None:
     """Write beside the target under a temporary name (relative paths stay valid), then rename."""
     tmp = path.with_name(f".{path.stem}.{os.getpid()}.tmp{path.suffix}")
     try:
         try:
-            _write(ext, tmp)
+            _write(ext, tmp, options)
         except RuntimeError as err:
             raise ExportFileError(f"could not write {path.name}: {_one_line(err)}") from None
         if not tmp.is_file():
@@ -222,13 +243,13 @@ def _write_single(ext: str, path: Path) -> None:
             tmp.unlink()
 
 
-def _write_staged(ext: str, path: Path) -> None:
+def _write_staged(ext: str, path: Path, options: dict | None = None) -> None:
     """Write a multi-file format (.gltf + .bin + textures, .obj + .mtl) into a temporary
     folder beside the target, then move the files out, the main file last."""
     staging = Path(tempfile.mkdtemp(prefix=f".{path.stem}.", suffix=".tmp", dir=path.parent))
     try:
         try:
-            _write(ext, staging / path.name)
+            _write(ext, staging / path.name, options)
         except RuntimeError as err:
             raise ExportFileError(f"could not write {path.name}: {_one_line(err)}") from None
         produced = sorted(staging.iterdir(), key=lambda p: p.name == path.name)
@@ -243,12 +264,13 @@ def _write_staged(ext: str, path: Path) -> None:
         shutil.rmtree(staging, ignore_errors=True)
 
 
-def export_objects(objects, path) -> Path:
+def export_objects(objects, path, options: dict | None = None) -> Path:
     """Write ``objects`` (and their children) to ``path`` by extension: .glb/.gltf (with
     skins and textures), .obj (posed shape, textures copied beside it), .fbx (textures
     embedded, no leaf bones) or .blend (a copy of the whole current file, images packed;
     the open file keeps its own path). Files appear only when complete: they are written
-    under temporary names in the same folder, then renamed. Returns the path."""
+    under temporary names in the same folder, then renamed. ``options`` override the
+    exporter's keyword arguments (``export_presets``). Returns the path."""
     path = Path(path)
     ext = path.suffix.lower()
     if ext not in EXPORT_FORMATS:
@@ -266,9 +288,9 @@ def export_objects(objects, path) -> Path:
         if ext != ".blend":
             _select_only(list(objects))
         if ext in _SINGLE_FILE:
-            _write_single(ext, path)
+            _write_single(ext, path, options)
         else:
-            _write_staged(ext, path)
+            _write_staged(ext, path, options)
     finally:
         _restore_selection(selected, active_name)
     return path

@@ -16,7 +16,8 @@ class ScanData:
     """vertices (S, 3) metres, Z up; faces (T, 3) int; colors (S, 4) sRGB or None;
     texture_image (H, W, 4) sRGB (row 0 = top) and texture_uvs (T, 3, 2), or None;
     frame: how the file's coordinates were brought here; oriented: whether the face winding
-    is consistent (else normals are compared unoriented); repairs: what was fixed on the way in."""
+    is consistent (else normals are compared unoriented); repairs: what was fixed on the way in;
+    excluded_faces: how many faces an exclusion mask left out (``core.scan_mask``)."""
 
     vertices: np.ndarray
     faces: np.ndarray
@@ -26,12 +27,14 @@ class ScanData:
     texture_uvs: np.ndarray | None = None
     oriented: bool = True
     repairs: list[str] = field(default_factory=list)
+    excluded_faces: int = 0  # faces an exclusion mask left out on the way in (core.scan_mask)
     _target: MeshTarget | None = field(default=None, init=False, repr=False, compare=False)
 
     @classmethod
     def from_arrays(cls, data: dict, frame: ScanFrame | None = None, orient: bool = True) -> "ScanData":
         """From the adapter's dict (``vertices``, ``faces``, ``vertex_colors``,
-        ``texture_image``, ``texture_uvs``). ``orient``: make the face winding consistent and
+        ``texture_image``, ``texture_uvs``; ``notes``: what was done to it on the way, e.g.
+        faces left out by an exclusion mask, kept in ``repairs``). ``orient``: make the face winding consistent and
         outward first (``scan_checks.orient_faces``; texture corners follow their faces)."""
         vertices, faces = np.asarray(data["vertices"], np.float64), np.asarray(data["faces"])
         uvs = data.get("texture_uvs")
@@ -41,8 +44,9 @@ class ScanData:
             if uvs is not None and flipped.any():
                 uvs = np.array(uvs)
                 uvs[flipped] = uvs[flipped][:, ::-1]
+        repairs = list(data.get("notes", [])) + repairs  # e.g. faces left out by an exclusion mask
         return cls(vertices, faces, data.get("vertex_colors"), frame or ScanFrame(), data.get("texture_image"), uvs,
-                   oriented, repairs)
+                   oriented, repairs, int(data.get("excluded_faces", 0)))
 
     @property
     def target(self) -> MeshTarget:

@@ -36,7 +36,15 @@ class SHERT_PT_main(bpy.types.Panel):
         box = layout.box()
         box.label(text="Fit", icon="CON_ARMATURE")
         box.operator("shert.fit_body", icon="ORIENTATION_GIMBAL")
-        box.operator("shert.show_landmarks", icon="EMPTY_AXIS")
+        row = box.row(align=True)
+        row.operator("shert.show_landmarks", icon="EMPTY_AXIS")
+        row.operator("shert.refit_body", icon="FILE_REFRESH")
+        from ..services.texturing import EXCLUDE_NAME
+
+        masked = [o.name for o in context.selected_objects if o.type == "MESH" and EXCLUDE_NAME in (
+            *o.vertex_groups.keys(), *o.data.attributes.keys())]
+        box.label(text=f"{masked[0]}: '{EXCLUDE_NAME}' left out" if masked else
+                  f"Hair, props: paint a vertex group '{EXCLUDE_NAME}'", icon="MOD_MASK")
         if rig is not None and "shert_fit_score" in rig:
             box.label(text=f"fit score {rig['shert_fit_score']:.2f} (lower is better)")
             if rig.get("shert_fit_warnings"):
@@ -55,6 +63,9 @@ class SHERT_PT_main(bpy.types.Panel):
         col = box.column(align=True)
         col.prop(settings, "completion")
         col.prop(settings, "dilate")
+        col = box.column(align=True)
+        col.prop(settings, "refit_rounds")
+        col.prop(settings, "garment")
         row = box.row(align=True)
         row.label(text="Template for:")
         row.prop(settings, "replace_face", toggle=True)
@@ -68,8 +79,20 @@ class SHERT_PT_main(bpy.types.Panel):
         box.label(text="Result", icon="OUTLINER_OB_MESH")
         box.operator("shert.make_lods", icon="MOD_DECIM")
         box.operator("shert.export_result", icon="EXPORT")
+        box.operator("shert.bake_pose_correctives", icon="SHAPEKEY_DATA")
         box.operator("shert.swap_parts", icon="MOD_MESHDEFORM")
         box.operator("shert.animate", icon="ARMATURE_DATA")
+        col = box.column(align=True)
+        col.operator("shert.texture_from_cameras", icon="OUTLINER_OB_CAMERA")
+        col.operator("shert.repaint_mask", icon="BRUSH_DATA")
+        col.prop(settings, "repaint_prompt")
+        col.prop(settings, "repaint_negative")
+        row = col.row(align=True)
+        row.prop(settings, "repaint_seed")
+        row.prop(settings, "repaint_steps")
+        col.prop(settings, "repaint_strength", slider=True)
+        col.prop(settings, "repaint_region", text="")
+        col.operator("shert.repaint_texture", icon="SHADERFX")
 
 
 CLASSES = (SHERT_PT_main,)
