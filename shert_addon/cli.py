@@ -94,6 +94,11 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--t-connect", type=number(0, integer=True), help="culling: min faces per component (default 500)")
     r.add_argument("--no-replace", action="store_true", help="keep scan data on face, hands and feet")
     r.add_argument("--dilate", type=number(0, 50, integer=True), help="hole-mask dilation in vertex rings (default 2)")
+    # learned stages (issue 10): completion network, optional refinement
+    r.add_argument("--completion", choices=("biharmonic", "harmonic", "learned"), default="biharmonic",
+                   help="hole completion: classical biharmonic (default) / harmonic fill, or the UV U-Net (needs torch)")
+    r.add_argument("--completion-weights", metavar="WEIGHTS.pt", help="--completion learned: weights file "
+                   "(default: the shipped assets/completion_unet.pt)")
 
     f = sub.add_parser("fit", help="fit the body model to a scan and save its parameters")
     f.add_argument("scan")
@@ -126,6 +131,30 @@ def build_parser() -> argparse.ArgumentParser:
     w = sub.add_parser("walkthrough", help="render the README's walkthrough images")
     w.add_argument("--out", default="docs/images")
     w.add_argument("--seed", type=number(0, integer=True), default=0)
+
+    # learned stages (issue 10): training and the held-out benchmark (source checkout only)
+    t = sub.add_parser("train", help="train a learned stage on virtual-scanner subjects (+ your results)")
+    t.add_argument("network", choices=("completion", "refinement"))
+    t.add_argument("--out", required=True, help="weights file (.pt); also writes .ckpt, .log.json, .loss.png")
+    t.add_argument("--steps", type=number(1, integer=True), default=900)
+    t.add_argument("--batch", type=number(1, integer=True), default=8)
+    t.add_argument("--subjects", type=number(4, 9999, integer=True), default=176,
+                   help="synthetic subjects (seeds 0..N-1; the last 16 validate)")
+    t.add_argument("--resolution", type=number(16, 1024, integer=True), default=128, help="UV map size")
+    t.add_argument("--width", type=number(4, 256, integer=True), default=16, help="U-Net base width")
+    t.add_argument("--results", metavar="FOLDER", help="also train on the registered results (.blend/.glb) here")
+    t.add_argument("--cache", help="dataset cache .npz (default build/learned/completion_data_r<R>.npz)")
+    t.add_argument("--no-resume", action="store_true", help="ignore an existing <out>.ckpt")
+    t.add_argument("--device", default="auto", help="auto (CUDA when present), cpu or cuda")
+    t.add_argument("--threads", type=number(1, 256, integer=True), help="torch CPU threads")
+    t.add_argument("--seed", type=number(0, integer=True), default=0)
+    t.add_argument("--max-minutes", type=number(0, above=True), help="stop (resumably) after this long")
+    lb = sub.add_parser("learned-bench", help="held-out benchmark of the completion fills (zero, harmonic, "
+                        "biharmonic, learned)")
+    lb.add_argument("--weights", help="completion weights (default: the shipped ones)")
+    lb.add_argument("--subjects", type=number(2, 500, integer=True), default=24)
+    lb.add_argument("--json", help="write the figures here")
+    lb.add_argument("--plot", help="write a PNG bar chart here")
 
     b = sub.add_parser("bench", help="time SNS and registration on a >=500k-triangle synthetic scan")
     b.add_argument("--json", help="write the figures here")
@@ -161,6 +190,8 @@ def _settings(args):
         s.completion.replace = ()
     if args.dilate is not None:
         s.completion.dilate_rings = args.dilate
+    s.completion.method = args.completion
+    s.completion.weights = args.completion_weights
     return s
 
 
@@ -239,6 +270,22 @@ def _dispatch(args) -> dict:
                                           tuple(p.strip() for p in args.parts.split(",") if p.strip()),
                                           args.rings, args.overwrite)
     devkit = _devkit()
+    if args.command == "train":
+        from .devkit import learned_train
+
+        if args.network != "completion":
+            return learned_train.train_refinement(args.out, steps=args.steps, batch=args.batch, seed=args.seed,
+                                                  resume=not args.no_resume, device=args.device,
+                                                  threads=args.threads)
+        return learned_train.train_completion(args.out, steps=args.steps, batch=args.batch, n_subjects=args.subjects,
+                                              resolution=args.resolution, width=args.width, seed=args.seed,
+                                              results=args.results, cache=args.cache, resume=not args.no_resume,
+                                              device=args.device, threads=args.threads,
+                                              max_minutes=args.max_minutes)
+    if args.command == "learned-bench":
+        from .devkit import learned_bench
+
+        return learned_bench.completion_bench(args.weights, args.subjects, args.json, args.plot)
     if args.command == "demo":
         return devkit.demo.demo(args.out, seed=args.seed, scan_triangles=args.scan_triangles, fit=not args.no_fit,
                                 overwrite=args.overwrite)

@@ -24,14 +24,17 @@ REPLACEABLE_PARTS = {"face": ("face",), "hands": ("hand.L", "hand.R"), "feet": (
 
 @dataclass
 class CompletionSettings:
-    """method: "biharmonic" or "harmonic"; dilate_rings: grow the hole mask by this many
-    vertex rings; replace: parts taken from the template ("face", "hands", "feet");
-    blend_rings: rings of free vertices between a replaced part and the scan data."""
+    """method: "biharmonic" or "harmonic" (or "learned": ``services.learned.make_completer``
+    builds the network completer); dilate_rings: grow the hole mask by this many vertex
+    rings; replace: parts taken from the template ("face", "hands", "feet"); blend_rings:
+    rings of free vertices between a replaced part and the scan data; weights: the learned
+    completer's weights file (None: the shipped one)."""
 
     method: str = "biharmonic"
     dilate_rings: int = 2
     replace: tuple[str, ...] = ("face", "hands", "feet")
     blend_rings: int = 3
+    weights: str | None = None
 
 
 @dataclass

@@ -63,6 +63,8 @@ class RegistrationResult:
     timings: dict[str, float]
     sns_timings: dict[str, float] = field(default_factory=dict)
     garment: str | None = None  # set by the caller when a detected garment hid template parts
+    completer: str | None = None  # which completer ran ("biharmonic", "harmonic", "learned"), set by the caller
+    refiner: str | None = None  # which refinement ran after completion (None: none)
 
     @property
     def faces(self) -> np.ndarray:

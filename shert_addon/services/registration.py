@@ -67,7 +67,11 @@ def register_scan(scan: ScanData, subtemplate: SubTemplate, params: BodyParams,
             if progress:
                 progress(0.15, "a skirt or dress: the legs under it come from the body model")
             target = MeshTarget(scan.vertices, scan.faces[~garment_faces], oriented=scan.oriented)  # without it
+    from .learned import completer_name, make_completer
+
+    completer = completer or make_completer(settings.completion, settings.completion.weights)
     result = Registrar(subtemplate, settings, completer).register(target, params, progress, exclude)
+    result.completer = completer_name(completer)
     result.timings["bvh_build_s"] = bvh_s
     result.garment = garment
     texture, source = None, scan.colour_source()
@@ -149,6 +153,7 @@ def build_report(result: RegistrationResult, scan_faces: int, reference: tuple[n
         report["scan_index_builds"] = index_builds_since(index_builds_before)
     if frame is not None:
         report["scan_frame"] = {"units": frame.units, "up": frame.up, "notes": frame.notes}
+    report["completion"] = {"completer": result.completer, "refiner": result.refiner}
     if result.garment:
         report["garment"] = {"detected": result.garment, "legs": "body model under the garment (holes completed)"}
     if repairs is not None:

@@ -1,0 +1,144 @@
+"""Training / benchmark data for the completion network: real SNS outputs of synthetic
+subjects registered with their true parameters, as UV maps (``core.learned.uvmaps``).
+
+A sample is what the completer of a real run sees: the sampled displacement and the SNS
+hole mask (``CompletionInput``), in the canonical star pose. Subjects alternate between the
+tight family (``subjects.make_subject``) and the realistic family (``realistic``: clothes,
+hair, hoods, skirts, cut holes); a share of the scans also lose large regions before SNS
+(the whole back, the outer side of an arm: :func:`cut_scan`) so the hole patterns include
+large ones. Deterministic by seed. A second source: a folder of the user's registered
+results (``services.learned.result_samples``).
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ..core.completion import CompletionInput
+from ..core.learned.uvmaps import UVSampler, completion_channels
+from ..core.mesh_ops import face_normals
+from ..core.scan import ScanData
+from ..services.registration import register_scan
+from .realistic import make_realistic_subject
+from .subjects import make_subject
+from .synthetic import Scan
+
+CUTS = ("none", "back", "arm_side")
+DATA_VERSION = 1
+
+
+def cut_scan(scan: Scan, kind: str, rng: np.random.Generator) -> Scan:
+    """``scan`` without a large region: "back" (faces facing +Y, the body's back, between 35% and
+    85% of the height), "arm_side" (faces on the outer side of one arm: beyond 0.16 m from the
+    body's vertical axis and facing outward), "none" (unchanged)."""
+    if kind == "none":
+        return scan
+    v, f = scan.vertices, scan.faces
+    n = face_normals(v, f)
+    mid = v[f].mean(axis=1)
+    lo, hi = v.min(axis=0), v.max(axis=0)
+    z = (mid[:, 2] - lo[2]) / (hi[2] - lo[2])
+    centre_x = 0.5 * (lo[0] + hi[0])
+    if kind == "back":
+        drop = (n[:, 1] > rng.uniform(0.0, 0.3)) & (z > 0.35) & (z < 0.85)
+    elif kind == "arm_side":
+        side = 1.0 if rng.random() < 0.5 else -1.0
+        drop = (side * (mid[:, 0] - centre_x) > 0.16) & (side * n[:, 0] > 0.2) & (z > 0.45)
+    else:
+        raise ValueError(f"unknown cut {kind!r}: choose from {CUTS}")
+    used = np.zeros(len(v), bool)
+    used[f[~drop].ravel()] = True
+    remap = np.cumsum(used) - 1
+    colors = None if scan.colors is None else scan.colors[used]
+    return Scan(v[used], remap[f[~drop]], colors, scan.voxel_size, scan.truncation, scan.cameras, scan.seed)
+
+
+class _Capture:
+    """A completer that keeps what it was given (and fills nothing)."""
+
+    data: CompletionInput | None = None
+
+    def complete(self, data: CompletionInput) -> np.ndarray:
+        self.data = data
+        return np.where(data.known, data.displacement, 0.0)
+
+
+@dataclass
+class SubjectSample:
+    """One registered subject's SNS output (vertex level, sub-template topology):
+    the ``CompletionInput`` and how it was made."""
+
+    data: CompletionInput
+    seed: int
+    family: str
+    cut: str
+
+
+def subject_sample(body, subtemplate, seed: int, scan_triangles: int = 60_000) -> SubjectSample:
+    """Make subject ``seed`` (family and cut drawn from the seed), scan it, run SNS with the
+    true parameters, and return what completion would see."""
+    rng = np.random.default_rng(seed + 77_000)
+    family = "realistic" if seed % 2 else "tight"
+    if family == "realistic":
+        subject = make_realistic_subject(body, seed, scan_triangles=scan_triangles)
+    else:
+        subject = make_subject(body, seed, scan_triangles=scan_triangles)
+    cut = str(rng.choice(CUTS, p=[0.6, 0.2, 0.2]))
+    scan = cut_scan(subject.scan, cut, rng)
+    capture = _Capture()
+    data = ScanData.from_arrays({"vertices": scan.vertices, "faces": scan.faces}, orient=False)
+    register_scan(data, subtemplate, subject.params, texture_resolution=None, completer=capture)
+    return SubjectSample(capture.data, seed, family, cut)
+
+
+def _key(seeds, resolution: int, scan_triangles: int) -> str:
+    text = json.dumps({"v": DATA_VERSION, "seeds": list(map(int, seeds)), "r": resolution, "t": scan_triangles})
+    return hashlib.sha1(text.encode()).hexdigest()[:12]
+
+
+def build_dataset(body, subtemplate, seeds, resolution: int, cache: str | Path, scan_triangles: int = 60_000,
+                  progress=None, extra: list[dict] | None = None) -> dict:
+    """UV-map dataset of ``seeds`` (see ``uvmaps.completion_channels``), stacked: ``disp``,
+    ``known`` (S, R, R), ``pos``, ``nrm`` (S, R, R, 3), ``coverage`` (R, R), ``seeds`` (S,),
+    ``family``, ``cut`` (S,) str. Cached at ``cache`` (a .npz: reused when it holds the same
+    seeds, resolution and scan size; written once, not committed). ``extra``: more samples
+    already as channel dicts (the user's results), appended after the cache."""
+    cache = Path(cache)
+    key = _key(seeds, resolution, scan_triangles)
+    out = None
+    if cache.is_file():
+        z = np.load(cache, allow_pickle=False)
+        if str(z["key"]) == key:
+            out = {k: z[k] for k in z.files if k != "key"}
+    if out is None:
+        sampler = UVSampler(subtemplate.faces, subtemplate.corner_uvs, subtemplate.n_vertices, resolution)
+        rows, t0 = [], time.perf_counter()
+        for i, seed in enumerate(seeds):
+            s = subject_sample(body, subtemplate, int(seed), scan_triangles)
+            d = s.data
+            ch = completion_channels(sampler, d.star_vertices, d.star_normals, d.displacement, d.known)
+            rows.append((ch, s.family, s.cut))
+            if progress:
+                progress((i + 1) / len(seeds), f"subject {seed} ({s.family}, cut {s.cut}) "
+                         f"{time.perf_counter() - t0:.0f} s")
+        out = {k: np.stack([r[0][k] for r in rows]).astype(np.float32) for k in ("disp", "known", "pos", "nrm")}
+        out["coverage"] = rows[0][0]["coverage"]
+        out["seeds"] = np.asarray(seeds, np.int64)
+        out["family"] = np.asarray([r[1] for r in rows])
+        out["cut"] = np.asarray([r[2] for r in rows])
+        cache.parent.mkdir(parents=True, exist_ok=True)
+        tmp = cache.with_name(cache.stem + ".tmp.npz")
+        np.savez_compressed(tmp, key=np.asarray(key), **out)
+        tmp.replace(cache)
+    if extra:
+        for k in ("disp", "known", "pos", "nrm"):
+            out[k] = np.concatenate([out[k], np.stack([e[k] for e in extra]).astype(np.float32)])
+        out["seeds"] = np.concatenate([out["seeds"], -np.arange(1, len(extra) + 1)])
+        out["family"] = np.concatenate([out["family"], ["user"] * len(extra)])
+        out["cut"] = np.concatenate([out["cut"], ["none"] * len(extra)])
+    return out

@@ -1,0 +1,126 @@
+"""The learned stages as the front ends see them: which completer a setting means, whether
+the learned one can run (torch and weights present) and why not, and the user's registered
+results as extra training samples."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from ..core.completion import ClassicalCompleter, CompletionSettings
+
+COMPLETION_METHODS = ("biharmonic", "harmonic", "learned")
+WEIGHTS_NAME = "completion_unet.pt"
+# <package>/assets (an installed extension) first, then the repository's top-level assets/
+_ROOTS = [r / "assets" for r in Path(__file__).resolve().parents[1:3]]
+
+
+def default_weights(name: str = WEIGHTS_NAME) -> Path:
+    """The shipped weights file (may not exist)."""
+    return next((p / name for p in _ROOTS if (p / name).exists()), _ROOTS[-1] / name)
+
+
+def learned_unavailable(weights: str | Path | None = None) -> str | None:
+    """Why the learned completion cannot run here (one line), or None when it can."""
+    import importlib.util
+
+    if importlib.util.find_spec("torch") is None:
+        return "needs PyTorch (see the README: pip install torch into Blender's Python)"
+    path = Path(weights) if weights else default_weights()
+    if not path.is_file():
+        return f"no trained weights at {path}"
+    return None
+
+
+def make_completer(settings: CompletionSettings, weights: str | Path | None = None):
+    """The completer for ``settings.method``: ClassicalCompleter for biharmonic / harmonic,
+    ``LearnedCompleter`` (rim residual filled harmonically) for "learned"; raises
+    ``WeightsError`` / ``TorchMissing`` (ValueError / ImportError, one line) when it cannot."""
+    if settings.method not in COMPLETION_METHODS:
+        raise ValueError(f"unknown completion {settings.method!r}: choose from {', '.join(COMPLETION_METHODS)}")
+    if settings.method != "learned":
+        return ClassicalCompleter(settings)
+    from ..core.learned import TorchMissing
+    from ..core.learned.completion_net import LearnedCompleter
+
+    try:
+        return LearnedCompleter(Path(weights) if weights else default_weights(),
+                                CompletionSettings("harmonic", settings.dilate_rings, tuple(settings.replace),
+                                                   settings.blend_rings))
+    except TorchMissing as exc:
+        raise ValueError(str(exc)) from None
+
+
+def completer_name(completer) -> str:
+    """What report.json says ran: "learned" or the classical method."""
+    if getattr(completer, "name", None) == "learned":
+        return "learned"
+    settings = getattr(completer, "settings", None)
+    return getattr(settings, "method", type(completer).__name__)
+
+
+def result_samples(folder: str | Path, subtemplate, resolution: int) -> list[dict]:
+    """Training samples from the user's registered results in ``folder`` (``*.blend``, ``*.glb``):
+    each result of this body's sub-template (custom property ``shert_shape``, attribute or
+    vertex group ``SHERT holes``) becomes ``uvmaps.completion_channels`` maps: its rest-pose
+    offset from the template along the template normal, in the star pose; its SNS holes stay
+    holes. Raises ValueError when the folder holds none."""
+    import bpy
+
+    from ..blender import io, mesh
+    from ..core.learned.uvmaps import UVSampler, completion_channels
+    from ..core.mesh_ops import vertex_normals
+
+    folder = Path(folder)
+    files = sorted([*folder.glob("*.blend"), *folder.glob("*.glb")]) if folder.is_dir() else []
+    if not files:
+        raise ValueError(f"{folder}: no .blend or .glb results to train on")
+    st = subtemplate
+    sampler = UVSampler(st.faces, st.corner_uvs, st.n_vertices, resolution)
+    samples = []
+    for path in files:
+        io.reset_scene()
+        if path.suffix == ".blend":
+            bpy.ops.wm.open_mainfile(filepath=str(path))
+        else:
+            bpy.ops.import_scene.gltf(filepath=str(path))
+        for obj in [o for o in bpy.data.objects if o.type == "MESH" and len(o.data.vertices) == st.n_vertices]:
+            shape = obj.get("shert_shape")
+            if shape is None and obj.parent is not None:
+                shape = obj.parent.get("shert_shape")
+            if shape is None:
+                continue
+            shape = np.asarray(shape, np.float64)
+            if shape.shape != (len(st.body.shape_names),):
+                continue
+            holes = _hole_attribute(obj, st.n_vertices)
+            rest = mesh.mesh_arrays(obj, world=False)["vertices"].astype(np.float64)
+            template = st.rest_vertices(shape)
+            normals = vertex_normals(template, st.faces)
+            d = np.einsum("ij,ij->i", rest - template, normals)
+            star = st.pose(shape, st.body.star_pose(shape)).vertices
+            samples.append(completion_channels(sampler, star, vertex_normals(star, st.faces), d, ~holes))
+    io.reset_scene()
+    if not samples:
+        raise ValueError(f"{folder}: no SHERT results of the {st.body.name} body (with shert_shape) in "
+                         f"{len(files)} file(s)")
+    return samples
+
+
+def _hole_attribute(obj, n: int) -> np.ndarray:
+    """(n,) bool SNS holes of a result object (attribute "shert_hole", else vertex group
+    "SHERT holes"; neither: all known)."""
+    attr = obj.data.attributes.get("shert_hole")
+    if attr is not None and attr.domain == "POINT" and len(attr.data) == n:
+        values = np.zeros(n, np.float32)
+        attr.data.foreach_get("value", values)
+        return values > 0.5
+    group = obj.vertex_groups.get("SHERT holes")
+    if group is None:
+        return np.zeros(n, bool)
+    out = np.zeros(n, bool)
+    for v in obj.data.vertices:  # vertex groups have no bulk reader in bpy
+        for g in v.groups:
+            if g.group == group.index and g.weight > 0.5:
+                out[v.index] = True
+    return out
