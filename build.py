@@ -60,6 +60,8 @@ def stage(wheels: list[Path]) -> Path:
     shutil.copytree(ROOT / "shert_addon", STAGING, ignore=EXCLUDE)
     (STAGING / "assets").mkdir()
     shutil.copy2(ROOT / "assets" / "anny_body.npz", STAGING / "assets")
+    if (ROOT / "assets" / "completion_unet.pt").exists():  # learned completion weights (~2 MB; torch optional)
+        shutil.copy2(ROOT / "assets" / "completion_unet.pt", STAGING / "assets")
     shutil.copy2(ROOT / "LICENSE", STAGING)
     (STAGING / "wheels").mkdir()
     for w in wheels:

@@ -143,7 +143,7 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--resolution", type=number(16, 1024, integer=True), default=128, help="UV map size")
     t.add_argument("--width", type=number(4, 256, integer=True), default=16, help="U-Net base width")
     t.add_argument("--results", metavar="FOLDER", help="also train on the registered results (.blend/.glb) here")
-    t.add_argument("--cache", help="dataset cache .npz (default build/learned/completion_data_r<R>.npz)")
+    t.add_argument("--cache", help="dataset cache folder (default build/learned/completion_subjects)")
     t.add_argument("--no-resume", action="store_true", help="ignore an existing <out>.ckpt")
     t.add_argument("--device", default="auto", help="auto (CUDA when present), cpu or cuda")
     t.add_argument("--threads", type=number(1, 256, integer=True), help="torch CPU threads")

@@ -180,6 +180,6 @@ def test_services_choose_and_explain_the_completer(tmp_path, tiny_weights):
     c = learned.make_completer(CompletionSettings("learned"), tiny_weights)
     assert learned.completer_name(c) == "learned"
     assert learned.learned_unavailable(tiny_weights) is None
-    assert "no trained weights" in learned.learned_unavailable(tmp_path / "missing.pt")
+    assert "weights" in learned.learned_unavailable(tmp_path / "missing.pt")
     with pytest.raises(ValueError, match="not found"):
         learned.make_completer(CompletionSettings("learned"), tmp_path / "missing.pt")

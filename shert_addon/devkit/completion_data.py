@@ -11,8 +11,6 @@ results (``services.learned.result_samples``).
 """
 from __future__ import annotations
 
-import hashlib
-import json
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -22,6 +20,7 @@ import numpy as np
 from ..core.completion import CompletionInput
 from ..core.learned.uvmaps import UVSampler, completion_channels
 from ..core.mesh_ops import face_normals
+from ..core.pipeline import RegistrationSettings
 from ..core.scan import ScanData
 from ..services.registration import register_scan
 from .realistic import make_realistic_subject
@@ -92,49 +91,49 @@ def subject_sample(body, subtemplate, seed: int, scan_triangles: int = 60_000) -
     scan = cut_scan(subject.scan, cut, rng)
     capture = _Capture()
     data = ScanData.from_arrays({"vertices": scan.vertices, "faces": scan.faces}, orient=False)
-    register_scan(data, subtemplate, subject.params, texture_resolution=None, completer=capture)
+    # large cuts can leave more than the default 60% uncovered: completion data still
+    settings = RegistrationSettings(max_hole_fraction=0.95)
+    register_scan(data, subtemplate, subject.params, settings, texture_resolution=None, completer=capture)
     return SubjectSample(capture.data, seed, family, cut)
 
 
-def _key(seeds, resolution: int, scan_triangles: int) -> str:
-    text = json.dumps({"v": DATA_VERSION, "seeds": list(map(int, seeds)), "r": resolution, "t": scan_triangles})
-    return hashlib.sha1(text.encode()).hexdigest()[:12]
+def _sample_file(folder: Path, seed: int, resolution: int, scan_triangles: int) -> Path:
+    return folder / f"subject{seed}_r{resolution}_t{scan_triangles}_v{DATA_VERSION}.npz"
 
 
 def build_dataset(body, subtemplate, seeds, resolution: int, cache: str | Path, scan_triangles: int = 60_000,
                   progress=None, extra: list[dict] | None = None) -> dict:
     """UV-map dataset of ``seeds`` (see ``uvmaps.completion_channels``), stacked: ``disp``,
     ``known`` (S, R, R), ``pos``, ``nrm`` (S, R, R, 3), ``coverage`` (R, R), ``seeds`` (S,),
-    ``family``, ``cut`` (S,) str. Cached at ``cache`` (a .npz: reused when it holds the same
-    seeds, resolution and scan size; written once, not committed). ``extra``: more samples
-    already as channel dicts (the user's results), appended after the cache."""
+    ``family``, ``cut`` (S,) str. Each subject is cached in the folder ``cache`` (one .npz per
+    seed, resolution and scan size; made once, reused by later runs and by concurrent
+    builders of other seeds; not committed). ``extra``: more samples already as channel
+    dicts (the user's results), appended."""
     cache = Path(cache)
-    key = _key(seeds, resolution, scan_triangles)
-    out = None
-    if cache.is_file():
-        z = np.load(cache, allow_pickle=False)
-        if str(z["key"]) == key:
-            out = {k: z[k] for k in z.files if k != "key"}
-    if out is None:
-        sampler = UVSampler(subtemplate.faces, subtemplate.corner_uvs, subtemplate.n_vertices, resolution)
-        rows, t0 = [], time.perf_counter()
-        for i, seed in enumerate(seeds):
+    cache.mkdir(parents=True, exist_ok=True)
+    sampler = None
+    rows, t0 = [], time.perf_counter()
+    for i, seed in enumerate(seeds):
+        path = _sample_file(cache, int(seed), resolution, scan_triangles)
+        if not path.is_file():
+            if sampler is None:
+                sampler = UVSampler(subtemplate.faces, subtemplate.corner_uvs, subtemplate.n_vertices, resolution)
             s = subject_sample(body, subtemplate, int(seed), scan_triangles)
             d = s.data
             ch = completion_channels(sampler, d.star_vertices, d.star_normals, d.displacement, d.known)
-            rows.append((ch, s.family, s.cut))
-            if progress:
-                progress((i + 1) / len(seeds), f"subject {seed} ({s.family}, cut {s.cut}) "
-                         f"{time.perf_counter() - t0:.0f} s")
-        out = {k: np.stack([r[0][k] for r in rows]).astype(np.float32) for k in ("disp", "known", "pos", "nrm")}
-        out["coverage"] = rows[0][0]["coverage"]
-        out["seeds"] = np.asarray(seeds, np.int64)
-        out["family"] = np.asarray([r[1] for r in rows])
-        out["cut"] = np.asarray([r[2] for r in rows])
-        cache.parent.mkdir(parents=True, exist_ok=True)
-        tmp = cache.with_name(cache.stem + ".tmp.npz")
-        np.savez_compressed(tmp, key=np.asarray(key), **out)
-        tmp.replace(cache)
+            tmp = path.with_name(path.stem + ".tmp.npz")
+            np.savez_compressed(tmp, family=np.asarray(s.family), cut=np.asarray(s.cut), **ch)
+            tmp.replace(path)
+        z = np.load(path)
+        rows.append({k: z[k] for k in z.files})
+        if progress:
+            progress((i + 1) / len(seeds), f"subject {seed} ({rows[-1]['family']}, cut {rows[-1]['cut']}) "
+                     f"{time.perf_counter() - t0:.0f} s")
+    out = {k: np.stack([r[k] for r in rows]).astype(np.float32) for k in ("disp", "known", "pos", "nrm")}
+    out["coverage"] = rows[0]["coverage"]
+    out["seeds"] = np.asarray(seeds, np.int64)
+    out["family"] = np.asarray([str(r["family"]) for r in rows])
+    out["cut"] = np.asarray([str(r["cut"]) for r in rows])
     if extra:
         for k in ("disp", "known", "pos", "nrm"):
             out[k] = np.concatenate([out[k], np.stack([e[k] for e in extra]).astype(np.float32)])

@@ -50,7 +50,7 @@ def train_completion(out: str | Path, steps: int = 900, batch: int = 8, n_subjec
     t0 = time.perf_counter()
     body = load_body_model("anny")
     st = build_subtemplate(body)
-    cache = Path(cache) if cache else Path("build/learned") / f"completion_data_r{resolution}.npz"
+    cache = Path(cache) if cache else Path("build/learned/completion_subjects")
     extra = None
     if results:
         from ..services.learned import result_samples

@@ -12,6 +12,7 @@ from ..core.completion import ClassicalCompleter, CompletionSettings
 COMPLETION_METHODS = ("biharmonic", "harmonic", "learned")
 WEIGHTS_NAME = "completion_unet.pt"
 # <package>/assets (an installed extension) first, then the repository's top-level assets/
+_LOADED: dict = {}
 _ROOTS = [r / "assets" for r in Path(__file__).resolve().parents[1:3]]
 
 
@@ -28,7 +29,7 @@ def learned_unavailable(weights: str | Path | None = None) -> str | None:
         return "needs PyTorch (see the README: pip install torch into Blender's Python)"
     path = Path(weights) if weights else default_weights()
     if not path.is_file():
-        return f"no trained weights at {path}"
+        return f"needs the trained weights ({path.name} not found)"
     return None
 
 
@@ -43,12 +44,19 @@ def make_completer(settings: CompletionSettings, weights: str | Path | None = No
     from ..core.learned import TorchMissing
     from ..core.learned.completion_net import LearnedCompleter
 
-    try:
-        return LearnedCompleter(Path(weights) if weights else default_weights(),
-                                CompletionSettings("harmonic", settings.dilate_rings, tuple(settings.replace),
-                                                   settings.blend_rings))
-    except TorchMissing as exc:
-        raise ValueError(str(exc)) from None
+    path = Path(weights) if weights else default_weights()
+    own = CompletionSettings("harmonic", settings.dilate_rings, tuple(settings.replace), settings.blend_rings)
+    key = (str(path.resolve()), path.stat().st_mtime_ns if path.is_file() else None)
+    completer = _LOADED.get(key)
+    if completer is None:
+        try:
+            completer = LearnedCompleter(path, own)
+        except TorchMissing as exc:
+            raise ValueError(str(exc)) from None
+        _LOADED.clear()
+        _LOADED[key] = completer  # the network and its UV rasters are reused by the next run
+    completer.settings = own
+    return completer
 
 
 def completer_name(completer) -> str:

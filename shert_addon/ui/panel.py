@@ -14,6 +14,8 @@ class SHERT_PT_main(bpy.types.Panel):
     bl_category = "SHERT"
 
     def draw(self, context):
+        from ..services import learned
+
         layout = self.layout
         settings = context.scene.shert
         rig = active_body(context)
@@ -54,6 +56,12 @@ class SHERT_PT_main(bpy.types.Panel):
         col.prop(settings, "t_connect")
         col = box.column(align=True)
         col.prop(settings, "completion")
+        reason = learned.learned_unavailable()
+        row = col.row(align=True)
+        row.enabled = reason is None
+        row.prop(settings, "learned_completion")
+        if reason is not None:
+            col.label(text=f"Learned completion {reason}", icon="INFO")
         col.prop(settings, "dilate")
         row = box.row(align=True)
         row.label(text="Template for:")

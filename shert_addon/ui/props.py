@@ -52,6 +52,9 @@ class SHERT_PG_settings(bpy.types.PropertyGroup):
     completion: EnumProperty(name="Completion", items=[("biharmonic", "Biharmonic", "Smoothest fill"),
                                                        ("harmonic", "Harmonic", "Faster, flatter fill")],
                              default=_DEFAULT_COMPLETION.method)
+    learned_completion: BoolProperty(name="Learned completion", description="Fill holes with the trained UV "
+                                     "U-Net (needs PyTorch and the shipped weights); off: the fill chosen above",
+                                     default=False)
     dilate: IntProperty(name="Dilate holes", description="Grow holes by this many vertex rings before filling",
                         default=_DEFAULT_COMPLETION.dilate_rings, min=0, max=20)
     replace_face: BoolProperty(name="Face", default="face" in _DEFAULT_COMPLETION.replace)
@@ -67,7 +70,7 @@ class SHERT_PG_settings(bpy.types.PropertyGroup):
         s = RegistrationSettings()
         s.sns.query_range_rel = self.query_range
         s.sns.t_angle, s.sns.t_area, s.sns.t_edge, s.sns.t_connect = self.t_angle, self.t_area, self.t_edge, self.t_connect
-        s.completion.method = self.completion
+        s.completion.method = "learned" if self.learned_completion else self.completion
         s.completion.dilate_rings = self.dilate
         s.completion.replace = tuple(p for p, on in (("face", self.replace_face), ("hands", self.replace_hands),
                                                      ("feet", self.replace_feet)) if on)
