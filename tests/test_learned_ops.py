@@ -42,7 +42,8 @@ def test_shipped_weights_load_and_say_how_they_were_trained():
     assert c.config["resolution"] >= 64 and learned.learned_unavailable() is None
 
 
-def test_register_operator_with_the_learned_completer(addon, subject, tiny_weights, monkeypatch):
+def test_register_operator_with_the_learned_completer(addon, subject, tiny_weights, monkeypatch, anny_subtemplate,
+                                                     tmp_path):
     from shert_addon.services import scene as scene_ops
 
     monkeypatch.setattr(learned, "default_weights", lambda name=learned.WEIGHTS_NAME: tiny_weights)
@@ -76,6 +77,13 @@ def test_register_operator_with_the_learned_completer(addon, subject, tiny_weigh
         with pytest.raises(RuntimeError, match="weights not found"):
             bpy.ops.shert.register_scan()
         assert {o.name for o in bpy.data.objects} == names
+        # the saved result is a training sample for `train completion --results FOLDER`
+        bpy.ops.wm.save_as_mainfile(filepath=str(tmp_path / "result.blend"), copy=True)
+        (sample,) = learned.result_samples(tmp_path, anny_subtemplate, 32)
+        assert sample["disp"].shape == sample["known"].shape == (32, 32) and sample["pos"].shape == (32, 32, 3)
+        covered = sample["coverage"] > 0
+        assert 0.5 < (sample["known"][covered] >= 0.5).mean() < 1.0  # the result's SNS holes stay holes
+        assert 0.002 < np.abs(sample["disp"][covered]).mean() * completion_net.DISP_SCALE < 0.03
     finally:
         bpy.context.scene.shert.learned_completion = False
 
