@@ -7,8 +7,8 @@ SNS masks, large ones included): the vertices known in i but hidden by that patt
 test region, and their sampled displacement the truth. Every fill sees the same input with
 no dilation and no part replacement (they would change the test region): zero (the
 template), harmonic, biharmonic and the learned completer. Errors in mm over all test
-vertices (pooled), and for the large patterns alone (donor cut: back / arm side, or a hidden
-region over 10% of the vertices). Also CPU time per call.
+vertices (pooled), and for the large patterns alone (the donor's scan lost its back or an
+arm side). Also CPU time per call.
 """
 from __future__ import annotations
 
@@ -77,7 +77,7 @@ def completion_bench(weights: str | Path | None = None, n_subjects: int = 24, js
         hidden = s.data.known & ~donor.data.known
         data = replace(s.data, known=s.data.known & ~hidden)
         truth = s.data.displacement[hidden]
-        is_large = donor.cut != "none" or hidden.mean() > 0.10
+        is_large = donor.cut != "none"
         row = {"seed": s.seed, "family": s.family, "donor_cut": donor.cut, "hidden_vertices": int(hidden.sum()),
                "hidden_share": round(float(hidden.mean()), 4)}
         path = cache / f"classical{s.seed}_donor{donor.seed}_t{scan_triangles}.npz"
@@ -114,7 +114,7 @@ def completion_bench(weights: str | Path | None = None, n_subjects: int = 24, js
     best_classical = min(("harmonic", "biharmonic"), key=lambda k: summary[k]["all"]["mean_mm"])
     gain = 1.0 - summary["learned"]["all"]["mean_mm"] / summary[best_classical]["all"]["mean_mm"]
     out = {"subjects": n_subjects, "seeds": f"{BENCH_SEED0}..{BENCH_SEED0 + n_subjects - 1}",
-           "large_patterns": sum(1 for r in rows if r["donor_cut"] != "none" or r["hidden_share"] > 0.10),
+           "large_patterns": sum(1 for r in rows if r["donor_cut"] != "none"),
            "weights": str(weights), "weights_meta": {k: learned.meta.get(k) for k in ("steps", "final", "data")},
            "dataset_seconds": round(data_s, 1), "fills": summary, "best_classical": best_classical,
            "learned_gain_vs_best_classical": round(float(gain), 4),
