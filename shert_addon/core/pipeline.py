@@ -65,6 +65,8 @@ class RegistrationResult:
     sns_timings: dict[str, float] = field(default_factory=dict)
     garment: str | None = None  # set by the caller when a detected garment hid template parts
     refit: list[dict] = field(default_factory=list)  # fit <-> SNS rounds run after this SNS (services.registration)
+    completer: str | None = None  # which completer ran ("biharmonic", "harmonic", "learned"), set by the caller
+    refiner: str | None = None  # which refinement ran after completion (None: none)
 
     @property
     def faces(self) -> np.ndarray:

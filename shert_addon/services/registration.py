@@ -60,6 +60,9 @@ def register_scan(scan: ScanData, subtemplate: SubTemplate, params: BodyParams,
     target = scan.target if target is None else target
     bvh_s = time.perf_counter() - t
     band = detect_skirt(scan.vertices, scan.faces) if settings.garment == "template" and on_scan_mesh else None
+    from .learned import completer_name, make_completer
+
+    completer = completer or make_completer(settings.completion, settings.completion.weights)
     registrar = Registrar(subtemplate, settings, completer)
     without_garment: list[MeshTarget] = []  # the scan without the garment's faces, built once when needed
 
@@ -78,6 +81,7 @@ def register_scan(scan: ScanData, subtemplate: SubTemplate, params: BodyParams,
     if result.garment and progress:
         progress(0.15, "a skirt or dress: the legs under it come from the body model")
     result = alternate(result, sample, settings.refit_rounds, progress)
+    result.completer = completer_name(completer)
     result.timings["bvh_build_s"] = bvh_s
     texture, source = None, scan.colour_source()
     if texture_resolution:
@@ -201,6 +205,7 @@ def build_report(result: RegistrationResult, scan_faces: int, reference: tuple[n
         report["scan_frame"] = {"units": frame.units, "up": frame.up, "notes": frame.notes}
     if result.refit:
         report["refit"] = result.refit
+    report["completion"] = {"completer": result.completer, "refiner": result.refiner}
     if result.garment:
         report["garment"] = {"detected": result.garment, "legs": "body model under the garment (holes completed)"}
     if repairs is not None:
