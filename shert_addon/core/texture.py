@@ -281,23 +281,26 @@ FILLS = ("seam", "pushpull")
 
 
 def fill_unknown(texture: np.ndarray, known: np.ndarray, faces: np.ndarray, corner_uvs: np.ndarray,
-                 n_vertices: int, fill: str = "seam") -> np.ndarray:
+                 n_vertices: int, fill: str = "seam", laplacian=None) -> np.ndarray:
     """Fill the unknown texels: ``"seam"`` (``texture_fill.seam_aware_fill``, through the
-    mesh) or ``"pushpull"`` (:func:`inpaint`, in the atlas).  Returns (R, R, 3) float32."""
+    mesh; ``laplacian``: the mesh's uniform Laplacian when the caller has it) or
+    ``"pushpull"`` (:func:`inpaint`, in the atlas).  Returns (R, R, 3) float32."""
     if fill == "pushpull":
         return inpaint(texture, known)
     if fill != "seam":
         raise ValueError(f"unknown fill {fill!r}: use one of {FILLS}")
     from .texture_fill import seam_aware_fill
 
-    return seam_aware_fill(texture, known, faces, corner_uvs, n_vertices)
+    return seam_aware_fill(texture, known, faces, corner_uvs, n_vertices, laplacian=laplacian)
 
 
 def texture_from_scan(vertices: np.ndarray, faces: np.ndarray, corner_uvs: np.ndarray, scan: ScanData,
                       resolution: int = 1024, max_distance: float = 0.01, fill: str = "seam",
-                      normal_agreement: float | None = NORMAL_AGREEMENT) -> tuple[np.ndarray, np.ndarray, str]:
+                      normal_agreement: float | None = NORMAL_AGREEMENT, laplacian=None
+                      ) -> tuple[np.ndarray, np.ndarray, str]:
     """Full (R, R, 3) float32 sRGB texture of a mesh (vertices (N, 3) lying on ``scan``, in
-    its frame; faces (M, 3); corner_uvs (M, 3, 2)): transferred where the scan lies within
+    its frame; faces (M, 3); corner_uvs (M, 3, 2); ``laplacian``: its uniform Laplacian when
+    the caller has it, for the fill): transferred where the scan lies within
     ``max_distance`` m and faces the same way (``normal_agreement``; the scan's own BVH is
     reused), filled elsewhere (:func:`fill_unknown`); neutral skin without scan colour.
     Returns (texture, known (R, R) bool, ``scan.colour_source()``)."""
@@ -309,4 +312,4 @@ def texture_from_scan(vertices: np.ndarray, faces: np.ndarray, corner_uvs: np.nd
     texture, known = transfer_texture(vertices, faces, corner_uvs, scan.vertices, scan.faces,
                                       resolution=resolution, max_distance=max_distance, target=scan.target,
                                       normal_agreement=normal_agreement, **colours)
-    return fill_unknown(texture, known, faces, corner_uvs, len(vertices), fill), known, source
+    return fill_unknown(texture, known, faces, corner_uvs, len(vertices), fill, laplacian), known, source

@@ -54,11 +54,12 @@ def texel_vertex_colors(texture: np.ndarray, known: np.ndarray, raster: UVRaster
 
 
 def harmonic_vertex_fill(faces: np.ndarray, n_vertices: int, colors: np.ndarray, seen: np.ndarray,
-                         fill_color=None) -> np.ndarray:
+                         fill_color=None, laplacian: sp.csr_matrix | None = None) -> np.ndarray:
     """(N, C) colours: ``colors`` on seen vertices, the harmonic interpolant (uniform graph
     Laplacian, one sparse factorisation for all channels) on the others.  Unseen mesh
     components with no seen vertex get ``fill_color`` (default: the mean seen colour, or
-    neutral skin when nothing is seen)."""
+    neutral skin when nothing is seen). ``laplacian``: the mesh's uniform Laplacian (N, N)
+    when the caller has it (a sub-template caches its own)."""
     colors = np.asarray(colors, np.float64)
     out = colors.copy()
     free = ~np.asarray(seen, bool)
@@ -68,7 +69,7 @@ def harmonic_vertex_fill(faces: np.ndarray, n_vertices: int, colors: np.ndarray,
     fill = np.broadcast_to(np.asarray(fill_color, np.float64).reshape(-1)[:c], (c,))
     if not free.any():
         return out
-    lap = uniform_laplacian(np.asarray(faces), n_vertices)
+    lap = uniform_laplacian(np.asarray(faces), n_vertices) if laplacian is None else laplacian.tocsr()
     a = lap[free][:, free].tocsc()
     rhs = -(lap[free][:, ~free] @ colors[~free])
     n_comp, labels = connected_components(a, directed=False)
@@ -95,14 +96,15 @@ def mean_texel_edge(raster: UVRaster, corner_uvs: np.ndarray) -> float:
 
 def seam_aware_fill(texture: np.ndarray, known: np.ndarray, faces: np.ndarray, corner_uvs: np.ndarray,
                     n_vertices: int, raster: UVRaster | None = None, fade_texels: float | None = None,
-                    fill_color=None, pad: bool = True) -> np.ndarray:
+                    fill_color=None, pad: bool = True, laplacian: sp.csr_matrix | None = None) -> np.ndarray:
     """Fill the unknown texels of ``texture`` (R, R, C) through the mesh (see the module doc).
 
     ``known`` (R, R) bool; faces (M, 3) index ``n_vertices`` vertices; corner_uvs (M, 3, 2)
     the layout ``texture`` is in (``raster``: its :class:`UVRaster`, else built).
     ``fade_texels``: how far the known texels' detail reaches into the fill (default: the
     median UV edge length in texels, at least 2).  ``pad``: fill the texels outside every
-    island with the nearest covered texel.  Known texels are kept exactly.  Returns
+    island with the nearest covered texel.  ``laplacian``: the mesh's uniform Laplacian when
+    the caller has it.  Known texels are kept exactly.  Returns
     float32 (R, R, C).
     """
     tex = np.asarray(texture, np.float32)
@@ -111,7 +113,7 @@ def seam_aware_fill(texture: np.ndarray, known: np.ndarray, faces: np.ndarray, c
     known = np.asarray(known, bool) & raster.mask
     faces = np.asarray(faces)
     colors, seen = texel_vertex_colors(tex, known, raster, faces, n_vertices)
-    field = harmonic_vertex_fill(faces, n_vertices, colors, seen, fill_color)
+    field = harmonic_vertex_fill(faces, n_vertices, colors, seen, fill_color, laplacian)
     out = tex.reshape(R * R, -1).copy()
     t = raster.texels
     unknown = ~known.reshape(-1)[t]

@@ -90,7 +90,7 @@ def register_scan(scan: ScanData, subtemplate: SubTemplate, params: BodyParams,
         t = time.perf_counter()
         st = subtemplate
         texture, _, source = texture_from_scan(result.posed_vertices, st.faces, st.corner_uvs, scan,
-                                               int(texture_resolution))
+                                               int(texture_resolution), laplacian=st.laplacian)
         result.timings["texture_s"] = time.perf_counter() - t
     return Registered(result, texture, source)
 
