@@ -227,8 +227,15 @@ def main(argv=None) -> dict:
     ap.add_argument("--family", choices=("tight", "realistic"), default="tight")
     ap.add_argument("--register", action="store_true", help="also register each fitted scan")
     ap.add_argument("--refit", type=int, default=2, help="fit <-> SNS rounds in the registration (default 2)")
+    ap.add_argument("--no-face-landmarks", action="store_true",
+                    help="the fit without the nose / ear landmarks (their weights 0), for comparison")
     args = ap.parse_args(argv)
     import torch
+
+    if args.no_face_landmarks:
+        from ..core import fitting
+
+        fitting.FACE_WEIGHTS.update({k: 0.0 for k in fitting.FACE_WEIGHTS})
 
     torch.set_num_threads(2)
     from ..core.body import load_body_model
