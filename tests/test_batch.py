@@ -253,3 +253,17 @@ def test_a_worker_that_dies_is_replaced_and_its_scan_recorded(tmp_path, batch_sc
     assert len(killed) == 2 and "retrying" in said[0]
     assert records[0]["status"] == "failed" and "worker process died" in records[0]["error"]
     assert "after 2 tries" in records[0]["error"] and not (tmp_path / "a" / "report.json").exists()
+
+
+def test_workers_spawned_after_bpy_was_imported_find_the_bpy_module():
+    """``import bpy`` puts Blender's script folders (with a ``bpy`` package of their own) on
+    sys.path; a spawned worker inherits sys.path, so they must go, or the worker's own
+    ``import bpy`` finds that package instead of the module."""
+    import bpy  # noqa: F401 - the parent has bpy loaded, as in the full test run
+
+    from shert_addon.services.batch.pool import without_blender_script_paths
+
+    added = [p for p in sys.path if "scripts" in p and "bpy" in p]
+    assert added, "bpy did not add its script folders (the case this guards against)"
+    kept = without_blender_script_paths(sys.path)
+    assert not any(p in kept for p in added) and all(p in kept for p in sys.path if p not in added)

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import multiprocessing as mp
 import os
+import re
 import signal
 import sys
 from multiprocessing.connection import wait
@@ -20,6 +21,15 @@ class Interrupted(Exception):
 
 
 THREAD_VARIABLES = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
+_BLENDER_SCRIPTS = re.compile(r"[\\/]bpy[\\/][^\\/]+[\\/]scripts([\\/]|$)")
+
+
+def without_blender_script_paths(paths: list[str]) -> list[str]:
+    """``paths`` without the script folders that ``import bpy`` adds to sys.path
+    (``.../bpy/<version>/scripts/modules`` and the like). A spawned worker inherits its
+    parent's sys.path, and once the parent has imported bpy, the ``bpy`` package in those
+    folders would shadow the bpy module itself (``No module named '_bpy'``)."""
+    return [p for p in paths if not _BLENDER_SCRIPTS.search(p)]
 
 
 def _worker_main(conn, log_path: str, out_root: str, warm: list[tuple[str, str]], threads: int = 0) -> None:
@@ -33,6 +43,7 @@ def _worker_main(conn, log_path: str, out_root: str, warm: list[tuple[str, str]]
     fd = os.open(log_path, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o644)
     os.dup2(fd, 1)  # Blender's importer / exporter lines and warnings go to the worker's log
     os.dup2(fd, 2)
+    sys.path[:] = without_blender_script_paths(sys.path)  # bpy adds them again when it loads
     try:
         import bpy  # noqa: F401 - a fresh interpreter: Blender's own Python has no bpy module
     except ImportError:
