@@ -156,6 +156,10 @@ def make_result_object(registered: Registered, rig, name: str, collection=None,
     result, params = registered.result, registered.result.params
     t = time.perf_counter()
     before = rig_params(rig) if any(r.get("kept") for r in result.refit) else None
+    if before is not None and np.allclose(before.shape, params.shape) and \
+            np.allclose(before.pose.rotations, params.pose.rotations, atol=1e-6) and \
+            np.allclose(before.pose.translation, params.pose.translation, atol=1e-7):
+        before = None  # the rig already holds the refined parameters (the command line builds it from them)
     obj = None
     try:
         if before is not None:

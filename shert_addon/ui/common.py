@@ -58,6 +58,12 @@ def active_body(context):
     return None
 
 
+def selected_scans(context, rig=None) -> list:
+    """Selected mesh and volume objects that are not part of ``rig`` (its body mesh)."""
+    return [o for o in context.selected_objects
+            if o.type in ("MESH", "VOLUME") and (rig is None or o.parent is not rig)]
+
+
 def select_only(context, obj) -> None:
     """Make ``obj`` the only selected object and the active one."""
     for other in context.selected_objects:

@@ -6,7 +6,7 @@ import importlib.util
 
 import bpy
 
-from .common import active_body, select_only, smplx_folder
+from .common import active_body, select_only, selected_scans, smplx_folder
 from .worker import WorkerOperator
 
 
@@ -22,7 +22,7 @@ class SHERT_OT_fit_body(WorkerOperator, bpy.types.Operator):
         from ..services import bodies, fitting, scene
 
         rig = active_body(context)
-        scans = [o for o in context.selected_objects if o.type in ("MESH", "VOLUME") and (rig is None or o.parent is not rig)]
+        scans = selected_scans(context, rig)
         if len(scans) != 1:
             self.report({"ERROR"}, "Select exactly one scan mesh (and optionally the body armature to fit)")
             return None
@@ -72,7 +72,7 @@ class SHERT_OT_refit_body(WorkerOperator, bpy.types.Operator):
         if rig is None:
             self.report({"ERROR"}, "Make the fitted body armature active, with the scan selected")
             return None
-        scans = [o for o in context.selected_objects if o.type in ("MESH", "VOLUME") and o.parent is not rig]
+        scans = selected_scans(context, rig)
         if len(scans) != 1:
             self.report({"ERROR"}, "Select exactly one scan mesh besides the body (Ctrl+click the body last)")
             return None

@@ -6,12 +6,12 @@ import time
 
 import bpy
 
-from .common import active_body, select_only
+from .common import active_body, select_only, selected_scans
 from .worker import WorkerOperator
 
 
 def _scan_of(context, rig):
-    scans = [o for o in context.selected_objects if o.type in ("MESH", "VOLUME") and o.parent is not rig]
+    scans = selected_scans(context, rig)
     return scans[0] if len(scans) == 1 else None
 
 

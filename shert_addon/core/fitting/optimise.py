@@ -88,6 +88,21 @@ class Adam:
         self.i += 1
 
 
+def param_from_shape(anny: bool, shape: np.ndarray) -> np.ndarray:
+    """The free variable of a shape: anny's phenotypes (0..1) through the logit, else as is."""
+    if anny:
+        s = np.clip(shape, 0.01, 0.99)
+        return np.log(s / (1 - s))
+    return np.asarray(shape, dtype=np.float64).copy()
+
+
+def shape_energy(anny: bool, shape: torch.Tensor) -> torch.Tensor:
+    """Shape regulariser: anny's phenotypes toward 0.5, SMPL-X betas toward 0."""
+    if anny:
+        return 0.5 * ((shape - 0.5) ** 2).sum()
+    return 0.02 * (shape ** 2).sum()
+
+
 class Objective:
     """Scan data (normalised frame) + model + priors; evaluates and minimises the energy."""
 
@@ -122,15 +137,10 @@ class Objective:
         return torch.sigmoid(z) if self.anny else z
 
     def param_from_shape(self, shape: np.ndarray) -> np.ndarray:
-        if self.anny:
-            s = np.clip(shape, 0.01, 0.99)
-            return np.log(s / (1 - s))
-        return np.asarray(shape, dtype=np.float64).copy()
+        return param_from_shape(self.anny, shape)
 
     def shape_energy(self, shape: torch.Tensor) -> torch.Tensor:
-        if self.anny:
-            return 0.5 * ((shape - 0.5) ** 2).sum()
-        return 0.02 * (shape ** 2).sum()
+        return shape_energy(self.anny, shape)
 
     # -- correspondences -------------------------------------------------------------
     def vertex_subset(self, n: int | None) -> np.ndarray | None:

@@ -14,7 +14,7 @@ import numpy as np
 import torch
 
 from ..params import BodyParams, Pose
-from .optimise import Adam
+from .optimise import Adam, param_from_shape, shape_energy
 from .priors import PosePrior
 
 
@@ -36,7 +36,7 @@ def refit_to_pairs(tbody, params: BodyParams, vertex_index: np.ndarray, points: 
     free[root] = True
     anny = body.name == "anny"
     shape0 = np.asarray(params.shape, dtype=np.float64)
-    z0 = np.log(np.clip(shape0, 0.01, 0.99) / (1 - np.clip(shape0, 0.01, 0.99))) if anny else shape0.copy()
+    z0 = param_from_shape(anny, shape0)
     unique, inverse = np.unique(np.asarray(vertex_index, dtype=np.int64), return_inverse=True)
     pts = torch.as_tensor(np.asarray(points, dtype=np.float64), dtype=dt)
     nrm = torch.as_tensor(np.asarray(normals, dtype=np.float64), dtype=dt)
@@ -72,7 +72,7 @@ def refit_to_pairs(tbody, params: BodyParams, vertex_index: np.ndarray, points: 
         if it == iters:
             break
         data = (sigma_cm ** 2 * d2 / (d2 + sigma_cm ** 2)).mean()
-        shape_reg = 0.5 * ((shape_of(z) - 0.5) ** 2).sum() if anny else 0.02 * (z ** 2).sum()
+        shape_reg = shape_energy(anny, shape_of(z))
         energy = (data + prior.energy(rotations) + stay_weight * (var ** 2).sum()
                   + 10.0 * ((z - z_start) ** 2).sum() + shape_reg)
         opt.zero_grad()
