@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from shert_addon.core.completion import (ClassicalCompleter, CompletionInput, CompletionSettings, part_mask, relax_shards,
+from shert_addon.core.completion import (ClassicalCompleter, CompletionInput, CompletionSettings, part_mask, repair_shards,
                                          smooth_fill)
 from shert_addon.core.mesh_ops import dilate_vertex_mask, uniform_laplacian, vertex_adjacency, vertex_normals
 
@@ -85,9 +85,11 @@ def test_isolated_free_component_is_zero():
     np.testing.assert_allclose(x, [1, 1, 1, 0, 0, 0])
 
 
-def test_relax_shards_unfolds_a_completed_fold_and_keeps_samples_away_from_it():
+def test_repair_shards_unfolds_a_fold_smoothly_and_keeps_samples_away_from_it():
     """A fill that folds a strip of a flat grid (alternate columns pushed up and down) is
-    smoothed until no shard is left; known samples away from it keep their displacement."""
+    filled again from around it until no shard is left, smoothly (no column left pushed
+    against its neighbour: the crumpled look of a halved fold); known samples away from it
+    keep their displacement."""
     from shert_addon.core.mesh_ops import distorted_face_mask, face_pairs, pair_cosines, unit_columns
     from shert_addon.core.mesh_ops import face_geometry_columns
 
@@ -105,8 +107,42 @@ def test_relax_shards_unfolds_a_completed_fold_and_keeps_samples_away_from_it():
     ft = np.ascontiguousarray(F.T.astype(np.int32))
     tn, tsq = face_geometry_columns(V, ft)
     longest = np.maximum(np.maximum(tsq[0], tsq[1]), tsq[2])
-    relaxed, left = relax_shards(d, strip, V, N, ft, pairs, longest, pair_cosines(unit_columns(tn), pairs),
-                                 vertex_adjacency(F, len(V)))
-    assert left == 0 and not distorted_face_mask(V, V + relaxed[:, None] * N, F, pairs).any()
-    far = (col <= 6) | (col >= 16)  # known samples off the shards' own vertices never move
-    np.testing.assert_array_equal(relaxed[far], d[far])
+    lap = uniform_laplacian(F, len(V))
+    repaired, left = repair_shards(d, V, N, ft, pairs, longest, pair_cosines(unit_columns(tn), pairs),
+                                   (lap @ lap).tocsr(), vertex_adjacency(F, len(V)))
+    assert left == 0 and not distorted_face_mask(V, V + repaired[:, None] * N, F, pairs).any()
+    inner = (col >= 1) & (col <= n - 2)
+    second_difference = np.abs(lap @ repaired)[inner]
+    assert second_difference.max() < 1e-3  # smooth: no alternating columns left
+    far = (col <= 5) | (col >= 17)  # known samples two rings beyond the shards never move
+    np.testing.assert_allclose(repaired[far], d[far], atol=1e-6)
+
+
+def test_repair_shards_puts_a_part_that_cannot_be_smoothed_back_toward_the_template():
+    """A thin fin (an ear) pushed out along its diverging normals folds whatever the fill;
+    the repair scales it back toward the template until no shard is left, and the flat
+    grid around it (its samples) keeps its displacement."""
+    from shert_addon.core.mesh_ops import distorted_face_mask, face_pairs, pair_cosines, unit_columns
+    from shert_addon.core.mesh_ops import face_geometry_columns, vertex_normals
+
+    # a thin tent (ridge) on a grid: normals on its two sides diverge by ~170 degrees
+    n = 30
+    x, y = np.meshgrid(np.arange(n) * 0.005, np.arange(n) * 0.005, indexing="ij")
+    col = np.round(x.ravel() / 0.005).astype(int)
+    z = np.where(col == 15, 0.04, 0.0)
+    V = np.stack([x.ravel(), y.ravel(), z], 1)
+    i = (np.arange(n - 1)[:, None] * n + np.arange(n - 1)[None]).ravel()
+    F = np.concatenate([np.stack([i, i + n, i + 1], 1), np.stack([i + 1, i + n, i + n + 1], 1)])
+    N = vertex_normals(V, F)
+    d = np.full(len(V), 0.03)  # everything pushed 3 cm out: the ridge's sides cross
+    pairs = face_pairs(F)
+    assert distorted_face_mask(V, V + d[:, None] * N, F, pairs).any()
+    ft = np.ascontiguousarray(F.T.astype(np.int32))
+    tn, tsq = face_geometry_columns(V, ft)
+    longest = np.maximum(np.maximum(tsq[0], tsq[1]), tsq[2])
+    lap = uniform_laplacian(F, len(V))
+    repaired, left = repair_shards(d, V, N, ft, pairs, longest, pair_cosines(unit_columns(tn), pairs),
+                                   (lap @ lap).tocsr(), vertex_adjacency(F, len(V)))
+    assert left == 0 and not distorted_face_mask(V, V + repaired[:, None] * N, F, pairs).any()
+    assert repaired[col == 15].max() < 0.03  # the fin was scaled back
+    np.testing.assert_allclose(repaired[np.abs(col - 15) >= 9], d[np.abs(col - 15) >= 9], atol=1e-6)

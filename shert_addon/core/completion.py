@@ -128,52 +128,61 @@ class ClassicalCompleter:
         return smooth_fill(lap, values, known, 2 if s.method == "biharmonic" else 1)
 
 
-def relax_shards(displacement: np.ndarray, free: np.ndarray, posed_vertices: np.ndarray, normals: np.ndarray,
-                 faces_t: np.ndarray, pairs: np.ndarray, template_longest_sq: np.ndarray,
-                 template_pair_cos: np.ndarray, adjacency: sp.csr_matrix, max_stretch: float = 3.0,
-                 iterations: int = 8) -> tuple[np.ndarray, int]:
-    """Smooth the displacement where the result still makes shards, toward the template.
+def refill(operator: sp.csr_matrix, values: np.ndarray, free: np.ndarray) -> np.ndarray:
+    """``values`` (N,) with the ``free`` (N,) vertices solved again from the rest: operator x = 0
+    there (``operator``: the Laplacian, or its square for a biharmonic fill). A small ridge
+    keeps a free component with no fixed neighbour well posed (it goes to 0)."""
+    x = np.asarray(values, np.float64).copy()
+    idx = np.flatnonzero(free)
+    if idx.size == 0:
+        return x
+    rows = operator[idx]
+    a = rows[:, idx].tocsc()
+    fixed = np.flatnonzero(~np.asarray(free, bool))
+    rhs = -(rows[:, fixed] @ x[fixed])
+    ridge = 1e-9 * float(np.abs(a.diagonal()).mean())
+    x[idx] = spla.spsolve((a + sp.identity(len(idx), format="csc") * ridge).tocsc(), rhs)
+    return x
 
-    A smooth fill can fold thin template parts (an ear under hair: both sides pushed the
-    same way), and a fill meets sampled offsets at a step. For up to ``iterations`` rounds,
-    the faces of ``posed_vertices + d * normals`` that are shards (``mesh_ops.shard_mask``
-    against the posed template's geometry: ``template_longest_sq`` (M,),
-    ``template_pair_cos`` (P,) over ``pairs`` (P, 2)) have the displacement of their
-    vertices (a shard is redone even where sampled) and of the ``free`` (N,) completed
-    vertices one ring around moved halfway to their neighbours' mean, then halved
-    (smoothing removes folds without a sheer cliff against known samples; d = 0, the
-    template, has none). Only faces near free, displaced vertices are examined: a sample
-    far from every completed region never moves. Returns the displacement (N,) and the
-    number of shard faces left there.
+
+def repair_shards(displacement: np.ndarray, posed_vertices: np.ndarray, normals: np.ndarray,
+                  faces_t: np.ndarray, pairs: np.ndarray, template_longest_sq: np.ndarray,
+                  template_pair_cos: np.ndarray, bilaplacian: sp.csr_matrix, adjacency: sp.csr_matrix,
+                  max_stretch: float = 3.0, rounds: int = 8, shrink: float = 0.5,
+                  movable: np.ndarray | None = None) -> tuple[np.ndarray, int]:
+    """Send the shards of ``posed_vertices + d * normals`` back to completion.
+
+    Shards are the faces ``mesh_ops.shard_mask`` flags against the posed template's geometry
+    (``template_longest_sq`` (M,), ``template_pair_cos`` (P,) over ``pairs`` (P, 2); faces
+    ``faces_t`` (3, M)). First the vertices of the shards and two rings around them are filled
+    again, biharmonically, from the displacement around them: a step between a sampled patch
+    and its neighbour becomes a slope, a crumpled patch a smooth one. A shard that a smooth
+    fill cannot mend (a thin part, an ear under a hood, the inside of an elbow under a baggy
+    sleeve: pushed out along diverging normals until they cross) then, each later round, has
+    its neighbourhood (three rings) filled smoothly again and its displacement scaled toward
+    the template by ``shrink`` under a smooth bump (a biharmonic fill from 1 on the shards to
+    0 three rings out: no step, so no new shard beside it). ``movable`` (N,) bool
+    limits which vertices may change (None: all). Returns the displacement (N,) and the
+    number of shard faces left.
     """
     d = np.asarray(displacement, np.float64).copy()
-    free = np.asarray(free, bool) & (d != 0)
-    degree = np.asarray(adjacency.sum(axis=1)).ravel()
-    movable = dilate_vertex_mask(free, adjacency, 1)[faces_t].any(axis=0)  # (M,) faces it may change
-    near = movable[pairs].any(axis=1)
-    sub_pairs = pairs[near]
-    faces = np.union1d(np.flatnonzero(movable), sub_pairs.ravel())
-    if faces.size == 0:
-        return d, 0
-    local_t = np.ascontiguousarray(faces_t[:, faces])
-    local_pairs = np.searchsorted(faces, sub_pairs).astype(np.int32)
-    longest, pair_cos = template_longest_sq[faces], template_pair_cos[near]
-    bad = np.zeros(len(faces), bool)
-    for round_ in range(iterations + 1):
-        verts = posed_vertices + d[:, None] * normals
+    allowed = np.ones(len(d), bool) if movable is None else np.asarray(movable, bool)
+    bad = np.zeros(faces_t.shape[1], bool)
+    for round_ in range(rounds + 1):
         with np.errstate(invalid="ignore"):
-            n, sq = face_geometry_columns(verts, local_t)
-            bad = shard_mask(longest, pair_cos, n, sq, local_pairs, max_stretch)
-        if not bad.any() or round_ == iterations:
+            n, sq = face_geometry_columns(posed_vertices + d[:, None] * normals, faces_t)
+            bad = shard_mask(template_longest_sq, template_pair_cos, n, sq, pairs, max_stretch)
+        if not bad.any() or round_ == rounds:
             break
-        on_shard = np.zeros(len(d), bool)
-        on_shard[local_t[:, bad].ravel()] = True
-        # a shard's own vertices move even if sampled (a shard is sent to completion); one ring
-        # more where completed
-        touched = on_shard | (dilate_vertex_mask(on_shard, adjacency, 1) & free)
-        if not touched.any():
+        on = np.zeros(len(d), bool)
+        on[faces_t[:, bad].ravel()] = True
+        on &= allowed
+        if not on.any():
             break
-        # toward the neighbours' mean (no cliff against known samples) and a little toward 0
-        mean = (adjacency @ d) / np.maximum(degree, 1.0)
-        d[touched] = 0.5 * (0.5 * d[touched] + 0.5 * mean[touched])
+        if round_ == 0:
+            d = refill(bilaplacian, d, dilate_vertex_mask(on, adjacency, 2) & allowed)
+        else:
+            region = dilate_vertex_mask(on, adjacency, 3) & allowed
+            bump = np.clip(refill(bilaplacian, on.astype(np.float64), region & ~on), 0.0, 1.0)
+            d *= 1.0 - (1.0 - shrink) * bump
     return d, int(bad.sum())
