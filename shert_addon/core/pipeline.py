@@ -15,9 +15,8 @@ import numpy as np
 
 from . import lbs
 from .completion import ClassicalCompleter, CompletionInput, CompletionSettings, Completer, part_mask, repair_shards
-from .hole_fit import HoleFitSettings, fit_holes
 from .metrics import hole_fraction
-from .mesh_ops import dilate_vertex_mask, vertex_normals
+from .mesh_ops import vertex_normals
 from .params import BodyParams
 from .sns import SNSSettings, SNSTemplate, run_sns
 from .subtemplate import SubTemplate
@@ -40,7 +39,6 @@ class RegistrationSettings:
     max_hole_fraction: float = 0.6
     garment: str = "template"  # a detected skirt: "template" legs under it, or "follow" it (core/garments.py)
     refit_rounds: int = 0  # fit <-> SNS alternation rounds (services.registration.alternate; needs torch)
-    hole_fit: HoleFitSettings | None = None  # completed regions follow the scan
 
 
 @dataclass
@@ -109,14 +107,13 @@ class Registrar:
         star = st.pose(shape, st.body.star_pose(shape)).vertices
         return star, vertex_normals(star, st.faces)
 
-    def _template_parts(self, core: bool = False) -> np.ndarray:
-        """(N,) bool: the parts completion takes from the template and (unless ``core``) their
-        blend band."""
+    def _template_parts(self) -> np.ndarray:
+        """(N,) bool: the parts completion takes from the template (the shard repair leaves
+        them there)."""
         st, c = self.subtemplate, self.settings.completion
         if not c.replace:
             return np.zeros(len(st.vertex_part), bool)
-        parts = part_mask(st.vertex_part, st.body.part_labels, tuple(c.replace))
-        return parts if core else dilate_vertex_mask(parts, st.adjacency, c.blend_rings)
+        return part_mask(st.vertex_part, st.body.part_labels, tuple(c.replace))
 
     def register(self, target: Target, params: BodyParams, progress: Progress | None = None,
                  exclude: np.ndarray | None = None) -> RegistrationResult:
@@ -164,20 +161,12 @@ class Registrar:
         displacement = self.completer.complete(data)
         completed = hole | (np.abs(displacement - sns.displacement) > 1e-6)
         timings["completion_s"] = time.perf_counter() - t
-        if self.settings.hole_fit is not None:
-            t = time.perf_counter()
-            free = completed & ~self._template_parts()
-            if exclude is not None:
-                free &= ~np.asarray(exclude, bool)
-            displacement = fit_holes(target, posed.vertices, normals, displacement, free, st.laplacian,
-                                     self.settings.hole_fit).displacement
-            timings["hole_fit_s"] = time.perf_counter() - t
         if self.settings.sns.t_stretch is not None:
             t = time.perf_counter()
             displacement, _ = repair_shards(displacement, posed.vertices, normals, sns_template.faces_t,
                                             sns_template.adjacency.pairs, sns_template.posed_geom.longest_sq,
                                             sns_template.posed_pair_cos, st.bilaplacian, st.adjacency,
-                                            self.settings.sns.t_stretch, movable=~self._template_parts(core=True))
+                                            self.settings.sns.t_stretch, movable=~self._template_parts())
             timings["repair_shards_s"] = time.perf_counter() - t
 
         report(0.85, "unposing the result")
