@@ -1,4 +1,4 @@
-"""Shard culling and relaxation on or off, on tight-family subjects with their true body
+"""Shard culling and repair on or off, on tight-family subjects with their true body
 parameters: ``python -m shert_addon.devkit.shard_bench [--seeds 0 3] [--scan-triangles 150000]``.
 
 Prints, per subject and setting, the hole fraction, Chamfer outside holes and overall (cm,
@@ -37,7 +37,7 @@ def main(argv=None) -> list[dict]:
             seconds = time.perf_counter() - t
             m = metrics.registration_metrics(r.posed_vertices, st.faces, subject.gt_vertices, subject.gt_faces,
                                              r.hole_mask, n_points=30_000)
-            row = {"seed": seed, "shards": "culled + relaxed" if t_stretch else "off",
+            row = {"seed": seed, "shards": "culled + repaired" if t_stretch else "off",
                    "hole_fraction": round(float(r.hole_fraction), 4),
                    "chamfer_cm_outside_holes": round(m["chamfer_cm_outside_holes"], 4),
                    "chamfer_cm": round(m["chamfer_cm"], 4),
