@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 from scipy import ndimage
-from scipy.spatial import ConvexHull, Delaunay
+from scipy.spatial import ConvexHull
 
 CELL_M = 0.01  # cross-section raster
 SLICE_M = 0.02  # slice spacing (each slice takes points within half of it)
@@ -71,9 +71,22 @@ def _filled_outline(points_2d: np.ndarray, origin: np.ndarray, shape: tuple[int,
         return out
     lo, hi = cells.min(0), cells.max(0) + 1
     box = np.stack(np.meshgrid(np.arange(lo[0], hi[0]), np.arange(lo[1], hi[1]), indexing="ij"), -1).reshape(-1, 2)
-    inside = Delaunay(cells[ConvexHull(cells).vertices]).find_simplex(box) >= 0
+    inside = _in_convex_polygon(box, cells[ConvexHull(cells).vertices])
     out[box[inside, 0], box[inside, 1]] = True
     return out
+
+
+def _in_convex_polygon(points: np.ndarray, hull: np.ndarray) -> np.ndarray:
+    """(P,) bool: integer points (P, 2) inside or on the convex polygon ``hull`` (H, 2) int,
+    vertices in order (either direction). Exact integer cross products: the cells that a
+    Delaunay triangulation of the hull's ``find_simplex`` took (boundary included), without
+    its per-call setup (0.1-140 ms per slice here against 0.1 ms)."""
+    p = np.asarray(points, np.int64)
+    a = np.asarray(hull, np.int64)
+    b = np.roll(a, -1, axis=0)
+    side = (b[:, 0] - a[:, 0])[None] * (p[:, 1, None] - a[None, :, 1]) \
+        - (b[:, 1] - a[:, 1])[None] * (p[:, 0, None] - a[None, :, 0])  # (P, H)
+    return (side >= 0).all(axis=1) | (side <= 0).all(axis=1)
 
 
 def detect_skirt(vertices: np.ndarray, faces: np.ndarray, n_points: int = 40_000, seed: int = 0
@@ -94,7 +107,7 @@ def detect_skirt(vertices: np.ndarray, faces: np.ndarray, n_points: int = 40_000
     z_min, height = float(v[:, 2].min()), float(np.ptp(v[:, 2]))
     if height < 1.0:  # a partial or a child's scan: not judged
         return None
-    mid = v[f].mean(axis=1)[:, 2]
+    mid = v[:, 2][f].mean(axis=1)
     band = f[(mid > z_min + 0.2 * height) & (mid < z_min + 0.7 * height)]
     if len(band) < 100:
         return None

@@ -371,6 +371,36 @@ def _first_crossing(f: np.ndarray, step: float) -> np.ndarray:
     return np.where(has, t, np.where(near, jm * step, np.inf)).astype(_F32)
 
 
+def _acceptable(t: np.ndarray, ng: np.ndarray, normals: np.ndarray, query_range: float,
+                normal_agreement: Optional[float], oriented: bool) -> np.ndarray:
+    """(..., N) bool: hits (t (..., N), unit hit normals (..., N, 3)) within range whose
+    normal agrees with the query normals (N, 3) (cos >= ``normal_agreement``; |cos| when
+    not ``oriented``)."""
+    ok = np.isfinite(t) & (t <= query_range)
+    if normal_agreement is not None:
+        cos = np.einsum("...nk,nk->...n", ng, normals.astype(_F32, copy=False))
+        if not oriented:
+            cos = np.abs(cos)
+        ok &= cos >= normal_agreement
+    return ok
+
+
+def _mesh_pair(target: "MeshTarget", points: np.ndarray, normals: np.ndarray, query_range: float,
+               normal_agreement: Optional[float]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``MeshTarget.cast_pair`` as ``nearest_along_normals`` uses it: the +n rays first, then
+    each -n ray only as far as its +n ray's acceptable hit (the -n hit matters only when it
+    is nearer: ties go to +n). The same nearest hits as casting both to ``query_range``
+    (Embree's nearest hit within a shorter range is the same hit when it lies inside it);
+    the -n row only lacks hits that lose anyway. Short rays traverse less of the BVH."""
+    o = np.asarray(points, dtype=_F32)
+    nf = np.asarray(normals, dtype=_F32)
+    tp, fp, gp = target.cast(o, nf, max_dist=query_range)
+    okp = _acceptable(tp, gp, normals, query_range, normal_agreement, target.oriented)
+    limit = np.where(okp, tp, np.float32(query_range)).astype(_F32)
+    tn, fn, gn = target.cast(o, -nf, max_dist=limit)
+    return np.stack([tp, tn]), np.stack([fp, fn]), np.stack([gp, gn])
+
+
 @dataclass
 class NormalHits:
     """Nearest acceptable hits along +/- the query normals.
@@ -399,13 +429,12 @@ def nearest_along_normals(target: Target, points: np.ndarray, normals: np.ndarra
     idx = None if cast_mask is None else np.flatnonzero(cast_mask)
     if idx is not None:
         points, normals = points[idx], normals[idx]
-    t, face, ng = target.cast_pair(points, normals, query_range)
-    ok = np.isfinite(t) & (t <= query_range)
-    if normal_agreement is not None:
-        cos = np.einsum("snk,nk->sn", ng, normals.astype(_F32, copy=False))
-        if not getattr(target, "oriented", True):
-            cos = np.abs(cos)
-        ok &= cos >= normal_agreement
+    oriented = getattr(target, "oriented", True)
+    if isinstance(target, MeshTarget):
+        t, face, ng = _mesh_pair(target, points, normals, query_range, normal_agreement)
+    else:
+        t, face, ng = target.cast_pair(points, normals, query_range)
+    ok = _acceptable(t, ng, normals, query_range, normal_agreement, oriented)
     t = np.where(ok, t, np.inf)
     use_neg = t[1] < t[0]
     d = np.where(use_neg, -t[1], t[0])

@@ -27,7 +27,7 @@ from scipy import ndimage
 from scipy.sparse.csgraph import connected_components
 
 from .mesh_ops import uniform_laplacian, unique_edges
-from .uvmap import UVRaster, pad_islands
+from .uvmap import UVRaster
 
 NEUTRAL = np.array([0.80, 0.62, 0.52], np.float32)  # = texture.NEUTRAL_SKIN (no import cycle)
 
@@ -132,10 +132,11 @@ def seam_aware_fill(texture: np.ndarray, known: np.ndarray, faces: np.ndarray, c
         w = np.where(same, np.exp(-dist.reshape(-1)[t] / fade), 0.0)
         base = base + w[:, None] * residual[src]
     out[t[unknown]] = base[unknown]
-    out = np.clip(out, 0.0, 1.0).reshape(tex.shape)
-    if pad:
-        out, _ = pad_islands(out, raster.mask, None)
-    return out.astype(np.float32)
+    out = np.clip(out, 0.0, 1.0)
+    if pad:  # = pad_islands(out, raster.mask, None), its distance transform done once per raster
+        outside, src = raster.outside_source()
+        out[outside] = out[src]
+    return out.reshape(tex.shape).astype(np.float32, copy=False)
 
 
 # ----------------------------------------------------------------------------

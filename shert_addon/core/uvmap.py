@@ -175,13 +175,37 @@ class UVRaster:
         self.texel_faces = face_id.reshape(-1)[self.texels].astype(np.int64)
         self.texel_bary = barycentrics.reshape(-1, 3)[self.texels]
         self._islands: tuple | None = None
+        self._outside: tuple | None = None
+        self.cache_path = None  # its .npz under cache_dir() when cached on disk (from_uvs)
 
     def islands(self, faces: np.ndarray, corner_uvs: np.ndarray) -> np.ndarray:
-        """(M,) :func:`uv_islands` labels, memoised for the last (faces, corner_uvs)."""
+        """(M,) :func:`uv_islands` labels, memoised for the last (faces, corner_uvs) here,
+        and by content in memory and (large layouts) on disk: ``cached_uv_islands``."""
         key = tuple(_digest(a) for a in (faces, corner_uvs))
         if self._islands is None or self._islands[0] != key:
-            self._islands = (key, uv_islands(faces, corner_uvs))
+            self._islands = (key, cached_uv_islands(faces, corner_uvs, key))
         return self._islands[1]
+
+    def outside_source(self) -> tuple[np.ndarray, np.ndarray]:
+        """(texels outside every island (U,) int64 flat, the nearest covered texel of each
+        (U,) int64 flat): what :func:`pad_islands` with ``n_pixels=None`` copies from, a
+        function of ``mask`` alone (one distance transform of the atlas), computed once
+        per raster."""
+        if self._outside is None:
+            path = None if self.cache_path is None else self.cache_path.with_name(self.cache_path.stem + "_outside.npz")
+            z = load_arrays(path) if path is not None else None
+            out = np.flatnonzero(~self.mask)
+            if z is not None and z.get("source", np.zeros(0)).shape == out.shape:
+                self._outside = (out, z["source"].astype(np.int64))
+            elif not self.mask.any() or self.mask.all():
+                self._outside = (np.zeros(0, np.int64), np.zeros(0, np.int64))
+            else:
+                _, (rows, cols) = ndimage.distance_transform_edt(~self.mask, return_indices=True)
+                self._outside = (out, rows.reshape(-1)[out].astype(np.int64) * self.resolution
+                                 + cols.reshape(-1)[out])
+                if path is not None:
+                    save_arrays(path, source=self._outside[1].astype(np.int32))
+        return self._outside
 
     @classmethod
     def from_uvs(cls, corner_uvs: np.ndarray, resolution: int, use_cache: bool = True) -> "UVRaster":
@@ -201,6 +225,7 @@ class UVRaster:
             raster = cls(*rasterize_face_ids(uvs, resolution))
             if on_disk:
                 save_arrays(path, face_id=raster.face_id, barycentrics=raster.barycentrics)
+        raster.cache_path = path if on_disk else None
         if use_cache:
             _RASTER_CACHE[key] = raster
             while len(_RASTER_CACHE) > _CACHE_SIZE:
@@ -209,8 +234,37 @@ class UVRaster:
 
 
 def clear_raster_cache() -> None:
-    """Drop every memoised :class:`UVRaster`."""
+    """Drop every memoised :class:`UVRaster` and UV island labelling."""
     _RASTER_CACHE.clear()
+    _ISLAND_CACHE.clear()
+
+
+_ISLAND_CACHE: "OrderedDict[tuple, np.ndarray]" = OrderedDict()
+
+
+def cached_uv_islands(faces: np.ndarray, corner_uvs: np.ndarray, key: tuple | None = None,
+                      use_cache: bool = True) -> np.ndarray:
+    """:func:`uv_islands` memoised on the content of (faces, corner_uvs) (``key``: their
+    ``_digest`` pair when the caller has it) in memory and, for layouts of at least
+    ``_DISK_CACHE_MIN_FACES`` faces, on disk under ``cache.cache_dir()`` (the anny
+    sub-template: 0.5-1.2 s to label, a few ms to load)."""
+    key = key or tuple(_digest(a) for a in (faces, corner_uvs))
+    if use_cache and key in _ISLAND_CACHE:
+        _ISLAND_CACHE.move_to_end(key)
+        return _ISLAND_CACHE[key]
+    on_disk = use_cache and len(faces) >= _DISK_CACHE_MIN_FACES
+    path = cache_dir() / f"uvislands_{key[0][2]}_{key[1][2]}.npz"
+    z = load_arrays(path) if on_disk else None
+    labels = z["labels"] if z is not None and z.get("labels", np.zeros(0)).shape == (len(faces),) else None
+    if labels is None:
+        labels = uv_islands(faces, corner_uvs)
+        if on_disk:
+            save_arrays(path, labels=labels)
+    if use_cache:
+        _ISLAND_CACHE[key] = labels
+        while len(_ISLAND_CACHE) > _CACHE_SIZE:
+            _ISLAND_CACHE.popitem(last=False)
+    return labels
 
 
 # ----------------------------------------------------------------------------
@@ -282,9 +336,18 @@ def pad_islands(image: np.ndarray, mask: np.ndarray, n_pixels: float | None = 2
 def dilate_pixel_mask(mask: np.ndarray, n_pixels: float) -> np.ndarray:
     """(H, W) bool mask grown by a Euclidean disc of radius ``n_pixels`` texels."""
     mask = np.asarray(mask, dtype=bool)
-    if not mask.any():
-        return mask.copy()
+    if not mask.any() or n_pixels < 0:
+        return mask.copy() if n_pixels >= 0 else np.zeros_like(mask)
+    if n_pixels < _DISC_DILATION_MAX:
+        # the same set: a texel is within n of a masked one iff one lies at an offset of the
+        # disc {(i, j): i^2 + j^2 <= n^2}; dilating by it is ~10x cheaper than the transform
+        r = int(np.floor(n_pixels))
+        i, j = np.mgrid[-r:r + 1, -r:r + 1]
+        return ndimage.binary_dilation(mask, structure=i * i + j * j <= n_pixels * n_pixels)
     return ndimage.distance_transform_edt(~mask) <= n_pixels
+
+
+_DISC_DILATION_MAX = 4.0  # radii (texels) below which dilate_pixel_mask dilates by a disc
 
 
 # ----------------------------------------------------------------------------

@@ -19,8 +19,21 @@ from .priors import PosePrior
 
 
 def refit_to_pairs(tbody, params: BodyParams, vertex_index: np.ndarray, points: np.ndarray,
-                   normals: np.ndarray, *, iters: int = 60, sigma_cm: float = 3.0,
-                   stay_weight: float = 2.0) -> tuple[BodyParams, dict]:
+                   normals: np.ndarray, **options) -> tuple[BodyParams, dict]:
+    """:func:`_refit_to_pairs` with torch single-threaded, as ``fit_body`` runs (small
+    tensors: on 2 cores, 2 OpenMP threads made these 60 steps 10-20x slower, 0.5 -> 5-14 s);
+    the caller's thread count is restored afterwards."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        return _refit_to_pairs(tbody, params, vertex_index, points, normals, **options)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _refit_to_pairs(tbody, params: BodyParams, vertex_index: np.ndarray, points: np.ndarray,
+                    normals: np.ndarray, *, iters: int = 60, sigma_cm: float = 3.0,
+                    stay_weight: float = 2.0) -> tuple[BodyParams, dict]:
     """Minimise robust point-to-plane distances between body vertices ``vertex_index`` (P,)
     and ``points`` (P, 3) (metres; ``normals`` (P, 3) unit, the planes' normals) over the
     body bones of the fit's last stage, the root, the translation and the shape.
