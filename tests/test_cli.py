@@ -154,8 +154,14 @@ def test_register_fits_automatically_without_parameters(raw_scan):
     assert r["fit"]["score"] < 2.0 and r["scan_frame"]["units"] == "mm"
     assert r["metrics"]["chamfer_cm_outside_holes"] < 0.5
     assert (d / "auto_params.json").exists()  # the fitted parameters are saved beside the result
-    # after an automatic fit, the fit <-> SNS rounds ran, and the saved parameters are the refined ones
-    assert 1 <= len(r["refit"]) <= 2 and all("hole_fraction" in x for x in r["refit"])
+    # after an automatic fit, the fit <-> SNS rounds ran (the saved parameters are the refined ones),
+    # or were skipped because the first SNS already covered >= 90 % of the body, and the report says so
+    rounds = r["refit"]
+    if "skipped" in rounds[0]:
+        assert len(rounds) == 1 and rounds[0]["coverage"] >= 0.9
+        assert abs(rounds[0]["coverage"] - (1.0 - r["metrics"]["hole_fraction"])) < 1e-3
+    else:
+        assert 1 <= len(rounds) <= 2 and all("hole_fraction" in x for x in rounds)
 
 
 def test_refit_option_is_checked(scan_files, tmp_path):

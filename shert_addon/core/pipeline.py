@@ -39,6 +39,9 @@ class RegistrationSettings:
     max_hole_fraction: float = 0.6
     garment: str = "template"  # a detected skirt: "template" legs under it, or "follow" it (core/garments.py)
     refit_rounds: int = 0  # fit <-> SNS alternation rounds (services.registration.alternate; needs torch)
+    # the rounds are skipped when the first SNS already covers at least this share of the body's
+    # surface (the fit matches the scan; docs/benchmarks.md "Issue 15, third pass"); None: always run
+    refit_skip_coverage: float | None = 0.9
 
 
 @dataclass

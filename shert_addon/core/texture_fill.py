@@ -70,11 +70,13 @@ def harmonic_vertex_fill(faces: np.ndarray, n_vertices: int, colors: np.ndarray,
     if not free.any():
         return out
     lap = uniform_laplacian(np.asarray(faces), n_vertices) if laplacian is None else laplacian.tocsr()
-    a = lap[free][:, free].tocsc()
-    rhs = -(lap[free][:, ~free] @ colors[~free])
+    rows = lap[free]  # sliced once
+    a = rows[:, free].tocsc()
+    to_seen = rows[:, ~free]
+    rhs = -(to_seen @ colors[~free])
     n_comp, labels = connected_components(a, directed=False)
     touches = np.zeros(n_comp, bool)
-    boundary = np.asarray(abs(lap[free][:, ~free]).sum(axis=1)).ravel() > 0
+    boundary = np.asarray(abs(to_seen).sum(axis=1)).ravel() > 0
     touches[labels[boundary]] = True
     # isolated vertices (in no face) and components without a seen vertex: pinned to ``fill``
     diag = a.diagonal()

@@ -80,7 +80,7 @@ def register_scan(scan: ScanData, subtemplate: SubTemplate, params: BodyParams,
     result = sample(params)
     if result.garment and progress:
         progress(0.15, "a skirt or dress: the legs under it come from the body model")
-    result = alternate(result, sample, settings.refit_rounds, progress)
+    result = alternate(result, sample, settings.refit_rounds, progress, settings.refit_skip_coverage)
     result.completer = completer_name(completer)
     result.timings["bvh_build_s"] = bvh_s
     texture, source = None, scan.colour_source()
@@ -106,16 +106,26 @@ def legs_under(band, subtemplate: SubTemplate, params: BodyParams) -> np.ndarray
     return hidden if hidden.any() else None
 
 
-def alternate(first: RegistrationResult, sample, rounds: int, progress: Progress | None = None
-              ) -> RegistrationResult:
+def alternate(first: RegistrationResult, sample, rounds: int, progress: Progress | None = None,
+              skip_coverage: float | None = None) -> RegistrationResult:
     """Fit <-> SNS alternation: refit the body to the SNS pairs of the latest result
     (``fitting.refit``), ``sample`` again (params -> RegistrationResult), keep the new result
     unless the covered surface shrinks (by > 0.5 % of the body surface); stop when it grows by
-    less than 0.3 %, or after ``rounds``. Needs torch (skipped, and said, without it). The
-    returned result's ``refit`` lists the rounds (pairs, mean pair distance before the
-    refit in cm, hole fraction after, kept) and its timings hold every round's."""
+    less than 0.3 %, or after ``rounds``. Needs torch (skipped, and said, without it). Skipped
+    too when the first SNS covers at least ``skip_coverage`` of the body surface (None: never
+    skipped): the fit already matches the scan there. The returned result's ``refit`` lists
+    the rounds (pairs, mean pair distance before the refit in cm, hole fraction after, kept),
+    or why they were skipped, and its timings hold every round's."""
     history: list[dict] = []
     if rounds <= 0:
+        return first
+    covered = 1.0 - float(first.hole_fraction)
+    if skip_coverage is not None and covered >= skip_coverage:
+        why = (f"the first SNS covers {100 * covered:.1f}% of the body surface (>= {100 * skip_coverage:.0f}%): "
+               "the fit already matches the scan")
+        if progress:
+            progress(0.5, f"fit <-> SNS rounds skipped: {why}")
+        first.refit = [{"skipped": why, "coverage": round(covered, 4)}]
         return first
     try:
         from ..core.fitting import torch_body
