@@ -45,11 +45,18 @@ def triangle_barycentrics(points: np.ndarray, tri: np.ndarray) -> np.ndarray:
     """(K, 3) float64 barycentrics of points (K, 3) projected into triangles (K, 3, 3),
     clipped to the triangle (>= 0, sum 1); degenerate triangles give (1/3, 1/3, 1/3)."""
     p, t = np.asarray(points, np.float64), np.asarray(tri, np.float64)
-    # per coordinate column (no (K, 3) temporaries; same operations in the same order)
-    t0 = [t[:, 0, c] for c in range(3)]
-    e1 = [t[:, 1, c] - t0[c] for c in range(3)]
-    e2 = [t[:, 2, c] - t0[c] for c in range(3)]
-    q = [p[:, c] - t0[c] for c in range(3)]
+    return _barycentrics_of_columns([p[:, c] for c in range(3)], [[t[:, i, c] for c in range(3)] for i in range(3)])
+
+
+def _barycentrics_of_columns(p: list, t: list) -> np.ndarray:
+    """:func:`triangle_barycentrics` from coordinate columns: p[c] (K,) float64 and
+    t[i][c] (K,) float64, corner i, coordinate c (no (K, 3, 3) gather, no strided reads;
+    the same operations in the same order, so the same bits)."""
+    t0 = t[0]
+    # per coordinate column (no (K, 3) temporaries)
+    e1 = [t[1][c] - t0[c] for c in range(3)]
+    e2 = [t[2][c] - t0[c] for c in range(3)]
+    q = [p[c] - t0[c] for c in range(3)]
 
     def dot(a, b):
         return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
@@ -60,12 +67,22 @@ def triangle_barycentrics(points: np.ndarray, tri: np.ndarray) -> np.ndarray:
     ok = det > 1e-30 * np.maximum(d11 * d22, 1e-300)
     det = np.where(ok, det, 1.0)
     b1, b2 = (d22 * q1 - d12 * q2) / det, (d11 * q2 - d12 * q1) / det
-    bary = np.empty((len(p), 3))
+    bary = np.empty((len(p[0]), 3))
     bary[:, 0], bary[:, 1], bary[:, 2] = 1.0 - b1 - b2, b1, b2
     np.maximum(bary, 0.0, out=bary)
     bary /= np.maximum(bary[:, 0] + bary[:, 1] + bary[:, 2], 1e-300)[:, None]
     bary[~ok] = 1.0 / 3.0
     return bary
+
+
+def _scan_barycentrics(target: MeshTarget, face: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """(K, 3) float64 :func:`triangle_barycentrics` of points (K, 3) in scan faces (K,) of
+    ``target``, gathering float64 coordinate columns instead of (K, 3, 3) triangles."""
+    vt = np.ascontiguousarray(np.asarray(target.vertices, np.float64).T)
+    corners = np.ascontiguousarray(target.faces[face].T)  # (3, K)
+    tri = [[vt[c][corners[i]] for c in range(3)] for i in range(3)]
+    p = np.asarray(points, np.float64)
+    return _barycentrics_of_columns([p[:, c] for c in range(3)], tri)
 
 
 def texel_surface(raster: UVRaster, vertices: np.ndarray, faces: np.ndarray
@@ -140,8 +157,7 @@ def locate_on_scan(points: np.ndarray, normals: np.ndarray, target: MeshTarget, 
         dist[miss[ok]], face[miss[ok]], hit_point[miss[ok]] = d[ok], f[ok], q[ok]
     bary = np.zeros((k, 3))
     found = face >= 0
-    tri = target.vertices.astype(np.float64)[target.faces[face[found]]]
-    bary[found] = triangle_barycentrics(hit_point[found], tri)
+    bary[found] = _scan_barycentrics(target, face[found], hit_point[found])
     return face, bary, dist
 
 
