@@ -16,6 +16,8 @@ and the skinning transform of a bone is ``W_c @ inv(rest_c)``.
 """
 from __future__ import annotations
 
+import weakref
+
 import numpy as np
 import scipy.sparse as sp
 
@@ -110,9 +112,31 @@ def forward_kinematics(rest: np.ndarray, parents: np.ndarray, rotations: np.ndar
     return world, world @ rigid_inverse(rest)
 
 
+_SKIN_MATRICES: dict[tuple, tuple] = {}
+
+
 def skin_matrix(skin_indices: np.ndarray, skin_weights: np.ndarray, n_bones: int) -> sp.csr_matrix:
     """(N, J) sparse weight matrix from sparse per-vertex weights (N, K), rows renormalised
-    in float64 so they sum to 1 exactly (float32 weights are off by ~1e-7)."""
+    in float64 so they sum to 1 exactly (float32 weights are off by ~1e-7).
+
+    Memoised while the two weight arrays live (a sub-template's: posing, the star pose and
+    unposing of every registration share one; 0.06-0.8 s each to build for N = 194k, K = 9).
+    The arrays are taken as read-only."""
+    key = (id(skin_indices), id(skin_weights), int(n_bones))
+    hit = _SKIN_MATRICES.get(key)
+    if hit is not None and hit[0]() is skin_indices and hit[1]() is skin_weights:
+        return hit[2]
+    w = _skin_matrix(np.asarray(skin_indices), np.asarray(skin_weights), n_bones)
+    for k in [k for k, (a, b, _) in _SKIN_MATRICES.items() if a() is None or b() is None]:
+        del _SKIN_MATRICES[k]
+    try:
+        _SKIN_MATRICES[key] = (weakref.ref(skin_indices), weakref.ref(skin_weights), w)
+    except TypeError:  # not weak-referenceable (e.g. a list): not memoised
+        pass
+    return w
+
+
+def _skin_matrix(skin_indices: np.ndarray, skin_weights: np.ndarray, n_bones: int) -> sp.csr_matrix:
     n, k = skin_indices.shape
     w = skin_weights.astype(np.float64)
     w /= np.maximum(w.sum(axis=1, keepdims=True), 1e-300)

@@ -1,0 +1,212 @@
+"""Speed work of issue 15 (third pass): every faster path gives what the path it replaced gave.
+
+Cheaper convex fills, disc dilations, cached UV islands and atlas padding, -n rays cut at
+the +n hit, memoised bilaplacians, column-wise barycentrics, the refit's thread count, and
+the policy that skips the fit <-> SNS rounds on a scan the first SNS already covers."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy import ndimage
+from scipy.spatial import ConvexHull, Delaunay
+
+
+def test_convex_polygon_fill_matches_delaunay_find_simplex():
+    from shert_addon.core.garments import _in_convex_polygon
+
+    rng = np.random.default_rng(0)
+    checked = 0
+    for _ in range(60):
+        cells = np.unique(rng.integers(0, rng.integers(3, 40), size=(rng.integers(4, 80), 2)), axis=0)
+        if len(cells) < 4 or np.linalg.matrix_rank(cells - cells.mean(0)) < 2:
+            continue
+        lo, hi = cells.min(0), cells.max(0) + 1
+        box = np.stack(np.meshgrid(np.arange(lo[0], hi[0]), np.arange(lo[1], hi[1]), indexing="ij"), -1).reshape(-1, 2)
+        hull = cells[ConvexHull(cells).vertices]
+        expected = Delaunay(hull).find_simplex(box) >= 0  # what the slices used before
+        np.testing.assert_array_equal(_in_convex_polygon(box, hull), expected)
+        np.testing.assert_array_equal(_in_convex_polygon(box, hull[::-1]), expected)
+        checked += 1
+    assert checked > 40
+
+
+@pytest.mark.parametrize("radius", [0.0, 0.5, 1.0, 1.2, 1.5, np.sqrt(2.0), 2.0, 2.5, 3.0, 3.99, 5.0])
+def test_disc_dilation_is_the_distance_threshold(radius):
+    from shert_addon.core.uvmap import dilate_pixel_mask
+
+    rng = np.random.default_rng(int(radius * 100))
+    mask = rng.random((97, 131)) < 0.01
+    mask[0, 5] = mask[96, 130] = True  # borders
+    expected = ndimage.distance_transform_edt(~mask) <= radius
+    np.testing.assert_array_equal(dilate_pixel_mask(mask, radius), expected)
+    assert not dilate_pixel_mask(mask, -1.0).any()
+
+
+def test_islands_and_atlas_padding_are_cached_and_match(anny_subtemplate, tmp_path, monkeypatch):
+    from shert_addon.core import uvmap
+
+    st = anny_subtemplate
+    monkeypatch.setenv("SHERT_CACHE_DIR", str(tmp_path))
+    uvmap.clear_raster_cache()
+    direct = uvmap.uv_islands(st.faces, st.corner_uvs)
+    raster = uvmap.UVRaster.from_uvs(st.corner_uvs, 128)
+    np.testing.assert_array_equal(raster.islands(st.faces, st.corner_uvs), direct)
+    assert len(list(tmp_path.glob("uvislands_*.npz"))) == 1
+    image = np.random.default_rng(1).random((128, 128, 3)).astype(np.float32)
+    expected, _ = uvmap.pad_islands(image, raster.mask, None)
+    outside, src = raster.outside_source()
+    padded = image.reshape(-1, 3).copy()
+    padded[outside] = padded[src]
+    np.testing.assert_array_equal(padded.reshape(image.shape), expected)
+    uvmap.clear_raster_cache()  # from disk now
+    again = uvmap.UVRaster.from_uvs(st.corner_uvs, 128)
+    np.testing.assert_array_equal(again.islands(st.faces, st.corner_uvs), direct)
+    np.testing.assert_array_equal(again.outside_source()[1], src)
+    for f in tmp_path.glob("uvislands_*.npz"):
+        f.write_bytes(b"broken")  # a corrupt entry is rebuilt
+    uvmap.clear_raster_cache()
+    np.testing.assert_array_equal(uvmap.cached_uv_islands(st.faces, st.corner_uvs), direct)
+    uvmap.clear_raster_cache()
+
+
+def _two_spheres():
+    u, v = np.meshgrid(np.linspace(0, np.pi, 40)[1:-1], np.linspace(0, 2 * np.pi, 80, endpoint=False), indexing="ij")
+    ring = np.stack([np.sin(u) * np.cos(v), np.sin(u) * np.sin(v), np.cos(u)], -1).reshape(-1, 3)
+    verts = np.concatenate([ring, [[0, 0, 1], [0, 0, -1]]])
+    rows, cols = u.shape
+    idx = np.arange(rows * cols).reshape(rows, cols)
+    a, b = idx[:-1], np.roll(idx, -1, axis=1)[:-1]
+    c, d = idx[1:], np.roll(idx, -1, axis=1)[1:]
+    faces = np.concatenate([np.stack([a, c, b], -1).reshape(-1, 3), np.stack([b, c, d], -1).reshape(-1, 3)])
+    top, bottom = len(ring), len(ring) + 1
+    faces = np.concatenate([faces, np.stack([np.full(cols, top), idx[0], np.roll(idx[0], -1)], 1),
+                            np.stack([np.full(cols, bottom), np.roll(idx[-1], -1), idx[-1]], 1)])
+    n = len(verts)
+    return np.concatenate([verts, 1.02 * verts]), np.concatenate([faces, faces + n])
+
+
+@pytest.mark.parametrize("agreement,oriented", [(None, True), (0.0, True), (0.3, True), (0.3, False)])
+def test_two_phase_normal_rays_give_the_full_pair_answer(agreement, oriented):
+    from shert_addon.core.targets import MeshTarget, nearest_along_normals
+
+    v, f = _two_spheres()
+    target = MeshTarget(v, f, oriented=oriented)
+    rng = np.random.default_rng(2)
+    d = rng.normal(size=(120_000, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    points = (d * rng.uniform(0.92, 1.1, (len(d), 1))).astype(np.float32)
+    normals = d + 0.3 * rng.normal(size=d.shape)
+    normals = (normals / np.linalg.norm(normals, axis=1, keepdims=True)).astype(np.float32)
+    r = 0.04
+    t, face, ng = target.cast_pair(points, normals, r)  # both rays to the full range: the reference
+    ok = np.isfinite(t) & (t <= r)
+    if agreement is not None:
+        cos = np.einsum("snk,nk->sn", ng, normals)
+        ok &= (cos if oriented else np.abs(cos)) >= agreement
+    t = np.where(ok, t, np.inf)
+    neg = t[1] < t[0]
+    dist = np.where(neg, -t[1], t[0])
+    valid = np.isfinite(dist)
+    hits = nearest_along_normals(target, points, normals, r, agreement)
+    np.testing.assert_array_equal(hits.valid, valid)
+    np.testing.assert_array_equal(hits.distance, np.where(valid, dist, 0.0).astype(np.float32))
+    np.testing.assert_array_equal(hits.face, np.where(valid, np.where(neg, face[1], face[0]), -1))
+    assert 0.2 < valid.mean() < 0.99 and neg[valid].mean() > 0.1  # both sides and misses occur
+
+
+def test_scan_barycentrics_are_triangle_barycentrics_bit_for_bit():
+    from shert_addon.core.targets import MeshTarget
+    from shert_addon.core.texture import _scan_barycentrics, triangle_barycentrics
+
+    v, f = _two_spheres()
+    target = MeshTarget(v, f)
+    rng = np.random.default_rng(3)
+    face = rng.integers(0, len(f), 5000)
+    w = rng.dirichlet(np.ones(3), 5000) + rng.normal(scale=0.1, size=(5000, 3))
+    points = np.einsum("kc,kcd->kd", w, target.vertices.astype(np.float64)[target.faces[face]]).astype(np.float32)
+    face[:3] = face[0]  # repeated faces are fine
+    expected = triangle_barycentrics(points, target.vertices.astype(np.float64)[target.faces[face]])
+    np.testing.assert_array_equal(_scan_barycentrics(target, face, points), expected)
+
+
+def test_bilaplacian_is_memoised_and_the_symmetric_solve_matches_spsolve():
+    import scipy.sparse as sp
+    import scipy.sparse.linalg as spla
+
+    from shert_addon.core.completion import bilaplacian, smooth_fill
+    from shert_addon.core.mesh_ops import uniform_laplacian
+
+    v, f = _two_spheres()
+    lap = uniform_laplacian(f, len(v))
+    l2 = bilaplacian(lap)
+    assert bilaplacian(lap) is l2
+    assert abs(l2 - (lap @ lap)).max() == 0
+    rng = np.random.default_rng(4)
+    fixed = rng.random(len(v)) < 0.6
+    fixed[len(v) // 2:] = False  # the outer sphere has no fixed vertex: pinned to 0
+    values = rng.normal(size=len(v))
+    x = smooth_fill(lap, values, fixed, order=2)
+    free = ~fixed
+    op = (lap @ lap).tocsr()
+    a = op[free][:, free].tocsc()
+    rhs = -(op[free][:, fixed] @ values[fixed])
+    outer = np.flatnonzero(free) >= len(v) // 2
+    a = a + sp.diags(outer.astype(float)).tocsc()
+    rhs[outer] = 0.0
+    np.testing.assert_allclose(x[free], spla.spsolve(a, rhs), atol=1e-10)
+    np.testing.assert_array_equal(x[fixed], values[fixed])
+    assert np.all(x[len(v) // 2:] == 0.0)
+
+
+def test_refit_runs_torch_single_threaded_and_restores_the_count(anny_body):
+    import torch
+
+    from shert_addon.core.fitting import torch_body
+    from shert_addon.core.fitting.refit import refit_to_pairs
+    from shert_addon.devkit.subjects import random_params
+
+    tbody = torch_body(anny_body)
+    seen = []
+    pose = tbody.pose
+
+    def spy(*a, **k):
+        seen.append(torch.get_num_threads())
+        return pose(*a, **k)
+
+    params = random_params(anny_body, 3)
+    posed = anny_body.pose(params.shape, params.pose).vertices
+    idx = np.arange(0, anny_body.n_vertices, 7)
+    before = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        tbody.pose = spy
+        refit_to_pairs(tbody, params, idx, posed[idx], np.tile([0.0, 0.0, 1.0], (len(idx), 1)), iters=2)
+        assert seen and set(seen) == {1}
+        assert torch.get_num_threads() == 2
+    finally:
+        del tbody.pose
+        torch.set_num_threads(before)
+
+
+def test_rounds_are_skipped_on_a_scan_the_first_sns_covers(anny_body, anny_subtemplate):
+    from shert_addon.core.pipeline import RegistrationSettings
+    from shert_addon.core.scan import ScanData
+    from shert_addon.devkit.subjects import make_subject
+    from shert_addon.services.registration import alternate, build_report, register_scan
+
+    subject = make_subject(anny_body, seed=5, scan_triangles=60_000)
+    scan = ScanData(subject.scan.vertices, subject.scan.faces)
+    notes = []
+    r = register_scan(scan, anny_subtemplate, subject.params, RegistrationSettings(refit_rounds=2),
+                      texture_resolution=None, progress=lambda f, m: notes.append(m)).result
+    assert 1.0 - r.hole_fraction >= 0.9
+    assert len(r.refit) == 1 and "skipped" in r.refit[0] and "covers" in r.refit[0]["skipped"]
+    assert r.refit[0]["coverage"] == round(1.0 - r.hole_fraction, 4)
+    assert r.params is subject.params and not any(k.startswith("round") for k in r.timings)
+    assert any("rounds skipped" in m for m in notes)
+    report = build_report(r, len(scan.faces), (scan.vertices, scan.faces), "scan", n_points=2000)
+    assert report["refit"] == r.refit
+    # without the policy the same result goes through a round
+    calls = []
+    ran = alternate(r, lambda p: calls.append(p) or r, 1, None, skip_coverage=None)
+    assert len(calls) == 1 and ran.refit and ran.refit[0]["round"] == 1
