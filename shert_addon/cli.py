@@ -84,6 +84,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--refit", type=number(0, 5, integer=True),
                    help="fit <-> SNS rounds: refit the body to the SNS pairs and sample again (default 2 when "
                         "the body is fitted here, 0 with --body-params / --econ)")
+    r.add_argument("--refit-always", action="store_true",
+                   help="run the fit <-> SNS rounds even when the first SNS covers >= 90%% of the body "
+                        "(by default they are skipped there: the fit already matches the scan)")
     r.add_argument("--report", help="write a JSON report here ('-': only the JSON printed on stdout)")
     r.add_argument("--units", choices=("auto", "m", "cm", "mm"), default="auto")
     r.add_argument("--up", choices=("auto", "Y", "Z"), default="auto")
@@ -251,6 +254,8 @@ def _settings(args):
         if value is not None:
             setattr(s.sns, attr, value)
     s.garment = args.garment
+    if getattr(args, "refit_always", False):
+        s.refit_skip_coverage = None
     if args.no_replace:
         s.completion.replace = ()
     if args.dilate is not None:

@@ -73,6 +73,7 @@ class SHERT_PT_main(bpy.types.Panel):
         col.prop(settings, "dilate")
         col = box.column(align=True)
         col.prop(settings, "refit_rounds")
+        col.prop(settings, "refit_always")
         col.prop(settings, "garment")
         row = box.row(align=True)
         row.label(text="Template for:")

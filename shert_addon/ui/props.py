@@ -69,6 +69,9 @@ class SHERT_PG_settings(bpy.types.PropertyGroup):
                               "body's pose and shape to the sampled surface and sample again (needs PyTorch). The "
                               "body armature takes the refined pose and shape (Ctrl+Z undoes); 0 keeps it exactly "
                               "as posed", default=2, min=0, max=5)
+    refit_always: BoolProperty(name="Rounds on covered scans", description="Run the fit-SNS rounds even when the "
+                               "first sampling covers 90% of the body or more (by default they are skipped there: "
+                               "the fit already matches the scan)", default=False)
     texture_resolution: EnumProperty(name="Texture", items=[("512", "512", ""), ("1024", "1024", ""),
                                                             ("2048", "2048", "")], default="1024")
     pack_texture: BoolProperty(name="Pack texture", description="Pack the texture into the .blend (else save "
@@ -90,6 +93,8 @@ class SHERT_PG_settings(bpy.types.PropertyGroup):
         s.sns.query_range_rel = self.query_range
         s.sns.t_angle, s.sns.t_area, s.sns.t_edge, s.sns.t_connect = self.t_angle, self.t_area, self.t_edge, self.t_connect
         s.garment, s.refit_rounds = self.garment, int(self.refit_rounds)
+        if self.refit_always:
+            s.refit_skip_coverage = None
         s.completion.method = "learned" if self.learned_completion else self.completion
         s.completion.dilate_rings = self.dilate
         s.completion.replace = tuple(p for p, on in (("face", self.replace_face), ("hands", self.replace_hands),
