@@ -9,10 +9,22 @@ import numpy as np
 import scipy.sparse as sp
 
 
+def _face_normal_columns(vertices: np.ndarray, faces: np.ndarray) -> tuple:
+    """The components (x, y, z) of the unnormalised face normals, each (M,), in the
+    vertices' dtype: np.cross(v1 - v0, v2 - v0) operation for operation (the same bits),
+    from coordinate columns gathered contiguously (no (M, 3) strided temporaries: ~3x
+    cheaper)."""
+    vt = np.ascontiguousarray(np.asarray(vertices).T)
+    f = np.asarray(faces)
+    p = [[vt[k][np.ascontiguousarray(f[:, i])] for k in range(3)] for i in range(3)]  # corner i, coordinate k
+    a = [p[1][k] - p[0][k] for k in range(3)]
+    b = [p[2][k] - p[0][k] for k in range(3)]
+    return a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]
+
+
 def face_normals(vertices: np.ndarray, faces: np.ndarray, normalize: bool = True) -> np.ndarray:
     """(M, 3) face normals; unnormalised they are twice the face area long."""
-    v0, v1, v2 = (vertices[faces[:, i]] for i in range(3))
-    n = np.cross(v1 - v0, v2 - v0)
+    n = np.stack(_face_normal_columns(vertices, faces), axis=1)
     if normalize:
         n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-20)
     return n
@@ -25,12 +37,12 @@ def face_areas(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
 
 def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     """(N, 3) area-weighted unit vertex normals (zero for unreferenced vertices)."""
-    fn = face_normals(vertices, faces, normalize=False)
+    fn = _face_normal_columns(vertices, faces)
     n = len(vertices)
     idx = faces.ravel()
     out = np.empty((n, 3), dtype=np.float64)
     for c in range(3):
-        out[:, c] = np.bincount(idx, weights=np.repeat(fn[:, c], 3), minlength=n)
+        out[:, c] = np.bincount(idx, weights=np.repeat(fn[c], 3), minlength=n)
     length = np.linalg.norm(out, axis=1, keepdims=True)
     return (out / np.maximum(length, 1e-20)).astype(vertices.dtype, copy=False)
 

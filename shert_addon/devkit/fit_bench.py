@@ -160,6 +160,7 @@ def register_figures(body: BodyModel, scan_vertices: np.ndarray, scan_faces: np.
                     "distortion" + tag: distortion_fraction(r.template_posed, r.posed_vertices, st.faces,
                                                             st.face_edges)})
     out["refit_rounds"] = sum(bool(x.get("kept")) for x in r.refit)
+    out["refit"] = r.refit  # the rounds (pairs, pair distance, coverage, kept) or why they were skipped
     return out
 
 
