@@ -1,7 +1,7 @@
 """Speed work of issue 15 (third pass): every faster path gives what the path it replaced gave.
 
 Cheaper convex fills, disc dilations, cached UV islands and atlas padding, -n rays cut at
-the +n hit, memoised bilaplacians, column-wise barycentrics, the refit's thread count, and
+the +n hit, bilaplacian rows of the free vertices only, column-wise barycentrics, the refit's thread count, and
 the policy that skips the fit <-> SNS rounds on a scan the first SNS already covers."""
 from __future__ import annotations
 
@@ -129,25 +129,23 @@ def test_scan_barycentrics_are_triangle_barycentrics_bit_for_bit():
     np.testing.assert_array_equal(_scan_barycentrics(target, face, points), expected)
 
 
-def test_bilaplacian_is_memoised_and_the_symmetric_solve_matches_spsolve():
+def test_biharmonic_fill_from_free_rows_matches_the_full_bilaplacian_solve():
     import scipy.sparse as sp
     import scipy.sparse.linalg as spla
 
-    from shert_addon.core.completion import bilaplacian, smooth_fill
+    from shert_addon.core.completion import smooth_fill
     from shert_addon.core.mesh_ops import uniform_laplacian
 
     v, f = _two_spheres()
     lap = uniform_laplacian(f, len(v))
-    l2 = bilaplacian(lap)
-    assert bilaplacian(lap) is l2
-    assert abs(l2 - (lap @ lap)).max() == 0
     rng = np.random.default_rng(4)
     fixed = rng.random(len(v)) < 0.6
     fixed[len(v) // 2:] = False  # the outer sphere has no fixed vertex: pinned to 0
     values = rng.normal(size=len(v))
     x = smooth_fill(lap, values, fixed, order=2)
     free = ~fixed
-    op = (lap @ lap).tocsr()
+    op = (lap @ lap).tocsr()  # the whole bilaplacian, as before
+    np.testing.assert_array_equal((lap[free] @ lap).toarray(), op[free].toarray())
     a = op[free][:, free].tocsc()
     rhs = -(op[free][:, fixed] @ values[fixed])
     outer = np.flatnonzero(free) >= len(v) // 2

@@ -9,7 +9,6 @@ transition. A learned completer (a torch network in UV space) implements the sam
 """
 from __future__ import annotations
 
-import weakref
 from dataclasses import dataclass, field
 from typing import Protocol
 
@@ -90,12 +89,13 @@ def smooth_fill(laplacian: sp.csr_matrix, values: np.ndarray, fixed: np.ndarray,
     x = np.where(fixed, values, 0.0).astype(np.float64)
     if not free.any():
         return x
-    op = laplacian if order == 1 else bilaplacian(laplacian)
-    rows = op[free]
+    # the free rows of L^order only: L[free] @ L holds the same entries as those rows of L @ L
+    # (each row is summed alone) for a fraction of the product (23k of 194k rows here)
+    lap_rows = laplacian[free]
+    rows = lap_rows if order == 1 else (lap_rows @ laplacian).tocsr()
     a = rows[:, free].tocsc()
     rhs = -(rows[:, fixed] @ x[fixed])
     # components of free vertices with no fixed neighbour make ``a`` singular: pin them to 0
-    lap_rows = laplacian[free]
     n_comp, labels = connected_components(lap_rows[:, free], directed=False)
     touches = np.zeros(n_comp, dtype=bool)
     boundary = np.asarray(abs(lap_rows[:, fixed]).sum(axis=1)).ravel() > 0
@@ -110,26 +110,6 @@ def smooth_fill(laplacian: sp.csr_matrix, values: np.ndarray, fixed: np.ndarray,
         x[free] = spla.splu(a, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
                             options=dict(SymmetricMode=True)).solve(rhs)
     return x
-
-
-_BILAPLACIANS: dict[int, tuple] = {}
-
-
-def bilaplacian(laplacian: sp.csr_matrix) -> sp.csr_matrix:
-    """L @ L (CSR) of a Laplacian, memoised while that matrix object lives (a sub-template's
-    cached Laplacian: once per process instead of once per registration, ~0.1 s for N = 194k)."""
-    key = id(laplacian)
-    hit = _BILAPLACIANS.get(key)
-    if hit is not None and hit[0]() is laplacian:
-        return hit[1]
-    product = (laplacian @ laplacian).tocsr()
-    for k in [k for k, (ref, _) in _BILAPLACIANS.items() if ref() is None]:
-        del _BILAPLACIANS[k]
-    try:
-        _BILAPLACIANS[key] = (weakref.ref(laplacian), product)
-    except TypeError:  # not weak-referenceable: not memoised
-        pass
-    return product
 
 
 class ClassicalCompleter:

@@ -17,6 +17,7 @@ Conventions
 from __future__ import annotations
 
 import hashlib
+import weakref
 from collections import OrderedDict
 
 import numpy as np
@@ -181,10 +182,18 @@ class UVRaster:
     def islands(self, faces: np.ndarray, corner_uvs: np.ndarray) -> np.ndarray:
         """(M,) :func:`uv_islands` labels, memoised for the last (faces, corner_uvs) here,
         and by content in memory and (large layouts) on disk: ``cached_uv_islands``."""
+        if self._islands is not None and self._islands[2]() is faces and self._islands[3]() is corner_uvs:
+            return self._islands[1]  # the same array objects as last time (taken as read-only): no hashing
         key = tuple(_digest(a) for a in (faces, corner_uvs))
         if self._islands is None or self._islands[0] != key:
-            self._islands = (key, cached_uv_islands(faces, corner_uvs, key))
-        return self._islands[1]
+            labels = cached_uv_islands(faces, corner_uvs, key)
+        else:
+            labels = self._islands[1]
+        try:
+            self._islands = (key, labels, weakref.ref(faces), weakref.ref(corner_uvs))
+        except TypeError:
+            self._islands = (key, labels, lambda: None, lambda: None)
+        return labels
 
     def outside_source(self) -> tuple[np.ndarray, np.ndarray]:
         """(texels outside every island (U,) int64 flat, the nearest covered texel of each
@@ -211,8 +220,14 @@ class UVRaster:
     def from_uvs(cls, corner_uvs: np.ndarray, resolution: int, use_cache: bool = True) -> "UVRaster":
         """Rasterise ``corner_uvs`` (M, 3, 2) at ``resolution``; memoised on (UV bytes, R) in
         memory and, for large layouts, on disk under ``cache.cache_dir()``."""
+        same = _RASTER_BY_ARRAY.get((id(corner_uvs), int(resolution)))
+        if use_cache and same is not None and same[0]() is corner_uvs and same[1] in _RASTER_CACHE:
+            _RASTER_CACHE.move_to_end(same[1])  # the very array of a recent call: no conversion, no hash
+            return _RASTER_CACHE[same[1]]
         uvs = np.asarray(corner_uvs, dtype=np.float64)
         key = (_digest(uvs), int(resolution))
+        if use_cache:
+            _remember_array(corner_uvs, int(resolution), key)
         if use_cache and key in _RASTER_CACHE:
             _RASTER_CACHE.move_to_end(key)
             return _RASTER_CACHE[key]
@@ -233,9 +248,24 @@ class UVRaster:
         return raster
 
 
+_RASTER_BY_ARRAY: dict[tuple, tuple] = {}  # (id(corner_uvs), R) -> (weak reference, _RASTER_CACHE key)
+
+
+def _remember_array(array, resolution: int, key: tuple) -> None:
+    """Let a later ``from_uvs`` call with this same array object (a sub-template's UVs, taken
+    as read-only) skip the float64 copy and the hash (~0.1 s for the anny sub-template)."""
+    for k in [k for k, (ref, _) in _RASTER_BY_ARRAY.items() if ref() is None]:
+        del _RASTER_BY_ARRAY[k]
+    try:
+        _RASTER_BY_ARRAY[(id(array), resolution)] = (weakref.ref(array), key)
+    except TypeError:  # lists and other non-referenceable inputs: hashed every time
+        pass
+
+
 def clear_raster_cache() -> None:
     """Drop every memoised :class:`UVRaster` and UV island labelling."""
     _RASTER_CACHE.clear()
+    _RASTER_BY_ARRAY.clear()
     _ISLAND_CACHE.clear()
 
 
