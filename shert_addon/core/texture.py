@@ -45,7 +45,12 @@ def triangle_barycentrics(points: np.ndarray, tri: np.ndarray) -> np.ndarray:
     """(K, 3) float64 barycentrics of points (K, 3) projected into triangles (K, 3, 3),
     clipped to the triangle (>= 0, sum 1); degenerate triangles give (1/3, 1/3, 1/3)."""
     p, t = np.asarray(points, np.float64), np.asarray(tri, np.float64)
-    return _barycentrics_of_columns([p[:, c] for c in range(3)], [[t[:, i, c] for c in range(3)] for i in range(3)])
+    out = np.empty((len(p), 3))
+    for a in range(0, len(p), _CHUNK):  # chunks: see _scan_barycentrics
+        b = min(a + _CHUNK, len(p))
+        out[a:b] = _barycentrics_of_columns([p[a:b, c] for c in range(3)],
+                                            [[t[a:b, i, c] for c in range(3)] for i in range(3)])
+    return out
 
 
 def _barycentrics_of_columns(p: list, t: list) -> np.ndarray:
@@ -79,10 +84,19 @@ def _scan_barycentrics(target: MeshTarget, face: np.ndarray, points: np.ndarray)
     """(K, 3) float64 :func:`triangle_barycentrics` of points (K, 3) in scan faces (K,) of
     ``target``, gathering float64 coordinate columns instead of (K, 3, 3) triangles."""
     vt = np.ascontiguousarray(np.asarray(target.vertices, np.float64).T)
-    corners = np.ascontiguousarray(target.faces[face].T)  # (3, K)
-    tri = [[vt[c][corners[i]] for c in range(3)] for i in range(3)]
-    p = np.asarray(points, np.float64)
-    return _barycentrics_of_columns([p[:, c] for c in range(3)], tri)
+    out = np.empty((len(face), 3))
+    # in chunks: ~40 float64 temporaries of a chunk stay in the allocator's reused memory,
+    # where temporaries of all 600k texels at once cost a page fault per 4 kB (0.6-1 s here)
+    for a in range(0, len(face), _CHUNK):
+        b = min(a + _CHUNK, len(face))
+        corners = np.ascontiguousarray(target.faces[face[a:b]].T)  # (3, k)
+        tri = [[vt[c][corners[i]] for c in range(3)] for i in range(3)]
+        p = np.asarray(points[a:b], np.float64)
+        out[a:b] = _barycentrics_of_columns([p[:, c] for c in range(3)], tri)
+    return out
+
+
+_CHUNK = 1 << 15  # points per chunk of elementwise texel work
 
 
 def texel_surface(raster: UVRaster, vertices: np.ndarray, faces: np.ndarray
@@ -90,11 +104,17 @@ def texel_surface(raster: UVRaster, vertices: np.ndarray, faces: np.ndarray
     """3D point (T, 3) and unit smooth normal (T, 3) float32 of every covered texel of
     ``raster`` (order of ``raster.texels``), interpolated over the mesh (N, 3) / (M, 3)."""
     v = np.asarray(vertices, np.float32)
-    f = np.asarray(faces)[raster.texel_faces]
-    w = raster.texel_bary.astype(np.float32)
-    points = np.einsum("tk,tkd->td", w, v[f])
-    normals = np.einsum("tk,tkd->td", w, vertex_normals(v, np.asarray(faces)).astype(np.float32)[f])
-    normals /= np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-20)
+    vn = vertex_normals(v, np.asarray(faces)).astype(np.float32)
+    t = len(raster.texel_faces)
+    points, normals = np.empty((t, 3), np.float32), np.empty((t, 3), np.float32)
+    for a in range(0, t, _CHUNK):  # chunks: the (k, 3, 3) gathers stay in reused memory (see _scan_barycentrics)
+        b = min(a + _CHUNK, t)
+        f = np.asarray(faces)[raster.texel_faces[a:b]]
+        w = raster.texel_bary[a:b].astype(np.float32)
+        points[a:b] = np.einsum("tk,tkd->td", w, v[f])
+        n = np.einsum("tk,tkd->td", w, vn[f])
+        n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-20)
+        normals[a:b] = n
     return points, normals
 
 

@@ -224,20 +224,22 @@ class UVRaster:
         if use_cache and same is not None and same[0]() is corner_uvs and same[1] in _RASTER_CACHE:
             _RASTER_CACHE.move_to_end(same[1])  # the very array of a recent call: no conversion, no hash
             return _RASTER_CACHE[same[1]]
-        uvs = np.asarray(corner_uvs, dtype=np.float64)
-        key = (_digest(uvs), int(resolution))
+        given = np.asarray(corner_uvs)
+        # keyed on the float32 or float64 bytes as given (no float64 copy of float32 UVs to hash)
+        key = (_digest(given if given.dtype in (np.float32, np.float64) else given.astype(np.float64)),
+               int(resolution))
         if use_cache:
             _remember_array(corner_uvs, int(resolution), key)
         if use_cache and key in _RASTER_CACHE:
             _RASTER_CACHE.move_to_end(key)
             return _RASTER_CACHE[key]
         path = cache_dir() / f"uvraster_{key[0][2]}_{int(resolution)}.npz"
-        on_disk = use_cache and len(uvs) >= _DISK_CACHE_MIN_FACES
+        on_disk = use_cache and len(given) >= _DISK_CACHE_MIN_FACES
         z = load_arrays(path) if on_disk else None
         if z is not None:
             raster = cls(z["face_id"], z["barycentrics"])
         else:
-            raster = cls(*rasterize_face_ids(uvs, resolution))
+            raster = cls(*rasterize_face_ids(np.asarray(given, dtype=np.float64), resolution))
             if on_disk:
                 save_arrays(path, face_id=raster.face_id, barycentrics=raster.barycentrics)
         raster.cache_path = path if on_disk else None
