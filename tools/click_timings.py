@@ -1,0 +1,76 @@
+"""Time the demo's click (Register on the fitted demo scan -> rigged, textured object) in a
+fresh process, by stage, in wall seconds and in CPU seconds of this process.
+
+    python tools/click_timings.py [--fit-cache fit.pkl] [--rounds N] [--cpu] [--save tex.npz]
+
+The first run fits the demo subject (seed 0, 200k triangles) and keeps the scan and the fitted
+parameters in ``--fit-cache``; later runs only time the click, as ``demo`` does after its fit:
+``scene.register_objects`` on a scan object and a posed body armature. ``--cpu`` makes the
+stage timings (report.json's ``timings``) CPU seconds (``time.process_time``: threads add up)
+instead of wall seconds: on a machine shared with other jobs, wall times say more about the
+other jobs. Prints one JSON line: wall_s, cpu_s, timings, refit, chamfer_cm_outside_holes.
+``--save`` writes the result's texture and vertices (.npz) for before/after comparisons.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import pickle
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+
+def main(argv=None) -> dict:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--fit-cache", default="click_fit.pkl")
+    ap.add_argument("--rounds", type=int, default=None, help="fit <-> SNS rounds (default: as the demo)")
+    ap.add_argument("--cpu", action="store_true", help="stage timings in CPU seconds")
+    ap.add_argument("--save", default=None)
+    args = ap.parse_args(argv)
+    if args.cpu:
+        time.perf_counter = time.process_time  # the pipeline's stage clocks
+    import numpy as np
+
+    from shert_addon.blender.io import reset_scene
+    from shert_addon.core import metrics
+    from shert_addon.core.pipeline import RegistrationSettings
+    from shert_addon.devkit.demo import register_scene
+    from shert_addon.services.files import REFIT_ROUNDS, prepare_body
+
+    body, st = prepare_body("anny")
+    cache = Path(args.fit_cache)
+    if not cache.exists():
+        from shert_addon.devkit.subjects import make_subject
+        from shert_addon.services.fitting import fit_scan_arrays
+
+        s = make_subject(body, seed=0, scan_triangles=200_000)
+        fit = fit_scan_arrays(s.scan.vertices, s.scan.faces, body, progress=lambda *a: None)
+        cache.write_bytes(pickle.dumps(dict(v=fit.frame.apply(s.scan.vertices), f=s.scan.faces, c=s.scan.colors,
+                                            params=fit.params, gt=fit.frame.apply(s.gt_vertices), gtf=s.gt_faces)))
+    d = pickle.loads(cache.read_bytes())
+    reset_scene()
+    settings = RegistrationSettings(refit_rounds=REFIT_ROUNDS if args.rounds is None else args.rounds)
+    wall, cpu = time.perf_counter(), time.process_time()
+    _, obj, _, result = register_scene(d["v"], d["f"], d["c"], "anny", None, d["params"], settings, "demo_scan",
+                                       lambda *a: None)
+    out = {"wall_s": round(time.perf_counter() - wall, 3) if not args.cpu else None,
+           "cpu_s": round(time.process_time() - cpu, 3),
+           "timings": {k: round(float(v), 3) for k, v in result.timings.items()}, "refit": result.refit}
+    m = metrics.registration_metrics(result.posed_vertices, st.faces, d["gt"], d["gtf"], result.hole_mask,
+                                     n_points=50_000)
+    out["chamfer_cm_outside_holes"] = round(float(m["chamfer_cm_outside_holes"]), 4)
+    if args.save:
+        from shert_addon.blender.material import image_pixels
+
+        images = [n.image for m_ in obj.data.materials if m_ and m_.node_tree for n in m_.node_tree.nodes
+                  if n.type == "TEX_IMAGE" and n.image is not None]
+        np.savez(args.save, texture=image_pixels(images[0]), posed=result.posed_vertices, holes=result.hole_mask)
+    print(json.dumps(out))
+    return out
+
+
+if __name__ == "__main__":
+    main()
