@@ -118,22 +118,26 @@ def seam_aware_fill(texture: np.ndarray, known: np.ndarray, faces: np.ndarray, c
     field = harmonic_vertex_fill(faces, n_vertices, colors, seen, fill_color, laplacian)
     out = tex.reshape(R * R, -1).copy()
     t = raster.texels
-    unknown = ~known.reshape(-1)[t]
-    base = np.einsum("tk,tkc->tc", raster.texel_bary.astype(np.float64), field[faces[raster.texel_faces]])
+    fill = np.flatnonzero(~known.reshape(-1)[t])  # positions in t of the unknown covered texels
+
+    def field_at(i):  # the vertex field interpolated at texels t[i]
+        return np.einsum("tk,tkc->tc", raster.texel_bary[i].astype(np.float64), field[faces[raster.texel_faces[i]]])
+
+    base = field_at(fill)
     fade = max(2.0, mean_texel_edge(raster, corner_uvs)) if fade_texels is None else float(fade_texels)
-    if known.any() and fade > 0:
-        # detail of the nearest known texel (same island only), fading with distance
+    if known.any() and fade > 0 and fill.size:
+        # detail of the nearest known texel (same island only), fading with distance; computed at
+        # the unknown texels and their sources only (known texels keep their colour)
         island = raster.islands(faces, corner_uvs)
-        texel_island = np.full(R * R, -1, np.int64)
-        texel_island[t] = island[raster.texel_faces]
-        residual = np.zeros_like(out, dtype=np.float64)
-        residual[t] = out[t] - base
         dist, (rows, cols) = ndimage.distance_transform_edt(~known, return_indices=True)
-        src = (rows * R + cols).reshape(-1)[t]
-        same = texel_island[src] == texel_island[t]
-        w = np.where(same, np.exp(-dist.reshape(-1)[t] / fade), 0.0)
-        base = base + w[:, None] * residual[src]
-    out[t[unknown]] = base[unknown]
+        u = t[fill]
+        src = rows.reshape(-1)[u].astype(np.int64) * R + cols.reshape(-1)[u]
+        at = np.searchsorted(t, src)  # sources are known, hence covered: in t
+        residual = out[src] - field_at(at)
+        same = island[raster.texel_faces[at]] == island[raster.texel_faces[fill]]
+        w = np.where(same, np.exp(-dist.reshape(-1)[u] / fade), 0.0)
+        base = base + w[:, None] * residual
+    out[t[fill]] = base
     out = np.clip(out, 0.0, 1.0)
     if pad:  # = pad_islands(out, raster.mask, None), its distance transform done once per raster
         outside, src = raster.outside_source()
