@@ -65,6 +65,8 @@ class SHERT_OT_register_scan(WorkerOperator, bpy.types.Operator):
                                        self._settings)
         select_only(context, obj)
         note = "; body pose refined by the refit" if refined else ""
+        note += "; fit-SNS rounds skipped: the scan already covers 90% of the body" \
+            if any("coverage" in r for r in result.refit) else ""
         note += f"; {self._excluded} scan faces left out (SHERT exclude)" if self._excluded else ""
         return (f"Registered {self._scan_name} -> {obj.name} in {time.perf_counter() - self._start:.1f} s "
                 f"(holes {100 * result.hole_fraction:.1f}% completed{note})")
