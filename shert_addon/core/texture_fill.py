@@ -27,7 +27,7 @@ from scipy import ndimage
 from scipy.sparse.csgraph import connected_components
 
 from .mesh_ops import uniform_laplacian, unique_edges
-from .uvmap import UVRaster, pad_islands
+from .uvmap import UVRaster
 
 NEUTRAL = np.array([0.80, 0.62, 0.52], np.float32)  # = texture.NEUTRAL_SKIN (no import cycle)
 
@@ -70,11 +70,13 @@ def harmonic_vertex_fill(faces: np.ndarray, n_vertices: int, colors: np.ndarray,
     if not free.any():
         return out
     lap = uniform_laplacian(np.asarray(faces), n_vertices) if laplacian is None else laplacian.tocsr()
-    a = lap[free][:, free].tocsc()
-    rhs = -(lap[free][:, ~free] @ colors[~free])
+    rows = lap[free]  # sliced once
+    a = rows[:, free].tocsc()
+    to_seen = rows[:, ~free]
+    rhs = -(to_seen @ colors[~free])
     n_comp, labels = connected_components(a, directed=False)
     touches = np.zeros(n_comp, bool)
-    boundary = np.asarray(abs(lap[free][:, ~free]).sum(axis=1)).ravel() > 0
+    boundary = np.asarray(abs(to_seen).sum(axis=1)).ravel() > 0
     touches[labels[boundary]] = True
     # isolated vertices (in no face) and components without a seen vertex: pinned to ``fill``
     diag = a.diagonal()
@@ -116,26 +118,31 @@ def seam_aware_fill(texture: np.ndarray, known: np.ndarray, faces: np.ndarray, c
     field = harmonic_vertex_fill(faces, n_vertices, colors, seen, fill_color, laplacian)
     out = tex.reshape(R * R, -1).copy()
     t = raster.texels
-    unknown = ~known.reshape(-1)[t]
-    base = np.einsum("tk,tkc->tc", raster.texel_bary.astype(np.float64), field[faces[raster.texel_faces]])
+    fill = np.flatnonzero(~known.reshape(-1)[t])  # positions in t of the unknown covered texels
+
+    def field_at(i):  # the vertex field interpolated at texels t[i]
+        return np.einsum("tk,tkc->tc", raster.texel_bary[i].astype(np.float64), field[faces[raster.texel_faces[i]]])
+
+    base = field_at(fill)
     fade = max(2.0, mean_texel_edge(raster, corner_uvs)) if fade_texels is None else float(fade_texels)
-    if known.any() and fade > 0:
-        # detail of the nearest known texel (same island only), fading with distance
+    if known.any() and fade > 0 and fill.size:
+        # detail of the nearest known texel (same island only), fading with distance; computed at
+        # the unknown texels and their sources only (known texels keep their colour)
         island = raster.islands(faces, corner_uvs)
-        texel_island = np.full(R * R, -1, np.int64)
-        texel_island[t] = island[raster.texel_faces]
-        residual = np.zeros_like(out, dtype=np.float64)
-        residual[t] = out[t] - base
         dist, (rows, cols) = ndimage.distance_transform_edt(~known, return_indices=True)
-        src = (rows * R + cols).reshape(-1)[t]
-        same = texel_island[src] == texel_island[t]
-        w = np.where(same, np.exp(-dist.reshape(-1)[t] / fade), 0.0)
-        base = base + w[:, None] * residual[src]
-    out[t[unknown]] = base[unknown]
-    out = np.clip(out, 0.0, 1.0).reshape(tex.shape)
-    if pad:
-        out, _ = pad_islands(out, raster.mask, None)
-    return out.astype(np.float32)
+        u = t[fill]
+        src = rows.reshape(-1)[u].astype(np.int64) * R + cols.reshape(-1)[u]
+        at = np.searchsorted(t, src)  # sources are known, hence covered: in t
+        residual = out[src] - field_at(at)
+        same = island[raster.texel_faces[at]] == island[raster.texel_faces[fill]]
+        w = np.where(same, np.exp(-dist.reshape(-1)[u] / fade), 0.0)
+        base = base + w[:, None] * residual
+    out[t[fill]] = base
+    out = np.clip(out, 0.0, 1.0)
+    if pad:  # = pad_islands(out, raster.mask, None), its distance transform done once per raster
+        outside, src = raster.outside_source()
+        out[outside] = out[src]
+    return out.reshape(tex.shape).astype(np.float32, copy=False)
 
 
 # ----------------------------------------------------------------------------
