@@ -17,7 +17,8 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 from scipy.sparse.csgraph import connected_components
 
-from .mesh_ops import dilate_vertex_mask, face_geometry_columns, shard_mask, uniform_laplacian, vertex_adjacency
+from .mesh_ops import (dilate_vertex_mask, face_geometry_columns, folded_pairs, stretched_faces, uniform_laplacian,
+                       vertex_adjacency)
 
 REPLACEABLE_PARTS = {"face": ("face",), "hands": ("hand.L", "hand.R"), "feet": ("foot.L", "foot.R")}
 
@@ -148,7 +149,10 @@ def refill(operator: sp.csr_matrix, values: np.ndarray, free: np.ndarray) -> np.
     fixed = np.flatnonzero(~np.asarray(free, bool))
     rhs = -(rows[:, fixed] @ x[fixed])
     ridge = 1e-9 * float(np.abs(a.diagonal()).mean())
-    x[idx] = spla.spsolve((a + sp.identity(len(idx), format="csc") * ridge).tocsc(), rhs)
+    a = (a + sp.identity(len(idx), format="csc") * ridge).tocsc()
+    # symmetric positive definite: a symmetric ordering, no pivoting (as ``smooth_fill``)
+    x[idx] = spla.splu(a, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
+                       options=dict(SymmetricMode=True)).solve(rhs)
     return x
 
 
@@ -174,11 +178,13 @@ def repair_shards(displacement: np.ndarray, posed_vertices: np.ndarray, normals:
     """
     d = np.asarray(displacement, np.float64).copy()
     allowed = np.ones(len(d), bool) if movable is None else np.asarray(movable, bool)
-    bad = np.zeros(faces_t.shape[1], bool)
+    with np.errstate(invalid="ignore"):
+        n, sq = face_geometry_columns(posed_vertices + d[:, None] * normals, faces_t)
+        stretch = stretched_faces(template_longest_sq, sq, max_stretch)
+        fold = folded_pairs(template_pair_cos, n, pairs)
     for round_ in range(rounds + 1):
-        with np.errstate(invalid="ignore"):
-            n, sq = face_geometry_columns(posed_vertices + d[:, None] * normals, faces_t)
-            bad = shard_mask(template_longest_sq, template_pair_cos, n, sq, pairs, max_stretch)
+        bad = stretch.copy()
+        bad[pairs[fold].ravel()] = True
         if not bad.any() or round_ == rounds:
             break
         on = np.zeros(len(d), bool)
@@ -187,9 +193,18 @@ def repair_shards(displacement: np.ndarray, posed_vertices: np.ndarray, normals:
         if not on.any():
             break
         if round_ == 0:
-            d = refill(bilaplacian, d, dilate_vertex_mask(on, adjacency, 2) & allowed)
+            region = dilate_vertex_mask(on, adjacency, 2) & allowed
+            d = refill(bilaplacian, d, region)
         else:
             region = dilate_vertex_mask(on, adjacency, 3) & allowed
             bump = np.clip(refill(bilaplacian, on.astype(np.float64), region & ~on), 0.0, 1.0)
             d *= 1.0 - (1.0 - shrink) * bump
+        # only faces with a changed vertex, and the pairs they are in, can change state
+        changed = region[faces_t].any(axis=0)
+        near = changed[pairs].any(axis=1)
+        sub = np.union1d(np.flatnonzero(changed), pairs[near].ravel())
+        with np.errstate(invalid="ignore"):
+            n, sq = face_geometry_columns(posed_vertices + d[:, None] * normals, np.ascontiguousarray(faces_t[:, sub]))
+            stretch[sub] = stretched_faces(template_longest_sq[sub], sq, max_stretch)
+            fold[near] = folded_pairs(template_pair_cos[near], n, np.searchsorted(sub, pairs[near]))
     return d, int(bad.sum())

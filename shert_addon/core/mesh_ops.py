@@ -185,17 +185,29 @@ def pair_cosines(unit, pairs: np.ndarray) -> np.ndarray:
     return unit[0][a] * unit[0][b] + unit[1][a] * unit[1][b] + unit[2][a] * unit[2][b]
 
 
+def stretched_faces(template_longest_sq: np.ndarray, edges_sq, max_stretch: float = 3.0) -> np.ndarray:
+    """(M,) bool: the face's longest edge (``edges_sq``: 3 squared-length columns) above
+    ``max_stretch`` x the template face's longest (``template_longest_sq`` (M,))."""
+    longest = np.maximum(np.maximum(edges_sq[0], edges_sq[1]), edges_sq[2])
+    return longest > np.float32(max_stretch) ** 2 * template_longest_sq
+
+
+def folded_pairs(template_pair_cos: np.ndarray, normals, pairs: np.ndarray, fold_cos: float = -0.2,
+                 fold_margin: float = 0.8) -> np.ndarray:
+    """(P,) bool: face pairs (P, 2) whose unit normals' cosine (``normals``: unnormalised
+    normal columns) is below ``fold_cos`` and below the template's (``template_pair_cos``
+    (P,)) by more than ``fold_margin``."""
+    cv = pair_cosines(unit_columns(normals), pairs)
+    return (cv < fold_cos) & (cv < template_pair_cos - fold_margin)
+
+
 def shard_mask(template_longest_sq: np.ndarray, template_pair_cos: np.ndarray, normals, edges_sq,
                pairs: np.ndarray, max_stretch: float = 3.0, fold_cos: float = -0.2,
                fold_margin: float = 0.8) -> np.ndarray:
-    """(M,) bool shards from precomputed geometry (see ``distorted_face_mask``): the face's
-    longest edge (``edges_sq``: 3 squared-length columns) above ``max_stretch`` x the
-    template face's longest (``template_longest_sq`` (M,)), or a fold across a face pair
-    (``normals``: unnormalised normal columns; ``template_pair_cos`` (P,))."""
-    longest = np.maximum(np.maximum(edges_sq[0], edges_sq[1]), edges_sq[2])
-    out = longest > np.float32(max_stretch) ** 2 * template_longest_sq
-    cv = pair_cosines(unit_columns(normals), pairs)
-    fold = (cv < fold_cos) & (cv < template_pair_cos - fold_margin)
+    """(M,) bool shards from precomputed geometry (see ``distorted_face_mask``): a stretched
+    face (``stretched_faces``) or either face of a folded pair (``folded_pairs``)."""
+    out = stretched_faces(template_longest_sq, edges_sq, max_stretch)
+    fold = folded_pairs(template_pair_cos, normals, pairs, fold_cos, fold_margin)
     out[pairs[fold, 0]] = True
     out[pairs[fold, 1]] = True
     return out
