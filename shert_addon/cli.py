@@ -104,6 +104,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="hole completion: classical biharmonic (default) / harmonic fill, or the UV U-Net (needs torch)")
     r.add_argument("--completion-weights", metavar="WEIGHTS.pt", help="--completion learned: weights file "
                    "(default: the shipped assets/completion_unet.pt)")
+    r.add_argument("--refine", type=number(0, 10, integer=True), default=0, metavar="N",
+                   help="learned refinement passes after completion (paper stage 4; default 0 = off; needs torch)")
+    r.add_argument("--refine-weights", metavar="WEIGHTS.pt", help="--refine: weights file "
+                   "(default: the shipped assets/refinement_unet.pt)")
 
     f = sub.add_parser("fit", help="fit the body model to a scan and save its parameters")
     f.add_argument("scan")
@@ -201,10 +205,11 @@ def build_parser() -> argparse.ArgumentParser:
     t = sub.add_parser("train", help="train a learned stage on virtual-scanner subjects (+ your results)")
     t.add_argument("network", choices=("completion", "refinement"))
     t.add_argument("--out", required=True, help="weights file (.pt); also writes .ckpt, .log.json, .loss.png")
-    t.add_argument("--steps", type=number(1, integer=True), default=900)
-    t.add_argument("--batch", type=number(1, integer=True), default=8)
-    t.add_argument("--subjects", type=number(4, 9999, integer=True), default=176,
-                   help="synthetic subjects (seeds 0..N-1; the last 16 validate)")
+    t.add_argument("--steps", type=number(1, integer=True), help="default 900 (completion), 600 (refinement)")
+    t.add_argument("--batch", type=number(1, integer=True), help="default 8 (completion), 6 (refinement)")
+    t.add_argument("--subjects", type=number(4, 9999, integer=True),
+                   help="synthetic subjects (seeds 0..N-1; the last ones validate); default 176 (completion), "
+                   "56 (refinement: one dense-noise and one low-resolution scan each)")
     t.add_argument("--resolution", type=number(16, 1024, integer=True), default=128, help="UV map size")
     t.add_argument("--width", type=number(4, 256, integer=True), default=16, help="U-Net base width")
     t.add_argument("--results", metavar="FOLDER", help="also train on the registered results (.blend/.glb) here")
@@ -215,9 +220,11 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--seed", type=number(0, integer=True), default=0)
     t.add_argument("--max-minutes", type=number(0, above=True), help="stop (resumably) after this long")
     lb = sub.add_parser("learned-bench", help="held-out benchmark of the completion fills (zero, harmonic, "
-                        "biharmonic, learned)")
-    lb.add_argument("--weights", help="completion weights (default: the shipped ones)")
-    lb.add_argument("--subjects", type=number(2, 500, integer=True), default=24)
+                        "biharmonic, learned) or, with --stage refinement, of the refinement")
+    lb.add_argument("--stage", choices=("completion", "refinement"), default="completion")
+    lb.add_argument("--weights", help="weights of that stage (default: the shipped ones)")
+    lb.add_argument("--subjects", type=number(2, 500, integer=True), help="held-out subjects (default 24 "
+                    "for completion, 8 for refinement: each scanned with 3 degradations)")
     lb.add_argument("--json", help="write the figures here")
     lb.add_argument("--plot", help="write a PNG bar chart here")
 
@@ -257,6 +264,8 @@ def _settings(args):
         s.completion.dilate_rings = args.dilate
     s.completion.method = args.completion
     s.completion.weights = args.completion_weights
+    s.refine_iterations = int(getattr(args, "refine", 0) or 0)
+    s.refine_weights = getattr(args, "refine_weights", None)
     return s
 
 
@@ -364,11 +373,15 @@ def _dispatch(args) -> dict:
     if args.command == "train":
         from .devkit import learned_train
 
+        given = {k: v for k, v in (("steps", args.steps), ("batch", args.batch), ("n_subjects", args.subjects))
+                 if v is not None}
         if args.network != "completion":
-            return learned_train.train_refinement(args.out, steps=args.steps, batch=args.batch, seed=args.seed,
+            return learned_train.train_refinement(args.out, **given, resolution=args.resolution, width=args.width,
+                                                  seed=args.seed, results=args.results, cache=args.cache,
                                                   resume=not args.no_resume, device=args.device,
-                                                  threads=args.threads)
-        return learned_train.train_completion(args.out, steps=args.steps, batch=args.batch, n_subjects=args.subjects,
+                                                  threads=args.threads, max_minutes=args.max_minutes)
+        given = {"steps": 900, "batch": 8, "n_subjects": 176, **given}
+        return learned_train.train_completion(args.out, **given,
                                               resolution=args.resolution, width=args.width, seed=args.seed,
                                               results=args.results, cache=args.cache, resume=not args.no_resume,
                                               device=args.device, threads=args.threads,
@@ -376,7 +389,9 @@ def _dispatch(args) -> dict:
     if args.command == "learned-bench":
         from .devkit import learned_bench
 
-        return learned_bench.completion_bench(args.weights, args.subjects, args.json, args.plot)
+        if args.stage == "refinement":
+            return learned_bench.refinement_bench(args.weights, args.subjects or 8, args.json, args.plot)
+        return learned_bench.completion_bench(args.weights, args.subjects or 24, args.json, args.plot)
     if args.command == "demo":
         return devkit.demo.demo(args.out, seed=args.seed, scan_triangles=args.scan_triangles, fit=not args.no_fit,
                                 overwrite=args.overwrite)

@@ -99,4 +99,4 @@ def test_cli_register_learned_reports_the_completer(subject, anny_body, tiny_wei
                  tmp_path / "report.json")
     assert proc.returncode == 0, proc.stderr
     report = json.loads((tmp_path / "report.json").read_text())
-    assert report["completion"] == {"completer": "learned", "refiner": None}
+    assert report["completion"] == {"completer": "learned", "refiner": None, "refine_iterations": 0}

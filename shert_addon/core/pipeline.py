@@ -39,6 +39,8 @@ class RegistrationSettings:
     max_hole_fraction: float = 0.6
     garment: str = "template"  # a detected skirt: "template" legs under it, or "follow" it (core/garments.py)
     refit_rounds: int = 0  # fit <-> SNS alternation rounds (services.registration.alternate; needs torch)
+    refine_iterations: int = 0  # learned refinement passes after completion (paper stage 4; 0 = off; needs torch)
+    refine_weights: str | None = None  # the refinement network's weights (None: the shipped ones)
 
 
 @dataclass
@@ -67,6 +69,7 @@ class RegistrationResult:
     refit: list[dict] = field(default_factory=list)  # fit <-> SNS rounds run after this SNS (services.registration)
     completer: str | None = None  # which completer ran ("biharmonic", "harmonic", "learned"), set by the caller
     refiner: str | None = None  # which refinement ran after completion (None: none)
+    refine_iterations: int = 0  # how many refinement passes ran (refine_result)
 
     @property
     def faces(self) -> np.ndarray:
@@ -169,3 +172,28 @@ class Registrar:
         report(1.0, "registered")
         return RegistrationResult(st, params, final, rest, posed.vertices, displacement, hole, completed,
                                   fraction, timings, dict(sns.timings))
+
+
+def refine_result(result: RegistrationResult, refiner, target, colors: np.ndarray | None, iterations: int,
+                  name: str = "learned") -> RegistrationResult:
+    """Run ``refiner`` (``core.learned.refinement_net.LearnedRefiner``-like:
+    ``refine(positions, context, target, colors, iterations)``) on the completed result, in
+    place: posed and rest vertices, the displacement (now the offset along the template
+    normal), ``refiner`` / ``refine_iterations`` and the stage's time ``refine_s``.
+    ``target``: a ``targets.MeshTarget`` of the scan (its front / back renders are the
+    network's image input); ``colors`` (S, >=3) 0..1 per scan vertex or None."""
+    from .learned.refine_maps import make_context
+
+    if iterations <= 0:
+        return result
+    t = time.perf_counter()
+    st = result.subtemplate
+    context = make_context(st, result.template_posed)
+    final = refiner.refine(result.posed_vertices, context, target, colors, int(iterations))
+    posed = st.pose(result.params.shape, result.params.pose)
+    result.displacement = np.einsum("ij,ij->i", final - result.template_posed, context.template_normals)
+    result.posed_vertices = final
+    result.rest_vertices = lbs.unskin_vertices(final, st.skin_indices, st.skin_weights, posed.skinning)
+    result.refiner, result.refine_iterations = name, int(iterations)
+    result.timings["refine_s"] = time.perf_counter() - t
+    return result

@@ -130,3 +130,103 @@ def completion_bench(weights: str | Path | None = None, n_subjects: int = 24, js
                        summary[name]["large"]["mean_mm"], summary[name]["large"]["p95_mm"]] for name in names}
         bar_plot(plot, groups, bars, f"hidden-region displacement error, {n_subjects} held-out subjects", "mm")
     return out
+
+
+REFINE_CONDITIONS = (("noise 0.3%", "noise", 0.003, None), ("noise 0.7%", "noise", 0.007, None),
+                     ("low-res 3k", "lowres", None, 3000))
+
+
+def refinement_errors(case, positions_by_method: dict, smooth_iterations: int) -> dict:
+    """Per method: mean distance (mm) from the result's vertices to the clean ground truth
+    and mean normal error (degrees, vertex normal vs the ground truth's face normal at the
+    closest point), over the vertices whose smoothed surface has a ground truth within 5 cm
+    along its normal (the training region; the same vertices for every method)."""
+    from ..core.learned.refine_maps import displacement_to, smoothed_surface
+    from ..core.mesh_ops import face_normals, vertex_normals
+    from ..core.metrics import ClosestPointIndex
+
+    s, n = smoothed_surface(case.context, case.positions, smooth_iterations)
+    _, mask = displacement_to(case.gt_target, s, n)
+    index = ClosestPointIndex(case.gt_vertices, case.gt_faces)
+    gt_normals = face_normals(case.gt_vertices, case.gt_faces)
+    out = {}
+    for name, p in positions_by_method.items():
+        d, _, f = index.query(p[mask])
+        vn = vertex_normals(p, case.context.faces)[mask]
+        ang = np.degrees(np.arccos(np.clip(np.abs(np.einsum("ij,ij->i", vn, gt_normals[f])), 0.0, 1.0)))
+        out[name] = {"mean_mm": float(1000 * d.mean()), "normal_deg": float(ang.mean())}
+    return out
+
+
+def refinement_bench(weights: str | Path | None = None, n_subjects: int = 8, json_path=None, plot=None,
+                     scan_triangles: int = 30_000, iterations=(1, 2), strong_smoothing: int = 120) -> dict:
+    """Held-out refinement benchmark: subjects ``BENCH_SEED0 + i`` (both families), each scanned
+    with dense depth noise of 0.3 % and 0.7 % of the body height and at about 3k triangles
+    (``refinement_data.make_case``), registered with their true parameters. Compared: the
+    registration as is ("none"), Laplacian smoothing as the refiner's input ("smoothed", the
+    network's smoothing) and stronger ("smoothed xK"), and the refiner with 1 and 2 passes.
+    Also the CPU time of one refine call (the renders included)."""
+    from ..core.body import load_body_model
+    from ..core.learned.refine_maps import smoothed_surface
+    from ..core.learned.refinement_net import LearnedRefiner
+    from ..core.subtemplate import build_subtemplate
+    from ..services.learned import REFINE_WEIGHTS_NAME, default_weights
+    from .refinement_data import make_case
+
+    body = load_body_model("anny")
+    st = build_subtemplate(body)
+    weights = Path(weights) if weights else default_weights(REFINE_WEIGHTS_NAME)
+    refiner = LearnedRefiner(weights)
+    smooth = int(refiner.config["smooth_iterations"])
+    names = ["none", "smoothed", f"smoothed x{strong_smoothing}"] + [f"refined x{k}" for k in iterations]
+    rows, times = [], {k: [] for k in iterations}
+    t0 = time.perf_counter()
+    for i in range(n_subjects):
+        seed = BENCH_SEED0 + i
+        for label, condition, sigma, triangles in REFINE_CONDITIONS:
+            case = make_case(body, st, seed, condition, scan_triangles, sigma, triangles)
+            colors = None if case.colors is None else case.colors[:, :3]
+            methods = {"none": case.positions,
+                       "smoothed": smoothed_surface(case.context, case.positions, smooth)[0],
+                       f"smoothed x{strong_smoothing}": smoothed_surface(case.context, case.positions,
+                                                                          strong_smoothing)[0]}
+            for k in iterations:
+                t = time.perf_counter()
+                methods[f"refined x{k}"] = refiner.refine(case.positions, case.context, case.target, colors, k)
+                times[k].append(time.perf_counter() - t)
+            errs = refinement_errors(case, methods, smooth)
+            rows.append({"seed": seed, "family": case.info["family"], "condition": label,
+                         **{f"{m}_{q}": round(e[q], 3) for m, e in errs.items() for q in ("mean_mm", "normal_deg")}})
+    summary = {}
+    for label, *_ in REFINE_CONDITIONS + (("all",),):
+        sel = [r for r in rows if label == "all" or r["condition"] == label]
+        summary[label] = {m: {q: round(float(np.mean([r[f"{m}_{q}"] for r in sel])), 3)
+                              for q in ("mean_mm", "normal_deg")} for m in names}
+    allm = summary["all"]
+    baselines = names[:3]
+    best = min(baselines, key=lambda m: allm[m]["mean_mm"])
+    best_ref = min(names[3:], key=lambda m: allm[m]["mean_mm"])
+    gain = 1.0 - allm[best_ref]["mean_mm"] / allm[best]["mean_mm"]
+    out = {"subjects": n_subjects, "seeds": f"{BENCH_SEED0}..{BENCH_SEED0 + n_subjects - 1}",
+           "cases": len(rows), "weights": str(weights),
+           "weights_meta": {k: refiner.meta.get(k) for k in ("steps", "final", "data")},
+           "smooth_iterations": smooth, "summary": summary, "best_baseline": best, "best_refined": best_ref,
+           "refined_gain_vs_best_baseline": round(float(gain), 4),
+           "normal_gain_vs_best_baseline": round(float(1.0 - allm[best_ref]["normal_deg"] /
+                                                       min(allm[m]["normal_deg"] for m in baselines)), 4),
+           "refiner_becomes_default": bool(gain >= 0.15),
+           "refine_call_s": {f"x{k}": {"median": round(float(np.median(v)), 3), "max": round(float(np.max(v)), 3)}
+                             for k, v in times.items()},
+           "seconds": round(time.perf_counter() - t0, 1), "per_case": rows}
+    if json_path:
+        Path(json_path).parent.mkdir(parents=True, exist_ok=True)
+        Path(json_path).write_text(json.dumps(out, indent=1))
+    if plot:
+        from .plots import bar_plot
+
+        groups = [f"{label}: {q}" for label, *_ in REFINE_CONDITIONS for q in ("mm", "deg/10")]
+        bars = {m: [v for label, *_ in REFINE_CONDITIONS
+                    for v in (summary[label][m]["mean_mm"], summary[label][m]["normal_deg"] / 10)] for m in names}
+        bar_plot(plot, groups, bars, f"refinement, {n_subjects} held-out subjects: distance to the clean surface "
+                 "(mm) and normal error (degrees / 10)", "mm | deg/10")
+    return out

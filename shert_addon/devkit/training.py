@@ -46,7 +46,7 @@ def _bar(step: int, steps: int, loss: float, val: float | None, per_step: float,
 def fit(model, batch_fn: Callable, loss_fn: Callable, steps: int, out: str | Path, kind: str, config: dict,
         seed: int = 0, lr: float = 2e-3, val_batch=None, eval_every: int = 50, checkpoint_every: int = 100,
         resume: bool = True, device: str = "auto", meta: dict | None = None, stream=None,
-        max_minutes: float | None = None) -> dict:
+        max_minutes: float | None = None, loss_name: str = "hidden-region MSE") -> dict:
     """Train ``model`` for ``steps`` steps; write ``out`` (weights), ``<out>.ckpt``,
     ``<out stem>.log.json`` and ``<out stem>.loss.png``. ``max_minutes``: stop this run
     earlier (after a checkpoint; the log says ``stopped_early``; running again resumes).
@@ -138,6 +138,6 @@ def fit(model, batch_fn: Callable, loss_fn: Callable, steps: int, out: str | Pat
         if log["val"]:
             va = np.asarray(log["val"], float)
             series["validation"] = (va[:, 0], va[:, 1])
-        line_plot(f"{stem}.loss.png", series, f"{kind} training loss (hidden-region MSE, units {config.get('units', '')})",
+        line_plot(f"{stem}.loss.png", series, f"{kind} training loss ({loss_name}, units {config.get('units', '')})",
                   "step", "loss")
     return log

@@ -33,6 +33,43 @@ def learned_unavailable(weights: str | Path | None = None) -> str | None:
     return None
 
 
+REFINE_WEIGHTS_NAME = "refinement_unet.pt"
+_REFINERS: dict = {}
+
+
+def refiner_unavailable(weights: str | Path | None = None) -> str | None:
+    """Why the learned refinement cannot run here (one line), or None when it can."""
+    import importlib.util
+
+    if importlib.util.find_spec("torch") is None:
+        return "needs PyTorch (see the README: pip install torch into Blender's Python)"
+    path = Path(weights) if weights else default_weights(REFINE_WEIGHTS_NAME)
+    if not path.is_file():
+        return f"needs the trained weights ({path.name} not found)"
+    return None
+
+
+def make_refiner(weights: str | Path | None = None):
+    """The ``LearnedRefiner`` of ``weights`` (default: the shipped refinement_unet.pt), cached
+    while the file is unchanged; ``WeightsError`` (ValueError, one line) when the file is
+    missing, corrupt or of another network, ValueError when torch is missing."""
+    from ..core.learned import TorchMissing
+
+    path = Path(weights) if weights else default_weights(REFINE_WEIGHTS_NAME)
+    key = (str(path.resolve()), path.stat().st_mtime_ns if path.is_file() else None)
+    refiner = _REFINERS.get(key)
+    if refiner is None:
+        try:
+            from ..core.learned.refinement_net import LearnedRefiner
+
+            refiner = LearnedRefiner(path)
+        except TorchMissing as exc:
+            raise ValueError(str(exc).replace("--completion biharmonic", "--refine 0")) from None
+        _REFINERS.clear()
+        _REFINERS[key] = refiner
+    return refiner
+
+
 def make_completer(settings: CompletionSettings, weights: str | Path | None = None):
     """The completer for ``settings.method``: ClassicalCompleter for biharmonic / harmonic,
     ``LearnedCompleter`` (rim residual filled harmonically) for "learned"; raises

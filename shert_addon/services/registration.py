@@ -14,7 +14,7 @@ from ..core.completion import Completer
 from ..core.garments import detect_skirt
 from ..core.limbs import limb_mask, vertex_limbs
 from ..core.params import BodyParams
-from ..core.pipeline import Registrar, RegistrationResult, RegistrationSettings
+from ..core.pipeline import Registrar, RegistrationResult, RegistrationSettings, refine_result
 from ..core.scan import ScanData
 from ..core.scan_checks import ScanFrame, ScanError
 from ..core.subtemplate import SubTemplate
@@ -63,6 +63,11 @@ def register_scan(scan: ScanData, subtemplate: SubTemplate, params: BodyParams,
     from .learned import completer_name, make_completer
 
     completer = completer or make_completer(settings.completion, settings.completion.weights)
+    refiner = None
+    if settings.refine_iterations > 0:
+        from .learned import make_refiner
+
+        refiner = make_refiner(settings.refine_weights)  # fails (one line) before any work
     registrar = Registrar(subtemplate, settings, completer)
     without_garment: list[MeshTarget] = []  # the scan without the garment's faces, built once when needed
 
@@ -83,6 +88,11 @@ def register_scan(scan: ScanData, subtemplate: SubTemplate, params: BodyParams,
     result = alternate(result, sample, settings.refit_rounds, progress)
     result.completer = completer_name(completer)
     result.timings["bvh_build_s"] = bvh_s
+    if refiner is not None:
+        if progress:
+            progress(0.88, f"refining ({settings.refine_iterations} pass(es))")
+        colors = scan.colors[:, :3] if scan.colour_source() == "vertex_colors" else None
+        refine_result(result, refiner, scan.target, colors, settings.refine_iterations)
     texture, source = None, scan.colour_source()
     if texture_resolution:
         if progress:
@@ -205,7 +215,8 @@ def build_report(result: RegistrationResult, scan_faces: int, reference: tuple[n
         report["scan_frame"] = {"units": frame.units, "up": frame.up, "notes": frame.notes}
     if result.refit:
         report["refit"] = result.refit
-    report["completion"] = {"completer": result.completer, "refiner": result.refiner}
+    report["completion"] = {"completer": result.completer, "refiner": result.refiner,
+                            "refine_iterations": int(result.refine_iterations)}
     if result.garment:
         report["garment"] = {"detected": result.garment, "legs": "body model under the garment (holes completed)"}
     if repairs is not None:

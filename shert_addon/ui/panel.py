@@ -71,6 +71,12 @@ class SHERT_PT_main(bpy.types.Panel):
         if reason is not None:
             col.label(text=f"Learned completion {reason}", icon="INFO")
         col.prop(settings, "dilate")
+        reason = learned.refiner_unavailable()
+        row = col.row(align=True)
+        row.enabled = reason is None
+        row.prop(settings, "refine_iterations")
+        if reason is not None:
+            col.label(text=f"Refinement {reason}", icon="INFO")
         col = box.column(align=True)
         col.prop(settings, "refit_rounds")
         col.prop(settings, "garment")

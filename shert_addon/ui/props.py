@@ -69,6 +69,10 @@ class SHERT_PG_settings(bpy.types.PropertyGroup):
                               "body's pose and shape to the sampled surface and sample again (needs PyTorch). The "
                               "body armature takes the refined pose and shape (Ctrl+Z undoes); 0 keeps it exactly "
                               "as posed", default=2, min=0, max=5)
+    refine_iterations: IntProperty(name="Refinement passes", description="Learned refinement after completion "
+                                   "(paper stage 4: a UV U-Net reads front / back renders of the scan and adds "
+                                   "detail to the smoothed result; needs PyTorch and the shipped weights); 0: off",
+                                   default=0, min=0, max=5)
     texture_resolution: EnumProperty(name="Texture", items=[("512", "512", ""), ("1024", "1024", ""),
                                                             ("2048", "2048", "")], default="1024")
     pack_texture: BoolProperty(name="Pack texture", description="Pack the texture into the .blend (else save "
@@ -90,6 +94,7 @@ class SHERT_PG_settings(bpy.types.PropertyGroup):
         s.sns.query_range_rel = self.query_range
         s.sns.t_angle, s.sns.t_area, s.sns.t_edge, s.sns.t_connect = self.t_angle, self.t_area, self.t_edge, self.t_connect
         s.garment, s.refit_rounds = self.garment, int(self.refit_rounds)
+        s.refine_iterations = int(self.refine_iterations)
         s.completion.method = "learned" if self.learned_completion else self.completion
         s.completion.dilate_rings = self.dilate
         s.completion.replace = tuple(p for p, on in (("face", self.replace_face), ("hands", self.replace_hands),
