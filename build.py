@@ -76,6 +76,8 @@ def stage(wheels: list[Path], platforms: list[str]) -> Path:
     shutil.copy2(ROOT / "assets" / "anny_body.npz", STAGING / "assets")
     if (ROOT / "assets" / "completion_unet.pt").exists():  # learned completion weights (~2 MB; torch optional)
         shutil.copy2(ROOT / "assets" / "completion_unet.pt", STAGING / "assets")
+    if (ROOT / "assets" / "refinement_unet.pt").exists():  # learned refinement weights (~2 MB; torch optional)
+        shutil.copy2(ROOT / "assets" / "refinement_unet.pt", STAGING / "assets")
     shutil.copy2(ROOT / "LICENSE", STAGING)
     (STAGING / "wheels").mkdir()
     for w in wheels:

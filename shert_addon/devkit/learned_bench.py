@@ -158,24 +158,56 @@ def refinement_errors(case, positions_by_method: dict, smooth_iterations: int) -
     return out
 
 
+def _case_cached(body, st, seed: int, condition: str, sigma, triangles, scan_triangles: int, cache: Path):
+    """``refinement_data.make_case``, cached as arrays in ``cache`` (the registration is the slow part)."""
+    from ..core.learned.refine_maps import make_context
+    from ..core.scan import ScanData
+    from .refinement_data import RefinementCase, make_case
+
+    tag = f"{condition}{sigma if sigma is not None else triangles}"
+    path = cache / f"case{seed}_{tag}_t{scan_triangles}.npz"
+    if path.is_file():
+        z = np.load(path)
+        colors = z["colors"] if z["colors"].size else None
+        target = ScanData.from_arrays({"vertices": z["scan_vertices"], "faces": z["scan_faces"]}, orient=False).target
+        return RefinementCase(z["positions"], make_context(st, z["template"]), target, colors, z["gt_vertices"],
+                              z["gt_faces"], json.loads(str(z["info"])))
+    case = make_case(body, st, seed, condition, scan_triangles, sigma, triangles)
+    cache.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.stem + ".tmp.npz")
+    np.savez(tmp, positions=case.positions, template=case.context.template,
+             scan_vertices=case.target.vertices, scan_faces=case.target.faces,
+             colors=np.zeros(0) if case.colors is None else case.colors, gt_vertices=case.gt_vertices,
+             gt_faces=case.gt_faces, info=np.asarray(json.dumps(case.info)))
+    tmp.replace(path)
+    return case
+
+
 def refinement_bench(weights: str | Path | None = None, n_subjects: int = 8, json_path=None, plot=None,
-                     scan_triangles: int = 30_000, iterations=(1, 2), strong_smoothing: int = 120) -> dict:
+                     scan_triangles: int = 30_000, iterations=(1, 2), strong_smoothing: int = 120,
+                     cache: str | Path = "build/learned/bench_refinement", cases_only: bool = False) -> dict:
     """Held-out refinement benchmark: subjects ``BENCH_SEED0 + i`` (both families), each scanned
     with dense depth noise of 0.3 % and 0.7 % of the body height and at about 3k triangles
     (``refinement_data.make_case``), registered with their true parameters. Compared: the
     registration as is ("none"), Laplacian smoothing as the refiner's input ("smoothed", the
     network's smoothing) and stronger ("smoothed xK"), and the refiner with 1 and 2 passes.
-    Also the CPU time of one refine call (the renders included)."""
+    Also the CPU time of one refine call (the renders included). The registered cases are
+    cached in ``cache`` (``cases_only``: just fill it, e.g. while training)."""
     from ..core.body import load_body_model
     from ..core.learned.refine_maps import smoothed_surface
     from ..core.learned.refinement_net import LearnedRefiner
     from ..core.subtemplate import build_subtemplate
     from ..services.learned import REFINE_WEIGHTS_NAME, default_weights
-    from .refinement_data import make_case
 
     body = load_body_model("anny")
     st = build_subtemplate(body)
     weights = Path(weights) if weights else default_weights(REFINE_WEIGHTS_NAME)
+    cache = Path(cache)
+    if cases_only:
+        for i in range(n_subjects):
+            for _, condition, sigma, triangles in REFINE_CONDITIONS:
+                _case_cached(body, st, BENCH_SEED0 + i, condition, sigma, triangles, scan_triangles, cache)
+        return {"cached": str(cache), "subjects": n_subjects}
     refiner = LearnedRefiner(weights)
     smooth = int(refiner.config["smooth_iterations"])
     names = ["none", "smoothed", f"smoothed x{strong_smoothing}"] + [f"refined x{k}" for k in iterations]
@@ -184,7 +216,7 @@ def refinement_bench(weights: str | Path | None = None, n_subjects: int = 8, jso
     for i in range(n_subjects):
         seed = BENCH_SEED0 + i
         for label, condition, sigma, triangles in REFINE_CONDITIONS:
-            case = make_case(body, st, seed, condition, scan_triangles, sigma, triangles)
+            case = _case_cached(body, st, seed, condition, sigma, triangles, scan_triangles, cache)
             colors = None if case.colors is None else case.colors[:, :3]
             methods = {"none": case.positions,
                        "smoothed": smoothed_surface(case.context, case.positions, smooth)[0],

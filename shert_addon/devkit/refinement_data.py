@@ -25,6 +25,7 @@ from ..core.learned.refine_maps import (REFINE_SCALE, RefineContext, displacemen
                                         refinement_input, render_target, smoothed_surface)
 from ..core.learned.uvmaps import UVSampler
 from ..core.mesh_ops import vertex_normals
+from ..core.pipeline import RegistrationSettings
 from ..core.scan import ScanData
 from ..core.targets import MeshTarget
 from ..services.registration import register_scan
@@ -94,7 +95,9 @@ def make_case(body, subtemplate, seed: int, condition: str, scan_triangles: int 
         subject = make_subject(body, seed, scan_triangles=scan_triangles)
     scan, info = degrade(subject, condition, rng, sigma, triangles)
     data = ScanData.from_arrays({"vertices": scan.vertices, "faces": scan.faces}, orient=False)
-    reg = register_scan(data, subtemplate, subject.params, texture_resolution=None).result
+    # a skirt's legs come from the template, which can leave more than the default 60 % uncovered: data still
+    settings = RegistrationSettings(max_hole_fraction=0.95)
+    reg = register_scan(data, subtemplate, subject.params, settings, texture_resolution=None).result
     context = make_context(subtemplate, reg.template_posed)
     info = {"seed": int(seed), "family": family, **info}
     return RefinementCase(reg.posed_vertices, context, data.target, scan.colors, subject.gt_vertices,
