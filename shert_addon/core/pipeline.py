@@ -175,8 +175,8 @@ class Registrar:
 
 
 def refine_result(result: RegistrationResult, refiner, target, colors: np.ndarray | None, iterations: int,
-                  name: str = "learned") -> RegistrationResult:
-    """Run ``refiner`` (``core.learned.refinement_net.LearnedRefiner``-like:
+                  name: str | None = None) -> RegistrationResult:
+    """Run ``refiner`` (a ``core.learned.refine_maps.Refiner``, e.g. ``LearnedRefiner``:
     ``refine(positions, context, target, colors, iterations)``) on the completed result, in
     place: posed and rest vertices, the displacement (now the offset along the template
     normal), ``refiner`` / ``refine_iterations`` and the stage's time ``refine_s``.
@@ -194,6 +194,6 @@ def refine_result(result: RegistrationResult, refiner, target, colors: np.ndarra
     result.displacement = np.einsum("ij,ij->i", final - result.template_posed, context.template_normals)
     result.posed_vertices = final
     result.rest_vertices = lbs.unskin_vertices(final, st.skin_indices, st.skin_weights, posed.skinning)
-    result.refiner, result.refine_iterations = name, int(iterations)
+    result.refiner, result.refine_iterations = name or getattr(refiner, "name", type(refiner).__name__), int(iterations)
     result.timings["refine_s"] = time.perf_counter() - t
     return result

@@ -260,5 +260,5 @@ def refinement_bench(weights: str | Path | None = None, n_subjects: int = 8, jso
         bars = {m: [v for label, *_ in REFINE_CONDITIONS
                     for v in (summary[label][m]["mean_mm"], summary[label][m]["normal_deg"] / 10)] for m in names}
         bar_plot(plot, groups, bars, f"refinement, {n_subjects} held-out subjects: distance to the clean surface "
-                 "(mm) and normal error (degrees / 10)", "mm | deg/10")
+                 "(mm) and normal error (degrees / 10)", "mm | deg/10", size=(1100, 440))
     return out

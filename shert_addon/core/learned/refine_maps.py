@@ -20,6 +20,7 @@ The network predicts z (units REFINE_SCALE) per texel; refined S_r = S_l + N_l z
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Protocol
 
 import numpy as np
 
@@ -59,6 +60,17 @@ class RefineContext:
     @property
     def n_vertices(self) -> int:
         return len(self.template)
+
+
+class Refiner(Protocol):
+    """What the pipeline's refinement stage calls (``refinement_net.LearnedRefiner``)."""
+
+    name: str
+
+    def refine(self, positions: np.ndarray, context: RefineContext, target: MeshTarget,
+               colors: np.ndarray | None = None, iterations: int = 1) -> np.ndarray:
+        """(N, 3) refined positions of the complete mesh ``positions`` (N, 3)."""
+        ...
 
 
 def facing_direction(template: np.ndarray, vertex_part: np.ndarray | None, part_labels) -> np.ndarray:

@@ -22,12 +22,12 @@ import numpy as np
 from ..targets import MeshTarget
 from . import require_torch
 from .refine_maps import (N_REFINEMENT_INPUTS, REFINE_SCALE, RefineContext, refinement_input, render_target,
-                          smoothed_surface)
+                          smooth_displacement, smoothed_surface)
 from .uvmaps import UVSampler
 
 KIND = "refinement"
 DEFAULT_CONFIG = {"in_channels": N_REFINEMENT_INPUTS, "out_channels": 1, "width": 16, "levels": 4,
-                  "resolution": 128, "smooth_iterations": 40}
+                  "resolution": 128, "smooth_iterations": 40, "z_smooth_iterations": 15}
 NORMAL_WEIGHT = 2.0
 
 
@@ -120,6 +120,7 @@ class LearnedRefiner:
             s, n = smoothed_surface(context, p, int(self.config["smooth_iterations"]))
             x = refinement_input(sampler, context, s, n, images)
             z = sampler.to_vertices(self.predict(x)) * REFINE_SCALE
+            z = smooth_displacement(z, context.adjacency, int(self.config["z_smooth_iterations"]))
             p = s + z[:, None] * n
         self.timings["total_s"] = time.perf_counter() - t0
         return p
