@@ -32,6 +32,7 @@ def tiny_weights(tmp_path_factory):
     return path
 
 
+@pytest.mark.slow
 def test_cli_register_refine_reports_the_refiner(subject, anny_body, tiny_weights, tmp_path):
     write_obj(tmp_path / "scan.obj", subject.scan.vertices, subject.scan.faces)
     save_body_params(tmp_path / "params.json", subject.params, anny_body)
@@ -70,4 +71,4 @@ def test_shipped_weights_load_and_say_how_they_were_trained():
     assert blob["meta"]["steps"] > 0 and blob["meta"]["final"]["val_loss"] is not None
     refiner = learned.make_refiner()
     assert refiner.config["resolution"] == 128 and path.stat().st_size < 10_000_000
-    assert np.isfinite(sum(float(p.sum()) for p in refiner.net.parameters()))
+    assert np.isfinite(sum(float(p.detach().sum()) for p in refiner.net.parameters()))
