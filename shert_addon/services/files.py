@@ -219,6 +219,10 @@ def register_file(scan_path: str | Path | None, out_path: str | Path, body_kind:
         if report_path.resolve() in (out_path.resolve(), params_path and params_path.resolve()):
             raise UsageError(f"report {report_path}: use another file than the result")
     landmark_points = load_landmarks(landmarks)
+    if settings is not None and settings.refine_iterations > 0:
+        from .learned import make_refiner
+
+        make_refiner(settings.refine_weights)  # a missing / bad weights file fails here, before the fit (cached)
     index_before = index_builds()
     grid = None
     if sdf is not None:
