@@ -72,6 +72,10 @@ class SHERT_PG_settings(bpy.types.PropertyGroup):
     refit_always: BoolProperty(name="Rounds on covered scans", description="Run the fit-SNS rounds even when the "
                                "first sampling covers 90% of the body or more (by default they are skipped there: "
                                "the fit already matches the scan)", default=False)
+    refine_iterations: IntProperty(name="Refinement passes", description="Learned refinement after completion "
+                                   "(paper stage 4: a UV U-Net reads front / back renders of the scan and adds "
+                                   "detail to the smoothed result; needs PyTorch and the shipped weights); 0: off",
+                                   default=0, min=0, max=5)
     texture_resolution: EnumProperty(name="Texture", items=[("512", "512", ""), ("1024", "1024", ""),
                                                             ("2048", "2048", "")], default="1024")
     pack_texture: BoolProperty(name="Pack texture", description="Pack the texture into the .blend (else save "
@@ -95,6 +99,7 @@ class SHERT_PG_settings(bpy.types.PropertyGroup):
         s.garment, s.refit_rounds = self.garment, int(self.refit_rounds)
         if self.refit_always:
             s.refit_skip_coverage = None
+        s.refine_iterations = int(self.refine_iterations)
         s.completion.method = "learned" if self.learned_completion else self.completion
         s.completion.dilate_rings = self.dilate
         s.completion.replace = tuple(p for p, on in (("face", self.replace_face), ("hands", self.replace_hands),
