@@ -28,6 +28,18 @@ def _progress(stream):
     return report
 
 
+def _split(n_subjects: int, n_val: int, threads: int | None) -> int:
+    """Check a training / validation split of virtual-scanner subjects (the benchmark's seeds
+    are held out) and set torch's thread count; returns ``n_val``."""
+    if n_subjects >= BENCH_SEED0:
+        raise ValueError(f"at most {BENCH_SEED0 - 1} training subjects (seeds from {BENCH_SEED0} are held out)")
+    if not 2 <= n_val < n_subjects - 1:
+        raise ValueError("need at least 2 validation subjects and 2 training subjects")
+    if threads:
+        require_torch().set_num_threads(int(threads))
+    return n_val
+
+
 def train_completion(out: str | Path, steps: int = 900, batch: int = 8, n_subjects: int = 176, n_val: int | None = None,
                      resolution: int = 128, width: int = 16, levels: int = 4, lr: float = 2e-3, seed: int = 0,
                      results: str | Path | None = None, cache: str | Path | None = None, resume: bool = True,
@@ -40,13 +52,7 @@ def train_completion(out: str | Path, steps: int = 900, batch: int = 8, n_subjec
     from .completion_data import build_dataset
 
     stream = stream or sys.stderr
-    n_val = min(16, max(2, n_subjects // 10)) if n_val is None else n_val
-    if n_subjects >= BENCH_SEED0:
-        raise ValueError(f"at most {BENCH_SEED0 - 1} training subjects (seeds from {BENCH_SEED0} are held out)")
-    if not 2 <= n_val < n_subjects - 1:
-        raise ValueError("need at least 2 validation subjects and 2 training subjects")
-    if threads:
-        torch.set_num_threads(int(threads))
+    n_val = _split(n_subjects, min(16, max(2, n_subjects // 10)) if n_val is None else n_val, threads)
     t0 = time.perf_counter()
     body = load_body_model("anny")
     st = build_subtemplate(body)
@@ -134,13 +140,7 @@ def train_refinement(out: str | Path, steps: int = 600, batch: int = 6, n_subjec
     if results:
         raise ValueError("train refinement: --results is not supported (a result holds no clean ground truth)")
     stream = stream or sys.stderr
-    n_val = max(2, n_subjects // 10) if n_val is None else n_val
-    if n_subjects >= BENCH_SEED0:
-        raise ValueError(f"at most {BENCH_SEED0 - 1} training subjects (seeds from {BENCH_SEED0} are held out)")
-    if not 2 <= n_val < n_subjects - 1:
-        raise ValueError("need at least 2 validation subjects and 2 training subjects")
-    if threads:
-        torch.set_num_threads(int(threads))
+    n_val = _split(n_subjects, max(2, n_subjects // 10) if n_val is None else n_val, threads)
     smooth = int(refinement_net.DEFAULT_CONFIG["smooth_iterations"] if smooth_iterations is None else smooth_iterations)
     t0 = time.perf_counter()
     body = load_body_model("anny")

@@ -32,10 +32,9 @@ DEFAULT_CONFIG = {"in_channels": N_COMPLETION_INPUTS, "out_channels": 1, "width"
 
 def build_net(config: dict):
     """A fresh ``unet.UNet`` for ``config`` (DEFAULT_CONFIG keys)."""
-    require_torch()
-    from .unet import UNet
+    from .weights import build_unet
 
-    return UNet(int(config["in_channels"]), int(config["out_channels"]), int(config["width"]), int(config["levels"]))
+    return build_unet(config)
 
 
 def hidden_loss(pred, target, region):
@@ -95,18 +94,10 @@ class LearnedCompleter:
 
     def __init__(self, weights_path: str | Path, settings: CompletionSettings | None = None, device: str = "cpu",
                  rim_iterations: int = 60):
-        from .weights import load_state, read_weights
+        from .weights import load_network
 
-        torch = require_torch()
         self.path = Path(weights_path)
-        blob = read_weights(self.path, KIND)
-        self.config = {**DEFAULT_CONFIG, **blob["config"]}
-        self.meta = blob.get("meta", {})
-        self.net = build_net(self.config)
-        load_state(self.net, blob, self.path.name)
-        self.net.eval()
-        self.device = torch.device(device)
-        self.net.to(self.device)
+        self.config, self.meta, self.net, self.device = load_network(self.path, KIND, DEFAULT_CONFIG, device)
         self.settings = settings or CompletionSettings(method="harmonic")
         self.rim_iterations = int(rim_iterations)
         self._sampler: tuple | None = None

@@ -33,10 +33,9 @@ NORMAL_WEIGHT = 2.0
 
 def build_net(config: dict):
     """A fresh ``unet.UNet`` for ``config`` (DEFAULT_CONFIG keys)."""
-    require_torch()
-    from .unet import UNet
+    from .weights import build_unet
 
-    return UNet(int(config["in_channels"]), int(config["out_channels"]), int(config["width"]), int(config["levels"]))
+    return build_unet(config)
 
 
 def targets_from(x: np.ndarray, z: np.ndarray) -> np.ndarray:
@@ -78,18 +77,10 @@ class LearnedRefiner:
     name = "learned"
 
     def __init__(self, weights_path: str | Path, device: str = "cpu"):
-        from .weights import load_state, read_weights
+        from .weights import load_network
 
-        torch = require_torch()
         self.path = Path(weights_path)
-        blob = read_weights(self.path, KIND)
-        self.config = {**DEFAULT_CONFIG, **blob["config"]}
-        self.meta = blob.get("meta", {})
-        self.net = build_net(self.config)
-        load_state(self.net, blob, self.path.name)
-        self.net.eval()
-        self.device = torch.device(device)
-        self.net.to(self.device)
+        self.config, self.meta, self.net, self.device = load_network(self.path, KIND, DEFAULT_CONFIG, device)
         self._sampler: tuple | None = None
         self.timings: dict[str, float] = {}
 

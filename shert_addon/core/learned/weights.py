@@ -75,3 +75,28 @@ def load_state(model, blob: dict, name: str) -> None:
         raise WeightsError(f"{name}: the weights do not match the network ({what} tensors): "
                            "retrain with this version")
     model.load_state_dict(theirs)
+
+
+def build_unet(config: dict):
+    """A fresh ``unet.UNet`` for ``config`` (``in_channels``, ``out_channels``, ``width``, ``levels``)."""
+    require_torch()
+    from .unet import UNet
+
+    return UNet(int(config["in_channels"]), int(config["out_channels"]), int(config["width"]), int(config["levels"]))
+
+
+def load_network(path: str | Path, kind: str, default_config: dict, device: str = "cpu"):
+    """(config, meta, network in eval mode on ``device``, torch device) from a weights file of
+    ``kind``; ``config`` is ``default_config`` updated with the file's. WeightsError (one
+    line) on a missing, corrupt or mismatched file."""
+    torch = require_torch()
+    path = Path(path)
+    blob = read_weights(path, kind)
+    config = {**default_config, **blob["config"]}
+    net = build_unet(config)
+    load_state(net, blob, path.name)
+    net.eval()
+    dev = torch.device(device)
+    net.to(dev)
+    return config, blob.get("meta", {}), net, dev
+
