@@ -72,3 +72,31 @@ def test_shipped_weights_load_and_say_how_they_were_trained():
     refiner = learned.make_refiner()
     assert refiner.config["resolution"] == 128 and path.stat().st_size < 10_000_000
     assert np.isfinite(sum(float(p.detach().sum()) for p in refiner.net.parameters()))
+
+
+def test_refinement_leaves_the_legs_under_a_skirt_to_the_body_model(subject, anny_subtemplate):
+    """Vertices the registration left to the body model (``keep``: the legs under a detected
+    skirt) keep their place through refinement; the rest takes the refiner's output, with a
+    blend between."""
+    from shert_addon.core.mesh_ops import dilate_vertex_mask
+    from shert_addon.core.pipeline import Registrar, refine_result
+    from shert_addon.core.targets import MeshTarget
+
+    class Outward:  # a stand-in refiner: everything 1 cm out along the template normals
+        name = "outward"
+
+        def refine(self, positions, context, target, colors, iterations):
+            return positions + 0.01 * context.template_normals
+
+    st = anny_subtemplate
+    target = MeshTarget(subject.scan.vertices, subject.scan.faces)
+    result = Registrar(st).register(target, subject.params)
+    before = result.posed_vertices.copy()
+    keep = result.template_posed[:, 2] < np.quantile(result.template_posed[:, 2], 0.25)  # the lower legs
+    refine_result(result, Outward(), target, None, 1, keep=keep)
+    moved = np.linalg.norm(result.posed_vertices - before, axis=1)
+    assert moved[keep].max() < 1e-9
+    far = ~dilate_vertex_mask(keep, st.adjacency, 3)
+    np.testing.assert_allclose(moved[far], 0.01, atol=1e-6)
+    ring = ~keep & ~far
+    assert 0.0 < moved[ring].mean() < 0.01 and result.refiner == "outward"

@@ -187,14 +187,18 @@ class Registrar:
 
 
 def refine_result(result: RegistrationResult, refiner, target, colors: np.ndarray | None, iterations: int,
-                  name: str | None = None) -> RegistrationResult:
+                  name: str | None = None, keep: np.ndarray | None = None) -> RegistrationResult:
     """Run ``refiner`` (a ``core.learned.refine_maps.Refiner``, e.g. ``LearnedRefiner``:
     ``refine(positions, context, target, colors, iterations)``) on the completed result, in
     place: posed and rest vertices, the displacement (now the offset along the template
     normal), ``refiner`` / ``refine_iterations`` and the stage's time ``refine_s``.
     ``target``: a ``targets.MeshTarget`` of the scan (its front / back renders are the
-    network's image input); ``colors`` (S, >=3) 0..1 per scan vertex or None."""
+    network's image input); ``colors`` (S, >=3) 0..1 per scan vertex or None. ``keep`` (N,)
+    bool: vertices that keep their position (the legs under a detected skirt, which come from
+    the body model), blended into the refined surface over three rings."""
+    from .completion import refill
     from .learned.refine_maps import make_context
+    from .mesh_ops import dilate_vertex_mask
 
     if iterations <= 0:
         return result
@@ -202,6 +206,11 @@ def refine_result(result: RegistrationResult, refiner, target, colors: np.ndarra
     st = result.subtemplate
     context = make_context(st, result.template_posed)
     final = refiner.refine(result.posed_vertices, context, target, colors, int(iterations))
+    if keep is not None and np.any(keep):
+        keep = np.asarray(keep, bool)
+        ring = dilate_vertex_mask(keep, st.adjacency, 3) & ~keep
+        weight = np.clip(refill(st.bilaplacian, keep.astype(np.float64), ring), 0.0, 1.0)[:, None]
+        final = weight * result.posed_vertices + (1.0 - weight) * final
     posed = st.pose(result.params.shape, result.params.pose)
     result.displacement = np.einsum("ij,ij->i", final - result.template_posed, context.template_normals)
     result.posed_vertices = final
