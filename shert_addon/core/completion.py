@@ -146,8 +146,7 @@ def refill(operator: sp.csr_matrix, values: np.ndarray, free: np.ndarray) -> np.
         return x
     rows = operator[idx]
     a = rows[:, idx].tocsc()
-    fixed = np.flatnonzero(~np.asarray(free, bool))
-    rhs = -(rows[:, fixed] @ x[fixed])
+    rhs = -(rows @ np.where(free, 0.0, x))  # the fixed columns only, without slicing them out
     ridge = 1e-9 * float(np.abs(a.diagonal()).mean())
     a = (a + sp.identity(len(idx), format="csc") * ridge).tocsc()
     # symmetric positive definite: a symmetric ordering, no pivoting (as ``smooth_fill``)
@@ -178,8 +177,9 @@ def repair_shards(displacement: np.ndarray, posed_vertices: np.ndarray, normals:
     """
     d = np.asarray(displacement, np.float64).copy()
     allowed = np.ones(len(d), bool) if movable is None else np.asarray(movable, bool)
+    verts = posed_vertices + d[:, None] * normals
     with np.errstate(invalid="ignore"):
-        n, sq = face_geometry_columns(posed_vertices + d[:, None] * normals, faces_t)
+        n, sq = face_geometry_columns(verts, faces_t)
         stretch = stretched_faces(template_longest_sq, sq, max_stretch)
         fold = folded_pairs(template_pair_cos, n, pairs)
     for round_ in range(rounds + 1):
@@ -203,8 +203,9 @@ def repair_shards(displacement: np.ndarray, posed_vertices: np.ndarray, normals:
         changed = region[faces_t].any(axis=0)
         near = changed[pairs].any(axis=1)
         sub = np.union1d(np.flatnonzero(changed), pairs[near].ravel())
+        verts[region] = posed_vertices[region] + d[region, None] * normals[region]
         with np.errstate(invalid="ignore"):
-            n, sq = face_geometry_columns(posed_vertices + d[:, None] * normals, np.ascontiguousarray(faces_t[:, sub]))
+            n, sq = face_geometry_columns(verts, np.ascontiguousarray(faces_t[:, sub]))
             stretch[sub] = stretched_faces(template_longest_sq[sub], sq, max_stretch)
             fold[near] = folded_pairs(template_pair_cos[near], n, np.searchsorted(sub, pairs[near]))
     return d, int(bad.sum())
