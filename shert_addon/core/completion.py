@@ -169,11 +169,11 @@ def repair_shards(displacement: np.ndarray, posed_vertices: np.ndarray, normals:
     and its neighbour becomes a slope, a crumpled patch a smooth one. A shard that a smooth
     fill cannot mend (a thin part, an ear under a hood, the inside of an elbow under a baggy
     sleeve: pushed out along diverging normals until they cross) then, each later round, has
-    its neighbourhood (three rings) filled smoothly again and its displacement scaled toward
-    the template by ``shrink`` under a smooth bump (a biharmonic fill from 1 on the shards to
-    0 three rings out: no step, so no new shard beside it). ``movable`` (N,) bool
-    limits which vertices may change (None: all). Returns the displacement (N,) and the
-    number of shard faces left.
+    its displacement scaled toward the template by ``shrink`` under a smooth bump (a
+    biharmonic fill from 1 on the shards to 0 three rings out: no step, so no new shard beside
+    it). Each round re-tests only the faces it changed. ``movable`` (N,) bool limits which
+    vertices may change (None: all). Returns the displacement (N,) and the number of shard
+    faces left.
     """
     d = np.asarray(displacement, np.float64).copy()
     allowed = np.ones(len(d), bool) if movable is None else np.asarray(movable, bool)
