@@ -109,7 +109,7 @@ def test_repair_shards_unfolds_a_fold_smoothly_and_keeps_samples_away_from_it():
     longest = np.maximum(np.maximum(tsq[0], tsq[1]), tsq[2])
     lap = uniform_laplacian(F, len(V))
     repaired, left = repair_shards(d, V, N, ft, pairs, longest, pair_cosines(unit_columns(tn), pairs),
-                                   (lap @ lap).tocsr(), vertex_adjacency(F, len(V)))
+                                   lap, vertex_adjacency(F, len(V)))
     assert left == 0 and not distorted_face_mask(V, V + repaired[:, None] * N, F, pairs).any()
     inner = (col >= 1) & (col <= n - 2)
     second_difference = np.abs(lap @ repaired)[inner]
@@ -142,7 +142,7 @@ def test_repair_shards_puts_a_part_that_cannot_be_smoothed_back_toward_the_templ
     longest = np.maximum(np.maximum(tsq[0], tsq[1]), tsq[2])
     lap = uniform_laplacian(F, len(V))
     repaired, left = repair_shards(d, V, N, ft, pairs, longest, pair_cosines(unit_columns(tn), pairs),
-                                   (lap @ lap).tocsr(), vertex_adjacency(F, len(V)))
+                                   lap, vertex_adjacency(F, len(V)))
     assert left == 0 and not distorted_face_mask(V, V + repaired[:, None] * N, F, pairs).any()
     assert repaired[col == 15].max() < 0.03  # the fin was scaled back
     np.testing.assert_allclose(repaired[np.abs(col - 15) >= 9], d[np.abs(col - 15) >= 9], atol=1e-6)

@@ -95,11 +95,11 @@ def smooth_fill(laplacian: sp.csr_matrix, values: np.ndarray, fixed: np.ndarray,
     lap_rows = laplacian[free]
     rows = lap_rows if order == 1 else (lap_rows @ laplacian).tocsr()
     a = rows[:, free].tocsc()
-    rhs = -(rows[:, fixed] @ x[fixed])
+    rhs = -(rows @ x)  # x is 0 on the free vertices: the fixed columns only, without slicing them out
     # components of free vertices with no fixed neighbour make ``a`` singular: pin them to 0
     n_comp, labels = connected_components(lap_rows[:, free], directed=False)
     touches = np.zeros(n_comp, dtype=bool)
-    boundary = np.asarray(abs(lap_rows[:, fixed]).sum(axis=1)).ravel() > 0
+    boundary = (abs(lap_rows) @ fixed.astype(np.float64)) > 0
     touches[labels[boundary]] = True
     isolated = ~touches[labels]
     if isolated.any():
@@ -136,28 +136,9 @@ class ClassicalCompleter:
         return smooth_fill(lap, values, known, 2 if s.method == "biharmonic" else 1)
 
 
-def refill(operator: sp.csr_matrix, values: np.ndarray, free: np.ndarray) -> np.ndarray:
-    """``values`` (N,) with the ``free`` (N,) vertices solved again from the rest: operator x = 0
-    there (``operator``: the Laplacian, or its square for a biharmonic fill). A small ridge
-    keeps a free component with no fixed neighbour well posed (it goes to 0)."""
-    x = np.asarray(values, np.float64).copy()
-    idx = np.flatnonzero(free)
-    if idx.size == 0:
-        return x
-    rows = operator[idx]
-    a = rows[:, idx].tocsc()
-    rhs = -(rows @ np.where(free, 0.0, x))  # the fixed columns only, without slicing them out
-    ridge = 1e-9 * float(np.abs(a.diagonal()).mean())
-    a = (a + sp.identity(len(idx), format="csc") * ridge).tocsc()
-    # symmetric positive definite: a symmetric ordering, no pivoting (as ``smooth_fill``)
-    x[idx] = spla.splu(a, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
-                       options=dict(SymmetricMode=True)).solve(rhs)
-    return x
-
-
 def repair_shards(displacement: np.ndarray, posed_vertices: np.ndarray, normals: np.ndarray,
                   faces_t: np.ndarray, pairs: np.ndarray, template_longest_sq: np.ndarray,
-                  template_pair_cos: np.ndarray, bilaplacian: sp.csr_matrix, adjacency: sp.csr_matrix,
+                  template_pair_cos: np.ndarray, laplacian: sp.csr_matrix, adjacency: sp.csr_matrix,
                   max_stretch: float = 3.0, rounds: int = 8, shrink: float = 0.5,
                   movable: np.ndarray | None = None) -> tuple[np.ndarray, int]:
     """Send the shards of ``posed_vertices + d * normals`` back to completion.
@@ -194,10 +175,10 @@ def repair_shards(displacement: np.ndarray, posed_vertices: np.ndarray, normals:
             break
         if round_ == 0:
             region = dilate_vertex_mask(on, adjacency, 2) & allowed
-            d = refill(bilaplacian, d, region)
+            d = smooth_fill(laplacian, d, ~region)
         else:
             region = dilate_vertex_mask(on, adjacency, 3) & allowed
-            bump = np.clip(refill(bilaplacian, on.astype(np.float64), region & ~on), 0.0, 1.0)
+            bump = np.clip(smooth_fill(laplacian, on.astype(np.float64), ~(region & ~on)), 0.0, 1.0)
             d *= 1.0 - (1.0 - shrink) * bump
         # only faces with a changed vertex, and the pairs they are in, can change state
         changed = region[faces_t].any(axis=0)

@@ -171,7 +171,7 @@ class Registrar:
             t = time.perf_counter()
             displacement, _ = repair_shards(displacement, posed.vertices, normals, sns_template.faces_t,
                                             sns_template.adjacency.pairs, sns_template.posed_geom.longest_sq,
-                                            sns_template.posed_pair_cos, st.bilaplacian, st.adjacency,
+                                            sns_template.posed_pair_cos, st.laplacian, st.adjacency,
                                             self.settings.sns.t_stretch, movable=~self._template_parts())
             timings["repair_shards_s"] = time.perf_counter() - t
 
@@ -196,7 +196,7 @@ def refine_result(result: RegistrationResult, refiner, target, colors: np.ndarra
     network's image input); ``colors`` (S, >=3) 0..1 per scan vertex or None. ``keep`` (N,)
     bool: vertices that keep their position (the legs under a detected skirt, which come from
     the body model), blended into the refined surface over three rings."""
-    from .completion import refill
+    from .completion import smooth_fill
     from .learned.refine_maps import make_context
     from .mesh_ops import dilate_vertex_mask
 
@@ -209,7 +209,7 @@ def refine_result(result: RegistrationResult, refiner, target, colors: np.ndarra
     if keep is not None and np.any(keep):
         keep = np.asarray(keep, bool)
         ring = dilate_vertex_mask(keep, st.adjacency, 3) & ~keep
-        weight = np.clip(refill(st.bilaplacian, keep.astype(np.float64), ring), 0.0, 1.0)[:, None]
+        weight = np.clip(smooth_fill(st.laplacian, keep.astype(np.float64), ~ring), 0.0, 1.0)[:, None]
         final = weight * result.posed_vertices + (1.0 - weight) * final
     posed = st.pose(result.params.shape, result.params.pose)
     result.displacement = np.einsum("ij,ij->i", final - result.template_posed, context.template_normals)

@@ -45,11 +45,6 @@ class SubTemplate:
         """(N, N) uniform graph Laplacian."""
         return uniform_laplacian(self.faces, self.n_vertices, self.adjacency)
 
-    @cached_property
-    def bilaplacian(self) -> sp.csr_matrix:
-        """(N, N) the Laplacian squared (biharmonic fills)."""
-        return (self.laplacian @ self.laplacian).tocsr()
-
     @property
     def faces(self) -> np.ndarray:
         return self.subdivision.faces
