@@ -73,6 +73,7 @@ class RegistrationResult:
     completer: str | None = None  # which completer ran ("biharmonic", "harmonic", "learned"), set by the caller
     refiner: str | None = None  # which refinement ran after completion (None: none)
     refine_iterations: int = 0  # how many refinement passes ran (refine_result)
+    excluded: np.ndarray | None = None  # (N,) bool vertices ``register`` was told not to sample (``exclude``)
 
     @property
     def faces(self) -> np.ndarray:
@@ -183,7 +184,8 @@ class Registrar:
         timings["total_s"] = time.perf_counter() - t_start
         report(1.0, "registered")
         return RegistrationResult(st, params, final, rest, posed.vertices, displacement, hole, completed,
-                                  fraction, timings, dict(sns.timings))
+                                  fraction, timings, dict(sns.timings),
+                                  excluded=None if exclude is None else np.asarray(exclude, bool))
 
 
 def refine_result(result: RegistrationResult, refiner, target, colors: np.ndarray | None, iterations: int,
@@ -195,7 +197,8 @@ def refine_result(result: RegistrationResult, refiner, target, colors: np.ndarra
     ``target``: a ``targets.MeshTarget`` of the scan (its front / back renders are the
     network's image input); ``colors`` (S, >=3) 0..1 per scan vertex or None. ``keep`` (N,)
     bool: vertices that keep their position (the legs under a detected skirt, which come from
-    the body model), blended into the refined surface over three rings."""
+    the body model; ``result.excluded`` for the caller), blended into the refined surface
+    over three rings."""
     from .completion import smooth_fill
     from .learned.refine_maps import make_context
     from .mesh_ops import dilate_vertex_mask

@@ -70,7 +70,6 @@ def register_scan(scan: ScanData, subtemplate: SubTemplate, params: BodyParams,
         refiner = make_refiner(settings.refine_weights)  # fails (one line) before any work
     registrar = Registrar(subtemplate, settings, completer)
     without_garment: list[MeshTarget] = []  # the scan without the garment's faces, built once when needed
-    excluded: dict[int, np.ndarray] = {}  # the vertices each sampled result left to the body model
 
     def sample(p: BodyParams) -> RegistrationResult:
         exclude = None if band is None else legs_under(band, subtemplate, p)
@@ -81,7 +80,6 @@ def register_scan(scan: ScanData, subtemplate: SubTemplate, params: BodyParams,
             without_garment.append(MeshTarget(scan.vertices, scan.faces[~on_garment], oriented=scan.oriented))
         r = registrar.register(without_garment[0], p, progress, exclude)
         r.garment = "skirt"
-        excluded[id(r)] = exclude
         return r
 
     result = sample(params)
@@ -94,7 +92,7 @@ def register_scan(scan: ScanData, subtemplate: SubTemplate, params: BodyParams,
         if progress:
             progress(0.88, f"refining ({settings.refine_iterations} pass(es))")
         colors = scan.colors[:, :3] if scan.colour_source() == "vertex_colors" else None
-        refine_result(result, refiner, scan.target, colors, settings.refine_iterations, keep=excluded.get(id(result)))
+        refine_result(result, refiner, scan.target, colors, settings.refine_iterations, keep=result.excluded)
     texture, source = None, scan.colour_source()
     if texture_resolution:
         if progress:
