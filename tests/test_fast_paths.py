@@ -208,3 +208,50 @@ def test_rounds_are_skipped_on_a_scan_the_first_sns_covers(anny_body, anny_subte
     calls = []
     ran = alternate(r, lambda p: calls.append(p) or r, 1, None, skip_coverage=None)
     assert len(calls) == 1 and ran.refit and ran.refit[0]["round"] == 1
+
+
+# --------------------------------------------------------------------- issue 15, fourth pass
+def test_growing_an_index_set_matches_the_whole_mesh_dilation(anny_subtemplate):
+    from shert_addon.core.mesh_ops import dilate_vertex_mask, grow_vertex_set
+
+    st = anny_subtemplate
+    rng = np.random.default_rng(3)
+    for rings in (0, 1, 3):
+        seeds = rng.choice(st.n_vertices, size=40, replace=False)
+        mask = np.zeros(st.n_vertices, bool)
+        mask[seeds] = True
+        grown = grow_vertex_set(seeds, st.adjacency, rings)
+        np.testing.assert_array_equal(grown, np.flatnonzero(dilate_vertex_mask(mask, st.adjacency, rings)))
+    assert grow_vertex_set(np.zeros(0, int), st.adjacency, 2).size == 0
+
+
+def test_texel_helpers_match_the_per_texel_gathers(anny_subtemplate):
+    """Texel interpolation, the texel -> vertex weight sums and their memo give what the
+    (T, 3, C) gathers and per-channel bincounts gave."""
+    from shert_addon.core import uvmap
+    from shert_addon.core.texture_fill import texel_vertex_colors
+
+    st = anny_subtemplate
+    raster = uvmap.UVRaster.from_uvs(st.corner_uvs, 256)
+    rng = np.random.default_rng(4)
+    values = rng.random((st.n_vertices, 3)).astype(np.float32)
+    f = st.faces[raster.texel_faces]
+    expected = np.einsum("tk,tkd->td", raster.texel_bary, values[f])
+    np.testing.assert_allclose(raster.interpolate(st.faces, values), expected, rtol=1e-6, atol=1e-7)
+    assert raster.corner_vertices(st.faces) is raster.corner_vertices(st.faces)  # memoised per faces array
+    assert raster.corner_vertices(st.faces.copy()) is not raster.corner_vertices(st.faces)
+
+    texture = rng.random((256, 256, 3)).astype(np.float32)
+    known = rng.random((256, 256)) < 0.7
+    colors, seen = texel_vertex_colors(texture, known, raster, st.faces, st.n_vertices)
+    vid = f.reshape(-1)
+    w = raster.texel_bary.astype(np.float64).reshape(-1)
+    k = known.reshape(-1)[raster.texels]
+    kw = w * np.repeat(k, 3)
+    wk = np.bincount(vid, weights=kw, minlength=st.n_vertices)
+    total = np.bincount(vid, weights=w, minlength=st.n_vertices)
+    col = texture.reshape(-1, 3)[raster.texels].astype(np.float64)
+    sums = np.stack([np.bincount(vid, weights=kw * np.repeat(col[:, c], 3), minlength=st.n_vertices)
+                     for c in range(3)], axis=1)
+    np.testing.assert_allclose(colors, sums / np.maximum(wk, 1e-12)[:, None], rtol=1e-10, atol=1e-12)
+    np.testing.assert_array_equal(seen, (wk > 1e-9) & (wk >= 0.5 * np.maximum(total, 1e-12)))

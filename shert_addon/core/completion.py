@@ -17,8 +17,8 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 from scipy.sparse.csgraph import connected_components
 
-from .mesh_ops import (dilate_vertex_mask, face_geometry_columns, folded_pairs, stretched_faces, uniform_laplacian,
-                       vertex_adjacency)
+from .mesh_ops import (dilate_vertex_mask, face_geometry_columns, folded_pairs, grow_vertex_set, stretched_faces,
+                       uniform_laplacian, vertex_adjacency)
 
 REPLACEABLE_PARTS = {"face": ("face",), "hands": ("hand.L", "hand.R"), "feet": ("foot.L", "foot.R")}
 
@@ -163,30 +163,36 @@ def repair_shards(displacement: np.ndarray, posed_vertices: np.ndarray, normals:
         n, sq = face_geometry_columns(verts, faces_t)
         stretch = stretched_faces(template_longest_sq, sq, max_stretch)
         fold = folded_pairs(template_pair_cos, n, pairs)
+    # every later step works on index sets (the shards, their rings, the faces and pairs they
+    # touch), not on whole-mesh masks: a round costs what it changes
+    pair_a, pair_b = np.ascontiguousarray(pairs[:, 0]), np.ascontiguousarray(pairs[:, 1])
+    bad = np.zeros(0, np.int64)
     for round_ in range(rounds + 1):
-        bad = stretch.copy()
-        bad[pairs[fold].ravel()] = True
-        if not bad.any() or round_ == rounds:
+        bad = np.union1d(np.flatnonzero(stretch), pairs[np.flatnonzero(fold)].ravel())
+        if not bad.size or round_ == rounds:
             break
-        on = np.zeros(len(d), bool)
-        on[faces_t[:, bad].ravel()] = True
-        on &= allowed
-        if not on.any():
+        on = np.unique(faces_t[:, bad])
+        on = on[allowed[on]]
+        if not on.size:
             break
+        region = grow_vertex_set(on, adjacency, 2 if round_ == 0 else 3)
+        region = region[allowed[region]]
+        in_region = np.zeros(len(d), bool)
+        in_region[region] = True
         if round_ == 0:
-            region = dilate_vertex_mask(on, adjacency, 2) & allowed
-            d = smooth_fill(laplacian, d, ~region)
+            d = smooth_fill(laplacian, d, ~in_region)
         else:
-            region = dilate_vertex_mask(on, adjacency, 3) & allowed
-            bump = np.clip(smooth_fill(laplacian, on.astype(np.float64), ~(region & ~on)), 0.0, 1.0)
-            d *= 1.0 - (1.0 - shrink) * bump
+            is_on = np.zeros(len(d), bool)
+            is_on[on] = True
+            bump = np.clip(smooth_fill(laplacian, is_on.astype(np.float64), ~(in_region & ~is_on)), 0.0, 1.0)
+            d[region] *= 1.0 - (1.0 - shrink) * bump[region]
         # only faces with a changed vertex, and the pairs they are in, can change state
-        changed = region[faces_t].any(axis=0)
-        near = changed[pairs].any(axis=1)
+        changed = in_region[faces_t[0]] | in_region[faces_t[1]] | in_region[faces_t[2]]
+        near = np.flatnonzero(changed[pair_a] | changed[pair_b])
         sub = np.union1d(np.flatnonzero(changed), pairs[near].ravel())
         verts[region] = posed_vertices[region] + d[region, None] * normals[region]
         with np.errstate(invalid="ignore"):
             n, sq = face_geometry_columns(verts, np.ascontiguousarray(faces_t[:, sub]))
             stretch[sub] = stretched_faces(template_longest_sq[sub], sq, max_stretch)
             fold[near] = folded_pairs(template_pair_cos[near], n, np.searchsorted(sub, pairs[near]))
-    return d, int(bad.sum())
+    return d, int(len(bad))

@@ -142,6 +142,22 @@ def dilate_vertex_mask(mask: np.ndarray, adjacency: sp.csr_matrix, rings: int) -
     return out
 
 
+def grow_vertex_set(vertices: np.ndarray, adjacency: sp.csr_matrix, rings: int) -> np.ndarray:
+    """Sorted (K,) indices of the vertex set ``vertices`` (int indices) grown by ``rings``
+    edge rings over the (N, N) vertex adjacency: ``dilate_vertex_mask`` for a small set, at
+    the cost of the set's rows instead of the whole mesh's."""
+    out = np.unique(np.asarray(vertices, np.int64))
+    front = out
+    for _ in range(rings):
+        if not front.size:
+            break
+        rows = adjacency[front]
+        near = np.unique(rows.indices[rows.data != 0])
+        front = np.setdiff1d(near, out, assume_unique=True)
+        out = np.union1d(out, front)
+    return out
+
+
 def face_pairs(faces: np.ndarray, face_edges: np.ndarray | None = None) -> np.ndarray:
     """(P, 2) int32 pairs of faces sharing an edge (a non-manifold edge chains its faces).
     ``face_edges`` (M, 3) from ``unique_edges`` is reused when given."""

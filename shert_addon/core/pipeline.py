@@ -140,7 +140,7 @@ class Registrar:
         key = (tuple(np.round(params.shape, 9)),)
         if self._sns_template is None or self._star_key != key:
             star, star_normals = self._star(params.shape)
-            self._sns_template = SNSTemplate(st.faces, star, star_normals, face_edges=st.face_edges)
+            self._sns_template = SNSTemplate(st.faces, star, star_normals, adjacency=st.face_adjacency)
             self._star_key = key
         timings["template_s"] = time.perf_counter() - t
 

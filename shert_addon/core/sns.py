@@ -243,19 +243,20 @@ class SNSTemplate:
 
     faces (M, 3); star vertices / unit normals (N, 3); optional posed vertices
     / unit normals (N, 3) (set_posed to change them per scan); optional
-    face_edges (M, 3) from mesh_ops.unique_edges to skip recomputing them.  Holds the
-    face adjacency and per-face geometry (FaceGeometry) in both spaces.
+    face_edges (M, 3) from mesh_ops.unique_edges to skip recomputing them, or the
+    ``adjacency`` (FaceAdjacency of these faces) itself.  Holds the face adjacency and
+    per-face geometry (FaceGeometry) in both spaces.
     """
 
     def __init__(self, faces, star_vertices, star_normals, posed_vertices=None, posed_normals=None,
-                 face_edges=None):
+                 face_edges=None, adjacency: Optional["FaceAdjacency"] = None):
         self.faces = np.ascontiguousarray(faces, dtype=np.int32)
         self.faces_t = _transpose_faces(self.faces)
         self.n_vertices = len(star_vertices)
         self.star_vertices = np.asarray(star_vertices, _F32)
         self.star_normals = np.asarray(star_normals, _F32)
         self.star_geom = FaceGeometry.of(self.star_vertices, self.faces_t)
-        self.adjacency = FaceAdjacency(self.faces, face_edges)
+        self.adjacency = adjacency if adjacency is not None else FaceAdjacency(self.faces, face_edges)
         self.posed_vertices = self.posed_normals = self.posed_geom = None
         if posed_vertices is not None:
             self.set_posed(posed_vertices, posed_normals)

@@ -45,6 +45,13 @@ class SubTemplate:
         """(N, N) uniform graph Laplacian."""
         return uniform_laplacian(self.faces, self.n_vertices, self.adjacency)
 
+    @cached_property
+    def face_adjacency(self):
+        """``sns.FaceAdjacency`` of the faces (edge neighbours; topology only, so built once)."""
+        from .sns import FaceAdjacency
+
+        return FaceAdjacency(self.faces, self.face_edges)
+
     @property
     def faces(self) -> np.ndarray:
         return self.subdivision.faces

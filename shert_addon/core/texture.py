@@ -105,16 +105,9 @@ def texel_surface(raster: UVRaster, vertices: np.ndarray, faces: np.ndarray
     ``raster`` (order of ``raster.texels``), interpolated over the mesh (N, 3) / (M, 3)."""
     v = np.asarray(vertices, np.float32)
     vn = vertex_normals(v, np.asarray(faces)).astype(np.float32)
-    t = len(raster.texel_faces)
-    points, normals = np.empty((t, 3), np.float32), np.empty((t, 3), np.float32)
-    for a in range(0, t, _CHUNK):  # chunks: the (k, 3, 3) gathers stay in reused memory (see _scan_barycentrics)
-        b = min(a + _CHUNK, t)
-        f = np.asarray(faces)[raster.texel_faces[a:b]]
-        w = raster.texel_bary[a:b].astype(np.float32)
-        points[a:b] = np.einsum("tk,tkd->td", w, v[f])
-        n = np.einsum("tk,tkd->td", w, vn[f])
-        n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-20)
-        normals[a:b] = n
+    points = raster.interpolate(faces, v)
+    normals = raster.interpolate(faces, vn)
+    normals /= np.maximum(np.sqrt(np.einsum("td,td->t", normals, normals)), 1e-20)[:, None]
     return points, normals
 
 
@@ -201,8 +194,13 @@ def scan_colors_at(face: np.ndarray, bary: np.ndarray, scan_faces: np.ndarray, *
         colors[bad] = np.nan
         return colors
     colors = _float_colors(scan_vertex_colors)
-    corner = colors[np.asarray(scan_faces)[face]]
-    return np.einsum("kc,kcd->kd", w, corner).astype(np.float32)
+    corner = np.ascontiguousarray(np.asarray(scan_faces)[face].T)  # (3, K) scan vertex ids
+    w = np.ascontiguousarray(w.T)
+    out = np.empty((len(face), colors.shape[-1]), np.float32)
+    for c in range(colors.shape[-1]):  # a channel at a time: no (K, 3, C) gather
+        ch = np.ascontiguousarray(colors[:, c])
+        out[:, c] = w[0] * ch[corner[0]] + w[1] * ch[corner[1]] + w[2] * ch[corner[2]]
+    return out
 
 
 def transfer_texture(result_vertices: np.ndarray, faces: np.ndarray, corner_uvs: np.ndarray,

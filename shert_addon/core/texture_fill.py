@@ -38,16 +38,13 @@ def texel_vertex_colors(texture: np.ndarray, known: np.ndarray, raster: UVRaster
     the texels' barycentric weight on that vertex, and seen (N,) bool: the known share of
     the vertex's covered-texel weight is >= ``min_known``."""
     faces = np.asarray(faces)
-    tex = np.asarray(texture, np.float64).reshape(raster.resolution ** 2, -1)
+    col = np.asarray(texture).reshape(raster.resolution ** 2, -1)[raster.texels].astype(np.float64)
     k = np.asarray(known, bool).reshape(-1)[raster.texels]
-    vid = faces[raster.texel_faces].reshape(-1)                       # (3T,)
-    w = raster.texel_bary.astype(np.float64).reshape(-1)
-    kw = w * np.repeat(k, 3)
-    total = np.bincount(vid, weights=w, minlength=n_vertices)
-    wk = np.bincount(vid, weights=kw, minlength=n_vertices)
-    col = tex[raster.texels]
-    sums = np.stack([np.bincount(vid, weights=kw * np.repeat(col[:, c], 3), minlength=n_vertices)
-                     for c in range(col.shape[1])], axis=1)
+    weights = raster.vertex_weights(faces, n_vertices)  # (N, T), memoised per layout
+    total = raster.memo(f"vertex_weight_totals_{n_vertices}", (faces,),
+                        lambda: np.asarray(weights.sum(axis=1)).ravel())
+    wk = weights @ k.astype(np.float64)
+    sums = weights @ (col * k[:, None])
     colors = sums / np.maximum(wk, 1e-12)[:, None]
     seen = (wk > 1e-9) & (wk >= min_known * np.maximum(total, 1e-12))
     return colors, seen
@@ -89,11 +86,15 @@ def harmonic_vertex_fill(faces: np.ndarray, n_vertices: int, colors: np.ndarray,
 
 
 def mean_texel_edge(raster: UVRaster, corner_uvs: np.ndarray) -> float:
-    """Median length of the faces' UV edges in texels (how far apart vertices are in the atlas)."""
-    uv = np.asarray(corner_uvs, np.float64) * raster.resolution
-    e = np.linalg.norm(uv - uv[:, [1, 2, 0]], axis=2)
-    e = e[e > 0]
-    return float(np.median(e)) if e.size else 1.0
+    """Median length of the faces' UV edges in texels (how far apart vertices are in the atlas),
+    memoised on ``raster`` for the same ``corner_uvs`` array."""
+    def median():
+        uv = np.asarray(corner_uvs, np.float64) * raster.resolution
+        du, dv = uv[:, :, 0] - uv[:, [1, 2, 0], 0], uv[:, :, 1] - uv[:, [1, 2, 0], 1]
+        e = np.sqrt(du * du + dv * dv).ravel()
+        e = e[e > 0]
+        return float(np.median(e)) if e.size else 1.0
+    return raster.memo("mean_texel_edge", (corner_uvs,), median)
 
 
 def seam_aware_fill(texture: np.ndarray, known: np.ndarray, faces: np.ndarray, corner_uvs: np.ndarray,

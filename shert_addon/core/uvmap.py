@@ -21,6 +21,7 @@ import weakref
 from collections import OrderedDict
 
 import numpy as np
+import scipy.sparse as sp
 from scipy import ndimage
 
 from .cache import cache_dir, load_arrays, save_arrays
@@ -177,7 +178,54 @@ class UVRaster:
         self.texel_bary = barycentrics.reshape(-1, 3)[self.texels]
         self._islands: tuple | None = None
         self._outside: tuple | None = None
+        self._memo: dict[str, tuple] = {}
         self.cache_path = None  # its .npz under cache_dir() when cached on disk (from_uvs)
+
+    def memo(self, name: str, arrays: tuple, compute):
+        """``compute()``, memoised here under ``name`` for the same array objects ``arrays``
+        (a sub-template's faces and UVs, taken as read-only: compared by identity, not
+        content); other arrays recompute and replace it."""
+        held = self._memo.get(name)
+        if held is not None and len(held[0]) == len(arrays) and all(r() is a for r, a in zip(held[0], arrays)):
+            return held[1]
+        value = compute()
+        try:
+            self._memo[name] = (tuple(weakref.ref(a) for a in arrays), value)
+        except TypeError:  # not referenceable (lists): not memoised
+            pass
+        return value
+
+    @property
+    def bary_columns(self) -> np.ndarray:
+        """(3, T) float32 ``texel_bary`` as contiguous columns."""
+        return self.memo("bary_columns", (), lambda: np.ascontiguousarray(self.texel_bary.T, dtype=np.float32))
+
+    def interpolate(self, faces: np.ndarray, values: np.ndarray) -> np.ndarray:
+        """(T, C) per-vertex ``values`` (N, C) interpolated at every covered texel over its
+        face (``faces`` (M, 3)), in ``values``' dtype, one coordinate column at a time."""
+        ci, w = self.corner_vertices(faces), self.bary_columns
+        values = np.asarray(values)
+        w = w if values.dtype == np.float32 else w.astype(values.dtype)
+        out = np.empty((len(self.texels), values.shape[1]), values.dtype)
+        for c in range(values.shape[1]):
+            col = np.ascontiguousarray(values[:, c])
+            out[:, c] = w[0] * col[ci[0]] + w[1] * col[ci[1]] + w[2] * col[ci[2]]
+        return out
+
+    def corner_vertices(self, faces: np.ndarray) -> np.ndarray:
+        """(3, T) int64: the three vertices of each covered texel's face (``faces`` (M, 3))."""
+        return self.memo("corner_vertices", (faces,),
+                         lambda: np.ascontiguousarray(np.asarray(faces, np.int64)[self.texel_faces].T))
+
+    def vertex_weights(self, faces: np.ndarray, n_vertices: int):
+        """(N, T) float64 sparse: texel t's barycentric weight on each vertex of its face, so
+        ``W @ x`` (T,) sums texel values onto vertices."""
+        def build():  # column t holds texel t's three corners: CSC straight from the arrays, no sort
+            t = len(self.texels)
+            return sp.csc_matrix((self.texel_bary.astype(np.float64).reshape(-1),
+                                  self.corner_vertices(faces).T.reshape(-1), np.arange(0, 3 * t + 1, 3)),
+                                 shape=(int(n_vertices), t))
+        return self.memo(f"vertex_weights_{int(n_vertices)}", (faces,), build)
 
     def islands(self, faces: np.ndarray, corner_uvs: np.ndarray) -> np.ndarray:
         """(M,) :func:`uv_islands` labels, memoised for the last (faces, corner_uvs) here,
