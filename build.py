@@ -26,11 +26,12 @@ CACHE = ROOT / "build" / "wheel-cache"
 STAGING = ROOT / "build" / "staging"
 # Runtime wheels for CPython 3.11 (Blender 4.2-5.x). Not numpy (Blender ships it), not torch
 # (optional, installed by the user), not bpy or pytest.
-WHEELS = ["embreex==4.4.0.post1", "scipy==1.17.1", "xatlas==0.0.11"]  # xatlas: UVs of SMPL-X files without any
+WHEELS = ["embreex==4.4.0.post1", "qdldl==0.1.9.post1", "scipy==1.17.1", "xatlas==0.0.11"]  # xatlas: UVs of SMPL-X files without any
 # Blender platform -> pip --platform tags. Every pin has a cp311 wheel on all four (PyPI, checked with
 # pip download): linux manylinux_2_28 (embreex, scipy; xatlas 2_17; Blender 4.2+ needs glibc 2.28 too),
 # windows win_amd64, macOS arm64 (embreex macosx_13_0, scipy 14_0, xatlas 11_0), macOS x64 (embreex
-# macosx_13_0, scipy 14_0, xatlas 10_14): so the macOS zips need macOS 14+. pip expands a macosx_15_0
+# macosx_13_0, scipy 14_0, xatlas 10_14; qdldl: manylinux_2_28, win_amd64, macosx_11_0 / 10_9): so the
+# macOS zips need macOS 14+. pip expands a macosx_15_0
 # tag to every older macOS version.
 PLATFORMS = {
     "linux-x64": ["manylinux_2_28_x86_64", "manylinux_2_17_x86_64", "manylinux2014_x86_64"],

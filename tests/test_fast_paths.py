@@ -255,3 +255,23 @@ def test_texel_helpers_match_the_per_texel_gathers(anny_subtemplate):
                      for c in range(3)], axis=1)
     np.testing.assert_allclose(colors, sums / np.maximum(wk, 1e-12)[:, None], rtol=1e-10, atol=1e-12)
     np.testing.assert_array_equal(seen, (wk > 1e-9) & (wk >= 0.5 * np.maximum(total, 1e-12)))
+
+
+@pytest.mark.parametrize("columns", [None, 3])
+def test_spd_solve_qdldl_and_superlu_agree(anny_subtemplate, columns):
+    """The fills' solver: QDLDL's LDL^T (when installed) and both SuperLU variants give the
+    same solution of a pinned mesh Laplacian system."""
+    from shert_addon.core.mesh_ops import grow_vertex_set
+    from shert_addon.core.sparse_solve import solve_spd
+
+    st = anny_subtemplate
+    free = np.zeros(st.n_vertices, bool)
+    free[grow_vertex_set(np.arange(0, st.n_vertices, 997), st.adjacency, 4)] = True
+    lap = st.laplacian
+    a = lap[free][:, free].tocsc()
+    rng = np.random.default_rng(5)
+    rhs = rng.random(int(free.sum())) if columns is None else rng.random((int(free.sum()), columns))
+    ref = solve_spd(a, rhs, use_qdldl=False, symmetric_superlu=False)
+    np.testing.assert_allclose(a @ ref, rhs, atol=1e-9)
+    for kwargs in (dict(), dict(use_qdldl=False)):
+        np.testing.assert_allclose(solve_spd(a, rhs, **kwargs), ref, rtol=1e-9, atol=1e-11)

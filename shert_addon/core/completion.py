@@ -14,11 +14,11 @@ from typing import Protocol
 
 import numpy as np
 import scipy.sparse as sp
-import scipy.sparse.linalg as spla
 from scipy.sparse.csgraph import connected_components
 
 from .mesh_ops import (dilate_vertex_mask, face_geometry_columns, folded_pairs, grow_vertex_set, stretched_faces,
                        uniform_laplacian, vertex_adjacency)
+from .sparse_solve import solve_spd
 
 REPLACEABLE_PARTS = {"face": ("face",), "hands": ("hand.L", "hand.R"), "feet": ("foot.L", "foot.R")}
 
@@ -105,11 +105,8 @@ def smooth_fill(laplacian: sp.csr_matrix, values: np.ndarray, fixed: np.ndarray,
     if isolated.any():
         a = a + sp.diags(isolated.astype(np.float64)).tocsc()
         rhs[isolated] = 0.0
-    if order == 1:
-        x[free] = spla.spsolve(a, rhs)
-    else:  # symmetric positive definite: a symmetric ordering, no pivoting (0.39 -> 0.28 s, 23k unknowns)
-        x[free] = spla.splu(a, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
-                            options=dict(SymmetricMode=True)).solve(rhs)
+    # symmetric positive definite (every component pinned): LDL^T, or SuperLU without pivoting
+    x[free] = solve_spd(a, rhs, symmetric_superlu=order != 1)
     return x
 
 

@@ -22,11 +22,11 @@ from __future__ import annotations
 
 import numpy as np
 import scipy.sparse as sp
-import scipy.sparse.linalg as spla
 from scipy import ndimage
 from scipy.sparse.csgraph import connected_components
 
 from .mesh_ops import uniform_laplacian, unique_edges
+from .sparse_solve import solve_spd
 from .uvmap import UVRaster
 
 NEUTRAL = np.array([0.80, 0.62, 0.52], np.float32)  # = texture.NEUTRAL_SKIN (no import cycle)
@@ -81,7 +81,7 @@ def harmonic_vertex_fill(faces: np.ndarray, n_vertices: int, colors: np.ndarray,
     if pinned.any():
         a = (a + sp.diags(pinned.astype(np.float64))).tocsc()
         rhs[pinned] = fill
-    out[free] = spla.splu(a).solve(np.ascontiguousarray(rhs))
+    out[free] = solve_spd(a, rhs, symmetric_superlu=False)
     return out
 
 

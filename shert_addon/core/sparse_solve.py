@@ -1,0 +1,48 @@
+"""Sparse symmetric positive definite solves: the Laplacian systems of the hole, shard and
+texture fills.
+
+QDLDL (the ``qdldl`` package: an LDL^T factorisation with AMD ordering) when it is
+installed: it factors half the matrix where SuperLU factors all of it, 1.9x faster on the
+texture fill's 75k-unknown harmonic system and 1.35x on the completion's 27k-unknown
+biharmonic one (docs/benchmarks.md). Otherwise, or if QDLDL fails on a matrix, SuperLU
+with a symmetric ordering and no pivoting. Both give the solution to round-off (1e-12).
+"""
+from __future__ import annotations
+
+import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+
+try:
+    import qdldl as _qdldl
+except ImportError:  # optional: SuperLU does the same job, slower
+    _qdldl = None
+
+
+def solver_name() -> str:
+    """"qdldl" or "superlu": what :func:`solve_spd` factors with."""
+    return "superlu" if _qdldl is None else "qdldl"
+
+
+def solve_spd(a: sp.spmatrix, rhs: np.ndarray, use_qdldl: bool = True, symmetric_superlu: bool = True) -> np.ndarray:
+    """x with ``a @ x = rhs``: ``a`` (K, K) sparse symmetric positive definite, ``rhs`` (K,)
+    or (K, C) float64 (one factorisation for all columns). ``use_qdldl`` False: SuperLU.
+    ``symmetric_superlu``: SuperLU with a symmetric ordering (MMD on A + A^T) and no pivoting
+    (faster for bilaplacians) rather than its default (COLAMD, partial pivoting)."""
+    rhs = np.ascontiguousarray(rhs, np.float64)
+    if use_qdldl and _qdldl is not None:
+        try:
+            factor = _qdldl.Solver(sp.triu(a, format="csc").astype(np.float64), upper=True)
+            if rhs.ndim == 1:
+                x = factor.solve(rhs)
+            else:
+                x = np.stack([factor.solve(np.ascontiguousarray(rhs[:, c])) for c in range(rhs.shape[1])], axis=1)
+            if np.isfinite(x).all():
+                return x
+        except (ValueError, RuntimeError):
+            pass  # e.g. a zero pivot: SuperLU below
+    if not symmetric_superlu:
+        return spla.splu(sp.csc_matrix(a)).solve(rhs)
+    lu = spla.splu(sp.csc_matrix(a), permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
+                   options=dict(SymmetricMode=True))
+    return lu.solve(rhs)
