@@ -275,3 +275,36 @@ def test_spd_solve_qdldl_and_superlu_agree(anny_subtemplate, columns):
     np.testing.assert_allclose(a @ ref, rhs, atol=1e-9)
     for kwargs in (dict(), dict(use_qdldl=False)):
         np.testing.assert_allclose(solve_spd(a, rhs, **kwargs), ref, rtol=1e-9, atol=1e-11)
+
+
+def test_a_background_texture_is_the_same_and_its_failure_leaves_nothing(anny_body, anny_subtemplate):
+    """Register makes the texture in a background thread while it builds the Blender objects
+    (``register_scan(..., texture_async=True)``): the same texture as made in line; and when
+    making it fails, the error reaches the caller and no half-built object stays."""
+    from concurrent.futures import Future
+
+    import bpy
+
+    from shert_addon.blender.io import reset_scene
+    from shert_addon.core.scan import ScanData
+    from shert_addon.devkit.subjects import make_subject
+    from shert_addon.services import scene
+    from shert_addon.services.registration import Registered, register_scan
+
+    s = make_subject(anny_body, seed=6, scan_triangles=30_000)
+    scan = ScanData(s.scan.vertices, s.scan.faces, s.scan.colors)
+    inline = register_scan(scan, anny_subtemplate, s.params, texture_resolution=128)
+    later = register_scan(scan, anny_subtemplate, s.params, texture_resolution=128, texture_async=True)
+    assert later.pending is not None and later.texture is None
+    np.testing.assert_array_equal(later.wait_texture(), inline.texture)
+    assert later.pending is None and later.wait_texture() is later.texture
+
+    reset_scene()
+    rig = scene.posed_body_rig("anny", "", s.params)
+    before = {o.name for o in bpy.data.objects}
+    failed: Future = Future()
+    failed.set_exception(MemoryError("no memory for the texture"))
+    with pytest.raises(MemoryError, match="no memory"):
+        scene.make_result_object(Registered(inline.result, None, "vertex_colors", pending=failed), rig, "subject")
+    assert {o.name for o in bpy.data.objects} == before
+    reset_scene()

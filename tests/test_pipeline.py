@@ -110,6 +110,19 @@ def test_shared_buffer_bvh_gives_the_same_registration(anny_subtemplate, subject
     np.testing.assert_array_equal(again.hole_mask, result.hole_mask)
 
 
+def test_the_morton_build_gives_the_same_registration(anny_subtemplate, subject, result):
+    """Large scans get Embree's low-quality (Morton) build (``targets.auto_build``): the same
+    hits, so the same registration, as the default build."""
+    from shert_addon.core.targets import MORTON_BUILD_MIN_FACES, auto_build
+
+    assert auto_build(MORTON_BUILD_MIN_FACES)[0] == "low" and auto_build(MORTON_BUILD_MIN_FACES - 1)[0] == "medium"
+    morton = MeshTarget(subject.scan.vertices, subject.scan.faces, quality="low")
+    assert morton.build_options["quality"] == "low" and morton.build_options["shared_buffers"]
+    again = Registrar(anny_subtemplate).register(morton, subject.params)
+    np.testing.assert_array_equal(again.posed_vertices, result.posed_vertices)
+    np.testing.assert_array_equal(again.hole_mask, result.hole_mask)
+
+
 def test_a_registration_indexes_the_scan_once(anny_subtemplate, subject):
     """SNS and the texture lookup (rays and its nearest-vertex fallback) share one BVH."""
     from shert_addon.core.scan import ScanData

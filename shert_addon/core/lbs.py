@@ -140,8 +140,10 @@ def _skin_matrix(skin_indices: np.ndarray, skin_weights: np.ndarray, n_bones: in
     n, k = skin_indices.shape
     w = skin_weights.astype(np.float64)
     w /= np.maximum(w.sum(axis=1, keepdims=True), 1e-300)
-    rows = np.repeat(np.arange(n), k)
-    return sp.csr_matrix((w.ravel(), (rows, skin_indices.ravel())), shape=(n, n_bones))
+    # row i holds vertex i's k slots: CSR straight from the arrays (no COO sort); a bone in two
+    # slots of one vertex stays two entries, which every product sums
+    return sp.csr_matrix((w.ravel(), skin_indices.ravel().astype(np.int32), np.arange(0, n * k + 1, k)),
+                         shape=(n, n_bones))
 
 
 def blended_transforms(skin_indices: np.ndarray, skin_weights: np.ndarray, transforms: np.ndarray) -> np.ndarray:

@@ -40,11 +40,13 @@ def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     fn = _face_normal_columns(vertices, faces)
     n = len(vertices)
     idx = faces.ravel()
-    out = np.empty((n, 3), dtype=np.float64)
+    # by coordinate column (np.linalg.norm's operations, so the same bits; no (N, 3) strided passes)
+    cols = [np.bincount(idx, weights=np.repeat(fn[c], 3), minlength=n) for c in range(3)]
+    length = np.maximum(np.sqrt(cols[0] * cols[0] + cols[1] * cols[1] + cols[2] * cols[2]), 1e-20)
+    out = np.empty((n, 3), dtype=vertices.dtype)
     for c in range(3):
-        out[:, c] = np.bincount(idx, weights=np.repeat(fn[c], 3), minlength=n)
-    length = np.linalg.norm(out, axis=1, keepdims=True)
-    return (out / np.maximum(length, 1e-20)).astype(vertices.dtype, copy=False)
+        out[:, c] = cols[c] / length
+    return out
 
 
 def edge_lengths(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:

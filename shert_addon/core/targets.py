@@ -60,13 +60,20 @@ def index_builds() -> dict[str, int]:
     return dict(INDEX_BUILDS)
 
 
+#: Scans of at least this many triangles get Embree's low-quality (Morton) build (``auto_build``).
+MORTON_BUILD_MIN_FACES = 400_000
+
+
 def auto_build(n_faces: int) -> tuple[str, bool, bool]:
     """(quality, robust, compact) for a scan of ``n_faces`` triangles.  Measured on 10k-2.1M
-    triangle scans (docs/benchmarks.md, "Embree build options"): build quality and the robust
-    flag changed build and SNS-query times by less than the run-to-run noise, and compact
-    slowed the queries by 30-50 %; so every size keeps Embree's default medium quality with
-    the robust (watertight) traversal embreex has always used: same hits as before."""
-    return "medium", True, False
+    triangle scans (docs/benchmarks.md, "Embree build options"; ``devkit.embree_bench``): the
+    low-quality build (Morton codes: scene and geometry quality low) is 3.3-3.5x faster than the
+    default medium one (SAH) from 200k triangles on (0.40 -> 0.12 s at 2.1M), and its BVH answers
+    the same rays 12-16 % slower. A registration casts its rays about 2.6 times the SNS query (SNS
+    and the texture lookup), so the cheaper build pays from about 400k triangles; below that the
+    default stays. Both are robust (watertight) and return the same hits; compact slowed the
+    queries by 20-50 % everywhere."""
+    return ("low" if n_faces >= MORTON_BUILD_MIN_FACES else "medium"), True, False
 
 
 def _scene_pointer(scene, robust: bool, device):
@@ -110,18 +117,21 @@ def _embree_lib():
                                     ("rtcReleaseDevice", None, [vp]), ("rtcGetDeviceError", i, [vp]),
                                     ("rtcNewGeometry", vp, [vp, i]), ("rtcCommitGeometry", None, [vp]),
                                     ("rtcSetSharedGeometryBuffer", None, [vp, i, ctypes.c_uint, i, vp, sz, sz, sz]),
-                                    ("rtcAttachGeometry", ctypes.c_uint, [vp, vp]), ("rtcReleaseGeometry", None, [vp])):
+                                    ("rtcAttachGeometry", ctypes.c_uint, [vp, vp]), ("rtcReleaseGeometry", None, [vp]),
+                                    ("rtcSetGeometryBuildQuality", None, [vp, i])):
                 fn = getattr(lib, name)
                 fn.restype, fn.argtypes = res, args
         _LIB.append(lib)
     return _LIB[0]
 
 
-def _attach_shared_triangles(scene_ptr, vertices: np.ndarray, faces: np.ndarray) -> bool:
+def _attach_shared_triangles(scene_ptr, vertices: np.ndarray, faces: np.ndarray, quality: int | None = None) -> bool:
     """Attach a triangle geometry that reads ``vertices`` (V + 1, 3) float32 (one padding
     row: Embree reads 16 bytes per vertex) and ``faces`` (T, 3) uint32 in place (no copy;
     the caller keeps both alive).  embreex's own TriangleMesh copies element by element
-    through Python indexing (0.4 s per 500k triangles).  Returns False on an Embree error."""
+    through Python indexing (0.4 s per 500k triangles).  ``quality``: the geometry's build
+    quality (``BUILD_QUALITY``; Embree reads it in a low-quality scene: "low" there selects
+    its Morton builder).  Returns False on an Embree error."""
     lib = _embree_lib()
     device = lib.rtcGetSceneDevice(scene_ptr)
     try:
@@ -130,6 +140,8 @@ def _attach_shared_triangles(scene_ptr, vertices: np.ndarray, faces: np.ndarray)
             return False
         lib.rtcSetSharedGeometryBuffer(geom, 1, 0, 0x9003, vertices.ctypes.data, 0, 12, len(vertices) - 1)  # VERTEX, FLOAT3
         lib.rtcSetSharedGeometryBuffer(geom, 0, 0, 0x5003, faces.ctypes.data, 0, 12, len(faces))  # INDEX, UINT3
+        if quality is not None:
+            lib.rtcSetGeometryBuildQuality(geom, quality)
         lib.rtcCommitGeometry(geom)
         lib.rtcAttachGeometry(scene_ptr, geom)
         lib.rtcReleaseGeometry(geom)
@@ -173,7 +185,7 @@ class MeshTarget:
             lib.rtcSetSceneFlags(ptr, (SCENE_FLAG_ROBUST if robust else 0) | (SCENE_FLAG_COMPACT if compact else 0))
             self.build_options.update(quality=quality, compact=compact)
             self._shared = (np.concatenate([self.vertices, np.zeros((1, 3), _F32)]), self.faces.view(np.uint32))
-            self.build_options["shared_buffers"] = _attach_shared_triangles(ptr, *self._shared)
+            self.build_options["shared_buffers"] = _attach_shared_triangles(ptr, *self._shared, BUILD_QUALITY[quality])
         if not self.build_options["shared_buffers"]:
             self._mesh = TriangleMesh(self._scene, self.vertices, self.faces)
         # Embree commits lazily on the first query: force it so build time is honest.

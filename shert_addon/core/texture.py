@@ -328,6 +328,28 @@ def fill_unknown(texture: np.ndarray, known: np.ndarray, faces: np.ndarray, corn
     return seam_aware_fill(texture, known, faces, corner_uvs, n_vertices, laplacian=laplacian)
 
 
+def prepare_texture_lookup(faces: np.ndarray, corner_uvs: np.ndarray, n_vertices: int, resolution: int,
+                           target: MeshTarget | None = None) -> None:
+    """Make now what :func:`texture_from_scan` of this layout (faces (M, 3), corner_uvs
+    (M, 3, 2), ``n_vertices``) needs and does not depend on the result: the UV raster, its
+    islands and padding sources, the texels' corners and weights, the median UV edge, and
+    the scan ``target``'s vertex k-d tree (its fallback lookup). All memoised for the same
+    arrays, so the texture later finds them; run it in a background thread while the
+    registration works."""
+    from .texture_fill import mean_texel_edge
+
+    raster = UVRaster.from_uvs(corner_uvs, int(resolution))
+    raster.islands(faces, corner_uvs)
+    raster.outside_source()
+    raster.corner_vertices(faces)
+    raster.bary_columns
+    weights = raster.vertex_weights(faces, n_vertices)
+    raster.memo(f"vertex_weight_totals_{n_vertices}", (faces,), lambda: np.asarray(weights.sum(axis=1)).ravel())
+    mean_texel_edge(raster, corner_uvs)
+    if target is not None:
+        target.vertex_tree
+
+
 def texture_from_scan(vertices: np.ndarray, faces: np.ndarray, corner_uvs: np.ndarray, scan: ScanData,
                       resolution: int = 1024, max_distance: float = 0.01, fill: str = "seam",
                       normal_agreement: float | None = NORMAL_AGREEMENT, laplacian=None

@@ -17,6 +17,7 @@ Conventions
 from __future__ import annotations
 
 import hashlib
+import threading
 import weakref
 from collections import OrderedDict
 
@@ -267,7 +268,13 @@ class UVRaster:
     @classmethod
     def from_uvs(cls, corner_uvs: np.ndarray, resolution: int, use_cache: bool = True) -> "UVRaster":
         """Rasterise ``corner_uvs`` (M, 3, 2) at ``resolution``; memoised on (UV bytes, R) in
-        memory and, for large layouts, on disk under ``cache.cache_dir()``."""
+        memory and, for large layouts, on disk under ``cache.cache_dir()`` (thread-safe: a
+        texture's lookup may be prepared in a background thread)."""
+        with _RASTER_LOCK:
+            return cls._from_uvs(corner_uvs, resolution, use_cache)
+
+    @classmethod
+    def _from_uvs(cls, corner_uvs: np.ndarray, resolution: int, use_cache: bool) -> "UVRaster":
         same = _RASTER_BY_ARRAY.get((id(corner_uvs), int(resolution)))
         if use_cache and same is not None and same[0]() is corner_uvs and same[1] in _RASTER_CACHE:
             _RASTER_CACHE.move_to_end(same[1])  # the very array of a recent call: no conversion, no hash
@@ -298,6 +305,7 @@ class UVRaster:
         return raster
 
 
+_RASTER_LOCK = threading.RLock()
 _RASTER_BY_ARRAY: dict[tuple, tuple] = {}  # (id(corner_uvs), R) -> (weak reference, _RASTER_CACHE key)
 
 

@@ -254,7 +254,8 @@ def register_file(scan_path: str | Path | None, out_path: str | Path, body_kind:
         target = inputs.implicit_target(grid, scan.vertices, scan.faces, sdf_voxel)
     settings = copy.deepcopy(settings or RegistrationSettings())
     settings.refit_rounds = (REFIT_ROUNDS if fitting else 0) if refit is None else int(refit)
-    registered = register_scan(scan, st, params, settings, texture_resolution, progress, target=target)
+    registered = register_scan(scan, st, params, settings, texture_resolution, progress, target=target,
+                               texture_async=True)  # made while the rig and the result object are built
     params = registered.result.params  # refined by the fit <-> SNS rounds
     reset_scene()
     rig = scene.posed_body_rig(body_kind, str(smplx_model or ""), params)

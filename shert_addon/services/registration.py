@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import resource
 import time
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
@@ -19,18 +20,38 @@ from ..core.scan import ScanData
 from ..core.scan_checks import ScanFrame, ScanError
 from ..core.subtemplate import SubTemplate
 from ..core.targets import MeshTarget, Target, index_builds
-from ..core.texture import texture_from_scan
+from ..core.texture import prepare_texture_lookup, texture_from_scan
 from .progress import Progress
 
 
 @dataclass
 class Registered:
     """A registration and its texture: texture (R, R, 3) float32 sRGB or None (texturing
-    off), texture_source "image" / "vertex_colors" / "none"."""
+    off), texture_source "image" / "vertex_colors" / "none". ``pending``: the texture still
+    being made in a background thread (``register_scan(..., texture_async=True)``): read it
+    through :meth:`wait_texture`."""
 
     result: RegistrationResult
     texture: np.ndarray | None
     texture_source: str
+    pending: Future | None = None
+
+    def wait_texture(self) -> np.ndarray | None:
+        """The texture, once made (its error, if making it failed, is raised here)."""
+        if self.pending is not None:
+            future, self.pending = self.pending, None
+            self.texture = future.result()
+        return self.texture
+
+
+_TEXTURE_POOL: list[ThreadPoolExecutor] = []
+
+
+def _texture_thread() -> ThreadPoolExecutor:
+    """One background thread for textures made while the caller builds Blender objects."""
+    if not _TEXTURE_POOL:
+        _TEXTURE_POOL.append(ThreadPoolExecutor(1, thread_name_prefix="shert-texture"))
+    return _TEXTURE_POOL[0]
 
 
 def check_scale(scan_vertices: np.ndarray, body_height: float) -> None:
@@ -45,12 +66,15 @@ def check_scale(scan_vertices: np.ndarray, body_height: float) -> None:
 def register_scan(scan: ScanData, subtemplate: SubTemplate, params: BodyParams,
                   settings: RegistrationSettings | None = None, texture_resolution: int | None = 1024,
                   progress: Progress | None = None, completer: Completer | None = None,
-                  target: Target | None = None) -> Registered:
+                  target: Target | None = None, texture_async: bool = False) -> Registered:
     """Register ``scan`` (metres, Z up, aligned with the body posed by ``params``) and texture
     the result from the scan's colours (``texture_resolution`` None: no texture). The scan's
     BVH is built once and shared by SNS and the texture lookup. ``target``: what SNS casts
     onto instead of the scan mesh (e.g. an ``ImplicitTarget`` SDF); colours still come from ``scan``.
-    What was repaired on the scan (``scan.repairs``, e.g. reversed faces) is said through ``progress``."""
+    What was repaired on the scan (``scan.repairs``, e.g. reversed faces) is said through ``progress``.
+    ``texture_async``: return as soon as the registration is done, the texture still being made
+    in a background thread (``Registered.pending``): the caller builds its Blender objects
+    meanwhile (the texture's rays and array work release the GIL), then ``wait_texture()``."""
     check_scale(scan.vertices, subtemplate.body.height(params.shape))
     settings = settings or RegistrationSettings()
     for note in scan.repairs if progress else ():
@@ -59,6 +83,9 @@ def register_scan(scan: ScanData, subtemplate: SubTemplate, params: BodyParams,
     t = time.perf_counter()
     target = scan.target if target is None else target
     bvh_s = time.perf_counter() - t
+    if texture_resolution:  # the texture's layout work meanwhile, in its thread (the registration barely uses two cores)
+        _texture_thread().submit(prepare_texture_lookup, subtemplate.faces, subtemplate.corner_uvs,
+                                 subtemplate.n_vertices, int(texture_resolution), target if on_scan_mesh else None)
     band = detect_skirt(scan.vertices, scan.faces) if settings.garment == "template" and on_scan_mesh else None
     from .learned import completer_name, make_completer
 
@@ -93,16 +120,24 @@ def register_scan(scan: ScanData, subtemplate: SubTemplate, params: BodyParams,
             progress(0.88, f"refining ({settings.refine_iterations} pass(es))")
         colors = scan.colors[:, :3] if scan.colour_source() == "vertex_colors" else None
         refine_result(result, refiner, scan.target, colors, settings.refine_iterations, keep=result.excluded)
-    texture, source = None, scan.colour_source()
-    if texture_resolution:
-        if progress:
-            progress(0.92, "texturing")
+    source = scan.colour_source()
+    if not texture_resolution:
+        return Registered(result, None, source)
+    if progress:
+        progress(0.92, "texturing")
+    st = subtemplate
+    st.laplacian  # built here, not in the texture's thread
+
+    def make_texture() -> np.ndarray:
         t = time.perf_counter()
-        st = subtemplate
-        texture, _, source = texture_from_scan(result.posed_vertices, st.faces, st.corner_uvs, scan,
-                                               int(texture_resolution), laplacian=st.laplacian)
+        texture, _, _ = texture_from_scan(result.posed_vertices, st.faces, st.corner_uvs, scan,
+                                          int(texture_resolution), laplacian=st.laplacian)
         result.timings["texture_s"] = time.perf_counter() - t
-    return Registered(result, texture, source)
+        return texture
+
+    if texture_async:
+        return Registered(result, None, source, pending=_texture_thread().submit(make_texture))
+    return Registered(result, make_texture(), source)
 
 
 def legs_under(band, subtemplate: SubTemplate, params: BodyParams) -> np.ndarray | None:

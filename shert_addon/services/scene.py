@@ -169,11 +169,15 @@ def make_result_object(registered: Registered, rig, name: str, collection=None,
         obj["shert_settings"] = _settings_record(settings or RegistrationSettings())
         obj["shert_params"] = {"rotations": params.pose.rotations.ravel().tolist(),
                                "translation": params.pose.translation.tolist()}
-        texture = texture or TextureOptions()
-        if texture.enabled and registered.texture is not None:
-            apply_texture(obj, registered.texture, registered.texture_source, texture.pack, texture.directory)
         shape_keys.add_model_keys(obj, result.subtemplate.body, params.shape)
-        result.timings["blender_objects_s"] = time.perf_counter() - t
+        texture = texture or TextureOptions()
+        t_wait = time.perf_counter()
+        made = registered.wait_texture()  # made meanwhile when register_scan ran it in the background
+        waited = time.perf_counter() - t_wait
+        if texture.enabled and made is not None:
+            apply_texture(obj, made, registered.texture_source, texture.pack, texture.directory)
+        result.timings["texture_wait_s"] = waited  # how long the objects waited for a background texture
+        result.timings["blender_objects_s"] = time.perf_counter() - t - waited
     except Exception:
         if obj is not None:
             remove_objects([obj])
@@ -192,7 +196,7 @@ def register_objects(scan_obj, rig, settings: RegistrationSettings | None = None
     body = bodies.body_of_rig(rig)
     texture = texture or TextureOptions()
     registered = register_scan(scan_in_rig_space(scan_obj, rig), bodies.get_subtemplate(body), rig_params(rig),
-                               settings, texture.resolution if texture.enabled else None, progress)
+                               settings, texture.resolution if texture.enabled else None, progress, texture_async=True)
     obj = make_result_object(registered, rig, scan_obj.name, collection, texture, settings)
     registered.result.timings["register_to_rigged_object_s"] = time.perf_counter() - t_click
     return obj, registered.result
