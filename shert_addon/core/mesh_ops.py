@@ -199,7 +199,7 @@ def unit_columns(n) -> tuple:
 
 def pair_cosines(unit, pairs: np.ndarray) -> np.ndarray:
     """(P,) cosine between the unit normals (column arrays) of each face pair (P, 2)."""
-    a, b = pairs[:, 0], pairs[:, 1]
+    a, b = np.ascontiguousarray(pairs[:, 0]), np.ascontiguousarray(pairs[:, 1])  # gathers by contiguous indices
     return unit[0][a] * unit[0][b] + unit[1][a] * unit[1][b] + unit[2][a] * unit[2][b]
 
 

@@ -151,33 +151,29 @@ def cull_faces(template_vertices: np.ndarray, sampled_vertices: np.ndarray, face
 # --------------------------------------------------------------------------- components
 
 class FaceAdjacency:
-    """Edge adjacency of faces as a fixed CSR pattern, built once per topology.
+    """Edge adjacency of faces, built once per topology.
 
-    Faces sharing an edge are linked (non-manifold edges: chained).  Masking
-    redirects links touching dropped faces to self-loops, so no re-sorting or
-    np.unique is needed per call.
+    ``pairs`` (P, 2): faces sharing an edge (non-manifold edges: chained). ``labels`` links
+    the kept faces of each pair in a graph whose rows are the pairs sorted by their first
+    face, so the sparse matrix is made from the arrays without a sort per call.
     """
 
     def __init__(self, faces: np.ndarray, face_edges: Optional[np.ndarray] = None):
         m = len(faces)
         self.n_faces = m
         self.pairs = face_pairs(faces, face_edges)
-        a, b = self.pairs[:, 0], self.pairs[:, 1]
-        rows = np.concatenate([a, b, np.arange(m, dtype=np.int32)])
-        cols = np.concatenate([b, a, np.arange(m, dtype=np.int32)])
-        g = sp.csr_matrix((np.ones(len(rows), np.int8), (rows, cols)), shape=(m, m))
-        g.sum_duplicates()
-        self.indptr = g.indptr
-        self.indices = g.indices
-        self.row = np.repeat(np.arange(m, dtype=g.indices.dtype), np.diff(g.indptr))
-        self._data = np.ones(len(g.indices), np.int8)
+        order = np.lexsort((self.pairs[:, 1], self.pairs[:, 0]))
+        self._first = np.ascontiguousarray(self.pairs[order, 0], dtype=np.int32)
+        self._second = np.ascontiguousarray(self.pairs[order, 1], dtype=np.int32)
 
     def labels(self, keep: np.ndarray) -> np.ndarray:
         """(M,) component labels of kept faces (dropped faces: singletons)."""
-        link = keep[self.row] & keep[self.indices]
-        cols = np.where(link, self.indices, self.row)
-        g = sp.csr_matrix((self._data, cols, self.indptr), shape=(self.n_faces,) * 2)
-        return connected_components(g, directed=False)[1]
+        link = keep[self._first] & keep[self._second]
+        first, second = self._first[link], self._second[link]
+        indptr = np.zeros(self.n_faces + 1, np.int32)
+        np.cumsum(np.bincount(first, minlength=self.n_faces), out=indptr[1:])
+        g = sp.csr_matrix((np.ones(len(second), np.int8), second, indptr), shape=(self.n_faces,) * 2)
+        return connected_components(g, directed=True, connection="weak")[1]
 
 
 def remove_small_components(faces: np.ndarray, keep: np.ndarray, min_faces: int = 500,
@@ -321,7 +317,8 @@ def run_sns(target: Target, posed_vertices=None, posed_normals=None, star_vertic
             shard = shard_mask(tpl.posed_geom.longest_sq, tpl.posed_pair_cos, sampled[0], sampled[1],
                                tpl.adjacency.pairs, s.t_stretch)
         shard_vertices = vertex_mask_from_faces(F, shard, len(P))
-        keep &= ~shard_vertices[F].any(axis=1)
+        ft = tpl.faces_t
+        keep &= ~(shard_vertices[ft[0]] | shard_vertices[ft[1]] | shard_vertices[ft[2]])
         nan_d[shard_vertices] = np.nan
     lap("cull_distortion")
     if s.cull_canonical:

@@ -220,10 +220,13 @@ class MeshTarget:
         k = len(o)
         limit = None if max_dist is None else np.array(np.broadcast_to(np.asarray(max_dist, _F32), (k,)))
         # Embree may never return on a non-finite ray: such rays (and non-finite or negative limits) miss
-        good = np.isfinite(o).all(axis=1) & np.isfinite(d).all(axis=1)
-        if limit is not None:
-            good &= np.isfinite(limit) & (limit >= 0)
-        if not good.all():
+        if np.isfinite(o).all() and np.isfinite(d).all() and (limit is None or (np.isfinite(limit) & (limit >= 0)).all()):
+            good = None  # the usual case, told by whole-array tests (no per-row reductions)
+        else:
+            good = np.isfinite(o).all(axis=1) & np.isfinite(d).all(axis=1)
+            if limit is not None:
+                good &= np.isfinite(limit) & (limit >= 0)
+        if good is not None:
             t, face, ng = np.full(k, np.inf, _F32), np.full(k, -1, np.int32), np.zeros((k, 3), _F32)
             if good.any():
                 t[good], face[good], ng[good] = self.cast(o[good], d[good], None if limit is None else limit[good])
