@@ -153,15 +153,16 @@ def cull_faces(template_vertices: np.ndarray, sampled_vertices: np.ndarray, face
 class FaceAdjacency:
     """Edge adjacency of faces, built once per topology.
 
-    ``pairs`` (P, 2): faces sharing an edge (non-manifold edges: chained). ``labels`` links
+    ``pairs`` (P, 2): faces sharing an edge (non-manifold edges: chained; ``mesh_ops.face_pairs``,
+    or given when the caller has them). ``labels`` links
     the kept faces of each pair in a graph whose rows are the pairs sorted by their first
     face, so the sparse matrix is made from the arrays without a sort per call.
     """
 
-    def __init__(self, faces: np.ndarray, face_edges: Optional[np.ndarray] = None):
+    def __init__(self, faces: np.ndarray, face_edges: Optional[np.ndarray] = None, pairs: Optional[np.ndarray] = None):
         m = len(faces)
         self.n_faces = m
-        self.pairs = face_pairs(faces, face_edges)
+        self.pairs = face_pairs(faces, face_edges) if pairs is None else np.asarray(pairs)
         order = np.lexsort((self.pairs[:, 1], self.pairs[:, 0]))
         self._first = np.ascontiguousarray(self.pairs[order, 0], dtype=np.int32)
         self._second = np.ascontiguousarray(self.pairs[order, 1], dtype=np.int32)

@@ -15,7 +15,7 @@ from . import lbs
 from .mesh_ops import uniform_laplacian, unique_edges, vertex_adjacency, vertex_normals
 from .subdivision import Subdivision, subdivide, subdivide_skin_weights
 
-CACHE_VERSION = 2
+CACHE_VERSION = 3  # 3: face pairs cached too
 
 
 @dataclass
@@ -34,6 +34,7 @@ class SubTemplate:
     vertex_part: np.ndarray
     edges: np.ndarray = field(repr=False)
     face_edges: np.ndarray = field(repr=False)
+    face_pairs: np.ndarray | None = field(default=None, repr=False)  # (P, 2) edge-neighbour faces, if cached
 
     @cached_property
     def adjacency(self) -> sp.csr_matrix:
@@ -50,7 +51,7 @@ class SubTemplate:
         """``sns.FaceAdjacency`` of the faces (edge neighbours; topology only, so built once)."""
         from .sns import FaceAdjacency
 
-        return FaceAdjacency(self.faces, self.face_edges)
+        return FaceAdjacency(self.faces, self.face_edges, pairs=self.face_pairs)
 
     @property
     def faces(self) -> np.ndarray:
@@ -114,15 +115,16 @@ def build_subtemplate(body: BodyModel, levels: int = 2, use_cache: bool = True) 
         interp = sp.csr_matrix((z["data"], z["indices"], z["indptr"]), shape=tuple(z["shape"]))
         sub = Subdivision(z["faces"], z["uvs"], interp, levels)
         return SubTemplate(body, sub, z["skin_indices"], z["skin_weights"], z["vertex_part"], z["edges"],
-                           z["face_edges"])
+                           z["face_edges"], z.get("face_pairs"))
     sub = subdivide(body.faces, body.n_vertices, body.corner_uvs, levels)
     skin_i, skin_w = subdivide_skin_weights(sub, body.skin_indices, body.skin_weights, body.n_bones)
     part = _subdivide_parts(sub, body.vertex_part)
     edges, face_edges = unique_edges(sub.faces)
     result = SubTemplate(body, sub, skin_i, skin_w, part, edges.astype(np.int32), face_edges.astype(np.int32))
+    result.face_pairs = result.face_adjacency.pairs
     if use_cache:
         m = sub.interpolation
         save_arrays(path, faces=sub.faces, uvs=sub.corner_uvs, data=m.data, indices=m.indices, indptr=m.indptr,
                     shape=np.asarray(m.shape), skin_indices=skin_i, skin_weights=skin_w, vertex_part=part,
-                    edges=result.edges, face_edges=result.face_edges)
+                    edges=result.edges, face_edges=result.face_edges, face_pairs=result.face_pairs)
     return result
