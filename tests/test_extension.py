@@ -187,7 +187,7 @@ def test_zip_layout(zip_path):
     assert len(manifest["tagline"]) <= 64 and manifest["build"]["generated"]["platforms"] == ["linux-x64"]
     assert set(manifest["permissions"]) == {"files"}
     wheels = manifest["build"]["generated"]["wheels"]
-    assert {Path(w).name.split("-")[0] for w in wheels} == {"embreex", "scipy", "xatlas"}
+    assert {Path(w).name.split("-")[0] for w in wheels} == {"embreex", "qdldl", "scipy", "xatlas"}
     assert all(w.removeprefix("./") in names for w in wheels)
     # Blender's own validator accepts the archive
     packer = build.blender_packer()
