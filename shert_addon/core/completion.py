@@ -163,7 +163,6 @@ def repair_shards(displacement: np.ndarray, posed_vertices: np.ndarray, normals:
     # every later step works on index sets (the shards, their rings, the faces and pairs they
     # touch), not on whole-mesh masks: a round costs what it changes
     pair_a, pair_b = np.ascontiguousarray(pairs[:, 0]), np.ascontiguousarray(pairs[:, 1])
-    bad = np.zeros(0, np.int64)
     for round_ in range(rounds + 1):
         bad = np.union1d(np.flatnonzero(stretch), pairs[np.flatnonzero(fold)].ravel())
         if not bad.size or round_ == rounds:

@@ -138,6 +138,8 @@ def skin_matrix(skin_indices: np.ndarray, skin_weights: np.ndarray, n_bones: int
 
 def _skin_matrix(skin_indices: np.ndarray, skin_weights: np.ndarray, n_bones: int) -> sp.csr_matrix:
     n, k = skin_indices.shape
+    if skin_indices.size and (skin_indices.min() < 0 or skin_indices.max() >= n_bones):
+        raise ValueError(f"skin indices must lie in [0, {n_bones}): got {skin_indices.min()}..{skin_indices.max()}")
     w = skin_weights.astype(np.float64)
     w /= np.maximum(w.sum(axis=1, keepdims=True), 1e-300)
     # row i holds vertex i's k slots: CSR straight from the arrays (no COO sort); a bone in two

@@ -148,6 +148,7 @@ def grow_vertex_set(vertices: np.ndarray, adjacency: sp.csr_matrix, rings: int) 
     """Sorted (K,) indices of the vertex set ``vertices`` (int indices) grown by ``rings``
     edge rings over the (N, N) vertex adjacency: ``dilate_vertex_mask`` for a small set, at
     the cost of the set's rows instead of the whole mesh's."""
+    adjacency = adjacency.tocsr()  # row slices below (no copy when it is CSR already)
     out = np.unique(np.asarray(vertices, np.int64))
     front = out
     for _ in range(rings):

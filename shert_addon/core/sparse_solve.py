@@ -2,10 +2,11 @@
 texture fills.
 
 QDLDL (the ``qdldl`` package: an LDL^T factorisation with AMD ordering) when it is
-installed: it factors half the matrix where SuperLU factors all of it, 1.9x faster on the
-texture fill's 75k-unknown harmonic system and 1.35x on the completion's 27k-unknown
-biharmonic one (docs/benchmarks.md). Otherwise, or if QDLDL fails on a matrix, SuperLU
-with a symmetric ordering and no pivoting. Both give the solution to round-off (1e-12).
+installed: it factors half of what SuperLU factors; on the demo subject 1.8x faster on the
+texture fill's 62k-unknown Laplacian and 1.45x on the completion's 18k-unknown bilaplacian
+(``python -m shert_addon.devkit.solver_bench``, docs/benchmarks.md). Otherwise, or if QDLDL
+fails on a matrix, SuperLU (the caller's choice of ordering). The solutions agree to 1e-12
+relative.
 """
 from __future__ import annotations
 

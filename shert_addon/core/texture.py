@@ -342,12 +342,11 @@ def prepare_texture_lookup(faces: np.ndarray, corner_uvs: np.ndarray, n_vertices
     raster.islands(faces, corner_uvs)
     raster.outside_source()
     raster.corner_vertices(faces)
-    raster.bary_columns
-    weights = raster.vertex_weights(faces, n_vertices)
-    raster.memo(f"vertex_weight_totals_{n_vertices}", (faces,), lambda: np.asarray(weights.sum(axis=1)).ravel())
+    raster.bary_columns()
+    raster.vertex_weight_totals(faces, n_vertices)
     mean_texel_edge(raster, corner_uvs)
     if target is not None:
-        target.vertex_tree
+        _ = target.vertex_tree  # built on first use: now, in this thread
 
 
 def texture_from_scan(vertices: np.ndarray, faces: np.ndarray, corner_uvs: np.ndarray, scan: ScanData,

@@ -41,8 +41,7 @@ def texel_vertex_colors(texture: np.ndarray, known: np.ndarray, raster: UVRaster
     col = np.asarray(texture).reshape(raster.resolution ** 2, -1)[raster.texels].astype(np.float64)
     k = np.asarray(known, bool).reshape(-1)[raster.texels]
     weights = raster.vertex_weights(faces, n_vertices)  # (N, T), memoised per layout
-    total = raster.memo(f"vertex_weight_totals_{n_vertices}", (faces,),  # the same memo as prepare_texture_lookup
-                        lambda: np.asarray(weights.sum(axis=1)).ravel())
+    total = raster.vertex_weight_totals(faces, n_vertices)
     wk = weights @ k.astype(np.float64)
     sums = weights @ (col * k[:, None])
     colors = sums / np.maximum(wk, 1e-12)[:, None]

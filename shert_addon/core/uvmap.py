@@ -196,15 +196,14 @@ class UVRaster:
             pass
         return value
 
-    @property
     def bary_columns(self) -> np.ndarray:
-        """(3, T) float32 ``texel_bary`` as contiguous columns."""
+        """(3, T) float32 ``texel_bary`` as contiguous columns (memoised)."""
         return self.memo("bary_columns", (), lambda: np.ascontiguousarray(self.texel_bary.T, dtype=np.float32))
 
     def interpolate(self, faces: np.ndarray, values: np.ndarray) -> np.ndarray:
         """(T, C) per-vertex ``values`` (N, C) interpolated at every covered texel over its
         face (``faces`` (M, 3)), in ``values``' dtype, one coordinate column at a time."""
-        ci, w = self.corner_vertices(faces), self.bary_columns
+        ci, w = self.corner_vertices(faces), self.bary_columns()
         values = np.asarray(values)
         w = w if values.dtype == np.float32 else w.astype(values.dtype)
         out = np.empty((len(self.texels), values.shape[1]), values.dtype)
@@ -214,9 +213,9 @@ class UVRaster:
         return out
 
     def corner_vertices(self, faces: np.ndarray) -> np.ndarray:
-        """(3, T) int64: the three vertices of each covered texel's face (``faces`` (M, 3))."""
+        """(3, T) int32: the three vertices of each covered texel's face (``faces`` (M, 3))."""
         return self.memo("corner_vertices", (faces,),
-                         lambda: np.ascontiguousarray(np.asarray(faces, np.int64)[self.texel_faces].T))
+                         lambda: np.ascontiguousarray(np.asarray(faces)[self.texel_faces].T, dtype=np.int32))
 
     def vertex_weights(self, faces: np.ndarray, n_vertices: int):
         """(N, T) float64 sparse: texel t's barycentric weight on each vertex of its face, so
@@ -227,6 +226,11 @@ class UVRaster:
                                   self.corner_vertices(faces).T.reshape(-1), np.arange(0, 3 * t + 1, 3)),
                                  shape=(int(n_vertices), t))
         return self.memo(f"vertex_weights_{int(n_vertices)}", (faces,), build)
+
+    def vertex_weight_totals(self, faces: np.ndarray, n_vertices: int) -> np.ndarray:
+        """(N,) float64: the summed texel weight of each vertex (row sums of ``vertex_weights``)."""
+        return self.memo(f"vertex_weight_totals_{int(n_vertices)}", (faces,),
+                         lambda: np.asarray(self.vertex_weights(faces, n_vertices).sum(axis=1)).ravel())
 
     def islands(self, faces: np.ndarray, corner_uvs: np.ndarray) -> np.ndarray:
         """(M,) :func:`uv_islands` labels, memoised for the last (faces, corner_uvs) here,

@@ -43,7 +43,7 @@ def bench(json_path: str | Path | None = None, scan_triangles: int = 520_000, se
     posed = st.pose(params.shape, params.pose)
     normals = vertex_normals(posed.vertices, st.faces)
     star = st.pose(params.shape, body.star_pose(params.shape)).vertices
-    template = SNSTemplate(st.faces, star, vertex_normals(star, st.faces), face_edges=st.face_edges)
+    template = SNSTemplate(st.faces, star, vertex_normals(star, st.faces), adjacency=st.face_adjacency)
     progress(0.3, "timing SNS (BVH build + rays + both cullings + components) and Blender's Shrinkwrap, "
                   "interleaved")
     from ..blender.shrinkwrap import time_shrinkwrap

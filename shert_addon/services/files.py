@@ -257,8 +257,12 @@ def register_file(scan_path: str | Path | None, out_path: str | Path, body_kind:
     registered = register_scan(scan, st, params, settings, texture_resolution, progress, target=target,
                                texture_async=True)  # made while the rig and the result object are built
     params = registered.result.params  # refined by the fit <-> SNS rounds
-    reset_scene()
-    rig = scene.posed_body_rig(body_kind, str(smplx_model or ""), params)
+    try:
+        reset_scene()
+        rig = scene.posed_body_rig(body_kind, str(smplx_model or ""), params)
+    except Exception:
+        registered.discard()
+        raise
     texture = scene.TextureOptions(texture_resolution, pack=out_path.suffix.lower() != ".obj",
                                    directory=str(out_path.parent))
     scene.make_result_object(registered, rig, Path(scan_path).stem, texture=texture, settings=settings)

@@ -37,21 +37,24 @@ class Registered:
     pending: Future | None = None
 
     def wait_texture(self) -> np.ndarray | None:
-        """The texture, once made (its error, if making it failed, is raised here)."""
+        """The texture, once made (its error, if making it failed, is raised here, and again
+        on a later call)."""
         if self.pending is not None:
-            future, self.pending = self.pending, None
-            self.texture = future.result()
+            self.texture = self.pending.result()
+            self.pending = None
         return self.texture
 
+    def discard(self) -> None:
+        """Give up a texture still being made (the caller failed before needing it): not
+        started, it never starts; started, its result and error are dropped."""
+        if self.pending is not None:
+            self.pending.cancel()
+            self.pending = None
 
-_TEXTURE_POOL: list[ThreadPoolExecutor] = []
 
-
-def _texture_thread() -> ThreadPoolExecutor:
-    """One background thread for textures made while the caller builds Blender objects."""
-    if not _TEXTURE_POOL:
-        _TEXTURE_POOL.append(ThreadPoolExecutor(1, thread_name_prefix="shert-texture"))
-    return _TEXTURE_POOL[0]
+#: The one thread that prepares and makes textures (jobs run in order: a texture's layout work,
+#: then the texture), so the registration or the caller's Blender work goes on meanwhile.
+TEXTURE_THREAD = ThreadPoolExecutor(1, thread_name_prefix="shert-texture")
 
 
 def check_scale(scan_vertices: np.ndarray, body_height: float) -> None:
@@ -74,7 +77,8 @@ def register_scan(scan: ScanData, subtemplate: SubTemplate, params: BodyParams,
     What was repaired on the scan (``scan.repairs``, e.g. reversed faces) is said through ``progress``.
     ``texture_async``: return as soon as the registration is done, the texture still being made
     in a background thread (``Registered.pending``): the caller builds its Blender objects
-    meanwhile (the texture's rays and array work release the GIL), then ``wait_texture()``."""
+    meanwhile (the texture's rays and array work release the GIL), then ``wait_texture()``, or
+    ``discard()`` if it fails first."""
     check_scale(scan.vertices, subtemplate.body.height(params.shape))
     settings = settings or RegistrationSettings()
     for note in scan.repairs if progress else ():
@@ -83,9 +87,10 @@ def register_scan(scan: ScanData, subtemplate: SubTemplate, params: BodyParams,
     t = time.perf_counter()
     target = scan.target if target is None else target
     bvh_s = time.perf_counter() - t
-    if texture_resolution:  # the texture's layout work meanwhile, in its thread (the registration barely uses two cores)
-        _texture_thread().submit(prepare_texture_lookup, subtemplate.faces, subtemplate.corner_uvs,
-                                 subtemplate.n_vertices, int(texture_resolution), target if on_scan_mesh else None)
+    if texture_resolution and scan.colour_source() != "none":
+        # the texture's layout work meanwhile, in its thread (the registration barely uses two cores)
+        TEXTURE_THREAD.submit(prepare_texture_lookup, subtemplate.faces, subtemplate.corner_uvs,
+                              subtemplate.n_vertices, int(texture_resolution), target if on_scan_mesh else None)
     band = detect_skirt(scan.vertices, scan.faces) if settings.garment == "template" and on_scan_mesh else None
     from .learned import completer_name, make_completer
 
@@ -126,7 +131,6 @@ def register_scan(scan: ScanData, subtemplate: SubTemplate, params: BodyParams,
     if progress:
         progress(0.92, "texturing")
     st = subtemplate
-    st.laplacian  # built here, not in the texture's thread
 
     def make_texture() -> np.ndarray:
         t = time.perf_counter()
@@ -135,9 +139,11 @@ def register_scan(scan: ScanData, subtemplate: SubTemplate, params: BodyParams,
         result.timings["texture_s"] = time.perf_counter() - t
         return texture
 
-    if texture_async:
-        return Registered(result, None, source, pending=_texture_thread().submit(make_texture))
-    return Registered(result, make_texture(), source)
+    # always in the texture thread, after its layout work (never both at once on one scan)
+    made = Registered(result, None, source, pending=TEXTURE_THREAD.submit(make_texture))
+    if not texture_async:
+        made.wait_texture()
+    return made
 
 
 def legs_under(band, subtemplate: SubTemplate, params: BodyParams) -> np.ndarray | None:

@@ -179,6 +179,7 @@ def make_result_object(registered: Registered, rig, name: str, collection=None,
         result.timings["texture_wait_s"] = waited  # how long the objects waited for a background texture
         result.timings["blender_objects_s"] = time.perf_counter() - t - waited
     except Exception:
+        registered.discard()  # a texture still being made is not needed any more
         if obj is not None:
             remove_objects([obj])
         if before is not None:

@@ -54,9 +54,9 @@ class SHERT_OT_register_scan(WorkerOperator, bpy.types.Operator):
         self._excluded = scan.excluded_faces  # painted out ("SHERT exclude"): said when done
         st, params, settings = bodies.get_subtemplate(body), scene.rig_params(rig), self._settings
         resolution = self._texture.resolution
-        # the texture is still being made (a background thread) while ``finish`` builds the objects
-        return lambda progress: registration.register_scan(scan, st, params, settings, resolution, progress,
-                                                           texture_async=True)
+        # the texture is made before ``finish`` (not beside it, as the synchronous Register does): the
+        # main thread would wait for it without a progress bar or Esc
+        return lambda progress: registration.register_scan(scan, st, params, settings, resolution, progress)
 
     def finish(self, context, registered) -> str:
         from ..services import scene
