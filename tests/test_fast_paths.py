@@ -307,4 +307,33 @@ def test_a_background_texture_is_the_same_and_its_failure_leaves_nothing(anny_bo
     with pytest.raises(MemoryError, match="no memory"):
         scene.make_result_object(Registered(inline.result, None, "vertex_colors", pending=failed), rig, "subject")
     assert {o.name for o in bpy.data.objects} == before
+    again = Registered(inline.result, None, "vertex_colors", pending=failed)
+    for _ in range(2):  # the error is raised each time it is asked for, never turned into "no texture"
+        with pytest.raises(MemoryError):
+            again.wait_texture()
+    waiting: Future = Future()
+    dropped = Registered(inline.result, None, "vertex_colors", pending=waiting)
+    dropped.discard()
+    assert waiting.cancelled() and dropped.pending is None and dropped.wait_texture() is None
     reset_scene()
+
+
+def test_skin_matrix_straight_from_the_slots_matches_the_coo_build(anny_subtemplate):
+    """The CSR built straight from the (N, K) weight slots equals the COO build (a bone in two
+    slots summed), and a bone index out of range is refused rather than stored."""
+    import scipy.sparse as sp
+
+    from shert_addon.core.lbs import _skin_matrix
+
+    st = anny_subtemplate
+    n_bones = int(st.skin_indices.max()) + 1
+    got = _skin_matrix(st.skin_indices, st.skin_weights, n_bones)
+    w = st.skin_weights.astype(np.float64)
+    w /= w.sum(axis=1, keepdims=True)
+    n, k = st.skin_indices.shape
+    coo = sp.csr_matrix((w.ravel(), (np.repeat(np.arange(n), k), st.skin_indices.ravel())), shape=(n, n_bones))
+    assert abs(got - coo).max() < 1e-15
+    bad = st.skin_indices.copy()
+    bad[0, 0] = n_bones
+    with pytest.raises(ValueError, match="skin indices"):
+        _skin_matrix(bad, st.skin_weights, n_bones)
