@@ -13,6 +13,7 @@ Pure numpy / scipy / embreex; never imports bpy.
 from __future__ import annotations
 
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Optional
 
@@ -87,11 +88,16 @@ class FaceGeometry:
         return cls(tuple(c * inv for c in n), area2, ratio.astype(_F32), np.maximum(np.maximum(*sq[:2]), sq[2]))
 
     def edge_threshold_sq(self, t_edge: float, relative: bool, tolerance: float):
-        """Squared admissible sampled edge ratio: scalar, or (M,) if relative."""
+        """Squared admissible sampled edge ratio: scalar, or (M,) if relative (memoised for the
+        last arguments: the star template's serves every scan)."""
         if not relative:
             return _F32(t_edge * t_edge)
-        thr = np.maximum(_F32(t_edge), np.minimum(self.edge_ratio, 1e6) * _F32(tolerance))
-        return thr * thr
+        key = (float(t_edge), float(tolerance))
+        held = getattr(self, "_threshold", None)
+        if held is None or held[0] != key:
+            thr = np.maximum(_F32(t_edge), np.minimum(self.edge_ratio, 1e6) * _F32(tolerance))
+            held = self._threshold = (key, thr * thr)
+        return held[1]
 
 
 def _cull_with(geom: FaceGeometry, sampled_geometry, t_angle: float, t_area: float, edge_thr_sq) -> np.ndarray:
@@ -309,6 +315,11 @@ def run_sns(target: Target, posed_vertices=None, posed_normals=None, star_vertic
     _, d, valid = sample_along_normals(target, P, NP, r, s.normal_agreement, cast_mask)
     lap("sample")
     nan_d = np.where(valid, d, np.nan).astype(_F32)  # NaN culls faces of invalid vertices
+    star_keep = None
+    if s.cull_canonical:
+        # the star-space cull runs beside the posed one (numpy releases the GIL in its loops): it does
+        # not need the shard test, since every face with a shard vertex is dropped anyway below
+        star_keep = _CULL_THREAD.submit(_cull_star, tpl, nan_d, s)  # nan_d is not written after this
     thr = tpl.posed_geom.edge_threshold_sq(s.t_edge, s.edge_ratio_relative, s.edge_ratio_tolerance)
     sampled = _tri_geometry(displace(P, NP, nan_d), tpl.faces_t)
     keep = _cull_with(tpl.posed_geom, sampled, s.t_angle, s.t_area, thr)
@@ -320,14 +331,10 @@ def run_sns(target: Target, posed_vertices=None, posed_normals=None, star_vertic
         shard_vertices = vertex_mask_from_faces(F, shard, len(P))
         ft = tpl.faces_t
         keep &= ~(shard_vertices[ft[0]] | shard_vertices[ft[1]] | shard_vertices[ft[2]])
-        nan_d[shard_vertices] = np.nan
     lap("cull_distortion")
-    if s.cull_canonical:
-        thr = tpl.star_geom.edge_threshold_sq(s.t_edge, s.edge_ratio_relative,
-                                              s.edge_ratio_tolerance)
-        star = displace(tpl.star_vertices, tpl.star_normals, nan_d)
-        keep &= _cull_with(tpl.star_geom, _tri_geometry(star, tpl.faces_t), s.t_angle, s.t_area, thr)
-    lap("cull_star")
+    if star_keep is not None:
+        keep &= star_keep.result()
+    lap("cull_star")  # what is left of it after the posed cull
     keep = remove_small_components(F, keep, s.t_connect, tpl.adjacency)
     lap("components")
     vv = vertex_mask_from_faces(F, keep, len(P))
@@ -336,6 +343,16 @@ def run_sns(target: Target, posed_vertices=None, posed_normals=None, star_vertic
     lap("finalize")
     tm["total"] = sum(tm.values())
     return SNSResult(pos, d, keep, vv, ~vv, r, tm)
+
+
+_CULL_THREAD = ThreadPoolExecutor(1, thread_name_prefix="shert-sns-cull")
+
+
+def _cull_star(tpl: SNSTemplate, nan_d: np.ndarray, s: SNSSettings) -> np.ndarray:
+    """(M,) keep mask of the culling in star space: the star template displaced by ``nan_d``."""
+    thr = tpl.star_geom.edge_threshold_sq(s.t_edge, s.edge_ratio_relative, s.edge_ratio_tolerance)
+    star = displace(tpl.star_vertices, tpl.star_normals, nan_d)
+    return _cull_with(tpl.star_geom, _tri_geometry(star, tpl.faces_t), s.t_angle, s.t_area, thr)
 
 
 def _resolve_template(template, P, NP, S, NS, F) -> SNSTemplate:
