@@ -67,11 +67,12 @@ MORTON_BUILD_MIN_FACES = 400_000
 def auto_build(n_faces: int) -> tuple[str, bool, bool]:
     """(quality, robust, compact) for a scan of ``n_faces`` triangles.  Measured on 10k-2.1M
     triangle scans (docs/benchmarks.md, "Embree build options"; ``devkit.embree_bench``): the
-    low-quality build (Morton codes: scene and geometry quality low) is 3.3-3.5x faster than the
-    default medium one (SAH) from 200k triangles on (0.40 -> 0.12 s at 2.1M), and its BVH answers
-    the same rays 12-16 % slower. A registration casts its rays about 2.6 times the SNS query (SNS
-    and the texture lookup), so the cheaper build pays from about 400k triangles; below that the
-    default stays. Both are robust (watertight) and return the same hits; compact slowed the
+    low-quality build (Morton codes: scene and geometry quality low) is 3.5-4.6x faster than the
+    default medium one (SAH) from 200k triangles on (0.44 -> 0.11 s at 2.1M), and its BVH answers
+    the SNS rays 10-14 % slower. A registration casts about three SNS queries' worth of rays (SNS
+    and the texture lookup; more with fit <-> SNS rounds), so the cheaper build pays from a few
+    hundred thousand triangles: from 400k here; below that the default stays. Both are robust
+    (watertight) and returned the same hit for every ray of those scans; compact slowed the
     queries by 20-50 % everywhere."""
     return ("low" if n_faces >= MORTON_BUILD_MIN_FACES else "medium"), True, False
 
