@@ -10,6 +10,12 @@ stage timings (report.json's ``timings``) CPU seconds (``time.process_time``: th
 instead of wall seconds: on a machine shared with other jobs, wall times say more about the
 other jobs. Prints one JSON line: wall_s, cpu_s, timings, refit, chamfer_cm_outside_holes.
 ``--save`` writes the result's texture and vertices (.npz) for before/after comparisons.
+``--operator`` clicks the N-panel's Register instead (``bpy.ops.shert.register_scan`` with the
+add-on registered, the scan selected and the body active; the bpy module runs it synchronously,
+as Blender does in background mode): prints its wall time (``operator_wall_s``) and the result's
+Chamfer. The interactive click makes the texture in its worker thread before building the
+objects (no overlap) and polls the worker every 0.2 s: ``--operator --worker-order`` runs the
+same order synchronously (add up to 0.2 s for the polling).
 """
 from __future__ import annotations
 
@@ -29,6 +35,9 @@ def main(argv=None) -> dict:
     ap.add_argument("--rounds", type=int, default=None, help="fit <-> SNS rounds (default: as the demo)")
     ap.add_argument("--cpu", action="store_true", help="stage timings in CPU seconds")
     ap.add_argument("--save", default=None)
+    ap.add_argument("--operator", action="store_true", help="click the N-panel operator instead")
+    ap.add_argument("--worker-order", action="store_true",
+                    help="with --operator: the texture before the objects, as the interactive click makes it")
     args = ap.parse_args(argv)
     if args.cpu:
         time.perf_counter = time.process_time  # the pipeline's stage clocks
@@ -52,6 +61,8 @@ def main(argv=None) -> dict:
                                             params=fit.params, gt=fit.frame.apply(s.gt_vertices), gtf=s.gt_faces)))
     d = pickle.loads(cache.read_bytes())
     reset_scene()
+    if args.operator:
+        return click_operator(d, st, args.worker_order)
     settings = RegistrationSettings(refit_rounds=REFIT_ROUNDS if args.rounds is None else args.rounds)
     wall, cpu = time.perf_counter(), time.process_time()
     _, obj, _, result = register_scene(d["v"], d["f"], d["c"], "anny", None, d["params"], settings, "demo_scan",
@@ -68,6 +79,40 @@ def main(argv=None) -> dict:
         images = [n.image for m_ in obj.data.materials if m_ and m_.node_tree for n in m_.node_tree.nodes
                   if n.type == "TEX_IMAGE" and n.image is not None]
         np.savez(args.save, texture=image_pixels(images[0]), posed=result.posed_vertices, holes=result.hole_mask)
+    print(json.dumps(out))
+    return out
+
+
+def click_operator(d: dict, st, worker_order: bool = False) -> dict:
+    """The N-panel's Register on the cached demo scan and its fitted body (see the module doc)."""
+    import bpy
+
+    import shert_addon
+    from shert_addon.blender.mesh import mesh_arrays, new_mesh_object, set_vertex_colors
+    from shert_addon.core import metrics
+    from shert_addon.services import registration, scene
+
+    if worker_order:  # what the operator asks for when its job runs in the worker thread
+        register_scan = registration.register_scan
+        registration.register_scan = lambda *a, **k: register_scan(*a, **{**k, "texture_async": False})
+
+    shert_addon.register()
+    scan_obj = new_mesh_object("demo_scan", d["v"], d["f"])
+    set_vertex_colors(scan_obj, d["c"])
+    rig = scene.posed_body_rig("anny", "", d["params"])
+    for o in bpy.context.view_layer.objects:
+        o.select_set(False)
+    scan_obj.select_set(True)
+    rig.select_set(True)
+    bpy.context.view_layer.objects.active = rig
+    wall = time.perf_counter()
+    if bpy.ops.shert.register_scan() != {"FINISHED"}:
+        raise SystemExit("Register did not finish")
+    out = {"operator_wall_s": round(time.perf_counter() - wall, 3)}
+    obj = bpy.context.view_layer.objects.active
+    posed = mesh_arrays(obj, world=True, evaluated=True)["vertices"]
+    m = metrics.registration_metrics(posed, st.faces, d["gt"], d["gtf"], None, n_points=50_000)
+    out["chamfer_cm"] = round(float(m["chamfer_cm"]), 4)
     print(json.dumps(out))
     return out
 

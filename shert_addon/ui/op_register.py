@@ -54,9 +54,12 @@ class SHERT_OT_register_scan(WorkerOperator, bpy.types.Operator):
         self._excluded = scan.excluded_faces  # painted out ("SHERT exclude"): said when done
         st, params, settings = bodies.get_subtemplate(body), scene.rig_params(rig), self._settings
         resolution = self._texture.resolution
-        # the texture is made before ``finish`` (not beside it, as the synchronous Register does): the
-        # main thread would wait for it without a progress bar or Esc
-        return lambda progress: registration.register_scan(scan, st, params, settings, resolution, progress)
+        # run synchronously, the texture is made in a background thread while ``finish`` builds the
+        # objects; in the worker thread it is made before ``finish``, which would otherwise wait for it
+        # on the main thread without a progress bar or Esc
+        overlap = self.synchronous
+        return lambda progress: registration.register_scan(scan, st, params, settings, resolution, progress,
+                                                           texture_async=overlap)
 
     def finish(self, context, registered) -> str:
         from ..services import scene

@@ -5,7 +5,9 @@ In background mode (no events, no timers) it runs synchronously.
 An operator mixes in ``WorkerOperator`` and defines ``prepare(context)`` (main thread:
 read the scene; return a job ``work(progress) -> payload`` or None after reporting) and
 ``finish(context, payload)`` (main thread: build objects; return the INFO message, or
-("WARNING", message)).
+("WARNING", message)). ``self.synchronous`` tells ``prepare`` whether the job will run on the
+main thread right before ``finish`` (execute: background mode, scripts, redo) or in the worker
+thread (invoke): only then may the job leave work running for ``finish`` to wait for.
 Errors are reported in one line; whatever a failed ``finish`` created is removed.
 """
 from __future__ import annotations
@@ -24,6 +26,7 @@ class Cancelled(Exception):
 
 class WorkerOperator:
     work_title = "SHERT"
+    synchronous = True  # set before each prepare: see the module doc
 
     # ------------------------------------------------------------------ to override
     def prepare(self, context):  # pragma: no cover - interface
@@ -34,6 +37,7 @@ class WorkerOperator:
 
     # ------------------------------------------------------------------ synchronous
     def execute(self, context):
+        self.synchronous = True
         job = self._prepare_reported(context)
         if job is None:
             return {"CANCELLED"}
@@ -50,6 +54,7 @@ class WorkerOperator:
     def invoke(self, context, event):
         if bpy.app.background:
             return self.execute(context)
+        self.synchronous = False
         job = self._prepare_reported(context)
         if job is None:
             return {"CANCELLED"}
