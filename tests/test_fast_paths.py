@@ -262,7 +262,9 @@ def test_spd_solve_qdldl_and_superlu_agree(anny_subtemplate, columns):
     """The fills' solver: QDLDL's LDL^T (when installed) and both SuperLU variants give the
     same solution of a pinned mesh Laplacian system."""
     from shert_addon.core.mesh_ops import grow_vertex_set
-    from shert_addon.core.sparse_solve import solve_spd
+    from shert_addon.core.sparse_solve import solve_spd, solver_name
+
+    assert solver_name() == "qdldl"  # pinned in requirements.txt: the set-up installs it
 
     st = anny_subtemplate
     free = np.zeros(st.n_vertices, bool)

@@ -129,10 +129,8 @@ def _vertex_ramp(raster: UVRaster, seen_texels: np.ndarray, faces: np.ndarray, a
     of its texel weight is seen; the ramp is its ring distance to an unclear vertex / ``rings``
     (0 on and next to unclear vertices), interpolated over each texel's face."""
     n = adjacency.shape[0]
-    vid = faces[raster.texel_faces].reshape(-1)
-    w = raster.texel_bary.astype(np.float64).reshape(-1)
-    total = np.bincount(vid, weights=w, minlength=n)
-    seen_w = np.bincount(vid, weights=w * np.repeat(seen_texels, 3), minlength=n)
+    total = raster.vertex_weight_totals(faces, n)
+    seen_w = raster.vertex_weights(faces, n) @ np.asarray(seen_texels, np.float64)
     unclear = seen_w < 0.999 * total
     dist = np.where(unclear, 0.0, np.inf)
     front = unclear.copy()
@@ -141,7 +139,7 @@ def _vertex_ramp(raster: UVRaster, seen_texels: np.ndarray, faces: np.ndarray, a
         dist[front] = r
         front = np.isfinite(dist)
     ramp_v = np.clip((dist - 1.0) / max(rings, 1), 0.0, 1.0)
-    return np.einsum("tk,tk->t", raster.texel_bary.astype(np.float64), ramp_v[faces[raster.texel_faces]])
+    return raster.interpolate(faces, ramp_v[:, None])[:, 0]
 
 
 def _view_weight(raster: UVRaster, points, normals, image, cam: Camera, occluder: MeshTarget,

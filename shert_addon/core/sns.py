@@ -74,6 +74,7 @@ class FaceGeometry:
     area2: np.ndarray
     edge_ratio: np.ndarray
     longest_sq: np.ndarray
+    _threshold: tuple | None = field(default=None, repr=False, compare=False)  # edge_threshold_sq's memo
 
     @classmethod
     def of(cls, V: np.ndarray, faces_t: np.ndarray) -> "FaceGeometry":
@@ -93,11 +94,10 @@ class FaceGeometry:
         if not relative:
             return _F32(t_edge * t_edge)
         key = (float(t_edge), float(tolerance))
-        held = getattr(self, "_threshold", None)
-        if held is None or held[0] != key:
+        if self._threshold is None or self._threshold[0] != key:
             thr = np.maximum(_F32(t_edge), np.minimum(self.edge_ratio, 1e6) * _F32(tolerance))
-            held = self._threshold = (key, thr * thr)
-        return held[1]
+            self._threshold = (key, thr * thr)
+        return self._threshold[1]
 
 
 def _cull_with(geom: FaceGeometry, sampled_geometry, t_angle: float, t_area: float, edge_thr_sq) -> np.ndarray:

@@ -87,7 +87,8 @@ def register_scan(scan: ScanData, subtemplate: SubTemplate, params: BodyParams,
     t = time.perf_counter()
     target = scan.target if target is None else target
     bvh_s = time.perf_counter() - t
-    if texture_resolution and scan.colour_source() != "none":
+    source = scan.colour_source()
+    if texture_resolution and source != "none":
         # the texture's layout work meanwhile, in its thread (the registration barely uses two cores)
         TEXTURE_THREAD.submit(prepare_texture_lookup, subtemplate.faces, subtemplate.corner_uvs,
                               subtemplate.n_vertices, int(texture_resolution), target if on_scan_mesh else None)
@@ -123,9 +124,8 @@ def register_scan(scan: ScanData, subtemplate: SubTemplate, params: BodyParams,
     if refiner is not None:
         if progress:
             progress(0.88, f"refining ({settings.refine_iterations} pass(es))")
-        colors = scan.colors[:, :3] if scan.colour_source() == "vertex_colors" else None
+        colors = scan.colors[:, :3] if source == "vertex_colors" else None
         refine_result(result, refiner, scan.target, colors, settings.refine_iterations, keep=result.excluded)
-    source = scan.colour_source()
     if not texture_resolution:
         return Registered(result, None, source)
     if progress:
