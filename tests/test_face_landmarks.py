@@ -2,7 +2,7 @@
 fit turning a head that the scan's geometry cannot (a hood hides it)."""
 import numpy as np
 
-from shert_addon.core.fitting import torch_body
+from shert_addon.core.fitting import diff_body
 from shert_addon.core.fitting.optimise import FitState, Objective, StageSettings
 from shert_addon.core.fitting.priors import face_vertices
 from shert_addon.core.mesh_ops import vertex_normals
@@ -41,7 +41,7 @@ def test_face_landmarks_turn_a_hidden_head(anny_body):
     cfg = StageSettings(iters=40, n_points=2000, sigma_cm=1.5, bones=1, shape=False, n_body=2000)
     angles = {}
     for name, lm in (("with", landmarks), ("without", None)):
-        obj = Objective(torch_body(b), points, normals, vertex_landmarks=lm)
+        obj = Objective(diff_body(b), points, normals, vertex_landmarks=lm)
         state = obj.run(start.copy(), cfg)
         fitted = b.pose(shape, Pose(state.rotations, state.t)).vertices
         angles[name] = head_angle_deg(b, truth, fitted)

@@ -156,36 +156,6 @@ def test_biharmonic_fill_from_free_rows_matches_the_full_bilaplacian_solve():
     assert np.all(x[len(v) // 2:] == 0.0)
 
 
-def test_refit_runs_torch_single_threaded_and_restores_the_count(anny_body):
-    import torch
-
-    from shert_addon.core.fitting import torch_body
-    from shert_addon.core.fitting.refit import refit_to_pairs
-    from shert_addon.devkit.subjects import random_params
-
-    tbody = torch_body(anny_body)
-    seen = []
-    pose = tbody.pose
-
-    def spy(*a, **k):
-        seen.append(torch.get_num_threads())
-        return pose(*a, **k)
-
-    params = random_params(anny_body, 3)
-    posed = anny_body.pose(params.shape, params.pose).vertices
-    idx = np.arange(0, anny_body.n_vertices, 7)
-    before = torch.get_num_threads()
-    torch.set_num_threads(2)
-    try:
-        tbody.pose = spy
-        refit_to_pairs(tbody, params, idx, posed[idx], np.tile([0.0, 0.0, 1.0], (len(idx), 1)), iters=2)
-        assert seen and set(seen) == {1}
-        assert torch.get_num_threads() == 2
-    finally:
-        del tbody.pose
-        torch.set_num_threads(before)
-
-
 def test_rounds_are_skipped_on_a_scan_the_first_sns_covers(anny_body, anny_subtemplate):
     from shert_addon.core.pipeline import RegistrationSettings
     from shert_addon.core.scan import ScanData

@@ -4,15 +4,14 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-import torch
 
 from shert_addon.core.body.base import Pose
 from shert_addon.core.fitting import FitError, fit_body
-from shert_addon.core.fitting.priors import joint_indices
-from shert_addon.core.fitting.torch_body import TorchBody
+from shert_addon.core.fitting.diff_body import DiffBody, rotvec_to_matrix_grad
+from shert_addon.core.fitting.priors import PosePrior, joint_indices
+from shert_addon.core.lbs import rotvec_to_matrix
 from shert_addon.devkit.subjects import make_subject
 
-torch.set_num_threads(2)
 JOINT_TARGET_CM = 3.0
 
 
@@ -37,22 +36,69 @@ def _random_pose(body, seed):
 
 
 @pytest.mark.parametrize("model", ["anny", "smplx"])
-def test_torch_body_matches_numpy(model, anny_body, smplx_body):
+def test_diff_body_poses_as_the_model_and_its_gradients_are_exact(model, anny_body, smplx_body):
+    """DiffBody's vertices and heads equal BodyModel.pose; its hand-written gradients of a
+    random linear functional equal central differences in shape, rotations and translation
+    (shape: with the rest frames' orientations held, which by design carry no gradient)."""
     body = anny_body if model == "anny" else smplx_body
     shape, pose = _random_pose(body, 3)
+    db = DiffBody(body)
     ref = body.pose(shape, pose)
-    tb = TorchBody(body, dtype=torch.float64)
-    v, world = tb.pose(torch.as_tensor(shape), torch.as_tensor(pose.rotations), torch.as_tensor(pose.translation))
-    assert np.abs(v.numpy() - ref.vertices).max() < 1e-5
-    assert np.abs(world.numpy()[:, :3, 3] - ref.joints).max() < 1e-5
     sub = np.arange(0, body.n_vertices, 7)
-    vs, _ = tb.pose(torch.as_tensor(shape), torch.as_tensor(pose.rotations), torch.as_tensor(pose.translation), sub=sub)
-    assert np.abs(vs.numpy() - ref.vertices[sub]).max() < 1e-5
-    # gradients flow to shape and pose
-    s = torch.tensor(shape, requires_grad=True)
-    r = torch.tensor(pose.rotations, requires_grad=True)
-    tb.pose(s, r)[0].sum().backward()
-    assert torch.isfinite(s.grad).all() and s.grad.abs().sum() > 0 and r.grad.abs().sum() > 0
+    tape = db.pose(shape, pose.rotations, pose.translation, sub=sub)
+    assert np.abs(tape.vertices - ref.vertices[sub]).max() < 1e-6
+    assert np.abs(tape.world_heads - ref.joints).max() < 1e-9
+    assert np.abs(db.pose(shape, pose.rotations, pose.translation).vertices - ref.vertices).max() < 1e-6
+    rng = np.random.default_rng(0)
+    g_x, g_h = rng.normal(size=tape.vertices.shape), rng.normal(size=tape.world_heads.shape)
+
+    def scalar(s, r, t):
+        out = db.pose(s, r, t, sub=sub)
+        return float((out.vertices * g_x).sum() + (out.world_heads * g_h).sum())
+
+    g_shape, g_rot, g_t = db.backward(tape, g_x, g_h)
+    rest, held = db.rest, tape.rest_rot
+    db.rest = lambda s, sub=None: (*rest(s, sub)[:2], held, rest(s, sub)[3])  # orientations held
+    eps = 1e-6
+    bones = [0, 1, body.bone_index(body.hip_bones[0]), body.n_bones - 1]
+    for k in range(len(shape)):
+        d = np.eye(len(shape))[k] * eps
+        num = (scalar(shape + d, pose.rotations, pose.translation) - scalar(shape - d, pose.rotations, pose.translation)) / (2 * eps)
+        assert abs(num - g_shape[k]) < 1e-4 * (1 + abs(num)), (k, num, g_shape[k])
+    for j in bones:
+        for a in range(3):
+            d = np.zeros_like(pose.rotations)
+            d[j, a] = eps
+            num = (scalar(shape, pose.rotations + d, pose.translation)
+                   - scalar(shape, pose.rotations - d, pose.translation)) / (2 * eps)
+            assert abs(num - g_rot[j, a]) < 1e-4 * (1 + abs(num)), (j, a, num, g_rot[j, a])
+    for a in range(3):
+        d = np.eye(3)[a] * eps
+        num = (scalar(shape, pose.rotations, pose.translation + d) - scalar(shape, pose.rotations, pose.translation - d)) / (2 * eps)
+        assert abs(num - g_t[a]) < 1e-4 * (1 + abs(num))
+
+
+def test_rotvec_jacobian_and_prior_gradient():
+    rng = np.random.default_rng(1)
+    for scale in (1e-5, 0.4, 2.5):  # the series branch near zero, and the closed form
+        rv = rng.normal(size=(4, 3)) * scale
+        r, dr = rotvec_to_matrix_grad(rv)
+        assert np.abs(r - rotvec_to_matrix(rv)).max() < 1e-12
+        num = np.stack([(rotvec_to_matrix(rv + 1e-6 * e) - rotvec_to_matrix(rv - 1e-6 * e)) / 2e-6 for e in np.eye(3)], 1)
+        assert np.abs(dr - num).max() < 1e-8
+
+
+def test_pose_prior_gradient(anny_body):
+    prior = PosePrior(anny_body)
+    rot = np.random.default_rng(2).normal(scale=1.2, size=(anny_body.n_bones, 3))  # some beyond their limits
+    e, g = prior.energy(rot)
+    j = int(np.flatnonzero(prior.limit > 0)[0])
+    for a in range(3):
+        d = np.zeros_like(rot)
+        d[j, a] = 1e-6
+        num = (prior.energy(rot + d)[0] - prior.energy(rot - d)[0]) / 2e-6
+        assert abs(num - g[j, a]) < 1e-5 * (1 + abs(num))
+    assert np.all(g[prior.limit == 0] == 0)
 
 
 def test_fit_known_pose(anny_body, subject):
@@ -166,34 +212,29 @@ def test_landmarks_pull_joints(anny_body, subject):
 
 
 def test_own_adam_matches_torch_optim_step_for_step():
-    """The fit's Adam (no torch.optim import) gives torch.optim.Adam + LambdaLR's iterates exactly."""
-    import torch
-
+    """The fit's numpy Adam gives torch.optim.Adam + LambdaLR's iterates (torch is only the
+    reference here: the fit never imports it)."""
+    torch = pytest.importorskip("torch")
     from shert_addon.core.fitting.optimise import Adam
 
-    def run(make):
-        torch.manual_seed(0)
-        a = torch.randn(5, 3, requires_grad=True)
-        b = torch.randn(4, dtype=torch.float64, requires_grad=True)
-        unused = torch.randn(2, requires_grad=True)
-        opt, sched = make([{"params": [a], "lr": 0.03}, {"params": [b], "lr": 0.01}, {"params": [unused], "lr": 0.5}])
-        for _ in range(30):
-            e = (a ** 4).sum() + 3 * torch.cos(b).sum() + (a.sum() * b.sum()).float()
-            opt.zero_grad()
-            e.backward()
-            opt.step()
-            if sched is not None:
-                sched.step()
-        return [x.detach().numpy().copy() for x in (a, b, unused)]
-
+    rng = np.random.default_rng(0)
+    a0, b0 = rng.normal(size=(5, 3)), rng.normal(size=4)
     lam = lambda i: 1.0 - 0.7 * i / 30  # noqa: E731
-
-    def with_torch(groups):
-        opt = torch.optim.Adam(groups)
-        return opt, torch.optim.lr_scheduler.LambdaLR(opt, lam)
-
-    for ours, theirs in zip(run(lambda g: (Adam(g, lam), None)), run(with_torch)):
-        np.testing.assert_array_equal(ours, theirs)
+    a, b = a0.copy(), b0.copy()
+    ours = Adam([(a, 0.03), (b, 0.01)], lam)
+    for _ in range(30):  # e = sum a^4 + 3 sum cos b + sum a * sum b
+        ours.step([4 * a ** 3 + b.sum(), -3 * np.sin(b) + a.sum()])
+    ta, tb = torch.tensor(a0, requires_grad=True), torch.tensor(b0, requires_grad=True)
+    opt = torch.optim.Adam([{"params": [ta], "lr": 0.03}, {"params": [tb], "lr": 0.01}])
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, lam)
+    for _ in range(30):
+        e = (ta ** 4).sum() + 3 * torch.cos(tb).sum() + ta.sum() * tb.sum()
+        opt.zero_grad()
+        e.backward()
+        opt.step()
+        sched.step()
+    np.testing.assert_allclose(a, ta.detach().numpy(), rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(b, tb.detach().numpy(), rtol=1e-10, atol=1e-12)
 
 
 def test_self_contact_is_flagged_by_name(anny_body):

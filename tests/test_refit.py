@@ -1,10 +1,9 @@
 """Fit <-> SNS alternation: the refit to SNS pairs, the rounds in register_scan, the rig update."""
-import sys
 
 import numpy as np
 import pytest
 
-from shert_addon.core.fitting import torch_body
+from shert_addon.core.fitting import diff_body
 from shert_addon.core.fitting.priors import joint_indices
 from shert_addon.core.fitting.refit import refit_to_pairs
 from shert_addon.core.params import BodyParams, Pose
@@ -41,7 +40,7 @@ def test_refit_pulls_a_misfitted_body_to_clothed_pairs(anny_body):
     idx = np.flatnonzero(~np.char.startswith(labels.astype(str), "hand"))[::2]
     points = posed.vertices[idx] + 0.015 * normals[idx]
     start = _perturbed(body, truth)
-    refined, info = refit_to_pairs(torch_body(body), start, idx, points, normals[idx])
+    refined, info = refit_to_pairs(diff_body(body), start, idx, points, normals[idx])
     before, after = _joint_error_cm(body, start, truth), _joint_error_cm(body, refined, truth)
     assert after < 0.4 * before, (before, after)
     assert abs(body.height(refined.shape) - body.height(truth.shape)) < 0.01
@@ -69,17 +68,6 @@ def test_rounds_grow_the_covered_surface_and_are_reported(anny_body, anny_subtem
     assert "round1_refit_s" in alt.timings and "sns_s" in alt.timings
     report = build_report(alt, len(scan.faces), (scan.vertices, scan.faces), "scan", n_points=5000)
     assert report["refit"] == alt.refit
-
-
-def test_rounds_without_torch_are_skipped_and_said(anny_subtemplate, misfit, monkeypatch):
-    subject, start = misfit
-    monkeypatch.setitem(sys.modules, "shert_addon.core.fitting.refit", None)  # import fails as without torch
-    notes = []
-    r = register_scan(ScanData(subject.scan.vertices, subject.scan.faces), anny_subtemplate, start,
-                      RegistrationSettings(refit_rounds=2), texture_resolution=None,
-                      progress=lambda f, m: notes.append(m)).result
-    assert r.refit == [{"skipped": "needs PyTorch"}] and r.params is start
-    assert any("refit skipped" in m for m in notes)
 
 
 def test_blender_rig_takes_the_refined_pose(addon, anny_body, misfit):

@@ -2,6 +2,10 @@
 body parameters beside it (developers only; used for docs/benchmarks.md):
 
     python tools/write_synthetic_scan.py 2000000 1 /tmp/scan2m.ply   # -> scan2m.ply, scan2m_params.json
+    python tools/write_synthetic_scan.py --family realistic 60000 3001 /tmp/clothed.ply
+
+``--family realistic``: a clothed subject (devkit/realistic.py: fists, hair, baggy clothes,
+hoods, skirts); default ``tight`` (devkit/subjects.py).
 """
 from __future__ import annotations
 
@@ -36,9 +40,20 @@ def write_ply(path, vertices: np.ndarray, faces: np.ndarray, colors: np.ndarray 
 
 
 if __name__ == "__main__":
-    triangles, seed, out = int(sys.argv[1]), int(sys.argv[2]), Path(sys.argv[3])
+    args = sys.argv[1:]
+    family = "tight"
+    if args[:1] == ["--family"]:
+        family, args = args[1], args[2:]
+    triangles, seed, out = int(args[0]), int(args[1]), Path(args[2])
     body = load_body_model("anny")
-    subject = make_subject(body, seed=seed, scan_triangles=triangles)
+    if family == "realistic":
+        from shert_addon.devkit.realistic import make_realistic_subject
+
+        subject = make_realistic_subject(body, seed=seed, scan_triangles=triangles)
+    elif family == "tight":
+        subject = make_subject(body, seed=seed, scan_triangles=triangles)
+    else:
+        raise SystemExit(f"unknown family {family!r}: use tight or realistic")
     write_ply(out, subject.scan.vertices, subject.scan.faces, subject.scan.colors)
     save_body_params(out.with_name(out.stem + "_params.json"), subject.params, body)
     print(out, len(subject.scan.vertices), "vertices", len(subject.scan.faces), "triangles")

@@ -1,4 +1,4 @@
-"""Automatic body fitting as a service (needs torch: a clear error without it)."""
+"""Automatic body fitting as a service (numpy: runs wherever the add-on runs)."""
 from __future__ import annotations
 
 import numpy as np
@@ -11,14 +11,11 @@ from .progress import console_progress
 def fit_scan_arrays(raw_vertices: np.ndarray, faces: np.ndarray, body: BodyModel, units: str = "auto",
                     up: str = "auto", facing: str = "auto", landmarks: dict | None = None, progress=console_progress,
                     keypoints: str = "auto"):
-    """Automatic body fitting (needs torch). Returns the FitResult (params in the scan's
-    normalised frame: ``result.frame.apply(raw_vertices)``). ``keypoints``: "auto" (the
-    detector when installed), "mediapipe" or "none" (``core.keypoints``)."""
-    try:
-        from ..core.fitting import fit_body
-    except ImportError as exc:
-        raise UsageError(f"automatic body fitting needs PyTorch ({exc}): install torch==2.13.0 (see the README) "
-                         "or pass --body-params") from None
+    """Automatic body fitting. Returns the FitResult (params in the scan's normalised frame:
+    ``result.frame.apply(raw_vertices)``). ``keypoints``: "auto" (the detector when its model
+    is found), "mediapipe" or "none" (``core.keypoints``)."""
+    from ..core.fitting import fit_body
+
     if keypoints == "mediapipe":
         from ..core.keypoints import INSTALL_HINT, detector_available
 
@@ -48,11 +45,9 @@ def refit_scan_arrays(vertices: np.ndarray, faces: np.ndarray, body: BodyModel, 
     """Fit again from ``start`` (BodyParams) with the scan (S, 3) / (T, 3) in the parameters'
     own frame (metres, Z up: a fitted rig's local space) and ``landmarks`` {bone: (3,)} in it,
     weighted by ``weights`` {bone: weight} (``core.fitting.EDITED_WEIGHT`` for edited ones).
-    Needs torch. Returns the FitResult (identity frame)."""
-    try:
-        from ..core.fitting import refit_body
-    except ImportError as exc:
-        raise UsageError(f"refitting needs PyTorch ({exc}): install torch==2.13.0 (see the README)") from None
+    Returns the FitResult (identity frame)."""
+    from ..core.fitting import refit_body
+
     result = refit_body(vertices, faces, body, start, landmarks=landmarks, landmark_weights=weights,
                         progress=progress)
     for warning in result.warnings:

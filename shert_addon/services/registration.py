@@ -162,8 +162,7 @@ def alternate(first: RegistrationResult, sample, rounds: int, progress: Progress
     """Fit <-> SNS alternation: refit the body to the SNS pairs of the latest result
     (``fitting.refit``), ``sample`` again (params -> RegistrationResult), keep the new result
     unless the covered surface shrinks (by > 0.5 % of the body surface); stop when it grows by
-    less than 0.3 %, or after ``rounds``. Needs torch (skipped, and said, without it). Skipped
-    too when the first SNS covers at least ``skip_coverage`` of the body surface (None: never
+    less than 0.3 %, or after ``rounds``. Skipped when the first SNS covers at least ``skip_coverage`` of the body surface (None: never
     skipped): the fit already matches the scan there. The returned result's ``refit`` lists
     the rounds (pairs, mean pair distance before the refit in cm, hole fraction after, kept),
     or why they were skipped, and its timings hold every round's."""
@@ -178,14 +177,9 @@ def alternate(first: RegistrationResult, sample, rounds: int, progress: Progress
             progress(0.5, f"fit <-> SNS rounds skipped: {why}")
         first.refit = [{"skipped": why, "coverage": round(covered, 4)}]
         return first
-    try:
-        from ..core.fitting import torch_body
-        from ..core.fitting.refit import refit_to_pairs
-    except ImportError as exc:
-        if progress:
-            progress(0.5, f"refit skipped: it needs PyTorch ({exc})")
-        first.refit = [{"skipped": "needs PyTorch"}]
-        return first
+    from ..core.fitting import diff_body
+    from ..core.fitting.refit import refit_to_pairs
+
     best = first
     for k in range(rounds):
         t = time.perf_counter()
@@ -195,7 +189,7 @@ def alternate(first: RegistrationResult, sample, rounds: int, progress: Progress
         normals = st.normals(best.template_posed)[:n0]
         if progress:
             progress(0.5, f"refit {k + 1}: the body to {len(pairs)} SNS pairs")
-        params, info = refit_to_pairs(torch_body(st.body), best.params, pairs, best.posed_vertices[pairs],
+        params, info = refit_to_pairs(diff_body(st.body), best.params, pairs, best.posed_vertices[pairs],
                                       normals[pairs])
         refit_s = time.perf_counter() - t
         candidate = sample(params)

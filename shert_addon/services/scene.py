@@ -207,7 +207,8 @@ def _settings_record(settings: RegistrationSettings) -> dict:
     s, c = settings.sns, settings.completion
     return {"query_range_rel": float(s.query_range_rel), "t_angle": float(s.t_angle), "t_area": float(s.t_area),
             "t_edge": float(s.t_edge), "t_connect": int(s.t_connect), "completion": c.method,
-            "dilate_rings": int(c.dilate_rings), "replace": ",".join(c.replace)}
+            "dilate_rings": int(c.dilate_rings), "replace": ",".join(c.replace),
+            "refine_iterations": int(settings.refine_iterations)}
 
 
 def make_lods(result_obj) -> list:
@@ -262,6 +263,7 @@ def place_fitted_body(fit, rig=None, kind: str = "anny", smplx_path: str = "", g
         apply_params(rig, fit.params)
         rig["shert_fit_score"] = float(fit.score)
         rig["shert_fit_warnings"] = "; ".join(fit.warnings)
+        rig["shert_fit_start"] = str(fit.details.get("start", ""))
         from ..core.fitting.priors import joint_bones
 
         rig[LANDMARKS_KEY] = json.dumps(landmarks_record(fit, joint_bones(bodies.body_of_rig(rig))))

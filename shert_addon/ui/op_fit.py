@@ -1,8 +1,6 @@
-"""Fit Body to Scan: automatic fitting in a worker thread (pure torch, no bpy) while the
+"""Fit Body to Scan: automatic fitting in a worker thread (numpy, no bpy) while the
 UI stays responsive; Esc cancels. In background mode it runs synchronously."""
 from __future__ import annotations
-
-import importlib.util
 
 import bpy
 
@@ -25,9 +23,6 @@ class SHERT_OT_fit_body(WorkerOperator, bpy.types.Operator):
         scans = selected_scans(context, rig)
         if len(scans) != 1:
             self.report({"ERROR"}, "Select exactly one scan mesh (and optionally the body armature to fit)")
-            return None
-        if importlib.util.find_spec("torch") is None:
-            self.report({"ERROR"}, "Fitting needs PyTorch in Blender's Python: see the README (one-step install)")
             return None
         props = context.scene.shert
         kind = props.body_model.lower() if rig is None else str(rig["shert_body_model"])
@@ -75,9 +70,6 @@ class SHERT_OT_refit_body(WorkerOperator, bpy.types.Operator):
         scans = selected_scans(context, rig)
         if len(scans) != 1:
             self.report({"ERROR"}, "Select exactly one scan mesh besides the body (Ctrl+click the body last)")
-            return None
-        if importlib.util.find_spec("torch") is None:
-            self.report({"ERROR"}, "Refit needs PyTorch in Blender's Python: see the README (one-step install)")
             return None
         body = bodies.body_of_rig(rig)
         scan = scene.scan_in_rig_space(scans[0], rig)

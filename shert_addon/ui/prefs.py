@@ -1,7 +1,6 @@
-"""Add-on preferences: where the user's own SMPL-X model files are."""
+"""Add-on preferences: where the user's own SMPL-X model files and diffusion weights are, and
+what this installation bundles and can do (nothing here downloads anything)."""
 from __future__ import annotations
-
-import importlib.util
 
 import bpy
 from bpy.props import StringProperty
@@ -20,14 +19,24 @@ class SHERT_AP_preferences(bpy.types.AddonPreferences):
                                      "tokenizer/, controlnet/ (nothing is downloaded)")
 
     def draw(self, context):
+        from ..services import capabilities
+
         layout = self.layout
         layout.prop(self, "smplx_folder")
         layout.prop(self, "diffusion_folder")
-        if importlib.util.find_spec("torch") is not None:  # no import: torch takes seconds to load
-            layout.label(text="PyTorch found: Fit Body to Scan is available", icon="CHECKMARK")
-        else:
-            layout.label(text="PyTorch not installed: registration works; see the README for the one-step "
-                         "install that enables Fit Body to Scan", icon="INFO")
+        box = layout.box()
+        box.label(text="Features")
+        for f in capabilities.features(self.smplx_folder, self.diffusion_folder):
+            row = box.row()
+            row.label(text=f.name, icon="CHECKMARK" if f.available else "X")
+            row.label(text=f.note)
+        box = layout.box()
+        box.label(text="Bundled and found packages (nothing is downloaded)")
+        for c in capabilities.components():
+            row = box.row()
+            row.label(text=c.name, icon="PACKAGE" if c.present else "BLANK1")
+            row.label(text=c.version if c.present else "not installed")
+            row.label(text=c.licence)
 
 
 CLASSES = (SHERT_AP_preferences,)

@@ -11,7 +11,6 @@ from dataclasses import dataclass, field
 from typing import Callable
 
 import numpy as np
-import torch
 
 from ..body.base import BodyModel, Pose
 from ..lbs import matrix_to_rotvec, rotvec_to_matrix
@@ -21,10 +20,10 @@ from .hands import fit_hand_closure
 from .initialise import FitError, PreparedScan, hypotheses, prepare
 from .optimise import FitState, Objective, StageSettings
 from .quality import assess
-from .torch_body import TorchBody
+from .diff_body import DiffBody
 
 Progress = Callable[[float, str], None]
-_TORCH_BODIES: dict[int, TorchBody] = {}
+_DIFF_BODIES: dict[int, DiffBody] = {}
 
 
 @dataclass
@@ -41,12 +40,12 @@ class FitResult:
     details: dict = field(default_factory=dict)
 
 
-def torch_body(body: BodyModel) -> TorchBody:
-    """Cached differentiable (float32) twin of ``body``."""
+def diff_body(body: BodyModel) -> DiffBody:
+    """Cached differentiable evaluator of ``body`` (``diff_body.DiffBody``)."""
     key = id(body)
-    if key not in _TORCH_BODIES:
-        _TORCH_BODIES[key] = TorchBody(body, dtype=torch.float32)
-    return _TORCH_BODIES[key]
+    if key not in _DIFF_BODIES or _DIFF_BODIES[key].body is not body:
+        _DIFF_BODIES[key] = DiffBody(body)
+    return _DIFF_BODIES[key]
 
 
 def state_to_params(body: BodyModel, state: FitState) -> BodyParams:
@@ -87,34 +86,29 @@ def refit_body(scan_vertices, scan_faces, body: BodyModel, start: BodyParams, *,
     stage, the fine stages only, with ``landmarks`` (bone name -> point (3,), same frame)
     weighted by ``landmark_weights`` (bone name -> weight; default 1; ``EDITED_WEIGHT`` for
     the ones the user edited). Returns a FitResult (identity frame); raises FitError."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
-        report = progress or (lambda f, m: None)
-        t0 = time.perf_counter()
-        report(0.0, "checking the scan")
-        scan = prepare(scan_vertices, scan_faces, "m", "Z", seed=seed)
-        targets = _landmark_targets(body, landmarks, scan.frame) or {}
-        weights = {body.bone_index(n): float(w) for n, w in (landmark_weights or {}).items() if n in (landmarks or {})}
-        obj = Objective(torch_body(body), scan.points, scan.normals, partial=scan.partial, landmarks=targets or None,
-                        seed=seed, landmark_weights=weights, tree=scan.point_tree)
-        state = params_to_state(body, start)
-        b2s_w = 0.25 if scan.partial else 0.5
-        report(0.1, "refitting from the current pose")
-        for k, (sigma, iters, n) in enumerate(((3.0, 40, 6000), (1.5, 50, 10000), (1.0, 30, 12000))):
-            state = obj.run(state, StageSettings(iters=iters, n_points=n, sigma_cm=sigma, bones=1, shape=True,
-                                                 lr=0.6 if sigma < 2 else 1.0, b2s_weight=b2s_w,
-                                                 b2s_gate_cm=max(2.0 * sigma, 2.5), n_body=7000))
-            report(0.1 + 0.25 * (k + 1), "refitting")
-        params = state_to_params(body, state)
-        score, warnings, details = assess(body, params, scan, state, [state])
-        details["start"] = "refit"
-        details["landmarks"] = {"method": "user", "notes": [], "points": {}, "confidence": {}}
-        report(1.0, f"refitted (score {score:.2f})")
-        return FitResult(params, scan.frame, score, scan.notes + warnings, {"total": time.perf_counter() - t0},
-                         details)
-    finally:
-        torch.set_num_threads(threads)
+    report = progress or (lambda f, m: None)
+    t0 = time.perf_counter()
+    report(0.0, "checking the scan")
+    scan = prepare(scan_vertices, scan_faces, "m", "Z", seed=seed)
+    targets = _landmark_targets(body, landmarks, scan.frame) or {}
+    weights = {body.bone_index(n): float(w) for n, w in (landmark_weights or {}).items() if n in (landmarks or {})}
+    obj = Objective(diff_body(body), scan.points, scan.normals, partial=scan.partial, landmarks=targets or None,
+                    seed=seed, landmark_weights=weights, tree=scan.point_tree)
+    state = params_to_state(body, start)
+    b2s_w = 0.25 if scan.partial else 0.5
+    report(0.1, "refitting from the current pose")
+    for k, (sigma, iters, n) in enumerate(((3.0, 40, 6000), (1.5, 50, 10000), (1.0, 30, 12000))):
+        state = obj.run(state, StageSettings(iters=iters, n_points=n, sigma_cm=sigma, bones=1, shape=True,
+                                             lr=0.6 if sigma < 2 else 1.0, b2s_weight=b2s_w,
+                                             b2s_gate_cm=max(2.0 * sigma, 2.5), n_body=7000))
+        report(0.1 + 0.25 * (k + 1), "refitting")
+    params = state_to_params(body, state)
+    score, warnings, details = assess(body, params, scan, state, [state])
+    details["start"] = "refit"
+    details["landmarks"] = {"method": "user", "notes": [], "points": {}, "confidence": {}}
+    report(1.0, f"refitted (score {score:.2f})")
+    return FitResult(params, scan.frame, score, scan.notes + warnings, {"total": time.perf_counter() - t0},
+                     details)
 
 
 def _landmark_targets(body, landmarks, frame: ScanFrame) -> dict[int, np.ndarray] | None:
@@ -161,16 +155,8 @@ def fit_body(scan_vertices, scan_faces, body: BodyModel, *, units: str = "auto",
     ``keypoints``: landmarks detected on renders of the scan ("auto": when the detector is
     installed, "mediapipe", "none"; ``core.keypoints``) join ``landmarks`` (bone name ->
     point in the raw scan's coordinates, which win and weigh most) as a loss term and in
-    ranking the starts. ``details["landmarks"]`` has them (normalised frame) and the path.
-
-    Runs torch single-threaded (the tensors are small: on 2 cores, 2 OpenMP threads were
-    ~8x slower than 1 here); the caller's thread count is restored afterwards."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
-        return _fit(scan_vertices, scan_faces, body, units, up, facing, landmarks, progress, seed, keypoints)
-    finally:
-        torch.set_num_threads(threads)
+    ranking the starts. ``details["landmarks"]`` has them (normalised frame) and the path."""
+    return _fit(scan_vertices, scan_faces, body, units, up, facing, landmarks, progress, seed, keypoints)
 
 
 FACE_WEIGHTS = {"nose": 1.0, "ear.L": 0.5, "ear.R": 0.5}  # the detector's ear sits inside the ear's rim
@@ -206,7 +192,7 @@ def _fit(scan_vertices, scan_faces, body, units, up, facing, landmarks, progress
     report(0.0, "checking the scan")
     scan: PreparedScan = prepare(scan_vertices, scan_faces, units, up, seed=seed)
     timings["prepare"] = time.perf_counter() - t0
-    tb = torch_body(body)
+    tb = diff_body(body)
     t = time.perf_counter()
     report(0.02, "finding landmarks on the scan")
     lm, lm_w, face_lm, lm_record = _detected_landmarks(body, scan, keypoints)
@@ -271,5 +257,5 @@ def _fit(scan_vertices, scan_faces, body, units, up, facing, landmarks, progress
     return FitResult(params, scan.frame, score, scan.notes + lm_record["notes"] + warnings, timings, details)
 
 
-__all__ = ["EDITED_WEIGHT", "FitError", "FitResult", "fit_body", "params_to_state", "refit_body",
-           "state_to_params", "torch_body"]
+__all__ = ["EDITED_WEIGHT", "FitError", "FitResult", "diff_body", "fit_body", "params_to_state", "refit_body",
+           "state_to_params"]

@@ -2,18 +2,20 @@
 
 Body in the normalised scan frame: X = R (exp(delta) R0) @ v(shape, bone rotations) + t,
 with the root bone's own rotation held at zero (R carries the global orientation).
-Distances inside the objective are in centimetres; rotations in radians.
+Distances inside the objective are in centimetres; rotations in radians. Gradients are
+exact and hand-written (``diff_body``): numpy only, no autograd library.
 """
 from __future__ import annotations
 
 from dataclasses import dataclass
 
 import numpy as np
-import torch
 from scipy.spatial import cKDTree
 
+from ..lbs import rotvec_to_matrix
+from ..mesh_ops import vertex_normals
+from .diff_body import DiffBody, rotvec_backward, rotvec_to_matrix_grad
 from .priors import PosePrior
-from .torch_body import TorchBody, rotvec_to_matrix, vertex_normals
 
 
 @dataclass
@@ -34,7 +36,7 @@ class FitState:
                         self.shape.copy(), self.name, self.energy)
 
     def rotation(self) -> np.ndarray:
-        return rotvec_to_matrix(torch.as_tensor(self.delta)).numpy() @ self.r0
+        return rotvec_to_matrix(self.delta) @ self.r0
 
 
 @dataclass
@@ -55,37 +57,30 @@ class StageSettings:
 
 
 class Adam:
-    """``torch.optim.Adam`` with its defaults (betas 0.9 / 0.999, eps 1e-8; the single-tensor
-    update, operation for operation) and each group's lr = its base lr x ``schedule(step)``
-    (as ``LambdaLR``), without torch.optim: its first use imports torch._dynamo (1.6 s of a
-    10 s fit).  groups: [{"params": [tensor], "lr": float}]."""
+    """Adam (betas 0.9 / 0.999, eps 1e-8, bias-corrected, as ``torch.optim.Adam``) on numpy
+    arrays updated in place; each group's lr = its base lr x ``schedule(step)``.
+    groups: [(array, base lr), ...]; ``step(grads)`` takes one gradient per group."""
 
-    def __init__(self, groups, schedule=lambda i: 1.0):
-        self.groups = [(list(g["params"]), float(g["lr"])) for g in groups]
+    def __init__(self, groups: list[tuple[np.ndarray, float]], schedule=lambda i: 1.0):
+        self.groups = [(p, float(lr)) for p, lr in groups]
         self.schedule, self.i = schedule, 0
-        self.state = {id(p): [0.0, torch.zeros_like(p), torch.zeros_like(p)] for ps, _ in self.groups for p in ps}
+        self.m = [np.zeros_like(p) for p, _ in self.groups]
+        self.v = [np.zeros_like(p) for p, _ in self.groups]
 
-    def zero_grad(self) -> None:
-        for params, _ in self.groups:
-            for p in params:
-                p.grad = None
-
-    @torch.no_grad()
-    def step(self) -> None:
+    def step(self, grads: list[np.ndarray]) -> None:
         b1, b2 = 0.9, 0.999
-        for params, base_lr in self.groups:
+        n = self.i + 1
+        for (p, base_lr), m, v, g in zip(self.groups, self.m, self.v, grads):
             lr = base_lr * self.schedule(self.i)
-            for p in params:
-                if p.grad is None:
-                    continue
-                st = self.state[id(p)]
-                st[0] += 1.0
-                step, m, v = st
-                m.lerp_(p.grad, 1 - b1)
-                v.mul_(b2).addcmul_(p.grad, p.grad, value=1 - b2)
-                denom = (v.sqrt() / (1 - b2 ** step) ** 0.5).add_(1e-8)
-                p.addcdiv_(m, denom, value=-(lr / (1 - b1 ** step)))
+            m += (1 - b1) * (g - m)
+            v *= b2
+            v += (1 - b2) * g * g
+            p -= (lr / (1 - b1 ** n)) * m / (np.sqrt(v) / (1 - b2 ** n) ** 0.5 + 1e-8)
         self.i += 1
+
+
+def sigmoid(z: np.ndarray) -> np.ndarray:
+    return 1.0 / (1.0 + np.exp(-z))
 
 
 def param_from_shape(anny: bool, shape: np.ndarray) -> np.ndarray:
@@ -96,51 +91,70 @@ def param_from_shape(anny: bool, shape: np.ndarray) -> np.ndarray:
     return np.asarray(shape, dtype=np.float64).copy()
 
 
-def shape_energy(anny: bool, shape: torch.Tensor) -> torch.Tensor:
-    """Shape regulariser: anny's phenotypes toward 0.5, SMPL-X betas toward 0."""
+def shape_from_param(anny: bool, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(shape (S,), d shape / d z (S,)): the inverse of ``param_from_shape``."""
     if anny:
-        return 0.5 * ((shape - 0.5) ** 2).sum()
-    return 0.02 * (shape ** 2).sum()
+        s = sigmoid(z)
+        return s, s * (1.0 - s)
+    return np.asarray(z, dtype=np.float64).copy(), np.ones_like(z)
+
+
+def shape_energy(anny: bool, shape: np.ndarray) -> tuple[float, np.ndarray]:
+    """Shape regulariser and its gradient: anny's phenotypes toward 0.5, SMPL-X betas toward 0."""
+    if anny:
+        return 0.5 * float(((shape - 0.5) ** 2).sum()), shape - 0.5
+    return 0.02 * float((shape ** 2).sum()), 0.04 * shape
+
+
+def robust_plane(r: np.ndarray, n: np.ndarray, sigma: float) -> tuple[np.ndarray, np.ndarray]:
+    """Geman-McClure of the point-to-plane-weighted residual (cm) r (M, 3) with normals n
+    (M, 3): per-pair energies (M,) and their gradients with respect to r (M, 3)."""
+    along = (r * n).sum(1)
+    rr = (r * r).sum(1)
+    d2 = 0.75 * along ** 2 + 0.25 * rr
+    e = sigma ** 2 * d2 / (d2 + sigma ** 2)
+    de = sigma ** 4 / (d2 + sigma ** 2) ** 2
+    return e, de[:, None] * (1.5 * along[:, None] * n + 0.5 * r)
+
+
+def cauchy(diff_cm: np.ndarray, weights: np.ndarray, scale: float) -> tuple[float, np.ndarray]:
+    """scale * sum_i w_i 100 log(1 + |diff_i|^2 / 100) (diff (L, 3) cm) and its gradient
+    with respect to diff (L, 3)."""
+    d2 = (diff_cm ** 2).sum(1)
+    e = scale * float((weights * 100.0 * np.log1p(d2 / 100.0)).sum())
+    g = (scale * weights * 100.0 / (100.0 + d2))[:, None] * 2.0 * diff_cm
+    return e, g
 
 
 class Objective:
     """Scan data (normalised frame) + model + priors; evaluates and minimises the energy."""
 
-    def __init__(self, tbody: TorchBody, points: np.ndarray, normals: np.ndarray, partial: bool = False,
+    def __init__(self, dbody: DiffBody, points: np.ndarray, normals: np.ndarray, partial: bool = False,
                  landmarks: dict[int, np.ndarray] | None = None, seed: int = 0,
                  landmark_weights: dict[int, float] | None = None, tree: cKDTree | None = None,
                  vertex_landmarks: dict[int, tuple[np.ndarray, float]] | None = None):
-        self.tb, self.body = tbody, tbody.body
+        self.db, self.body = dbody, dbody.body
         self.prior = PosePrior(self.body)
         self.points, self.normals = points, normals
         self.tree = cKDTree(points) if tree is None else tree  # tree: of ``points``, if the caller has one
         self.partial = partial
         self.rng = np.random.default_rng(seed)
         self.order = self.rng.permutation(len(points))
-        self.lm_idx = np.array(sorted(landmarks), dtype=np.int64) if landmarks else np.zeros(0, np.int64)
-        self.lm_pts = torch.as_tensor(np.array([landmarks[i] for i in self.lm_idx])) if landmarks else None
+        landmarks = landmarks or {}
+        self.lm_idx = np.array(sorted(landmarks), dtype=np.int64)
+        self.lm_pts = np.array([landmarks[i] for i in self.lm_idx], dtype=np.float64).reshape(-1, 3)
+        w = landmark_weights or {}
+        self.lm_w = np.array([float(w.get(int(i), 1.0)) for i in self.lm_idx])
         self.anny = self.body.name == "anny"
-        self.dtype = tbody.dtype
         self._subsets: dict[int, np.ndarray] = {}
         # body vertex -> (point, weight): face landmarks (nose, ears) that orient the head
         vl = vertex_landmarks or {}
         self.vlm_idx = np.array(sorted(vl), dtype=np.int64)
-        self.vlm_pts = torch.as_tensor(np.array([vl[i][0] for i in self.vlm_idx]).reshape(-1, 3), dtype=self.dtype)
-        self.vlm_w = torch.as_tensor([float(vl[i][1]) for i in self.vlm_idx], dtype=self.dtype)
-        if self.lm_pts is not None:
-            self.lm_pts = self.lm_pts.to(self.dtype)
-            w = landmark_weights or {}
-            self.lm_w = torch.as_tensor([float(w.get(int(i), 1.0)) for i in self.lm_idx], dtype=self.dtype)
-
-    # -- parametrisation -------------------------------------------------------------
-    def shape_from_param(self, z: torch.Tensor) -> torch.Tensor:
-        return torch.sigmoid(z) if self.anny else z
+        self.vlm_pts = np.array([vl[i][0] for i in self.vlm_idx], dtype=np.float64).reshape(-1, 3)
+        self.vlm_w = np.array([float(vl[i][1]) for i in self.vlm_idx])
 
     def param_from_shape(self, shape: np.ndarray) -> np.ndarray:
         return param_from_shape(self.anny, shape)
-
-    def shape_energy(self, shape: torch.Tensor) -> torch.Tensor:
-        return shape_energy(self.anny, shape)
 
     # -- correspondences -------------------------------------------------------------
     def vertex_subset(self, n: int | None) -> np.ndarray | None:
@@ -163,118 +177,128 @@ class Objective:
         ok = np.einsum("pd,pkd->pk", pn, nb[idx]) > 0.2
         first = np.argmax(ok, axis=1)
         has = np.flatnonzero(ok.any(axis=1))
-        s2b = (torch.as_tensor(has), torch.as_tensor(idx[has, first[has]]))
+        s2b = (has, idx[has, first[has]])
         d, j = self.tree.query(x, k=1)
         good = (d < gate_cm / 100.0) & (np.einsum("nd,nd->n", nb, self.normals[j]) > 0.5)
-        b2s = (torch.as_tensor(np.flatnonzero(good)), torch.as_tensor(self.points[j[good]], dtype=self.dtype),
-               torch.as_tensor(self.normals[j[good]], dtype=self.dtype))
+        b2s = (np.flatnonzero(good), self.points[j[good]], self.normals[j[good]])
         return s2b, b2s
 
-    @staticmethod
-    def _gm(r: torch.Tensor, n: torch.Tensor, sigma: float) -> torch.Tensor:
-        """Geman-McClure of the point-to-plane-weighted residual (cm) r (M, 3), normals n (M, 3)."""
-        along = (r * n).sum(1)
-        tang = (r * r).sum(1) - along ** 2
-        d2 = along ** 2 + 0.25 * tang
-        return sigma ** 2 * d2 / (d2 + sigma ** 2)
-
-    def data_energy(self, x: torch.Tensor, nb: torch.Tensor, pts_t, s2b, b2s, cfg: StageSettings) -> torch.Tensor:
-        """Mean robust scan->body + weighted body->scan terms (cm^2)."""
+    def data_energy(self, x: np.ndarray, nb: np.ndarray, pts: np.ndarray, s2b, b2s, cfg: StageSettings
+                    ) -> tuple[float, np.ndarray]:
+        """Mean robust scan->body + weighted body->scan terms (cm^2), and the gradient with
+        respect to the posed vertices x (n, 3)."""
+        g = np.zeros_like(x)
         si, bi = s2b
-        e = self._gm((pts_t[si] - x[bi]) * 100.0, nb[bi], cfg.sigma_cm).sum() / max(len(pts_t), 1)
+        e, gr = robust_plane((pts[si] - x[bi]) * 100.0, nb[bi], cfg.sigma_cm)
+        scale = 1.0 / max(len(pts), 1)
+        energy = float(e.sum()) * scale
+        np.add.at(g, bi, -100.0 * scale * gr)
         vi, sp, sn = b2s
         if cfg.b2s_weight > 0 and len(vi):
-            e = e + cfg.b2s_weight * self._gm((x[vi] - sp) * 100.0, sn, cfg.sigma_cm).sum() / len(x)
-        return e
+            e, gr = robust_plane((x[vi] - sp) * 100.0, sn, cfg.sigma_cm)
+            scale = cfg.b2s_weight / len(x)
+            energy += float(e.sum()) * scale
+            g[vi] += 100.0 * scale * gr  # each body vertex pairs at most once
+        return energy, g
 
-    def landmark_energy(self, world: torch.Tensor, r: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
-        """0.05 * weighted mean Cauchy(landmark distance, 10 cm) in cm^2: strong near,
-        bounded far (a landmark on a wrong-armed start must not drag the whole body).
-        Weights: detection confidence (<= 1) or 1 (the user's own)."""
-        if self.lm_pts is None:
-            return torch.zeros((), dtype=self.dtype)
-        j = world[self.lm_idx, :3, 3] @ r.T + t
-        d2 = (((j - self.lm_pts) * 100.0) ** 2).sum(1)
-        return 0.05 * (self.lm_w * 100.0 * torch.log1p(d2 / 100.0)).sum() / max(len(self.lm_idx), 1)
+    def landmark_energy(self, heads: np.ndarray) -> tuple[float, np.ndarray]:
+        """0.05 * weighted mean Cauchy(landmark distance, 10 cm) in cm^2 of the bone heads
+        (J, 3) (normalised frame): strong near, bounded far (a landmark on a wrong-armed start
+        must not drag the whole body). Weights: detection confidence (<= 1) or 1 (the user's
+        own). Returns the energy and its gradient with respect to ``heads``."""
+        g = np.zeros_like(heads)
+        if not len(self.lm_idx):
+            return 0.0, g
+        e, gd = cauchy((heads[self.lm_idx] - self.lm_pts) * 100.0, self.lm_w, 0.05 / len(self.lm_idx))
+        np.add.at(g, self.lm_idx, 100.0 * gd)
+        return e, g
 
-    def vertex_landmark_energy(self, x: torch.Tensor, sub: np.ndarray | None) -> torch.Tensor:
+    def vertex_landmark_energy(self, x: np.ndarray, sub: np.ndarray | None) -> tuple[float, np.ndarray]:
         """The landmark term for the face landmarks' vertices, read from ``x`` (posed vertices of
-        ``sub``, or all): the same bounded Cauchy as ``landmark_energy`` (cm^2)."""
+        ``sub``, or all): the same bounded Cauchy as ``landmark_energy`` (cm^2), and its gradient."""
+        g = np.zeros_like(x)
         if not len(self.vlm_idx):
-            return torch.zeros((), dtype=self.dtype)
+            return 0.0, g
         at = self.vlm_idx if sub is None else np.searchsorted(sub, self.vlm_idx)
-        d2 = (((x[torch.as_tensor(at)] - self.vlm_pts) * 100.0) ** 2).sum(1)
-        return 0.05 * (self.vlm_w * 100.0 * torch.log1p(d2 / 100.0)).sum() / len(self.vlm_idx)
+        e, gd = cauchy((x[at] - self.vlm_pts) * 100.0, self.vlm_w, 0.05 / len(self.vlm_idx))
+        np.add.at(g, at, 100.0 * gd)
+        return e, g
 
     # -- one stage -------------------------------------------------------------------
     def run(self, state: FitState, cfg: StageSettings) -> FitState:
         """Minimise the energy over the stage's free variables; returns the updated state."""
-        dt = self.dtype
         pts = self.points[self.order[: cfg.n_points]]
         pn = self.normals[self.order[: cfg.n_points]]
-        pts_t = torch.as_tensor(pts, dtype=dt)
         sub = self.vertex_subset(cfg.n_body)
         free = np.zeros(self.body.n_bones, bool) if cfg.bones is None else self.prior.stage_mask(cfg.bones)
-        mask = torch.as_tensor(free, dtype=dt)[:, None]
-        base_rot = torch.as_tensor(state.rotations, dtype=dt)
-        r0 = torch.as_tensor(state.r0, dtype=dt)
-        delta = torch.tensor(state.delta, dtype=dt, requires_grad=True)
-        t = torch.tensor(state.t, dtype=dt, requires_grad=True)
-        var = torch.zeros_like(base_rot, requires_grad=True)
-        z = torch.tensor(self.param_from_shape(state.shape), dtype=dt, requires_grad=True)
-        groups = [{"params": [delta], "lr": 0.01 * cfg.lr}, {"params": [t], "lr": 0.005 * cfg.lr}]
+        mask = free.astype(np.float64)[:, None]
+        base_rot = np.asarray(state.rotations, dtype=np.float64)
+        r0 = np.asarray(state.r0, dtype=np.float64)
+        delta, t = np.array(state.delta, dtype=np.float64), np.array(state.t, dtype=np.float64)
+        var = np.zeros_like(base_rot)
+        z = self.param_from_shape(state.shape)
+        groups = [(delta, 0.01 * cfg.lr), (t, 0.005 * cfg.lr)]
         if free.any():
-            groups.append({"params": [var], "lr": 0.03 * cfg.lr})
+            groups.append((var, 0.03 * cfg.lr))
         if cfg.shape:
-            groups.append({"params": [z], "lr": (0.05 if self.anny else 0.1) * cfg.lr})
+            groups.append((z, (0.05 if self.anny else 0.1) * cfg.lr))
         opt = Adam(groups, lambda i: 1.0 - 0.7 * i / max(cfg.iters, 1))
+        rigid = not free.any() and not cfg.shape  # the body in its own frame is fixed
         static = None
-        if not free.any() and not cfg.shape:  # rigid: the body in its own frame is fixed
-            with torch.no_grad():
-                full, world0 = self.tb.pose(self.shape_from_param(z), base_rot)
-                n_body = vertex_normals(full, self.tb.faces)
-                static = (full if sub is None else full[torch.as_tensor(sub)], world0,
-                          n_body if sub is None else n_body[torch.as_tensor(sub)])
+        if rigid:
+            shape, _ = shape_from_param(self.anny, z)
+            full = self.db.pose(shape, base_rot)
+            n_body = vertex_normals(full.vertices, self.db.faces)
+            static = (full if sub is None else self.db.pose(shape, base_rot, sub=sub),
+                      n_body if sub is None else n_body[sub])
         s2b = b2s = nb = None
-        energy = torch.zeros((), dtype=dt)
+        energy = 0.0
         for it in range(cfg.iters + 1):
             rotations = base_rot + mask * var
-            shape = self.shape_from_param(z)
-            r = rotvec_to_matrix(delta) @ r0
-            if static is None:
-                v, world = self.tb.pose(shape, rotations, sub=sub)
-            else:
-                v, world = static[0], static[1]
+            shape, dshape = shape_from_param(self.anny, z)
+            r_delta, dr_delta = rotvec_to_matrix_grad(delta)
+            r = r_delta @ r0
+            tape = static[0] if rigid else self.db.pose(shape, rotations, sub=sub)
+            v = tape.vertices
             x = v @ r.T + t
             if it % cfg.every == 0:
-                with torch.no_grad():
-                    if static is not None:
-                        nb = static[2] @ r.T
-                    else:
-                        full = self.tb.pose(shape, rotations)[0] @ r.T
-                        nb = vertex_normals(full, self.tb.faces)
-                        nb = nb if sub is None else nb[torch.as_tensor(sub)]
-                s2b, b2s = self.correspond(x.detach().double().numpy(), nb.double().numpy(), pts, pn, cfg.b2s_gate_cm)
-            energy = (self.data_energy(x, nb, pts_t, s2b, b2s, cfg) + self.landmark_energy(world, r, t)
-                      + self.vertex_landmark_energy(x, sub))
-            if free.any():
-                energy = energy + self.prior.energy(rotations)
-            if cfg.shape:
-                energy = energy + self.shape_energy(shape)
+                if rigid:
+                    nb = static[1] @ r.T
+                else:
+                    full = self.db.pose(shape, rotations).vertices @ r.T
+                    nb = vertex_normals(full, self.db.faces)
+                    nb = nb if sub is None else nb[sub]
+                s2b, b2s = self.correspond(x, nb, pts, pn, cfg.b2s_gate_cm)
+            heads = tape.world_heads @ r.T + t
+            e_data, g_x = self.data_energy(x, nb, pts, s2b, b2s, cfg)
+            e_lm, g_heads = self.landmark_energy(heads)
+            e_vlm, g_vlm = self.vertex_landmark_energy(x, sub)
+            energy = e_data + e_lm + e_vlm
+            g_x += g_vlm
+            e_prior, g_prior = self.prior.energy(rotations) if free.any() else (0.0, None)
+            e_shape, g_shape_reg = shape_energy(self.anny, shape) if cfg.shape else (0.0, None)
+            energy += e_prior + e_shape
             if it == cfg.iters:
                 break
-            opt.zero_grad()
-            energy.backward()
-            opt.step()
-        d64 = lambda a: a.detach().double().numpy().copy()  # noqa: E731
-        return FitState(state.r0, d64(delta), d64(t), d64(base_rot + mask * var),
-                        d64(self.shape_from_param(z)), state.name, float(energy.detach()))
+            # X = v r^T + t, heads likewise: gradients of r, t, and of v and the body's own heads
+            g_r = g_x.T @ v + g_heads.T @ tape.world_heads
+            g_t = g_x.sum(0) + g_heads.sum(0)
+            grads = [rotvec_backward(g_r @ r0.T, dr_delta), g_t]
+            if not rigid:
+                g_shape, g_rotations, _ = self.db.backward(tape, g_x @ r, g_heads @ r)
+                if free.any():
+                    grads.append(mask * (g_rotations + g_prior))
+                if cfg.shape:
+                    grads.append((g_shape + g_shape_reg) * dshape)
+            opt.step(grads)
+        shape, _ = shape_from_param(self.anny, z)
+        return FitState(state.r0, delta.copy(), t.copy(), base_rot + mask * var, shape, state.name, float(energy))
 
     def evaluate(self, state: FitState, sigma_cm: float = 2.0, n_points: int = 4000) -> float:
         """Data + landmark energy of a state with fresh correspondences (for ranking starts)."""
         cfg = StageSettings(iters=0, n_points=n_points, sigma_cm=sigma_cm, bones=None, n_body=None)
-        with torch.no_grad():
-            return self.run(state, cfg).energy
+        return self.run(state, cfg).energy
 
 
-__all__ = ["Adam", "FitState", "StageSettings", "Objective"]
+__all__ = ["Adam", "FitState", "StageSettings", "Objective", "param_from_shape", "shape_energy",
+           "shape_from_param", "robust_plane"]

@@ -9,7 +9,6 @@ semantic joint names to bone heads (the benchmark's "body joints").
 from __future__ import annotations
 
 import numpy as np
-import torch
 
 SIDES = (".L", ".R")
 
@@ -62,7 +61,7 @@ def _expand(body, key: str) -> list[str]:
 
 
 class PosePrior:
-    """Per-bone angle limits and L2 weights as tensors; ``stage_mask(k)`` the free bones."""
+    """Per-bone angle limits and L2 weights; ``stage_mask(k)`` the free bones."""
 
     def __init__(self, body):
         limits = _ANNY_LIMITS if body.name == "anny" else _SMPLX_LIMITS
@@ -79,19 +78,20 @@ class PosePrior:
             for key in keys:
                 m[[body.bone_index(n) for n in _expand(body, key)]] = True
             self.masks.append(m)
-        self.limit_t = torch.as_tensor(self.limit)
-        self.weight_t = torch.as_tensor(self.weight)
 
     def stage_mask(self, k: int) -> np.ndarray:
         """(J,) bool: bones free at stage k (0: torso + limb roots, 1: all body bones)."""
         return self.masks[min(k, len(self.masks) - 1)]
 
-    def energy(self, rotations: torch.Tensor) -> torch.Tensor:
-        """Scalar: sum_b w_b |r_b|^2 + 100 * relu(|r_b| - limit_b)^2 over free bones (rad^2)."""
-        angle = torch.sqrt((rotations * rotations).sum(1) + 1e-12)
-        free = self.limit_t > 0
-        over = torch.relu(angle - self.limit_t)[free]
-        return (self.weight_t[free] * angle[free] ** 2).sum() + 100.0 * (over ** 2).sum()
+    def energy(self, rotations: np.ndarray) -> tuple[float, np.ndarray]:
+        """sum_b w_b |r_b|^2 + 100 * relu(|r_b| - limit_b)^2 over free bones (rad^2), and its
+        gradient (J, 3) with respect to the rotvecs (J, 3)."""
+        angle = np.sqrt((rotations * rotations).sum(1) + 1e-12)
+        free = self.limit > 0
+        over = np.maximum(angle - self.limit, 0.0) * free
+        e = float((self.weight[free] * angle[free] ** 2).sum() + 100.0 * (over ** 2).sum())
+        d_angle = np.where(free, 2.0 * self.weight * angle + 200.0 * over, 0.0)
+        return e, (d_angle / angle)[:, None] * rotations
 
 
 def joint_bones(body) -> dict[str, str]:
