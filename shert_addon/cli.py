@@ -104,11 +104,12 @@ def build_parser() -> argparse.ArgumentParser:
                    "marks (> 0.5): hair, props (PLY vertex property, glTF _NAME attribute, colour channel NAME.r)")
     # learned stages (issue 10): completion network, optional refinement
     r.add_argument("--completion", choices=("biharmonic", "harmonic", "learned"), default="biharmonic",
-                   help="hole completion: classical biharmonic (default) / harmonic fill, or the UV U-Net (needs torch)")
+                   help="hole completion: classical biharmonic (default) / harmonic fill, or the UV U-Net "
+                   "(run by torch where installed, else by numpy)")
     r.add_argument("--completion-weights", metavar="WEIGHTS.pt", help="--completion learned: weights file "
                    "(default: the shipped assets/completion_unet.pt)")
     r.add_argument("--refine", type=number(0, 10, integer=True), default=0, metavar="N",
-                   help="learned refinement passes after completion (paper stage 4; default 0 = off; needs torch)")
+                   help="learned refinement passes after completion (paper stage 4; default 0 = off)")
     r.add_argument("--refine-weights", metavar="WEIGHTS.pt", help="--refine: weights file "
                    "(default: the shipped assets/refinement_unet.pt)")
 

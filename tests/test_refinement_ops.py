@@ -71,7 +71,8 @@ def test_shipped_weights_load_and_say_how_they_were_trained():
     assert blob["meta"]["steps"] > 0 and blob["meta"]["final"]["val_loss"] is not None
     refiner = learned.make_refiner()
     assert refiner.config["resolution"] == 128 and path.stat().st_size < 10_000_000
-    assert np.isfinite(sum(float(p.detach().sum()) for p in refiner.net.parameters()))
+    assert refiner.net.backend == "torch"  # torch runs the network wherever it is installed
+    assert np.isfinite(sum(float(p.detach().sum()) for p in refiner.net.module.parameters()))
 
 
 def test_refinement_leaves_the_legs_under_a_skirt_to_the_body_model(subject, anny_subtemplate):

@@ -4,8 +4,8 @@ The classical completer solves a smooth interpolation on the mesh with the known
 vertices fixed (harmonic: L d = 0; biharmonic: L^2 d = 0, L the graph Laplacian),
 optionally after dilating the hole mask (the rim of a hole is unreliable), and can
 replace face / hands / feet by the template (displacement 0) with a smooth
-transition. A learned completer (a torch network in UV space) implements the same
-``Completer`` protocol and plugs in unchanged.
+transition. A learned completer (a network in UV space, ``learned.completion_net``)
+implements the same ``Completer`` protocol and plugs in unchanged.
 """
 from __future__ import annotations
 

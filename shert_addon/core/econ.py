@@ -17,12 +17,11 @@ transform (scale, rotation or reflection, translation) that maps the body posed 
 parameters onto that mesh, vertex to vertex; a poor fit is refused (the parameters are not
 this mesh's). Without it, ECON's convention above is applied with its saved ``scale``.
 
-Pure numpy; reading tensors needs torch (its pickles only: a restricted unpickler).
+Pure numpy; their tensors are read without torch (``torch_pickle``: a restricted unpickler).
 """
 from __future__ import annotations
 
 import io
-import pickle
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -31,6 +30,7 @@ import numpy as np
 from .body.smplx import SMPLX_VERTEX_COUNT
 from .lbs import matrix_to_rotvec
 from .scan_checks import Y_UP_TO_Z_UP
+from .torch_pickle import TensorUnpickler
 
 ECON_FLIP = np.diag([1.0, -1.0, -1.0])  # ECON's saved meshes: SMPL-X frame -> theirs (a rotation)
 MAX_BODY_MISFIT = 0.02  # RMS of the aligned body, as a share of its height
@@ -84,34 +84,11 @@ def find_reconstruction(folder: str | Path, name: str | None = None) -> Reconstr
     return ReconstructionFiles(kind, stem, mesh, params, body if body.exists() else None)
 
 
-class _TensorUnpickler(pickle.Unpickler):
-    """Plain containers, numpy arrays and torch tensors only (no arbitrary code)."""
-
-    ALLOWED = {("numpy", "ndarray"), ("numpy", "dtype"), ("numpy.core.multiarray", "_reconstruct"),
-               ("numpy._core.multiarray", "_reconstruct"), ("numpy.core.multiarray", "scalar"),
-               ("numpy._core.multiarray", "scalar"), ("builtins", "dict"), ("builtins", "list"),
-               ("collections", "OrderedDict"), ("torch._utils", "_rebuild_tensor_v2"),
-               ("torch._utils", "_rebuild_tensor"), ("torch._tensor", "_rebuild_from_type_v2"),
-               ("torch", "Tensor"), ("torch.storage", "_load_from_bytes"), ("torch", "FloatStorage"),
-               ("torch", "DoubleStorage"), ("torch", "LongStorage"), ("torch", "Size")}
-
-    def find_class(self, module, name):
-        if (module, name) in self.ALLOWED:
-            return super().find_class(module, name)
-        raise pickle.UnpicklingError(f"refusing to load {module}.{name}")
-
-
 def read_obj_vertices(path: str | Path) -> np.ndarray:
     """(N, 3) float64 ``v`` lines of an OBJ in file order (their body mesh: order is the semantics)."""
     with open(path, encoding="utf-8", errors="replace") as fh:
         rows = [line.split()[1:4] for line in fh if line.startswith("v ")]
     return np.asarray(rows, np.float64).reshape(-1, 3)
-
-
-def _to_numpy(value) -> np.ndarray:
-    if hasattr(value, "detach"):  # a torch tensor
-        value = value.detach().cpu().numpy()
-    return np.asarray(value, dtype=np.float64)
 
 
 def read_params_file(path: str | Path) -> dict:
@@ -124,19 +101,17 @@ def read_params_file(path: str | Path) -> dict:
             fmt = np.lib.format
             read_header = fmt.read_array_header_1_0 if fmt.read_magic(header) == (1, 0) else fmt.read_array_header_2_0
             if read_header(header)[2].hasobject:  # a pickled dict: np.save(path, dict, allow_pickle=True)
-                obj = _TensorUnpickler(header, encoding="latin1").load()
+                obj = TensorUnpickler(header, encoding="latin1").load()
                 obj = obj.item() if isinstance(obj, np.ndarray) else obj
             else:
                 obj = np.load(io.BytesIO(raw), allow_pickle=False)
         else:
-            obj = _TensorUnpickler(io.BytesIO(raw), encoding="latin1").load()
-    except ModuleNotFoundError as exc:
-        raise ReconstructionError(f"{path.name} holds torch tensors: install torch to read it ({exc})") from None
+            obj = TensorUnpickler(io.BytesIO(raw), encoding="latin1").load()
     except Exception as exc:  # noqa: BLE001 - any parse failure becomes one line
         raise ReconstructionError(f"cannot read {path.name}: {exc.__class__.__name__}: {exc}") from None
     if not isinstance(obj, dict):
         raise ReconstructionError(f"{path.name}: expected a dict of parameters")
-    return {str(k): _to_numpy(v) for k, v in obj.items() if v is not None}
+    return {str(k): np.asarray(v, dtype=np.float64) for k, v in obj.items() if v is not None}
 
 
 def _rot6d_to_matrix(x: np.ndarray) -> np.ndarray:

@@ -42,7 +42,7 @@ class RegistrationSettings:
     # the rounds are skipped when the first SNS already covers at least this share of the body's
     # surface (the fit matches the scan; docs/benchmarks.md "Issue 15, third pass"); None: always run
     refit_skip_coverage: float | None = 0.9
-    refine_iterations: int = 0  # learned refinement passes after completion (paper stage 4; 0 = off; needs torch)
+    refine_iterations: int = 0  # learned refinement passes after completion (paper stage 4; 0 = off)
     refine_weights: str | None = None  # the refinement network's weights (None: the shipped ones)
 
 

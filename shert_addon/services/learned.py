@@ -1,6 +1,6 @@
 """The learned stages as the front ends see them: which completer a setting means, whether
-the learned one can run (torch and weights present) and why not, and the user's registered
-results as extra training samples."""
+the learned one can run (its weights present; torch is not needed: without it the network
+runs in numpy) and why not, and the user's registered results as extra training samples."""
 from __future__ import annotations
 
 from pathlib import Path
@@ -23,10 +23,6 @@ def default_weights(name: str = WEIGHTS_NAME) -> Path:
 
 def learned_unavailable(weights: str | Path | None = None) -> str | None:
     """Why the learned completion cannot run here (one line), or None when it can."""
-    import importlib.util
-
-    if importlib.util.find_spec("torch") is None:
-        return "needs PyTorch (see the README: pip install torch into Blender's Python)"
     path = Path(weights) if weights else default_weights()
     if not path.is_file():
         return f"needs the trained weights ({path.name} not found)"
@@ -39,10 +35,6 @@ _REFINERS: dict = {}
 
 def refiner_unavailable(weights: str | Path | None = None) -> str | None:
     """Why the learned refinement cannot run here (one line), or None when it can."""
-    import importlib.util
-
-    if importlib.util.find_spec("torch") is None:
-        return "needs PyTorch (see the README: pip install torch into Blender's Python)"
     path = Path(weights) if weights else default_weights(REFINE_WEIGHTS_NAME)
     if not path.is_file():
         return f"needs the trained weights ({path.name} not found)"
@@ -51,20 +43,15 @@ def refiner_unavailable(weights: str | Path | None = None) -> str | None:
 
 def make_refiner(weights: str | Path | None = None):
     """The ``LearnedRefiner`` of ``weights`` (default: the shipped refinement_unet.pt), cached
-    while the file is unchanged; ``WeightsError`` (ValueError, one line) when the file is
-    missing, corrupt or of another network, ValueError when torch is missing."""
-    from ..core.learned import TorchMissing
+    while the file is unchanged (torch runs it where importable, else numpy); ``WeightsError``
+    (ValueError, one line) when the file is missing, corrupt or of another network."""
+    from ..core.learned.refinement_net import LearnedRefiner
 
     path = Path(weights) if weights else default_weights(REFINE_WEIGHTS_NAME)
     key = (str(path.resolve()), path.stat().st_mtime_ns if path.is_file() else None)
     refiner = _REFINERS.get(key)
     if refiner is None:
-        try:
-            from ..core.learned.refinement_net import LearnedRefiner
-
-            refiner = LearnedRefiner(path)
-        except TorchMissing as exc:
-            raise ValueError(str(exc).replace("--completion biharmonic", "--refine 0")) from None
+        refiner = LearnedRefiner(path)
         _REFINERS.clear()
         _REFINERS[key] = refiner
     return refiner
@@ -72,13 +59,13 @@ def make_refiner(weights: str | Path | None = None):
 
 def make_completer(settings: CompletionSettings, weights: str | Path | None = None):
     """The completer for ``settings.method``: ClassicalCompleter for biharmonic / harmonic,
-    ``LearnedCompleter`` (rim residual filled harmonically) for "learned"; raises
-    ``WeightsError`` / ``TorchMissing`` (ValueError / ImportError, one line) when it cannot."""
+    ``LearnedCompleter`` (rim residual filled harmonically; torch runs its network where
+    importable, else numpy) for "learned"; raises ``WeightsError`` (ValueError, one line) when
+    it cannot."""
     if settings.method not in COMPLETION_METHODS:
         raise ValueError(f"unknown completion {settings.method!r}: choose from {', '.join(COMPLETION_METHODS)}")
     if settings.method != "learned":
         return ClassicalCompleter(settings)
-    from ..core.learned import TorchMissing
     from ..core.learned.completion_net import LearnedCompleter
 
     path = Path(weights) if weights else default_weights()
@@ -86,10 +73,7 @@ def make_completer(settings: CompletionSettings, weights: str | Path | None = No
     key = (str(path.resolve()), path.stat().st_mtime_ns if path.is_file() else None)
     completer = _LOADED.get(key)
     if completer is None:
-        try:
-            completer = LearnedCompleter(path, own)
-        except TorchMissing as exc:
-            raise ValueError(str(exc)) from None
+        completer = LearnedCompleter(path, own)
         _LOADED.clear()
         _LOADED[key] = completer  # the network and its UV rasters are reused by the next run
     completer.settings = own

@@ -53,8 +53,8 @@ class SHERT_PG_settings(bpy.types.PropertyGroup):
                                                        ("harmonic", "Harmonic", "Faster, flatter fill")],
                              default=_DEFAULT_COMPLETION.method)
     learned_completion: BoolProperty(name="Learned completion", description="Fill holes with the trained UV "
-                                     "U-Net (needs PyTorch and the shipped weights); off: the fill chosen above",
-                                     default=False)
+                                     "U-Net (needs the shipped weights; PyTorch runs it when installed, numpy "
+                                     "otherwise); off: the fill chosen above", default=False)
     dilate: IntProperty(name="Dilate holes", description="Grow holes by this many vertex rings before filling",
                         default=_DEFAULT_COMPLETION.dilate_rings, min=0, max=20)
     replace_face: BoolProperty(name="Face", default="face" in _DEFAULT_COMPLETION.replace)
@@ -74,7 +74,8 @@ class SHERT_PG_settings(bpy.types.PropertyGroup):
                                "the fit already matches the scan)", default=False)
     refine_iterations: IntProperty(name="Refinement passes", description="Learned refinement after completion "
                                    "(paper stage 4: a UV U-Net reads front / back renders of the scan and adds "
-                                   "detail to the smoothed result; needs PyTorch and the shipped weights); 0: off",
+                                   "detail to the smoothed result; needs the shipped weights, runs with or "
+                                   "without PyTorch); 0: off",
                                    default=0, min=0, max=5)
     texture_resolution: EnumProperty(name="Texture", items=[("512", "512", ""), ("1024", "1024", ""),
                                                             ("2048", "2048", "")], default="1024")

@@ -87,17 +87,18 @@ class LearnedCompleter:
     """``Completer`` backed by trained weights (``weights.read_weights(path, "completion")``).
 
     ``settings``: dilation and part replacement as in ``ClassicalCompleter`` (``method`` is
-    not used); ``rim_iterations``: sweeps of :func:`rim_correction`.
+    not used); ``rim_iterations``: sweeps of :func:`rim_correction`; ``backend``: what runs
+    the network (``backends.load_network``: torch where importable, else numpy).
     """
 
     name = "learned"
 
     def __init__(self, weights_path: str | Path, settings: CompletionSettings | None = None, device: str = "cpu",
-                 rim_iterations: int = 60):
-        from .weights import load_network
+                 rim_iterations: int = 60, backend: str = "auto"):
+        from .backends import load_network
 
         self.path = Path(weights_path)
-        self.config, self.meta, self.net, self.device = load_network(self.path, KIND, DEFAULT_CONFIG, device)
+        self.config, self.meta, self.net = load_network(self.path, KIND, DEFAULT_CONFIG, device, backend)
         self.settings = settings or CompletionSettings(method="harmonic")
         self.rim_iterations = int(rim_iterations)
         self._sampler: tuple | None = None
@@ -112,14 +113,12 @@ class LearnedCompleter:
     def predict(self, data: CompletionInput, known: np.ndarray | None = None) -> np.ndarray:
         """(N,) displacement (m) the network predicts everywhere, given ``known`` (N,) bool
         (default ``data.known``)."""
-        torch = require_torch()
         known = data.known if known is None else known
         sampler = self.sampler(data)
         ch = completion_channels(sampler, data.star_vertices, data.star_normals, data.displacement, known)
         hole = (ch["known"] < 0.5) & (ch["coverage"] > 0)
         x = completion_input(hole, ch["disp"], ch["pos"], ch["nrm"], ch["coverage"])
-        with torch.no_grad():
-            y = self.net(torch.from_numpy(x[None]).to(self.device))[0, 0].cpu().numpy()
+        y = self.net(x[None])[0, 0]
         return sampler.to_vertices(y.astype(np.float64)) * DISP_SCALE
 
     def complete(self, data: CompletionInput) -> np.ndarray:

@@ -72,15 +72,16 @@ def refine_loss(pred, target, region, normal_weight: float = NORMAL_WEIGHT):
 
 class LearnedRefiner:
     """Refinement backed by trained weights (``weights.read_weights(path, "refinement")``):
-    ``refine(positions, context, target, colors, iterations)`` -> refined positions."""
+    ``refine(positions, context, target, colors, iterations)`` -> refined positions.
+    ``backend``: what runs the network (``backends.load_network``: torch where importable, else numpy)."""
 
     name = "learned"
 
-    def __init__(self, weights_path: str | Path, device: str = "cpu"):
-        from .weights import load_network
+    def __init__(self, weights_path: str | Path, device: str = "cpu", backend: str = "auto"):
+        from .backends import load_network
 
         self.path = Path(weights_path)
-        self.config, self.meta, self.net, self.device = load_network(self.path, KIND, DEFAULT_CONFIG, device)
+        self.config, self.meta, self.net = load_network(self.path, KIND, DEFAULT_CONFIG, device, backend)
         self._sampler: tuple | None = None
         self.timings: dict[str, float] = {}
 
@@ -93,9 +94,7 @@ class LearnedRefiner:
 
     def predict(self, x: np.ndarray) -> np.ndarray:
         """(R, R) z (units REFINE_SCALE) for one input (C, R, R)."""
-        torch = require_torch()
-        with torch.no_grad():
-            return self.net(torch.from_numpy(x[None]).to(self.device))[0, 0].cpu().numpy().astype(np.float64)
+        return self.net(x[None])[0, 0].astype(np.float64)
 
     def refine(self, positions: np.ndarray, context: RefineContext, target: MeshTarget,
                colors: np.ndarray | None = None, iterations: int = 1) -> np.ndarray:

@@ -1,9 +1,10 @@
 """A small U-Net for UV maps (torch; import this module only after ``require_torch``).
 
-``UNet(in_channels, out_channels, width, levels)``: ``levels`` resolutions, channels
-width * 2^k at level k, two 3x3 conv + GroupNorm + SiLU blocks per level, 2x2 average
-pooling down, bilinear upsampling and skip concatenation up. Input (B, C_in, R, R) with R
-divisible by 2^(levels - 1); output (B, C_out, R, R).
+``UNet(in_channels, out_channels, width, levels)``: the layers of ``unet_layout.unet_layout``
+(``levels`` resolutions, channels width * 2^k at level k, two 3x3 conv + GroupNorm + SiLU
+blocks per level), 2x2 average pooling down, bilinear upsampling and skip concatenation up.
+Input (B, C_in, R, R) with R divisible by 2^(levels - 1); output (B, C_out, R, R).
+``numpy_unet.NumpyUNet`` runs the same network without torch.
 """
 from __future__ import annotations
 
@@ -11,25 +12,28 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
+from .unet_layout import Layer, unet_layout
 
-def _block(cin: int, cout: int) -> nn.Sequential:
-    groups = 8 if cout % 8 == 0 else 1
-    return nn.Sequential(nn.Conv2d(cin, cout, 3, padding=1), nn.GroupNorm(groups, cout), nn.SiLU(),
-                         nn.Conv2d(cout, cout, 3, padding=1), nn.GroupNorm(groups, cout), nn.SiLU())
+TORCH_LAYERS = {
+    "conv": lambda c_in, c_out, k: nn.Conv2d(c_in, c_out, k, padding=k // 2),
+    "group_norm": lambda groups, channels: nn.GroupNorm(groups, channels),
+    "silu": lambda: nn.SiLU(),
+}
+
+
+def torch_layer(layer: Layer) -> nn.Module:
+    """The torch module of one layout layer."""
+    return TORCH_LAYERS[layer.kind](*layer.args)
 
 
 class UNet(nn.Module):
     def __init__(self, in_channels: int, out_channels: int = 1, width: int = 16, levels: int = 4):
         super().__init__()
         self.config = {"in_channels": in_channels, "out_channels": out_channels, "width": width, "levels": levels}
-        chans = [width * 2 ** k for k in range(levels)]
-        self.down = nn.ModuleList()
-        cin = in_channels
-        for c in chans:
-            self.down.append(_block(cin, c))
-            cin = c
-        self.up = nn.ModuleList(_block(chans[k + 1] + chans[k], chans[k]) for k in reversed(range(levels - 1)))
-        self.head = nn.Conv2d(chans[0], out_channels, 1)
+        layout = unet_layout(in_channels, out_channels, width, levels)
+        self.down = nn.ModuleList(nn.Sequential(*map(torch_layer, block)) for block in layout.down)
+        self.up = nn.ModuleList(nn.Sequential(*map(torch_layer, block)) for block in layout.up)
+        self.head = torch_layer(layout.head)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         skips = []
