@@ -1,7 +1,8 @@
 """The learned stages without torch: the numpy U-Net layers and network against torch's (random
 configurations and the shipped weights), the weights reader's one-line errors with torch
 hidden, and a registration with the learned completion and refinement in a process where
-``import torch`` fails, against the same registration with torch."""
+``import torch`` fails, against the same registration with torch. Tests that compare with
+torch (or write weights with it) skip where it is not installed; the others run anyway."""
 import json
 import os
 import subprocess
@@ -12,19 +13,20 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-torch = pytest.importorskip("torch")
+from shert_addon.core.learned import completion_net, refinement_net
+from shert_addon.core.learned.backends import load_network, torch_importable
+from shert_addon.core.learned.numpy_layers import UnknownLayer, avg_pool2, conv2d, group_norm, resize_bilinear, silu
+from shert_addon.core.learned.numpy_unet import NumpyUNet
+from shert_addon.core.learned.unet_layout import Layer, UNetLayout, parameter_shapes, unet_layout
+from shert_addon.core.learned.weights import WeightsError, read_weights, save_weights
+from shert_addon.services import learned
 
-from torch.nn import functional as F  # noqa: E402
+if torch_importable():
+    import torch
+    from torch.nn import functional as F
 
-from shert_addon.core.learned import completion_net, refinement_net  # noqa: E402
-from shert_addon.core.learned.backends import load_network  # noqa: E402
-from shert_addon.core.learned.numpy_layers import (UnknownLayer, avg_pool2, conv2d, group_norm,  # noqa: E402
-                                                   resize_bilinear, silu)
-from shert_addon.core.learned.numpy_unet import NumpyUNet  # noqa: E402
-from shert_addon.core.learned.unet import UNet  # noqa: E402
-from shert_addon.core.learned.unet_layout import Layer, UNetLayout, parameter_shapes, unet_layout  # noqa: E402
-from shert_addon.core.learned.weights import WeightsError, read_weights, save_weights  # noqa: E402
-from shert_addon.services import learned  # noqa: E402
+    from shert_addon.core.learned.unet import UNet
+needs_torch = pytest.mark.skipif(not torch_importable(), reason="compares with torch")
 
 ROOT = Path(__file__).resolve().parents[1]
 SHIPPED = {"completion": (learned.WEIGHTS_NAME, completion_net.DEFAULT_CONFIG),
@@ -33,6 +35,9 @@ SHIPPED = {"completion": (learned.WEIGHTS_NAME, completion_net.DEFAULT_CONFIG),
 
 @pytest.fixture(autouse=True)
 def one_thread():
+    if not torch_importable():
+        yield
+        return
     before = torch.get_num_threads()
     torch.set_num_threads(1)
     yield
@@ -54,6 +59,7 @@ def rand(rng, *shape, scale=1.0):
     return (scale * rng.normal(size=shape)).astype(np.float32)
 
 
+@needs_torch
 @pytest.mark.parametrize("k", [1, 3, 5])
 def test_conv2d_matches_torch(k):
     rng = np.random.default_rng(k)
@@ -64,6 +70,7 @@ def test_conv2d_matches_torch(k):
         conv2d(x, rand(rng, 4, 5, 2, 2), b)
 
 
+@needs_torch
 @pytest.mark.parametrize("groups", [1, 2, 8])
 def test_group_norm_silu_and_pooling_match_torch(groups):
     rng = np.random.default_rng(groups)
@@ -78,6 +85,7 @@ def test_group_norm_silu_and_pooling_match_torch(groups):
     assert rel_err(avg_pool2(x), F.avg_pool2d(torch.from_numpy(x), 2).numpy()) < 1e-6
 
 
+@needs_torch
 @pytest.mark.parametrize("src, dst", [((8, 8), (16, 16)), ((5, 7), (11, 13)), ((16, 12), (8, 5)), ((1, 1), (3, 4)),
                                       ((3, 3), (3, 3)), ((2, 9), (7, 2))])
 def test_resize_bilinear_matches_interpolate(src, dst):
@@ -101,6 +109,7 @@ def random_unet(config, seed=0):
     return net
 
 
+@needs_torch
 @pytest.mark.parametrize("cfg", CONFIGS, ids=[str(c) for c in CONFIGS])
 def test_numpy_unet_matches_torch_on_random_configs(cfg):
     net = random_unet(cfg[:4])
@@ -125,6 +134,7 @@ def _time(fn, x, repeats=5):
     return min(times), float(np.median(times))
 
 
+@needs_torch
 @pytest.mark.parametrize("kind", ["completion", "refinement"])
 def test_shipped_networks_agree_between_torch_and_numpy(kind):
     name, default = SHIPPED[kind]
@@ -151,15 +161,17 @@ def test_a_layer_numpy_lacks_is_refused_in_one_line():
     assert "\n" not in str(err.value)
 
 
-def test_without_torch_auto_runs_numpy(no_torch):
+def test_without_torch_the_shipped_networks_run_in_numpy(no_torch):
     with pytest.raises(ImportError):
-        import torch  # noqa: F401, F811
-    path = learned.default_weights()
-    config, _, net = load_network(path, "completion", completion_net.DEFAULT_CONFIG)
-    assert net.backend == "numpy" and config["resolution"] == 128
+        import torch  # noqa: F401
+    for kind, (name, default) in SHIPPED.items():
+        config, _, net = load_network(learned.default_weights(name), kind, default)
+        assert net.backend == "numpy" and config["resolution"] == 128
+        y = net(np.zeros((1, config["in_channels"], 128, 128), np.float32))
+        assert y.shape == (1, 1, 128, 128) and y.dtype == np.float32 and np.isfinite(y).all() and y.std() > 0
     assert learned.learned_unavailable() is None and learned.refiner_unavailable() is None
     with pytest.raises(ImportError, match="PyTorch"):  # a GPU still needs torch
-        load_network(path, "completion", completion_net.DEFAULT_CONFIG, device="cuda")
+        load_network(learned.default_weights(), "completion", completion_net.DEFAULT_CONFIG, device="cuda")
 
 
 @pytest.fixture(scope="module")
@@ -191,6 +203,7 @@ ERRORS = [("missing.pt", "completion weights not found"), ("garbage.pt", "corrup
           ("notensor.pt", "no network configuration or tensors")]
 
 
+@needs_torch
 @pytest.mark.parametrize("name, message", ERRORS, ids=[e[0] for e in ERRORS])
 def test_weights_errors_without_torch_are_one_line(weight_files, no_torch, name, message):
     cls = refinement_net.LearnedRefiner if "refinement" in message else completion_net.LearnedCompleter
@@ -199,6 +212,7 @@ def test_weights_errors_without_torch_are_one_line(weight_files, no_torch, name,
     assert "\n" not in str(err.value)
 
 
+@needs_torch
 def test_good_weights_read_without_torch(weight_files, no_torch):
     blob = read_weights(weight_files / "good.pt", "completion")
     assert all(isinstance(v, np.ndarray) and v.dtype == np.float32 for v in blob["state_dict"].values())
@@ -249,6 +263,7 @@ info = {"completer": result.completer, "refiner": result.refiner, "seconds": sec
 '''
 
 
+@needs_torch
 @pytest.mark.slow
 def test_registration_without_torch_gives_the_torch_vertices(anny_body, anny_subtemplate, tmp_path):
     from shert_addon.core.params import save_body_params
