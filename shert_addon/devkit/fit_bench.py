@@ -231,14 +231,11 @@ def main(argv=None) -> dict:
     ap.add_argument("--no-face-landmarks", action="store_true",
                     help="the fit without the nose / ear landmarks (their weights 0), for comparison")
     args = ap.parse_args(argv)
-    import torch
-
     if args.no_face_landmarks:
         from ..core import fitting
 
         fitting.FACE_WEIGHTS.update({k: 0.0 for k in fitting.FACE_WEIGHTS})
 
-    torch.set_num_threads(2)
     from ..core.body import load_body_model
 
     report = {}
