@@ -78,6 +78,18 @@ def test_diff_body_poses_as_the_model_and_its_gradients_are_exact(model, anny_bo
         assert abs(num - g_t[a]) < 1e-4 * (1 + abs(num))
 
 
+def test_shape_gradient_moves_every_phenotype_from_its_default(anny_body):
+    """anny's default phenotypes (0.5) sit on hat anchors: each must still get a gradient (the
+    neighbouring hats' slopes), or a fit that starts there can never move it (a bug once: muscle
+    and weight stayed 0.5 in every fit)."""
+    db = DiffBody(anny_body)
+    shape = anny_body.default_shape()
+    tape = db.pose(shape, np.zeros((anny_body.n_bones, 3)))
+    g_x = np.random.default_rng(4).normal(size=tape.vertices.shape)
+    g_shape = db.backward(tape, g_x)[0]
+    assert np.all(g_shape != 0), dict(zip(anny_body.shape_names, g_shape))
+
+
 def test_rotvec_jacobian_and_prior_gradient():
     rng = np.random.default_rng(1)
     for scale in (1e-5, 0.4, 2.5):  # the series branch near zero, and the closed form

@@ -149,7 +149,9 @@ class DiffBody:
         lin = 1.0 - np.abs(diff) / self._spacing
         hat_used = np.isnan(self._const)
         phens = np.where(hat_used, np.maximum(lin, 0.0), np.nan_to_num(self._const))
-        d_phens = np.where(hat_used & (lin > 0) & inside & (self._src >= 0), -np.sign(diff) / self._spacing, 0.0)
+        # the hat's slope where lin >= 0, its end included: at an anchor (0.5, the default, is one)
+        # both neighbours' hats slope, so the shape can leave it (a one-sided 0 there would pin it)
+        d_phens = np.where(hat_used & (lin >= 0) & inside & (self._src >= 0), -np.sign(diff) / self._spacing, 0.0)
         terms = phens[None, :] * self.mask + (1.0 - self.mask)  # (W, E)
         weights = np.prod(terms, axis=1)
         jac = np.zeros((self.projection.shape[1], s))
