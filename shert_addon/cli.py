@@ -88,6 +88,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="run the fit <-> SNS rounds even when the first SNS covers >= 90%% of the body "
                         "(by default they are skipped there: the fit already matches the scan)")
     r.add_argument("--report", help="write a JSON report here ('-': only the JSON printed on stdout)")
+    r.add_argument("--preview", metavar="PNG", help="draw the scan, the result and the scan coloured by its distance "
+                   "to the result, front and back, into this PNG")
     r.add_argument("--units", choices=("auto", "m", "cm", "mm"), default="auto")
     r.add_argument("--up", choices=("auto", "Y", "Z"), default="auto")
     r.add_argument("--overwrite", action="store_true", help="replace an existing output file")
@@ -336,7 +338,7 @@ def _dispatch(args) -> dict:
                                        facing=args.facing, landmarks=args.landmarks, keypoints=args.keypoints,
                                        sdf=args.sdf, sdf_mesh=args.sdf_mesh is not None, sdf_voxel=args.sdf_voxel,
                                        econ=args.econ, econ_name=args.econ_name, refit=args.refit,
-                                       exclude_attribute=args.exclude_attribute)
+                                       exclude_attribute=args.exclude_attribute, preview_path=args.preview)
         return files.fit_file(args.scan, args.out, args.body, args.smplx_model, args.units, args.up,
                               args.facing, args.landmarks, args.overwrite, keypoints=args.keypoints,
                               exclude_attribute=args.exclude_attribute)

@@ -205,6 +205,8 @@ def test_batch_interrupt_resume_and_a_broken_scan(batch_scans, tmp_path):
     assert r["batch"]["worker_peak_rss_mb"] > 100
     rows = {r["id"]: r for r in csv.DictReader((out / "summary.csv").open())}
     assert set(rows) == {"first", "broken", "second"} and rows["broken"]["status"] == "failed"
+    assert rows["second"]["preview"] == "second/preview.png" and not rows["broken"]["preview"]
+    assert (out / "second" / "preview.png").read_bytes()[:4] == b"\x89PNG"
     assert (out / "summary.png").read_bytes()[:4] == b"\x89PNG"
     # 3. nothing changed: nothing runs (the broken scan fails the same way: not retried)
     again = shert(*args, "--workers", "2")

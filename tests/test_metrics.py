@@ -211,6 +211,7 @@ def test_p2s_direction_ground_truth_to_result():
     m = metrics.registration_metrics(v, half, v, f, n_points=20_000)
     assert m["p2s_result_to_gt_cm"] < 1e-6
     assert m["p2s_cm"] > 20.0  # the lower half is ~0.5-1 m from the upper one (unit sphere)
+    assert 0.45 < m["p2s_over_3cm_fraction"] < 0.55  # about the lower half
     assert np.isclose(m["chamfer_cm"], 0.5 * (m["p2s_cm"] + m["p2s_result_to_gt_cm"]))
 
 

@@ -538,7 +538,8 @@ def registration_metrics(res_vertices, res_faces, gt_vertices, gt_faces, vertex_
     """All registration metrics in one pass (one tree per mesh, two samplings).
 
     Keys: ``p2s_cm`` (GT samples -> result surface: P2S as ICON and the SHERT paper
-    define it), ``p2s_result_to_gt_cm`` (result samples -> GT surface, the other
+    define it), ``p2s_over_3cm_fraction`` (the share of those samples farther than 3 cm x
+    ``scale``), ``p2s_result_to_gt_cm`` (result samples -> GT surface, the other
     direction), ``chamfer_cm`` (mean of both), ``g_avg``, ``theta_lt30_pct`` (result mesh), and with a
     hole mask ``hole_fraction`` (area) and ``chamfer_cm_outside_holes``
     (see :func:`chamfer_cm_outside_holes`; project target < 0.5 cm).
@@ -549,7 +550,8 @@ def registration_metrics(res_vertices, res_faces, gt_vertices, gt_faces, vertex_
     rf, dr, _ = _directed(res_vertices, res_faces, gt_index, n_points, seed)
     _, dg, gf = _directed(gt_vertices, gt_faces, res_index, n_points, seed + 1)
     cm = 100.0 * scale
-    out = {"p2s_cm": float(dg.mean() * cm), "p2s_result_to_gt_cm": float(dr.mean() * cm)}
+    out = {"p2s_cm": float(dg.mean() * cm), "p2s_over_3cm_fraction": float((dg * cm > 3.0).mean()),
+           "p2s_result_to_gt_cm": float(dr.mean() * cm)}
     out["chamfer_cm"] = 0.5 * (out["p2s_cm"] + out["p2s_result_to_gt_cm"])
     out.update(mesh_quality(res_vertices, res_faces))
     if vertex_hole_mask is not None:

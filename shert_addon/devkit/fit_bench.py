@@ -3,11 +3,14 @@ seeds >= 1000).
 
     python -m shert_addon.devkit.fit_bench --n 20 --seed 1000 [--smplx N] [--json FILE]
     python -m shert_addon.devkit.fit_bench --family realistic --n 20 --seed 2000 --register
+    python -m shert_addon.devkit.fit_bench --family dressed --split heldout --n 10 --register --smplx 0
 
 Family ``tight`` (``subjects.make_subject``: random shape, random pose, tight clothing,
-holes, noise; bare-skin heads and hands) or ``realistic`` (``realistic.make_realistic_subject``:
+holes, noise; bare-skin heads and hands), ``realistic`` (``realistic.make_realistic_subject``:
 fists, hair, baggy sleeves / trousers, hoods, skirts, 10k-300k triangles, more noise, cut
-holes). Each scan is moved by a random rotation about up (any angle), a small tilt
+holes) or ``dressed`` (``dressed.make_dressed_subject``: MakeHuman's CC0 suits, shoes, hats
+and hair in capture poses, 10k-1M triangles; ``--split dev|heldout`` picks the seeds and the
+garments, ``--seed`` defaults to the split's first seed). Each scan is moved by a random rotation about up (any angle), a small tilt
 (<= 6 deg), a random translation (<= 1 m), a random unit (m / cm / mm) and, one time in
 four, a Y-up export. The fit sees only that raw scan. Reported per subject: joint error
 (cm; bone heads of the body joints in ``fitting.priors.joint_bones``: pelvis, spine,
@@ -15,7 +18,10 @@ chest, neck, head, hips, knees, ankles, shoulders, elbows, wrists), compared in 
 scan frame; P2S scan -> fitted body (cm, before SNS); seconds; the fit's warnings;
 whether units / up were detected correctly. With ``--register``: the registration on the
 fitted body too, its scan -> result distance (cm), distortion (share of shard faces),
-hole fraction and the fit + register time.
+hole fraction and the fit + register time, and the real-capture figures of
+``capture_figures`` (scan -> result median, result -> scan, the share of the scan more than
+3 cm from the result, fitted body -> scan, wrong limbs) with their target table;
+``--pictures DIR`` draws each result (``core.preview``: scan, result, distance; front, back).
 """
 from __future__ import annotations
 
@@ -61,15 +67,22 @@ def to_raw(points: np.ndarray, tf: dict) -> np.ndarray:
 
 
 def run_subject(body: BodyModel, seed: int, scan_triangles: int = 100_000, pose_scale: float = 1.0,
-                family: str = "tight", register: bool = False, refit: int = 2) -> dict:
-    """Make, transform and fit (and with ``register``, register) one subject; returns its row."""
+                family: str = "tight", register: bool = False, refit: int = 2, picture: Path | None = None) -> dict:
+    """Make, transform and fit (and with ``register``, register) one subject; returns its row.
+    ``picture``: a PNG of the registration (with ``register``)."""
     from ..core.fitting import FitError, fit_body
-    from ..core.fitting.priors import joint_indices
+    from ..core.fitting.priors import joint_bones, joint_indices
+    from .capture_figures import wrong_limbs
 
     if family == "realistic":
         from .realistic import make_realistic_subject
 
         subject = make_realistic_subject(body, seed)
+        params = subject.params
+    elif family == "dressed":
+        from .dressed import make_dressed_subject
+
+        subject = make_dressed_subject(body, seed)
         params = subject.params
     else:
         params = random_params(body, seed, pose_scale=pose_scale)
@@ -78,6 +91,8 @@ def run_subject(body: BodyModel, seed: int, scan_triangles: int = 100_000, pose_
     raw = to_raw(subject.scan.vertices, tf)
     row = {"seed": seed, "unit": tf["unit"], "y_up": tf["y_up"], "tags": list(getattr(subject, "tags", [])),
            "scan_faces": int(len(subject.scan.faces))}
+    if family == "dressed":
+        row["outfit"] = subject.outfit
     t = time.perf_counter()
     try:
         res = fit_body(raw, subject.scan.faces, body, seed=seed)
@@ -91,8 +106,6 @@ def run_subject(body: BodyModel, seed: int, scan_triangles: int = 100_000, pose_
     fit_j = res.frame.invert(fit.joints[ji])
     err = np.linalg.norm(fit_j - gt_j, axis=1) * tf["scale"] * 100.0
     scan_n = res.frame.apply(raw)
-    from ..core.fitting.priors import joint_bones
-
     true_v = to_raw(body.pose(params.shape, params.pose).vertices, tf)
     row["head_angle_deg"] = head_angle_deg(body, res.frame.apply(true_v), fit.vertices)
     row.update(joint_mean_cm=float(err.mean()), joint_max_cm=float(err.max()),
@@ -101,9 +114,11 @@ def run_subject(body: BodyModel, seed: int, scan_triangles: int = 100_000, pose_
                score=res.score, warnings=res.warnings, units_ok=res.frame.units == tf["unit"],
                up_ok=(res.frame.up == "Y") == tf["y_up"], start=res.details.get("start"),
                flagged=any(("poor" in w or "ambiguous" in w or "far from" in w) for w in res.warnings),
-               timings={k: round(v, 2) for k, v in res.timings.items()})
+               timings={k: round(v, 2) for k, v in res.timings.items()},
+               wrong_limbs_fit=wrong_limbs(list(joint_bones(body)), fit_j * tf["scale"], gt_j * tf["scale"]))
     if register:
-        row.update(register_figures(body, scan_n, subject.scan.faces, res.params, refit, res.frame.apply(gt_j)))
+        row.update(register_figures(body, scan_n, subject.scan.faces, res.params, refit, res.frame.apply(gt_j),
+                                    picture))
         row["fit_register_s"] = row["seconds"] + row.get("register_s", 0.0)
     return row
 
@@ -127,15 +142,19 @@ def head_angle_deg(body: BodyModel, true_vertices: np.ndarray, fitted_vertices: 
 
 
 def register_figures(body: BodyModel, scan_vertices: np.ndarray, scan_faces: np.ndarray, params,
-                     refit: int = 2, true_joints: np.ndarray | None = None) -> dict:
+                     refit: int = 2, true_joints: np.ndarray | None = None, picture: Path | None = None) -> dict:
     """Register a scan (metres, Z up) on fitted ``params`` without and with ``refit`` fit <-> SNS
     rounds (the plain figures get the suffix ``_no_refit``):
     scan -> result distance (cm, the figure real captures are judged by), distortion, hole
     fraction, seconds (no texture); with ``true_joints`` (K, 3) (same frame, the bench's
-    joints) the mean joint error after the rounds (cm)."""
-    from ..core.fitting.priors import joint_indices
+    joints) the mean joint error after the rounds (cm) and the wrong limbs. After the rounds
+    also ``capture_figures.registration_distances`` and the fitted body -> scan distance
+    (before and after the rounds); ``picture``: the registration drawn there (PNG)."""
+    from ..core import preview
+    from ..core.fitting.priors import joint_bones, joint_indices
     from ..core.pipeline import RegistrationSettings
-    from ..core.metrics import distortion_fraction
+    from ..core.metrics import ClosestPointIndex, distortion_fraction
+    from .capture_figures import body_to_scan_cm, registration_distances, wrong_limbs
     from ..core.scan import ScanData
     from ..services.bodies import get_subtemplate
     from ..services.registration import register_scan
@@ -154,13 +173,24 @@ def register_figures(body: BodyModel, scan_vertices: np.ndarray, scan_faces: np.
         if true_joints is not None:
             joints = body.pose(r.params.shape, r.params.pose).joints[joint_indices(body)]
             out["joint_after_refit_cm" + tag] = float(np.linalg.norm(joints - true_joints, axis=1).mean() * 100.0)
+            if not tag:
+                out["wrong_limbs"] = wrong_limbs(list(joint_bones(body)), joints, true_joints)
         out.update({"register_s" + tag: seconds, "hole_fraction" + tag: float(r.hole_fraction),
-                    "scan_to_result_cm" + tag: p2s_cm(scan_vertices, scan_faces, r.posed_vertices, st.faces,
-                                                      n_points=20_000),
                     "distortion" + tag: distortion_fraction(r.template_posed, r.posed_vertices, st.faces,
                                                             st.face_edges)})
+        if tag:  # after the rounds: in registration_distances below (the same samples)
+            out["scan_to_result_cm" + tag] = p2s_cm(scan_vertices, scan_faces, r.posed_vertices, st.faces,
+                                                    n_points=20_000)
     out["refit_rounds"] = sum(bool(x.get("kept")) for x in r.refit)
     out["refit"] = r.refit  # the rounds (pairs, pair distance, coverage, kept) or why they were skipped
+    scan_index = ClosestPointIndex(scan_vertices, scan_faces)
+    out.update(registration_distances(scan_vertices, scan_faces, r.posed_vertices, st.faces, scan_index))
+    out.update(body_to_scan_cm=body_to_scan_cm(body, params, scan_index),
+               body_to_scan_after_refit_cm=body_to_scan_cm(body, r.params, scan_index))
+    if picture is not None:
+        figures = {"p2s_cm": out["scan_to_result_cm"], "p2s_over_3cm_fraction": out["far_fraction"],
+                   "p2s_result_to_gt_cm": out["result_to_scan_cm"]}
+        preview.write_png(picture, preview.result_picture(scan_vertices, scan_faces, r, figures))
     return out
 
 
@@ -203,14 +233,15 @@ def summarise(rows: list[dict]) -> dict:
 def print_table(name: str, rows: list[dict], summary: dict) -> None:
     print(f"\n== {name} ==")
     print(f"{'seed':>6} {'unit':>4} {'Yup':>3} {'joint':>6} {'jmax':>6} {'p2s':>5} {'score':>5} {'sec':>5} "
-          f"{'s2r':>5} {'dist%':>5} {'j-ref':>5} {'head':>5} {'tags':<24} warnings")
+          f"{'s2r':>5} {'dist%':>5} {'j-ref':>5} {'far%':>5} {'r2s':>5} {'b2s':>5} {'head':>5} {'tags':<24} warnings")
     for r in rows:
         tags = ",".join(r.get("tags", []))
         if "error" in r:
             print(f"{r['seed']:>6} {r['unit']:>4} {int(r['y_up']):>3}  REFUSED ({tags}): {r['error']}")
             continue
-        reg = (f"{r['scan_to_result_cm']:5.2f} {100 * r['distortion']:5.2f} {r.get('joint_after_refit_cm', 0):5.2f}"
-               if "scan_to_result_cm" in r else f"{'-':>5} {'-':>5} {'-':>5}")
+        reg = (f"{r['scan_to_result_cm']:5.2f} {100 * r['distortion']:5.2f} {r.get('joint_after_refit_cm', 0):5.2f} "
+               f"{100 * r['far_fraction']:5.1f} {r['result_to_scan_cm']:5.2f} {r['body_to_scan_cm']:5.2f}"
+               if "far_fraction" in r else " ".join(f"{'-':>5}" for _ in range(6)))
         print(f"{r['seed']:>6} {r['unit']:>4} {int(r['y_up']):>3} {r['joint_mean_cm']:6.2f} {r['joint_max_cm']:6.2f} "
               f"{r['p2s_cm']:5.2f} {r['score']:5.2f} {r['seconds']:5.1f} {reg} {r.get('head_angle_deg', 0):5.1f} "
               f"{tags:<24} {'; '.join(r['warnings'])}")
@@ -220,12 +251,16 @@ def print_table(name: str, rows: list[dict], summary: dict) -> None:
 def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--n", type=int, default=20)
-    ap.add_argument("--seed", type=int, default=1000)
+    ap.add_argument("--seed", type=int, default=None,
+                    help="first seed (default 1000; dressed: the split's first seed)")
     ap.add_argument("--smplx", type=int, default=5, help="subjects for the SMPL-X fixture path (0: skip)")
     ap.add_argument("--scan-triangles", type=int, default=100_000)
     ap.add_argument("--pose-scale", type=float, default=1.0)
     ap.add_argument("--json", type=str, default=None)
-    ap.add_argument("--family", choices=("tight", "realistic"), default="tight")
+    ap.add_argument("--family", choices=("tight", "realistic", "dressed"), default="tight")
+    ap.add_argument("--split", choices=("dev", "heldout"), default="dev",
+                    help="dressed family: development or held-out subjects and garments (default dev)")
+    ap.add_argument("--pictures", metavar="DIR", help="with --register: draw each registration into DIR/<family>_<seed>.png")
     ap.add_argument("--register", action="store_true", help="also register each fitted scan")
     ap.add_argument("--refit", type=int, default=2, help="fit <-> SNS rounds in the registration (default 2)")
     ap.add_argument("--no-face-landmarks", action="store_true",
@@ -240,16 +275,34 @@ def main(argv=None) -> dict:
 
     torch.set_num_threads(2)
     from ..core.body import load_body_model
+    from .capture_figures import print_targets, summarise_capture
 
+    seed = args.seed if args.seed is not None else 1000
+    if args.family == "dressed":
+        from .dressed import SPLIT_SEEDS, split_of
+
+        seed = SPLIT_SEEDS[args.split][0] if args.seed is None else args.seed
+        if split_of(seed) != args.split or split_of(seed + args.n - 1) != args.split:
+            ap.error(f"seeds {seed}..{seed + args.n - 1} are not all in the {args.split} split {SPLIT_SEEDS[args.split]}")
+    pictures = Path(args.pictures) if args.pictures else None
+    if pictures is not None:
+        pictures.mkdir(parents=True, exist_ok=True)
     report = {}
     anny = load_body_model("anny")
     rows = []
     for i in range(args.n):
-        rows.append(run_subject(anny, args.seed + i, args.scan_triangles, args.pose_scale, args.family, args.register,
-                                args.refit))
+        picture = pictures / f"{args.family}_{seed + i}.png" if pictures is not None else None
+        rows.append(run_subject(anny, seed + i, args.scan_triangles, args.pose_scale, args.family, args.register,
+                                args.refit, picture))
         print_table(f"anny ({args.family}), so far", rows[-1:], {})
-    report["anny"] = {"family": args.family, "rows": rows, "summary": summarise(rows)}
+    report["anny"] = {"family": args.family, "split": args.split if args.family == "dressed" else None, "rows": rows,
+                      "summary": summarise(rows)}
     print_table(f"anny ({args.family})", rows, report["anny"]["summary"])
+    if args.register:
+        report["anny"]["capture"] = summarise_capture(rows)
+        print("capture figures:", json.dumps({k: (round(v, 4) if isinstance(v, float) else v)
+                                              for k, v in report["anny"]["capture"].items()}))
+        print_targets(report["anny"]["capture"])
     if args.smplx > 0:
         import sys
 
@@ -258,7 +311,7 @@ def main(argv=None) -> dict:
 
         path = make_smplx_file(Path(tempfile.mkdtemp()) / "SMPLX_NEUTRAL.npz")
         smplx = load_body_model("smplx", path)
-        rows = [run_subject(smplx, args.seed + i, args.scan_triangles, args.pose_scale) for i in range(args.smplx)]
+        rows = [run_subject(smplx, seed + i, args.scan_triangles, args.pose_scale) for i in range(args.smplx)]
         report["smplx_fixture"] = {"rows": rows, "summary": summarise(rows)}
         print_table("smplx (fixture)", rows, report["smplx_fixture"]["summary"])
     if args.json:

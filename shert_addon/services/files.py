@@ -16,6 +16,7 @@ import numpy as np
 from ..core.body import BodyModel
 from ..core.params import load_body_params, save_body_params
 from ..core.pipeline import RegistrationSettings
+from ..core.preview import result_picture, write_png
 from ..core.scan import ScanData
 from ..core.scan_checks import normalize_scan
 from ..core.subtemplate import SubTemplate
@@ -66,6 +67,19 @@ def check_output_file(path: Path | str, overwrite: bool, what: str = "output") -
     except OSError as exc:
         raise UsageError(f"cannot write into {folder}: {exc.strerror or type(exc).__name__}") from None
     return path
+
+
+def check_preview_file(path: Path | str, overwrite: bool, inputs: list, outputs: list) -> Path:
+    """``path`` if a preview PNG may be written there (``check_output_file``), and it is none
+    of the run's ``inputs`` (never replaced, even with ``--overwrite``) or other ``outputs``."""
+    path = Path(path)
+    if path.suffix.lower() != ".png":
+        raise UsageError(f"preview {path.name}: use a .png file")
+    if path.exists() and any(p is not None and Path(p).exists() and path.samefile(p) for p in inputs):
+        raise UsageError(f"preview {path}: that is an input of this run: give another file")
+    if path.resolve() in {Path(p).resolve() for p in outputs if p is not None}:
+        raise UsageError(f"preview {path}: another output of this run is written there: give another file")
+    return check_output_file(path, overwrite, "preview")
 
 
 def write_all(last: tuple[Path, Callable[[Path], None]] | None, others: list[tuple[Path, Callable[[Path], None]]]
@@ -181,10 +195,12 @@ def register_file(scan_path: str | Path | None, out_path: str | Path, body_kind:
                   texture_resolution: int = 1024, fit_mode: str = "auto", facing: str = "auto",
                   landmarks=None, keypoints: str = "auto", sdf=None, sdf_mesh: bool = False,
                   sdf_voxel: float = inputs.DEFAULT_SDF_VOXEL, econ=None, econ_name: str | None = None,
-                  refit: int | None = None, exclude_attribute: str | None = None) -> dict:
+                  refit: int | None = None, exclude_attribute: str | None = None,
+                  preview_path: str | Path | None = None) -> dict:
     """Register one scan file and write OUT (.blend/.glb/.obj/.fbx), ``OUT_params.json``
     (and ``OUT_landmarks.json`` with the keypoint detector) when the body was fitted, and
-    optionally a report.
+    optionally a report and a preview PNG (``core.preview.result_picture``: scan, result and
+    the scan coloured by its distance to the result, front and back).
 
     The target SNS casts onto is the scan mesh; with ``sdf`` an SDF grid file instead (metres,
     Z up; ``scan_path`` may then be None), with ``sdf_mesh`` the scan turned into an SDF grid
@@ -218,6 +234,11 @@ def register_file(scan_path: str | Path | None, out_path: str | Path, body_kind:
         report_path = check_output_file(report_path, overwrite, "report")
         if report_path.resolve() in (out_path.resolve(), params_path and params_path.resolve()):
             raise UsageError(f"report {report_path}: use another file than the result")
+    if preview_path is not None:
+        weights = [] if settings is None else [settings.completion.weights, settings.refine_weights]
+        preview_path = check_preview_file(preview_path, overwrite,
+                                          [scan_path, body_params, landmarks, sdf, econ, smplx_model, *weights],
+                                          [out_path, params_path, lm_path, report_path])
     landmark_points = load_landmarks(landmarks)
     if settings is not None and settings.refine_iterations > 0:
         from .learned import make_refiner
@@ -284,6 +305,10 @@ def register_file(scan_path: str | Path | None, out_path: str | Path, body_kind:
         others.append((lm_path, landmarks_writer(fit, body)))
     if report_path is not None:
         others.append((report_path, lambda p: p.write_text(json.dumps(report, indent=1))))
+    if preview_path is not None:
+        progress(0.98, f"drawing {preview_path.name}")
+        picture = result_picture(scan.vertices, scan.faces, registered.result, report["metrics"])
+        others.append((preview_path, lambda p: write_png(p, picture)))
     write_all((out_path, lambda p: export_objects([rig], p)), others)
     if params_path is not None:
         progress(1.0, f"fitted body parameters saved to {params_path.name}")

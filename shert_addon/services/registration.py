@@ -251,7 +251,8 @@ def build_report(result: RegistrationResult, scan_faces: int, reference: tuple[n
         "sns_timings": {k: round(float(v), 4) for k, v in result.sns_timings.items()},
         "metrics_reference": reference_name,
         "metrics": {
-            "p2s_cm": m["p2s_cm"], "p2s_result_to_gt_cm": m["p2s_result_to_gt_cm"], "chamfer_cm": m["chamfer_cm"], "chamfer_cm_outside_holes": m["chamfer_cm_outside_holes"],
+            "p2s_cm": m["p2s_cm"], "p2s_over_3cm_fraction": m["p2s_over_3cm_fraction"],
+            "p2s_result_to_gt_cm": m["p2s_result_to_gt_cm"], "chamfer_cm": m["chamfer_cm"], "chamfer_cm_outside_holes": m["chamfer_cm_outside_holes"],
             "g_avg": m["g_avg"], "theta_lt30_pct": m["theta_lt30_pct"],
             "hole_fraction": float(result.hole_fraction),
             "distortion": metrics.distortion_fraction(result.template_posed, result.posed_vertices, st.faces,

@@ -1,7 +1,8 @@
-"""The batch summary: ``summary.csv`` (one row per scan, worst first within each status)
-and ``summary.png`` (histograms of scan-to-result distance, hole fraction, fit score and
-time per scan, with the worst cases and the failures listed; needs matplotlib, an optional
-package: without it the PNG is skipped and the summary says so)."""
+"""The batch summary: ``summary.csv`` (one row per scan, worst first within each status; its
+``preview`` column names each scan's picture, ``<id>/preview.png``) and ``summary.png``
+(histograms of scan-to-result distance, hole fraction, fit score and time per scan, with the
+worst cases and the failures listed; needs matplotlib, an optional package: without it the
+PNG is skipped and the summary says so)."""
 from __future__ import annotations
 
 import csv
@@ -16,7 +17,7 @@ import numpy as np
 from .task import write_atomic
 
 COLUMNS = ("id", "status", "scan_to_result_cm", "chamfer_cm", "hole_fraction", "distortion", "fit_score",
-           "seconds", "peak_rss_mb", "worker", "result", "scan", "error")
+           "seconds", "peak_rss_mb", "worker", "result", "preview", "scan", "error")
 PLOTS = (("scan_to_result_cm", "scan -> result distance (cm, mean)"), ("hole_fraction", "hole fraction"),
          ("fit_score", "fit score (cm, lower is better)"), ("seconds", "time per scan (s)"))
 

@@ -3,9 +3,10 @@ its body model and sub-template loaded (``services.bodies`` caches them), so onl
 first scan of a process pays for them.
 
 Per scan, in ``OUT/<id>/``: ``result.<format>``, ``result_params.json`` (when the body was
-fitted) and ``report.json`` last (the mark that the scan is done: its ``batch`` entry
-holds the key of the inputs and settings it was made from), or ``failed.json`` with the
-one-line error. Every file appears complete or not at all (temporary name, then rename)."""
+fitted), ``preview.png`` (scan, result, distance; ``core.preview``) and ``report.json`` last
+(the mark that the scan is done: its ``batch`` entry holds the key of the inputs and
+settings it was made from), or ``failed.json`` with the one-line error. Every file appears
+complete or not at all (temporary name, then rename)."""
 from __future__ import annotations
 
 import hashlib
@@ -20,8 +21,8 @@ from pathlib import Path
 from ..errors import UsageError
 from .manifest import BatchItem
 
-KEY_VERSION = 1  # bump when the outputs of the same inputs change
-REPORT, FAILED = "report.json", "failed.json"
+KEY_VERSION = 2  # bump when the outputs of the same inputs change (2: preview.png)
+REPORT, FAILED, PREVIEW = "report.json", "failed.json", "preview.png"
 
 
 class InternalError(RuntimeError):
@@ -113,7 +114,8 @@ def summary_record(report: dict, status: str) -> dict:
             "scan_to_result_cm": m.get("p2s_cm"), "chamfer_cm": m.get("chamfer_cm"),
             "hole_fraction": m.get("hole_fraction"), "distortion": m.get("distortion"),
             "fit_score": fit.get("score"), "peak_rss_mb": b.get("worker_peak_rss_mb"),
-            "worker": b.get("worker"), "error": ""}
+            "preview": f"{b.get('id')}/{b['preview']}" if b.get("preview") else "", "worker": b.get("worker"),
+            "error": ""}
 
 
 def _settings(item: BatchItem):
@@ -163,7 +165,7 @@ def run_item(item: dict, out_root: str, key: str, digests: dict, worker: str = "
         report = files.register_file(it.scan, result, it.body, it.smplx_model, it.params, None, _settings(it),
                                      it.units, it.up, overwrite=True, progress=_quiet,
                                      texture_resolution=it.texture, fit_mode=it.fit, facing=it.facing,
-                                     keypoints=it.keypoints)
+                                     keypoints=it.keypoints, preview_path=folder / PREVIEW)
     except (ValueError, OSError) as exc:
         message = error_line(exc)
         write_atomic(folder / FAILED, json.dumps({"id": it.id, "scan": it.scan, "error": message, "key": key,
@@ -174,6 +176,7 @@ def run_item(item: dict, out_root: str, key: str, digests: dict, worker: str = "
         raise InternalError(error_line(exc)) from None
     seconds = time.perf_counter() - t
     report["batch"] = {"id": it.id, "key": key, "inputs": digests, "item": it.to_dict(), "result": result.name,
+                       "preview": PREVIEW,
                        "seconds": round(seconds, 3), "worker": worker, "worker_peak_rss_mb": round(peak_rss_mb(), 1)}
     (folder / FAILED).unlink(missing_ok=True)
     write_atomic(folder / REPORT, json.dumps(report, indent=1))

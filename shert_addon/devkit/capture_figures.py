@@ -1,0 +1,88 @@
+"""The figures real captures are judged by (issue 23's target table), for ``fit_bench``:
+scan -> result (mean and median over scan samples), result -> scan, the share of the scan
+more than 3 cm from the result, the fitted body -> scan mean distance, and wrong limbs
+(a limb whose end joint lies more than ``WRONG_LIMB_CM`` from the truth).
+
+Distances are exact point-to-triangle distances from area-uniform samples (20,000 per
+direction, seed 0: the same scan samples as ``p2s_cm``), in cm; meshes in metres.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from ..core.metrics import ClosestPointIndex, sample_surface
+
+N_POINTS = 20_000
+FAR_CM = 3.0
+WRONG_LIMB_CM = 10.0
+LIMB_END = {"upper arm": "elbow", "forearm": "wrist", "thigh": "knee", "shin": "ankle"}
+TARGETS = {  # summary key -> (target, "<" or "=")
+    "scan_to_result_median_cm": (0.35, "<"), "result_to_scan_median_cm": (0.45, "<"),
+    "far_worst": (0.03, "<"), "body_to_scan_median_cm": (1.2, "<"), "refused": (0, "="), "wrong_limbs": (0, "="),
+}  # medians over subjects of the per-subject mean distances; far_worst: the worst subject's share
+
+
+def directed_cm(src_vertices, src_faces, dst: ClosestPointIndex, n_points: int = N_POINTS, seed: int = 0) -> np.ndarray:
+    """(n_points,) distances (cm) from area-uniform samples of the source mesh to ``dst``."""
+    points, _ = sample_surface(src_vertices, src_faces, n_points, seed)
+    return dst.query(points)[0] * 100.0
+
+
+def registration_distances(scan_vertices, scan_faces, result_vertices, result_faces,
+                           scan_index: ClosestPointIndex | None = None) -> dict:
+    """scan -> result mean and median (``_p50``) (cm), the scan's share farther than
+    ``FAR_CM``, and result -> scan mean and median (cm)."""
+    scan_index = scan_index or ClosestPointIndex(scan_vertices, scan_faces)
+    s2r = directed_cm(scan_vertices, scan_faces, ClosestPointIndex(result_vertices, result_faces))
+    r2s = directed_cm(result_vertices, result_faces, scan_index, seed=1)
+    return {"scan_to_result_cm": float(s2r.mean()), "scan_to_result_p50_cm": float(np.median(s2r)),
+            "far_fraction": float((s2r > FAR_CM).mean()),
+            "result_to_scan_cm": float(r2s.mean()), "result_to_scan_p50_cm": float(np.median(r2s))}
+
+
+def body_to_scan_cm(body, params, scan_index: ClosestPointIndex) -> float:
+    """Mean distance (cm) from the body posed by ``params`` (its own mesh) to the scan."""
+    posed = body.pose(params.shape, params.pose).vertices
+    return float(directed_cm(posed, body.faces, scan_index, seed=2).mean())
+
+
+def wrong_limbs(joint_names: list[str], estimated: np.ndarray, true: np.ndarray) -> list[str]:
+    """Limbs ("left forearm", ...) whose end joint (named as in ``fitting.priors.joint_bones``:
+    "wrist.L", ...) lies more than ``WRONG_LIMB_CM`` from the truth; joints (K, 3) in metres."""
+    err = dict(zip(joint_names, np.linalg.norm(estimated - true, axis=1) * 100.0))
+    out = []
+    for side, suffix in (("left", ".L"), ("right", ".R")):
+        for limb, joint in LIMB_END.items():
+            if err.get(joint + suffix, 0.0) > WRONG_LIMB_CM:
+                out.append(f"{side} {limb}")
+    return out
+
+
+def summarise_capture(rows: list[dict]) -> dict:
+    """The target table over subjects: ``<figure>_median_cm`` is the median over subjects of a
+    per-subject figure (``_p50``: the per-subject median over samples); the worst far share
+    and how many subjects are over 3 %; refusals (fit or registration); wrong limbs."""
+    reg = [r for r in rows if "far_fraction" in r]
+    out = {"subjects": len(rows), "refused": sum(("error" in r) or ("register_error" in r) for r in rows),
+           "wrong_limbs": sum(len(r.get("wrong_limbs", [])) for r in rows),
+           "wrong_limbs_fit": sum(len(r.get("wrong_limbs_fit", [])) for r in rows),
+           "subjects_with_wrong_limbs": sum(bool(r.get("wrong_limbs")) for r in rows)}
+    if reg:
+        for key in ("scan_to_result", "scan_to_result_p50", "result_to_scan", "result_to_scan_p50", "body_to_scan",
+                    "body_to_scan_after_refit"):
+            out[f"{key}_median_cm"] = float(np.median([r[f"{key}_cm"] for r in reg]))
+        far = [r["far_fraction"] for r in reg]
+        out.update(far_median=float(np.median(far)), far_worst=float(max(far)),
+                   subjects_over_3pct=sum(f > FAR_CM / 100.0 for f in far))
+    return out
+
+
+def print_targets(summary: dict) -> None:
+    """The issue's target table, measured against target."""
+    print("\nfigure                                  measured   target")
+    for key, (target, op) in TARGETS.items():
+        value = summary.get(key)
+        shown = "-" if value is None else f"{100 * value:.1f} %" if key == "far_worst" else (
+            f"{value:.3f}" if isinstance(value, float) else str(value))
+        goal = f"< {100 * target:.0f} % every subject" if key == "far_worst" else f"{op} {target}"
+        print(f"{key:<38} {shown:>10}   {goal}")
