@@ -1,4 +1,4 @@
-"""The picture per run (``core.preview``): scan, result and the scan coloured by its distance
+"""The picture per run (``core.preview``, ``core.picture``): scan, result and the scan coloured by its distance
 to the result, front and back, as a PNG; ``register --preview`` writes it, checked before any
 work like every output (never over an input, ``--overwrite`` to replace it)."""
 import struct
@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from shert_addon.core import preview
+from shert_addon.core import picture, preview
 from shert_addon.devkit.synthetic import implicit_mesh
 from shert_addon.services.errors import UsageError
 from shert_addon.services.files import check_preview_file
@@ -50,13 +50,13 @@ def blue_pixels(image: np.ndarray) -> int:
 
 def test_png_round_trip(tmp_path):
     image = np.random.default_rng(0).integers(0, 256, (7, 5, 3), dtype=np.uint8)
-    assert np.array_equal(read_png(preview.write_png(tmp_path / "x.png", image)), image)
+    assert np.array_equal(read_png(picture.write_png(tmp_path / "x.png", image)), image)
 
 
 def test_glyphs_and_colour_scale():
-    assert all(len(code) == 14 and int(code, 16) >= 0 for code in preview._GLYPHS.values())
+    assert all(len(code) == 14 and int(code, 16) >= 0 for code in picture._GLYPHS.values())
     canvas = np.ones((20, 200, 3))
-    preview.draw_text(canvas, "SCAN > 3 CM: 4.2 %", 2, 2)
+    picture.draw_text(canvas, "SCAN > 3 CM: 4.2 %", 2, 2)
     assert (canvas < 0.5).any(axis=2).sum() > 50
     rgb = preview.distance_colours(np.array([0.0, 1.5, 3.0, 3.5]))
     assert np.allclose(rgb[0], preview.RAMP_RGB[0]) and np.allclose(rgb[2], preview.RAMP_RGB[-1])

@@ -1,20 +1,17 @@
 """A registration as one picture, without a GPU: the scan, the result and the scan coloured
 by its distance to the result, seen from the front and from the back (orthographic Embree
 ray casts, smooth grey shading), with labels, a colour bar and optional caption lines, as
-an 8-bit RGB array or a PNG file (zlib; no imaging library needed).
+an 8-bit RGB array (``picture.write_png`` writes it; no imaging library needed).
 
 Coordinates: metres, Z up. ``facing`` is the horizontal direction the person faces; the
 front view looks against it (the person's left on the image's right).
 """
 from __future__ import annotations
 
-import struct
-import zlib
-from pathlib import Path
-
 import numpy as np
 
 from . import mesh_ops
+from .picture import draw_text, text_width, wrap_text
 from .targets import MeshTarget
 
 FAR_CM = 3.0  # the colour scale's end: farther scan points are drawn magenta
@@ -53,10 +50,6 @@ def body_facing(body, params) -> np.ndarray:
     return np.cross(left - right, [0.0, 0.0, 1.0])
 
 
-def _panel(frame: "_Frame", rgb: np.ndarray) -> np.ndarray:
-    return rgb.reshape(frame.size[0], frame.size[1], 3)
-
-
 class _Frame:
     """Pixel grid of one panel: ``size`` (rows, cols) of ``pixel`` metres, top-left at
     (u0, v0) in the view's (right, up) coordinates."""
@@ -79,6 +72,10 @@ class _Frame:
         return origins, np.broadcast_to(-toward, origins.shape)
 
 
+def _panel(frame: _Frame, rgb: np.ndarray) -> np.ndarray:
+    return rgb.reshape(frame.size[0], frame.size[1], 3)
+
+
 class _Mesh:
     """A mesh to draw: vertices (N, 3), faces (M, 3), vertex normals, and its Embree target
     (given, e.g. the scan's own, or built here)."""
@@ -87,7 +84,7 @@ class _Mesh:
         self.vertices = np.asarray(vertices, np.float64)
         self.faces = np.asarray(faces, np.int64)
         self.normals = mesh_ops.vertex_normals(self.vertices, self.faces)
-        self.target = target or MeshTarget(self.vertices, self.faces, oriented=False)
+        self.target = target if target is not None else MeshTarget(self.vertices, self.faces, oriented=False)
 
     def hits(self, frame: _Frame):
         """The frame's rays on the mesh: face (P,) (-1: miss), barycentric weights (P, 3), points (P, 3)."""
@@ -177,60 +174,27 @@ def registration_picture(scan_vertices, scan_faces, result_vertices, result_face
     return _layout(rows, caption or [], far_cm)
 
 
-# --------------------------------------------------------------------------- layout and text
-
-_GLYPHS = {  # 5x7 bitmaps, one row per hex digit pair, top row first (bit 4 = left column)
-    "A": "0e11111f111111", "B": "1e11111e11111e", "C": "0e11101010110e", "D": "1e11111111111e",
-    "E": "1f10101e10101f", "F": "1f10101e101010", "G": "0e11101711110f", "H": "1111111f111111",
-    "I": "0e04040404040e", "K": "11121418141211", "L": "1010101010101f", "M": "111b1515111111",
-    "N": "11191513111111", "O": "0e11111111110e", "P": "1e11111e101010", "R": "1e11111e141211",
-    "S": "0f10100e01011e", "T": "1f040404040404", "U": "1111111111110e", "V": "11111111110a04",
-    "W": "11111115151b11", "X": "11110a040a1111", "Y": "11110a04040404", "0": "0e11131519110e",
-    "1": "040c040404040e", "2": "0e11010204081f", "3": "1f02040201110e", "4": "02060a121f0202",
-    "5": "1f101e0101110e", "6": "0608101e11110e", "7": "1f010204080808", "8": "0e11110e11110e",
-    "9": "0e11110f01020c", ".": "00000000000c0c", ",": "000000000c0408", "%": "18190204081303",
-    ">": "08040201020408", "<": "02040810080402", "-": "0000001f000000", ":": "000c0c000c0c00",
-    ";": "000c0c000c0408",
-    "(": "02040808080402", ")": "08040202020408", "/": "00010204081000", "=": "00001f001f0000",
-    "+": "0004041f040400", " ": "00000000000000",
-}
-
-
-def _glyph(ch: str) -> np.ndarray:
-    code = _GLYPHS.get(ch.upper(), _GLYPHS[" "])
-    rows = [int(code[2 * k:2 * k + 2], 16) for k in range(7)]
-    return np.array([[(r >> (4 - c)) & 1 for c in range(5)] for r in rows], bool)
-
-
-def draw_text(image: np.ndarray, text: str, row: int, col: int, scale: int = 2, colour=(0.1, 0.1, 0.1)) -> None:
-    """Write ``text`` (capitals, digits, a few signs) into a float (H, W, 3) image in place."""
-    for k, ch in enumerate(text):
-        mask = np.kron(_glyph(ch), np.ones((scale, scale), bool))
-        r, c = row, col + k * 6 * scale
-        h, w = min(mask.shape[0], image.shape[0] - r), min(mask.shape[1], image.shape[1] - c)
-        if h > 0 and w > 0 and r >= 0 and c >= 0:
-            image[r:r + h, c:c + w][mask[:h, :w]] = colour
-
-
-def text_width(text: str, scale: int = 2) -> int:
-    return len(text) * 6 * scale
-
+# --------------------------------------------------------------------------- layout
 
 def _layout(rows: list[list[np.ndarray]], caption: list[str], far_cm: float) -> np.ndarray:
-    """Panels (2 x 3) with titles, row labels, a colour bar and the caption, as uint8."""
-    gap, label_w, title_h = 10, 28, 28
+    """Panels (2 x 3) with titles, row labels, a colour bar and the caption (wrapped to the
+    picture's width), as uint8."""
+    gap, label_w, line_h = 10, 28, 18
     ph, pw = rows[0][0].shape[:2]
+    width = label_w + 3 * pw + 2 * gap
+    lines = [part for line in caption for part in wrap_text(line, width - 16)]
+    titles = [wrap_text(t, pw) for t in ("SCAN", "RESULT", "SCAN: DISTANCE TO RESULT")]
+    cap_h = line_h * len(lines) + (8 if lines else 0)
+    title_h = line_h * max(len(t) for t in titles) + 10
     bar_h = 52
-    cap_h = 18 * len(caption) + (8 if caption else 0)
-    height = cap_h + title_h + 2 * ph + gap + bar_h
-    width = max(label_w + 3 * pw + 2 * gap, text_width(max(caption, key=len, default=""), 2) + 16)
-    img = np.full((height, width, 3), 1.0)
-    for k, line in enumerate(caption):
-        draw_text(img, line, 6 + 18 * k, 8)
+    img = np.full((cap_h + title_h + 2 * ph + gap + bar_h, width, 3), 1.0)
+    for k, line in enumerate(lines):
+        draw_text(img, line, 6 + line_h * k, 8)
     top = cap_h + title_h
-    for c, title in enumerate(("SCAN", "RESULT", "SCAN: DISTANCE TO RESULT")):
+    for c, title in enumerate(titles):
         x = label_w + c * (pw + gap)
-        draw_text(img, title[: max(1, pw // 12)], top - 20, x + max(0, (pw - text_width(title)) // 2))
+        for k, line in enumerate(title):
+            draw_text(img, line, top - title_h + 4 + line_h * k, x + max(0, (pw - text_width(line)) // 2))
     for r, (label, panels) in enumerate(zip(("FRONT", "BACK"), rows)):
         y = top + r * (ph + gap)
         for c, panel in enumerate(panels):
@@ -274,19 +238,3 @@ def result_picture(scan_vertices, scan_faces, result, figures: dict | None = Non
                           f"RESULT TO SCAN {figures['p2s_result_to_gt_cm']:.2f} CM MEAN")
     return registration_picture(scan_vertices, scan_faces, result.posed_vertices, result.subtemplate.faces,
                                 body_facing(body, result.params), tint, height_px, caption, scan_target=scan_target)
-
-
-def write_png(path, image: np.ndarray) -> Path:
-    """Write an (H, W, 3) uint8 image as an RGB PNG (8 bits, zlib level 6)."""
-    image = np.ascontiguousarray(image, np.uint8)
-    h, w = image.shape[:2]
-    raw = np.concatenate([np.zeros((h, 1), np.uint8), image.reshape(h, w * 3)], axis=1).tobytes()
-
-    def chunk(tag: bytes, data: bytes) -> bytes:
-        return struct.pack(">I", len(data)) + tag + data + struct.pack(">I", zlib.crc32(tag + data) & 0xFFFFFFFF)
-
-    png = (b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", w, h, 8, 2, 0, 0, 0))
-           + chunk(b"IDAT", zlib.compress(raw, 6)) + chunk(b"IEND", b""))
-    path = Path(path)
-    path.write_bytes(png)
-    return path

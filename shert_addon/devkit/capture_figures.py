@@ -32,7 +32,7 @@ def registration_distances(scan_vertices, scan_faces, result_vertices, result_fa
                            scan_index: ClosestPointIndex | None = None) -> dict:
     """scan -> result mean and median (``_p50``) (cm), the scan's share farther than
     ``FAR_CM``, and result -> scan mean and median (cm)."""
-    scan_index = scan_index or ClosestPointIndex(scan_vertices, scan_faces)
+    scan_index = scan_index if scan_index is not None else ClosestPointIndex(scan_vertices, scan_faces)
     s2r = directed_cm(scan_vertices, scan_faces, ClosestPointIndex(result_vertices, result_faces))
     r2s = directed_cm(result_vertices, result_faces, scan_index, seed=1)
     return {"scan_to_result_cm": float(s2r.mean()), "scan_to_result_p50_cm": float(np.median(s2r)),

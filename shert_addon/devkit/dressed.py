@@ -7,10 +7,10 @@ fists (half of the subjects) and the scan are drawn by seed.
 
 Each garment is bound to the body through its ``.mhclo`` (evaluated on the subject's rest
 body with the hm08 helper shells carried along), skinned with the body's own weights
-(mapped through the binding), and posed with it. Body faces a garment hides
-(``delete_verts``) are removed; body, suit, shoes and hair or hat become one mesh, which is
-scanned (ring of depth cameras, TSDF: only the outer surface survives) at 10k-1M triangles
-with 0.5-3 mm depth noise and a few cut-out holes. The scan keeps the body's frame (metres,
+(mapped through the binding), and posed with it. Body faces whose corners the garments'
+``delete_verts`` all list are removed; body, suit, shoes and hair or hat become one mesh,
+which is scanned (ring of depth cameras, TSDF: only the outer surface survives) at 10k-1M
+triangles with 0.5-3 mm depth noise and a few cut-out holes. The scan keeps the body's frame (metres,
 Z up, facing -Y); ``fit_bench.raw_transform`` adds yaw, tilt, units and up axis.
 
 **Split.** Development and held-out sets differ in their subjects (seeds: ``SPLIT_SEEDS``)
@@ -178,7 +178,8 @@ def make_dressed_subject(body: BodyModel, seed: int, scan_triangles: int | None 
     params.pose.translation = np.array([0.0, 0.0, lift - gt[:, 2].min()])  # on the floor (or above it)
     gt = gt + params.pose.translation
     posed = body.pose(params.shape, params.pose)
-    triangles = int(scan_triangles or rng.choice(SCAN_SIZES, p=SCAN_SIZE_P))
+    drawn = rng.choice(SCAN_SIZES, p=SCAN_SIZE_P)  # drawn either way: the rest of the subject stays the same
+    triangles = int(scan_triangles or drawn)
     voxel = voxel_size_for_triangles(posed.vertices, body.faces, triangles)
     scan = virtual_scan(gt, gt_faces, voxel_size=voxel, depth_noise_std=rng.uniform(0.0005, 0.003), seed=seed,
                         colors=False)

@@ -151,6 +151,7 @@ def register_figures(body: BodyModel, scan_vertices: np.ndarray, scan_faces: np.
     also ``capture_figures.registration_distances`` and the fitted body -> scan distance
     (before and after the rounds); ``picture``: the registration drawn there (PNG)."""
     from ..core import preview
+    from ..core.picture import write_png
     from ..core.fitting.priors import joint_bones, joint_indices
     from ..core.pipeline import RegistrationSettings
     from ..core.metrics import ClosestPointIndex, distortion_fraction
@@ -190,7 +191,7 @@ def register_figures(body: BodyModel, scan_vertices: np.ndarray, scan_faces: np.
     if picture is not None:
         figures = {"p2s_cm": out["scan_to_result_cm"], "p2s_over_3cm_fraction": out["far_fraction"],
                    "p2s_result_to_gt_cm": out["result_to_scan_cm"]}
-        preview.write_png(picture, preview.result_picture(scan_vertices, scan_faces, r, figures))
+        write_png(picture, preview.result_picture(scan_vertices, scan_faces, r, figures))
     return out
 
 

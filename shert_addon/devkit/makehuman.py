@@ -126,7 +126,7 @@ def read_mhclo(path: Path) -> Binding:
         if section == "delete" and _numbers([t for t in tok if t != "-"]):
             delete.extend(_index_ranges(tok))
             continue
-        key = tok[0]
+        key = tok[0]  # a keyword line: header keys may come after "verts 0" too (material, ...)
         section = {"verts": "verts", "delete_verts": "delete"}.get(key, section if section == "verts" else "header")
         if key == "verts" and int(tok[1]) != 0:
             raise ValueError(f"{path.name}: 'verts {tok[1]}' (an offset base index) is not supported")

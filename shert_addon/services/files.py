@@ -16,7 +16,8 @@ import numpy as np
 from ..core.body import BodyModel
 from ..core.params import load_body_params, save_body_params
 from ..core.pipeline import RegistrationSettings
-from ..core.preview import result_picture, write_png
+from ..core.picture import write_png
+from ..core.preview import result_picture
 from ..core.scan import ScanData
 from ..core.scan_checks import normalize_scan
 from ..core.subtemplate import SubTemplate
