@@ -308,7 +308,8 @@ def register_file(scan_path: str | Path | None, out_path: str | Path, body_kind:
         others.append((report_path, lambda p: p.write_text(json.dumps(report, indent=1))))
     if preview_path is not None:
         progress(0.98, f"drawing {preview_path.name}")
-        picture = result_picture(scan.vertices, scan.faces, registered.result, report["metrics"])
+        picture = result_picture(scan.vertices, scan.faces, registered.result, report["metrics"],
+                                 scan_target=scan.target)  # the scan's BVH (a mesh target's SNS built it)
         others.append((preview_path, lambda p: write_png(p, picture)))
     write_all((out_path, lambda p: export_objects([rig], p)), others)
     if params_path is not None:
