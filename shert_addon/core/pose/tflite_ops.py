@@ -1,0 +1,266 @@
+"""Float32 numpy kernels of the TFLite ops MediaPipe Pose's models use, with TFLite's
+semantics: NHWC tensors, SAME / VALID padding, fused activations, RESIZE_BILINEAR's
+align_corners / half_pixel_centers, DENSIFY's sparse format. Array code only: conv is
+im2col + matmul, depthwise conv and pooling are shifted multiply-adds / maxima.
+"""
+from __future__ import annotations
+
+import numpy as np
+from numpy.lib.stride_tricks import as_strided
+from scipy.special import expit
+
+
+def activate(x: np.ndarray, activation: str) -> np.ndarray:
+    """A fused activation ("NONE", "RELU", "RELU_N1_TO_1", "RELU6", "TANH"), in place."""
+    if activation == "RELU":
+        np.maximum(x, 0.0, out=x)
+    elif activation == "RELU6":
+        np.clip(x, 0.0, 6.0, out=x)
+    elif activation == "RELU_N1_TO_1":
+        np.clip(x, -1.0, 1.0, out=x)
+    elif activation == "TANH":
+        np.tanh(x, out=x)
+    elif activation != "NONE":
+        raise NotImplementedError(f"fused activation {activation} is not supported")
+    return x
+
+
+def padding_amounts(size: int, kernel: int, stride: int, dilation: int, padding: str) -> tuple[int, int, int]:
+    """(output size, pad before, pad after) along one axis, as TFLite computes them."""
+    effective = (kernel - 1) * dilation + 1
+    if padding == "VALID":
+        return (size - effective) // stride + 1, 0, 0
+    out = -(-size // stride)
+    total = max((out - 1) * stride + effective - size, 0)
+    return out, total // 2, total - total // 2
+
+
+def pad_spatial(x: np.ndarray, top: int, bottom: int, left: int, right: int, value: float = 0.0) -> np.ndarray:
+    """(N, H + top + bottom, W + left + right, C) copy of x (N, H, W, C) with a constant border."""
+    if not (top or bottom or left or right):
+        return x
+    n, h, w, c = x.shape
+    out = np.full((n, h + top + bottom, w + left + right, c), value, x.dtype)
+    out[:, top:top + h, left:left + w] = x
+    return out
+
+
+def _windows(x: np.ndarray, kernel, stride, dilation, out_hw) -> np.ndarray:
+    """(N, OH, OW, KH, KW, C) strided view of the windows of padded x (N, H, W, C)."""
+    sn, sh, sw, sc = x.strides
+    return as_strided(x, (x.shape[0], out_hw[0], out_hw[1], kernel[0], kernel[1], x.shape[3]),
+                      (sn, sh * stride[0], sw * stride[1], sh * dilation[0], sw * dilation[1], sc), writeable=False)
+
+
+def _geometry(x, kernel, stride, dilation, padding):
+    """Output (OH, OW) and the padding (top, bottom, left, right) of a windowed op."""
+    oh, top, bottom = padding_amounts(x.shape[1], kernel[0], stride[0], dilation[0], padding)
+    ow, left, right = padding_amounts(x.shape[2], kernel[1], stride[1], dilation[1], padding)
+    return (oh, ow), (top, bottom, left, right)
+
+
+def conv_weight_matrix(filters: np.ndarray) -> np.ndarray:
+    """TFLite conv filters (Cout, KH, KW, Cin) as the (KH * KW * Cin, Cout) float32 matrix
+    that multiplies im2col rows."""
+    cout = filters.shape[0]
+    return np.ascontiguousarray(filters.reshape(cout, -1).T, dtype=np.float32)
+
+
+def conv2d(x: np.ndarray, weights: np.ndarray, bias: np.ndarray | None, kernel: tuple[int, int],
+           stride=(1, 1), dilation=(1, 1), padding: str = "VALID", activation: str = "NONE") -> np.ndarray:
+    """CONV_2D of x (N, H, W, Cin) float32 with ``conv_weight_matrix`` weights
+    (KH * KW * Cin, Cout) and bias (Cout,): (N, OH, OW, Cout) float32."""
+    n, _, _, cin = x.shape
+    (oh, ow), pads = _geometry(x, kernel, stride, dilation, padding)
+    if kernel == (1, 1) and stride == (1, 1) and not any(pads):
+        cols = x.reshape(-1, cin)
+    else:
+        xp = pad_spatial(x, *pads)
+        cols = _windows(xp, kernel, stride, dilation, (oh, ow)).reshape(n * oh * ow, -1)
+    out = cols @ weights
+    if bias is not None:
+        out += bias
+    return activate(out, activation).reshape(n, oh, ow, weights.shape[1])
+
+
+class DepthwiseConv:
+    """DEPTHWISE_CONV_2D prepared for one input shape (N, H, W, C * M / M): filters
+    (1, KH, KW, C * M) (output channel c * M + m reads input channel c), bias (C * M,),
+    padding "SAME" / "VALID" or explicit ``pads`` (top, bottom, left, right).
+
+    The padded input is split into stride phases (one for stride 1), each stored with its
+    rows flattened, so every tap is one contiguous multiply-add over whole rows (weights
+    tiled along the row) done in cache-sized bands of output rows; the columns past the
+    output width are computed and dropped."""
+
+    def __init__(self, input_shape, filters: np.ndarray, bias: np.ndarray | None, stride=(1, 1), dilation=(1, 1),
+                 padding: str = "VALID", depth_multiplier: int = 1, activation: str = "NONE", pads=None,
+                 band_bytes: int = 1 << 18):
+        n, h, w, cin = input_shape
+        _, kh, kw, c = filters.shape
+        if cin * depth_multiplier != c:
+            raise ValueError(f"depthwise conv: {cin} input channels x {depth_multiplier} for {c} filters")
+        if pads is None:
+            oh, top, bottom = padding_amounts(h, kh, stride[0], dilation[0], padding)
+            ow, left, right = padding_amounts(w, kw, stride[1], dilation[1], padding)
+        else:
+            top, bottom, left, right = pads
+            oh = (h + top + bottom - (kh - 1) * dilation[0] - 1) // stride[0] + 1
+            ow = (w + left + right - (kw - 1) * dilation[1] - 1) // stride[1] + 1
+        self.input_shape, self.output_shape = tuple(input_shape), (n, oh, ow, c)
+        self.multiplier, self.activation, self.stride, self.pads = depth_multiplier, activation, stride, (top, left)
+        # tap (i, j) reads phase (i * dh % sh, j * dw % sw) shifted by (i * dh // sh, j * dw // sw)
+        shifts = [((i * dilation[0]) // stride[0], (j * dilation[1]) // stride[1]) for i in range(kh) for j in range(kw)]
+        phases = [((i * dilation[0]) % stride[0], (j * dilation[1]) % stride[1]) for i in range(kh) for j in range(kw)]
+        self.phase_keys = sorted(set(phases))
+        self.phase_hw = (oh + max(r for r, _ in shifts) + 1, ow + max(q for _, q in shifts))
+        row = self.phase_hw[1] * c
+        tiled = np.tile(np.asarray(filters, np.float32).reshape(kh * kw, c), (1, self.phase_hw[1]))
+        self.taps = [(self.phase_keys.index(ph), (r * self.phase_hw[1] + q) * c, tiled[k])
+                     for k, (ph, (r, q)) in enumerate(zip(phases, shifts))]
+        self.bias_row = np.tile(np.zeros(c, np.float32) if bias is None else np.asarray(bias, np.float32),
+                                self.phase_hw[1])
+        self.row, self.band = row, max(1, min(oh, band_bytes // (4 * row)))
+
+    def _phase_images(self, x: np.ndarray) -> np.ndarray:
+        """(P, N, PH * PW * C) zero-padded stride phases of x (N, H, W, C)."""
+        n, h, w, c = x.shape
+        (sh, sw), (top, left) = self.stride, self.pads
+        ph, pw = self.phase_hw
+        out = np.zeros((len(self.phase_keys), n, ph, pw, c), np.float32)
+        for k, (a, b) in enumerate(self.phase_keys):
+            # phase row u holds padded row u * sh + a, i.e. input row u * sh + a - top
+            u0, v0 = max(0, -(-(top - a) // sh)), max(0, -(-(left - b) // sw))
+            y0, x0 = u0 * sh + a - top, v0 * sw + b - left
+            src = x[:, y0::sh, x0::sw][:, :ph - u0, :pw - v0]
+            out[k, :, u0:u0 + src.shape[1], v0:v0 + src.shape[2]] = src
+        return out.reshape(len(self.phase_keys), n, -1)
+
+    def __call__(self, x: np.ndarray) -> np.ndarray:
+        if x.shape != self.input_shape:
+            raise ValueError(f"depthwise conv prepared for {self.input_shape}, got {x.shape}")
+        if self.multiplier > 1:
+            x = np.repeat(x, self.multiplier, axis=3)
+        n, oh, ow, c = self.output_shape
+        phases, row, band = self._phase_images(x), self.row, self.band
+        acc = np.empty((n, oh, row), np.float32)
+        tmp = np.empty((n, band, row), np.float32)
+        for r0 in range(0, oh, band):
+            nb = min(band, oh - r0)
+            a, t = acc[:, r0:r0 + nb], tmp[:, :nb]
+            a[...] = self.bias_row
+            for phase, offset, weights in self.taps:
+                start = r0 * row + offset
+                np.multiply(phases[phase][:, start:start + nb * row].reshape(n, nb, row), weights, out=t)
+                a += t
+        activate(acc, self.activation)
+        return np.ascontiguousarray(acc.reshape(n, oh, self.phase_hw[1], c)[:, :, :ow])
+
+
+def depthwise_conv2d(x: np.ndarray, filters: np.ndarray, bias: np.ndarray | None, stride=(1, 1), dilation=(1, 1),
+                     padding: str = "VALID", depth_multiplier: int = 1, activation: str = "NONE") -> np.ndarray:
+    """DEPTHWISE_CONV_2D of x (N, H, W, C) with filters (1, KH, KW, C * M) and bias
+    (C * M,): (N, OH, OW, C * M) float32 (a ``DepthwiseConv`` made for this call)."""
+    return DepthwiseConv(x.shape, filters, bias, stride, dilation, padding, depth_multiplier, activation)(x)
+
+
+def max_pool2d(x: np.ndarray, filter_hw: tuple[int, int], stride=(1, 1), padding: str = "VALID",
+               activation: str = "NONE") -> np.ndarray:
+    """MAX_POOL_2D of x (N, H, W, C): (N, OH, OW, C); SAME padding never wins a maximum."""
+    (oh, ow), pads = _geometry(x, filter_hw, stride, (1, 1), padding)
+    xp = pad_spatial(x, *pads, value=-np.inf)
+    out = None
+    for i in range(filter_hw[0]):
+        for j in range(filter_hw[1]):
+            tap = xp[:, i:i + (oh - 1) * stride[0] + 1:stride[0], j:j + (ow - 1) * stride[1] + 1:stride[1]]
+            out = tap.copy() if out is None else np.maximum(out, tap, out=out)
+    return activate(out, activation)
+
+
+def _resize_axis(x: np.ndarray, axis: int, size: int, align_corners: bool, half_pixel_centers: bool) -> np.ndarray:
+    """Linear resampling of x along ``axis`` to ``size`` samples, TFLite's sample positions."""
+    n_in = x.shape[axis]
+    scale = (n_in - 1) / (size - 1) if align_corners and size > 1 else n_in / size
+    pos = np.arange(size, dtype=np.float32)
+    pos = (pos + 0.5) * np.float32(scale) - 0.5 if half_pixel_centers else pos * np.float32(scale)
+    lo = np.floor(pos)
+    frac = (pos - np.maximum(lo, 0)).astype(np.float32)
+    i0 = np.maximum(lo, 0).astype(np.int64)
+    i1 = np.minimum(np.ceil(pos), n_in - 1).astype(np.int64)
+    shape = [1] * x.ndim
+    shape[axis] = size
+    frac = frac.reshape(shape)
+    a, b = np.take(x, i0, axis=axis), np.take(x, i1, axis=axis)
+    return a + (b - a) * frac
+
+
+def resize_bilinear(x: np.ndarray, size: tuple[int, int], align_corners: bool = False,
+                    half_pixel_centers: bool = False) -> np.ndarray:
+    """RESIZE_BILINEAR of x (N, H, W, C) to (N, size[0], size[1], C)."""
+    if align_corners and half_pixel_centers:
+        raise ValueError("RESIZE_BILINEAR: align_corners and half_pixel_centers cannot both be set")
+    y = _resize_axis(x, 1, size[0], align_corners, half_pixel_centers)
+    return _resize_axis(y, 2, size[1], align_corners, half_pixel_centers)
+
+
+def depth_to_space(x: np.ndarray, block: int) -> np.ndarray:
+    """DEPTH_TO_SPACE (NHWC): (N, H, W, b * b * C) -> (N, H * b, W * b, C), channel
+    (i * b + j) * C + c going to row offset i, column offset j."""
+    n, h, w, c = x.shape
+    out_c = c // (block * block)
+    return (x.reshape(n, h, w, block, block, out_c).transpose(0, 1, 3, 2, 4, 5)
+            .reshape(n, h * block, w * block, out_c))
+
+
+def pad(x: np.ndarray, paddings: np.ndarray) -> np.ndarray:
+    """PAD with zeros: paddings (rank, 2) (before, after) per axis."""
+    paddings = np.asarray(paddings, np.int64).reshape(x.ndim, 2)
+    out = np.zeros([s + int(a) + int(b) for s, (a, b) in zip(x.shape, paddings)], x.dtype)
+    out[tuple(slice(int(a), int(a) + s) for s, (a, _) in zip(x.shape, paddings))] = x
+    return out
+
+
+def logistic(x: np.ndarray) -> np.ndarray:
+    return expit(x).astype(np.float32, copy=False)
+
+
+def densify(values: np.ndarray, shape: tuple[int, ...], traversal_order: np.ndarray, block_map: np.ndarray,
+            dims: list[tuple]) -> np.ndarray:
+    """The dense tensor ``shape`` of a TFLite sparse tensor: ``values`` packed in traversal
+    order; ``dims`` per traversed dimension ("DENSE", size) or ("SPARSE_CSR", segments,
+    indices); traversed dimension k is original dimension ``traversal_order[k]``, or for
+    k >= rank the block dimension of original dimension ``block_map[k - rank]``."""
+    rank = len(shape)
+    if len(traversal_order) != len(dims) or len(traversal_order) != rank + len(block_map):
+        raise ValueError("densify: traversal_order, block_map and dim_metadata do not agree")
+    pos = np.zeros(1, np.int64)  # each node's index among its level's elements
+    coords = []  # per traversed level: each node's coordinate along it
+    sizes = []
+    for dim in dims:
+        if dim[0] == "DENSE":
+            size = int(dim[1])
+            coords = [np.repeat(c, size) for c in coords] + [np.tile(np.arange(size), len(pos))]
+            pos = (pos[:, None] * size + np.arange(size)).ravel()
+        else:
+            segments, indices = dim[1], dim[2]
+            counts = segments[pos + 1] - segments[pos]
+            parent = np.repeat(np.arange(len(pos)), counts)
+            first = np.repeat(segments[pos], counts)
+            offset = np.arange(int(counts.sum())) - np.repeat(np.cumsum(counts) - counts, counts)
+            pos = first + offset
+            coords = [c[parent] for c in coords] + [indices[pos]]
+            size = None
+        sizes.append(size)
+    full = {}
+    for level, d in enumerate(traversal_order):
+        if d < rank:
+            full[int(d)] = coords[level]
+    for level, d in enumerate(traversal_order):
+        if d >= rank:
+            if sizes[level] is None:
+                raise ValueError("densify: a sparse block dimension is not supported")
+            original = int(block_map[d - rank])
+            full[original] = full[original] * sizes[level] + coords[level]
+    dense = np.zeros(shape, values.dtype)
+    dense[tuple(full[d] for d in range(rank))] = values[pos]
+    return dense
