@@ -65,7 +65,8 @@ class BlazePose:
         None when the model says no person is there."""
         size = (lms.INPUT_SIZE, lms.INPUT_SIZE)
         tensor, padding = crop_to_tensor(image, roi, size, (0.0, 1.0), "replicate")
-        raw, flag, heatmap = (self.landmarker.run(tensor)[n] for n in self._landmark_names)
+        out = self.landmarker.run(tensor)
+        raw, flag, heatmap = (out[n] for n in self._landmark_names)
         if not float(flag.ravel()[0]) > self.min_presence:
             return None
         points = lms.refine_from_heatmap(lms.decode(raw.ravel()), heatmap[0])

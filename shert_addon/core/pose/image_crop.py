@@ -59,26 +59,28 @@ def sample_positions(box: tuple[float, float, float, float, float], tensor_size:
 def bilinear_uint8(image: np.ndarray, positions: np.ndarray, border: str) -> np.ndarray:
     """Sample ``image`` (H, W, C) uint8 at ``positions`` (..., 2) (x, y pixels, pixel
     centres at integers) with OpenCV's 8-bit bilinear remap: positions rounded to 1/32,
-    weights exact, result rounded half up. border "zero" (outside taps read 0) or
+    integer weights, result rounded half up. border "zero" (outside taps read 0) or
     "replicate" (outside taps read the nearest edge pixel). Returns (..., C) uint8."""
-    h, w = image.shape[:2]
-    fixed = np.rint(positions * SUBPIXEL).astype(np.int64)
-    x0, y0 = fixed[..., 0] >> 5, fixed[..., 1] >> 5
-    fx = ((fixed[..., 0] & (SUBPIXEL - 1)) / SUBPIXEL)[..., None]
-    fy = ((fixed[..., 1] & (SUBPIXEL - 1)) / SUBPIXEL)[..., None]
-    src = image.astype(np.float64)
-
-    def tap(yy, xx):
-        if border == "replicate":
-            return src[np.clip(yy, 0, h - 1), np.clip(xx, 0, w - 1)]
-        inside = ((yy >= 0) & (yy < h) & (xx >= 0) & (xx < w))[..., None]
-        return np.where(inside, src[np.clip(yy, 0, h - 1), np.clip(xx, 0, w - 1)], 0.0)
-
     if border not in ("zero", "replicate"):
         raise ValueError(f"border must be 'zero' or 'replicate', not {border!r}")
-    value = ((1 - fy) * ((1 - fx) * tap(y0, x0) + fx * tap(y0, x0 + 1))
-             + fy * ((1 - fx) * tap(y0 + 1, x0) + fx * tap(y0 + 1, x0 + 1)))
-    return np.floor(value + 0.5).astype(np.uint8)
+    h, w, c = image.shape
+    fixed = np.rint(positions.reshape(-1, 2) * SUBPIXEL).astype(np.int64)
+    x0, y0 = fixed[:, 0] >> 5, fixed[:, 1] >> 5
+    fx, fy = (fixed[:, 0] & (SUBPIXEL - 1)).astype(np.int32), (fixed[:, 1] & (SUBPIXEL - 1)).astype(np.int32)
+    planes = np.ascontiguousarray(image.transpose(2, 0, 1), np.int32).reshape(c, -1)  # (C, H * W): long rows
+    if border == "zero":  # one black pixel appended: outside taps read it
+        planes = np.concatenate([planes, np.zeros((c, 1), np.int32)], axis=1)
+
+    def tap(yy, xx):
+        index = np.clip(yy, 0, h - 1) * w + np.clip(xx, 0, w - 1)
+        if border == "zero":
+            index = np.where((yy >= 0) & (yy < h) & (xx >= 0) & (xx < w), index, h * w)
+        return np.take(planes, index, axis=1)
+
+    top = (SUBPIXEL - fx) * tap(y0, x0) + fx * tap(y0, x0 + 1)
+    bottom = (SUBPIXEL - fx) * tap(y0 + 1, x0) + fx * tap(y0 + 1, x0 + 1)
+    total = (SUBPIXEL - fy) * top + fy * bottom  # weights in 1/1024: exact, as OpenCV's 15-bit ones
+    return np.ascontiguousarray(((total + 512) >> 10).astype(np.uint8).T).reshape(*positions.shape[:-1], c)
 
 
 def crop_to_tensor(image: np.ndarray, rect: NormalizedRect, tensor_size: tuple[int, int],

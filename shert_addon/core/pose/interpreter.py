@@ -1,9 +1,10 @@
 """Runs a float TFLite model with the numpy kernels of ``tflite_ops``.
 
 Loading prunes the operators no requested output depends on (e.g. Pose's segmentation
-head), folds the constant ones (DEQUANTIZE of float16 weights, DENSIFY of sparse ones) and
-turns conv filters into matmul weights once; ``run`` then executes the remaining ops in
-the file's order, releasing each intermediate tensor after its last use.
+head), folds the constant ones (DEQUANTIZE of float16 weights, DENSIFY of sparse ones),
+merges each zero PAD into the depthwise convs that read it, prepares the conv kernels and
+plans the memory: every intermediate tensor gets a buffer, reused once its last reader
+has run, so a run allocates (and page-faults) almost nothing.
 """
 from __future__ import annotations
 
@@ -17,11 +18,11 @@ from .tflite_model import ModelError, OperatorInfo, TFLiteModel, load_model
 
 
 class UnsupportedOpError(ModelError):
-    """The model uses an operator this runtime does not implement."""
+    """The model uses an operator (or a form of one) this runtime does not implement."""
 
 
 Env = dict  # tensor index -> np.ndarray
-Kernel = Callable[[Env], np.ndarray]
+Kernel = Callable[[Env, "np.ndarray | None"], np.ndarray]  # (tensors, output buffer or None) -> output
 
 
 def _bias(op: OperatorInfo, const) -> np.ndarray | None:
@@ -30,41 +31,40 @@ def _bias(op: OperatorInfo, const) -> np.ndarray | None:
     return np.asarray(const(op.inputs[2], "bias"), np.float32)
 
 
-def _conv(op: OperatorInfo, const, model: TFLiteModel) -> Kernel:
-    filters = const(op.inputs[1], "filter")
-    cin = model.tensors[op.inputs[0]].shape[-1]
+def _conv(op: OperatorInfo, const, model: TFLiteModel, scratch: ops.Scratch) -> Kernel:
+    filters, x, o = const(op.inputs[1], "filter"), op.inputs[0], op.options
+    cin = model.tensors[x].shape[-1]
     if filters.shape[3] != cin:
         raise UnsupportedOpError(f"CONV_2D with groups ({cin} input channels, filters for {filters.shape[3]})")
-    weights, bias, kernel, o = ops.conv_weight_matrix(filters), _bias(op, const), filters.shape[1:3], op.options
-    x = op.inputs[0]
-    return lambda env: ops.conv2d(env[x], weights, bias, kernel, o["stride"], o["dilation"], o["padding"],
-                                  o["activation"])
+    conv = ops.Conv2D(model.tensors[x].shape, filters, _bias(op, const), o["stride"], o["dilation"], o["padding"],
+                      o["activation"], o.get("pads"), scratch)
+    return lambda env, out: conv(env[x], out)
 
 
-def _depthwise(op: OperatorInfo, const, model: TFLiteModel) -> Kernel:
+def _depthwise(op: OperatorInfo, const, model: TFLiteModel, scratch: ops.Scratch) -> Kernel:
     o, x = op.options, op.inputs[0]
     conv = ops.DepthwiseConv(model.tensors[x].shape, const(op.inputs[1], "filter"), _bias(op, const), o["stride"],
                              o["dilation"], o["padding"], max(o["depth_multiplier"], 1), o["activation"],
-                             o.get("pads"))
-    return lambda env: conv(env[x])
+                             o.get("pads"), scratch)
+    return lambda env, out: conv(env[x], out)
 
 
-def _max_pool(op: OperatorInfo, const, model: TFLiteModel) -> Kernel:
+def _max_pool(op: OperatorInfo, const, model: TFLiteModel, scratch: ops.Scratch) -> Kernel:
     o, x = op.options, op.inputs[0]
-    return lambda env: ops.max_pool2d(env[x], o["filter"], o["stride"], o["padding"], o["activation"])
+    return lambda env, out: ops.max_pool2d(env[x], o["filter"], o["stride"], o["padding"], o["activation"], out)
 
 
-def _add(op: OperatorInfo, const, model: TFLiteModel) -> Kernel:
+def _add(op: OperatorInfo, const, model: TFLiteModel, scratch: ops.Scratch) -> Kernel:
     a, b, act = op.inputs[0], op.inputs[1], op.options["activation"]
-    return lambda env: ops.activate(np.add(env[a], env[b], dtype=np.float32), act)
+    return lambda env, out: ops.activate(np.add(env[a], env[b], out=out, dtype=np.float32), act)
 
 
-def _concatenation(op: OperatorInfo, const, model: TFLiteModel) -> Kernel:
+def _concatenation(op: OperatorInfo, const, model: TFLiteModel, scratch: ops.Scratch) -> Kernel:
     inputs, axis, act = list(op.inputs), op.options["axis"], op.options["activation"]
-    return lambda env: ops.activate(np.concatenate([env[i] for i in inputs], axis=axis), act)
+    return lambda env, out: ops.activate(np.concatenate([env[i] for i in inputs], axis=axis, out=out), act)
 
 
-def _reshape(op: OperatorInfo, const, model: TFLiteModel) -> Kernel:
+def _reshape(op: OperatorInfo, const, model: TFLiteModel, scratch: ops.Scratch) -> Kernel:
     if len(op.inputs) > 1 and op.inputs[1] >= 0:
         shape = tuple(int(s) for s in np.asarray(const(op.inputs[1], "shape")).ravel())
     elif op.options.get("new_shape"):
@@ -72,45 +72,52 @@ def _reshape(op: OperatorInfo, const, model: TFLiteModel) -> Kernel:
     else:
         shape = model.tensors[op.outputs[0]].shape
     x = op.inputs[0]
-    return lambda env: env[x].reshape(shape)
+
+    def reshape(env, out):
+        view = env[x].reshape(shape)
+        if out is None:
+            return view.copy()
+        np.copyto(out, view)  # a copy: buffers are reused, a view would outlive its source
+        return out
+    return reshape
 
 
-def _resize_bilinear(op: OperatorInfo, const, model: TFLiteModel) -> Kernel:
+def _resize_bilinear(op: OperatorInfo, const, model: TFLiteModel, scratch: ops.Scratch) -> Kernel:
     size = tuple(int(s) for s in np.asarray(const(op.inputs[1], "size")).ravel())
     o, x = op.options, op.inputs[0]
-    return lambda env: ops.resize_bilinear(env[x], size, o["align_corners"], o["half_pixel_centers"])
+    return lambda env, out: ops.resize_bilinear(env[x], size, o["align_corners"], o["half_pixel_centers"], out)
 
 
-def _depth_to_space(op: OperatorInfo, const, model: TFLiteModel) -> Kernel:
+def _depth_to_space(op: OperatorInfo, const, model: TFLiteModel, scratch: ops.Scratch) -> Kernel:
     block, x = op.options["block_size"], op.inputs[0]
-    return lambda env: ops.depth_to_space(env[x], block)
+    return lambda env, out: ops.depth_to_space(env[x], block, out)
 
 
-def _pad(op: OperatorInfo, const, model: TFLiteModel) -> Kernel:
+def _pad(op: OperatorInfo, const, model: TFLiteModel, scratch: ops.Scratch) -> Kernel:
     paddings, x = const(op.inputs[1], "paddings"), op.inputs[0]
-    return lambda env: ops.pad(env[x], paddings)
+    return lambda env, out: ops.pad(env[x], paddings, out)
 
 
-def _logistic(op: OperatorInfo, const, model: TFLiteModel) -> Kernel:
+def _logistic(op: OperatorInfo, const, model: TFLiteModel, scratch: ops.Scratch) -> Kernel:
     x = op.inputs[0]
-    return lambda env: ops.logistic(env[x])
+    return lambda env, out: ops.logistic(env[x], out)
 
 
-def _dequantize(op: OperatorInfo, const, model: TFLiteModel) -> Kernel:
+def _dequantize(op: OperatorInfo, const, model: TFLiteModel, scratch: ops.Scratch) -> Kernel:
     source = model.tensors[op.inputs[0]]
     if source.dtype != np.float16:
         raise UnsupportedOpError(f"DEQUANTIZE of {source.dtype} tensor {source.name!r} (only float16 -> float32)")
     x = op.inputs[0]
-    return lambda env: env[x].astype(np.float32)
+    return lambda env, out: env[x].astype(np.float32)
 
 
-def _densify(op: OperatorInfo, const, model: TFLiteModel) -> Kernel:
+def _densify(op: OperatorInfo, const, model: TFLiteModel, scratch: ops.Scratch) -> Kernel:
     t = model.tensors[op.inputs[0]]
     if t.sparsity is None or t.data is None:
         raise ModelError(f"DENSIFY input {t.name!r} is not a constant sparse tensor")
     s = t.sparsity
     dense = ops.densify(t.data, t.shape, s.traversal_order, s.block_map, s.dims)
-    return lambda env: dense
+    return lambda env, out: dense
 
 
 KERNELS: dict[str, Callable[..., Kernel]] = {
@@ -139,10 +146,22 @@ class Interpreter:
                                      f"(supported: {', '.join(sorted(KERNELS))})")
         self._constants: Env = {i: t.data for i, t in enumerate(m.tensors)
                                 if t.data is not None and t.sparsity is None}
+        self.scratch = ops.Scratch()
         self._steps: list[tuple[Kernel, int, tuple[int, ...]]] = []
         for op in self._fuse_pads(needed):
             self._add_step(op)
-        self._plan_releases()
+        self._plan_buffers()
+
+    def _needed_operators(self) -> list[int]:
+        """Indices of the operators the requested outputs depend on, in file order."""
+        producer = {out: k for k, op in enumerate(self.model.operators) for out in op.outputs}
+        wanted, stack = set(), list(self.output_indices)
+        while stack:
+            k = producer.get(stack.pop())
+            if k is not None and k not in wanted:
+                wanted.add(k)
+                stack.extend(i for i in self.model.operators[k].inputs if i >= 0)
+        return sorted(wanted)
 
     def _fuse_pads(self, needed: list[int]) -> list[OperatorInfo]:
         """The needed operators, with each zero PAD of rows / columns that only VALID
@@ -171,17 +190,6 @@ class Interpreter:
             dropped.add(k)
         return [out[k] for k in needed if k not in dropped]
 
-    def _needed_operators(self) -> list[int]:
-        """Indices of the operators the requested outputs depend on, in file order."""
-        producer = {out: k for k, op in enumerate(self.model.operators) for out in op.outputs}
-        wanted, stack = set(), list(self.output_indices)
-        while stack:
-            k = producer.get(stack.pop())
-            if k is not None and k not in wanted:
-                wanted.add(k)
-                stack.extend(i for i in self.model.operators[k].inputs if i >= 0)
-        return sorted(wanted)
-
     def _const(self, index: int, what: str) -> np.ndarray:
         if index not in self._constants:
             raise UnsupportedOpError(f"non-constant {what} tensor {self.model.tensors[index].name!r}")
@@ -194,39 +202,52 @@ class Interpreter:
     def _add_step(self, op: OperatorInfo) -> None:
         if len(op.outputs) != 1:
             raise UnsupportedOpError(f"{op.op} with {len(op.outputs)} outputs")
-        kernel = KERNELS[op.op](op, self._const, self.model)
+        kernel = KERNELS[op.op](op, self._const, self.model, self.scratch)
         inputs = tuple(i for i in op.inputs if i >= 0)
         if all(self._is_constant(i) for i in inputs):  # constant folding (weights)
-            self._constants[op.outputs[0]] = kernel(self._constants)
-        else:
-            self._steps.append((kernel, op.outputs[0], inputs))
+            self._constants[op.outputs[0]] = kernel(self._constants, None)
+            return
+        t = self.model.tensors[op.outputs[0]]
+        if t.dtype != np.float32:
+            raise UnsupportedOpError(f"{op.op} computing a {t.dtype} tensor ({t.name!r}): float32 only")
+        self._steps.append((kernel, op.outputs[0], inputs))
 
-    def _plan_releases(self) -> None:
-        """After each step, the intermediates no later step (nor the output) reads."""
+    def _plan_buffers(self) -> None:
+        """One float32 buffer per step output (its static shape), taken from those whose
+        tensor no later step reads; the outputs' buffers are never reused."""
         last = {}
         for s, (_, _, inputs) in enumerate(self._steps):
             for i in inputs:
                 if i not in self._constants:
                     last[i] = s
         keep = set(self.output_indices) | {self.input_index}
-        self._releases = [[] for _ in self._steps]
-        for i, s in last.items():
-            if i not in keep:
-                self._releases[s].append(i)
+        free: dict[tuple, list[np.ndarray]] = {}
+        self._buffers = []
+        for s, (_, out, inputs) in enumerate(self._steps):
+            shape = self.model.tensors[out].shape
+            pool = free.get(shape)
+            self._buffers.append(pool.pop() if pool else np.empty(shape, np.float32))
+            for i in set(inputs):
+                if last.get(i) == s and i not in keep:
+                    producer = next(k for k, step in enumerate(self._steps) if step[1] == i)
+                    free.setdefault(self._buffers[producer].shape, []).append(self._buffers[producer])
 
     @property
     def n_steps(self) -> int:
         return len(self._steps)
 
+    @property
+    def nbytes(self) -> int:
+        """Memory held for running: distinct step buffers and the kernels' work arrays."""
+        return sum({id(b): b.nbytes for b in self._buffers}.values()) + self.scratch.nbytes
+
     def run(self, x: np.ndarray) -> dict[str, np.ndarray]:
-        """Outputs {name: array} for the input x (the model's input shape), as float32."""
+        """Outputs {name: array (a copy)} for the input x (the model's input shape), float32."""
         x = np.asarray(x, np.float32)
         if x.shape != self.input_shape:
             raise ValueError(f"input shape {x.shape}, the model expects {self.input_shape}")
         env = dict(self._constants)
         env[self.input_index] = x
-        for (kernel, out, _), release in zip(self._steps, self._releases):
-            env[out] = kernel(env)
-            for i in release:
-                del env[i]
-        return {self.model.tensors[i].name: env[i] for i in self.output_indices}
+        for (kernel, out, _), buffer in zip(self._steps, self._buffers):
+            env[out] = kernel(env, buffer)
+        return {self.model.tensors[i].name: env[i].copy() for i in self.output_indices}

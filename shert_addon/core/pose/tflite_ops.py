@@ -1,13 +1,42 @@
 """Float32 numpy kernels of the TFLite ops MediaPipe Pose's models use, with TFLite's
 semantics: NHWC tensors, SAME / VALID padding, fused activations, RESIZE_BILINEAR's
 align_corners / half_pixel_centers, DENSIFY's sparse format. Array code only: conv is
-im2col + matmul, depthwise conv and pooling are shifted multiply-adds / maxima.
+im2col + matmul, depthwise conv is shifted multiply-adds over whole rows.
+
+Kernels write into ``out`` when given one (the interpreter's reused buffers), else
+allocate. ``Conv2D`` and ``DepthwiseConv`` are prepared for one input shape and keep their
+work arrays in a ``Scratch`` shared by the kernels of one model.
 """
 from __future__ import annotations
 
 import numpy as np
 from numpy.lib.stride_tricks import as_strided
 from scipy.special import expit
+
+
+class Scratch:
+    """Work arrays reused from run to run, by (key, shape): ``zeros`` keeps its contents
+    (kernels writing the same interior of it each time keep a zero border for free);
+    ``empty`` is overwritten by whichever kernel uses that key and shape next."""
+
+    def __init__(self):
+        self._arrays: dict = {}
+
+    def zeros(self, key, shape) -> np.ndarray:
+        k = ("zeros", key, tuple(shape))
+        if k not in self._arrays:
+            self._arrays[k] = np.zeros(shape, np.float32)
+        return self._arrays[k]
+
+    def empty(self, key, shape) -> np.ndarray:
+        k = ("empty", key, tuple(shape))
+        if k not in self._arrays:
+            self._arrays[k] = np.empty(shape, np.float32)
+        return self._arrays[k]
+
+    @property
+    def nbytes(self) -> int:
+        return sum(a.nbytes for a in self._arrays.values())
 
 
 def activate(x: np.ndarray, activation: str) -> np.ndarray:
@@ -25,6 +54,14 @@ def activate(x: np.ndarray, activation: str) -> np.ndarray:
     return x
 
 
+def _buffer(out: np.ndarray | None, shape) -> np.ndarray:
+    if out is None:
+        return np.empty(shape, np.float32)
+    if out.shape != tuple(shape):
+        raise ValueError(f"output buffer {out.shape} for a {tuple(shape)} result")
+    return out
+
+
 def padding_amounts(size: int, kernel: int, stride: int, dilation: int, padding: str) -> tuple[int, int, int]:
     """(output size, pad before, pad after) along one axis, as TFLite computes them."""
     effective = (kernel - 1) * dilation + 1
@@ -35,56 +72,80 @@ def padding_amounts(size: int, kernel: int, stride: int, dilation: int, padding:
     return out, total // 2, total - total // 2
 
 
-def pad_spatial(x: np.ndarray, top: int, bottom: int, left: int, right: int, value: float = 0.0) -> np.ndarray:
-    """(N, H + top + bottom, W + left + right, C) copy of x (N, H, W, C) with a constant border."""
-    if not (top or bottom or left or right):
-        return x
-    n, h, w, c = x.shape
-    out = np.full((n, h + top + bottom, w + left + right, c), value, x.dtype)
-    out[:, top:top + h, left:left + w] = x
-    return out
-
-
-def _windows(x: np.ndarray, kernel, stride, dilation, out_hw) -> np.ndarray:
-    """(N, OH, OW, KH, KW, C) strided view of the windows of padded x (N, H, W, C)."""
-    sn, sh, sw, sc = x.strides
-    return as_strided(x, (x.shape[0], out_hw[0], out_hw[1], kernel[0], kernel[1], x.shape[3]),
-                      (sn, sh * stride[0], sw * stride[1], sh * dilation[0], sw * dilation[1], sc), writeable=False)
-
-
-def _geometry(x, kernel, stride, dilation, padding):
-    """Output (OH, OW) and the padding (top, bottom, left, right) of a windowed op."""
-    oh, top, bottom = padding_amounts(x.shape[1], kernel[0], stride[0], dilation[0], padding)
-    ow, left, right = padding_amounts(x.shape[2], kernel[1], stride[1], dilation[1], padding)
-    return (oh, ow), (top, bottom, left, right)
+def _geometry(hw, kernel, stride, dilation, padding, pads=None):
+    """Output (OH, OW) and padding (top, bottom, left, right) of a windowed op on an
+    (H, W) input: from "SAME" / "VALID", or explicit ``pads``."""
+    if pads is None:
+        oh, top, bottom = padding_amounts(hw[0], kernel[0], stride[0], dilation[0], padding)
+        ow, left, right = padding_amounts(hw[1], kernel[1], stride[1], dilation[1], padding)
+        return (oh, ow), (top, bottom, left, right)
+    top, bottom, left, right = pads
+    oh = (hw[0] + top + bottom - (kernel[0] - 1) * dilation[0] - 1) // stride[0] + 1
+    ow = (hw[1] + left + right - (kernel[1] - 1) * dilation[1] - 1) // stride[1] + 1
+    return (oh, ow), tuple(pads)
 
 
 def conv_weight_matrix(filters: np.ndarray) -> np.ndarray:
     """TFLite conv filters (Cout, KH, KW, Cin) as the (KH * KW * Cin, Cout) float32 matrix
     that multiplies im2col rows."""
     cout = filters.shape[0]
-    return np.ascontiguousarray(filters.reshape(cout, -1).T, dtype=np.float32)
+    return np.ascontiguousarray(np.asarray(filters).reshape(cout, -1).T, dtype=np.float32)
 
 
-def conv2d(x: np.ndarray, weights: np.ndarray, bias: np.ndarray | None, kernel: tuple[int, int],
-           stride=(1, 1), dilation=(1, 1), padding: str = "VALID", activation: str = "NONE") -> np.ndarray:
-    """CONV_2D of x (N, H, W, Cin) float32 with ``conv_weight_matrix`` weights
-    (KH * KW * Cin, Cout) and bias (Cout,): (N, OH, OW, Cout) float32."""
-    n, _, _, cin = x.shape
-    (oh, ow), pads = _geometry(x, kernel, stride, dilation, padding)
-    if kernel == (1, 1) and stride == (1, 1) and not any(pads):
-        cols = x.reshape(-1, cin)
-    else:
-        xp = pad_spatial(x, *pads)
-        cols = _windows(xp, kernel, stride, dilation, (oh, ow)).reshape(n * oh * ow, -1)
-    out = cols @ weights
-    if bias is not None:
-        out += bias
-    return activate(out, activation).reshape(n, oh, ow, weights.shape[1])
+class Conv2D:
+    """CONV_2D prepared for one input shape (N, H, W, Cin): filters (Cout, KH, KW, Cin),
+    bias (Cout,), padding "SAME" / "VALID" or explicit ``pads`` (top, bottom, left, right).
+    1x1 convs are one matmul; others copy the windows into an im2col matrix first."""
+
+    def __init__(self, input_shape, filters: np.ndarray, bias: np.ndarray | None, stride=(1, 1), dilation=(1, 1),
+                 padding: str = "VALID", activation: str = "NONE", pads=None, scratch: Scratch | None = None):
+        n, h, w, cin = input_shape
+        cout, kh, kw, fin = filters.shape
+        if fin != cin:
+            raise ValueError(f"conv: filters for {fin} input channels, the input has {cin}")
+        (oh, ow), self.pads = _geometry((h, w), (kh, kw), stride, dilation, padding, pads)
+        self.input_shape, self.output_shape = tuple(input_shape), (n, oh, ow, cout)
+        self.kernel, self.stride, self.dilation, self.activation = (kh, kw), tuple(stride), tuple(dilation), activation
+        self.weights = conv_weight_matrix(filters)
+        self.bias = None if bias is None else np.asarray(bias, np.float32)
+        self.pointwise = (kh, kw) == (1, 1) and self.stride == (1, 1) and not any(self.pads)
+        self.scratch = scratch or Scratch()
+
+    def __call__(self, x: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+        n, oh, ow, cout = self.output_shape
+        out = _buffer(out, self.output_shape)
+        if self.pointwise:
+            cols = x.reshape(-1, x.shape[3])
+        else:
+            top, bottom, left, right = self.pads
+            xp = x
+            if any(self.pads):
+                xp = self.scratch.zeros(("pad", self.pads), (n, x.shape[1] + top + bottom, x.shape[2] + left + right,
+                                                             x.shape[3]))
+                xp[:, top:top + x.shape[1], left:left + x.shape[2]] = x
+            sn, sh, sw, sc = xp.strides
+            windows = as_strided(xp, (n, oh, ow, *self.kernel, x.shape[3]),
+                                 (sn, sh * self.stride[0], sw * self.stride[1], sh * self.dilation[0],
+                                  sw * self.dilation[1], sc), writeable=False)
+            cols = self.scratch.empty("im2col", (n * oh * ow, self.weights.shape[0]))
+            np.copyto(cols.reshape(windows.shape), windows)
+        flat = out.reshape(-1, cout)
+        np.matmul(cols, self.weights, out=flat)
+        if self.bias is not None:
+            flat += self.bias
+        activate(flat, self.activation)
+        return out
+
+
+def conv2d(x: np.ndarray, filters: np.ndarray, bias: np.ndarray | None, stride=(1, 1), dilation=(1, 1),
+           padding: str = "VALID", activation: str = "NONE") -> np.ndarray:
+    """CONV_2D of x (N, H, W, Cin) with filters (Cout, KH, KW, Cin) and bias (Cout,):
+    (N, OH, OW, Cout) float32."""
+    return Conv2D(x.shape, filters, bias, stride, dilation, padding, activation)(x)
 
 
 class DepthwiseConv:
-    """DEPTHWISE_CONV_2D prepared for one input shape (N, H, W, C * M / M): filters
+    """DEPTHWISE_CONV_2D prepared for one input shape (N, H, W, C): filters
     (1, KH, KW, C * M) (output channel c * M + m reads input channel c), bias (C * M,),
     padding "SAME" / "VALID" or explicit ``pads`` (top, bottom, left, right).
 
@@ -95,20 +156,14 @@ class DepthwiseConv:
 
     def __init__(self, input_shape, filters: np.ndarray, bias: np.ndarray | None, stride=(1, 1), dilation=(1, 1),
                  padding: str = "VALID", depth_multiplier: int = 1, activation: str = "NONE", pads=None,
-                 band_bytes: int = 1 << 18):
+                 scratch: Scratch | None = None, band_bytes: int = 1 << 18):
         n, h, w, cin = input_shape
         _, kh, kw, c = filters.shape
         if cin * depth_multiplier != c:
             raise ValueError(f"depthwise conv: {cin} input channels x {depth_multiplier} for {c} filters")
-        if pads is None:
-            oh, top, bottom = padding_amounts(h, kh, stride[0], dilation[0], padding)
-            ow, left, right = padding_amounts(w, kw, stride[1], dilation[1], padding)
-        else:
-            top, bottom, left, right = pads
-            oh = (h + top + bottom - (kh - 1) * dilation[0] - 1) // stride[0] + 1
-            ow = (w + left + right - (kw - 1) * dilation[1] - 1) // stride[1] + 1
+        (oh, ow), (top, _, left, _) = _geometry((h, w), (kh, kw), stride, dilation, padding, pads)
         self.input_shape, self.output_shape = tuple(input_shape), (n, oh, ow, c)
-        self.multiplier, self.activation, self.stride, self.pads = depth_multiplier, activation, stride, (top, left)
+        self.multiplier, self.activation, self.stride, self.origin = depth_multiplier, activation, tuple(stride), (top, left)
         # tap (i, j) reads phase (i * dh % sh, j * dw % sw) shifted by (i * dh // sh, j * dw // sw)
         shifts = [((i * dilation[0]) // stride[0], (j * dilation[1]) // stride[1]) for i in range(kh) for j in range(kw)]
         phases = [((i * dilation[0]) % stride[0], (j * dilation[1]) % stride[1]) for i in range(kh) for j in range(kw)]
@@ -121,30 +176,31 @@ class DepthwiseConv:
         self.bias_row = np.tile(np.zeros(c, np.float32) if bias is None else np.asarray(bias, np.float32),
                                 self.phase_hw[1])
         self.row, self.band = row, max(1, min(oh, band_bytes // (4 * row)))
+        self.scratch = scratch or Scratch()
 
     def _phase_images(self, x: np.ndarray) -> np.ndarray:
         """(P, N, PH * PW * C) zero-padded stride phases of x (N, H, W, C)."""
         n, h, w, c = x.shape
-        (sh, sw), (top, left) = self.stride, self.pads
+        (sh, sw), (top, left) = self.stride, self.origin
         ph, pw = self.phase_hw
-        out = np.zeros((len(self.phase_keys), n, ph, pw, c), np.float32)
+        key = ("phases", x.shape, self.stride, self.origin, tuple(self.phase_keys))
+        out = self.scratch.zeros(key, (len(self.phase_keys), n, ph, pw, c))
         for k, (a, b) in enumerate(self.phase_keys):
             # phase row u holds padded row u * sh + a, i.e. input row u * sh + a - top
             u0, v0 = max(0, -(-(top - a) // sh)), max(0, -(-(left - b) // sw))
-            y0, x0 = u0 * sh + a - top, v0 * sw + b - left
-            src = x[:, y0::sh, x0::sw][:, :ph - u0, :pw - v0]
+            src = x[:, u0 * sh + a - top::sh, v0 * sw + b - left::sw][:, :ph - u0, :pw - v0]
             out[k, :, u0:u0 + src.shape[1], v0:v0 + src.shape[2]] = src
         return out.reshape(len(self.phase_keys), n, -1)
 
-    def __call__(self, x: np.ndarray) -> np.ndarray:
+    def __call__(self, x: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
         if x.shape != self.input_shape:
             raise ValueError(f"depthwise conv prepared for {self.input_shape}, got {x.shape}")
         if self.multiplier > 1:
             x = np.repeat(x, self.multiplier, axis=3)
         n, oh, ow, c = self.output_shape
         phases, row, band = self._phase_images(x), self.row, self.band
-        acc = np.empty((n, oh, row), np.float32)
-        tmp = np.empty((n, band, row), np.float32)
+        acc = self.scratch.empty("sum", (n, oh, row))
+        tmp = self.scratch.empty("product", (n, band, row))
         for r0 in range(0, oh, band):
             nb = min(band, oh - r0)
             a, t = acc[:, r0:r0 + nb], tmp[:, :nb]
@@ -154,74 +210,89 @@ class DepthwiseConv:
                 np.multiply(phases[phase][:, start:start + nb * row].reshape(n, nb, row), weights, out=t)
                 a += t
         activate(acc, self.activation)
-        return np.ascontiguousarray(acc.reshape(n, oh, self.phase_hw[1], c)[:, :, :ow])
+        out = _buffer(out, self.output_shape)
+        np.copyto(out, acc.reshape(n, oh, self.phase_hw[1], c)[:, :, :ow])
+        return out
 
 
 def depthwise_conv2d(x: np.ndarray, filters: np.ndarray, bias: np.ndarray | None, stride=(1, 1), dilation=(1, 1),
                      padding: str = "VALID", depth_multiplier: int = 1, activation: str = "NONE") -> np.ndarray:
     """DEPTHWISE_CONV_2D of x (N, H, W, C) with filters (1, KH, KW, C * M) and bias
-    (C * M,): (N, OH, OW, C * M) float32 (a ``DepthwiseConv`` made for this call)."""
+    (C * M,): (N, OH, OW, C * M) float32."""
     return DepthwiseConv(x.shape, filters, bias, stride, dilation, padding, depth_multiplier, activation)(x)
 
 
 def max_pool2d(x: np.ndarray, filter_hw: tuple[int, int], stride=(1, 1), padding: str = "VALID",
-               activation: str = "NONE") -> np.ndarray:
+               activation: str = "NONE", out: np.ndarray | None = None) -> np.ndarray:
     """MAX_POOL_2D of x (N, H, W, C): (N, OH, OW, C); SAME padding never wins a maximum."""
-    (oh, ow), pads = _geometry(x, filter_hw, stride, (1, 1), padding)
-    xp = pad_spatial(x, *pads, value=-np.inf)
-    out = None
+    (oh, ow), (top, bottom, left, right) = _geometry(x.shape[1:3], filter_hw, stride, (1, 1), padding)
+    xp = x
+    if top or bottom or left or right:
+        xp = np.full((x.shape[0], x.shape[1] + top + bottom, x.shape[2] + left + right, x.shape[3]), -np.inf,
+                     np.float32)
+        xp[:, top:top + x.shape[1], left:left + x.shape[2]] = x
+    out = _buffer(out, (x.shape[0], oh, ow, x.shape[3]))
     for i in range(filter_hw[0]):
         for j in range(filter_hw[1]):
             tap = xp[:, i:i + (oh - 1) * stride[0] + 1:stride[0], j:j + (ow - 1) * stride[1] + 1:stride[1]]
-            out = tap.copy() if out is None else np.maximum(out, tap, out=out)
+            if i == 0 and j == 0:
+                np.copyto(out, tap)
+            else:
+                np.maximum(out, tap, out=out)
     return activate(out, activation)
 
 
-def _resize_axis(x: np.ndarray, axis: int, size: int, align_corners: bool, half_pixel_centers: bool) -> np.ndarray:
+def _resize_axis(x: np.ndarray, axis: int, size: int, align_corners: bool, half_pixel_centers: bool,
+                 out: np.ndarray | None = None) -> np.ndarray:
     """Linear resampling of x along ``axis`` to ``size`` samples, TFLite's sample positions."""
     n_in = x.shape[axis]
-    scale = (n_in - 1) / (size - 1) if align_corners and size > 1 else n_in / size
+    scale = np.float32((n_in - 1) / (size - 1) if align_corners and size > 1 else n_in / size)
     pos = np.arange(size, dtype=np.float32)
-    pos = (pos + 0.5) * np.float32(scale) - 0.5 if half_pixel_centers else pos * np.float32(scale)
+    pos = (pos + np.float32(0.5)) * scale - np.float32(0.5) if half_pixel_centers else pos * scale
     lo = np.floor(pos)
     frac = (pos - np.maximum(lo, 0)).astype(np.float32)
     i0 = np.maximum(lo, 0).astype(np.int64)
     i1 = np.minimum(np.ceil(pos), n_in - 1).astype(np.int64)
     shape = [1] * x.ndim
     shape[axis] = size
-    frac = frac.reshape(shape)
-    a, b = np.take(x, i0, axis=axis), np.take(x, i1, axis=axis)
-    return a + (b - a) * frac
+    a = np.take(x, i0, axis=axis)
+    b = np.take(x, i1, axis=axis)
+    np.subtract(b, a, out=b)
+    b *= frac.reshape(shape)
+    return np.add(a, b, out=_buffer(out, a.shape))
 
 
 def resize_bilinear(x: np.ndarray, size: tuple[int, int], align_corners: bool = False,
-                    half_pixel_centers: bool = False) -> np.ndarray:
+                    half_pixel_centers: bool = False, out: np.ndarray | None = None) -> np.ndarray:
     """RESIZE_BILINEAR of x (N, H, W, C) to (N, size[0], size[1], C)."""
     if align_corners and half_pixel_centers:
         raise ValueError("RESIZE_BILINEAR: align_corners and half_pixel_centers cannot both be set")
-    y = _resize_axis(x, 1, size[0], align_corners, half_pixel_centers)
-    return _resize_axis(y, 2, size[1], align_corners, half_pixel_centers)
+    rows = _resize_axis(x, 1, size[0], align_corners, half_pixel_centers)
+    return _resize_axis(rows, 2, size[1], align_corners, half_pixel_centers, out)
 
 
-def depth_to_space(x: np.ndarray, block: int) -> np.ndarray:
+def depth_to_space(x: np.ndarray, block: int, out: np.ndarray | None = None) -> np.ndarray:
     """DEPTH_TO_SPACE (NHWC): (N, H, W, b * b * C) -> (N, H * b, W * b, C), channel
     (i * b + j) * C + c going to row offset i, column offset j."""
     n, h, w, c = x.shape
     out_c = c // (block * block)
-    return (x.reshape(n, h, w, block, block, out_c).transpose(0, 1, 3, 2, 4, 5)
-            .reshape(n, h * block, w * block, out_c))
+    out = _buffer(out, (n, h * block, w * block, out_c))
+    np.copyto(out.reshape(n, h, block, w, block, out_c),
+              x.reshape(n, h, w, block, block, out_c).transpose(0, 1, 3, 2, 4, 5))
+    return out
 
 
-def pad(x: np.ndarray, paddings: np.ndarray) -> np.ndarray:
+def pad(x: np.ndarray, paddings: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
     """PAD with zeros: paddings (rank, 2) (before, after) per axis."""
     paddings = np.asarray(paddings, np.int64).reshape(x.ndim, 2)
-    out = np.zeros([s + int(a) + int(b) for s, (a, b) in zip(x.shape, paddings)], x.dtype)
+    out = _buffer(out, [s + int(a) + int(b) for s, (a, b) in zip(x.shape, paddings)])
+    out.fill(0.0)
     out[tuple(slice(int(a), int(a) + s) for s, (a, _) in zip(x.shape, paddings))] = x
     return out
 
 
-def logistic(x: np.ndarray) -> np.ndarray:
-    return expit(x).astype(np.float32, copy=False)
+def logistic(x: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+    return expit(x, out=_buffer(out, x.shape))
 
 
 def densify(values: np.ndarray, shape: tuple[int, ...], traversal_order: np.ndarray, block_map: np.ndarray,
