@@ -85,7 +85,8 @@ def _reshape(op: OperatorInfo, const, model: TFLiteModel, scratch: ops.Scratch) 
 def _resize_bilinear(op: OperatorInfo, const, model: TFLiteModel, scratch: ops.Scratch) -> Kernel:
     size = tuple(int(s) for s in np.asarray(const(op.inputs[1], "size")).ravel())
     o, x = op.options, op.inputs[0]
-    return lambda env, out: ops.resize_bilinear(env[x], size, o["align_corners"], o["half_pixel_centers"], out)
+    resize = ops.ResizeBilinear(model.tensors[x].shape, size, o["align_corners"], o["half_pixel_centers"], scratch)
+    return lambda env, out: resize(env[x], out)
 
 
 def _depth_to_space(op: OperatorInfo, const, model: TFLiteModel, scratch: ops.Scratch) -> Kernel:

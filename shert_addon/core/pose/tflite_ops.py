@@ -144,42 +144,77 @@ def conv2d(x: np.ndarray, filters: np.ndarray, bias: np.ndarray | None, stride=(
     return Conv2D(x.shape, filters, bias, stride, dilation, padding, activation)(x)
 
 
+def _progression(values: list[int]) -> tuple[int, int, int]:
+    """(start, step, count) of distinct ``values`` that form an arithmetic progression."""
+    values = sorted(set(values))
+    step = values[1] - values[0] if len(values) > 1 else 1
+    if values != list(range(values[0], values[0] + step * len(values), step)):
+        raise ValueError(f"depthwise conv: taps {values} are not evenly spaced")
+    return values[0], step, len(values)
+
+
 class DepthwiseConv:
     """DEPTHWISE_CONV_2D prepared for one input shape (N, H, W, C): filters
     (1, KH, KW, C * M) (output channel c * M + m reads input channel c), bias (C * M,),
     padding "SAME" / "VALID" or explicit ``pads`` (top, bottom, left, right).
 
-    The padded input is split into stride phases (one for stride 1), each stored with its
-    rows flattened, so every tap is one contiguous multiply-add over whole rows (weights
-    tiled along the row) done in cache-sized bands of output rows; the columns past the
-    output width are computed and dropped."""
+    Tap sums are ``einsum`` calls over strided views of the zero-padded input. Wide layers
+    (``WIDE`` channels and more) sum all taps straight into the output. Narrow ones split
+    the padded input into its stride phases (one for stride 1), whose taps form regular
+    grids of shifts, and sum whole padded rows at once (long inner loops; the columns past
+    the output width are dropped)."""
+
+    WIDE = 192
 
     def __init__(self, input_shape, filters: np.ndarray, bias: np.ndarray | None, stride=(1, 1), dilation=(1, 1),
                  padding: str = "VALID", depth_multiplier: int = 1, activation: str = "NONE", pads=None,
-                 scratch: Scratch | None = None, band_bytes: int = 1 << 18):
+                 scratch: Scratch | None = None):
         n, h, w, cin = input_shape
         _, kh, kw, c = filters.shape
         if cin * depth_multiplier != c:
             raise ValueError(f"depthwise conv: {cin} input channels x {depth_multiplier} for {c} filters")
         (oh, ow), (top, _, left, _) = _geometry((h, w), (kh, kw), stride, dilation, padding, pads)
         self.input_shape, self.output_shape = tuple(input_shape), (n, oh, ow, c)
-        self.multiplier, self.activation, self.stride, self.origin = depth_multiplier, activation, tuple(stride), (top, left)
-        # tap (i, j) reads phase (i * dh % sh, j * dw % sw) shifted by (i * dh // sh, j * dw // sw)
-        shifts = [((i * dilation[0]) // stride[0], (j * dilation[1]) // stride[1]) for i in range(kh) for j in range(kw)]
-        phases = [((i * dilation[0]) % stride[0], (j * dilation[1]) % stride[1]) for i in range(kh) for j in range(kw)]
-        self.phase_keys = sorted(set(phases))
-        self.phase_hw = (oh + max(r for r, _ in shifts) + 1, ow + max(q for _, q in shifts))
-        row = self.phase_hw[1] * c
-        tiled = np.tile(np.asarray(filters, np.float32).reshape(kh * kw, c), (1, self.phase_hw[1]))
-        self.taps = [(self.phase_keys.index(ph), (r * self.phase_hw[1] + q) * c, tiled[k])
-                     for k, (ph, (r, q)) in enumerate(zip(phases, shifts))]
-        self.bias_row = np.tile(np.zeros(c, np.float32) if bias is None else np.asarray(bias, np.float32),
-                                self.phase_hw[1])
-        self.row, self.band = row, max(1, min(oh, band_bytes // (4 * row)))
+        self.multiplier, self.activation = depth_multiplier, activation
+        self.stride, self.dilation, self.origin = tuple(stride), tuple(dilation), (top, left)
+        self.wide = c >= self.WIDE
         self.scratch = scratch or Scratch()
+        filters = np.asarray(filters, np.float32)[0]
+        bias = np.zeros(c, np.float32) if bias is None else np.asarray(bias, np.float32)
+        if self.wide:
+            # the padded input as far as the taps reach
+            self.padded_hw = ((oh - 1) * stride[0] + (kh - 1) * dilation[0] + 1,
+                              (ow - 1) * stride[1] + (kw - 1) * dilation[1] + 1)
+            self.weights, self.bias = np.ascontiguousarray(filters), bias
+            return
+        # tap (i, j) reads phase (i * dh % sh, j * dw % sw) at shift (i * dh // sh, j * dw // sw)
+        rows = {a: [(i, (i * dilation[0]) // stride[0]) for i in range(kh) if (i * dilation[0]) % stride[0] == a]
+                for a in range(stride[0])}
+        cols = {b: [(j, (j * dilation[1]) // stride[1]) for j in range(kw) if (j * dilation[1]) % stride[1] == b]
+                for b in range(stride[1])}
+        self.phase_keys = [(a, b) for a in sorted(rows) if rows[a] for b in sorted(cols) if cols[b]]
+        max_r = max(r for taps in rows.values() for _, r in taps)
+        max_q = max(q for taps in cols.values() for _, q in taps)
+        self.phase_hw = (oh + max_r + 1, ow + max_q)
+        pw = self.phase_hw[1]
+        self.row = pw * c
+        self.groups = []  # per phase: (element offset, (row step, count), (column step, count), weights)
+        for a, b in self.phase_keys:
+            (r0, dr, nr), (q0, dq, nq) = _progression([r for _, r in rows[a]]), _progression([q for _, q in cols[b]])
+            weights = filters[np.ix_([i for i, _ in rows[a]], [j for j, _ in cols[b]])]  # (nr, nq, C)
+            self.groups.append(((r0 * pw + q0) * c, (dr, nr), (dq, nq), np.tile(weights, (1, 1, pw))))
+        self.bias = np.tile(bias, pw)
+
+    def _padded(self, x: np.ndarray) -> np.ndarray:
+        """(N, PH, PW, C) x zero-padded as far as the taps reach (wide layers)."""
+        (top, left), (ph, pw) = self.origin, self.padded_hw
+        out = self.scratch.zeros(("padded", x.shape, self.origin), (x.shape[0], ph, pw, x.shape[3]))
+        src = x[:, :ph - top, :pw - left]
+        out[:, top:top + src.shape[1], left:left + src.shape[2]] = src
+        return out
 
     def _phase_images(self, x: np.ndarray) -> np.ndarray:
-        """(P, N, PH * PW * C) zero-padded stride phases of x (N, H, W, C)."""
+        """(P, N, PH * PW * C) zero-padded stride phases of x (N, H, W, C) (narrow layers)."""
         n, h, w, c = x.shape
         (sh, sw), (top, left) = self.stride, self.origin
         ph, pw = self.phase_hw
@@ -192,26 +227,42 @@ class DepthwiseConv:
             out[k, :, u0:u0 + src.shape[1], v0:v0 + src.shape[2]] = src
         return out.reshape(len(self.phase_keys), n, -1)
 
+    def _wide(self, x: np.ndarray, out: np.ndarray) -> None:
+        n, oh, ow, c = self.output_shape
+        xp = self._padded(x)
+        sn, sh, sw, sc = xp.strides
+        view = as_strided(xp, (n, oh, ow, *self.weights.shape[:2], c),
+                          (sn, sh * self.stride[0], sw * self.stride[1], sh * self.dilation[0], sw * self.dilation[1],
+                           sc), writeable=False)
+        np.einsum("nhwijc,ijc->nhwc", view, self.weights, out=out)
+        out += self.bias
+        activate(out, self.activation)
+
+    def _narrow(self, x: np.ndarray, out: np.ndarray) -> None:
+        n, oh, ow, c = self.output_shape
+        phases, row, f = self._phase_images(x), self.row, 4
+        for image in range(n):
+            acc = self.scratch.empty("sum", (oh, row))
+            for g, (offset, (dr, nr), (dq, nq), weights) in enumerate(self.groups):
+                target = acc if g == 0 else self.scratch.empty("phase sum", (oh, row))
+                view = as_strided(phases[g, image, offset:], (oh, nr, nq, row), (row * f, dr * row * f, dq * c * f, f),
+                                  writeable=False)
+                np.einsum("rijl,ijl->rl", view, weights, out=target)
+                if g:
+                    acc += target
+            acc += self.bias
+            activate(acc, self.activation)
+            np.copyto(out[image], acc.reshape(oh, self.phase_hw[1], c)[:, :ow])
+
     def __call__(self, x: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
         if x.shape != self.input_shape:
             raise ValueError(f"depthwise conv prepared for {self.input_shape}, got {x.shape}")
+        if x.dtype != np.float32:
+            x = x.astype(np.float32)
         if self.multiplier > 1:
             x = np.repeat(x, self.multiplier, axis=3)
-        n, oh, ow, c = self.output_shape
-        phases, row, band = self._phase_images(x), self.row, self.band
-        acc = self.scratch.empty("sum", (n, oh, row))
-        tmp = self.scratch.empty("product", (n, band, row))
-        for r0 in range(0, oh, band):
-            nb = min(band, oh - r0)
-            a, t = acc[:, r0:r0 + nb], tmp[:, :nb]
-            a[...] = self.bias_row
-            for phase, offset, weights in self.taps:
-                start = r0 * row + offset
-                np.multiply(phases[phase][:, start:start + nb * row].reshape(n, nb, row), weights, out=t)
-                a += t
-        activate(acc, self.activation)
         out = _buffer(out, self.output_shape)
-        np.copyto(out, acc.reshape(n, oh, self.phase_hw[1], c)[:, :, :ow])
+        (self._wide if self.wide else self._narrow)(x, out)
         return out
 
 
@@ -242,33 +293,51 @@ def max_pool2d(x: np.ndarray, filter_hw: tuple[int, int], stride=(1, 1), padding
     return activate(out, activation)
 
 
-def _resize_axis(x: np.ndarray, axis: int, size: int, align_corners: bool, half_pixel_centers: bool,
-                 out: np.ndarray | None = None) -> np.ndarray:
-    """Linear resampling of x along ``axis`` to ``size`` samples, TFLite's sample positions."""
-    n_in = x.shape[axis]
+def interpolation_matrix(n_in: int, size: int, align_corners: bool, half_pixel_centers: bool) -> np.ndarray:
+    """(size, n_in) float32 weights of TFLite's linear resampling along one axis: sample
+    position (o + 0.5) * scale - 0.5 (half pixel centres) or o * scale, its floor and ceil
+    clamped to the input, weights 1 - f, f with f measured from the clamped floor."""
     scale = np.float32((n_in - 1) / (size - 1) if align_corners and size > 1 else n_in / size)
     pos = np.arange(size, dtype=np.float32)
     pos = (pos + np.float32(0.5)) * scale - np.float32(0.5) if half_pixel_centers else pos * scale
-    lo = np.floor(pos)
-    frac = (pos - np.maximum(lo, 0)).astype(np.float32)
-    i0 = np.maximum(lo, 0).astype(np.int64)
-    i1 = np.minimum(np.ceil(pos), n_in - 1).astype(np.int64)
-    shape = [1] * x.ndim
-    shape[axis] = size
-    a = np.take(x, i0, axis=axis)
-    b = np.take(x, i1, axis=axis)
-    np.subtract(b, a, out=b)
-    b *= frac.reshape(shape)
-    return np.add(a, b, out=_buffer(out, a.shape))
+    lo = np.maximum(np.floor(pos), 0)
+    frac = pos - lo
+    hi = np.minimum(np.ceil(pos), n_in - 1).astype(np.int64)
+    weights = np.zeros((size, n_in), np.float32)
+    np.add.at(weights, (np.arange(size), lo.astype(np.int64)), 1 - frac)
+    np.add.at(weights, (np.arange(size), hi), frac)
+    return weights
+
+
+class ResizeBilinear:
+    """RESIZE_BILINEAR prepared for one input shape (N, H, W, C) and ``size`` (OH, OW): one
+    matmul per axis with its ``interpolation_matrix`` (two non-zero weights a row)."""
+
+    def __init__(self, input_shape, size: tuple[int, int], align_corners: bool = False,
+                 half_pixel_centers: bool = False, scratch: Scratch | None = None):
+        if align_corners and half_pixel_centers:
+            raise ValueError("RESIZE_BILINEAR: align_corners and half_pixel_centers cannot both be set")
+        n, h, w, c = input_shape
+        self.input_shape, self.output_shape = tuple(input_shape), (n, size[0], size[1], c)
+        self.rows = interpolation_matrix(h, size[0], align_corners, half_pixel_centers)
+        self.cols = interpolation_matrix(w, size[1], align_corners, half_pixel_centers)
+        self.scratch = scratch or Scratch()
+
+    def __call__(self, x: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+        n, oh, ow, c = self.output_shape
+        h, w = self.input_shape[1:3]
+        out = _buffer(out, self.output_shape)
+        tmp = self.scratch.empty("resize rows", (oh, w * c))
+        for image in range(n):
+            np.matmul(self.rows, x[image].reshape(h, w * c), out=tmp)
+            np.matmul(self.cols, tmp.reshape(oh, w, c), out=out[image])
+        return out
 
 
 def resize_bilinear(x: np.ndarray, size: tuple[int, int], align_corners: bool = False,
-                    half_pixel_centers: bool = False, out: np.ndarray | None = None) -> np.ndarray:
+                    half_pixel_centers: bool = False) -> np.ndarray:
     """RESIZE_BILINEAR of x (N, H, W, C) to (N, size[0], size[1], C)."""
-    if align_corners and half_pixel_centers:
-        raise ValueError("RESIZE_BILINEAR: align_corners and half_pixel_centers cannot both be set")
-    rows = _resize_axis(x, 1, size[0], align_corners, half_pixel_centers)
-    return _resize_axis(rows, 2, size[1], align_corners, half_pixel_centers, out)
+    return ResizeBilinear(x.shape, size, align_corners, half_pixel_centers)(np.asarray(x, np.float32))
 
 
 def depth_to_space(x: np.ndarray, block: int, out: np.ndarray | None = None) -> np.ndarray:
