@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 from numpy.lib.stride_tricks import as_strided
+from scipy.linalg.blas import sgemm
 from scipy.special import expit
 
 
@@ -130,9 +131,12 @@ class Conv2D:
             cols = self.scratch.empty("im2col", (n * oh * ow, self.weights.shape[0]))
             np.copyto(cols.reshape(windows.shape), windows)
         flat = out.reshape(-1, cout)
-        np.matmul(cols, self.weights, out=flat)
-        if self.bias is not None:
-            flat += self.bias
+        if self.bias is None:
+            np.matmul(cols, self.weights, out=flat)
+        else:  # flat = bias + cols @ weights in one BLAS pass (row-major arrays as transposed column-major)
+            flat[...] = self.bias
+            if not np.shares_memory(sgemm(1.0, self.weights.T, cols.T, beta=1.0, c=flat.T, overwrite_c=1), flat):
+                raise RuntimeError("sgemm did not write into the output buffer")
         activate(flat, self.activation)
         return out
 
@@ -158,11 +162,11 @@ class DepthwiseConv:
     (1, KH, KW, C * M) (output channel c * M + m reads input channel c), bias (C * M,),
     padding "SAME" / "VALID" or explicit ``pads`` (top, bottom, left, right).
 
-    Tap sums are ``einsum`` calls over strided views of the zero-padded input. Wide layers
-    (``WIDE`` channels and more) sum all taps straight into the output. Narrow ones split
-    the padded input into its stride phases (one for stride 1), whose taps form regular
-    grids of shifts, and sum whole padded rows at once (long inner loops; the columns past
-    the output width are dropped)."""
+    Tap sums are ``einsum`` calls over strided views of the zero-padded input, written
+    straight into the output. Wide layers (``WIDE`` channels and more) sum all taps at once
+    with channels as the inner loop. Narrow ones split the padded input into its stride
+    phases (one for stride 1), whose taps form regular grids of shifts, and sum whole
+    output rows (width x channels: long inner loops) per phase."""
 
     WIDE = 192
 
@@ -202,8 +206,8 @@ class DepthwiseConv:
         for a, b in self.phase_keys:
             (r0, dr, nr), (q0, dq, nq) = _progression([r for _, r in rows[a]]), _progression([q for _, q in cols[b]])
             weights = filters[np.ix_([i for i, _ in rows[a]], [j for j, _ in cols[b]])]  # (nr, nq, C)
-            self.groups.append(((r0 * pw + q0) * c, (dr, nr), (dq, nq), np.tile(weights, (1, 1, pw))))
-        self.bias = np.tile(bias, pw)
+            self.groups.append(((r0 * pw + q0) * c, (dr, nr), (dq, nq), np.tile(weights, (1, 1, ow))))
+        self.bias = np.tile(bias, ow)
 
     def _padded(self, x: np.ndarray) -> np.ndarray:
         """(N, PH, PW, C) x zero-padded as far as the taps reach (wide layers)."""
@@ -242,17 +246,17 @@ class DepthwiseConv:
         n, oh, ow, c = self.output_shape
         phases, row, f = self._phase_images(x), self.row, 4
         for image in range(n):
-            acc = self.scratch.empty("sum", (oh, row))
+            acc = out[image].reshape(oh, ow * c)
             for g, (offset, (dr, nr), (dq, nq), weights) in enumerate(self.groups):
-                target = acc if g == 0 else self.scratch.empty("phase sum", (oh, row))
-                view = as_strided(phases[g, image, offset:], (oh, nr, nq, row), (row * f, dr * row * f, dq * c * f, f),
-                                  writeable=False)
+                target = acc if g == 0 else self.scratch.empty("phase sum", (oh, ow * c))
+                # rows of the phase image, each read over its first OW * C values
+                view = as_strided(phases[g, image, offset:], (oh, nr, nq, ow * c),
+                                  (row * f, dr * row * f, dq * c * f, f), writeable=False)
                 np.einsum("rijl,ijl->rl", view, weights, out=target)
                 if g:
                     acc += target
             acc += self.bias
             activate(acc, self.activation)
-            np.copyto(out[image], acc.reshape(oh, self.phase_hw[1], c)[:, :ow])
 
     def __call__(self, x: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
         if x.shape != self.input_shape:
