@@ -1,8 +1,10 @@
 """Build the SHERT Blender extension: ``python build.py [--out dist/] [--platforms linux-x64,...]``.
 
 Stages ``build/staging`` (the add-on package at the top level, the body asset under
-``assets/``, LICENSE, every platform's downloaded runtime wheels under ``wheels/`` and a
-manifest listing the platforms and wheels), then packs it with Blender's own extension
+``assets/``, MediaPipe Pose's two model files with their NOTICE and licence under
+``assets/mediapipe_pose/`` (taken from the pinned mediapipe wheel; the add-on runs them
+with its own runtime), LICENSE, every platform's downloaded runtime wheels under
+``wheels/`` and a manifest listing the platforms and wheels), then packs it with Blender's own extension
 builder (the ``blender_ext.py`` that ``blender --command extension build --split-platforms``
 runs, shipped with the bpy module) into one zip per platform,
 ``<out>/shert-<version>-<platform>.zip`` (linux_x64, windows_x64, macos_arm64, macos_x64),
@@ -12,6 +14,7 @@ so a second build is offline.
 from __future__ import annotations
 
 import argparse
+import hashlib
 import importlib.util
 import re
 import shutil
@@ -40,6 +43,25 @@ PLATFORMS = {
     "macos-x64": ["macosx_15_0_x86_64"],
 }
 PLATFORM = "linux-x64"  # the one the tests install and run here
+# The keypoint detector's models: MediaPipe Pose (Google, Apache-2.0), read from the pinned wheel
+# (the linux one; the files are the same in every platform's wheel) into every zip's
+# assets/mediapipe_pose/. Pinned by content, so a different file stops the build.
+POSE_MODEL_WHEEL = "mediapipe==0.10.14"
+POSE_MODELS = {
+    "mediapipe/modules/pose_detection/pose_detection.tflite":
+        "9ba9dd3d42efaaba86b4ff0122b06f29c4122e756b329d89dca1e297fd8f866c",
+    "mediapipe/modules/pose_landmark/pose_landmark_full.tflite":
+        "e9a5c5cb17f736fafd4c2ec1da3b3d331d6edbe8a0d32395855aeb2cdfd64b9f",
+}
+POSE_NOTICE = """MediaPipe Pose models
+=====================
+
+pose_detection.tflite and pose_landmark_full.tflite are MediaPipe's Pose models
+(BlazePose detector and full landmark model), Copyright Google LLC, licensed under the
+Apache License, Version 2.0 (the LICENSE file here). They are copied unchanged from the
+mediapipe {version} wheel ({wheel}). SHERT runs them with its own numpy TFLite runtime
+(core/pose); no MediaPipe code is included.
+"""
 # devkit (virtual scanner, demo, benchmarks) is development tooling: the add-on never imports it.
 EXCLUDE = shutil.ignore_patterns("__pycache__", "*.pyc", "tests", "devkit")
 
@@ -50,10 +72,10 @@ def cached_wheel(req: str, platform: str = PLATFORM) -> Path | None:
     return hits[0] if hits else None
 
 
-def fetch_wheels(platform: str = PLATFORM) -> list[Path]:
-    """Download the pinned wheels of one Blender platform into its cache folder (only those
-    not there yet). SystemExit when a wheel cannot be had (offline, or none published)."""
-    missing = [r for r in WHEELS if cached_wheel(r, platform) is None]
+def fetch_wheels(platform: str = PLATFORM, wheels: list[str] = WHEELS) -> list[Path]:
+    """Download the pinned ``wheels`` of one Blender platform into its cache folder (only
+    those not there yet). SystemExit when a wheel cannot be had (offline, or none published)."""
+    missing = [r for r in wheels if cached_wheel(r, platform) is None]
     if missing:
         folder = CACHE / platform
         folder.mkdir(parents=True, exist_ok=True)
@@ -63,18 +85,42 @@ def fetch_wheels(platform: str = PLATFORM) -> list[Path]:
             cmd += ["--platform", p]
         if subprocess.run(cmd + missing).returncode != 0:
             raise SystemExit(f"wheel download failed for {platform}: {missing} (offline? see build/wheel-cache)")
-    wheels = [cached_wheel(r, platform) for r in WHEELS]
-    if None in wheels:
-        raise SystemExit(f"wheel download failed for {platform}: {WHEELS}")
-    return wheels
+    found = [cached_wheel(r, platform) for r in wheels]
+    if None in found:
+        raise SystemExit(f"wheel download failed for {platform}: {wheels}")
+    return found
 
 
-def stage(wheels: list[Path], platforms: list[str]) -> Path:
+def pose_model_files() -> dict[str, bytes]:
+    """{file name: bytes} for ``assets/mediapipe_pose/``: the two Pose models, checked
+    against their pinned SHA-256, the wheel's Apache-2.0 LICENSE and a NOTICE, from the
+    pinned (cached) mediapipe wheel. SystemExit when the wheel or a file does not match."""
+    wheel = fetch_wheels(PLATFORM, [POSE_MODEL_WHEEL])[0]
+    name, version = POSE_MODEL_WHEEL.split("==")
+    with zipfile.ZipFile(wheel) as z:
+        metadata = z.read(f"{name}-{version}.dist-info/METADATA").decode()
+        if f"\nVersion: {version}\n" not in metadata:
+            raise SystemExit(f"{wheel.name}: its METADATA is not version {version}")
+        files = {}
+        for member, digest in POSE_MODELS.items():
+            data = z.read(member)
+            if hashlib.sha256(data).hexdigest() != digest:
+                raise SystemExit(f"{wheel.name}: {member} is not the pinned model (sha256 differs)")
+            files[Path(member).name] = data
+        files["LICENSE"] = z.read(f"{name}-{version}.dist-info/LICENSE")
+    files["NOTICE"] = POSE_NOTICE.format(version=version, wheel=wheel.name).encode()
+    return files
+
+
+def stage(wheels: list[Path], platforms: list[str], pose_models: dict[str, bytes]) -> Path:
     """Fill the staging folder; returns its manifest path."""
     shutil.rmtree(STAGING, ignore_errors=True)
     shutil.copytree(ROOT / "shert_addon", STAGING, ignore=EXCLUDE)
     (STAGING / "assets").mkdir()
     shutil.copy2(ROOT / "assets" / "anny_body.npz", STAGING / "assets")
+    (STAGING / "assets" / "mediapipe_pose").mkdir()
+    for name, data in pose_models.items():
+        (STAGING / "assets" / "mediapipe_pose" / name).write_bytes(data)
     if (ROOT / "assets" / "completion_unet.pt").exists():  # learned completion weights (~2 MB; torch optional)
         shutil.copy2(ROOT / "assets" / "completion_unet.pt", STAGING / "assets")
     if (ROOT / "assets" / "refinement_unet.pt").exists():  # learned refinement weights (~2 MB; torch optional)
@@ -175,7 +221,7 @@ def pack(out: Path, data: dict) -> list[Path]:
                     if rel == "blender_manifest.toml":
                         z.writestr(rel, manifest + generated)
                         continue
-                    stored = f.suffix in (".whl", ".npz")
+                    stored = f.suffix in (".whl", ".npz", ".tflite")
                     z.write(f, rel, compress_type=zipfile.ZIP_STORED if stored else zipfile.ZIP_DEFLATED)
     missing = [z for z in zips if not z.is_file()]
     if missing:
@@ -196,7 +242,7 @@ def main(argv: list[str] | None = None) -> list[Path]:
     out = args.out.resolve()
     out.mkdir(parents=True, exist_ok=True)
     wheels = [w for p in platforms for w in fetch_wheels(p)]
-    data = validate(stage(wheels, platforms), platforms)
+    data = validate(stage(wheels, platforms, pose_model_files()), platforms)
     zips = pack(out, data)
     for zip_path in zips:
         print(f"{zip_path} {zip_path.stat().st_size / 2**20:.1f} MiB")

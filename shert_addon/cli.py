@@ -78,7 +78,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--facing", default="auto", help="fitting: direction the person faces (auto, -Y, +X, +Y, -X)")
     r.add_argument("--landmarks", help="fitting: JSON {bone name: [x, y, z]} in the scan's coordinates")
     r.add_argument("--keypoints", choices=("auto", "mediapipe", "none"), default="auto",
-                   help="fitting: detect body keypoints on renders of the scan (auto: when mediapipe is installed)")
+                   help="fitting: detect body keypoints on renders of the scan (auto: when MediaPipe Pose's model files are found)")
     r.add_argument("--garment", choices=("template", "follow"), default="template",
                    help="a detected skirt or dress: legs from the body model under it (template) or follow it")
     r.add_argument("--refit", type=number(0, 5, integer=True),
@@ -122,7 +122,7 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--facing", default="auto", help="auto, -Y, +X, +Y, -X or degrees about up")
     f.add_argument("--landmarks", help="JSON {bone name: [x, y, z]} in the scan's coordinates")
     f.add_argument("--keypoints", choices=("auto", "mediapipe", "none"), default="auto",
-                   help="detect body keypoints on renders of the scan (auto: when mediapipe is installed)")
+                   help="detect body keypoints on renders of the scan (auto: when MediaPipe Pose's model files are found)")
     f.add_argument("--overwrite", action="store_true")
     f.add_argument("--exclude-attribute", metavar="NAME", help="leave out scan faces whose vertices this attribute "
                    "marks (> 0.5)")

@@ -181,6 +181,13 @@ def test_zip_layout(zip_path):
         manifest = tomllib.loads(z.read("blender_manifest.toml").decode())
     assert {"blender_manifest.toml", "__init__.py", "LICENSE", "assets/anny_body.npz",
             "core/body/anny.py"} <= names
+    # the keypoint detector's models (MediaPipe Pose, Apache-2.0) with their notice and licence
+    pose = {f"assets/mediapipe_pose/{n}" for n in ("pose_detection.tflite", "pose_landmark_full.tflite",
+                                                    "NOTICE", "LICENSE")}
+    assert pose <= names
+    with zipfile.ZipFile(zip_path) as z:
+        assert z.read("assets/mediapipe_pose/pose_detection.tflite")[4:8] == b"TFL3"
+        assert b"Apache License" in z.read("assets/mediapipe_pose/NOTICE") + z.read("assets/mediapipe_pose/LICENSE")
     assert not any("__pycache__" in n or n.endswith(".pyc") or n.startswith("tests/") for n in names)
     assert "services/scene.py" in names and not any(n.startswith("devkit/") for n in names)  # tooling left out
     assert manifest["id"] == "shert" and manifest["version"] == "0.1.0" and manifest["type"] == "add-on"

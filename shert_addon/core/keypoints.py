@@ -1,19 +1,21 @@
 """3D body landmarks from the scan itself: render it from views around the up axis (Embree,
-orthographic, grey shading), detect 2D body keypoints in each view with a pinned detector
-(MediaPipe Pose, optional; its model ships inside its wheel), and triangulate them with
-left/right resolved across views and a confidence per landmark.
+orthographic, grey shading), detect 2D body keypoints in each view with MediaPipe Pose's
+models (Google, Apache-2.0) run by the add-on's own numpy TFLite runtime (``core.pose``:
+no mediapipe, opencv or protobuf at run time; the extension zip carries the two model
+files), and triangulate them with left/right resolved across views and a confidence per
+landmark.
 
-Without the detector the fit keeps its geometric start (torso axis x facings x arm
-poses); ``find_landmarks`` says which path ran. Pure numpy / embreex; never imports bpy.
+Without the model files the fit keeps its geometric start (torso axis x facings x arm
+poses); ``find_landmarks`` says which path ran. Pure numpy / scipy / embreex; never imports bpy.
 """
 from __future__ import annotations
 
-import importlib.util
 import itertools
 from dataclasses import dataclass, field
 
 import numpy as np
 
+from .pose.model_files import MEDIAPIPE_PIN, find_model_files, require_model_files
 from .targets import MeshTarget
 
 # MediaPipe Pose landmark indices of the body joints we use (the person's left / right)
@@ -21,8 +23,8 @@ MP_JOINTS = {"shoulder": (11, 12), "elbow": (13, 14), "wrist": (15, 16), "hip": 
              "ankle": (27, 28)}
 MP_NOSE = 0
 MP_FACE = {"ear": (7, 8)}  # with the nose, they give the head's orientation (core/fitting: face_vertices)
-INSTALL_HINT = ("pip install --no-deps mediapipe==0.10.14 absl-py==2.5.1 attrs flatbuffers "
-                "'protobuf>=4.25.3,<5' opencv-python-headless==4.11.0.86 matplotlib==3.9.2 (see the README)")
+INSTALL_HINT = (f"reinstall the add-on (its zip carries MediaPipe Pose's two model files), or in a checkout "
+                f"`pip install --no-deps {MEDIAPIPE_PIN}` (only the model files in its wheel are used; see the README)")
 
 
 @dataclass
@@ -81,27 +83,18 @@ def render_views(target: MeshTarget, views: list[View]) -> list[np.ndarray]:
 
 
 def detector_available() -> bool:
-    return importlib.util.find_spec("mediapipe") is not None
+    """Whether the keypoint detector can run: MediaPipe Pose's model files are found."""
+    return find_model_files() is not None
 
 
-class MediapipePose:
-    """MediaPipe's legacy Pose solution (0.10.x wheels carry its .tflite models)."""
+def keypoint_detector():
+    """The detector (``core.pose.BlazePose``): ``detector(image (H, W, 3) uint8)`` ->
+    (33, 3) (column px, row px, visibility) of one person, or None, as MediaPipe's
+    Pose(static_image_mode=True, model_complexity=1). ModelFilesMissing (a
+    FileNotFoundError) says what to install."""
+    from .pose.blazepose import BlazePose
 
-    def __init__(self):
-        if not detector_available():
-            raise ImportError(f"the keypoint detector (mediapipe) is not installed: {INSTALL_HINT}")
-        from mediapipe.python.solutions import pose
-
-        self._pose = pose.Pose(static_image_mode=True, model_complexity=1)
-
-    def __call__(self, image: np.ndarray) -> np.ndarray | None:
-        """(33, 3) keypoints (column px, row px, visibility) of one person, or None."""
-        res = self._pose.process(image)
-        if res.pose_landmarks is None:
-            return None
-        lm = res.pose_landmarks.landmark
-        h, w = image.shape[:2]
-        return np.array([[p.x * w, p.y * h, p.visibility] for p in lm])
+    return BlazePose(require_model_files())
 
 
 @dataclass
@@ -262,14 +255,15 @@ def find_landmarks(vertices: np.ndarray, faces: np.ndarray, detector: str = "aut
                    size: int = 512, target: MeshTarget | None = None) -> Landmarks:
     """Landmarks of an upright scan (vertices (S, 3) metres, Z up; faces (T, 3)).
 
-    detector: "auto" (MediaPipe when installed, else the geometric path), "mediapipe"
-    (ImportError with the install line when missing) or "none" (the geometric path: no
-    landmarks; the fit starts from the torso axis and its arm hypotheses)."""
+    detector: "auto" (MediaPipe Pose when its model files are found, else the geometric
+    path), "mediapipe" (ModelFilesMissing, a FileNotFoundError saying what to install, when
+    they are not) or "none" (the geometric path: no landmarks; the fit starts from the
+    torso axis and its arm hypotheses)."""
     if detector == "none" or (detector == "auto" and not detector_available()):
-        note = "keypoints: no detector installed, geometric start (torso axis, facings x arm poses)" \
-            if detector == "auto" else "keypoints: off, geometric start"
+        note = "keypoints: no detector installed (MediaPipe Pose model files not found), geometric start " \
+               "(torso axis, facings x arm poses)" if detector == "auto" else "keypoints: off, geometric start"
         return Landmarks(method="geometric", notes=[note])
-    pose = MediapipePose()
+    pose = keypoint_detector()
     target = target or MeshTarget(vertices, faces)
     views = ring_views(np.asarray(vertices), n_views, size)
     detections = [pose(image) for image in render_views(target, views)]

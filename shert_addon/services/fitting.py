@@ -13,7 +13,7 @@ def fit_scan_arrays(raw_vertices: np.ndarray, faces: np.ndarray, body: BodyModel
                     keypoints: str = "auto"):
     """Automatic body fitting (needs torch). Returns the FitResult (params in the scan's
     normalised frame: ``result.frame.apply(raw_vertices)``). ``keypoints``: "auto" (the
-    detector when installed), "mediapipe" or "none" (``core.keypoints``)."""
+    detector when its model files are found), "mediapipe" or "none" (``core.keypoints``)."""
     try:
         from ..core.fitting import fit_body
     except ImportError as exc:
@@ -23,7 +23,7 @@ def fit_scan_arrays(raw_vertices: np.ndarray, faces: np.ndarray, body: BodyModel
         from ..core.keypoints import INSTALL_HINT, detector_available
 
         if not detector_available():
-            raise UsageError(f"--keypoints mediapipe: the detector is not installed: {INSTALL_HINT}")
+            raise UsageError(f"--keypoints mediapipe: MediaPipe Pose's model files are not found: {INSTALL_HINT}")
     result = fit_body(raw_vertices, faces, body, units=units, up=up, facing=facing, landmarks=landmarks,
                       progress=progress, keypoints=keypoints)
     for warning in result.warnings:

@@ -158,8 +158,8 @@ def fit_body(scan_vertices, scan_faces, body: BodyModel, *, units: str = "auto",
              seed: int = 0, keypoints: str = "auto") -> FitResult:
     """Fit ``body`` to a raw scan (S, 3) / (T, 3). Returns a FitResult; raises FitError.
 
-    ``keypoints``: landmarks detected on renders of the scan ("auto": when the detector is
-    installed, "mediapipe", "none"; ``core.keypoints``) join ``landmarks`` (bone name ->
+    ``keypoints``: landmarks detected on renders of the scan ("auto": when the detector's
+    model files are found, "mediapipe", "none"; ``core.keypoints``) join ``landmarks`` (bone name ->
     point in the raw scan's coordinates, which win and weigh most) as a loss term and in
     ranking the starts. ``details["landmarks"]`` has them (normalised frame) and the path.
 
