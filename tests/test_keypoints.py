@@ -95,8 +95,12 @@ def test_render_shows_the_surface(views):
 
 
 def test_without_a_detector_the_geometric_path_is_said(monkeypatch):
-    monkeypatch.setattr(kp, "detector_available", lambda: False)
+    from shert_addon.core.pose import model_files
+
+    monkeypatch.setattr(model_files, "asset_folders", lambda: [])  # no model files anywhere
+    monkeypatch.setattr(model_files, "mediapipe_folder", lambda: None)
+    assert not kp.detector_available()
     lm = kp.find_landmarks(np.zeros((3, 3)), np.array([[0, 1, 2]]), "auto")
     assert lm.method == "geometric" and not lm.points and "no detector" in lm.notes[0]
-    with pytest.raises(ImportError, match="pip install --no-deps mediapipe"):
+    with pytest.raises(FileNotFoundError, match="reinstall the add-on .*pip install --no-deps mediapipe"):
         kp.find_landmarks(np.zeros((3, 3)), np.array([[0, 1, 2]]), "mediapipe")

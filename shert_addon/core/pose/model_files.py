@@ -64,9 +64,9 @@ def require_model_files() -> PoseModelFiles:
     """``find_model_files()``, or ModelFilesMissing with one line saying what to do."""
     files = find_model_files()
     if files is None:
+        places = [str(f) for f in asset_folders()] + ["an installed mediapipe"]
         raise ModelFilesMissing(
-            f"MediaPipe Pose model files ({DETECTION_FILE}, {LANDMARK_FILE}) not found in "
-            f"{' or '.join(str(f) for f in asset_folders())} nor in an installed mediapipe: "
+            f"MediaPipe Pose model files ({DETECTION_FILE}, {LANDMARK_FILE}) not found in {' nor '.join(places)}: "
             f"reinstall the add-on (its zip carries them), "
             f"or run `pip install --no-deps {MEDIAPIPE_PIN}` (its wheel carries them)")
     return files
