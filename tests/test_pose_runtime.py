@@ -400,57 +400,37 @@ def test_projection_turns_about_the_roi_centre():
 
 # ---------------------------------------------------------------- against mediapipe
 
-def _arms_out(body, params):
-    """``params`` with both upper arms swung (about the body's forward axis) to horizontal."""
-    from shert_addon.core.params import BodyParams
-    from scipy.spatial.transform import Rotation
-
-    frames = body.rest_frames(params.shape)
-    rot = params.pose.rotations.copy()
-    for side, sign in ((".L", 1.0), (".R", -1.0)):
-        arm, elbow = body.bone_index("upperarm01" + side), body.bone_index("lowerarm01" + side)
-        d = frames[elbow, :3, 3] - frames[arm, :3, 3]
-        swing = -np.arctan2(d[2], sign * d[0])  # to 0 degrees above horizontal
-        world = Rotation.from_rotvec([0.0, -sign * swing, 0.0]).as_matrix()
-        rot[arm] = Rotation.from_matrix(frames[arm, :3, :3].T @ world @ frames[arm, :3, :3]).as_rotvec()
-        rot[elbow] = 0.0
-    return BodyParams(params.body_model, params.shape, type(params.pose)(rot, params.pose.translation))
-
-
 @pytest.fixture(scope="module")
 def subject_views(anny_body):
     """8 grey 512 x 512 renders (keypoints.render_views) of each of three synthetic scans:
     tight clothes, arms out at shoulder height, and a realistic clothed one (fists, hood)."""
-    from shert_addon.core.targets import MeshTarget
-    from shert_addon.devkit.realistic import make_realistic_subject
-    from shert_addon.devkit.subjects import make_subject, random_params
+    from shert_addon.devkit.pose_bench import subject_renders
 
-    scans = {"tight": make_subject(anny_body, seed=1, scan_triangles=30_000).scan,
-             "arms out": make_subject(anny_body, seed=2, scan_triangles=30_000,
-                                      params=_arms_out(anny_body, random_params(anny_body, 2))).scan,
-             "realistic": make_realistic_subject(anny_body, 3001, scan_triangles=30_000).scan}
-    out = {}
-    for name, scan in scans.items():
-        views = kp.ring_views(scan.vertices, 8, 512)
-        out[name] = (views, kp.render_views(MeshTarget(scan.vertices, scan.faces), views))
-    return out
+    return subject_renders(anny_body)
 
 
 @pytest.fixture(scope="module")
 def mediapipe_pose():
+    from shert_addon.devkit.pose_bench import mediapipe_detector
+
     try:
-        from mediapipe.python.solutions import pose
+        return mediapipe_detector()
     except ImportError as exc:
         pytest.skip(f"real mediapipe is not installed ({exc}): bash scripts/setup.sh --with-keypoints")
-    solution = pose.Pose(static_image_mode=True, model_complexity=1)
 
-    def detect(image):
-        res = solution.process(image)
-        if res.pose_landmarks is None:
-            return None
-        h, w = image.shape[:2]
-        return np.array([[p.x * w, p.y * h, p.visibility] for p in res.pose_landmarks.landmark])
-    return detect
+
+def test_arms_out_pose_puts_the_elbows_at_shoulder_height(anny_body):
+    from shert_addon.core import lbs
+    from shert_addon.devkit.pose_bench import arms_out
+    from shert_addon.devkit.subjects import random_params
+
+    params = arms_out(anny_body, random_params(anny_body, 2))
+    frames = anny_body.rest_frames(params.shape)
+    world, _ = lbs.forward_kinematics(frames, anny_body.parents, params.pose.matrices(), params.pose.translation)
+    for side in (".L", ".R"):
+        shoulder, elbow = (world[anny_body.bone_index(b + side), :3, 3] for b in ("upperarm01", "lowerarm01"))
+        arm = elbow - shoulder
+        assert abs(arm[2]) < 0.25 * np.linalg.norm(arm), side  # within ~15 degrees of horizontal
 
 
 JOINTS = [kp.MP_NOSE] + [j for pair in (*kp.MP_JOINTS.values(), *kp.MP_FACE.values()) for j in pair]
