@@ -365,13 +365,13 @@ def test_roi_is_centred_on_the_hips_turned_to_the_size_point():
 def test_bilinear_crop_samples_on_the_subpixel_grid():
     image = RNG.integers(0, 256, (6, 7, 3), dtype=np.uint8)
     pos = np.array([[[2.25, 1.5], [0.0, 0.0], [6.5, 5.0], [-1.0, 2.0]]])  # 1/32 multiples; the last two outside
-    got = bilinear_uint8(image, pos, "replicate")
+    got = bilinear_uint8(image, pos, "replicate").transpose(1, 2, 0)  # channels last
     v = image.astype(float)
     assert np.array_equal(got[0, 0], np.floor(0.5 * (0.75 * v[1, 2] + 0.25 * v[1, 3])
                                               + 0.5 * (0.75 * v[2, 2] + 0.25 * v[2, 3]) + 0.5))
     assert np.array_equal(got[0, 1], image[0, 0]) and np.array_equal(got[0, 3], image[2, 0])
     assert np.array_equal(got[0, 2], image[5, 6])  # replicated edge
-    zero = bilinear_uint8(image, pos, "zero")
+    zero = bilinear_uint8(image, pos, "zero").transpose(1, 2, 0)
     assert np.array_equal(zero[0, 2], np.floor(0.5 * v[5, 6] + 0.5)) and not zero[0, 3].any()
 
 

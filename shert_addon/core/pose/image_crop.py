@@ -60,27 +60,34 @@ def bilinear_uint8(image: np.ndarray, positions: np.ndarray, border: str) -> np.
     """Sample ``image`` (H, W, C) uint8 at ``positions`` (..., 2) (x, y pixels, pixel
     centres at integers) with OpenCV's 8-bit bilinear remap: positions rounded to 1/32,
     integer weights, result rounded half up. border "zero" (outside taps read 0) or
-    "replicate" (outside taps read the nearest edge pixel). Returns (..., C) uint8."""
+    "replicate" (outside taps read the nearest edge pixel). Returns (C, ...) uint8:
+    channels first."""
     if border not in ("zero", "replicate"):
         raise ValueError(f"border must be 'zero' or 'replicate', not {border!r}")
     h, w, c = image.shape
-    fixed = np.rint(positions.reshape(-1, 2) * SUBPIXEL).astype(np.int64)
+    fixed = np.rint(positions.reshape(-1, 2) * SUBPIXEL).astype(np.int32)
     x0, y0 = fixed[:, 0] >> 5, fixed[:, 1] >> 5
-    fx, fy = (fixed[:, 0] & (SUBPIXEL - 1)).astype(np.int32), (fixed[:, 1] & (SUBPIXEL - 1)).astype(np.int32)
-    planes = np.ascontiguousarray(image.transpose(2, 0, 1), np.int32).reshape(c, -1)  # (C, H * W): long rows
+    fx, fy = fixed[:, 0] & (SUBPIXEL - 1), fixed[:, 1] & (SUBPIXEL - 1)
+    flat = image.reshape(-1)
     if border == "zero":  # one black pixel appended: outside taps read it
-        planes = np.concatenate([planes, np.zeros((c, 1), np.int32)], axis=1)
+        flat = np.concatenate([flat, np.zeros(c, np.uint8)])
+    channel = np.arange(c, dtype=np.int32)[:, None]
+    cols = [np.clip(x0 + k, 0, w - 1) for k in (0, 1)]
+    rows = [np.clip(y0 + k, 0, h - 1) * w for k in (0, 1)]
+    if border == "zero":
+        col_in = [(x0 + k >= 0) & (x0 + k < w) for k in (0, 1)]
+        row_in = [(y0 + k >= 0) & (y0 + k < h) for k in (0, 1)]
 
-    def tap(yy, xx):
-        index = np.clip(yy, 0, h - 1) * w + np.clip(xx, 0, w - 1)
+    def tap(i, j):  # (C, N) values of the tap i rows, j columns down-right of (y0, x0)
+        pixel = rows[i] + cols[j]
         if border == "zero":
-            index = np.where((yy >= 0) & (yy < h) & (xx >= 0) & (xx < w), index, h * w)
-        return np.take(planes, index, axis=1)
+            pixel = np.where(row_in[i] & col_in[j], pixel, h * w)
+        return np.take(flat, pixel * c + channel).astype(np.int32)
 
-    top = (SUBPIXEL - fx) * tap(y0, x0) + fx * tap(y0, x0 + 1)
-    bottom = (SUBPIXEL - fx) * tap(y0 + 1, x0) + fx * tap(y0 + 1, x0 + 1)
+    top = (SUBPIXEL - fx) * tap(0, 0) + fx * tap(0, 1)
+    bottom = (SUBPIXEL - fx) * tap(1, 0) + fx * tap(1, 1)
     total = (SUBPIXEL - fy) * top + fy * bottom  # weights in 1/1024: exact, as OpenCV's 15-bit ones
-    return np.ascontiguousarray(((total + 512) >> 10).astype(np.uint8).T).reshape(*positions.shape[:-1], c)
+    return ((total + 512) >> 10).astype(np.uint8).reshape(c, *positions.shape[:-1])
 
 
 def crop_to_tensor(image: np.ndarray, rect: NormalizedRect, tensor_size: tuple[int, int],
@@ -90,7 +97,9 @@ def crop_to_tensor(image: np.ndarray, rect: NormalizedRect, tensor_size: tuple[i
     values mapped from 0..255 to ``value_range``, and the letterbox padding (left, top,
     right, bottom) it added. tensor_size is (width, height)."""
     box, padding = letterbox(rect, (image.shape[1], image.shape[0]), tensor_size)
-    pixels = bilinear_uint8(image, sample_positions(box, tensor_size), border)
+    planes = bilinear_uint8(image, sample_positions(box, tensor_size), border)  # (3, TH, TW)
     lo, hi = value_range
-    scale = np.float32((hi - lo) / 255.0)
-    return (pixels.astype(np.float32) * scale + np.float32(lo))[None], padding
+    tensor = np.empty((1, tensor_size[1], tensor_size[0], planes.shape[0]), np.float32)
+    np.multiply(planes.transpose(1, 2, 0), np.float32((hi - lo) / 255.0), out=tensor[0])
+    tensor += np.float32(lo)
+    return tensor, padding
