@@ -108,7 +108,12 @@ class Conv2D:
         self.input_shape, self.output_shape = tuple(input_shape), (n, oh, ow, cout)
         self.kernel, self.stride, self.dilation, self.activation = (kh, kw), tuple(stride), tuple(dilation), activation
         self.weights = conv_weight_matrix(filters)
-        self.bias = None if bias is None else np.asarray(bias, np.float32)
+        self.bias = None
+        if bias is not None:  # tiled over enough output pixels that filling the output is a long-row copy
+            rows = max(1, min(n * oh * ow, 1024 // cout))
+            while (n * oh * ow) % rows:
+                rows -= 1
+            self.bias = np.tile(np.asarray(bias, np.float32), rows)
         self.pointwise = (kh, kw) == (1, 1) and self.stride == (1, 1) and not any(self.pads)
         self.scratch = scratch or Scratch()
 
@@ -134,7 +139,7 @@ class Conv2D:
         if self.bias is None:
             np.matmul(cols, self.weights, out=flat)
         else:  # flat = bias + cols @ weights in one BLAS pass (row-major arrays as transposed column-major)
-            flat[...] = self.bias
+            flat.reshape(-1, len(self.bias))[...] = self.bias
             if not np.shares_memory(sgemm(1.0, self.weights.T, cols.T, beta=1.0, c=flat.T, overwrite_c=1), flat):
                 raise RuntimeError("sgemm did not write into the output buffer")
         activate(flat, self.activation)
