@@ -214,50 +214,64 @@ class DepthwiseConv:
             self.groups.append(((r0 * pw + q0) * c, (dr, nr), (dq, nq), np.tile(weights, (1, 1, ow))))
         self.bias = np.tile(bias, ow)
 
-    def _padded(self, x: np.ndarray) -> np.ndarray:
-        """(N, PH, PW, C) x zero-padded as far as the taps reach (wide layers)."""
-        (top, left), (ph, pw) = self.origin, self.padded_hw
-        out = self.scratch.zeros(("padded", x.shape, self.origin), (x.shape[0], ph, pw, x.shape[3]))
-        src = x[:, :ph - top, :pw - left]
-        out[:, top:top + src.shape[1], left:left + src.shape[2]] = src
-        return out
+    def _padded(self) -> np.ndarray:
+        """(N, PH, PW, C) scratch for x zero-padded as far as the taps reach (wide layers)."""
+        n, c = self.input_shape[0], self.output_shape[3]
+        return self.scratch.zeros(("padded", self.input_shape, self.origin), (n, *self.padded_hw, c))
 
-    def _phase_images(self, x: np.ndarray) -> np.ndarray:
-        """(P, N, PH * PW * C) zero-padded stride phases of x (N, H, W, C) (narrow layers)."""
-        n, h, w, c = x.shape
+    def _phases(self) -> np.ndarray:
+        """(P, N, PH, PW, C) scratch for the zero-padded stride phases of x (narrow layers)."""
+        n, c = self.input_shape[0], self.output_shape[3]
+        key = ("phases", self.input_shape, self.stride, self.origin, tuple(self.phase_keys))
+        return self.scratch.zeros(key, (len(self.phase_keys), n, *self.phase_hw, c))
+
+    def _fill(self, x: np.ndarray) -> None:
+        """Copy x into the interior of its padded scratch (the border stays zero)."""
         (sh, sw), (top, left) = self.stride, self.origin
+        if self.wide:
+            ph, pw = self.padded_hw
+            src = x[:, :ph - top, :pw - left]
+            self._padded()[:, top:top + src.shape[1], left:left + src.shape[2]] = src
+            return
         ph, pw = self.phase_hw
-        key = ("phases", x.shape, self.stride, self.origin, tuple(self.phase_keys))
-        out = self.scratch.zeros(key, (len(self.phase_keys), n, ph, pw, c))
+        phases = self._phases()
         for k, (a, b) in enumerate(self.phase_keys):
             # phase row u holds padded row u * sh + a, i.e. input row u * sh + a - top
             u0, v0 = max(0, -(-(top - a) // sh)), max(0, -(-(left - b) // sw))
             src = x[:, u0 * sh + a - top::sh, v0 * sw + b - left::sw][:, :ph - u0, :pw - v0]
-            out[k, :, u0:u0 + src.shape[1], v0:v0 + src.shape[2]] = src
-        return out.reshape(len(self.phase_keys), n, -1)
+            phases[k, :, u0:u0 + src.shape[1], v0:v0 + src.shape[2]] = src
 
-    def _wide(self, x: np.ndarray, out: np.ndarray) -> None:
-        n, oh, ow, c = self.output_shape
-        xp = self._padded(x)
-        sn, sh, sw, sc = xp.strides
-        view = as_strided(xp, (n, oh, ow, *self.weights.shape[:2], c),
-                          (sn, sh * self.stride[0], sw * self.stride[1], sh * self.dilation[0], sw * self.dilation[1],
-                           sc), writeable=False)
-        np.einsum("nhwijc,ijc->nhwc", view, self.weights, out=out)
+    def _views(self) -> list:
+        """The strided tap views the einsums read, made once: their scratch is reused."""
+        if getattr(self, "_tap_views", None) is None:
+            n, oh, ow, c = self.output_shape
+            if self.wide:
+                xp = self._padded()
+                sn, sh, sw, sc = xp.strides
+                self._tap_views = [as_strided(xp, (n, oh, ow, *self.weights.shape[:2], c),
+                                              (sn, sh * self.stride[0], sw * self.stride[1], sh * self.dilation[0],
+                                               sw * self.dilation[1], sc), writeable=False)]
+            else:
+                phases, row, f = self._phases().reshape(len(self.phase_keys), n, -1), self.row, 4
+                # per image and phase: its rows, each read over its first OW * C values
+                self._tap_views = [[as_strided(phases[g, image, offset:], (oh, nr, nq, ow * c),
+                                               (row * f, dr * row * f, dq * c * f, f), writeable=False)
+                                    for g, (offset, (dr, nr), (dq, nq), _) in enumerate(self.groups)]
+                                   for image in range(n)]
+        return self._tap_views
+
+    def _wide(self, out: np.ndarray) -> None:
+        np.einsum("nhwijc,ijc->nhwc", self._views()[0], self.weights, out=out)
         out += self.bias
         activate(out, self.activation)
 
-    def _narrow(self, x: np.ndarray, out: np.ndarray) -> None:
+    def _narrow(self, out: np.ndarray) -> None:
         n, oh, ow, c = self.output_shape
-        phases, row, f = self._phase_images(x), self.row, 4
-        for image in range(n):
+        for image, views in enumerate(self._views()):
             acc = out[image].reshape(oh, ow * c)
-            for g, (offset, (dr, nr), (dq, nq), weights) in enumerate(self.groups):
+            for g, (view, group) in enumerate(zip(views, self.groups)):
                 target = acc if g == 0 else self.scratch.empty("phase sum", (oh, ow * c))
-                # rows of the phase image, each read over its first OW * C values
-                view = as_strided(phases[g, image, offset:], (oh, nr, nq, ow * c),
-                                  (row * f, dr * row * f, dq * c * f, f), writeable=False)
-                np.einsum("rijl,ijl->rl", view, weights, out=target)
+                np.einsum("rijl,ijl->rl", view, group[3], out=target)
                 if g:
                     acc += target
             acc += self.bias
@@ -271,7 +285,8 @@ class DepthwiseConv:
         if self.multiplier > 1:
             x = np.repeat(x, self.multiplier, axis=3)
         out = _buffer(out, self.output_shape)
-        (self._wide if self.wide else self._narrow)(x, out)
+        self._fill(x)
+        (self._wide if self.wide else self._narrow)(out)
         return out
 
 
