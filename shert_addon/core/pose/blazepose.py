@@ -29,7 +29,8 @@ def _output_named(model: TFLiteModel, test, what: str) -> str:
 class BlazePose:
     """``BlazePose()(image)``: (33, 3) (column px, row px, visibility 0..1) of the most
     prominent person in an (H, W, 3) uint8 RGB image, or None; as MediaPipe Pose's legacy
-    solution with its default confidences (detection 0.5, presence 0.5)."""
+    solution with its default confidences (detection 0.5, presence 0.5). An instance reuses
+    its buffers from call to call (about 85 MB): one per thread."""
 
     def __init__(self, files: PoseModelFiles | None = None, min_detection_confidence: float = 0.5,
                  min_presence: float = 0.5):

@@ -1,7 +1,8 @@
 """Float32 numpy kernels of the TFLite ops MediaPipe Pose's models use, with TFLite's
 semantics: NHWC tensors, SAME / VALID padding, fused activations, RESIZE_BILINEAR's
 align_corners / half_pixel_centers, DENSIFY's sparse format. Array code only: conv is
-im2col + matmul, depthwise conv is shifted multiply-adds over whole rows.
+im2col + matmul (one sgemm with the bias), depthwise conv is einsum over strided tap
+views, bilinear resizing is a matmul per axis.
 
 Kernels write into ``out`` when given one (the interpreter's reused buffers), else
 allocate. ``Conv2D`` and ``DepthwiseConv`` are prepared for one input shape and keep their
@@ -188,6 +189,7 @@ class DepthwiseConv:
         self.stride, self.dilation, self.origin = tuple(stride), tuple(dilation), (top, left)
         self.wide = c >= self.WIDE
         self.scratch = scratch or Scratch()
+        self._tap_views = None  # made at the first call (``_views``)
         filters = np.asarray(filters, np.float32)[0]
         bias = np.zeros(c, np.float32) if bias is None else np.asarray(bias, np.float32)
         if self.wide:
@@ -243,7 +245,7 @@ class DepthwiseConv:
 
     def _views(self) -> list:
         """The strided tap views the einsums read, made once: their scratch is reused."""
-        if getattr(self, "_tap_views", None) is None:
+        if self._tap_views is None:
             n, oh, ow, c = self.output_shape
             if self.wide:
                 xp = self._padded()
