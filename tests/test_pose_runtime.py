@@ -282,6 +282,22 @@ def test_the_pose_models_parse_as_published():
     assert pruned.n_steps < landmarker.n_steps  # no segmentation or world-landmark head
 
 
+def test_models_run_with_one_blas_thread_and_restore_the_count():
+    from shert_addon.core.pose.blas_threads import openblas_controls, single_blas_thread
+
+    controls = openblas_controls()
+    if not controls:
+        pytest.skip("no OpenBLAS bundled with numpy / scipy here (another BLAS): nothing to set")
+    before = [get() for get, _ in controls]
+    for _, put in controls:
+        put(2)
+    with single_blas_thread():
+        assert [get() for get, _ in controls] == [1] * len(controls)
+    assert [get() for get, _ in controls] == [2] * len(controls)
+    for (_, put), count in zip(controls, before):
+        put(count)
+
+
 # ---------------------------------------------------------------- model files
 
 def test_model_files_are_found_in_the_zip_layout(tmp_path, monkeypatch):

@@ -4,7 +4,8 @@ Loading prunes the operators no requested output depends on (e.g. Pose's segment
 head), folds the constant ones (DEQUANTIZE of float16 weights, DENSIFY of sparse ones),
 merges each zero PAD into the depthwise convs that read it, prepares the conv kernels and
 plans the memory: every intermediate tensor gets a buffer, reused once its last reader
-has run, so a run allocates (and page-faults) almost nothing.
+has run, so a run allocates (and page-faults) almost nothing. A run uses one BLAS thread
+(``blas_threads``).
 """
 from __future__ import annotations
 
@@ -14,6 +15,7 @@ from typing import Callable
 import numpy as np
 
 from . import tflite_ops as ops
+from .blas_threads import single_blas_thread
 from .tflite_model import ModelError, OperatorInfo, TFLiteModel, load_model
 
 
@@ -249,6 +251,7 @@ class Interpreter:
             raise ValueError(f"input shape {x.shape}, the model expects {self.input_shape}")
         env = dict(self._constants)
         env[self.input_index] = x
-        for (kernel, out, _), buffer in zip(self._steps, self._buffers):
-            env[out] = kernel(env, buffer)
+        with single_blas_thread():
+            for (kernel, out, _), buffer in zip(self._steps, self._buffers):
+                env[out] = kernel(env, buffer)
         return {self.model.tensors[i].name: env[i].copy() for i in self.output_indices}
