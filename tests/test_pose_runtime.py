@@ -263,6 +263,40 @@ def test_interpreter_folds_constants_prunes_and_reuses_buffers():
         it.run(randn(1, 4, 4, 2))
 
 
+def test_interpreter_glue_and_pad_fusion_match_the_kernels_composed():
+    """x -> PAD -> DEPTHWISE (VALID, stride 2: the PAD is folded into it) -> MAX_POOL ->
+    RESIZE_BILINEAR -> DEPTH_TO_SPACE, concatenated with a second DEPTH_TO_SPACE branch,
+    -> LOGISTIC: the interpreter's result equals the kernels called one after another."""
+    f32 = np.dtype(np.float32)
+    x, filters, bias = randn(1, 12, 12, 8), randn(1, 3, 3, 8), randn(8)
+    paddings = np.array([[0, 0], [1, 1], [1, 1], [0, 0]], np.int32)
+    tensors = [TensorInfo("x", (1, 12, 12, 8), f32), TensorInfo("paddings", (4, 2), np.dtype(np.int32), paddings),
+               TensorInfo("padded", (1, 14, 14, 8), f32), TensorInfo("w", (1, 3, 3, 8), f32, filters),
+               TensorInfo("b", (8,), f32, bias), TensorInfo("dw", (1, 6, 6, 8), f32),
+               TensorInfo("pool", (1, 3, 3, 8), f32), TensorInfo("size", (2,), np.dtype(np.int32), np.array([6, 6])),
+               TensorInfo("up", (1, 6, 6, 8), f32), TensorInfo("d2s", (1, 12, 12, 2), f32),
+               TensorInfo("d2s_x", (1, 24, 24, 2), f32), TensorInfo("half", (1, 12, 12, 2), f32),
+               TensorInfo("cat", (1, 12, 12, 4), f32), TensorInfo("out", (1, 12, 12, 4), f32)]
+    dw = {"padding": "VALID", "stride": (2, 2), "dilation": (1, 1), "depth_multiplier": 1, "activation": "RELU6"}
+    operators = [OperatorInfo("PAD", [0, 1], [2]), OperatorInfo("DEPTHWISE_CONV_2D", [2, 3, 4], [5], dw),
+                 OperatorInfo("MAX_POOL_2D", [5], [6], {"padding": "VALID", "stride": (2, 2), "filter": (2, 2),
+                                                        "activation": "NONE"}),
+                 OperatorInfo("RESIZE_BILINEAR", [6, 7], [8], {"align_corners": False, "half_pixel_centers": True}),
+                 OperatorInfo("DEPTH_TO_SPACE", [8], [9], {"block_size": 2}),
+                 OperatorInfo("DEPTH_TO_SPACE", [0], [10], {"block_size": 2}),
+                 OperatorInfo("MAX_POOL_2D", [10], [11], {"padding": "VALID", "stride": (2, 2), "filter": (2, 2),
+                                                         "activation": "NONE"}),
+                 OperatorInfo("CONCATENATION", [9, 11], [12], {"axis": -1, "activation": "NONE"}),
+                 OperatorInfo("LOGISTIC", [12], [13])]
+    it = Interpreter(_model(operators, tensors, [0], [13]))
+    assert it.n_steps == len(operators) - 1  # the PAD went into the depthwise conv
+    step = ops.depthwise_conv2d(ops.pad(x, paddings), filters, bias, (2, 2), padding="VALID", activation="RELU6")
+    step = ops.depth_to_space(ops.resize_bilinear(ops.max_pool2d(step, (2, 2), (2, 2)), (6, 6), False, True), 2)
+    other = ops.max_pool2d(ops.depth_to_space(x, 2), (2, 2), (2, 2))
+    ref = ops.logistic(np.concatenate([step, other], axis=-1))
+    assert np.abs(it.run(x)["out"] - ref).max() < 1e-6
+
+
 @needs_models
 def test_the_pose_models_parse_as_published():
     detector = Interpreter(MODELS.detection)
