@@ -234,6 +234,9 @@ def build_parser() -> argparse.ArgumentParser:
     lb.add_argument("--json", help="write the figures here")
     lb.add_argument("--plot", help="write a PNG bar chart here")
 
+    sub.add_parser("info", help="what this installation bundles (packages, versions, licences) and which features "
+                   "are available here, as JSON")
+
     b = sub.add_parser("bench", help="time SNS and registration on a >=500k-triangle synthetic scan")
     b.add_argument("--json", help="write the figures here")
     b.add_argument("--scan-triangles", type=number(1000, 5_000_000, integer=True), default=520_000)
@@ -343,6 +346,13 @@ def _dispatch(args) -> dict:
         return files.fit_file(args.scan, args.out, args.body, args.smplx_model, args.units, args.up,
                               args.facing, args.landmarks, args.overwrite, keypoints=args.keypoints,
                               exclude_attribute=args.exclude_attribute)
+    if args.command == "info":
+        from dataclasses import asdict
+
+        from .services import capabilities
+
+        return {"components": [asdict(c) for c in capabilities.components()],
+                "features": [asdict(f) for f in capabilities.features()]}
     if args.command == "batch":
         from .services.batch import run_batch
 

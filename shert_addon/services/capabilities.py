@@ -49,12 +49,13 @@ def _version(name: str) -> str:
 
 def components() -> list[Component]:
     """The bundled packages, the keypoint model, and the optional packages, as found here."""
-    from ..core import keypoints
+    from ..core.pose.model_files import MEDIAPIPE_PIN, find_model_files
 
     out = [Component(name, _version(name), licence, importlib.util.find_spec(name) is not None)
            for name, licence in BUNDLED.items()]
-    model = keypoints.model_info()
-    out.append(Component("MediaPipe Pose model", model.get("version", ""), "Apache-2.0 (Google)", bool(model)))
+    found = find_model_files() is not None  # build.py checks the files against the pinned wheel
+    out.append(Component("MediaPipe Pose models", MEDIAPIPE_PIN.split("==")[1] if found else "",
+                         "Apache-2.0 (Google)", found))
     out += [Component(name, _version(name), "", importlib.util.find_spec(name) is not None) for name in OPTIONAL]
     return out
 
@@ -69,8 +70,9 @@ def features(smplx_folder: str = "", diffusion_folder: str = "") -> list[Feature
     runner = "PyTorch" if torch else "numpy"
     out = [Feature("Register (SNS, completion, texture)", True, "numpy / SciPy / Embree"),
            Feature("Fit Body to Scan", True, "numpy (exact gradients, no PyTorch needed)")]
-    why = keypoints.detector_unavailable()
-    out.append(Feature("Keypoint detector", why is None, why or "MediaPipe Pose model, run with numpy"))
+    found = keypoints.detector_available()
+    out.append(Feature("Keypoint detector", found, "MediaPipe Pose's models, run with numpy" if found
+                       else keypoints.INSTALL_HINT))
     for name, unavailable in (("Learned completion", learned.learned_unavailable()),
                               ("Learned refinement", learned.refiner_unavailable())):
         out.append(Feature(name, unavailable is None, unavailable or f"shipped weights, run with {runner}"))
