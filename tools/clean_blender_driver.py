@@ -52,7 +52,7 @@ def register(label: str) -> dict:
     t = time.perf_counter()
     assert bpy.ops.shert.register_scan() == {"FINISHED"}, label
     seconds = time.perf_counter() - t
-    result = [o for o in bpy.data.objects if o not in existing and o.type == "MESH" and o.name.endswith("_shert")]
+    result = [o for o in bpy.data.objects if o not in existing and o.type == "MESH" and "_shert" in o.name]
     assert len(result) == 1, [o.name for o in bpy.data.objects if o not in existing]
     settings = result[0]["shert_settings"].to_dict() if "shert_settings" in result[0] else {}
     return {"seconds": round(seconds, 1), "vertices": len(result[0].data.vertices), "settings": settings,
