@@ -466,7 +466,7 @@ def mediapipe_pose():
     try:
         return mediapipe_detector()
     except ImportError as exc:
-        pytest.skip(f"real mediapipe is not installed ({exc}): bash scripts/setup.sh --with-keypoints")
+        pytest.skip(f"real mediapipe is not installed ({exc}): bash scripts/setup.sh")
 
 
 def test_arms_out_pose_puts_the_elbows_at_shoulder_height(anny_body):

@@ -6,7 +6,7 @@ Renders 8 views (512 x 512, ``keypoints.render_views``) of each of three synthet
 mediapipe and the numpy runtime alternately and prints JSON: per-view wall and CPU
 milliseconds (median, min) of each and their ratios, the landmark agreement (pixel error,
 visibility difference, person found in the same views), and the conditions (BLAS threads,
-CPUs, load). Needs mediapipe installed (``bash scripts/setup.sh --with-keypoints``).
+CPUs, load). Needs mediapipe installed (``bash scripts/setup.sh``).
 """
 from __future__ import annotations
 
