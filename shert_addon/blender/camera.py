@@ -37,9 +37,21 @@ def load_image(path, check_existing: bool = True):
     if not p.is_file():
         raise CameraError(f"{p}: image file not found")
     try:
-        return bpy.data.images.load(str(p), check_existing=check_existing)
+        img = bpy.data.images.load(str(p), check_existing=check_existing)
     except RuntimeError as e:
         raise CameraError(f"{p}: not a readable image ({' '.join(str(e).split())[:120]})") from None
+    if img.size[0] == 0 or img.size[1] == 0:
+        if img.users == 0:
+            bpy.data.images.remove(img)
+        raise CameraError(f"{p}: not a readable image: Blender reads no pixels from it (use a PNG, JPEG, TIFF, "
+                          "EXR or another format Blender opens)")
+    return img
+
+
+def check_image_file(path) -> None:
+    """CameraError unless ``path`` is an image file Blender reads pixels from (nothing is kept)."""
+    img = load_image(path, check_existing=False)
+    bpy.data.images.remove(img)
 
 
 def opencv_camera(cam_obj, width: int, height: int) -> Camera:

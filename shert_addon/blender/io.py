@@ -19,7 +19,8 @@ from pathlib import Path
 import bpy
 import numpy as np
 
-from ..core.scan_files import check_file_finite
+from ..core.io_guard import check_destination
+from ..core.scan_files import check_scan_file
 from .material import scan_texture
 from .mesh import mesh_arrays
 
@@ -136,7 +137,7 @@ def import_mesh_file(path, file_axes: bool = True, with_texture: bool = False, v
     if ext not in SCAN_FORMATS:
         raise ScanFileError(f"unsupported scan format {ext or '(no extension)'!r} for {path.name}: "
                             f"use OBJ, PLY, STL, GLB or GLTF")
-    check_file_finite(path)  # the importers would turn NaN / inf coordinates into (0, 0, 0)
+    check_scan_file(path)  # format, header counts and coordinates, before the importer reads the file
     if bpy.context.object is not None and bpy.context.mode != "OBJECT":
         bpy.ops.object.mode_set(mode="OBJECT")
     selected = [o.name for o in bpy.context.selected_objects]
@@ -237,6 +238,7 @@ def _write_single(ext: str, path: Path, options: dict | None = None) -> None:
             raise ExportFileError(f"could not write {path.name}: {_one_line(err)}") from None
         if not tmp.is_file():
             raise ExportFileError(f"the exporter wrote no {path.name}")
+        check_destination(path)
         os.replace(tmp, path)
     finally:
         if tmp.exists():
@@ -255,6 +257,8 @@ def _write_staged(ext: str, path: Path, options: dict | None = None) -> None:
         produced = sorted(staging.iterdir(), key=lambda p: p.name == path.name)
         if not any(p.name == path.name for p in produced):
             raise ExportFileError(f"the exporter wrote no {path.name}")
+        for item in produced:
+            check_destination(path.parent / item.name, f"{path.name}'s sidecar")
         for item in produced:
             dest = path.parent / item.name
             if dest.is_dir() and item.is_dir():
@@ -294,6 +298,26 @@ def export_objects(objects, path, options: dict | None = None) -> Path:
     finally:
         _restore_selection(selected, active_name)
     return path
+
+
+def open_blend(path: Path) -> None:
+    """Open ``path`` as the current file; ScanFileError (one line) if Blender cannot read it."""
+    try:
+        bpy.ops.wm.open_mainfile(filepath=str(path))
+    except RuntimeError as err:
+        raise ScanFileError(f"Blender could not open {path.name}: {_one_line(err)}") from None
+
+
+def open_file_inputs() -> list[tuple[str, Path]]:
+    """The files the open Blender session reads: the .blend itself, the image files it links
+    (not packed) and its libraries, as (role, absolute path)."""
+    found = [("the open .blend", Path(bpy.data.filepath))] if bpy.data.filepath else []
+    for img in bpy.data.images:
+        if img.packed_file is None and img.source in {"FILE", "SEQUENCE", "TILED", "MOVIE"} and img.filepath:
+            found.append((f"image {img.name!r} of the .blend", Path(bpy.path.abspath(img.filepath, library=img.library))))
+    for lib in bpy.data.libraries:
+        found.append((f"library {lib.name!r} of the .blend", Path(bpy.path.abspath(lib.filepath))))
+    return found
 
 
 def reset_scene() -> None:

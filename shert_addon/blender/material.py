@@ -13,6 +13,8 @@ from pathlib import Path
 import bpy
 import numpy as np
 
+from ..core.io_guard import check_destination
+
 
 def _rgba(texture: np.ndarray) -> np.ndarray:
     """(H, W, 4) float32 copy of an (H, W, 3|4) texture, alpha 1 where missing, clipped to [0, 1]."""
@@ -60,6 +62,7 @@ def _save_png(img, directory, name: str) -> None:
             raise ValueError("pack=False needs a directory, or a saved .blend to put the PNG beside")
         directory = os.path.dirname(bpy.data.filepath)
     path = Path(directory) / f"{bpy.path.clean_name(name)}.png"
+    check_destination(path, "texture image")
     img.filepath_raw = str(path)
     img.file_format = "PNG"
     img.save()

@@ -1,129 +1,128 @@
-"""What Blender's importers would hide in a scan file: NaN / infinite coordinates (the OBJ
-and PLY importers turn them into (0, 0, 0), spikes to the origin). Read from the raw file,
-in chunks (a 2M-triangle OBJ is never held in memory at once). Pure Python / numpy."""
+"""A scan file checked before Blender's importers see it (they would silently read NaN,
+infinity and out-of-range values as 0, crash on huge header counts, or guess at a file of
+another format): its format against its extension, its header counts against its size,
+and every vertex coordinate. One ScanError line names the file, the element and where.
+Pure Python / numpy; the data is read in chunks (a 2M-triangle OBJ is never held at once)."""
 from __future__ import annotations
 
-import re
 from pathlib import Path
 
 import numpy as np
 
+from .gltf_file import check_gltf_file
+from .ply_file import check_ply_file
 from .scan_checks import ScanError
+from .text_numbers import bad_coordinate, first_bad_line
 
-_CHUNK = 1 << 24
-_TOKEN = re.compile(rb"[nN][aA][nN]|[iI][nN][fF]")  # after a fast lower-case pre-check
-_OBJ_VERTEX = re.compile(rb"^[ \t]*v[ \t][^\n]*?(?:[nN][aA][nN]|[iI][nN][fF])", re.M)
-_STL_VERTEX = re.compile(rb"^[ \t]*vertex[ \t][^\n]*?(?:[nN][aA][nN]|[iI][nN][fF])", re.M)
-_PLY_TYPES = {"char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1", "short": "i2", "int16": "i2",
-              "ushort": "u2", "uint16": "u2", "int": "i4", "int32": "i4", "uint": "u4", "uint32": "u4",
-              "float": "f4", "float32": "f4", "double": "f8", "float64": "f8"}
+FORMAT_NAMES = {".obj": "OBJ", ".ply": "PLY", ".stl": "STL", ".glb": "GLB", ".gltf": "glTF"}
+EXPECTED = {".obj": "text", ".ply": "ply", ".stl": "stl", ".glb": "glb", ".gltf": "gltf"}
+DESCRIBED = {"ply": "a PLY file (it starts with 'ply')", "glb": "a GLB file (it starts with 'glTF')",
+             "gltf": "a glTF JSON file", "stl": "an STL file", "blend": "a .blend file",
+             "image": "an image", "zip": "a zip archive", "text": "a text file (not {fmt})",
+             "binary": "binary data, not {fmt}"}
+SUFFIX_OF = {"ply": ".ply", "glb": ".glb", "gltf": ".gltf", "stl": ".stl"}
+_MAGIC = ((b"ply\n", "ply"), (b"ply\r\n", "ply"), (b"glTF", "glb"), (b"BLENDER", "blend"), (b"\x1f\x8b", "blend"),
+          (b"\x28\xb5\x2f\xfd", "blend"), (b"\x89PNG", "image"), (b"\xff\xd8\xff", "image"), (b"PK\x03\x04", "zip"))
+_HEAD = 4096
 
 
-def check_file_finite(path: Path | str) -> None:
-    """ScanError (one line, with the line number where known) when an OBJ, PLY or STL file
-    stores NaN or infinite vertex coordinates; other formats are checked after import."""
+def sniff_format(path: Path) -> str:
+    """What ``path`` holds, from its first bytes: ply, glb, gltf, stl, blend (plain or
+    compressed), image, zip, text (e.g. OBJ) or binary (none of these)."""
+    size = path.stat().st_size
+    with open(path, "rb") as fh:
+        head = fh.read(_HEAD)
+    for magic, kind in _MAGIC:
+        if head.startswith(magic):
+            return kind
+    if size >= 84 and size == 84 + 50 * int(np.frombuffer(head[80:84], "<u4")[0]):
+        return "stl"
+    if b"\0" in head or not _mostly_text(head):
+        return "binary"
+    text = head.lstrip(b"\xef\xbb\xbf \t\r\n")
+    if text.startswith(b"{"):
+        return "gltf"
+    if text[:5].lower() == b"solid":
+        return "stl"
+    return "text"
+
+
+def _mostly_text(head: bytes) -> bool:
+    control = sum(head.count(bytes([c])) for c in range(32) if c not in (9, 10, 12, 13))
+    return control <= 0.01 * max(len(head), 1)
+
+
+def check_format(path: Path) -> None:
+    """ScanError unless the file's contents are the format its extension names."""
+    ext = path.suffix.lower()
+    found = sniff_format(path)
+    if found == EXPECTED[ext]:
+        return
+    fmt = FORMAT_NAMES[ext]
+    if found == "binary" and ext == ".stl":
+        raise ScanError(f"{path.name} is not a valid STL file: not ASCII ('solid ...'), and as binary STL its "
+                        f"header's triangle count does not match its {path.stat().st_size:,} bytes (84 + 50 per "
+                        "triangle): the file is truncated or corrupt")
+    what = DESCRIBED[found].format(fmt=fmt)
+    rename = f": rename it {path.stem}{SUFFIX_OF[found]}" if found in SUFFIX_OF else ""
+    advice = rename or ": the wrong file, or a corrupt one"
+    raise ScanError(f"{path.name} is named .{ext[1:]} but holds {what}{advice}")
+
+
+def check_scan_file(path: Path | str) -> None:
+    """ScanError (one line: file, element, where) when a scan file is not the format its
+    extension says, its header's counts do not fit its size, or a vertex coordinate is NaN,
+    infinite or beyond float32 (Blender's importers would read it as 0)."""
     path = Path(path)
     ext = path.suffix.lower()
-    if ext == ".obj":
-        line = _first_text_match(path, _OBJ_VERTEX, 0)
-    elif ext == ".ply":
-        line = _ply_nonfinite(path)
-    elif ext == ".stl":
-        line = _stl_nonfinite(path)
-    else:
+    if ext not in EXPECTED:
         return
-    if line is not None:
-        where = f" (line {line})" if line > 0 else ""
-        raise ScanError(f"{path.name} has NaN or infinite vertex coordinates{where}: Blender's importer would move "
-                        "them to the origin; remove those vertices or re-export the scan")
+    if path.stat().st_size == 0:
+        raise ScanError(f"{path.name} is empty (0 bytes)")
+    check_format(path)
+    if ext == ".ply":
+        check_ply_file(path)
+    elif ext in (".glb", ".gltf"):
+        check_gltf_file(path)
+    elif ext == ".obj":
+        _check_text_vertices(path, b"v", "vertex")
+    elif not _is_binary_stl(path):
+        _check_text_vertices(path, b"vertex", "facet vertex")
+    else:
+        _check_binary_stl(path)
 
 
-def _first_text_match(path: Path, pattern: re.Pattern, start: int) -> int | None:
-    """1-based line number of the first ``pattern`` match in the file from byte ``start``
-    (line numbers counted from there), or None. Chunks end at a newline."""
-    lines, rest = 0, b""
-    with open(path, "rb") as fh:
-        fh.seek(start)
-        while True:
-            block = fh.read(_CHUNK)
-            data = rest + block
-            if block:
-                cut = data.rfind(b"\n") + 1
-                data, rest = (data[:cut], data[cut:]) if cut else (b"", data)
-            low = data.lower()
-            if b"nan" in low or b"inf" in low:
-                m = pattern.search(data)
-                if m:
-                    return lines + data.count(b"\n", 0, m.start()) + 1
-            del low
-            lines += data.count(b"\n")
-            if not block:
-                return None
-
-
-def _ply_header(fh) -> tuple[str, list[tuple[str, int, list[tuple[str, str]] | None]], int]:
-    """(format, elements [(name, count, [(property, numpy type)] or None if it has list
-    properties)], header size in bytes)."""
-    fmt, elements, size = "", [], 0
-    for _ in range(10_000):
-        raw = fh.readline()
-        if not raw:
-            break
-        size += len(raw)
-        words = raw.decode("ascii", "replace").split()
-        if not words:
-            continue
-        if words[0] == "format" and len(words) > 1:
-            fmt = words[1]
-        elif words[0] == "element" and len(words) > 2:
-            elements.append((words[1], int(words[2]) if words[2].isdigit() else 0, []))
-        elif words[0] == "property" and elements and elements[-1][2] is not None:
-            if words[1] == "list" or words[1] not in _PLY_TYPES:
-                elements[-1] = (elements[-1][0], elements[-1][1], None)
-            else:
-                elements[-1][2].append((words[-1], _PLY_TYPES[words[1]]))
-        elif words[0] == "end_header":
-            return fmt, elements, size
-    return fmt, [], size
-
-
-def _ply_nonfinite(path: Path) -> int | None:
-    with open(path, "rb") as fh:
-        fmt, elements, header = _ply_header(fh)
-    if fmt == "ascii":
-        line = _first_text_match(path, _TOKEN, header)
-        if line is None:
+def _check_text_vertices(path: Path, keyword: bytes, what: str) -> None:
+    def check(line: bytes, index: int):
+        tokens = line.split()
+        if not tokens or tokens[0] != keyword:
             return None
-        with open(path, "rb") as fh:
-            return line + fh.read(header).count(b"\n")
-    order = {"binary_little_endian": "<", "binary_big_endian": ">"}.get(fmt)
-    offset = header
-    for name, count, props in elements:
-        if props is None or order is None:
-            return None  # a list property before the vertices: its size is unknown, checked after import
-        dtype = np.dtype([(p, order + t) for p, t in props])
-        if name == "vertex":
-            coords = [p for p, t in props if p in ("x", "y", "z") and t[0] == "f"]
-            if not coords or path.stat().st_size < offset + count * dtype.itemsize:
-                return None
-            data = np.memmap(path, dtype=dtype, mode="r", offset=offset, shape=(count,))
-            bad = any(not np.isfinite(data[c]).all() for c in coords)
-            del data
-            return 0 if bad else None
-        offset += count * dtype.itemsize
-    return None
+        return bad_coordinate(tokens[1:4], ["x", "y", "z"])
+
+    hit = first_bad_line(path, 0, check)
+    if hit is not None:
+        index, value, why = hit
+        raise ScanError(f"{path.name} line {index + 1}: {what} {value}: {why}, which Blender's importer would read "
+                        "as 0; fix or remove that vertex")
 
 
-def _stl_nonfinite(path: Path) -> int | None:
+def _is_binary_stl(path: Path) -> bool:
     size = path.stat().st_size
     with open(path, "rb") as fh:
         head = fh.read(84)
-    if len(head) == 84:
-        count = int(np.frombuffer(head[80:84], "<u4")[0])
-        if size == 84 + 50 * count:  # binary STL: 50-byte records, 12 float32 (normal, 3 corners)
-            rec = np.dtype([("normal", "<f4", 3), ("corners", "<f4", 9), ("attr", "<u2")])
-            data = np.memmap(path, dtype=rec, mode="r", offset=84, shape=(count,))
-            bad = not np.isfinite(data["corners"]).all()
-            del data
-            return 0 if bad else None
-    return _first_text_match(path, _STL_VERTEX, 0)
+    return len(head) == 84 and size == 84 + 50 * int(np.frombuffer(head[80:84], "<u4")[0])
+
+
+def _check_binary_stl(path: Path) -> None:
+    count = (path.stat().st_size - 84) // 50
+    record = np.dtype([("normal", "<f4", 3), ("corners", "<f4", 9), ("attr", "<u2")])
+    data = np.memmap(path, dtype=record, mode="r", offset=84, shape=(count,))
+    try:
+        bad = ~np.isfinite(data["corners"]).all(axis=1)
+        if bad.any():
+            k = int(np.argmax(bad))
+            raise ScanError(f"{path.name}: triangle {k}: a corner is NaN or infinite "
+                            f"({np.asarray(data['corners'][k]).reshape(3, 3).tolist()}), which Blender's importer "
+                            "would read as 0; fix or remove that triangle")
+    finally:
+        del data

@@ -50,22 +50,22 @@ def _rig_in_file():
 def animate_file(result_path, motion_path, out_path, up: str = "Z", overwrite: bool = False) -> dict:
     """Open a result ``.blend``, key the motion on its armature, write ``out_path``
     (.blend / .glb / .gltf / .fbx, the animation included)."""
-    import bpy
-
     from ..blender.io import export_objects
+    from ..core.io_guard import FilePlan, protecting
+    from .files import check_output_file, check_result_blend, open_result_blend
 
-    result_path, out_path = Path(result_path), Path(out_path)
-    if result_path.suffix.lower() != ".blend" or not result_path.is_file():
-        raise UsageError(f"{result_path}: give a result .blend (as written by register --out X.blend)")
+    result_path, out_path = check_result_blend(result_path), Path(out_path)
     if not Path(motion_path).is_file():
         raise UsageError(f"motion {motion_path} does not exist")
     if out_path.suffix.lower() not in ANIMATION_SUFFIXES:
         raise UsageError(f"output {out_path.name}: use one of {', '.join(ANIMATION_SUFFIXES)}")
-    if out_path.exists() and not overwrite:
-        raise UsageError(f"{out_path} exists: pass --overwrite to replace it")
+    check_output_file(out_path, overwrite)
+    plan = FilePlan().read("result", result_path).read("motion", motion_path).write("--out", out_path)
+    plan.check()
     mo.load_motion(motion_path, up)  # a bad motion fails before the file is opened
-    bpy.ops.wm.open_mainfile(filepath=str(result_path))
-    rig = _rig_in_file()
-    report = animate_rig(rig, motion_path, up)
-    export_objects([rig], out_path)
+    with protecting(plan):
+        open_result_blend(result_path, plan)
+        rig = _rig_in_file()
+        report = animate_rig(rig, motion_path, up)
+        export_objects([rig], out_path)
     return {**report, "out": str(out_path)}

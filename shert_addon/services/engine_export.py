@@ -7,7 +7,8 @@ from pathlib import Path
 from ..blender.export_presets import PRESETS
 from . import bodies
 from .errors import UsageError
-from .files import check_output_file
+from ..core.io_guard import FilePlan, protecting
+from .files import check_output_file, check_result_blend, open_result_blend
 
 
 def check_preset(name: str, out_path: Path) -> None:
@@ -40,21 +41,20 @@ def export_file(result_path, out_path, preset: str, overwrite: bool = False, obj
     """Open a result ``.blend`` and write its result and armature to ``out_path`` with the
     preset; with ``bake_pose_correctives`` (SMPL-X) the current pose's correctives become a
     shape key first. Returns a report."""
-    import bpy
-
     from . import scene, shape_keys
 
-    result_path, out_path = Path(result_path), Path(out_path)
-    if result_path.suffix.lower() != ".blend" or not result_path.is_file():
-        raise UsageError(f"{result_path}: give a result .blend (as written by register --out X.blend)")
+    result_path, out_path = check_result_blend(result_path), Path(out_path)
     check_preset(preset, out_path)
     check_output_file(out_path, overwrite)
-    bpy.ops.wm.open_mainfile(filepath=str(result_path))
-    obj = result_in_file(object_name)
-    notes = []
-    if bake_pose_correctives:
-        notes.append(shape_keys.bake_pose_correctives(obj))
-    scene.export_result(obj, out_path, preset)
+    plan = FilePlan().read("result", result_path).write("--out", out_path)
+    plan.check()
+    with protecting(plan):
+        open_result_blend(result_path, plan)
+        obj = result_in_file(object_name)
+        notes = []
+        if bake_pose_correctives:
+            notes.append(shape_keys.bake_pose_correctives(obj))
+        scene.export_result(obj, out_path, preset)
     p = PRESETS[preset]
     keys = [k.name for k in obj.data.shape_keys.key_blocks[1:]] if obj.data.shape_keys else []
     return {"out": str(out_path), "preset": preset, "object": obj.name, "vertices": len(obj.data.vertices),

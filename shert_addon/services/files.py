@@ -4,6 +4,7 @@ the registration itself runs on arrays (``registration.register_scan``) and only
 result is turned into Blender objects."""
 from __future__ import annotations
 
+import contextlib
 import copy
 import json
 import os
@@ -17,7 +18,9 @@ from ..core.body import BodyModel
 from ..core.params import load_body_params, save_body_params
 from ..core.pipeline import RegistrationSettings
 from ..core.scan import ScanData
+from ..core.io_guard import FilePlan, check_destination, protect_more, protecting
 from ..core.scan_checks import normalize_scan
+from ..core.scan_sidecars import scan_inputs
 from ..core.subtemplate import SubTemplate
 from ..core.targets import index_builds
 from . import bodies, inputs
@@ -49,6 +52,32 @@ def load_scan(path: Path | str, units: str = "auto", up: str = "auto", data: dic
     return ScanData.from_arrays({**data, "vertices": vertices}, frame)
 
 
+BLEND_MAGIC = (b"BLENDER", b"\x1f\x8b", b"\x28\xb5\x2f\xfd")  # plain, gzip- or zstd-compressed
+
+
+def check_result_blend(path, role: str = "result") -> Path:
+    """``path`` if it is a .blend file (checked by its first bytes, before Blender opens it);
+    UsageError naming ``role`` otherwise."""
+    path = Path(path)
+    if path.suffix.lower() != ".blend" or not path.is_file():
+        raise UsageError(f"{path}: give a {role} .blend (as written by register --out X.blend)")
+    with open(path, "rb") as fh:
+        head = fh.read(8)
+    if not head.startswith(BLEND_MAGIC):
+        raise UsageError(f"{path.name} is not a .blend file (it does not start with 'BLENDER'): the wrong file, or "
+                         "a corrupt one")
+    return path
+
+
+def open_result_blend(path: Path, plan: FilePlan) -> None:
+    """Open a checked result .blend; the files it links become inputs of ``plan`` (protected)."""
+    from ..blender.io import open_blend, open_file_inputs
+
+    open_blend(path)
+    for role, linked in open_file_inputs():
+        protect_more(plan, role, [linked])
+
+
 def check_output_file(path: Path | str, overwrite: bool, what: str = "output") -> Path:
     """``path`` if a file may be written there: not a folder, not an existing file (unless
     ``overwrite``), in an existing, writable folder. Else UsageError, before any work."""
@@ -77,6 +106,7 @@ def write_all(last: tuple[Path, Callable[[Path], None]] | None, others: list[tup
     last_existed = last is not None and last[0].exists()
     try:
         for path, write in others:
+            check_destination(path)
             tmp = path.with_name(f".{path.stem}.{os.getpid()}.tmp{path.suffix}")
             staged.append((tmp, path))
             write(tmp)
@@ -84,6 +114,7 @@ def write_all(last: tuple[Path, Callable[[Path], None]] | None, others: list[tup
             last[1](last[0])
         try:
             for tmp, path in staged:
+                check_destination(path)
                 os.replace(tmp, path)
         except OSError:
             if last is not None and not last_existed:
@@ -92,6 +123,21 @@ def write_all(last: tuple[Path, Callable[[Path], None]] | None, others: list[tup
     finally:
         for tmp, _ in staged:
             tmp.unlink(missing_ok=True)
+
+
+@contextlib.contextmanager
+def guarding_open_files(role: str | None = None, output=None):
+    """For the operators: the open .blend and the files it links are inputs while the block
+    runs (``core.io_guard``); ``output`` (with its ``role``) is refused first if it is one."""
+    from ..blender.io import open_file_inputs
+
+    plan = FilePlan()
+    for what, path in open_file_inputs():
+        plan.read(what, path)
+    plan.write(role or "output", output)
+    plan.check()
+    with protecting(plan):
+        yield plan
 
 
 def prepare_body(kind: str = "anny", smplx_model: str | Path | None = None, gender: str = "neutral"
@@ -152,26 +198,105 @@ def fit_file(scan_path, out_path, body_kind: str = "anny", smplx_model=None, uni
              keypoints: str = "auto", exclude_attribute: str | None = None) -> dict:
     """Fit the body to a scan file and save the parameters (the formats Load Body Parameters
     reads) and, when keypoints are detected, ``<out>_landmarks.json`` beside them.
-    ``exclude_attribute``: scan faces marked by that vertex attribute are not fitted."""
+    ``exclude_attribute``: scan faces marked by that vertex attribute are not fitted. No
+    output may be an input (``core.io_guard``), whatever ``overwrite`` says."""
     out_path = Path(out_path)
-    if out_path.suffix.lower() not in (".json", ".npz", ".pkl"):
+    suffix = out_path.suffix.lower()
+    if suffix not in (".json", ".npz", ".pkl"):
         raise UsageError(f"parameters file {out_path.name}: use .json (or .npz / .pkl for SMPL-X)")
+    if suffix != ".json" and body_kind != "smplx":
+        raise UsageError(f"parameters file {out_path.name}: {body_kind} parameters are saved as .json "
+                         "(.npz / .pkl hold SMPL-X keys: --body smplx)")
     check_output_file(out_path, overwrite, "parameters file")
     lm_path = landmarks_output(out_path, keypoints, overwrite)
-    landmarks = load_landmarks(landmarks_path)
-    body, _ = prepare_body(body_kind, smplx_model)
-    data = read_scan_file(scan_path, exclude_attribute)
-    fit = fit_scan_arrays(data["vertices"], data["faces"], body, units, up, facing, landmarks, progress, keypoints)
-    files = [(out_path, lambda p: save_body_params(p, fit.params, body))]
-    if lm_path is not None:
-        files.append((lm_path, landmarks_writer(fit, body)))
-    write_all(None, files)
+    plan = FilePlan().read("scan", *scan_inputs(scan_path)).read("--landmarks", landmarks_path)
+    plan.read("SMPL-X model file", *smplx_inputs(smplx_model))
+    plan.write("--out", out_path).write("landmarks file", lm_path)
+    plan.check()
+    with protecting(plan):
+        landmarks = load_landmarks(landmarks_path)
+        body, _ = prepare_body(body_kind, smplx_model)
+        data = read_scan_file(scan_path, exclude_attribute)
+        check_landmarks_near(landmarks, data["vertices"], Path(landmarks_path).name if landmarks_path else "")
+        fit = fit_scan_arrays(data["vertices"], data["faces"], body, units, up, facing, landmarks, progress,
+                              keypoints)
+        files = [(out_path, lambda p: save_body_params(p, fit.params, body))]
+        if lm_path is not None:
+            files.append((lm_path, landmarks_writer(fit, body)))
+        write_all(None, files)
     out = {"params": str(out_path), "fit": fit_report(fit)}
     if exclude_attribute:
         out["excluded_faces"] = data["excluded_faces"]
     if lm_path is not None:
         out["landmarks"] = str(lm_path)
     return out
+
+
+def smplx_inputs(smplx_model) -> list[Path]:
+    """The SMPL-X files a body of ``smplx_model`` (file or folder) reads: the model file(s) and
+    ``smplx_uv.obj`` beside them."""
+    if not smplx_model:
+        return []
+    p = Path(smplx_model).expanduser()
+    folder = p if p.is_dir() else p.parent
+    return ([p] if p.is_file() else sorted(folder.glob("SMPLX_*.npz"))) + [folder / "smplx_uv.obj"]
+
+
+def output_sidecars(out_path: Path, texture_name: str | None) -> list[Path]:
+    """The files an exporter writes beside ``out_path``: an OBJ's .mtl and texture PNG, a
+    .gltf's .bin and texture PNG (``texture_name``: the result's image name, or None)."""
+    import bpy
+
+    ext = out_path.suffix.lower()
+    png = [out_path.parent / f"{bpy.path.clean_name(texture_name)}.png"] if texture_name else []
+    if ext == ".obj":
+        return [out_path.with_suffix(".mtl"), *png]
+    if ext == ".gltf":
+        return [out_path.with_suffix(".bin"), *png]
+    return []
+
+
+def register_plan(scan_path, out_path: Path, params_path, lm_path, report_path, body_params, landmarks,
+                  smplx_model, settings, sdf=None, econ=None, econ_name=None) -> FilePlan:
+    """What ``register`` reads and writes (``core.io_guard``): refused before any work when an
+    output is an input."""
+    from ..core.econ import ReconstructionError, find_reconstruction
+
+    plan = FilePlan()
+    if scan_path is not None:
+        plan.read("scan", *scan_inputs(scan_path))
+    if econ is not None:
+        try:
+            found = find_reconstruction(econ, econ_name)
+            plan.read("--econ file", found.mesh, found.params, found.body_mesh)
+        except ReconstructionError:
+            pass  # said when the folder is read
+    plan.read("--sdf grid", sdf).read("--body-params", body_params).read("--landmarks", landmarks)
+    plan.read("SMPL-X model file", *smplx_inputs(smplx_model))
+    if settings is not None:
+        plan.read("--completion-weights", settings.completion.weights).read("--refine-weights",
+                                                                           settings.refine_weights)
+    stem = Path(scan_path).stem if scan_path is not None else None
+    texture = f"{stem}_shert_texture" if stem else None
+    plan.write("--out", out_path).write("--out's sidecar", *output_sidecars(out_path, texture))
+    plan.write("fitted parameters file", params_path).write("landmarks file", lm_path)
+    plan.write("--report", report_path)
+    return plan
+
+
+def check_landmarks_near(landmarks: dict | None, vertices: np.ndarray, source: str) -> None:
+    """UsageError for a landmark far outside the scan (more than its size from its bounding
+    box): it was given in other units or another frame."""
+    if not landmarks:
+        return
+    lo, hi = vertices.min(axis=0), vertices.max(axis=0)
+    size = float(np.linalg.norm(hi - lo))
+    for name, p in landmarks.items():
+        away = float(np.linalg.norm(np.maximum(0.0, np.maximum(lo - p, p - hi))))
+        if away > size:
+            raise UsageError(f"landmarks {source}: {name!r} at {np.round(p, 4).tolist()} lies {away:.4g} units "
+                             f"outside the scan (which spans {size:.4g} units): landmarks are in the scan file's "
+                             "coordinates and units")
 
 
 def register_file(scan_path: str | Path | None, out_path: str | Path, body_kind: str = "anny",
@@ -192,12 +317,9 @@ def register_file(scan_path: str | Path | None, out_path: str | Path, body_kind:
     is fitted here, else 0: given parameters are kept as they are). ``econ``: an ECON / ICON output folder (its mesh and SMPL-X
     parameters, no fitting; ``core.econ``). ``exclude_attribute``: scan faces marked by that vertex
     attribute (> 0.5; ``core.scan_mask``) are left out of the fit and of SNS. Every input and output is checked first (nothing
-    is written when any is wrong); then arrays (read, fit, register, texture), then Blender
-    objects for the result only (the body armature and the result mesh; no scan object);
+    is written when any is wrong, and no output may be an input, ``core.io_guard``); then arrays (read, fit, register,
+    texture), then Blender objects for the result only (the body armature and the result mesh; no scan object);
     the files are written last, all or none (``write_all``)."""
-    from ..blender.io import export_objects, reset_scene
-    from . import scene
-
     out_path = Path(out_path)
     if out_path.suffix.lower() not in OUTPUT_SUFFIXES:
         raise UsageError(f"output {out_path.name}: use one of {', '.join(OUTPUT_SUFFIXES)}")
@@ -216,8 +338,22 @@ def register_file(scan_path: str | Path | None, out_path: str | Path, body_kind:
         lm_path = landmarks_output(params_path, keypoints, overwrite)
     if report_path is not None:
         report_path = check_output_file(report_path, overwrite, "report")
-        if report_path.resolve() in (out_path.resolve(), params_path and params_path.resolve()):
-            raise UsageError(f"report {report_path}: use another file than the result")
+    plan = register_plan(scan_path, out_path, params_path, lm_path, report_path, body_params, landmarks,
+                         smplx_model, settings, sdf, econ, econ_name)
+    plan.check()
+    with protecting(plan):
+        return _register(scan_path, out_path, body_kind, smplx_model, body_params, report_path, settings, units,
+                         up, progress, texture_resolution, facing, landmarks, keypoints, sdf, sdf_mesh, sdf_voxel,
+                         econ, econ_name, refit, exclude_attribute, params_path, lm_path, fitting)
+
+
+def _register(scan_path, out_path: Path, body_kind, smplx_model, body_params, report_path, settings, units, up,
+              progress, texture_resolution, facing, landmarks, keypoints, sdf, sdf_mesh, sdf_voxel, econ,
+              econ_name, refit, exclude_attribute, params_path, lm_path, fitting) -> dict:
+    """``register_file``'s work, once every input and output has been checked."""
+    from ..blender.io import export_objects, reset_scene
+    from . import scene
+
     landmark_points = load_landmarks(landmarks)
     if settings is not None and settings.refine_iterations > 0:
         from .learned import make_refiner
@@ -238,6 +374,7 @@ def register_file(scan_path: str | Path | None, out_path: str | Path, body_kind:
         params = None if body_params is None else load_body_params(body_params, body)
         progress(0.0, f"loading {Path(scan_path).name}")
         raw = read_scan_file(scan_path, exclude_attribute) if grid is None else inputs.sdf_scan_arrays(grid)
+        check_landmarks_near(landmark_points, raw["vertices"], Path(landmarks).name if landmarks else "")
         if params is None:
             progress(0.01, "no --body-params: fitting the body to the scan")
             fit = fit_scan_arrays(raw["vertices"], raw["faces"], body, units, up, facing, landmark_points, progress,

@@ -15,6 +15,8 @@ from . import bodies
 from .errors import UsageError
 from .scene import RESULT_KEY
 
+SWAP_SUFFIXES = (".blend", ".glb", ".gltf", ".obj", ".fbx")
+
 
 def _check_result(obj, role: str):
     if obj is None or obj.type != "MESH" or not obj.get(RESULT_KEY) or obj.parent is None:
@@ -72,17 +74,28 @@ def swap_parts_files(target_path, donor_path, out_path, parts=("face",), rings: 
                      overwrite: bool = False) -> dict:
     """Open result file ``target_path`` (.blend), take the result of ``donor_path`` (.blend),
     write the target's rig with the swapped result (instead of the target's) to ``out_path``."""
+    from ..core.io_guard import FilePlan, protecting
+    from .files import check_output_file, check_result_blend, open_result_blend
+
+    out_path = Path(out_path)
+    target_path = check_result_blend(target_path, "target result")
+    donor_path = check_result_blend(donor_path, "donor result")
+    if out_path.suffix.lower() not in SWAP_SUFFIXES:
+        raise UsageError(f"output {out_path.name}: use one of {', '.join(SWAP_SUFFIXES)}")
+    check_output_file(out_path, overwrite)
+    plan = FilePlan().read("target", target_path).read("donor", donor_path).write("--out", out_path)
+    plan.check()
+    with protecting(plan):
+        open_result_blend(target_path, plan)
+        return _swap_open_files(target_path, donor_path, out_path, parts, rings)
+
+
+def _swap_open_files(target_path: Path, donor_path: Path, out_path: Path, parts, rings: int) -> dict:
+    """``swap_parts_files``'s work once the target .blend is open."""
     import bpy
 
     from ..blender.io import export_objects
 
-    out_path = Path(out_path)
-    for p in (target_path, donor_path):
-        if Path(p).suffix.lower() != ".blend" or not Path(p).is_file():
-            raise UsageError(f"{p}: give a result .blend (as written by register --out X.blend)")
-    if out_path.exists() and not overwrite:
-        raise UsageError(f"{out_path} exists: pass --overwrite to replace it")
-    bpy.ops.wm.open_mainfile(filepath=str(target_path))
     targets = _result_objects()
     if len(targets) != 1:
         raise UsageError(f"{target_path}: expected one SHERT result, found {len(targets)}")

@@ -88,13 +88,24 @@ def texture_from_photos(result_obj, views, resolution: int = 1024, inpaint: str 
             "seen_share_of_atlas": round(out["seen_share"], 4), "texture_s": round(out["seconds"], 3)}
 
 
-def _check_outputs(result_path: Path, out_path: Path, overwrite: bool) -> None:
-    if result_path.suffix.lower() != ".blend" or not result_path.is_file():
-        raise UsageError(f"{result_path}: give a result .blend (as written by register --out X.blend)")
-    if out_path.exists() and not overwrite:
-        raise UsageError(f"{out_path} exists: pass --overwrite to replace it")
-    if out_path.is_dir() or not out_path.parent.is_dir():
-        raise UsageError(f"{out_path}: the output must be a file in an existing folder")
+def photo_paths(cameras_json, images=None) -> list[Path]:
+    """The photographs a texture run reads: ``images`` (one per camera of the JSON), else the
+    files the JSON names; checked that each exists and has pixels Blender reads."""
+    from ..blender.camera import check_image_file
+
+    if cameras_json is None:
+        paths = [Path(p) for p in images or ()]
+    else:
+        cams = read_cameras_json(cameras_json)
+        if images and len(images) != len(cams):
+            raise UsageError(f"{len(images)} image(s) for {len(cams)} camera(s) in {Path(cameras_json).name}")
+        if not images and any(p is None for p, _ in cams):
+            raise CameraError(f"{Path(cameras_json).name}: every camera needs \"image\" (a file beside the "
+                              "JSON) unless --images are given")
+        paths = [Path(p) for p in images] if images else [Path(p) for p, _ in cams]
+    for p in paths:
+        check_image_file(p)
+    return paths
 
 
 def texture_file(result_path, out_path, images=None, cameras=None, inpaint: str = "classical",
@@ -106,15 +117,15 @@ def texture_file(result_path, out_path, images=None, cameras=None, inpaint: str 
     texels (``repaint_region="unseen"``) or the whole texture (``"all"``, text-only: photographs
     optional, else the result's current texture) with the model in ``weights`` and the
     ``diffusion`` options (prompt, negative_prompt, seed, steps, strength). Everything is
-    checked before any work; the output is written last."""
-    import bpy
-
-    from ..blender.io import export_objects
-    from ..core.diffusion import check_weights, repaint
+    checked before any work (no output may be an input, ``core.io_guard``); the output is
+    written last."""
+    from ..core.diffusion import check_weights
+    from ..core.io_guard import FilePlan, protecting
+    from .files import check_output_file, check_result_blend, open_result_blend
     from .repaint import options as diffusion_options
 
-    result_path, out_path = Path(result_path), Path(out_path)
-    _check_outputs(result_path, out_path, overwrite)
+    result_path, out_path = check_result_blend(result_path), Path(out_path)
+    check_output_file(out_path, overwrite)
     if images and not cameras:
         raise UsageError("--images need --cameras CAMERAS.json (their intrinsics and extrinsics)")
     if inpaint not in INPAINT_MODES:
@@ -127,10 +138,23 @@ def texture_file(result_path, out_path, images=None, cameras=None, inpaint: str 
     if inpaint == "diffusion":
         opts = diffusion_options(**(diffusion or {}))
         weights = check_weights(weights)
-    for p in images or ():
-        if not Path(p).is_file():
-            raise UsageError(f"{p}: image file not found")
-    bpy.ops.wm.open_mainfile(filepath=str(result_path))
+    plan = FilePlan().read("result", result_path).read("--cameras", cameras)
+    plan.read("photograph", *photo_paths(cameras, images)).write("--out", out_path)
+    plan.check()
+    with protecting(plan):
+        open_result_blend(result_path, plan)
+        return _texture_open_file(result_path, out_path, cameras, images, inpaint, resolution, repaint_region,
+                                  weights, opts, progress)
+
+
+def _texture_open_file(result_path: Path, out_path: Path, cameras, images, inpaint, resolution, repaint_region,
+                       weights, opts, progress) -> dict:
+    """``texture_file``'s work once the result .blend is open."""
+    import bpy
+
+    from ..blender.io import export_objects
+    from ..core.diffusion import repaint
+
     results = [o for o in bpy.data.objects if o.type == "MESH" and o.get(RESULT_KEY) and o.parent is not None
                and not o.name.rsplit("_", 1)[-1].startswith("LOD")]
     if len(results) != 1:

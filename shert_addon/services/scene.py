@@ -294,8 +294,10 @@ def load_params_file(rig, path) -> list[str]:
 
 def save_params_file(rig, path) -> None:
     """Write ``rig``'s shape and pose (.json; SMPL-X bodies also .npz / .pkl)."""
+    from ..core.io_guard import check_destination
     from ..core.params import save_body_params
 
+    check_destination(path, "parameters file")
     save_body_params(path, rig_params(rig), bodies.body_of_rig(rig))
 
 

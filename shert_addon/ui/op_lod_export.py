@@ -62,6 +62,7 @@ class SHERT_OT_export_result(bpy.types.Operator, ExportHelper):
         from pathlib import Path
 
         from ..services import scene
+        from ..services.files import guarding_open_files
 
         obj = _result(self, context)
         if obj is None:
@@ -71,7 +72,8 @@ class SHERT_OT_export_result(bpy.types.Operator, ExportHelper):
         path = Path(bpy.path.abspath(self.filepath)).with_suffix(".fbx" if fbx else ".glb")
 
         def export():
-            scene.export_result(obj, path, preset)
+            with guarding_open_files("export file", path):  # never over the open .blend or a file it links
+                scene.export_result(obj, path, preset)
             return f"Exported {path.name}" + (f" for {preset}" if preset else "")
 
         return run_reported(self, export)

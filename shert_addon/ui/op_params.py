@@ -47,7 +47,12 @@ class SHERT_OT_save_body_params(bpy.types.Operator, ExportHelper):
             return {"CANCELLED"}
 
         def save():
-            scene.save_params_file(rig, self.filepath)
+            from pathlib import Path
+
+            from ..services.files import guarding_open_files
+
+            with guarding_open_files("parameters file", Path(bpy.path.abspath(self.filepath))):
+                scene.save_params_file(rig, bpy.path.abspath(self.filepath))
             return f"Saved {bpy.path.basename(self.filepath)}"
 
         return run_reported(self, save)

@@ -63,11 +63,13 @@ class SHERT_OT_register_scan(WorkerOperator, bpy.types.Operator):
 
     def finish(self, context, registered) -> str:
         from ..services import scene
+        from ..services.files import guarding_open_files
 
         result = registered.result
         refined = any(r.get("kept") for r in result.refit)  # the armature takes the refined pose (make_result_object)
-        obj = scene.make_result_object(registered, self._rig, self._scan_name, context.collection, self._texture,
-                                       self._settings)
+        with guarding_open_files():  # a texture PNG saved beside the .blend never replaces a file it uses
+            obj = scene.make_result_object(registered, self._rig, self._scan_name, context.collection,
+                                           self._texture, self._settings)
         select_only(context, obj)
         note = "; body pose refined by the refit" if refined else ""
         note += "; fit-SNS rounds skipped: the scan already covers 90% of the body" \

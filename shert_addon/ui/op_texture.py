@@ -36,9 +36,12 @@ class SHERT_OT_texture_from_cameras(bpy.types.Operator):
         cameras = photo_texturing.camera_objects(picked or context.scene.objects)
 
         def work():
+            from ..services.files import guarding_open_files
+
             views = photo_texturing.views_from_cameras(cameras)
-            rep = photo_texturing.texture_from_photos(obj, views, int(props.texture_resolution), "classical",
-                                                      pack=props.pack_texture)
+            with guarding_open_files():  # a texture PNG saved beside the .blend never replaces a file it uses
+                rep = photo_texturing.texture_from_photos(obj, views, int(props.texture_resolution), "classical",
+                                                          pack=props.pack_texture)
             return f"{obj.name}: textured from {rep['views']} camera(s), {100 * rep['seen_share_of_atlas']:.0f}% " \
                    "of the atlas seen"
 

@@ -147,7 +147,7 @@ def read_manifest(path: str | Path, defaults: dict | None = None) -> list[BatchI
     if not rows:
         raise UsageError(f"manifest {path.name}: no rows (expected a 'scan' column and one scan per row)")
     defaults = {**DEFAULTS, **{k: v for k, v in (defaults or {}).items() if v is not None}}
-    items, seen = [], {}
+    items, seen, rows_seen = [], {}, {}
     for line, row in rows:
         where = f"manifest {path.name} line {line}"
         row = {ALIASES.get(str(k).strip(), str(k).strip()): v for k, v in row.items()}
@@ -168,15 +168,20 @@ def read_manifest(path: str | Path, defaults: dict | None = None) -> list[BatchI
         name = values["id"] or re.sub(r"[^A-Za-z0-9._-]+", "_", Path(values["scan"]).stem).lstrip("._-") or "scan"
         if not ID_PATTERN.fullmatch(name):
             raise UsageError(f"{where}: id {name!r}: use letters, digits, '.', '_' or '-' (a folder name)")
+        settings = {k: values[k] for k in SETTINGS if values[k] is not None and values[k] != DEFAULTS.get(k)}
+        item = BatchItem(id=name, scan=values["scan"], params=values["params"], body=values["body"],
+                         smplx_model=values["smplx_model"], units=values["units"], up=values["up"],
+                         fit=values["fit"], facing=values["facing"], keypoints=values["keypoints"],
+                         format=values["format"], texture=int(values["texture"]), settings=settings, line=line)
+        same = json.dumps({k: v for k, v in item.to_dict().items() if k not in ("id", "line")}, sort_keys=True)
+        if same in rows_seen:
+            raise UsageError(f"{where}: repeats line {rows_seen[same]} (the same scan with the same options): remove "
+                             "it (a scan is registered once)")
+        rows_seen[same] = line
         if name in seen:
             if values["id"]:
                 raise UsageError(f"{where}: id {name!r} is used on line {seen[name]} too")
-            name = f"{name}-{line}"
+            item.id = name = f"{name}-{line}"
         seen[name] = line
-        settings = {k: values[k] for k in SETTINGS if values[k] is not None and values[k] != DEFAULTS.get(k)}
-        items.append(BatchItem(id=name, scan=values["scan"], params=values["params"], body=values["body"],
-                               smplx_model=values["smplx_model"], units=values["units"], up=values["up"],
-                               fit=values["fit"], facing=values["facing"], keypoints=values["keypoints"],
-                               format=values["format"], texture=int(values["texture"]), settings=settings,
-                               line=line))
+        items.append(item)
     return items

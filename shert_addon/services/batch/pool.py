@@ -140,7 +140,7 @@ def run_local(jobs: list[dict], out_root: str, workers: int, done: Callable[[int
                         say(f"{jobs[index]['item']['id']}: {value}: retrying")
                         queue.append(index)
                     else:
-                        done(index, {"id": jobs[index]["item"]["id"], "status": "failed",
+                        done(index, {"id": jobs[index]["item"]["id"], "status": "failed", "crashed": True,
                                      "scan": jobs[index]["item"]["scan"], "error": f"{value} (after {tries[index]} tries)"})
             except KeyboardInterrupt:
                 if stopping:

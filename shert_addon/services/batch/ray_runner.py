@@ -109,7 +109,7 @@ def run_ray(jobs: list[dict], out_root: str, done: Callable[[int, dict], None], 
                     except Exception as exc:  # noqa: BLE001 - retries spent: recorded, the batch goes on
                         cause = getattr(exc, "cause", None) or exc
                         text = " ".join(str(cause).split()).splitlines()[0][:300] if str(cause) else type(cause).__name__
-                        done(i, {"id": item["id"], "status": "failed", "scan": item["scan"],
+                        done(i, {"id": item["id"], "status": "failed", "scan": item["scan"], "crashed": True,
                                  "error": f"{text} (after {retries + 1} tries on Ray)"})
                         continue
                     if transfer == "object-store":

@@ -12,7 +12,8 @@ from . import summary
 from .manifest import read_manifest
 from .pool import Interrupted, run_local
 from .progress import ProgressBar
-from .task import clear_folder, done_record, item_inputs, write_atomic
+from .plan import batch_plan
+from .task import done_record, item_inputs, record_failure, write_atomic
 
 
 def _out_folder(out) -> Path:
@@ -43,15 +44,14 @@ def run_batch(manifest, out, workers: int = 1, ray_address: str | None = None, d
         if ray_transfer not in TRANSFERS:
             raise UsageError(f"--ray-transfer {ray_transfer}: use one of {', '.join(TRANSFERS)}")
         import_ray()  # before any work: a missing package is one line
+    batch_plan(manifest, out, items).check()  # no row's output may be the manifest or any row's input
     out = _out_folder(out)
     records: dict[str, dict] = {}
     jobs = []
     try:
         for it in items:
             folder = out / it.id
-            if force:
-                clear_folder(folder)
-            key, digests = item_inputs(it, folder)
+            key, digests = item_inputs(it, folder)  # --force redoes it; its outputs are replaced once remade
             rec = None if force else done_record(folder, key, retry_failed)
             if rec is not None:
                 records[it.id] = rec
@@ -64,7 +64,10 @@ def run_batch(manifest, out, workers: int = 1, ray_address: str | None = None, d
     bar = ProgressBar(len(items), len(records), stream)
 
     def done(index: int, record: dict) -> None:
-        records[jobs[index]["item"]["id"]] = record
+        job = jobs[index]
+        if record.get("crashed"):  # not retried on the next run while its inputs are the same
+            record_failure(out / job["item"]["id"], job["item"], job["key"], record["error"], crashed=True)
+        records[job["item"]["id"]] = record
         bar.update(record)
 
     interrupted, cluster = False, None

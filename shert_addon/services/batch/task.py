@@ -12,11 +12,11 @@ import hashlib
 import json
 import os
 import resource
-import shutil
 import tempfile
 import time
 from pathlib import Path
 
+from ...core.io_guard import check_destination
 from ..errors import UsageError
 from .manifest import BatchItem
 
@@ -30,6 +30,7 @@ class InternalError(RuntimeError):
 
 def write_atomic(path: Path, data: bytes | str) -> None:
     """Write ``path`` under a temporary name in its folder, then rename it into place."""
+    check_destination(path)
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     try:
         tmp.write_bytes(data.encode() if isinstance(data, str) else data)
@@ -104,6 +105,18 @@ def done_record(folder: Path, key: str | None, retry_failed: bool = False) -> di
     return None
 
 
+def record_failure(folder: Path, item: dict, key: str | None, error: str, worker: str = "",
+                   crashed: bool = False) -> None:
+    """``failed.json`` for a scan: its one-line error and input key (a rerun skips the scan
+    while the key is the same, unless ``--retry-failed``). ``crashed``: the worker died on it
+    (or Ray gave up on it); the earlier outputs of the scan, if any, are kept."""
+    folder.mkdir(parents=True, exist_ok=True)
+    record = {"id": item["id"], "scan": item["scan"], "error": error, "key": key, "worker": worker}
+    if crashed:
+        record["crashed"] = True
+    write_atomic(folder / FAILED, json.dumps(record, indent=1))
+
+
 def summary_record(report: dict, status: str) -> dict:
     """The figures of a scan the summary lists, from its report."""
     b, m = report.get("batch", {}), report.get("metrics", {})
@@ -156,6 +169,8 @@ def run_item(item: dict, out_root: str, key: str, digests: dict, worker: str = "
     _clean_stale(folder)
     t = time.perf_counter()
     result = folder / f"result.{it.format}"
+    earlier = set(_read_json(folder / REPORT).get("batch", {}).get("files", []))
+    before = _file_times(folder)
     try:
         if key is None:
             raise UsageError(f"cannot read scan {it.scan}" if not Path(it.scan).is_file() else
@@ -166,18 +181,27 @@ def run_item(item: dict, out_root: str, key: str, digests: dict, worker: str = "
                                      keypoints=it.keypoints)
     except (ValueError, OSError) as exc:
         message = error_line(exc)
-        write_atomic(folder / FAILED, json.dumps({"id": it.id, "scan": it.scan, "error": message, "key": key,
-                                                  "worker": worker}, indent=1))
+        record_failure(folder, item, key, message, worker)
         return {"id": it.id, "status": "failed", "scan": it.scan, "seconds": round(time.perf_counter() - t, 3),
                 "worker": worker, "error": message}
     except Exception as exc:  # noqa: BLE001 - becomes a retryable error with one line
         raise InternalError(error_line(exc)) from None
     seconds = time.perf_counter() - t
+    written = sorted(n for n, m in _file_times(folder).items() if before.get(n) != m and n != FAILED)
     report["batch"] = {"id": it.id, "key": key, "inputs": digests, "item": it.to_dict(), "result": result.name,
-                       "seconds": round(seconds, 3), "worker": worker, "worker_peak_rss_mb": round(peak_rss_mb(), 1)}
+                       "files": [*written, REPORT], "seconds": round(seconds, 3), "worker": worker,
+                       "worker_peak_rss_mb": round(peak_rss_mb(), 1)}
     (folder / FAILED).unlink(missing_ok=True)
     write_atomic(folder / REPORT, json.dumps(report, indent=1))
+    for stale in earlier - set(report["batch"]["files"]):  # an earlier run's outputs this one did not remake
+        if "/" not in stale and not stale.startswith("."):
+            (folder / stale).unlink(missing_ok=True)
     return summary_record(report, "ok")
+
+
+def _file_times(folder: Path) -> dict[str, int]:
+    """{name: mtime_ns} of the files in a scan's folder."""
+    return {p.name: p.stat().st_mtime_ns for p in folder.iterdir() if p.is_file() and not p.name.startswith(".")}
 
 
 def error_line(exc: BaseException) -> str:
@@ -226,12 +250,12 @@ def run_item_bytes(item: dict, key: str, digests: dict, payload: dict, worker: s
 def store_files(folder: Path, files: dict) -> None:
     """Write a worker's returned files into ``folder``: each atomically, the report last."""
     folder.mkdir(parents=True, exist_ok=True)
+    earlier = set(_read_json(folder / REPORT).get("batch", {}).get("files", []))
     for name in sorted(files, key=lambda n: n in (REPORT, FAILED)):
         write_atomic(folder / name, files[name])
     if REPORT in files:
         (folder / FAILED).unlink(missing_ok=True)
+        for stale in earlier - set(files):
+            if "/" not in stale and not stale.startswith("."):
+                (folder / stale).unlink(missing_ok=True)
 
-
-def clear_folder(folder: Path) -> None:
-    """Remove a scan's outputs (``--force``)."""
-    shutil.rmtree(folder, ignore_errors=True)
