@@ -11,6 +11,7 @@ import sys
 import time
 
 EXIT_ERROR = 2
+TRAIN_COMPLETION_DEFAULTS = {"steps": 900, "batch": 8, "n_subjects": 176}  # train completion (README: Training)
 
 
 class OptionError(ValueError):
@@ -46,6 +47,16 @@ def number(low: float | None = None, high: float | None = None, integer: bool = 
     return parse
 
 
+def facing(text: str) -> str:
+    """argparse type of ``--facing`` (``services.options.facing_value``)."""
+    from .services.options import facing_value
+
+    try:
+        return facing_value(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = _Parser(prog="shert", description="SHERT: register a human scan to a parametric body's "
                 "subdivided topology (rigged, UV-mapped result).")
@@ -64,7 +75,7 @@ def build_parser() -> argparse.ArgumentParser:
                    "origin + voxel_size; metres, Z up, negative inside) instead of a scan mesh")
     r.add_argument("--sdf-mesh", metavar="MESH", help="target: this mesh file turned into a signed distance grid "
                    "(colours still come from the mesh)")
-    r.add_argument("--sdf-voxel", type=float, default=0.005, help="--sdf-mesh grid spacing in metres (default 0.005)")
+    r.add_argument("--sdf-voxel", type=number(0.0005, 0.05), help="--sdf-mesh grid spacing in metres (default 0.005)")
     r.add_argument("--econ", metavar="FOLDER", help="target: an ECON or ICON output folder (clothed mesh + SMPL-X "
                    "parameters; registered without fitting; needs --body smplx)")
     r.add_argument("--econ-name", help="--econ: which image's reconstruction when the folder holds several")
@@ -75,10 +86,12 @@ def build_parser() -> argparse.ArgumentParser:
                    "without them the body is fitted automatically (--fit auto)")
     r.add_argument("--fit", choices=("auto", "none"), default="auto",
                    help="fit the body to the scan when no --body-params are given (default auto)")
-    r.add_argument("--facing", default="auto", help="fitting: direction the person faces (auto, -Y, +X, +Y, -X)")
+    r.add_argument("--facing", type=facing, help="fitting: direction the person faces (auto, -Y, +X, +Y, -X or "
+                   "degrees about up; default auto)")
     r.add_argument("--landmarks", help="fitting: JSON {bone name: [x, y, z]} in the scan's coordinates")
-    r.add_argument("--keypoints", choices=("auto", "mediapipe", "none"), default="auto",
-                   help="fitting: detect body keypoints on renders of the scan (auto: when mediapipe is installed)")
+    r.add_argument("--keypoints", choices=("auto", "mediapipe", "none"),
+                   help="fitting: detect body keypoints on renders of the scan (default auto: when mediapipe is "
+                   "installed)")
     r.add_argument("--garment", choices=("template", "follow"), default="template",
                    help="a detected skirt or dress: legs from the body model under it (template) or follow it")
     r.add_argument("--refit", type=number(0, 5, integer=True),
@@ -119,7 +132,7 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--smplx-model", help="your SMPLX_NEUTRAL.npz (or its folder)")
     f.add_argument("--units", choices=("auto", "m", "cm", "mm"), default="auto")
     f.add_argument("--up", choices=("auto", "Y", "Z"), default="auto")
-    f.add_argument("--facing", default="auto", help="auto, -Y, +X, +Y, -X or degrees about up")
+    f.add_argument("--facing", type=facing, default="auto", help="auto, -Y, +X, +Y, -X or degrees about up")
     f.add_argument("--landmarks", help="JSON {bone name: [x, y, z]} in the scan's coordinates")
     f.add_argument("--keypoints", choices=("auto", "mediapipe", "none"), default="auto",
                    help="detect body keypoints on renders of the scan (auto: when mediapipe is installed)")
@@ -132,7 +145,8 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("donor", help="result .blend that gives them")
     sp.add_argument("--out", required=True, help="output: .blend, .glb, .gltf, .obj or .fbx")
     sp.add_argument("--parts", default="face", help="comma-separated: face, hands (default face)")
-    sp.add_argument("--rings", type=int, default=6, help="vertex rings the seam is blended over (default 6)")
+    sp.add_argument("--rings", type=number(0, 50, integer=True), default=6,
+                    help="vertex rings the seam is blended over (default 6)")
     sp.add_argument("--overwrite", action="store_true")
 
     an = sub.add_parser("animate", help="key an AMASS-style SMPL-X motion on a result's armature")
@@ -163,15 +177,14 @@ def build_parser() -> argparse.ArgumentParser:
     tx.add_argument("--resolution", type=number(16, 8192, integer=True), default=1024)
     tx.add_argument("--repaint", choices=("unseen", "all"), default="unseen",
                     help="diffusion: repaint the unseen texels, or all (text-only; photographs optional)")
-    tx.add_argument("--weights", default=os.environ.get("SHERT_DIFFUSION_WEIGHTS"),
-                    help="local diffusers-layout folder: unet/ vae/ text_encoder/ tokenizer/ controlnet/ "
-                    "(default $SHERT_DIFFUSION_WEIGHTS; nothing is downloaded)")
-    tx.add_argument("--prompt", default="")
-    tx.add_argument("--negative-prompt", default="")
-    tx.add_argument("--seed", type=number(0, integer=True), default=0)
-    tx.add_argument("--steps", type=number(1, 1000, integer=True), default=30, help="DDIM steps (default 30)")
-    tx.add_argument("--strength", type=number(0, 1, above=True), default=1.0,
-                    help="(0, 1]: 1 starts from noise, lower keeps more of the texture")
+    tx.add_argument("--weights", help="local diffusers-layout folder: unet/ vae/ text_encoder/ tokenizer/ "
+                    "controlnet/ (default $SHERT_DIFFUSION_WEIGHTS; nothing is downloaded)")
+    tx.add_argument("--prompt", help="diffusion: the prompt (default empty)")
+    tx.add_argument("--negative-prompt", help="diffusion: the negative prompt (default empty)")
+    tx.add_argument("--seed", type=number(0, integer=True), help="diffusion: the noise seed (default 0)")
+    tx.add_argument("--steps", type=number(1, 1000, integer=True), help="DDIM steps (default 30)")
+    tx.add_argument("--strength", type=number(0, 1, above=True),
+                    help="(0, 1]: 1 starts from noise, lower keeps more of the texture (default 1)")
     tx.add_argument("--overwrite", action="store_true")
 
     w = sub.add_parser("walkthrough", help="render the README's walkthrough images")
@@ -187,10 +200,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="local worker processes (each loads the body model once; default 1)")
     bt.add_argument("--ray", metavar="ADDRESS", help="run the scans on this Ray cluster (auto or HOST:PORT) "
                     "instead of local workers (needs ray: requirements-batch.txt)")
-    bt.add_argument("--ray-cpus", type=number(0, above=True), default=1.0, help="CPUs per scan task (default 1)")
-    bt.add_argument("--ray-memory-gb", type=number(0, above=True), default=3.0,
-                    help="memory per scan task, GiB (default 3)")
-    bt.add_argument("--ray-transfer", choices=("path", "object-store"), default="path",
+    bt.add_argument("--ray-cpus", type=number(0, above=True), help="CPUs per scan task (default 1)")
+    bt.add_argument("--ray-memory-gb", type=number(0, above=True), help="memory per scan task, GiB (default 3)")
+    bt.add_argument("--ray-transfer", choices=("path", "object-store"),
                     help="inputs / outputs through the shared path (default) or Ray's object store")
     bt.add_argument("--retries", type=number(0, 10, integer=True), default=1,
                     help="retries of a scan whose worker died or failed unexpectedly (default 1)")
@@ -305,12 +317,31 @@ def _message(exc: Exception) -> str:
     return f"internal error: {type(exc).__name__}: {' '.join(str(exc).split())[:200]} (please report)"
 
 
+def _dash_values(argv: list[str]) -> list[str]:
+    """``--facing -Y`` as ``--facing=-Y`` (argparse would take ``-Y`` for an option), up to a ``--``."""
+    out, k = [], 0
+    while k < len(argv):
+        if argv[k] == "--":
+            return out + argv[k:]
+        if argv[k] == "--facing" and k + 1 < len(argv) and argv[k + 1].upper() in ("-X", "-Y"):
+            out.append(f"--facing={argv[k + 1]}")
+            k += 2
+            continue
+        out.append(argv[k])
+        k += 1
+    return out
+
+
 def run(argv: list[str]) -> int:
     """Run one command; returns the exit code (0, or 2 after one ``shert: error:`` line).
     On success the report is printed as JSON, alone on stdout."""
     t = time.perf_counter()
     try:
-        args = build_parser().parse_args(argv)
+        args = build_parser().parse_args(_dash_values(argv))
+        from .services.options import check, with_defaults
+
+        check(args.command, args)  # every combination of options, before any work
+        with_defaults(args.command, args)
         with _stdout_to_stderr():
             report = _dispatch(args)
     except Exception as exc:  # noqa: BLE001 - every failure ends as one line and exit code 2
@@ -343,8 +374,6 @@ def _dispatch(args) -> dict:
     if args.command == "batch":
         from .services.batch import run_batch
 
-        if args.ray is not None and args.workers is not None:
-            raise ValueError("give --workers or --ray, not both (a Ray cluster has its own workers)")
         defaults = {k: getattr(args, k) for k in ("body", "units", "up", "fit", "format", "keypoints", "smplx_model",
                                                   "texture")}
         return run_batch(args.manifest, args.out, args.workers or 1, args.ray, defaults, args.force, args.retries,
@@ -369,11 +398,11 @@ def _dispatch(args) -> dict:
 
         from .services.progress import console_progress
 
+        diffusion = dict(prompt=args.prompt, negative_prompt=args.negative_prompt, seed=args.seed, steps=args.steps,
+                         strength=args.strength)
         return photo_texturing.texture_file(
             args.result, args.out, args.images, args.cameras, args.inpaint, args.resolution, args.overwrite,
-            args.repaint, args.weights, dict(prompt=args.prompt, negative_prompt=args.negative_prompt,
-                                             seed=args.seed, steps=args.steps, strength=args.strength),
-            console_progress)
+            args.repaint, args.weights or os.environ.get("SHERT_DIFFUSION_WEIGHTS"), diffusion, console_progress)
     devkit = _devkit()
     if args.command == "train":
         from .devkit import learned_train
@@ -385,7 +414,7 @@ def _dispatch(args) -> dict:
                                                   seed=args.seed, results=args.results, cache=args.cache,
                                                   resume=not args.no_resume, device=args.device,
                                                   threads=args.threads, max_minutes=args.max_minutes)
-        given = {"steps": 900, "batch": 8, "n_subjects": 176, **given}
+        given = {**TRAIN_COMPLETION_DEFAULTS, **given}
         return learned_train.train_completion(args.out, **given,
                                               resolution=args.resolution, width=args.width, seed=args.seed,
                                               results=args.results, cache=args.cache, resume=not args.no_resume,
@@ -405,11 +434,18 @@ def _dispatch(args) -> dict:
     return devkit.bench.bench(args.json, scan_triangles=args.scan_triangles)
 
 
+def command_line(argv: list[str]) -> list[str]:
+    """The command's own arguments of ``sys.argv``: under Blender (``blender -b -P cli.py --
+    <command> ...``) those after Blender's ``--``; otherwise all of them after the program, a
+    ``--`` among them ending the options as usual (``register --out r.glb -- -scan.ply``)."""
+    args = argv[1:]
+    if "--" in args and any(a in ("-P", "--python", "-b", "--background") for a in args[:args.index("--")]):
+        return args[args.index("--") + 1:]
+    return args
+
+
 def main() -> None:
-    argv = sys.argv[1:]
-    if "--" in argv:  # blender -b -P cli.py -- <command> ...
-        argv = argv[argv.index("--") + 1:]
-    sys.exit(run(argv))
+    sys.exit(run(command_line(sys.argv)))
 
 
 if __name__ == "__main__":

@@ -12,6 +12,7 @@ Export uses each exporter's usual conventions (OBJ, glTF and FBX: Y up in the fi
 from __future__ import annotations
 
 import os
+import re
 import shutil
 import tempfile
 from pathlib import Path
@@ -50,10 +51,35 @@ def operator_available(module: str, name: str) -> bool:
         return False
 
 
+_EXCEPTION_LINE = re.compile(r"^\s*[A-Za-z_][\w.]*(?:Error|Exception): (.+)$")
+MIN_FREE_BYTES = 1 << 16  # less than this left on the disk after a write: it was (or became) full
+
+
 def _one_line(err: Exception) -> str:
+    """The cause in an operator's error: its first line, or, when an add-on's Python
+    traceback is inside, the exception it ended with (without "[Errno N]")."""
     lines = [s.strip() for s in str(err).splitlines() if s.strip()]
+    if any("Traceback" in s for s in lines):
+        causes = [m.group(1) for s in lines if (m := _EXCEPTION_LINE.match(s))]
+        if causes:
+            return re.sub(r"^\[Errno \d+\]\s*", "", causes[-1])
     text = lines[0] if lines else type(err).__name__
     return text[len("Error: "):] if text.startswith("Error: ") else text
+
+
+def _check_written(written: Path, name: str, folder: Path) -> None:
+    """ExportFileError when an exporter reported success but its file is empty, or the disk
+    is full now (some of Blender's writers do not say when a write fails)."""
+    try:
+        st = os.statvfs(written.parent)
+        full = st.f_bavail * st.f_frsize < MIN_FREE_BYTES
+    except (OSError, AttributeError):  # no statvfs (Windows): the size check alone
+        full = False
+    if full:
+        raise ExportFileError(f"could not write {name}: no space left on device in {folder} (the file would be "
+                              "cut short)")
+    if written.stat().st_size == 0:
+        raise ExportFileError(f"could not write {name}: the exporter wrote an empty file")
 
 
 def _run_importer(path: Path, file_axes: bool) -> None:
@@ -238,6 +264,7 @@ def _write_single(ext: str, path: Path, options: dict | None = None) -> None:
             raise ExportFileError(f"could not write {path.name}: {_one_line(err)}") from None
         if not tmp.is_file():
             raise ExportFileError(f"the exporter wrote no {path.name}")
+        _check_written(tmp, path.name, path.parent)
         check_destination(path)
         os.replace(tmp, path)
     finally:
@@ -258,6 +285,8 @@ def _write_staged(ext: str, path: Path, options: dict | None = None) -> None:
         if not any(p.name == path.name for p in produced):
             raise ExportFileError(f"the exporter wrote no {path.name}")
         for item in produced:
+            if item.is_file():
+                _check_written(item, item.name, path.parent)
             check_destination(path.parent / item.name, f"{path.name}'s sidecar")
         for item in produced:
             dest = path.parent / item.name

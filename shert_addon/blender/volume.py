@@ -35,4 +35,21 @@ def volume_mesh_arrays(volume_obj, threshold: float = VOLUME_THRESHOLD) -> dict:
         raise ValueError(f"volume {volume_obj.name!r} has no surface at density {threshold}: give it a grid "
                          "(e.g. a Mesh to Volume modifier or a .vdb file)")
     data["corner_uvs"] = data["vertex_colors"] = None
+    data["source_area"] = _source_area(volume_obj)
     return data
+
+
+def _source_area(volume_obj) -> float | None:
+    """Surface area (world space) of the mesh a Mesh to Volume modifier made the volume from."""
+    from ..core.mesh_ops import face_areas
+
+    for mod in volume_obj.modifiers:
+        if mod.type == "MESH_TO_VOLUME" and getattr(mod, "object", None) is not None and mod.object.type == "MESH":
+            ev = mod.object.evaluated_get(bpy.context.evaluated_depsgraph_get())
+            me = ev.to_mesh()
+            try:
+                arrays = _arrays(me, ev.matrix_world)
+            finally:
+                ev.to_mesh_clear()
+            return float(face_areas(arrays["vertices"], arrays["faces"]).sum()) if len(arrays["faces"]) else None
+    return None

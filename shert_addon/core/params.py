@@ -21,9 +21,13 @@ from pathlib import Path
 import numpy as np
 
 from .body.base import BodyModel, BodyModelError, Pose
+from .json_checks import JSONFormatError, check_keys, check_version, has_bool
 
 SMPLX_POSE_KEYS = [("global_orient", 1), ("body_pose", 21), ("jaw_pose", 1), ("leye_pose", 1), ("reye_pose", 1),
                    ("left_hand_pose", 15), ("right_hand_pose", 15)]
+PARAMS_VERSION = 1  # the SHERT parameters JSON written here; a newer one is refused
+SHERT_KEYS = ("version", "body_model", "shape", "rotations", "translation")
+SMPLX_KEYS = ("version", "betas", *(k for k, _ in SMPLX_POSE_KEYS), "transl")
 
 
 class ParamsFileError(ValueError):
@@ -42,6 +46,7 @@ class BodyParams:
 
     def to_json_dict(self, body: BodyModel) -> dict:
         return {
+            "version": PARAMS_VERSION,
             "body_model": self.body_model,
             "shape": dict(zip(body.shape_names, map(float, self.shape))),
             "rotations": {n: list(map(float, r)) for n, r in zip(body.bone_names, self.pose.rotations)},
@@ -93,6 +98,8 @@ def _read_mapping(path: Path) -> dict:
 def _numbers(value, size: int | None, name: str, form: str) -> np.ndarray:
     """``value`` as finite float64 numbers (size of them unless None), else ParamsFileError
     naming the field ``name`` and its expected ``form``."""
+    if has_bool(value):  # JSON true / false are not numbers
+        raise ParamsFileError(f"{name}: expected {form}, got {_brief(value)}")
     try:
         v = np.asarray(value, dtype=np.float64).reshape(-1)
     except (TypeError, ValueError):
@@ -126,10 +133,33 @@ def _clamp_shape(shape: np.ndarray, body: BodyModel) -> tuple[np.ndarray, list[s
     notes = [f"shape {name}={value:g} is outside [{a:g}, {b:g}]: clamped to {c:g}"
              for name, value, a, b, c in zip(body.shape_names, shape, lo, hi, clamped) if value != c]
     return clamped, notes
-def body_params_from_mapping(data: dict, body: BodyModel) -> BodyParams:
-    """Interpret a parameter mapping for ``body`` (SHERT JSON or SMPL-X keys)."""
+def _known_keys(data: dict, strict: bool) -> list[str]:
+    """Check the mapping's keys and version: ``strict`` (a JSON file) refuses an unknown key;
+    otherwise (a .npz / .pkl from another tool) the unknown keys are returned, to be said."""
+    shert = "rotations" in data or "body_model" in data or not any(k in data for k in SMPLX_KEYS[1:])
+    allowed = SHERT_KEYS if shert else SMPLX_KEYS
+    try:
+        check_version(data, PARAMS_VERSION, "parameters")
+        if strict:
+            check_keys(data, allowed, "parameters")
+    except JSONFormatError as exc:
+        raise ParamsFileError(str(exc).removeprefix("parameters: ")) from None
+    return sorted(str(k) for k in data if k not in allowed)
+
+
+def body_params_from_mapping(data: dict, body: BodyModel, strict: bool = True) -> BodyParams:
+    """Interpret a parameter mapping for ``body`` (SHERT JSON or SMPL-X keys). ``strict``:
+    unknown keys are refused (JSON); else they are ignored and said in ``notes``."""
     if not isinstance(data, dict):
         raise ParamsFileError(f"expected a mapping of body parameters, got {type(data).__name__}")
+    ignored = _known_keys(data, strict)
+    params = _params_of(data, body)
+    if ignored:
+        params.notes.append(f"ignored keys of the parameters file: {', '.join(ignored)}")
+    return params
+
+
+def _params_of(data: dict, body: BodyModel) -> BodyParams:
     if "rotations" in data or "body_model" in data:
         model = str(data.get("body_model", body.name))
         if model != body.name:
@@ -175,7 +205,7 @@ def load_body_params(path: Path | str, body: BodyModel) -> BodyParams:
         raise ParamsFileError(f"body-parameter file not found: {path}")
     data = _read_mapping(path)
     try:
-        return body_params_from_mapping(data, body)
+        return body_params_from_mapping(data, body, strict=path.suffix.lower() == ".json")
     except ParamsFileError as exc:
         raise ParamsFileError(f"body parameters {path.name}: {exc}") from None
 

@@ -23,10 +23,15 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from .json_checks import JSONFormatError, check_keys, check_version, has_bool
 from .mesh_ops import vertex_adjacency
 from .targets import MeshTarget
 from .texture import texel_surface
 from .uvmap import UVRaster, dilate_pixel_mask, sample_bilinear
+
+
+CAMERAS_VERSION = 1
+CAMERA_KEYS = ("image", "width", "height", "fx", "fy", "cx", "cy", "K", "world_to_camera", "camera_to_world")
 
 
 class CameraError(ValueError):
@@ -77,6 +82,13 @@ def camera_from_dict(d: dict, where: str = "camera") -> Camera:
     if not isinstance(d, dict):
         raise CameraError(f"{where}: expected an object")
     try:
+        check_keys(d, CAMERA_KEYS, where)
+    except JSONFormatError as exc:
+        raise CameraError(str(exc)) from None
+    bad = [k for k in CAMERA_KEYS[1:] if has_bool(d.get(k))]
+    if bad:
+        raise CameraError(f"{where}.{bad[0]}: expected numbers, got {d[bad[0]]!r}")
+    try:
         w, h = int(d["width"]), int(d["height"])
     except (KeyError, TypeError, ValueError):
         raise CameraError(f"{where}.width/height: expected image size in pixels") from None
@@ -112,6 +124,12 @@ def read_cameras_json(path) -> list[tuple[str | None, Camera]]:
         data = json.loads(path.read_text())
     except (OSError, ValueError) as e:
         raise CameraError(f"{path.name}: not a readable JSON file ({e})") from None
+    try:
+        if isinstance(data, dict):
+            check_version(data, CAMERAS_VERSION, path.name)
+            check_keys(data, ("version", "cameras"), path.name)
+    except JSONFormatError as exc:
+        raise CameraError(str(exc)) from None
     items = data.get("cameras") if isinstance(data, dict) else data
     if not isinstance(items, list) or not items:
         raise CameraError(f"{path.name}: expected {{\"cameras\": [ ... ]}} with at least one camera")

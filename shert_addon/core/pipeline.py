@@ -22,11 +22,33 @@ from .sns import SNSSettings, SNSTemplate, run_sns
 from .subtemplate import SubTemplate
 from .targets import Target
 
+DEFAULT_T_CONNECT = SNSSettings.t_connect
+
 Progress = Callable[[float, str], None]
 
 
 class RegistrationError(ValueError):
     """Registration cannot produce a usable result (message says what to fix)."""
+
+
+class CoverageError(RegistrationError):
+    """SNS found too little of the scan around the body. ``covered`` (0..1): the share of the
+    body surface sampled; ``cause``: what to check, chosen by the caller (given parameters by
+    default; ``fitted`` says the body came from a fit here). A non-default ``t_connect`` that
+    culled most of the samples is named instead."""
+
+    def __init__(self, covered: float, allowed: float, t_connect: int | None = None, culled: float = 0.0):
+        self.covered, self.allowed, self.t_connect, self.culled = covered, allowed, t_connect, culled
+        super().__init__(self.explain())
+
+    def explain(self, cause: str = "check that the body parameters match the scan's pose, position and scale"
+                ) -> str:
+        head = (f"the scan covers only {100 * self.covered:.0f}% of the body surface (holes {100 * (1 - self.covered):.0f}"
+                f"% > {100 * self.allowed:.0f}% allowed)")
+        if self.t_connect is not None and self.culled > 0.5:
+            return (f"{head}: --t-connect {self.t_connect} dropped {100 * self.culled:.0f}% of the sampled faces "
+                    f"(pieces under {self.t_connect} faces are culled); lower it (default {DEFAULT_T_CONNECT})")
+        return f"{head}: {cause}"
 
 
 @dataclass
@@ -154,10 +176,9 @@ class Registrar:
         hole = sns.hole_mask
         fraction = hole_fraction(hole, posed.vertices, st.faces)
         if fraction > self.settings.max_hole_fraction:
-            raise RegistrationError(
-                f"the scan covers only {100 * (1 - fraction):.0f}% of the body surface (holes {100 * fraction:.0f}% > "
-                f"{100 * self.settings.max_hole_fraction:.0f}% allowed): check that the body parameters match the "
-                "scan's pose, position and scale")
+            t_connect = self.settings.sns.t_connect
+            raise CoverageError(1 - fraction, self.settings.max_hole_fraction,
+                                None if t_connect == DEFAULT_T_CONNECT else t_connect, sns.culled_by_size)
 
         report(0.5, "completing holes")
         t = time.perf_counter()

@@ -76,10 +76,15 @@ def detect_frame(vertices: np.ndarray, units: str = "auto", up: str = "auto") ->
     return frame
 
 
-def normalize_scan(vertices: np.ndarray, faces: np.ndarray, units: str = "auto", up: str = "auto"
-                   ) -> tuple[np.ndarray, ScanFrame]:
-    """Validate and convert a scan to metres, Z up. Returns (vertices (N, 3) float64, frame)."""
-    check_mesh(vertices, faces)
+def normalize_scan(vertices: np.ndarray, faces: np.ndarray, units: str = "auto", up: str = "auto",
+                   name: str = "scan") -> tuple[np.ndarray, ScanFrame]:
+    """Validate and convert a scan to metres, Z up. Returns (vertices (N, 3) float64, frame).
+    The geometry is checked first (``scan_geometry``: degenerate, stray vertices, flat pieces,
+    a partial scan too small), before the units are guessed."""
+    from .scan_geometry import check_geometry
+
+    check_mesh(vertices, faces, name)
+    check_geometry(vertices, faces, units, name)
     frame = detect_frame(vertices, units, up)
     return frame.apply(vertices), frame
 

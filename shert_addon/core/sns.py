@@ -285,6 +285,7 @@ class SNSResult:
     hole_mask: np.ndarray
     query_range: float
     timings: dict = field(default_factory=dict)
+    culled_by_size: float = 0.0  # share of the faces left by culling that ``t_connect`` dropped
 
 
 def run_sns(target: Target, posed_vertices=None, posed_normals=None, star_vertices=None,
@@ -335,14 +336,16 @@ def run_sns(target: Target, posed_vertices=None, posed_normals=None, star_vertic
     if star_keep is not None:
         keep &= star_keep.result()
     lap("cull_star")  # what is left of it after the posed cull
+    before = int(keep.sum())
     keep = remove_small_components(F, keep, s.t_connect, tpl.adjacency)
+    culled_by_size = 1.0 - int(keep.sum()) / max(before, 1)
     lap("components")
     vv = vertex_mask_from_faces(F, keep, len(P))
     d = np.where(vv, d, 0).astype(_F32)
     pos = displace(P, NP, d)
     lap("finalize")
     tm["total"] = sum(tm.values())
-    return SNSResult(pos, d, keep, vv, ~vv, r, tm)
+    return SNSResult(pos, d, keep, vv, ~vv, r, tm, culled_by_size)
 
 
 _CULL_THREAD = ThreadPoolExecutor(1, thread_name_prefix="shert-sns-cull")

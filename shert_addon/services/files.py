@@ -16,10 +16,12 @@ import numpy as np
 
 from ..core.body import BodyModel
 from ..core.params import load_body_params, save_body_params
-from ..core.pipeline import RegistrationSettings
+from ..core.pipeline import DEFAULT_T_CONNECT, CoverageError, RegistrationSettings
 from ..core.scan import ScanData
+from ..core.json_checks import JSONFormatError, check_keys, check_version, has_bool
 from ..core.io_guard import FilePlan, check_destination, protect_more, protecting
-from ..core.scan_checks import normalize_scan
+from ..core.scan_checks import ScanError, normalize_scan
+from ..core.scan_orientation import orientation_problem
 from ..core.scan_sidecars import scan_inputs
 from ..core.subtemplate import SubTemplate
 from ..core.targets import index_builds
@@ -30,6 +32,8 @@ from .fitting import fit_scan_arrays, landmarks_record
 from .registration import build_report, fit_report, register_scan
 
 OUTPUT_SUFFIXES = (".blend", ".glb", ".gltf", ".obj", ".fbx")
+LANDMARKS_VERSION = 1  # OUT_landmarks.json as written here (``fitting.landmarks_record``)
+LANDMARKS_RECORD_KEYS = ("version", "method", "notes", "landmarks", "joints", "confidence")
 REFIT_ROUNDS = 2  # fit <-> SNS rounds after an automatic fit (docs/benchmarks.md: the realistic family)
 
 
@@ -48,7 +52,7 @@ def read_scan_file(path: Path | str, exclude_attribute: str | None = None) -> di
 def load_scan(path: Path | str, units: str = "auto", up: str = "auto", data: dict | None = None) -> ScanData:
     """Import a scan file (or take its arrays ``data``) and bring it to metres / Z up (detected unless given)."""
     data = read_scan_file(path) if data is None else data
-    vertices, frame = normalize_scan(data["vertices"], data["faces"], units, up)
+    vertices, frame = normalize_scan(data["vertices"], data["faces"], units, up, Path(path).name)
     return ScanData.from_arrays({**data, "vertices": vertices}, frame)
 
 
@@ -157,14 +161,23 @@ def load_landmarks(path) -> dict | None:
         raise UsageError(f"cannot read landmarks {path}: {exc.strerror or type(exc).__name__}") from None
     except ValueError as exc:
         raise UsageError(f"cannot read landmarks {path}: not valid JSON ({exc})") from None
-    if isinstance(data, dict) and isinstance(data.get("landmarks"), dict):
-        data = data["landmarks"]
+    where = f"landmarks {Path(path).name}"
+    try:
+        if isinstance(data, dict):
+            check_version(data, LANDMARKS_VERSION, where)
+        if isinstance(data, dict) and isinstance(data.get("landmarks"), dict):
+            check_keys(data, LANDMARKS_RECORD_KEYS, where)  # a saved OUT_landmarks.json
+            data = data["landmarks"]
+    except JSONFormatError as exc:
+        raise UsageError(str(exc)) from None
     if not isinstance(data, dict):
-        raise UsageError(f"landmarks {Path(path).name}: expected a JSON object {{bone name: [x, y, z]}}")
+        raise UsageError(f"{where}: expected a JSON object {{bone name: [x, y, z]}}")
     out = {}
     for name, value in data.items():
+        if name == "version":
+            continue
         try:
-            p = np.asarray(value, dtype=np.float64).reshape(-1)
+            p = np.zeros(0) if has_bool(value) else np.asarray(value, dtype=np.float64).reshape(-1)
         except (TypeError, ValueError):
             p = np.zeros(0)
         if p.size != 3 or not np.isfinite(p).all():
@@ -172,6 +185,15 @@ def load_landmarks(path) -> dict | None:
                              f"got {json.dumps(value)[:40]}")
         out[str(name)] = p
     return out
+
+
+def check_landmark_names(landmarks: dict | None, body: BodyModel, source: str) -> None:
+    """UsageError naming a landmark that is not a bone of ``body`` (before any fitting)."""
+    try:
+        check_keys(landmarks or {}, body.bone_names, f"landmarks {source}")
+    except JSONFormatError as exc:
+        raise UsageError(str(exc).replace("unknown key", "unknown bone").replace("the keys are", f"{body.name}'s "
+                                                                                  "bones are")) from None
 
 
 def landmarks_output(params_path: Path, keypoints: str, overwrite: bool) -> Path | None:
@@ -216,10 +238,11 @@ def fit_file(scan_path, out_path, body_kind: str = "anny", smplx_model=None, uni
     with protecting(plan):
         landmarks = load_landmarks(landmarks_path)
         body, _ = prepare_body(body_kind, smplx_model)
+        check_landmark_names(landmarks, body, Path(landmarks_path).name if landmarks_path else "")
         data = read_scan_file(scan_path, exclude_attribute)
         check_landmarks_near(landmarks, data["vertices"], Path(landmarks_path).name if landmarks_path else "")
         fit = fit_scan_arrays(data["vertices"], data["faces"], body, units, up, facing, landmarks, progress,
-                              keypoints)
+                              keypoints, Path(scan_path).name)
         files = [(out_path, lambda p: save_body_params(p, fit.params, body))]
         if lm_path is not None:
             files.append((lm_path, landmarks_writer(fit, body)))
@@ -282,6 +305,16 @@ def register_plan(scan_path, out_path: Path, params_path, lm_path, report_path, 
     plan.write("fitted parameters file", params_path).write("landmarks file", lm_path)
     plan.write("--report", report_path)
     return plan
+
+
+def check_t_connect(settings: RegistrationSettings | None, st: SubTemplate) -> None:
+    """UsageError for a ``--t-connect`` (minimum sampled piece, in template faces) that no piece
+    can reach: the template has fewer faces than that."""
+    t_connect = None if settings is None else settings.sns.t_connect
+    if t_connect is not None and t_connect >= len(st.faces):
+        raise UsageError(f"--t-connect {t_connect}: the {st.body.name} template has only {len(st.faces):,} faces, so "
+                         f"every sampled piece would be culled; use a value well below that (default "
+                         f"{DEFAULT_T_CONNECT})")
 
 
 def check_landmarks_near(landmarks: dict | None, vertices: np.ndarray, source: str) -> None:
@@ -365,6 +398,8 @@ def _register(scan_path, out_path: Path, body_kind, smplx_model, body_params, re
         grid, units, up = inputs.read_sdf_grid(sdf), "m", "Z"
         scan_path = scan_path or sdf
     body, st = prepare_body(body_kind, smplx_model)
+    check_t_connect(settings, st)
+    check_landmark_names(landmark_points, body, Path(landmarks).name if landmarks else "")
     fit = None
     if econ is not None:
         progress(0.0, f"loading the reconstruction in {econ}")
@@ -378,7 +413,7 @@ def _register(scan_path, out_path: Path, body_kind, smplx_model, body_params, re
         if params is None:
             progress(0.01, "no --body-params: fitting the body to the scan")
             fit = fit_scan_arrays(raw["vertices"], raw["faces"], body, units, up, facing, landmark_points, progress,
-                                  keypoints)
+                                  keypoints, Path(scan_path).name)
             params = fit.params
             scan = ScanData.from_arrays({**raw, "vertices": fit.frame.apply(raw["vertices"])}, fit.frame)
         else:
@@ -391,8 +426,16 @@ def _register(scan_path, out_path: Path, body_kind, smplx_model, body_params, re
         target = inputs.implicit_target(grid, scan.vertices, scan.faces, sdf_voxel)
     settings = copy.deepcopy(settings or RegistrationSettings())
     settings.refit_rounds = (REFIT_ROUNDS if fitting else 0) if refit is None else int(refit)
-    registered = register_scan(scan, st, params, settings, texture_resolution, progress, target=target,
-                               texture_async=True)  # made while the rig and the result object are built
+    try:
+        registered = register_scan(scan, st, params, settings, texture_resolution, progress, target=target,
+                                   texture_async=True)  # made while the rig and the result object are built
+    except CoverageError as exc:
+        if fit is None:
+            raise
+        problem = orientation_problem(body, scan.vertices, scan.faces, fit.frame)
+        raise ScanError(problem or exc.explain("the fitted body does not match the scan: check the fit's warnings "
+                                               "above (facing, limbs), or pass --landmarks or --body-params")
+                        ) from None
     params = registered.result.params  # refined by the fit <-> SNS rounds
     try:
         reset_scene()

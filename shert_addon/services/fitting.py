@@ -4,18 +4,24 @@ from __future__ import annotations
 import numpy as np
 
 from ..core.body import BodyModel
+from ..core.scan_checks import ScanError, check_mesh, detect_frame
+from ..core.scan_geometry import check_geometry
+from ..core.scan_orientation import orientation_problem
 from .errors import UsageError
 from .progress import console_progress
 
 
 def fit_scan_arrays(raw_vertices: np.ndarray, faces: np.ndarray, body: BodyModel, units: str = "auto",
                     up: str = "auto", facing: str = "auto", landmarks: dict | None = None, progress=console_progress,
-                    keypoints: str = "auto"):
+                    keypoints: str = "auto", name: str = "the scan"):
     """Automatic body fitting (needs torch). Returns the FitResult (params in the scan's
     normalised frame: ``result.frame.apply(raw_vertices)``). ``keypoints``: "auto" (the
-    detector when installed), "mediapipe" or "none" (``core.keypoints``)."""
+    detector when installed), "mediapipe" or "none" (``core.keypoints``). The scan's geometry
+    is checked first (``core.scan_geometry``); a poor or failed fit of a scan that is upside
+    down or lying down says so (``core.scan_orientation``), ``name`` naming the scan."""
     try:
-        from ..core.fitting import fit_body
+        from ..core.fitting import FitError, fit_body
+        from ..core.fitting.quality import POOR_SCORE_CM
     except ImportError as exc:
         raise UsageError(f"automatic body fitting needs PyTorch ({exc}): install torch==2.13.0 (see the README) "
                          "or pass --body-params") from None
@@ -24,11 +30,31 @@ def fit_scan_arrays(raw_vertices: np.ndarray, faces: np.ndarray, body: BodyModel
 
         if not detector_available():
             raise UsageError(f"--keypoints mediapipe: the detector is not installed: {INSTALL_HINT}")
-    result = fit_body(raw_vertices, faces, body, units=units, up=up, facing=facing, landmarks=landmarks,
-                      progress=progress, keypoints=keypoints)
+    check_mesh(raw_vertices, faces, name)
+    check_geometry(raw_vertices, faces, units, name)  # degenerate, stray vertices, flat pieces, a head only
+    try:
+        result = fit_body(raw_vertices, faces, body, units=units, up=up, facing=facing, landmarks=landmarks,
+                          progress=progress, keypoints=keypoints)
+    except FitError:
+        frame = _frame_or_none(raw_vertices, units, up)
+        problem = None if frame is None else orientation_problem(body, frame.apply(raw_vertices), faces, frame)
+        if problem:
+            raise ScanError(problem) from None
+        raise
+    if result.score > POOR_SCORE_CM:  # a poor fit: the scan may be upside down or lying (said instead)
+        problem = orientation_problem(body, result.frame.apply(raw_vertices), faces, result.frame)
+        if problem:
+            raise ScanError(problem)
     for warning in result.warnings:
         progress(1.0, f"fit: {warning}")
     return result
+
+
+def _frame_or_none(vertices: np.ndarray, units: str, up: str):
+    try:
+        return detect_frame(vertices, units, up)
+    except ScanError:
+        return None
 
 
 def landmarks_record(fit, bones: dict[str, str]) -> dict:
@@ -38,7 +64,8 @@ def landmarks_record(fit, bones: dict[str, str]) -> dict:
     found = fit.details.get("landmarks", {})
     points = {bones[j]: fit.frame.invert(np.asarray(p, float)[None])[0].round(5).tolist()
               for j, p in found.get("points", {}).items() if j in bones}
-    return {"method": found.get("method", "geometric"), "notes": found.get("notes", []), "landmarks": points,
+    return {"version": 1, "method": found.get("method", "geometric"), "notes": found.get("notes", []),
+            "landmarks": points,
             "joints": {bones[j]: j for j in found.get("points", {}) if j in bones},
             "confidence": {bones[j]: c for j, c in found.get("confidence", {}).items() if j in bones}}
 

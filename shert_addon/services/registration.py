@@ -61,9 +61,12 @@ def check_scale(scan_vertices: np.ndarray, body_height: float) -> None:
     """Refuse a scan at another scale than the body (e.g. cm in a metre scene)."""
     h = float(np.ptp(scan_vertices, axis=0).max())
     ratio = h / max(body_height, 1e-9)
+    if ratio <= 0.3 and h >= 0.05:
+        raise ScanError(f"the scan is only {h:.2f} m tall, the body {body_height:.2f} m: a partial scan this small "
+                        "(under a third of the body) cannot be registered; SHERT needs at least the upper body")
     if not 0.3 < ratio < 3.0:
-        raise ScanError(f"the scan is {h:.3g} units tall but the body {body_height:.3g}: scale the scan "
-                        "(or the body) so both use the same units, then fit the body to it")
+        raise ScanError(f"the scan is {h:.3g} units tall but the body {body_height:.3g}: they use other units; "
+                        "pass --units (or scale the scan) so both are in metres, then fit the body to it")
 
 
 def register_scan(scan: ScanData, subtemplate: SubTemplate, params: BodyParams,

@@ -18,6 +18,7 @@ from ..core.params import BodyParams
 from ..core.pipeline import RegistrationError, RegistrationResult, RegistrationSettings
 from ..core.scan import ScanData
 from ..core.scan_checks import ScanError, check_mesh
+from ..core.scan_geometry import check_geometry
 from ..core.subdivision import subdivide
 from . import bodies, shape_keys
 from .fitting import landmark_weights, landmarks_record
@@ -141,6 +142,7 @@ def scan_in_rig_space(scan_obj, rig) -> ScanData:
         raise ScanError("select the scan: a mesh or volume object")
     data = scan_arrays_of(scan_obj)
     check_mesh(data["vertices"], data["faces"], repr(scan_obj.name))
+    check_geometry(data["vertices"], data["faces"], "m", repr(scan_obj.name))
     inv = np.array(rig.matrix_world.inverted(), dtype=np.float64)
     data["vertices"] = data["vertices"] @ inv[:3, :3].T + inv[:3, 3]
     return ScanData.from_arrays(data)
@@ -279,6 +281,7 @@ def fit_scan_arrays_of(scan_obj) -> dict:
         raise ScanError("select the scan: a mesh or volume object")
     data = scan_arrays_of(scan_obj)
     check_mesh(data["vertices"], data["faces"], repr(scan_obj.name))
+    check_geometry(data["vertices"], data["faces"], "auto", repr(scan_obj.name))
     return data
 
 

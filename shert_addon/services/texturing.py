@@ -7,6 +7,7 @@ import numpy as np
 
 from ..blender.material import make_texture_material, scan_texture
 from ..blender.mesh import GROUP_VALUES, group_as_attribute, mesh_arrays
+from ..core.scan_geometry import check_volume_surface
 from ..core.scan_mask import EXCLUDE_NAME, apply_exclusion
 from ..blender.volume import volume_mesh_arrays
 
@@ -21,7 +22,9 @@ def scan_arrays_of(scan_obj) -> dict:
     exclusion mask (vertex group or attribute ``SHERT exclude``, ``core.scan_mask``) are left
     out; ``notes`` says how many."""
     if scan_obj.type == "VOLUME":
-        return {**volume_mesh_arrays(scan_obj), "texture_image": None, "texture_uvs": None}
+        data = volume_mesh_arrays(scan_obj)
+        check_volume_surface(data["vertices"], data["faces"], data.pop("source_area"), f"volume {scan_obj.name!r}")
+        return {**data, "texture_image": None, "texture_uvs": None}
     with group_as_attribute(scan_obj, EXCLUDE_NAME) as is_group:  # the exclusion mask: a vertex group ...
         data = mesh_arrays(scan_obj, world=True, evaluated=True, values=GROUP_VALUES if is_group else EXCLUDE_NAME)
     tex = scan_texture(scan_obj, evaluated=True)

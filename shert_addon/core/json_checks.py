@@ -1,0 +1,40 @@
+"""Strict reading of the JSON files users give (body parameters, landmarks, cameras): an
+unknown key is refused by name (a typo such as ``translaton`` would otherwise be ignored),
+a ``version`` newer than this code reads is refused, and JSON's ``true`` / ``false`` are not
+numbers. Pure Python."""
+from __future__ import annotations
+
+import difflib
+
+
+class JSONFormatError(ValueError):
+    """A JSON file has a key, a version or a value this code does not read (one line)."""
+
+
+def check_keys(data: dict, allowed, where: str) -> None:
+    """JSONFormatError naming the first key of ``data`` that is not in ``allowed``."""
+    allowed = list(allowed)
+    for key in data:
+        if key not in allowed:
+            close = difflib.get_close_matches(str(key), allowed, n=1)
+            hint = f" (did you mean {close[0]!r}?)" if close else ""
+            raise JSONFormatError(f"{where}: unknown key {key!r}{hint}; the keys are {', '.join(allowed)}")
+
+
+def check_version(data: dict, current: int, where: str) -> None:
+    """JSONFormatError when ``data["version"]`` is not an integer >= 1, or newer than ``current``."""
+    if "version" not in data:
+        return
+    version = data["version"]
+    if isinstance(version, bool) or not isinstance(version, int) or version < 1:
+        raise JSONFormatError(f"{where}: version must be an integer >= 1, got {version!r}")
+    if version > current:
+        raise JSONFormatError(f"{where}: version {version} is newer than this SHERT reads (version {current}): "
+                              "update SHERT")
+
+
+def has_bool(value) -> bool:
+    """Whether ``value`` is, or (nested in lists) holds, a JSON true / false."""
+    if isinstance(value, bool):
+        return True
+    return isinstance(value, (list, tuple)) and any(has_bool(v) for v in value)
