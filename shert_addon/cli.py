@@ -12,6 +12,7 @@ import time
 
 EXIT_ERROR = 2
 TRAIN_COMPLETION_DEFAULTS = {"steps": 900, "batch": 8, "n_subjects": 176}  # train completion (README: Training)
+BENCH_SUBJECTS = {"completion": 24, "refinement": 8}  # learned-bench's held-out subjects per stage
 
 
 class OptionError(ValueError):
@@ -424,8 +425,10 @@ def _dispatch(args) -> dict:
         from .devkit import learned_bench
 
         if args.stage == "refinement":
-            return learned_bench.refinement_bench(args.weights, args.subjects or 8, args.json, args.plot)
-        return learned_bench.completion_bench(args.weights, args.subjects or 24, args.json, args.plot)
+            return learned_bench.refinement_bench(args.weights, args.subjects or BENCH_SUBJECTS["refinement"],
+                                                  args.json, args.plot)
+        return learned_bench.completion_bench(args.weights, args.subjects or BENCH_SUBJECTS["completion"], args.json,
+                                              args.plot)
     if args.command == "demo":
         return devkit.demo.demo(args.out, seed=args.seed, scan_triangles=args.scan_triangles, fit=not args.no_fit,
                                 overwrite=args.overwrite)

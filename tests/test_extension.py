@@ -195,6 +195,16 @@ def test_zip_layout(zip_path):
     subprocess.run([sys.executable, str(packer), "validate", str(zip_path)], check=True)
 
 
+def test_the_readme_states_the_zips_size(zip_path):
+    """The README's "(about N MiB)" for ``build.py --platforms linux-x64`` is this zip's size (5 %)."""
+    import re
+
+    stated = re.search(r"--platforms linux-x64 +# only this one \(about (\d+) MiB\)", (ROOT / "README.md").read_text())
+    assert stated, "the README's build line no longer states the zip's size"
+    size = zip_path.stat().st_size / 2**20
+    assert abs(size - int(stated.group(1))) <= 0.05 * size, f"the zip is {size:.1f} MiB"
+
+
 @pytest.mark.parametrize("platform", list(build.PLATFORMS))
 def test_every_platform_zip_has_its_own_wheels(zips, platform):
     """One zip per platform (Blender's --split-platforms): its generated manifest names that

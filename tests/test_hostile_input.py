@@ -145,7 +145,7 @@ REFUSALS = [  # (name, argv, expected part of the error line, outputs that must 
         ("--query-range", "2"), ("--t-angle", "-1"), ("--t-area", "0.5"), ("--t-edge", "inf"),
         ("--t-connect", "-5"), ("--t-connect", "1.5"), ("--dilate", "-1")]],
     *[(f"scan_{n}", ["register", f"{{d}}/scan_{n}", "--out", "{d}/never.blend"] + PARAMS, p, []) for n, p in [
-        ("nan.obj", "NaN or infinite vertex coordinates (line 11)"), ("inf.obj", "NaN or infinite"),
+        ("nan.obj", "scan_nan.obj line 11: vertex"), ("inf.obj", "NaN or infinite"),
         ("nan_ascii.ply", "NaN or infinite"), ("nan_binary.ply", "NaN or infinite"), ("nan.stl", "NaN or infinite"),
         ("garbage.obj", "")]],
     ("out_is_folder", ["register", "{d}/scan.obj", "--out", "{d}/folder.glb"] + PARAMS, "is a folder", []),
@@ -154,7 +154,7 @@ REFUSALS = [  # (name, argv, expected part of the error line, outputs that must 
     ("report_folder_missing", REG + PARAMS + ["--report", "{d}/nope/r.json"], "does not exist", ["nope"]),
     ("report_is_folder", REG + PARAMS + ["--report", "{d}/report_folder.json"], "is a folder", []),
     ("report_exists", REG + PARAMS + ["--report", "{d}/existing_report.json"], "--overwrite", []),
-    ("report_is_out", REG + PARAMS + ["--report", "{d}/never.blend"], "another file", []),
+    ("report_is_out", REG + PARAMS + ["--report", "{d}/never.blend"], "its own file", []),
     ("out_exists", ["register", "{d}/scan.obj", "--out", "{d}/existing.glb"] + PARAMS, "--overwrite", []),
     ("fitted_params_exist", ["register", "{d}/scan.obj", "--out", "{d}/fitted.blend"], "--overwrite",
      ["fitted.blend"]),

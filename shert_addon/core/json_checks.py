@@ -18,7 +18,8 @@ def check_keys(data: dict, allowed, where: str) -> None:
         if key not in allowed:
             close = difflib.get_close_matches(str(key), allowed, n=1)
             hint = f" (did you mean {close[0]!r}?)" if close else ""
-            raise JSONFormatError(f"{where}: unknown key {key!r}{hint}; the keys are {', '.join(allowed)}")
+            names = ", ".join(allowed) if len(allowed) <= 12 else f"{', '.join(allowed[:8])}, ... ({len(allowed)} in all)"
+            raise JSONFormatError(f"{where}: unknown key {key!r}{hint}; the keys are {names}")
 
 
 def check_version(data: dict, current: int, where: str) -> None:

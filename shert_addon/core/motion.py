@@ -96,6 +96,14 @@ def load_motion(path: str | Path, up: str = "Z") -> Motion:
     """Read an AMASS-style motion ``.npz`` (see the module docstring)."""
     path = Path(path)
     try:
+        with open(path, "rb") as fh:
+            head = fh.read(4)
+    except OSError as exc:
+        raise MotionError(f"cannot read motion {path}: {exc.strerror or exc}") from None
+    if head != b"PK\x03\x04":
+        raise MotionError(f"cannot read motion {path}: not an .npz file (a zip archive of arrays, as numpy.savez "
+                          "writes)")
+    try:
         with np.load(path, allow_pickle=False) as z:
             data = {k: z[k] for k in z.files}
     except (OSError, ValueError, zipfile.BadZipFile, EOFError) as exc:

@@ -87,7 +87,7 @@ def camera_from_dict(d: dict, where: str = "camera") -> Camera:
         raise CameraError(str(exc)) from None
     bad = [k for k in CAMERA_KEYS[1:] if has_bool(d.get(k))]
     if bad:
-        raise CameraError(f"{where}.{bad[0]}: expected numbers, got {d[bad[0]]!r}")
+        raise CameraError(f"{where}.{bad[0]}: expected numbers, got {json.dumps(d[bad[0]])}")
     try:
         w, h = int(d["width"]), int(d["height"])
     except (KeyError, TypeError, ValueError):

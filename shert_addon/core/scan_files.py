@@ -60,9 +60,13 @@ def check_format(path: Path) -> None:
         return
     fmt = FORMAT_NAMES[ext]
     if found == "binary" and ext == ".stl":
-        raise ScanError(f"{path.name} is not a valid STL file: not ASCII ('solid ...'), and as binary STL its "
-                        f"header's triangle count does not match its {path.stat().st_size:,} bytes (84 + 50 per "
-                        "triangle): the file is truncated or corrupt")
+        size = path.stat().st_size
+        with open(path, "rb") as fh:
+            head = fh.read(84)
+        count = int(np.frombuffer(head[80:84], "<u4")[0]) if len(head) == 84 else 0
+        raise ScanError(f"{path.name} is not a valid STL file: as binary STL its header says {count:,} triangles "
+                        f"({84 + 50 * count:,} bytes), the file has {size:,} bytes, and it is not ASCII STL ('solid "
+                        "...'): the file is truncated or corrupt")
     what = DESCRIBED[found].format(fmt=fmt)
     rename = f": rename it {path.stem}{SUFFIX_OF[found]}" if found in SUFFIX_OF else ""
     advice = rename or ": the wrong file, or a corrupt one"

@@ -28,10 +28,12 @@ def check_degenerate(vertices: np.ndarray, faces: np.ndarray, name: str = "scan"
 
 
 def robust_box(vertices: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(low, high) corners holding all but the 0.5 % most extreme vertices on each axis."""
+    """(low, high) corners holding the middle 90 % of the vertices on each axis (vertex values,
+    not interpolated: a few extreme vertices cannot move it)."""
     v = np.asarray(vertices, np.float64)
     sample = v[:: max(1, len(v) // 200_000)]
-    return np.percentile(sample, 0.5, axis=0), np.percentile(sample, 99.5, axis=0)
+    return (np.percentile(sample, 5, axis=0, method="lower"),
+            np.percentile(sample, 95, axis=0, method="higher"))
 
 
 def check_outliers(vertices: np.ndarray, name: str = "scan") -> None:

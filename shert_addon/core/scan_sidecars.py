@@ -7,6 +7,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from .gltf_file import external_files
+from .io_guard import FilePlan
 from .scan_checks import ScanError
 
 _MAP_KEYWORDS = (b"map_", b"bump", b"disp", b"decal", b"refl", b"norm")
@@ -48,6 +49,12 @@ def _mtl_maps(mtl: Path) -> set[str]:
             if len(words) == 2 and words[0].lower().startswith(_MAP_KEYWORDS):
                 names |= _names(words[1])
     return names
+
+
+def read_scan_inputs(plan: FilePlan, scan_path, role: str = "scan") -> FilePlan:
+    """``plan`` reading the scan and the files it brings (:func:`scan_inputs`)."""
+    found = scan_inputs(scan_path) if Path(scan_path).is_file() else []
+    return plan.read(role, scan_path).read(f"{role}'s material / texture file", *found[1:])
 
 
 def scan_inputs(path: Path | str) -> list[Path]:

@@ -22,7 +22,7 @@ from ..core.json_checks import JSONFormatError, check_keys, check_version, has_b
 from ..core.io_guard import FilePlan, check_destination, protect_more, protecting
 from ..core.scan_checks import ScanError, normalize_scan
 from ..core.scan_orientation import orientation_problem
-from ..core.scan_sidecars import scan_inputs
+from ..core.scan_sidecars import read_scan_inputs
 from ..core.subtemplate import SubTemplate
 from ..core.targets import index_builds
 from . import bodies, inputs
@@ -231,7 +231,7 @@ def fit_file(scan_path, out_path, body_kind: str = "anny", smplx_model=None, uni
                          "(.npz / .pkl hold SMPL-X keys: --body smplx)")
     check_output_file(out_path, overwrite, "parameters file")
     lm_path = landmarks_output(out_path, keypoints, overwrite)
-    plan = FilePlan().read("scan", *scan_inputs(scan_path)).read("--landmarks", landmarks_path)
+    plan = read_scan_inputs(FilePlan(), scan_path).read("--landmarks", landmarks_path)
     plan.read("SMPL-X model file", *smplx_inputs(smplx_model))
     plan.write("--out", out_path).write("landmarks file", lm_path)
     plan.check()
@@ -287,7 +287,7 @@ def register_plan(scan_path, out_path: Path, params_path, lm_path, report_path, 
 
     plan = FilePlan()
     if scan_path is not None:
-        plan.read("scan", *scan_inputs(scan_path))
+        read_scan_inputs(plan, scan_path)
     if econ is not None:
         try:
             found = find_reconstruction(econ, econ_name)

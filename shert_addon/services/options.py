@@ -77,7 +77,8 @@ def check_fit(opts) -> None:
 
 def check_texture(opts) -> None:
     """``texture``: --images with their cameras, the diffusion options with --inpaint diffusion."""
-    _refuse_without(_given(opts, "images"), "--cameras CAMERAS.json (their intrinsics and extrinsics)")
+    if opts.cameras is None:
+        _refuse_without(_given(opts, "images"), "--cameras CAMERAS.json (their intrinsics and extrinsics)")
     if opts.inpaint != "diffusion":
         _refuse_without(_given(opts, "prompt", "negative_prompt", "seed", "steps", "strength", "weights"),
                         "--inpaint diffusion")

@@ -6,7 +6,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from ...core.io_guard import FilePlan
-from ...core.scan_sidecars import scan_inputs
+from ...core.scan_sidecars import read_scan_inputs
 from .manifest import BatchItem
 from .task import FAILED, REPORT
 
@@ -18,7 +18,7 @@ def batch_plan(manifest, out, items: list[BatchItem]) -> FilePlan:
     out = Path(out)
     plan = FilePlan().read("manifest", manifest)
     for it in items:
-        plan.read(f"scan of row {it.id!r}", *scan_inputs(it.scan) if Path(it.scan).is_file() else [])
+        read_scan_inputs(plan, it.scan, f"scan of row {it.id!r}")
         plan.read(f"params of row {it.id!r}", it.params).read(f"SMPL-X model of row {it.id!r}", it.smplx_model)
     plan.write("summary", *(out / name for name in SUMMARY_FILES))
     for it in items:
