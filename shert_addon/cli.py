@@ -442,9 +442,9 @@ def command_line(argv: list[str]) -> list[str]:
     <command> ...``) those after Blender's ``--``; otherwise all of them after the program, a
     ``--`` among them ending the options as usual (``register --out r.glb -- -scan.ply``)."""
     args = argv[1:]
-    if "--" in args and any(a in ("-P", "--python", "-b", "--background") for a in args[:args.index("--")]):
-        return args[args.index("--") + 1:]
-    return args
+    blender = "--" in args and (args[0] == "--" or any(
+        a in ("-P", "--python", "-b", "--background") for a in args[:args.index("--")]))
+    return args[args.index("--") + 1:] if blender else args
 
 
 def main() -> None:

@@ -76,6 +76,59 @@ def test_manifest_errors_name_the_line_and_column(tmp_path, text, pattern):
         mf.read_manifest(tmp_path / "m.csv")
 
 
+def test_a_repeated_row_is_refused_but_other_options_are_another_scan(tmp_path):
+    (tmp_path / "m.csv").write_text("scan,units\na.obj,m\na.obj,cm\n")
+    assert [i.id for i in mf.read_manifest(tmp_path / "m.csv")] == ["a", "a-3"]
+    (tmp_path / "m.csv").write_text("scan,units\na.obj,m\nb.obj,\na.obj,m\n")
+    with pytest.raises(UsageError, match="line 4: repeats line 2"):
+        mf.read_manifest(tmp_path / "m.csv")
+
+
+def test_a_crashed_scan_is_recorded_and_not_crashed_again(tmp_path, monkeypatch):
+    """The pool gives up on a scan whose worker died on every try: the scan gets a failed.json
+    with its input key, and the next run skips it (``--retry-failed`` tries again)."""
+    from shert_addon.services.batch import run as batch_run
+
+    (tmp_path / "a.obj").write_text("v 0 0 0\n")
+    (tmp_path / "m.csv").write_text("scan\na.obj\n")
+    started = []
+
+    def crash(jobs, out_root, workers, done, log_dir, retries=1, say=None):
+        started.extend(j["item"]["id"] for j in jobs)
+        for n, job in enumerate(jobs):
+            done(n, {"id": job["item"]["id"], "status": "failed", "scan": job["item"]["scan"], "crashed": True,
+                     "error": "worker process died (exit code -11) (after 2 tries)"})
+
+    monkeypatch.setattr(batch_run, "run_local", crash)
+    first = batch_run.run_batch(tmp_path / "m.csv", tmp_path / "out")
+    failed = json.loads((tmp_path / "out" / "a" / "failed.json").read_text())
+    assert first["failed"] == 1 and failed["crashed"] and failed["key"] and "died" in failed["error"]
+    again = batch_run.run_batch(tmp_path / "m.csv", tmp_path / "out")
+    assert started == ["a"] and again["failed"] == 1 and again["skipped"] == 0  # not crashed again
+    batch_run.run_batch(tmp_path / "m.csv", tmp_path / "out", retry_failed=True)
+    assert started == ["a", "a"]
+
+
+def test_force_never_deletes_before_it_has_the_new_result(tmp_path, monkeypatch):
+    """``--force`` with a run that is stopped or fails: the earlier outputs stay."""
+    from shert_addon.services.batch import run as batch_run
+
+    (tmp_path / "a.obj").write_text("v 0 0 0\n")
+    (tmp_path / "m.csv").write_text("scan\na.obj\n")
+    folder = tmp_path / "out" / "a"
+    folder.mkdir(parents=True)
+    for name in ("result.glb", "report.json", "result_params.json"):
+        (folder / name).write_text(f"earlier {name}")
+
+    def stopped(jobs, *args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(batch_run, "run_local", stopped)
+    with pytest.raises(UsageError, match="interrupted"):
+        batch_run.run_batch(tmp_path / "m.csv", tmp_path / "out", force=True)
+    assert all((folder / n).read_text() == f"earlier {n}" for n in ("result.glb", "report.json", "result_params.json"))
+
+
 def test_bad_jsonl_and_missing_manifest(tmp_path):
     (tmp_path / "m.jsonl").write_text('{"scan": "a.obj"}\n{"scan": \n')
     with pytest.raises(UsageError, match="line 2: not valid JSON"):
@@ -212,6 +265,28 @@ def test_batch_interrupt_resume_and_a_broken_scan(batch_scans, tmp_path):
     assert summary3["skipped"] == 2 and summary3["failed"] == 1 and summary3["run_seconds"] < 1.0
 
 
+@pytest.mark.slow
+def test_force_replaces_outputs_only_with_new_ones(batch_scans, tmp_path):
+    """``--force`` remakes a scan: the new result replaces the old one (an earlier format's file
+    goes once the new one is written); a forced run that fails keeps the earlier result."""
+    d = batch_scans
+    out = tmp_path / "out"
+    (tmp_path / "m.csv").write_text(f"scan,params,id\n{d}/p3.obj,{d}/p3.json,a\n")
+    base = ["batch", tmp_path / "m.csv", "--out", out, "--fit", "none", "--texture", "64"]
+    assert shert(*base, "--format", "obj").returncode == 0
+    assert (out / "a" / "result.obj").exists() and (out / "a" / "result.mtl").exists()
+    proc = shert(*base, "--format", "glb", "--force")
+    assert proc.returncode == 0, proc.stderr
+    assert (out / "a" / "result.glb").exists() and not (out / "a" / "result.obj").exists()
+    assert not (out / "a" / "result.mtl").exists()
+    kept = {p.name: p.read_bytes() for p in (out / "a").iterdir() if p.is_file()}
+    (tmp_path / "m.csv").write_text(f"scan,params,id\n{d}/broken.obj,{d}/p3.json,a\n")
+    proc = shert(*base, "--format", "glb", "--force")
+    assert proc.returncode == 0 and json.loads(proc.stdout)["failed"] == 1, proc.stderr
+    now = {p.name: p.read_bytes() for p in (out / "a").iterdir() if p.is_file()}
+    assert {k: v for k, v in now.items() if k != "failed.json"} == kept and "failed.json" in now
+
+
 def test_a_worker_that_dies_is_replaced_and_its_scan_recorded(tmp_path, batch_scans):
     """A worker killed mid-scan (as by the OOM killer): its scan is retried up to --retries,
     then recorded as failed; the pool goes on with a new worker."""
@@ -251,7 +326,7 @@ def test_a_worker_that_dies_is_replaced_and_its_scan_recorded(tmp_path, batch_sc
               say=said.append)
     killer.join(5)
     assert len(killed) == 2 and "retrying" in said[0]
-    assert records[0]["status"] == "failed" and "worker process died" in records[0]["error"]
+    assert records[0]["status"] == "failed" and "worker process died" in records[0]["error"] and records[0]["crashed"]
     assert "after 2 tries" in records[0]["error"] and not (tmp_path / "a" / "report.json").exists()
 
 

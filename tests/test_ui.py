@@ -144,6 +144,30 @@ def test_params_round_trip_through_operators(addon, anny_body, tmp_path):
     assert [s.value for s in other.shert_body.shape] == pytest.approx(list(params.shape), abs=1e-6)
 
 
+def test_operators_never_write_over_the_open_file_or_what_it_links(addon, tmp_path):
+    """Save Body Parameters and Export Result refuse a path that is the open .blend (or a link
+    to it) or an image file the .blend uses; the files are unchanged."""
+    import hashlib
+
+    add_body()
+    blend, photo = tmp_path / "scene.blend", tmp_path / "skin.png"
+    bpy.ops.wm.save_as_mainfile(filepath=str(blend), copy=False)
+    img = bpy.data.images.new("skin", 4, 4)
+    img.filepath_raw, img.file_format = str(photo), "PNG"
+    img.save()
+    bpy.data.images.load(str(photo))
+    (tmp_path / "link.json").symlink_to(blend)
+    before = {p: hashlib.sha256(p.read_bytes()).hexdigest() for p in (blend, photo)}
+    try:
+        for target, what in ((blend, "the open .blend itself"), (tmp_path / "link.json", "the open .blend \\("),
+                             (photo, "the image 'skin")):
+            with pytest.raises(RuntimeError, match=f"would replace {what}"):
+                bpy.ops.shert.save_body_params(filepath=str(target))
+    finally:
+        bpy.ops.wm.read_homefile(use_empty=True)  # the test's file is not the session's any more
+    assert {p: hashlib.sha256(p.read_bytes()).hexdigest() for p in (blend, photo)} == before
+
+
 def test_fit_then_register_through_the_operators(addon, anny_body, subject):
     """Scan in, rigged result out: Fit Body to Scan, then Register, with no hand-made fit."""
     from shert_addon.core.fitting.priors import joint_indices

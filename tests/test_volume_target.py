@@ -58,3 +58,17 @@ def test_register_operator_takes_a_volume(addon, anny_body):
     v = mesh_arrays(res, world=True, evaluated=True)["vertices"]
     dist, _, _ = ClosestPointIndex(subject.gt_vertices, subject.gt_faces).query(v[::50])  # 4k vertices
     assert np.median(dist) < 0.004
+
+
+def test_a_volume_of_an_open_scan_is_refused_as_such(addon, anny_body):
+    """Mesh to Volume fills only the closed parts of a mesh: the volume of an open scan has a
+    few small pieces of surface left, and that is what the refusal says (not the coverage, not
+    the body parameters)."""
+    from shert_addon.core.scan_checks import ScanError
+
+    subject = make_subject(anny_body, seed=7, scan_triangles=20_000)
+    scan = new_mesh_object("open_scan", subject.scan.vertices, subject.scan.faces)
+    vol = volume_of(scan, 0.006)
+    with pytest.raises(ScanError, match=r"volume 'open_scan_volume' has almost no surface .* small pieces, \d+% "
+                                        r"of the area of the mesh it was made from.*open scan"):
+        scan_arrays_of(vol)

@@ -340,7 +340,7 @@ def open_blend(path: Path) -> None:
 def open_file_inputs() -> list[tuple[str, Path]]:
     """The files the open Blender session reads: the .blend itself, the image files it links
     (not packed) and its libraries, as (role, absolute path)."""
-    found = [("the open .blend", Path(bpy.data.filepath))] if bpy.data.filepath else []
+    found = [("open .blend", Path(bpy.data.filepath))] if bpy.data.filepath else []
     for img in bpy.data.images:
         if img.packed_file is None and img.source in {"FILE", "SEQUENCE", "TILED", "MOVIE"} and img.filepath:
             found.append((f"image {img.name!r} of the .blend", Path(bpy.path.abspath(img.filepath, library=img.library))))

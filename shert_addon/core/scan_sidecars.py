@@ -11,13 +11,33 @@ from .io_guard import FilePlan
 from .scan_checks import ScanError
 
 _MAP_KEYWORDS = (b"map_", b"bump", b"disp", b"decal", b"refl", b"norm")
+_MAP_OPTIONS = {"-bm": 1, "-blendu": 1, "-blendv": 1, "-boost": 1, "-cc": 1, "-clamp": 1, "-imfchan": 1, "-mm": 2,
+                "-texres": 1, "-type": 1}  # a texture map's options before its file, with their argument counts
+_VECTOR_OPTIONS = ("-o", "-s", "-t")  # these take one to three numbers
 
 
 def _names(rest: bytes) -> set[str]:
-    """A file name at the end of an OBJ / MTL line: the whole rest, and its last word (options
-    such as ``-bm 1`` come first)."""
-    text = rest.decode("utf-8", "replace").strip()
-    return {text, text.split()[-1]} if text else set()
+    """The file name at the end of an OBJ / MTL line, read three ways: after its options
+    (``-bm 1``, ``-o 0 0``), the whole rest, and the last word."""
+    words = rest.decode("utf-8", "replace").split()
+    k = 0
+    while k < len(words) - 1 and (words[k] in _MAP_OPTIONS or words[k] in _VECTOR_OPTIONS):
+        if words[k] in _MAP_OPTIONS:
+            k += 1 + _MAP_OPTIONS[words[k]]
+            continue
+        k += 1
+        for _ in range(3):
+            if k < len(words) - 1 and _is_number(words[k]):
+                k += 1
+    return {" ".join(words[k:]), " ".join(words), words[-1] if words else ""} - {""}
+
+
+def _is_number(word: str) -> bool:
+    try:
+        float(word)
+    except ValueError:
+        return False
+    return True
 
 
 def _obj_libraries(path: Path) -> set[str]:
