@@ -404,6 +404,7 @@ def _dispatch(args) -> dict:
         return photo_texturing.texture_file(
             args.result, args.out, args.images, args.cameras, args.inpaint, args.resolution, args.overwrite,
             args.repaint, args.weights or os.environ.get("SHERT_DIFFUSION_WEIGHTS"), diffusion, console_progress)
+    _check_devkit_files(args)
     devkit = _devkit()
     if args.command == "train":
         from .devkit import learned_train
@@ -445,6 +446,19 @@ def command_line(argv: list[str]) -> list[str]:
     blender = "--" in args and (args[0] == "--" or any(
         a in ("-P", "--python", "-b", "--background") for a in args[:args.index("--")]))
     return args[args.index("--") + 1:] if blender else args
+
+
+def _check_devkit_files(args) -> None:
+    """The development commands' files: no output may be one of their inputs."""
+    from .services.files import check_files
+
+    if args.command == "train":
+        out = args.out
+        check_files([("--results", args.results)], [("--out", out), ("checkpoint", f"{out}.ckpt"),
+                                                    ("log", os.path.splitext(out)[0] + ".log.json"),
+                                                    ("loss plot", os.path.splitext(out)[0] + ".loss.png")])
+    elif args.command == "learned-bench":
+        check_files([("--weights", args.weights)], [("--json", args.json), ("--plot", args.plot)])
 
 
 def main() -> None:

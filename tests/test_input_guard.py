@@ -184,3 +184,16 @@ def test_a_full_disk_is_said_and_leaves_nothing(tmp_path):
         assert not list(mount.iterdir())
     finally:
         subprocess.run(["umount", str(mount)], check=False)
+
+
+# --------------------------------------------------------------------------- the command line's own words
+
+def test_dash_dash_ends_the_options_except_after_blenders_own():
+    from shert_addon import cli
+
+    user = ["register", "--out", "r.glb", "--", "-scan.ply"]
+    assert cli.command_line(["python -m shert_addon", *user]) == user  # argparse reads the "--"
+    assert cli.command_line(["blender", "-b", "-P", "shert_addon/cli.py", "--", *user]) == user
+    assert cli.command_line(["cli.py", "--", "register", "x.obj"]) == ["register", "x.obj"]
+    assert cli._dash_values(["fit", "s.obj", "--facing", "-Y", "--", "--facing", "-X"]) == \
+        ["fit", "s.obj", "--facing=-Y", "--", "--facing", "-X"]

@@ -112,8 +112,10 @@ def test_texture_command_errors_write_nothing(result_blend, capsys):
     del bad["cameras"][0]["world_to_camera"]
     (d / "bad.json").write_text(json.dumps(bad))
     cases = [(["--cameras", str(d / "bad.json")], "world_to_camera"),
-             (["--images", str(d / "front.png")], "--images need --cameras"),
-             (["--cameras", str(d / "cams.json"), "--images", str(d / "a.png"), str(d / "b.png")], "not found"),
+             (["--images", str(d / "front.png")], "--images needs --cameras"),
+             (["--cameras", str(d / "cams.json"), "--images", str(d / "a.png")], "not found"),
+             (["--cameras", str(d / "cams.json"), "--images", str(d / "a.png"), str(d / "b.png")],
+              "2 image(s) for 1 camera(s)"),
              ([], "no camera with a photograph")]
     for extra, message in cases:
         capsys.readouterr()

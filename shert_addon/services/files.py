@@ -82,6 +82,21 @@ def open_result_blend(path: Path, plan: FilePlan) -> None:
         protect_more(plan, role, [linked])
 
 
+def check_files(reads: list[tuple[str, object]], writes: list[tuple[str, object]]) -> None:
+    """UsageError-like refusal (``core.io_guard``) when one of ``writes`` (role, path) is one of
+    ``reads`` (files, or folders whose files are read): for the commands without a file plan
+    of their own (train, learned-bench, bench)."""
+    plan = FilePlan()
+    for role, path in reads:
+        if path and Path(path).is_dir():
+            plan.read(f"file of {role}", *(p for p in Path(path).rglob("*") if p.is_file()))
+        else:
+            plan.read(role, path)
+    for role, path in writes:
+        plan.write(role, path)
+    plan.check()
+
+
 def check_output_file(path: Path | str, overwrite: bool, what: str = "output") -> Path:
     """``path`` if a file may be written there: not a folder, not an existing file (unless
     ``overwrite``), in an existing, writable folder. Else UsageError, before any work."""
@@ -353,6 +368,9 @@ def register_file(scan_path: str | Path | None, out_path: str | Path, body_kind:
     is written when any is wrong, and no output may be an input, ``core.io_guard``); then arrays (read, fit, register,
     texture), then Blender objects for the result only (the body armature and the result mesh; no scan object);
     the files are written last, all or none (``write_all``)."""
+    from ..blender.io import export_objects, reset_scene
+    from . import scene
+
     out_path = Path(out_path)
     if out_path.suffix.lower() not in OUTPUT_SUFFIXES:
         raise UsageError(f"output {out_path.name}: use one of {', '.join(OUTPUT_SUFFIXES)}")
@@ -374,97 +392,85 @@ def register_file(scan_path: str | Path | None, out_path: str | Path, body_kind:
     plan = register_plan(scan_path, out_path, params_path, lm_path, report_path, body_params, landmarks,
                          smplx_model, settings, sdf, econ, econ_name)
     plan.check()
-    with protecting(plan):
-        return _register(scan_path, out_path, body_kind, smplx_model, body_params, report_path, settings, units,
-                         up, progress, texture_resolution, facing, landmarks, keypoints, sdf, sdf_mesh, sdf_voxel,
-                         econ, econ_name, refit, exclude_attribute, params_path, lm_path, fitting)
+    with protecting(plan):  # from here on no writer may replace an input
+        landmark_points = load_landmarks(landmarks)
+        if settings is not None and settings.refine_iterations > 0:
+            from .learned import make_refiner
 
-
-def _register(scan_path, out_path: Path, body_kind, smplx_model, body_params, report_path, settings, units, up,
-              progress, texture_resolution, facing, landmarks, keypoints, sdf, sdf_mesh, sdf_voxel, econ,
-              econ_name, refit, exclude_attribute, params_path, lm_path, fitting) -> dict:
-    """``register_file``'s work, once every input and output has been checked."""
-    from ..blender.io import export_objects, reset_scene
-    from . import scene
-
-    landmark_points = load_landmarks(landmarks)
-    if settings is not None and settings.refine_iterations > 0:
-        from .learned import make_refiner
-
-        make_refiner(settings.refine_weights)  # a missing / bad weights file fails here, before the fit (cached)
-    index_before = index_builds()
-    grid = None
-    if sdf is not None:
-        grid, units, up = inputs.read_sdf_grid(sdf), "m", "Z"
-        scan_path = scan_path or sdf
-    body, st = prepare_body(body_kind, smplx_model)
-    check_t_connect(settings, st)
-    check_landmark_names(landmark_points, body, Path(landmarks).name if landmarks else "")
-    fit = None
-    if econ is not None:
-        progress(0.0, f"loading the reconstruction in {econ}")
-        scan, params, source = inputs.read_reconstruction(econ, body, econ_name)
-        scan_path = source.mesh
-    else:
-        params = None if body_params is None else load_body_params(body_params, body)
-        progress(0.0, f"loading {Path(scan_path).name}")
-        raw = read_scan_file(scan_path, exclude_attribute) if grid is None else inputs.sdf_scan_arrays(grid)
-        check_landmarks_near(landmark_points, raw["vertices"], Path(landmarks).name if landmarks else "")
-        if params is None:
-            progress(0.01, "no --body-params: fitting the body to the scan")
-            fit = fit_scan_arrays(raw["vertices"], raw["faces"], body, units, up, facing, landmark_points, progress,
-                                  keypoints, Path(scan_path).name)
-            params = fit.params
-            scan = ScanData.from_arrays({**raw, "vertices": fit.frame.apply(raw["vertices"])}, fit.frame)
+            make_refiner(settings.refine_weights)  # a missing / bad weights file fails here, before the fit (cached)
+        index_before = index_builds()
+        grid = None
+        if sdf is not None:
+            grid, units, up = inputs.read_sdf_grid(sdf), "m", "Z"
+            scan_path = scan_path or sdf
+        body, st = prepare_body(body_kind, smplx_model)
+        check_t_connect(settings, st)
+        check_landmark_names(landmark_points, body, Path(landmarks).name if landmarks else "")
+        fit = None
+        if econ is not None:
+            progress(0.0, f"loading the reconstruction in {econ}")
+            scan, params, source = inputs.read_reconstruction(econ, body, econ_name)
+            scan_path = source.mesh
         else:
-            scan = load_scan(scan_path, units, up, raw)
-    for note in params.notes + scan.frame.notes:
-        progress(0.02, note)
-    target = None
-    if grid is not None or sdf_mesh:
-        progress(0.03, "target: the SDF grid" if grid is not None else f"target: the scan as an SDF ({sdf_voxel} m voxels)")
-        target = inputs.implicit_target(grid, scan.vertices, scan.faces, sdf_voxel)
-    settings = copy.deepcopy(settings or RegistrationSettings())
-    settings.refit_rounds = (REFIT_ROUNDS if fitting else 0) if refit is None else int(refit)
-    try:
-        registered = register_scan(scan, st, params, settings, texture_resolution, progress, target=target,
-                                   texture_async=True)  # made while the rig and the result object are built
-    except CoverageError as exc:
-        if fit is None:
+            params = None if body_params is None else load_body_params(body_params, body)
+            progress(0.0, f"loading {Path(scan_path).name}")
+            raw = read_scan_file(scan_path, exclude_attribute) if grid is None else inputs.sdf_scan_arrays(grid)
+            check_landmarks_near(landmark_points, raw["vertices"], Path(landmarks).name if landmarks else "")
+            if params is None:
+                progress(0.01, "no --body-params: fitting the body to the scan")
+                fit = fit_scan_arrays(raw["vertices"], raw["faces"], body, units, up, facing, landmark_points, progress,
+                                      keypoints, Path(scan_path).name)
+                params = fit.params
+                scan = ScanData.from_arrays({**raw, "vertices": fit.frame.apply(raw["vertices"])}, fit.frame)
+            else:
+                scan = load_scan(scan_path, units, up, raw)
+        for note in params.notes + scan.frame.notes:
+            progress(0.02, note)
+        target = None
+        if grid is not None or sdf_mesh:
+            progress(0.03, "target: the SDF grid" if grid is not None else f"target: the scan as an SDF ({sdf_voxel} m voxels)")
+            target = inputs.implicit_target(grid, scan.vertices, scan.faces, sdf_voxel)
+        settings = copy.deepcopy(settings or RegistrationSettings())
+        settings.refit_rounds = (REFIT_ROUNDS if fitting else 0) if refit is None else int(refit)
+        try:
+            registered = register_scan(scan, st, params, settings, texture_resolution, progress, target=target,
+                                       texture_async=True)  # made while the rig and the result object are built
+        except CoverageError as exc:
+            if fit is None:
+                raise
+            problem = orientation_problem(body, scan.vertices, scan.faces, fit.frame)
+            raise ScanError(problem or exc.explain("the fitted body does not match the scan: check the fit's warnings "
+                                                   "above (facing, limbs), or pass --landmarks or --body-params")
+                            ) from None
+        params = registered.result.params  # refined by the fit <-> SNS rounds
+        try:
+            reset_scene()
+            rig = scene.posed_body_rig(body_kind, str(smplx_model or ""), params)
+        except Exception:
+            registered.discard()
             raise
-        problem = orientation_problem(body, scan.vertices, scan.faces, fit.frame)
-        raise ScanError(problem or exc.explain("the fitted body does not match the scan: check the fit's warnings "
-                                               "above (facing, limbs), or pass --landmarks or --body-params")
-                        ) from None
-    params = registered.result.params  # refined by the fit <-> SNS rounds
-    try:
-        reset_scene()
-        rig = scene.posed_body_rig(body_kind, str(smplx_model or ""), params)
-    except Exception:
-        registered.discard()
-        raise
-    texture = scene.TextureOptions(texture_resolution, pack=out_path.suffix.lower() != ".obj",
-                                   directory=str(out_path.parent))
-    scene.make_result_object(registered, rig, Path(scan_path).stem, texture=texture, settings=settings)
-    report = build_report(registered.result, len(scan.faces), (scan.vertices, scan.faces), "scan", scan.frame,
-                          repairs=scan.repairs, index_builds_before=index_before)
-    report["target"] = "sdf_grid" if grid is not None else "mesh_as_sdf" if sdf_mesh else "mesh"
-    if exclude_attribute is not None:
-        report["excluded"] = {"attribute": exclude_attribute, "faces": int(raw["excluded_faces"])}
-    if econ is not None:
-        report["reconstruction"] = {"kind": source.kind, "mesh": str(source.mesh), "params": str(source.params)}
-    if params.notes:
-        report["params_notes"] = list(params.notes)
-    if fit is not None:
-        report["fit"] = fit_report(fit)
-    others = []
-    if params_path is not None:
-        others.append((params_path, lambda p: save_body_params(p, params, body)))
-    if lm_path is not None and fit is not None:
-        others.append((lm_path, landmarks_writer(fit, body)))
-    if report_path is not None:
-        others.append((report_path, lambda p: p.write_text(json.dumps(report, indent=1))))
-    write_all((out_path, lambda p: export_objects([rig], p)), others)
-    if params_path is not None:
-        progress(1.0, f"fitted body parameters saved to {params_path.name}")
-    return report
+        texture = scene.TextureOptions(texture_resolution, pack=out_path.suffix.lower() != ".obj",
+                                       directory=str(out_path.parent))
+        scene.make_result_object(registered, rig, Path(scan_path).stem, texture=texture, settings=settings)
+        report = build_report(registered.result, len(scan.faces), (scan.vertices, scan.faces), "scan", scan.frame,
+                              repairs=scan.repairs, index_builds_before=index_before)
+        report["target"] = "sdf_grid" if grid is not None else "mesh_as_sdf" if sdf_mesh else "mesh"
+        if exclude_attribute is not None:
+            report["excluded"] = {"attribute": exclude_attribute, "faces": int(raw["excluded_faces"])}
+        if econ is not None:
+            report["reconstruction"] = {"kind": source.kind, "mesh": str(source.mesh), "params": str(source.params)}
+        if params.notes:
+            report["params_notes"] = list(params.notes)
+        if fit is not None:
+            report["fit"] = fit_report(fit)
+        others = []
+        if params_path is not None:
+            others.append((params_path, lambda p: save_body_params(p, params, body)))
+        if lm_path is not None and fit is not None:
+            others.append((lm_path, landmarks_writer(fit, body)))
+        if report_path is not None:
+            others.append((report_path, lambda p: p.write_text(json.dumps(report, indent=1))))
+        write_all((out_path, lambda p: export_objects([rig], p)), others)
+        if params_path is not None:
+            progress(1.0, f"fitted body parameters saved to {params_path.name}")
+        return report

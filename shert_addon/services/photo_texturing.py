@@ -119,12 +119,17 @@ def texture_file(result_path, out_path, images=None, cameras=None, inpaint: str 
     ``diffusion`` options (prompt, negative_prompt, seed, steps, strength). Everything is
     checked before any work (no output may be an input, ``core.io_guard``); the output is
     written last."""
-    from ..core.diffusion import check_weights
+    import bpy
+
+    from ..blender.io import export_objects
+    from ..core.diffusion import check_weights, repaint
     from ..core.io_guard import FilePlan, protecting
-    from .files import check_output_file, check_result_blend, open_result_blend
+    from .files import OUTPUT_SUFFIXES, check_output_file, check_result_blend, open_result_blend
     from .repaint import options as diffusion_options
 
     result_path, out_path = check_result_blend(result_path), Path(out_path)
+    if out_path.suffix.lower() not in OUTPUT_SUFFIXES:
+        raise UsageError(f"output {out_path.name}: use one of {', '.join(OUTPUT_SUFFIXES)}")
     check_output_file(out_path, overwrite)
     if images and not cameras:
         raise UsageError("--images need --cameras CAMERAS.json (their intrinsics and extrinsics)")
@@ -140,50 +145,40 @@ def texture_file(result_path, out_path, images=None, cameras=None, inpaint: str 
         weights = check_weights(weights)
     plan = FilePlan().read("result", result_path).read("--cameras", cameras)
     plan.read("photograph", *photo_paths(cameras, images)).write("--out", out_path)
-    plan.check()
-    with protecting(plan):
-        open_result_blend(result_path, plan)
-        return _texture_open_file(result_path, out_path, cameras, images, inpaint, resolution, repaint_region,
-                                  weights, opts, progress)
-
-
-def _texture_open_file(result_path: Path, out_path: Path, cameras, images, inpaint, resolution, repaint_region,
-                       weights, opts, progress) -> dict:
-    """``texture_file``'s work once the result .blend is open."""
-    import bpy
-
-    from ..blender.io import export_objects
-    from ..core.diffusion import repaint
-
-    results = [o for o in bpy.data.objects if o.type == "MESH" and o.get(RESULT_KEY) and o.parent is not None
-               and not o.name.rsplit("_", 1)[-1].startswith("LOD")]
-    if len(results) != 1:
-        raise UsageError(f"{result_path}: expected one SHERT result, found {len(results)}")
-    obj = results[0]
-    file_cameras = camera_objects(bpy.data.objects)
-    text_only = repaint_region == "all" and not cameras and not file_cameras
-    report = {"result": obj.name, "inpaint": inpaint, "resolution": int(resolution)}
-    if text_only:
-        old = scan_texture(obj)
-        if old is None:
-            raise UsageError(f"{obj.name}: no texture to repaint (give --cameras, or register with colours)")
-        texture = old["image"][..., :3].copy()
-        known = np.zeros(texture.shape[:2], bool)
-        report.update(views=0)
-    else:
-        views = views_from_json(cameras, images) if cameras else views_from_cameras(file_cameras)
-        out = photo_texture(obj, views, resolution, "keep" if inpaint == "keep" else "classical")
-        texture, known = out["texture"], out["known"]
-        report.update(views=len(views), seen_share_of_atlas=round(out["seen_share"], 4),
-                      texture_s=round(out["seconds"], 3))
     if opts is not None:
-        import time
+        plan.read("file of the --weights folder", *(p for p in Path(weights).rglob("*") if p.is_file()))
+    plan.check()
+    with protecting(plan):  # from here on no writer may replace an input
+        open_result_blend(result_path, plan)
+        results = [o for o in bpy.data.objects if o.type == "MESH" and o.get(RESULT_KEY) and o.parent is not None
+                   and not o.name.rsplit("_", 1)[-1].startswith("LOD")]
+        if len(results) != 1:
+            raise UsageError(f"{result_path}: expected one SHERT result, found {len(results)}")
+        obj = results[0]
+        file_cameras = camera_objects(bpy.data.objects)
+        text_only = repaint_region == "all" and not cameras and not file_cameras
+        report = {"result": obj.name, "inpaint": inpaint, "resolution": int(resolution)}
+        if text_only:
+            old = scan_texture(obj)
+            if old is None:
+                raise UsageError(f"{obj.name}: no texture to repaint (give --cameras, or register with colours)")
+            texture = old["image"][..., :3].copy()
+            known = np.zeros(texture.shape[:2], bool)
+            report.update(views=0)
+        else:
+            views = views_from_json(cameras, images) if cameras else views_from_cameras(file_cameras)
+            out = photo_texture(obj, views, resolution, "keep" if inpaint == "keep" else "classical")
+            texture, known = out["texture"], out["known"]
+            report.update(views=len(views), seen_share_of_atlas=round(out["seen_share"], 4),
+                          texture_s=round(out["seconds"], 3))
+        if opts is not None:
+            import time
 
-        t = time.perf_counter()
-        mask = np.ones(texture.shape[:2], bool) if repaint_region == "all" else ~known
-        texture = repaint(texture, mask, weights, opts, progress)
-        report.update(repaint=repaint_region, diffusion_s=round(time.perf_counter() - t, 3), steps=opts.steps,
-                      seed=opts.seed)
-    apply_texture(obj, texture, "photos" if not text_only else str(obj.get("shert_texture_source", "none")))
-    export_objects([obj.parent], out_path)
-    return {"out": str(out_path), **report}
+            t = time.perf_counter()
+            mask = np.ones(texture.shape[:2], bool) if repaint_region == "all" else ~known
+            texture = repaint(texture, mask, weights, opts, progress)
+            report.update(repaint=repaint_region, diffusion_s=round(time.perf_counter() - t, 3), steps=opts.steps,
+                          seed=opts.seed)
+        apply_texture(obj, texture, "photos" if not text_only else str(obj.get("shert_texture_source", "none")))
+        export_objects([obj.parent], out_path)
+        return {"out": str(out_path), **report}

@@ -280,8 +280,7 @@ def fit_scan_arrays_of(scan_obj) -> dict:
     if scan_obj is None or scan_obj.type not in SCAN_TYPES:
         raise ScanError("select the scan: a mesh or volume object")
     data = scan_arrays_of(scan_obj)
-    check_mesh(data["vertices"], data["faces"], repr(scan_obj.name))
-    check_geometry(data["vertices"], data["faces"], "auto", repr(scan_obj.name))
+    check_mesh(data["vertices"], data["faces"], repr(scan_obj.name))  # its geometry: fitting.fit_scan_arrays
     return data
 
 

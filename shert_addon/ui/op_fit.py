@@ -42,8 +42,9 @@ class SHERT_OT_fit_body(WorkerOperator, bpy.types.Operator):
         names = set(body.bone_names)  # empties named after the body's bones pin those joints (world positions)
         landmarks = {o.name: tuple(o.matrix_world.translation) for o in context.scene.objects
                      if o.type == "EMPTY" and o.name in names} or None
+        name = repr(scans[0].name)
         return lambda progress: fitting.fit_scan_arrays(data["vertices"], data["faces"], body, landmarks=landmarks,
-                                                        progress=progress)
+                                                        progress=progress, name=name)
 
     def finish(self, context, fit) -> str:
         from ..services import scene
