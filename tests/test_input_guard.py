@@ -197,3 +197,28 @@ def test_dash_dash_ends_the_options_except_after_blenders_own():
     assert cli.command_line(["cli.py", "--", "register", "x.obj"]) == ["register", "x.obj"]
     assert cli._dash_values(["fit", "s.obj", "--facing", "-Y", "--", "--facing", "-X"]) == \
         ["fit", "s.obj", "--facing=-Y", "--", "--facing", "-X"]
+
+
+def test_files_blenders_exporters_write_pass_the_checks(tmp_path):
+    """No false alarm on good files: a mesh as every exporter writes it (OBJ with its .mtl, PLY
+    ASCII and binary, STL ASCII and binary, GLB, glTF with its .bin) passes, and is read back."""
+    import bpy
+
+    from shert_addon.blender.io import import_mesh_file
+    from shert_addon.core.scan_files import check_scan_file
+
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    bpy.ops.mesh.primitive_uv_sphere_add(segments=32, ring_count=16, radius=0.8)
+    exports = {
+        "s.obj": lambda p: bpy.ops.wm.obj_export(filepath=p, export_materials=True),
+        "s_ascii.ply": lambda p: bpy.ops.wm.ply_export(filepath=p, ascii_format=True),
+        "s_binary.ply": lambda p: bpy.ops.wm.ply_export(filepath=p, ascii_format=False),
+        "s_ascii.stl": lambda p: bpy.ops.wm.stl_export(filepath=p, ascii_format=True),
+        "s_binary.stl": lambda p: bpy.ops.wm.stl_export(filepath=p, ascii_format=False),
+        "s.glb": lambda p: bpy.ops.export_scene.gltf(filepath=p, export_format="GLB"),
+        "s.gltf": lambda p: bpy.ops.export_scene.gltf(filepath=p, export_format="GLTF_SEPARATE"),
+    }
+    for name, export in exports.items():
+        export(str(tmp_path / name))
+        check_scan_file(tmp_path / name)
+        assert len(import_mesh_file(tmp_path / name)["faces"]) >= 512, name

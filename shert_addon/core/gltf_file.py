@@ -139,9 +139,10 @@ def _accessor(path: Path, gltf: dict, index, where: str) -> dict:
     return accessors[index]
 
 
-def _values(path: Path, gltf: dict, buffers: _Buffers, acc: dict, here: str) -> np.ndarray | None:
+def _values(path: Path, gltf: dict, buffers: _Buffers, acc: dict, here: str, read: bool = True
+            ) -> np.ndarray | None:
     """(count, width) values of accessor ``acc`` after checking that its bytes lie inside its
-    buffer view and buffer (None: no buffer view, i.e. zeros)."""
+    buffer view and buffer (None: no buffer view, i.e. zeros, or not ``read``)."""
     kind, width = COMPONENTS.get(acc.get("componentType")), WIDTHS.get(acc.get("type"))
     if kind is None or width is None:
         raise ScanError(f"{here}: componentType {acc.get('componentType')} / type {acc.get('type')} is not glTF")
@@ -164,6 +165,8 @@ def _values(path: Path, gltf: dict, buffers: _Buffers, acc: dict, here: str) -> 
     if end > length:
         raise ScanError(f"{here}: {count:,} x {acc.get('type')} need {end:,} bytes, its bufferView has {length:,}: "
                         "the count is wrong or the file is truncated")
+    if not read:
+        return None
     if not count:
         return np.zeros((0, width))
     raw = np.asarray(data[start + offset:start + end])
@@ -179,7 +182,7 @@ def check_gltf_file(path: Path | str) -> None:
     gltf, binary = read_gltf(path)
     buffers = _Buffers(path, gltf, binary)
     for index, acc in enumerate(_entries(gltf, "accessors", path)):
-        _values(path, gltf, buffers, acc, f"{path.name}: accessor {index}")
+        _values(path, gltf, buffers, acc, f"{path.name}: accessor {index}", read=False)
     for m, mesh in enumerate(_entries(gltf, "meshes", path)):
         prims = mesh.get("primitives", [])
         for p, prim in enumerate(prims if isinstance(prims, list) else []):
