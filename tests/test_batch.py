@@ -69,6 +69,8 @@ def test_manifest_csv_and_jsonl(tmp_path):
     ("scan,id\nx.obj,../up\n", "id '../up'"),
     ("scan,params\n,p.json\n", "line 2: no scan path"),
     ("scan\n", "no rows"),
+    ("scan,facing\nx.obj,sideways\n", "line 2: facing: expected one of auto"),
+    ("scan,params,facing\nx.obj,p.json,-Y\n", "facing is a fitting option"),
 ])
 def test_manifest_errors_name_the_line_and_column(tmp_path, text, pattern):
     (tmp_path / "m.csv").write_text(text)

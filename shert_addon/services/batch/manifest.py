@@ -124,6 +124,13 @@ def _value(name: str, raw, where: str):
             rng = f"{'>' if exclusive else '>='} {low:g}" + ("" if high is None else f" and <= {high:g}")
             raise UsageError(f"{where}: {name}: expected {kind} {rng}, got {text!r}")
         return value
+    if name == "facing":
+        from ..options import facing_value
+
+        try:
+            return facing_value(str(text))
+        except ValueError as exc:
+            raise UsageError(f"{where}: facing: {exc}") from None
     if name == "no_replace":
         if isinstance(text, bool):
             return text
@@ -157,6 +164,10 @@ def read_manifest(path: str | Path, defaults: dict | None = None) -> list[BatchI
         values = {name: _value(name, row.get(name), where) for name in COLUMNS}
         if values["scan"] is None:
             raise UsageError(f"{where}: no scan path (the 'scan' column)")
+        fitting_only = [k for k in ("facing", "keypoints") if values[k] is not None]
+        if values["params"] is not None and fitting_only:
+            raise UsageError(f"{where}: {fitting_only[0]} is a fitting option, but the row gives params (the body "
+                             "is not fitted): leave it empty")
         for name in PATHS:
             if values[name] is not None:
                 values[name] = str((base / Path(values[name]).expanduser()).resolve())
