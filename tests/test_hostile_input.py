@@ -26,26 +26,6 @@ WORK_TIMEOUT_S = 120
 
 # --------------------------------------------------------------------------- generated inputs
 
-def write_ply(path: Path, vertices: np.ndarray, faces: np.ndarray, binary: bool) -> None:
-    fmt = "binary_little_endian" if binary else "ascii"
-    header = (f"ply\nformat {fmt} 1.0\ncomment made by test_hostile_input\nelement vertex {len(vertices)}\n"
-              "property float x\nproperty float y\nproperty float z\n"
-              f"element face {len(faces)}\nproperty list uchar int vertex_indices\nend_header\n")
-    if binary:
-        rec = np.zeros(len(faces), [("n", "u1"), ("i", "<i4", 3)])
-        rec["n"], rec["i"] = 3, faces
-        path.write_bytes(header.encode() + vertices.astype("<f4").tobytes() + rec.tobytes())
-    else:
-        body = "\n".join(f"{x:.6f} {y:.6f} {z:.6f}" for x, y, z in vertices)
-        path.write_text(header + body + "\n" + "\n".join(f"3 {a} {b} {c}" for a, b, c in faces) + "\n")
-
-
-def write_stl(path: Path, vertices: np.ndarray, faces: np.ndarray) -> None:
-    rec = np.zeros(len(faces), [("normal", "<f4", 3), ("corners", "<f4", 9), ("attr", "<u2")])
-    rec["corners"] = vertices[faces].reshape(len(faces), 9)
-    path.write_bytes(b"\0" * 80 + np.uint32(len(faces)).tobytes() + rec.tobytes())
-
-
 @pytest.fixture(scope="module")
 def subject(anny_body):
     return make_subject(anny_body, seed=7, scan_triangles=20_000)
@@ -53,37 +33,12 @@ def subject(anny_body):
 
 @pytest.fixture(scope="module")
 def inputs(tmp_path_factory, subject, anny_body):
-    """A folder with a good small scan and its true parameters, bad variants of both, and
-    files that already exist (which no refused run may change)."""
+    """A folder with a good small scan and its true parameters, and files that already exist
+    (which no refused run may change)."""
     d = tmp_path_factory.mktemp("hostile")
     v, f = subject.scan.vertices, subject.scan.faces
     write_obj(d / "scan.obj", v, f)
     save_body_params(d / "params.json", subject.params, anny_body)
-    good = json.loads((d / "params.json").read_text())
-    bone = anny_body.bone_names[0]
-    params = {
-        "number": "5", "null": "null", "list": "[1, 2, 3]", "truncated": '{"body_model": "anny", "shape": [',
-        "translation_dict": {**good, "translation": {"x": 0.0, "y": 0.0, "z": 0.0}},
-        "translation_nan": {**good, "translation": [float("nan"), 0.0, 0.0]},
-        "translation_short": {**good, "translation": [0.0, 0.0]},
-        "height_inf": {**good, "shape": {**good["shape"], "height": float("inf")}},
-        "rotation_text": {**good, "rotations": {bone: "abc"}},
-    }
-    for name, content in params.items():
-        (d / f"params_{name}.json").write_text(content if isinstance(content, str) else json.dumps(content))
-    (d / "params_binary.json").write_bytes(bytes(range(256)))
-    for name, content in {"dict": {"wrist.L": {"x": 1.0}}, "short": {"wrist.L": [1.0, 2.0]},
-                          "nan": {"wrist.L": [float("nan"), 0.0, 1.0]}, "list": [1, 2, 3]}.items():
-        (d / f"landmarks_{name}.json").write_text(json.dumps(content))
-    bad = v.copy()
-    bad[[10, 500]] = np.nan
-    write_obj(d / "scan_nan.obj", bad, f)
-    bad[[10, 500]] = np.inf
-    write_obj(d / "scan_inf.obj", bad, f)
-    write_ply(d / "scan_nan_ascii.ply", bad, f, binary=False)
-    write_ply(d / "scan_nan_binary.ply", bad, f, binary=True)
-    write_stl(d / "scan_nan.stl", bad, f)
-    (d / "scan_garbage.obj").write_bytes(np.random.default_rng(0).integers(0, 256, 4096, dtype=np.uint8).tobytes())
     (d / "folder.glb").mkdir()
     (d / "report_folder.json").mkdir()
     (d / "fit_folder.json").mkdir()
@@ -130,24 +85,13 @@ def assert_refused(result: dict, pattern: str) -> None:
 
 REG = ["register", "{d}/scan.obj", "--out", "{d}/never.blend"]
 PARAMS = ["--body-params", "{d}/params.json"]
-REFUSALS = [  # (name, argv, expected part of the error line, outputs that must not appear)
-    *[(f"params_{n}", REG + ["--body-params", f"{{d}}/params_{n}.json"], p, []) for n, p in [
-        ("number", "expected a JSON object"), ("null", "expected a JSON object"), ("list", "expected a JSON object"),
-        ("truncated", "cannot read body parameters"), ("binary", "cannot read body parameters"),
-        ("translation_dict", "translation: expected [x, y, z]"), ("translation_nan", "translation"),
-        ("translation_short", "translation has 2 values"), ("height_inf", "shape height"),
-        ("rotation_text", "rotations")]],
-    *[(f"landmarks_{n}", REG + ["--landmarks", f"{{d}}/landmarks_{n}.json"], p, []) for n, p in [
-        ("dict", "'wrist.L' must be [x, y, z]"), ("short", "'wrist.L' must be [x, y, z]"),
-        ("nan", "3 finite numbers"), ("list", "expected a JSON object")]],
+# (name, argv, expected part of the error line, outputs that must not appear); the hostile files
+# (scans, parameters, landmarks, ...) are the corpus of tests/test_hostile_corpus.py
+REFUSALS = [
     *[(f"option{flag}={value}", REG + PARAMS + [flag, value], f"argument {flag}: expected", []) for flag, value in [
         ("--query-range", "0"), ("--query-range", "-0.05"), ("--query-range", "nan"), ("--query-range", "abc"),
         ("--query-range", "2"), ("--t-angle", "-1"), ("--t-area", "0.5"), ("--t-edge", "inf"),
         ("--t-connect", "-5"), ("--t-connect", "1.5"), ("--dilate", "-1")]],
-    *[(f"scan_{n}", ["register", f"{{d}}/scan_{n}", "--out", "{d}/never.blend"] + PARAMS, p, []) for n, p in [
-        ("nan.obj", "scan_nan.obj line 11: vertex"), ("inf.obj", "NaN or infinite"),
-        ("nan_ascii.ply", "NaN or infinite"), ("nan_binary.ply", "NaN or infinite"), ("nan.stl", "NaN or infinite"),
-        ("garbage.obj", "")]],
     ("out_is_folder", ["register", "{d}/scan.obj", "--out", "{d}/folder.glb"] + PARAMS, "is a folder", []),
     ("out_folder_missing", ["register", "{d}/scan.obj", "--out", "{d}/nope/r.glb"] + PARAMS, "does not exist",
      ["nope"]),
@@ -160,8 +104,6 @@ REFUSALS = [  # (name, argv, expected part of the error line, outputs that must 
      ["fitted.blend"]),
     ("out_suffix", ["register", "{d}/scan.obj", "--out", "{d}/r.txt"] + PARAMS, ".txt", ["r.txt"]),
     ("fit_out_folder", ["fit", "{d}/scan.obj", "--out", "{d}/fit_folder.json"], "is a folder", []),
-    ("fit_landmarks", ["fit", "{d}/scan.obj", "--out", "{d}/fit.json", "--landmarks", "{d}/landmarks_dict.json"],
-     "landmarks", ["fit.json"]),
     ("demo_exists", ["demo", "--out", "{d}/demo", "--scan-triangles", "1000", "--no-fit"], "--overwrite",
      ["demo/result.blend"]),
     ("demo_out_file", ["demo", "--out", "{d}/scan.obj"], "is a file", []),

@@ -126,6 +126,10 @@ def write_all() -> None:
         "blend_is_obj.blend": obj_text(v, f),
         "photo_text.png": "root:x:0:0:root:/root:/bin/bash\ndaemon:x:1:1:daemon:/usr/sbin:/usr/sbin/nologin\n",
         "manifest_duplicate.csv": "scan,units\nperson.obj,m\nperson.obj,m\n",
+        "params_truncated.json": '{"body_model": "anny", "shape": [',
+        "params_nan.json": '{"body_model": "anny", "translation": [NaN, 0, 0]}',
+        "params_height_inf.json": '{"body_model": "anny", "shape": {"height": Infinity}}',
+        "landmarks_nan.json": '{"wrist.L": [NaN, 0, 1]}',
     }
     sphere_v, sphere_f = icosphere(0.8)
     outlier = sphere_v.copy()
@@ -150,6 +154,14 @@ def write_all() -> None:
         "params_version_99.json": {"version": 99, "body_model": "anny"},
         "params_gender_true.json": {"body_model": "anny", "shape": {"gender": True}},
         "params_smplx_typo.json": {"betas": [0.0] * 10, "body_pose": [0.0] * 63, "trans": [0, 0, 0]},
+        "params_translation_dict.json": {"body_model": "anny", "translation": {"x": 0.0, "y": 0.0, "z": 0.0}},
+        "params_translation_short.json": {"body_model": "anny", "translation": [0.0, 0.0]},
+        "params_rotation_text.json": {"body_model": "anny", "rotations": {"root": "abc"}},
+        "params_number.json": 5,
+        "params_list.json": [1, 2, 3],
+        "landmarks_dict.json": {"wrist.L": {"x": 1.0}},
+        "landmarks_short.json": {"wrist.L": [1.0, 2.0]},
+        "landmarks_list.json": [1, 2, 3],
         "landmarks_far.json": {"wrist.L": [1e9, 0.0, 1.0]},
         "landmarks_unknown_bone.json": {"wrst.L": [0.1, 0.0, 1.0]},
         "landmarks_bool.json": {"wrist.L": [True, 0.0, 1.0]},
@@ -176,6 +188,7 @@ def write_all() -> None:
         "glb_named_ply.ply": glb(v, f),
         "gltf_nan.bin": binary,
         "blend_garbage.blend": rng.integers(0, 256, 2048, dtype=np.uint8).tobytes(),
+        "params_binary.json": bytes(range(256)),
         "photo_garbage.png": b"\x89PNG" + rng.integers(0, 256, 500, dtype=np.uint8).tobytes(),
         "motion_garbage.npz": rng.integers(0, 256, 700, dtype=np.uint8).tobytes(),
         "fake_result.blend": b"BLENDER-v500" + bytes(500),  # passes the first-bytes check: refused before it is opened
