@@ -270,10 +270,11 @@ def test_import_round_trip(scene, tmp_path, ext):
 @pytest.mark.parametrize("name, content, message", [
     ("missing.obj", None, "not found"),
     ("notes.txt", "hello", "unsupported scan format '.txt'"),
-    ("empty.obj", "", "contains no mesh"),
+    ("empty.obj", "", "empty.obj is empty"),
+    ("nothing.obj", "# no geometry\n", "contains no mesh"),
     ("points.obj", "v 0 0 0\nv 1 0 0\nv 0 1 0\n", "no faces (a point cloud?)"),
-    ("broken.ply", "not a ply file", "Blender could not read broken.ply"),
-    ("broken.glb", "not a glb file", "Blender could not read broken.glb"),
+    ("broken.ply", "not a ply file", "broken.ply is named .ply but holds a text file (not PLY)"),
+    ("broken.glb", "not a glb file", "broken.glb is named .glb but holds a text file (not GLB)"),
 ])
 def test_import_errors(scene, tmp_path, name, content, message):
     path = tmp_path / name

@@ -21,6 +21,7 @@ import bpy
 import numpy as np
 
 from ..core.io_guard import check_destination
+from ..core.scan_checks import ScanError
 from ..core.scan_files import check_scan_file
 from .material import scan_texture
 from .mesh import mesh_arrays
@@ -163,7 +164,10 @@ def import_mesh_file(path, file_axes: bool = True, with_texture: bool = False, v
     if ext not in SCAN_FORMATS:
         raise ScanFileError(f"unsupported scan format {ext or '(no extension)'!r} for {path.name}: "
                             f"use OBJ, PLY, STL, GLB or GLTF")
-    check_scan_file(path)  # format, header counts and coordinates, before the importer reads the file
+    try:
+        check_scan_file(path)  # format, header counts and coordinates, before the importer reads the file
+    except ScanError as exc:
+        raise ScanFileError(str(exc)) from None
     if bpy.context.object is not None and bpy.context.mode != "OBJECT":
         bpy.ops.object.mode_set(mode="OBJECT")
     selected = [o.name for o in bpy.context.selected_objects]
