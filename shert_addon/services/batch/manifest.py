@@ -185,10 +185,10 @@ def read_manifest(path: str | Path, defaults: dict | None = None) -> list[BatchI
                          fit=values["fit"], facing=values["facing"], keypoints=values["keypoints"],
                          format=values["format"], texture=int(values["texture"]), settings=settings, line=line)
         same = json.dumps({k: v for k, v in item.to_dict().items() if k not in ("id", "line")}, sort_keys=True)
-        if same in rows_seen:
+        if same in rows_seen and not values["id"]:
             raise UsageError(f"{where}: repeats line {rows_seen[same]} (the same scan with the same options): remove "
-                             "it (a scan is registered once)")
-        rows_seen[same] = line
+                             "it, or give it an id of its own to register it again")
+        rows_seen.setdefault(same, line)
         if name in seen:
             if values["id"]:
                 raise UsageError(f"{where}: id {name!r} is used on line {seen[name]} too")
