@@ -79,18 +79,14 @@ def test_the_picture_colours_the_scan_by_its_distance_to_the_result():
 
 
 def test_preview_file_checks(tmp_path):
-    scan = tmp_path / "scan.png"  # an input that happens to be a PNG
-    scan.write_bytes(b"x")
-    with pytest.raises(UsageError, match="input"):
-        check_preview_file(scan, True, [scan], [])
-    with pytest.raises(UsageError, match="another output"):
-        check_preview_file(tmp_path / "r.png", True, [], [tmp_path / "r.png"])
+    """A preview is a .png, replaced only with --overwrite (that it is no input and no other
+    output is the run's FilePlan's check: the command-line test below)."""
     with pytest.raises(UsageError, match=r"\.png"):
-        check_preview_file(tmp_path / "r.jpg", True, [], [])
+        check_preview_file(tmp_path / "r.jpg", True)
     (tmp_path / "old.png").write_bytes(b"old")
     with pytest.raises(UsageError, match="--overwrite"):
-        check_preview_file(tmp_path / "old.png", False, [scan], [])
-    assert check_preview_file(tmp_path / "old.png", True, [scan], []) == tmp_path / "old.png"
+        check_preview_file(tmp_path / "old.png", False)
+    assert check_preview_file(tmp_path / "old.png", True) == tmp_path / "old.png"
 
 
 def test_register_refuses_a_preview_over_an_input_or_an_output(tmp_path):

@@ -12,6 +12,7 @@ Export uses each exporter's usual conventions (OBJ, glTF and FBX: Y up in the fi
 from __future__ import annotations
 
 import os
+import re
 import shutil
 import tempfile
 from pathlib import Path
@@ -19,7 +20,9 @@ from pathlib import Path
 import bpy
 import numpy as np
 
-from ..core.scan_files import check_file_finite
+from ..core.io_guard import check_destination
+from ..core.scan_checks import ScanError
+from ..core.scan_files import check_scan_file
 from .material import scan_texture
 from .mesh import mesh_arrays
 
@@ -49,10 +52,35 @@ def operator_available(module: str, name: str) -> bool:
         return False
 
 
+_EXCEPTION_LINE = re.compile(r"^\s*[A-Za-z_][\w.]*(?:Error|Exception): (.+)$")
+MIN_FREE_BYTES = 1 << 16  # less than this left on the disk after a write: it was (or became) full
+
+
 def _one_line(err: Exception) -> str:
+    """The cause in an operator's error: its first line, or, when an add-on's Python
+    traceback is inside, the exception it ended with (without "[Errno N]")."""
     lines = [s.strip() for s in str(err).splitlines() if s.strip()]
+    if any("Traceback" in s for s in lines):
+        causes = [m.group(1) for s in lines if (m := _EXCEPTION_LINE.match(s))]
+        if causes:
+            return re.sub(r"^\[Errno \d+\]\s*", "", causes[-1])
     text = lines[0] if lines else type(err).__name__
     return text[len("Error: "):] if text.startswith("Error: ") else text
+
+
+def _check_written(written: Path, name: str, folder: Path) -> None:
+    """ExportFileError when an exporter reported success but its file is empty, or the disk
+    is full now (some of Blender's writers do not say when a write fails)."""
+    try:
+        st = os.statvfs(written.parent)
+        full = st.f_bavail * st.f_frsize < MIN_FREE_BYTES
+    except (OSError, AttributeError):  # no statvfs (Windows): the size check alone
+        full = False
+    if full:
+        raise ExportFileError(f"could not write {name}: no space left on device in {folder} (the file would be "
+                              "cut short)")
+    if written.stat().st_size == 0:
+        raise ExportFileError(f"could not write {name}: the exporter wrote an empty file")
 
 
 def _run_importer(path: Path, file_axes: bool) -> None:
@@ -136,7 +164,10 @@ def import_mesh_file(path, file_axes: bool = True, with_texture: bool = False, v
     if ext not in SCAN_FORMATS:
         raise ScanFileError(f"unsupported scan format {ext or '(no extension)'!r} for {path.name}: "
                             f"use OBJ, PLY, STL, GLB or GLTF")
-    check_file_finite(path)  # the importers would turn NaN / inf coordinates into (0, 0, 0)
+    try:
+        check_scan_file(path)  # format, header counts and coordinates, before the importer reads the file
+    except ScanError as exc:
+        raise ScanFileError(str(exc)) from None
     if bpy.context.object is not None and bpy.context.mode != "OBJECT":
         bpy.ops.object.mode_set(mode="OBJECT")
     selected = [o.name for o in bpy.context.selected_objects]
@@ -237,6 +268,8 @@ def _write_single(ext: str, path: Path, options: dict | None = None) -> None:
             raise ExportFileError(f"could not write {path.name}: {_one_line(err)}") from None
         if not tmp.is_file():
             raise ExportFileError(f"the exporter wrote no {path.name}")
+        _check_written(tmp, path.name, path.parent)
+        check_destination(path)
         os.replace(tmp, path)
     finally:
         if tmp.exists():
@@ -255,6 +288,10 @@ def _write_staged(ext: str, path: Path, options: dict | None = None) -> None:
         produced = sorted(staging.iterdir(), key=lambda p: p.name == path.name)
         if not any(p.name == path.name for p in produced):
             raise ExportFileError(f"the exporter wrote no {path.name}")
+        for item in produced:
+            if item.is_file():
+                _check_written(item, item.name, path.parent)
+            check_destination(path.parent / item.name, f"{path.name}'s sidecar")
         for item in produced:
             dest = path.parent / item.name
             if dest.is_dir() and item.is_dir():
@@ -294,6 +331,26 @@ def export_objects(objects, path, options: dict | None = None) -> Path:
     finally:
         _restore_selection(selected, active_name)
     return path
+
+
+def open_blend(path: Path) -> None:
+    """Open ``path`` as the current file; ScanFileError (one line) if Blender cannot read it."""
+    try:
+        bpy.ops.wm.open_mainfile(filepath=str(path))
+    except RuntimeError as err:
+        raise ScanFileError(f"Blender could not open {path.name}: {_one_line(err)}") from None
+
+
+def open_file_inputs() -> list[tuple[str, Path]]:
+    """The files the open Blender session reads: the .blend itself, the image files it links
+    (not packed) and its libraries, as (role, absolute path)."""
+    found = [("open .blend", Path(bpy.data.filepath))] if bpy.data.filepath else []
+    for img in bpy.data.images:
+        if img.packed_file is None and img.source in {"FILE", "SEQUENCE", "TILED", "MOVIE"} and img.filepath:
+            found.append((f"image {img.name!r} of the .blend", Path(bpy.path.abspath(img.filepath, library=img.library))))
+    for lib in bpy.data.libraries:
+        found.append((f"library {lib.name!r} of the .blend", Path(bpy.path.abspath(lib.filepath))))
+    return found
 
 
 def reset_scene() -> None:

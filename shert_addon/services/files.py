@@ -4,6 +4,7 @@ the registration itself runs on arrays (``registration.register_scan``) and only
 result is turned into Blender objects."""
 from __future__ import annotations
 
+import contextlib
 import copy
 import json
 import os
@@ -15,11 +16,15 @@ import numpy as np
 
 from ..core.body import BodyModel
 from ..core.params import load_body_params, save_body_params
-from ..core.pipeline import RegistrationSettings
+from ..core.pipeline import DEFAULT_T_CONNECT, CoverageError, RegistrationSettings
 from ..core.picture import write_png
 from ..core.preview import result_picture
 from ..core.scan import ScanData
-from ..core.scan_checks import normalize_scan
+from ..core.json_checks import JSONFormatError, check_keys, check_version, has_bool
+from ..core.io_guard import FilePlan, check_destination, protect_more, protecting
+from ..core.scan_checks import ScanError, normalize_scan
+from ..core.scan_orientation import orientation_problem
+from ..core.scan_sidecars import read_scan_inputs
 from ..core.subtemplate import SubTemplate
 from ..core.targets import index_builds
 from . import bodies, inputs
@@ -29,6 +34,8 @@ from .fitting import fit_scan_arrays, landmarks_record
 from .registration import build_report, fit_report, register_scan
 
 OUTPUT_SUFFIXES = (".blend", ".glb", ".gltf", ".obj", ".fbx")
+LANDMARKS_VERSION = 1  # OUT_landmarks.json as written here (``fitting.landmarks_record``)
+LANDMARKS_RECORD_KEYS = ("version", "method", "notes", "landmarks", "joints", "confidence")
 REFIT_ROUNDS = 2  # fit <-> SNS rounds after an automatic fit (docs/benchmarks.md: the realistic family)
 
 
@@ -47,8 +54,49 @@ def read_scan_file(path: Path | str, exclude_attribute: str | None = None) -> di
 def load_scan(path: Path | str, units: str = "auto", up: str = "auto", data: dict | None = None) -> ScanData:
     """Import a scan file (or take its arrays ``data``) and bring it to metres / Z up (detected unless given)."""
     data = read_scan_file(path) if data is None else data
-    vertices, frame = normalize_scan(data["vertices"], data["faces"], units, up)
+    vertices, frame = normalize_scan(data["vertices"], data["faces"], units, up, Path(path).name)
     return ScanData.from_arrays({**data, "vertices": vertices}, frame)
+
+
+BLEND_MAGIC = (b"BLENDER", b"\x1f\x8b", b"\x28\xb5\x2f\xfd")  # plain, gzip- or zstd-compressed
+
+
+def check_result_blend(path, role: str = "result") -> Path:
+    """``path`` if it is a .blend file (checked by its first bytes, before Blender opens it);
+    UsageError naming ``role`` otherwise."""
+    path = Path(path)
+    if path.suffix.lower() != ".blend" or not path.is_file():
+        raise UsageError(f"{path}: give a {role} .blend (as written by register --out X.blend)")
+    with open(path, "rb") as fh:
+        head = fh.read(8)
+    if not head.startswith(BLEND_MAGIC):
+        raise UsageError(f"{path.name} is not a .blend file (it does not start with 'BLENDER'): the wrong file, or "
+                         "a corrupt one")
+    return path
+
+
+def open_result_blend(path: Path, plan: FilePlan) -> None:
+    """Open a checked result .blend; the files it links become inputs of ``plan`` (protected)."""
+    from ..blender.io import open_blend, open_file_inputs
+
+    open_blend(path)
+    for role, linked in open_file_inputs():
+        protect_more(plan, role, [linked])
+
+
+def check_files(reads: list[tuple[str, object]], writes: list[tuple[str, object]]) -> None:
+    """UsageError-like refusal (``core.io_guard``) when one of ``writes`` (role, path) is one of
+    ``reads`` (files, or folders whose files are read): for the commands without a file plan
+    of their own (train, learned-bench, bench)."""
+    plan = FilePlan()
+    for role, path in reads:
+        if path and Path(path).is_dir():
+            plan.read(f"file of {role}", *(p for p in Path(path).rglob("*") if p.is_file()))
+        else:
+            plan.read(role, path)
+    for role, path in writes:
+        plan.write(role, path)
+    plan.check()
 
 
 def check_output_file(path: Path | str, overwrite: bool, what: str = "output") -> Path:
@@ -70,16 +118,12 @@ def check_output_file(path: Path | str, overwrite: bool, what: str = "output") -
     return path
 
 
-def check_preview_file(path: Path | str, overwrite: bool, inputs: list, outputs: list) -> Path:
-    """``path`` if a preview PNG may be written there (``check_output_file``), and it is none
-    of the run's ``inputs`` (never replaced, even with ``--overwrite``) or other ``outputs``."""
+def check_preview_file(path: Path | str, overwrite: bool) -> Path:
+    """``path`` if a preview PNG may be written there (``check_output_file``); that it is no
+    input and no other output of the run is the run's ``FilePlan``'s to check."""
     path = Path(path)
     if path.suffix.lower() != ".png":
         raise UsageError(f"preview {path.name}: use a .png file")
-    if path.exists() and any(p is not None and Path(p).exists() and path.samefile(p) for p in inputs):
-        raise UsageError(f"preview {path}: that is an input of this run: give another file")
-    if path.resolve() in {Path(p).resolve() for p in outputs if p is not None}:
-        raise UsageError(f"preview {path}: another output of this run is written there: give another file")
     return check_output_file(path, overwrite, "preview")
 
 
@@ -92,6 +136,7 @@ def write_all(last: tuple[Path, Callable[[Path], None]] | None, others: list[tup
     last_existed = last is not None and last[0].exists()
     try:
         for path, write in others:
+            check_destination(path)
             tmp = path.with_name(f".{path.stem}.{os.getpid()}.tmp{path.suffix}")
             staged.append((tmp, path))
             write(tmp)
@@ -99,6 +144,7 @@ def write_all(last: tuple[Path, Callable[[Path], None]] | None, others: list[tup
             last[1](last[0])
         try:
             for tmp, path in staged:
+                check_destination(path)
                 os.replace(tmp, path)
         except OSError:
             if last is not None and not last_existed:
@@ -107,6 +153,21 @@ def write_all(last: tuple[Path, Callable[[Path], None]] | None, others: list[tup
     finally:
         for tmp, _ in staged:
             tmp.unlink(missing_ok=True)
+
+
+@contextlib.contextmanager
+def guarding_open_files(role: str | None = None, output=None):
+    """For the operators: the open .blend and the files it links are inputs while the block
+    runs (``core.io_guard``); ``output`` (with its ``role``) is refused first if it is one."""
+    from ..blender.io import open_file_inputs
+
+    plan = FilePlan()
+    for what, path in open_file_inputs():
+        plan.read(what, path)
+    plan.write(role or "output", output)
+    plan.check()
+    with protecting(plan):
+        yield plan
 
 
 def prepare_body(kind: str = "anny", smplx_model: str | Path | None = None, gender: str = "neutral"
@@ -126,14 +187,23 @@ def load_landmarks(path) -> dict | None:
         raise UsageError(f"cannot read landmarks {path}: {exc.strerror or type(exc).__name__}") from None
     except ValueError as exc:
         raise UsageError(f"cannot read landmarks {path}: not valid JSON ({exc})") from None
-    if isinstance(data, dict) and isinstance(data.get("landmarks"), dict):
-        data = data["landmarks"]
+    where = f"landmarks {Path(path).name}"
+    try:
+        if isinstance(data, dict):
+            check_version(data, LANDMARKS_VERSION, where)
+        if isinstance(data, dict) and isinstance(data.get("landmarks"), dict):
+            check_keys(data, LANDMARKS_RECORD_KEYS, where)  # a saved OUT_landmarks.json
+            data = data["landmarks"]
+    except JSONFormatError as exc:
+        raise UsageError(str(exc)) from None
     if not isinstance(data, dict):
-        raise UsageError(f"landmarks {Path(path).name}: expected a JSON object {{bone name: [x, y, z]}}")
+        raise UsageError(f"{where}: expected a JSON object {{bone name: [x, y, z]}}")
     out = {}
     for name, value in data.items():
+        if name == "version":
+            continue
         try:
-            p = np.asarray(value, dtype=np.float64).reshape(-1)
+            p = np.zeros(0) if has_bool(value) else np.asarray(value, dtype=np.float64).reshape(-1)
         except (TypeError, ValueError):
             p = np.zeros(0)
         if p.size != 3 or not np.isfinite(p).all():
@@ -141,6 +211,15 @@ def load_landmarks(path) -> dict | None:
                              f"got {json.dumps(value)[:40]}")
         out[str(name)] = p
     return out
+
+
+def check_landmark_names(landmarks: dict | None, body: BodyModel, source: str) -> None:
+    """UsageError naming a landmark that is not a bone of ``body`` (before any fitting)."""
+    try:
+        check_keys(landmarks or {}, body.bone_names, f"landmarks {source}")
+    except JSONFormatError as exc:
+        raise UsageError(str(exc).replace("unknown key", "unknown bone").replace("the keys are", f"{body.name}'s "
+                                                                                  "bones are")) from None
 
 
 def landmarks_output(params_path: Path, keypoints: str, overwrite: bool) -> Path | None:
@@ -167,26 +246,116 @@ def fit_file(scan_path, out_path, body_kind: str = "anny", smplx_model=None, uni
              keypoints: str = "auto", exclude_attribute: str | None = None) -> dict:
     """Fit the body to a scan file and save the parameters (the formats Load Body Parameters
     reads) and, when keypoints are detected, ``<out>_landmarks.json`` beside them.
-    ``exclude_attribute``: scan faces marked by that vertex attribute are not fitted."""
+    ``exclude_attribute``: scan faces marked by that vertex attribute are not fitted. No
+    output may be an input (``core.io_guard``), whatever ``overwrite`` says."""
     out_path = Path(out_path)
-    if out_path.suffix.lower() not in (".json", ".npz", ".pkl"):
+    suffix = out_path.suffix.lower()
+    if suffix not in (".json", ".npz", ".pkl"):
         raise UsageError(f"parameters file {out_path.name}: use .json (or .npz / .pkl for SMPL-X)")
+    if suffix != ".json" and body_kind != "smplx":
+        raise UsageError(f"parameters file {out_path.name}: {body_kind} parameters are saved as .json "
+                         "(.npz / .pkl hold SMPL-X keys: --body smplx)")
     check_output_file(out_path, overwrite, "parameters file")
     lm_path = landmarks_output(out_path, keypoints, overwrite)
-    landmarks = load_landmarks(landmarks_path)
-    body, _ = prepare_body(body_kind, smplx_model)
-    data = read_scan_file(scan_path, exclude_attribute)
-    fit = fit_scan_arrays(data["vertices"], data["faces"], body, units, up, facing, landmarks, progress, keypoints)
-    files = [(out_path, lambda p: save_body_params(p, fit.params, body))]
-    if lm_path is not None:
-        files.append((lm_path, landmarks_writer(fit, body)))
-    write_all(None, files)
+    plan = read_scan_inputs(FilePlan(), scan_path).read("--landmarks", landmarks_path)
+    plan.read("SMPL-X model file", *smplx_inputs(smplx_model))
+    plan.write("--out", out_path).write("landmarks file", lm_path)
+    plan.check()
+    with protecting(plan):
+        landmarks = load_landmarks(landmarks_path)
+        body, _ = prepare_body(body_kind, smplx_model)
+        check_landmark_names(landmarks, body, Path(landmarks_path).name if landmarks_path else "")
+        data = read_scan_file(scan_path, exclude_attribute)
+        check_landmarks_near(landmarks, data["vertices"], Path(landmarks_path).name if landmarks_path else "")
+        fit = fit_scan_arrays(data["vertices"], data["faces"], body, units, up, facing, landmarks, progress,
+                              keypoints, Path(scan_path).name)
+        files = [(out_path, lambda p: save_body_params(p, fit.params, body))]
+        if lm_path is not None:
+            files.append((lm_path, landmarks_writer(fit, body)))
+        write_all(None, files)
     out = {"params": str(out_path), "fit": fit_report(fit)}
     if exclude_attribute:
         out["excluded_faces"] = data["excluded_faces"]
     if lm_path is not None:
         out["landmarks"] = str(lm_path)
     return out
+
+
+def smplx_inputs(smplx_model) -> list[Path]:
+    """The SMPL-X files a body of ``smplx_model`` (file or folder) reads: the model file(s) and
+    ``smplx_uv.obj`` beside them."""
+    if not smplx_model:
+        return []
+    p = Path(smplx_model).expanduser()
+    folder = p if p.is_dir() else p.parent
+    return ([p] if p.is_file() else sorted(folder.glob("SMPLX_*.npz"))) + [folder / "smplx_uv.obj"]
+
+
+def output_sidecars(out_path: Path, texture_name: str | None) -> list[Path]:
+    """The files an exporter writes beside ``out_path``: an OBJ's .mtl and texture PNG, a
+    .gltf's .bin and texture PNG (``texture_name``: the result's image name, or None)."""
+    import bpy
+
+    ext = out_path.suffix.lower()
+    png = [out_path.parent / f"{bpy.path.clean_name(texture_name)}.png"] if texture_name else []
+    if ext == ".obj":
+        return [out_path.with_suffix(".mtl"), *png]
+    if ext == ".gltf":
+        return [out_path.with_suffix(".bin"), *png]
+    return []
+
+
+def register_plan(scan_path, out_path: Path, params_path, lm_path, report_path, body_params, landmarks,
+                  smplx_model, settings, sdf=None, econ=None, econ_name=None, preview_path=None) -> FilePlan:
+    """What ``register`` reads and writes (``core.io_guard``): refused before any work when an
+    output is an input."""
+    from ..core.econ import ReconstructionError, find_reconstruction
+
+    plan = FilePlan()
+    if scan_path is not None:
+        read_scan_inputs(plan, scan_path)
+    if econ is not None:
+        try:
+            found = find_reconstruction(econ, econ_name)
+            plan.read("--econ file", found.mesh, found.params, found.body_mesh)
+        except ReconstructionError:
+            pass  # said when the folder is read
+    plan.read("--sdf grid", sdf).read("--body-params", body_params).read("--landmarks", landmarks)
+    plan.read("SMPL-X model file", *smplx_inputs(smplx_model))
+    if settings is not None:
+        plan.read("--completion-weights", settings.completion.weights).read("--refine-weights",
+                                                                           settings.refine_weights)
+    stem = Path(scan_path).stem if scan_path is not None else None
+    texture = f"{stem}_shert_texture" if stem else None
+    plan.write("--out", out_path).write("--out's sidecar", *output_sidecars(out_path, texture))
+    plan.write("fitted parameters file", params_path).write("landmarks file", lm_path)
+    plan.write("--report", report_path).write("--preview", preview_path)
+    return plan
+
+
+def check_t_connect(settings: RegistrationSettings | None, st: SubTemplate) -> None:
+    """UsageError for a ``--t-connect`` (minimum sampled piece, in template faces) that no piece
+    can reach: the template has fewer faces than that."""
+    t_connect = None if settings is None else settings.sns.t_connect
+    if t_connect is not None and t_connect >= len(st.faces):
+        raise UsageError(f"--t-connect {t_connect}: the {st.body.name} template has only {len(st.faces):,} faces, so "
+                         f"every sampled piece would be culled; use a value well below that (default "
+                         f"{DEFAULT_T_CONNECT})")
+
+
+def check_landmarks_near(landmarks: dict | None, vertices: np.ndarray, source: str) -> None:
+    """UsageError for a landmark far outside the scan (more than its size from its bounding
+    box): it was given in other units or another frame."""
+    if not landmarks:
+        return
+    lo, hi = vertices.min(axis=0), vertices.max(axis=0)
+    size = float(np.linalg.norm(hi - lo))
+    for name, p in landmarks.items():
+        away = float(np.linalg.norm(np.maximum(0.0, np.maximum(lo - p, p - hi))))
+        if away > size:
+            raise UsageError(f"landmarks {source}: {name!r} at {np.round(p, 4).tolist()} lies {away:.4g} units "
+                             f"outside the scan (which spans {size:.4g} units): landmarks are in the scan file's "
+                             "coordinates and units")
 
 
 def register_file(scan_path: str | Path | None, out_path: str | Path, body_kind: str = "anny",
@@ -209,8 +378,8 @@ def register_file(scan_path: str | Path | None, out_path: str | Path, body_kind:
     is fitted here, else 0: given parameters are kept as they are). ``econ``: an ECON / ICON output folder (its mesh and SMPL-X
     parameters, no fitting; ``core.econ``). ``exclude_attribute``: scan faces marked by that vertex
     attribute (> 0.5; ``core.scan_mask``) are left out of the fit and of SNS. Every input and output is checked first (nothing
-    is written when any is wrong); then arrays (read, fit, register, texture), then Blender
-    objects for the result only (the body armature and the result mesh; no scan object);
+    is written when any is wrong, and no output may be an input, ``core.io_guard``); then arrays (read, fit, register,
+    texture), then Blender objects for the result only (the body armature and the result mesh; no scan object);
     the files are written last, all or none (``write_all``)."""
     from ..blender.io import export_objects, reset_scene
     from . import scene
@@ -233,85 +402,95 @@ def register_file(scan_path: str | Path | None, out_path: str | Path, body_kind:
         lm_path = landmarks_output(params_path, keypoints, overwrite)
     if report_path is not None:
         report_path = check_output_file(report_path, overwrite, "report")
-        if report_path.resolve() in (out_path.resolve(), params_path and params_path.resolve()):
-            raise UsageError(f"report {report_path}: use another file than the result")
     if preview_path is not None:
-        weights = [] if settings is None else [settings.completion.weights, settings.refine_weights]
-        preview_path = check_preview_file(preview_path, overwrite,
-                                          [scan_path, body_params, landmarks, sdf, econ, smplx_model, *weights],
-                                          [out_path, params_path, lm_path, report_path])
-    landmark_points = load_landmarks(landmarks)
-    if settings is not None and settings.refine_iterations > 0:
-        from .learned import make_refiner
+        preview_path = check_preview_file(preview_path, overwrite)
+    plan = register_plan(scan_path, out_path, params_path, lm_path, report_path, body_params, landmarks,
+                         smplx_model, settings, sdf, econ, econ_name, preview_path)
+    plan.check()
+    with protecting(plan):  # from here on no writer may replace an input
+        landmark_points = load_landmarks(landmarks)
+        if settings is not None and settings.refine_iterations > 0:
+            from .learned import make_refiner
 
-        make_refiner(settings.refine_weights)  # a missing / bad weights file fails here, before the fit (cached)
-    index_before = index_builds()
-    grid = None
-    if sdf is not None:
-        grid, units, up = inputs.read_sdf_grid(sdf), "m", "Z"
-        scan_path = scan_path or sdf
-    body, st = prepare_body(body_kind, smplx_model)
-    fit = None
-    if econ is not None:
-        progress(0.0, f"loading the reconstruction in {econ}")
-        scan, params, source = inputs.read_reconstruction(econ, body, econ_name)
-        scan_path = source.mesh
-    else:
-        params = None if body_params is None else load_body_params(body_params, body)
-        progress(0.0, f"loading {Path(scan_path).name}")
-        raw = read_scan_file(scan_path, exclude_attribute) if grid is None else inputs.sdf_scan_arrays(grid)
-        if params is None:
-            progress(0.01, "no --body-params: fitting the body to the scan")
-            fit = fit_scan_arrays(raw["vertices"], raw["faces"], body, units, up, facing, landmark_points, progress,
-                                  keypoints)
-            params = fit.params
-            scan = ScanData.from_arrays({**raw, "vertices": fit.frame.apply(raw["vertices"])}, fit.frame)
+            make_refiner(settings.refine_weights)  # a missing / bad weights file fails here, before the fit (cached)
+        index_before = index_builds()
+        grid = None
+        if sdf is not None:
+            grid, units, up = inputs.read_sdf_grid(sdf), "m", "Z"
+            scan_path = scan_path or sdf
+        body, st = prepare_body(body_kind, smplx_model)
+        check_t_connect(settings, st)
+        check_landmark_names(landmark_points, body, Path(landmarks).name if landmarks else "")
+        fit = None
+        if econ is not None:
+            progress(0.0, f"loading the reconstruction in {econ}")
+            scan, params, source = inputs.read_reconstruction(econ, body, econ_name)
+            scan_path = source.mesh
         else:
-            scan = load_scan(scan_path, units, up, raw)
-    for note in params.notes + scan.frame.notes:
-        progress(0.02, note)
-    target = None
-    if grid is not None or sdf_mesh:
-        progress(0.03, "target: the SDF grid" if grid is not None else f"target: the scan as an SDF ({sdf_voxel} m voxels)")
-        target = inputs.implicit_target(grid, scan.vertices, scan.faces, sdf_voxel)
-    settings = copy.deepcopy(settings or RegistrationSettings())
-    settings.refit_rounds = (REFIT_ROUNDS if fitting else 0) if refit is None else int(refit)
-    registered = register_scan(scan, st, params, settings, texture_resolution, progress, target=target,
-                               texture_async=True)  # made while the rig and the result object are built
-    params = registered.result.params  # refined by the fit <-> SNS rounds
-    try:
-        reset_scene()
-        rig = scene.posed_body_rig(body_kind, str(smplx_model or ""), params)
-    except Exception:
-        registered.discard()
-        raise
-    texture = scene.TextureOptions(texture_resolution, pack=out_path.suffix.lower() != ".obj",
-                                   directory=str(out_path.parent))
-    scene.make_result_object(registered, rig, Path(scan_path).stem, texture=texture, settings=settings)
-    report = build_report(registered.result, len(scan.faces), (scan.vertices, scan.faces), "scan", scan.frame,
-                          repairs=scan.repairs, index_builds_before=index_before)
-    report["target"] = "sdf_grid" if grid is not None else "mesh_as_sdf" if sdf_mesh else "mesh"
-    if exclude_attribute is not None:
-        report["excluded"] = {"attribute": exclude_attribute, "faces": int(raw["excluded_faces"])}
-    if econ is not None:
-        report["reconstruction"] = {"kind": source.kind, "mesh": str(source.mesh), "params": str(source.params)}
-    if params.notes:
-        report["params_notes"] = list(params.notes)
-    if fit is not None:
-        report["fit"] = fit_report(fit)
-    others = []
-    if params_path is not None:
-        others.append((params_path, lambda p: save_body_params(p, params, body)))
-    if lm_path is not None and fit is not None:
-        others.append((lm_path, landmarks_writer(fit, body)))
-    if report_path is not None:
-        others.append((report_path, lambda p: p.write_text(json.dumps(report, indent=1))))
-    if preview_path is not None:
-        progress(0.98, f"drawing {preview_path.name}")
-        picture = result_picture(scan.vertices, scan.faces, registered.result, report["metrics"],
-                                 scan_target=scan.target)  # the scan's BVH (a mesh target's SNS built it)
-        others.append((preview_path, lambda p: write_png(p, picture)))
-    write_all((out_path, lambda p: export_objects([rig], p)), others)
-    if params_path is not None:
-        progress(1.0, f"fitted body parameters saved to {params_path.name}")
-    return report
+            params = None if body_params is None else load_body_params(body_params, body)
+            progress(0.0, f"loading {Path(scan_path).name}")
+            raw = read_scan_file(scan_path, exclude_attribute) if grid is None else inputs.sdf_scan_arrays(grid)
+            check_landmarks_near(landmark_points, raw["vertices"], Path(landmarks).name if landmarks else "")
+            if params is None:
+                progress(0.01, "no --body-params: fitting the body to the scan")
+                fit = fit_scan_arrays(raw["vertices"], raw["faces"], body, units, up, facing, landmark_points, progress,
+                                      keypoints, Path(scan_path).name)
+                params = fit.params
+                scan = ScanData.from_arrays({**raw, "vertices": fit.frame.apply(raw["vertices"])}, fit.frame)
+            else:
+                scan = load_scan(scan_path, units, up, raw)
+        for note in params.notes + scan.frame.notes:
+            progress(0.02, note)
+        target = None
+        if grid is not None or sdf_mesh:
+            progress(0.03, "target: the SDF grid" if grid is not None else f"target: the scan as an SDF ({sdf_voxel} m voxels)")
+            target = inputs.implicit_target(grid, scan.vertices, scan.faces, sdf_voxel)
+        settings = copy.deepcopy(settings or RegistrationSettings())
+        settings.refit_rounds = (REFIT_ROUNDS if fitting else 0) if refit is None else int(refit)
+        try:
+            registered = register_scan(scan, st, params, settings, texture_resolution, progress, target=target,
+                                       texture_async=True)  # made while the rig and the result object are built
+        except CoverageError as exc:
+            if fit is None:
+                raise
+            problem = orientation_problem(body, scan.vertices, scan.faces, fit.frame)
+            raise ScanError(problem or exc.explain("the fitted body does not match the scan: check the fit's warnings "
+                                                   "above (facing, limbs), or pass --landmarks or --body-params")
+                            ) from None
+        params = registered.result.params  # refined by the fit <-> SNS rounds
+        try:
+            reset_scene()
+            rig = scene.posed_body_rig(body_kind, str(smplx_model or ""), params)
+        except Exception:
+            registered.discard()
+            raise
+        texture = scene.TextureOptions(texture_resolution, pack=out_path.suffix.lower() != ".obj",
+                                       directory=str(out_path.parent))
+        scene.make_result_object(registered, rig, Path(scan_path).stem, texture=texture, settings=settings)
+        report = build_report(registered.result, len(scan.faces), (scan.vertices, scan.faces), "scan", scan.frame,
+                              repairs=scan.repairs, index_builds_before=index_before)
+        report["target"] = "sdf_grid" if grid is not None else "mesh_as_sdf" if sdf_mesh else "mesh"
+        if exclude_attribute is not None:
+            report["excluded"] = {"attribute": exclude_attribute, "faces": int(raw["excluded_faces"])}
+        if econ is not None:
+            report["reconstruction"] = {"kind": source.kind, "mesh": str(source.mesh), "params": str(source.params)}
+        if params.notes:
+            report["params_notes"] = list(params.notes)
+        if fit is not None:
+            report["fit"] = fit_report(fit)
+        others = []
+        if params_path is not None:
+            others.append((params_path, lambda p: save_body_params(p, params, body)))
+        if lm_path is not None and fit is not None:
+            others.append((lm_path, landmarks_writer(fit, body)))
+        if report_path is not None:
+            others.append((report_path, lambda p: p.write_text(json.dumps(report, indent=1))))
+        if preview_path is not None:
+            progress(0.98, f"drawing {preview_path.name}")
+            picture = result_picture(scan.vertices, scan.faces, registered.result, report["metrics"],
+                                     scan_target=scan.target)  # the scan's BVH (a mesh target's SNS built it)
+            others.append((preview_path, lambda p: write_png(p, picture)))
+        write_all((out_path, lambda p: export_objects([rig], p)), others)
+        if params_path is not None:
+            progress(1.0, f"fitted body parameters saved to {params_path.name}")
+        return report

@@ -18,6 +18,7 @@ from ..core.params import BodyParams
 from ..core.pipeline import RegistrationError, RegistrationResult, RegistrationSettings
 from ..core.scan import ScanData
 from ..core.scan_checks import ScanError, check_mesh
+from ..core.scan_geometry import check_geometry
 from ..core.subdivision import subdivide
 from . import bodies, shape_keys
 from .fitting import landmark_weights, landmarks_record
@@ -141,6 +142,7 @@ def scan_in_rig_space(scan_obj, rig) -> ScanData:
         raise ScanError("select the scan: a mesh or volume object")
     data = scan_arrays_of(scan_obj)
     check_mesh(data["vertices"], data["faces"], repr(scan_obj.name))
+    check_geometry(data["vertices"], data["faces"], "m", repr(scan_obj.name))
     inv = np.array(rig.matrix_world.inverted(), dtype=np.float64)
     data["vertices"] = data["vertices"] @ inv[:3, :3].T + inv[:3, 3]
     return ScanData.from_arrays(data)
@@ -280,7 +282,7 @@ def fit_scan_arrays_of(scan_obj) -> dict:
     if scan_obj is None or scan_obj.type not in SCAN_TYPES:
         raise ScanError("select the scan: a mesh or volume object")
     data = scan_arrays_of(scan_obj)
-    check_mesh(data["vertices"], data["faces"], repr(scan_obj.name))
+    check_mesh(data["vertices"], data["faces"], repr(scan_obj.name))  # its geometry: fitting.fit_scan_arrays
     return data
 
 
@@ -296,8 +298,10 @@ def load_params_file(rig, path) -> list[str]:
 
 def save_params_file(rig, path) -> None:
     """Write ``rig``'s shape and pose (.json; SMPL-X bodies also .npz / .pkl)."""
+    from ..core.io_guard import check_destination
     from ..core.params import save_body_params
 
+    check_destination(path, "parameters file")
     save_body_params(path, rig_params(rig), bodies.body_of_rig(rig))
 
 

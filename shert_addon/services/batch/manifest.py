@@ -124,6 +124,13 @@ def _value(name: str, raw, where: str):
             rng = f"{'>' if exclusive else '>='} {low:g}" + ("" if high is None else f" and <= {high:g}")
             raise UsageError(f"{where}: {name}: expected {kind} {rng}, got {text!r}")
         return value
+    if name == "facing":
+        from ..options import facing_value
+
+        try:
+            return facing_value(str(text))
+        except ValueError as exc:
+            raise UsageError(f"{where}: facing: {exc}") from None
     if name == "no_replace":
         if isinstance(text, bool):
             return text
@@ -147,7 +154,7 @@ def read_manifest(path: str | Path, defaults: dict | None = None) -> list[BatchI
     if not rows:
         raise UsageError(f"manifest {path.name}: no rows (expected a 'scan' column and one scan per row)")
     defaults = {**DEFAULTS, **{k: v for k, v in (defaults or {}).items() if v is not None}}
-    items, seen = [], {}
+    items, seen, rows_seen = [], {}, {}
     for line, row in rows:
         where = f"manifest {path.name} line {line}"
         row = {ALIASES.get(str(k).strip(), str(k).strip()): v for k, v in row.items()}
@@ -157,6 +164,10 @@ def read_manifest(path: str | Path, defaults: dict | None = None) -> list[BatchI
         values = {name: _value(name, row.get(name), where) for name in COLUMNS}
         if values["scan"] is None:
             raise UsageError(f"{where}: no scan path (the 'scan' column)")
+        fitting_only = [k for k in ("facing", "keypoints") if values[k] is not None]
+        if values["params"] is not None and fitting_only:
+            raise UsageError(f"{where}: {fitting_only[0]} is a fitting option, but the row gives params (the body "
+                             "is not fitted): leave it empty")
         for name in PATHS:
             if values[name] is not None:
                 values[name] = str((base / Path(values[name]).expanduser()).resolve())
@@ -168,15 +179,20 @@ def read_manifest(path: str | Path, defaults: dict | None = None) -> list[BatchI
         name = values["id"] or re.sub(r"[^A-Za-z0-9._-]+", "_", Path(values["scan"]).stem).lstrip("._-") or "scan"
         if not ID_PATTERN.fullmatch(name):
             raise UsageError(f"{where}: id {name!r}: use letters, digits, '.', '_' or '-' (a folder name)")
+        settings = {k: values[k] for k in SETTINGS if values[k] is not None and values[k] != DEFAULTS.get(k)}
+        item = BatchItem(id=name, scan=values["scan"], params=values["params"], body=values["body"],
+                         smplx_model=values["smplx_model"], units=values["units"], up=values["up"],
+                         fit=values["fit"], facing=values["facing"], keypoints=values["keypoints"],
+                         format=values["format"], texture=int(values["texture"]), settings=settings, line=line)
+        same = json.dumps({k: v for k, v in item.to_dict().items() if k not in ("id", "line")}, sort_keys=True)
+        if same in rows_seen and not values["id"]:
+            raise UsageError(f"{where}: repeats line {rows_seen[same]} (the same scan with the same options): remove "
+                             "it, or give it an id of its own to register it again")
+        rows_seen.setdefault(same, line)
         if name in seen:
             if values["id"]:
                 raise UsageError(f"{where}: id {name!r} is used on line {seen[name]} too")
-            name = f"{name}-{line}"
+            item.id = name = f"{name}-{line}"
         seen[name] = line
-        settings = {k: values[k] for k in SETTINGS if values[k] is not None and values[k] != DEFAULTS.get(k)}
-        items.append(BatchItem(id=name, scan=values["scan"], params=values["params"], body=values["body"],
-                               smplx_model=values["smplx_model"], units=values["units"], up=values["up"],
-                               fit=values["fit"], facing=values["facing"], keypoints=values["keypoints"],
-                               format=values["format"], texture=int(values["texture"]), settings=settings,
-                               line=line))
+        items.append(item)
     return items
