@@ -172,8 +172,10 @@ def test_texture_command_with_diffusion(weights, textured, tmp_path, capsys):
     textures = {}
     for mode in ("classical", "diffusion"):
         out = d / f"{mode}.blend"
-        assert cli.run(base + ["--inpaint", mode, "--weights", str(weights["control"]), "--steps", "2",
-                               "--prompt", "skin", "--out", str(out)]) == 0
+        diffusion = ["--weights", str(weights["control"]), "--steps", "2", "--prompt", "skin"]
+        # the diffusion options only with --inpaint diffusion (refused otherwise: services/options.py)
+        assert cli.run(base + ["--inpaint", mode, *(diffusion if mode == "diffusion" else []),
+                               "--out", str(out)]) == 0
         bpy.ops.wm.open_mainfile(filepath=str(out))
         textures[mode] = scan_texture(bpy.data.objects["person_shert"])["image"][..., :3]
     diff = np.abs(textures["classical"] - textures["diffusion"]).max(axis=2)
