@@ -20,7 +20,7 @@ def anny_body():
 
 @pytest.fixture(scope="session")
 def anny_subtemplate(anny_body):
-    from shert_addon.core.subtemplate import build_subtemplate
+    from shert_addon.core.registration.subtemplate import build_subtemplate
 
     return build_subtemplate(anny_body)
 

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-from shert_addon.core.params import save_body_params
+from shert_addon.core.inputs.params import save_body_params
 from shert_addon.devkit.subjects import make_subject
 from shert_addon.services.batch import manifest as mf
 from shert_addon.services.batch import summary, task

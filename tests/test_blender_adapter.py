@@ -12,7 +12,7 @@ from shert_addon.blender import armature as ba  # noqa: E402
 from shert_addon.blender import io as bio  # noqa: E402
 from shert_addon.blender import mesh as bm  # noqa: E402
 from shert_addon.blender import render as br  # noqa: E402
-from shert_addon.core import lbs  # noqa: E402
+from shert_addon.core.body import lbs  # noqa: E402
 from shert_addon.core.body.anny import AnnyBody  # noqa: E402
 from shert_addon.core.body.base import Pose  # noqa: E402
 

@@ -4,7 +4,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from shert_addon.core import lbs
+from shert_addon.core.body import lbs
 from shert_addon.core.body import BodyModelError, Pose, load_body_model
 from shert_addon.core.body.smplx import Y_UP_TO_Z_UP
 

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from shert_addon.core.params import save_body_params
+from shert_addon.core.inputs.params import save_body_params
 from shert_addon.devkit.subjects import make_subject
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -119,7 +119,7 @@ def test_blender_script_entry_takes_the_same_arguments(scan_files, tmp_path):
 @pytest.fixture(scope="module")
 def raw_scan(tmp_path_factory, anny_body):
     """A scan as a user might export it: millimetres, turned 120 degrees, moved off the origin."""
-    from shert_addon.core.lbs import rotvec_to_matrix
+    from shert_addon.core.body.lbs import rotvec_to_matrix
 
     d = tmp_path_factory.mktemp("raw")
     subject = make_subject(anny_body, seed=21, scan_triangles=60_000)
@@ -132,7 +132,7 @@ def raw_scan(tmp_path_factory, anny_body):
 
 def test_fit_command_writes_loadable_parameters(raw_scan, anny_body):
     from shert_addon.core.fitting.priors import joint_indices
-    from shert_addon.core.params import load_body_params
+    from shert_addon.core.inputs.params import load_body_params
 
     d, true_joints_mm = raw_scan
     proc = shert("fit", d / "raw.obj", "--out", d / "fit.json")

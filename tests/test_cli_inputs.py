@@ -4,8 +4,8 @@ import json
 import numpy as np
 import pytest
 
-from shert_addon.core import sdf
-from shert_addon.core.params import save_body_params
+from shert_addon.core.inputs import sdf
+from shert_addon.core.inputs.params import save_body_params
 from shert_addon.devkit.subjects import make_subject
 from test_cli import assert_one_line_error, shert, write_obj
 

@@ -1,8 +1,7 @@
 import numpy as np
 import pytest
 
-from shert_addon.core.completion import (ClassicalCompleter, CompletionInput, CompletionSettings, part_mask, repair_shards,
-                                         smooth_fill)
+from shert_addon.core.registration.completion import (ClassicalCompleter, CompletionInput, CompletionSettings, part_mask, repair_shards, smooth_fill)
 from shert_addon.core.mesh_ops import dilate_vertex_mask, uniform_laplacian, vertex_adjacency, vertex_normals
 
 

@@ -7,8 +7,8 @@ import pytest
 
 from shert_addon.core import mesh_ops
 from shert_addon.core.body.base import Pose
-from shert_addon.core.metrics import ClosestPointIndex, p2s_cm
-from shert_addon.core.params import BodyParams
+from shert_addon.core.metrics.measures import ClosestPointIndex, p2s_cm
+from shert_addon.core.inputs.params import BodyParams
 from shert_addon.devkit import dressed, makehuman
 from shert_addon.devkit.capture_figures import summarise_capture, wrong_limbs
 from shert_addon.devkit.capture_poses import POSES, capture_pose

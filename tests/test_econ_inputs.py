@@ -5,9 +5,9 @@ import numpy as np
 import pytest
 import torch
 
-from shert_addon.core import econ
+from shert_addon.core.inputs import econ
 from shert_addon.core.body.smplx import JOINT_NAMES
-from shert_addon.core.scan_checks import Y_UP_TO_Z_UP
+from shert_addon.core.inputs.scan_checks import Y_UP_TO_Z_UP
 from shert_addon.devkit.subjects import make_subject, random_params
 from shert_addon.services import inputs
 
@@ -62,7 +62,7 @@ def test_econ_folder_comes_back_in_the_body_frame(smplx_body, subject, tmp_path)
 
 
 def test_icon_folder_with_6d_and_matrix_rotations_and_a_mirrored_frame(smplx_body, subject, tmp_path):
-    from shert_addon.core.lbs import rotvec_to_matrix
+    from shert_addon.core.body.lbs import rotvec_to_matrix
 
     d = tmp_path / "results" / "icon-filter" / "obj"
     d.mkdir(parents=True)

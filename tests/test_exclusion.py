@@ -7,8 +7,8 @@ import json
 import numpy as np
 import pytest
 
-from shert_addon.core.scan import ScanData
-from shert_addon.core.scan_mask import EXCLUDE_NAME, MaskError, drop_excluded, excluded_faces
+from shert_addon.core.inputs.scan import ScanData
+from shert_addon.core.inputs.scan_mask import EXCLUDE_NAME, MaskError, drop_excluded, excluded_faces
 from shert_addon.devkit.subjects import make_subject
 
 
@@ -147,7 +147,7 @@ def test_file_attribute_masks_the_scan(scans, anny_body, tmp_path):
     listing the file's attributes, and nothing is written."""
     from test_cli import assert_one_line_error, shert
 
-    from shert_addon.core.params import save_body_params
+    from shert_addon.core.inputs.params import save_body_params
     from shert_addon.services.files import read_scan_file
 
     subject, plain, with_prop, mask = scans

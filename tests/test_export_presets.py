@@ -13,7 +13,7 @@ from scipy.spatial import cKDTree
 from shert_addon.blender.export_presets import PRESETS
 from shert_addon.blender.io import ExportFileError, reset_scene
 from shert_addon.blender.mesh import mesh_arrays
-from shert_addon.core.pipeline import RegistrationResult
+from shert_addon.core.registration.pipeline import RegistrationResult
 from shert_addon.devkit.subjects import random_params
 from shert_addon.services import bodies, scene
 from shert_addon.services.registration import Registered

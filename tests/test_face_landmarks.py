@@ -6,7 +6,7 @@ from shert_addon.core.fitting import diff_body
 from shert_addon.core.fitting.optimise import FitState, Objective, StageSettings
 from shert_addon.core.fitting.priors import face_vertices
 from shert_addon.core.mesh_ops import vertex_normals
-from shert_addon.core.params import Pose
+from shert_addon.core.inputs.params import Pose
 from shert_addon.devkit.fit_bench import head_angle_deg
 
 

@@ -12,7 +12,7 @@ from scipy.spatial import ConvexHull, Delaunay
 
 
 def test_convex_polygon_fill_matches_delaunay_find_simplex():
-    from shert_addon.core.garments import _in_convex_polygon
+    from shert_addon.core.registration.garments import _in_convex_polygon
 
     rng = np.random.default_rng(0)
     checked = 0
@@ -32,7 +32,7 @@ def test_convex_polygon_fill_matches_delaunay_find_simplex():
 
 @pytest.mark.parametrize("radius", [0.0, 0.5, 1.0, 1.2, 1.5, np.sqrt(2.0), 2.0, 2.5, 3.0, 3.99, 5.0])
 def test_disc_dilation_is_the_distance_threshold(radius):
-    from shert_addon.core.uvmap import dilate_pixel_mask
+    from shert_addon.core.texture.uvmap import dilate_pixel_mask
 
     rng = np.random.default_rng(int(radius * 100))
     mask = rng.random((97, 131)) < 0.01
@@ -43,7 +43,7 @@ def test_disc_dilation_is_the_distance_threshold(radius):
 
 
 def test_islands_and_atlas_padding_are_cached_and_match(anny_subtemplate, tmp_path, monkeypatch):
-    from shert_addon.core import uvmap
+    from shert_addon.core.texture import uvmap
 
     st = anny_subtemplate
     monkeypatch.setenv("SHERT_CACHE_DIR", str(tmp_path))
@@ -87,7 +87,7 @@ def _two_spheres():
 
 @pytest.mark.parametrize("agreement,oriented", [(None, True), (0.0, True), (0.3, True), (0.3, False)])
 def test_two_phase_normal_rays_give_the_full_pair_answer(agreement, oriented):
-    from shert_addon.core.targets import MeshTarget, nearest_along_normals
+    from shert_addon.core.registration.targets import MeshTarget, nearest_along_normals
 
     v, f = _two_spheres()
     target = MeshTarget(v, f, oriented=oriented)
@@ -115,8 +115,8 @@ def test_two_phase_normal_rays_give_the_full_pair_answer(agreement, oriented):
 
 
 def test_scan_barycentrics_are_triangle_barycentrics_bit_for_bit():
-    from shert_addon.core.targets import MeshTarget
-    from shert_addon.core.texture import _scan_barycentrics, triangle_barycentrics
+    from shert_addon.core.registration.targets import MeshTarget
+    from shert_addon.core.texture.transfer import _scan_barycentrics, triangle_barycentrics
 
     v, f = _two_spheres()
     target = MeshTarget(v, f)
@@ -133,7 +133,7 @@ def test_biharmonic_fill_from_free_rows_matches_the_full_bilaplacian_solve():
     import scipy.sparse as sp
     import scipy.sparse.linalg as spla
 
-    from shert_addon.core.completion import smooth_fill
+    from shert_addon.core.registration.completion import smooth_fill
     from shert_addon.core.mesh_ops import uniform_laplacian
 
     v, f = _two_spheres()
@@ -157,8 +157,8 @@ def test_biharmonic_fill_from_free_rows_matches_the_full_bilaplacian_solve():
 
 
 def test_rounds_are_skipped_on_a_scan_the_first_sns_covers(anny_body, anny_subtemplate):
-    from shert_addon.core.pipeline import RegistrationSettings
-    from shert_addon.core.scan import ScanData
+    from shert_addon.core.registration.pipeline import RegistrationSettings
+    from shert_addon.core.inputs.scan import ScanData
     from shert_addon.devkit.subjects import make_subject
     from shert_addon.services.registration import alternate, build_report, register_scan
 
@@ -198,8 +198,8 @@ def test_growing_an_index_set_matches_the_whole_mesh_dilation(anny_subtemplate):
 def test_texel_helpers_match_the_per_texel_gathers(anny_subtemplate):
     """Texel interpolation, the texel -> vertex weight sums and their memo give what the
     (T, 3, C) gathers and per-channel bincounts gave."""
-    from shert_addon.core import uvmap
-    from shert_addon.core.texture_fill import texel_vertex_colors
+    from shert_addon.core.texture import uvmap
+    from shert_addon.core.texture.fill import texel_vertex_colors
 
     st = anny_subtemplate
     raster = uvmap.UVRaster.from_uvs(st.corner_uvs, 256)
@@ -232,7 +232,7 @@ def test_spd_solve_qdldl_and_superlu_agree(anny_subtemplate, columns):
     """The fills' solver: QDLDL's LDL^T (when installed) and both SuperLU variants give the
     same solution of a pinned mesh Laplacian system."""
     from shert_addon.core.mesh_ops import grow_vertex_set
-    from shert_addon.core.sparse_solve import solve_spd, solver_name
+    from shert_addon.core.registration.sparse_solve import solve_spd, solver_name
 
     assert solver_name() == "qdldl"  # pinned in requirements.txt: the set-up installs it
 
@@ -258,7 +258,7 @@ def test_a_background_texture_is_the_same_and_its_failure_leaves_nothing(anny_bo
     import bpy
 
     from shert_addon.blender.io import reset_scene
-    from shert_addon.core.scan import ScanData
+    from shert_addon.core.inputs.scan import ScanData
     from shert_addon.devkit.subjects import make_subject
     from shert_addon.services import scene
     from shert_addon.services.registration import Registered, register_scan
@@ -295,7 +295,7 @@ def test_skin_matrix_straight_from_the_slots_matches_the_coo_build(anny_subtempl
     slots summed), and a bone index out of range is refused rather than stored."""
     import scipy.sparse as sp
 
-    from shert_addon.core.lbs import _skin_matrix
+    from shert_addon.core.body.lbs import _skin_matrix
 
     st = anny_subtemplate
     n_bones = int(st.skin_indices.max()) + 1

@@ -9,7 +9,7 @@ from shert_addon.core.body.base import Pose
 from shert_addon.core.fitting import FitError, fit_body
 from shert_addon.core.fitting.diff_body import DiffBody, rotvec_to_matrix_grad
 from shert_addon.core.fitting.priors import PosePrior, joint_indices
-from shert_addon.core.lbs import rotvec_to_matrix
+from shert_addon.core.body.lbs import rotvec_to_matrix
 from shert_addon.devkit.subjects import make_subject
 
 JOINT_TARGET_CM = 3.0
@@ -133,7 +133,7 @@ def test_fit_rotated_mm_scan(anny_body, subject):
     err = _joint_error_cm(anny_body, subject, res, to_raw, scale=0.001)
     assert err.mean() < JOINT_TARGET_CM, err
     frames = anny_body.rest_frames(res.params.shape)
-    from shert_addon.core.lbs import rotvec_to_matrix
+    from shert_addon.core.body.lbs import rotvec_to_matrix
 
     world = frames[0, :3, :3] @ rotvec_to_matrix(res.params.pose.rotations[0]) @ frames[0, :3, :3].T
     assert (world @ np.array([0.0, -1.0, 0.0]))[1] > 0.9  # the fitted body faces +Y
@@ -253,7 +253,7 @@ def test_self_contact_is_flagged_by_name(anny_body):
     """A hand laid on the belly is named; a body at rest touches nothing."""
     from shert_addon.core.body import Pose
     from shert_addon.core.fitting.quality import self_contacts
-    from shert_addon.core.limbs import vertex_limbs
+    from shert_addon.core.body.limbs import vertex_limbs
 
     b = anny_body
     limb, names = vertex_limbs(b.bone_names, b.skin_indices, b.skin_weights)

@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from shert_addon.core.params import save_body_params
+from shert_addon.core.inputs.params import save_body_params
 from shert_addon.devkit.subjects import make_subject
 from test_cli import write_obj
 from test_hostile_input import run_batch

@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from shert_addon.core.params import save_body_params
+from shert_addon.core.inputs.params import save_body_params
 from shert_addon.devkit.subjects import make_subject
 from test_cli import ROOT, write_obj
 
@@ -257,7 +257,7 @@ def test_random_corruptions_end_clearly(worked, inputs):
 # --------------------------------------------------------------------------- units behind the boundary
 
 def test_rays_with_non_finite_origins_miss_instead_of_hanging():
-    code = ("import numpy as np; from shert_addon.core.targets import MeshTarget; "
+    code = ("import numpy as np; from shert_addon.core.registration.targets import MeshTarget; "
             "t = MeshTarget(np.array([[0, 0, 1], [1, 0, 1], [0, 1, 1.0]]), np.array([[0, 1, 2]])); "
             "o = np.array([[0.2, 0.2, 0], [np.nan, 0, 0], [0.2, np.inf, 0], [0.2, 0.2, 0]]); "
             "d = np.tile([0, 0, 1.0], (4, 1)); "
@@ -269,7 +269,7 @@ def test_rays_with_non_finite_origins_miss_instead_of_hanging():
 
 
 def test_winding_is_made_consistent_and_outward(subject):
-    from shert_addon.core.scan_checks import orient_faces
+    from shert_addon.core.inputs.scan_checks import orient_faces
 
     v, f = subject.scan.vertices, subject.scan.faces
     rng = np.random.default_rng(1)
@@ -289,9 +289,9 @@ def test_winding_is_made_consistent_and_outward(subject):
 
 def test_non_finite_parameters_are_refused_by_the_registrar(anny_subtemplate, anny_body, subject):
     from shert_addon.core.body import Pose
-    from shert_addon.core.params import BodyParams
-    from shert_addon.core.pipeline import Registrar, RegistrationError
-    from shert_addon.core.targets import MeshTarget
+    from shert_addon.core.inputs.params import BodyParams
+    from shert_addon.core.registration.pipeline import Registrar, RegistrationError
+    from shert_addon.core.registration.targets import MeshTarget
 
     p = subject.params
     bad = BodyParams("anny", p.shape, Pose(p.pose.rotations, np.array([np.nan, 0.0, 0.0])))
@@ -300,7 +300,7 @@ def test_non_finite_parameters_are_refused_by_the_registrar(anny_subtemplate, an
 
 
 def test_absurd_shape_values_are_clamped_and_said(tmp_path, anny_body, subject):
-    from shert_addon.core.params import load_body_params
+    from shert_addon.core.inputs.params import load_body_params
 
     save_body_params(tmp_path / "p.json", subject.params, anny_body)
     data = json.loads((tmp_path / "p.json").read_text())
@@ -358,7 +358,7 @@ def test_partial_scan_warning_names_what_is_missing(anny_body, subject, cut, mis
     from types import SimpleNamespace
 
     from shert_addon.core.fitting.quality import assess
-    from shert_addon.core.metrics import sample_surface
+    from shert_addon.core.metrics.measures import sample_surface
 
     p = subject.params
     posed = anny_body.pose(p.shape, p.pose).vertices

@@ -11,9 +11,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from shert_addon.core.io_guard import FilePlan, InputOverwriteError, check_destination, protecting
-from shert_addon.core.scan_checks import ScanError
-from shert_addon.core.text_numbers import bad_token, first_bad_line
+from shert_addon.core.inputs.io_guard import FilePlan, InputOverwriteError, check_destination, protecting
+from shert_addon.core.inputs.scan_checks import ScanError
+from shert_addon.core.inputs.text_numbers import bad_token, first_bad_line
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -56,7 +56,7 @@ def test_every_writer_refuses_a_protected_input(tmp_path):
 
 
 def test_the_scan_brings_its_material_and_textures(tmp_path):
-    from shert_addon.core.scan_sidecars import scan_inputs
+    from shert_addon.core.inputs.scan_sidecars import scan_inputs
 
     (tmp_path / "s.obj").write_text("mtllib s.mtl\nv 0 0 0\n")
     (tmp_path / "s.mtl").write_text("newmtl a\nmap_Kd -bm 1 maps/skin tone.png\n")
@@ -89,7 +89,7 @@ def test_the_scanner_finds_the_line_in_a_large_file(tmp_path):
         tokens = line.split()
         return ("x", bad_token(tokens[2])) if tokens[:1] == [b"v"] and bad_token(tokens[2]) else None
 
-    import shert_addon.core.text_numbers as tn
+    import shert_addon.core.inputs.text_numbers as tn
 
     chunk, tn.CHUNK = tn.CHUNK, 1 << 16  # many chunks
     try:
@@ -103,7 +103,7 @@ def test_the_scanner_finds_the_line_in_a_large_file(tmp_path):
 def test_people_pass_the_geometry_checks(anny_body):
     """No false alarm on people: tight and realistic synthetic scans (hair, hoods, skirts,
     holes), in metres and in millimetres."""
-    from shert_addon.core.scan_geometry import check_geometry
+    from shert_addon.core.inputs.scan_geometry import check_geometry
     from shert_addon.devkit.realistic import make_realistic_subject
     from shert_addon.devkit.subjects import make_subject
 
@@ -115,8 +115,8 @@ def test_people_pass_the_geometry_checks(anny_body):
 
 
 def test_an_upright_person_is_not_called_upside_down(anny_body):
-    from shert_addon.core.scan_checks import ScanFrame
-    from shert_addon.core.scan_orientation import orientation_problem
+    from shert_addon.core.inputs.scan_checks import ScanFrame
+    from shert_addon.core.inputs.scan_orientation import orientation_problem
     from shert_addon.devkit.subjects import make_subject
 
     scan = make_subject(anny_body, seed=4, scan_triangles=8_000).scan
@@ -126,7 +126,7 @@ def test_an_upright_person_is_not_called_upside_down(anny_body):
 
 
 def test_a_few_stray_vertices_but_not_a_floor_are_outliers():
-    from shert_addon.core.scan_geometry import check_outliers
+    from shert_addon.core.inputs.scan_geometry import check_outliers
 
     rng = np.random.default_rng(1)
     person = rng.normal(size=(5000, 3)) * [0.2, 0.15, 0.5]
@@ -205,7 +205,7 @@ def test_files_blenders_exporters_write_pass_the_checks(tmp_path):
     import bpy
 
     from shert_addon.blender.io import import_mesh_file
-    from shert_addon.core.scan_files import check_scan_file
+    from shert_addon.core.inputs.scan_files import check_scan_file
 
     bpy.ops.wm.read_factory_settings(use_empty=True)
     bpy.ops.mesh.primitive_uv_sphere_add(segments=32, ring_count=16, radius=0.8)

@@ -3,8 +3,8 @@ path without a detector."""
 import numpy as np
 import pytest
 
-from shert_addon.core import keypoints as kp
-from shert_addon.core.targets import MeshTarget
+from shert_addon.core.fitting import keypoints as kp
+from shert_addon.core.registration.targets import MeshTarget
 
 
 def _joints():
@@ -95,7 +95,7 @@ def test_render_shows_the_surface(views):
 
 
 def test_without_a_detector_the_geometric_path_is_said(monkeypatch):
-    from shert_addon.core.pose import model_files
+    from shert_addon.core.fitting.pose import model_files
 
     monkeypatch.setattr(model_files, "asset_folders", lambda: [])  # no model files anywhere
     monkeypatch.setattr(model_files, "mediapipe_folder", lambda: None)

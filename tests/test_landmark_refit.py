@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from shert_addon.core.body import Pose
-from shert_addon.core.params import BodyParams
+from shert_addon.core.inputs.params import BodyParams
 
 
 def test_params_and_fit_state_round_trip(anny_body):

@@ -236,11 +236,11 @@ if sys.argv[2:] == ["hide"]:
 import numpy as np
 
 from shert_addon.core.body import load_body_model
-from shert_addon.core.completion import CompletionSettings
-from shert_addon.core.params import load_body_params
-from shert_addon.core.pipeline import RegistrationSettings
-from shert_addon.core.scan import ScanData
-from shert_addon.core.subtemplate import build_subtemplate
+from shert_addon.core.registration.completion import CompletionSettings
+from shert_addon.core.inputs.params import load_body_params
+from shert_addon.core.registration.pipeline import RegistrationSettings
+from shert_addon.core.inputs.scan import ScanData
+from shert_addon.core.registration.subtemplate import build_subtemplate
 from shert_addon.services import learned
 from shert_addon.services.registration import register_scan
 
@@ -266,7 +266,7 @@ info = {"completer": result.completer, "refiner": result.refiner, "seconds": sec
 @needs_torch
 @pytest.mark.slow
 def test_registration_without_torch_gives_the_torch_vertices(anny_body, anny_subtemplate, tmp_path):
-    from shert_addon.core.params import save_body_params
+    from shert_addon.core.inputs.params import save_body_params
     from shert_addon.devkit.subjects import make_subject
 
     subject = make_subject(anny_body, seed=7, scan_triangles=30_000)

@@ -11,7 +11,7 @@ torch = pytest.importorskip("torch")
 from shert_addon.blender.mesh import new_mesh_object  # noqa: E402
 from shert_addon.core.learned import completion_net  # noqa: E402
 from shert_addon.core.learned.weights import read_weights, save_weights  # noqa: E402
-from shert_addon.core.params import save_body_params  # noqa: E402
+from shert_addon.core.inputs.params import save_body_params  # noqa: E402
 from shert_addon.devkit.subjects import make_subject  # noqa: E402
 from shert_addon.services import learned  # noqa: E402
 

@@ -1,4 +1,4 @@
-"""Tests for shert_addon.core.metrics.  Run the timing by hand:
+"""Tests for shert_addon.core.metrics.measures.  Run the timing by hand:
 ``.venv/bin/python tests/test_metrics.py``."""
 import sys
 import time
@@ -9,7 +9,8 @@ import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from shert_addon.core import mesh_ops, metrics  # noqa: E402
+from shert_addon.core import mesh_ops
+from shert_addon.core.metrics import measures as metrics  # noqa: E402
 
 
 # ---------------------------------------------------------------------------

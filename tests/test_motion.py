@@ -6,9 +6,9 @@ import pytest
 
 from shert_addon.blender import armature as arm
 from shert_addon.blender.io import export_objects, reset_scene
-from shert_addon.core import lbs
-from shert_addon.core import motion as mo
-from shert_addon.core.scan_checks import Y_UP_TO_Z_UP as C
+from shert_addon.core.body import lbs
+from shert_addon.core.inputs import motion as mo
+from shert_addon.core.inputs.scan_checks import Y_UP_TO_Z_UP as C
 from shert_addon.services import animation, scene
 
 T, FPS = 12, 24.0

@@ -5,8 +5,8 @@ import json
 import numpy as np
 import pytest
 
-from shert_addon.core.photo_texture import Camera, CameraError, project_photos, read_cameras_json
-from shert_addon.core.targets import MeshTarget
+from shert_addon.core.texture.photo import Camera, CameraError, project_photos, read_cameras_json
+from shert_addon.core.registration.targets import MeshTarget
 
 BLUE, GREEN = (0.1, 0.2, 0.9), (0.1, 0.9, 0.2)
 

@@ -2,11 +2,11 @@
 import numpy as np
 import pytest
 
-from shert_addon.core import metrics
+from shert_addon.core.metrics import measures as metrics
 from shert_addon.core.body import Pose
-from shert_addon.core.params import BodyParams
-from shert_addon.core.pipeline import Registrar, RegistrationError, RegistrationSettings
-from shert_addon.core.targets import MeshTarget
+from shert_addon.core.inputs.params import BodyParams
+from shert_addon.core.registration.pipeline import Registrar, RegistrationError, RegistrationSettings
+from shert_addon.core.registration.targets import MeshTarget
 from shert_addon.devkit.subjects import make_subject
 
 
@@ -83,7 +83,7 @@ def test_hole_mask_in_uv(result):
 def test_smplx_path_registers_a_synthetic_scan(smplx_body):
     """The whole pipeline on the self-made SMPL-X-format model (paper topology)."""
     from shert_addon.devkit.subjects import random_params
-    from shert_addon.core.subtemplate import build_subtemplate
+    from shert_addon.core.registration.subtemplate import build_subtemplate
 
     st = build_subtemplate(smplx_body)
     assert (st.n_vertices, len(st.faces)) == (149_921, 299_712)
@@ -99,7 +99,7 @@ def test_smplx_path_registers_a_synthetic_scan(smplx_body):
 def test_shared_buffer_bvh_gives_the_same_registration(anny_subtemplate, subject, result, monkeypatch):
     """MeshTarget hands Embree the arrays in place (and sets the scene options); with that
     path switched off it falls back to embreex's copying TriangleMesh: same registration."""
-    from shert_addon.core import targets
+    from shert_addon.core.registration import targets
 
     assert MeshTarget(subject.scan.vertices, subject.scan.faces).build_options["shared_buffers"]
     monkeypatch.setattr(targets, "_scene_pointer", lambda *args: None)
@@ -113,7 +113,7 @@ def test_shared_buffer_bvh_gives_the_same_registration(anny_subtemplate, subject
 def test_the_morton_build_gives_the_same_registration(anny_subtemplate, subject, result):
     """Large scans get Embree's low-quality (Morton) build (``targets.auto_build``): the same
     hits, so the same registration, as the default build."""
-    from shert_addon.core.targets import MORTON_BUILD_MIN_FACES, auto_build
+    from shert_addon.core.registration.targets import MORTON_BUILD_MIN_FACES, auto_build
 
     assert auto_build(MORTON_BUILD_MIN_FACES)[0] == "low" and auto_build(MORTON_BUILD_MIN_FACES - 1)[0] == "medium"
     morton = MeshTarget(subject.scan.vertices, subject.scan.faces, quality="low")
@@ -125,8 +125,8 @@ def test_the_morton_build_gives_the_same_registration(anny_subtemplate, subject,
 
 def test_a_registration_indexes_the_scan_once(anny_subtemplate, subject):
     """SNS and the texture lookup (rays and its nearest-vertex fallback) share one BVH."""
-    from shert_addon.core.scan import ScanData
-    from shert_addon.core.targets import index_builds
+    from shert_addon.core.inputs.scan import ScanData
+    from shert_addon.core.registration.targets import index_builds
     from shert_addon.services.registration import index_builds_since, register_scan
 
     before = index_builds()

@@ -11,15 +11,15 @@ import numpy as np
 import pytest
 from scipy.signal import correlate2d
 
-from shert_addon.core import keypoints as kp
-from shert_addon.core.pose import detection as det
-from shert_addon.core.pose import landmarks as lms
-from shert_addon.core.pose import model_files
-from shert_addon.core.pose import tflite_ops as ops
-from shert_addon.core.pose.flatbuffer import FlatBufferError, Table
-from shert_addon.core.pose.image_crop import NormalizedRect, bilinear_uint8, crop_to_tensor, sample_positions
-from shert_addon.core.pose.interpreter import Interpreter, UnsupportedOpError
-from shert_addon.core.pose.tflite_model import ModelError, OperatorInfo, Sparsity, TensorInfo, TFLiteModel, parse_model
+from shert_addon.core.fitting import keypoints as kp
+from shert_addon.core.fitting.pose import detection as det
+from shert_addon.core.fitting.pose import landmarks as lms
+from shert_addon.core.fitting.pose import model_files
+from shert_addon.core.fitting.pose import tflite_ops as ops
+from shert_addon.core.fitting.pose.flatbuffer import FlatBufferError, Table
+from shert_addon.core.fitting.pose.image_crop import NormalizedRect, bilinear_uint8, crop_to_tensor, sample_positions
+from shert_addon.core.fitting.pose.interpreter import Interpreter, UnsupportedOpError
+from shert_addon.core.fitting.pose.tflite_model import (ModelError, OperatorInfo, Sparsity, TensorInfo, TFLiteModel, parse_model)
 
 RNG = np.random.default_rng(7)
 MODELS = model_files.find_model_files()
@@ -317,7 +317,7 @@ def test_the_pose_models_parse_as_published():
 
 
 def test_models_run_with_one_blas_thread_and_restore_the_count():
-    from shert_addon.core.pose.blas_threads import openblas_controls, single_blas_thread
+    from shert_addon.core.fitting.pose.blas_threads import openblas_controls, single_blas_thread
 
     controls = openblas_controls()
     if not controls:
@@ -335,16 +335,16 @@ def test_models_run_with_one_blas_thread_and_restore_the_count():
 # ---------------------------------------------------------------- model files
 
 def test_model_files_are_found_in_the_zip_layout(tmp_path, monkeypatch):
-    """In the built zip the package root is the add-on root: <root>/core/pose/model_files.py
+    """In the built zip the package root is the add-on root: <root>/core/fitting/pose/model_files.py
     looks in <root>/assets/mediapipe_pose/ first."""
     root = tmp_path / "addon"
-    (root / "core" / "pose").mkdir(parents=True)
-    (root / "core" / "pose" / "model_files.py").write_text(open(model_files.__file__).read())
+    (root / "core" / "fitting" / "pose").mkdir(parents=True)
+    (root / "core" / "fitting" / "pose" / "model_files.py").write_text(open(model_files.__file__).read())
     assets = root / "assets" / "mediapipe_pose"
     assets.mkdir(parents=True)
     for name in (model_files.DETECTION_FILE, model_files.LANDMARK_FILE):
         (assets / name).write_bytes(b"stand-in")
-    spec = importlib.util.spec_from_file_location("zip_model_files", root / "core" / "pose" / "model_files.py")
+    spec = importlib.util.spec_from_file_location("zip_model_files", root / "core" / "fitting" / "pose" / "model_files.py")
     module = importlib.util.module_from_spec(spec)
     monkeypatch.setitem(sys.modules, "zip_model_files", module)  # dataclasses look their module up
     spec.loader.exec_module(module)
@@ -470,7 +470,7 @@ def mediapipe_pose():
 
 
 def test_arms_out_pose_puts_the_elbows_at_shoulder_height(anny_body):
-    from shert_addon.core import lbs
+    from shert_addon.core.body import lbs
     from shert_addon.devkit.pose_bench import arms_out
     from shert_addon.devkit.subjects import random_params
 

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from shert_addon.core import picture, preview
+from shert_addon.core.metrics import picture, preview
 from shert_addon.devkit.synthetic import implicit_mesh
 from shert_addon.services.errors import UsageError
 from shert_addon.services.files import check_preview_file
@@ -104,7 +104,7 @@ def test_register_refuses_a_preview_over_an_input_or_an_output(tmp_path):
 
 
 def test_register_writes_the_preview(tmp_path, anny_body):
-    from shert_addon.core.params import save_body_params
+    from shert_addon.core.inputs.params import save_body_params
     from shert_addon.devkit.subjects import make_subject
     from shert_addon.services.files import register_file
 

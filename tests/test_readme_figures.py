@@ -11,8 +11,8 @@ from pathlib import Path
 import pytest
 
 from shert_addon import cli
-from shert_addon.core.completion import CompletionSettings
-from shert_addon.core.sns import SNSSettings
+from shert_addon.core.registration.completion import CompletionSettings
+from shert_addon.core.registration.sns import SNSSettings
 from shert_addon.services import files
 from shert_addon.services.batch.manifest import DEFAULTS as BATCH_ROW_DEFAULTS
 from shert_addon.services.options import IMPLIED

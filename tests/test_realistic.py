@@ -4,8 +4,8 @@ from the body model."""
 import numpy as np
 import pytest
 
-from shert_addon.core.garments import detect_skirt
-from shert_addon.core.scan import ScanData
+from shert_addon.core.registration.garments import detect_skirt
+from shert_addon.core.inputs.scan import ScanData
 from shert_addon.devkit.realistic import make_realistic_subject
 from shert_addon.devkit.subjects import make_subject
 
@@ -37,7 +37,7 @@ def test_a_skirted_scan_is_fitted_and_registered_not_refused(anny_body, anny_sub
     result = register_scan(scan, anny_subtemplate, fit.params, texture_resolution=None).result
     assert result.garment == "skirt" and result.hole_fraction < 0.6
     # the legs under the skirt are the body's (holes completed), not pulled onto the skirt
-    from shert_addon.core.limbs import limb_mask, vertex_limbs
+    from shert_addon.core.body.limbs import limb_mask, vertex_limbs
 
     limbs, names = vertex_limbs(anny_body.bone_names, anny_subtemplate.skin_indices, anny_subtemplate.skin_weights)
     thighs = limb_mask(limbs, names, ("thigh",))

@@ -14,7 +14,7 @@ from shert_addon.core.learned.refine_maps import (REFINE_SCALE, RefineContext, d
 from shert_addon.core.learned.uvmaps import UVSampler  # noqa: E402
 from shert_addon.core.learned.weights import WeightsError, save_weights  # noqa: E402
 from shert_addon.core.mesh_ops import vertex_adjacency, vertex_normals  # noqa: E402
-from shert_addon.core.targets import MeshTarget  # noqa: E402
+from shert_addon.core.registration.targets import MeshTarget  # noqa: E402
 
 R = 32
 TINY = {**refinement_net.DEFAULT_CONFIG, "width": 8, "levels": 3, "resolution": R, "smooth_iterations": 60}

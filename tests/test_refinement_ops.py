@@ -10,7 +10,7 @@ torch = pytest.importorskip("torch")
 
 from shert_addon.core.learned import refinement_net  # noqa: E402
 from shert_addon.core.learned.weights import read_weights, save_weights  # noqa: E402
-from shert_addon.core.params import save_body_params  # noqa: E402
+from shert_addon.core.inputs.params import save_body_params  # noqa: E402
 from shert_addon.devkit.subjects import make_subject  # noqa: E402
 from shert_addon.services import learned  # noqa: E402
 
@@ -80,8 +80,8 @@ def test_refinement_leaves_the_legs_under_a_skirt_to_the_body_model(subject, ann
     skirt) keep their place through refinement; the rest takes the refiner's output, with a
     blend between."""
     from shert_addon.core.mesh_ops import dilate_vertex_mask
-    from shert_addon.core.pipeline import Registrar, refine_result
-    from shert_addon.core.targets import MeshTarget
+    from shert_addon.core.registration.pipeline import Registrar, refine_result
+    from shert_addon.core.registration.targets import MeshTarget
 
     class Outward:  # a stand-in refiner: everything 1 cm out along the template normals
         name = "outward"

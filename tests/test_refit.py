@@ -6,9 +6,9 @@ import pytest
 from shert_addon.core.fitting import diff_body
 from shert_addon.core.fitting.priors import joint_indices
 from shert_addon.core.fitting.refit import refit_to_pairs
-from shert_addon.core.params import BodyParams, Pose
-from shert_addon.core.pipeline import RegistrationSettings
-from shert_addon.core.scan import ScanData
+from shert_addon.core.inputs.params import BodyParams, Pose
+from shert_addon.core.registration.pipeline import RegistrationSettings
+from shert_addon.core.inputs.scan import ScanData
 from shert_addon.devkit.subjects import make_subject, random_params
 from shert_addon.services.registration import build_report, register_scan
 

@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from shert_addon.core import sdf
-from shert_addon.core.pipeline import Registrar
-from shert_addon.core.targets import ImplicitTarget, MeshTarget
+from shert_addon.core.inputs import sdf
+from shert_addon.core.registration.pipeline import Registrar
+from shert_addon.core.registration.targets import ImplicitTarget, MeshTarget
 from shert_addon.devkit.sns_bench import uv_sphere
 from shert_addon.devkit.subjects import make_subject
 

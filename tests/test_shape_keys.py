@@ -10,8 +10,7 @@ from shert_addon.blender.io import reset_scene
 from shert_addon.blender.mesh import mesh_arrays
 from shert_addon.blender import armature as arm
 from shert_addon.core.body import Pose, load_body_model
-from shert_addon.core.shape_targets import (ANNY_SURFACE_PHENOTYPES, POSE_CORRECTIVES_KEY, model_targets,
-                                            on_topology, pose_corrective_target)
+from shert_addon.core.body.shape_targets import (ANNY_SURFACE_PHENOTYPES, POSE_CORRECTIVES_KEY, model_targets, on_topology, pose_corrective_target)
 from shert_addon.services import bodies, scene, shape_keys
 from smplx_fixture import make_smplx_file
 from test_export_presets import make_result, reimport

@@ -6,8 +6,8 @@ import pytest
 
 from shert_addon.core.body import BodyModelError, load_body_model
 from shert_addon.core.body.smplx import EYEBALL_START
-from shert_addon.core.subtemplate import build_subtemplate
-from shert_addon.core.uvmap import UVRaster, uv_islands
+from shert_addon.core.registration.subtemplate import build_subtemplate
+from shert_addon.core.texture.uvmap import UVRaster, uv_islands
 
 
 def model_without_uvs(src: Path, folder: Path) -> Path:

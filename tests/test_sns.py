@@ -1,8 +1,8 @@
-"""Tests of semantic- and normal-based sampling (shert_addon/core/sns.py)."""
+"""Tests of semantic- and normal-based sampling (shert_addon/core/registration/sns.py)."""
 import numpy as np
 import pytest
 
-from shert_addon.core import sns, targets
+from shert_addon.core.registration import sns, targets
 from shert_addon.devkit.sns_bench import uv_sphere
 
 

@@ -1,8 +1,8 @@
 import numpy as np
 
 from shert_addon.core.mesh_ops import unique_edges
-from shert_addon.core.subdivision import subdivide, subdivide_skin_weights
-from shert_addon.core.subtemplate import build_subtemplate
+from shert_addon.core.registration.subdivision import subdivide, subdivide_skin_weights
+from shert_addon.core.registration.subtemplate import build_subtemplate
 from smplx_fixture import find_template_obj, read_obj
 
 

@@ -5,12 +5,12 @@ import time
 import numpy as np
 import pytest
 
-from shert_addon.core import uvmap
-from shert_addon.core.metrics import closest_points
-from shert_addon.core.pipeline import Registrar
-from shert_addon.core.targets import MeshTarget
+from shert_addon.core.texture import uvmap
+from shert_addon.core.metrics.measures import closest_points
+from shert_addon.core.registration.pipeline import Registrar
+from shert_addon.core.registration.targets import MeshTarget
 from shert_addon.devkit.subjects import make_subject
-from shert_addon.core.texture import NEUTRAL_SKIN, inpaint, transfer_texture
+from shert_addon.core.texture.transfer import NEUTRAL_SKIN, inpaint, transfer_texture
 
 RES = 1024
 
@@ -329,8 +329,8 @@ def test_apply_texture_and_textured_scan_file(blender, case, image_scan, tmp_pat
     from shert_addon.blender import io as bio
     from shert_addon.blender.material import make_texture_material
     from shert_addon.blender.mesh import new_mesh_object
-    from shert_addon.core.scan import ScanData
-    from shert_addon.core.texture import texture_from_scan
+    from shert_addon.core.inputs.scan import ScanData
+    from shert_addon.core.texture.transfer import texture_from_scan
     from shert_addon.services.texturing import apply_texture, scan_arrays_of
 
     def result_texture(result, scan_dict, resolution):

@@ -3,11 +3,10 @@ between unrelated islands, the metrics; and the normal-checked colour lookup."""
 import numpy as np
 import pytest
 
-from shert_addon.core import uvmap
-from shert_addon.core.targets import MeshTarget
-from shert_addon.core.texture import inpaint, transfer_texture
-from shert_addon.core.texture_fill import (colour_errors, harmonic_vertex_fill, seam_aware_fill,
-                                           seam_discontinuity, seam_edges)
+from shert_addon.core.texture import uvmap
+from shert_addon.core.registration.targets import MeshTarget
+from shert_addon.core.texture.transfer import inpaint, transfer_texture
+from shert_addon.core.texture.fill import (colour_errors, harmonic_vertex_fill, seam_aware_fill, seam_discontinuity, seam_edges)
 
 R = 128
 

@@ -1,4 +1,4 @@
-"""core/torch_pickle.py: torch's files and pickled tensors read without torch, against
+"""core/inputs/torch_pickle.py: torch's files and pickled tensors read without torch, against
 torch's own loader: dtypes, views, shared storages, both pickle containers; names outside
 the allowed set, tensors reaching past their storage and damaged files are refused."""
 import io
@@ -10,7 +10,7 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from shert_addon.core.torch_pickle import RefusedObject, TensorUnpickler, load_torch_zip  # noqa: E402
+from shert_addon.core.inputs.torch_pickle import RefusedObject, TensorUnpickler, load_torch_zip  # noqa: E402
 
 
 def tensors():

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from shert_addon.blender.mesh import mesh_arrays, new_mesh_object, set_vertex_colors
-from shert_addon.core import lbs
+from shert_addon.core.body import lbs
 from shert_addon.core.body import Pose
 from shert_addon.devkit.subjects import make_subject
 
@@ -130,7 +130,7 @@ def test_params_round_trip_through_operators(addon, anny_body, tmp_path):
     rig = add_body()
     rng = np.random.default_rng(1)
     from shert_addon.services import scene as scene_ops
-    from shert_addon.core.params import BodyParams
+    from shert_addon.core.inputs.params import BodyParams
 
     params = BodyParams("anny", rng.uniform(0.2, 0.8, 6), Pose(rng.normal(scale=0.2, size=(104, 3)), np.zeros(3)))
     scene_ops.apply_params(rig, params)

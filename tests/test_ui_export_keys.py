@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from shert_addon.blender.mesh import mesh_arrays
-from shert_addon.core.shape_targets import POSE_CORRECTIVES_KEY
+from shert_addon.core.body.shape_targets import POSE_CORRECTIVES_KEY
 from test_export_presets import fbx_header, make_result
 
 

@@ -1,4 +1,4 @@
-"""Tests for shert_addon.core.uvmap (UV rasterisation, padding, bilinear read-back)."""
+"""Tests for shert_addon.core.texture.uvmap (UV rasterisation, padding, bilinear read-back)."""
 from __future__ import annotations
 
 import time
@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from shert_addon.core import uvmap
+from shert_addon.core.texture import uvmap
 from shert_addon.core.mesh_ops import unique_edges
 
 SMPLX_OBJ = Path("/work/shared/data/smplx_template_ccby/human_neutral.obj")
@@ -336,7 +336,7 @@ def test_sub_smplx_300k_faces_rasterise_fast(smplx_body):
 
 
 def test_large_rasterisations_are_cached_on_disk(anny_subtemplate, tmp_path, monkeypatch):
-    from shert_addon.core import uvmap
+    from shert_addon.core.texture import uvmap
 
     monkeypatch.setenv("SHERT_CACHE_DIR", str(tmp_path))
     uvmap.clear_raster_cache()

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from shert_addon.blender.mesh import mesh_arrays, new_mesh_object
-from shert_addon.core.metrics import ClosestPointIndex
+from shert_addon.core.metrics.measures import ClosestPointIndex
 from shert_addon.devkit.sns_bench import uv_sphere
 from shert_addon.devkit.subjects import make_subject
 from shert_addon.services.texturing import scan_arrays_of
@@ -64,7 +64,7 @@ def test_a_volume_of_an_open_scan_is_refused_as_such(addon, anny_body):
     """Mesh to Volume fills only the closed parts of a mesh: the volume of an open scan has a
     few small pieces of surface left, and that is what the refusal says (not the coverage, not
     the body parameters)."""
-    from shert_addon.core.scan_checks import ScanError
+    from shert_addon.core.inputs.scan_checks import ScanError
 
     subject = make_subject(anny_body, seed=7, scan_triangles=20_000)
     scan = new_mesh_object("open_scan", subject.scan.vertices, subject.scan.faces)

@@ -44,8 +44,8 @@ def main(argv=None) -> dict:
     import numpy as np
 
     from shert_addon.blender.io import reset_scene
-    from shert_addon.core import metrics
-    from shert_addon.core.pipeline import RegistrationSettings
+    from shert_addon.core.metrics import measures as metrics
+    from shert_addon.core.registration.pipeline import RegistrationSettings
     from shert_addon.devkit.demo import register_scene
     from shert_addon.services.files import REFIT_ROUNDS, prepare_body
 
@@ -89,7 +89,7 @@ def click_operator(d: dict, st, worker_order: bool = False) -> dict:
 
     import shert_addon
     from shert_addon.blender.mesh import mesh_arrays, new_mesh_object, set_vertex_colors
-    from shert_addon.core import metrics
+    from shert_addon.core.metrics import measures as metrics
     from shert_addon.services import registration, scene
 
     if worker_order:  # what the operator asks for when its job runs in the worker thread

@@ -43,7 +43,7 @@ scipy.spatial.cKDTree = _KDTree
 rtcs.EmbreeScene = _Scene
 
 from shert_addon import cli  # noqa: E402
-from shert_addon.core import metrics  # noqa: E402
+from shert_addon.core.metrics import measures as metrics  # noqa: E402
 
 _cpi_init = metrics.ClosestPointIndex.__init__
 

@@ -17,7 +17,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from shert_addon.core.body import load_body_model  # noqa: E402
-from shert_addon.core.params import save_body_params  # noqa: E402
+from shert_addon.core.inputs.params import save_body_params  # noqa: E402
 from shert_addon.devkit.subjects import make_subject  # noqa: E402
 
 

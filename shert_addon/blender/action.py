@@ -5,7 +5,7 @@ from __future__ import annotations
 import bpy
 import numpy as np
 
-from ..core import lbs
+from ..core.body import lbs
 from .armature import _positions, _roots, bone_names, rest_matrices
 
 

@@ -9,7 +9,7 @@ import bpy
 import numpy as np
 from mathutils import Matrix
 
-from ..core import lbs
+from ..core.body import lbs
 from ..core.body.base import Pose
 
 BONE_ORDER_KEY = "shert_bone_names"

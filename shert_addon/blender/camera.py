@@ -12,7 +12,7 @@ from pathlib import Path
 import bpy
 import numpy as np
 
-from ..core.photo_texture import Camera, CameraError
+from ..core.texture.photo import Camera, CameraError
 from .material import image_pixels
 
 IMAGE_PROPERTY = "shert_image"

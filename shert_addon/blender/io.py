@@ -20,9 +20,9 @@ from pathlib import Path
 import bpy
 import numpy as np
 
-from ..core.io_guard import check_destination
-from ..core.scan_checks import ScanError
-from ..core.scan_files import check_scan_file
+from ..core.inputs.io_guard import check_destination
+from ..core.inputs.scan_checks import ScanError
+from ..core.inputs.scan_files import check_scan_file
 from .material import scan_texture
 from .mesh import mesh_arrays
 

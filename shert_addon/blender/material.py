@@ -13,7 +13,7 @@ from pathlib import Path
 import bpy
 import numpy as np
 
-from ..core.io_guard import check_destination
+from ..core.inputs.io_guard import check_destination
 
 
 def _rgba(texture: np.ndarray) -> np.ndarray:

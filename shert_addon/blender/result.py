@@ -9,7 +9,7 @@ import bpy
 import numpy as np
 
 from ..core.cache import cache_dir
-from ..core.pipeline import RegistrationResult
+from ..core.registration.pipeline import RegistrationResult
 from . import armature as arm
 from . import mesh
 

@@ -59,7 +59,7 @@ def blend_textures(target_image: np.ndarray, donor_image: np.ndarray, weights: n
                    corner_uvs: np.ndarray) -> np.ndarray:
     """The target's texture (H, W, C) with the donor's (same size and UV layout) blended in by
     the per-vertex ``weights`` (N,) rasterised in UV (faces (M, 3), corner_uvs (M, 3, 2))."""
-    from .uvmap import UVRaster, rasterize_vertex_mask
+    from .texture.uvmap import UVRaster, rasterize_vertex_mask
 
     if np.shape(target_image) != np.shape(donor_image) or target_image.shape[0] != target_image.shape[1]:
         raise PartSwapError(f"textures of {np.shape(target_image)} and {np.shape(donor_image)}: need two square "

@@ -20,7 +20,7 @@ import tempfile
 from pathlib import Path
 
 from ..core.body import load_body_model
-from ..core.params import save_body_params
+from ..core.inputs.params import save_body_params
 from .ray_local import local_cluster
 from .subjects import make_subject
 

@@ -9,8 +9,8 @@ from pathlib import Path
 import numpy as np
 
 from ..core.body import load_body_model
-from ..core.pipeline import Registrar
-from ..core.subtemplate import build_subtemplate
+from ..core.registration.pipeline import Registrar
+from ..core.registration.subtemplate import build_subtemplate
 from ..services.progress import console_progress
 from ..services.registration import peak_rss_mb
 
@@ -22,8 +22,8 @@ def bench(json_path: str | Path | None = None, scan_triangles: int = 520_000, se
     interleaved, each building its own acceleration structure of the scan; the ratio is the
     best SNS over the best Shrinkwrap (and per run)."""
     from ..core.mesh_ops import vertex_normals
-    from ..core.sns import SNSTemplate, run_sns
-    from ..core.targets import MeshTarget
+    from ..core.registration.sns import SNSTemplate, run_sns
+    from ..core.registration.targets import MeshTarget
     from .subjects import make_subject
 
     t = time.perf_counter()

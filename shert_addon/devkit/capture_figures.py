@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..core.metrics import ClosestPointIndex, sample_surface
+from ..core.metrics.measures import ClosestPointIndex, sample_surface
 
 N_POINTS = 20_000
 FAR_CM = 3.0

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..core import lbs
+from ..core.body import lbs
 from ..core.body.base import BodyModel
 
 POSES = ("arms_out", "crouch", "jump", "walk", "hands_on_hips", "arms_crossed")

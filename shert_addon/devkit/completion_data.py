@@ -17,11 +17,11 @@ from pathlib import Path
 
 import numpy as np
 
-from ..core.completion import CompletionInput
+from ..core.registration.completion import CompletionInput
 from ..core.learned.uvmaps import UVSampler, completion_channels
 from ..core.mesh_ops import face_normals
-from ..core.pipeline import RegistrationSettings
-from ..core.scan import ScanData
+from ..core.registration.pipeline import RegistrationSettings
+from ..core.inputs.scan import ScanData
 from ..services.registration import register_scan
 from .realistic import make_realistic_subject
 from .subjects import make_subject

@@ -9,11 +9,11 @@ from pathlib import Path
 
 import numpy as np
 
-from ..core import metrics
+from ..core.metrics import measures as metrics
 from ..core.body import BodyModel
-from ..core.params import BodyParams, save_body_params
-from ..core.pipeline import RegistrationSettings
-from ..core.targets import index_builds
+from ..core.inputs.params import BodyParams, save_body_params
+from ..core.registration.pipeline import RegistrationSettings
+from ..core.registration.targets import index_builds
 from ..services import scene
 from ..services.errors import UsageError
 from ..services.files import REFIT_ROUNDS, check_output_file, prepare_body, write_all
@@ -129,7 +129,7 @@ def texture_vertex_colours(obj) -> np.ndarray | None:
     """(N, 4) sRGB colours of a result's texture at its vertices (for previews), or None."""
     from ..blender.material import image_pixels
     from ..blender.mesh import mesh_arrays
-    from ..core.uvmap import resample_to_vertices
+    from ..core.texture.uvmap import resample_to_vertices
 
     images = [n.image for m in obj.data.materials if m and m.node_tree for n in m.node_tree.nodes
               if n.type == "TEX_IMAGE" and n.image is not None]
@@ -152,7 +152,7 @@ def walkthrough(out_dir: str | Path, seed: int = 0, progress=console_progress) -
     from ..blender.armature import set_pose
     from ..blender.io import reset_scene
     from ..blender.render import render_preview
-    from ..core import lbs
+    from ..core.body import lbs
     from ..core.body import Pose
     from .subjects import make_subject
 

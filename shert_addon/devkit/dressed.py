@@ -29,9 +29,9 @@ from dataclasses import dataclass, field
 import numpy as np
 import scipy.sparse as sp
 
-from ..core import lbs
+from ..core.body import lbs
 from ..core.body.base import BodyModel, Pose
-from ..core.params import BodyParams
+from ..core.inputs.params import BodyParams
 from .capture_poses import POSES, capture_pose
 from .makehuman import Wardrobe, load_wardrobe
 from .realistic import _cut_holes, fist_pose

@@ -17,9 +17,9 @@ import numpy as np
 
 from ..core.body import load_body_model
 from ..core.mesh_ops import vertex_normals
-from ..core.sns import SNSSettings
-from ..core.subtemplate import build_subtemplate
-from ..core.targets import MeshTarget
+from ..core.registration.sns import SNSSettings
+from ..core.registration.subtemplate import build_subtemplate
+from ..core.registration.targets import MeshTarget
 
 CONFIGS = [("medium", True, False), ("low", True, False), ("high", True, False), ("medium", False, False),
            ("low", False, False), ("medium", True, True), ("low", True, True)]

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..core.pipeline import RegistrationResult
+from ..core.registration.pipeline import RegistrationResult
 from ..services import bodies, scene
 from ..services.registration import Registered
 from .subjects import random_params

@@ -34,15 +34,15 @@ from pathlib import Path
 import numpy as np
 
 from ..core.body.base import BodyModel
-from ..core.metrics import p2s_cm
-from ..core.scan_checks import UNIT_SCALES, Y_UP_TO_Z_UP
+from ..core.metrics.measures import p2s_cm
+from ..core.inputs.scan_checks import UNIT_SCALES, Y_UP_TO_Z_UP
 from .subjects import make_subject, random_params
 
 JOINT_TARGET_CM, WORST_TARGET_CM, P2S_TARGET_CM, TIME_TARGET_S = 3.0, 8.0, 1.5, 30.0
 
 
 def _rot(axis: np.ndarray, deg: float) -> np.ndarray:
-    from ..core.lbs import rotvec_to_matrix
+    from ..core.body.lbs import rotvec_to_matrix
 
     a = np.asarray(axis, float)
     return rotvec_to_matrix(a / np.linalg.norm(a) * np.radians(deg))
@@ -150,13 +150,13 @@ def register_figures(body: BodyModel, scan_vertices: np.ndarray, scan_faces: np.
     joints) the mean joint error after the rounds (cm) and the wrong limbs. After the rounds
     also ``capture_figures.registration_distances`` and the fitted body -> scan distance
     (before and after the rounds); ``picture``: the registration drawn there (PNG)."""
-    from ..core import preview
-    from ..core.picture import write_png
+    from ..core.metrics import preview
+    from ..core.metrics.picture import write_png
     from ..core.fitting.priors import joint_bones, joint_indices
-    from ..core.pipeline import RegistrationSettings
-    from ..core.metrics import ClosestPointIndex, distortion_fraction
+    from ..core.registration.pipeline import RegistrationSettings
+    from ..core.metrics.measures import ClosestPointIndex, distortion_fraction
     from .capture_figures import body_to_scan_cm, registration_distances, wrong_limbs
-    from ..core.scan import ScanData
+    from ..core.inputs.scan import ScanData
     from ..services.bodies import get_subtemplate
     from ..services.registration import register_scan
 

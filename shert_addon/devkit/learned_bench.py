@@ -19,13 +19,13 @@ from pathlib import Path
 
 import numpy as np
 
-from ..core.completion import ClassicalCompleter, CompletionSettings
+from ..core.registration.completion import ClassicalCompleter, CompletionSettings
 from .learned_train import BENCH_SEED0
 
 
 def _subject_cached(body, st, seed: int, scan_triangles: int, cache: Path):
     """``completion_data.subject_sample`` of ``seed``, cached as vertex arrays in ``cache``."""
-    from ..core.completion import CompletionInput
+    from ..core.registration.completion import CompletionInput
     from .completion_data import SubjectSample, subject_sample
 
     path = cache / f"subject{seed}_t{scan_triangles}.npz"
@@ -52,7 +52,7 @@ def completion_bench(weights: str | Path | None = None, n_subjects: int = 24, js
     cached in ``cache`` (``classical_only``: just fill that cache, e.g. while training)."""
     from ..core.body import load_body_model
     from ..core.learned.completion_net import LearnedCompleter
-    from ..core.subtemplate import build_subtemplate
+    from ..core.registration.subtemplate import build_subtemplate
     from ..services.learned import default_weights
 
     body = load_body_model("anny")
@@ -143,7 +143,7 @@ def refinement_errors(case, positions_by_method: dict, smooth_iterations: int) -
     along its normal (the training region; the same vertices for every method)."""
     from ..core.learned.refine_maps import displacement_to, smoothed_surface
     from ..core.mesh_ops import face_normals, vertex_normals
-    from ..core.metrics import ClosestPointIndex
+    from ..core.metrics.measures import ClosestPointIndex
 
     s, n = smoothed_surface(case.context, case.positions, smooth_iterations)
     _, mask = displacement_to(case.gt_target, s, n)
@@ -161,7 +161,7 @@ def refinement_errors(case, positions_by_method: dict, smooth_iterations: int) -
 def _case_cached(body, st, seed: int, condition: str, sigma, triangles, scan_triangles: int, cache: Path):
     """``refinement_data.make_case``, cached as arrays in ``cache`` (the registration is the slow part)."""
     from ..core.learned.refine_maps import make_context
-    from ..core.scan import ScanData
+    from ..core.inputs.scan import ScanData
     from .refinement_data import RefinementCase, make_case
 
     tag = f"{condition}{sigma if sigma is not None else triangles}"
@@ -196,7 +196,7 @@ def refinement_bench(weights: str | Path | None = None, n_subjects: int = 8, jso
     from ..core.body import load_body_model
     from ..core.learned.refine_maps import smoothed_surface
     from ..core.learned.refinement_net import LearnedRefiner
-    from ..core.subtemplate import build_subtemplate
+    from ..core.registration.subtemplate import build_subtemplate
     from ..services.learned import REFINE_WEIGHTS_NAME, default_weights
 
     body = load_body_model("anny")

@@ -48,7 +48,7 @@ def train_completion(out: str | Path, steps: int = 900, batch: int = 8, n_subjec
     """Train and write ``out`` (+ ``.ckpt``, ``.log.json``, ``.loss.png``); returns a summary dict."""
     torch = require_torch()
     from ..core.body import load_body_model
-    from ..core.subtemplate import build_subtemplate
+    from ..core.registration.subtemplate import build_subtemplate
     from .completion_data import build_dataset
 
     stream = stream or sys.stderr
@@ -134,7 +134,7 @@ def train_refinement(out: str | Path, steps: int = 600, batch: int = 6, n_subjec
     from ..core.learned import refinement_net
     from ..core.learned.refine_maps import difference_mask
     from ..core.learned.uvmaps import UVSampler
-    from ..core.subtemplate import build_subtemplate
+    from ..core.registration.subtemplate import build_subtemplate
     from .refinement_data import build_dataset
 
     if results:

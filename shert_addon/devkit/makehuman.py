@@ -169,7 +169,7 @@ def build_carrier(template: np.ndarray, faces: np.ndarray, hm08_vertices: np.nda
     """Bind every hm08 vertex (H, 3; anny frame) to the anny template (N, 3) with ``faces``."""
     from scipy.spatial import cKDTree
 
-    from ..core.metrics import closest_points
+    from ..core.metrics.measures import closest_points
 
     n, h = len(template), len(hm08_vertices)
     dist, own = cKDTree(hm08_vertices[:HM08_BODY_VERTICES]).query(template)

@@ -17,11 +17,11 @@ import time
 
 import numpy as np
 
-from ..core import keypoints as kp
+from ..core.fitting import keypoints as kp
 from ..core.body import load_body_model
 from ..core.body.base import BodyModel
-from ..core.params import BodyParams
-from ..core.targets import MeshTarget
+from ..core.inputs.params import BodyParams
+from ..core.registration.targets import MeshTarget
 from .realistic import make_realistic_subject
 from .subjects import make_subject, random_params
 

@@ -17,8 +17,8 @@ import numpy as np
 
 from ..core import mesh_ops
 from ..core.body.base import BodyModel
-from ..core.limbs import limb_mask, vertex_limbs
-from ..core.params import BodyParams
+from ..core.body.limbs import limb_mask, vertex_limbs
+from ..core.inputs.params import BodyParams
 from .subjects import Subject, _clothed_weight, posed_subdivided_body, random_params
 from .synthetic import (Scan, clean_mesh, clothing_colors, clothing_displacement, laplacian_smooth, virtual_scan,
                         voxel_size_for_triangles)

@@ -25,9 +25,9 @@ from ..core.learned.refine_maps import (REFINE_SCALE, RefineContext, displacemen
                                         refinement_input, render_target, smoothed_surface)
 from ..core.learned.uvmaps import UVSampler
 from ..core.mesh_ops import vertex_normals
-from ..core.pipeline import RegistrationSettings
-from ..core.scan import ScanData
-from ..core.targets import MeshTarget
+from ..core.registration.pipeline import RegistrationSettings
+from ..core.inputs.scan import ScanData
+from ..core.registration.targets import MeshTarget
 from ..services.registration import register_scan
 from .realistic import make_realistic_subject
 from .subjects import make_subject

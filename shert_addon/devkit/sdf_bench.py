@@ -4,11 +4,11 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..core import sdf
+from ..core.inputs import sdf
 from ..core.body import load_body_model
-from ..core.pipeline import Registrar
-from ..core.subtemplate import build_subtemplate
-from ..core.targets import ImplicitTarget, MeshTarget
+from ..core.registration.pipeline import Registrar
+from ..core.registration.subtemplate import build_subtemplate
+from ..core.registration.targets import ImplicitTarget, MeshTarget
 from .subjects import make_subject
 
 

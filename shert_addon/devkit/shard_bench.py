@@ -10,11 +10,11 @@ import argparse
 import json
 import time
 
-from ..core import metrics
+from ..core.metrics import measures as metrics
 from ..core.body import load_body_model
-from ..core.pipeline import Registrar, RegistrationSettings
-from ..core.subtemplate import build_subtemplate
-from ..core.targets import MeshTarget
+from ..core.registration.pipeline import Registrar, RegistrationSettings
+from ..core.registration.subtemplate import build_subtemplate
+from ..core.registration.targets import MeshTarget
 from .subjects import make_subject
 
 

@@ -7,8 +7,8 @@ import time
 import numpy as np
 
 from ..core.mesh_ops import vertex_normals
-from ..core.sns import SNSSettings, SNSTemplate, run_sns
-from ..core.targets import MeshTarget
+from ..core.registration.sns import SNSSettings, SNSTemplate, run_sns
+from ..core.registration.targets import MeshTarget
 
 
 def uv_sphere(n_rings: int, n_segments: int, radius: float = 1.0):

@@ -19,9 +19,10 @@ import numpy as np
 
 def record_systems(seed: int = 0, scan_triangles: int = 200_000) -> list[dict]:
     """Every (caller, matrix, right-hand side, fallback) of one registration and texture."""
-    from ..core import completion, texture_fill
-    from ..core.scan import ScanData
-    from ..core.sparse_solve import solve_spd
+    from ..core.registration import completion
+    from ..core.texture import fill as texture_fill
+    from ..core.inputs.scan import ScanData
+    from ..core.registration.sparse_solve import solve_spd
     from ..services.files import prepare_body
     from ..services.registration import register_scan
     from .subjects import make_subject
@@ -59,7 +60,7 @@ def _best(fn, repeat: int = 3) -> tuple[float, np.ndarray]:
 
 
 def solver_bench(seed: int = 0) -> list[dict]:
-    from ..core.sparse_solve import solve_spd, solver_name
+    from ..core.registration.sparse_solve import solve_spd, solver_name
 
     if solver_name() != "qdldl":
         raise SystemExit("qdldl is not installed: pip install -r requirements.txt")

@@ -9,10 +9,10 @@ import numpy as np
 
 from ..core.body.base import BodyModel, Pose
 from ..core.mesh_ops import vertex_normals
-from ..core.params import BodyParams
-from ..core.subdivision import subdivide
+from ..core.inputs.params import BodyParams
+from ..core.registration.subdivision import subdivide
 from .synthetic import Scan, laplacian_smooth, clothing_displacement, virtual_scan, voxel_size_for_triangles
-from ..core import lbs
+from ..core.body import lbs
 
 # bones moved by random poses (anny names; SMPL-X names map below), with max angles in radians
 POSE_BONES = {
@@ -64,7 +64,7 @@ SKIN_PARTS = ("head", "face", "hand.L", "hand.R")  # bare skin: no clothing disp
 
 def _clothed_weight(body: BodyModel, sub) -> np.ndarray:
     """(N,) 0 on bare skin (head, hands), 1 on clothes, smoothed over a few rings."""
-    from ..core.subtemplate import _subdivide_parts
+    from ..core.registration.subtemplate import _subdivide_parts
 
     part = _subdivide_parts(sub, body.vertex_part)
     skin = np.isin(part, [body.part_labels.index(p) for p in SKIN_PARTS if p in body.part_labels])
@@ -74,7 +74,7 @@ def _clothed_weight(body: BodyModel, sub) -> np.ndarray:
 
 def posed_subdivided_body(body: BodyModel, params: BodyParams):
     """The body mesh subdivided once (``Subdivision``) and posed by ``params``: (sub, vertices (N', 3))."""
-    from ..core.subdivision import subdivide_skin_weights
+    from ..core.registration.subdivision import subdivide_skin_weights
 
     sub = subdivide(body.faces, body.n_vertices, None, 1)
     rest = sub.apply(body.rest_vertices(params.shape))

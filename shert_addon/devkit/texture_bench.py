@@ -22,12 +22,12 @@ import time
 import numpy as np
 from scipy.spatial import cKDTree
 
-from ..core.limbs import vertex_limbs
-from ..core.pipeline import Registrar
-from ..core.targets import MeshTarget
-from ..core.texture import NORMAL_AGREEMENT, inpaint, transfer_texture
-from ..core.texture_fill import colour_errors, seam_aware_fill, seam_discontinuity
-from ..core import uvmap
+from ..core.body.limbs import vertex_limbs
+from ..core.registration.pipeline import Registrar
+from ..core.registration.targets import MeshTarget
+from ..core.texture.transfer import NORMAL_AGREEMENT, inpaint, transfer_texture
+from ..core.texture.fill import colour_errors, seam_aware_fill, seam_discontinuity
+from ..core.texture import uvmap
 
 
 def albedo(points: np.ndarray, limbs: np.ndarray) -> np.ndarray:
@@ -50,7 +50,7 @@ def texel_truth(raster: uvmap.UVRaster, faces: np.ndarray, vertex_colors: np.nda
 def ring_cameras(centre: np.ndarray, n: int, distance: float = 2.5, size: int = 1024, fov_deg: float = 50.0):
     """``n`` cameras (OpenCV convention) on a horizontal ring around ``centre`` (3,) at body
     height, looking at it; the first from -Y (the body's front)."""
-    from ..core.photo_texture import Camera
+    from ..core.texture.photo import Camera
 
     f = 0.5 * size / np.tan(np.radians(fov_deg) / 2)
     K = np.array([[f, 0, (size - 1) / 2], [0, f, (size - 1) / 2], [0, 0, 1.0]])
@@ -70,7 +70,7 @@ def ring_cameras(centre: np.ndarray, n: int, distance: float = 2.5, size: int = 
 
 def render_vertex_colours(cam, vertices: np.ndarray, faces: np.ndarray, colors: np.ndarray, target=None):
     """(H, W, 4) photograph of a vertex-coloured mesh by ray casting (flat light; alpha 0 = background)."""
-    from ..core.texture import triangle_barycentrics
+    from ..core.texture.transfer import triangle_barycentrics
 
     target = target or MeshTarget(vertices, faces)
     ys, xs = np.mgrid[0:cam.height, 0:cam.width]
@@ -91,7 +91,7 @@ def render_vertex_colours(cam, vertices: np.ndarray, faces: np.ndarray, colors: 
 def photo_rows(v, st, gt_vertices, gt_faces, gt_colors, res_colors, resolutions, n_views=(1, 4)) -> list[dict]:
     """Photographs of the ground truth (ring cameras) projected onto the result: time, colour
     errors seen / unseen after the seam-aware fill, seen share."""
-    from ..core.photo_texture import project_photos
+    from ..core.texture.photo import project_photos
 
     out = []
     target = MeshTarget(gt_vertices, gt_faces)
@@ -174,7 +174,7 @@ def main(argv=None) -> list[dict]:
     ap.add_argument("--photos", action="store_true", help="also: photographs of the truth (1 and 4 views)")
     args = ap.parse_args(argv)
     from ..core.body import load_body_model
-    from ..core.subtemplate import build_subtemplate
+    from ..core.registration.subtemplate import build_subtemplate
 
     body = load_body_model("anny")
     st = build_subtemplate(body)

@@ -83,7 +83,7 @@ def step_time(size: int = 512, steps: int = 4, inpaint_unet: bool = False) -> di
 
     import numpy as np
 
-    from ..core.diffusion import DiffusionOptions, load_components, repaint
+    from ..core.texture.diffusion import DiffusionOptions, load_components, repaint
 
     with tempfile.TemporaryDirectory() as d:
         comp = load_components(make_tiny_weights(Path(d) / "w", inpaint_unet=inpaint_unet))

@@ -8,7 +8,7 @@ import numpy as np
 
 from ..blender import armature as arm
 from ..blender.action import pose_action
-from ..core import motion as mo
+from ..core.inputs import motion as mo
 from . import bodies
 from .errors import UsageError
 from .scene import SHAPE_KEY
@@ -51,7 +51,7 @@ def animate_file(result_path, motion_path, out_path, up: str = "Z", overwrite: b
     """Open a result ``.blend``, key the motion on its armature, write ``out_path``
     (.blend / .glb / .gltf / .fbx, the animation included)."""
     from ..blender.io import export_objects
-    from ..core.io_guard import FilePlan, protecting
+    from ..core.inputs.io_guard import FilePlan, protecting
     from .files import check_output_file, check_result_blend, open_result_blend
 
     result_path, out_path = check_result_blend(result_path), Path(out_path)

@@ -5,7 +5,7 @@ from __future__ import annotations
 from functools import lru_cache
 
 from ..core.body import BodyModel, BodyModelError, load_body_model
-from ..core.subtemplate import SubTemplate, build_subtemplate
+from ..core.registration.subtemplate import SubTemplate, build_subtemplate
 
 KIND_KEY, PATH_KEY, GENDER_KEY = "shert_body_model", "shert_smplx_path", "shert_gender"
 

@@ -49,7 +49,7 @@ def _version(name: str) -> str:
 
 def components() -> list[Component]:
     """The bundled packages, the keypoint model, and the optional packages, as found here."""
-    from ..core.pose.model_files import MEDIAPIPE_PIN, find_model_files
+    from ..core.fitting.pose.model_files import MEDIAPIPE_PIN, find_model_files
 
     out = [Component(name, _version(name), licence, importlib.util.find_spec(name) is not None)
            for name, licence in BUNDLED.items()]
@@ -63,7 +63,7 @@ def components() -> list[Component]:
 def features(smplx_folder: str = "", diffusion_folder: str = "") -> list[Feature]:
     """Every feature with its availability here (``smplx_folder`` / ``diffusion_folder``: the
     user's settings, '' when unset)."""
-    from ..core import keypoints
+    from ..core.fitting import keypoints
     from . import learned
 
     torch = importlib.util.find_spec("torch") is not None

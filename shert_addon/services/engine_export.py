@@ -7,7 +7,7 @@ from pathlib import Path
 from ..blender.export_presets import PRESETS
 from . import bodies
 from .errors import UsageError
-from ..core.io_guard import FilePlan, protecting
+from ..core.inputs.io_guard import FilePlan, protecting
 from .files import check_output_file, check_result_blend, open_result_blend
 
 

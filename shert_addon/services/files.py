@@ -15,18 +15,18 @@ from typing import Callable
 import numpy as np
 
 from ..core.body import BodyModel
-from ..core.params import load_body_params, save_body_params
-from ..core.pipeline import DEFAULT_T_CONNECT, CoverageError, RegistrationSettings
-from ..core.picture import write_png
-from ..core.preview import result_picture
-from ..core.scan import ScanData
-from ..core.json_checks import JSONFormatError, check_keys, check_version, has_bool
-from ..core.io_guard import FilePlan, check_destination, protect_more, protecting
-from ..core.scan_checks import ScanError, normalize_scan
-from ..core.scan_orientation import orientation_problem
-from ..core.scan_sidecars import read_scan_inputs
-from ..core.subtemplate import SubTemplate
-from ..core.targets import index_builds
+from ..core.inputs.params import load_body_params, save_body_params
+from ..core.registration.pipeline import DEFAULT_T_CONNECT, CoverageError, RegistrationSettings
+from ..core.metrics.picture import write_png
+from ..core.metrics.preview import result_picture
+from ..core.inputs.scan import ScanData
+from ..core.inputs.json_checks import JSONFormatError, check_keys, check_version, has_bool
+from ..core.inputs.io_guard import FilePlan, check_destination, protect_more, protecting
+from ..core.inputs.scan_checks import ScanError, normalize_scan
+from ..core.inputs.scan_orientation import orientation_problem
+from ..core.inputs.scan_sidecars import read_scan_inputs
+from ..core.registration.subtemplate import SubTemplate
+from ..core.registration.targets import index_builds
 from . import bodies, inputs
 from .errors import UsageError
 from .progress import console_progress
@@ -45,7 +45,7 @@ def read_scan_file(path: Path | str, exclude_attribute: str | None = None) -> di
     that attribute marks (``core.scan_mask``; > 0.5) are left out, and ``excluded_faces``
     says how many."""
     from ..blender.io import import_mesh_file
-    from ..core.scan_mask import apply_exclusion
+    from ..core.inputs.scan_mask import apply_exclusion
 
     data = import_mesh_file(Path(path), with_texture=True, values=exclude_attribute)
     return apply_exclusion(data, exclude_attribute) if exclude_attribute else {**data, "excluded_faces": 0}
@@ -225,7 +225,7 @@ def check_landmark_names(landmarks: dict | None, body: BodyModel, source: str) -
 def landmarks_output(params_path: Path, keypoints: str, overwrite: bool) -> Path | None:
     """``<params>_landmarks.json`` when the fit will detect landmarks (checked like every
     output), else None."""
-    from ..core.keypoints import detector_available
+    from ..core.fitting.keypoints import detector_available
 
     if keypoints == "none" or (keypoints == "auto" and not detector_available()):
         return None
@@ -309,7 +309,7 @@ def register_plan(scan_path, out_path: Path, params_path, lm_path, report_path, 
                   smplx_model, settings, sdf=None, econ=None, econ_name=None, preview_path=None) -> FilePlan:
     """What ``register`` reads and writes (``core.io_guard``): refused before any work when an
     output is an input."""
-    from ..core.econ import ReconstructionError, find_reconstruction
+    from ..core.inputs.econ import ReconstructionError, find_reconstruction
 
     plan = FilePlan()
     if scan_path is not None:

@@ -4,9 +4,9 @@ from __future__ import annotations
 import numpy as np
 
 from ..core.body import BodyModel
-from ..core.scan_checks import ScanError, check_mesh, detect_frame
-from ..core.scan_geometry import check_geometry
-from ..core.scan_orientation import orientation_problem
+from ..core.inputs.scan_checks import ScanError, check_mesh, detect_frame
+from ..core.inputs.scan_geometry import check_geometry
+from ..core.inputs.scan_orientation import orientation_problem
 from .errors import UsageError
 from .progress import console_progress
 
@@ -23,7 +23,7 @@ def fit_scan_arrays(raw_vertices: np.ndarray, faces: np.ndarray, body: BodyModel
     from ..core.fitting.quality import POOR_SCORE_CM
 
     if keypoints == "mediapipe":
-        from ..core.keypoints import INSTALL_HINT, detector_available
+        from ..core.fitting.keypoints import INSTALL_HINT, detector_available
 
         if not detector_available():
             raise UsageError(f"--keypoints mediapipe: MediaPipe Pose's model files are not found: {INSTALL_HINT}")

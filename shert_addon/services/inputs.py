@@ -5,12 +5,12 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from ..core import econ, sdf
+from ..core.inputs import econ, sdf
 from ..core.body import BodyModel
-from ..core.params import BodyParams, body_params_from_mapping
-from ..core.scan import ScanData
-from ..core.scan_checks import ScanFrame, check_mesh
-from ..core.targets import ImplicitTarget, SDFGrid, Target
+from ..core.inputs.params import BodyParams, body_params_from_mapping
+from ..core.inputs.scan import ScanData
+from ..core.inputs.scan_checks import ScanFrame, check_mesh
+from ..core.registration.targets import ImplicitTarget, SDFGrid, Target
 from .errors import UsageError
 
 DEFAULT_SDF_VOXEL = 0.005  # metres: the mesh-to-SDF grid spacing

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..core.completion import ClassicalCompleter, CompletionSettings
+from ..core.registration.completion import ClassicalCompleter, CompletionSettings
 
 COMPLETION_METHODS = ("biharmonic", "harmonic", "learned")
 WEIGHTS_NAME = "completion_unet.pt"

@@ -74,7 +74,7 @@ def swap_parts_files(target_path, donor_path, out_path, parts=("face",), rings: 
                      overwrite: bool = False) -> dict:
     """Open result file ``target_path`` (.blend), take the result of ``donor_path`` (.blend),
     write the target's rig with the swapped result (instead of the target's) to ``out_path``."""
-    from ..core.io_guard import FilePlan, protecting
+    from ..core.inputs.io_guard import FilePlan, protecting
     from .files import check_output_file, check_result_blend, open_result_blend
 
     out_path = Path(out_path)

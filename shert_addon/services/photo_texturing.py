@@ -13,8 +13,8 @@ import numpy as np
 from ..blender.camera import camera_view, image_file_pixels
 from ..blender.material import scan_texture
 from ..blender.mesh import mesh_arrays
-from ..core.photo_texture import CameraError, project_photos, read_cameras_json
-from ..core.texture_fill import seam_aware_fill
+from ..core.texture.photo import CameraError, project_photos, read_cameras_json
+from ..core.texture.fill import seam_aware_fill
 from .errors import UsageError
 from .scene import RESULT_KEY
 from .texturing import apply_texture
@@ -122,8 +122,8 @@ def texture_file(result_path, out_path, images=None, cameras=None, inpaint: str 
     import bpy
 
     from ..blender.io import export_objects
-    from ..core.diffusion import check_weights, repaint
-    from ..core.io_guard import FilePlan, protecting
+    from ..core.texture.diffusion import check_weights, repaint
+    from ..core.inputs.io_guard import FilePlan, protecting
     from .files import OUTPUT_SUFFIXES, check_output_file, check_result_blend, open_result_blend
     from .repaint import options as diffusion_options
 

@@ -10,17 +10,17 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..core import metrics
-from ..core.completion import Completer
-from ..core.garments import detect_skirt
-from ..core.limbs import limb_mask, vertex_limbs
-from ..core.params import BodyParams
-from ..core.pipeline import Registrar, RegistrationResult, RegistrationSettings, refine_result
-from ..core.scan import ScanData
-from ..core.scan_checks import ScanFrame, ScanError
-from ..core.subtemplate import SubTemplate
-from ..core.targets import MeshTarget, Target, index_builds
-from ..core.texture import prepare_texture_lookup, texture_from_scan
+from ..core.metrics import measures as metrics
+from ..core.registration.completion import Completer
+from ..core.registration.garments import detect_skirt
+from ..core.body.limbs import limb_mask, vertex_limbs
+from ..core.inputs.params import BodyParams
+from ..core.registration.pipeline import Registrar, RegistrationResult, RegistrationSettings, refine_result
+from ..core.inputs.scan import ScanData
+from ..core.inputs.scan_checks import ScanFrame, ScanError
+from ..core.registration.subtemplate import SubTemplate
+from ..core.registration.targets import MeshTarget, Target, index_builds
+from ..core.texture.transfer import prepare_texture_lookup, texture_from_scan
 from .progress import Progress
 
 

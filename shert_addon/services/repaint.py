@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..blender.material import image_pixels, scan_texture
-from ..core.diffusion import DiffusionOptions, check_weights, repaint
+from ..core.texture.diffusion import DiffusionOptions, check_weights, repaint
 from .errors import UsageError
 
 MASK_SUFFIX = "_repaint_mask"

@@ -14,12 +14,12 @@ from ..blender import mesh
 from ..blender.volume import SCAN_TYPES
 from ..blender.result import build_body_armature, build_result_objects, remove_objects
 from ..core.body import BodyModel, Pose
-from ..core.params import BodyParams
-from ..core.pipeline import RegistrationError, RegistrationResult, RegistrationSettings
-from ..core.scan import ScanData
-from ..core.scan_checks import ScanError, check_mesh
-from ..core.scan_geometry import check_geometry
-from ..core.subdivision import subdivide
+from ..core.inputs.params import BodyParams
+from ..core.registration.pipeline import RegistrationError, RegistrationResult, RegistrationSettings
+from ..core.inputs.scan import ScanData
+from ..core.inputs.scan_checks import ScanError, check_mesh
+from ..core.inputs.scan_geometry import check_geometry
+from ..core.registration.subdivision import subdivide
 from . import bodies, shape_keys
 from .fitting import landmark_weights, landmarks_record
 from .registration import Registered, register_scan
@@ -289,7 +289,7 @@ def fit_scan_arrays_of(scan_obj) -> dict:
 def load_params_file(rig, path) -> list[str]:
     """Shape and pose ``rig`` from a parameters file (SHERT .json, SMPL-X .npz / .pkl / .json).
     Returns what loading changed (e.g. clamped shape values), for the user."""
-    from ..core.params import load_body_params
+    from ..core.inputs.params import load_body_params
 
     params = load_body_params(path, bodies.body_of_rig(rig))
     apply_params(rig, params)
@@ -298,8 +298,8 @@ def load_params_file(rig, path) -> list[str]:
 
 def save_params_file(rig, path) -> None:
     """Write ``rig``'s shape and pose (.json; SMPL-X bodies also .npz / .pkl)."""
-    from ..core.io_guard import check_destination
-    from ..core.params import save_body_params
+    from ..core.inputs.io_guard import check_destination
+    from ..core.inputs.params import save_body_params
 
     check_destination(path, "parameters file")
     save_body_params(path, rig_params(rig), bodies.body_of_rig(rig))

@@ -2,8 +2,8 @@
 nothing from ``core`` directly)."""
 from __future__ import annotations
 
-from ..core.completion import CompletionSettings
-from ..core.pipeline import RegistrationSettings
-from ..core.sns import SNSSettings
+from ..core.registration.completion import CompletionSettings
+from ..core.registration.pipeline import RegistrationSettings
+from ..core.registration.sns import SNSSettings
 
 __all__ = ["CompletionSettings", "RegistrationSettings", "SNSSettings"]

@@ -8,7 +8,7 @@ import numpy as np
 from ..blender import armature as arm
 from ..blender.shape_keys import set_shape_keys
 from ..core.body import BodyModel, Pose
-from ..core.shape_targets import model_targets, on_topology, pose_corrective_target
+from ..core.body.shape_targets import model_targets, on_topology, pose_corrective_target
 from . import bodies
 from .errors import UsageError
 

@@ -7,8 +7,8 @@ import numpy as np
 
 from ..blender.material import make_texture_material, scan_texture
 from ..blender.mesh import GROUP_VALUES, group_as_attribute, mesh_arrays
-from ..core.scan_geometry import check_volume_surface
-from ..core.scan_mask import EXCLUDE_NAME, apply_exclusion
+from ..core.inputs.scan_geometry import check_volume_surface
+from ..core.inputs.scan_mask import EXCLUDE_NAME, apply_exclusion
 from ..blender.volume import volume_mesh_arrays
 
 TEXTURE_SOURCE_KEY = "shert_texture_source"  # custom property: "image", "vertex_colors" or "none"

@@ -10,7 +10,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .. import lbs
+from . import lbs
 
 
 class BodyModelError(ValueError):

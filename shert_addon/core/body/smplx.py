@@ -22,9 +22,9 @@ from pathlib import Path
 
 import numpy as np
 
-from .. import lbs
-from ..scan_checks import Y_UP_TO_Z_UP
-from ..uv_atlas import read_obj_uvs, xatlas_uvs
+from . import lbs
+from ..inputs.scan_checks import Y_UP_TO_Z_UP
+from ..texture.uv_atlas import read_obj_uvs, xatlas_uvs
 from .base import BodyModel, BodyModelError, Pose, orthonormal_frames
 
 EYEBALL_START = 9383

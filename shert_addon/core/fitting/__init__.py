@@ -13,9 +13,9 @@ from typing import Callable
 import numpy as np
 
 from ..body.base import BodyModel, Pose
-from ..lbs import matrix_to_rotvec, rotvec_to_matrix
-from ..params import BodyParams
-from ..scan_checks import ScanFrame
+from ..body.lbs import matrix_to_rotvec, rotvec_to_matrix
+from ..inputs.params import BodyParams
+from ..inputs.scan_checks import ScanFrame
 from .hands import fit_hand_closure
 from .initialise import FitError, PreparedScan, hypotheses, prepare
 from .optimise import FitState, Objective, StageSettings
@@ -165,7 +165,7 @@ FACE_WEIGHTS = {"nose": 1.0, "ear.L": 0.5, "ear.R": 0.5}  # the detector's ear s
 def _detected_landmarks(body, scan: PreparedScan, keypoints: str) -> tuple[dict, dict, dict, dict]:
     """(bone index -> point, bone index -> weight, body vertex -> (point, weight) for the
     face landmarks, report) from ``core.keypoints``."""
-    from ..keypoints import find_landmarks
+    from .keypoints import find_landmarks
     from .priors import face_vertices, joint_bones
 
     found = find_landmarks(scan.vertices, scan.faces, keypoints)

@@ -21,7 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 
-from .. import lbs
+from ..body import lbs
 from ..body.base import BodyModel, orthonormal_frames
 
 

@@ -12,8 +12,8 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial import cKDTree
 
-from ..metrics import sample_surface
-from ..params import BodyParams, Pose
+from ..metrics.measures import sample_surface
+from ..inputs.params import BodyParams, Pose
 
 CURL_RAD = {"1": 1.1, "2": 1.4, "3": 0.9}  # per finger segment at closure 1 (knuckle, middle, tip)
 THUMB_RAD = 0.5

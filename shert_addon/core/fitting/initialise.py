@@ -10,10 +10,10 @@ from scipy.spatial import cKDTree
 
 from .. import mesh_ops
 from ..body.base import Pose
-from ..garments import SkirtBand, detect_skirt
-from ..metrics import sample_surface
-from ..targets import count_index_build
-from ..scan_checks import ScanError, ScanFrame, Y_UP_TO_Z_UP, detect_frame, orient_faces
+from ..registration.garments import SkirtBand, detect_skirt
+from ..metrics.measures import sample_surface
+from ..registration.targets import count_index_build
+from ..inputs.scan_checks import ScanError, ScanFrame, Y_UP_TO_Z_UP, detect_frame, orient_faces
 from .priors import arm_pose, height_shape_index
 
 FACINGS_DEG = (0.0, 90.0, 180.0, 270.0)  # rotation about up of the body (0: facing -Y)

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
-from ..lbs import rotvec_to_matrix
+from ..body.lbs import rotvec_to_matrix
 from ..mesh_ops import vertex_normals
 from .diff_body import DiffBody, rotvec_backward, rotvec_to_matrix_grad
 from .priors import PosePrior

@@ -8,8 +8,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..limbs import vertex_limbs
-from ..metrics import ClosestPointIndex
+from ..body.limbs import vertex_limbs
+from ..metrics.measures import ClosestPointIndex
 from .initialise import FitError
 
 FAR_M = 0.08  # a scan point this far from the fitted body is unexplained

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..params import BodyParams, Pose
+from ..inputs.params import BodyParams, Pose
 from .optimise import Adam, param_from_shape, robust_plane, shape_energy, shape_from_param
 from .priors import PosePrior
 

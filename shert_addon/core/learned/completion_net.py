@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..completion import CompletionInput, CompletionSettings, part_mask
+from ..registration.completion import CompletionInput, CompletionSettings, part_mask
 from ..mesh_ops import dilate_vertex_mask
 from . import require_torch
 from .uvmaps import DISP_SCALE, N_COMPLETION_INPUTS, UVSampler, completion_channels, completion_input

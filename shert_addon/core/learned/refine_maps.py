@@ -25,7 +25,7 @@ from typing import Protocol
 import numpy as np
 
 from ..mesh_ops import vertex_normals
-from ..targets import MeshTarget, nearest_along_normals
+from ..registration.targets import MeshTarget, nearest_along_normals
 from .uvmaps import UVSampler
 
 REFINE_SCALE = 0.01  # metres: z, the depth offsets and the ground truth are given in these units

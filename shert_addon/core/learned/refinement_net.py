@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..targets import MeshTarget
+from ..registration.targets import MeshTarget
 from . import require_torch
 from .refine_maps import (N_REFINEMENT_INPUTS, REFINE_SCALE, RefineContext, refinement_input, render_target,
                           smooth_displacement, smoothed_surface)

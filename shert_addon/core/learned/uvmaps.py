@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..uvmap import UVRaster, rasterize, resample_to_vertices
+from ..texture.uvmap import UVRaster, rasterize, resample_to_vertices
 
 DISP_SCALE = 0.02  # metres: displacement is given to / predicted by the networks in these units
 

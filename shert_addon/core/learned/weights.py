@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..torch_pickle import RefusedObject, load_torch_zip
+from ..inputs.torch_pickle import RefusedObject, load_torch_zip
 from . import require_torch
 from .unet_layout import NETWORK_KEYS, UNetLayout, layout_of, parameter_shapes
 

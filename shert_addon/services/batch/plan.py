@@ -5,8 +5,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from ...core.io_guard import FilePlan
-from ...core.scan_sidecars import read_scan_inputs
+from ...core.inputs.io_guard import FilePlan
+from ...core.inputs.scan_sidecars import read_scan_inputs
 from .manifest import BatchItem
 from .task import FAILED, REPORT
 

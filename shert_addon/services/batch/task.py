@@ -17,7 +17,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from ...core.io_guard import check_destination
+from ...core.inputs.io_guard import check_destination
 from ..errors import UsageError
 from .manifest import BatchItem
 

@@ -9,10 +9,10 @@ from functools import cached_property
 import numpy as np
 import scipy.sparse as sp
 
-from .body.base import BodyModel, Pose, PosedBody
-from .cache import cache_dir, load_arrays, save_arrays
-from . import lbs
-from .mesh_ops import uniform_laplacian, unique_edges, vertex_adjacency, vertex_normals
+from ..body.base import BodyModel, Pose, PosedBody
+from ..cache import cache_dir, load_arrays, save_arrays
+from ..body import lbs
+from ..mesh_ops import uniform_laplacian, unique_edges, vertex_adjacency, vertex_normals
 from .subdivision import Subdivision, subdivide, subdivide_skin_weights
 
 CACHE_VERSION = 3  # 3: face pairs cached too

@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from . import mesh_ops
+from .. import mesh_ops
 from .scan_checks import HUMAN_HEIGHT_M, UNIT_SCALES, ScanError
 
 OUTLIER_SPAN = 10.0  # a vertex farther than this many scan sizes from the bulk is an outlier

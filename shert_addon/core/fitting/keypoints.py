@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .pose.model_files import MEDIAPIPE_PIN, find_model_files, require_model_files
-from .targets import MeshTarget
+from ..registration.targets import MeshTarget
 
 # MediaPipe Pose landmark indices of the body joints we use (the person's left / right)
 MP_JOINTS = {"shoulder": (11, 12), "elbow": (13, 14), "wrist": (15, 16), "hip": (23, 24), "knee": (25, 26),

@@ -23,10 +23,10 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from .json_checks import JSONFormatError, check_keys, check_version, has_bool
-from .mesh_ops import vertex_adjacency
-from .targets import MeshTarget
-from .texture import texel_surface
+from ..inputs.json_checks import JSONFormatError, check_keys, check_version, has_bool
+from ..mesh_ops import vertex_adjacency
+from ..registration.targets import MeshTarget
+from .transfer import texel_surface
 from .uvmap import UVRaster, dilate_pixel_mask, sample_bilinear
 
 

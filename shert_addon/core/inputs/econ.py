@@ -27,8 +27,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .body.smplx import SMPLX_VERTEX_COUNT
-from .lbs import matrix_to_rotvec
+from ..body.smplx import SMPLX_VERTEX_COUNT
+from ..body.lbs import matrix_to_rotvec
 from .scan_checks import Y_UP_TO_Z_UP
 from .torch_pickle import TensorUnpickler
 

@@ -18,9 +18,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from .mesh_ops import vertex_normals
-from .scan import ScanData
-from .targets import MeshTarget, nearest_along_normals
+from ..mesh_ops import vertex_normals
+from ..inputs.scan import ScanData
+from ..registration.targets import MeshTarget, nearest_along_normals
 from .uvmap import UVRaster, dilate_pixel_mask, sample_bilinear
 
 NEUTRAL_SKIN = np.array([0.80, 0.62, 0.52], dtype=np.float32)  # sRGB, a mid light skin tone
@@ -323,7 +323,7 @@ def fill_unknown(texture: np.ndarray, known: np.ndarray, faces: np.ndarray, corn
         return inpaint(texture, known)
     if fill != "seam":
         raise ValueError(f"unknown fill {fill!r}: use one of {FILLS}")
-    from .texture_fill import seam_aware_fill
+    from .fill import seam_aware_fill
 
     return seam_aware_fill(texture, known, faces, corner_uvs, n_vertices, laplacian=laplacian)
 
@@ -336,7 +336,7 @@ def prepare_texture_lookup(faces: np.ndarray, corner_uvs: np.ndarray, n_vertices
     the scan ``target``'s vertex k-d tree (its fallback lookup). All memoised for the same
     arrays, so the texture later finds them; run it in a background thread while the
     registration works."""
-    from .texture_fill import mean_texel_edge
+    from .fill import mean_texel_edge
 
     raster = UVRaster.from_uvs(corner_uvs, int(resolution))
     raster.islands(faces, corner_uvs)

@@ -21,8 +21,7 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components
 
-from .mesh_ops import (face_components, face_geometry_columns, face_pairs, pair_cosines, shard_mask,
-                       vertex_mask_from_faces)
+from ..mesh_ops import face_components, face_geometry_columns, face_pairs, pair_cosines, shard_mask, vertex_mask_from_faces
 from .targets import Target, nearest_along_normals
 
 _F32 = np.float32

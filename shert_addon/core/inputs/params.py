@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .body.base import BodyModel, BodyModelError, Pose
+from ..body.base import BodyModel, BodyModelError, Pose
 from .json_checks import JSONFormatError, check_keys, check_version, has_bool
 
 SMPLX_POSE_KEYS = [("global_orient", 1), ("body_pose", 21), ("jaw_pose", 1), ("leye_pose", 1), ("reye_pose", 1),

@@ -98,7 +98,7 @@ def detect_skirt(vertices: np.ndarray, faces: np.ndarray, n_points: int = 40_000
     between 26 % and 42 %; a slice is "skirt" when the hull of its largest outline exceeds
     1.5x the waist's (median of 5 slices at 56-64 %). At least half of them (and 3) make a
     skirt, whose band runs from the lowest skirt slice (the hem) up to the hips."""
-    from .metrics import sample_surface
+    from ..metrics.measures import sample_surface
 
     v = np.asarray(vertices, np.float64)
     f = np.asarray(faces)

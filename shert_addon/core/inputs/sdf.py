@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .targets import SDFGrid
+from ..registration.targets import SDFGrid
 
 
 class SDFError(ValueError):
@@ -117,7 +117,7 @@ def mesh_to_sdf(vertices: np.ndarray, faces: np.ndarray, voxel_size: float = 0.0
     from embreex.mesh_construction import TriangleMesh
     from scipy import ndimage
 
-    from .metrics import sample_surface
+    from ..metrics.measures import sample_surface
 
     v = np.asarray(vertices, np.float64)
     f = np.asarray(faces, np.int64)
@@ -152,7 +152,7 @@ def _near_distance(points: np.ndarray, v: np.ndarray, f: np.ndarray, k: int = 6,
     are nearest (exact for points near a mesh of regular triangles; what a surface band needs)."""
     from scipy.spatial import cKDTree
 
-    from .metrics import point_triangle_closest
+    from ..metrics.measures import point_triangle_closest
 
     tri = v[f]
     _, cand = cKDTree(tri.mean(axis=1)).query(points, k=k, workers=-1)

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .cache import cache_dir, load_arrays, save_arrays
+from ..cache import cache_dir, load_arrays, save_arrays
 
 ATLAS_RESOLUTION = 1024  # texels the atlas is packed for (padding scales with larger textures)
 ATLAS_PADDING = 4  # texels between charts at ATLAS_RESOLUTION: 4-16 texels for 1024-4096 textures

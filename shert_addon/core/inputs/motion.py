@@ -25,8 +25,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .body.smplx import JOINT_NAMES
-from .lbs import matrix_to_rotvec, rotvec_to_matrix
+from ..body.smplx import JOINT_NAMES
+from ..body.lbs import matrix_to_rotvec, rotvec_to_matrix
 from .scan_checks import Y_UP_TO_Z_UP
 
 C = Y_UP_TO_Z_UP

@@ -10,9 +10,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from . import mesh_ops
+from .. import mesh_ops
 from .picture import draw_text, text_width, wrap_text
-from .targets import MeshTarget
+from ..registration.targets import MeshTarget
 
 FAR_CM = 3.0  # the colour scale's end: farther scan points are drawn magenta
 BACKGROUND = 0.94
@@ -149,7 +149,7 @@ def registration_picture(scan_vertices, scan_faces, result_vertices, result_face
     (cm, ``distance_colours``; measured per 2 x 2 pixels), rows front | back, one pixel size for
     all panels. ``result_colours`` (N, 3) RGB in [0, 1] colours the result (default grey);
     ``scan_target``: the scan's Embree target when one is built already."""
-    from .metrics import ClosestPointIndex
+    from .measures import ClosestPointIndex
 
     scan = _Mesh(scan_vertices, scan_faces, scan_target)
     result = _Mesh(result_vertices, result_faces)

@@ -8,7 +8,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .scan_checks import ScanFrame, orient_faces
-from .targets import MeshTarget
+from ..registration.targets import MeshTarget
 
 
 @dataclass

@@ -15,7 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .body.base import BodyModel, Pose
+from .base import BodyModel, Pose
 
 ANNY_SURFACE_PHENOTYPES = ("muscle", "weight")
 EXPRESSION_RANGE = (-2.0, 2.0)  # slider range of an expression key (PCA coefficients, about 2 std either way)

@@ -25,8 +25,8 @@ import scipy.sparse as sp
 from scipy import ndimage
 from scipy.sparse.csgraph import connected_components
 
-from .mesh_ops import uniform_laplacian, unique_edges
-from .sparse_solve import solve_spd
+from ..mesh_ops import uniform_laplacian, unique_edges
+from ..registration.sparse_solve import solve_spd
 from .uvmap import UVRaster
 
 NEUTRAL = np.array([0.80, 0.62, 0.52], np.float32)  # = texture.NEUTRAL_SKIN (no import cycle)

@@ -10,8 +10,8 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial import ConvexHull, QhullError, cKDTree
 
-from .body.base import BodyModel, Pose
-from .metrics import sample_surface
+from ..body.base import BodyModel, Pose
+from ..metrics.measures import sample_surface
 from .scan_checks import ScanFrame
 
 CLEARLY_BETTER = 0.92  # lying: a turned scan whose start-pose distance is below this share of the upright one's ...
@@ -30,7 +30,7 @@ TURNS = {  # normalised (Z up) scan -> the same scan turned over, or stood up fr
 def start_distance(body: BodyModel, vertices: np.ndarray, faces: np.ndarray, n_points: int = 3000) -> float:
     """Smallest two-way mean distance (m, each point capped at 20 cm) between the scan (metres,
     Z up) and the body's start poses standing on it (facings x arm poses)."""
-    from .fitting.initialise import PreparedScan, hypotheses
+    from ..fitting.initialise import PreparedScan, hypotheses
 
     v = np.asarray(vertices, np.float64)
     points, _ = sample_surface(v, faces, n_points, 0)

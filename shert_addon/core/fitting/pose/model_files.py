@@ -30,7 +30,7 @@ class PoseModelFiles:
 
 def asset_folders() -> list[Path]:
     """``assets/mediapipe_pose`` of the installed add-on, then of the repository checkout."""
-    return [root / "assets" / ASSET_FOLDER for root in Path(__file__).resolve().parents[2:4]]
+    return [root / "assets" / ASSET_FOLDER for root in Path(__file__).resolve().parents[3:5]]
 
 
 def mediapipe_folder() -> Path | None:

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 
-from .mesh_ops import unique_edges
+from ..mesh_ops import unique_edges
 
 
 @dataclass(frozen=True)

@@ -16,8 +16,7 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components
 
-from .mesh_ops import (dilate_vertex_mask, face_geometry_columns, folded_pairs, grow_vertex_set, stretched_faces,
-                       uniform_laplacian, vertex_adjacency)
+from ..mesh_ops import dilate_vertex_mask, face_geometry_columns, folded_pairs, grow_vertex_set, stretched_faces, uniform_laplacian, vertex_adjacency
 from .sparse_solve import solve_spd
 
 REPLACEABLE_PARTS = {"face": ("face",), "hands": ("hand.L", "hand.R"), "feet": ("foot.L", "foot.R")}

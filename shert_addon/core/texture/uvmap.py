@@ -25,8 +25,8 @@ import numpy as np
 import scipy.sparse as sp
 from scipy import ndimage
 
-from .cache import cache_dir, load_arrays, save_arrays
-from .mesh_ops import face_components
+from ..cache import cache_dir, load_arrays, save_arrays
+from ..mesh_ops import face_components
 
 _CHUNK = 1 << 21          # candidate texels processed per vectorised chunk
 _CACHE_SIZE = 4

@@ -20,8 +20,8 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial import cKDTree
 
-from . import mesh_ops
-from .targets import count_index_build
+from .. import mesh_ops
+from ..registration.targets import count_index_build
 
 ICON_HEIGHT = 1.758  # target body height (up-axis extent) of ICON's evaluation normalisation
 
@@ -527,7 +527,7 @@ def distortion_fraction(template_vertices: np.ndarray, vertices: np.ndarray, fac
     """Share in [0, 1] of faces of ``vertices`` (N, 3) that are shards against the same
     topology's ``template_vertices`` (N, 3): stretched more than ``max_stretch`` x or
     folded against a neighbour (``mesh_ops.distorted_face_mask``)."""
-    from .mesh_ops import distorted_face_mask, face_pairs
+    from ..mesh_ops import distorted_face_mask, face_pairs
 
     pairs = face_pairs(faces, face_edges)
     return float(distorted_face_mask(template_vertices, vertices, faces, pairs, max_stretch).mean())

@@ -13,11 +13,11 @@ from typing import Callable
 
 import numpy as np
 
-from . import lbs
+from ..body import lbs
 from .completion import ClassicalCompleter, CompletionInput, CompletionSettings, Completer, part_mask, repair_shards
-from .metrics import hole_fraction
-from .mesh_ops import vertex_normals
-from .params import BodyParams
+from ..metrics.measures import hole_fraction
+from ..mesh_ops import vertex_normals
+from ..inputs.params import BodyParams
 from .sns import SNSSettings, SNSTemplate, run_sns
 from .subtemplate import SubTemplate
 from .targets import Target
@@ -59,7 +59,7 @@ class RegistrationSettings:
     sns: SNSSettings = field(default_factory=SNSSettings)
     completion: CompletionSettings = field(default_factory=CompletionSettings)
     max_hole_fraction: float = 0.6
-    garment: str = "template"  # a detected skirt: "template" legs under it, or "follow" it (core/garments.py)
+    garment: str = "template"  # a detected skirt: "template" legs under it, or "follow" it (core/registration/garments.py)
     refit_rounds: int = 0  # fit <-> SNS alternation rounds (services.registration.alternate; needs torch)
     # the rounds are skipped when the first SNS already covers at least this share of the body's
     # surface (the fit matches the scan; docs/benchmarks.md "Issue 15, third pass"); None: always run
@@ -103,7 +103,7 @@ class RegistrationResult:
 
     def hole_mask_uv(self, resolution: int = 1024) -> np.ndarray:
         """(R, R) bool: the SNS hole mask rasterised in the body's UV layout (row 0 = top)."""
-        from .uvmap import UVRaster, rasterize_vertex_mask
+        from ..texture.uvmap import UVRaster, rasterize_vertex_mask
 
         raster = UVRaster.from_uvs(self.subtemplate.corner_uvs, resolution)
         return rasterize_vertex_mask(self.hole_mask, self.faces, raster)
@@ -221,8 +221,8 @@ def refine_result(result: RegistrationResult, refiner, target, colors: np.ndarra
     the body model; ``result.excluded`` for the caller), blended into the refined surface
     over three rings."""
     from .completion import smooth_fill
-    from .learned.refine_maps import make_context
-    from .mesh_ops import dilate_vertex_mask
+    from ..learned.refine_maps import make_context
+    from ..mesh_ops import dilate_vertex_mask
 
     if iterations <= 0:
         return result
