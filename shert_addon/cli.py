@@ -48,21 +48,45 @@ def number(low: float | None = None, high: float | None = None, integer: bool = 
     return parse
 
 
-def facing(text: str) -> str:
-    """argparse type of ``--facing`` (``services.options.facing_value``)."""
-    from .services.options import facing_value
+def setting_type(setting):
+    """argparse type of one schema setting (``services.settings``): its own parser, its message."""
+    from .services.settings import SettingError
 
-    try:
-        return facing_value(text)
-    except ValueError as exc:
-        raise argparse.ArgumentTypeError(str(exc)) from None
+    def parse(text: str):
+        try:
+            return setting.parse(text)
+        except SettingError as exc:
+            raise argparse.ArgumentTypeError(str(exc)) from None
+
+    parse.__name__ = setting.kind
+    return parse
 
 
-def build_parser() -> argparse.ArgumentParser:
-    p = _Parser(prog="shert", description="SHERT: register a human scan to a parametric body's "
-                "subdivided topology (rigged, UV-mapped result).")
-    sub = p.add_subparsers(dest="command", required=True)
+def add_settings(parser: argparse.ArgumentParser, surface: str, for_rows: bool = False) -> None:
+    """The schema's settings of ``surface`` as flags, all defaulting to None (so that the
+    option checks see what was given; ``services.settings.default`` fills the rest).
+    ``for_rows``: batch's flags, the defaults of rows that leave a column empty."""
+    from .services import settings as schema
 
+    for s in schema.on(surface):
+        default = schema.default(s)
+        shown = ",".join(default) if isinstance(default, tuple) else default
+        help_text = s.help + (f" ({s.unit})" if s.unit else "") + (
+            "; for rows that leave it empty" if for_rows else "") + (f"; default {shown}" if shown not in (None, "")
+                                                                    and s.kind != "bool" else "")
+        help_text = help_text.replace("%", "%%")
+        if s.kind == "bool":
+            parser.add_argument(s.flag, action="store_true", default=None, help=help_text)
+        else:
+            metavar = "{" + ",".join(s.choices) + "}" if s.kind == "choice" else s.name.upper()
+            parser.add_argument(s.flag, type=setting_type(s), metavar=metavar, help=help_text)
+        if s.alias is not None:
+            alias, value = s.alias
+            parser.add_argument("--" + alias.replace("_", "-"), dest=s.name, action="store_const", const=value,
+                                help=f"the same as {s.flag} {','.join(value) if value else 'none'}")
+
+
+def _add_demo(sub) -> None:
     d = sub.add_parser("demo", help="synthetic scan of the embedded body -> registered, rigged result")
     d.add_argument("--out", required=True, help="output folder (result.blend, result.glb, preview.png, report.json)")
     d.add_argument("--seed", type=number(0, integer=True), default=0)
@@ -70,6 +94,8 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--no-fit", action="store_true", help="use the scan's true body parameters instead of fitting")
     d.add_argument("--overwrite", action="store_true", help="replace the demo files already in the folder")
 
+
+def _add_register(sub) -> None:
     r = sub.add_parser("register", help="register a scan file (OBJ, PLY, GLB/GLTF, STL), an SDF grid or a mesh as an SDF")
     r.add_argument("scan", nargs="?", help="the scan mesh (or give --sdf / --sdf-mesh instead)")
     r.add_argument("--sdf", metavar="GRID.npz", help="target: a signed distance grid (values (X, Y, Z), bounds or "
@@ -81,69 +107,27 @@ def build_parser() -> argparse.ArgumentParser:
                    "parameters; registered without fitting; needs --body smplx)")
     r.add_argument("--econ-name", help="--econ: which image's reconstruction when the folder holds several")
     r.add_argument("--out", required=True, help="result file: .blend, .glb, .gltf, .obj or .fbx")
-    r.add_argument("--body", choices=("anny", "smplx"), default="anny")
-    r.add_argument("--smplx-model", help="your SMPLX_NEUTRAL.npz (or its folder); never bundled")
     r.add_argument("--body-params", help="body parameters matched to the scan (.json, .npz, .pkl); "
                    "without them the body is fitted automatically (--fit auto)")
-    r.add_argument("--fit", choices=("auto", "none"), default="auto",
-                   help="fit the body to the scan when no --body-params are given (default auto)")
-    r.add_argument("--facing", type=facing, help="fitting: direction the person faces (auto, -Y, +X, +Y, -X or "
-                   "degrees about up; default auto)")
     r.add_argument("--landmarks", help="fitting: JSON {bone name: [x, y, z]} in the scan's coordinates")
-    r.add_argument("--keypoints", choices=("auto", "mediapipe", "none"),
-                   help="fitting: detect body keypoints on renders of the scan (default auto: when MediaPipe Pose's "
-                   "model files are found)")
-    r.add_argument("--garment", choices=("template", "follow"), default="template",
-                   help="a detected skirt or dress: legs from the body model under it (template) or follow it")
-    r.add_argument("--refit", type=number(0, 5, integer=True),
-                   help="fit <-> SNS rounds: refit the body to the SNS pairs and sample again (default 2 when "
-                        "the body is fitted here, 0 with --body-params / --econ)")
-    r.add_argument("--refit-always", action="store_true",
-                   help="run the fit <-> SNS rounds even when the first SNS covers >= 90%% of the body "
-                        "(by default they are skipped there: the fit already matches the scan)")
     r.add_argument("--report", help="write a JSON report here ('-': only the JSON printed on stdout)")
     r.add_argument("--preview", metavar="PNG", help="draw the scan, the result and the scan coloured by its distance "
                    "to the result, front and back, into this PNG")
-    r.add_argument("--units", choices=("auto", "m", "cm", "mm"), default="auto")
-    r.add_argument("--up", choices=("auto", "Y", "Z"), default="auto")
     r.add_argument("--overwrite", action="store_true", help="replace an existing output file")
-    r.add_argument("--query-range", type=number(0, 1, above=True),
-                   help="SNS query range as a fraction of body height (default 0.059)")
-    r.add_argument("--t-angle", type=number(0, math.pi, above=True),
-                   help="culling: max normal angle, radians (default 2)")
-    r.add_argument("--t-area", type=number(1), help="culling: max area ratio (default 3)")
-    r.add_argument("--t-edge", type=number(1), help="culling: max edge ratio (default 3)")
-    r.add_argument("--t-connect", type=number(0, integer=True), help="culling: min faces per component (default 500)")
-    r.add_argument("--no-replace", action="store_true", help="keep scan data on face, hands and feet")
-    r.add_argument("--dilate", type=number(0, 50, integer=True), help="hole-mask dilation in vertex rings (default 2)")
-    r.add_argument("--exclude-attribute", metavar="NAME", help="leave out scan faces whose vertices this attribute "
-                   "marks (> 0.5): hair, props (PLY vertex property, glTF _NAME attribute, colour channel NAME.r)")
-    # learned stages (issue 10): completion network, optional refinement
-    r.add_argument("--completion", choices=("biharmonic", "harmonic", "learned"), default="biharmonic",
-                   help="hole completion: classical biharmonic (default) / harmonic fill, or the UV U-Net "
-                   "(run by torch where installed, else by numpy)")
-    r.add_argument("--completion-weights", metavar="WEIGHTS.pt", help="--completion learned: weights file "
-                   "(default: the shipped assets/completion_unet.pt)")
-    r.add_argument("--refine", type=number(0, 10, integer=True), default=0, metavar="N",
-                   help="learned refinement passes after completion (paper stage 4; default 0 = off)")
-    r.add_argument("--refine-weights", metavar="WEIGHTS.pt", help="--refine: weights file "
-                   "(default: the shipped assets/refinement_unet.pt)")
+    add_settings(r, "register")
 
+
+def _add_fit(sub) -> None:
     f = sub.add_parser("fit", help="fit the body model to a scan and save its parameters")
     f.add_argument("scan")
     f.add_argument("--out", required=True, help="parameters: .json (or .npz / .pkl for SMPL-X)")
-    f.add_argument("--body", choices=("anny", "smplx"), default="anny")
-    f.add_argument("--smplx-model", help="your SMPLX_NEUTRAL.npz (or its folder)")
-    f.add_argument("--units", choices=("auto", "m", "cm", "mm"), default="auto")
-    f.add_argument("--up", choices=("auto", "Y", "Z"), default="auto")
-    f.add_argument("--facing", type=facing, default="auto", help="auto, -Y, +X, +Y, -X or degrees about up")
     f.add_argument("--landmarks", help="JSON {bone name: [x, y, z]} in the scan's coordinates")
-    f.add_argument("--keypoints", choices=("auto", "mediapipe", "none"), default="auto",
-                   help="detect body keypoints on renders of the scan (auto: when MediaPipe Pose's model files are found)")
     f.add_argument("--overwrite", action="store_true")
-    f.add_argument("--exclude-attribute", metavar="NAME", help="leave out scan faces whose vertices this attribute "
-                   "marks (> 0.5)")
+    add_settings(f, "fit")
 
+
+def _add_result_commands(sub) -> None:
+    """swap-parts, animate, export: commands on a result .blend."""
     sp = sub.add_parser("swap-parts", help="put the face and/or hands of one result onto another (same body model)")
     sp.add_argument("target", help="result .blend that receives the parts")
     sp.add_argument("donor", help="result .blend that gives them")
@@ -152,14 +136,12 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("--rings", type=number(0, 50, integer=True), default=6,
                     help="vertex rings the seam is blended over (default 6)")
     sp.add_argument("--overwrite", action="store_true")
-
     an = sub.add_parser("animate", help="key an AMASS-style SMPL-X motion on a result's armature")
     an.add_argument("result", help="result .blend")
     an.add_argument("motion", help="motion .npz: poses (T, 165) or split keys, trans, mocap_frame_rate")
     an.add_argument("--out", required=True, help="animated output: .blend, .glb, .gltf or .fbx")
     an.add_argument("--up", choices=("Z", "Y"), default="Z", help="the motion's world up axis (AMASS: Z)")
     an.add_argument("--overwrite", action="store_true")
-
     ex = sub.add_parser("export", help="write a result .blend for a game engine (unreal, unity, fbx-generic, gltf-web)")
     ex.add_argument("result", help="result .blend")
     ex.add_argument("--out", required=True, help="output: .fbx (unreal, unity, fbx-generic) or .glb (gltf-web)")
@@ -169,6 +151,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help="SMPL-X: add the current pose's pose correctives as a shape key first")
     ex.add_argument("--overwrite", action="store_true")
 
+
+def _add_texture(sub) -> None:
     tx = sub.add_parser("texture", help="texture a result from photographs (calibrated cameras, occlusion-tested)")
     tx.add_argument("result", help="result .blend")
     tx.add_argument("--out", required=True, help="output: .blend, .glb, .gltf, .obj or .fbx (texture embedded)")
@@ -191,14 +175,12 @@ def build_parser() -> argparse.ArgumentParser:
                     help="(0, 1]: 1 starts from noise, lower keeps more of the texture (default 1)")
     tx.add_argument("--overwrite", action="store_true")
 
-    w = sub.add_parser("walkthrough", help="render the README's walkthrough images")
-    w.add_argument("--out", default="docs/images")
-    w.add_argument("--seed", type=number(0, integer=True), default=0)
 
+def _add_batch(sub) -> None:
     bt = sub.add_parser("batch", help="register every scan of a manifest (CSV / JSONL): resumable, on worker "
                         "processes or a Ray cluster; summary CSV and PNG")
-    bt.add_argument("manifest", help="CSV (header row) or JSONL: a 'scan' column, optional id, params, body, "
-                    "smplx_model, units, up, fit, format, texture and register's settings per row")
+    bt.add_argument("manifest", help="CSV (header row) or JSONL: a 'scan' column, optional id, params, format and "
+                    "every setting of register (README: Batch) per row")
     bt.add_argument("--out", required=True, help="output folder: OUT/<id>/ per scan, summary.csv / .png / .json")
     bt.add_argument("--workers", type=number(1, 256, integer=True),
                     help="local worker processes (each loads the body model once; default 1)")
@@ -213,14 +195,13 @@ def build_parser() -> argparse.ArgumentParser:
     bt.add_argument("--force", action="store_true", help="redo the scans already done")
     bt.add_argument("--retry-failed", action="store_true",
                     help="try again the scans that failed on bad input (by default skipped while unchanged)")
-    for flag, choices in (("--body", ("anny", "smplx")), ("--units", ("auto", "m", "cm", "mm")),
-                          ("--up", ("auto", "Y", "Z")), ("--fit", ("auto", "none")),
-                          ("--format", ("glb", "blend", "obj", "fbx", "gltf")),
-                          ("--keypoints", ("auto", "mediapipe", "none"))):
-        bt.add_argument(flag, choices=choices, help="default for rows that leave it empty")
-    bt.add_argument("--smplx-model", help="default SMPL-X model file or folder")
-    bt.add_argument("--texture", type=number(64, 8192, integer=True), help="texture size (default 1024)")
-    # learned stages (issue 10): training and the held-out benchmark (source checkout only)
+    bt.add_argument("--format", choices=("glb", "blend", "obj", "fbx", "gltf"),
+                    help="result file type for rows that leave it empty (default glb)")
+    add_settings(bt, "batch", for_rows=True)
+
+
+def _add_learned(sub) -> None:
+    """train and learned-bench (source checkout only)."""
     t = sub.add_parser("train", help="train a learned stage on virtual-scanner subjects (+ your results)")
     t.add_argument("network", choices=("completion", "refinement"))
     t.add_argument("--out", required=True, help="weights file (.pt); also writes .ckpt, .log.json, .loss.png")
@@ -247,12 +228,26 @@ def build_parser() -> argparse.ArgumentParser:
     lb.add_argument("--json", help="write the figures here")
     lb.add_argument("--plot", help="write a PNG bar chart here")
 
+
+def _add_tools(sub) -> None:
+    """walkthrough, info, bench."""
+    w = sub.add_parser("walkthrough", help="render the README's walkthrough images")
+    w.add_argument("--out", default="docs/images")
+    w.add_argument("--seed", type=number(0, integer=True), default=0)
     sub.add_parser("info", help="what this installation bundles (packages, versions, licences) and which features "
                    "are available here, as JSON")
-
     b = sub.add_parser("bench", help="time SNS and registration on a >=500k-triangle synthetic scan")
     b.add_argument("--json", help="write the figures here")
     b.add_argument("--scan-triangles", type=number(1000, 5_000_000, integer=True), default=520_000)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = _Parser(prog="shert", description="SHERT: register a human scan to a parametric body's "
+                "subdivided topology (rigged, UV-mapped result).")
+    sub = p.add_subparsers(dest="command", required=True)
+    for add in (_add_demo, _add_register, _add_fit, _add_result_commands, _add_texture, _add_tools, _add_batch,
+                _add_learned):
+        add(sub)
     return p
 
 
@@ -268,29 +263,6 @@ def _devkit():
     from .devkit import bench, demo  # noqa: F401
 
     return devkit
-
-
-def _settings(args):
-    from .services.settings import RegistrationSettings
-
-    s = RegistrationSettings()
-    for flag, attr in (("query_range", "query_range_rel"), ("t_angle", "t_angle"), ("t_area", "t_area"),
-                       ("t_edge", "t_edge"), ("t_connect", "t_connect")):
-        value = getattr(args, flag)
-        if value is not None:
-            setattr(s.sns, attr, value)
-    s.garment = args.garment
-    if getattr(args, "refit_always", False):
-        s.refit_skip_coverage = None
-    if args.no_replace:
-        s.completion.replace = ()
-    if args.dilate is not None:
-        s.completion.dilate_rings = args.dilate
-    s.completion.method = args.completion
-    s.completion.weights = args.completion_weights
-    s.refine_iterations = int(getattr(args, "refine", 0) or 0)
-    s.refine_weights = getattr(args, "refine_weights", None)
-    return s
 
 
 @contextlib.contextmanager
@@ -360,95 +332,132 @@ def run(argv: list[str]) -> int:
     return 0
 
 
+def _options(args, surface: str) -> dict:
+    """The schema settings of ``surface`` given on the command line ({name: value})."""
+    from .services import settings as schema
+
+    return {s.name: getattr(args, s.name) for s in schema.on(surface) if getattr(args, s.name, None) is not None}
+
+
+def _register(args) -> dict:
+    from .services.register_command import RegisterRequest, register_file
+
+    if sum(x is not None for x in (args.scan, args.sdf, args.sdf_mesh, args.econ)) != 1:
+        raise ValueError("give exactly one target: a SCAN file, --sdf GRID.npz, --sdf-mesh MESH or --econ FOLDER")
+    request = RegisterRequest(args.out, args.scan or args.sdf_mesh, sdf=args.sdf, sdf_mesh=args.sdf_mesh is not None,
+                              sdf_voxel=args.sdf_voxel, econ=args.econ, econ_name=args.econ_name,
+                              body_params=args.body_params, landmarks=args.landmarks,
+                              report=None if args.report == "-" else args.report, preview=args.preview,
+                              overwrite=args.overwrite, options=_options(args, "register"))
+    return register_file(request)
+
+
+def _fit(args) -> dict:
+    from .services import settings as schema
+    from .services.fit_command import fit_file
+
+    o = {**{s.name: schema.default(s) for s in schema.on("fit")}, **_options(args, "fit")}
+    return fit_file(args.scan, args.out, o["body"], o["smplx_model"], o["units"], o["up"], o["facing"],
+                    args.landmarks, args.overwrite, keypoints=o["keypoints"], exclude_attribute=o["exclude_attribute"])
+
+
+def _info(args) -> dict:
+    from dataclasses import asdict
+
+    from .services import capabilities
+
+    return {"components": [asdict(c) for c in capabilities.components()],
+            "features": [asdict(f) for f in capabilities.features()]}
+
+
+def _batch(args) -> dict:
+    from .services.batch import run_batch
+
+    defaults = {**_options(args, "batch"), **({"format": args.format} if args.format else {})}
+    return run_batch(args.manifest, args.out, args.workers or 1, args.ray, defaults, args.force, args.retries,
+                     args.retry_failed, args.ray_cpus, args.ray_memory_gb, args.ray_transfer)
+
+
+def _animate(args) -> dict:
+    from .services import animation
+
+    return animation.animate_file(args.result, args.motion, args.out, args.up, args.overwrite)
+
+
+def _export(args) -> dict:
+    from .services import engine_export
+
+    return engine_export.export_file(args.result, args.out, args.preset, args.overwrite, args.object,
+                                     args.bake_pose_correctives)
+
+
+def _swap_parts(args) -> dict:
+    from .services import part_swap
+
+    return part_swap.swap_parts_files(args.target, args.donor, args.out,
+                                      tuple(p.strip() for p in args.parts.split(",") if p.strip()),
+                                      args.rings, args.overwrite)
+
+
+def _texture(args) -> dict:
+    from .services import photo_texturing
+    from .services.progress import console_progress
+
+    diffusion = dict(prompt=args.prompt, negative_prompt=args.negative_prompt, seed=args.seed, steps=args.steps,
+                     strength=args.strength)
+    return photo_texturing.texture_file(
+        args.result, args.out, args.images, args.cameras, args.inpaint, args.resolution, args.overwrite,
+        args.repaint, args.weights or os.environ.get("SHERT_DIFFUSION_WEIGHTS"), diffusion, console_progress)
+
+
+def _train(args) -> dict:
+    from .devkit import learned_train
+
+    given = {k: v for k, v in (("steps", args.steps), ("batch", args.batch), ("n_subjects", args.subjects))
+             if v is not None}
+    common = dict(resolution=args.resolution, width=args.width, seed=args.seed, results=args.results,
+                  cache=args.cache, resume=not args.no_resume, device=args.device, threads=args.threads,
+                  max_minutes=args.max_minutes)
+    if args.network != "completion":
+        return learned_train.train_refinement(args.out, **given, **common)
+    return learned_train.train_completion(args.out, **{**TRAIN_COMPLETION_DEFAULTS, **given}, **common)
+
+
+def _learned_bench(args) -> dict:
+    from .devkit import learned_bench
+
+    if args.stage == "refinement":
+        return learned_bench.refinement_bench(args.weights, args.subjects or BENCH_SUBJECTS["refinement"],
+                                              args.json, args.plot)
+    return learned_bench.completion_bench(args.weights, args.subjects or BENCH_SUBJECTS["completion"], args.json,
+                                          args.plot)
+
+
+def _demo(args) -> dict:
+    return _devkit().demo.demo(args.out, seed=args.seed, scan_triangles=args.scan_triangles, fit=not args.no_fit,
+                               overwrite=args.overwrite)
+
+
+def _walkthrough(args) -> dict:
+    return _devkit().demo.walkthrough(args.out, seed=args.seed)
+
+
+def _bench(args) -> dict:
+    return _devkit().bench.bench(args.json, scan_triangles=args.scan_triangles)
+
+
+COMMANDS = {"register": _register, "fit": _fit, "info": _info, "batch": _batch, "animate": _animate,
+            "export": _export, "swap-parts": _swap_parts, "texture": _texture}
+DEVKIT_COMMANDS = {"train": _train, "learned-bench": _learned_bench, "demo": _demo, "walkthrough": _walkthrough,
+                   "bench": _bench}
+
+
 def _dispatch(args) -> dict:
-    if args.command in ("register", "fit"):
-        from .services import files
-
-        if args.command == "register":
-            if sum(x is not None for x in (args.scan, args.sdf, args.sdf_mesh, args.econ)) != 1:
-                raise ValueError("give exactly one target: a SCAN file, --sdf GRID.npz, --sdf-mesh MESH or "
-                                 "--econ FOLDER")
-            return files.register_file(args.scan or args.sdf_mesh, args.out, args.body, args.smplx_model,
-                                       args.body_params, None if args.report == "-" else args.report,
-                                       _settings(args), args.units, args.up, args.overwrite, fit_mode=args.fit,
-                                       facing=args.facing, landmarks=args.landmarks, keypoints=args.keypoints,
-                                       sdf=args.sdf, sdf_mesh=args.sdf_mesh is not None, sdf_voxel=args.sdf_voxel,
-                                       econ=args.econ, econ_name=args.econ_name, refit=args.refit,
-                                       exclude_attribute=args.exclude_attribute, preview_path=args.preview)
-        return files.fit_file(args.scan, args.out, args.body, args.smplx_model, args.units, args.up,
-                              args.facing, args.landmarks, args.overwrite, keypoints=args.keypoints,
-                              exclude_attribute=args.exclude_attribute)
-    if args.command == "info":
-        from dataclasses import asdict
-
-        from .services import capabilities
-
-        return {"components": [asdict(c) for c in capabilities.components()],
-                "features": [asdict(f) for f in capabilities.features()]}
-    if args.command == "batch":
-        from .services.batch import run_batch
-
-        defaults = {k: getattr(args, k) for k in ("body", "units", "up", "fit", "format", "keypoints", "smplx_model",
-                                                  "texture")}
-        return run_batch(args.manifest, args.out, args.workers or 1, args.ray, defaults, args.force, args.retries,
-                         args.retry_failed, args.ray_cpus, args.ray_memory_gb, args.ray_transfer)
-    if args.command == "animate":
-        from .services import animation
-
-        return animation.animate_file(args.result, args.motion, args.out, args.up, args.overwrite)
-    if args.command == "export":
-        from .services import engine_export
-
-        return engine_export.export_file(args.result, args.out, args.preset, args.overwrite, args.object,
-                                         args.bake_pose_correctives)
-    if args.command == "swap-parts":
-        from .services import part_swap
-
-        return part_swap.swap_parts_files(args.target, args.donor, args.out,
-                                          tuple(p.strip() for p in args.parts.split(",") if p.strip()),
-                                          args.rings, args.overwrite)
-    if args.command == "texture":
-        from .services import photo_texturing
-
-        from .services.progress import console_progress
-
-        diffusion = dict(prompt=args.prompt, negative_prompt=args.negative_prompt, seed=args.seed, steps=args.steps,
-                         strength=args.strength)
-        return photo_texturing.texture_file(
-            args.result, args.out, args.images, args.cameras, args.inpaint, args.resolution, args.overwrite,
-            args.repaint, args.weights or os.environ.get("SHERT_DIFFUSION_WEIGHTS"), diffusion, console_progress)
+    if args.command in COMMANDS:
+        return COMMANDS[args.command](args)
     _check_devkit_files(args)
-    devkit = _devkit()
-    if args.command == "train":
-        from .devkit import learned_train
-
-        given = {k: v for k, v in (("steps", args.steps), ("batch", args.batch), ("n_subjects", args.subjects))
-                 if v is not None}
-        if args.network != "completion":
-            return learned_train.train_refinement(args.out, **given, resolution=args.resolution, width=args.width,
-                                                  seed=args.seed, results=args.results, cache=args.cache,
-                                                  resume=not args.no_resume, device=args.device,
-                                                  threads=args.threads, max_minutes=args.max_minutes)
-        given = {**TRAIN_COMPLETION_DEFAULTS, **given}
-        return learned_train.train_completion(args.out, **given,
-                                              resolution=args.resolution, width=args.width, seed=args.seed,
-                                              results=args.results, cache=args.cache, resume=not args.no_resume,
-                                              device=args.device, threads=args.threads,
-                                              max_minutes=args.max_minutes)
-    if args.command == "learned-bench":
-        from .devkit import learned_bench
-
-        if args.stage == "refinement":
-            return learned_bench.refinement_bench(args.weights, args.subjects or BENCH_SUBJECTS["refinement"],
-                                                  args.json, args.plot)
-        return learned_bench.completion_bench(args.weights, args.subjects or BENCH_SUBJECTS["completion"], args.json,
-                                              args.plot)
-    if args.command == "demo":
-        return devkit.demo.demo(args.out, seed=args.seed, scan_triangles=args.scan_triangles, fit=not args.no_fit,
-                                overwrite=args.overwrite)
-    if args.command == "walkthrough":
-        return devkit.demo.walkthrough(args.out, seed=args.seed)
-    return devkit.bench.bench(args.json, scan_triangles=args.scan_triangles)
+    _devkit()
+    return DEVKIT_COMMANDS[args.command](args)
 
 
 def command_line(argv: list[str]) -> list[str]:

@@ -51,13 +51,13 @@ def test_manifest_csv_and_jsonl(tmp_path):
     assert [i.id for i in items] == ["a", "a-3", "custom"]
     a = items[0]
     assert a.scan == str(tmp_path / "scans" / "a.obj") and a.params == str(tmp_path / "scans" / "a.json")
-    assert a.units == "cm" and items[1].units == "mm" and a.format == "obj"
-    assert a.settings == {"t_angle": 1.5, "no_replace": True} and items[1].settings == {}
+    assert a.options == {"units": "cm", "t_angle": 1.5, "replace": []}  # no_replace: the older replace=none
+    assert items[1].options == {"units": "mm"} and a.format == "obj"
     (tmp_path / "m.jsonl").write_text('{"scan": "x.glb", "t_connect": 10, "fit": "none"}\n\n'
                                       '{"scan": "y.glb", "body": "smplx"}\n')
     j = mf.read_manifest(tmp_path / "m.jsonl")
-    assert [(i.id, i.fit, i.body, i.settings) for i in j] == [("x", "none", "anny", {"t_connect": 10}),
-                                                             ("y", "auto", "smplx", {})]
+    assert [(i.id, i.body, i.options) for i in j] == [("x", "anny", {"t_connect": 10, "fit": "none"}),
+                                                     ("y", "smplx", {"body": "smplx"})]
 
 
 @pytest.mark.parametrize("text,pattern", [
@@ -148,8 +148,8 @@ def test_resume_key_follows_contents_and_settings(tmp_path):
     moved = tmp_path / "b.obj"
     moved.write_text("v 0 0 0\n")
     assert task.item_inputs(mf.BatchItem(id="b", scan=str(moved)), tmp_path)[0] == key  # same content
-    assert task.item_inputs(mf.BatchItem(id="a", scan=str(scan), settings={"t_angle": 1.0}), tmp_path)[0] != key
-    assert task.item_inputs(mf.BatchItem(id="a", scan=str(scan), texture=512), tmp_path)[0] != key
+    assert task.item_inputs(mf.BatchItem(id="a", scan=str(scan), options={"t_angle": 1.0}), tmp_path)[0] != key
+    assert task.item_inputs(mf.BatchItem(id="a", scan=str(scan), options={"texture": 512}), tmp_path)[0] != key
     # a report with this key marks the scan done; edited contents (same size) do not match it any more
     folder = tmp_path / "out" / "a"
     folder.mkdir(parents=True)

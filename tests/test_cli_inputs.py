@@ -22,12 +22,12 @@ def sdf_files(tmp_path_factory, anny_body):
 
 def test_register_an_sdf_grid(sdf_files):
     """What ``register --sdf`` runs (in-process, small texture: the flags are checked below)."""
-    from shert_addon.services.files import register_file
+    from shert_addon.services.register_command import RegisterRequest, register_file
 
     d, _ = sdf_files
     out, report = d / "sdf.obj", d / "sdf.json"
-    register_file(None, out, body_params=d / "params.json", report_path=report, sdf=d / "grid.npz",
-                  texture_resolution=256, progress=lambda f, m: None)
+    register_file(RegisterRequest(out, body_params=d / "params.json", report=report, sdf=d / "grid.npz",
+                                  options={"texture": 256}), progress=lambda f, m: None)
     r = json.loads(report.read_text())
     assert r["target"] == "sdf_grid" and r["template_vertices"] == 194_075 and r["uv_source"] == "anny asset"
     assert out.stat().st_size > 1_000_000

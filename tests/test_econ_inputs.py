@@ -101,11 +101,12 @@ def test_bad_folders_say_what_is_wrong(smplx_body, anny_body, subject, tmp_path)
 
 
 def test_register_an_econ_folder(smplx_body, smplx_file, subject, tmp_path):
-    from shert_addon.services.files import register_file
+    from shert_addon.services.register_command import RegisterRequest, register_file
 
     root = write_econ(tmp_path / "econ", smplx_body, subject)
-    report = register_file(None, tmp_path / "r.glb", "smplx", smplx_file.parent, econ=root,
-                           report_path=tmp_path / "r.json", texture_resolution=256, progress=lambda f, m: None)
+    request = RegisterRequest(tmp_path / "r.glb", econ=root, report=tmp_path / "r.json",
+                              options={"body": "smplx", "smplx_model": smplx_file.parent, "texture": 256})
+    report = register_file(request, progress=lambda f, m: None)
     assert report["reconstruction"]["kind"] == "econ" and report["template_vertices"] == 149_921
     assert report["uv_source"] == "model file"
     assert report["metrics"]["chamfer_cm_outside_holes"] < 0.5

@@ -60,7 +60,7 @@ def test_register_operator_with_the_learned_completer(addon, subject, tiny_weigh
         bpy.context.view_layer.objects.active = rig
 
     select()
-    bpy.context.scene.shert.learned_completion = True
+    bpy.context.scene.shert.completion = "learned"
     try:
         assert bpy.context.scene.shert.registration_settings().completion.method == "learned"
         assert bpy.ops.shert.register_scan() == {"FINISHED"}
@@ -85,7 +85,7 @@ def test_register_operator_with_the_learned_completer(addon, subject, tiny_weigh
         assert 0.5 < (sample["known"][covered] >= 0.5).mean() < 1.0  # the result's SNS holes stay holes
         assert 0.002 < np.abs(sample["disp"][covered]).mean() * completion_net.DISP_SCALE < 0.03
     finally:
-        bpy.context.scene.shert.learned_completion = False
+        bpy.context.scene.shert.completion = "biharmonic"
 
 
 def test_cli_register_learned_reports_the_completer(subject, anny_body, tiny_weights, tmp_path):

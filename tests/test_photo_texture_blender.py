@@ -145,7 +145,7 @@ def test_operators_texture_from_a_blender_camera_and_refuse_repaint_without_weig
     bpy.context.view_layer.objects.active = obj
     assert bpy.ops.shert.texture_from_cameras() == {"FINISHED"}
     tex = scan_texture(obj)["image"][..., :3]
-    R = int(bpy.context.scene.shert.texture_resolution)
+    R = int(bpy.context.scene.shert.texture)
     assert tex.shape[0] == R
     thigh, shadow = thigh_texels(R) & ~behind_hand(R), behind_hand(R)
     assert np.abs(np.median(tex[thigh], axis=0) - BLUE).max() < 0.03

@@ -106,13 +106,14 @@ def test_register_refuses_a_preview_over_an_input_or_an_output(tmp_path):
 def test_register_writes_the_preview(tmp_path, anny_body):
     from shert_addon.core.inputs.params import save_body_params
     from shert_addon.devkit.subjects import make_subject
-    from shert_addon.services.files import register_file
+    from shert_addon.services.register_command import RegisterRequest, register_file
 
     s = make_subject(anny_body, seed=4, scan_triangles=15_000)
     write_obj(tmp_path / "scan.obj", s.scan.vertices, s.scan.faces)
     save_body_params(tmp_path / "params.json", s.params, anny_body)
-    report = register_file(tmp_path / "scan.obj", tmp_path / "r.glb", body_params=tmp_path / "params.json",
-                           texture_resolution=64, preview_path=tmp_path / "r.png", progress=lambda *a: None)
+    request = RegisterRequest(tmp_path / "r.glb", tmp_path / "scan.obj", body_params=tmp_path / "params.json",
+                              preview=tmp_path / "r.png", options={"texture": 64})
+    report = register_file(request, progress=lambda *a: None)
     image = read_png(tmp_path / "r.png")
     assert image.shape[0] > 500 and image.shape[1] > 3 * 150
     assert 0.0 <= report["metrics"]["p2s_over_3cm_fraction"] < 0.01

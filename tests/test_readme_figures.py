@@ -11,11 +11,10 @@ from pathlib import Path
 import pytest
 
 from shert_addon import cli
-from shert_addon.core.registration.completion import CompletionSettings
-from shert_addon.core.registration.sns import SNSSettings
-from shert_addon.services import files
+from shert_addon.services import settings as schema
 from shert_addon.services.batch.manifest import DEFAULTS as BATCH_ROW_DEFAULTS
 from shert_addon.services.options import IMPLIED
+from shert_addon.services.register_command import REFIT_ROUNDS
 
 README = (Path(__file__).resolve().parents[1] / "README.md").read_text()
 OPTION = re.compile(r"\[(--[a-z0-9-]+) ([^\]\s|]+)\]")
@@ -41,15 +40,17 @@ def synopses() -> list[tuple[str, str]]:
 
 def true_defaults() -> dict[str, dict[str, object]]:
     """The defaults the code uses where the parser leaves an option None, per command."""
-    sns, completion = SNSSettings(), CompletionSettings()
+    def settings_of(surface):
+        return {s.flag: schema.default(s) for s in schema.on(surface) if schema.default(s) is not None}
+
     train_refinement = inspect.signature(__import__("shert_addon.devkit.learned_train", fromlist=["x"])
                                          .train_refinement).parameters
     return {
-        "register": {"--query-range": sns.query_range_rel, "--t-angle": sns.t_angle, "--t-area": sns.t_area,
-                     "--t-edge": sns.t_edge, "--t-connect": sns.t_connect, "--dilate": completion.dilate_rings,
-                     "--refit": files.REFIT_ROUNDS, **{f"--{k.replace('_', '-')}": v for k, v in IMPLIED["register"].items()}},
+        "register": {**settings_of("register"), "--refit": REFIT_ROUNDS,
+                     **{f"--{k.replace('_', '-')}": v for k, v in IMPLIED["register"].items()}},
+        "fit": settings_of("fit"),
         "texture": {f"--{k.replace('_', '-')}": v for k, v in IMPLIED["texture"].items()},
-        "batch": {"--texture": BATCH_ROW_DEFAULTS["texture"],
+        "batch": {**settings_of("batch"), "--format": BATCH_ROW_DEFAULTS["format"],
                   **{f"--{k.replace('_', '-')}": v for k, v in IMPLIED["batch"].items()}},
         "train completion": {"--steps": cli.TRAIN_COMPLETION_DEFAULTS["steps"],
                              "--batch": cli.TRAIN_COMPLETION_DEFAULTS["batch"],

@@ -77,12 +77,12 @@ default = register("default")
 out["result_vertices"] = default["vertices"]
 out["register_s"] = default["seconds"]
 scene = bpy.context.scene
-scene.shert.learned_completion = True
-scene.shert.refine_iterations = 1
+scene.shert.completion = "learned"
+scene.shert.refine = 1
 learned = register("learned")
 out["learned_register_s"] = learned["seconds"]
 out["learned_completion"] = learned["settings"].get("completion")
-out["refine_iterations"] = learned["settings"].get("refine_iterations")
+out["refine_iterations"] = learned["settings"].get("refine")
 out["seconds"] = round(time.perf_counter() - t0, 1)
 del out["_rig"]
 out["ok"] = bool(out["keypoints_method"] != "geometric" and out["fit_score"] < 2.0 and out["result_vertices"] > 100_000

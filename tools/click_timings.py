@@ -47,7 +47,8 @@ def main(argv=None) -> dict:
     from shert_addon.core.metrics import measures as metrics
     from shert_addon.core.registration.pipeline import RegistrationSettings
     from shert_addon.devkit.demo import register_scene
-    from shert_addon.services.files import REFIT_ROUNDS, prepare_body
+    from shert_addon.services.files import prepare_body
+    from shert_addon.services.register_command import REFIT_ROUNDS
 
     body, st = prepare_body("anny")
     cache = Path(args.fit_cache)

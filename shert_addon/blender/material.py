@@ -55,13 +55,18 @@ def image_pixels(img) -> np.ndarray:
     return np.ascontiguousarray(px)
 
 
+def image_file_name(name: str) -> str:
+    """The file name Blender gives an image called ``name`` when it saves it as a PNG."""
+    return f"{bpy.path.clean_name(name)}.png"
+
+
 def _save_png(img, directory, name: str) -> None:
     """Write ``img`` as ``<directory>/<name>.png`` and link it by path (relative to the .blend if saved)."""
     if directory is None:
         if not bpy.data.filepath:
             raise ValueError("pack=False needs a directory, or a saved .blend to put the PNG beside")
         directory = os.path.dirname(bpy.data.filepath)
-    path = Path(directory) / f"{bpy.path.clean_name(name)}.png"
+    path = Path(directory) / image_file_name(name)
     check_destination(path, "texture image")
     img.filepath_raw = str(path)
     img.file_format = "PNG"

@@ -16,7 +16,8 @@ from ..core.registration.pipeline import RegistrationSettings
 from ..core.registration.targets import index_builds
 from ..services import scene
 from ..services.errors import UsageError
-from ..services.files import REFIT_ROUNDS, check_output_file, prepare_body, write_all
+from ..services.files import check_output_file, prepare_body, write_all
+from ..services.register_command import REFIT_ROUNDS
 from ..services.fitting import fit_scan_arrays
 from ..services.progress import console_progress
 from ..services.registration import build_report, fit_report

@@ -16,19 +16,6 @@ SWAP_PARTS = ("face", "hands")
 DEVICES = ("auto", "cpu", "cuda")
 
 
-def facing_value(text: str) -> str:
-    """A ``--facing`` value: auto, -Y, +X, +Y, -X or a finite angle in degrees about up."""
-    if text.upper() in (f.upper() for f in FACINGS):
-        return next(f for f in FACINGS if f.upper() == text.upper())
-    try:
-        angle = float(text)
-    except ValueError:
-        angle = math.nan
-    if not math.isfinite(angle):
-        raise ValueError(f"expected one of {', '.join(FACINGS)} or an angle in degrees, got {text!r}")
-    return text
-
-
 def _given(opts, *names) -> list[str]:
     """The flags (``--name``) of the options the user gave (not None / False)."""
     return [f"--{n.replace('_', '-')}" for n in names if getattr(opts, n, None) not in (None, False)]
@@ -43,7 +30,7 @@ def check_register(opts) -> None:
     """``register``: fitting options only where the body is fitted, learned-stage weights only
     with their stage, the SDF and ECON options only with their target, SMPL-X files only for
     SMPL-X."""
-    fitted = opts.body_params is None and opts.econ is None and opts.fit == "auto"
+    fitted = opts.body_params is None and opts.econ is None and (opts.fit or "auto") == "auto"
     if not fitted:
         why = "--body-params" if opts.body_params else "--econ" if opts.econ else "--fit none"
         given = _given(opts, "facing", "landmarks", "keypoints")
@@ -112,7 +99,7 @@ def check_train(opts) -> None:
 
 #: defaults of options the parser leaves None (so that the checks above see whether they were given)
 IMPLIED = {
-    "register": {"facing": "auto", "keypoints": "auto", "sdf_voxel": DEFAULT_SDF_VOXEL},
+    "register": {"sdf_voxel": DEFAULT_SDF_VOXEL},  # the settings' own: services/settings.py
     "texture": {"prompt": "", "negative_prompt": "", "seed": 0, "steps": 30, "strength": 1.0},
     "batch": {"ray_cpus": 1.0, "ray_memory_gb": 3.0, "ray_transfer": "path"},
 }

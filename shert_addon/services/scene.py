@@ -206,11 +206,11 @@ def register_objects(scan_obj, rig, settings: RegistrationSettings | None = None
 
 
 def _settings_record(settings: RegistrationSettings) -> dict:
-    s, c = settings.sns, settings.completion
-    return {"query_range_rel": float(s.query_range_rel), "t_angle": float(s.t_angle), "t_area": float(s.t_area),
-            "t_edge": float(s.t_edge), "t_connect": int(s.t_connect), "completion": c.method,
-            "dilate_rings": int(c.dilate_rings), "replace": ",".join(c.replace),
-            "refine_iterations": int(settings.refine_iterations)}
+    """The result's ``shert_settings`` custom property: the recorded settings
+    (``services.settings.record``), unset ones (None) left out."""
+    from . import settings as schema
+
+    return {k: v for k, v in schema.record(settings).items() if v is not None}
 
 
 def make_lods(result_obj) -> list:

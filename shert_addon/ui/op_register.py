@@ -47,7 +47,7 @@ class SHERT_OT_register_scan(WorkerOperator, bpy.types.Operator):
         self._start = time.perf_counter()
         self._rig, self._scan_name = rig, scan_obj.name
         self._settings = props.registration_settings()
-        self._texture = scene.TextureOptions(int(props.texture_resolution), props.pack_texture,
+        self._texture = scene.TextureOptions(int(props.texture), props.pack_texture,
                                              bpy.path.abspath("//") or None)
         body = bodies.body_of_rig(rig)
         scan = scene.scan_in_rig_space(scan_obj, rig)

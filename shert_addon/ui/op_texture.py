@@ -40,7 +40,7 @@ class SHERT_OT_texture_from_cameras(bpy.types.Operator):
 
             views = photo_texturing.views_from_cameras(cameras)
             with guarding_open_files():  # a texture PNG saved beside the .blend never replaces a file it uses
-                rep = photo_texturing.texture_from_photos(obj, views, int(props.texture_resolution), "classical",
+                rep = photo_texturing.texture_from_photos(obj, views, int(props.texture), "classical",
                                                           pack=props.pack_texture)
             return f"{obj.name}: textured from {rep['views']} camera(s), {100 * rep['seen_share_of_atlas']:.0f}% " \
                    "of the atlas seen"

@@ -14,13 +14,15 @@ class SHERT_PT_main(bpy.types.Panel):
     bl_category = "SHERT"
 
     def draw(self, context):
-        from ..services import learned
-
-        layout = self.layout
         settings = context.scene.shert
         rig = active_body(context)
+        self.draw_body(self.layout.box(), settings, rig)
+        self.draw_fit(self.layout.box(), context, rig)
+        self.draw_register(self.layout.box(), settings, rig)
+        self.draw_result(self.layout.box(), settings)
 
-        box = layout.box()
+    @staticmethod
+    def draw_body(box, settings, rig) -> None:
         box.label(text="Body", icon="ARMATURE_DATA")
         box.prop(settings, "body_model", text="")
         if settings.body_model == "SMPLX":
@@ -35,14 +37,15 @@ class SHERT_PT_main(bpy.types.Panel):
             row.operator("shert.load_body_params", text="Load Params", icon="IMPORT")
             row.operator("shert.save_body_params", text="Save Params", icon="EXPORT")
 
-        box = layout.box()
+    @staticmethod
+    def draw_fit(box, context, rig) -> None:
+        from ..services.texturing import EXCLUDE_NAME
+
         box.label(text="Fit", icon="CON_ARMATURE")
         box.operator("shert.fit_body", icon="ORIENTATION_GIMBAL")
         row = box.row(align=True)
         row.operator("shert.show_landmarks", icon="EMPTY_AXIS")
         row.operator("shert.refit_body", icon="FILE_REFRESH")
-        from ..services.texturing import EXCLUDE_NAME
-
         masked = [o.name for o in context.selected_objects if o.type == "MESH" and EXCLUDE_NAME in (
             *o.vertex_groups.keys(), *o.data.attributes.keys())]
         box.label(text=f"{masked[0]}: '{EXCLUDE_NAME}' left out" if masked else
@@ -52,45 +55,33 @@ class SHERT_PT_main(bpy.types.Panel):
             if rig.get("shert_fit_warnings"):
                 box.label(text=str(rig["shert_fit_warnings"])[:80], icon="ERROR")
 
-        box = layout.box()
+    @staticmethod
+    def draw_register(box, settings, rig) -> None:
+        """The Register button and the schema's panel settings, one column per group."""
+        from ..services import learned
+        from ..services import settings as schema
+
         box.label(text="Register", icon="MOD_SHRINKWRAP")
         label = "Register to SMPL-X" if rig is not None and rig.get("shert_body_model") == "smplx" else "Register to Body"
         box.operator("shert.register_scan", text=label, icon="PLAY")
-        col = box.column(align=True)
-        col.prop(settings, "query_range")
-        col.prop(settings, "t_angle")
-        col.prop(settings, "t_area")
-        col.prop(settings, "t_edge")
-        col.prop(settings, "t_connect")
-        col = box.column(align=True)
-        col.prop(settings, "completion")
-        reason = learned.learned_unavailable()
-        row = col.row(align=True)
-        row.enabled = reason is None
-        row.prop(settings, "learned_completion")
-        if reason is not None:
-            col.label(text=f"Learned completion {reason}", icon="INFO")
-        col.prop(settings, "dilate")
-        reason = learned.refiner_unavailable()
-        row = col.row(align=True)
-        row.enabled = reason is None
-        row.prop(settings, "refine_iterations")
-        if reason is not None:
-            col.label(text=f"Refinement {reason}", icon="INFO")
-        col = box.column(align=True)
-        col.prop(settings, "refit_rounds")
-        col.prop(settings, "refit_always")
-        col.prop(settings, "garment")
-        row = box.row(align=True)
-        row.label(text="Template for:")
-        row.prop(settings, "replace_face", toggle=True)
-        row.prop(settings, "replace_hands", toggle=True)
-        row.prop(settings, "replace_feet", toggle=True)
-        row = box.row(align=True)
-        row.prop(settings, "texture_resolution")
-        row.prop(settings, "pack_texture")
+        notes = {"completion": None if settings.completion != "learned" else learned.learned_unavailable(),
+                 "refine": None if settings.refine == 0 else learned.refiner_unavailable()}
+        group, col = None, None
+        for s in schema.on(schema.PANEL):
+            if s.group != group:
+                group, col = s.group, box.column(align=True)
+            if s.kind == "parts":
+                row = col.row(align=True)
+                row.label(text=f"{s.label}:")
+                row.prop(settings, s.name, toggle=True)
+            else:
+                col.prop(settings, s.name)
+            if notes.get(s.name):
+                col.label(text=f"{s.label}: {notes[s.name]}", icon="INFO")
+        box.prop(settings, "pack_texture")
 
-        box = layout.box()
+    @staticmethod
+    def draw_result(box, settings) -> None:
         box.label(text="Result", icon="OUTLINER_OB_MESH")
         box.operator("shert.make_lods", icon="MOD_DECIM")
         box.operator("shert.export_result", icon="EXPORT")

@@ -104,7 +104,8 @@ def run_local(jobs: list[dict], out_root: str, workers: int, done: Callable[[int
     they are stopped too (their half-written files are temporary names, removed on the next
     run). Either way Interrupted is raised after the workers are gone."""
     ctx = mp.get_context("spawn")
-    warm = sorted({(j["item"]["body"], j["item"]["smplx_model"] or "") for j in jobs})
+    warm = sorted({(j["item"]["options"].get("body") or "anny", j["item"]["options"].get("smplx_model") or "")
+                   for j in jobs})
     queue = list(range(len(jobs)))[::-1]
     tries = [0] * len(jobs)
     log_dir.mkdir(parents=True, exist_ok=True)

@@ -19,9 +19,9 @@ from pathlib import Path
 
 from ...core.inputs.io_guard import check_destination
 from ..errors import UsageError
-from .manifest import BatchItem
+from .manifest import SETTING_PATHS, BatchItem
 
-KEY_VERSION = 2  # bump when the outputs of the same inputs change (2: preview.png)
+KEY_VERSION = 3  # bump when the outputs or the options' record change (2: preview.png, 3: the settings schema)
 REPORT, FAILED, PREVIEW = "report.json", "failed.json", "preview.png"
 
 
@@ -71,8 +71,8 @@ def item_inputs(item: BatchItem, folder: Path) -> tuple[str | None, dict]:
         pass
     digests = {}
     try:
-        for name in ("scan", "params", "smplx_model"):
-            p = getattr(item, name)
+        for name in ("scan", "params", *SETTING_PATHS):  # the files the options name: models, weights
+            p = getattr(item, name) if name in ("scan", "params") else item.options.get(name)
             if p and Path(p).is_file():
                 digests[name] = file_digest(p, known.get(name))
     except OSError:
@@ -131,23 +131,6 @@ def summary_record(report: dict, status: str) -> dict:
             "error": ""}
 
 
-def _settings(item: BatchItem):
-    from ..settings import RegistrationSettings
-
-    s = RegistrationSettings()
-    given = item.settings
-    for name, attr in (("query_range", "query_range_rel"), ("t_angle", "t_angle"), ("t_area", "t_area"),
-                       ("t_edge", "t_edge"), ("t_connect", "t_connect")):
-        if name in given:
-            setattr(s.sns, attr, given[name])
-    s.garment = given.get("garment", "template")
-    if given.get("no_replace"):
-        s.completion.replace = ()
-    if "dilate" in given:
-        s.completion.dilate_rings = int(given["dilate"])
-    return s
-
-
 def _clean_stale(folder: Path) -> None:
     """Remove temporary files a killed run left in a scan's folder."""
     for p in folder.glob(".*.tmp*"):
@@ -163,7 +146,7 @@ def run_item(item: dict, out_root: str, key: str, digests: dict, worker: str = "
     return its summary record (status "ok" or "failed" with the one-line error). Bad input
     (a ValueError or OSError: a broken file, a scan that is not a person...) is recorded;
     anything else raises InternalError (a retry may help)."""
-    from .. import files
+    from ..register_command import RegisterRequest, register_file
 
     it = BatchItem(**item)
     folder = Path(out_root) / it.id
@@ -177,10 +160,9 @@ def run_item(item: dict, out_root: str, key: str, digests: dict, worker: str = "
         if key is None:
             raise UsageError(f"cannot read scan {it.scan}" if not Path(it.scan).is_file() else
                              f"cannot read the inputs of {it.scan}")
-        report = files.register_file(it.scan, result, it.body, it.smplx_model, it.params, None, _settings(it),
-                                     it.units, it.up, overwrite=True, progress=_quiet,
-                                     texture_resolution=it.texture, fit_mode=it.fit, facing=it.facing,
-                                     keypoints=it.keypoints, preview_path=folder / PREVIEW)
+        request = RegisterRequest(result, it.scan, body_params=it.params, preview=folder / PREVIEW, overwrite=True,
+                                  options={k: tuple(v) if isinstance(v, list) else v for k, v in it.options.items()})
+        report = register_file(request, progress=_quiet)
     except (ValueError, OSError) as exc:
         message = error_line(exc)
         record_failure(folder, item, key, message, worker)
