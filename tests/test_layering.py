@@ -57,8 +57,8 @@ def test_imports_follow_the_layers(path):
     bad = []
     for line, name in imported_modules(path):
         top = name.split(".")[0]
-        if layer == "core" and top in BLENDER_MODULES:
-            bad.append(f"line {line}: core imports {name}")
+        if layer in ("core", "services") and top in BLENDER_MODULES:
+            bad.append(f"line {line}: {layer} imports {name} (only blender/ and ui/ know Blender's data)")
         if top == "shert_addon":
             parts = name.split(".")
             target = parts[1] if len(parts) > 1 else "__init__"
@@ -76,3 +76,67 @@ def test_the_checker_resolves_relative_imports():
     source = "def f():\n    from ..blender.io import export_objects\n    from . import common\n"
     names = [n for _, n in imported_modules(PACKAGE / "ui" / "op_register.py", source)]
     assert names == ["shert_addon.blender.io", "shert_addon.ui.common"]
+
+
+def _module_of(name: str) -> str | None:
+    """The package's own module (dotted) a dotted import name lands in: the longest prefix that
+    is a file (a name imported from a module is that module)."""
+    parts = name.split(".")
+    while parts:
+        path = PACKAGE.parent.joinpath(*parts)
+        if path.with_suffix(".py").is_file() or (path / "__init__.py").is_file():
+            return ".".join(parts)
+        parts = parts[:-1]
+    return None
+
+
+def import_graph() -> dict[str, set[str]]:
+    """module -> the package's modules it imports (at module level or inside functions)."""
+    graph = {}
+    for path in FILES:
+        rel = path.relative_to(PACKAGE.parent).with_suffix("")
+        me = ".".join(rel.parts[:-1] if rel.name == "__init__" else rel.parts)
+        targets = {_module_of(n) for _, n in imported_modules(path) if n.split(".")[0] == "shert_addon"}
+        graph[me] = {t for t in targets if t and t != me and not me.startswith(t + ".")}  # not its own packages
+    return graph
+
+
+def circles(graph: dict[str, set[str]]) -> list[list[str]]:
+    """Strongly connected groups of more than one module (Tarjan)."""
+    index, low, stack, on, out, counter = {}, {}, [], set(), [], [0]
+
+    def visit(v):
+        index[v] = low[v] = counter[0]
+        counter[0] += 1
+        stack.append(v)
+        on.add(v)
+        for w in graph.get(v, ()):
+            if w not in index:
+                visit(w)
+                low[v] = min(low[v], low[w])
+            elif w in on:
+                low[v] = min(low[v], index[w])
+        if low[v] == index[v]:
+            group = []
+            while True:
+                w = stack.pop()
+                on.discard(w)
+                group.append(w)
+                if w == v:
+                    break
+            if len(group) > 1:
+                out.append(sorted(group))
+
+    for v in sorted(graph):
+        if v not in index:
+            visit(v)
+    return out
+
+
+def test_no_import_circles():
+    """No two modules import each other, directly or around a loop (lazy imports included)."""
+    assert circles(import_graph()) == []
+
+
+def test_the_circle_finder_finds_one():
+    assert circles({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}) == [["a", "b", "c"]]

@@ -7,7 +7,8 @@ import pytest
 from shert_addon.core.body import lbs
 from shert_addon.core.body import Pose
 from shert_addon.core.inputs.params import BodyParams, ParamsFileError, load_body_params, save_body_params
-from shert_addon.core.inputs.scan_checks import ScanError, check_mesh, detect_frame, normalize_scan
+from shert_addon.core.inputs.scan_checks import ScanError, check_mesh, detect_frame
+from shert_addon.core.inputs.scan_geometry import normalize_scan
 
 
 def test_shert_json_round_trip(anny_body, tmp_path):

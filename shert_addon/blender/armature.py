@@ -161,6 +161,11 @@ def get_pose(arm_obj, names=None) -> Pose:
     return Pose(rotations, translation)
 
 
+def set_world_matrix(obj, matrix: np.ndarray) -> None:
+    """``obj.matrix_world`` from a (4, 4) array."""
+    obj.matrix_world = Matrix(np.asarray(matrix, dtype=np.float64).tolist())
+
+
 def bind_mesh(mesh_obj, arm_obj, modifier_name: str = "Armature"):
     """Deform ``mesh_obj`` by ``arm_obj`` through its vertex groups (Armature modifier:
     no envelopes, no preserve volume) and parent it to the armature. The mesh's

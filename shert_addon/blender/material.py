@@ -55,6 +55,33 @@ def image_pixels(img) -> np.ndarray:
     return np.ascontiguousarray(px)
 
 
+def mask_image(name: str, size: tuple[int, int], node_near=None):
+    """The black image ``name`` of ``size`` (width, height), made (or remade at another size),
+    for painting a mask: an unconnected Image Texture node of ``node_near``'s material (beside
+    that node) shows it and is made active, so Texture Paint paints into it."""
+    w, h = size
+    img = bpy.data.images.get(name)
+    if img is None or tuple(img.size) != (w, h):
+        if img is not None:
+            bpy.data.images.remove(img)
+        img = bpy.data.images.new(name, w, h, alpha=False)
+        img.generated_color = (0.0, 0.0, 0.0, 1.0)
+    if node_near is not None:
+        nodes = node_near.id_data.nodes
+        node = next((n for n in nodes if n.type == "TEX_IMAGE" and n.image == img), None)
+        if node is None:
+            node = nodes.new("ShaderNodeTexImage")
+            node.image = img
+            node.location = (node_near.location.x, node_near.location.y - 300)
+        nodes.active = node
+    return img
+
+
+def image_named(name: str):
+    """The file's image of that name, or None."""
+    return bpy.data.images.get(name)
+
+
 def image_file_name(name: str) -> str:
     """The file name Blender gives an image called ``name`` when it saves it as a PNG."""
     return f"{bpy.path.clean_name(name)}.png"

@@ -101,6 +101,25 @@ def skinned_template_mesh(st) -> "bpy.types.Mesh":
     return me
 
 
+def hole_mask(obj, n: int) -> np.ndarray:
+    """(n,) bool SNS holes of a result object (attribute "shert_hole", else vertex group
+    "SHERT holes"; neither: all known)."""
+    attr = obj.data.attributes.get("shert_hole")
+    if attr is not None and attr.domain == "POINT" and len(attr.data) == n:
+        values = np.zeros(n, np.float32)
+        attr.data.foreach_get("value", values)
+        return values > 0.5
+    group = obj.vertex_groups.get("SHERT holes")
+    if group is None:
+        return np.zeros(n, bool)
+    out = np.zeros(n, bool)
+    for v in obj.data.vertices:  # vertex groups have no bulk reader in bpy
+        for g in v.groups:
+            if g.group == group.index and g.weight > 0.5:
+                out[v.index] = True
+    return out
+
+
 def remove_objects(objects) -> None:
     """Delete objects and their now-unused data (used to roll back a failed run)."""
     for obj in objects:

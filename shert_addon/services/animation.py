@@ -11,7 +11,7 @@ from ..blender.action import pose_action
 from ..core.inputs import motion as mo
 from . import bodies
 from .errors import UsageError
-from .scene import SHAPE_KEY
+from .bodies import SHAPE_KEY
 
 ANIMATION_SUFFIXES = (".blend", ".glb", ".gltf", ".fbx")
 
@@ -38,10 +38,9 @@ def animate_rig(rig, motion_path, up: str = "Z") -> dict:
 
 
 def _rig_in_file():
-    import bpy
+    from ..blender.scene_query import result_rigs
 
-    rigs = [o for o in bpy.data.objects if o.type == "ARMATURE" and bodies.KIND_KEY in o
-            and any(c.get("shert_result") for c in o.children)]
+    rigs = result_rigs()
     if len(rigs) != 1:
         raise UsageError(f"expected one SHERT result with its armature in the file, found {len(rigs)}")
     return rigs[0]

@@ -4,10 +4,14 @@ from __future__ import annotations
 
 from functools import lru_cache
 
+import numpy as np
+
+from ..blender.scene_query import GENDER_KEY, KIND_KEY, PATH_KEY
 from ..core.body import BodyModel, BodyModelError, load_body_model
 from ..core.registration.subtemplate import SubTemplate, build_subtemplate
 
-KIND_KEY, PATH_KEY, GENDER_KEY = "shert_body_model", "shert_smplx_path", "shert_gender"
+
+SHAPE_KEY = "shert_shape"  # a body armature's shape parameters (S,)
 
 
 @lru_cache(maxsize=4)
@@ -41,3 +45,10 @@ def body_of_rig(rig) -> BodyModel:
         name = "nothing" if rig is None else repr(rig.name)
         raise BodyModelError(f"{name} is not a SHERT body armature: use Add Body first")
     return get_body(str(rig[KIND_KEY]), str(rig.get(PATH_KEY, "")), str(rig.get(GENDER_KEY, "neutral")))
+
+
+def rig_shape(rig, body: BodyModel) -> np.ndarray:
+    """(S,) the shape parameters a body armature carries (the model's default when absent or
+    of another length)."""
+    shape = np.asarray(rig.get(SHAPE_KEY, body.default_shape()), dtype=np.float64).ravel()
+    return shape if len(shape) == len(body.shape_names) else body.default_shape()

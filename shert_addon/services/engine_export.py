@@ -23,10 +23,9 @@ def check_preset(name: str, out_path: Path) -> None:
 def result_in_file(object_name: str | None = None):
     """The result to export in the open file: ``object_name``, else the result (bound to a
     SHERT armature) with the most vertices (the full resolution rather than a level of detail)."""
-    import bpy
+    from ..blender.scene_query import result_objects
 
-    results = [o for o in bpy.data.objects if o.type == "MESH" and o.get("shert_result") and o.parent is not None
-               and bodies.KIND_KEY in o.parent]
+    results = result_objects()
     if object_name:
         results = [o for o in results if o.name == object_name]
         if not results:

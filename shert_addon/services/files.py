@@ -13,7 +13,7 @@ from typing import Callable
 from ..core.body import BodyModel
 from ..core.inputs.io_guard import FilePlan, check_destination, protect_more, protecting
 from ..core.inputs.scan import ScanData
-from ..core.inputs.scan_checks import normalize_scan
+from ..core.inputs.scan_geometry import normalize_scan
 from ..core.registration.subtemplate import SubTemplate
 from . import bodies
 from .errors import UsageError

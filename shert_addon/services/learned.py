@@ -94,9 +94,9 @@ def result_samples(folder: str | Path, subtemplate, resolution: int) -> list[dic
     vertex group ``SHERT holes``) becomes ``uvmaps.completion_channels`` maps: its rest-pose
     offset from the template along the template normal, in the star pose; its SNS holes stay
     holes. Raises ValueError when the folder holds none."""
-    import bpy
-
     from ..blender import io, mesh
+    from ..blender.result import hole_mask
+    from ..blender.scene_query import meshes_with, open_result_file
     from ..core.learned.uvmaps import UVSampler, completion_channels
     from ..core.mesh_ops import vertex_normals
 
@@ -109,11 +109,8 @@ def result_samples(folder: str | Path, subtemplate, resolution: int) -> list[dic
     samples = []
     for path in files:
         io.reset_scene()
-        if path.suffix == ".blend":
-            bpy.ops.wm.open_mainfile(filepath=str(path))
-        else:
-            bpy.ops.import_scene.gltf(filepath=str(path))
-        for obj in [o for o in bpy.data.objects if o.type == "MESH" and len(o.data.vertices) == st.n_vertices]:
+        open_result_file(path)
+        for obj in meshes_with(st.n_vertices):
             shape = obj.get("shert_shape")
             if shape is None and obj.parent is not None:
                 shape = obj.parent.get("shert_shape")
@@ -122,7 +119,7 @@ def result_samples(folder: str | Path, subtemplate, resolution: int) -> list[dic
             shape = np.asarray(shape, np.float64)
             if shape.shape != (len(st.body.shape_names),):
                 continue
-            holes = _hole_attribute(obj, st.n_vertices)
+            holes = hole_mask(obj, st.n_vertices)
             rest = mesh.mesh_arrays(obj, world=False)["vertices"].astype(np.float64)
             template = st.rest_vertices(shape)
             normals = vertex_normals(template, st.faces)
@@ -134,22 +131,3 @@ def result_samples(folder: str | Path, subtemplate, resolution: int) -> list[dic
         raise ValueError(f"{folder}: no SHERT results of the {st.body.name} body (with shert_shape) in "
                          f"{len(files)} file(s)")
     return samples
-
-
-def _hole_attribute(obj, n: int) -> np.ndarray:
-    """(n,) bool SNS holes of a result object (attribute "shert_hole", else vertex group
-    "SHERT holes"; neither: all known)."""
-    attr = obj.data.attributes.get("shert_hole")
-    if attr is not None and attr.domain == "POINT" and len(attr.data) == n:
-        values = np.zeros(n, np.float32)
-        attr.data.foreach_get("value", values)
-        return values > 0.5
-    group = obj.vertex_groups.get("SHERT holes")
-    if group is None:
-        return np.zeros(n, bool)
-    out = np.zeros(n, bool)
-    for v in obj.data.vertices:  # vertex groups have no bulk reader in bpy
-        for g in v.groups:
-            if g.group == group.index and g.weight > 0.5:
-                out[v.index] = True
-    return out

@@ -13,7 +13,7 @@ from ..blender.result import remove_objects
 from ..core.part_swap import DEFAULT_RINGS, PartSwapError, blend_textures, part_weights, swap_offsets
 from . import bodies
 from .errors import UsageError
-from .scene import RESULT_KEY
+from ..blender.scene_query import RESULT_KEY
 
 SWAP_SUFFIXES = (".blend", ".glb", ".gltf", ".obj", ".fbx")
 
@@ -63,13 +63,6 @@ def swap_parts(target, donor, parts=("face",), rings: int = DEFAULT_RINGS, colle
     return obj
 
 
-def _result_objects():
-    import bpy
-
-    return [o for o in bpy.data.objects if o.type == "MESH" and o.get(RESULT_KEY) and o.parent is not None
-            and len(o.data.vertices) > 0 and not o.name.rsplit("_", 1)[-1].startswith("LOD")]
-
-
 def swap_parts_files(target_path, donor_path, out_path, parts=("face",), rings: int = DEFAULT_RINGS,
                      overwrite: bool = False) -> dict:
     """Open result file ``target_path`` (.blend), take the result of ``donor_path`` (.blend),
@@ -92,19 +85,15 @@ def swap_parts_files(target_path, donor_path, out_path, parts=("face",), rings: 
 
 def _swap_open_files(target_path: Path, donor_path: Path, out_path: Path, parts, rings: int) -> dict:
     """``swap_parts_files``'s work once the target .blend is open."""
-    import bpy
-
     from ..blender.io import export_objects
+    from ..blender.scene_query import append_objects, result_objects
 
-    targets = _result_objects()
+    targets = result_objects(with_lods=False)
     if len(targets) != 1:
         raise UsageError(f"{target_path}: expected one SHERT result, found {len(targets)}")
     target = targets[0]
-    before = set(bpy.data.objects)
-    with bpy.data.libraries.load(str(donor_path)) as (src, dst):
-        dst.objects = list(src.objects)
-    appended = [o for o in bpy.data.objects if o not in before]
-    donors = [o for o in appended if o in _result_objects()]
+    appended = append_objects(donor_path)
+    donors = result_objects(with_lods=False, objects=appended)
     if len(donors) != 1:
         remove_objects(appended)
         raise UsageError(f"{donor_path}: expected one SHERT result, found {len(donors)}")

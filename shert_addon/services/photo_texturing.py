@@ -16,7 +16,6 @@ from ..blender.mesh import mesh_arrays
 from ..core.texture.photo import CameraError, project_photos, read_cameras_json
 from ..core.texture.fill import seam_aware_fill
 from .errors import UsageError
-from .scene import RESULT_KEY
 from .texturing import apply_texture
 
 INPAINT_MODES = ("classical", "keep", "diffusion")
@@ -119,9 +118,8 @@ def texture_file(result_path, out_path, images=None, cameras=None, inpaint: str 
     ``diffusion`` options (prompt, negative_prompt, seed, steps, strength). Everything is
     checked before any work (no output may be an input, ``core.io_guard``); the output is
     written last."""
-    import bpy
-
     from ..blender.io import export_objects
+    from ..blender.scene_query import all_objects, result_objects
     from ..core.texture.diffusion import check_weights, repaint
     from ..core.inputs.io_guard import FilePlan, protecting
     from .files import OUTPUT_SUFFIXES, check_output_file, check_result_blend, open_result_blend
@@ -150,12 +148,11 @@ def texture_file(result_path, out_path, images=None, cameras=None, inpaint: str 
     plan.check()
     with protecting(plan):  # from here on no writer may replace an input
         open_result_blend(result_path, plan)
-        results = [o for o in bpy.data.objects if o.type == "MESH" and o.get(RESULT_KEY) and o.parent is not None
-                   and not o.name.rsplit("_", 1)[-1].startswith("LOD")]
+        results = result_objects(with_lods=False)
         if len(results) != 1:
             raise UsageError(f"{result_path}: expected one SHERT result, found {len(results)}")
         obj = results[0]
-        file_cameras = camera_objects(bpy.data.objects)
+        file_cameras = camera_objects(all_objects())
         text_only = repaint_region == "all" and not cameras and not file_cameras
         report = {"result": obj.name, "inpaint": inpaint, "resolution": int(resolution)}
         if text_only:

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..blender.material import image_pixels, scan_texture
+from ..blender.material import image_named, image_pixels, mask_image, scan_texture
 from ..core.texture.diffusion import DiffusionOptions, check_weights, repaint
 from .errors import UsageError
 
@@ -41,33 +41,14 @@ def add_mask_image(obj):
     """Create (or reuse) the black mask image ``<result>_repaint_mask`` at the texture's size,
     as an unconnected Image Texture node of the result's material made active, so Texture
     Paint paints into it. Returns the image."""
-    import bpy
-
     tex = _texture_node(obj)
-    name = obj.name + MASK_SUFFIX
-    w, h = tex.image.size
-    img = bpy.data.images.get(name)
-    if img is None or tuple(img.size) != (w, h):
-        if img is not None:
-            bpy.data.images.remove(img)
-        img = bpy.data.images.new(name, w, h, alpha=False)
-        img.generated_color = (0.0, 0.0, 0.0, 1.0)
-    nodes = obj.active_material.node_tree.nodes
-    node = next((n for n in nodes if n.type == "TEX_IMAGE" and n.image == img), None)
-    if node is None:
-        node = nodes.new("ShaderNodeTexImage")
-        node.image = img
-        node.location = (tex.location.x, tex.location.y - 300)
-    nodes.active = node
-    return img
+    return mask_image(obj.name + MASK_SUFFIX, tuple(tex.image.size), node_near=tex)
 
 
 def _mask_of(obj, region: str, shape) -> np.ndarray:
-    import bpy
-
     if region == "all":
         return np.ones(shape, bool)
-    img = bpy.data.images.get(obj.name + MASK_SUFFIX)
+    img = image_named(obj.name + MASK_SUFFIX)
     if img is None:
         raise UsageError(f"{obj.name}: paint a repaint mask first (Paint Repaint Mask), or choose Whole Texture")
     m = image_pixels(img)[..., 0] > 0.5

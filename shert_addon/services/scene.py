@@ -13,6 +13,7 @@ from ..blender import armature as arm
 from ..blender import mesh
 from ..blender.volume import SCAN_TYPES
 from ..blender.result import build_body_armature, build_result_objects, remove_objects
+from ..blender.scene_query import RESULT_KEY, objects_snapshot, remove_objects_since  # noqa: F401 (for ui)
 from ..core.body import BodyModel, Pose
 from ..core.inputs.params import BodyParams
 from ..core.registration.pipeline import RegistrationError, RegistrationResult, RegistrationSettings
@@ -21,13 +22,12 @@ from ..core.inputs.scan_checks import ScanError, check_mesh
 from ..core.inputs.scan_geometry import check_geometry
 from ..core.registration.subdivision import subdivide
 from . import bodies, shape_keys
+from .bodies import SHAPE_KEY, rig_shape
 from .fitting import landmark_weights, landmarks_record
 from .registration import Registered, register_scan
 from .texturing import apply_texture, scan_arrays_of
 
-SHAPE_KEY = "shert_shape"
 BODY_MESH_KEY = "shert_body_mesh"
-RESULT_KEY = "shert_result"
 LANDMARKS_KEY = "shert_landmarks"  # JSON: the fit's detected landmarks (services.fitting.landmarks_record)
 
 
@@ -65,11 +65,6 @@ def add_body(kind: str = "anny", smplx_path: str = "", gender: str = "neutral", 
         remove_objects(created)
         raise
     return rig
-
-
-def rig_shape(rig, body: BodyModel) -> np.ndarray:
-    shape = np.asarray(rig.get(SHAPE_KEY, body.default_shape()), dtype=np.float64).ravel()
-    return shape if len(shape) == len(body.shape_names) else body.default_shape()
 
 
 def rig_params(rig) -> BodyParams:
@@ -255,13 +250,11 @@ def place_fitted_body(fit, rig=None, kind: str = "anny", smplx_path: str = "", g
                       collection=None):
     """Shape and pose ``rig`` (or a new body armature) by a FitResult and place it on the scan
     in world space. Returns the armature; a new one is removed again on failure."""
-    from mathutils import Matrix
-
     created = rig is None
     if created:
         rig = add_body(kind, smplx_path, gender, collection)
     try:
-        rig.matrix_world = Matrix(frame_matrix(fit.frame).tolist())
+        arm.set_world_matrix(rig, frame_matrix(fit.frame))
         apply_params(rig, fit.params)
         rig["shert_fit_score"] = float(fit.score)
         rig["shert_fit_warnings"] = "; ".join(fit.warnings)
@@ -318,53 +311,19 @@ def export_result(result_obj, path, preset: str | None = None):
     return export_objects([result_obj.parent, result_obj], path)
 
 
-def objects_snapshot() -> set:
-    """The scene's objects now (for ``remove_objects_since``)."""
-    import bpy
-
-    return set(bpy.data.objects)
-
-
-def remove_objects_since(before: set) -> None:
-    """Remove every object created since ``objects_snapshot()`` returned ``before``."""
-    import bpy
-
-    remove_objects([o for o in bpy.data.objects if o not in before])
-
-
 def landmark_empties(rig, collection=None) -> tuple[list, int]:
     """Empties named after the bones at the fit's detected landmarks (world space), in a
     collection "<rig> landmarks": move one and fit again to pin that joint (Fit reads empties
     named after bones). An empty of that name that already exists (perhaps moved by the
     user) is kept as it is. Returns (new empties, how many were kept)."""
-    import bpy
+    from ..blender.scene_query import landmark_empties as make_empties
 
     record = json.loads(rig.get(LANDMARKS_KEY, "{}") or "{}")
     points = record.get("landmarks", {})
     if not points:
-        raise ValueError(f"{rig.name} has no detected landmarks: fit it with the keypoint detector installed "
-                         "(see the README), or add empties named after bones by hand")
-    coll = bpy.data.collections.get(f"{rig.name} landmarks")
-    if coll is None:
-        coll = bpy.data.collections.new(f"{rig.name} landmarks")
-        (collection or bpy.context.scene.collection).children.link(coll)
-    made, kept = [], 0
-    try:
-        for bone, position in points.items():
-            if bone in bpy.data.objects:
-                kept += 1
-                continue
-            empty = bpy.data.objects.new(bone, None)
-            empty.empty_display_type = "SPHERE"
-            empty.empty_display_size = 0.02
-            empty.location = position
-            empty["shert_confidence"] = float(record.get("confidence", {}).get(bone, 0.0))
-            coll.objects.link(empty)
-            made.append(empty)
-    except Exception:
-        remove_objects(made)
-        raise
-    return made, kept
+        raise ValueError(f"{rig.name} has no detected landmarks: fit it with the keypoint detector, or add "
+                         "empties named after bones by hand")
+    return make_empties(rig, points, record.get("confidence", {}), collection)
 
 
 def refit_landmarks(rig, objects) -> tuple[dict, dict, list[str]]:

@@ -46,9 +46,7 @@ def bake_pose_correctives(obj) -> str:
     body = bodies.body_of_rig(rig)
     if body.name != "smplx":
         raise UsageError(f"only SMPL-X has pose-corrective blend shapes; this result's body is {body.name}")
-    from .scene import rig_shape
-
-    shape = rig_shape(rig, body)
+    shape = bodies.rig_shape(rig, body)
     target = pose_corrective_target(body, shape, arm.get_pose(rig, body.bone_names), _registered_pose(obj, body))
     offsets = on_topology(bodies.get_subtemplate(body), target.offsets, len(obj.data.vertices))
     set_shape_keys(obj, [(target.name, offsets, target.slider_min, target.slider_max, target.value)])

@@ -1,6 +1,6 @@
 """Sanity checks on a user's scan: size, units and up axis.
 
-``normalize_scan`` returns the scan in metres, Z up, and says what it assumed.
+(``scan_geometry.normalize_scan`` returns the scan in metres, Z up, and says what it assumed.)
 """
 from __future__ import annotations
 
@@ -74,22 +74,6 @@ def detect_frame(vertices: np.ndarray, units: str = "auto", up: str = "auto") ->
         raise ScanError(f"unknown units {units!r}: use m, cm or mm")
     frame.units, frame.scale = units, UNIT_SCALES[units]
     return frame
-
-
-def normalize_scan(vertices: np.ndarray, faces: np.ndarray, units: str = "auto", up: str = "auto",
-                   name: str = "scan") -> tuple[np.ndarray, ScanFrame]:
-    """Validate and convert a scan to metres, Z up. Returns (vertices (N, 3) float64, frame).
-    The geometry is checked first (``scan_geometry``: degenerate, stray vertices, flat pieces,
-    a partial scan too small), before the units are guessed."""
-    from .scan_geometry import check_geometry
-
-    check_mesh(vertices, faces, name)
-    check_geometry(vertices, faces, units, name)
-    frame = detect_frame(vertices, units, up)
-    return frame.apply(vertices), frame
-
-
-
 
 
 # --------------------------------------------------------------------------- face winding
@@ -184,4 +168,4 @@ def orient_faces(vertices: np.ndarray, faces: np.ndarray, min_region: float = 0.
     if not oriented:
         notes.append("the scan's face winding is inconsistent in places: normals are compared unoriented")
     return f, reversed_faces, bool(oriented), notes
-__all__ = ["ScanError", "ScanFrame", "check_mesh", "detect_frame", "normalize_scan", "orient_faces"]
+__all__ = ["ScanError", "ScanFrame", "check_mesh", "detect_frame", "orient_faces"]

@@ -8,7 +8,7 @@ from __future__ import annotations
 import numpy as np
 
 from .. import mesh_ops
-from .scan_checks import HUMAN_HEIGHT_M, UNIT_SCALES, ScanError
+from .scan_checks import HUMAN_HEIGHT_M, UNIT_SCALES, ScanError, ScanFrame, check_mesh, detect_frame
 
 OUTLIER_SPAN = 10.0  # a vertex farther than this many scan sizes from the bulk is an outlier
 OUTLIER_SHARE = 0.005  # at most this share of the vertices: more is not "a few strays"
@@ -113,3 +113,14 @@ def check_geometry(vertices: np.ndarray, faces: np.ndarray, units: str = "auto",
     check_outliers(vertices, name)
     check_not_flat(vertices, faces, name)
     check_size_of_person(vertices, units, name)
+
+
+def normalize_scan(vertices: np.ndarray, faces: np.ndarray, units: str = "auto", up: str = "auto",
+                   name: str = "scan") -> tuple[np.ndarray, ScanFrame]:
+    """Validate and convert a scan to metres, Z up. Returns (vertices (N, 3) float64, frame).
+    The geometry is checked first (degenerate, stray vertices, flat pieces,
+    a partial scan too small), before the units are guessed."""
+    check_mesh(vertices, faces, name)
+    check_geometry(vertices, faces, units, name)
+    frame = detect_frame(vertices, units, up)
+    return frame.apply(vertices), frame

@@ -45,7 +45,7 @@ def _worker_main(conn, log_path: str, out_root: str, warm: list[tuple[str, str]]
     os.dup2(fd, 2)
     sys.path[:] = without_blender_script_paths(sys.path)  # bpy adds them again when it loads
     try:
-        import bpy  # noqa: F401 - a fresh interpreter: Blender's own Python has no bpy module
+        from ...blender import scene_query  # noqa: F401 - loads the bpy module into this fresh interpreter
     except ImportError:
         missing = ("worker processes need the bpy module: run `python -m shert_addon batch` with the bpy package "
                    f"installed ({sys.executable} cannot import bpy)")
