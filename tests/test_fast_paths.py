@@ -160,7 +160,8 @@ def test_rounds_are_skipped_on_a_scan_the_first_sns_covers(anny_body, anny_subte
     from shert_addon.core.registration.pipeline import RegistrationSettings
     from shert_addon.core.inputs.scan import ScanData
     from shert_addon.devkit.subjects import make_subject
-    from shert_addon.services.registration import alternate, build_report, register_scan
+    from shert_addon.core.registration.rounds import alternate
+    from shert_addon.services.registration import build_report, register_scan
 
     subject = make_subject(anny_body, seed=5, scan_triangles=60_000)
     scan = ScanData(subject.scan.vertices, subject.scan.faces)

@@ -140,3 +140,17 @@ def test_no_import_circles():
 
 def test_the_circle_finder_finds_one():
     assert circles({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}) == [["a", "b", "c"]]
+
+
+@pytest.mark.parametrize("layer", ["services", "ui", "cli"])
+def test_front_and_orchestration_functions_are_short(layer):
+    """No function of services/, ui/ or cli.py is longer than about 60 lines: one that is
+    does several jobs (split it into named steps)."""
+    long = []
+    for path in FILES:
+        if layer_of(path) != layer:
+            continue
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)) and node.end_lineno - node.lineno >= 65:
+                long.append(f"{path.relative_to(PACKAGE)}:{node.name} ({node.end_lineno - node.lineno + 1} lines)")
+    assert not long, long

@@ -120,9 +120,34 @@ def texture_file(result_path, out_path, images=None, cameras=None, inpaint: str 
     written last."""
     from ..blender.io import export_objects
     from ..blender.scene_query import all_objects, result_objects
-    from ..core.texture.diffusion import check_weights, repaint
-    from ..core.inputs.io_guard import FilePlan, protecting
-    from .files import OUTPUT_SUFFIXES, check_output_file, check_result_blend, open_result_blend
+    from ..core.inputs.io_guard import protecting
+    from .files import open_result_blend
+
+    result_path, out_path, opts, weights = _check_texture_options(result_path, out_path, images, cameras, inpaint,
+                                                                  overwrite, repaint_region, weights, diffusion)
+    plan = _texture_plan(result_path, out_path, cameras, images, weights if opts is not None else None)
+    with protecting(plan):  # from here on no writer may replace an input
+        open_result_blend(result_path, plan)
+        results = result_objects(with_lods=False)
+        if len(results) != 1:
+            raise UsageError(f"{result_path}: expected one SHERT result, found {len(results)}")
+        obj = results[0]
+        file_cameras = camera_objects(all_objects())
+        text_only = repaint_region == "all" and not cameras and not file_cameras
+        report = {"result": obj.name, "inpaint": inpaint, "resolution": int(resolution)}
+        texture, known = _base_texture(obj, text_only, cameras, images, file_cameras, resolution, inpaint, report)
+        if opts is not None:
+            texture = _repaint(texture, known, repaint_region, weights, opts, progress, report)
+        apply_texture(obj, texture, "photos" if not text_only else str(obj.get("shert_texture_source", "none")))
+        export_objects([obj.parent], out_path)
+        return {"out": str(out_path), **report}
+
+
+def _check_texture_options(result_path, out_path, images, cameras, inpaint, overwrite, repaint_region, weights,
+                           diffusion) -> tuple:
+    """(result, output, diffusion options or None, weights folder): every option checked first."""
+    from ..core.texture.diffusion import check_weights
+    from .files import OUTPUT_SUFFIXES, check_output_file, check_result_blend
     from .repaint import options as diffusion_options
 
     result_path, out_path = check_result_blend(result_path), Path(out_path)
@@ -137,45 +162,48 @@ def texture_file(result_path, out_path, images=None, cameras=None, inpaint: str 
         raise UsageError(f"--repaint {repaint_region}: choose unseen or all")
     if repaint_region == "all" and inpaint != "diffusion":
         raise UsageError("--repaint all (text-only repaint) needs --inpaint diffusion")
-    opts = None
-    if inpaint == "diffusion":
-        opts = diffusion_options(**(diffusion or {}))
-        weights = check_weights(weights)
+    if inpaint != "diffusion":
+        return result_path, out_path, None, weights
+    return result_path, out_path, diffusion_options(**(diffusion or {})), check_weights(weights)
+
+
+def _texture_plan(result_path, out_path, cameras, images, weights):
+    """What ``texture`` reads and writes, checked: no output may be an input."""
+    from ..core.inputs.io_guard import FilePlan
+
     plan = FilePlan().read("result", result_path).read("--cameras", cameras)
     plan.read("photograph", *photo_paths(cameras, images)).write("--out", out_path)
-    if opts is not None:
+    if weights is not None:
         plan.read("file of the --weights folder", *(p for p in Path(weights).rglob("*") if p.is_file()))
     plan.check()
-    with protecting(plan):  # from here on no writer may replace an input
-        open_result_blend(result_path, plan)
-        results = result_objects(with_lods=False)
-        if len(results) != 1:
-            raise UsageError(f"{result_path}: expected one SHERT result, found {len(results)}")
-        obj = results[0]
-        file_cameras = camera_objects(all_objects())
-        text_only = repaint_region == "all" and not cameras and not file_cameras
-        report = {"result": obj.name, "inpaint": inpaint, "resolution": int(resolution)}
-        if text_only:
-            old = scan_texture(obj)
-            if old is None:
-                raise UsageError(f"{obj.name}: no texture to repaint (give --cameras, or register with colours)")
-            texture = old["image"][..., :3].copy()
-            known = np.zeros(texture.shape[:2], bool)
-            report.update(views=0)
-        else:
-            views = views_from_json(cameras, images) if cameras else views_from_cameras(file_cameras)
-            out = photo_texture(obj, views, resolution, "keep" if inpaint == "keep" else "classical")
-            texture, known = out["texture"], out["known"]
-            report.update(views=len(views), seen_share_of_atlas=round(out["seen_share"], 4),
-                          texture_s=round(out["seconds"], 3))
-        if opts is not None:
-            import time
+    return plan
 
-            t = time.perf_counter()
-            mask = np.ones(texture.shape[:2], bool) if repaint_region == "all" else ~known
-            texture = repaint(texture, mask, weights, opts, progress)
-            report.update(repaint=repaint_region, diffusion_s=round(time.perf_counter() - t, 3), steps=opts.steps,
-                          seed=opts.seed)
-        apply_texture(obj, texture, "photos" if not text_only else str(obj.get("shert_texture_source", "none")))
-        export_objects([obj.parent], out_path)
-        return {"out": str(out_path), **report}
+
+def _base_texture(obj, text_only: bool, cameras, images, file_cameras, resolution, inpaint, report) -> tuple:
+    """(texture (R, R, 3), known texels (R, R)) from the photographs, or the result's current
+    texture for a text-only repaint (nothing known); ``report`` gains the views."""
+    if text_only:
+        old = scan_texture(obj)
+        if old is None:
+            raise UsageError(f"{obj.name}: no texture to repaint (give --cameras, or register with colours)")
+        texture = old["image"][..., :3].copy()
+        report.update(views=0)
+        return texture, np.zeros(texture.shape[:2], bool)
+    views = views_from_json(cameras, images) if cameras else views_from_cameras(file_cameras)
+    out = photo_texture(obj, views, resolution, "keep" if inpaint == "keep" else "classical")
+    report.update(views=len(views), seen_share_of_atlas=round(out["seen_share"], 4),
+                  texture_s=round(out["seconds"], 3))
+    return out["texture"], out["known"]
+
+
+def _repaint(texture, known, region: str, weights, opts, progress, report) -> np.ndarray:
+    """Diffusion repaint of the unseen texels (or all); ``report`` gains its figures."""
+    import time
+
+    from ..core.texture.diffusion import repaint
+
+    t = time.perf_counter()
+    mask = np.ones(texture.shape[:2], bool) if region == "all" else ~known
+    texture = repaint(texture, mask, weights, opts, progress)
+    report.update(repaint=region, diffusion_s=round(time.perf_counter() - t, 3), steps=opts.steps, seed=opts.seed)
+    return texture

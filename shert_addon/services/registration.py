@@ -12,14 +12,15 @@ import numpy as np
 
 from ..core.metrics import measures as metrics
 from ..core.registration.completion import Completer
-from ..core.registration.garments import detect_skirt
-from ..core.body.limbs import limb_mask, vertex_limbs
+from ..core.registration.garments import SkirtPolicy, detect_skirt
+from ..core.registration.rounds import alternate
 from ..core.inputs.params import BodyParams
-from ..core.registration.pipeline import Registrar, RegistrationResult, RegistrationSettings, refine_result
+from ..core.registration.pipeline import (Registrar, RegistrationResult, RegistrationSettings, check_scale,
+                                          refine_result)
 from ..core.inputs.scan import ScanData
-from ..core.inputs.scan_checks import ScanFrame, ScanError
+from ..core.inputs.scan_checks import ScanFrame
 from ..core.registration.subtemplate import SubTemplate
-from ..core.registration.targets import MeshTarget, Target, index_builds
+from ..core.registration.targets import Target, index_builds
 from ..core.texture.transfer import prepare_texture_lookup, texture_from_scan
 from .progress import Progress
 
@@ -57,18 +58,6 @@ class Registered:
 TEXTURE_THREAD = ThreadPoolExecutor(1, thread_name_prefix="shert-texture")
 
 
-def check_scale(scan_vertices: np.ndarray, body_height: float) -> None:
-    """Refuse a scan at another scale than the body (e.g. cm in a metre scene)."""
-    h = float(np.ptp(scan_vertices, axis=0).max())
-    ratio = h / max(body_height, 1e-9)
-    if ratio <= 0.3 and h >= 0.05:
-        raise ScanError(f"the scan is only {h:.2f} m tall, the body {body_height:.2f} m: a partial scan this small "
-                        "(under a third of the body) cannot be registered; SHERT needs at least the upper body")
-    if not 0.3 < ratio < 3.0:
-        raise ScanError(f"the scan is {h:.3g} units tall but the body {body_height:.3g}: they use other units; "
-                        "pass --units (or scale the scan) so both are in metres, then fit the body to it")
-
-
 def register_scan(scan: ScanData, subtemplate: SubTemplate, params: BodyParams,
                   settings: RegistrationSettings | None = None, texture_resolution: int | None = 1024,
                   progress: Progress | None = None, completer: Completer | None = None,
@@ -96,32 +85,19 @@ def register_scan(scan: ScanData, subtemplate: SubTemplate, params: BodyParams,
         TEXTURE_THREAD.submit(prepare_texture_lookup, subtemplate.faces, subtemplate.corner_uvs,
                               subtemplate.n_vertices, int(texture_resolution), target if on_scan_mesh else None)
     band = detect_skirt(scan.vertices, scan.faces) if settings.garment == "template" and on_scan_mesh else None
-    from .learned import completer_name, make_completer
-
-    completer = completer or make_completer(settings.completion, settings.completion.weights)
-    refiner = None
-    if settings.refine_iterations > 0:
-        from .learned import make_refiner
-
-        refiner = make_refiner(settings.refine_weights)  # fails (one line) before any work
+    completer, refiner = learned_stages(settings, completer)
     registrar = Registrar(subtemplate, settings, completer)
-    without_garment: list[MeshTarget] = []  # the scan without the garment's faces, built once when needed
+    skirt = SkirtPolicy(band, scan.vertices, scan.faces, scan.oriented)
 
     def sample(p: BodyParams) -> RegistrationResult:
-        exclude = None if band is None else legs_under(band, subtemplate, p)
-        if exclude is None:
-            return registrar.register(target, p, progress)
-        if not without_garment:
-            on_garment = band.contains(scan.vertices[scan.faces].mean(axis=1), margin_cells=2)
-            without_garment.append(MeshTarget(scan.vertices, scan.faces[~on_garment], oriented=scan.oriented))
-        r = registrar.register(without_garment[0], p, progress, exclude)
-        r.garment = "skirt"
-        return r
+        return skirt.sample(registrar, target, p, progress)
 
     result = sample(params)
     if result.garment and progress:
         progress(0.15, "a skirt or dress: the legs under it come from the body model")
     result = alternate(result, sample, settings.refit_rounds, progress, settings.refit_skip_coverage)
+    from .learned import completer_name
+
     result.completer = completer_name(completer)
     result.timings["bvh_build_s"] = bvh_s
     if refiner is not None:
@@ -129,87 +105,40 @@ def register_scan(scan: ScanData, subtemplate: SubTemplate, params: BodyParams,
             progress(0.88, f"refining ({settings.refine_iterations} pass(es))")
         colors = scan.colors[:, :3] if source == "vertex_colors" else None
         refine_result(result, refiner, scan.target, colors, settings.refine_iterations, keep=result.excluded)
-    if not texture_resolution:
-        return Registered(result, None, source)
-    if progress:
-        progress(0.92, "texturing")
-    st = subtemplate
-
-    def make_texture() -> np.ndarray:
-        t = time.perf_counter()
-        texture, _, _ = texture_from_scan(result.posed_vertices, st.faces, st.corner_uvs, scan,
-                                          int(texture_resolution), laplacian=st.laplacian)
-        result.timings["texture_s"] = time.perf_counter() - t
-        return texture
-
-    # always in the texture thread, after its layout work (never both at once on one scan)
-    made = Registered(result, None, source, pending=TEXTURE_THREAD.submit(make_texture))
+    made = with_texture(result, scan, source, texture_resolution, progress)
     if not texture_async:
         made.wait_texture()
     return made
 
 
-def legs_under(band, subtemplate: SubTemplate, params: BodyParams) -> np.ndarray | None:
-    """(N,) bool: the sub-template vertices a detected skirt or dress (``garments.SkirtBand``)
-    hides, legs and hips inside its outline (arms and hands beside it stay sampled), or None."""
-    st = subtemplate
-    posed = st.pose(params.shape, params.pose).vertices
-    limbs, names = vertex_limbs(st.body.bone_names, st.skin_indices, st.skin_weights)
-    arms = limb_mask(limbs, names, ("arm", "hand"))
-    hidden = ~arms & band.contains(posed, margin_cells=4)
-    return hidden if hidden.any() else None
+def learned_stages(settings: RegistrationSettings, completer: Completer | None) -> tuple:
+    """(the completer ``settings`` name, or ``completer`` itself; the refiner, or None): a
+    missing or bad weights file fails here, in one line, before any work."""
+    from .learned import make_completer, make_refiner
+
+    completer = completer or make_completer(settings.completion, settings.completion.weights)
+    refiner = make_refiner(settings.refine_weights) if settings.refine_iterations > 0 else None
+    return completer, refiner
 
 
-def alternate(first: RegistrationResult, sample, rounds: int, progress: Progress | None = None,
-              skip_coverage: float | None = None) -> RegistrationResult:
-    """Fit <-> SNS alternation: refit the body to the SNS pairs of the latest result
-    (``fitting.refit``), ``sample`` again (params -> RegistrationResult), keep the new result
-    unless the covered surface shrinks (by > 0.5 % of the body surface); stop when it grows by
-    less than 0.3 %, or after ``rounds``. Skipped when the first SNS covers at least ``skip_coverage`` of the body surface (None: never
-    skipped): the fit already matches the scan there. The returned result's ``refit`` lists
-    the rounds (pairs, mean pair distance before the refit in cm, hole fraction after, kept),
-    or why they were skipped, and its timings hold every round's."""
-    history: list[dict] = []
-    if rounds <= 0:
-        return first
-    covered = 1.0 - float(first.hole_fraction)
-    if skip_coverage is not None and covered >= skip_coverage:
-        why = (f"the first SNS covers {100 * covered:.1f}% of the body surface (>= {100 * skip_coverage:.0f}%): "
-               "the fit already matches the scan")
-        if progress:
-            progress(0.5, f"fit <-> SNS rounds skipped: {why}")
-        first.refit = [{"skipped": why, "coverage": round(covered, 4)}]
-        return first
-    from ..core.fitting import diff_body
-    from ..core.fitting.refit import refit_to_pairs
+def with_texture(result: RegistrationResult, scan: ScanData, source: str, resolution: int | None,
+                 progress: Progress | None) -> Registered:
+    """The result with its texture being made in the texture thread (None: no texture), after
+    the layout work queued there before (never two jobs at once on one scan)."""
+    if not resolution:
+        return Registered(result, None, source)
+    if progress:
+        progress(0.92, "texturing")
+    st = result.subtemplate
 
-    best = first
-    for k in range(rounds):
+    def make_texture() -> np.ndarray:
         t = time.perf_counter()
-        st = best.subtemplate
-        n0 = st.body.n_vertices
-        pairs = np.flatnonzero(~best.completed_mask[:n0])
-        normals = st.normals(best.template_posed)[:n0]
-        if progress:
-            progress(0.5, f"refit {k + 1}: the body to {len(pairs)} SNS pairs")
-        params, info = refit_to_pairs(diff_body(st.body), best.params, pairs, best.posed_vertices[pairs],
-                                      normals[pairs])
-        refit_s = time.perf_counter() - t
-        candidate = sample(params)
-        gain = best.hole_fraction - candidate.hole_fraction
-        kept = gain > -0.005
-        history.append({"round": k + 1, "pairs": int(len(pairs)), "pair_cm": info["start_cm"],
-                        "hole_fraction": round(float(candidate.hole_fraction), 4), "kept": bool(kept),
-                        "refit_s": round(refit_s, 3), "sns_s": round(candidate.timings["total_s"], 3)})
-        timings = {**best.timings, f"round{k + 1}_refit_s": refit_s,
-                   **{f"round{k + 1}_{key}": v for key, v in candidate.timings.items()}}
-        if kept:
-            best = candidate
-        best.timings = timings
-        if not kept or gain < 0.003:
-            break
-    best.refit = history
-    return best
+        texture, _, _ = texture_from_scan(result.posed_vertices, st.faces, st.corner_uvs, scan, int(resolution),
+                                          laplacian=st.laplacian)
+        result.timings["texture_s"] = time.perf_counter() - t
+        return texture
+
+    return Registered(result, None, source, pending=TEXTURE_THREAD.submit(make_texture))
 
 
 def peak_rss_mb() -> float:

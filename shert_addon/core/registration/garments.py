@@ -16,6 +16,8 @@ import numpy as np
 from scipy import ndimage
 from scipy.spatial import ConvexHull
 
+from ..body.limbs import limb_mask, vertex_limbs
+
 CELL_M = 0.01  # cross-section raster
 SLICE_M = 0.02  # slice spacing (each slice takes points within half of it)
 BAND = (0.26, 0.42)  # searched heights (fractions of the height above the lowest point): below the
@@ -132,3 +134,38 @@ def detect_skirt(vertices: np.ndarray, faces: np.ndarray, n_points: int = 40_000
     top = int(np.ceil((z_top - zs[a]) / SLICE_M)) + 1
     stack = [outlines[k] if k < len(outlines) else outline(zs[a] + (k - a) * SLICE_M) for k in range(a, a + top)]
     return SkirtBand(float(zs[a]), float(z_top), float(zs[a]), origin, np.stack(stack))
+
+
+def legs_under(band, subtemplate: SubTemplate, params: BodyParams) -> np.ndarray | None:
+    """(N,) bool: the sub-template vertices a detected skirt or dress (``garments.SkirtBand``)
+    hides, legs and hips inside its outline (arms and hands beside it stay sampled), or None."""
+    st = subtemplate
+    posed = st.pose(params.shape, params.pose).vertices
+    limbs, names = vertex_limbs(st.body.bone_names, st.skin_indices, st.skin_weights)
+    arms = limb_mask(limbs, names, ("arm", "hand"))
+    hidden = ~arms & band.contains(posed, margin_cells=4)
+    return hidden if hidden.any() else None
+
+
+class SkirtPolicy:
+    """What a detected skirt or dress (``band``; None: none) does to a registration: the
+    sub-template's legs and hips inside it are not sampled (``legs_under``) but taken from the
+    body model, and SNS casts onto the scan without the garment's faces (built once)."""
+
+    def __init__(self, band, scan_vertices: np.ndarray, scan_faces: np.ndarray, oriented: bool = True):
+        self.band, self.vertices, self.faces, self.oriented = band, scan_vertices, scan_faces, oriented
+        self._without = None
+
+    def sample(self, registrar, target, params, progress=None):
+        """``registrar.register`` of ``params`` onto ``target``, the garment's legs left out."""
+        from .targets import MeshTarget
+
+        exclude = None if self.band is None else legs_under(self.band, registrar.subtemplate, params)
+        if exclude is None:
+            return registrar.register(target, params, progress)
+        if self._without is None:
+            on_garment = self.band.contains(self.vertices[self.faces].mean(axis=1), margin_cells=2)
+            self._without = MeshTarget(self.vertices, self.faces[~on_garment], oriented=self.oriented)
+        r = registrar.register(self._without, params, progress, exclude)
+        r.garment = "skirt"
+        return r

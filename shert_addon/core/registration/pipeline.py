@@ -18,6 +18,7 @@ from .completion import ClassicalCompleter, CompletionInput, CompletionSettings,
 from ..metrics.measures import hole_fraction
 from ..mesh_ops import vertex_normals
 from ..inputs.params import BodyParams
+from ..inputs.scan_checks import ScanError
 from .sns import SNSSettings, SNSTemplate, run_sns
 from .subtemplate import SubTemplate
 from .targets import Target
@@ -60,7 +61,7 @@ class RegistrationSettings:
     completion: CompletionSettings = field(default_factory=CompletionSettings)
     max_hole_fraction: float = 0.6
     garment: str = "template"  # a detected skirt: "template" legs under it, or "follow" it (core/registration/garments.py)
-    refit_rounds: int = 0  # fit <-> SNS alternation rounds (services.registration.alternate; needs torch)
+    refit_rounds: int = 0  # fit <-> SNS alternation rounds (core.registration.rounds.alternate)
     # the rounds are skipped when the first SNS already covers at least this share of the body's
     # surface (the fit matches the scan; docs/benchmarks.md "Issue 15, third pass"); None: always run
     refit_skip_coverage: float | None = 0.9
@@ -107,6 +108,18 @@ class RegistrationResult:
 
         raster = UVRaster.from_uvs(self.subtemplate.corner_uvs, resolution)
         return rasterize_vertex_mask(self.hole_mask, self.faces, raster)
+
+
+def check_scale(scan_vertices: np.ndarray, body_height: float) -> None:
+    """Refuse a scan at another scale than the body (e.g. cm in a metre scene)."""
+    h = float(np.ptp(scan_vertices, axis=0).max())
+    ratio = h / max(body_height, 1e-9)
+    if ratio <= 0.3 and h >= 0.05:
+        raise ScanError(f"the scan is only {h:.2f} m tall, the body {body_height:.2f} m: a partial scan this small "
+                        "(under a third of the body) cannot be registered; SHERT needs at least the upper body")
+    if not 0.3 < ratio < 3.0:
+        raise ScanError(f"the scan is {h:.3g} units tall but the body {body_height:.3g}: they use other units; "
+                        "pass --units (or scale the scan) so both are in metres, then fit the body to it")
 
 
 def check_params(params: BodyParams) -> None:

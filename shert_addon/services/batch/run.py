@@ -46,21 +46,7 @@ def run_batch(manifest, out, workers: int = 1, ray_address: str | None = None, d
         import_ray()  # before any work: a missing package is one line
     batch_plan(manifest, out, items).check()  # no row's output may be the manifest or any row's input
     out = _out_folder(out)
-    records: dict[str, dict] = {}
-    jobs = []
-    try:
-        for it in items:
-            folder = out / it.id
-            key, digests = item_inputs(it, folder)  # --force redoes it; its outputs are replaced once remade
-            rec = None if force else done_record(folder, key, retry_failed)
-            if rec is not None:
-                records[it.id] = rec
-            else:
-                jobs.append({"item": it.to_dict(), "key": key, "digests": digests})
-    except KeyboardInterrupt:
-        raise UsageError("interrupted while checking which scans are done (nothing was run)") from None
-    # longest first (scans to fit take several times longer): fewer idle workers at the end
-    jobs.sort(key=lambda j: not (j["item"]["params"] is None and j["item"]["fit"] == "auto"))
+    records, jobs = pending_jobs(items, out, force, retry_failed)
     bar = ProgressBar(len(items), len(records), stream)
 
     def done(index: int, record: dict) -> None:
@@ -84,15 +70,44 @@ def run_batch(manifest, out, workers: int = 1, ray_address: str | None = None, d
         interrupted = True
     finally:
         bar.close()
-    run_s = time.perf_counter() - t_run
+    runner = "ray" if ray_address is not None else f"local x{workers}"
+    result = write_summary(manifest, out, items, records, runner, time.perf_counter() - t_run, t0, cluster)
+    if interrupted:
+        raise UsageError(f"interrupted: {result['ok'] + result['skipped'] + result['failed']} of {len(items)} scans "
+                         "done (summary written); run the same command again to continue")
+    return result
+
+
+def pending_jobs(items, out: Path, force: bool, retry_failed: bool) -> tuple[dict, list]:
+    """({id: record} of the scans already done (or failed on the same bad input), the jobs
+    still to run, the longest first: scans to fit take several times longer)."""
+    records: dict[str, dict] = {}
+    jobs = []
+    try:
+        for it in items:
+            folder = out / it.id
+            key, digests = item_inputs(it, folder)  # --force redoes it; its outputs are replaced once remade
+            rec = None if force else done_record(folder, key, retry_failed)
+            if rec is not None:
+                records[it.id] = rec
+            else:
+                jobs.append({"item": it.to_dict(), "key": key, "digests": digests})
+    except KeyboardInterrupt:
+        raise UsageError("interrupted while checking which scans are done (nothing was run)") from None
+    jobs.sort(key=lambda j: not (j["item"]["params"] is None and j["item"]["options"].get("fit", "auto") == "auto"))
+    return records, jobs
+
+
+def write_summary(manifest, out: Path, items, records: dict, runner: str, run_s: float, t0: float,
+                  cluster=None) -> dict:
+    """summary.csv, summary.png and summary.json of the scans done so far; returns the summary."""
     ordered = [records[it.id] for it in items if it.id in records]
     ran = [r for r in ordered if r["status"] != "skipped"]
     result = {
         "manifest": str(manifest), "out": str(out), "scans": len(items),
         "ok": sum(r["status"] == "ok" for r in ordered), "skipped": sum(r["status"] == "skipped" for r in ordered),
         "failed": sum(r["status"] == "failed" for r in ordered), "not_run": len(items) - len(ordered),
-        "runner": "ray" if ray_address is not None else f"local x{workers}",
-        "run_seconds": round(run_s, 2), "total_seconds": round(time.perf_counter() - t0, 2),
+        "runner": runner, "run_seconds": round(run_s, 2), "total_seconds": round(time.perf_counter() - t0, 2),
         "scans_per_hour": round(3600 * len(ran) / run_s, 1) if ran and run_s > 0 else None,
         "peak_rss_mb_per_worker": max((r.get("peak_rss_mb") or 0 for r in ran), default=None) or None,
         "summary_csv": str(out / "summary.csv"), "summary_png": str(out / "summary.png"),
@@ -108,7 +123,4 @@ def run_batch(manifest, out, workers: int = 1, ray_address: str | None = None, d
         result["summary_png"] = None
         result["notes"] = [note]
     write_atomic(out / "summary.json", json.dumps(result, indent=1))
-    if interrupted:
-        raise UsageError(f"interrupted: {len(ordered)} of {len(items)} scans done (summary written); run the same "
-                         "command again to continue")
     return result
