@@ -300,7 +300,7 @@ def test_a_worker_that_dies_is_replaced_and_its_scan_recorded(tmp_path, batch_sc
     from shert_addon.services.batch.pool import run_local
 
     d = batch_scans
-    item = mf.BatchItem(id="a", scan=str(d / "p3.obj"), params=str(d / "p3.json"), fit="none", texture=64,
+    item = mf.BatchItem(id="a", scan=str(d / "p3.obj"), params=str(d / "p3.json"), options={"fit": "none", "texture": 64},
                         format="obj")
     key, digests = task.item_inputs(item, tmp_path / "a")
     jobs = [{"item": item.to_dict(), "key": key, "digests": digests}]

@@ -38,19 +38,28 @@ def all_objects() -> list:
     return list(bpy.data.objects)
 
 
-def objects_snapshot() -> set:
-    """The file's objects now (for ``remove_objects_since``)."""
-    return set(bpy.data.objects)
+DATA_KINDS = ("objects", "meshes", "materials", "images", "textures", "node_groups", "collections", "armatures",
+              "actions", "cameras", "lights", "curves", "pointclouds", "worlds")
 
 
-def remove_objects_since(before: set) -> None:
-    """Remove every object created since ``objects_snapshot()`` returned ``before``."""
-    remove_objects([o for o in bpy.data.objects if o not in before])
+def objects_snapshot() -> dict:
+    """Every data-block of the file now, by kind (for ``remove_objects_since``)."""
+    return {kind: set(getattr(bpy.data, kind)) for kind in DATA_KINDS if hasattr(bpy.data, kind)}
+
+
+def remove_objects_since(before: dict) -> None:
+    """Remove every data-block created since ``objects_snapshot()`` returned ``before``
+    (objects first, then their data: a failed step leaves nothing behind)."""
+    for kind in before:
+        new = [idb for idb in getattr(bpy.data, kind) if idb not in before[kind]]
+        if new:
+            bpy.data.batch_remove(new)
+    bpy.context.view_layer.update()  # resync the view layer, else it lists removed objects as None
 
 
 def append_objects(path: Path) -> list:
     """Every object of the .blend ``path``, appended to the open file; returns the new ones."""
-    before = objects_snapshot()
+    before = set(bpy.data.objects)
     with bpy.data.libraries.load(str(path)) as (src, dst):
         dst.objects = list(src.objects)
     return [o for o in bpy.data.objects if o not in before]

@@ -58,7 +58,7 @@ def check_fit(opts) -> None:
     _check_smplx(opts)
     suffix = str(opts.out).lower().rsplit(".", 1)[-1]
     if suffix in ("npz", "pkl") and opts.body != "smplx":
-        raise UsageError(f"--out {opts.out}: {opts.body} parameters are saved as .json (.npz / .pkl hold SMPL-X "
+        raise UsageError(f"--out {opts.out}: {opts.body or 'anny'} parameters are saved as .json (.npz / .pkl hold SMPL-X "
                          "keys: --body smplx)")
 
 
