@@ -346,3 +346,32 @@ def test_workers_spawned_after_bpy_was_imported_find_the_bpy_module():
     assert added, "bpy did not add its script folders (the case this guards against)"
     kept = without_blender_script_paths(sys.path)
     assert not any(p in kept for p in added) and all(p in kept for p in sys.path if p not in added)
+
+
+def test_manifest_format_header_is_optional_and_checked(tmp_path):
+    """A manifest may open with its format and version (CSV: a '# shert-manifest 1' line;
+    JSONL: {"format": "shert-manifest", "version": 1}); another format or a future version is
+    refused with what to do; the line numbers stay the file's."""
+    (tmp_path / "m.csv").write_text("# shert-manifest 1\nscan,t_angle\nx.obj,1.5\ny.obj,9\n")
+    with pytest.raises(ValueError, match="line 4: t_angle"):
+        mf.read_manifest(tmp_path / "m.csv")
+    (tmp_path / "m.csv").write_text("# shert-manifest 1\nscan\nx.obj\n")
+    assert [i.line for i in mf.read_manifest(tmp_path / "m.csv")] == [3]
+    (tmp_path / "m.jsonl").write_text('{"format": "shert-manifest", "version": 1}\n{"scan": "x.obj"}\n')
+    assert [i.id for i in mf.read_manifest(tmp_path / "m.jsonl")] == ["x"]
+    (tmp_path / "m.jsonl").write_text('{"format": "shert-manifest", "version": 3}\n{"scan": "x.obj"}\n')
+    with pytest.raises(ValueError, match="version 3 is newer than this SHERT reads .1.: update SHERT"):
+        mf.read_manifest(tmp_path / "m.jsonl")
+    (tmp_path / "m.csv").write_text("# other-format 1\nscan\nx.obj\n")
+    with pytest.raises(ValueError, match="not a SHERT manifest"):
+        mf.read_manifest(tmp_path / "m.csv")
+
+
+def test_a_report_from_a_newer_shert_is_not_taken_for_done(tmp_path):
+    """report.json carries its format and version; one from a future version stops the resume
+    with what to do instead of being read as done or overwritten."""
+    (tmp_path / "report.json").write_text(json.dumps({"format": "shert-report", "version": 99, "batch": {"key": "k"}}))
+    with pytest.raises(ValueError, match="newer SHERT .report version 99"):
+        task.done_record(tmp_path, "k")
+    (tmp_path / "report.json").write_text(json.dumps({"format": "shert-report", "version": 1, "batch": {"key": "k"}}))
+    assert task.done_record(tmp_path, "k")["status"] == "skipped"

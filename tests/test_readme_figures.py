@@ -108,3 +108,15 @@ def test_the_body_model_figures_are_the_embedded_models(anny_body, anny_subtempl
     base = f"{anny_body.n_vertices:,} vertices"
     sub = f"{anny_subtemplate.n_vertices:,} vertices / {len(anny_subtemplate.faces):,} faces"
     assert base in README and f"{anny_body.n_bones} bones" in README and sub in README
+
+
+def test_the_settings_table_is_the_schemas():
+    """The README's settings table is what tools/settings_table.py prints from the schema."""
+    import sys
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tools"))
+    from settings_table import table
+
+    found = re.search(r"<!-- settings-table:.*?-->\n(.*?)\n<!-- /settings-table -->", README, re.S)
+    assert found, "the README lost its settings table markers"
+    assert found.group(1).strip() == table().strip(), "regenerate it: python tools/settings_table.py"

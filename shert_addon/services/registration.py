@@ -53,6 +53,9 @@ class Registered:
             self.pending = None
 
 
+REPORT_FORMAT, REPORT_VERSION = "shert-report", 1  # report.json (read back by batch resume)
+
+
 #: The one thread that prepares and makes textures (jobs run in order: a texture's layout work,
 #: then the texture), so the registration or the caller's Blender work goes on meanwhile.
 TEXTURE_THREAD = ThreadPoolExecutor(1, thread_name_prefix="shert-texture")
@@ -168,6 +171,7 @@ def build_report(result: RegistrationResult, scan_faces: int, reference: tuple[n
     template_quality = metrics.mesh_quality(result.template_posed, st.faces)
     result.timings["metrics_s"] = time.perf_counter() - t_metrics
     report = {
+        "format": REPORT_FORMAT, "version": REPORT_VERSION,
         "body_model": st.body.name,
         "uv_source": st.body.uv_source,
         "template_vertices": int(st.n_vertices),

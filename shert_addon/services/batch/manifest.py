@@ -55,6 +55,37 @@ class BatchItem:
         return asdict(self)
 
 
+MANIFEST_FORMAT, MANIFEST_VERSION = "shert-manifest", 1
+
+
+def check_header(first: dict | str, name: str) -> bool:
+    """Whether the first line is the optional format header (JSONL ``{"format": "shert-manifest",
+    "version": 1}``, CSV ``# shert-manifest 1``); UsageError for another format or a future
+    version."""
+    if isinstance(first, str):
+        words = first.lstrip("#").split()
+        if not first.startswith("#"):
+            return False
+        fmt, version = (words + ["", ""])[:2]
+    else:
+        if "format" not in first:
+            return False
+        fmt, version = first.get("format"), first.get("version")
+        extra = sorted(set(first) - {"format", "version"})
+        if extra:
+            raise UsageError(f"manifest {name}: the header line holds {extra[0]!r} besides format and version")
+    if fmt != MANIFEST_FORMAT:
+        raise UsageError(f"manifest {name}: format {fmt!r} is not a SHERT manifest ({MANIFEST_FORMAT!r})")
+    try:
+        version = int(version)
+    except (TypeError, ValueError):
+        raise UsageError(f"manifest {name}: header version {version!r}: expected an integer") from None
+    if version > MANIFEST_VERSION:
+        raise UsageError(f"manifest {name}: version {version} is newer than this SHERT reads ({MANIFEST_VERSION}): "
+                         "update SHERT")
+    return True
+
+
 def _rows(path: Path) -> list[tuple[int, dict]]:
     """(line number, {column: raw value}) of every row of a CSV or JSONL manifest."""
     try:
@@ -74,17 +105,21 @@ def _rows(path: Path) -> list[tuple[int, dict]]:
                 raise UsageError(f"manifest {path.name} line {n}: not valid JSON ({exc})") from None
             if not isinstance(row, dict):
                 raise UsageError(f"manifest {path.name} line {n}: expected a JSON object {{\"scan\": ...}}")
+            if not rows and check_header(row, path.name):
+                continue
             rows.append((n, row))
         return rows
     if path.suffix.lower() not in (".csv", ".tsv", ".txt"):
         raise UsageError(f"manifest {path.name}: use a .csv or .jsonl file")
-    reader = csv.DictReader(text.splitlines(), delimiter="\t" if path.suffix.lower() == ".tsv" else ",")
+    lines = text.splitlines()
+    skipped = 1 if lines and check_header(lines[0], path.name) else 0
+    reader = csv.DictReader(lines[skipped:], delimiter="\t" if path.suffix.lower() == ".tsv" else ",")
     rows = []
     for row in reader:
         if None in row:
-            raise UsageError(f"manifest {path.name} line {reader.line_num}: more cells than header columns")
+            raise UsageError(f"manifest {path.name} line {reader.line_num + skipped}: more cells than header columns")
         if any((v or "").strip() for v in row.values()):
-            rows.append((reader.line_num, row))
+            rows.append((reader.line_num + skipped, row))
     return rows
 
 

@@ -19,6 +19,7 @@ from pathlib import Path
 
 from ...core.inputs.io_guard import check_destination
 from ..errors import UsageError
+from ..registration import REPORT_VERSION
 from .manifest import SETTING_PATHS, BatchItem
 
 KEY_VERSION = 3  # bump when the outputs or the options' record change (2: preview.png, 3: the settings schema)
@@ -97,6 +98,10 @@ def done_record(folder: Path, key: str | None, retry_failed: bool = False) -> di
     if key is None:
         return None
     report = _read_json(folder / REPORT)
+    version = report.get("version", 0)
+    if isinstance(version, int) and version > REPORT_VERSION:
+        raise UsageError(f"{folder / REPORT} was written by a newer SHERT (report version {version}; this one writes "
+                         f"{REPORT_VERSION}): run that version on this folder, or give another --out")
     if report.get("batch", {}).get("key") == key:
         return summary_record(report, "skipped")
     failed = _read_json(folder / FAILED)
