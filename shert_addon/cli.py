@@ -236,9 +236,13 @@ def _add_tools(sub) -> None:
     w.add_argument("--seed", type=number(0, integer=True), default=0)
     sub.add_parser("info", help="what this installation bundles (packages, versions, licences) and which features "
                    "are available here, as JSON")
-    b = sub.add_parser("bench", help="time SNS and registration on a >=500k-triangle synthetic scan")
+    b = sub.add_parser("bench", help="time SNS and registration on a >=500k-triangle synthetic scan, or "
+                       "(--end-to-end) the whole register command on 10k / 300k-vertex clothed scans")
     b.add_argument("--json", help="write the figures here")
     b.add_argument("--scan-triangles", type=number(1000, 5_000_000, integer=True), default=520_000)
+    b.add_argument("--end-to-end", action="store_true", help="fit + register + texture + file as fresh processes, "
+                   "a table per stage, against Shrinkwrap in the same run")
+    b.add_argument("--runs", type=number(1, 20, integer=True), default=3, help="--end-to-end: runs per size")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -443,6 +447,11 @@ def _walkthrough(args) -> dict:
 
 
 def _bench(args) -> dict:
+    if args.end_to_end:
+        from .devkit.e2e_bench import end_to_end_bench
+        from .services.progress import console_progress
+
+        return end_to_end_bench(args.json, runs=args.runs, progress=console_progress)
     return _devkit().bench.bench(args.json, scan_triangles=args.scan_triangles)
 
 

@@ -6,12 +6,10 @@ that the user did not give (options left out are None). Takes any object with th
 options as attributes (an ``argparse.Namespace``)."""
 from __future__ import annotations
 
-import math
 
 from .errors import UsageError
 from .inputs import DEFAULT_SDF_VOXEL
 
-FACINGS = ("auto", "-Y", "+X", "+Y", "-X")
 SWAP_PARTS = ("face", "hands")
 DEVICES = ("auto", "cpu", "cuda")
 

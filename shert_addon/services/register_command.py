@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import copy
 import json
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -100,6 +101,7 @@ class Target:
     raw: dict | None = None
     grid: object = None
     source: object = None
+    import_s: float = 0.0  # seconds reading the scan file (Blender's importer and the checks)
 
 
 def check_outputs(req: RegisterRequest) -> Outputs:
@@ -170,16 +172,19 @@ def read_target(req: RegisterRequest, body: BodyModel, landmark_points, progress
     scan_path = req.scan or req.sdf
     params = None if req.body_params is None else load_body_params(req.body_params, body)
     progress(0.0, f"loading {Path(scan_path).name}")
+    t = time.perf_counter()
     raw = read_scan_file(scan_path, req.options.get("exclude_attribute")) if grid is None \
         else inputs.sdf_scan_arrays(grid)
+    import_s = time.perf_counter() - t
     check_landmarks_near(landmark_points, raw["vertices"], Path(req.landmarks).name if req.landmarks else "")
     if params is not None:
-        return Target(load_scan(scan_path, units, up, raw), params, Path(scan_path).stem, raw=raw, grid=grid)
+        return Target(load_scan(scan_path, units, up, raw), params, Path(scan_path).stem, raw=raw, grid=grid,
+                      import_s=import_s)
     progress(0.01, "no --body-params: fitting the body to the scan")
     fit = fit_scan_arrays(raw["vertices"], raw["faces"], body, units, up, req.option("facing"), landmark_points,
                           progress, req.option("keypoints"), Path(scan_path).name)
     scan = ScanData.from_arrays({**raw, "vertices": fit.frame.apply(raw["vertices"])}, fit.frame)
-    return Target(scan, fit.params, Path(scan_path).stem, fit=fit, raw=raw, grid=grid)
+    return Target(scan, fit.params, Path(scan_path).stem, fit=fit, raw=raw, grid=grid, import_s=import_s)
 
 
 def register_target(req: RegisterRequest, body: BodyModel, st: SubTemplate, target: Target,
@@ -287,9 +292,14 @@ def register_file(req: RegisterRequest, progress=console_progress) -> dict:
         for note in target.params.notes + target.scan.frame.notes:
             progress(0.02, note)
         registered, run_settings = register_target(req, body, st, target, progress)
+        t = time.perf_counter()
         rig = build_objects(req, registered, run_settings, outputs.out, target.name)
+        objects_s = time.perf_counter() - t
         report = make_report(req, registered, target, index_before, run_settings)
+        report["stages_s"] = {"scan_import_s": round(target.import_s, 3), "objects_s": round(objects_s, 3)}
+        t = time.perf_counter()
         write_outputs(outputs, rig, registered, target, body, report, progress)
+        report["stages_s"]["write_s"] = round(time.perf_counter() - t, 3)  # on stdout only: the file was written
         return report
 
 

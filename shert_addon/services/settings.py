@@ -6,7 +6,7 @@ with dashes, the command-line flag), a kind, a default, a range or choices, a un
 line, a group and the surfaces that offer it:
 
 - ``register`` / ``fit``: the command-line flags of those commands (``cli.py`` adds them with
-  ``add_flags``; ``batch`` offers every batch setting as a default for its rows);
+  ``add_settings``; ``batch`` offers every batch setting as a default for its rows);
 - ``batch``: a manifest column (``services/batch/manifest.py``);
 - ``panel``: a Blender property and a row of the N-panel (``ui/props.py``, ``ui/panel.py``);
 - ``record``: the settings block of report.json and of the result's custom properties.

@@ -1,0 +1,122 @@
+"""The whole command as a user waits for it: ``python -m shert_addon bench --end-to-end``.
+
+For clothed subjects of the realistic family at about 10k and 300k scan vertices, written as
+PLY files: ``register SCAN --out r.glb --report r.json`` run as a fresh process (fit with the
+keypoint detector, registration, rounds, texture, Blender objects, metrics, the file),
+``runs`` times each; the process's start and imports measured alone (``python -c "import bpy,
+shert_addon.cli"``); and Blender's Shrinkwrap of the template posed by the true parameters onto
+the same scan, in this process, the same number of times. Reported per size: the median wall
+time of the command, its ratio to Shrinkwrap's median, and a per-stage table from the median
+run's report (the remainder, "exit and what no stage times", is the wall time minus the rest).
+"""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from ..core.body import load_body_model
+from ..core.inputs.params import save_body_params
+from ..core.registration.subtemplate import build_subtemplate
+from .realistic import make_realistic_subject
+
+ROOT = Path(__file__).resolve().parents[2]
+SIZES = {"capture_10k": 20_000, "capture_300k": 600_000}  # scan triangles (about twice the vertices)
+
+
+def _write_ply(path: Path, vertices: np.ndarray, faces: np.ndarray, colors: np.ndarray | None) -> None:
+    """Binary little-endian PLY with vertex colours (what a capture rig exports)."""
+    rgb = np.full((len(vertices), 3), 200, np.uint8) if colors is None else \
+        (np.clip(np.asarray(colors)[:, :3], 0, 1) * 255).astype(np.uint8)
+    vert = np.zeros(len(vertices), dtype=[("p", "<f4", (3,)), ("c", "u1", (3,))])
+    vert["p"], vert["c"] = vertices, rgb
+    face = np.zeros(len(faces), dtype=[("n", "u1"), ("v", "<i4", (3,))])
+    face["n"], face["v"] = 3, faces
+    head = (f"ply\nformat binary_little_endian 1.0\nelement vertex {len(vertices)}\n"
+            "property float x\nproperty float y\nproperty float z\n"
+            "property uchar red\nproperty uchar green\nproperty uchar blue\n"
+            f"element face {len(faces)}\nproperty list uchar int vertex_indices\nend_header\n")
+    with open(path, "wb") as fh:
+        fh.write(head.encode())
+        fh.write(vert.tobytes())
+        fh.write(face.tobytes())
+
+
+def _timed(cmd: list[str]) -> float:
+    t = time.perf_counter()
+    proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True)
+    seconds = time.perf_counter() - t
+    if proc.returncode != 0:
+        raise RuntimeError(f"{' '.join(cmd[:4])} ... failed: {proc.stderr[-1500:]}")
+    return seconds
+
+
+def stage_table(report: dict, wall_s: float, start_s: float) -> dict:
+    """Seconds per stage of one run (from its report.json), the process start and imports, and
+    what is left of the wall time."""
+    fit = report.get("fit", {}).get("timings", {})
+    stages = report.get("stages_s", {})
+    timings = report.get("timings", {})
+    rounds = sum(v for k, v in timings.items() if k.startswith("round") and k.endswith(("refit_s", "total_s")))
+    table = {"process start and imports": start_s,
+             "scan import": stages.get("scan_import_s", 0.0),
+             **{f"fit: {k}": v for k, v in fit.items() if k != "total"},
+             "registration (first pass)": timings.get("total_s", 0.0),
+             "fit <-> SNS rounds": rounds,
+             "texture (beside the objects)": timings.get("texture_s", 0.0),
+             "Blender objects": stages.get("objects_s", 0.0),
+             "metrics against the scan": timings.get("metrics_s", 0.0),
+             "files written": stages.get("write_s", 0.0)}
+    told = sum(v for k, v in table.items() if k != "texture (beside the objects)")
+    table["exit and what no stage times"] = max(wall_s - told, 0.0)
+    return {k: round(float(v), 3) for k, v in table.items()}
+
+
+def end_to_end_bench(json_path: str | Path | None = None, runs: int = 3, seed: int = 3001,
+                     sizes: dict[str, int] | None = None, progress=lambda f, m: None) -> dict:
+    """The figures above, per size (see the module docstring)."""
+    from ..blender.shrinkwrap import time_shrinkwrap
+
+    body = load_body_model("anny")
+    st = build_subtemplate(body)
+    python = sys.executable
+    start_runs = [_timed([python, "-c", "import bpy, shert_addon.cli"]) for _ in range(runs)]
+    start_s = float(np.median(start_runs))
+    out = {"runs": runs, "process_start_and_imports_s": round(start_s, 3), "sizes": {}}
+    with tempfile.TemporaryDirectory() as tmp:
+        for name, triangles in (sizes or SIZES).items():
+            progress(0.1, f"{name}: a realistic subject scanned at {triangles} triangles")
+            subject = make_realistic_subject(body, seed=seed, scan_triangles=triangles)
+            scan = Path(tmp) / f"{name}.ply"
+            _write_ply(scan, subject.scan.vertices, subject.scan.faces, subject.scan.colors)
+            save_body_params(Path(tmp) / f"{name}_params.json", subject.params, body)
+            posed = st.pose(subject.params.shape, subject.params.pose).vertices
+            walls, shrinks, reports = [], [], []
+            for k in range(runs):  # alternating: the command, then Shrinkwrap
+                report = Path(tmp) / f"{name}_{k}.json"
+                cmd = [python, "-m", "shert_addon", "register", str(scan), "--out", str(Path(tmp) / f"{name}.glb"),
+                       "--report", str(report), "--overwrite"]
+                walls.append(_timed(cmd))
+                reports.append(json.loads(report.read_text()))
+                shrinks.append(time_shrinkwrap(posed, st.faces, subject.scan.vertices, subject.scan.faces))
+            median = int(np.argsort(walls)[len(walls) // 2])
+            wall, shrink = walls[median], float(np.median(shrinks))
+            out["sizes"][name] = {
+                "scan_vertices": int(len(subject.scan.vertices)), "scan_faces": int(len(subject.scan.faces)),
+                "wall_s": round(wall, 3), "wall_runs_s": [round(w, 3) for w in walls],
+                "shrinkwrap_s": round(shrink, 4), "shrinkwrap_runs_s": [round(s, 4) for s in shrinks],
+                "over_shrinkwrap": round(wall / shrink, 1),
+                "stages_s": stage_table(reports[median], wall, start_s),
+                "keypoints": reports[median].get("fit", {}).get("landmarks", {}).get("method"),
+                "fit_score": reports[median].get("fit", {}).get("score")}
+    if json_path:
+        Path(json_path).write_text(json.dumps(out, indent=1))
+    return out
+
+
+__all__ = ["end_to_end_bench", "stage_table"]
