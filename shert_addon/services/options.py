@@ -6,7 +6,6 @@ that the user did not give (options left out are None). Takes any object with th
 options as attributes (an ``argparse.Namespace``)."""
 from __future__ import annotations
 
-
 from .errors import UsageError
 from .inputs import DEFAULT_SDF_VOXEL
 
