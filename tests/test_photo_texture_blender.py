@@ -125,10 +125,13 @@ def test_texture_command_errors_write_nothing(result_blend, capsys):
         assert not out.exists()
 
 
-def test_operators_texture_from_a_blender_camera_and_refuse_repaint_without_weights(addon, tmp_path):
+def test_operators_texture_from_a_blender_camera_and_refuse_repaint_without_weights(addon, tmp_path, monkeypatch):
     """The panel's buttons: Texture from Cameras with a Blender camera whose background image is
     the photograph (same calibration as the JSON test), Paint Repaint Mask, and Repaint Texture
-    refused without a weights folder, leaving the texture as it was."""
+    greyed out without a weights folder and refused with a folder that holds no weights, leaving
+    the texture as it was."""
+    from shert_addon.ui import op_texture
+
     from shert_addon.blender.material import scan_texture
 
     d = write_result_blend(tmp_path)
@@ -153,6 +156,9 @@ def test_operators_texture_from_a_blender_camera_and_refuse_repaint_without_weig
     assert bpy.ops.shert.repaint_mask() == {"FINISHED"}
     assert bpy.data.images.get("person_shert_repaint_mask") is not None
     bpy.context.scene.shert.repaint_region = "all"
-    with pytest.raises(RuntimeError, match="diffusion weights: .not set.*preferences"):
+    with pytest.raises(RuntimeError, match="poll.*diffusion weights folder in Edit > Preferences"):
         bpy.ops.shert.repaint_texture()                        # no weights folder in the preferences
+    monkeypatch.setattr(op_texture, "diffusion_folder", lambda: str(tmp_path))  # a folder without the weights
+    with pytest.raises(RuntimeError, match="missing unet/"):
+        bpy.ops.shert.repaint_texture()
     assert np.array_equal(scan_texture(obj)["image"][..., :3], tex)

@@ -38,7 +38,7 @@ def test_export_result_operator_with_a_preset(anny_result, tmp_path):
 
 def test_bake_pose_correctives_button(anny_result, smplx_expr_dir):
     activate(anny_result[1])
-    with pytest.raises(RuntimeError, match="only SMPL-X"):
+    with pytest.raises(RuntimeError, match="poll.*Only SMPL-X results have pose correctives.*anny"):
         bpy.ops.shert.bake_pose_correctives()
     rig, obj = make_result("smplx", str(smplx_expr_dir), texture=False)
     rig.pose.bones["left_elbow"].rotation_quaternion = (0.8, 0.0, 0.0, 0.6)

@@ -23,15 +23,13 @@ import numpy as np
 from ..core.inputs.io_guard import check_destination
 from ..core.inputs.scan_checks import ScanError
 from ..core.inputs.scan_files import check_scan_file
+from .data_snapshot import data_snapshot, remove_created_since
 from .material import scan_texture
 from .mesh import mesh_arrays
 
 SCAN_FORMATS = (".obj", ".ply", ".stl", ".glb", ".gltf")
 EXPORT_FORMATS = (".blend", ".glb", ".gltf", ".obj", ".fbx")
 _SINGLE_FILE = (".blend", ".glb", ".fbx")
-# data-block collections an importer may fill; anything new in them is removed afterwards
-_DATA = ("objects", "meshes", "materials", "images", "textures", "node_groups", "collections", "armatures",
-         "actions", "cameras", "lights", "curves", "pointclouds", "worlds")
 _GLTF_TO_FILE = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]])  # Blender (x, y, z) -> glTF (x, z, -y)
 
 
@@ -99,19 +97,6 @@ def _run_importer(path: Path, file_axes: bool) -> None:
         raise RuntimeError("the importer was cancelled")
 
 
-def _snapshot() -> dict:
-    return {name: set(getattr(bpy.data, name)) for name in _DATA if hasattr(bpy.data, name)}
-
-
-def _remove_new(before: dict) -> None:
-    """Remove every data-block created since ``before`` (objects first)."""
-    for name in before:
-        new = [idb for idb in getattr(bpy.data, name) if idb not in before[name]]
-        if new:
-            bpy.data.batch_remove(new)
-    bpy.context.view_layer.update()  # resync the view layer, else it lists removed objects as None
-
-
 def _join(parts: list[dict]) -> dict:
     """Concatenate mesh_arrays dicts into one mesh."""
     offsets = np.cumsum([0] + [len(p["vertices"]) for p in parts])
@@ -173,7 +158,7 @@ def import_mesh_file(path, file_axes: bool = True, with_texture: bool = False, v
     selected = [o.name for o in bpy.context.selected_objects]
     active = bpy.context.view_layer.objects.active
     active_name = active.name if active is not None else None
-    before = _snapshot()
+    before = data_snapshot()  # anything new the importer made is removed afterwards
     try:
         try:
             _run_importer(path, file_axes)
@@ -200,7 +185,7 @@ def import_mesh_file(path, file_axes: bool = True, with_texture: bool = False, v
         if with_texture:
             out.update(_join_textures(parts, textures))
     finally:
-        _remove_new(before)
+        remove_created_since(before)
         _restore_selection(selected, active_name)
     if file_axes and ext in (".glb", ".gltf"):
         out["vertices"] = out["vertices"] @ _GLTF_TO_FILE.T

@@ -2,6 +2,7 @@
 Blender Action, retargeted by joint name onto anny; the command line's file-to-file version."""
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -16,25 +17,65 @@ from .scene import SHAPE_KEY
 ANIMATION_SUFFIXES = (".blend", ".glb", ".gltf", ".fbx")
 
 
-def animate_rig(rig, motion_path, up: str = "Z") -> dict:
-    """Key the motion file on SHERT body armature ``rig`` (a result's rig) as a new Action named
-    after the file. SMPL-X rigs take SMPL-X's poses and translation exactly; anny is retargeted
-    (``motion.ANNY_BONES``; the root moves by the motion's displacement from its first frame)."""
+@dataclass
+class RigForMotion:
+    """What Apply Motion reads of a body armature (main thread), for ``retarget_motion``."""
+
+    body: object
+    names: list
+    rest: np.ndarray
+    start: np.ndarray
+    pelvis: np.ndarray | None
+
+
+@dataclass
+class RetargetedMotion:
+    """A motion on a rig's bones: rotations (T, J, 3) rotvecs, root translations (T, 3)."""
+
+    rotations: np.ndarray
+    translations: np.ndarray
+    fps: float
+    n_frames: int
+    name: str
+    bones_driven: int
+
+
+def read_rig(rig) -> RigForMotion:
+    """The body, bone names, rest frames and current root translation of SHERT body armature
+    ``rig`` (SMPL-X: also its pelvis, which the motion's translation moves)."""
     body = bodies.body_of_rig(rig)
-    motion = mo.load_motion(motion_path, up)
     names = list(body.bone_names)
-    smplx = body.name == "smplx"
+    pelvis = body.joints(np.asarray(rig[SHAPE_KEY]))[0] if body.name == "smplx" else None
+    return RigForMotion(body, names, arm.rest_matrices(rig, names), arm.get_pose(rig, names).translation, pelvis)
+
+
+def retarget_motion(rig: RigForMotion, motion_path, up: str = "Z") -> RetargetedMotion:
+    """Read the motion file and put it on the rig's bones: SMPL-X rigs take SMPL-X's poses and
+    translation exactly; anny is retargeted (``motion.ANNY_BONES``; the root moves by the
+    motion's displacement from its first frame). Arrays only (no bpy), for a worker thread."""
+    motion = mo.load_motion(motion_path, up)
+    smplx = rig.body.name == "smplx"
     mapping = {j: j for j in mo.JOINT_NAMES} if smplx else mo.ANNY_BONES
     g = mo.world_rotations(motion, mo.SMPLX_PARENTS)
-    rotations = mo.retarget(g, names, np.asarray(body.parents), arm.rest_matrices(rig, names), mapping,
-                            align_rest=not smplx)
-    start = arm.get_pose(rig, names).translation
-    pelvis = body.joints(np.asarray(rig[SHAPE_KEY]))[0] if smplx else None
-    translations = mo.root_translations(motion, pelvis, start)
-    action = pose_action(rig, rotations, translations, motion.fps, Path(motion_path).stem, names)
-    mapped = sum(b in names for b in mapping.values())
-    return {"action": action.name, "frames": motion.n_frames, "fps": motion.fps, "bones_driven": int(mapped),
-            "body_model": body.name}
+    rotations = mo.retarget(g, rig.names, np.asarray(rig.body.parents), rig.rest, mapping, align_rest=not smplx)
+    translations = mo.root_translations(motion, rig.pelvis, rig.start)
+    return RetargetedMotion(rotations, translations, motion.fps, motion.n_frames, Path(motion_path).stem,
+                            int(sum(b in rig.names for b in mapping.values())))
+
+
+def key_motion(rig, motion: RetargetedMotion, names) -> dict:
+    """Key ``motion`` on ``rig`` as a new Action named after the motion file (the scene's frame
+    rate and range follow it). Returns a small report."""
+    action = pose_action(rig, motion.rotations, motion.translations, motion.fps, motion.name, names)
+    return {"action": action.name, "frames": motion.n_frames, "fps": motion.fps,
+            "bones_driven": motion.bones_driven, "body_model": bodies.body_of_rig(rig).name}
+
+
+def animate_rig(rig, motion_path, up: str = "Z") -> dict:
+    """Key the motion file on SHERT body armature ``rig`` (a result's rig) as a new Action named
+    after the file: ``read_rig``, ``retarget_motion`` and ``key_motion`` in one go."""
+    read = read_rig(rig)
+    return key_motion(rig, retarget_motion(read, motion_path, up), read.names)
 
 
 def _rig_in_file():

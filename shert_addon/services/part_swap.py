@@ -3,6 +3,7 @@
 and/or hands (geometry, and texture when both have one of one size)."""
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -24,10 +25,28 @@ def _check_result(obj, role: str):
     return bodies.body_of_rig(obj.parent)
 
 
-def swap_parts(target, donor, parts=("face",), rings: int = DEFAULT_RINGS, collection=None):
-    """A copy of result ``target`` with ``donor``'s parts (``core.part_swap.PART_GROUPS`` keys),
-    blended over ``rings`` vertex rings; named ``<target>_swap``, bound to the target's rig.
-    Returns the new object; on failure nothing new is left."""
+@dataclass
+class SwapInputs:
+    """What Swap Parts reads of the scene (main thread), for ``swap_arrays`` (any thread):
+    both results' rest vertices and shapes, their textures (``scan_texture`` dicts, or None
+    unless both have one of one size) and the target's faces."""
+
+    subtemplate: object
+    parts: tuple
+    rings: int
+    target_rest: np.ndarray
+    target_shape: np.ndarray
+    donor_rest: np.ndarray
+    donor_shape: np.ndarray
+    target_texture: dict | None = None
+    donor_texture: dict | None = None
+    faces: np.ndarray | None = None
+    donor_name: str = ""
+
+
+def read_swap(target, donor, parts=("face",), rings: int = DEFAULT_RINGS) -> SwapInputs:
+    """Check ``target`` and ``donor`` (two registered results of one body model, at the
+    sub-template's resolution) and read what the swap needs."""
     body = _check_result(target, "target")
     donor_body = _check_result(donor, "donor")
     if target == donor:
@@ -40,27 +59,59 @@ def swap_parts(target, donor, parts=("face",), rings: int = DEFAULT_RINGS, colle
     d_rest = mesh.mesh_arrays(donor, world=False)["vertices"]
     if len(t_rest) != st.n_vertices or len(d_rest) != st.n_vertices:
         raise PartSwapError(f"both results need the sub-template's {st.n_vertices} vertices (a level of detail?)")
-    w = part_weights(st.vertex_part, body.part_labels, tuple(parts), st.adjacency, rings)
-    new = swap_offsets(t_rest, st.rest_vertices(np.asarray(target["shert_shape"])), d_rest,
-                       st.rest_vertices(np.asarray(donor["shert_shape"])), w)
+    inputs = SwapInputs(st, tuple(parts), int(rings), t_rest, np.asarray(target["shert_shape"]), d_rest,
+                        np.asarray(donor["shert_shape"]), donor_name=donor.name)
+    t_tex, d_tex = scan_texture(target), scan_texture(donor)
+    if t_tex is not None and d_tex is not None and t_tex["image"].shape == d_tex["image"].shape:
+        inputs.target_texture, inputs.donor_texture = t_tex, d_tex
+        inputs.faces = mesh.mesh_arrays(target, world=False)["faces"]
+    return inputs
+
+
+def swap_arrays(inputs: SwapInputs) -> tuple[np.ndarray, np.ndarray | None]:
+    """The swapped rest vertices (N, 3) and the blended texture (R, R, 3), or None: arrays
+    only (no bpy), for a worker thread."""
+    st = inputs.subtemplate
+    w = part_weights(st.vertex_part, st.body.part_labels, inputs.parts, st.adjacency, inputs.rings)
+    new = swap_offsets(inputs.target_rest, st.rest_vertices(inputs.target_shape), inputs.donor_rest,
+                       st.rest_vertices(inputs.donor_shape), w)
+    if inputs.target_texture is None:
+        return new, None
+    image = blend_textures(inputs.target_texture["image"], inputs.donor_texture["image"], w, inputs.faces,
+                           inputs.target_texture["corner_uvs"])
+    return new, image[..., :3]
+
+
+def write_swap(target, inputs: SwapInputs, vertices: np.ndarray, texture: np.ndarray | None, collection=None):
+    """A copy of result ``target`` named ``<target>_swap`` holding ``vertices`` (and
+    ``texture``), bound to the target's rig. Returns the new object; on failure nothing new
+    is left."""
     obj = target.copy()
     obj.data = target.data.copy()
     obj.name = f"{target.name}_swap"
     try:
         (collection or target.users_collection[0]).objects.link(obj)
-        obj.data.vertices.foreach_set("co", np.ascontiguousarray(new, np.float32).ravel())
+        obj.data.vertices.foreach_set("co", np.ascontiguousarray(vertices, np.float32).ravel())
         obj.data.update()
-        obj["shert_swapped"] = {"donor": donor.name, "parts": ",".join(parts), "rings": int(rings)}
-        t_tex, d_tex = scan_texture(target), scan_texture(donor)
-        if t_tex is not None and d_tex is not None and t_tex["image"].shape == d_tex["image"].shape:
-            faces = mesh.mesh_arrays(target, world=False)["faces"]
-            image = blend_textures(t_tex["image"], d_tex["image"], w, faces, t_tex["corner_uvs"])
-            make_texture_material(obj, image[..., :3], f"{obj.name}_texture", pack=True)
+        obj["shert_swapped"] = {"donor": inputs.donor_name, "parts": ",".join(inputs.parts),
+                                "rings": int(inputs.rings)}
+        if texture is not None:
+            make_texture_material(obj, texture, f"{obj.name}_texture", pack=True)
             obj["shert_swapped"]["texture"] = True
     except Exception:
         remove_objects([obj])
         raise
     return obj
+
+
+def swap_parts(target, donor, parts=("face",), rings: int = DEFAULT_RINGS, collection=None):
+    """A copy of result ``target`` with ``donor``'s parts (``core.part_swap.PART_GROUPS`` keys),
+    blended over ``rings`` vertex rings; named ``<target>_swap``, bound to the target's rig:
+    ``read_swap``, ``swap_arrays`` and ``write_swap`` in one go. Returns the new object; on
+    failure nothing new is left."""
+    inputs = read_swap(target, donor, parts, rings)
+    vertices, texture = swap_arrays(inputs)
+    return write_swap(target, inputs, vertices, texture, collection)
 
 
 def _result_objects():

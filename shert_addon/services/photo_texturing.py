@@ -53,29 +53,59 @@ def views_from_json(cameras_json, images=None) -> list:
     return [(image_file_pixels(p), cam) for p, (_, cam) in zip(paths, cams)]
 
 
-def photo_texture(result_obj, views, resolution: int = 1024, inpaint: str = "classical") -> dict:
-    """Texture arrays of ``result_obj`` (its posed, world-space mesh and active UV map) from
-    ``views``: dict(texture (R, R, 3) float32 sRGB, known (R, R) bool, seen_share, seconds).
-    Nothing in the scene changes."""
+def read_result_surface(result_obj, inpaint: str = "classical") -> dict:
+    """What a photo texture reads of ``result_obj`` (main thread): its posed, world-space mesh
+    and active UV map (vertices, faces, corner_uvs), and with ``inpaint="keep"`` its current
+    texture (``old``: (H, W, 4) sRGB or None)."""
     if inpaint not in INPAINT_MODES:
         raise UsageError(f"--inpaint {inpaint}: choose one of {', '.join(INPAINT_MODES)}")
     if result_obj is None or result_obj.type != "MESH":
         raise UsageError("select a mesh (a SHERT result) to texture")
-    t = time.perf_counter()
     data = mesh_arrays(result_obj, world=True, evaluated=True)
     if data["corner_uvs"] is None:
         raise UsageError(f"{result_obj.name}: the mesh has no UV map")
-    v, f, uv = data["vertices"], data["faces"], data["corner_uvs"]
+    old = scan_texture(result_obj) if inpaint == "keep" else None  # "diffusion": classical first, see texture_file
+    return {"vertices": data["vertices"], "faces": data["faces"], "corner_uvs": data["corner_uvs"],
+            "old": None if old is None else old["image"]}
+
+
+def photo_texture_arrays(surface: dict, views, resolution: int = 1024, progress=None) -> dict:
+    """Texture arrays of a surface (``read_result_surface``) from ``views``: dict(texture
+    (R, R, 3) float32 sRGB, known (R, R) bool, seen_share, seconds). Unseen texels take the
+    old texture when there is one of this size, else the seam-aware fill. Arrays only (no
+    bpy), for a worker thread; ``progress(fraction, message)`` between the steps."""
+    t = time.perf_counter()
+    v, f, uv = surface["vertices"], surface["faces"], surface["corner_uvs"]
+    if progress:
+        progress(0.05, f"projecting {len(views)} photograph(s)")
     texture, known, _ = project_photos(v, f, uv, views, int(resolution))
     if not known.any():
         raise UsageError("no texel of the result is seen by the cameras: check that they look at it "
                          "(same frame as the scene, OpenCV axes in the JSON)")
-    old = scan_texture(result_obj) if inpaint == "keep" else None  # "diffusion": classical first, see texture_file
-    if old is not None and old["image"].shape[:2] == known.shape:
-        texture = np.where(known[..., None], texture, old["image"][..., :3]).astype(np.float32)
+    old = surface.get("old")
+    if old is not None and old.shape[:2] == known.shape:
+        texture = np.where(known[..., None], texture, old[..., :3]).astype(np.float32)
     else:
+        if progress:
+            progress(0.6, "filling the unseen texels")
         texture = seam_aware_fill(texture, known, f, uv, len(v))
     return dict(texture=texture, known=known, seen_share=float(known.mean()), seconds=time.perf_counter() - t)
+
+
+def photo_texture(result_obj, views, resolution: int = 1024, inpaint: str = "classical") -> dict:
+    """Texture arrays of ``result_obj`` (its posed, world-space mesh and active UV map) from
+    ``views`` (``read_result_surface``, then ``photo_texture_arrays``). Nothing in the scene
+    changes."""
+    t = time.perf_counter()
+    out = photo_texture_arrays(read_result_surface(result_obj, inpaint), views, resolution)
+    out["seconds"] = time.perf_counter() - t
+    return out
+
+
+def photo_report(result_obj, views, resolution: int, inpaint: str, out: dict) -> dict:
+    """The small report of a photo texture (``photo_texture_arrays``'s ``out``)."""
+    return {"result": result_obj.name, "views": len(views), "resolution": int(resolution), "inpaint": inpaint,
+            "seen_share_of_atlas": round(out["seen_share"], 4), "texture_s": round(out["seconds"], 3)}
 
 
 def texture_from_photos(result_obj, views, resolution: int = 1024, inpaint: str = "classical",
@@ -84,8 +114,7 @@ def texture_from_photos(result_obj, views, resolution: int = 1024, inpaint: str 
     as a PNG in ``directory``). Returns a small report."""
     out = photo_texture(result_obj, views, resolution, inpaint)
     apply_texture(result_obj, out["texture"], "photos", pack=pack, directory=directory)
-    return {"result": result_obj.name, "views": len(views), "resolution": int(resolution), "inpaint": inpaint,
-            "seen_share_of_atlas": round(out["seen_share"], 4), "texture_s": round(out["seconds"], 3)}
+    return photo_report(result_obj, views, resolution, inpaint, out)
 
 
 def photo_paths(cameras_json, images=None) -> list[Path]:

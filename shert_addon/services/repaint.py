@@ -26,15 +26,25 @@ def options(prompt: str = "", negative_prompt: str = "", seed: int = 0, steps: i
     return opts
 
 
+def texture_node(obj):
+    """The Image Texture node of ``obj``'s active material that shows an image (its colour
+    linked), or None (cheap: for the operators' polls)."""
+    mat = obj.active_material if obj is not None and obj.type == "MESH" else None
+    if mat is None or mat.node_tree is None:
+        return None
+    return next((node for node in mat.node_tree.nodes if node.type == "TEX_IMAGE" and node.image is not None
+                 and node.outputs["Color"].is_linked), None)
+
+
 def _texture_node(obj):
     """The result material's Image Texture node feeding Base Color, or UsageError."""
     mat = obj.active_material if obj is not None and obj.type == "MESH" else None
     if mat is None or mat.node_tree is None:
         raise UsageError("select a textured SHERT result (it has no material)")
-    for node in mat.node_tree.nodes:
-        if node.type == "TEX_IMAGE" and node.image is not None and node.outputs["Color"].is_linked:
-            return node
-    raise UsageError(f"{obj.name}: no image texture to repaint")
+    node = texture_node(obj)
+    if node is None:
+        raise UsageError(f"{obj.name}: no image texture to repaint")
+    return node
 
 
 def add_mask_image(obj):

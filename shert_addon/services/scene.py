@@ -148,46 +148,97 @@ def scan_in_rig_space(scan_obj, rig) -> ScanData:
     return ScanData.from_arrays(data)
 
 
-def make_result_object(registered: Registered, rig, name: str, collection=None,
-                       texture: TextureOptions | None = None, settings: RegistrationSettings | None = None):
-    """The registered mesh ``<name>_shert`` bound to ``rig`` (posed as the scan), with its
-    texture material (``registered.texture``: packed or saved per ``texture``) and custom
-    properties. When the fit <-> SNS rounds refined the body (``result.refit``), ``rig`` takes
-    the refined shape and pose first. Returns the object; on failure nothing new is left and
-    the rig is as it was."""
-    result, params = registered.result, registered.result.params
-    t = time.perf_counter()
-    before = rig_params(rig) if any(r.get("kept") for r in result.refit) else None
-    if before is not None and np.allclose(before.shape, params.shape) and \
+@dataclass
+class ResultBuild:
+    """The first phase of a result object (``build_result_object``): ``obj`` bound to ``rig``,
+    not yet textured; ``rig_before``: the rig's parameters before the refit's were applied
+    (None: the rig was left as it was); ``seconds``: how long building took."""
+
+    obj: object
+    rig: object
+    rig_before: BodyParams | None = None
+    seconds: float = 0.0
+
+
+def _params_before_refit(rig, result: RegistrationResult) -> BodyParams | None:
+    """The rig's parameters when the fit <-> SNS rounds refined the body and the rig does not
+    hold the refined ones yet (the command line builds it from them), else None."""
+    if not any(r.get("kept") for r in result.refit):
+        return None
+    before, params = rig_params(rig), result.params
+    if np.allclose(before.shape, params.shape) and \
             np.allclose(before.pose.rotations, params.pose.rotations, atol=1e-6) and \
             np.allclose(before.pose.translation, params.pose.translation, atol=1e-7):
-        before = None  # the rig already holds the refined parameters (the command line builds it from them)
-    obj = None
+        return None
+    return before
+
+
+def build_result_object(registered: Registered, rig, name: str, collection=None,
+                        settings: RegistrationSettings | None = None) -> ResultBuild:
+    """Phase 1 of a result: the registered mesh ``<name>_shert`` bound to ``rig`` (posed as
+    the scan), with its custom properties and shape keys but no texture yet (the texture may
+    still be being made: ``texture_result_object`` adds it). When the fit <-> SNS rounds
+    refined the body (``result.refit``), ``rig`` takes the refined shape and pose first. On
+    failure nothing new is left, the rig is as it was and a pending texture is given up."""
+    result, params = registered.result, registered.result.params
+    t = time.perf_counter()
+    build = ResultBuild(None, rig, _params_before_refit(rig, result))
     try:
-        if before is not None:
+        if build.rig_before is not None:
             apply_params(rig, params)
-        _, obj = build_result_objects(result, name, collection or rig.users_collection[0], rig=rig)
+        _, build.obj = build_result_objects(result, name, collection or rig.users_collection[0], rig=rig)
+        obj = build.obj
         obj[RESULT_KEY] = True
         obj["shert_settings"] = _settings_record(settings or RegistrationSettings())
         obj["shert_params"] = {"rotations": params.pose.rotations.ravel().tolist(),
                                "translation": params.pose.translation.tolist()}
         shape_keys.add_model_keys(obj, result.subtemplate.body, params.shape)
-        texture = texture or TextureOptions()
-        t_wait = time.perf_counter()
-        made = registered.wait_texture()  # made meanwhile when register_scan ran it in the background
-        waited = time.perf_counter() - t_wait
-        if texture.enabled and made is not None:
-            apply_texture(obj, made, registered.texture_source, texture.pack, texture.directory)
-        result.timings["texture_wait_s"] = waited  # how long the objects waited for a background texture
-        result.timings["blender_objects_s"] = time.perf_counter() - t - waited
     except Exception:
         registered.discard()  # a texture still being made is not needed any more
-        if obj is not None:
-            remove_objects([obj])
-        if before is not None:
-            apply_params(rig, before)
+        undo_result_object(build)
         raise
-    return obj
+    build.seconds = time.perf_counter() - t
+    return build
+
+
+def texture_result_object(build: ResultBuild, registered: Registered, texture: TextureOptions | None = None):
+    """Phase 2 of a result: wait for the registration's texture (``registered.wait_texture``:
+    made meanwhile in the texture thread) and show it on ``build.obj`` through a material
+    (packed or saved per ``texture``). Records the timings; returns the object. A failure
+    leaves the object without its texture: the caller undoes the build (``undo_result_object``)."""
+    texture = texture or TextureOptions()
+    t = time.perf_counter()
+    made = registered.wait_texture()
+    waited = time.perf_counter() - t
+    if texture.enabled and made is not None:
+        apply_texture(build.obj, made, registered.texture_source, texture.pack, texture.directory)
+    timings = registered.result.timings
+    timings["texture_wait_s"] = waited  # how long the objects waited for a background texture
+    timings["blender_objects_s"] = build.seconds + time.perf_counter() - t - waited
+    return build.obj
+
+
+def undo_result_object(build: ResultBuild) -> None:
+    """Undo ``build_result_object``: the object removed, the rig back to its parameters before."""
+    if build.obj is not None:
+        remove_objects([build.obj])
+        build.obj = None
+    if build.rig_before is not None:
+        apply_params(build.rig, build.rig_before)
+
+
+def make_result_object(registered: Registered, rig, name: str, collection=None,
+                       texture: TextureOptions | None = None, settings: RegistrationSettings | None = None):
+    """The registered mesh ``<name>_shert`` bound to ``rig`` with its texture material: both
+    phases (``build_result_object``, then ``texture_result_object``) in one go. Returns the
+    object; on failure nothing new is left and the rig is as it was."""
+    build = build_result_object(registered, rig, name, collection, settings)
+    try:
+        return texture_result_object(build, registered, texture)
+    except Exception:
+        registered.discard()
+        undo_result_object(build)
+        raise
 
 
 def register_objects(scan_obj, rig, settings: RegistrationSettings | None = None, progress=None,
@@ -318,18 +369,20 @@ def export_result(result_obj, path, preset: str | None = None):
     return export_objects([result_obj.parent, result_obj], path)
 
 
-def objects_snapshot() -> set:
-    """The scene's objects now (for ``remove_objects_since``)."""
-    import bpy
+def data_snapshot() -> dict:
+    """What exists in bpy.data now (objects, meshes, armatures, materials, images, actions, ...),
+    for ``remove_data_since``."""
+    from ..blender.data_snapshot import data_snapshot as snapshot
 
-    return set(bpy.data.objects)
+    return snapshot()
 
 
-def remove_objects_since(before: set) -> None:
-    """Remove every object created since ``objects_snapshot()`` returned ``before``."""
-    import bpy
+def remove_data_since(before: dict) -> int:
+    """Remove every data-block created since ``data_snapshot()`` returned ``before`` (a failed
+    step's rollback); returns how many."""
+    from ..blender.data_snapshot import remove_created_since
 
-    remove_objects([o for o in bpy.data.objects if o not in before])
+    return remove_created_since(before)
 
 
 def landmark_empties(rig, collection=None) -> tuple[list, int]:

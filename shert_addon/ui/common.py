@@ -1,4 +1,6 @@
-"""Helpers shared by the operators: preferences, progress, error handling."""
+"""Helpers shared by the operators: preferences, progress, what the context holds, and the
+polls that say why a button is grey (``poll_*(cls, context)``: True, or False after
+``cls.poll_message_set`` with what to do)."""
 from __future__ import annotations
 
 import sys
@@ -7,6 +9,12 @@ import time
 import bpy
 
 ADDON_ID = __package__.rsplit(".", 1)[0]  # "shert_addon" or "bl_ext.<repo>.shert"
+
+BODY_ACTIVE = "Make a SHERT body armature active (Add Body, or Fit Body to Scan)"
+RESULT_ACTIVE = "Make a registered SHERT result active first (Register to Body makes one)"
+SMPLX_FOLDER = ("Set the SMPL-X folder in Edit > Preferences > Add-ons > SHERT first (your own SMPLX_NEUTRAL.npz; "
+                "it is never bundled)")
+SAVE_OR_PACK = "Save the .blend first (the texture is saved beside it), or enable Pack texture"
 
 
 def preferences():
@@ -58,6 +66,14 @@ def active_body(context):
     return None
 
 
+def active_result(context):
+    """The active object if it is a registered SHERT result bound to its armature, else None."""
+    obj = context.active_object
+    if obj is not None and obj.type == "MESH" and obj.get("shert_result") and obj.parent is not None:
+        return obj
+    return None
+
+
 def selected_scans(context, rig=None) -> list:
     """Selected mesh and volume objects that are not part of ``rig`` (its body mesh)."""
     return [o for o in context.selected_objects
@@ -72,49 +88,51 @@ def select_only(context, obj) -> None:
     context.view_layer.objects.active = obj
 
 
-def require_body(operator, context):
-    """The active SHERT body armature, or None after reporting what to do."""
+# ---------------------------------------------------------------------------- polls
+def refuse(cls, message: str) -> bool:
+    """A poll's "no": say why (the button's tooltip and the error of a script's call)."""
+    cls.poll_message_set(message)
+    return False
+
+
+def poll_body_active(cls, context) -> bool:
+    return active_body(context) is not None or refuse(cls, BODY_ACTIVE)
+
+
+def poll_one_scan(cls, context) -> bool:
+    """Exactly one scan selected besides the active body (if there is one)."""
     rig = active_body(context)
-    if rig is None:
-        operator.report({"ERROR"}, "Make a SHERT body armature active first (Add Body)")
-    return rig
+    if len(selected_scans(context, rig)) == 1:
+        return True
+    if rig is not None:
+        return refuse(cls, "Select exactly one scan mesh besides the body (Ctrl+click the body last)")
+    return refuse(cls, "Select the scan: exactly one mesh or volume object")
 
 
-def snapshot_objects() -> set:
-    from ..services.scene import objects_snapshot
-
-    return objects_snapshot()
-
-
-def remove_new_objects(before: set) -> None:
-    from ..services.scene import remove_objects_since
-
-    remove_objects_since(before)
+def poll_smplx_folder(cls, kind: str) -> bool:
+    """An SMPL-X body needs the user's SMPL-X folder in the preferences."""
+    return kind.lower() != "smplx" or bool(smplx_folder()) or refuse(cls, SMPLX_FOLDER)
 
 
-def report_error(operator, exc: BaseException, title: str = "SHERT") -> set:
-    """Report ``exc`` in one line and return {'CANCELLED'}: our error types (ValueError /
-    OSError) as their message, anything else as '<title> failed: <type>: <message>' with the
-    traceback on the console."""
-    if isinstance(exc, (ValueError, OSError)):
-        operator.report({"ERROR"}, str(exc))
-    else:
-        import traceback
-
-        traceback.print_exception(exc)
-        operator.report({"ERROR"}, f"{title} failed: {exc.__class__.__name__}: {exc}")
-    return {"CANCELLED"}
+def poll_result_active(cls, context) -> bool:
+    return active_result(context) is not None or refuse(cls, RESULT_ACTIVE)
 
 
-def run_reported(operator, work) -> set:
-    """Run ``work()`` (returns the success message): an INFO report and {'FINISHED'}, or the
-    error reported in one line (``report_error``) and {'CANCELLED'}; whatever a failed
-    ``work`` created is removed."""
-    before = snapshot_objects()
-    try:
-        message = work()
-    except Exception as exc:  # noqa: BLE001 - reported, never raised into Blender
-        remove_new_objects(before)
-        return report_error(operator, exc)
-    operator.report({"INFO"}, message)
-    return {"FINISHED"}
+def poll_texture_destination(cls, context) -> bool:
+    """A new texture is packed, or saved beside a saved .blend."""
+    return context.scene.shert.pack_texture or bool(bpy.data.filepath) or refuse(cls, SAVE_OR_PACK)
+
+
+def poll_mesh_with_uvs(cls, context) -> bool:
+    obj = context.active_object
+    if obj is not None and obj.type == "MESH" and len(obj.data.uv_layers):
+        return True
+    return refuse(cls, "Make the result active (a mesh with a UV map, e.g. a registered SHERT result)")
+
+
+def poll_textured_result(cls, context) -> bool:
+    from ..services.repaint import texture_node
+
+    obj = context.active_object
+    return texture_node(obj) is not None or refuse(cls, "Make a textured SHERT result active (its material shows "
+                                                        "an image texture)")

@@ -1,41 +1,37 @@
 """Add Body: the body model as an armature with its skinned mesh."""
 from __future__ import annotations
 
+import time
+
 import bpy
 
-from .common import Progress, select_only, smplx_folder
+from .common import poll_smplx_folder, select_only, smplx_folder
+from .guard import GuardedOperator
 
 
-class SHERT_OT_add_body(bpy.types.Operator):
+class SHERT_OT_add_body(GuardedOperator, bpy.types.Operator):
     """Add the body model (embedded default or your SMPL-X) as an armature with a skinned mesh"""
 
     bl_idname = "shert.add_body"
     bl_label = "Add Body"
     bl_options = {"REGISTER", "UNDO"}
+    work_title = "SHERT add body"
 
-    def execute(self, context):
+    @classmethod
+    def poll(cls, context):
+        return poll_smplx_folder(cls, context.scene.shert.body_model)
+
+    def run(self, context):
         from ..services import scene
 
         settings = context.scene.shert
         kind = settings.body_model.lower()
-        folder = smplx_folder() if kind == "smplx" else ""
-        if kind == "smplx" and not folder:
-            self.report({"ERROR"}, "Set the SMPL-X folder in Edit > Preferences > Add-ons > SHERT first "
-                        "(your own SMPLX_NEUTRAL.npz; it is never bundled)")
-            return {"CANCELLED"}
-        progress = Progress(context, "SHERT add body")
-        try:
-            if context.mode != "OBJECT":
-                bpy.ops.object.mode_set(mode="OBJECT")
-            rig = scene.add_body(kind, folder, settings.gender, context.collection)
-        except (ValueError, OSError) as exc:
-            self.report({"ERROR"}, str(exc))
-            return {"CANCELLED"}
-        finally:
-            elapsed = progress.end()
+        start = time.perf_counter()
+        if context.mode != "OBJECT":
+            bpy.ops.object.mode_set(mode="OBJECT")
+        rig = scene.add_body(kind, smplx_folder() if kind == "smplx" else "", settings.gender, context.collection)
         select_only(context, rig)
-        self.report({"INFO"}, f"Added {rig.name} in {elapsed:.1f} s")
-        return {"FINISHED"}
+        return f"Added {rig.name} in {time.perf_counter() - start:.1f} s"
 
 
 CLASSES = (SHERT_OT_add_body,)

@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import bpy
 
-from .common import active_body, select_only, selected_scans, smplx_folder
+from .common import active_body, poll_body_active, poll_one_scan, poll_smplx_folder, select_only, selected_scans, \
+    smplx_folder
 from .worker import WorkerOperator
 
 
@@ -16,32 +17,32 @@ class SHERT_OT_fit_body(WorkerOperator, bpy.types.Operator):
     bl_options = {"REGISTER", "UNDO"}
     work_title = "SHERT fit"
 
+    @classmethod
+    def poll(cls, context):
+        if not poll_one_scan(cls, context):
+            return False
+        return active_body(context) is not None or poll_smplx_folder(cls, context.scene.shert.body_model)
+
     def prepare(self, context):
         from ..services import bodies, fitting, scene
 
         rig = active_body(context)
-        scans = selected_scans(context, rig)
-        if len(scans) != 1:
-            self.report({"ERROR"}, "Select exactly one scan mesh (and optionally the body armature to fit)")
-            return None
+        (scan,) = selected_scans(context, rig)
         props = context.scene.shert
         kind = props.body_model.lower() if rig is None else str(rig["shert_body_model"])
         folder = smplx_folder() if kind == "smplx" else ""
-        if kind == "smplx" and not folder and rig is None:
-            self.report({"ERROR"}, "Set the SMPL-X folder in the add-on preferences first")
-            return None
         body = bodies.body_of_rig(rig) if rig is not None else bodies.get_body(kind, folder, props.gender)
-        self._scan, self._rig, self._kind, self._folder, self._gender = scans[0], rig, kind, folder, props.gender
-        data = scene.fit_scan_arrays_of(scans[0])
+        self._scan, self._rig, self._kind, self._folder, self._gender = scan, rig, kind, folder, props.gender
+        data = scene.fit_scan_arrays_of(scan)
         self._excluded = int(data.get("excluded_faces", 0))  # painted out ("SHERT exclude"): said when done
         names = set(body.bone_names)  # empties named after the body's bones pin those joints (world positions)
         landmarks = {o.name: tuple(o.matrix_world.translation) for o in context.scene.objects
                      if o.type == "EMPTY" and o.name in names} or None
-        name = repr(scans[0].name)
+        name = repr(scan.name)
         return lambda progress: fitting.fit_scan_arrays(data["vertices"], data["faces"], body, landmarks=landmarks,
                                                         progress=progress, name=name)
 
-    def finish(self, context, fit) -> str:
+    def finish(self, context, fit):
         from ..services import scene
 
         rig = scene.place_fitted_body(fit, self._rig, self._kind, self._folder, self._gender, context.collection)
@@ -61,26 +62,24 @@ class SHERT_OT_refit_body(WorkerOperator, bpy.types.Operator):
     bl_options = {"REGISTER", "UNDO"}
     work_title = "SHERT refit"
 
+    @classmethod
+    def poll(cls, context):
+        return poll_body_active(cls, context) and poll_one_scan(cls, context)
+
     def prepare(self, context):
         from ..services import bodies, fitting, scene
 
         rig = active_body(context)
-        if rig is None:
-            self.report({"ERROR"}, "Make the fitted body armature active, with the scan selected")
-            return None
-        scans = selected_scans(context, rig)
-        if len(scans) != 1:
-            self.report({"ERROR"}, "Select exactly one scan mesh besides the body (Ctrl+click the body last)")
-            return None
+        (scan_obj,) = selected_scans(context, rig)
         body = bodies.body_of_rig(rig)
-        scan = scene.scan_in_rig_space(scans[0], rig)
+        scan = scene.scan_in_rig_space(scan_obj, rig)
         start = scene.rig_params(rig)
         points, weights, self._edited = scene.refit_landmarks(rig, context.scene.objects)
-        self._rig, self._scan, self._n = rig, scans[0], len(points)
+        self._rig, self._scan, self._n = rig, scan_obj, len(points)
         return lambda progress: fitting.refit_scan_arrays(scan.vertices, scan.faces, body, start, points or None,
                                                           weights, progress)
 
-    def finish(self, context, fit) -> str:
+    def finish(self, context, fit):
         from ..services import scene
 
         scene.apply_refit(self._rig, fit)

@@ -4,38 +4,30 @@ from __future__ import annotations
 
 import bpy
 
-from .common import require_body, run_reported
+from .common import active_body, poll_body_active, refuse
+from .guard import GuardedOperator
 
 
-class SHERT_OT_show_landmarks(bpy.types.Operator):
+class SHERT_OT_show_landmarks(GuardedOperator, bpy.types.Operator):
     """Show the landmarks the fit detected on the scan as empties named after bones; move one and Fit Body to Scan again to pin that joint"""
 
     bl_idname = "shert.show_landmarks"
     bl_label = "Show Landmarks"
     bl_options = {"REGISTER", "UNDO"}
+    work_title = "SHERT landmarks"
 
     @classmethod
     def poll(cls, context):
-        from .common import active_body
-
-        rig = active_body(context)
-        if rig is None or not rig.get("shert_landmarks"):
-            cls.poll_message_set("Fit a body first (with the keypoint detector installed)")
+        if not poll_body_active(cls, context):
             return False
-        return True
+        return bool(active_body(context).get("shert_landmarks")) or refuse(
+            cls, "Fit a body first (with the keypoint detector installed): no landmarks were detected on this one")
 
-    def execute(self, context):
+    def run(self, context):
         from ..services import scene
 
-        rig = require_body(self, context)
-        if rig is None:
-            return {"CANCELLED"}
-
-        def show():
-            made, kept = scene.landmark_empties(rig, context.collection)
-            return f"{len(made)} landmark empties" + (f" ({kept} existing kept as they are)" if kept else "")
-
-        return run_reported(self, show)
+        made, kept = scene.landmark_empties(active_body(context), context.collection)
+        return f"{len(made)} landmark empties" + (f" ({kept} existing kept as they are)" if kept else "")
 
 
 CLASSES = (SHERT_OT_show_landmarks,)

@@ -1,18 +1,85 @@
-"""Register: SNS, culling, completion and texture of the selected scan onto the active body,
-in a worker thread (Esc cancels); the result object is built when it is done."""
+"""Register: SNS, culling, completion and texture of the selected scan onto the active body.
+Clicked in the interface it runs in two phases, the progress bar and Esc live throughout:
+the registration in a worker thread, then the result object is built on the main thread
+while the texture is still being made (in the texture thread), then the texture is put on it.
+Esc while the texture is being made leaves the scene as before the click. Run synchronously
+(background mode, scripts) the same phases run in sequence."""
 from __future__ import annotations
 
 import time
+from dataclasses import dataclass
 
 import bpy
 
-from .common import active_body, select_only, selected_scans
-from .worker import WorkerOperator
+from .common import active_body, poll_body_active, poll_one_scan, poll_texture_destination, select_only, \
+    selected_scans
+from .worker import FollowUp, WorkerOperator
 
 
-def _scan_of(context, rig):
-    scans = selected_scans(context, rig)
-    return scans[0] if len(scans) == 1 else None
+@dataclass
+class RegisterClick:
+    """One click's phases as plain functions (``read_click``, then ``job`` in the worker, then
+    ``build`` and the FollowUp it returns): the operator's modal glue calls them, a test can
+    call them in sequence headless."""
+
+    rig: object
+    scan_name: str
+    settings: object
+    texture: object  # services.scene.TextureOptions
+    excluded: int
+    start: float
+
+    def build(self, context, registered) -> FollowUp:
+        """Phase 1 (main thread): the result object, bound to the rig, not yet textured; the
+        FollowUp textures it once the texture is made, or undoes it (Esc, failure)."""
+        from ..services import scene
+
+        build = scene.build_result_object(registered, self.rig, self.scan_name, context.collection, self.settings)
+        select_only(context, build.obj)
+
+        def abandon():
+            registered.discard()
+            scene.undo_result_object(build)
+
+        return FollowUp(registered.pending, lambda: self.put_texture(build, registered), abandon,
+                        status="making the texture (the result is built)")
+
+    def put_texture(self, build, registered) -> str:
+        """Phase 2 (main thread): the texture on the result; returns the success message."""
+        from ..services import scene
+        from ..services.files import guarding_open_files
+
+        with guarding_open_files():  # a texture PNG saved beside the .blend never replaces a file it uses
+            obj = scene.texture_result_object(build, registered, self.texture)
+        return self.message(registered.result, obj)
+
+    def message(self, result, obj) -> str:
+        note = "; body pose refined by the refit" if any(r.get("kept") for r in result.refit) else ""
+        note += "; fit-SNS rounds skipped: the scan already covers 90% of the body" \
+            if any("coverage" in r for r in result.refit) else ""
+        note += f"; {self.excluded} scan faces left out (SHERT exclude)" if self.excluded else ""
+        return (f"Registered {self.scan_name} -> {obj.name} in {time.perf_counter() - self.start:.1f} s "
+                f"(holes {100 * result.hole_fraction:.1f}% completed{note})")
+
+
+def read_click(context):
+    """Main thread: what a click registers (the scan selected, the body active, the panel's
+    settings). Returns (RegisterClick, job): ``job(progress)`` registers in the worker and
+    returns as soon as the registration is done, the texture still being made."""
+    from ..services import bodies, registration, scene
+
+    start = time.perf_counter()
+    rig = active_body(context)
+    (scan_obj,) = selected_scans(context, rig)
+    if context.mode != "OBJECT":
+        bpy.ops.object.mode_set(mode="OBJECT")
+    props = context.scene.shert
+    texture = scene.TextureOptions(int(props.texture_resolution), props.pack_texture, bpy.path.abspath("//") or None)
+    scan = scene.scan_in_rig_space(scan_obj, rig)
+    click = RegisterClick(rig, scan_obj.name, props.registration_settings(), texture, scan.excluded_faces, start)
+    st, params, settings = bodies.get_subtemplate(bodies.body_of_rig(rig)), scene.rig_params(rig), click.settings
+    return click, lambda progress: registration.register_scan(scan, st, params, settings, texture.resolution,
+                                                              progress, texture_async=True)
 
 
 class SHERT_OT_register_scan(WorkerOperator, bpy.types.Operator):
@@ -27,56 +94,17 @@ class SHERT_OT_register_scan(WorkerOperator, bpy.types.Operator):
     def description(cls, context, properties):
         return cls.__doc__
 
+    @classmethod
+    def poll(cls, context):
+        return poll_body_active(cls, context) and poll_one_scan(cls, context) and \
+            poll_texture_destination(cls, context)
+
     def prepare(self, context):
-        from ..services import bodies, registration, scene
+        self._click, job = read_click(context)
+        return job
 
-        rig = active_body(context)
-        if rig is None:
-            self.report({"ERROR"}, "Make a SHERT body armature active (Add Body), and select the scan too")
-            return None
-        scan_obj = _scan_of(context, rig)
-        if scan_obj is None:
-            self.report({"ERROR"}, "Select exactly one scan mesh besides the body (Ctrl+click the body last)")
-            return None
-        if context.mode != "OBJECT":
-            bpy.ops.object.mode_set(mode="OBJECT")
-        props = context.scene.shert
-        if not props.pack_texture and not bpy.data.filepath:
-            self.report({"ERROR"}, "Save the .blend first (the texture is saved beside it), or enable Pack texture")
-            return None
-        self._start = time.perf_counter()
-        self._rig, self._scan_name = rig, scan_obj.name
-        self._settings = props.registration_settings()
-        self._texture = scene.TextureOptions(int(props.texture_resolution), props.pack_texture,
-                                             bpy.path.abspath("//") or None)
-        body = bodies.body_of_rig(rig)
-        scan = scene.scan_in_rig_space(scan_obj, rig)
-        self._excluded = scan.excluded_faces  # painted out ("SHERT exclude"): said when done
-        st, params, settings = bodies.get_subtemplate(body), scene.rig_params(rig), self._settings
-        resolution = self._texture.resolution
-        # run synchronously, the texture is made in a background thread while ``finish`` builds the
-        # objects; in the worker thread it is made before ``finish``, which would otherwise wait for it
-        # on the main thread without a progress bar or Esc
-        overlap = self.synchronous
-        return lambda progress: registration.register_scan(scan, st, params, settings, resolution, progress,
-                                                           texture_async=overlap)
-
-    def finish(self, context, registered) -> str:
-        from ..services import scene
-        from ..services.files import guarding_open_files
-
-        result = registered.result
-        refined = any(r.get("kept") for r in result.refit)  # the armature takes the refined pose (make_result_object)
-        with guarding_open_files():  # a texture PNG saved beside the .blend never replaces a file it uses
-            obj = scene.make_result_object(registered, self._rig, self._scan_name, context.collection,
-                                           self._texture, self._settings)
-        select_only(context, obj)
-        note = "; body pose refined by the refit" if refined else ""
-        note += "; fit-SNS rounds skipped: the scan already covers 90% of the body" \
-            if any("coverage" in r for r in result.refit) else ""
-        note += f"; {self._excluded} scan faces left out (SHERT exclude)" if self._excluded else ""
-        return (f"Registered {self._scan_name} -> {obj.name} in {time.perf_counter() - self._start:.1f} s "
-                f"(holes {100 * result.hole_fraction:.1f}% completed{note})")
+    def finish(self, context, registered) -> FollowUp:
+        return self._click.build(context, registered)
 
 
 CLASSES = (SHERT_OT_register_scan,)
