@@ -13,9 +13,11 @@ other jobs. Prints one JSON line: wall_s, cpu_s, timings, refit, chamfer_cm_outs
 ``--operator`` clicks the N-panel's Register instead (``bpy.ops.shert.register_scan`` with the
 add-on registered, the scan selected and the body active; the bpy module runs it synchronously,
 as Blender does in background mode): prints its wall time (``operator_wall_s``) and the result's
-Chamfer. The interactive click makes the texture in its worker thread before building the
-objects (no overlap) and polls the worker every 0.2 s: ``--operator --worker-order`` runs the
-same order synchronously (add up to 0.2 s for the polling).
+Chamfer. ``--operator --interactive`` runs the click as it runs in a window (the bpy module
+cannot run a modal operator): the same ``WorkerRun`` the modal operator feeds, ticked every
+0.2 s as its timer does: the registration in the worker thread, the objects built while the
+texture is made, then the texture. ``--worker-order`` makes the texture in the worker before
+the objects (no overlap), as the interactive click did before the two phases.
 """
 from __future__ import annotations
 
@@ -36,8 +38,10 @@ def main(argv=None) -> dict:
     ap.add_argument("--cpu", action="store_true", help="stage timings in CPU seconds")
     ap.add_argument("--save", default=None)
     ap.add_argument("--operator", action="store_true", help="click the N-panel operator instead")
+    ap.add_argument("--interactive", action="store_true",
+                    help="with --operator: the phases of a click in a window, ticked every 0.2 s")
     ap.add_argument("--worker-order", action="store_true",
-                    help="with --operator: the texture before the objects, as the interactive click makes it")
+                    help="with --operator: the texture before the objects, as the interactive click made it")
     args = ap.parse_args(argv)
     if args.cpu:
         time.perf_counter = time.process_time  # the pipeline's stage clocks
@@ -62,7 +66,7 @@ def main(argv=None) -> dict:
     d = pickle.loads(cache.read_bytes())
     reset_scene()
     if args.operator:
-        return click_operator(d, st, args.worker_order)
+        return click_operator(d, st, args.worker_order, args.interactive)
     settings = RegistrationSettings(refit_rounds=REFIT_ROUNDS if args.rounds is None else args.rounds)
     wall, cpu = time.perf_counter(), time.process_time()
     _, obj, _, result = register_scene(d["v"], d["f"], d["c"], "anny", None, d["params"], settings, "demo_scan",
@@ -83,7 +87,21 @@ def main(argv=None) -> dict:
     return out
 
 
-def click_operator(d: dict, st, worker_order: bool = False) -> dict:
+def click_in_window() -> str:
+    """Register as a click in a window runs it (see the module doc); returns its status."""
+    import bpy
+
+    from shert_addon.ui import op_register
+    from shert_addon.ui.worker import WorkerRun
+
+    click, job = op_register.read_click(bpy.context)
+    run = WorkerRun(job, "SHERT register")
+    while (outcome := run.tick(lambda registered: click.build(bpy.context, registered))) is None:
+        time.sleep(0.2)  # the modal operator's timer
+    return outcome.status
+
+
+def click_operator(d: dict, st, worker_order: bool = False, interactive: bool = False) -> dict:
     """The N-panel's Register on the cached demo scan and its fitted body (see the module doc)."""
     import bpy
 
@@ -92,7 +110,7 @@ def click_operator(d: dict, st, worker_order: bool = False) -> dict:
     from shert_addon.core.metrics import measures as metrics
     from shert_addon.services import registration, scene
 
-    if worker_order:  # what the operator asks for when its job runs in the worker thread
+    if worker_order:  # the texture made in the job, before the objects
         register_scan = registration.register_scan
         registration.register_scan = lambda *a, **k: register_scan(*a, **{**k, "texture_async": False})
 
@@ -106,7 +124,8 @@ def click_operator(d: dict, st, worker_order: bool = False) -> dict:
     rig.select_set(True)
     bpy.context.view_layer.objects.active = rig
     wall = time.perf_counter()
-    if bpy.ops.shert.register_scan() != {"FINISHED"}:
+    status = click_in_window() if interactive else bpy.ops.shert.register_scan()
+    if "FINISHED" not in status:
         raise SystemExit("Register did not finish")
     out = {"operator_wall_s": round(time.perf_counter() - wall, 3)}
     obj = bpy.context.view_layer.objects.active
