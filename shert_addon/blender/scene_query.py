@@ -38,25 +38,6 @@ def all_objects() -> list:
     return list(bpy.data.objects)
 
 
-DATA_KINDS = ("objects", "meshes", "materials", "images", "textures", "node_groups", "collections", "armatures",
-              "actions", "cameras", "lights", "curves", "pointclouds", "worlds")
-
-
-def objects_snapshot() -> dict:
-    """Every data-block of the file now, by kind (for ``remove_objects_since``)."""
-    return {kind: set(getattr(bpy.data, kind)) for kind in DATA_KINDS if hasattr(bpy.data, kind)}
-
-
-def remove_objects_since(before: dict) -> None:
-    """Remove every data-block created since ``objects_snapshot()`` returned ``before``
-    (objects first, then their data: a failed step leaves nothing behind)."""
-    for kind in before:
-        new = [idb for idb in getattr(bpy.data, kind) if idb not in before[kind]]
-        if new:
-            bpy.data.batch_remove(new)
-    bpy.context.view_layer.update()  # resync the view layer, else it lists removed objects as None
-
-
 def append_objects(path: Path) -> list:
     """Every object of the .blend ``path``, appended to the open file; returns the new ones."""
     before = set(bpy.data.objects)
@@ -107,5 +88,5 @@ def landmark_empties(rig, points: dict, confidence: dict, collection=None) -> tu
 
 
 __all__ = ["GENDER_KEY", "all_objects", "KIND_KEY", "PATH_KEY", "RESULT_KEY", "append_objects", "is_lod", "landmark_empties",
-           "meshes_with", "objects_snapshot", "open_result_file", "remove_objects_since", "result_objects",
+           "meshes_with", "open_result_file", "result_objects",
            "result_rigs"]
