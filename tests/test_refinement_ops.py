@@ -54,12 +54,12 @@ def test_panel_setting_reaches_the_registration_settings(addon):
     import bpy
 
     props = bpy.context.scene.shert
-    assert props.refine_iterations == 0 and props.registration_settings().refine_iterations == 0
-    props.refine_iterations = 2
+    assert props.refine == 0 and props.registration_settings().refine_iterations == 0
+    props.refine = 2
     try:
         assert props.registration_settings().refine_iterations == 2
     finally:
-        props.refine_iterations = 0
+        props.refine = 0
 
 
 def test_shipped_weights_load_and_say_how_they_were_trained():

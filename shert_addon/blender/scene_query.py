@@ -19,12 +19,14 @@ def is_lod(obj) -> bool:
     return obj.name.rsplit("_", 1)[-1].startswith("LOD")
 
 
-def result_objects(with_lods: bool = True, objects=None) -> list:
-    """The results in the file (or among ``objects``): meshes tagged as results, with vertices,
-    bound to a SHERT body armature; levels of detail included unless ``with_lods`` is False."""
+def result_objects(with_lods: bool = True, objects=None, on_body_rig: bool = False) -> list:
+    """The results in the file (or among ``objects``): meshes with vertices tagged as results
+    and parented (to their armature; ``on_body_rig``: to a SHERT body armature); levels of
+    detail included unless ``with_lods`` is False."""
     pool = bpy.data.objects if objects is None else objects
     return [o for o in pool if o.type == "MESH" and o.get(RESULT_KEY) and o.parent is not None
-            and KIND_KEY in o.parent and len(o.data.vertices) > 0 and (with_lods or not is_lod(o))]
+            and (not on_body_rig or KIND_KEY in o.parent) and len(o.data.vertices) > 0
+            and (with_lods or not is_lod(o))]
 
 
 def result_rigs() -> list:

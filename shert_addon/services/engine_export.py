@@ -25,7 +25,7 @@ def result_in_file(object_name: str | None = None):
     SHERT armature) with the most vertices (the full resolution rather than a level of detail)."""
     from ..blender.scene_query import result_objects
 
-    results = result_objects()
+    results = result_objects(on_body_rig=True)
     if object_name:
         results = [o for o in results if o.name == object_name]
         if not results:
