@@ -116,7 +116,8 @@ def test_two_phase_normal_rays_give_the_full_pair_answer(agreement, oriented):
 
 def test_scan_barycentrics_are_triangle_barycentrics_bit_for_bit():
     from shert_addon.core.registration.targets import MeshTarget
-    from shert_addon.core.texture.transfer import _scan_barycentrics, triangle_barycentrics
+    from shert_addon.core.mesh_ops import triangle_barycentrics
+    from shert_addon.core.texture.transfer import _scan_barycentrics
 
     v, f = _two_spheres()
     target = MeshTarget(v, f)

@@ -169,7 +169,7 @@ def test_without_torch_the_shipped_networks_run_in_numpy(no_torch):
         assert net.backend == "numpy" and config["resolution"] == 128
         y = net(np.zeros((1, config["in_channels"], 128, 128), np.float32))
         assert y.shape == (1, 1, 128, 128) and y.dtype == np.float32 and np.isfinite(y).all() and y.std() > 0
-    assert learned.learned_unavailable() is None and learned.refiner_unavailable() is None
+    assert learned.learned_unavailable() is None and learned.learned_unavailable(network="refinement") is None
     with pytest.raises(ImportError, match="PyTorch"):  # a GPU still needs torch
         load_network(learned.default_weights(), "completion", completion_net.DEFAULT_CONFIG, device="cuda")
 

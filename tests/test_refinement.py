@@ -215,6 +215,6 @@ def test_weight_loading_errors(tmp_path, bumpy_set):
     with pytest.raises(WeightsError, match="do not match"):
         refinement_net.LearnedRefiner(tmp_path / "mismatch.pt")
     save_weights(tmp_path / "good.pt", "refinement", net, TINY)
-    assert learned.refiner_unavailable(tmp_path / "good.pt") is None
-    assert "not found" in learned.refiner_unavailable(tmp_path / "nothing.pt")
+    assert learned.learned_unavailable(tmp_path / "good.pt", "refinement") is None
+    assert "not found" in learned.learned_unavailable(tmp_path / "nothing.pt", "refinement")
     assert learned.make_refiner(tmp_path / "good.pt") is learned.make_refiner(tmp_path / "good.pt")  # cached

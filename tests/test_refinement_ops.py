@@ -66,7 +66,7 @@ def test_shipped_weights_load_and_say_how_they_were_trained():
     path = learned.default_weights(learned.REFINE_WEIGHTS_NAME)
     if not path.is_file():
         pytest.skip("no shipped refinement weights")
-    assert learned.refiner_unavailable() is None
+    assert learned.learned_unavailable(network="refinement") is None
     blob = read_weights(path, "refinement")
     assert blob["meta"]["steps"] > 0 and blob["meta"]["final"]["val_loss"] is not None
     refiner = learned.make_refiner()

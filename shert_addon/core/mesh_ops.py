@@ -96,6 +96,22 @@ def uniform_laplacian(faces: np.ndarray, n_vertices: int, adjacency: sp.csr_matr
     return (sp.diags(degree) - adjacency).tocsr()
 
 
+def laplacian_smooth(values: np.ndarray, adjacency: sp.csr_matrix, iterations: int, step: float = 0.5
+                     ) -> np.ndarray:
+    """(N, ...) float64 ``values`` after ``iterations`` explicit uniform-Laplacian steps
+    v <- v + step (mean of the neighbours - v); ``adjacency`` (N, N) sparse 0/1
+    (``vertex_adjacency``). A vertex without neighbours keeps its value."""
+    v = np.asarray(values, np.float64).copy()
+    degree = np.asarray(adjacency.sum(axis=1)).ravel()
+    lonely = np.flatnonzero(degree == 0)
+    degree = np.maximum(degree, 1.0).reshape((-1,) + (1,) * (v.ndim - 1))
+    for _ in range(int(iterations)):
+        change = (adjacency @ v) / degree - v
+        change[lonely] = 0.0
+        v += step * change
+    return v
+
+
 def face_components(faces: np.ndarray) -> np.ndarray:
     """(M,) label of the edge-connected component of each face."""
     from scipy.sparse.csgraph import connected_components
@@ -249,3 +265,46 @@ def distorted_face_mask(template_vertices: np.ndarray, vertices: np.ndarray, fac
     with np.errstate(invalid="ignore"):
         return shard_mask(t_longest, pair_cosines(unit_columns(tn), pairs), n, sq, pairs, max_stretch, fold_cos,
                           fold_margin)
+
+
+_BARY_CHUNK = 1 << 15  # points per chunk: a chunk's ~40 float64 temporaries stay in reused memory
+
+
+def triangle_barycentrics(points: np.ndarray, tri: np.ndarray, clip: bool = True) -> np.ndarray:
+    """(K, 3) float64 barycentric coordinates of points (K, 3) projected into the planes
+    of triangles (K, 3, 3) (corner-major). ``clip``: clipped to the triangle (>= 0, sum 1);
+    else exact in the plane (may leave [0, 1]). Degenerate triangles give (1/3, 1/3, 1/3)."""
+    p, t = np.asarray(points, np.float64), np.asarray(tri, np.float64)
+    out = np.empty((len(p), 3))
+    for a in range(0, len(p), _BARY_CHUNK):
+        b = min(a + _BARY_CHUNK, len(p))
+        out[a:b] = barycentrics_of_columns([p[a:b, c] for c in range(3)],
+                                           [[t[a:b, i, c] for c in range(3)] for i in range(3)], clip)
+    return out
+
+
+def barycentrics_of_columns(p: list, t: list, clip: bool = True) -> np.ndarray:
+    """:func:`triangle_barycentrics` from coordinate columns: p[c] (K,) float64 and
+    t[i][c] (K,) float64, corner i, coordinate c (no (K, 3, 3) gather, no strided reads)."""
+    t0 = t[0]
+    # per coordinate column (no (K, 3) temporaries)
+    e1 = [t[1][c] - t0[c] for c in range(3)]
+    e2 = [t[2][c] - t0[c] for c in range(3)]
+    q = [p[c] - t0[c] for c in range(3)]
+
+    def dot(a, b):
+        return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+
+    d11, d12, d22 = dot(e1, e1), dot(e1, e2), dot(e2, e2)
+    q1, q2 = dot(q, e1), dot(q, e2)
+    det = d11 * d22 - d12 * d12
+    ok = det > 1e-30 * np.maximum(d11 * d22, 1e-300)
+    det = np.where(ok, det, 1.0)
+    b1, b2 = (d22 * q1 - d12 * q2) / det, (d11 * q2 - d12 * q1) / det
+    bary = np.empty((len(p[0]), 3))
+    bary[:, 0], bary[:, 1], bary[:, 2] = 1.0 - b1 - b2, b1, b2
+    if clip:
+        np.maximum(bary, 0.0, out=bary)
+        bary /= np.maximum(bary[:, 0] + bary[:, 1] + bary[:, 2], 1e-300)[:, None]
+    bary[~ok] = 1.0 / 3.0
+    return bary

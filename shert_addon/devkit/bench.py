@@ -12,7 +12,7 @@ from ..core.body import load_body_model
 from ..core.registration.pipeline import Registrar
 from ..core.registration.subtemplate import build_subtemplate
 from ..services.progress import console_progress
-from ..services.registration import peak_rss_mb
+from ..services.memory import peak_rss_mb
 
 
 def bench(json_path: str | Path | None = None, scan_triangles: int = 520_000, seed: int = 1,

@@ -179,28 +179,16 @@ def build_carrier(template: np.ndarray, faces: np.ndarray, hm08_vertices: np.nda
     is_own[own] = True
     rest = np.flatnonzero(~is_own)
     _, foot, tri = closest_points(hm08_vertices[rest], template, faces)
-    a, b, c = (template[faces[tri, k]] for k in range(3))
     normal = mesh_ops.face_normals(template, faces)[tri]
     p = hm08_vertices[rest]
     height = np.einsum("ij,ij->i", p - foot, normal)
-    bary = _barycentric(p - height[:, None] * normal, a, b, c)  # of the projection: exact, may leave [0, 1]
+    bary = mesh_ops.triangle_barycentrics(p - height[:, None] * normal, template[faces[tri]], clip=False)  # exact
     rows = np.concatenate([own, np.repeat(rest, 3)])
     cols = np.concatenate([np.arange(n), faces[tri].ravel()])
     vals = np.concatenate([np.ones(n), bary.ravel()])
     heights, triangles = np.zeros(h), np.full(h, -1, np.int64)
     heights[rest], triangles[rest] = height, tri
     return Carrier(sp.csr_matrix((vals, (rows, cols)), shape=(h, n)), heights, triangles, own, np.asarray(faces))
-
-
-def _barycentric(p, a, b, c) -> np.ndarray:
-    """(K, 3) barycentric coordinates of points p (K, 3) in the planes of triangles a, b, c."""
-    v0, v1, v2 = b - a, c - a, p - a
-    d00, d01, d11 = (np.einsum("ij,ij->i", x, y) for x, y in ((v0, v0), (v0, v1), (v1, v1)))
-    d20, d21 = np.einsum("ij,ij->i", v2, v0), np.einsum("ij,ij->i", v2, v1)
-    den = np.maximum(d00 * d11 - d01 * d01, 1e-30)
-    v = (d11 * d20 - d01 * d21) / den
-    w = (d00 * d21 - d01 * d20) / den
-    return np.stack([1.0 - v - w, v, w], axis=1)
 
 
 @dataclass

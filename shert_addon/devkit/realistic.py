@@ -20,7 +20,7 @@ from ..core.body.base import BodyModel
 from ..core.body.limbs import limb_mask, vertex_limbs
 from ..core.inputs.params import BodyParams
 from .subjects import Subject, _clothed_weight, posed_subdivided_body, random_params
-from .synthetic import (Scan, clean_mesh, clothing_colors, clothing_displacement, laplacian_smooth, virtual_scan,
+from .synthetic import (Scan, clean_mesh, clothing_colors, clothing_displacement, virtual_scan,
                         voxel_size_for_triangles)
 
 SCAN_SIZES = (10_000, 30_000, 100_000, 300_000)  # triangles
@@ -55,7 +55,7 @@ def fist_pose(body: BodyModel, params: BodyParams, sides=(".L", ".R")) -> BodyPa
 def _limb_weight(limbs: np.ndarray, names: list[str], words: tuple[str, ...], faces, n) -> np.ndarray:
     """(N,) smooth 0..1 weight of the vertices on limbs whose name contains any of ``words``."""
     on = limb_mask(limbs, names, words)
-    return np.clip(laplacian_smooth(on.astype(float), faces, n, iterations=8), 0.0, 1.0)
+    return np.clip(mesh_ops.laplacian_smooth(on.astype(float), mesh_ops.vertex_adjacency(faces, n), 8), 0.0, 1.0)
 
 
 def _revolution_shell(centre: np.ndarray, z_top: float, z_bottom: float, radius_at, n_rings: int = 40,
@@ -154,7 +154,7 @@ def make_realistic_subject(body: BodyModel, seed: int, scan_triangles: int | Non
         tags.append("hair")
         head = limbs == names.index("head")
         back_top = head & ((normals[:, 2] > 0.2) | (normals[:, 1] > 0.3))
-        w = np.clip(laplacian_smooth(back_top.astype(float), faces, n, iterations=6), 0.0, 1.0)
+        w = np.clip(mesh_ops.laplacian_smooth(back_top.astype(float), mesh_ops.vertex_adjacency(faces, n), 6), 0.0, 1.0)
         d += rng.uniform(0.015, 0.04) * w
     gt_v, gt_f = [posed + d[:, None] * normals], [faces]
     garment = rng.random()

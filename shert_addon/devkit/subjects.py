@@ -8,10 +8,10 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..core.body.base import BodyModel, Pose
-from ..core.mesh_ops import vertex_normals
+from ..core.mesh_ops import laplacian_smooth, vertex_adjacency, vertex_normals
 from ..core.inputs.params import BodyParams
 from ..core.registration.subdivision import subdivide
-from .synthetic import Scan, laplacian_smooth, clothing_displacement, virtual_scan, voxel_size_for_triangles
+from .synthetic import Scan, clothing_displacement, virtual_scan, voxel_size_for_triangles
 from ..core.body import lbs
 
 # bones moved by random poses (anny names; SMPL-X names map below), with max angles in radians
@@ -68,7 +68,7 @@ def _clothed_weight(body: BodyModel, sub) -> np.ndarray:
 
     part = _subdivide_parts(sub, body.vertex_part)
     skin = np.isin(part, [body.part_labels.index(p) for p in SKIN_PARTS if p in body.part_labels])
-    w = laplacian_smooth((~skin).astype(np.float64), sub.faces, sub.n_vertices, iterations=6)
+    w = laplacian_smooth((~skin).astype(np.float64), vertex_adjacency(sub.faces, sub.n_vertices), 6)
     return np.where(skin, 0.0, w)
 
 

@@ -19,6 +19,7 @@ import numpy as np
 from scipy import ndimage
 
 from ..core import mesh_ops
+from ..core.registration.targets import MeshTarget
 
 # Triangles per (area / voxel^2) of marching cubes on a body-like surface,
 # calibrated on the stick figure (see voxel_size_for_triangles).
@@ -176,21 +177,9 @@ def clothing_displacement(vertices: np.ndarray, faces: np.ndarray, seed: int = 0
     for c, w, h in zip(centres, widths, heights):  # loop over bumps; vectorised over vertices
         bumps += h * np.exp(-0.5 * ((v - c) ** 2).sum(axis=1) / w ** 2)
     d = 0.6 * folds + np.minimum(bumps, 1.0)
-    d = laplacian_smooth(d, faces, len(v), smooth_iterations)
+    d = mesh_ops.laplacian_smooth(d, mesh_ops.vertex_adjacency(faces, len(v)), smooth_iterations)
     d -= d.min()
     return amplitude * d / max(d.max(), 1e-12)
-
-
-def laplacian_smooth(values: np.ndarray, faces: np.ndarray, n: int, iterations: int,
-                      step: float = 0.5) -> np.ndarray:
-    """(N,) values after ``iterations`` explicit uniform-Laplacian smoothing steps."""
-    if iterations <= 0:
-        return values
-    lap = mesh_ops.uniform_laplacian(faces, n)
-    degree = np.maximum(lap.diagonal(), 1.0)
-    for _ in range(iterations):
-        values = values - step * (lap @ values) / degree
-    return values
 
 
 def clothing_colors(points: np.ndarray, z_range, seed: int = 0) -> np.ndarray:
@@ -280,17 +269,6 @@ def ring_cameras(vertices: np.ndarray, n_cameras: int = 8, camera_heights=(0.2, 
             for p, r in poses]
 
 
-def _build_scene(vertices: np.ndarray, faces: np.ndarray):
-    """Embree scene holding one indexed triangle mesh."""
-    from embreex import rtcore_scene as rtcs
-    from embreex.mesh_construction import TriangleMesh
-
-    scene = rtcs.EmbreeScene()
-    TriangleMesh(scene, np.ascontiguousarray(vertices, np.float32),
-                 np.ascontiguousarray(faces, np.int32))
-    return scene
-
-
 def _body_window(cam: Camera, vertices: np.ndarray) -> tuple[int, int, int, int]:
     """Pixel window (u0, u1, v0, v1), exclusive ends, covering the body's projection."""
     u, v, _ = cam.project(vertices)
@@ -300,12 +278,12 @@ def _body_window(cam: Camera, vertices: np.ndarray) -> tuple[int, int, int, int]
     return int(u0), u1, int(v0), v1
 
 
-def render_depth(scene, cam: Camera, vertices: np.ndarray, rng, noise_std: float,
+def render_depth(target: MeshTarget, cam: Camera, vertices: np.ndarray, rng, noise_std: float,
                  min_cos: float = 0.1) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Depth image (H, W) float32 (z along the optical axis, m; 0 = no return), weight image
     (H, W) float32 (|cos| between ray and surface normal) and the observed noisy points
     (P, 3) world m. Grazing returns (|cos| < min_cos) are dropped, as real sensors do.
-    One batched Embree query over the body window."""
+    One batched query of the body's ``target`` over the body window."""
     u0, u1, v0, v1 = _body_window(cam, vertices)
     vv, uu = np.mgrid[v0:v1, u0:u1]
     d_cam = np.stack([(uu.ravel() + 0.5 - cam.cx) / cam.focal,
@@ -313,12 +291,11 @@ def render_depth(scene, cam: Camera, vertices: np.ndarray, rng, noise_std: float
                       np.ones(uu.size)], axis=1)
     dirs = np.ascontiguousarray(d_cam @ cam.rotation, np.float32)  # camera z component = 1
     origins = np.ascontiguousarray(np.broadcast_to(cam.position, dirs.shape), np.float32)
-    res = scene.run(origins, dirs, output=1)
-    ng = res["Ng"]
+    tfar, face, ng = target.cast(origins, dirs)
     cos = np.abs((ng * dirs).sum(1)) / np.maximum(
         np.linalg.norm(ng, axis=1) * np.linalg.norm(dirs, axis=1), 1e-20)
-    valid = (res["primID"] >= 0) & (cos >= min_cos)
-    z = res["tfar"][valid].astype(np.float64)
+    valid = (face >= 0) & (cos >= min_cos)
+    z = tfar[valid].astype(np.float64)
     z += rng.normal(0.0, noise_std, size=z.size) if noise_std > 0 else 0.0
     depth = np.zeros((cam.height, cam.width), np.float32)
     weight = np.zeros_like(depth)
@@ -456,10 +433,10 @@ def virtual_scan(vertices: np.ndarray, faces: np.ndarray, *, n_cameras: int = 8,
     trunc = 3 * voxel_size if truncation is None else truncation
     pixel = 0.8 * voxel_size if pixel_size is None else pixel_size
     cams = ring_cameras(v, n_cameras, camera_heights, camera_distance, pixel, image_size)
-    scene = _build_scene(v, faces)
+    target = MeshTarget(v, faces)
     rng = np.random.default_rng(seed)
-    rendered = [render_depth(scene, cam, v, rng, depth_noise_std) for cam in cams]
-    del scene
+    rendered = [render_depth(target, cam, v, rng, depth_noise_std) for cam in cams]
+    del target
     depths, weights, points = (list(x) for x in zip(*rendered))
     grid = _make_grid(v, voxel_size, trunc + 2 * voxel_size)
     band = _band(grid, points, int(np.ceil(trunc / voxel_size)))

@@ -70,7 +70,7 @@ def ring_cameras(centre: np.ndarray, n: int, distance: float = 2.5, size: int = 
 
 def render_vertex_colours(cam, vertices: np.ndarray, faces: np.ndarray, colors: np.ndarray, target=None):
     """(H, W, 4) photograph of a vertex-coloured mesh by ray casting (flat light; alpha 0 = background)."""
-    from ..core.texture.transfer import triangle_barycentrics
+    from ..core.mesh_ops import triangle_barycentrics
 
     target = target or MeshTarget(vertices, faces)
     ys, xs = np.mgrid[0:cam.height, 0:cam.width]

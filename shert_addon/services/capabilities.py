@@ -74,7 +74,7 @@ def features(smplx_folder: str = "", diffusion_folder: str = "") -> list[Feature
     out.append(Feature("Keypoint detector", found, "MediaPipe Pose's models, run with numpy" if found
                        else keypoints.INSTALL_HINT))
     for name, unavailable in (("Learned completion", learned.learned_unavailable()),
-                              ("Learned refinement", learned.refiner_unavailable())):
+                              ("Learned refinement", learned.learned_unavailable(network="refinement"))):
         out.append(Feature(name, unavailable is None, unavailable or f"shipped weights, run with {runner}"))
     out.append(Feature("SMPL-X bodies", bool(smplx_folder),
                        smplx_folder or "set your SMPL-X folder (your own licensed files; never bundled)"))

@@ -21,21 +21,15 @@ def default_weights(name: str = WEIGHTS_NAME) -> Path:
     return next((p / name for p in _ROOTS if (p / name).exists()), _ROOTS[-1] / name)
 
 
-def learned_unavailable(weights: str | Path | None = None) -> str | None:
-    """Why the learned completion cannot run here (one line), or None when it can."""
-    path = Path(weights) if weights else default_weights()
-    if not path.is_file():
-        return f"needs the trained weights ({path.name} not found)"
-    return None
-
-
 REFINE_WEIGHTS_NAME = "refinement_unet.pt"
 _REFINERS: dict = {}
+WEIGHTS_NAMES = {"completion": WEIGHTS_NAME, "refinement": REFINE_WEIGHTS_NAME}
 
 
-def refiner_unavailable(weights: str | Path | None = None) -> str | None:
-    """Why the learned refinement cannot run here (one line), or None when it can."""
-    path = Path(weights) if weights else default_weights(REFINE_WEIGHTS_NAME)
+def learned_unavailable(weights: str | Path | None = None, network: str = "completion") -> str | None:
+    """Why the learned ``network`` ("completion" or "refinement") cannot run here (one line),
+    or None when it can; ``weights``: its weights file (default: the shipped one)."""
+    path = Path(weights) if weights else default_weights(WEIGHTS_NAMES[network])
     if not path.is_file():
         return f"needs the trained weights ({path.name} not found)"
     return None

@@ -3,7 +3,6 @@ command line and the operators (which run it in a worker thread: nothing here to
 Then ``scene.make_result_object`` turns the outcome into Blender objects."""
 from __future__ import annotations
 
-import resource
 import time
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
@@ -21,6 +20,7 @@ from ..core.inputs.scan_checks import ScanFrame, ScanError
 from ..core.registration.subtemplate import SubTemplate
 from ..core.registration.targets import MeshTarget, Target, index_builds
 from ..core.texture.transfer import prepare_texture_lookup, texture_from_scan
+from .memory import peak_rss_mb
 from .progress import Progress
 
 
@@ -210,10 +210,6 @@ def alternate(first: RegistrationResult, sample, rounds: int, progress: Progress
             break
     best.refit = history
     return best
-
-
-def peak_rss_mb() -> float:
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
 def index_builds_since(before: dict[str, int]) -> dict[str, int]:

@@ -71,7 +71,7 @@ class SHERT_PT_main(bpy.types.Panel):
         if reason is not None:
             col.label(text=f"Learned completion {reason}", icon="INFO")
         col.prop(settings, "dilate")
-        reason = learned.refiner_unavailable()
+        reason = learned.learned_unavailable(network="refinement")
         row = col.row(align=True)
         row.enabled = reason is None
         row.prop(settings, "refine_iterations")

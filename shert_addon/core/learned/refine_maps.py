@@ -24,7 +24,7 @@ from typing import Protocol
 
 import numpy as np
 
-from ..mesh_ops import vertex_normals
+from ..mesh_ops import laplacian_smooth, triangle_barycentrics, vertex_normals
 from ..registration.targets import MeshTarget, nearest_along_normals
 from .uvmaps import UVSampler
 
@@ -32,16 +32,6 @@ REFINE_SCALE = 0.01  # metres: z, the depth offsets and the ground truth are giv
 MAX_OFFSET = 0.04  # metres: a scan pixel further than this (along the view) from a vertex is not that vertex's
 N_VIEW_FEATURES = 8  # per view: visible share, depth offset, scan normal (3), colour (3)
 N_REFINEMENT_INPUTS = 12 + 2 * N_VIEW_FEATURES + 1
-
-
-def smooth_displacement(displacement: np.ndarray, adjacency, iterations: int, step: float = 0.5) -> np.ndarray:
-    """(N,) ``displacement`` after ``iterations`` explicit uniform-Laplacian steps
-    d <- d + step (mean of neighbours - d); ``adjacency`` (N, N) sparse."""
-    degree = np.maximum(np.asarray(adjacency.sum(axis=1)).ravel(), 1.0)
-    d = np.asarray(displacement, np.float64).copy()
-    for _ in range(int(iterations)):
-        d += step * ((adjacency @ d) / degree - d)
-    return d
 
 
 @dataclass
@@ -93,10 +83,10 @@ def facing_direction(template: np.ndarray, vertex_part: np.ndarray | None, part_
 def smoothed_surface(context: RefineContext, positions: np.ndarray, iterations: int
                      ) -> tuple[np.ndarray, np.ndarray]:
     """(S_l (N, 3), N_l (N, 3)): ``positions`` with their displacement from the posed template
-    smoothed ``iterations`` times (:func:`smooth_displacement`), and its vertex normals."""
+    smoothed ``iterations`` times (``mesh_ops.laplacian_smooth``), and its vertex normals."""
     t, tn = context.template, context.template_normals
     d = np.einsum("ij,ij->i", np.asarray(positions, np.float64) - t, tn)
-    s = t + smooth_displacement(d, context.adjacency, iterations)[:, None] * tn
+    s = t + laplacian_smooth(d, context.adjacency, iterations)[:, None] * tn
     return s, vertex_normals(s, context.faces)
 
 
@@ -161,19 +151,6 @@ class ViewImage:
     color: np.ndarray | None
 
 
-def _barycentric(p: np.ndarray, tri: np.ndarray) -> np.ndarray:
-    """(K, 3) barycentric weights of points (K, 3) in triangles (K, 3, 3), clipped to >= 0."""
-    a, b, c = tri[:, 0], tri[:, 1], tri[:, 2]
-    v0, v1, v2 = b - a, c - a, p - a
-    d00, d01, d11 = (v0 * v0).sum(1), (v0 * v1).sum(1), (v1 * v1).sum(1)
-    d20, d21 = (v2 * v0).sum(1), (v2 * v1).sum(1)
-    den = np.where(np.abs(d00 * d11 - d01 * d01) > 1e-30, d00 * d11 - d01 * d01, 1e-30)
-    v = (d11 * d20 - d01 * d21) / den
-    w = (d00 * d21 - d01 * d20) / den
-    bary = np.clip(np.stack([1.0 - v - w, v, w], axis=1), 0.0, None)
-    return bary / np.maximum(bary.sum(1, keepdims=True), 1e-12)
-
-
 def render_view(target: MeshTarget, view: OrthoView, colors: np.ndarray | None = None,
                 scan_normals: np.ndarray | None = None) -> ViewImage:
     """Ray-cast ``target`` (its Embree BVH) through every pixel of ``view``; ``colors`` (S, >=3)
@@ -188,7 +165,7 @@ def render_view(target: MeshTarget, view: OrthoView, colors: np.ndarray | None =
     if hit.any():
         v, f = target.vertices.astype(np.float64), target.faces[face[hit]]
         p = o[hit] + t[hit, None].astype(np.float64) * d
-        bary = _barycentric(p, v[f])
+        bary = triangle_barycentrics(p, v[f])
         vn = vertex_normals(v, target.faces) if scan_normals is None else np.asarray(scan_normals, np.float64)
         n = np.einsum("kc,kcd->kd", bary, vn[f])
         n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)

@@ -21,8 +21,9 @@ import numpy as np
 
 from ..registration.targets import MeshTarget
 from . import require_torch
+from ..mesh_ops import laplacian_smooth
 from .refine_maps import (N_REFINEMENT_INPUTS, REFINE_SCALE, RefineContext, refinement_input, render_target,
-                          smooth_displacement, smoothed_surface)
+                          smoothed_surface)
 from .uvmaps import UVSampler
 
 KIND = "refinement"
@@ -110,7 +111,7 @@ class LearnedRefiner:
             s, n = smoothed_surface(context, p, int(self.config["smooth_iterations"]))
             x = refinement_input(sampler, context, s, n, images)
             z = sampler.to_vertices(self.predict(x)) * REFINE_SCALE
-            z = smooth_displacement(z, context.adjacency, int(self.config["z_smooth_iterations"]))
+            z = laplacian_smooth(z, context.adjacency, int(self.config["z_smooth_iterations"]))
             p = s + z[:, None] * n
         self.timings["total_s"] = time.perf_counter() - t0
         return p

@@ -94,8 +94,7 @@ class _Mesh:
         points = origins + np.where(face >= 0, t, 0.0)[:, None] * dirs
         bary = np.zeros((len(face), 3))
         ok = face >= 0
-        a, b, c = (self.vertices[self.faces[face[ok], k]] for k in range(3))
-        bary[ok] = _barycentric(points[ok], a, b, c)
+        bary[ok] = mesh_ops.triangle_barycentrics(points[ok], self.vertices[self.faces[face[ok]]], clip=False)
         return face, bary, points
 
     def shade(self, face, bary, axes, colours=None) -> np.ndarray:
@@ -116,17 +115,6 @@ class _Mesh:
         out = np.full((len(face), 3), BACKGROUND)
         out[ok] = np.clip(base * light[:, None], 0.0, 1.0)
         return out
-
-
-def _barycentric(p, a, b, c) -> np.ndarray:
-    """(K, 3) barycentric weights of points p (K, 3) on triangles a, b, c (each (K, 3))."""
-    v0, v1, v2 = b - a, c - a, p - a
-    d00, d01, d11 = (np.einsum("ij,ij->i", x, y) for x, y in ((v0, v0), (v0, v1), (v1, v1)))
-    d20, d21 = np.einsum("ij,ij->i", v2, v0), np.einsum("ij,ij->i", v2, v1)
-    den = np.where(np.abs(d00 * d11 - d01 * d01) > 1e-30, d00 * d11 - d01 * d01, 1.0)
-    v = (d11 * d20 - d01 * d21) / den
-    w = (d00 * d21 - d01 * d20) / den
-    return np.stack([1.0 - v - w, v, w], axis=1)
 
 
 def _block_distances_cm(frame: _Frame, face: np.ndarray, points: np.ndarray, index, block: int = 2) -> np.ndarray:

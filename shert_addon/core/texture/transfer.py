@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..mesh_ops import vertex_normals
+from ..mesh_ops import barycentrics_of_columns, vertex_normals
 from ..inputs.scan import ScanData
 from ..registration.targets import MeshTarget, nearest_along_normals
 from .uvmap import UVRaster, dilate_pixel_mask, sample_bilinear
@@ -41,48 +41,9 @@ def _float_colors(values) -> np.ndarray:
     return rgb.astype(np.float32)
 
 
-def triangle_barycentrics(points: np.ndarray, tri: np.ndarray) -> np.ndarray:
-    """(K, 3) float64 barycentrics of points (K, 3) projected into triangles (K, 3, 3),
-    clipped to the triangle (>= 0, sum 1); degenerate triangles give (1/3, 1/3, 1/3)."""
-    p, t = np.asarray(points, np.float64), np.asarray(tri, np.float64)
-    out = np.empty((len(p), 3))
-    for a in range(0, len(p), _CHUNK):  # chunks: see _scan_barycentrics
-        b = min(a + _CHUNK, len(p))
-        out[a:b] = _barycentrics_of_columns([p[a:b, c] for c in range(3)],
-                                            [[t[a:b, i, c] for c in range(3)] for i in range(3)])
-    return out
-
-
-def _barycentrics_of_columns(p: list, t: list) -> np.ndarray:
-    """:func:`triangle_barycentrics` from coordinate columns: p[c] (K,) float64 and
-    t[i][c] (K,) float64, corner i, coordinate c (no (K, 3, 3) gather, no strided reads;
-    the same operations in the same order, so the same bits)."""
-    t0 = t[0]
-    # per coordinate column (no (K, 3) temporaries)
-    e1 = [t[1][c] - t0[c] for c in range(3)]
-    e2 = [t[2][c] - t0[c] for c in range(3)]
-    q = [p[c] - t0[c] for c in range(3)]
-
-    def dot(a, b):
-        return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
-
-    d11, d12, d22 = dot(e1, e1), dot(e1, e2), dot(e2, e2)
-    q1, q2 = dot(q, e1), dot(q, e2)
-    det = d11 * d22 - d12 * d12
-    ok = det > 1e-30 * np.maximum(d11 * d22, 1e-300)
-    det = np.where(ok, det, 1.0)
-    b1, b2 = (d22 * q1 - d12 * q2) / det, (d11 * q2 - d12 * q1) / det
-    bary = np.empty((len(p[0]), 3))
-    bary[:, 0], bary[:, 1], bary[:, 2] = 1.0 - b1 - b2, b1, b2
-    np.maximum(bary, 0.0, out=bary)
-    bary /= np.maximum(bary[:, 0] + bary[:, 1] + bary[:, 2], 1e-300)[:, None]
-    bary[~ok] = 1.0 / 3.0
-    return bary
-
-
 def _scan_barycentrics(target: MeshTarget, face: np.ndarray, points: np.ndarray) -> np.ndarray:
-    """(K, 3) float64 :func:`triangle_barycentrics` of points (K, 3) in scan faces (K,) of
-    ``target``, gathering float64 coordinate columns instead of (K, 3, 3) triangles."""
+    """(K, 3) float64 clipped ``mesh_ops.triangle_barycentrics`` of points (K, 3) in scan faces
+    (K,) of ``target``, gathering float64 coordinate columns instead of (K, 3, 3) triangles."""
     vt = np.ascontiguousarray(np.asarray(target.vertices, np.float64).T)
     out = np.empty((len(face), 3))
     # in chunks: ~40 float64 temporaries of a chunk stay in the allocator's reused memory,
@@ -92,7 +53,7 @@ def _scan_barycentrics(target: MeshTarget, face: np.ndarray, points: np.ndarray)
         corners = np.ascontiguousarray(target.faces[face[a:b]].T)  # (3, k)
         tri = [[vt[c][corners[i]] for c in range(3)] for i in range(3)]
         p = np.asarray(points[a:b], np.float64)
-        out[a:b] = _barycentrics_of_columns([p[:, c] for c in range(3)], tri)
+        out[a:b] = barycentrics_of_columns([p[:, c] for c in range(3)], tri)
     return out
 
 

@@ -12,13 +12,13 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import resource
 import tempfile
 import time
 from pathlib import Path
 
 from ...core.inputs.io_guard import check_destination
 from ..errors import UsageError
+from ..memory import peak_rss_mb
 from .manifest import BatchItem
 
 KEY_VERSION = 2  # bump when the outputs of the same inputs change (2: preview.png)
@@ -215,11 +215,6 @@ def error_line(exc: BaseException) -> str:
     if isinstance(exc, ValueError):
         return text or type(exc).__name__
     return f"internal error: {type(exc).__name__}: {text}"
-
-
-def peak_rss_mb() -> float:
-    """This process's peak resident memory (MB)."""
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
 def run_item_bytes(item: dict, key: str, digests: dict, payload: dict, worker: str = "") -> dict:
