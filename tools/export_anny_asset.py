@@ -3,6 +3,9 @@
 
 Run once by a developer (``python tools/export_anny_asset.py``); the add-on never
 imports anny. The first run of anny builds its cache (~1 minute, ~1.7 GB RAM).
+``python tools/export_anny_asset.py --stamp [PATH]`` only adds the format's name and version
+(``shert_addon.core.inputs.formats.ANNY_BODY``) to an asset exported before it had them,
+leaving every other array's bytes as they are (no anny needed).
 
 What is exported (all float32 / int32, metres, Z up, facing -Y):
 - the body mesh of anny's "anny-noeyes-notongue" topology with the inner mouth
@@ -13,7 +16,8 @@ What is exported (all float32 / int32, metres, Z up, facing -Y):
   coefficients (anchors, variation mask, projection),
 - bone heads and the linear "cached" bone orientation matrices (rest frames by
   special Procrustes), bone names and parents,
-- per-vertex body-part labels from anny's UV segmentation image.
+- per-vertex body-part labels from anny's UV segmentation image,
+- ``format`` / ``format_version``: the asset's format (checked when the add-on loads it).
 """
 from __future__ import annotations
 
@@ -23,6 +27,9 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from shert_addon.core.inputs.formats import ANNY_BODY  # noqa: E402
 PART_LABELS = ["body", "head", "face", "hand.L", "hand.R", "foot.L", "foot.R"]
 
 
@@ -85,6 +92,7 @@ def main(out: Path) -> None:
 
     blend = f64(model.blendshapes)[:, used]
     arrays = dict(
+        **ANNY_BODY.npz_header(),
         template_vertices=v_used.astype(np.float32),
         faces=faces.astype(np.int32),
         corner_uvs=corner_uv.astype(np.float32),
@@ -133,6 +141,27 @@ def main(out: Path) -> None:
           f"{blend.shape[0]} blendshapes, {model.bone_count} bones")
 
 
+def stamp(path: Path) -> None:
+    """Add ``format`` and ``format_version`` to an asset written without them (the other
+    members of the zip stay byte for byte)."""
+    import io
+    import zipfile
+
+    with zipfile.ZipFile(path) as zf:
+        if any(n in zf.namelist() for n in ("format.npy", "format_version.npy")):
+            raise SystemExit(f"{path} already names its format")
+    with zipfile.ZipFile(path, "a", compression=zipfile.ZIP_DEFLATED) as zf:
+        for key, value in ANNY_BODY.npz_header().items():
+            buf = io.BytesIO()
+            np.lib.format.write_array(buf, value, allow_pickle=False)
+            zf.writestr(f"{key}.npy", buf.getvalue())
+    print(f"stamped {path}: {ANNY_BODY.name} version {ANNY_BODY.version}")
+
+
 if __name__ == "__main__":
-    (ROOT / "tests" / "data").mkdir(parents=True, exist_ok=True)
-    main(Path(sys.argv[1]) if len(sys.argv) > 1 else ROOT / "assets" / "anny_body.npz")
+    args = sys.argv[1:]
+    if args[:1] == ["--stamp"]:
+        stamp(Path(args[1]) if len(args) > 1 else ROOT / "assets" / "anny_body.npz")
+    else:
+        (ROOT / "tests" / "data").mkdir(parents=True, exist_ok=True)
+        main(Path(args[0]) if args else ROOT / "assets" / "anny_body.npz")

@@ -30,12 +30,10 @@ from ..core.registration.targets import index_builds
 from . import bodies, inputs
 from .errors import UsageError
 from .progress import console_progress
-from .fitting import fit_scan_arrays, landmarks_record
+from .fitting import LANDMARKS_RECORD_KEYS, LANDMARKS_VERSION, fit_scan_arrays, landmarks_record
 from .registration import build_report, fit_report, register_scan
 
 OUTPUT_SUFFIXES = (".blend", ".glb", ".gltf", ".obj", ".fbx")
-LANDMARKS_VERSION = 1  # OUT_landmarks.json as written here (``fitting.landmarks_record``)
-LANDMARKS_RECORD_KEYS = ("version", "method", "notes", "landmarks", "joints", "confidence")
 REFIT_ROUNDS = 2  # fit <-> SNS rounds after an automatic fit (docs/benchmarks.md: the realistic family)
 
 

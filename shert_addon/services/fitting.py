@@ -4,11 +4,15 @@ from __future__ import annotations
 import numpy as np
 
 from ..core.body import BodyModel
+from ..core.inputs.formats import LANDMARKS
 from ..core.inputs.scan_checks import ScanError, check_mesh, detect_frame
 from ..core.inputs.scan_geometry import check_geometry
 from ..core.inputs.scan_orientation import orientation_problem
 from .errors import UsageError
 from .progress import console_progress
+
+LANDMARKS_VERSION = LANDMARKS.version  # OUT_landmarks.json as ``landmarks_record`` writes it
+LANDMARKS_RECORD_KEYS = ("format", "version", "method", "notes", "landmarks", "joints", "confidence")
 
 
 def fit_scan_arrays(raw_vertices: np.ndarray, faces: np.ndarray, body: BodyModel, units: str = "auto",
@@ -56,12 +60,13 @@ def _frame_or_none(vertices: np.ndarray, units: str, up: str):
 
 def landmarks_record(fit, bones: dict[str, str]) -> dict:
     """The fit's detected landmarks for a JSON file, in the scan file's own coordinates:
-    {"method", "notes", "landmarks": {bone name: [x, y, z]}, "joints": {bone: joint},
-    "confidence": {bone: 0..1}} (the landmarks dict is what --landmarks reads back)."""
+    {"format": "shert-landmarks", "version", "method", "notes", "landmarks": {bone name: [x, y, z]},
+    "joints": {bone: joint}, "confidence": {bone: 0..1}} (the landmarks dict is what --landmarks
+    reads back)."""
     found = fit.details.get("landmarks", {})
     points = {bones[j]: fit.frame.invert(np.asarray(p, float)[None])[0].round(5).tolist()
               for j, p in found.get("points", {}).items() if j in bones}
-    return {"version": 1, "method": found.get("method", "geometric"), "notes": found.get("notes", []),
+    return {**LANDMARKS.header(), "method": found.get("method", "geometric"), "notes": found.get("notes", []),
             "landmarks": points,
             "joints": {bones[j]: j for j in found.get("points", {}) if j in bones},
             "confidence": {bones[j]: c for j, c in found.get("confidence", {}).items() if j in bones}}

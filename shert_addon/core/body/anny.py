@@ -11,12 +11,18 @@ from pathlib import Path
 
 import numpy as np
 
+from ..inputs.formats import ANNY_BODY
 from .base import BodyModel, BodyModelError
 
 # <package>/assets (an installed extension) first, then the repository's top-level assets/
 ASSET = next((p for p in (r / "assets" / "anny_body.npz" for r in Path(__file__).resolve().parents[2:4])
               if p.exists()), Path(__file__).resolve().parents[2] / "assets" / "anny_body.npz")
 _ANCHORS = {"age": np.linspace(-1.0 / 3.0, 1.0, 5)}
+#: The arrays of the asset this code reads (its format: ``formats.ANNY_BODY``).
+ASSET_ARRAYS = ("template_vertices", "faces", "corner_uvs", "blendshapes", "skin_indices", "skin_weights", "bone_names",
+                "bone_parents", "bone_heads", "bone_heads_blendshapes", "bone_orient", "bone_orient_blendshapes",
+                "variation_mask", "phenotype_projection", "phenotype_labels", "variation_groups", "vertex_part",
+                "part_labels")
 
 
 def _interpolation_weights(value: float, anchors: np.ndarray) -> np.ndarray:
@@ -38,7 +44,16 @@ class AnnyBody(BodyModel):
         path = Path(path)
         if not path.exists():
             raise BodyModelError(f"embedded body asset missing: {path} (reinstall the add-on)")
-        z = np.load(path)
+        with np.load(path) as z:
+            ANNY_BODY.check_npz(z, f"body asset {path.name}", BodyModelError)
+            missing = [k for k in ASSET_ARRAYS if k not in z]
+            if missing:
+                raise BodyModelError(f"body asset {path.name} ({ANNY_BODY.name} version {ANNY_BODY.version}) "
+                                     f"lacks {', '.join(missing)}: {ANNY_BODY.remedy}")
+            self._read(z)
+
+    def _read(self, z) -> None:
+        """The model's arrays (``ASSET_ARRAYS``) from the asset's ``np.load``."""
         self.template = z["template_vertices"].astype(np.float64)
         self.faces = z["faces"].astype(np.int32)
         self.corner_uvs = z["corner_uvs"]

@@ -1,10 +1,12 @@
 """Strict reading of the JSON files users give (body parameters, landmarks, cameras): an
 unknown key is refused by name (a typo such as ``translaton`` would otherwise be ignored),
 a ``version`` newer than this code reads is refused, and JSON's ``true`` / ``false`` are not
-numbers. Pure Python."""
+numbers. The version check is ``formats``'."""
 from __future__ import annotations
 
 import difflib
+
+from .formats import check_version_number
 
 
 class JSONFormatError(ValueError):
@@ -23,15 +25,10 @@ def check_keys(data: dict, allowed, where: str) -> None:
 
 
 def check_version(data: dict, current: int, where: str) -> None:
-    """JSONFormatError when ``data["version"]`` is not an integer >= 1, or newer than ``current``."""
-    if "version" not in data:
-        return
-    version = data["version"]
-    if isinstance(version, bool) or not isinstance(version, int) or version < 1:
-        raise JSONFormatError(f"{where}: version must be an integer >= 1, got {version!r}")
-    if version > current:
-        raise JSONFormatError(f"{where}: version {version} is newer than this SHERT reads (version {current}): "
-                              "update SHERT")
+    """JSONFormatError when ``data["version"]`` is not an integer >= 1, or newer than ``current``
+    (the version alone; ``formats.FileFormat.check_json`` checks the format's name too)."""
+    if "version" in data:
+        check_version_number(data["version"], current, where, JSONFormatError)
 
 
 def has_bool(value) -> bool:

@@ -21,12 +21,12 @@ from pathlib import Path
 import numpy as np
 
 from ..body.base import BodyModel, BodyModelError, Pose
-from .json_checks import JSONFormatError, check_keys, check_version, has_bool
+from .formats import PARAMS
+from .json_checks import JSONFormatError, check_keys, has_bool
 
 SMPLX_POSE_KEYS = [("global_orient", 1), ("body_pose", 21), ("jaw_pose", 1), ("leye_pose", 1), ("reye_pose", 1),
                    ("left_hand_pose", 15), ("right_hand_pose", 15)]
-PARAMS_VERSION = 1  # the SHERT parameters JSON written here; a newer one is refused
-SHERT_KEYS = ("version", "body_model", "shape", "rotations", "translation")
+SHERT_KEYS = ("format", "version", "body_model", "shape", "rotations", "translation")
 SMPLX_KEYS = ("version", "betas", *(k for k, _ in SMPLX_POSE_KEYS), "transl")
 
 
@@ -46,7 +46,7 @@ class BodyParams:
 
     def to_json_dict(self, body: BodyModel) -> dict:
         return {
-            "version": PARAMS_VERSION,
+            **PARAMS.header(),
             "body_model": self.body_model,
             "shape": dict(zip(body.shape_names, map(float, self.shape))),
             "rotations": {n: list(map(float, r)) for n, r in zip(body.bone_names, self.pose.rotations)},
@@ -133,13 +133,15 @@ def _clamp_shape(shape: np.ndarray, body: BodyModel) -> tuple[np.ndarray, list[s
     notes = [f"shape {name}={value:g} is outside [{a:g}, {b:g}]: clamped to {c:g}"
              for name, value, a, b, c in zip(body.shape_names, shape, lo, hi, clamped) if value != c]
     return clamped, notes
+
+
 def _known_keys(data: dict, strict: bool) -> list[str]:
     """Check the mapping's keys and version: ``strict`` (a JSON file) refuses an unknown key;
     otherwise (a .npz / .pkl from another tool) the unknown keys are returned, to be said."""
     shert = "rotations" in data or "body_model" in data or not any(k in data for k in SMPLX_KEYS[1:])
     allowed = SHERT_KEYS if shert else SMPLX_KEYS
     try:
-        check_version(data, PARAMS_VERSION, "parameters")
+        PARAMS.check_json(data, "parameters", JSONFormatError)
         if strict:
             check_keys(data, allowed, "parameters")
     except JSONFormatError as exc:

@@ -5,7 +5,9 @@ Grid file (``.npz``): ``values`` (X, Y, Z) float signed distance in metres, nega
 inside, Z up, in the body's frame; plus either ``bounds`` (2, 3) = the positions of
 ``values[0, 0, 0]`` and ``values[-1, -1, -1]`` (grid points, not cell faces; the spacing
 must be the same on all axes) or ``origin`` (3,) = position of ``values[0, 0, 0]`` with
-``voxel_size`` (scalar metres).
+``voxel_size`` (scalar metres); and the format's name ``format`` = "shert-sdf-grid" with
+``format_version`` = 1 (``formats.SDF_GRID``: written by ``save_sdf_npz``; a grid file without
+them, as other tools write it, is read as version 1).
 
 Pure numpy / scipy / embreex / scikit-image; never imports bpy.
 """
@@ -15,7 +17,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ..registration.targets import SDFGrid
+from ..registration.targets import MeshTarget, SDFGrid
+from .formats import SDF_GRID
 
 
 class SDFError(ValueError):
@@ -30,6 +33,7 @@ def load_sdf_npz(path: str | Path) -> SDFGrid:
             arrays = {k: np.asarray(data[k]) for k in data.files}
     except (OSError, ValueError) as exc:
         raise SDFError(f"cannot read SDF grid {path}: {exc}") from None
+    SDF_GRID.check_npz(arrays, f"SDF grid {path.name}", SDFError)
     values = arrays.get("values")
     if values is None or values.ndim != 3 or min(values.shape) < 2:
         raise SDFError(f"SDF grid {path.name}: needs 'values' of shape (X, Y, Z), each >= 2")
@@ -56,8 +60,9 @@ def load_sdf_npz(path: str | Path) -> SDFGrid:
 
 
 def save_sdf_npz(path: str | Path, grid: SDFGrid) -> None:
-    """Write ``grid`` in the format ``load_sdf_npz`` reads (origin + voxel_size)."""
-    np.savez_compressed(path, values=grid.values, origin=grid.origin, voxel_size=np.float64(grid.spacing))
+    """Write ``grid`` in the format ``load_sdf_npz`` reads (origin + voxel_size, format and version)."""
+    np.savez_compressed(path, **SDF_GRID.npz_header(), values=grid.values, origin=grid.origin,
+                        voxel_size=np.float64(grid.spacing))
 
 
 def grid_points(origin: np.ndarray, spacing: float, shape) -> list[np.ndarray]:
@@ -65,9 +70,10 @@ def grid_points(origin: np.ndarray, spacing: float, shape) -> list[np.ndarray]:
     return [origin[i] + spacing * np.arange(shape[i]) for i in range(3)]
 
 
-def _crossings_below(scene, axes: list[np.ndarray], axis: int, max_layers: int) -> np.ndarray:
+def _crossings_below(target: MeshTarget, axes: list[np.ndarray], axis: int, max_layers: int) -> np.ndarray:
     """(X, Y, Z) int: per grid point, how many surface crossings a ray along +``axis``
-    from below the grid passes before reaching it (repeated Embree casts, all columns at once)."""
+    from below the grid passes before reaching it (repeated casts on the mesh's ``target``,
+    all columns at once)."""
     o_ax = [a for a in range(3) if a != axis]
     u, v = np.meshgrid(axes[o_ax[0]], axes[o_ax[1]], indexing="ij")
     n_col = u.size
@@ -83,12 +89,12 @@ def _crossings_below(scene, axes: list[np.ndarray], axis: int, max_layers: int) 
     for layer in range(max_layers):
         o = origins[alive].copy()
         o[:, axis] += offset[alive]
-        hit = scene.run(o, direction[alive], output=1)
-        ok = hit["primID"] >= 0
+        tfar, face, _ = target.cast(o, direction[alive])
+        ok = face >= 0
         alive = alive[ok]
         if not len(alive):
             break
-        t = offset[alive] + hit["tfar"][ok].astype(np.float64)
+        t = offset[alive] + tfar[ok].astype(np.float64)
         pos[alive, layer] = start + t
         offset[alive] = t + 1e-6
         used = layer + 1
@@ -113,8 +119,6 @@ def mesh_to_sdf(vertices: np.ndarray, faces: np.ndarray, voxel_size: float = 0.0
     matter to ray marching). ``margin`` (m) pads the mesh's bounding box; keep it >= the
     SNS query range. Returns an ``SDFGrid`` of spacing ``voxel_size``.
     """
-    from embreex import rtcore_scene as rtcs
-    from embreex.mesh_construction import TriangleMesh
     from scipy import ndimage
 
     from ..metrics.measures import sample_surface
@@ -124,9 +128,8 @@ def mesh_to_sdf(vertices: np.ndarray, faces: np.ndarray, voxel_size: float = 0.0
     lo = v.min(axis=0) - margin - 0.37 * voxel_size  # odd offset: grid rays miss mesh edges
     shape = np.ceil((v.max(axis=0) + margin - lo) / voxel_size).astype(int) + 1
     axes = grid_points(lo, voxel_size, shape)
-    scene = rtcs.EmbreeScene()
-    TriangleMesh(scene, v.astype(np.float32), f.astype(np.int32))
-    votes = sum(_crossings_below(scene, axes, a, max_layers) % 2 for a in range(3))
+    target = MeshTarget(v, f)
+    votes = sum(_crossings_below(target, axes, a, max_layers) % 2 for a in range(3))
     inside = votes >= 2
 
     n_samples = int(4 * np.ceil(_area(v, f) / voxel_size ** 2))

@@ -23,14 +23,14 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from ..inputs.json_checks import JSONFormatError, check_keys, check_version, has_bool
+from ..inputs.formats import CAMERAS
+from ..inputs.json_checks import JSONFormatError, check_keys, has_bool
 from ..mesh_ops import vertex_adjacency
 from ..registration.targets import MeshTarget
 from .transfer import texel_surface
 from .uvmap import UVRaster, dilate_pixel_mask, sample_bilinear
 
 
-CAMERAS_VERSION = 1
 CAMERA_KEYS = ("image", "width", "height", "fx", "fy", "cx", "cy", "K", "world_to_camera", "camera_to_world")
 
 
@@ -117,8 +117,9 @@ def camera_from_dict(d: dict, where: str = "camera") -> Camera:
 
 
 def read_cameras_json(path) -> list[tuple[str | None, Camera]]:
-    """``{"cameras": [{"image": "front.png", ...camera_from_dict fields...}, ...]}`` (or a bare
-    list) -> [(image path resolved beside the JSON, or None), Camera]."""
+    """``{"format": "shert-cameras", "version": 1, "cameras": [{"image": "front.png",
+    ...camera_from_dict fields...}, ...]}`` (format and version may be left out, or the whole
+    file be the bare list) -> [(image path resolved beside the JSON, or None), Camera]."""
     path = Path(path)
     try:
         data = json.loads(path.read_text())
@@ -126,8 +127,8 @@ def read_cameras_json(path) -> list[tuple[str | None, Camera]]:
         raise CameraError(f"{path.name}: not a readable JSON file ({e})") from None
     try:
         if isinstance(data, dict):
-            check_version(data, CAMERAS_VERSION, path.name)
-            check_keys(data, ("version", "cameras"), path.name)
+            CAMERAS.check_json(data, path.name, JSONFormatError)
+            check_keys(data, ("format", "version", "cameras"), path.name)
     except JSONFormatError as exc:
         raise CameraError(str(exc)) from None
     items = data.get("cameras") if isinstance(data, dict) else data
