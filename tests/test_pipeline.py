@@ -96,31 +96,90 @@ def test_smplx_path_registers_a_synthetic_scan(smplx_body):
     assert r.hole_fraction < 0.4
 
 
-def test_shared_buffer_bvh_gives_the_same_registration(anny_subtemplate, subject, result, monkeypatch):
-    """MeshTarget hands Embree the arrays in place (and sets the scene options); with that
-    path switched off it falls back to embreex's copying TriangleMesh: same registration."""
-    from shert_addon.core.registration import targets
+def _sns_rays(subtemplate, subject):
+    """The SNS query of ``subject``'s scan: origins, directions (2 x 194k rays: +n, -n of the
+    sub-template posed by the true parameters) and the query range (metres)."""
+    from shert_addon.core.mesh_ops import vertex_normals
+    from shert_addon.core.registration.sns import SNSSettings
 
-    assert MeshTarget(subject.scan.vertices, subject.scan.faces).build_options["shared_buffers"]
-    monkeypatch.setattr(targets, "_scene_pointer", lambda *args: None)
-    plain = MeshTarget(subject.scan.vertices, subject.scan.faces)
-    assert not plain.build_options["shared_buffers"]
-    again = Registrar(anny_subtemplate).register(plain, subject.params)
-    np.testing.assert_array_equal(again.posed_vertices, result.posed_vertices)
-    np.testing.assert_array_equal(again.hole_mask, result.hole_mask)
+    posed = subtemplate.pose(subject.params.shape, subject.params.pose)
+    n = vertex_normals(posed.vertices, subtemplate.faces)
+    qr = SNSSettings().range_for(posed.vertices, float(np.ptp(posed.rest_vertices[:, 2])))
+    return np.concatenate([posed.vertices, posed.vertices]), np.concatenate([n, -n]), qr
 
 
-def test_the_morton_build_gives_the_same_registration(anny_subtemplate, subject, result):
-    """Large scans get Embree's low-quality (Morton) build (``targets.auto_build``): the same
-    hits, so the same registration, as the default build."""
-    from shert_addon.core.registration.targets import MORTON_BUILD_MIN_FACES, auto_build
+def test_threaded_casts_hit_what_one_embree_call_hits(anny_subtemplate, subject):
+    """MeshTarget splits a large batch over threads: every one of the 388k SNS rays gets the
+    hit (face, distance, normal) of one plain ``scene.run`` over embreex's public API."""
+    from embreex import rtcore_scene as rtcs
+    from embreex.mesh_construction import TriangleMesh
 
-    assert auto_build(MORTON_BUILD_MIN_FACES)[0] == "low" and auto_build(MORTON_BUILD_MIN_FACES - 1)[0] == "medium"
-    morton = MeshTarget(subject.scan.vertices, subject.scan.faces, quality="low")
-    assert morton.build_options["quality"] == "low" and morton.build_options["shared_buffers"]
-    again = Registrar(anny_subtemplate).register(morton, subject.params)
-    np.testing.assert_array_equal(again.posed_vertices, result.posed_vertices)
-    np.testing.assert_array_equal(again.hole_mask, result.hole_mask)
+    o, d, qr = _sns_rays(anny_subtemplate, subject)
+    target = MeshTarget(subject.scan.vertices, subject.scan.faces)
+    t, face, ng = target.cast(o, d, max_dist=qr)
+    scene = rtcs.EmbreeScene()
+    TriangleMesh(scene, subject.scan.vertices.astype(np.float32), subject.scan.faces.astype(np.int32))
+    ref = scene.run(o.astype(np.float32), d.astype(np.float32), dists=np.full(len(o), qr, np.float32), output=1)
+    assert len(o) > 350_000 and 0.5 < (face >= 0).mean() < 1.0
+    np.testing.assert_array_equal(face, ref["primID"])
+    hit = face >= 0
+    np.testing.assert_array_equal(t[hit], ref["tfar"][hit])
+    assert np.isinf(t[~hit]).all()
+    ref_n = ref["Ng"][hit] / np.linalg.norm(ref["Ng"][hit], axis=1, keepdims=True)
+    np.testing.assert_allclose(ng[hit], ref_n, atol=1e-6)
+
+
+def _first_hits(origins, dirs, tri, cand, reach):
+    """Brute-force nearest hits in float64 (Moeller-Trumbore): per ray (R, 3) the nearest of
+    its candidate triangles cand (list of index arrays) into tri (T, 3, 3) within ``reach``.
+    Returns face (R,) (-1: none), t (R,), and whether a candidate passes within 1e-5
+    (barycentric) of an edge inside the reach (an ambiguous ray)."""
+    ray = np.repeat(np.arange(len(cand)), [len(c) for c in cand])
+    c = np.concatenate(cand)
+    o, d, a = origins[ray], dirs[ray], tri[c, 0]
+    e1, e2 = tri[c, 1] - a, tri[c, 2] - a
+    p = np.cross(d, e2)
+    det = np.einsum("ij,ij->i", e1, p)
+    inv = 1.0 / np.where(np.abs(det) > 1e-18, det, np.inf)
+    s = o - a
+    u = np.einsum("ij,ij->i", s, p) * inv
+    q = np.cross(s, e1)
+    v = np.einsum("ij,ij->i", d, q) * inv
+    t = np.einsum("ij,ij->i", e2, q) * inv
+    margin = np.minimum(np.minimum(u, v), 1.0 - u - v)
+    inside = (np.abs(det) > 1e-18) & (t >= 0) & (t <= reach)
+    hit = inside & (margin >= 0)
+    near_edge = np.zeros(len(cand), bool)
+    np.logical_or.at(near_edge, ray, inside & (np.abs(margin) < 1e-5))
+    best_t = np.full(len(cand), np.inf)
+    np.minimum.at(best_t, ray[hit], t[hit])
+    face = np.full(len(cand), -1)
+    win = hit & (t == best_t[ray])
+    face[ray[win]] = c[win]
+    return face, best_t, near_edge
+
+
+def test_embree_hits_are_the_exact_nearest_hits(anny_subtemplate, subject):
+    """On a real scan (120k triangles) and 20k of its SNS rays, MeshTarget's hit is the
+    nearest ray-triangle intersection that a float64 brute force finds, ray by ray (rays
+    that graze an edge, where either neighbour is right, are left out: a handful)."""
+    from scipy.spatial import cKDTree
+
+    o, d, qr = _sns_rays(anny_subtemplate, subject)
+    pick = np.random.default_rng(0).choice(len(o), 20_000, replace=False)
+    o, d = o[pick].astype(np.float32).astype(np.float64), d[pick].astype(np.float32).astype(np.float64)
+    target = MeshTarget(subject.scan.vertices, subject.scan.faces)
+    t, face, _ = target.cast(o, d, max_dist=qr)
+    tri = target.vertices.astype(np.float64)[target.faces]
+    centre = tri.mean(axis=1)
+    radius = np.linalg.norm(tri - centre[:, None], axis=2).max()
+    cand = cKDTree(centre).query_ball_point(o + 0.5 * qr * d, 0.5 * qr + radius)
+    ref_face, ref_t, ambiguous = _first_hits(o, d, tri, [np.asarray(c, int) for c in cand], np.float32(qr))
+    clear = ~ambiguous
+    assert ambiguous.mean() < 0.005 and 0.5 < (ref_face[clear] >= 0).mean() < 1.0
+    np.testing.assert_array_equal(face[clear], ref_face[clear])
+    hit = clear & (face >= 0)
+    np.testing.assert_allclose(t[hit], ref_t[hit], atol=1e-5)
 
 
 def test_a_registration_indexes_the_scan_once(anny_subtemplate, subject):

@@ -1,17 +1,22 @@
-"""Embree build options against ray-query cost on synthetic scans of several sizes:
-``python -m shert_addon.devkit.embree_bench [--sizes 10000 200000 536606 2000000]``.
+"""What a scan's Embree BVH costs, and which hits its rays get, on synthetic scans of several
+sizes: ``python -m shert_addon.devkit.embree_bench [--sizes 10000 200000 536606 2000000]
+[--json FILE] [--save-hits DIR] [--compare-hits DIR]``.
 
-For each scan: build seconds (shared buffers + commit; and embreex's own TriangleMesh copy
-for reference) and seconds for the SNS query (2 rays per sub-template vertex, posed by the
-subject's true parameters), with the fraction of hits identical to the default build
-(medium quality, robust).  ``near_template``: the fraction of scan triangles whose centroid
-lies in a voxel (edge = query range) next to one the posed sub-template occupies, i.e. what
-culling the scan to the rays' reach before the build would keep (and the seconds it costs)."""
+For each scan (seed 1): ``MeshTarget``'s build seconds (best of 3: the copy into Embree and
+the commit) and the seconds of the SNS query (``cast_pair``: 2 rays per sub-template vertex,
+posed by the subject's true parameters; best of 2); for reference embreex's ``TriangleMesh``
+copy and Embree's commit timed apart.  ``--save-hits`` writes each scan and every ray's hit
+(face and distance); ``--compare-hits`` reads such a folder (written by another version of
+the code, e.g. ``git archive`` of an older commit with this file copied in), casts on the
+scans saved there (so both versions see the same triangles) and says how many rays hit the
+same face at the same distance.  Uses only ``MeshTarget(V, F)``,
+``build_time``, ``build_options`` and ``cast_pair``, so any version of the package runs it."""
 from __future__ import annotations
 
 import argparse
 import json
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -20,26 +25,6 @@ from ..core.mesh_ops import vertex_normals
 from ..core.registration.sns import SNSSettings
 from ..core.registration.subtemplate import build_subtemplate
 from ..core.registration.targets import MeshTarget
-
-CONFIGS = [("medium", True, False), ("low", True, False), ("high", True, False), ("medium", False, False),
-           ("low", False, False), ("medium", True, True), ("low", True, True)]
-
-
-def near_template_fraction(template_vertices, scan_vertices, scan_faces, cell: float) -> tuple[float, float]:
-    """(fraction of scan triangles within about one ``cell`` of the template, seconds)."""
-    from scipy.ndimage import binary_dilation
-
-    t = time.perf_counter()
-    lo = template_vertices.min(0) - 2 * cell
-    dims = np.ceil((template_vertices.max(0) + 2 * cell - lo) / cell).astype(int) + 1
-    occ = np.zeros(dims, bool)
-    occ[tuple(((template_vertices - lo) / cell).astype(int).T)] = True
-    occ = binary_dilation(occ)
-    ic = np.floor((scan_vertices[scan_faces].mean(1) - lo) / cell).astype(int)
-    inside = np.all((ic >= 0) & (ic < dims), 1)
-    keep = np.zeros(len(ic), bool)
-    keep[inside] = occ[tuple(ic[inside].T)]
-    return float(keep.mean()), time.perf_counter() - t
 
 
 def _time_query(target, points, normals, query_range, repeat=2):
@@ -51,7 +36,29 @@ def _time_query(target, points, normals, query_range, repeat=2):
     return best, out
 
 
-def embree_bench(sizes=(10_000, 200_000, 536_606, 2_000_000), seed: int = 1) -> list[dict]:
+def _embreex_parts(vertices: np.ndarray, faces: np.ndarray) -> tuple[float, float]:
+    """(seconds of embreex's TriangleMesh copy, seconds of Embree's commit) for one scene."""
+    from embreex import rtcore_scene as rtcs
+    from embreex.mesh_construction import TriangleMesh
+
+    scene = rtcs.EmbreeScene()
+    t0 = time.perf_counter()
+    TriangleMesh(scene, vertices.astype(np.float32), faces.astype(np.int32))
+    t1 = time.perf_counter()
+    scene.run(np.zeros((1, 3), np.float32), np.array([[0, 0, 1]], np.float32), dists=np.zeros(1, np.float32))
+    return t1 - t0, time.perf_counter() - t1
+
+
+def _compare(face: np.ndarray, t: np.ndarray, ref: dict) -> dict:
+    same_face = face == ref["face"]
+    both = same_face & (face >= 0)
+    return {"same_face": round(float(same_face.mean()), 6),
+            "same_face_and_t": bool(same_face.all() and np.array_equal(t[both], ref["t"][both])),
+            "max_t_difference": float(np.abs(t[both] - ref["t"][both]).max(initial=0.0))}
+
+
+def embree_bench(sizes=(10_000, 200_000, 536_606, 2_000_000), seed: int = 1, save_hits: str | None = None,
+                 compare_hits: str | None = None) -> list[dict]:
     from .subjects import make_subject
 
     body = load_body_model("anny")
@@ -60,34 +67,31 @@ def embree_bench(sizes=(10_000, 200_000, 536_606, 2_000_000), seed: int = 1) -> 
     for size in sizes:
         subject = make_subject(body, seed=seed, scan_triangles=size)
         V, F = subject.scan.vertices, subject.scan.faces
+        ref = None
+        if compare_hits:
+            with np.load(Path(compare_hits) / f"hits_{size}.npz") as z:
+                ref = {k: z[k] for k in z.files}
+            V, F = ref["vertices"], ref["faces"]
         posed = st.pose(subject.params.shape, subject.params.pose)
         normals = vertex_normals(posed.vertices, st.faces)
         qr = SNSSettings().range_for(posed.vertices, float(np.ptp(posed.rest_vertices[:, 2])))
-        near, near_s = near_template_fraction(posed.vertices, V, F, qr)
-        ref = None
-        t = time.perf_counter()
-        from embreex import rtcore_scene as rtcs
-        from embreex.mesh_construction import TriangleMesh
-        scene = rtcs.EmbreeScene()
-        TriangleMesh(scene, V.astype(np.float32), F.astype(np.int32))
-        scene.run(np.zeros((1, 3), np.float32), np.array([[0, 0, 1]], np.float32), dists=np.zeros(1, np.float32))
-        embreex_s = time.perf_counter() - t
-        for quality, robust, compact in CONFIGS:
-            builds = []
-            for _ in range(2):
-                target = MeshTarget(V, F, quality=quality, robust=robust, compact=compact)
-                builds.append(target.build_time)
-            q_s, (tt, face, _) = _time_query(target, posed.vertices, normals, qr)
-            if ref is None:
-                ref = (tt, face)
-            rows.append({"scan_faces": int(len(F)), "quality": quality, "robust": robust, "compact": compact,
-                         "build_s": round(min(builds), 4), "query_s": round(q_s, 4),
-                         "build_plus_query_s": round(min(builds) + q_s, 4),
-                         "same_hits": round(float((face == ref[1]).mean()), 6),
-                         "embreex_trianglemesh_build_s": round(embreex_s, 4), "rays": int(2 * len(normals)),
-                         "shared_buffers": target.build_options["shared_buffers"],
-                         "near_template": round(near, 4), "near_template_s": round(near_s, 3)})
-            print(json.dumps(rows[-1]), flush=True)
+        builds = []
+        for _ in range(3):
+            target = MeshTarget(V, F)
+            builds.append(target.build_time)
+        copy_s, commit_s = _embreex_parts(V, F)
+        q_s, (tt, face, _) = _time_query(target, posed.vertices, normals, qr)
+        row = {"scan_faces": int(len(F)), "rays": int(2 * len(normals)), "build_s": round(min(builds), 4),
+               "query_s": round(q_s, 4), "build_plus_query_s": round(min(builds) + q_s, 4),
+               "embreex_copy_s": round(copy_s, 4), "embree_commit_s": round(commit_s, 4),
+               "build_options": target.build_options}
+        if ref is not None:
+            row.update(_compare(face, tt, ref))
+        if save_hits:
+            Path(save_hits).mkdir(parents=True, exist_ok=True)
+            np.savez_compressed(Path(save_hits) / f"hits_{size}.npz", vertices=V, faces=F, face=face, t=tt)
+        rows.append(row)
+        print(json.dumps(row), flush=True)
         del subject, target
     return rows
 
@@ -96,8 +100,10 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--sizes", type=int, nargs="+", default=[10_000, 200_000, 536_606, 2_000_000])
     ap.add_argument("--json")
+    ap.add_argument("--save-hits", metavar="DIR")
+    ap.add_argument("--compare-hits", metavar="DIR")
     a = ap.parse_args(argv)
-    rows = embree_bench(a.sizes)
+    rows = embree_bench(a.sizes, save_hits=a.save_hits, compare_hits=a.compare_hits)
     if a.json:
         with open(a.json, "w") as f:
             json.dump(rows, f, indent=1)

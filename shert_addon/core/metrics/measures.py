@@ -21,7 +21,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from .. import mesh_ops
-from ..registration.targets import count_index_build
+from ..registration.targets import MeshTarget, count_index_build
 
 ICON_HEIGHT = 1.758  # target body height (up-axis extent) of ICON's evaluation normalisation
 
@@ -438,30 +438,25 @@ def render_normal_images(vertices, faces, resolution: int = 256, up_axis: int = 
                          center=None, half_size=None, smooth: bool = True):
     """Orthographic camera-space normal images from 4 views (front, back, right, left).
 
-    One embreex ``scene.run`` casts all rays.  Normals are unit (x right, y up,
+    One ``MeshTarget.cast_uv`` casts all rays.  Normals are unit (x right, y up,
     z towards the camera), interpolated vertex normals if ``smooth`` else face
     normals, oriented as the mesh (no flipping); misses are zero vectors.
     ``center`` (3,) / ``half_size`` (half the image side, metres) default to the
     mesh's own frame.  Returns normals (4, R, R, 3) float64 and hit mask (4, R, R).
     """
-    from embreex import rtcore_scene as rtcs
-    from embreex.mesh_construction import TriangleMesh
-
     v = np.asarray(vertices, dtype=np.float64)
     f = np.asarray(faces, dtype=np.int64)
     if center is None or half_size is None:
         center, half_size = _frame([v])
     right, up, back = _view_frames(up_axis)
     origins, dirs = _view_rays(np.asarray(center, np.float64), half_size, resolution, right, up, back)
-    scene = rtcs.EmbreeScene()
-    TriangleMesh(scene, v.astype(np.float32), f.astype(np.int32))
-    hit = scene.run(origins, dirs, output=1)
-    prim = hit["primID"].astype(np.int64)
+    _, prim, _, uv = MeshTarget(v, f).cast_uv(origins, dirs)
+    prim = prim.astype(np.int64)
     ok = prim >= 0
     pf = prim[ok]
     if smooth:
         vn = mesh_ops.vertex_normals(v, f)
-        u, w = hit["u"][ok, None].astype(np.float64), hit["v"][ok, None].astype(np.float64)
+        u, w = uv[ok, 0, None].astype(np.float64), uv[ok, 1, None].astype(np.float64)
         n_ok = (1 - u - w) * vn[f[pf, 0]] + u * vn[f[pf, 1]] + w * vn[f[pf, 2]]
         n_ok /= np.maximum(np.linalg.norm(n_ok, axis=1, keepdims=True), 1e-20)
     else:

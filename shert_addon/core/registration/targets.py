@@ -42,10 +42,6 @@ def _cast_pool() -> ThreadPoolExecutor:
     return _POOL
 
 
-# Embree 4 enums (rtcore_common.h / rtcore_scene.h).
-BUILD_QUALITY = {"low": 0, "medium": 1, "high": 2}
-SCENE_FLAG_COMPACT, SCENE_FLAG_ROBUST = 2, 4
-
 #: How many scan acceleration structures this process has built, by kind ("embree_bvh",
 #: "closest_point_index", "kdtree"): ``index_builds()`` reads it, the report records it.
 INDEX_BUILDS: dict[str, int] = {}
@@ -60,111 +56,19 @@ def index_builds() -> dict[str, int]:
     return dict(INDEX_BUILDS)
 
 
-#: Scans of at least this many triangles get Embree's low-quality (Morton) build (``auto_build``).
-MORTON_BUILD_MIN_FACES = 400_000
-
-
-def auto_build(n_faces: int) -> tuple[str, bool, bool]:
-    """(quality, robust, compact) for a scan of ``n_faces`` triangles.  Measured on 10k-2.1M
-    triangle scans (docs/benchmarks.md, "Embree build options"; ``devkit.embree_bench``): the
-    low-quality build (Morton codes: scene and geometry quality low) is 3.5-4.6x faster than the
-    default medium one (SAH) from 200k triangles on (0.44 -> 0.11 s at 2.1M), and its BVH answers
-    the SNS rays 10-14 % slower. A registration casts about three SNS queries' worth of rays (SNS
-    and the texture lookup; more with fit <-> SNS rounds), so the cheaper build pays from a few
-    hundred thousand triangles: from 400k here; below that the default stays. Both are robust
-    (watertight) and returned the same hit for every ray of those scans; compact slowed the
-    queries by 20-50 % everywhere."""
-    return ("low" if n_faces >= MORTON_BUILD_MIN_FACES else "medium"), True, False
-
-
-def _scene_pointer(scene, robust: bool, device):
-    """The RTCScene handle inside an ``embreex`` EmbreeScene made with ``device``, or None.
-
-    embreex 4.4 lays the object out as header (16 bytes), RTCScene, int, EmbreeDevice
-    object (40 bytes).  The handle is read only when that layout is confirmed without
-    following any pointer (object size, and ``device``'s address in the last field), then
-    checked once more by reading the scene's flags back."""
-    import ctypes
-
-    lib = _embree_lib()
-    if lib is None or type(scene).__basicsize__ != 40 or \
-            ctypes.c_void_p.from_address(id(scene) + 32).value != id(device):
-        return None
-    ptr = ctypes.c_void_p.from_address(id(scene) + 16).value
-    if not ptr or lib.rtcGetSceneFlags(ptr) != (SCENE_FLAG_ROBUST if robust else 0):
-        return None
-    return ptr
-
-
-_LIB: list = []
-
-
-def _embree_lib():
-    """ctypes handle of the Embree library that embreex links (None if not found)."""
-    if not _LIB:
-        import ctypes
-        import glob
-        import os
-
-        import embreex
-
-        found = sorted(glob.glob(os.path.join(os.path.dirname(embreex.__file__) + ".libs", "libembree4*.so*")))
-        lib = None
-        if found:
-            lib = ctypes.CDLL(found[0])
-            vp, i, sz = ctypes.c_void_p, ctypes.c_int, ctypes.c_size_t
-            for name, res, args in (("rtcGetSceneFlags", i, [vp]), ("rtcSetSceneFlags", None, [vp, i]),
-                                    ("rtcSetSceneBuildQuality", None, [vp, i]), ("rtcGetSceneDevice", vp, [vp]),
-                                    ("rtcReleaseDevice", None, [vp]), ("rtcGetDeviceError", i, [vp]),
-                                    ("rtcNewGeometry", vp, [vp, i]), ("rtcCommitGeometry", None, [vp]),
-                                    ("rtcSetSharedGeometryBuffer", None, [vp, i, ctypes.c_uint, i, vp, sz, sz, sz]),
-                                    ("rtcAttachGeometry", ctypes.c_uint, [vp, vp]), ("rtcReleaseGeometry", None, [vp]),
-                                    ("rtcSetGeometryBuildQuality", None, [vp, i])):
-                fn = getattr(lib, name)
-                fn.restype, fn.argtypes = res, args
-        _LIB.append(lib)
-    return _LIB[0]
-
-
-def _attach_shared_triangles(scene_ptr, vertices: np.ndarray, faces: np.ndarray, quality: int | None = None) -> bool:
-    """Attach a triangle geometry that reads ``vertices`` (V + 1, 3) float32 (one padding
-    row: Embree reads 16 bytes per vertex) and ``faces`` (T, 3) uint32 in place (no copy;
-    the caller keeps both alive).  embreex's own TriangleMesh copies element by element
-    through Python indexing (0.4 s per 500k triangles).  ``quality``: the geometry's build
-    quality (``BUILD_QUALITY``; Embree reads it in a low-quality scene: "low" there selects
-    its Morton builder).  Returns False on an Embree error."""
-    lib = _embree_lib()
-    device = lib.rtcGetSceneDevice(scene_ptr)
-    try:
-        geom = lib.rtcNewGeometry(device, 0)  # RTC_GEOMETRY_TYPE_TRIANGLE
-        if not geom:
-            return False
-        lib.rtcSetSharedGeometryBuffer(geom, 1, 0, 0x9003, vertices.ctypes.data, 0, 12, len(vertices) - 1)  # VERTEX, FLOAT3
-        lib.rtcSetSharedGeometryBuffer(geom, 0, 0, 0x5003, faces.ctypes.data, 0, 12, len(faces))  # INDEX, UINT3
-        if quality is not None:
-            lib.rtcSetGeometryBuildQuality(geom, quality)
-        lib.rtcCommitGeometry(geom)
-        lib.rtcAttachGeometry(scene_ptr, geom)
-        lib.rtcReleaseGeometry(geom)
-        return lib.rtcGetDeviceError(device) == 0
-    finally:
-        lib.rtcReleaseDevice(device)
-
-
 class MeshTarget:
-    """Triangle-mesh target with one Embree BVH, built (and committed) once.
+    """Triangle-mesh target: one Embree BVH (embreex's public ``EmbreeScene`` and
+    ``TriangleMesh``), built and committed once; every Embree ray cast of the package goes
+    through it.
 
-    vertices (V, 3) metres, faces (T, 3) int.  ``oriented`` says whether face
-    winding is consistent (CCW seen from outside); if False, normal agreement
-    tests use |cos|.  quality "low" / "medium" / "high" / "auto" (per size, ``auto_build``),
-    robust / compact: Embree's scene flags (None: as ``auto_build``).  ``build_options``
-    says what was applied (quality and compact need the scene handle: where it cannot be
-    read safely, Embree's defaults stay).
+    vertices (V, 3) metres, faces (T, 3) int.  ``oriented`` says whether face winding is
+    consistent (CCW seen from outside); if False, normal agreement tests use |cos|.
+    ``robust``: Embree's watertight traversal (embreex's default; the only build option
+    embreex exposes).  ``build_time``: seconds of the copy into Embree and the commit
+    (docs/benchmarks.md, "Portable ray casting").
     """
 
-    def __init__(self, vertices: np.ndarray, faces: np.ndarray, oriented: bool = True,
-                 quality: str = "auto", robust: Optional[bool] = None, compact: Optional[bool] = None):
-        from embreex import rtcore as rtc
+    def __init__(self, vertices: np.ndarray, faces: np.ndarray, oriented: bool = True, robust: bool = True):
         from embreex import rtcore_scene as rtcs
         from embreex.mesh_construction import TriangleMesh
 
@@ -172,26 +76,11 @@ class MeshTarget:
         self.vertices = np.ascontiguousarray(vertices, dtype=_F32)
         self.faces = np.ascontiguousarray(faces, dtype=np.int32)
         self.oriented = oriented
-        q, r, c = auto_build(len(self.faces))
-        quality = q if quality == "auto" else quality
-        robust = r if robust is None else bool(robust)
-        compact = c if compact is None else bool(compact)
-        self._device = rtc.EmbreeDevice()
-        self._scene = rtcs.EmbreeScene(self._device, robust=robust)
-        self.build_options = {"quality": "medium", "robust": robust, "compact": False, "shared_buffers": False}
-        ptr = _scene_pointer(self._scene, robust, self._device)
-        if ptr is not None:
-            lib = _embree_lib()
-            lib.rtcSetSceneBuildQuality(ptr, BUILD_QUALITY[quality])
-            lib.rtcSetSceneFlags(ptr, (SCENE_FLAG_ROBUST if robust else 0) | (SCENE_FLAG_COMPACT if compact else 0))
-            self.build_options.update(quality=quality, compact=compact)
-            self._shared = (np.concatenate([self.vertices, np.zeros((1, 3), _F32)]), self.faces.view(np.uint32))
-            self.build_options["shared_buffers"] = _attach_shared_triangles(ptr, *self._shared, BUILD_QUALITY[quality])
-        if not self.build_options["shared_buffers"]:
-            self._mesh = TriangleMesh(self._scene, self.vertices, self.faces)
+        self.build_options = {"robust": bool(robust)}
+        self._scene = rtcs.EmbreeScene(robust=bool(robust))
+        TriangleMesh(self._scene, self.vertices, self.faces)
         # Embree commits lazily on the first query: force it so build time is honest.
-        self._scene.run(np.zeros((1, 3), _F32), np.array([[0, 0, 1]], _F32),
-                        dists=np.zeros(1, _F32), output=1)
+        self._scene.run(np.zeros((1, 3), _F32), np.array([[0, 0, 1]], _F32), dists=np.zeros(1, _F32), output=1)
         self.build_time = time.perf_counter() - t0
         self._vertex_tree = None
         count_index_build("embree_bvh")
@@ -216,6 +105,17 @@ class MeshTarget:
         face (K,) int32 (-1 on miss), unit geometric hit normal (K, 3) float32
         (outward for CCW faces, zero on miss).
         """
+        t, face, ng, _ = self._cast(origins, dirs, max_dist)
+        return t, face, ng
+
+    def cast_uv(self, origins: np.ndarray, dirs: np.ndarray,
+                max_dist: Optional[Union[float, np.ndarray]] = None):
+        """``cast`` plus Embree's hit coordinates uv (K, 2) float32: the hit point is
+        (1 - u - v) a + u b + v c of the hit face's corners (zero on miss)."""
+        return self._cast(origins, dirs, max_dist)
+
+    def _cast(self, origins, dirs, max_dist) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(t, face, normal, uv) of ``cast_uv``."""
         o = np.ascontiguousarray(origins, dtype=_F32)
         d = np.ascontiguousarray(dirs, dtype=_F32)
         k = len(o)
@@ -228,17 +128,19 @@ class MeshTarget:
             if limit is not None:
                 good &= np.isfinite(limit) & (limit >= 0)
         if good is not None:
-            t, face, ng = np.full(k, np.inf, _F32), np.full(k, -1, np.int32), np.zeros((k, 3), _F32)
+            out = (np.full(k, np.inf, _F32), np.full(k, -1, np.int32), np.zeros((k, 3), _F32), np.zeros((k, 2), _F32))
             if good.any():
-                t[good], face[good], ng[good] = self.cast(o[good], d[good], None if limit is None else limit[good])
-            return t, face, ng
+                for whole, part in zip(out, self._cast(o[good], d[good], None if limit is None else limit[good])):
+                    whole[good] = part
+            return out
         res = self._run(o, d, limit)
         face = res["primID"]
         hit = face >= 0
         t = np.where(hit, res["tfar"], np.inf).astype(_F32, copy=False)
         ng = res["Ng"]
         ng /= np.maximum(np.sqrt(np.einsum("ij,ij->i", ng, ng)), 1e-30)[:, None]
-        return t, face, ng
+        uv = np.where(hit[:, None], np.stack([res["u"], res["v"]], axis=1), _F32(0))
+        return t, face, ng, uv
 
     def _run(self, o: np.ndarray, d: np.ndarray, limit: np.ndarray | None) -> dict:
         """embreex's ``scene.run`` (output=1), split over the cores for large batches: it
@@ -253,7 +155,7 @@ class MeshTarget:
         parts = list(_cast_pool().map(
             lambda c: self._scene.run(o[c], d[c], output=1, **({} if limit is None else {"dists": limit[c]})),
             chunks))
-        return {key: np.concatenate([p[key] for p in parts]) for key in ("primID", "tfar", "Ng")}
+        return {key: np.concatenate([p[key] for p in parts]) for key in ("primID", "tfar", "Ng", "u", "v")}
 
     def cast_pair(self, points: np.ndarray, normals: np.ndarray, query_range: float):
         """First hit along +n and -n of each point, within query_range.
