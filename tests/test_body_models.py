@@ -1,4 +1,3 @@
-import time
 from pathlib import Path
 
 import numpy as np
@@ -26,10 +25,9 @@ def test_rotvec_matrix_round_trip():
     np.testing.assert_allclose(lbs.rotvec_to_matrix(lbs.matrix_to_rotvec(m)), m, atol=1e-9)
 
 
-def test_anny_loads_fast_and_matches_anny_rest_shapes(anny_body):
-    t = time.perf_counter()
-    load_body_model("anny")
-    assert time.perf_counter() - t < 5.0  # a second or so; generous for a loaded CI machine
+def test_anny_matches_anny_rest_shapes(anny_body):
+    """Our evaluation of the asset against anny's own outputs (its load time: ``bench``'s
+    ``load_body_s``)."""
     ref = np.load(REFERENCE)
     for i in range(3):
         shape = ref[f"phenotype_{i}"]

@@ -7,7 +7,8 @@ import pytest
 pytest.importorskip("diffusers")
 pytest.importorskip("transformers")
 
-from shert_addon.core.texture.diffusion import (DiffusionOptions, WeightsError, check_weights, load_components, repaint  # noqa: E402)
+from shert_addon.core.texture.diffusion import (  # noqa: E402
+    DiffusionOptions, WeightsError, check_weights, load_components, repaint)
 from shert_addon.devkit.tiny_diffusion import make_tiny_weights  # noqa: E402
 
 R = 64

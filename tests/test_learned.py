@@ -7,7 +7,7 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from shert_addon.core.registration.completion import (ClassicalCompleter, CompletionInput, CompletionSettings  # noqa: E402)
+from shert_addon.core.registration.completion import ClassicalCompleter, CompletionInput, CompletionSettings  # noqa: E402
 from shert_addon.core.learned import completion_net, uvmaps  # noqa: E402
 from shert_addon.core.learned.weights import WeightsError, read_weights, save_weights  # noqa: E402
 from shert_addon.core.mesh_ops import uniform_laplacian, vertex_adjacency  # noqa: E402

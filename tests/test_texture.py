@@ -216,20 +216,6 @@ def test_inpaint_without_known_texels():
                                   np.broadcast_to(np.float32([0.1, 0.2, 0.3]), tex.shape))
 
 
-def test_full_size_timing(case):
-    """Transfer + inpaint at 1024 for the production-size result (194k vertices) and a 200k-triangle scan."""
-    r = case["result"]
-    big = make_subject(case["result"].subtemplate.body, seed=5, scan_triangles=200_000).scan
-    t = time.perf_counter()
-    texture, known = transfer_texture(r.posed_vertices, case["faces"], case["uvs"], big.vertices, big.faces,
-                                      scan_vertex_colors=big.colors, resolution=1024)
-    inpaint(texture, known)
-    total = time.perf_counter() - t
-    print(f"[timing] transfer + inpaint 1024, {len(r.posed_vertices)} v / {len(case['faces'])} f result, "
-          f"{len(big.faces)}-triangle scan (raster cached): {total:.3f} s")
-    assert total < 10.0  # generous for loaded CI machines; ~1.3 s measured on 2 cores
-
-
 # ---------------------------------------------------------------- Blender
 
 

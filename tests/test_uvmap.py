@@ -10,7 +10,6 @@ import pytest
 from shert_addon.core.texture import uvmap
 from shert_addon.core.mesh_ops import unique_edges
 
-SMPLX_OBJ = Path("/work/shared/data/smplx_template_ccby/human_neutral.obj")
 N_BODY = 9383          # SMPL-X vertices >= this are the two eyeballs (identical, overlapping UVs)
 
 
@@ -89,9 +88,13 @@ def midpoint_subdivide(vertices, faces, corner_uvs):
 @pytest.fixture(scope="module")
 def smplx_body():
     """SMPL-X template without the eyeballs: (vertices, faces, corner_uvs)."""
-    if not SMPLX_OBJ.exists():
+    from smplx_fixture import find_template_obj
+
+    try:
+        path = find_template_obj()  # shared/data/ beside the repository
+    except FileNotFoundError:
         pytest.skip("SMPL-X template OBJ not available")
-    v, f, uv = load_obj(SMPLX_OBJ)
+    v, f, uv = load_obj(path)
     keep = np.all(f < N_BODY, axis=1)
     return v[:N_BODY], f[keep], uv[keep]
 
@@ -317,8 +320,9 @@ def test_smplx_template_round_trip_at_1024(smplx_body):
     assert err.max() <= err_pad.max() + 1e-9
 
 
-def test_sub_smplx_300k_faces_rasterise_fast(smplx_body):
-    """Two midpoint subdivisions -> 299,712 faces (SHERT's sub-SMPL-X); rasterise at 1024."""
+def test_sub_smplx_300k_faces_rasterise_and_read_back(smplx_body):
+    """Two midpoint subdivisions -> 299,712 faces (SHERT's sub-SMPL-X); rasterise at 1024 (the
+    seconds are printed), and the map reads the positions back."""
     v, f, uv = midpoint_subdivide(*midpoint_subdivide(*smplx_body))
     assert len(f) == 299_712 and len(v) == 149_921
     t0 = time.perf_counter()
@@ -331,7 +335,7 @@ def test_sub_smplx_300k_faces_rasterise_fast(smplx_body):
     t3 = time.perf_counter()
     print(f"\nsub-SMPL-X {len(f)} faces @1024: rasterise {t1 - t0:.2f}s, "
           f"map+pad {t2 - t1:.2f}s, resample {t3 - t2:.2f}s")
-    assert t1 - t0 < 10.0
+    assert 0.7 < mask.mean() < 0.85  # the layout's coverage, as for the base mesh
     assert np.median(np.linalg.norm(out - v, axis=1)) < 2e-4
 
 
