@@ -78,11 +78,11 @@ def _demo(out: Path, seed: int, scan_triangles: int, fit: bool, progress) -> dic
     from ..blender.render import render_preview
 
     body, st = prepare_body("anny")
-    index_before = index_builds()
     progress(0.0, f"virtual scanner: {scan_triangles} triangles, seed {seed}")
     t = time.perf_counter()
     subject = make_subject(body, seed=seed, scan_triangles=scan_triangles)
     scan_s = time.perf_counter() - t
+    index_before = index_builds()  # the scan's indexes, not the virtual scanner's BVH of the body
     scan_vertices, params, fit_result = subject.scan.vertices, subject.params, None
     if fit:
         fit_result = fit_scan_arrays(subject.scan.vertices, subject.scan.faces, body, progress=progress)

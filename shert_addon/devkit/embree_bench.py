@@ -59,20 +59,23 @@ def _compare(face: np.ndarray, t: np.ndarray, ref: dict) -> dict:
 
 def embree_bench(sizes=(10_000, 200_000, 536_606, 2_000_000), seed: int = 1, save_hits: str | None = None,
                  compare_hits: str | None = None) -> list[dict]:
-    from .subjects import make_subject
+    from .subjects import make_subject, random_params
 
     body = load_body_model("anny")
     st = build_subtemplate(body)
     rows = []
     for size in sizes:
-        subject = make_subject(body, seed=seed, scan_triangles=size)
-        V, F = subject.scan.vertices, subject.scan.faces
         ref = None
-        if compare_hits:
+        if compare_hits:  # the saved scan (of the subject of these parameters)
+            params = random_params(body, seed)
             with np.load(Path(compare_hits) / f"hits_{size}.npz") as z:
                 ref = {k: z[k] for k in z.files}
             V, F = ref["vertices"], ref["faces"]
-        posed = st.pose(subject.params.shape, subject.params.pose)
+        else:
+            subject = make_subject(body, seed=seed, scan_triangles=size)
+            params, V, F = subject.params, subject.scan.vertices, subject.scan.faces
+            del subject
+        posed = st.pose(params.shape, params.pose)
         normals = vertex_normals(posed.vertices, st.faces)
         qr = SNSSettings().range_for(posed.vertices, float(np.ptp(posed.rest_vertices[:, 2])))
         builds = []
@@ -92,7 +95,7 @@ def embree_bench(sizes=(10_000, 200_000, 536_606, 2_000_000), seed: int = 1, sav
             np.savez_compressed(Path(save_hits) / f"hits_{size}.npz", vertices=V, faces=F, face=face, t=tt)
         rows.append(row)
         print(json.dumps(row), flush=True)
-        del subject, target
+        del target
     return rows
 
 
