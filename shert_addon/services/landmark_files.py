@@ -9,13 +9,12 @@ from pathlib import Path
 import numpy as np
 
 from ..core.body import BodyModel
-from ..core.inputs.json_checks import JSONFormatError, check_keys, check_version, has_bool
+from ..core.inputs.json_checks import JSONFormatError, check_keys, has_bool
 from .errors import UsageError
 from .files import check_output_file
-from .fitting import landmarks_record
+from ..core.inputs.formats import LANDMARKS
+from .fitting import LANDMARKS_RECORD_KEYS, landmarks_record
 
-LANDMARKS_VERSION = 1  # OUT_landmarks.json as written here (``fitting.landmarks_record``)
-LANDMARKS_RECORD_KEYS = ("version", "method", "notes", "landmarks", "joints", "confidence")
 
 
 def load_landmarks(path) -> dict | None:
@@ -32,7 +31,7 @@ def load_landmarks(path) -> dict | None:
     where = f"landmarks {Path(path).name}"
     try:
         if isinstance(data, dict):
-            check_version(data, LANDMARKS_VERSION, where)
+            LANDMARKS.check_json(data, where, JSONFormatError)  # the format's name and version
         if isinstance(data, dict) and isinstance(data.get("landmarks"), dict):
             check_keys(data, LANDMARKS_RECORD_KEYS, where)  # a saved OUT_landmarks.json
             data = data["landmarks"]
@@ -42,7 +41,7 @@ def load_landmarks(path) -> dict | None:
         raise UsageError(f"{where}: expected a JSON object {{bone name: [x, y, z]}}")
     out = {}
     for name, value in data.items():
-        if name == "version":
+        if name in ("format", "version"):
             continue
         try:
             p = np.zeros(0) if has_bool(value) else np.asarray(value, dtype=np.float64).reshape(-1)

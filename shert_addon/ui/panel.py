@@ -65,7 +65,7 @@ class SHERT_PT_main(bpy.types.Panel):
         label = "Register to SMPL-X" if rig is not None and rig.get("shert_body_model") == "smplx" else "Register to Body"
         box.operator("shert.register_scan", text=label, icon="PLAY")
         notes = {"completion": None if settings.completion != "learned" else learned.learned_unavailable(),
-                 "refine": None if settings.refine == 0 else learned.refiner_unavailable()}
+                 "refine": None if settings.refine == 0 else learned.learned_unavailable(network="refinement")}
         group, col = None, None
         for s in schema.on(schema.PANEL):
             if s.group != group:
