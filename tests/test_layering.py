@@ -57,7 +57,7 @@ def test_imports_follow_the_layers(path):
     bad = []
     for line, name in imported_modules(path):
         top = name.split(".")[0]
-        if layer in ("core", "services") and top in BLENDER_MODULES:
+        if layer not in ("blender", "ui") and top in BLENDER_MODULES:
             bad.append(f"line {line}: {layer} imports {name} (only blender/ and ui/ know Blender's data)")
         if top == "shert_addon":
             parts = name.split(".")

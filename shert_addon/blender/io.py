@@ -97,6 +97,20 @@ def _run_importer(path: Path, file_axes: bool) -> None:
         raise RuntimeError("the importer was cancelled")
 
 
+def import_objects(path) -> list:
+    """Import a rigged result file (.glb / .gltf / .fbx) as it is (the exporter's axes) and
+    return the new objects (for checks that read an export back)."""
+    path = Path(path)
+    before = set(bpy.data.objects)
+    if path.suffix.lower() == ".fbx":
+        result = bpy.ops.import_scene.fbx(filepath=str(path))
+    else:
+        result = bpy.ops.import_scene.gltf(filepath=str(path), disable_bone_shape=True)
+    if "FINISHED" not in result:
+        raise RuntimeError(f"the importer was cancelled on {path.name}")
+    return [o for o in bpy.data.objects if o not in before]
+
+
 def _join(parts: list[dict]) -> dict:
     """Concatenate mesh_arrays dicts into one mesh."""
     offsets = np.cumsum([0] + [len(p["vertices"]) for p in parts])

@@ -33,11 +33,11 @@ def _result(seed: int = 3):
 
 
 def bench_export() -> list[dict]:
-    import bpy
     from scipy.spatial import cKDTree
 
     from ..blender.export_presets import PRESETS
-    from ..blender.io import reset_scene
+    from ..blender.io import import_objects, reset_scene
+    from ..blender.result import remove_objects
     from ..blender.mesh import mesh_arrays
 
     reset_scene()
@@ -51,20 +51,15 @@ def bench_export() -> list[dict]:
             t = time.perf_counter()
             scene.export_result(obj, path, name)
             t_export = time.perf_counter() - t
-            before = set(bpy.data.objects)
             t = time.perf_counter()
-            if suffix == ".glb":
-                bpy.ops.import_scene.gltf(filepath=str(path), disable_bone_shape=True)
-            else:
-                bpy.ops.import_scene.fbx(filepath=str(path))
+            new = import_objects(path)
             t_import = time.perf_counter() - t
-            new = [o for o in bpy.data.objects if o not in before]
             mesh_obj = next(o for o in new if o.type == "MESH")
             dist = cKDTree(posed).query(mesh_arrays(mesh_obj, world=True, evaluated=True)["vertices"])[0]
             rows.append(dict(preset=name or "(none: .glb)", export_s=round(t_export, 2), import_s=round(t_import, 2),
                              size_mb=round(path.stat().st_size / 1e6, 1), median_mm=round(1000 * np.median(dist), 3),
                              max_mm=round(1000 * dist.max(), 2)))
-            bpy.data.batch_remove(new)
+            remove_objects(new)
     for row in rows:
         print(" | ".join(f"{k} {v}" for k, v in row.items()), flush=True)
     return rows
