@@ -19,24 +19,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from shert_addon.core.body import load_body_model  # noqa: E402
 from shert_addon.core.inputs.params import save_body_params  # noqa: E402
 from shert_addon.devkit.subjects import make_subject  # noqa: E402
-
-
-def write_ply(path, vertices: np.ndarray, faces: np.ndarray, colors: np.ndarray | None) -> None:
-    """Binary little-endian PLY: vertices (S, 3), faces (T, 3), colours (S, 3|4) in [0, 1] or None."""
-    rgb = np.full((len(vertices), 3), 200, np.uint8) if colors is None else \
-        (np.clip(np.asarray(colors)[:, :3], 0, 1) * 255).astype(np.uint8)
-    vert = np.zeros(len(vertices), dtype=[("p", "<f4", (3,)), ("c", "u1", (3,))])
-    vert["p"], vert["c"] = vertices, rgb
-    face = np.zeros(len(faces), dtype=[("n", "u1"), ("v", "<i4", (3,))])
-    face["n"], face["v"] = 3, faces
-    head = (f"ply\nformat binary_little_endian 1.0\nelement vertex {len(vertices)}\n"
-            "property float x\nproperty float y\nproperty float z\n"
-            "property uchar red\nproperty uchar green\nproperty uchar blue\n"
-            f"element face {len(faces)}\nproperty list uchar int vertex_indices\nend_header\n")
-    with open(path, "wb") as f:
-        f.write(head.encode())
-        f.write(vert.tobytes())
-        f.write(face.tobytes())
+from shert_addon.devkit.synthetic import write_ply  # noqa: E402
 
 
 if __name__ == "__main__":

@@ -24,27 +24,10 @@ from ..core.body import load_body_model
 from ..core.inputs.params import save_body_params
 from ..core.registration.subtemplate import build_subtemplate
 from .realistic import make_realistic_subject
+from .synthetic import write_ply
 
 ROOT = Path(__file__).resolve().parents[2]
 SIZES = {"capture_10k": 20_000, "capture_300k": 600_000}  # scan triangles (about twice the vertices)
-
-
-def _write_ply(path: Path, vertices: np.ndarray, faces: np.ndarray, colors: np.ndarray | None) -> None:
-    """Binary little-endian PLY with vertex colours (what a capture rig exports)."""
-    rgb = np.full((len(vertices), 3), 200, np.uint8) if colors is None else \
-        (np.clip(np.asarray(colors)[:, :3], 0, 1) * 255).astype(np.uint8)
-    vert = np.zeros(len(vertices), dtype=[("p", "<f4", (3,)), ("c", "u1", (3,))])
-    vert["p"], vert["c"] = vertices, rgb
-    face = np.zeros(len(faces), dtype=[("n", "u1"), ("v", "<i4", (3,))])
-    face["n"], face["v"] = 3, faces
-    head = (f"ply\nformat binary_little_endian 1.0\nelement vertex {len(vertices)}\n"
-            "property float x\nproperty float y\nproperty float z\n"
-            "property uchar red\nproperty uchar green\nproperty uchar blue\n"
-            f"element face {len(faces)}\nproperty list uchar int vertex_indices\nend_header\n")
-    with open(path, "wb") as fh:
-        fh.write(head.encode())
-        fh.write(vert.tobytes())
-        fh.write(face.tobytes())
 
 
 def _timed(cmd: list[str]) -> float:
@@ -93,7 +76,7 @@ def end_to_end_bench(json_path: str | Path | None = None, runs: int = 3, seed: i
             progress(0.1, f"{name}: a realistic subject scanned at {triangles} triangles")
             subject = make_realistic_subject(body, seed=seed, scan_triangles=triangles)
             scan = Path(tmp) / f"{name}.ply"
-            _write_ply(scan, subject.scan.vertices, subject.scan.faces, subject.scan.colors)
+            write_ply(scan, subject.scan.vertices, subject.scan.faces, subject.scan.colors)
             save_body_params(Path(tmp) / f"{name}_params.json", subject.params, body)
             posed = st.pose(subject.params.shape, subject.params.pose).vertices
             walls, shrinks, reports = [], [], []

@@ -456,3 +456,22 @@ def voxel_size_for_triangles(vertices: np.ndarray, faces: np.ndarray, target_tri
     triangles ~ TRIANGLES_PER_AREA_VOXEL * surface area / voxel^2 (calibrated empirically)."""
     area = float(mesh_ops.face_areas(np.asarray(vertices, float), faces).sum())
     return float(np.sqrt(TRIANGLES_PER_AREA_VOXEL * area / target_triangles))
+
+
+def write_ply(path: Path, vertices: np.ndarray, faces: np.ndarray, colors: np.ndarray | None) -> None:
+    """Binary little-endian PLY (vertices (S, 3), faces (T, 3)) with vertex colours (S, 3|4) in
+    [0, 1] (None: grey), as a capture rig exports it."""
+    rgb = np.full((len(vertices), 3), 200, np.uint8) if colors is None else \
+        (np.clip(np.asarray(colors)[:, :3], 0, 1) * 255).astype(np.uint8)
+    vert = np.zeros(len(vertices), dtype=[("p", "<f4", (3,)), ("c", "u1", (3,))])
+    vert["p"], vert["c"] = vertices, rgb
+    face = np.zeros(len(faces), dtype=[("n", "u1"), ("v", "<i4", (3,))])
+    face["n"], face["v"] = 3, faces
+    head = (f"ply\nformat binary_little_endian 1.0\nelement vertex {len(vertices)}\n"
+            "property float x\nproperty float y\nproperty float z\n"
+            "property uchar red\nproperty uchar green\nproperty uchar blue\n"
+            f"element face {len(faces)}\nproperty list uchar int vertex_indices\nend_header\n")
+    with open(path, "wb") as fh:
+        fh.write(head.encode())
+        fh.write(vert.tobytes())
+        fh.write(face.tobytes())
