@@ -33,7 +33,7 @@ from .fitting import fit_scan_arrays
 from .landmark_files import (check_landmark_names, check_landmarks_near, landmarks_output, landmarks_writer,
                              load_landmarks)
 from .progress import console_progress
-from .registration import Registered, build_report, fit_report, register_scan
+from .registration import METRIC_SAMPLES, Registered, build_report, fit_report, register_scan
 
 REFIT_ROUNDS = 2  # fit <-> SNS rounds after an automatic fit (docs/benchmarks.md: the realistic family)
 
@@ -234,7 +234,8 @@ def make_report(req: RegisterRequest, registered: Registered, target: Target, in
     """report.json: the registration's figures, what was read and fitted, and the settings."""
     scan = target.scan
     report = build_report(registered.result, len(scan.faces), (scan.vertices, scan.faces), "scan", scan.frame,
-                          repairs=scan.repairs, index_builds_before=index_before)
+                          n_points=METRIC_SAMPLES[req.option("metrics")], repairs=scan.repairs,
+                          index_builds_before=index_before)
     report["target"] = "sdf_grid" if target.grid is not None else "mesh_as_sdf" if req.sdf_mesh else "mesh"
     report["settings"] = settings.record(run_settings)
     if req.options.get("exclude_attribute") is not None:
@@ -264,7 +265,8 @@ def write_outputs(outputs: Outputs, rig, registered: Registered, target: Target,
         others.append((outputs.report, lambda p: p.write_text(json.dumps(report, indent=1))))
     if outputs.preview is not None:
         progress(0.98, f"drawing {outputs.preview.name}")
-        picture = result_picture(target.scan.vertices, target.scan.faces, registered.result, report["metrics"],
+        picture = result_picture(target.scan.vertices, target.scan.faces, registered.result,
+                                 report["metrics"] if "p2s_cm" in report["metrics"] else None,
                                  scan_target=target.scan.target)  # the scan's BVH (SNS built it)
         others.append((outputs.preview, lambda p: write_png(p, picture)))
     write_all((outputs.out, lambda p: export_objects([rig], p)), others)

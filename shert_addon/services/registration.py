@@ -153,17 +153,26 @@ def index_builds_since(before: dict[str, int]) -> dict[str, int]:
     return {k: now[k] - before.get(k, 0) for k in sorted(now) if now[k] - before.get(k, 0)}
 
 
+METRIC_SAMPLES = {"full": 50_000, "fast": 10_000, "none": None}  # the ``metrics`` setting: samples each way
+
+
 def build_report(result: RegistrationResult, scan_faces: int, reference: tuple[np.ndarray, np.ndarray],
-                 reference_name: str, frame: ScanFrame | None = None, n_points: int = 50_000,
+                 reference_name: str, frame: ScanFrame | None = None, n_points: int | None = 50_000,
                  repairs: list[str] | None = None, index_builds_before: dict[str, int] | None = None) -> dict:
-    """report.json content: sizes, timings, metrics against ``reference`` (V, F); ``repairs``:
+    """report.json content: sizes, timings, metrics against ``reference`` (V, F) from
+    ``n_points`` exact samples each way (None: no distances, the rest kept); ``repairs``:
     what was fixed on the scan (``ScanData.repairs``); with ``index_builds_before``
     (``targets.index_builds()`` at the start of the run) also ``scan_index_builds``, the
     acceleration structures the run built (metrics included)."""
     st = result.subtemplate
     t_metrics = time.perf_counter()
-    m = metrics.registration_metrics(result.posed_vertices, st.faces, reference[0], reference[1],
-                                     result.hole_mask, n_points=n_points)
+    if n_points:
+        m = metrics.registration_metrics(result.posed_vertices, st.faces, reference[0], reference[1],
+                                         result.hole_mask, n_points=n_points)
+        distances = {k: m[k] for k in ("p2s_cm", "p2s_over_3cm_fraction", "p2s_result_to_gt_cm", "chamfer_cm",
+                                       "chamfer_cm_outside_holes")}
+    else:
+        m, distances = metrics.mesh_quality(result.posed_vertices, st.faces), {}
     template_quality = metrics.mesh_quality(result.template_posed, st.faces)
     result.timings["metrics_s"] = time.perf_counter() - t_metrics
     report = {
@@ -175,11 +184,10 @@ def build_report(result: RegistrationResult, scan_faces: int, reference: tuple[n
         "scan_faces": int(scan_faces),
         "timings": {k: round(float(v), 4) for k, v in result.timings.items()},
         "sns_timings": {k: round(float(v), 4) for k, v in result.sns_timings.items()},
-        "metrics_reference": reference_name,
+        "metrics_reference": reference_name if n_points else None,
+        "metrics_samples": n_points or 0,
         "metrics": {
-            "p2s_cm": m["p2s_cm"], "p2s_over_3cm_fraction": m["p2s_over_3cm_fraction"],
-            "p2s_result_to_gt_cm": m["p2s_result_to_gt_cm"], "chamfer_cm": m["chamfer_cm"], "chamfer_cm_outside_holes": m["chamfer_cm_outside_holes"],
-            "g_avg": m["g_avg"], "theta_lt30_pct": m["theta_lt30_pct"],
+            **distances, "g_avg": m["g_avg"], "theta_lt30_pct": m["theta_lt30_pct"],
             "hole_fraction": float(result.hole_fraction),
             "distortion": metrics.distortion_fraction(result.template_posed, result.posed_vertices, st.faces,
                                                       st.face_edges),

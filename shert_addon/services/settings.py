@@ -238,6 +238,9 @@ SETTINGS: tuple[Setting, ...] = (
        "assets/refinement_unet.pt)", "Refinement", _ALL, target="refine_weights", label="Weights"),
     _s("texture", "int", "texture size (texels per side)", "Texture", {CLI_REGISTER, BATCH, PANEL},
        default=1024, low=64, high=8192, label="Texture"),
+    _s("metrics", "choice", "report.json's distances to the scan: fast (10,000 exact samples each way), full "
+       "(50,000) or none (sizes, holes and mesh quality only)", "Report", {CLI_REGISTER, BATCH},
+       default="fast", choices=("fast", "full", "none")),
 )
 BY_NAME = {s.name: s for s in SETTINGS}
 # settings whose value on RegistrationSettings is not the setting's own
