@@ -137,7 +137,7 @@ def test_body_parameters_name_their_format(anny_body, tmp_path):
 def test_landmark_records_name_their_format_and_read_back(tmp_path):
     from types import SimpleNamespace
 
-    from shert_addon.services.files import load_landmarks
+    from shert_addon.services.landmark_files import load_landmarks
     from shert_addon.services.fitting import landmarks_record
 
     fit = SimpleNamespace(details={"landmarks": {"points": {"head": [0.0, 0.1, 1.6]}, "confidence": {"head": 0.9}}},
