@@ -264,9 +264,12 @@ def test_batch_interrupt_resume_and_a_broken_scan(batch_scans, tmp_path):
     assert (out / "second" / "preview.png").read_bytes()[:4] == b"\x89PNG"
     assert (out / "summary.png").read_bytes()[:4] == b"\x89PNG"
     # 3. nothing changed: nothing runs (the broken scan fails the same way: not retried)
+    stamps = {p: p.stat().st_mtime_ns for p in out.rglob("*") if p.is_file() and "logs" not in p.parts
+              and not p.name.startswith("summary")}
     again = shert(*args, "--workers", "2")
     summary3 = json.loads(again.stdout)
-    assert summary3["skipped"] == 2 and summary3["failed"] == 1 and summary3["run_seconds"] < 1.0
+    assert summary3["skipped"] == 2 and summary3["failed"] == 1
+    assert {p: p.stat().st_mtime_ns for p in stamps} == stamps  # no scan's file was touched: nothing ran
 
 
 @pytest.mark.slow

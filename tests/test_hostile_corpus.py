@@ -26,7 +26,8 @@ CORPUS = Path(__file__).resolve().parent / "data" / "hostile"
 SPEC = json.loads((CORPUS / "cases.json").read_text())
 FAST = [c for c in SPEC["cases"] if not c.get("slow")]
 SLOW = [c for c in SPEC["cases"] if c.get("slow")]
-REFUSAL_S = 20  # a refusal comes before any work
+REFUSAL_S = 20  # a bound on a refusal's run (the test's guard against a hang, not a speed figure)
+WORK_STARTED = ("finding landmarks", "trying start poses", "casting rays", "completing holes")  # progress lines
 
 
 def tiny_png(width: int = 4, height: int = 4) -> bytes:
@@ -164,7 +165,8 @@ def test_every_command_refuses_the_case_as_said(fast_runs, places, case):
     for k in range(n):
         result = results[f"{case['name']}#{k}"]
         assert_ends_as_said(result, case)
-        assert result["seconds"] < REFUSAL_S, result  # refused before the work, not after it
+        started = [w for w in WORK_STARTED if w in result["stderr"]]
+        assert not started, (started, result)  # refused before the work, not after it
     leftovers = [p.name for p in places["out"].glob(f"{case['name']}-*")]
     assert not leftovers, leftovers
 

@@ -126,7 +126,8 @@ def refusals(inputs):
 def test_hostile_input_is_refused_cleanly(refusals, inputs, name, pattern, outputs):
     results, _, _ = refusals
     assert_refused(results[name], pattern)
-    assert results[name]["seconds"] < 20, results[name]  # refused before the work, not after it
+    started = [w for w in ("finding landmarks", "trying start poses", "casting rays") if w in results[name]["stderr"]]
+    assert not started, (started, results[name])  # refused before the work, not after it
     for rel in ["never.blend", *outputs]:
         assert not (inputs / rel).exists(), rel
 
