@@ -7,7 +7,6 @@ files written last, all or none. The command line, the batch runner and the test
 request; every setting's spelling and default come from ``settings``."""
 from __future__ import annotations
 
-import copy
 import json
 import time
 from dataclasses import dataclass, field
@@ -196,7 +195,7 @@ def register_target(req: RegisterRequest, body: BodyModel, st: SubTemplate, targ
         progress(0.03, "target: the SDF grid" if target.grid is not None
                  else f"target: the scan as an SDF ({req.sdf_voxel} m voxels)")
         implicit = inputs.implicit_target(target.grid, target.scan.vertices, target.scan.faces, req.sdf_voxel)
-    run_settings = copy.deepcopy(req.registration_settings())
+    run_settings = req.registration_settings()
     try:
         registered = register_scan(target.scan, st, target.params, run_settings, int(req.option("texture")),
                                    progress, target=implicit, texture_async=True)  # made while objects are built
