@@ -219,6 +219,9 @@ def _add_learned(sub) -> None:
     t.add_argument("--threads", type=number(1, 256, integer=True), help="torch CPU threads")
     t.add_argument("--seed", type=number(0, integer=True), default=0)
     t.add_argument("--max-minutes", type=number(0, above=True), help="stop (resumably) after this long")
+    t.add_argument("--family", choices=("mixed", "dressed"), default="mixed",
+                   help="completion: mixed (tight + realistic subjects) or dressed (the dressed family's "
+                   "development split)")
     lb = sub.add_parser("learned-bench", help="held-out benchmark of the completion fills (zero, harmonic, "
                         "biharmonic, learned) or, with --stage refinement, of the refinement")
     lb.add_argument("--stage", choices=("completion", "refinement"), default="completion")
@@ -227,6 +230,17 @@ def _add_learned(sub) -> None:
                     "for completion, 8 for refinement: each scanned with 3 degradations)")
     lb.add_argument("--json", help="write the figures here")
     lb.add_argument("--plot", help="write a PNG bar chart here")
+    lb.add_argument("--scans", metavar="DIR", help="cut-hole benchmark of the fills on DIR/<name>.<ply|obj|glb> "
+                    "with DIR/<name>.json body parameters (devkit/cut_holes.py)")
+    lb.add_argument("--family", choices=("dressed", "realistic"), help="with --scans: first write --n subjects of "
+                    "this family (true parameters) into DIR")
+    lb.add_argument("--split", choices=("dev", "heldout"), default="heldout", help="dressed family's split")
+    lb.add_argument("--n", type=number(1, 500, integer=True), default=6, help="subjects --family writes")
+    lb.add_argument("--seed", type=number(0, integer=True), help="first subject seed (default: the split's "
+                    "first; realistic 3000)")
+    lb.add_argument("--scan-triangles", type=number(1000, integer=True), default=60_000)
+    lb.add_argument("--sizes", default="5,9,15", help="patch sizes across, cm (comma-separated)")
+    lb.add_argument("--patches", type=number(1, 20, integer=True), default=3, help="patches per size and scan")
 
 
 def _add_tools(sub) -> None:
@@ -424,12 +438,20 @@ def _train(args) -> dict:
                   max_minutes=args.max_minutes)
     if args.network != "completion":
         return learned_train.train_refinement(args.out, **given, **common)
-    return learned_train.train_completion(args.out, **{**TRAIN_COMPLETION_DEFAULTS, **given}, **common)
+    return learned_train.train_completion(args.out, **{**TRAIN_COMPLETION_DEFAULTS, **given}, **common,
+                                          family=args.family)
 
 
 def _learned_bench(args) -> dict:
     from .devkit import learned_bench
 
+    if args.scans:
+        from .devkit import cut_holes
+
+        if args.family:
+            cut_holes.write_family_folder(args.scans, args.family, args.split, args.n, args.seed, args.scan_triangles)
+        sizes = tuple(float(v) for v in args.sizes.split(","))
+        return cut_holes.cut_hole_bench(args.scans, sizes, args.patches, args.weights, json_path=args.json)
     if args.stage == "refinement":
         return learned_bench.refinement_bench(args.weights, args.subjects or BENCH_SUBJECTS["refinement"],
                                               args.json, args.plot)

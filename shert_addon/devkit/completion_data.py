@@ -6,7 +6,9 @@ hole mask (``CompletionInput``), in the canonical star pose. Subjects alternate 
 tight family (``subjects.make_subject``) and the realistic family (``realistic``: clothes,
 hair, hoods, skirts, cut holes); a share of the scans also lose large regions before SNS
 (the whole back, the outer side of an arm: :func:`cut_scan`) so the hole patterns include
-large ones. Deterministic by seed. A second source: a folder of the user's registered
+large ones. ``family="dressed"``: the dressed family's development subjects instead
+(``dressed.py``: MakeHuman's CC0 suits, shoes and hair; seeds 0..99,999 are its development
+split, so no held-out subject or garment is ever drawn). Deterministic by seed. A second source: a folder of the user's registered
 results (``services.learned.result_samples``).
 """
 from __future__ import annotations
@@ -78,12 +80,33 @@ class SubjectSample:
     cut: str
 
 
-def subject_sample(body, subtemplate, seed: int, scan_triangles: int = 60_000) -> SubjectSample:
-    """Make subject ``seed`` (family and cut drawn from the seed), scan it, run SNS with the
-    true parameters, and return what completion would see."""
+_WARDROBES: dict = {}
+
+
+def _dressed(body, seed: int, scan_triangles: int):
+    """A development subject of the dressed family (the wardrobe loaded once per body)."""
+    from .dressed import make_dressed_subject, split_of
+    from .makehuman import load_wardrobe
+
+    if split_of(seed) != "dev":
+        raise ValueError(f"seed {seed} is a held-out dressed subject: never train on it")
+    if id(body) not in _WARDROBES:
+        _WARDROBES[id(body)] = load_wardrobe(body)
+    return make_dressed_subject(body, seed, scan_triangles, _WARDROBES[id(body)])
+
+
+def subject_sample(body, subtemplate, seed: int, scan_triangles: int = 60_000, family: str = "mixed") -> SubjectSample:
+    """Make subject ``seed`` (family and cut drawn from the seed; ``family`` "mixed": tight
+    and realistic alternate, "dressed": the dressed family's development split), scan it, run
+    SNS with the true parameters, and return what completion would see."""
     rng = np.random.default_rng(seed + 77_000)
-    family = "realistic" if seed % 2 else "tight"
-    if family == "realistic":
+    if family not in ("mixed", "dressed"):
+        raise ValueError(f"unknown training family {family!r}: mixed or dressed")
+    if family == "mixed":
+        family = "realistic" if seed % 2 else "tight"
+    if family == "dressed":
+        subject = _dressed(body, seed, scan_triangles)
+    elif family == "realistic":
         subject = make_realistic_subject(body, seed, scan_triangles=scan_triangles)
     else:
         subject = make_subject(body, seed, scan_triangles=scan_triangles)
@@ -97,28 +120,29 @@ def subject_sample(body, subtemplate, seed: int, scan_triangles: int = 60_000) -
     return SubjectSample(capture.data, seed, family, cut)
 
 
-def _sample_file(folder: Path, seed: int, resolution: int, scan_triangles: int) -> Path:
-    return folder / f"subject{seed}_r{resolution}_t{scan_triangles}_v{DATA_VERSION}.npz"
+def _sample_file(folder: Path, seed: int, resolution: int, scan_triangles: int, family: str = "mixed") -> Path:
+    tag = "" if family == "mixed" else f"{family}_"
+    return folder / f"{tag}subject{seed}_r{resolution}_t{scan_triangles}_v{DATA_VERSION}.npz"
 
 
 def build_dataset(body, subtemplate, seeds, resolution: int, cache: str | Path, scan_triangles: int = 60_000,
-                  progress=None, extra: list[dict] | None = None) -> dict:
+                  progress=None, extra: list[dict] | None = None, family: str = "mixed") -> dict:
     """UV-map dataset of ``seeds`` (see ``uvmaps.completion_channels``), stacked: ``disp``,
     ``known`` (S, R, R), ``pos``, ``nrm`` (S, R, R, 3), ``coverage`` (R, R), ``seeds`` (S,),
     ``family``, ``cut`` (S,) str. Each subject is cached in the folder ``cache`` (one .npz per
     seed, resolution and scan size; made once, reused by later runs and by concurrent
     builders of other seeds; not committed). ``extra``: more samples already as channel
-    dicts (the user's results), appended."""
+    dicts (the user's results), appended. ``family``: see :func:`subject_sample`."""
     cache = Path(cache)
     cache.mkdir(parents=True, exist_ok=True)
     sampler = None
     rows, t0 = [], time.perf_counter()
     for i, seed in enumerate(seeds):
-        path = _sample_file(cache, int(seed), resolution, scan_triangles)
+        path = _sample_file(cache, int(seed), resolution, scan_triangles, family)
         if not path.is_file():
             if sampler is None:
                 sampler = UVSampler(subtemplate.faces, subtemplate.corner_uvs, subtemplate.n_vertices, resolution)
-            s = subject_sample(body, subtemplate, int(seed), scan_triangles)
+            s = subject_sample(body, subtemplate, int(seed), scan_triangles, family)
             d = s.data
             ch = completion_channels(sampler, d.star_vertices, d.star_normals, d.displacement, d.known)
             tmp = path.with_name(path.stem + ".tmp.npz")

@@ -44,8 +44,10 @@ def train_completion(out: str | Path, steps: int = 900, batch: int = 8, n_subjec
                      resolution: int = 128, width: int = 16, levels: int = 4, lr: float = 2e-3, seed: int = 0,
                      results: str | Path | None = None, cache: str | Path | None = None, resume: bool = True,
                      device: str = "auto", threads: int | None = None, scan_triangles: int = 60_000,
-                     stream=None, max_minutes: float | None = None) -> dict:
-    """Train and write ``out`` (+ ``.ckpt``, ``.log.json``, ``.loss.png``); returns a summary dict."""
+                     stream=None, max_minutes: float | None = None, family: str = "mixed") -> dict:
+    """Train and write ``out`` (+ ``.ckpt``, ``.log.json``, ``.loss.png``); returns a summary dict.
+    ``family``: "mixed" (tight and realistic subjects) or "dressed" (the dressed family's
+    development split: its held-out subjects and garments are never drawn)."""
     torch = require_torch()
     from ..core.body import load_body_model
     from ..core.registration.subtemplate import build_subtemplate
@@ -63,7 +65,7 @@ def train_completion(out: str | Path, steps: int = 900, batch: int = 8, n_subjec
 
         extra = result_samples(results, st, resolution)
     data = build_dataset(body, st, list(range(n_subjects)), resolution, cache, scan_triangles,
-                         _progress(stream), extra)
+                         _progress(stream), extra, family)
     data_s = time.perf_counter() - t0
     s = len(data["disp"])
     val_idx = np.arange(n_subjects - n_val, n_subjects)
@@ -80,7 +82,7 @@ def train_completion(out: str | Path, steps: int = 900, batch: int = 8, n_subjec
         return completion_net.artificial_batch(train_data, rng.integers(0, len(train_idx), batch), rng)
 
     meta = {"data": {"subjects": int(n_subjects - n_val), "validation_subjects": int(n_val),
-                     "user_results": 0 if extra is None else len(extra), "seeds": f"0..{n_subjects - 1}",
+                     "user_results": 0 if extra is None else len(extra), "seeds": f"0..{n_subjects - 1}", "family": family,
                      "families": {f: int((data["family"][train_idx] == f).sum()) for f in np.unique(data["family"])},
                      "cuts": {c: int((data["cut"][train_idx] == c).sum()) for c in np.unique(data["cut"])},
                      "scan_triangles": scan_triangles, "dataset_seconds": round(data_s, 1)},

@@ -92,6 +92,8 @@ def check_train(opts) -> None:
         raise UsageError(f"--device {opts.device!r}: use one of {', '.join(DEVICES)}")
     if opts.network == "refinement" and opts.results is not None:
         raise UsageError("train refinement: --results is not supported (a result holds no clean ground truth)")
+    if opts.network == "refinement" and getattr(opts, "family", "mixed") != "mixed":
+        raise UsageError("train refinement: --family dressed is for completion only")
 
 
 #: defaults of options the parser leaves None (so that the checks above see whether they were given)
