@@ -107,7 +107,8 @@ def register_scan(scan: ScanData, subtemplate: SubTemplate, params: BodyParams,
         if progress:
             progress(0.88, f"refining ({settings.refine_iterations} pass(es))")
         colors = scan.colors[:, :3] if source == "vertex_colors" else None
-        refine_result(result, refiner, scan.target, colors, settings.refine_iterations, keep=result.excluded)
+        refine_result(result, refiner, scan.target, colors, settings.refine_iterations, keep=result.excluded,
+                      max_stretch=settings.sns.t_stretch)
     made = with_texture(result, scan, source, texture_resolution, progress)
     if not texture_async:
         made.wait_texture()

@@ -223,7 +223,8 @@ class Registrar:
 
 
 def refine_result(result: RegistrationResult, refiner, target, colors: np.ndarray | None, iterations: int,
-                  name: str | None = None, keep: np.ndarray | None = None) -> RegistrationResult:
+                  name: str | None = None, keep: np.ndarray | None = None,
+                  max_stretch: float | None = SNSSettings.t_stretch) -> RegistrationResult:
     """Run ``refiner`` (a ``core.learned.refine_maps.Refiner``, e.g. ``LearnedRefiner``:
     ``refine(positions, context, target, colors, iterations)``) on the completed result, in
     place: posed and rest vertices, the displacement (now the offset along the template
@@ -232,7 +233,10 @@ def refine_result(result: RegistrationResult, refiner, target, colors: np.ndarra
     network's image input); ``colors`` (S, >=3) 0..1 per scan vertex or None. ``keep`` (N,)
     bool: vertices that keep their position (the legs under a detected skirt, which come from
     the body model; ``result.excluded`` for the caller), blended into the refined surface
-    over three rings."""
+    over three rings. ``max_stretch``: what the refiner moved passes the same shard test and
+    repair as SNS (``repair_shards`` with ``SNSSettings.t_stretch``; None: no repair), so the
+    stage cannot bring back the shards the registration removed; ``timings["refine_shard_faces"]``
+    counts the shard faces it found (before the repair)."""
     from .completion import smooth_fill
     from ..learned.refine_maps import make_context
     from ..mesh_ops import dilate_vertex_mask
@@ -243,11 +247,13 @@ def refine_result(result: RegistrationResult, refiner, target, colors: np.ndarra
     st = result.subtemplate
     context = make_context(st, result.template_posed)
     final = refiner.refine(result.posed_vertices, context, target, colors, int(iterations))
-    if keep is not None and np.any(keep):
-        keep = np.asarray(keep, bool)
+    keep = np.zeros(st.n_vertices, bool) if keep is None else np.asarray(keep, bool)
+    if np.any(keep):
         ring = dilate_vertex_mask(keep, st.adjacency, 3) & ~keep
         weight = np.clip(smooth_fill(st.laplacian, keep.astype(np.float64), ~ring), 0.0, 1.0)[:, None]
         final = weight * result.posed_vertices + (1.0 - weight) * final
+    if max_stretch is not None:
+        final = _refined_without_shards(result, final, context.template_normals, max_stretch, ~keep)
     posed = st.pose(result.params.shape, result.params.pose)
     result.displacement = np.einsum("ij,ij->i", final - result.template_posed, context.template_normals)
     result.posed_vertices = final
@@ -255,3 +261,38 @@ def refine_result(result: RegistrationResult, refiner, target, colors: np.ndarra
     result.refiner, result.refine_iterations = name or getattr(refiner, "name", type(refiner).__name__), int(iterations)
     result.timings["refine_s"] = time.perf_counter() - t
     return result
+
+
+def _refined_without_shards(result: RegistrationResult, final: np.ndarray, normals: np.ndarray, max_stretch: float,
+                            movable: np.ndarray) -> np.ndarray:
+    """(N, 3) ``final`` with its shards (against the posed template) sent through ``repair_shards``:
+    the refined surface is the template + a tangential offset + d along the template ``normals``
+    (N, 3), and the repair works on d. A shard the repair leaves (one the tangential offset
+    made) loses that offset on its vertices and three rings around them, and is repaired again."""
+    from ..mesh_ops import face_geometry_columns, grow_vertex_set, shard_mask
+
+    st = result.subtemplate
+    tpl = SNSTemplate(st.faces, result.template_posed, normals, result.template_posed, normals,
+                      adjacency=st.face_adjacency)
+    pairs = tpl.adjacency.pairs
+
+    def shards(v):
+        with np.errstate(invalid="ignore"):
+            n, sq = face_geometry_columns(v, tpl.faces_t)
+            return shard_mask(tpl.posed_geom.longest_sq, tpl.posed_pair_cos, n, sq, pairs, max_stretch)
+
+    bad = shards(final)
+    result.timings["refine_shard_faces"] = int(bad.sum())
+    if not bad.any():
+        return final
+    d = np.einsum("ij,ij->i", final - result.template_posed, normals)
+    base = final - d[:, None] * normals  # the template + the refiner's tangential offset
+    for attempt in range(2):
+        d, left = repair_shards(d, base, normals, tpl.faces_t, pairs, tpl.posed_geom.longest_sq,
+                                tpl.posed_pair_cos, st.laplacian, st.adjacency, max_stretch, movable=movable)
+        final = base + d[:, None] * normals
+        if not left or attempt:
+            return final
+        near = grow_vertex_set(np.unique(st.faces[shards(final)]), st.adjacency, 3)
+        base[near] = result.template_posed[near]
+    return final
