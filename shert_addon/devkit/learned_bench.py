@@ -132,6 +132,7 @@ def completion_bench(weights: str | Path | None = None, n_subjects: int = 24, js
     return out
 
 
+QUANTITIES = ("mean_mm", "normal_deg", "distorted_pct")
 REFINE_CONDITIONS = (("noise 0.3%", "noise", 0.003, None), ("noise 0.7%", "noise", 0.007, None),
                      ("low-res 3k", "lowres", None, 3000))
 
@@ -140,10 +141,11 @@ def refinement_errors(case, positions_by_method: dict, smooth_iterations: int) -
     """Per method: mean distance (mm) from the result's vertices to the clean ground truth
     and mean normal error (degrees, vertex normal vs the ground truth's face normal at the
     closest point), over the vertices whose smoothed surface has a ground truth within 5 cm
-    along its normal (the training region; the same vertices for every method)."""
+    along its normal (the training region; the same vertices for every method); and the
+    share of distorted faces (shards against the posed template, %, over the whole mesh)."""
     from ..core.learned.refine_maps import displacement_to, smoothed_surface
     from ..core.mesh_ops import face_normals, vertex_normals
-    from ..core.metrics.measures import ClosestPointIndex
+    from ..core.metrics.measures import ClosestPointIndex, distortion_fraction
 
     s, n = smoothed_surface(case.context, case.positions, smooth_iterations)
     _, mask = displacement_to(case.gt_target, s, n)
@@ -154,7 +156,8 @@ def refinement_errors(case, positions_by_method: dict, smooth_iterations: int) -
         d, _, f = index.query(p[mask])
         vn = vertex_normals(p, case.context.faces)[mask]
         ang = np.degrees(np.arccos(np.clip(np.abs(np.einsum("ij,ij->i", vn, gt_normals[f])), 0.0, 1.0)))
-        out[name] = {"mean_mm": float(1000 * d.mean()), "normal_deg": float(ang.mean())}
+        out[name] = {"mean_mm": float(1000 * d.mean()), "normal_deg": float(ang.mean()),
+                     "distorted_pct": 100 * distortion_fraction(case.context.template, p, case.context.faces)}
     return out
 
 
@@ -190,7 +193,9 @@ def refinement_bench(weights: str | Path | None = None, n_subjects: int = 8, jso
     with dense depth noise of 0.3 % and 0.7 % of the body height and at about 3k triangles
     (``refinement_data.make_case``), registered with their true parameters. Compared: the
     registration as is ("none"), Laplacian smoothing as the refiner's input ("smoothed", the
-    network's smoothing) and stronger ("smoothed xK"), and the refiner with 1 and 2 passes.
+    network's smoothing) and stronger ("smoothed xK"), the refiner with 1 and 2 passes, and
+    one pass through the shard repair that ``refine_result`` applies ("refined x1 + repair":
+    what ``register --refine 1`` gives).
     Also the CPU time of one refine call (the renders included). The registered cases are
     cached in ``cache`` (``cases_only``: just fill it, e.g. while training)."""
     from ..core.body import load_body_model
@@ -210,7 +215,11 @@ def refinement_bench(weights: str | Path | None = None, n_subjects: int = 8, jso
         return {"cached": str(cache), "subjects": n_subjects}
     refiner = LearnedRefiner(weights)
     smooth = int(refiner.config["smooth_iterations"])
+    from ..core.registration.pipeline import refined_without_shards
+    from .evidence import choose_refinement
+
     names = ["none", "smoothed", f"smoothed x{strong_smoothing}"] + [f"refined x{k}" for k in iterations]
+    names += [f"refined x{iterations[0]} + repair"]
     rows, times = [], {k: [] for k in iterations}
     t0 = time.perf_counter()
     for i in range(n_subjects):
@@ -226,14 +235,16 @@ def refinement_bench(weights: str | Path | None = None, n_subjects: int = 8, jso
                 t = time.perf_counter()
                 methods[f"refined x{k}"] = refiner.refine(case.positions, case.context, case.target, colors, k)
                 times[k].append(time.perf_counter() - t)
+            methods[names[-1]] = refined_without_shards(st, case.context.template, methods[f"refined x{iterations[0]}"],
+                                                        case.context.template_normals)[0]
             errs = refinement_errors(case, methods, smooth)
             rows.append({"seed": seed, "family": case.info["family"], "condition": label,
-                         **{f"{m}_{q}": round(e[q], 3) for m, e in errs.items() for q in ("mean_mm", "normal_deg")}})
+                         **{f"{m}_{q}": round(e[q], 3) for m, e in errs.items() for q in QUANTITIES}})
     summary = {}
     for label, *_ in REFINE_CONDITIONS + (("all",),):
         sel = [r for r in rows if label == "all" or r["condition"] == label]
         summary[label] = {m: {q: round(float(np.mean([r[f"{m}_{q}"] for r in sel])), 3)
-                              for q in ("mean_mm", "normal_deg")} for m in names}
+                              for q in QUANTITIES} for m in names}
     allm = summary["all"]
     baselines = names[:3]
     best = min(baselines, key=lambda m: allm[m]["mean_mm"])
@@ -246,7 +257,7 @@ def refinement_bench(weights: str | Path | None = None, n_subjects: int = 8, jso
            "refined_gain_vs_best_baseline": round(float(gain), 4),
            "normal_gain_vs_best_baseline": round(float(1.0 - allm[best_ref]["normal_deg"] /
                                                        min(allm[m]["normal_deg"] for m in baselines)), 4),
-           "refiner_becomes_default": bool(gain >= 0.15),
+           "choice": choose_refinement(allm, names[-1], baselines),
            "refine_call_s": {f"x{k}": {"median": round(float(np.median(v)), 3), "max": round(float(np.max(v)), 3)}
                              for k, v in times.items()},
            "seconds": round(time.perf_counter() - t0, 1), "per_case": rows}

@@ -253,7 +253,9 @@ def refine_result(result: RegistrationResult, refiner, target, colors: np.ndarra
         weight = np.clip(smooth_fill(st.laplacian, keep.astype(np.float64), ~ring), 0.0, 1.0)[:, None]
         final = weight * result.posed_vertices + (1.0 - weight) * final
     if max_stretch is not None:
-        final = _refined_without_shards(result, final, context.template_normals, max_stretch, ~keep)
+        final, found = refined_without_shards(st, result.template_posed, final, context.template_normals, max_stretch,
+                                              ~keep)
+        result.timings["refine_shard_faces"] = found
     posed = st.pose(result.params.shape, result.params.pose)
     result.displacement = np.einsum("ij,ij->i", final - result.template_posed, context.template_normals)
     result.posed_vertices = final
@@ -263,17 +265,18 @@ def refine_result(result: RegistrationResult, refiner, target, colors: np.ndarra
     return result
 
 
-def _refined_without_shards(result: RegistrationResult, final: np.ndarray, normals: np.ndarray, max_stretch: float,
-                            movable: np.ndarray) -> np.ndarray:
-    """(N, 3) ``final`` with its shards (against the posed template) sent through ``repair_shards``:
-    the refined surface is the template + a tangential offset + d along the template ``normals``
-    (N, 3), and the repair works on d. A shard the repair leaves (one the tangential offset
-    made) loses that offset on its vertices and three rings around them, and is repaired again."""
+def refined_without_shards(st: SubTemplate, template: np.ndarray, final: np.ndarray, normals: np.ndarray,
+                           max_stretch: float = SNSSettings.t_stretch, movable: np.ndarray | None = None
+                           ) -> tuple[np.ndarray, int]:
+    """(``final`` (N, 3) with its shards against the posed ``template`` (N, 3) sent through
+    ``repair_shards``, the number of shard faces found first). The refined surface is the
+    template + a tangential offset + d along the template ``normals`` (N, 3), and the repair
+    works on d (``movable`` (N,) bool: which vertices it may change). A shard the repair leaves
+    (one the tangential offset made) loses that offset on its vertices and three rings around
+    them, and is repaired again."""
     from ..mesh_ops import face_geometry_columns, grow_vertex_set, shard_mask
 
-    st = result.subtemplate
-    tpl = SNSTemplate(st.faces, result.template_posed, normals, result.template_posed, normals,
-                      adjacency=st.face_adjacency)
+    tpl = SNSTemplate(st.faces, template, normals, template, normals, adjacency=st.face_adjacency)
     pairs = tpl.adjacency.pairs
 
     def shards(v):
@@ -281,18 +284,17 @@ def _refined_without_shards(result: RegistrationResult, final: np.ndarray, norma
             n, sq = face_geometry_columns(v, tpl.faces_t)
             return shard_mask(tpl.posed_geom.longest_sq, tpl.posed_pair_cos, n, sq, pairs, max_stretch)
 
-    bad = shards(final)
-    result.timings["refine_shard_faces"] = int(bad.sum())
-    if not bad.any():
-        return final
-    d = np.einsum("ij,ij->i", final - result.template_posed, normals)
+    found = int(shards(final).sum())
+    if not found:
+        return final, 0
+    d = np.einsum("ij,ij->i", final - template, normals)
     base = final - d[:, None] * normals  # the template + the refiner's tangential offset
     for attempt in range(2):
         d, left = repair_shards(d, base, normals, tpl.faces_t, pairs, tpl.posed_geom.longest_sq,
                                 tpl.posed_pair_cos, st.laplacian, st.adjacency, max_stretch, movable=movable)
         final = base + d[:, None] * normals
         if not left or attempt:
-            return final
+            break
         near = grow_vertex_set(np.unique(st.faces[shards(final)]), st.adjacency, 3)
-        base[near] = result.template_posed[near]
-    return final
+        base[near] = template[near]
+    return final, found
