@@ -94,7 +94,8 @@ def test_refinement_leaves_the_legs_under_a_skirt_to_the_body_model(subject, ann
     result = Registrar(st).register(target, subject.params)
     before = result.posed_vertices.copy()
     keep = result.template_posed[:, 2] < np.quantile(result.template_posed[:, 2], 0.25)  # the lower legs
-    refine_result(result, Outward(), target, None, 1, keep=keep)
+    # no shard repair here (a uniform 1 cm push folds the hands' and ears' faces: tests/test_refine_shards.py)
+    refine_result(result, Outward(), target, None, 1, keep=keep, max_stretch=None)
     moved = np.linalg.norm(result.posed_vertices - before, axis=1)
     assert moved[keep].max() < 1e-9
     far = ~dilate_vertex_mask(keep, st.adjacency, 3)

@@ -235,7 +235,8 @@ def refinement_bench(weights: str | Path | None = None, n_subjects: int = 8, jso
                 t = time.perf_counter()
                 methods[f"refined x{k}"] = refiner.refine(case.positions, case.context, case.target, colors, k)
                 times[k].append(time.perf_counter() - t)
-            methods[names[-1]] = refined_without_shards(st, case.context.template, methods[f"refined x{iterations[0]}"],
+            methods[names[-1]] = refined_without_shards(st, case.context.template, case.positions,
+                                                        methods[f"refined x{iterations[0]}"],
                                                         case.context.template_normals)[0]
             errs = refinement_errors(case, methods, smooth)
             rows.append({"seed": seed, "family": case.info["family"], "condition": label,

@@ -253,8 +253,8 @@ def refine_result(result: RegistrationResult, refiner, target, colors: np.ndarra
         weight = np.clip(smooth_fill(st.laplacian, keep.astype(np.float64), ~ring), 0.0, 1.0)[:, None]
         final = weight * result.posed_vertices + (1.0 - weight) * final
     if max_stretch is not None:
-        final, found = refined_without_shards(st, result.template_posed, final, context.template_normals, max_stretch,
-                                              ~keep)
+        final, found = refined_without_shards(st, result.template_posed, result.posed_vertices, final,
+                                              context.template_normals, max_stretch, ~keep)
         result.timings["refine_shard_faces"] = found
     posed = st.pose(result.params.shape, result.params.pose)
     result.displacement = np.einsum("ij,ij->i", final - result.template_posed, context.template_normals)
@@ -265,15 +265,17 @@ def refine_result(result: RegistrationResult, refiner, target, colors: np.ndarra
     return result
 
 
-def refined_without_shards(st: SubTemplate, template: np.ndarray, final: np.ndarray, normals: np.ndarray,
-                           max_stretch: float = SNSSettings.t_stretch, movable: np.ndarray | None = None
-                           ) -> tuple[np.ndarray, int]:
-    """(``final`` (N, 3) with its shards against the posed ``template`` (N, 3) sent through
-    ``repair_shards``, the number of shard faces found first). The refined surface is the
-    template + a tangential offset + d along the template ``normals`` (N, 3), and the repair
-    works on d (``movable`` (N,) bool: which vertices it may change). A shard the repair leaves
-    (one the tangential offset made) loses that offset on its vertices and three rings around
-    them, and is repaired again."""
+def refined_without_shards(st: SubTemplate, template: np.ndarray, before: np.ndarray, final: np.ndarray,
+                           normals: np.ndarray, max_stretch: float = SNSSettings.t_stretch,
+                           movable: np.ndarray | None = None) -> tuple[np.ndarray, int]:
+    """(the refined surface ``final`` (N, 3) with its shards sent through ``repair_shards``, the
+    number of shard faces found first). Shards are tested against the posed ``template`` (N,
+    3), as in SNS. What the refiner moved is split into a tangential part and an offset d
+    along the template ``normals`` (N, 3) from ``before`` (the registration it refined, which
+    has no shards); the repair works on d, so it fills a shard's offset from its neighbours'
+    and, where that is not enough, shrinks it back toward ``before`` (``movable`` (N,) bool:
+    which vertices it may change). A shard it leaves (one the tangential part made) loses that
+    part on its vertices and three rings around them, and is repaired again."""
     from ..mesh_ops import face_geometry_columns, grow_vertex_set, shard_mask
 
     tpl = SNSTemplate(st.faces, template, normals, template, normals, adjacency=st.face_adjacency)
@@ -287,8 +289,8 @@ def refined_without_shards(st: SubTemplate, template: np.ndarray, final: np.ndar
     found = int(shards(final).sum())
     if not found:
         return final, 0
-    d = np.einsum("ij,ij->i", final - template, normals)
-    base = final - d[:, None] * normals  # the template + the refiner's tangential offset
+    d = np.einsum("ij,ij->i", final - before, normals)
+    base = final - d[:, None] * normals  # the registration + the refiner's tangential move
     for attempt in range(2):
         d, left = repair_shards(d, base, normals, tpl.faces_t, pairs, tpl.posed_geom.longest_sq,
                                 tpl.posed_pair_cos, st.laplacian, st.adjacency, max_stretch, movable=movable)
@@ -296,5 +298,5 @@ def refined_without_shards(st: SubTemplate, template: np.ndarray, final: np.ndar
         if not left or attempt:
             break
         near = grow_vertex_set(np.unique(st.faces[shards(final)]), st.adjacency, 3)
-        base[near] = template[near]
+        base[near] = before[near]
     return final, found
