@@ -14,7 +14,8 @@ surface at least half a size plus 2 cm from an SNS hole of the whole scan and fr
 parts the template replaces (face, hands, feet), and apart from each other. The cut scan
 is registered again (same parameters), and every completer fills the same SNS output
 (default dilation and part replacement): zero (the template), harmonic, biharmonic and the
-learned one. Measured per fill: the distance from each body vertex the cut hid (covered in
+learned one (as shipped, and "learned detail": the biharmonic fill plus the network's
+detail, ``LearnedCompleter(base="biharmonic")``). Measured per fill: the distance from each body vertex the cut hid (covered in
 the whole scan, a hole in the cut one, within the patch's radius + 2 cm of its centre) in
 the filled result to the removed scan patch (exact point-to-triangle), in mm: mean and p95
 per scan and size, and pooled per size and over all.
@@ -144,7 +145,9 @@ def make_fills(weights: str | Path | None = None, learned: bool = True) -> dict:
         from ..core.learned.completion_net import LearnedCompleter
         from ..services.learned import default_weights
 
-        fills["learned"] = LearnedCompleter(Path(weights) if weights else default_weights(), CompletionSettings())
+        path = Path(weights) if weights else default_weights()
+        fills["learned"] = LearnedCompleter(path, CompletionSettings())
+        fills["learned detail"] = LearnedCompleter(path, CompletionSettings(), base="biharmonic")
     return fills
 
 
@@ -203,7 +206,7 @@ def cut_hole_bench(folder: str | Path, sizes_cm=PATCH_SIZES_CM, patches: int = 3
                    json_path=None, learned: bool = True, progress=print) -> dict:
     """Run the benchmark (module docstring) on every scan of ``folder``; ``json_path``: write
     the figures there. Returns per scan and size the figures, pooled summaries and the
-    evidence rule's choice (``evidence.choose_completion`` on the pooled figures)."""
+    evidence rule's choice for each learned fill (``evidence.choose_completion`` on the pooled figures)."""
     from ..core.body import load_body_model
     from ..core.inputs.params import load_body_params
     from ..core.registration.pipeline import Registrar, RegistrationSettings
@@ -231,7 +234,8 @@ def cut_hole_bench(folder: str | Path, sizes_cm=PATCH_SIZES_CM, patches: int = 3
     overall = {n: _stats(np.concatenate([e for s in sizes_cm for e in pooled[s][n]] or [np.zeros(0)])) for n in fills}
     out = {"folder": str(folder), "scans": len(rows), "sizes_cm": list(sizes_cm), "patches_per_size": patches,
            "seed": seed, "weights": str(getattr(fills.get("learned"), "path", None)), "summary": overall,
-           "by_size": by_size, "choice": choose_completion(overall) if learned else None,
+           "by_size": by_size,
+           "choice": {n: choose_completion(overall, n) for n in fills if n.startswith("learned")} or None,
            "seconds": round(time.perf_counter() - t0, 1), "per_scan": rows}
     if json_path:
         Path(json_path).parent.mkdir(parents=True, exist_ok=True)

@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..registration.completion import CompletionInput, CompletionSettings, part_mask
+from ..registration.completion import CompletionInput, CompletionSettings, part_mask, smooth_fill
 from ..mesh_ops import dilate_vertex_mask
 from . import require_torch
 from .uvmaps import DISP_SCALE, N_COMPLETION_INPUTS, UVSampler, completion_channels, completion_input
@@ -88,19 +88,26 @@ class LearnedCompleter:
 
     ``settings``: dilation and part replacement as in ``ClassicalCompleter`` (``method`` is
     not used); ``rim_iterations``: sweeps of :func:`rim_correction`; ``backend``: what runs
-    the network (``backends.load_network``: torch where importable, else numpy).
+    the network (``backends.load_network``: torch where importable, else numpy); ``base``:
+    "rim" (the prediction, its rim residual feathered away) or "biharmonic" (the classical
+    biharmonic fill of the data plus the prediction's detail: the prediction minus the
+    biharmonic fill of its own values on the fixed vertices, so the network only adds shape
+    inside the hole and the data set its level).
     """
 
     name = "learned"
 
     def __init__(self, weights_path: str | Path, settings: CompletionSettings | None = None, device: str = "cpu",
-                 rim_iterations: int = 60, backend: str = "auto"):
+                 rim_iterations: int = 60, backend: str = "auto", base: str = "rim"):
         from .backends import load_network
 
         self.path = Path(weights_path)
         self.config, self.meta, self.net = load_network(self.path, KIND, DEFAULT_CONFIG, device, backend)
         self.settings = settings or CompletionSettings(method="harmonic")
         self.rim_iterations = int(rim_iterations)
+        if base not in ("rim", "biharmonic"):
+            raise ValueError(f"unknown base {base!r}: rim or biharmonic")
+        self.base = base
         self._sampler: tuple | None = None
 
     def sampler(self, data: CompletionInput) -> UVSampler:
@@ -134,6 +141,10 @@ class LearnedCompleter:
             band = dilate_vertex_mask(parts, adj, s.blend_rings) & ~parts
             fixed = (known & ~band) | parts
             values = np.where(parts, 0.0, values)
-        out = pred + rim_correction(adj, values - pred, fixed, self.rim_iterations)
+        if self.base == "biharmonic":
+            lap, _ = data.operators()
+            out = smooth_fill(lap, values, fixed) + pred - smooth_fill(lap, pred, fixed)
+        else:
+            out = pred + rim_correction(adj, values - pred, fixed, self.rim_iterations)
         out[fixed] = values[fixed]
         return out
