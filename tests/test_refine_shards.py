@@ -80,3 +80,16 @@ def test_a_clean_refinement_is_left_as_it_is(result_factory, anny_subtemplate):
     b = refine_result(result_factory(), refiner, None, None, 1, max_stretch=None)
     assert a.timings["refine_shard_faces"] == 0
     np.testing.assert_array_equal(a.posed_vertices, b.posed_vertices)
+
+
+def test_the_reports_distortion_is_taken_on_the_refined_mesh(result_factory, anny_subtemplate):
+    from shert_addon.services.registration import build_report
+
+    st = anny_subtemplate
+    refiner = SpikeRefiner(_spikes(st))
+    raw = build_report(refine_result(result_factory(), refiner, None, None, 1, max_stretch=None), 100,
+                       (None, None), "scan", n_points=None)
+    fixed = build_report(refine_result(result_factory(), refiner, None, None, 1), 100, (None, None), "scan",
+                         n_points=None)
+    assert raw["metrics"]["distortion"] > 0 and fixed["metrics"]["distortion"] == 0
+    assert fixed["completion"]["refiner"] == "spike"
