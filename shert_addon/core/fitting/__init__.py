@@ -185,6 +185,33 @@ def _detected_landmarks(body, scan: PreparedScan, keypoints: str) -> tuple[dict,
     return targets, weights, vertex_targets, record
 
 
+STAGE_STOP = 0.005  # a coarse or fine stage ends when its energy falls by less than 0.5 % between refreshes
+SCOUT_ITERS, START_ITERS = 10, 30  # rigid steps scouting every start / aligning the best start per facing
+CONTENDER_RATIO = 1.5  # a start whose energy is this many times the best one's is not refined further
+
+
+def _scout_starts(obj: Objective, body, scan: PreparedScan, facing, b2s_w: float) -> list[FitState]:
+    """The starts worth the coarse stage: every hypothesis rigidly aligned for ``SCOUT_ITERS``
+    steps on few points (a cheap score), the best per facing aligned on to ``START_ITERS``
+    and scored as before; the best three facings, less those ``CONTENDER_RATIO`` x worse
+    than the best."""
+    scouts = []
+    for h in hypotheses(body, scan, facings=_facing_override(facing)):
+        s = FitState(h.rotation, np.zeros(3), h.translation, h.rotations, h.shape, h.name)
+        scouts.append(obj.run(s, StageSettings(iters=SCOUT_ITERS, n_points=1000, sigma_cm=6.0, b2s_weight=b2s_w,
+                                               b2s_gate_cm=8.0, n_body=1500, lr=2.0)))
+    scouts.sort(key=lambda s: s.energy)
+    starts = []
+    for s in _diverse(scouts, 4):
+        s = obj.run(s, StageSettings(iters=START_ITERS - SCOUT_ITERS, n_points=1500, sigma_cm=6.0, b2s_weight=b2s_w,
+                                     b2s_gate_cm=8.0, n_body=2500, lr=2.0))
+        s.energy = obj.evaluate(s, sigma_cm=4.0, n_points=1500)
+        starts.append(s)
+    starts.sort(key=lambda s: s.energy)
+    starts = _diverse(starts, 3)
+    return [s for s in starts if s.energy <= CONTENDER_RATIO * starts[0].energy]
+
+
 def _fit(scan_vertices, scan_faces, body, units, up, facing, landmarks, progress, seed, keypoints) -> FitResult:
     report = progress or (lambda f, m: None)
     timings: dict[str, float] = {}
@@ -204,28 +231,20 @@ def _fit(scan_vertices, scan_faces, body, units, up, facing, landmarks, progress
                     landmark_weights=lm_w, tree=scan.point_tree, vertex_landmarks=face_lm)
     b2s_w = 0.25 if scan.partial else 0.5
 
-    # 1. hypotheses: rigid alignment of every facing x arm start
+    # 1. hypotheses: every facing x arm start scouted by a short rigid alignment; the best per facing aligned fully
     t = time.perf_counter()
     report(0.05, "trying start poses")
-    starts = []
-    for h in hypotheses(body, scan, facings=_facing_override(facing)):
-        s = FitState(h.rotation, np.zeros(3), h.translation, h.rotations, h.shape, h.name)
-        s = obj.run(s, StageSettings(iters=30, n_points=1500, sigma_cm=6.0, b2s_weight=b2s_w, b2s_gate_cm=8.0,
-                                     n_body=2500, lr=2.0))
-        s.energy = obj.evaluate(s, sigma_cm=4.0, n_points=1500)
-        starts.append(s)
-    starts.sort(key=lambda s: s.energy)
-    starts = _diverse(starts, 3)
+    starts = _scout_starts(obj, body, scan, facing, b2s_w)
     timings["hypotheses"] = time.perf_counter() - t
 
-    # 2. torso + limb roots + shape on the best few
+    # 2. torso + limb roots + shape on the contenders (those not clearly worse than the best start)
     t = time.perf_counter()
     report(0.35, "coarse fit")
     coarse = []
     for s in starts:
         for sigma, gate in ((8.0, 12.0), (4.0, 6.0)):
             s = obj.run(s, StageSettings(iters=30, n_points=3000, sigma_cm=sigma, bones=0, shape=True,
-                                         b2s_weight=0.0, b2s_gate_cm=gate, n_body=3000))
+                                         b2s_weight=0.0, b2s_gate_cm=gate, n_body=3000, stop=STAGE_STOP))
         s.energy = obj.evaluate(s, sigma_cm=3.0, n_points=3000)
         coarse.append(s)
     coarse.sort(key=lambda s: s.energy)
@@ -238,7 +257,7 @@ def _fit(scan_vertices, scan_faces, body, units, up, facing, landmarks, progress
     for sigma, iters, n in ((3.0, 50, 6000), (1.5, 60, 10000), (1.0, 40, 12000)):
         best = obj.run(best, StageSettings(iters=iters, n_points=n, sigma_cm=sigma, bones=1, shape=True,
                                            lr=0.6 if sigma < 2 else 1.0, b2s_weight=b2s_w,
-                                           b2s_gate_cm=max(2.0 * sigma, 2.5), n_body=7000))
+                                           b2s_gate_cm=max(2.0 * sigma, 2.5), n_body=7000, stop=STAGE_STOP))
     timings["fine"] = time.perf_counter() - t
 
     t = time.perf_counter()

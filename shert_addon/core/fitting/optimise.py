@@ -42,7 +42,10 @@ class FitState:
 @dataclass
 class StageSettings:
     """iters, scan points used, GM scale sigma (cm), which bones are free (stage index or
-    None: rigid), shape free, learning-rate scale, body->scan weight and gate (cm)."""
+    None: rigid), shape free, learning-rate scale, body->scan weight and gate (cm);
+    correspondences refreshed ``every`` steps; ``stop`` (fraction or None): the stage ends
+    at a refresh where the energy is not that fraction below the lowest of the refreshes
+    before it (the first, at step 0, not counted)."""
 
     iters: int = 40
     n_points: int = 3000
@@ -54,6 +57,7 @@ class StageSettings:
     b2s_gate_cm: float = 4.0
     every: int = 5
     n_body: int | None = 4000
+    stop: float | None = None
 
 
 class Adam:
@@ -152,6 +156,8 @@ class Objective:
         self.vlm_idx = np.array(sorted(vl), dtype=np.int64)
         self.vlm_pts = np.array([vl[i][0] for i in self.vlm_idx], dtype=np.float64).reshape(-1, 3)
         self.vlm_w = np.array([float(vl[i][1]) for i in self.vlm_idx])
+        self.steps = 0  # optimiser steps taken, all stages together
+        self.history: list | None = None  # a list: (sigma, step, energy) at every refresh is appended
 
     def param_from_shape(self, shape: np.ndarray) -> np.ndarray:
         return param_from_shape(self.anny, shape)
@@ -172,15 +178,25 @@ class Objective:
 
     def correspond(self, x: np.ndarray, nb: np.ndarray, pts: np.ndarray, pn: np.ndarray, gate_cm: float):
         """Scan->body (first of 8 nearest body vertices with compatible normal) and
-        body->scan (nearest scan point within the gate, normals agreeing) pairs."""
-        _, idx = cKDTree(x).query(pts, k=8)
-        ok = np.einsum("pd,pkd->pk", pn, nb[idx]) > 0.2
-        first = np.argmax(ok, axis=1)
-        has = np.flatnonzero(ok.any(axis=1))
-        s2b = (has, idx[has, first[has]])
-        d, j = self.tree.query(x, k=1)
-        good = (d < gate_cm / 100.0) & (np.einsum("nd,nd->n", nb, self.normals[j]) > 0.5)
-        b2s = (np.flatnonzero(good), self.points[j[good]], self.normals[j[good]])
+        body->scan (nearest scan point within the gate, normals agreeing) pairs. The 8
+        nearest are asked for only where the nearest one's normal disagrees (the same pairs)."""
+        tree = cKDTree(x, balanced_tree=False, compact_nodes=False)
+        _, near = tree.query(pts, k=1)
+        ok = np.einsum("pd,pd->p", pn, nb[near]) > 0.2
+        retry = np.flatnonzero(~ok)
+        if len(retry):
+            _, idx = tree.query(pts[retry], k=min(8, len(x)))
+            idx = idx.reshape(len(retry), -1)
+            ok8 = np.einsum("pd,pkd->pk", pn[retry], nb[idx]) > 0.2
+            found = ok8.any(axis=1)
+            near[retry[found]] = idx[found, np.argmax(ok8[found], axis=1)]
+            ok[retry[found]] = True
+        has = np.flatnonzero(ok)
+        s2b = (has, near[has])
+        d, j = self.tree.query(x, k=1, distance_upper_bound=gate_cm / 100.0)
+        hit = np.flatnonzero(np.isfinite(d))
+        good = hit[np.einsum("nd,nd->n", nb[hit], self.normals[j[hit]]) > 0.5]
+        b2s = (good, self.points[j[good]], self.normals[j[good]])
         return s2b, b2s
 
     def data_energy(self, x: np.ndarray, nb: np.ndarray, pts: np.ndarray, s2b, b2s, cfg: StageSettings
@@ -252,7 +268,7 @@ class Objective:
             static = (full if sub is None else self.db.pose(shape, base_rot, sub=sub),
                       n_body if sub is None else n_body[sub])
         s2b = b2s = nb = None
-        energy = 0.0
+        energy, before = 0.0, None
         for it in range(cfg.iters + 1):
             rotations = base_rot + mask * var
             shape, dshape = shape_from_param(self.anny, z)
@@ -278,8 +294,17 @@ class Objective:
             e_prior, g_prior = self.prior.energy(rotations) if free.any() else (0.0, None)
             e_shape, g_shape_reg = shape_energy(self.anny, shape) if cfg.shape else (0.0, None)
             energy += e_prior + e_shape
+            if it % cfg.every == 0:
+                if self.history is not None:
+                    self.history.append((cfg.sigma_cm, it, energy))
+                # the first refresh may raise the energy (pairs moved with the body): judged from the second on
+                if cfg.stop is not None and before is not None and energy > (1.0 - cfg.stop) * before:
+                    break  # no longer falling: these variables are the stage's result
+                if it > 0:
+                    before = energy if before is None else min(before, energy)
             if it == cfg.iters:
                 break
+            self.steps += 1
             # X = v r^T + t, heads likewise: gradients of r, t, and of v and the body's own heads
             g_r = g_x.T @ v + g_heads.T @ tape.world_heads
             g_t = g_x.sum(0) + g_heads.sum(0)
