@@ -23,6 +23,7 @@ MP_JOINTS = {"shoulder": (11, 12), "elbow": (13, 14), "wrist": (15, 16), "hip": 
              "ankle": (27, 28)}
 MP_NOSE = 0
 MP_FACE = {"ear": (7, 8)}  # with the nose, they give the head's orientation (core/fitting: face_vertices)
+RENDER_PX = 256  # renders as large as the landmark model's input (256 px): a larger one is only scaled down
 INSTALL_HINT = (f"reinstall the add-on (its zip carries MediaPipe Pose's two model files), or in a checkout "
                 f"`pip install --no-deps {MEDIAPIPE_PIN}` (only the model files in its wheel are used; see the README)")
 
@@ -178,24 +179,32 @@ def resolve_sides(views: list[View], detections: list[np.ndarray | None], min_vi
             for flip, src in enumerate((j, partner[j])):
                 anchors[a_, flip, u] = views[k].ray(det[src, None, :2])[0][0]
                 weights[a_, flip, u] = det[src, 2] if det[src, 2] >= min_visibility else 0.0
-    best_cost = np.inf
-    for flips in itertools.product((0, 1), repeat=len(used) - 1):
-        f = np.array((0,) + flips)
-        cost = 0.0
-        for a_ in range(len(joints)):
-            anc, w = anchors[a_, f, np.arange(len(used))], weights[a_, f, np.arange(len(used))]
-            point = _solve_lines(anc, dirs, w) if (w > 0).sum() >= 2 else None
-            if point is None:
-                cost += 0.1
-                continue
-            d = np.minimum(_line_distances(point, anc, dirs), 0.1)
-            cost += float((w * d).sum() / max(w.sum(), 1e-9))
-        if cost < best_cost:
-            best_cost = cost
-            best = [False] * len(views)
-            for u, k in enumerate(used):
-                best[k] = bool(f[u])
+    flips = np.array([(0,) + f for f in itertools.product((0, 1), repeat=len(used) - 1)])  # (F, U)
+    u = np.arange(len(used))
+    anc = np.swapaxes(anchors[:, flips, u], 0, 1)  # (F, J, U, 3): every assignment at once
+    w = np.swapaxes(weights[:, flips, u], 0, 1)  # (F, J, U)
+    cost = _assignment_costs(anc, w, dirs)
+    best = [False] * len(views)
+    for k, f in zip(used, flips[int(np.argmin(cost))]):
+        best[k] = bool(f)
     return best
+
+
+def _assignment_costs(anc: np.ndarray, w: np.ndarray, dirs: np.ndarray) -> np.ndarray:
+    """Per assignment (F,): the sum over joints of the weighted mean truncated (0.1 m) distance
+    of their lines (anchors (F, J, U, 3), weights (F, J, U), directions (U, 3)) to the point
+    nearest them all; 0.1 for a joint seen in fewer than two views or on parallel lines only."""
+    proj = np.eye(3)[None] - dirs[:, :, None] * dirs[:, None, :]  # (U, 3, 3)
+    a = np.einsum("fju,uab->fjab", w, proj)
+    b = np.einsum("fju,uab,fjub->fja", w, proj, anc)
+    fixed = ((w > 0).sum(axis=2) >= 2) & (np.linalg.matrix_rank(a, tol=1e-9) == 3)
+    point = np.zeros(b.shape)
+    point[fixed] = np.linalg.solve(a[fixed], b[fixed][..., None])[..., 0]
+    rel = point[:, :, None, :] - anc
+    along = np.einsum("fjud,ud->fju", rel, dirs)
+    d = np.minimum(np.linalg.norm(rel - along[..., None] * dirs, axis=3), 0.1)
+    joint_cost = (w * d).sum(axis=2) / np.maximum(w.sum(axis=2), 1e-9)
+    return np.where(fixed, joint_cost, 0.1).sum(axis=1)
 
 
 def _observations(views, detections, swap, joint, left, right, min_visibility):
@@ -252,7 +261,7 @@ def _swap_sides(d: dict) -> dict:
 
 
 def find_landmarks(vertices: np.ndarray, faces: np.ndarray, detector: str = "auto", n_views: int = 8,
-                   size: int = 512, target: MeshTarget | None = None) -> Landmarks:
+                   size: int = RENDER_PX, target: MeshTarget | None = None) -> Landmarks:
     """Landmarks of an upright scan (vertices (S, 3) metres, Z up; faces (T, 3)).
 
     detector: "auto" (MediaPipe Pose when its model files are found, else the geometric
