@@ -21,6 +21,7 @@ from .initialise import FitError, PreparedScan, hypotheses, prepare
 from .optimise import FitState, Objective, StageSettings
 from .quality import assess
 from .diff_body import DiffBody
+from .pose.blas_threads import single_blas_thread
 
 Progress = Callable[[float, str], None]
 _DIFF_BODIES: dict[int, DiffBody] = {}
@@ -155,8 +156,10 @@ def fit_body(scan_vertices, scan_faces, body: BodyModel, *, units: str = "auto",
     ``keypoints``: landmarks detected on renders of the scan ("auto": when the detector's
     model files are found, "mediapipe", "none"; ``core.keypoints``) join ``landmarks`` (bone name ->
     point in the raw scan's coordinates, which win and weigh most) as a loss term and in
-    ranking the starts. ``details["landmarks"]`` has them (normalised frame) and the path."""
-    return _fit(scan_vertices, scan_faces, body, units, up, facing, landmarks, progress, seed, keypoints)
+    ranking the starts. ``details["landmarks"]`` has them (normalised frame) and the path.
+    BLAS runs on one thread meanwhile (``pose.blas_threads``: the fit's matrices are small)."""
+    with single_blas_thread():
+        return _fit(scan_vertices, scan_faces, body, units, up, facing, landmarks, progress, seed, keypoints)
 
 
 FACE_WEIGHTS = {"nose": 1.0, "ear.L": 0.5, "ear.R": 0.5}  # the detector's ear sits inside the ear's rim

@@ -83,6 +83,13 @@ class Adam:
         self.i += 1
 
 
+def skinned_normals(tape, rest_normals: np.ndarray) -> np.ndarray:
+    """Unit normals (n, 3) of posed vertices: their rest normals (n, 3) turned by each vertex's
+    blended bone transform (``tape.blended``, the body's own frame)."""
+    n = np.einsum("nab,nb->na", tape.blended[:, :9].reshape(-1, 3, 3), rest_normals)
+    return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+
+
 def sigmoid(z: np.ndarray) -> np.ndarray:
     return 1.0 / (1.0 + np.exp(-z))
 
@@ -260,13 +267,15 @@ class Objective:
             groups.append((z, (0.05 if self.anny else 0.1) * cfg.lr))
         opt = Adam(groups, lambda i: 1.0 - 0.7 * i / max(cfg.iters, 1))
         rigid = not free.any() and not cfg.shape  # the body in its own frame is fixed
+        shape, _ = shape_from_param(self.anny, z)
+        # normals of a vertex subset: the rest mesh's (the stage's first shape) turned by each vertex's
+        # blended bone transform (no pose of the whole body); all vertices: the posed mesh's own
+        rest_n = None if sub is None else vertex_normals(self.db.rest(shape)[0], self.db.faces)[sub]
         static = None
         if rigid:
-            shape, _ = shape_from_param(self.anny, z)
-            full = self.db.pose(shape, base_rot)
-            n_body = vertex_normals(full.vertices, self.db.faces)
-            static = (full if sub is None else self.db.pose(shape, base_rot, sub=sub),
-                      n_body if sub is None else n_body[sub])
+            tape = self.db.pose(shape, base_rot, sub=sub)
+            static = (tape, vertex_normals(tape.vertices, self.db.faces) if sub is None
+                      else skinned_normals(tape, rest_n))
         s2b = b2s = nb = None
         energy, before = 0.0, None
         for it in range(cfg.iters + 1):
@@ -280,10 +289,10 @@ class Objective:
             if it % cfg.every == 0:
                 if rigid:
                     nb = static[1] @ r.T
+                elif sub is None:
+                    nb = vertex_normals(x, self.db.faces)
                 else:
-                    full = self.db.pose(shape, rotations).vertices @ r.T
-                    nb = vertex_normals(full, self.db.faces)
-                    nb = nb if sub is None else nb[sub]
+                    nb = skinned_normals(tape, rest_n) @ r.T
                 s2b, b2s = self.correspond(x, nb, pts, pn, cfg.b2s_gate_cm)
             heads = tape.world_heads @ r.T + t
             e_data, g_x = self.data_energy(x, nb, pts, s2b, b2s, cfg)
