@@ -14,6 +14,7 @@ from ..registration.garments import SkirtBand, detect_skirt
 from ..metrics.measures import sample_surface
 from ..registration.targets import count_index_build
 from ..inputs.scan_checks import ScanError, ScanFrame, Y_UP_TO_Z_UP, detect_frame, orient_faces
+from .clustering import fit_copy
 from .priors import arm_pose, height_shape_index
 
 FACINGS_DEG = (0.0, 90.0, 180.0, 270.0)  # rotation about up of the body (0: facing -Y)
@@ -156,11 +157,13 @@ def check_single_person(v: np.ndarray, f: np.ndarray) -> None:
 
 
 def normalise(vertices, faces, units: str = "auto", up: str = "auto") -> tuple[np.ndarray, np.ndarray, ScanFrame]:
-    """Validated, floor-free scan in metres / Z up plus the frame (``frame.apply(raw)``)."""
+    """Validated, floor-free scan in metres / Z up plus the frame (``frame.apply(raw)``); a
+    scan of more than ``clustering.FIT_MAX_FACES`` triangles as its clustered copy."""
     v, f = check_input(vertices, faces)
+    v, f, clustered = fit_copy(v, f)
     f, _, _, winding_notes = orient_faces(v, f)  # the fit compares normals: inward-facing faces reversed
     v, f, notes, plane = remove_floor(v, f)
-    notes = winding_notes + notes
+    notes = winding_notes + notes + ([clustered] if clustered else [])
     if plane is not None:
         up = _frame_from_plane(plane, up)
     try:
