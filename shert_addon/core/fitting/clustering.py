@@ -4,7 +4,7 @@ The fit reads the scan only through area-uniform surface samples (12k points wit
 face normals), nearest-neighbour pairs with a Geman-McClure scale of 1-8 cm, renders for
 the keypoint detector (256 px, about 8 mm a pixel) and per-part distances of a few cm.
 Clustering with a cell of ``h`` moves every surface point by at most the cell's diagonal
-(sqrt(3) h; about 3-5 mm for a standing adult at ``FIT_MAX_FACES``), so those samples and
+(sqrt(3) h; about 5 mm for a standing adult at ``FIT_COPY_FACES``), so those samples and
 pairs are the same up to that, well below the robust scale, a render pixel and the scans'
 own noise and garments. The registration itself keeps the full scan.
 """
@@ -14,7 +14,8 @@ import numpy as np
 
 from .. import mesh_ops
 
-FIT_MAX_FACES = 250_000  # scans with more triangles are fitted on a clustered copy of about this many
+FIT_MAX_FACES = 400_000  # scans with more triangles are fitted on a clustered copy of
+FIT_COPY_FACES = 200_000  # about this many (the families' 10k-300k scans are fitted as they are)
 
 
 def cell_size(vertices: np.ndarray, faces: np.ndarray, max_faces: int) -> float:
@@ -49,19 +50,22 @@ def cluster_mesh(vertices: np.ndarray, faces: np.ndarray, h: float) -> tuple[np.
     return out_v[used], remap[f]
 
 
-def fit_copy(vertices: np.ndarray, faces: np.ndarray, max_faces: int = FIT_MAX_FACES
+def fit_copy(vertices: np.ndarray, faces: np.ndarray, max_faces: int | None = None, copy_faces: int | None = None
              ) -> tuple[np.ndarray, np.ndarray, str | None]:
-    """(vertices, faces, note): the scan itself when it has at most ``max_faces`` triangles,
-    else its clustered copy with about that many and a note saying so."""
+    """(vertices, faces, note): the scan itself when it has at most ``max_faces`` triangles
+    (default ``FIT_MAX_FACES``), else its clustered copy with about ``copy_faces`` (default
+    ``FIT_COPY_FACES``, at most ``max_faces``) and a note saying so."""
     faces = np.asarray(faces)
+    max_faces = FIT_MAX_FACES if max_faces is None else max_faces
+    copy_faces = min(FIT_COPY_FACES if copy_faces is None else copy_faces, max_faces)
     if len(faces) <= max_faces:
         return vertices, faces, None
     v = np.asarray(vertices, dtype=np.float64)
-    h = cell_size(v, faces.reshape(-1, 3), max_faces)
+    h = cell_size(v, faces.reshape(-1, 3), copy_faces)
     cv, cf = cluster_mesh(v, faces.reshape(-1, 3), h)
-    if len(cf) > 1.5 * max_faces:  # a rough estimate on a very uneven mesh: once more, coarser
-        cv, cf = cluster_mesh(v, faces.reshape(-1, 3), h * float(np.sqrt(len(cf) / max_faces)))
+    if len(cf) > 1.5 * copy_faces:  # a rough estimate on a very uneven mesh: once more, coarser
+        cv, cf = cluster_mesh(v, faces.reshape(-1, 3), h * float(np.sqrt(len(cf) / copy_faces)))
     return cv, cf, f"fitted on a clustered copy of the scan ({len(cf):,} of its {len(faces):,} triangles)"
 
 
-__all__ = ["FIT_MAX_FACES", "cluster_mesh", "cell_size", "fit_copy"]
+__all__ = ["FIT_COPY_FACES", "FIT_MAX_FACES", "cluster_mesh", "cell_size", "fit_copy"]
