@@ -86,7 +86,13 @@ def refit_body(scan_vertices, scan_faces, body: BodyModel, start: BodyParams, *,
     fit returns them), e.g. after the user moved a landmark: no start hypotheses, no coarse
     stage, the fine stages only, with ``landmarks`` (bone name -> point (3,), same frame)
     weighted by ``landmark_weights`` (bone name -> weight; default 1; ``EDITED_WEIGHT`` for
-    the ones the user edited). Returns a FitResult (identity frame); raises FitError."""
+    the ones the user edited). Returns a FitResult (identity frame); raises FitError. BLAS
+    on one thread meanwhile, as ``fit_body``."""
+    with single_blas_thread():
+        return _refit(scan_vertices, scan_faces, body, start, landmarks, landmark_weights, progress, seed)
+
+
+def _refit(scan_vertices, scan_faces, body, start, landmarks, landmark_weights, progress, seed) -> FitResult:
     report = progress or (lambda f, m: None)
     t0 = time.perf_counter()
     report(0.0, "checking the scan")
