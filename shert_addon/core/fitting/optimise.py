@@ -215,7 +215,9 @@ class Objective:
         e, gr = robust_plane((pts[si] - x[bi]) * 100.0, nb[bi], cfg.sigma_cm)
         scale = 1.0 / max(len(pts), 1)
         energy = float(e.sum()) * scale
-        np.add.at(g, bi, -100.0 * scale * gr)
+        w = -100.0 * scale * gr
+        for c in range(3):  # np.add.at's sums, by column (bincount: several times faster)
+            g[:, c] = np.bincount(bi, weights=w[:, c], minlength=len(x))
         vi, sp, sn = b2s
         if cfg.b2s_weight > 0 and len(vi):
             e, gr = robust_plane((x[vi] - sp) * 100.0, sn, cfg.sigma_cm)
