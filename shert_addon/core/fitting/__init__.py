@@ -21,6 +21,7 @@ from .initialise import FitError, PreparedScan, hypotheses, prepare
 from .optimise import FitState, Objective, StageSettings
 from .quality import assess
 from .diff_body import DiffBody
+from .pose.blas_threads import single_blas_thread
 
 Progress = Callable[[float, str], None]
 _DIFF_BODIES: dict[int, DiffBody] = {}
@@ -85,7 +86,13 @@ def refit_body(scan_vertices, scan_faces, body: BodyModel, start: BodyParams, *,
     fit returns them), e.g. after the user moved a landmark: no start hypotheses, no coarse
     stage, the fine stages only, with ``landmarks`` (bone name -> point (3,), same frame)
     weighted by ``landmark_weights`` (bone name -> weight; default 1; ``EDITED_WEIGHT`` for
-    the ones the user edited). Returns a FitResult (identity frame); raises FitError."""
+    the ones the user edited). Returns a FitResult (identity frame); raises FitError. BLAS
+    on one thread meanwhile, as ``fit_body``."""
+    with single_blas_thread():
+        return _refit(scan_vertices, scan_faces, body, start, landmarks, landmark_weights, progress, seed)
+
+
+def _refit(scan_vertices, scan_faces, body, start, landmarks, landmark_weights, progress, seed) -> FitResult:
     report = progress or (lambda f, m: None)
     t0 = time.perf_counter()
     report(0.0, "checking the scan")
@@ -155,8 +162,10 @@ def fit_body(scan_vertices, scan_faces, body: BodyModel, *, units: str = "auto",
     ``keypoints``: landmarks detected on renders of the scan ("auto": when the detector's
     model files are found, "mediapipe", "none"; ``core.keypoints``) join ``landmarks`` (bone name ->
     point in the raw scan's coordinates, which win and weigh most) as a loss term and in
-    ranking the starts. ``details["landmarks"]`` has them (normalised frame) and the path."""
-    return _fit(scan_vertices, scan_faces, body, units, up, facing, landmarks, progress, seed, keypoints)
+    ranking the starts. ``details["landmarks"]`` has them (normalised frame) and the path.
+    BLAS runs on one thread meanwhile (``pose.blas_threads``: the fit's matrices are small)."""
+    with single_blas_thread():
+        return _fit(scan_vertices, scan_faces, body, units, up, facing, landmarks, progress, seed, keypoints)
 
 
 FACE_WEIGHTS = {"nose": 1.0, "ear.L": 0.5, "ear.R": 0.5}  # the detector's ear sits inside the ear's rim
@@ -185,6 +194,33 @@ def _detected_landmarks(body, scan: PreparedScan, keypoints: str) -> tuple[dict,
     return targets, weights, vertex_targets, record
 
 
+STAGE_STOP = 0.005  # a coarse or fine stage ends when its energy falls by less than 0.5 % between refreshes
+SCOUT_ITERS, START_ITERS = 10, 30  # rigid steps scouting every start / aligning the best start per facing
+CONTENDER_RATIO = 1.5  # a start whose energy is this many times the best one's is not refined further
+
+
+def _scout_starts(obj: Objective, body, scan: PreparedScan, facing, b2s_w: float) -> list[FitState]:
+    """The starts worth the coarse stage: every hypothesis rigidly aligned for ``SCOUT_ITERS``
+    steps on few points (a cheap score), the best per facing aligned on to ``START_ITERS``
+    and scored as before; the best three facings, less those ``CONTENDER_RATIO`` x worse
+    than the best."""
+    scouts = []
+    for h in hypotheses(body, scan, facings=_facing_override(facing)):
+        s = FitState(h.rotation, np.zeros(3), h.translation, h.rotations, h.shape, h.name)
+        scouts.append(obj.run(s, StageSettings(iters=SCOUT_ITERS, n_points=1000, sigma_cm=6.0, b2s_weight=b2s_w,
+                                               b2s_gate_cm=8.0, n_body=1500, lr=2.0)))
+    scouts.sort(key=lambda s: s.energy)
+    starts = []
+    for s in _diverse(scouts, 4):
+        s = obj.run(s, StageSettings(iters=START_ITERS - SCOUT_ITERS, n_points=1500, sigma_cm=6.0, b2s_weight=b2s_w,
+                                     b2s_gate_cm=8.0, n_body=2500, lr=2.0))
+        s.energy = obj.evaluate(s, sigma_cm=4.0, n_points=1500)
+        starts.append(s)
+    starts.sort(key=lambda s: s.energy)
+    starts = _diverse(starts, 3)
+    return [s for s in starts if s.energy <= CONTENDER_RATIO * starts[0].energy]
+
+
 def _fit(scan_vertices, scan_faces, body, units, up, facing, landmarks, progress, seed, keypoints) -> FitResult:
     report = progress or (lambda f, m: None)
     timings: dict[str, float] = {}
@@ -204,28 +240,20 @@ def _fit(scan_vertices, scan_faces, body, units, up, facing, landmarks, progress
                     landmark_weights=lm_w, tree=scan.point_tree, vertex_landmarks=face_lm)
     b2s_w = 0.25 if scan.partial else 0.5
 
-    # 1. hypotheses: rigid alignment of every facing x arm start
+    # 1. hypotheses: every facing x arm start scouted by a short rigid alignment; the best per facing aligned fully
     t = time.perf_counter()
     report(0.05, "trying start poses")
-    starts = []
-    for h in hypotheses(body, scan, facings=_facing_override(facing)):
-        s = FitState(h.rotation, np.zeros(3), h.translation, h.rotations, h.shape, h.name)
-        s = obj.run(s, StageSettings(iters=30, n_points=1500, sigma_cm=6.0, b2s_weight=b2s_w, b2s_gate_cm=8.0,
-                                     n_body=2500, lr=2.0))
-        s.energy = obj.evaluate(s, sigma_cm=4.0, n_points=1500)
-        starts.append(s)
-    starts.sort(key=lambda s: s.energy)
-    starts = _diverse(starts, 3)
+    starts = _scout_starts(obj, body, scan, facing, b2s_w)
     timings["hypotheses"] = time.perf_counter() - t
 
-    # 2. torso + limb roots + shape on the best few
+    # 2. torso + limb roots + shape on the contenders (those not clearly worse than the best start)
     t = time.perf_counter()
     report(0.35, "coarse fit")
     coarse = []
     for s in starts:
         for sigma, gate in ((8.0, 12.0), (4.0, 6.0)):
             s = obj.run(s, StageSettings(iters=30, n_points=3000, sigma_cm=sigma, bones=0, shape=True,
-                                         b2s_weight=0.0, b2s_gate_cm=gate, n_body=3000))
+                                         b2s_weight=0.0, b2s_gate_cm=gate, n_body=3000, stop=STAGE_STOP))
         s.energy = obj.evaluate(s, sigma_cm=3.0, n_points=3000)
         coarse.append(s)
     coarse.sort(key=lambda s: s.energy)
@@ -238,7 +266,7 @@ def _fit(scan_vertices, scan_faces, body, units, up, facing, landmarks, progress
     for sigma, iters, n in ((3.0, 50, 6000), (1.5, 60, 10000), (1.0, 40, 12000)):
         best = obj.run(best, StageSettings(iters=iters, n_points=n, sigma_cm=sigma, bones=1, shape=True,
                                            lr=0.6 if sigma < 2 else 1.0, b2s_weight=b2s_w,
-                                           b2s_gate_cm=max(2.0 * sigma, 2.5), n_body=7000))
+                                           b2s_gate_cm=max(2.0 * sigma, 2.5), n_body=7000, stop=STAGE_STOP))
     timings["fine"] = time.perf_counter() - t
 
     t = time.perf_counter()
