@@ -118,7 +118,7 @@ def run_subject(body: BodyModel, seed: int, scan_triangles: int = 100_000, pose_
                wrong_limbs_fit=wrong_limbs(list(joint_bones(body)), fit_j * tf["scale"], gt_j * tf["scale"]))
     if register:
         row.update(register_figures(body, scan_n, subject.scan.faces, res.params, refit, res.frame.apply(gt_j),
-                                    picture))
+                                    picture, band=res.details.get("garment")))
         row["fit_register_s"] = row["seconds"] + row.get("register_s", 0.0)
     return row
 
@@ -142,14 +142,18 @@ def head_angle_deg(body: BodyModel, true_vertices: np.ndarray, fitted_vertices: 
 
 
 def register_figures(body: BodyModel, scan_vertices: np.ndarray, scan_faces: np.ndarray, params,
-                     refit: int = 2, true_joints: np.ndarray | None = None, picture: Path | None = None) -> dict:
+                     refit: int = 2, true_joints: np.ndarray | None = None, picture: Path | None = None,
+                     band="detect") -> dict:
     """Register a scan (metres, Z up) on fitted ``params`` without and with ``refit`` fit <-> SNS
     rounds (the plain figures get the suffix ``_no_refit``):
     scan -> result distance (cm, the figure real captures are judged by), distortion, hole
     fraction, seconds (no texture); with ``true_joints`` (K, 3) (same frame, the bench's
     joints) the mean joint error after the rounds (cm) and the wrong limbs. After the rounds
     also ``capture_figures.registration_distances`` and the fitted body -> scan distance
-    (before and after the rounds); ``picture``: the registration drawn there (PNG)."""
+    (before and after the rounds); ``picture``: the registration drawn there (PNG); ``band``: the
+    fit's detected skirt (``garments.SkirtBand`` or None; "detect": looked for here). With a skirt
+    kept as a garment mesh, the distances are also measured to the result and the garment
+    together (``*_with_garment``), and ``garment_faces`` says its size."""
     from ..core.metrics import preview
     from ..core.metrics.picture import write_png
     from ..core.fitting.priors import joint_bones, joint_indices
@@ -166,7 +170,8 @@ def register_figures(body: BodyModel, scan_vertices: np.ndarray, scan_faces: np.
     for rounds in sorted({0, refit}):  # without the rounds first: the same fit, side by side
         t = time.perf_counter()
         try:
-            r = register_scan(scan, st, params, RegistrationSettings(refit_rounds=rounds), texture_resolution=None).result
+            r = register_scan(scan, st, params, RegistrationSettings(refit_rounds=rounds), texture_resolution=None,
+                              band=band).result
         except ValueError as exc:
             return {"register_error": str(exc), "register_s": time.perf_counter() - t}
         seconds = time.perf_counter() - t
@@ -186,11 +191,19 @@ def register_figures(body: BodyModel, scan_vertices: np.ndarray, scan_faces: np.
     out["refit"] = r.refit  # the rounds (pairs, pair distance, coverage, kept) or why they were skipped
     scan_index = ClosestPointIndex(scan_vertices, scan_faces)
     out.update(registration_distances(scan_vertices, scan_faces, r.posed_vertices, st.faces, scan_index))
+    if r.garment_mesh is not None:  # the result and the kept skirt together
+        g = r.garment_mesh
+        both = (np.concatenate([r.posed_vertices, g.vertices]),
+                np.concatenate([st.faces, g.faces + len(r.posed_vertices)]))
+        out.update({k + "_with_garment": v for k, v in
+                    registration_distances(scan_vertices, scan_faces, *both, scan_index).items()},
+                   garment_faces=int(len(g.faces)))
     out.update(body_to_scan_cm=body_to_scan_cm(body, params, scan_index),
                body_to_scan_after_refit_cm=body_to_scan_cm(body, r.params, scan_index))
     if picture is not None:
-        figures = {"p2s_cm": out["scan_to_result_cm"], "p2s_over_3cm_fraction": out["far_fraction"],
-                   "p2s_result_to_gt_cm": out["result_to_scan_cm"]}
+        tag = "_with_garment" if r.garment_mesh is not None else ""
+        figures = {"p2s_cm": out["scan_to_result_cm" + tag], "p2s_over_3cm_fraction": out["far_fraction" + tag],
+                   "p2s_result_to_gt_cm": out["result_to_scan_cm" + tag]}
         write_png(picture, preview.result_picture(scan_vertices, scan_faces, r, figures))
     return out
 

@@ -21,6 +21,7 @@ from ..core.inputs.scan_orientation import orientation_problem
 from ..core.inputs.scan_sidecars import read_scan_inputs
 from ..core.metrics.picture import write_png
 from ..core.metrics.preview import result_picture
+from ..core.registration.garments import DETECT
 from ..core.registration.pipeline import DEFAULT_T_CONNECT, CoverageError
 from ..core.registration.subtemplate import SubTemplate
 from ..core.registration.targets import index_builds
@@ -197,8 +198,9 @@ def register_target(req: RegisterRequest, body: BodyModel, st: SubTemplate, targ
         implicit = inputs.implicit_target(target.grid, target.scan.vertices, target.scan.faces, req.sdf_voxel)
     run_settings = req.registration_settings()
     try:
+        band = target.fit.details.get("garment", DETECT) if target.fit is not None else DETECT  # detected once
         registered = register_scan(target.scan, st, target.params, run_settings, int(req.option("texture")),
-                                   progress, target=implicit, texture_async=True)  # made while objects are built
+                                   progress, target=implicit, texture_async=True, band=band)  # made while objects are built
     except CoverageError as exc:
         if target.fit is None:
             raise

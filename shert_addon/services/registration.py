@@ -11,7 +11,8 @@ import numpy as np
 
 from ..core.metrics import measures as metrics
 from ..core.registration.completion import Completer
-from ..core.registration.garments import SkirtPolicy, detect_skirt
+from ..core.registration.garment_mesh import extract_garment
+from ..core.registration.garments import DETECT, SkirtPolicy, detect_skirt
 from ..core.registration.rounds import alternate
 from ..core.inputs.params import BodyParams
 from ..core.registration.pipeline import (Registrar, RegistrationResult, RegistrationSettings, check_scale,
@@ -64,7 +65,7 @@ TEXTURE_THREAD = ThreadPoolExecutor(1, thread_name_prefix="shert-texture")
 def register_scan(scan: ScanData, subtemplate: SubTemplate, params: BodyParams,
                   settings: RegistrationSettings | None = None, texture_resolution: int | None = 1024,
                   progress: Progress | None = None, completer: Completer | None = None,
-                  target: Target | None = None, texture_async: bool = False) -> Registered:
+                  target: Target | None = None, texture_async: bool = False, band=DETECT) -> Registered:
     """Register ``scan`` (metres, Z up, aligned with the body posed by ``params``) and texture
     the result from the scan's colours (``texture_resolution`` None: no texture). The scan's
     BVH is built once and shared by SNS and the texture lookup. ``target``: what SNS casts
@@ -73,7 +74,8 @@ def register_scan(scan: ScanData, subtemplate: SubTemplate, params: BodyParams,
     ``texture_async``: return as soon as the registration is done, the texture still being made
     in a background thread (``Registered.pending``): the caller builds its Blender objects
     meanwhile (the texture's rays and array work release the GIL), then ``wait_texture()``, or
-    ``discard()`` if it fails first."""
+    ``discard()`` if it fails first. ``band``: the skirt the fit detected on this scan
+    (``garments.SkirtBand`` or None: none), so it is not looked for twice; by default looked for here."""
     check_scale(scan.vertices, subtemplate.body.height(params.shape))
     settings = settings or RegistrationSettings()
     for note in scan.repairs if progress else ():
@@ -87,7 +89,7 @@ def register_scan(scan: ScanData, subtemplate: SubTemplate, params: BodyParams,
         # the texture's layout work meanwhile, in its thread (the registration barely uses two cores)
         TEXTURE_THREAD.submit(prepare_texture_lookup, subtemplate.faces, subtemplate.corner_uvs,
                               subtemplate.n_vertices, int(texture_resolution), target if on_scan_mesh else None)
-    band = detect_skirt(scan.vertices, scan.faces) if settings.garment == "template" and on_scan_mesh else None
+    band = skirt_band(scan, settings, on_scan_mesh, band)
     completer, refiner = learned_stages(settings, completer)
     registrar = Registrar(subtemplate, settings, completer)
     skirt = SkirtPolicy(band, scan.vertices, scan.faces, scan.oriented)
@@ -108,10 +110,21 @@ def register_scan(scan: ScanData, subtemplate: SubTemplate, params: BodyParams,
             progress(0.88, f"refining ({settings.refine_iterations} pass(es))")
         colors = scan.colors[:, :3] if source == "vertex_colors" else None
         refine_result(result, refiner, scan.target, colors, settings.refine_iterations, keep=result.excluded)
+    if band is not None and settings.garment == "garment":
+        result.garment_mesh = extract_garment(scan, band, result)  # the skirt kept on the rig
     made = with_texture(result, scan, source, texture_resolution, progress)
     if not texture_async:
         made.wait_texture()
     return made
+
+
+def skirt_band(scan: ScanData, settings: RegistrationSettings, on_scan_mesh: bool, band=DETECT):
+    """The detected skirt or dress of ``scan`` (``garments.SkirtBand``) or None: none, the
+    garment followed like any surface, or no scan mesh to cut it from; ``band`` the fit's own
+    detection (``DETECT``: detect it here)."""
+    if settings.garment == "follow" or not on_scan_mesh:
+        return None
+    return detect_skirt(scan.vertices, scan.faces) if band is DETECT else band
 
 
 def learned_stages(settings: RegistrationSettings, completer: Completer | None) -> tuple:
@@ -204,10 +217,21 @@ def build_report(result: RegistrationResult, scan_faces: int, reference: tuple[n
     report["completion"] = {"completer": result.completer, "refiner": result.refiner,
                             "refine_iterations": int(result.refine_iterations)}
     if result.garment:
-        report["garment"] = {"detected": result.garment, "legs": "body model under the garment (holes completed)"}
+        report["garment"] = garment_record(result)
     if repairs is not None:
         report["scan_repairs"] = list(repairs)
     return report
+
+
+def garment_record(result: RegistrationResult) -> dict:
+    """report.json's "garment" block: what was detected, where the legs under it came from and
+    whether the garment was kept as a mesh on the rig (its size)."""
+    mesh = getattr(result, "garment_mesh", None)
+    block = {"detected": result.garment, "legs": "body model under the garment (holes completed)",
+             "kept_as_mesh": mesh is not None}
+    if mesh is not None:
+        block.update(mesh.record())
+    return block
 
 
 def fit_report(fit) -> dict:

@@ -153,6 +153,7 @@ class ResultBuild:
     rig: object
     rig_before: BodyParams | None = None
     seconds: float = 0.0
+    garment: object = None  # the kept skirt or dress ``<name>_shert_garment`` (None: none)
 
 
 def _params_before_refit(rig, result: RegistrationResult) -> BodyParams | None:
@@ -188,6 +189,11 @@ def build_result_object(registered: Registered, rig, name: str, collection=None,
         obj["shert_params"] = {"rotations": params.pose.rotations.ravel().tolist(),
                                "translation": params.pose.translation.tolist()}
         shape_keys.add_model_keys(obj, result.subtemplate.body, params.shape)
+        if result.garment_mesh is not None:
+            from ..blender.garment import build_garment_object
+
+            build.garment = build_garment_object(result.garment_mesh, rig, result.subtemplate.body.bone_names, name,
+                                                 collection or rig.users_collection[0])
     except Exception:
         registered.discard()  # a texture still being made is not needed any more
         undo_result_object(build)
@@ -215,6 +221,11 @@ def texture_result_object(build: ResultBuild, registered: Registered, texture: T
 
 def undo_result_object(build: ResultBuild) -> None:
     """Undo ``build_result_object``: the object removed, the rig back to its parameters before."""
+    if build.garment is not None:
+        from ..blender.garment import remove_garment_object
+
+        remove_garment_object(build.garment)
+        build.garment = None
     if build.obj is not None:
         remove_objects([build.obj])
         build.obj = None

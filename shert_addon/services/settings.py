@@ -223,8 +223,9 @@ SETTINGS: tuple[Setting, ...] = (
     _s("replace", "parts", "the parts taken from the template, not the scan (none: keep the scan's everywhere)",
        "Completion", _ALL, target="completion.replace", choices=PARTS, label="Template parts",
        alias=("no_replace", ())),
-    _s("garment", "choice", "a detected skirt or dress: the legs under it from the body model (template) or "
-       "sample the garment (follow)", "Completion", _ALL, target="garment", choices=("template", "follow"),
+    _s("garment", "choice", "a detected skirt or dress: the legs under it from the body model and the skirt kept "
+       "as a garment mesh on the rig (garment), the legs alone (template), or sample the garment (follow)",
+       "Completion", _ALL, target="garment", choices=("garment", "template", "follow"),
        label="Skirt / dress"),
     _s("refit", "int", "fit <-> SNS rounds: refit the body to the sampled pairs and sample again (default: 2 "
        "when the body is fitted here, 0 with given body parameters)", "Fit-SNS rounds", _ALL,

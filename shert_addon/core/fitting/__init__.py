@@ -253,6 +253,7 @@ def _fit(scan_vertices, scan_faces, body, units, up, facing, landmarks, progress
     timings["total"] = time.perf_counter() - t0
     details["start"] = best.name
     details["landmarks"] = lm_record
+    details["garment"] = scan.garment  # the skirt detected here (SkirtBand or None), for the registration
     report(1.0, f"fitted (score {score:.2f})")
     return FitResult(params, scan.frame, score, scan.notes + lm_record["notes"] + warnings, timings, details)
 

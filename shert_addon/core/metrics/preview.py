@@ -18,6 +18,7 @@ FAR_CM = 3.0  # the colour scale's end: farther scan points are drawn magenta
 BACKGROUND = 0.94
 GREY = (0.78, 0.78, 0.8)
 COMPLETED = (0.93, 0.66, 0.45)  # result vertices that were completed or replaced, not sampled
+GARMENT = (0.55, 0.72, 0.93)  # a kept skirt or dress (``result.garment_mesh``), drawn with the result
 # distance ramp (fraction of FAR_CM -> RGB): blue, cyan, green, yellow, red; beyond: magenta
 RAMP_AT = np.array([0.0, 0.25, 0.5, 0.75, 1.0])
 RAMP_RGB = np.array([[0.15, 0.3, 0.85], [0.1, 0.75, 0.9], [0.2, 0.8, 0.3], [0.95, 0.85, 0.15], [0.9, 0.15, 0.1]])
@@ -220,9 +221,15 @@ def result_picture(scan_vertices, scan_faces, result, figures: dict | None = Non
     body = result.subtemplate.body
     tint = np.where(np.asarray(result.completed_mask)[:, None], [COMPLETED], [GREY])
     caption = ["RESULT: ORANGE WHERE COMPLETED OR REPLACED BY THE TEMPLATE, GREY WHERE SAMPLED FROM THE SCAN"]
+    vertices, faces = result.posed_vertices, result.subtemplate.faces
+    garment = getattr(result, "garment_mesh", None)
+    if garment is not None:  # drawn (and measured) with the result: blue
+        vertices, faces = np.concatenate([vertices, garment.vertices]), np.concatenate([faces, garment.faces + len(vertices)])
+        tint = np.concatenate([tint, np.tile(GARMENT, (len(garment.vertices), 1))])
+        caption[0] += "; BLUE: THE SKIRT KEPT AS A GARMENT MESH"
     if figures:
         caption.insert(0, f"SCAN TO RESULT {figures['p2s_cm']:.2f} CM MEAN; "
                           f"{100 * figures['p2s_over_3cm_fraction']:.1f} % OVER 3 CM; "
                           f"RESULT TO SCAN {figures['p2s_result_to_gt_cm']:.2f} CM MEAN")
-    return registration_picture(scan_vertices, scan_faces, result.posed_vertices, result.subtemplate.faces,
-                                body_facing(body, result.params), tint, height_px, caption, scan_target=scan_target)
+    return registration_picture(scan_vertices, scan_faces, vertices, faces, body_facing(body, result.params), tint,
+                                height_px, caption, scan_target=scan_target)

@@ -4,9 +4,10 @@ A skirt shows in horizontal cross-sections between the knees and the hips as one
 whose convex hull is larger than the waist's, where trousers (even baggy) give one
 outline per leg, each smaller than it. Detection works on surface samples of a scan in metres,
 Z up (the fitter's frame and the registration's). What follows from it is a setting
-(``RegistrationSettings.garment``): "template" fits and registers the legs under the
-garment from the body model (the garment is flagged, not followed); "follow" samples the
-garment like any surface (the paper's behaviour: legs balloon into the skirt).
+(``RegistrationSettings.garment``): "garment" (the default) fits and registers the legs under
+it from the body model and keeps the skirt as a garment mesh on the rig (``garment_mesh``);
+"template" the legs alone (the skirt is dropped); "follow" samples the garment like any
+surface (the paper's behaviour: legs balloon into the skirt).
 """
 from __future__ import annotations
 
@@ -23,7 +24,11 @@ SLICE_M = 0.02  # slice spacing (each slice takes points within half of it)
 BAND = (0.26, 0.42)  # searched heights (fractions of the height above the lowest point): below the
 # crotch, where legs always make separate outlines unless they touch
 WAIST = (0.56, 0.64)
+DETECT = "detect"  # a caller's "not looked for yet" (None is "looked for: none")
 AREA_RATIO = 1.5  # a skirt slice's hull area > this x the waist's (seen: skirts 3-5x, hips 1.1-1.4x)
+# a tight (pencil) skirt, 0.9-2.2x the waist (the held-out dressed skirt; one thigh 0.15-0.75x, baggy
+# trousers 0.5-0.85x below their crotch, which is at 0.39-0.48 of the height; the skirt's hem at 0.34-0.35): docs/benchmarks.md issue 23 item 6
+TIGHT_RATIO, TIGHT_JUMP, TIGHT_SLICES, TIGHT_HEM_MAX = 0.8, 2.5, 3, 0.37
 
 
 @dataclass
@@ -99,7 +104,8 @@ def detect_skirt(vertices: np.ndarray, faces: np.ndarray, n_points: int = 40_000
     Samples the scan densely between 20 % and 70 % of its height, slices it every 2 cm
     between 26 % and 42 %; a slice is "skirt" when the hull of its largest outline exceeds
     1.5x the waist's (median of 5 slices at 56-64 %). At least half of them (and 3) make a
-    skirt, whose band runs from the lowest skirt slice (the hem) up to the hips."""
+    skirt, whose band runs from the lowest skirt slice (the hem) up to the hips; so does a
+    tight skirt's one outline from a hem below 37 % (``_tight_hem``)."""
     from ..metrics.measures import sample_surface
 
     v = np.asarray(vertices, np.float64)
@@ -126,14 +132,30 @@ def detect_skirt(vertices: np.ndarray, faces: np.ndarray, n_points: int = 40_000
         return None
     zs = np.arange(z_min + BAND[0] * height, z_min + BAND[1] * height, SLICE_M)
     outlines = [outline(z) for z in zs]
-    skirt = np.array([o.sum() > AREA_RATIO * waist for o in outlines])
-    if skirt.sum() < max(3, 0.5 * len(skirt)):
-        return None
-    a = int(np.argmax(skirt))  # the lowest skirt slice: the hem
+    ratio = np.array([o.sum() for o in outlines]) / waist
+    skirt = ratio > AREA_RATIO
+    if skirt.sum() >= max(3, 0.5 * len(skirt)):
+        a = int(np.argmax(skirt))  # the lowest skirt slice: the hem
+    else:
+        a = _tight_hem(ratio, zs, z_min + TIGHT_HEM_MAX * height)
+        if a is None:
+            return None
     z_top = z_min + BAND[1] * height + 0.06  # the garment joins the body at the hips
     top = int(np.ceil((z_top - zs[a]) / SLICE_M)) + 1
     stack = [outlines[k] if k < len(outlines) else outline(zs[a] + (k - a) * SLICE_M) for k in range(a, a + top)]
     return SkirtBand(float(zs[a]), float(z_top), float(zs[a]), origin, np.stack(stack))
+
+
+def _tight_hem(ratio: np.ndarray, zs: np.ndarray, z_max: float) -> int | None:
+    """The hem slice of a tight (pencil) skirt, or None: one outline of at least
+    ``TIGHT_RATIO`` x the waist's from a hem no higher than ``z_max`` up to the top of the
+    band (at least ``TIGHT_SLICES``), its median ``TIGHT_JUMP`` x the legs' 4 cm below the
+    hem (trousers stay two outlines up to the crotch; baggy ones widen gradually)."""
+    low = np.flatnonzero(ratio <= TIGHT_RATIO)
+    a = int(low[-1]) + 1 if len(low) else 0
+    if a < 2 or len(ratio) - a < TIGHT_SLICES or zs[a] > z_max:
+        return None
+    return a if np.median(ratio[a:]) > TIGHT_JUMP * ratio[a - 2] else None
 
 
 def legs_under(band, subtemplate: SubTemplate, params: BodyParams) -> np.ndarray | None:

@@ -60,7 +60,8 @@ class RegistrationSettings:
     sns: SNSSettings = field(default_factory=SNSSettings)
     completion: CompletionSettings = field(default_factory=CompletionSettings)
     max_hole_fraction: float = 0.6
-    garment: str = "template"  # a detected skirt: "template" legs under it, or "follow" it (core/registration/garments.py)
+    garment: str = "garment"  # a detected skirt: legs under it from the body model and the skirt kept as a garment
+    # mesh ("garment", core/registration/garment_mesh.py) or dropped ("template"), or "follow" it (garments.py)
     refit_rounds: int = 0  # fit <-> SNS alternation rounds (core.registration.rounds.alternate)
     # the rounds are skipped when the first SNS already covers at least this share of the body's
     # surface (the fit matches the scan; docs/benchmarks.md "Issue 15, third pass"); None: always run
@@ -97,6 +98,7 @@ class RegistrationResult:
     refiner: str | None = None  # which refinement ran after completion (None: none)
     refine_iterations: int = 0  # how many refinement passes ran (refine_result)
     excluded: np.ndarray | None = None  # (N,) bool vertices ``register`` was told not to sample (``exclude``)
+    garment_mesh: object = None  # a kept skirt or dress (``garment_mesh.GarmentMesh``), set by the caller
 
     @property
     def faces(self) -> np.ndarray:

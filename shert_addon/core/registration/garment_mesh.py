@@ -1,0 +1,167 @@
+"""A detected skirt or dress kept as a garment mesh on the body's rig.
+
+The scan's faces inside a ``garments.SkirtBand`` (the hands beside it left out) are cut out,
+cleaned to their largest edge-connected piece, skinned with the registered body's weights
+(each garment vertex blends the weights of its nearest body vertices, smoothed over the
+garment's own edges so the two legs' influences meet without a tear) and unposed by inverse
+LBS like the result, so the armature that poses the result poses the garment with it. Pure
+numpy / scipy; metres, Z up (the registration's frame)."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sp
+from scipy.spatial import cKDTree
+
+from .. import mesh_ops
+from ..body import lbs
+from ..body.limbs import limb_mask, vertex_limbs
+
+K_NEAREST = 8  # body vertices blended per garment vertex
+MAX_INFLUENCES = 4  # bones kept per garment vertex (the heaviest, renormalised)
+SMOOTH_STEPS = 8  # explicit smoothing steps of the weights over the garment's edges
+MIN_FACES = 50  # a smaller cut-out is not a garment (nothing is kept)
+
+
+@dataclass
+class GarmentMesh:
+    """vertices (G, 3) posed on the scan and rest_vertices (G, 3) unposed (what an object
+    bound to the armature stores); faces (F, 3); skin_indices / skin_weights (G, K) int32 /
+    float32 (rows sum to 1); colors (G, 4) sRGB 0..1 or None; scan_faces (F,) the scan
+    faces it was cut from."""
+
+    vertices: np.ndarray
+    rest_vertices: np.ndarray
+    faces: np.ndarray
+    skin_indices: np.ndarray
+    skin_weights: np.ndarray
+    colors: np.ndarray | None
+    scan_faces: np.ndarray
+
+    def posed(self, transforms: np.ndarray) -> np.ndarray:
+        """(G, 3) the garment posed by skinning ``transforms`` (J, 4, 4) (core LBS)."""
+        return lbs.skin_vertices(self.rest_vertices, self.skin_indices, self.skin_weights, transforms)
+
+    def record(self) -> dict:
+        """What report.json says of it."""
+        return {"vertices": int(len(self.vertices)), "faces": int(len(self.faces)),
+                "colors": self.colors is not None}
+
+
+def garment_faces(scan_vertices: np.ndarray, scan_faces: np.ndarray, band, body_vertices: np.ndarray,
+                  arms: np.ndarray, margin_cells: int = 2) -> np.ndarray:
+    """(T,) bool: scan faces on the garment: centroid inside ``band`` (``SkirtBand.contains``)
+    and nearest a body vertex (``body_vertices`` (N, 3), posed on the scan) that is not on an
+    arm or hand (``arms`` (N,) bool): a hand on the hip stays the body's."""
+    centroids = np.asarray(scan_vertices, np.float64)[scan_faces].mean(axis=1)
+    on = band.contains(centroids, margin_cells)
+    if on.any():
+        _, nearest = cKDTree(body_vertices).query(centroids[on])
+        on[np.flatnonzero(on)[arms[nearest]]] = False
+    return on
+
+
+def largest_piece(faces: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """(T,) bool: the largest edge-connected piece of the faces ``mask`` selects."""
+    idx = np.flatnonzero(mask)
+    out = np.zeros(len(faces), bool)
+    if len(idx) == 0:
+        return out
+    labels = mesh_ops.face_components(faces[idx])
+    out[idx[labels == np.argmax(np.bincount(labels))]] = True
+    return out
+
+
+def blended_skin(points: np.ndarray, faces: np.ndarray, body_vertices: np.ndarray, skin_indices: np.ndarray,
+                 skin_weights: np.ndarray, n_bones: int, usable: np.ndarray | None = None,
+                 k: int = K_NEAREST, steps: int = SMOOTH_STEPS) -> tuple[np.ndarray, np.ndarray]:
+    """Skin weights of ``points`` (G, 3) (a mesh with ``faces`` (F, 3)) from a body's
+    (``body_vertices`` (N, 3) in the same pose, weights (N, K) over ``n_bones``): the
+    inverse-distance blend of the ``k`` nearest ``usable`` (N,) bool body vertices, smoothed
+    ``steps`` times over the mesh's edges, the ``MAX_INFLUENCES`` heaviest bones kept.
+    Returns (G, MAX_INFLUENCES) int32 indices and float32 weights summing to 1."""
+    pool = np.flatnonzero(np.ones(len(body_vertices), bool) if usable is None else usable)
+    k = min(k, len(pool))
+    d, nn = cKDTree(body_vertices[pool]).query(points, k)
+    d, nn = d.reshape(len(points), k), nn.reshape(len(points), k)
+    a = 1.0 / (d + 0.005)  # 5 mm: no single vertex dominates where the garment touches the body
+    a /= a.sum(axis=1, keepdims=True)
+    g = len(points)
+    pick = sp.csr_matrix((a.ravel(), pool[nn].ravel(), np.arange(0, g * k + 1, k)), shape=(g, len(body_vertices)))
+    w = (pick @ lbs.skin_matrix(skin_indices, skin_weights, n_bones)).tocsr()
+    if steps and len(faces):
+        adj = mesh_ops.vertex_adjacency(faces, g)
+        degree = np.asarray(adj.sum(axis=1)).ravel()
+        step = sp.diags(np.where(degree > 0, 0.5 / np.maximum(degree, 1), 0.0)) @ adj \
+            + sp.diags(np.where(degree > 0, 0.5, 1.0))  # v <- (v + mean of the neighbours) / 2
+        for _ in range(int(steps)):
+            w = (step @ w).tocsr()
+    return top_influences(w, MAX_INFLUENCES)
+
+
+def top_influences(weights: sp.csr_matrix, keep: int, chunk: int = 20_000) -> tuple[np.ndarray, np.ndarray]:
+    """(G, keep) int32 bone indices and float32 weights (rows renormalised) of the ``keep``
+    heaviest entries of each row of ``weights`` (G, J) sparse."""
+    g, j = weights.shape
+    keep = min(keep, j)
+    idx = np.zeros((g, keep), np.int32)
+    val = np.zeros((g, keep), np.float32)
+    for s in range(0, g, chunk):
+        dense = weights[s:s + chunk].toarray()
+        top = np.argpartition(-dense, keep - 1, axis=1)[:, :keep]
+        w = np.take_along_axis(dense, top, axis=1)
+        w /= np.maximum(w.sum(axis=1, keepdims=True), 1e-300)
+        idx[s:s + chunk], val[s:s + chunk] = top, w
+    return idx, val
+
+
+def _compact(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(the used vertices (G, 3), faces renumbered (F, 3), the used vertices' old indices (G,))."""
+    used, inverse = np.unique(faces.ravel(), return_inverse=True)
+    return np.asarray(vertices, np.float64)[used], inverse.reshape(-1, 3).astype(np.int64), used
+
+
+def vertex_colors(scan, used: np.ndarray, faces_kept: np.ndarray, new_faces: np.ndarray) -> np.ndarray | None:
+    """(G, 4) sRGB colours of the garment's vertices (old scan indices ``used``) from the
+    scan's vertex colours, or its texture image read at the kept faces' (``faces_kept``
+    (F,) scan face indices, renumbered ``new_faces``) corner UVs and averaged per vertex; None
+    when the scan has no colours."""
+    source = scan.colour_source()
+    if source == "vertex_colors":
+        c = np.asarray(scan.colors, np.float32)[used]
+    elif source == "image":
+        img = np.asarray(scan.texture_image, np.float32)
+        img = img / 255.0 if img.max() > 1.0 else img
+        uv = np.asarray(scan.texture_uvs, np.float64)[faces_kept].reshape(-1, 2) % 1.0
+        h, w = img.shape[:2]
+        px = img[np.rint((1.0 - uv[:, 1]) * (h - 1)).astype(int), np.rint(uv[:, 0] * (w - 1)).astype(int)]
+        corners = new_faces.ravel()
+        n = np.maximum(np.bincount(corners, minlength=len(used)), 1)[:, None]
+        c = np.stack([np.bincount(corners, px[:, i], len(used)) for i in range(px.shape[1])], 1) / n
+    else:
+        return None
+    c = np.asarray(c, np.float32)
+    return np.concatenate([c[:, :3], np.ones((len(c), 1), np.float32)], 1) if c.shape[1] == 3 else c[:, :4]
+
+
+def extract_garment(scan, band, result) -> GarmentMesh | None:
+    """The garment of a registration (``result``: a ``RegistrationResult`` on ``scan``, a
+    ``ScanData`` in its frame) under a detected ``band``, or None (no band, or too small a
+    cut-out)."""
+    if band is None:
+        return None
+    st = result.subtemplate
+    limbs, names = vertex_limbs(st.body.bone_names, st.skin_indices, st.skin_weights)
+    arms = limb_mask(limbs, names, ("arm", "hand"))
+    faces = np.asarray(scan.faces)
+    keep = largest_piece(faces, garment_faces(scan.vertices, faces, band, result.posed_vertices, arms))
+    if keep.sum() < MIN_FACES:
+        return None
+    kept = np.flatnonzero(keep)
+    vertices, new_faces, used = _compact(scan.vertices, faces[kept])
+    idx, w = blended_skin(vertices, new_faces, result.posed_vertices, st.skin_indices, st.skin_weights,
+                          st.body.n_bones, ~arms)
+    skinning = st.pose(result.params.shape, result.params.pose).skinning
+    rest = lbs.unskin_vertices(vertices, idx, w, skinning)
+    return GarmentMesh(vertices, rest, new_faces, idx, w, vertex_colors(scan, used, kept, new_faces), kept)
