@@ -1,6 +1,6 @@
 """The realistic synthetic family (loose garments, fists, hair): such scans are fitted and
-registered with warnings, never refused; a skirt is detected and the legs under it come
-from the body model."""
+registered with warnings, never refused; a skirt is detected, the legs under it come
+from the body model and the skirt is kept as a garment mesh."""
 import numpy as np
 import pytest
 
@@ -33,9 +33,17 @@ def test_a_skirted_scan_is_fitted_and_registered_not_refused(anny_body, anny_sub
 
     fit = fit_body(skirted.scan.vertices, skirted.scan.faces, anny_body, keypoints="none")
     assert any("skirt" in w for w in fit.warnings)
+    assert fit.details["garment"] is not None  # the fit's detection, handed on (not detected twice)
     scan = ScanData(fit.frame.apply(skirted.scan.vertices), skirted.scan.faces)
-    result = register_scan(scan, anny_subtemplate, fit.params, texture_resolution=None).result
+    result = register_scan(scan, anny_subtemplate, fit.params, texture_resolution=None,
+                           band=fit.details["garment"]).result
     assert result.garment == "skirt" and result.hole_fraction < 0.6
+    # the skirt kept as a garment mesh: cut from the scan, posed back onto it by the rig
+    g = result.garment_mesh
+    assert g is not None and len(g.faces) > 1000
+    np.testing.assert_array_equal(g.vertices, scan.vertices[np.unique(scan.faces[g.scan_faces])])
+    skinning = anny_subtemplate.pose(result.params.shape, result.params.pose).skinning
+    np.testing.assert_allclose(g.posed(skinning), g.vertices, atol=1e-6)
     # the legs under the skirt are the body's (holes completed), not pulled onto the skirt
     from shert_addon.core.body.limbs import limb_mask, vertex_limbs
 

@@ -18,7 +18,8 @@ WEIGHT_STEP = 1e-3  # vertex group weights rounded to this (one ``add`` per dist
 def vertex_color_material(name: str, attribute: str = "Color"):
     """A material whose base colour is the colour attribute ``attribute``."""
     mat = bpy.data.materials.new(name)
-    mat.use_nodes = True
+    if mat.node_tree is None:  # Blender < 5 creates materials without nodes
+        mat.use_nodes = True
     nodes = mat.node_tree.nodes
     bsdf = next(n for n in nodes if n.type == "BSDF_PRINCIPLED")
     node = nodes.new("ShaderNodeVertexColor")
