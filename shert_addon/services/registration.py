@@ -11,7 +11,7 @@ import numpy as np
 
 from ..core.metrics import measures as metrics
 from ..core.registration.completion import Completer
-from ..core.registration.garment_mesh import extract_garment
+from ..core.registration.garment_mesh import extract_garment, settle_under
 from ..core.registration.garments import DETECT, SkirtPolicy, detect_skirt
 from ..core.registration.rounds import alternate
 from ..core.inputs.params import BodyParams
@@ -112,6 +112,8 @@ def register_scan(scan: ScanData, subtemplate: SubTemplate, params: BodyParams,
         refine_result(result, refiner, scan.target, colors, settings.refine_iterations, keep=result.excluded)
     if band is not None and settings.garment == "garment":
         result.garment_mesh = extract_garment(scan, band, result)  # the skirt kept on the rig
+    if band is not None and settings.garment != "follow":
+        settle_under(result, result.garment_mesh)  # the legs under it on the body, inside the garment
     made = with_texture(result, scan, source, texture_resolution, progress)
     if not texture_async:
         made.wait_texture()

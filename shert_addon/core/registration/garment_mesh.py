@@ -165,3 +165,48 @@ def extract_garment(scan, band, result) -> GarmentMesh | None:
     skinning = st.pose(result.params.shape, result.params.pose).skinning
     rest = lbs.unskin_vertices(vertices, idx, w, skinning)
     return GarmentMesh(vertices, rest, new_faces, idx, w, vertex_colors(scan, used, kept, new_faces), kept)
+
+
+INSIDE_M = 0.004  # the legs under a kept garment stay at least this far inside it
+REACH_M = 0.06  # ... where the garment is within this of them (farther: the garment does not cover there)
+
+
+def settle_under(result, garment: GarmentMesh | None, inside: float = INSIDE_M, smooth_steps: int = 10) -> int:
+    """Keep the legs a garment hides (``result.excluded``) on the body, inside the garment:
+    their offset from the posed body (along its normals) is never outward (the completion
+    carries the clothes' offsets from the waist and the knees into them: a bulge under the
+    skirt), is smoothed over the hidden region (the sampled vertices fixed) and pulled in
+    wherever the body would come within ``inside`` metres of the garment (``garment``: the
+    kept mesh, or None: no pulling). Updates the posed and rest vertices and the displacement
+    in place; returns how many vertices were pulled in."""
+    from ..metrics.measures import ClosestPointIndex
+
+    hidden = getattr(result, "excluded", None)
+    if hidden is None or not np.any(hidden):
+        return 0
+    st = result.subtemplate
+    hidden = np.asarray(hidden, bool)
+    base = np.asarray(result.template_posed, np.float64)
+    normals = mesh_ops.vertex_normals(base, st.faces)
+    d = np.einsum("ij,ij->i", np.asarray(result.posed_vertices) - base, normals)
+    new = d.copy()
+    new[hidden] = np.minimum(d[hidden], 0.0)
+    smoothed = mesh_ops.laplacian_smooth(new, st.adjacency, smooth_steps)
+    new[hidden] = np.minimum(smoothed[hidden], 0.0)
+    pulled = 0
+    if garment is not None and len(garment.faces):
+        h = np.flatnonzero(hidden)
+        p = base[h] + new[h, None] * normals[h]
+        dist, q, face = ClosestPointIndex(garment.vertices, garment.faces).query(p)
+        n_g = mesh_ops.face_normals(garment.vertices, garment.faces)[face]
+        n_g *= np.sign(np.einsum("ij,ij->i", n_g, normals[h]))[:, None]  # the garment's side facing out
+        outward = np.einsum("ij,ij->i", p - q, n_g)  # > 0: the body pokes through the garment
+        push = (dist < REACH_M) & (outward > -inside)
+        new[h[push]] -= outward[push] + inside
+        pulled = int(push.sum())
+    change = np.where(hidden, new - d, 0.0)
+    result.posed_vertices = np.asarray(result.posed_vertices, np.float64) + change[:, None] * normals
+    result.displacement = np.asarray(result.displacement, np.float64) + change
+    skinning = st.pose(result.params.shape, result.params.pose).skinning
+    result.rest_vertices = lbs.unskin_vertices(result.posed_vertices, st.skin_indices, st.skin_weights, skinning)
+    return pulled
