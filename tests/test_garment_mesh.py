@@ -142,7 +142,8 @@ def test_the_report_says_the_garment_was_kept(anny_body, anny_subtemplate):
         "kept_as_mesh"] is False
 
 
-def test_the_garment_object_is_on_the_rig_and_a_failure_leaves_nothing(anny_body, anny_subtemplate, monkeypatch):
+def test_the_garment_object_is_on_the_rig_and_a_failure_leaves_nothing(anny_body, anny_subtemplate, monkeypatch,
+                                                                       tmp_path):
     import bpy
 
     from shert_addon.blender import garment as blender_garment
@@ -170,6 +171,20 @@ def test_the_garment_object_is_on_the_rig_and_a_failure_leaves_nothing(anny_body
     co = np.array([v.co[:] for v in evaluated.vertices])
     garment.evaluated_get(bpy.context.evaluated_depsgraph_get()).to_mesh_clear()
     assert np.abs(co - result.garment_mesh.rest_vertices).max() > 0.02
+    # exported with the result (what ``register`` writes: the rig and its children)
+    import json
+    import struct
+
+    from shert_addon.blender.io import export_objects
+
+    path = export_objects([rig], tmp_path / "r.glb")
+    data = path.read_bytes()
+    n = struct.unpack("<I", data[12:16])[0]
+    gltf = json.loads(data[20:20 + n])
+    nodes = {node.get("name"): node for node in gltf["nodes"]}
+    assert "skin" in nodes["subject_shert_garment"] and "skin" in nodes["subject_shert"]
+    primitive = gltf["meshes"][nodes["subject_shert_garment"]["mesh"]]["primitives"][0]
+    assert "COLOR_0" in primitive["attributes"] and "JOINTS_0" in primitive["attributes"]
 
     reset_scene()
     rig = scene.posed_body_rig("anny", "", result.params)
