@@ -22,6 +22,8 @@ K_NEAREST = 8  # body vertices blended per garment vertex
 MAX_INFLUENCES = 4  # bones kept per garment vertex (the heaviest, renormalised)
 SMOOTH_STEPS = 8  # explicit smoothing steps of the weights over the garment's edges
 MIN_FACES = 50  # a smaller cut-out is not a garment (nothing is kept)
+TOP_M = 0.12  # the garment may reach this far above the band's top (the hips) ...
+UNEXPLAINED_M = 0.01  # ... where the scan is farther than this from the registered body
 
 
 @dataclass
@@ -50,12 +52,25 @@ class GarmentMesh:
 
 
 def garment_faces(scan_vertices: np.ndarray, scan_faces: np.ndarray, band, body_vertices: np.ndarray,
-                  arms: np.ndarray, margin_cells: int = 2) -> np.ndarray:
-    """(T,) bool: scan faces on the garment: centroid inside ``band`` (``SkirtBand.contains``)
-    and nearest a body vertex (``body_vertices`` (N, 3), posed on the scan) that is not on an
-    arm or hand (``arms`` (N,) bool): a hand on the hip stays the body's."""
+                  arms: np.ndarray, body_faces: np.ndarray | None = None, margin_cells: int = 2) -> np.ndarray:
+    """(T,) bool: scan faces on the garment: centroid inside ``band`` (``SkirtBand.contains``),
+    or up to ``TOP_M`` above its top, inside its top outline and more than ``UNEXPLAINED_M``
+    from the body (``body_faces`` given: the skirt's part above the hips that the body does not
+    sample, e.g. a panel in front of the crotch); and nearest a body vertex
+    (``body_vertices`` (N, 3), posed on the scan) that is not on an arm or hand (``arms`` (N,)
+    bool): a hand on the hip stays the body's."""
     centroids = np.asarray(scan_vertices, np.float64)[scan_faces].mean(axis=1)
     on = band.contains(centroids, margin_cells)
+    if body_faces is not None:
+        z = centroids[:, 2]
+        above = np.flatnonzero((z > band.z_top) & (z <= band.z_top + TOP_M))
+        under = np.c_[centroids[above, :2], np.full(len(above), band.z_top - 1e-3)]
+        above = above[band.contains(under, margin_cells + 2)]
+        if len(above):
+            from ..metrics.measures import ClosestPointIndex
+
+            dist, _, _ = ClosestPointIndex(body_vertices, body_faces).query(centroids[above])
+            on[above[dist > UNEXPLAINED_M]] = True
     if on.any():
         _, nearest = cKDTree(body_vertices).query(centroids[on])
         on[np.flatnonzero(on)[arms[nearest]]] = False
@@ -155,7 +170,7 @@ def extract_garment(scan, band, result) -> GarmentMesh | None:
     limbs, names = vertex_limbs(st.body.bone_names, st.skin_indices, st.skin_weights)
     arms = limb_mask(limbs, names, ("arm", "hand"))
     faces = np.asarray(scan.faces)
-    keep = largest_piece(faces, garment_faces(scan.vertices, faces, band, result.posed_vertices, arms))
+    keep = largest_piece(faces, garment_faces(scan.vertices, faces, band, result.posed_vertices, arms, st.faces))
     if keep.sum() < MIN_FACES:
         return None
     kept = np.flatnonzero(keep)
@@ -175,9 +190,9 @@ def settle_under(result, garment: GarmentMesh | None, inside: float = INSIDE_M, 
     """Keep the legs a garment hides (``result.excluded``) on the body, inside the garment:
     their offset from the posed body (along its normals) is never outward (the completion
     carries the clothes' offsets from the waist and the knees into them: a bulge under the
-    skirt), is smoothed over the hidden region (the sampled vertices fixed) and pulled in
-    wherever the body would come within ``inside`` metres of the garment (``garment``: the
-    kept mesh, or None: no pulling). Updates the posed and rest vertices and the displacement
+    skirt), is smoothed over the hidden region, and it and the completed vertices of the
+    torso and legs are pulled in wherever they would come within ``inside`` metres of the
+    garment (``garment``: the kept mesh, or None: no pulling). Updates the posed and rest vertices and the displacement
     in place; returns how many vertices were pulled in."""
     from ..metrics.measures import ClosestPointIndex
 
@@ -186,6 +201,9 @@ def settle_under(result, garment: GarmentMesh | None, inside: float = INSIDE_M, 
         return 0
     st = result.subtemplate
     hidden = np.asarray(hidden, bool)
+    limbs, names = vertex_limbs(st.body.bone_names, st.skin_indices, st.skin_weights)
+    movable = hidden | (np.asarray(result.completed_mask, bool) & ~limb_mask(limbs, names, ("arm", "hand", "foot",
+                                                                                             "head")))
     base = np.asarray(result.template_posed, np.float64)
     normals = mesh_ops.vertex_normals(base, st.faces)
     d = np.einsum("ij,ij->i", np.asarray(result.posed_vertices) - base, normals)
@@ -195,7 +213,7 @@ def settle_under(result, garment: GarmentMesh | None, inside: float = INSIDE_M, 
     new[hidden] = np.minimum(smoothed[hidden], 0.0)
     pulled = 0
     if garment is not None and len(garment.faces):
-        h = np.flatnonzero(hidden)
+        h = np.flatnonzero(movable)
         p = base[h] + new[h, None] * normals[h]
         dist, q, face = ClosestPointIndex(garment.vertices, garment.faces).query(p)
         n_g = mesh_ops.face_normals(garment.vertices, garment.faces)[face]
@@ -204,7 +222,7 @@ def settle_under(result, garment: GarmentMesh | None, inside: float = INSIDE_M, 
         push = (dist < REACH_M) & (outward > -inside)
         new[h[push]] -= outward[push] + inside
         pulled = int(push.sum())
-    change = np.where(hidden, new - d, 0.0)
+    change = np.where(movable, new - d, 0.0)
     result.posed_vertices = np.asarray(result.posed_vertices, np.float64) + change[:, None] * normals
     result.displacement = np.asarray(result.displacement, np.float64) + change
     skinning = st.pose(result.params.shape, result.params.pose).skinning
