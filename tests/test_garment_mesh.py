@@ -231,3 +231,35 @@ def test_the_skirt_is_looked_for_once_per_command(monkeypatch):
     given = register_command.Target(scan, None, "scan")  # body parameters given: no fit, detected in the registration
     register_command.register_target(request, None, None, given, lambda f, m: None)
     assert seen["band"] is DETECT
+
+
+def test_the_legs_under_a_kept_garment_stay_inside_it_and_on_the_body(anny_body, anny_subtemplate):
+    """No bulge: the hidden legs' outward offsets (the completion's, carried from the clothes
+    around) are dropped, and where the body would poke through the garment it is pulled in
+    behind it; the other vertices do not move, and the rest pose still poses onto them."""
+    from shert_addon.core import mesh_ops
+    from shert_addon.core.body.limbs import limb_mask, vertex_limbs
+
+    result = toy_result(anny_body, anny_subtemplate)
+    st = anny_subtemplate
+    limbs, names = vertex_limbs(anny_body.bone_names, st.skin_indices, st.skin_weights)
+    thighs = limb_mask(limbs, names, ("thigh",))
+    normals = mesh_ops.vertex_normals(result.template_posed, st.faces)
+    bulged = result.template_posed + np.where(thighs, 0.02, 0.0)[:, None] * normals  # a 2 cm bulge
+    result.posed_vertices, result.displacement, result.excluded = bulged, np.where(thighs, 0.02, 0.0), thighs
+    before = result.posed_vertices.copy()
+    # the garment: the thighs' own surface 1 cm in (the fitted body pokes 1 cm through it)
+    inner = thighs[st.faces].all(axis=1)
+    cut = gm._compact(result.template_posed - 0.01 * normals, st.faces[inner])
+    garment = gm.GarmentMesh(cut[0], cut[0], cut[1], np.zeros((len(cut[0]), 1), np.int32),
+                             np.ones((len(cut[0]), 1), np.float32), None, np.flatnonzero(inner))
+    pulled = gm.settle_under(result, garment)
+    assert pulled > 0.5 * thighs.sum()
+    d = result.displacement
+    covered = thighs & np.isin(np.arange(st.n_vertices), st.faces[inner]) & ~mesh_ops.dilate_vertex_mask(
+        ~thighs, st.adjacency, 3)
+    assert d[thighs].max() <= 1e-9 and np.median(d[covered]) < -0.012  # behind the garment, not on it
+    np.testing.assert_array_equal(result.posed_vertices[~thighs], before[~thighs])
+    skinning = st.pose(result.params.shape, result.params.pose).skinning
+    np.testing.assert_allclose(lbs.skin_vertices(result.rest_vertices, st.skin_indices, st.skin_weights, skinning),
+                               result.posed_vertices, atol=1e-6)
