@@ -110,14 +110,23 @@ def register_scan(scan: ScanData, subtemplate: SubTemplate, params: BodyParams,
             progress(0.88, f"refining ({settings.refine_iterations} pass(es))")
         colors = scan.colors[:, :3] if source == "vertex_colors" else None
         refine_result(result, refiner, scan.target, colors, settings.refine_iterations, keep=result.excluded)
-    if band is not None and settings.garment == "garment":
-        result.garment_mesh = extract_garment(scan, band, result)  # the skirt kept on the rig
-    if band is not None and settings.garment != "follow":
-        settle_under(result, result.garment_mesh)  # the legs under it on the body, inside the garment
+    if band is not None:
+        keep_garment(result, scan, band, settings.garment == "garment")
     made = with_texture(result, scan, source, texture_resolution, progress)
     if not texture_async:
         made.wait_texture()
     return made
+
+
+def keep_garment(result: RegistrationResult, scan: ScanData, band, as_mesh: bool) -> None:
+    """Under a detected skirt (``band``): with ``as_mesh`` the scan's skirt kept as a garment
+    mesh on the rig (``result.garment_mesh``), and the legs under it settled on the body,
+    inside the garment (``garment_mesh.settle_under``); the seconds in ``timings["garment_s"]``."""
+    t = time.perf_counter()
+    if as_mesh:
+        result.garment_mesh = extract_garment(scan, band, result)
+    settle_under(result, result.garment_mesh)
+    result.timings["garment_s"] = time.perf_counter() - t
 
 
 def skirt_band(scan: ScanData, settings: RegistrationSettings, on_scan_mesh: bool, band=DETECT):
