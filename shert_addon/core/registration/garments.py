@@ -24,6 +24,7 @@ SLICE_M = 0.02  # slice spacing (each slice takes points within half of it)
 BAND = (0.26, 0.42)  # searched heights (fractions of the height above the lowest point): below the
 # crotch, where legs always make separate outlines unless they touch
 WAIST = (0.56, 0.64)
+NEIGHBOUR_SLICES = 2  # a band slice is the union of the outlines this many slices either side
 DETECT = "detect"  # a caller's "not looked for yet" (None is "looked for: none")
 AREA_RATIO = 1.5  # a skirt slice's hull area > this x the waist's (seen: skirts 3-5x, hips 1.1-1.4x)
 # a tight (pencil) skirt, 0.9-2.2x the waist (the held-out dressed skirt; one thigh 0.15-0.75x, baggy
@@ -143,7 +144,10 @@ def detect_skirt(vertices: np.ndarray, faces: np.ndarray, n_points: int = 40_000
     z_top = z_min + BAND[1] * height + 0.06  # the garment joins the body at the hips
     top = int(np.ceil((z_top - zs[a]) / SLICE_M)) + 1
     stack = [outlines[k] if k < len(outlines) else outline(zs[a] + (k - a) * SLICE_M) for k in range(a, a + top)]
-    return SkirtBand(float(zs[a]), float(z_top), float(zs[a]), origin, np.stack(stack))
+    # each slice with its neighbours within 4 cm: a slice whose largest outline is only part of
+    # a wide skirt (a panel apart) does not cut the band into strips
+    slices = ndimage.maximum_filter1d(np.stack(stack).astype(np.uint8), size=2 * NEIGHBOUR_SLICES + 1, axis=0) > 0
+    return SkirtBand(float(zs[a]), float(z_top), float(zs[a]), origin, slices)
 
 
 def _tight_hem(ratio: np.ndarray, zs: np.ndarray, z_max: float) -> int | None:
