@@ -61,10 +61,15 @@ def test_the_garment_covers_the_skirt_and_not_the_legs(skirted):
     centroid_z = v[f[skirt_faces]].mean(axis=1)[:, 2]
     inside = skirt_faces[centroid_z < band.z_top - 0.01]
     assert np.isin(inside, kept).mean() > 0.95  # the skirt up to the hips
-    # a hand: the body vertices nearest those faces being an arm's, they stay the body's
+    # a hand: the faces within HAND_M of an arm's vertices stay the body's, the rest of the skirt does not
+    from scipy.spatial import cKDTree
+
     arms = body_v[:, 0] > 0.0  # (pretend the left leg were an arm)
     left = gm.garment_faces(v, f, band, body_v, arms)
-    assert not (left & (v[f].mean(axis=1)[:, 0] > 0.25)).any()
+    gap, nearest = cKDTree(body_v).query(v[f[kept]].mean(axis=1))
+    hand = arms[nearest] & (gap < gm.HAND_M)
+    assert hand.sum() > 20 and not left[kept[hand]].any()
+    assert left[kept[~hand]].all() and (arms[nearest] & ~hand).sum() > 100  # a wide skirt beside the "hand" kept
 
 
 def test_blended_weights_sum_to_one_and_pose_the_skirt_with_the_legs(skirted):

@@ -24,6 +24,7 @@ SMOOTH_STEPS = 8  # explicit smoothing steps of the weights over the garment's e
 MIN_FACES = 50  # a smaller cut-out is not a garment (nothing is kept)
 TOP_M = 0.12  # the garment may reach this far above the band's top (the hips) ...
 UNEXPLAINED_M = 0.01  # ... where the scan is farther than this from the registered body
+HAND_M = 0.04  # scan faces this close to the body's arms and hands are theirs, not the garment's
 
 
 @dataclass
@@ -58,7 +59,7 @@ def garment_faces(scan_vertices: np.ndarray, scan_faces: np.ndarray, band, body_
     from the body (``body_faces`` given: the skirt's part above the hips that the body does not
     sample, e.g. a panel in front of the crotch); and nearest a body vertex
     (``body_vertices`` (N, 3), posed on the scan) that is not on an arm or hand (``arms`` (N,)
-    bool): a hand on the hip stays the body's."""
+    bool) within ``HAND_M``: a hand on the hip stays the body's, a wide skirt beside it does not."""
     centroids = np.asarray(scan_vertices, np.float64)[scan_faces].mean(axis=1)
     on = band.contains(centroids, margin_cells)
     if body_faces is not None:
@@ -72,8 +73,8 @@ def garment_faces(scan_vertices: np.ndarray, scan_faces: np.ndarray, band, body_
             dist, _, _ = ClosestPointIndex(body_vertices, body_faces).query(centroids[above])
             on[above[dist > UNEXPLAINED_M]] = True
     if on.any():
-        _, nearest = cKDTree(body_vertices).query(centroids[on])
-        on[np.flatnonzero(on)[arms[nearest]]] = False
+        dist, nearest = cKDTree(body_vertices).query(centroids[on])
+        on[np.flatnonzero(on)[arms[nearest] & (dist < HAND_M)]] = False
     return on
 
 
