@@ -40,6 +40,27 @@ def registration_distances(scan_vertices, scan_faces, result_vertices, result_fa
             "result_to_scan_cm": float(r2s.mean()), "result_to_scan_p50_cm": float(np.median(r2s))}
 
 
+def result_figures(scan_vertices, scan_faces, result, scan_index: ClosestPointIndex | None = None) -> dict:
+    """``registration_distances`` of a ``RegistrationResult`` and the figures of issue 23 items
+    2, 4, 5: hole fraction, the parts taken from the template (``template_parts``), the
+    share of vertices the follow step put on the scan, and the artefact figure
+    (``core.metrics.artefacts``: result roughness / the scan's, median and 90th percentile,
+    overall and on the seam band)."""
+    from ..core.metrics.artefacts import artefact_figure, seam_band
+
+    st = result.subtemplate
+    out = registration_distances(scan_vertices, scan_faces, result.posed_vertices, st.faces, scan_index)
+    art = artefact_figure(result.posed_vertices, st.faces, scan_vertices, scan_faces,
+                          seam=seam_band(result.completed_mask, st.adjacency))
+    out.update(hole_fraction=float(result.hole_fraction),
+               template_parts=[k for k, v in result.parts.items() if v.get("source") == "template"],
+               parts={k: f"{v['source']} c{v['coverage']:.2f} n{v['noise_mm']:.2f} x{v['culled']:.2f}"
+                      for k, v in result.parts.items()},
+               follow=dict(result.follow),
+               **{f"artefact_{k}": v for k, v in art.items()})
+    return out
+
+
 def body_to_scan_cm(body, params, scan_index: ClosestPointIndex) -> float:
     """Mean distance (cm) from the body posed by ``params`` (its own mesh) to the scan."""
     posed = body.pose(params.shape, params.pose).vertices
@@ -70,7 +91,13 @@ def summarise_capture(rows: list[dict]) -> dict:
     if reg:
         for key in ("scan_to_result", "scan_to_result_p50", "result_to_scan", "result_to_scan_p50", "body_to_scan",
                     "body_to_scan_after_refit"):
-            out[f"{key}_median_cm"] = float(np.median([r[f"{key}_cm"] for r in reg]))
+            if all(f"{key}_cm" in r for r in reg):
+                out[f"{key}_median_cm"] = float(np.median([r[f"{key}_cm"] for r in reg]))
+        for key in ("hole_fraction", "artefact_ratio_p50", "artefact_ratio_p90", "artefact_seam_ratio_p50",
+                    "artefact_seam_ratio_p90"):
+            values = [r[key] for r in reg if key in r]
+            if values:
+                out[f"{key}_median"] = float(np.median(values))
         far = [r["far_fraction"] for r in reg]
         out.update(far_median=float(np.median(far)), far_worst=float(max(far)),
                    subjects_over_3pct=sum(f > FAR_CM / 100.0 for f in far))

@@ -12,6 +12,7 @@ import numpy as np
 from ..core.metrics import measures as metrics
 from ..core.registration.completion import Completer
 from ..core.registration.garments import SkirtPolicy, detect_skirt
+from ..core.registration.follow import follow_result
 from ..core.registration.rounds import alternate
 from ..core.inputs.params import BodyParams
 from ..core.registration.pipeline import (Registrar, RegistrationResult, RegistrationSettings, check_scale,
@@ -103,6 +104,7 @@ def register_scan(scan: ScanData, subtemplate: SubTemplate, params: BodyParams,
 
     result.completer = completer_name(completer)
     result.timings["bvh_build_s"] = bvh_s
+    follow_result(result, target, settings.follow)
     if refiner is not None:
         if progress:
             progress(0.88, f"refining ({settings.refine_iterations} pass(es))")

@@ -27,7 +27,7 @@ from ..core.registration.pipeline import RegistrationSettings
 from ..core.registration.sns import SNSSettings
 from .errors import UsageError
 
-PARTS = ("face", "hands", "feet")
+PARTS = ("face", "hands", "feet", "auto")  # auto: hands, feet, face and head by the scan's evidence
 FACINGS = ("auto", "-Y", "+X", "+Y", "-X")
 
 
@@ -220,12 +220,15 @@ SETTINGS: tuple[Setting, ...] = (
        "assets/completion_unet.pt)", "Completion", _ALL, target="completion.weights", label="Weights"),
     _s("dilate", "int", "grow the holes by this many vertex rings before filling", "Completion", _ALL,
        target="completion.dilate_rings", low=0, high=50, panel_high=20, unit="vertex rings", label="Dilate holes"),
-    _s("replace", "parts", "the parts taken from the template, not the scan (none: keep the scan's everywhere)",
+    _s("replace", "parts", "the parts taken from the template, not the scan (auto: each of hands, feet, face and "
+       "head where the scan misses it or is noise there; none: keep the scan's everywhere)",
        "Completion", _ALL, target="completion.replace", choices=PARTS, label="Template parts",
        alias=("no_replace", ())),
     _s("garment", "choice", "a detected skirt or dress: the legs under it from the body model (template) or "
        "sample the garment (follow)", "Completion", _ALL, target="garment", choices=("template", "follow"),
        label="Skirt / dress"),
+    _s("follow", "bool", "a final step that moves the result onto the scan where it lies within 3 cm (folds, hems, "
+       "completed bands), without folding a face", "Completion", _ALL, target="follow.enabled", label="Follow the scan"),
     _s("refit", "int", "fit <-> SNS rounds: refit the body to the sampled pairs and sample again (default: 2 "
        "when the body is fitted here, 0 with given body parameters)", "Fit-SNS rounds", _ALL,
        target="refit_rounds", low=0, high=5, panel_default=2, label="Fit-SNS rounds"),
@@ -281,6 +284,7 @@ def to_registration(values: dict, base: RegistrationSettings | None = None) -> R
     value, or a name left out, keeps ``base``'s / the default)."""
     out = dataclasses.replace(base) if base is not None else RegistrationSettings()
     out.sns, out.completion = dataclasses.replace(out.sns), dataclasses.replace(out.completion)
+    out.follow = dataclasses.replace(out.follow)
     for name, value in values.items():
         s = BY_NAME[name]
         if s.target is None or value is None:

@@ -129,8 +129,8 @@ class LearnedCompleter:
         pred = self.predict(data, known)
         values = np.where(known, data.displacement, pred)
         fixed = known
-        if s.replace:
-            parts = part_mask(data.vertex_part, data.part_labels, tuple(s.replace))
+        if data.parts_to_replace(s):
+            parts = part_mask(data.vertex_part, data.part_labels, data.parts_to_replace(s))
             band = dilate_vertex_mask(parts, adj, s.blend_rings) & ~parts
             fixed = (known & ~band) | parts
             values = np.where(parts, 0.0, values)

@@ -19,20 +19,23 @@ from scipy.sparse.csgraph import connected_components
 from ..mesh_ops import dilate_vertex_mask, face_geometry_columns, folded_pairs, grow_vertex_set, stretched_faces, uniform_laplacian, vertex_adjacency
 from .sparse_solve import solve_spd
 
-REPLACEABLE_PARTS = {"face": ("face",), "hands": ("hand.L", "hand.R"), "feet": ("foot.L", "foot.R")}
+REPLACEABLE_PARTS = {"face": ("face",), "hands": ("hand.L", "hand.R"), "feet": ("foot.L", "foot.R"),
+                     **{p: (p,) for p in ("hand.L", "hand.R", "foot.L", "foot.R", "head")}}
 
 
 @dataclass
 class CompletionSettings:
     """method: "biharmonic" or "harmonic" (or "learned": ``services.learned.make_completer``
     builds the network completer); dilate_rings: grow the hole mask by this many vertex
-    rings; replace: parts taken from the template ("face", "hands", "feet"); blend_rings:
+    rings; replace: parts taken from the template ("face", "hands", "feet"; "auto": each of
+    hands, feet, face and head decided on the SNS evidence, ``parts.decide_parts``, besides
+    any listed); blend_rings:
     rings of free vertices between a replaced part and the scan data; weights: the learned
     completer's weights file (None: the shipped one)."""
 
     method: str = "biharmonic"
     dilate_rings: int = 2
-    replace: tuple[str, ...] = ("face", "hands", "feet")
+    replace: tuple[str, ...] = ("auto",)
     blend_rings: int = 3
     weights: str | None = None
 
@@ -44,7 +47,8 @@ class CompletionInput:
     faces (M, 3); corner_uvs (M, 3, 2); star_vertices / star_normals (N, 3): the canonical
     star-pose template; displacement (N,) metres along the normal, valid where ``known``;
     known (N,) bool; vertex_part (N,) int8 into part_labels; optional precomputed
-    laplacian / adjacency (N, N) sparse.
+    laplacian / adjacency (N, N) sparse; replace: the parts taken from the template in this
+    call (part labels or groups), decided by the registration (None: the settings' list).
     """
 
     faces: np.ndarray
@@ -57,6 +61,12 @@ class CompletionInput:
     part_labels: list[str] = field(default_factory=list)
     laplacian: sp.csr_matrix | None = None
     adjacency: sp.csr_matrix | None = None
+    replace: tuple[str, ...] | None = None
+
+    def parts_to_replace(self, settings: "CompletionSettings") -> tuple[str, ...]:
+        """The parts a completer takes from the template: ``replace`` when the registration
+        decided them, else the settings' list ("auto" alone: none)."""
+        return tuple(self.replace if self.replace is not None else settings.replace)
 
     def operators(self) -> tuple[sp.csr_matrix, sp.csr_matrix]:
         """(Laplacian, adjacency), computed here when not given."""
@@ -72,7 +82,9 @@ class Completer(Protocol):
 
 
 def part_mask(vertex_part: np.ndarray, part_labels: list[str], replace: tuple[str, ...]) -> np.ndarray:
-    """(N,) True on the vertices of the parts named in ``replace``."""
+    """(N,) True on the vertices of the parts named in ``replace`` (groups or part labels;
+    "auto" names none)."""
+    replace = tuple(g for g in replace if g != "auto")
     ids = [part_labels.index(p) for group in replace for p in REPLACEABLE_PARTS.get(group, (group,)) if p in part_labels]
     unknown = [g for g in replace if g not in REPLACEABLE_PARTS]
     if unknown:
@@ -123,8 +135,9 @@ class ClassicalCompleter:
         lap, adj = data.operators()
         known = data.known & ~dilate_vertex_mask(~data.known, adj, s.dilate_rings)
         values = np.where(known, data.displacement, 0.0)
-        if s.replace:
-            parts = part_mask(data.vertex_part, data.part_labels, tuple(s.replace))
+        replace = data.parts_to_replace(s)
+        if replace:
+            parts = part_mask(data.vertex_part, data.part_labels, replace)
             # the part itself is the template (d = 0); a band around it blends freely
             band = dilate_vertex_mask(parts, adj, s.blend_rings) & ~parts
             known = (known & ~band) | parts

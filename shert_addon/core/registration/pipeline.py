@@ -14,7 +14,9 @@ from typing import Callable
 import numpy as np
 
 from ..body import lbs
+from .follow import FollowSettings
 from .completion import ClassicalCompleter, CompletionInput, CompletionSettings, Completer, part_mask, repair_shards
+from . import parts as part_rules
 from ..metrics.measures import hole_fraction
 from ..mesh_ops import vertex_normals
 from ..inputs.params import BodyParams
@@ -67,6 +69,7 @@ class RegistrationSettings:
     refit_skip_coverage: float | None = 0.9
     refine_iterations: int = 0  # learned refinement passes after completion (paper stage 4; 0 = off)
     refine_weights: str | None = None  # the refinement network's weights (None: the shipped ones)
+    follow: FollowSettings = field(default_factory=FollowSettings)  # the final follow step (follow.py)
 
 
 @dataclass
@@ -97,6 +100,9 @@ class RegistrationResult:
     refiner: str | None = None  # which refinement ran after completion (None: none)
     refine_iterations: int = 0  # how many refinement passes ran (refine_result)
     excluded: np.ndarray | None = None  # (N,) bool vertices ``register`` was told not to sample (``exclude``)
+    parts: dict = field(default_factory=dict)  # per part label: "scan" / "template" and the evidence (parts.py)
+    template_mask: np.ndarray | None = None  # (N,) bool vertices of the parts taken from the template
+    follow: dict = field(default_factory=dict)  # the final follow step's figures (follow.py), when it ran
 
     @property
     def faces(self) -> np.ndarray:
@@ -149,13 +155,14 @@ class Registrar:
         star = st.pose(shape, st.body.star_pose(shape)).vertices
         return star, vertex_normals(star, st.faces)
 
-    def _template_parts(self) -> np.ndarray:
-        """(N,) bool: the parts completion takes from the template (the shard repair leaves
-        them there)."""
-        st, c = self.subtemplate, self.settings.completion
-        if not c.replace:
-            return np.zeros(len(st.vertex_part), bool)
-        return part_mask(st.vertex_part, st.body.part_labels, tuple(c.replace))
+    def _decide_parts(self, sns, posed_vertices: np.ndarray) -> dict:
+        """Per part label: "scan" or "template" and its evidence (``parts.decide_parts``)."""
+        st = self.subtemplate
+        auto, forced = part_rules.forced_labels(tuple(self.settings.completion.replace))
+        evidence = part_rules.part_evidence(sns.displacement, sns.vertex_valid, sns.hit, st.vertex_part,
+                                            st.body.part_labels, part_rules.vertex_areas(posed_vertices, st.faces),
+                                            st.adjacency)
+        return part_rules.decide_parts(evidence, forced, auto)
 
     def register(self, target: Target, params: BodyParams, progress: Progress | None = None,
                  exclude: np.ndarray | None = None) -> RegistrationResult:
@@ -196,9 +203,12 @@ class Registrar:
         report(0.5, "completing holes")
         t = time.perf_counter()
         sns_template = self._sns_template
+        decision = self._decide_parts(sns, posed.vertices)
+        replaced = part_rules.template_labels(decision)
+        template_mask = part_mask(st.vertex_part, st.body.part_labels, replaced)
         data = CompletionInput(st.faces, st.corner_uvs, sns_template.star_vertices, sns_template.star_normals,
                                sns.displacement, sns.vertex_valid, st.vertex_part, st.body.part_labels,
-                               st.laplacian, st.adjacency)
+                               st.laplacian, st.adjacency, replace=replaced)
         displacement = self.completer.complete(data)
         completed = hole | (np.abs(displacement - sns.displacement) > 1e-6)
         timings["completion_s"] = time.perf_counter() - t
@@ -207,7 +217,7 @@ class Registrar:
             displacement, _ = repair_shards(displacement, posed.vertices, normals, sns_template.faces_t,
                                             sns_template.adjacency.pairs, sns_template.posed_geom.longest_sq,
                                             sns_template.posed_pair_cos, st.laplacian, st.adjacency,
-                                            self.settings.sns.t_stretch, movable=~self._template_parts())
+                                            self.settings.sns.t_stretch, movable=~template_mask)
             timings["repair_shards_s"] = time.perf_counter() - t
 
         report(0.85, "unposing the result")
@@ -219,7 +229,8 @@ class Registrar:
         report(1.0, "registered")
         return RegistrationResult(st, params, final, rest, posed.vertices, displacement, hole, completed,
                                   fraction, timings, dict(sns.timings),
-                                  excluded=None if exclude is None else np.asarray(exclude, bool))
+                                  excluded=None if exclude is None else np.asarray(exclude, bool),
+                                  parts=decision, template_mask=template_mask)
 
 
 def refine_result(result: RegistrationResult, refiner, target, colors: np.ndarray | None, iterations: int,

@@ -285,6 +285,7 @@ class SNSResult:
     query_range: float
     timings: dict = field(default_factory=dict)
     culled_by_size: float = 0.0  # share of the faces left by culling that ``t_connect`` dropped
+    hit: Optional[np.ndarray] = None  # (N,) bool rays that hit the target before any culling
 
 
 def run_sns(target: Target, posed_vertices=None, posed_normals=None, star_vertices=None,
@@ -344,7 +345,7 @@ def run_sns(target: Target, posed_vertices=None, posed_normals=None, star_vertic
     pos = displace(P, NP, d)
     lap("finalize")
     tm["total"] = sum(tm.values())
-    return SNSResult(pos, d, keep, vv, ~vv, r, tm, culled_by_size)
+    return SNSResult(pos, d, keep, vv, ~vv, r, tm, culled_by_size, valid)
 
 
 _CULL_THREAD = ThreadPoolExecutor(1, thread_name_prefix="shert-sns-cull")

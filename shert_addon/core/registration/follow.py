@@ -1,0 +1,180 @@
+"""The final follow step: move the completed result onto the scan wherever the scan lies
+within reach (folds, a baggy crotch, sleeves, hems, completed bands a cm or two off it).
+
+Each iteration casts from every movable result vertex along +/- its template normal (the
+result keeps SNS's form, template + d * normal; the nearer hit within ``reach`` whose normal
+agrees with the template normal by ``normal_agreement``), then solves for a smooth change x
+(N,) of the displacement of the vertices off the scan and a few rings around them:
+
+    min  sum_i w_i (x_i - h_i)^2 + lam * |L x|^2,   x = 0 on the fixed vertices,
+
+h_i the hit's offset, w_i 1 where a hit was found (0 elsewhere), L the graph Laplacian: one
+sparse SPD solve (``sparse_solve.solve_spd``), redone without the hits it misses by more
+than ``outlier`` (another surface). Faces the step folds (their normal turned more than
+``max_turn`` from the template face's) or stretches are pulled back (the change around
+them scaled down) until none is
+left. Vertices that end within ``on_scan`` of the scan count as sampled afterwards.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sp
+
+from ..mesh_ops import dilate_vertex_mask, face_normals, grow_vertex_set, vertex_normals
+from .sparse_solve import solve_spd
+from .targets import Target
+
+
+@dataclass
+class FollowSettings:
+    """enabled: run the step; reach (metres): the farthest a vertex is moved per iteration
+    (and the cast range); normal_agreement: min cos between the hit's normal and the vertex
+    normal; smoothness: lam of the Laplacian regulariser; iterations; on_scan (metres): a
+    vertex this close to the scan afterwards counts as sampled; max_turn (radians): a face
+    turned more than this from the template face is pulled back; outlier (metres): a hit
+    the smooth solve misses by more is dropped (another surface) and the solve redone;
+    parts: the body part labels that move (hands, feet, face and head keep their
+    evidence-decided surface: a hat's brim or a shoe lies far from any template face)."""
+
+    enabled: bool = True
+    reach: float = 0.03
+    normal_agreement: float = 0.5
+    smoothness: float = 0.5
+    iterations: int = 3
+    on_scan: float = 0.002
+    max_turn: float = 1.2
+    outlier: float = 0.004
+    parts: tuple[str, ...] = ("body",)
+
+
+def _hits(target: Target, vertices: np.ndarray, normals: np.ndarray, s: FollowSettings, start: float = 1e-3):
+    """(signed distance along ``normals`` (K,), valid (K,)) from ``vertices`` (K, 3): the
+    nearer acceptable hit of a ray along +n cast from ``start`` behind the vertex and one
+    along -n cast from ``start`` ahead of it (a vertex on the scan is found at ~0)."""
+    t_plus, _, n_plus = target.cast_pair(vertices - start * normals, normals, s.reach + start)
+    t_minus, _, n_minus = target.cast_pair(vertices + start * normals, normals, s.reach + start)
+    oriented = getattr(target, "oriented", True)
+    d = np.stack([t_plus[0] - start, -(t_minus[1] - start)])  # (2, K) signed along +n
+    cos = np.stack([np.einsum("ij,ij->i", n_plus[0], normals), np.einsum("ij,ij->i", n_minus[1], normals)])
+    ok = np.isfinite(d) & ((cos if oriented else np.abs(cos)) >= s.normal_agreement)
+    d = np.where(ok, d, np.inf)
+    best = d[np.argmin(np.abs(d), axis=0), np.arange(len(vertices))]
+    valid = np.isfinite(best)
+    return np.where(valid, best, 0.0).astype(np.float64), valid
+
+
+def _solve(free: np.ndarray, target: np.ndarray, weight: np.ndarray, laplacian_csc: sp.csc_matrix,
+           lam: float) -> np.ndarray:
+    """(K,) offsets of the free vertices (the rest fixed at 0): min sum w (x - target)^2 + lam |L x|^2."""
+    lap = laplacian_csc[:, free]  # the fixed vertices' offset is 0: their columns drop out
+    a = (sp.diags(weight + 1e-9) + lam * (lap.T @ lap)).tocsc()
+    return solve_spd(a, weight * target)
+
+
+def _bad_faces(vertices: np.ndarray, faces: np.ndarray, template_normals: np.ndarray, template_area: np.ndarray,
+               max_turn: float, max_area: float = 3.0) -> np.ndarray:
+    """(M,) faces turned more than ``max_turn`` from the template's, or grown past ``max_area``."""
+    n = face_normals(vertices, faces, normalize=False)
+    area = np.linalg.norm(n, axis=1)
+    cos = np.einsum("ij,ij->i", n, template_normals) / np.maximum(area, 1e-30)
+    return (cos < np.cos(max_turn)) | (area > max_area * template_area) | (area < 1e-3 * template_area)
+
+
+def follow_scan(template_vertices: np.ndarray, template_normals: np.ndarray, displacement: np.ndarray,
+                faces: np.ndarray, target: Target, movable: np.ndarray, laplacian: sp.csr_matrix,
+                adjacency: sp.csr_matrix, settings: FollowSettings | None = None) -> tuple[np.ndarray, np.ndarray, dict]:
+    """(new displacement (N,), on_scan (N,) bool, figures) of the follow step on the result
+    ``template_vertices + displacement * template_normals`` (N, 3), faces (M, 3): each
+    movable vertex is moved along its template normal (the result keeps SNS's form) onto the
+    scan hit within reach, smoothly; ``movable`` (N,) bool. Figures: vertices moved, the mean
+    and largest move (mm), faces pulled back, the share of movable vertices on the scan
+    before and after."""
+    s = settings or FollowSettings()
+    d = np.asarray(displacement, np.float64).copy()
+    movable = np.asarray(movable, bool)
+    tn = face_normals(template_vertices, faces, normalize=False)
+    ta = np.linalg.norm(tn, axis=1)
+    tn = tn / np.maximum(ta, 1e-30)[:, None]
+    lap = laplacian.tocsc()
+    idx = np.flatnonzero(movable)
+    pos = lambda dd: template_vertices + dd[:, None] * template_normals  # noqa: E731
+    bad_before = _bad_faces(pos(d), faces, tn, ta, s.max_turn)
+    h0, ok0 = _hits(target, pos(d)[idx], template_normals[idx], s)
+    on_before = ok0 & (np.abs(h0) <= s.on_scan)
+    pulled = 0
+    for _ in range(max(0, s.iterations)):
+        h, ok = _hits(target, pos(d)[idx], template_normals[idx], s)
+        off = ok & (np.abs(h) > 0.5 * s.on_scan)
+        if not off.any():
+            break
+        # the free set: the vertices off the scan and a few rings around them (anchored by their hits)
+        free = grow_vertex_set(idx[off], adjacency, 4)
+        free = free[movable[free]]
+        at = np.searchsorted(idx, free)
+        goal, w = h[at] * ok[at], ok[at].astype(np.float64)
+        x = _solve(free, goal, w, lap, s.smoothness)
+        w = w * (np.abs(x - goal) < s.outlier)  # hits the smooth surface cannot reach: another surface
+        x = _solve(free, goal, w, lap, s.smoothness)
+        trial = d.copy()
+        trial[free] += x
+        for _ in range(6):  # pull back what the step folded (never what was folded before)
+            bad = _bad_faces(pos(trial), faces, tn, ta, s.max_turn) & ~bad_before
+            if not bad.any():
+                break
+            seed = np.zeros(len(d), bool)
+            seed[faces[bad].ravel()] = True
+            back = dilate_vertex_mask(seed, adjacency, 2)[free]
+            pulled += int(bad.sum())
+            x[back] *= 0.3
+            trial[free] = d[free] + x
+        d = trial
+    h1, ok1 = _hits(target, pos(d)[idx], template_normals[idx], s)
+    on_scan = np.zeros(len(d), bool)
+    on_scan[idx[ok1 & (np.abs(h1) <= s.on_scan)]] = True
+    moved = np.abs(d - displacement)
+    some = moved > 1e-4
+    figures = {"moved": int(some.sum()), "mean_move_mm": round(float(moved[some].mean() * 1e3) if some.any() else 0.0, 3),
+               "max_move_mm": round(float(moved.max() * 1e3), 2), "pulled_back_faces": pulled,
+               "on_scan_before": round(float(on_before.mean()) if len(idx) else 0.0, 4),
+               "on_scan": round(float(on_scan[idx].mean()) if len(idx) else 0.0, 4)}
+    return d, on_scan, figures
+
+
+def follow_result(result, target: Target, settings: FollowSettings | None = None, keep: np.ndarray | None = None):
+    """Run :func:`follow_scan` on a ``pipeline.RegistrationResult`` in place: posed and rest
+    vertices, the displacement (the offset along the template normal), the hole and
+    completed masks (vertices now on the scan count as sampled), the hole fraction,
+    ``result.follow`` (the figures) and ``timings["follow_s"]``. The template parts
+    (``result.template_mask``), ``keep`` (N,) bool and ``result.excluded`` do not move."""
+    import time
+
+    from ..body import lbs
+    from ..metrics.measures import hole_fraction
+
+    s = settings or FollowSettings()
+    if not s.enabled:
+        return result
+    t = time.perf_counter()
+    st = result.subtemplate
+    labels = [st.body.part_labels.index(p) for p in s.parts if p in st.body.part_labels]
+    fixed = ~np.isin(st.vertex_part, labels)
+    for mask in (result.template_mask, keep, result.excluded):
+        if mask is not None:
+            fixed |= np.asarray(mask, bool)
+    normals = vertex_normals(result.template_posed, st.faces)
+    displacement = np.einsum("ij,ij->i", result.posed_vertices - result.template_posed, normals)
+    d, on_scan, figures = follow_scan(result.template_posed, normals, displacement, st.faces, target, ~fixed,
+                                      st.laplacian, st.adjacency, s)
+    final = result.posed_vertices + (d - displacement)[:, None] * normals
+    posed = st.pose(result.params.shape, result.params.pose)
+    result.posed_vertices = final
+    result.rest_vertices = lbs.unskin_vertices(final, st.skin_indices, st.skin_weights, posed.skinning)
+    result.displacement = d
+    result.hole_mask = result.hole_mask & ~on_scan
+    result.completed_mask = result.completed_mask & ~on_scan
+    result.hole_fraction = hole_fraction(result.hole_mask, result.template_posed, st.faces)
+    result.follow = {**figures, "hole_fraction": round(float(result.hole_fraction), 4)}
+    result.timings["follow_s"] = time.perf_counter() - t
+    return result

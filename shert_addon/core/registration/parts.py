@@ -1,0 +1,124 @@
+"""Parts by evidence: which of hands, feet, face and head keep the scan's samples and which
+are taken from the template, decided per part from what SNS found there.
+
+A part keeps the scan (its holes completed like any other) where the scan explains it: a
+shoe, a fist, a hat or a hood sampled over most of the part, smoothly. It is taken from the
+template (displacement 0, blended into the scan around it) where the scan is missing
+(little of the part's area sampled) or noise (the sampled displacement rough from vertex to
+vertex, or most of what the rays hit culled). The evidence, per part:
+
+- ``coverage``: share of the part's template area whose vertices hold a kept sample;
+- ``noise_mm``: RMS of the sampled displacement minus the mean of its sampled neighbours
+  (mm; a smooth surface, even one cm off the template, gives well under 1 mm);
+- ``culled``: share of the part's vertices whose ray hit the scan but whose sample was culled;
+- ``distance_mm``: median |displacement| of the kept samples (mm, how far the scan lies
+  from the template there: informative, not a criterion).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sp
+
+#: the parts decided one by one, by their body part labels (a body without a label skips it)
+DECIDED_PARTS = ("hand.L", "hand.R", "foot.L", "foot.R", "face", "head")
+#: setting groups -> part labels (the ``replace`` setting's spelling)
+GROUPS = {"face": ("face",), "hands": ("hand.L", "hand.R"), "feet": ("foot.L", "foot.R")}
+
+
+@dataclass
+class PartEvidence:
+    """Thresholds of the decision: the scan is kept when ``coverage >= min_coverage`` (feet:
+    ``min_foot_coverage``, their soles are never seen by a standing scan), ``noise_mm <=
+    max_noise_mm`` and ``culled <= max_culled`` (1: the culled share only reported)."""
+
+    min_coverage: float = 0.5
+    min_foot_coverage: float = 0.4
+    max_noise_mm: float = 1.5
+    max_culled: float = 1.0
+
+
+def vertex_areas(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """(N,) a third of the area of the faces around each vertex (m^2)."""
+    a = 0.5 * np.linalg.norm(np.cross(vertices[faces[:, 1]] - vertices[faces[:, 0]],
+                                      vertices[faces[:, 2]] - vertices[faces[:, 0]]), axis=1)
+    return np.bincount(faces.ravel(), weights=np.repeat(a / 3.0, 3), minlength=len(vertices))
+
+
+def sample_roughness(displacement: np.ndarray, valid: np.ndarray, adjacency: sp.csr_matrix) -> np.ndarray:
+    """(N,) |d - mean of the sampled neighbours' d| (metres) at sampled vertices with a sampled
+    neighbour; NaN elsewhere."""
+    v = np.asarray(valid, np.float64)
+    d = np.where(valid, displacement, 0.0).astype(np.float64)
+    count = adjacency @ v
+    mean = (adjacency @ d) / np.maximum(count, 1.0)
+    return np.where(valid & (count > 0), np.abs(d - mean), np.nan)
+
+
+def part_evidence(displacement: np.ndarray, valid: np.ndarray, hit: np.ndarray | None, vertex_part: np.ndarray,
+                  part_labels: list[str], areas: np.ndarray, adjacency: sp.csr_matrix) -> dict[str, dict]:
+    """{part label: {"coverage", "noise_mm", "culled", "distance_mm", "vertices"}} for the
+    ``DECIDED_PARTS`` the body labels. ``displacement`` (N,) metres, ``valid`` (N,) kept
+    samples, ``hit`` (N,) rays that hit the scan before culling (None: taken as ``valid``),
+    ``areas`` (N,) vertex areas."""
+    rough = sample_roughness(displacement, valid, adjacency)
+    hit = valid if hit is None else np.asarray(hit, bool)
+    out = {}
+    for label in DECIDED_PARTS:
+        if label not in part_labels:
+            continue
+        on = np.asarray(vertex_part) == part_labels.index(label)
+        if not on.any():
+            continue
+        a = areas[on]
+        ok = valid[on]
+        r = rough[on]
+        r = r[np.isfinite(r)]
+        hits = int(hit[on].sum())
+        out[label] = {
+            "coverage": round(float(a[ok].sum() / max(a.sum(), 1e-20)), 4),
+            "noise_mm": round(float(np.sqrt(np.mean(r ** 2)) * 1000.0) if r.size else float("nan"), 3),
+            "culled": round(float((hit[on] & ~valid[on]).sum() / max(hits, 1)), 4),
+            "distance_mm": round(float(np.median(np.abs(displacement[on][ok])) * 1000.0) if ok.any() else float("nan"), 2),
+            "vertices": int(on.sum()),
+        }
+    return out
+
+
+def decide_parts(evidence: dict[str, dict], forced: tuple[str, ...] = (), auto: bool = True,
+                 thresholds: PartEvidence | None = None) -> dict[str, dict]:
+    """{part label: evidence + {"source": "scan" | "template", "why": ...}}. ``forced``: part
+    labels always taken from the template (an explicit ``replace`` list); with ``auto`` the
+    others are decided on the evidence, without it they keep the scan."""
+    t = thresholds or PartEvidence()
+    out = {}
+    for label, e in evidence.items():
+        if label in forced:
+            source, why = "template", "asked"
+        elif not auto:
+            source, why = "scan", "asked"
+        elif e["coverage"] < (least := t.min_foot_coverage if label.startswith("foot") else t.min_coverage):
+            source, why = "template", f"coverage {e['coverage']:.2f} < {least}"
+        elif not np.isfinite(e["noise_mm"]) or e["noise_mm"] > t.max_noise_mm:
+            source, why = "template", f"noise {e['noise_mm']:.2f} mm > {t.max_noise_mm}"
+        elif e["culled"] > t.max_culled:
+            source, why = "template", f"culled {e['culled']:.2f} > {t.max_culled}"
+        else:
+            source, why = "scan", "sampled over the part"
+        out[label] = {**e, "source": source, "why": why}
+    return out
+
+
+def forced_labels(replace: tuple[str, ...]) -> tuple[bool, tuple[str, ...]]:
+    """(auto, the part labels always replaced) of a ``replace`` setting: "auto" decides the
+    parts not listed on the evidence; the groups listed ("face", "hands", "feet") or labels
+    ("hand.L", ...) are always replaced."""
+    auto = "auto" in replace
+    labels = tuple(p for g in replace if g != "auto" for p in GROUPS.get(g, (g,)))
+    return auto, labels
+
+
+def template_labels(decision: dict[str, dict]) -> tuple[str, ...]:
+    """The part labels the decision takes from the template."""
+    return tuple(k for k, v in decision.items() if v["source"] == "template")
