@@ -83,7 +83,8 @@ def add_settings(parser: argparse.ArgumentParser, surface: str, for_rows: bool =
         if s.alias is not None:
             alias, value = s.alias
             parser.add_argument("--" + alias.replace("_", "-"), dest=s.name, action="store_const", const=value,
-                                help=f"the same as {s.flag} {','.join(value) if value else 'none'}")
+                                help=f"the same as {s.flag} {','.join(value) if value else 'none'}" if isinstance(
+                                    value, tuple) else f"turn {s.flag} off")
 
 
 def _add_demo(sub) -> None:

@@ -17,6 +17,8 @@ HOLE_ATTRIBUTE = "shert_hole"  # float point attribute (1 = SNS hole)
 COMPLETED_ATTRIBUTE = "shert_completed"
 HOLE_GROUP = "SHERT holes"  # the same masks as vertex groups, for selection and masking in Blender
 COMPLETED_GROUP = "SHERT completed"
+TEMPLATE_ATTRIBUTE = "shert_template"  # 1 = the vertex is the template's (a part taken from the template)
+TEMPLATE_GROUP = "SHERT template parts"
 
 
 def build_body_armature(body, shape: np.ndarray, pose, name: str, collection=None):
@@ -44,6 +46,10 @@ def build_result_objects(result: RegistrationResult, name: str = "SHERT", collec
     (collection or bpy.context.scene.collection).objects.link(obj)
     mesh.set_point_attribute(obj, HOLE_ATTRIBUTE, result.hole_mask, vertex_group=HOLE_GROUP)
     mesh.set_point_attribute(obj, COMPLETED_ATTRIBUTE, result.completed_mask, vertex_group=COMPLETED_GROUP)
+    if result.template_mask is not None:
+        mesh.set_point_attribute(obj, TEMPLATE_ATTRIBUTE, result.template_mask, vertex_group=TEMPLATE_GROUP)
+    if result.parts:
+        obj["shert_parts"] = {k: v["source"] for k, v in result.parts.items()}
     arm.bind_mesh(obj, rig)
     obj["shert_body_model"] = st.body.name
     obj["shert_shape"] = [float(x) for x in params.shape]

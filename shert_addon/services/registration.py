@@ -205,11 +205,35 @@ def build_report(result: RegistrationResult, scan_faces: int, reference: tuple[n
         report["refit"] = result.refit
     report["completion"] = {"completer": result.completer, "refiner": result.refiner,
                             "refine_iterations": int(result.refine_iterations)}
+    if result.parts:
+        report["parts"] = parts_report(result.parts)
+    if result.follow:
+        report["follow"] = dict(result.follow)
+    if n_points:
+        report["artefacts"] = artefacts_report(result, reference)
     if result.garment:
         report["garment"] = {"detected": result.garment, "legs": "body model under the garment (holes completed)"}
     if repairs is not None:
         report["scan_repairs"] = list(repairs)
     return report
+
+
+def parts_report(parts: dict) -> dict:
+    """report.json's "parts": per part label "scan" or "template", why, and the evidence
+    (``core.registration.parts``: coverage, noise_mm, culled, distance_mm)."""
+    keys = ("source", "why", "coverage", "noise_mm", "culled", "distance_mm")
+    return {label: {k: (None if isinstance(v.get(k), float) and not np.isfinite(v[k]) else v.get(k)) for k in keys}
+            for label, v in parts.items()}
+
+
+def artefacts_report(result: RegistrationResult, reference: tuple[np.ndarray, np.ndarray]) -> dict:
+    """report.json's "artefacts": the result's roughness against the reference's at
+    the same places (``core.metrics.artefacts``), overall and on the sampled / completed seam."""
+    from ..core.metrics.artefacts import artefact_figure, seam_band
+
+    st = result.subtemplate
+    return artefact_figure(result.posed_vertices, st.faces, reference[0], reference[1], n_centres=2000,
+                           seam=seam_band(result.completed_mask, st.adjacency))
 
 
 def fit_report(fit) -> dict:

@@ -228,7 +228,8 @@ SETTINGS: tuple[Setting, ...] = (
        "sample the garment (follow)", "Completion", _ALL, target="garment", choices=("template", "follow"),
        label="Skirt / dress"),
     _s("follow", "bool", "a final step that moves the result onto the scan where it lies within 3 cm (folds, hems, "
-       "completed bands), without folding a face", "Completion", _ALL, target="follow.enabled", label="Follow the scan"),
+       "completed bands), without folding a face (--no-follow: off)", "Completion", _ALL, target="follow.enabled",
+       label="Follow the scan", alias=("no_follow", False)),
     _s("refit", "int", "fit <-> SNS rounds: refit the body to the sampled pairs and sample again (default: 2 "
        "when the body is fitted here, 0 with given body parameters)", "Fit-SNS rounds", _ALL,
        target="refit_rounds", low=0, high=5, panel_default=2, label="Fit-SNS rounds"),

@@ -35,6 +35,8 @@ class FollowSettings:
     vertex this close to the scan afterwards counts as sampled; max_turn (radians): a face
     turned more than this from the template face is pulled back; outlier (metres): a hit
     the smooth solve misses by more is dropped (another surface) and the solve redone;
+    anchor_weight: the data weight of vertices already on the scan (1 for those off it: the
+    change bends in the completed band, not in the sampled patch beside it);
     parts: the body part labels that move (hands, feet, face and head keep their
     evidence-decided surface: a hat's brim or a shoe lies far from any template face)."""
 
@@ -46,6 +48,7 @@ class FollowSettings:
     on_scan: float = 0.002
     max_turn: float = 1.2
     outlier: float = 0.004
+    anchor_weight: float = 20.0
     parts: tuple[str, ...] = ("body",)
 
 
@@ -67,8 +70,9 @@ def _hits(target: Target, vertices: np.ndarray, normals: np.ndarray, s: FollowSe
 
 def _solve(free: np.ndarray, target: np.ndarray, weight: np.ndarray, laplacian_csc: sp.csc_matrix,
            lam: float) -> np.ndarray:
-    """(K,) offsets of the free vertices (the rest fixed at 0): min sum w (x - target)^2 + lam |L x|^2."""
-    lap = laplacian_csc[:, free]  # the fixed vertices' offset is 0: their columns drop out
+    """(K,) changes x of the free vertices' displacement (the rest fixed at 0):
+    min sum w (x - target)^2 + lam |L x|^2 (the change is smooth; the sampled detail stays)."""
+    lap = laplacian_csc[:, free]  # the fixed vertices' change is 0: their columns drop out
     a = (sp.diags(weight + 1e-9) + lam * (lap.T @ lap)).tocsc()
     return solve_spd(a, weight * target)
 
@@ -84,11 +88,13 @@ def _bad_faces(vertices: np.ndarray, faces: np.ndarray, template_normals: np.nda
 
 def follow_scan(template_vertices: np.ndarray, template_normals: np.ndarray, displacement: np.ndarray,
                 faces: np.ndarray, target: Target, movable: np.ndarray, laplacian: sp.csr_matrix,
-                adjacency: sp.csr_matrix, settings: FollowSettings | None = None) -> tuple[np.ndarray, np.ndarray, dict]:
+                adjacency: sp.csr_matrix, settings: FollowSettings | None = None,
+                counted: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, dict]:
     """(new displacement (N,), on_scan (N,) bool, figures) of the follow step on the result
     ``template_vertices + displacement * template_normals`` (N, 3), faces (M, 3): each
     movable vertex is moved along its template normal (the result keeps SNS's form) onto the
-    scan hit within reach, smoothly; ``movable`` (N,) bool. Figures: vertices moved, the mean
+    scan hit within reach, smoothly; ``movable`` (N,) bool; ``counted`` (N,) bool: the
+    vertices tested for ``on_scan`` at the end (None: the movable ones). Figures: vertices moved, the mean
     and largest move (mm), faces pulled back, the share of movable vertices on the scan
     before and after."""
     s = settings or FollowSettings()
@@ -113,13 +119,17 @@ def follow_scan(template_vertices: np.ndarray, template_normals: np.ndarray, dis
         free = grow_vertex_set(idx[off], adjacency, 4)
         free = free[movable[free]]
         at = np.searchsorted(idx, free)
-        goal, w = h[at] * ok[at], ok[at].astype(np.float64)
+        goal = h[at] * ok[at]
+        anchor = ok[at] & (np.abs(goal) <= 0.5 * s.on_scan)  # on the scan already: held firmly
+        w = ok[at] * np.where(anchor, s.anchor_weight, 1.0)
         x = _solve(free, goal, w, lap, s.smoothness)
-        w = w * (np.abs(x - goal) < s.outlier)  # hits the smooth surface cannot reach: another surface
+        # hits off the scan that the smooth change misses by more than ``outlier``: another surface
+        # (vertices already on the scan stay anchors)
+        w = w * ((np.abs(x - goal) < s.outlier) | anchor)
         x = _solve(free, goal, w, lap, s.smoothness)
         trial = d.copy()
         trial[free] += x
-        for _ in range(6):  # pull back what the step folded (never what was folded before)
+        for loop in range(16):  # pull back what the step folded (never what was folded before)
             bad = _bad_faces(pos(trial), faces, tn, ta, s.max_turn) & ~bad_before
             if not bad.any():
                 break
@@ -127,12 +137,15 @@ def follow_scan(template_vertices: np.ndarray, template_normals: np.ndarray, dis
             seed[faces[bad].ravel()] = True
             back = dilate_vertex_mask(seed, adjacency, 2)[free]
             pulled += int(bad.sum())
-            x[back] *= 0.3
+            x[back] *= 0.3 if loop < 6 else 0.0  # scaled down, then (still folded) undone there
             trial[free] = d[free] + x
+        else:
+            break  # could not mend it: keep the displacement before this iteration
         d = trial
-    h1, ok1 = _hits(target, pos(d)[idx], template_normals[idx], s)
+    tested = idx if counted is None else np.flatnonzero(counted)
+    h1, ok1 = _hits(target, pos(d)[tested], template_normals[tested], s)
     on_scan = np.zeros(len(d), bool)
-    on_scan[idx[ok1 & (np.abs(h1) <= s.on_scan)]] = True
+    on_scan[tested[ok1 & (np.abs(h1) <= s.on_scan)]] = True
     moved = np.abs(d - displacement)
     some = moved > 1e-4
     figures = {"moved": int(some.sum()), "mean_move_mm": round(float(moved[some].mean() * 1e3) if some.any() else 0.0, 3),
@@ -159,14 +172,15 @@ def follow_result(result, target: Target, settings: FollowSettings | None = None
     t = time.perf_counter()
     st = result.subtemplate
     labels = [st.body.part_labels.index(p) for p in s.parts if p in st.body.part_labels]
-    fixed = ~np.isin(st.vertex_part, labels)
+    kept = np.zeros(st.n_vertices, bool)
     for mask in (result.template_mask, keep, result.excluded):
         if mask is not None:
-            fixed |= np.asarray(mask, bool)
+            kept |= np.asarray(mask, bool)
+    fixed = kept | ~np.isin(st.vertex_part, labels)
     normals = vertex_normals(result.template_posed, st.faces)
     displacement = np.einsum("ij,ij->i", result.posed_vertices - result.template_posed, normals)
     d, on_scan, figures = follow_scan(result.template_posed, normals, displacement, st.faces, target, ~fixed,
-                                      st.laplacian, st.adjacency, s)
+                                      st.laplacian, st.adjacency, s, counted=~kept)
     final = result.posed_vertices + (d - displacement)[:, None] * normals
     posed = st.pose(result.params.shape, result.params.pose)
     result.posed_vertices = final

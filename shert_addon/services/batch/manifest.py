@@ -155,7 +155,7 @@ def _aliased(row: dict, where: str) -> dict:
         if on and row.get(s.name) not in (None, ""):
             raise UsageError(f"{where}: give {alias} or {s.name}, not both")
         if on:
-            row[s.name] = list(meaning)
+            row[s.name] = list(meaning) if isinstance(meaning, tuple) else meaning
     return row
 
 

@@ -1,0 +1,148 @@
+"""Issue 23 items 2, 4, 5: parts by evidence, the final follow step, the artefact figure."""
+import numpy as np
+import pytest
+
+from shert_addon.core.mesh_ops import face_normals, uniform_laplacian, vertex_adjacency
+from shert_addon.core.metrics.artefacts import artefact_figure, seam_band
+from shert_addon.core.registration import parts
+from shert_addon.core.registration.follow import FollowSettings, follow_scan
+from shert_addon.core.registration.targets import MeshTarget
+from shert_addon.devkit.sns_bench import uv_sphere
+
+
+def grid(n: int, size: float = 0.2, z: float = 0.0):
+    """A flat (n x n)-vertex grid of side ``size`` metres at height z, normals +z."""
+    x, y = np.meshgrid(np.linspace(0, size, n), np.linspace(0, size, n))
+    v = np.stack([x.ravel(), y.ravel(), np.full(n * n, z)], 1)
+    i = np.arange(n - 1)
+    a = (i[:, None] * n + i[None, :]).ravel()
+    faces = np.concatenate([np.stack([a, a + 1, a + n + 1], 1), np.stack([a, a + n + 1, a + n], 1)])
+    return v, faces
+
+
+@pytest.fixture(scope="module")
+def plane():
+    v, f = grid(40)
+    adj = vertex_adjacency(f, len(v))
+    return v, f, adj, uniform_laplacian(f, len(v), adj)
+
+
+def test_a_part_the_scan_covers_smoothly_keeps_the_scan_a_missing_or_noisy_one_the_template(plane):
+    v, f, adj, _ = plane
+    labels = ["body", "hand.L", "hand.R", "face", "foot.L"]
+    part = np.select([v[:, 0] < 0.05, v[:, 0] < 0.1, v[:, 0] < 0.15], [1, 2, 3], 4).astype(np.int8)
+    rng = np.random.default_rng(0)
+    d = 0.015 + 0.005 * np.sin(20 * v[:, 1])  # a shoe or fist 1-2 cm off the template, smooth
+    d = np.where(part == 3, 0.01 + rng.normal(0, 0.006, len(v)), d)  # the face: noise
+    valid = part != 2  # hand.R: nothing sampled
+    valid &= ~((part == 4) & (v[:, 1] > 0.06))  # foot.L: only its top third sampled
+    evidence = parts.part_evidence(d, valid, None, part, labels, parts.vertex_areas(v, f), adj)
+    assert set(evidence) == {"hand.L", "hand.R", "face", "foot.L"}  # the labels this body has
+    assert evidence["hand.L"]["coverage"] > 0.95 and evidence["hand.L"]["noise_mm"] < 0.5
+    assert evidence["face"]["noise_mm"] > 3.0 and evidence["hand.R"]["coverage"] == 0.0
+    decision = parts.decide_parts(evidence)
+    source = {k: v["source"] for k, v in decision.items()}
+    assert source == {"hand.L": "scan", "hand.R": "template", "face": "template", "foot.L": "template"}
+    assert "coverage" in decision["hand.R"]["why"] and "noise" in decision["face"]["why"]
+    # an explicit list is obeyed whatever the evidence; "auto" beside it decides the rest
+    assert parts.forced_labels(("hands",)) == (False, ("hand.L", "hand.R"))
+    explicit = parts.decide_parts(evidence, *parts.forced_labels(("hands",))[::-1])
+    assert {k: v["source"] for k, v in explicit.items()} == {"hand.L": "template", "hand.R": "template",
+                                                             "face": "scan", "foot.L": "scan"}
+    auto, forced = parts.forced_labels(("auto", "face"))
+    mixed = parts.decide_parts(evidence, forced, auto)
+    assert mixed["face"]["why"] == "asked" and mixed["hand.L"]["source"] == "scan"
+
+
+def test_follow_reaches_a_target_within_reach_without_flipping_faces(plane):
+    v, f, adj, lap = plane
+    n = np.tile([0.0, 0.0, 1.0], (len(v), 1))
+    scan_v, scan_f = grid(30, size=0.3, z=0.012)  # the scan 1.2 cm above, beyond the template's edges
+    scan_v[:, :2] -= 0.05
+    target = MeshTarget(scan_v, scan_f)
+    # a completed patch sagging up to 1.5 cm under the scan, continuous with the sampled rest (on it)
+    r = np.linalg.norm(v[:, :2] - 0.1, axis=1)
+    d0 = 0.012 - 0.015 * np.clip(1.0 - r / 0.06, 0.0, 1.0) ** 2
+    assert (d0 < 0.002).sum() > 10 and (d0 < 0.01).sum() > 100
+    d, on_scan, fig = follow_scan(v, n, d0, f, target, np.ones(len(v), bool), lap, adj, FollowSettings())
+    np.testing.assert_allclose(d, 0.012, atol=1e-3)
+    assert on_scan.mean() > 0.95 and fig["on_scan_before"] < 0.95 < fig["on_scan"]
+    moved = v + d[:, None] * n
+    assert (face_normals(moved, f)[:, 2] > 0.5).all()  # no face flipped against the template's (+z)
+    # out of reach (5 cm off, reach 3 cm): nothing moves; fixed vertices never move
+    far = MeshTarget(scan_v + [0, 0, 0.05], scan_f)
+    d_far, on_far, _ = follow_scan(v, n, np.zeros(len(v)), f, far, np.ones(len(v), bool), lap, adj)
+    assert np.abs(d_far).max() < 1e-9 and not on_far.any()
+    keep = v[:, 1] < 0.05
+    d_keep, _, _ = follow_scan(v, n, np.zeros(len(v)), f, target, ~keep, lap, adj)
+    assert np.abs(d_keep[keep]).max() == 0.0 and d_keep[v[:, 1] > 0.15].min() > 0.011
+
+
+def test_follow_pulls_back_a_step_that_would_fold_faces(plane):
+    v, f, adj, lap = plane
+    n = np.tile([0.0, 0.0, 1.0], (len(v), 1))
+    # a scan with a 2.5 cm cliff: following it exactly would stand faces on edge
+    sv, sf = grid(60, size=0.3)
+    sv[:, :2] -= 0.05
+    sv[:, 2] = np.where(sv[:, 0] > 0.1, 0.025, 0.0)
+    d, _, fig = follow_scan(v, n, np.zeros(len(v)), f, MeshTarget(sv, sf), np.ones(len(v), bool), lap, adj,
+                            FollowSettings(max_turn=1.0))
+    moved = v + d[:, None] * n
+    assert (face_normals(moved, f)[:, 2] >= np.cos(1.0) - 1e-6).all()
+
+
+def bumpy_sphere(n_rings, n_segments, amplitude=0.0, radius=0.15):
+    v, f = uv_sphere(n_rings, n_segments, radius)
+    if amplitude:
+        u = v / radius
+        v = v * (1.0 + amplitude * np.sign(np.sin(25 * u[:, 0]) * np.sin(25 * u[:, 1])))[:, None]
+    return v, f
+
+
+def test_artefact_figure_reads_one_on_a_smooth_result_and_more_on_a_ridged_one():
+    scan = bumpy_sphere(60, 120)
+    smooth = bumpy_sphere(90, 170)  # another tessellation of the same sphere
+    ridged = bumpy_sphere(90, 170, amplitude=0.04)
+    kw = dict(n_centres=800, spacing=0.006)
+    same = artefact_figure(*smooth, *scan, **kw)
+    assert 0.8 < same["ratio_p50"] < 1.25 and same["centres"] > 500
+    rough = artefact_figure(*ridged, *scan, **kw)
+    assert rough["ratio_p50"] > 1.5 * same["ratio_p50"] and rough["ratio_p90"] > same["ratio_p90"]
+    # the seam band: vertices near both a completed and a sampled vertex
+    adj = vertex_adjacency(smooth[1], len(smooth[0]))
+    completed = smooth[0][:, 2] > 0.05
+    band = seam_band(completed, adj, rings=2)
+    assert band.any() and not band[smooth[0][:, 2] > 0.1].any()
+    with_seam = artefact_figure(*smooth, *scan, seam=band, **kw)
+    assert with_seam["seam_centres"] > 0 and 0.7 < with_seam["seam_ratio_p50"] < 1.4
+
+
+def test_report_has_the_parts_follow_and_artefact_blocks(anny_body, anny_subtemplate):
+    from shert_addon.core.inputs.scan import ScanData
+    from shert_addon.core.registration.pipeline import RegistrationSettings
+    from shert_addon.devkit.subjects import make_subject
+    from shert_addon.services.registration import build_report, register_scan
+
+    subject = make_subject(anny_body, seed=5, scan_triangles=40_000)
+    scan = ScanData(subject.scan.vertices, subject.scan.faces)
+    r = register_scan(scan, anny_subtemplate, subject.params, RegistrationSettings(), texture_resolution=None).result
+    report = build_report(r, len(scan.faces), (scan.vertices, scan.faces), "scan", n_points=2000)
+    labels = {"hand.L", "hand.R", "foot.L", "foot.R", "face", "head"}
+    assert set(report["parts"]) == labels
+    for label, block in report["parts"].items():
+        assert block["source"] in ("scan", "template") and 0.0 <= block["coverage"] <= 1.0
+    template = [k for k, b in report["parts"].items() if b["source"] == "template"]
+    on_template = np.isin(anny_subtemplate.vertex_part, [anny_body.part_labels.index(k) for k in template])
+    np.testing.assert_array_equal(r.template_mask, on_template)
+    np.testing.assert_array_equal(r.displacement[r.template_mask], 0.0)
+    assert report["follow"]["on_scan"] >= report["follow"]["on_scan_before"]
+    assert report["metrics"]["hole_fraction"] == pytest.approx(r.hole_fraction)
+    assert r.hole_mask.sum() <= (r.completed_mask | r.hole_mask).sum()
+    art = report["artefacts"]
+    assert art["centres"] > 500 and 0.5 < art["ratio_p50"] < 3.0 and "seam_ratio_p50" in art
+    # the old behaviour on request: the listed parts from the template, no follow step
+    old = RegistrationSettings()
+    old.completion.replace, old.follow.enabled = ("face", "hands", "feet"), False
+    r_old = register_scan(scan, anny_subtemplate, subject.params, old, texture_resolution=None).result
+    assert {k for k, v in r_old.parts.items() if v["source"] == "template"} == labels - {"head"}
+    assert not r_old.follow and r_old.hole_fraction >= r.hole_fraction
