@@ -46,9 +46,12 @@ def test_result_is_template_plus_normal_displacement(result, anny_subtemplate):
     np.testing.assert_allclose(result.posed_vertices, result.template_posed + result.displacement[:, None] * n,
                                atol=1e-9)
     assert np.isfinite(result.displacement).all()
-    hands = np.isin(anny_subtemplate.vertex_part, [anny_subtemplate.body.part_labels.index(p)
-                                                   for p in ("hand.L", "hand.R")])
-    np.testing.assert_array_equal(result.displacement[hands], 0.0)  # replaced by the template
+    # the parts the evidence gave to the template (core/registration/parts.py) are the template's
+    assert set(result.parts) == {"hand.L", "hand.R", "foot.L", "foot.R", "face", "head"}
+    template = [k for k, v in result.parts.items() if v["source"] == "template"]
+    on_template = np.isin(anny_subtemplate.vertex_part, [anny_subtemplate.body.part_labels.index(p) for p in template])
+    np.testing.assert_array_equal(result.template_mask, on_template)
+    np.testing.assert_array_equal(result.displacement[on_template], 0.0)
     assert result.completed_mask[result.hole_mask].all()
 
 
