@@ -148,14 +148,14 @@ def register_figures(body: BodyModel, scan_vertices: np.ndarray, scan_faces: np.
     scan -> result distance (cm, the figure real captures are judged by), distortion, hole
     fraction, seconds (no texture); with ``true_joints`` (K, 3) (same frame, the bench's
     joints) the mean joint error after the rounds (cm) and the wrong limbs. After the rounds
-    also ``capture_figures.registration_distances`` and the fitted body -> scan distance
+    also ``capture_figures.result_figures`` (distances, holes, parts, artefacts) and the fitted body -> scan distance
     (before and after the rounds); ``picture``: the registration drawn there (PNG)."""
     from ..core.metrics import preview
     from ..core.metrics.picture import write_png
     from ..core.fitting.priors import joint_bones, joint_indices
     from ..core.registration.pipeline import RegistrationSettings
     from ..core.metrics.measures import ClosestPointIndex, distortion_fraction
-    from .capture_figures import body_to_scan_cm, registration_distances, wrong_limbs
+    from .capture_figures import body_to_scan_cm, result_figures, wrong_limbs
     from ..core.inputs.scan import ScanData
     from ..services.bodies import get_subtemplate
     from ..services.registration import register_scan
@@ -185,7 +185,7 @@ def register_figures(body: BodyModel, scan_vertices: np.ndarray, scan_faces: np.
     out["refit_rounds"] = sum(bool(x.get("kept")) for x in r.refit)
     out["refit"] = r.refit  # the rounds (pairs, pair distance, coverage, kept) or why they were skipped
     scan_index = ClosestPointIndex(scan_vertices, scan_faces)
-    out.update(registration_distances(scan_vertices, scan_faces, r.posed_vertices, st.faces, scan_index))
+    out.update(result_figures(scan_vertices, scan_faces, r, scan_index))
     out.update(body_to_scan_cm=body_to_scan_cm(body, params, scan_index),
                body_to_scan_after_refit_cm=body_to_scan_cm(body, r.params, scan_index))
     if picture is not None:
