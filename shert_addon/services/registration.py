@@ -13,6 +13,8 @@ from ..core.metrics import measures as metrics
 from ..core.registration.completion import Completer
 from ..core.registration.garment_mesh import extract_garment, settle_under
 from ..core.registration.garments import DETECT, SkirtPolicy, detect_skirt
+from ..core.registration.garments import SkirtPolicy, detect_skirt
+from ..core.registration.follow import follow_result
 from ..core.registration.rounds import alternate
 from ..core.inputs.params import BodyParams
 from ..core.registration.pipeline import (Registrar, RegistrationResult, RegistrationSettings, check_scale,
@@ -105,6 +107,7 @@ def register_scan(scan: ScanData, subtemplate: SubTemplate, params: BodyParams,
 
     result.completer = completer_name(completer)
     result.timings["bvh_build_s"] = bvh_s
+    follow_result(result, target, settings.follow)
     if refiner is not None:
         if progress:
             progress(0.88, f"refining ({settings.refine_iterations} pass(es))")
@@ -228,6 +231,12 @@ def build_report(result: RegistrationResult, scan_faces: int, reference: tuple[n
         report["refit"] = result.refit
     report["completion"] = {"completer": result.completer, "refiner": result.refiner,
                             "refine_iterations": int(result.refine_iterations)}
+    if result.parts:
+        report["parts"] = parts_report(result.parts)
+    if result.follow:
+        report["follow"] = dict(result.follow)
+    if n_points:
+        report["artefacts"] = artefacts_report(result, reference)
     if result.garment:
         report["garment"] = garment_record(result)
     if repairs is not None:
@@ -244,6 +253,22 @@ def garment_record(result: RegistrationResult) -> dict:
     if mesh is not None:
         block.update(mesh.record())
     return block
+def parts_report(parts: dict) -> dict:
+    """report.json's "parts": per part label "scan" or "template", why, and the evidence
+    (``core.registration.parts``: coverage, noise_mm, culled, distance_mm)."""
+    keys = ("source", "why", "coverage", "noise_mm", "culled", "distance_mm")
+    return {label: {k: (None if isinstance(v.get(k), float) and not np.isfinite(v[k]) else v.get(k)) for k in keys}
+            for label, v in parts.items()}
+
+
+def artefacts_report(result: RegistrationResult, reference: tuple[np.ndarray, np.ndarray]) -> dict:
+    """report.json's "artefacts": the result's roughness against the reference's at
+    the same places (``core.metrics.artefacts``), overall and on the sampled / completed seam."""
+    from ..core.metrics.artefacts import artefact_figure, seam_band
+
+    st = result.subtemplate
+    return artefact_figure(result.posed_vertices, st.faces, reference[0], reference[1], n_centres=2000,
+                           seam=seam_band(result.completed_mask, st.adjacency))
 
 
 def fit_report(fit) -> dict:
