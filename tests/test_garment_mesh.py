@@ -268,3 +268,29 @@ def test_the_legs_under_a_kept_garment_stay_inside_it_and_on_the_body(anny_body,
     skinning = st.pose(result.params.shape, result.params.pose).skinning
     np.testing.assert_allclose(lbs.skin_vertices(result.rest_vertices, st.skin_indices, st.skin_weights, skinning),
                                result.posed_vertices, atol=1e-6)
+
+
+def test_a_tight_skirt_is_not_kept_on_a_crouch(anny_body, anny_subtemplate):
+    """A tight skirt's outline is what horizontal thighs make low down in a crouch: the
+    registration keeps such a band only on a body whose thighs are upright."""
+    from types import SimpleNamespace
+
+    from shert_addon.core.body import Pose
+    from shert_addon.core.inputs.params import BodyParams
+    from shert_addon.core.registration.garments import SkirtBand, upright_thighs
+    from shert_addon.core.registration.pipeline import RegistrationSettings
+    from shert_addon.services.registration import skirt_band
+
+    standing = BodyParams("anny", anny_body.default_shape(), Pose.zero(anny_body.n_bones))
+    rotations = np.zeros((anny_body.n_bones, 3))
+    for bone in ("upperleg01.L", "upperleg01.R"):
+        rotations[anny_body.bone_index(bone)] = (1.5, 0.0, 0.0)  # thighs forward, as in a crouch
+    crouch = BodyParams("anny", anny_body.default_shape(), Pose(rotations, np.zeros(3)))
+    assert upright_thighs(anny_body, standing) and not upright_thighs(anny_body, crouch)
+    scan = SimpleNamespace(vertices=np.zeros((3, 3)), faces=np.zeros((1, 3), int))
+    tight = SkirtBand(0.4, 0.8, 0.4, np.zeros(2), np.zeros((3, 4, 4), bool), tight=True)
+    wide = SkirtBand(0.4, 0.8, 0.4, np.zeros(2), np.zeros((3, 4, 4), bool))
+    settings = RegistrationSettings()
+    assert skirt_band(scan, settings, True, tight, anny_body, standing) is tight
+    assert skirt_band(scan, settings, True, tight, anny_body, crouch) is None
+    assert skirt_band(scan, settings, True, wide, anny_body, crouch) is wide  # a wide skirt's rule is unchanged

@@ -12,7 +12,7 @@ import numpy as np
 from ..core.metrics import measures as metrics
 from ..core.registration.completion import Completer
 from ..core.registration.garment_mesh import extract_garment, settle_under
-from ..core.registration.garments import DETECT, SkirtPolicy, detect_skirt
+from ..core.registration.garments import DETECT, SkirtPolicy, detect_skirt, upright_thighs
 from ..core.registration.rounds import alternate
 from ..core.inputs.params import BodyParams
 from ..core.registration.pipeline import (Registrar, RegistrationResult, RegistrationSettings, check_scale,
@@ -89,7 +89,7 @@ def register_scan(scan: ScanData, subtemplate: SubTemplate, params: BodyParams,
         # the texture's layout work meanwhile, in its thread (the registration barely uses two cores)
         TEXTURE_THREAD.submit(prepare_texture_lookup, subtemplate.faces, subtemplate.corner_uvs,
                               subtemplate.n_vertices, int(texture_resolution), target if on_scan_mesh else None)
-    band = skirt_band(scan, settings, on_scan_mesh, band)
+    band = skirt_band(scan, settings, on_scan_mesh, band, subtemplate.body, params)
     completer, refiner = learned_stages(settings, completer)
     registrar = Registrar(subtemplate, settings, completer)
     skirt = SkirtPolicy(band, scan.vertices, scan.faces, scan.oriented)
@@ -129,13 +129,19 @@ def keep_garment(result: RegistrationResult, scan: ScanData, band, as_mesh: bool
     result.timings["garment_s"] = time.perf_counter() - t
 
 
-def skirt_band(scan: ScanData, settings: RegistrationSettings, on_scan_mesh: bool, band=DETECT):
+def skirt_band(scan: ScanData, settings: RegistrationSettings, on_scan_mesh: bool, band=DETECT, body=None,
+               params: BodyParams | None = None):
     """The detected skirt or dress of ``scan`` (``garments.SkirtBand``) or None: none, the
     garment followed like any surface, or no scan mesh to cut it from; ``band`` the fit's own
-    detection (``DETECT``: detect it here)."""
+    detection (``DETECT``: detect it here). A tight skirt on a body (posed by ``params``) whose
+    thighs are not upright is none (``garments.upright_thighs``: a crouch)."""
     if settings.garment == "follow" or not on_scan_mesh:
         return None
-    return detect_skirt(scan.vertices, scan.faces) if band is DETECT else band
+    band = detect_skirt(scan.vertices, scan.faces) if band is DETECT else band
+    if band is not None and getattr(band, "tight", False) and body is not None and \
+            not upright_thighs(body, params):
+        return None
+    return band
 
 
 def learned_stages(settings: RegistrationSettings, completer: Completer | None) -> tuple:

@@ -30,6 +30,7 @@ AREA_RATIO = 1.5  # a skirt slice's hull area > this x the waist's (seen: skirts
 # a tight (pencil) skirt, 0.9-2.2x the waist (the held-out dressed skirt; one thigh 0.15-0.75x, baggy
 # trousers 0.5-0.85x below their crotch, which is at 0.39-0.48 of the height; the skirt's hem at 0.34-0.35): docs/benchmarks.md issue 23 item 6
 TIGHT_RATIO, TIGHT_JUMP, TIGHT_SLICES, TIGHT_HEM_MAX = 0.8, 2.5, 3, 0.37
+THIGH_UPRIGHT = 0.7  # ... kept only on a body whose thighs are within ~45 deg of vertical (a crouch's are not)
 
 
 @dataclass
@@ -43,6 +44,7 @@ class SkirtBand:
     z0: float
     origin: np.ndarray
     slices: np.ndarray
+    tight: bool = False  # found by the tight-skirt rule (``_tight_hem``): checked against the fitted legs
 
     def contains(self, points: np.ndarray, margin_cells: int = 2) -> np.ndarray:
         """(P,) bool: points (P, 3) on or inside the garment (within ``margin_cells``)."""
@@ -141,13 +143,14 @@ def detect_skirt(vertices: np.ndarray, faces: np.ndarray, n_points: int = 40_000
         a = _tight_hem(ratio, zs, z_min + TIGHT_HEM_MAX * height)
         if a is None:
             return None
+    tight = not skirt.sum() >= max(3, 0.5 * len(skirt))
     z_top = z_min + BAND[1] * height + 0.06  # the garment joins the body at the hips
     top = int(np.ceil((z_top - zs[a]) / SLICE_M)) + 1
     stack = [outlines[k] if k < len(outlines) else outline(zs[a] + (k - a) * SLICE_M) for k in range(a, a + top)]
     # each slice with its neighbours within 4 cm: a slice whose largest outline is only part of
     # a wide skirt (a panel apart) does not cut the band into strips
     slices = ndimage.maximum_filter1d(np.stack(stack).astype(np.uint8), size=2 * NEIGHBOUR_SLICES + 1, axis=0) > 0
-    return SkirtBand(float(zs[a]), float(z_top), float(zs[a]), origin, slices)
+    return SkirtBand(float(zs[a]), float(z_top), float(zs[a]), origin, slices, tight)
 
 
 def _tight_hem(ratio: np.ndarray, zs: np.ndarray, z_max: float) -> int | None:
@@ -160,6 +163,25 @@ def _tight_hem(ratio: np.ndarray, zs: np.ndarray, z_max: float) -> int | None:
     if a < 2 or len(ratio) - a < TIGHT_SLICES or zs[a] > z_max:
         return None
     return a if np.median(ratio[a:]) > TIGHT_JUMP * ratio[a - 2] else None
+
+
+_THIGH_BONES = {"anny": (("upperleg01.L", "lowerleg01.L"), ("upperleg01.R", "lowerleg01.R")),
+                "smplx": (("left_hip", "left_knee"), ("right_hip", "right_knee"))}
+
+
+def upright_thighs(body, params, min_cos: float = THIGH_UPRIGHT) -> bool:
+    """Both thighs of the body posed by ``params`` within ~45 deg of vertical (hip above
+    knee): a standing or walking person, not a crouch, whose horizontal thighs make one
+    outline low down like a tight skirt (seen: a crouching man in trousers)."""
+    pairs = _THIGH_BONES.get(body.name)
+    if pairs is None or any(b not in body.bone_names for pair in pairs for b in pair):
+        return True
+    joints = body.pose(params.shape, params.pose).joints
+    for hip, knee in pairs:
+        d = joints[body.bone_index(hip)] - joints[body.bone_index(knee)]
+        if d[2] < min_cos * np.linalg.norm(d):
+            return False
+    return True
 
 
 def legs_under(band, subtemplate: SubTemplate, params: BodyParams) -> np.ndarray | None:
