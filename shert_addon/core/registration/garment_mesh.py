@@ -19,6 +19,7 @@ from ..body import lbs
 from ..body.limbs import limb_mask, vertex_limbs
 
 K_NEAREST = 8  # body vertices blended per garment vertex
+POOL_MAX = 50_000  # body vertices the blend draws from at most (evenly thinned)
 MAX_INFLUENCES = 4  # bones kept per garment vertex (the heaviest, renormalised)
 SMOOTH_STEPS = 8  # explicit smoothing steps of the weights over the garment's edges
 MIN_FACES = 50  # a smaller cut-out is not a garment (nothing is kept)
@@ -62,19 +63,19 @@ def garment_faces(scan_vertices: np.ndarray, scan_faces: np.ndarray, band, body_
     bool) within ``HAND_M``: a hand on the hip stays the body's, a wide skirt beside it does not."""
     centroids = np.asarray(scan_vertices, np.float64)[scan_faces].mean(axis=1)
     on = band.contains(centroids, margin_cells)
-    if body_faces is not None:
+    tree = cKDTree(body_vertices)
+    if body_faces is not None:  # distances to the body's vertices (a sub-template's: ~5 mm apart)
         z = centroids[:, 2]
         above = np.flatnonzero((z > band.z_top) & (z <= band.z_top + TOP_M))
         under = np.c_[centroids[above, :2], np.full(len(above), band.z_top - 1e-3)]
         above = above[band.contains(under, margin_cells + 2)]
         if len(above):
-            from ..metrics.measures import ClosestPointIndex
-
-            dist, _, _ = ClosestPointIndex(body_vertices, body_faces).query(centroids[above])
+            dist, _ = tree.query(centroids[above], distance_upper_bound=UNEXPLAINED_M)  # farther: inf
             on[above[dist > UNEXPLAINED_M]] = True
     if on.any():
-        dist, nearest = cKDTree(body_vertices).query(centroids[on])
-        on[np.flatnonzero(on)[arms[nearest] & (dist < HAND_M)]] = False
+        dist, nearest = tree.query(centroids[on], distance_upper_bound=HAND_M)  # farther: inf, index N
+        near = np.isfinite(dist)
+        on[np.flatnonzero(on)[near][arms[nearest[near]]]] = False
     return on
 
 
@@ -98,6 +99,7 @@ def blended_skin(points: np.ndarray, faces: np.ndarray, body_vertices: np.ndarra
     ``steps`` times over the mesh's edges, the ``MAX_INFLUENCES`` heaviest bones kept.
     Returns (G, MAX_INFLUENCES) int32 indices and float32 weights summing to 1."""
     pool = np.flatnonzero(np.ones(len(body_vertices), bool) if usable is None else usable)
+    pool = pool[::max(1, len(pool) // POOL_MAX)]  # a sub-template's vertices are ~5 mm apart: a share is plenty
     k = min(k, len(pool))
     d, nn = cKDTree(body_vertices[pool]).query(points, k)
     d, nn = d.reshape(len(points), k), nn.reshape(len(points), k)
@@ -195,8 +197,6 @@ def settle_under(result, garment: GarmentMesh | None, inside: float = INSIDE_M, 
     torso and legs are pulled in wherever they would come within ``inside`` metres of the
     garment (``garment``: the kept mesh, or None: no pulling). Updates the posed and rest vertices and the displacement
     in place; returns how many vertices were pulled in."""
-    from ..metrics.measures import ClosestPointIndex
-
     hidden = getattr(result, "excluded", None)
     if hidden is None or not np.any(hidden):
         return 0
@@ -216,8 +216,9 @@ def settle_under(result, garment: GarmentMesh | None, inside: float = INSIDE_M, 
     if garment is not None and len(garment.faces):
         h = np.flatnonzero(movable)
         p = base[h] + new[h, None] * normals[h]
-        dist, q, face = ClosestPointIndex(garment.vertices, garment.faces).query(p)
-        n_g = mesh_ops.face_normals(garment.vertices, garment.faces)[face]
+        dist, nearest = cKDTree(garment.vertices).query(p)  # the garment's plane at its nearest vertex
+        q = garment.vertices[nearest]
+        n_g = mesh_ops.vertex_normals(garment.vertices, garment.faces)[nearest]
         n_g *= np.sign(np.einsum("ij,ij->i", n_g, normals[h]))[:, None]  # the garment's side facing out
         outward = np.einsum("ij,ij->i", p - q, n_g)  # > 0: the body pokes through the garment
         push = (dist < REACH_M) & (outward > -inside)
