@@ -187,6 +187,8 @@ def extract_garment(scan, band, result) -> GarmentMesh | None:
 
 INSIDE_M = 0.004  # the legs under a kept garment stay at least this far inside it
 REACH_M = 0.06  # ... where the garment is within this of them (farther: the garment does not cover there)
+ASIDE_M = 0.015  # ... and they lie under it (their offset from its nearest vertex across its normal below this)
+MAX_PULL_M = 0.03  # ... pulled in by at most this
 
 
 def settle_under(result, garment: GarmentMesh | None, inside: float = INSIDE_M, smooth_steps: int = 10) -> int:
@@ -221,8 +223,9 @@ def settle_under(result, garment: GarmentMesh | None, inside: float = INSIDE_M, 
         n_g = mesh_ops.vertex_normals(garment.vertices, garment.faces)[nearest]
         n_g *= np.sign(np.einsum("ij,ij->i", n_g, normals[h]))[:, None]  # the garment's side facing out
         outward = np.einsum("ij,ij->i", p - q, n_g)  # > 0: the body pokes through the garment
-        push = (dist < REACH_M) & (outward > -inside)
-        new[h[push]] -= outward[push] + inside
+        aside = np.linalg.norm(p - q - outward[:, None] * n_g, axis=1)  # not under it (e.g. below the hem)
+        push = (dist < REACH_M) & (outward > -inside) & (aside < ASIDE_M)
+        new[h[push]] -= np.minimum(outward[push] + inside, MAX_PULL_M)
         pulled = int(push.sum())
     change = np.where(movable, new - d, 0.0)
     result.posed_vertices = np.asarray(result.posed_vertices, np.float64) + change[:, None] * normals
