@@ -143,6 +143,27 @@ def test_learned_completer_keeps_known_vertices(tiny_weights):
     np.testing.assert_array_equal(out, c.complete(data))  # deterministic
 
 
+def test_learned_detail_is_the_biharmonic_fill_plus_the_networks_detail(tiny_weights):
+    """base="biharmonic": the data's biharmonic fill + (prediction - the biharmonic fill of the
+    prediction's own values on the known vertices); known vertices keep their displacement."""
+    from shert_addon.core.registration.completion import smooth_fill
+
+    v = grid_mesh()[0]
+    d = 0.01 * np.sin(5 * v[:, 0]) * np.cos(3 * v[:, 1])
+    hole = np.linalg.norm(v[:, :2] - 0.5, axis=1) < 0.2
+    settings = CompletionSettings(dilate_rings=0, replace=())
+    c = completion_net.LearnedCompleter(tiny_weights, settings, base="biharmonic")
+    data = grid_input(d, ~hole)
+    out = c.complete(data)
+    np.testing.assert_array_equal(out[~hole], d[~hole])
+    lap, _ = data.operators()
+    pred = c.predict(data)
+    expected = smooth_fill(lap, np.where(hole, 0.0, d), ~hole) + pred - smooth_fill(lap, pred, ~hole)
+    np.testing.assert_allclose(out[hole], expected[hole], atol=1e-12)
+    with pytest.raises(ValueError, match="unknown base"):
+        completion_net.LearnedCompleter(tiny_weights, settings, base="harmonic")
+
+
 def test_weight_loading_errors(tmp_path, tiny_weights):
     with pytest.raises(WeightsError, match="not found"):
         completion_net.LearnedCompleter(tmp_path / "none.pt")
