@@ -78,3 +78,15 @@ def test_defaults_follow_the_evidence():
         "on_by_default"]
     worse_normals = choose_refinement({**ref, "r": {"mean_mm": 2.0, "normal_deg": 17.0}}, "r", ("none", "smoothed"))
     assert not worse_normals["on_by_default"] and worse_normals["ratio_normals"] == pytest.approx(17 / 16, 1e-3)
+
+
+def test_a_family_writes_a_bench_folder(anny_body, tmp_path):
+    from shert_addon.core.inputs.params import load_body_params
+    from shert_addon.devkit.dressed import make_dressed_subject
+
+    names = cut_holes.write_family_folder(tmp_path, "dressed", "heldout", 1, scan_triangles=5_000)
+    assert names == ["dressed_100000"] and [n for n, _, _ in cut_holes.find_scans(tmp_path)] == names
+    truth = make_dressed_subject(anny_body, 100000, 5_000).params
+    np.testing.assert_allclose(load_body_params(tmp_path / "dressed_100000.json", anny_body).shape, truth.shape)
+    with pytest.raises(ValueError, match="unknown family"):
+        cut_holes.write_family_folder(tmp_path, "tight")

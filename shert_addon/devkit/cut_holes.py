@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import json
 import time
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -67,13 +68,13 @@ def write_family_folder(folder: str | Path, family: str = "dressed", split: str 
         from .dressed import SPLIT_SEEDS, make_dressed_subject
         from .makehuman import load_wardrobe
 
-        first, wardrobe = SPLIT_SEEDS[split][0] if seed is None else seed, load_wardrobe(body)
-        make = lambda s: make_dressed_subject(body, s, scan_triangles, wardrobe)  # noqa: E731
+        first = SPLIT_SEEDS[split][0] if seed is None else seed
+        make = partial(make_dressed_subject, body, scan_triangles=scan_triangles, wardrobe=load_wardrobe(body))
     elif family == "realistic":
         from .realistic import make_realistic_subject
 
         first = 3000 if seed is None else seed
-        make = lambda s: make_realistic_subject(body, s, scan_triangles)  # noqa: E731
+        make = partial(make_realistic_subject, body, scan_triangles=scan_triangles)
     else:
         raise ValueError(f"unknown family {family!r}: dressed or realistic")
     names = []
