@@ -275,8 +275,10 @@ def refined_without_shards(st: SubTemplate, template: np.ndarray, before: np.nda
     has no shards); the repair works on d, so it fills a shard's offset from its neighbours'
     and, where that is not enough, shrinks it back toward ``before`` (``movable`` (N,) bool:
     which vertices it may change). A shard it leaves (one the tangential part made) loses that
-    part on its vertices and three rings around them, and is repaired again."""
-    from ..mesh_ops import face_geometry_columns, grow_vertex_set, shard_mask
+    part on its vertices and three rings around them, and is repaired again; what is still
+    left takes the registration's surface back (two rings around it, blended over three)."""
+    from .completion import smooth_fill
+    from ..mesh_ops import dilate_vertex_mask, face_geometry_columns, grow_vertex_set, shard_mask
 
     tpl = SNSTemplate(st.faces, template, normals, template, normals, adjacency=st.face_adjacency)
     pairs = tpl.adjacency.pairs
@@ -299,4 +301,11 @@ def refined_without_shards(st: SubTemplate, template: np.ndarray, before: np.nda
             break
         near = grow_vertex_set(np.unique(st.faces[shards(final)]), st.adjacency, 3)
         base[near] = before[near]
+    left = shards(final)
+    if left.any():  # the last resort: the registration itself around what is left, blended over three rings
+        stuck = np.zeros(len(final), bool)
+        stuck[grow_vertex_set(np.unique(st.faces[left]), st.adjacency, 2)] = True
+        ring = dilate_vertex_mask(stuck, st.adjacency, 3) & ~stuck
+        weight = np.clip(smooth_fill(st.laplacian, stuck.astype(np.float64), ~ring), 0.0, 1.0)[:, None]
+        final = weight * before + (1.0 - weight) * final
     return final, found
