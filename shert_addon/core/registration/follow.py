@@ -186,9 +186,10 @@ def follow_result(result, target: Target, settings: FollowSettings | None = None
     result.posed_vertices = final
     result.rest_vertices = lbs.unskin_vertices(final, st.skin_indices, st.skin_weights, posed.skinning)
     result.displacement = d
+    before = float(result.hole_fraction)
     result.hole_mask = result.hole_mask & ~on_scan
     result.completed_mask = result.completed_mask & ~on_scan
     result.hole_fraction = hole_fraction(result.hole_mask, result.template_posed, st.faces)
-    result.follow = {**figures, "hole_fraction": round(float(result.hole_fraction), 4)}
+    result.follow = {**figures, "hole_fraction_before": round(before, 6), "hole_fraction": round(float(result.hole_fraction), 4)}
     result.timings["follow_s"] = time.perf_counter() - t
     return result
