@@ -146,3 +146,13 @@ def test_report_has_the_parts_follow_and_artefact_blocks(anny_body, anny_subtemp
     r_old = register_scan(scan, anny_subtemplate, subject.params, old, texture_resolution=None).result
     assert {k for k, v in r_old.parts.items() if v["source"] == "template"} == labels - {"head"}
     assert not r_old.follow and r_old.hole_fraction >= r.hole_fraction
+    # the Blender result says which vertices came from the template (a vertex group and an attribute)
+    import bpy  # noqa: F401
+    from shert_addon.blender.result import TEMPLATE_ATTRIBUTE, TEMPLATE_GROUP, build_result_objects
+
+    _, obj = build_result_objects(r_old, "parts_test")
+    assert obj.vertex_groups.get(TEMPLATE_GROUP) is not None
+    values = np.zeros(len(obj.data.vertices), np.float32)
+    obj.data.attributes[TEMPLATE_ATTRIBUTE].data.foreach_get("value", values)
+    np.testing.assert_array_equal(values > 0.5, r_old.template_mask)
+    assert dict(obj["shert_parts"]) == {k: v["source"] for k, v in r_old.parts.items()}
