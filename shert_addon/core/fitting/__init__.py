@@ -194,7 +194,7 @@ def _detected_landmarks(body, scan: PreparedScan, keypoints: str) -> tuple[dict,
     return targets, weights, vertex_targets, record
 
 
-STAGE_STOP = 0.005  # a coarse or fine stage ends when its energy falls by less than 0.5 % between refreshes
+STAGE_STOP = 0.002  # a coarse or fine stage ends when its energy falls by less than 0.2 % between refreshes
 SCOUT_ITERS, START_ITERS = 10, 30  # rigid steps scouting every start / aligning the best start per facing
 CONTENDER_RATIO = 1.5  # a start whose energy is this many times the best one's is not refined further
 
