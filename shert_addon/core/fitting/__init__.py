@@ -195,14 +195,15 @@ def _detected_landmarks(body, scan: PreparedScan, keypoints: str) -> tuple[dict,
 
 
 STAGE_STOP = 0.002  # a coarse or fine stage ends when its energy falls by less than 0.2 % between refreshes
-SCOUT_ITERS, START_ITERS = 10, 30  # rigid steps scouting every start / aligning the best start per facing
+SCOUT_ITERS, START_ITERS = 30, 30  # rigid steps scouting every start / aligning the best per facing
+# (10 scouting steps and 20 more on the best cost dressed 100009 0.26 cm: the second run restarts Adam)
 CONTENDER_RATIO = 1.5  # a start whose energy is this many times the best one's is not refined further
 
 
 def _scout_starts(obj: Objective, body, scan: PreparedScan, facing, b2s_w: float) -> list[FitState]:
     """The starts worth the coarse stage: every hypothesis rigidly aligned for ``SCOUT_ITERS``
-    steps on few points (a cheap score), the best per facing aligned on to ``START_ITERS``
-    and scored as before; the best three facings, less those ``CONTENDER_RATIO`` x worse
+    steps on few points (1,000 scan, 1,500 body: a cheap score), the best per facing (aligned
+    on to ``START_ITERS`` when more) scored as before; the best three facings, less those ``CONTENDER_RATIO`` x worse
     than the best."""
     scouts = []
     for h in hypotheses(body, scan, facings=_facing_override(facing)):
@@ -212,8 +213,9 @@ def _scout_starts(obj: Objective, body, scan: PreparedScan, facing, b2s_w: float
     scouts.sort(key=lambda s: s.energy)
     starts = []
     for s in _diverse(scouts, 4):
-        s = obj.run(s, StageSettings(iters=START_ITERS - SCOUT_ITERS, n_points=1500, sigma_cm=6.0, b2s_weight=b2s_w,
-                                     b2s_gate_cm=8.0, n_body=2500, lr=2.0))
+        if START_ITERS > SCOUT_ITERS:
+            s = obj.run(s, StageSettings(iters=START_ITERS - SCOUT_ITERS, n_points=1500, sigma_cm=6.0,
+                                         b2s_weight=b2s_w, b2s_gate_cm=8.0, n_body=2500, lr=2.0))
         s.energy = obj.evaluate(s, sigma_cm=4.0, n_points=1500)
         starts.append(s)
     starts.sort(key=lambda s: s.energy)
