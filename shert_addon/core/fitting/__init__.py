@@ -203,8 +203,8 @@ CONTENDER_RATIO = 1.5  # a start whose energy is this many times the best one's 
 def _scout_starts(obj: Objective, body, scan: PreparedScan, facing, b2s_w: float) -> list[FitState]:
     """The starts worth the coarse stage: every hypothesis rigidly aligned for ``SCOUT_ITERS``
     steps on few points (1,000 scan, 1,500 body: a cheap score), the best per facing (aligned
-    on to ``START_ITERS`` when more) scored as before; the best three facings, less those ``CONTENDER_RATIO`` x worse
-    than the best."""
+    on to ``START_ITERS`` when more) scored as before; the best three facings, less those
+    ``CONTENDER_RATIO`` x worse than the best."""
     scouts = []
     for h in hypotheses(body, scan, facings=_facing_override(facing)):
         s = FitState(h.rotation, np.zeros(3), h.translation, h.rotations, h.shape, h.name)
