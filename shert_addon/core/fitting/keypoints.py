@@ -23,7 +23,7 @@ MP_JOINTS = {"shoulder": (11, 12), "elbow": (13, 14), "wrist": (15, 16), "hip": 
              "ankle": (27, 28)}
 MP_NOSE = 0
 MP_FACE = {"ear": (7, 8)}  # with the nose, they give the head's orientation (core/fitting: face_vertices)
-RENDER_PX = 512  # 256 or 384 px renders moved the landmarks enough to pick a wrong start (dressed 100000: 2.8 -> 13.8 cm)
+RENDER_PX = 512  # 256 or 384 px moved the landmarks enough to pick a wrong start (dressed 100000)
 INSTALL_HINT = (f"reinstall the add-on (its zip carries MediaPipe Pose's two model files), or in a checkout "
                 f"`pip install --no-deps {MEDIAPIPE_PIN}` (only the model files in its wheel are used; see the README)")
 
