@@ -58,6 +58,13 @@ def result_figures(scan_vertices, scan_faces, result, scan_index: ClosestPointIn
                       for k, v in result.parts.items()},
                follow=dict(result.follow),
                **{f"artefact_{k}": v for k, v in art.items()})
+    if getattr(result, "garment_mesh", None) is not None:  # the result and the kept skirt together
+        g = result.garment_mesh
+        both = (np.concatenate([result.posed_vertices, g.vertices]),
+                np.concatenate([st.faces, g.faces + len(result.posed_vertices)]))
+        out.update({k + "_with_garment": v for k, v in
+                    registration_distances(scan_vertices, scan_faces, *both, scan_index).items()},
+                   garment_faces=int(len(g.faces)))
     return out
 
 
@@ -82,8 +89,10 @@ def wrong_limbs(joint_names: list[str], estimated: np.ndarray, true: np.ndarray)
 def summarise_capture(rows: list[dict]) -> dict:
     """The target table over subjects: ``<figure>_median_cm`` is the median over subjects of a
     per-subject figure (``_p50``: the per-subject median over samples); the worst far share
-    and how many subjects are over 3 %; refusals (fit or registration); wrong limbs."""
-    reg = [r for r in rows if "far_fraction" in r]
+    and how many subjects are over 3 %; refusals (fit or registration); wrong limbs. A subject
+    whose skirt was kept as a garment mesh counts with it (``*_with_garment``: what the user gets)."""
+    reg = [{**r, **{k[:-len("_with_garment")]: v for k, v in r.items() if k.endswith("_with_garment")}}
+           for r in rows if "far_fraction" in r]
     out = {"subjects": len(rows), "refused": sum(("error" in r) or ("register_error" in r) for r in rows),
            "wrong_limbs": sum(len(r.get("wrong_limbs", [])) for r in rows),
            "wrong_limbs_fit": sum(len(r.get("wrong_limbs_fit", [])) for r in rows),

@@ -159,7 +159,7 @@ def register_figures(body: BodyModel, scan_vertices: np.ndarray, scan_faces: np.
     from ..core.fitting.priors import joint_bones, joint_indices
     from ..core.registration.pipeline import RegistrationSettings
     from ..core.metrics.measures import ClosestPointIndex, distortion_fraction
-    from .capture_figures import body_to_scan_cm, registration_distances, result_figures, wrong_limbs
+    from .capture_figures import body_to_scan_cm, result_figures, wrong_limbs
     from ..core.inputs.scan import ScanData
     from ..services.bodies import get_subtemplate
     from ..services.registration import register_scan
@@ -190,14 +190,7 @@ def register_figures(body: BodyModel, scan_vertices: np.ndarray, scan_faces: np.
     out["refit_rounds"] = sum(bool(x.get("kept")) for x in r.refit)
     out["refit"] = r.refit  # the rounds (pairs, pair distance, coverage, kept) or why they were skipped
     scan_index = ClosestPointIndex(scan_vertices, scan_faces)
-    out.update(result_figures(scan_vertices, scan_faces, r, scan_index))
-    if r.garment_mesh is not None:  # the result and the kept skirt together
-        g = r.garment_mesh
-        both = (np.concatenate([r.posed_vertices, g.vertices]),
-                np.concatenate([st.faces, g.faces + len(r.posed_vertices)]))
-        out.update({k + "_with_garment": v for k, v in
-                    registration_distances(scan_vertices, scan_faces, *both, scan_index).items()},
-                   garment_faces=int(len(g.faces)))
+    out.update(result_figures(scan_vertices, scan_faces, r, scan_index))  # with the kept skirt too
     out.update(body_to_scan_cm=body_to_scan_cm(body, params, scan_index),
                body_to_scan_after_refit_cm=body_to_scan_cm(body, r.params, scan_index))
     if picture is not None:
