@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from shert_addon.core.mesh_ops import face_normals, uniform_laplacian, vertex_adjacency
+from shert_addon.core.mesh_ops import face_normals, uniform_laplacian, vertex_adjacency, vertex_areas
 from shert_addon.core.metrics.artefacts import artefact_figure, seam_band
 from shert_addon.core.registration import parts
 from shert_addon.core.registration.follow import FollowSettings, follow_scan
@@ -36,7 +36,7 @@ def test_a_part_the_scan_covers_smoothly_keeps_the_scan_a_missing_or_noisy_one_t
     d = np.where(part == 3, 0.01 + rng.normal(0, 0.006, len(v)), d)  # the face: noise
     valid = part != 2  # hand.R: nothing sampled
     valid &= ~((part == 4) & (v[:, 1] > 0.06))  # foot.L: only its top third sampled
-    evidence = parts.part_evidence(d, valid, None, part, labels, parts.vertex_areas(v, f), adj)
+    evidence = parts.part_evidence(d, valid, None, part, labels, vertex_areas(v, f), adj)
     assert set(evidence) == {"hand.L", "hand.R", "face", "foot.L"}  # the labels this body has
     assert evidence["hand.L"]["coverage"] > 0.95 and evidence["hand.L"]["noise_mm"] < 0.5
     assert evidence["face"]["noise_mm"] > 3.0 and evidence["hand.R"]["coverage"] == 0.0

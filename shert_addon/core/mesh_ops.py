@@ -35,6 +35,12 @@ def face_areas(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     return 0.5 * np.linalg.norm(face_normals(vertices, faces, normalize=False), axis=1)
 
 
+def vertex_areas(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """(N,) a third of the area of the faces around each vertex (m^2)."""
+    third = np.repeat(face_areas(vertices, faces) / 3.0, 3)
+    return np.bincount(np.asarray(faces).ravel(), weights=third, minlength=len(vertices))
+
+
 def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     """(N, 3) area-weighted unit vertex normals (zero for unreferenced vertices)."""
     fn = _face_normal_columns(vertices, faces)

@@ -39,13 +39,6 @@ class PartEvidence:
     max_culled: float = 1.0
 
 
-def vertex_areas(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """(N,) a third of the area of the faces around each vertex (m^2)."""
-    a = 0.5 * np.linalg.norm(np.cross(vertices[faces[:, 1]] - vertices[faces[:, 0]],
-                                      vertices[faces[:, 2]] - vertices[faces[:, 0]]), axis=1)
-    return np.bincount(faces.ravel(), weights=np.repeat(a / 3.0, 3), minlength=len(vertices))
-
-
 def sample_roughness(displacement: np.ndarray, valid: np.ndarray, adjacency: sp.csr_matrix) -> np.ndarray:
     """(N,) |d - mean of the sampled neighbours' d| (metres) at sampled vertices with a sampled
     neighbour; NaN elsewhere."""

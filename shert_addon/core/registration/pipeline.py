@@ -18,7 +18,7 @@ from .follow import FollowSettings
 from .completion import ClassicalCompleter, CompletionInput, CompletionSettings, Completer, part_mask, repair_shards
 from . import parts as part_rules
 from ..metrics.measures import hole_fraction
-from ..mesh_ops import vertex_normals
+from ..mesh_ops import vertex_areas, vertex_normals
 from ..inputs.params import BodyParams
 from ..inputs.scan_checks import ScanError
 from .sns import SNSSettings, SNSTemplate, run_sns
@@ -162,7 +162,7 @@ class Registrar:
         st = self.subtemplate
         auto, forced = part_rules.forced_labels(tuple(self.settings.completion.replace))
         evidence = part_rules.part_evidence(sns.displacement, sns.vertex_valid, sns.hit, st.vertex_part,
-                                            st.body.part_labels, part_rules.vertex_areas(posed_vertices, st.faces),
+                                            st.body.part_labels, vertex_areas(posed_vertices, st.faces),
                                             st.adjacency)
         return part_rules.decide_parts(evidence, forced, auto)
 
