@@ -51,9 +51,11 @@ def stage_table(report: dict, wall_s: float, start_s: float) -> dict:
              **{f"fit: {k}": v for k, v in fit.items() if k != "total"},
              "registration (first pass)": timings.get("total_s", 0.0),
              "fit <-> SNS rounds": rounds,
+             "follow step": timings.get("follow_s", 0.0),
+             "garment kept": timings.get("garment_s", 0.0),
              "texture (beside the objects)": timings.get("texture_s", 0.0),
              "Blender objects": stages.get("objects_s", 0.0),
-             "metrics against the scan": timings.get("metrics_s", 0.0),
+             "metrics against the scan": timings.get("metrics_s", 0.0) + timings.get("artefacts_s", 0.0),
              "files written": stages.get("write_s", 0.0)}
     told = sum(v for k, v in table.items() if k != "texture (beside the objects)")
     table["exit and what no stage times"] = max(wall_s - told, 0.0)

@@ -241,7 +241,9 @@ def build_report(result: RegistrationResult, scan_faces: int, reference: tuple[n
     if result.follow:
         report["follow"] = dict(result.follow)
     if n_points:
+        t_artefacts = time.perf_counter()
         report["artefacts"] = artefacts_report(result, reference)
+        report["timings"]["artefacts_s"] = round(time.perf_counter() - t_artefacts, 4)
     if result.garment:
         report["garment"] = garment_record(result)
     if repairs is not None:
