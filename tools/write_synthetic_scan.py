@@ -3,6 +3,7 @@ body parameters beside it (developers only; used for docs/benchmarks.md):
 
     python tools/write_synthetic_scan.py 2000000 1 /tmp/scan2m.ply   # -> scan2m.ply, scan2m_params.json
     python tools/write_synthetic_scan.py --family realistic 60000 3001 /tmp/clothed.ply
+    python tools/write_synthetic_scan.py --family realistic --subdivide 2 140000 4003 /tmp/big.ply  # ~2.3M triangles
 
 ``--family realistic``: a clothed subject (devkit/realistic.py: fists, hair, baggy clothes,
 hoods, skirts); default ``tight`` (devkit/subjects.py).
@@ -24,9 +25,11 @@ from shert_addon.devkit.synthetic import write_ply  # noqa: E402
 
 if __name__ == "__main__":
     args = sys.argv[1:]
-    family = "tight"
+    family, levels = "tight", 0
     if args[:1] == ["--family"]:
         family, args = args[1], args[2:]
+    if args[:1] == ["--subdivide"]:  # a large scan: N midpoint subdivisions, 0.5 mm noise, no colours
+        levels, args = int(args[1]), args[2:]
     triangles, seed, out = int(args[0]), int(args[1]), Path(args[2])
     body = load_body_model("anny")
     if family == "realistic":
@@ -37,6 +40,13 @@ if __name__ == "__main__":
         subject = make_subject(body, seed=seed, scan_triangles=triangles)
     else:
         raise SystemExit(f"unknown family {family!r}: use tight or realistic")
-    write_ply(out, subject.scan.vertices, subject.scan.faces, subject.scan.colors)
+    vertices, faces, colors = subject.scan.vertices, subject.scan.faces, subject.scan.colors
+    if levels:
+        from shert_addon.core.registration.subdivision import subdivide
+
+        sub = subdivide(faces, len(vertices), levels=levels)
+        vertices = sub.apply(vertices) + np.random.default_rng(0).normal(scale=0.0005, size=(sub.n_vertices, 3))
+        faces, colors = sub.faces.astype(np.int64), None
+    write_ply(out, vertices, faces, colors)
     save_body_params(out.with_name(out.stem + "_params.json"), subject.params, body)
-    print(out, len(subject.scan.vertices), "vertices", len(subject.scan.faces), "triangles")
+    print(out, len(vertices), "vertices", len(faces), "triangles")
