@@ -292,6 +292,17 @@ def test_texture_material_saved_png(blender, tmp_path):
     assert img2.filepath.startswith("//") and (tmp_path / "beside_blend.png").is_file()
 
 
+def test_texture_material_saved_png_relative_folder(blender, tmp_path, monkeypatch):
+    """``register scan.ply --out r.obj`` in the working folder: the texture's folder is ".",
+    which Blender cannot save to as a bare relative name."""
+    from shert_addon.blender.material import make_texture_material
+
+    monkeypatch.chdir(tmp_path)
+    tex = np.random.default_rng(4).random((16, 16, 3), dtype=np.float32)
+    _, img = make_texture_material(quad_object("rel"), tex, "rel_png", pack=False, directory=".")
+    assert (tmp_path / "rel_png.png").is_file() and img.packed_file is None
+
+
 def test_glb_round_trip_keeps_the_texture(blender, tmp_path):
     from shert_addon.blender import io as bio
     from shert_addon.blender.material import make_texture_material, scan_texture

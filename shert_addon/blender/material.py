@@ -93,7 +93,7 @@ def _save_png(img, directory, name: str) -> None:
         if not bpy.data.filepath:
             raise ValueError("pack=False needs a directory, or a saved .blend to put the PNG beside")
         directory = os.path.dirname(bpy.data.filepath)
-    path = Path(directory) / image_file_name(name)
+    path = Path(directory).absolute() / image_file_name(name)  # Blender cannot save to a bare relative name
     check_destination(path, "texture image")
     img.filepath_raw = str(path)
     img.file_format = "PNG"

@@ -7,7 +7,8 @@ keypoint detector, registration, rounds, texture, Blender objects, metrics, the 
 shert_addon.cli"``); and Blender's Shrinkwrap of the template posed by the true parameters onto
 the same scan, in this process, the same number of times. Reported per size: the median wall
 time of the command, its ratio to Shrinkwrap's median, and a per-stage table from the median
-run's report (the remainder, "exit and what no stage times", is the wall time minus the rest).
+run's report (the files' write time included), the exit (from the last stderr line to the
+process's end) and the remainder, "what no stage times": the wall time minus the rest.
 """
 from __future__ import annotations
 
@@ -15,6 +16,7 @@ import json
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 
@@ -31,17 +33,36 @@ SIZES = {"capture_10k": 20_000, "capture_300k": 600_000}  # scan triangles (abou
 
 
 def _timed(cmd: list[str]) -> float:
+    return _timed_run(cmd)[0]
+
+
+def _timed_run(cmd: list[str]) -> tuple[float, float, str]:
+    """(wall s, s from the command's last stderr line, "... done in", to its exit, stdout)."""
     t = time.perf_counter()
-    proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True)
+    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    done, err, out = [t], [], []
+    reader = threading.Thread(target=_read_stdout, args=(proc, out), daemon=True)
+    reader.start()
+    for line in proc.stderr:  # progress lines; "shert: X done in" is printed last of all
+        err.append(line)
+        if " done in " in line:
+            done[0] = time.perf_counter()
+    proc.wait()
     seconds = time.perf_counter() - t
+    reader.join()
     if proc.returncode != 0:
-        raise RuntimeError(f"{' '.join(cmd[:4])} ... failed: {proc.stderr[-1500:]}")
-    return seconds
+        raise RuntimeError(f"{' '.join(cmd[:4])} ... failed: {''.join(err)[-1500:]}")
+    return seconds, seconds - (done[0] - t) if done[0] > t else 0.0, "".join(out)
 
 
-def stage_table(report: dict, wall_s: float, start_s: float) -> dict:
-    """Seconds per stage of one run (from its report.json), the process start and imports, and
-    what is left of the wall time."""
+def _read_stdout(proc, out: list) -> None:
+    out.append(proc.stdout.read())
+
+
+def stage_table(report: dict, wall_s: float, start_s: float, exit_s: float = 0.0) -> dict:
+    """Seconds per stage of one run (from its report: the one printed on stdout, which has
+    the files' write time), the process start and imports, the exit (after the last line),
+    and what is left of the wall time."""
     fit = report.get("fit", {}).get("timings", {})
     stages = report.get("stages_s", {})
     timings = report.get("timings", {})
@@ -56,9 +77,10 @@ def stage_table(report: dict, wall_s: float, start_s: float) -> dict:
              "texture (beside the objects)": timings.get("texture_s", 0.0),
              "Blender objects": stages.get("objects_s", 0.0),
              "metrics against the scan": timings.get("metrics_s", 0.0) + timings.get("artefacts_s", 0.0),
-             "files written": stages.get("write_s", 0.0)}
+             "files written": stages.get("write_s", 0.0),
+             "process exit": exit_s}
     told = sum(v for k, v in table.items() if k != "texture (beside the objects)")
-    table["exit and what no stage times"] = max(wall_s - told, 0.0)
+    table["what no stage times"] = max(wall_s - told, 0.0)
     return {k: round(float(v), 3) for k, v in table.items()}
 
 
@@ -81,13 +103,15 @@ def end_to_end_bench(json_path: str | Path | None = None, runs: int = 3, seed: i
             write_ply(scan, subject.scan.vertices, subject.scan.faces, subject.scan.colors)
             save_body_params(Path(tmp) / f"{name}_params.json", subject.params, body)
             posed = st.pose(subject.params.shape, subject.params.pose).vertices
-            walls, shrinks, reports = [], [], []
+            walls, exits, shrinks, reports = [], [], [], []
             for k in range(runs):  # alternating: the command, then Shrinkwrap
                 report = Path(tmp) / f"{name}_{k}.json"
                 cmd = [python, "-m", "shert_addon", "register", str(scan), "--out", str(Path(tmp) / f"{name}.glb"),
                        "--report", str(report), "--overwrite"]
-                walls.append(_timed(cmd))
-                reports.append(json.loads(report.read_text()))
+                wall, exit_s, stdout = _timed_run(cmd)
+                walls.append(wall)
+                exits.append(exit_s)
+                reports.append(json.loads(stdout))  # report.json less the files' write time
                 shrinks.append(time_shrinkwrap(posed, st.faces, subject.scan.vertices, subject.scan.faces))
             median = int(np.argsort(walls)[len(walls) // 2])
             wall, shrink = walls[median], float(np.median(shrinks))
@@ -96,7 +120,7 @@ def end_to_end_bench(json_path: str | Path | None = None, runs: int = 3, seed: i
                 "wall_s": round(wall, 3), "wall_runs_s": [round(w, 3) for w in walls],
                 "shrinkwrap_s": round(shrink, 4), "shrinkwrap_runs_s": [round(s, 4) for s in shrinks],
                 "over_shrinkwrap": round(wall / shrink, 1),
-                "stages_s": stage_table(reports[median], wall, start_s),
+                "stages_s": stage_table(reports[median], wall, start_s, exits[median]),
                 "keypoints": reports[median].get("fit", {}).get("landmarks", {}).get("method"),
                 "fit_score": reports[median].get("fit", {}).get("score")}
     if json_path:

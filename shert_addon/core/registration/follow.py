@@ -86,6 +86,13 @@ def _bad_faces(vertices: np.ndarray, faces: np.ndarray, template_normals: np.nda
     return (cos < np.cos(max_turn)) | (area > max_area * template_area) | (area < 1e-3 * template_area)
 
 
+def _faces_touching(faces: np.ndarray, vertices: np.ndarray, n_vertices: int) -> np.ndarray:
+    """(K,) indices of the faces (M, 3) with a corner among ``vertices``."""
+    mark = np.zeros(n_vertices, bool)
+    mark[vertices] = True
+    return np.flatnonzero(mark[faces].any(axis=1))
+
+
 def follow_scan(template_vertices: np.ndarray, template_normals: np.ndarray, displacement: np.ndarray,
                 faces: np.ndarray, target: Target, movable: np.ndarray, laplacian: sp.csr_matrix,
                 adjacency: sp.csr_matrix, settings: FollowSettings | None = None,
@@ -107,11 +114,12 @@ def follow_scan(template_vertices: np.ndarray, template_normals: np.ndarray, dis
     idx = np.flatnonzero(movable)
     pos = lambda dd: template_vertices + dd[:, None] * template_normals  # noqa: E731
     bad_before = _bad_faces(pos(d), faces, tn, ta, s.max_turn)
-    h0, ok0 = _hits(target, pos(d)[idx], template_normals[idx], s)
-    on_before = ok0 & (np.abs(h0) <= s.on_scan)
+    h, ok = _hits(target, pos(d)[idx], template_normals[idx], s)  # the first iteration's casts too
+    on_before = ok & (np.abs(h) <= s.on_scan)
     pulled = 0
-    for _ in range(max(0, s.iterations)):
-        h, ok = _hits(target, pos(d)[idx], template_normals[idx], s)
+    for it in range(max(0, s.iterations)):
+        if it:
+            h, ok = _hits(target, pos(d)[idx], template_normals[idx], s)
         off = ok & (np.abs(h) > 0.5 * s.on_scan)
         if not off.any():
             break
@@ -129,12 +137,15 @@ def follow_scan(template_vertices: np.ndarray, template_normals: np.ndarray, dis
         x = _solve(free, goal, w, lap, s.smoothness)
         trial = d.copy()
         trial[free] += x
+        # only the faces with a free vertex move: the others keep the state accepted before
+        near = _faces_touching(faces, free, len(d))
+        near_faces, near_tn, near_ta, near_before = faces[near], tn[near], ta[near], bad_before[near]
         for loop in range(16):  # pull back what the step folded (never what was folded before)
-            bad = _bad_faces(pos(trial), faces, tn, ta, s.max_turn) & ~bad_before
+            bad = _bad_faces(pos(trial), near_faces, near_tn, near_ta, s.max_turn) & ~near_before
             if not bad.any():
                 break
             seed = np.zeros(len(d), bool)
-            seed[faces[bad].ravel()] = True
+            seed[near_faces[bad].ravel()] = True
             back = dilate_vertex_mask(seed, adjacency, 2)[free]
             pulled += int(bad.sum())
             x[back] *= 0.3 if loop < 6 else 0.0  # scaled down, then (still folded) undone there
