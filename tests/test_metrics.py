@@ -176,6 +176,22 @@ def test_closest_points_exact_against_brute_force(mesh):
     assert np.allclose(np.linalg.norm(pts - q, axis=1), d, rtol=1e-10, atol=1e-12)
 
 
+def test_large_mesh_passes_in_face_chunks_give_the_same_bits(monkeypatch):
+    """The index's face frames and the sampler's areas, a chunk of faces at a time (what a
+    2M-face scan needs to stay under its memory budget), equal the whole-mesh pass bit for
+    bit; int32 faces index as they are."""
+    rng = np.random.default_rng(5)
+    v = rng.normal(size=(900, 3))
+    f = np.arange(900).reshape(-1, 3)
+    pts = tricky_points(v, f, rng, 300)
+    whole = metrics.ClosestPointIndex(v, f).query(pts), metrics.sample_surface(v, f, 500, 2)
+    monkeypatch.setattr(metrics, "_CHUNK", 7)
+    chunked = metrics.ClosestPointIndex(v, f.astype(np.int32)).query(pts), metrics.sample_surface(v, f, 500, 2)
+    for a, b in zip(whole[0] + whole[1], chunked[0] + chunked[1]):
+        np.testing.assert_array_equal(a, b)
+    assert np.allclose(whole[0][0], brute_force(pts, v, f), rtol=1e-10, atol=1e-12)
+
+
 def test_closest_points_small_chunks_and_tiny_k_stay_exact():
     rng = np.random.default_rng(3)
     v, f = icosphere(2)

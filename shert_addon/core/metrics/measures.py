@@ -30,6 +30,9 @@ ICON_HEIGHT = 1.758  # target body height (up-axis extent) of ICON's evaluation 
 # sampling
 # ---------------------------------------------------------------------------
 
+_CHUNK = 1 << 18  # faces per chunk of the whole-mesh passes over large meshes
+
+
 def sample_surface(vertices: np.ndarray, faces: np.ndarray, n_points: int,
                    seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
     """Area-uniform random points on a triangle mesh, deterministic by ``seed``.
@@ -39,7 +42,10 @@ def sample_surface(vertices: np.ndarray, faces: np.ndarray, n_points: int,
     v = np.asarray(vertices, dtype=np.float64)
     f = np.asarray(faces, dtype=np.int64)
     rng = np.random.default_rng(seed)
-    cdf = np.cumsum(mesh_ops.face_areas(v, f))
+    # the areas a chunk of faces at a time (the same values; a 2M-face scan's whole-mesh
+    # temporaries are ~0.4 GB)
+    cdf = np.cumsum(np.concatenate([mesh_ops.face_areas(v, f[i:i + _CHUNK]) for i in range(0, len(f), _CHUNK)]
+                                   or [np.zeros(0)]))
     if len(f) == 0 or cdf[-1] <= 0:
         raise ValueError("cannot sample a mesh without area")
     face = np.searchsorted(cdf, rng.random(n_points) * cdf[-1], side="right")
@@ -115,23 +121,40 @@ def _subtriangle_centroids(s: int) -> np.ndarray:
     return np.concatenate([cu, cd]) / s
 
 
-def _triangle_proxies(tri: np.ndarray, max_split: int = 16) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """KD-tree sites for triangles ``tri`` (M, 3, 3).
+def _face_frames(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(centroid (M, 3), covering radius (M,): the largest centroid-corner distance, unit
+    normal (M, 3), 0 for a degenerate face) of the triangles ``vertices[faces]``, ``_CHUNK``
+    faces at a time: a large scan's (M, 3, 3) corners are never held whole."""
+    m = len(faces)
+    centroid, radius, normal = np.empty((m, 3)), np.empty(m), np.empty((m, 3))
+    for i in range(0, m, _CHUNK):
+        tri = vertices[faces[i:i + _CHUNK]]
+        c = tri.mean(axis=1)
+        centroid[i:i + _CHUNK] = c
+        radius[i:i + _CHUNK] = np.sqrt(_dot(tri - c[:, None], tri - c[:, None]).max(axis=1))
+        n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+        length = np.linalg.norm(n, axis=1, keepdims=True)
+        normal[i:i + _CHUNK] = np.where(length > 0, n / np.maximum(length, 1e-300), 0.0)  # 0: h = 0, still valid
+    return centroid, radius, normal
+
+
+def _triangle_proxies(vertices: np.ndarray, faces: np.ndarray, centroid: np.ndarray, radius: np.ndarray,
+                      max_split: int = 16) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """KD-tree sites for the triangles ``vertices[faces]`` (M) with ``centroid`` (M, 3) and
+    covering ``radius`` (M,) (``_face_frames``).
 
     Triangles whose covering radius (max centroid-vertex distance) exceeds the
     90th percentile are split into s*s congruent sub-triangles (s <= max_split),
     whose centroids become sites with covering radius r/s.
     Returns sites (P, 3), owning face (P,) and covering radius (P,) of each site.
     """
-    centroid = tri.mean(axis=1)
-    radius = np.sqrt(_dot(tri - centroid[:, None], tri - centroid[:, None]).max(axis=1))
     target = max(float(np.percentile(radius, 90)), 1e-12)
     split = np.clip(np.ceil(radius / target), 1, max_split).astype(np.int64)
     sites, owner = [centroid[split == 1]], [np.flatnonzero(split == 1)]
     for s in np.unique(split[split > 1]):
         idx = np.flatnonzero(split == s)
         bary = _subtriangle_centroids(int(s))
-        t = tri[idx]
+        t = vertices[faces[idx]]
         pts = (t[:, None, 0] + bary[None, :, :1] * (t[:, None, 1] - t[:, None, 0])
                + bary[None, :, 1:] * (t[:, None, 2] - t[:, None, 0]))
         sites.append(pts.reshape(-1, 3))
@@ -163,11 +186,11 @@ def _morton_order(points: np.ndarray, bits: int = 10) -> np.ndarray:
 class _SiteTree:
     """KD-tree over sites of one covering-radius class (see :class:`ClosestPointIndex`)."""
 
-    def __init__(self, sites, owner, radius, normal):
+    def __init__(self, sites, owner, radius):
         o = _morton_order(sites)
-        sites, owner, radius, normal = sites[o], owner[o], radius[o], normal[o]
+        sites, owner, radius = sites[o], owner[o], radius[o]
         self.tree, self.sites, self.owner = cKDTree(sites), sites, owner
-        self.site_radius, self.normal = radius, normal
+        self.site_radius = radius
         self.radius = float(radius.max())
         self.n = len(sites)
 
@@ -198,24 +221,27 @@ class ClosestPointIndex:
        cost more candidates).
 
     Query points are processed in Z-order for cache locality and in chunks of
-    about ``max_pairs`` point-site pairs to bound memory.
+    about ``max_pairs`` point-site pairs to bound memory. The index keeps ``vertices``
+    (float64) and ``faces`` without copying them: do not change them while it is in use.
     """
 
     def __init__(self, vertices: np.ndarray, faces: np.ndarray, k: int = 16,
                  max_pairs: int = 1 << 19, workers: int = -1, n_classes: int = 4):
-        self.tri = np.asarray(vertices, dtype=np.float64)[np.asarray(faces, dtype=np.int64)]
-        if len(self.tri) == 0:
+        f = np.asarray(faces)
+        f = f if f.dtype.kind in "iu" else f.astype(np.int64)  # int32 faces index as they are (no int64 copy)
+        self.vertices, self.faces = np.asarray(vertices, dtype=np.float64), f  # corners gathered when needed
+        if len(f) == 0:
             raise ValueError("empty mesh")
-        sites, owner, radius = _triangle_proxies(self.tri)
-        n = np.cross(self.tri[:, 1] - self.tri[:, 0], self.tri[:, 2] - self.tri[:, 0])
-        length = np.linalg.norm(n, axis=1, keepdims=True)
-        normal = np.where(length > 0, n / np.maximum(length, 1e-300), 0.0)  # 0: h = 0, still valid
+        centroid, face_radius, normal = _face_frames(self.vertices, f)
+        sites, owner, radius = _triangle_proxies(self.vertices, f, centroid, face_radius)
+        del centroid, face_radius
         level = np.floor(np.log2(radius.max() / np.maximum(radius, 1e-300)))
         level = np.minimum(level, n_classes - 1).astype(np.int64)
-        self.all = _SiteTree(sites, owner, radius, normal[owner])
+        self.face_normal = normal  # (M, 3): a site's plane is its face's (looked up by owner, not copied per site)
+        self.all = _SiteTree(sites, owner, radius)
         masks = [m for m in (level == c for c in range(n_classes)) if m.any()]
         self.classes = [self.all] if len(masks) == 1 else [
-            _SiteTree(sites[m], owner[m], radius[m], normal[owner[m]]) for m in masks]
+            _SiteTree(sites[m], owner[m], radius[m]) for m in masks]
         self.k, self.max_pairs, self.workers = k, max_pairs, workers
         count_index_build("closest_point_index")
 
@@ -223,7 +249,7 @@ class ClosestPointIndex:
         """Exact distances for pairs (point rows, sites of ``cls``); keeps per-row minima in ``state``."""
         d2, q, face = state
         f = cls.owner[sites]
-        t = self.tri[f]
+        t = self.vertices[self.faces[f]]
         qq, dd = point_triangle_closest(p[rows], t[:, 0], t[:, 1], t[:, 2])
         order = np.lexsort((dd, rows))
         rows, qq, dd, f = rows[order], qq[order], dd[order], f[order]
@@ -245,7 +271,7 @@ class ClosestPointIndex:
         u = np.sqrt(state[0])
         rows, cols = np.nonzero(dist - cls.site_radius[site] < u[:, None])
         s = site[rows, cols]
-        h2 = _dot(p[rows] - cls.sites[s], cls.normal[s]) ** 2
+        h2 = _dot(p[rows] - cls.sites[s], self.face_normal[cls.owner[s]]) ** 2
         radial = np.sqrt(np.maximum(dist[rows, cols] ** 2 - h2, 0.0)) - cls.site_radius[s]
         keep = h2 + np.maximum(radial, 0.0) ** 2 < u[rows] ** 2
         if keep.any():
