@@ -515,8 +515,36 @@ def _check_devkit_files(args) -> None:
         check_files([("--weights", args.weights)], [("--json", args.json), ("--plot", args.plot)])
 
 
+QUICK_EXIT = ("register", "fit")  # commands whose every file is written, closed and renamed when run() returns
+
+
 def main() -> None:
-    sys.exit(run(command_line(sys.argv)))
+    argv = command_line(sys.argv)
+    code = run(argv)
+    if code == 0 and argv[:1] and argv[0] in QUICK_EXIT and _bpy_module():
+        quick_exit(code)
+    sys.exit(code)
+
+
+def _bpy_module() -> bool:
+    """Blender's Python module (``python -m shert_addon``), not a Blender binary running this script."""
+    bpy = sys.modules.get("bpy")
+    return bpy is None or not bpy.app.binary_path
+
+
+def quick_exit(code: int) -> None:
+    """End the process without the interpreter's teardown (bpy's and the large arrays':
+    0.5-1 s of a 10k capture's register): stdout and stderr are flushed and Blender's session
+    temp folder is removed, as its own exit would; the command's files are already closed."""
+    import shutil
+
+    sys.stdout.flush()
+    sys.stderr.flush()
+    bpy = sys.modules.get("bpy")
+    tmp = bpy.app.tempdir.rstrip("/\\") if bpy is not None else ""
+    if tmp and os.path.basename(tmp).startswith("blender_"):
+        shutil.rmtree(tmp, ignore_errors=True)
+    os._exit(code)
 
 
 if __name__ == "__main__":

@@ -178,3 +178,16 @@ def test_fit_refuses_a_non_person(tmp_path):
     write_obj(tmp_path / "cube.obj", v, f)
     assert_one_line_error(shert("fit", tmp_path / "cube.obj", "--out", tmp_path / "p.json"), "")
     assert not (tmp_path / "p.json").exists()
+
+
+def test_quick_exit_flushes_and_removes_blenders_temp_folder():
+    """register / fit end by ``cli.quick_exit`` (no interpreter teardown): what was printed
+    arrives, the exit code is kept, and Blender's session temp folder is gone."""
+    code = ("import sys, bpy; from shert_addon.cli import quick_exit; "
+            "print(bpy.app.tempdir); sys.stdout.write('tail-without-newline'); quick_exit(3)")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT,
+                          env={**os.environ, "PYTHONPATH": str(ROOT)})
+    assert proc.returncode == 3, proc.stderr[-500:]
+    tempdir, tail = proc.stdout.splitlines()
+    assert tail == "tail-without-newline"
+    assert Path(tempdir).name.startswith("blender_") and not Path(tempdir).exists()
