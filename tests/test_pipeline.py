@@ -61,6 +61,17 @@ def test_rest_result_poses_back_onto_the_scan(result, anny_subtemplate):
     np.testing.assert_allclose(posed.vertices, result.posed_vertices, atol=1e-8)
 
 
+def test_skinning_alone_is_the_posed_bodys(result, anny_subtemplate):
+    """``SubTemplate.skinning`` (the follow step's and the garment's unskinning) gives the
+    transforms ``pose`` gives, without posing a vertex."""
+    p = result.params
+    posed = anny_subtemplate.pose(p.shape, p.pose)
+    frames, world, skinning = anny_subtemplate.skinning(p.shape, p.pose)
+    np.testing.assert_array_equal(skinning, posed.skinning)
+    np.testing.assert_array_equal(world, posed.world_frames)
+    np.testing.assert_array_equal(frames, posed.rest_frames)
+
+
 def test_misaligned_body_is_refused(anny_subtemplate, subject):
     shifted = BodyParams(subject.params.body_model, subject.params.shape,
                          Pose(subject.params.pose.rotations, subject.params.pose.translation + [0.6, 0.0, 0.0]))

@@ -67,16 +67,22 @@ def stage_table(report: dict, wall_s: float, start_s: float, exit_s: float = 0.0
     stages = report.get("stages_s", {})
     timings = report.get("timings", {})
     rounds = sum(v for k, v in timings.items() if k.startswith("round") and k.endswith(("refit_s", "total_s")))
+    registration = {"registration (first pass)": timings.get("total_s", 0.0), "fit <-> SNS rounds": rounds,
+                    "follow step": timings.get("follow_s", 0.0), "garment kept": timings.get("garment_s", 0.0)}
+    metrics = timings.get("metrics_s", 0.0) + timings.get("artefacts_s", 0.0)
+    rest = lambda key, *parts: max(stages[key] - sum(parts), 0.0) if key in stages else 0.0  # noqa: E731
     table = {"process start and imports": start_s,
+             "set-up: body, sub-template, checks": stages.get("setup_s", 0.0),
              "scan import": stages.get("scan_import_s", 0.0),
+             "scan checks and the fit's set-up": rest("target_s", stages.get("scan_import_s", 0.0),
+                                                      fit.get("total", 0.0)),
              **{f"fit: {k}": v for k, v in fit.items() if k != "total"},
-             "registration (first pass)": timings.get("total_s", 0.0),
-             "fit <-> SNS rounds": rounds,
-             "follow step": timings.get("follow_s", 0.0),
-             "garment kept": timings.get("garment_s", 0.0),
+             **registration,
+             "registration's set-up (BVH, skirt band, texture start)": rest("register_s", *registration.values()),
              "texture (beside the objects)": timings.get("texture_s", 0.0),
              "Blender objects": stages.get("objects_s", 0.0),
-             "metrics against the scan": timings.get("metrics_s", 0.0) + timings.get("artefacts_s", 0.0),
+             "metrics against the scan": metrics,
+             "report.json, the rest": rest("report_s", metrics),
              "files written": stages.get("write_s", 0.0),
              "process exit": exit_s}
     told = sum(v for k, v in table.items() if k != "texture (beside the objects)")

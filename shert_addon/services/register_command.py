@@ -275,6 +275,17 @@ def write_outputs(outputs: Outputs, rig, registered: Registered, target: Target,
         progress(1.0, f"fitted body parameters saved to {outputs.params.name}")
 
 
+class _Laps:
+    """Seconds since the last call (or since made): the stages of report.json's ``stages_s``."""
+
+    def __init__(self):
+        self.t = time.perf_counter()
+
+    def __call__(self) -> float:
+        t, self.t = self.t, time.perf_counter()
+        return self.t - t
+
+
 def register_file(req: RegisterRequest, progress=console_progress) -> dict:
     """Run ``req`` (see the module docstring); returns the report. Nothing is written when
     any input or output is wrong; the files are written last, all or none."""
@@ -282,6 +293,7 @@ def register_file(req: RegisterRequest, progress=console_progress) -> dict:
     plan = file_plan(req, outputs)
     plan.check()
     with protecting(plan):  # from here on no writer may replace an input
+        lap = _Laps()
         landmark_points = load_landmarks(req.landmarks)
         if int(req.option("refine")) > 0:
             from .learned import make_refiner
@@ -291,18 +303,22 @@ def register_file(req: RegisterRequest, progress=console_progress) -> dict:
         body, st = prepare_body(req.option("body"), req.options.get("smplx_model"))
         check_t_connect(req.options.get("t_connect"), st)
         check_landmark_names(landmark_points, body, Path(req.landmarks).name if req.landmarks else "")
+        setup_s = lap()
         target = read_target(req, body, landmark_points, progress)
+        target_s = lap()
         for note in target.params.notes + target.scan.frame.notes:
             progress(0.02, note)
         registered, run_settings = register_target(req, body, st, target, progress)
-        t = time.perf_counter()
+        register_s = lap()
         rig = build_objects(req, registered, run_settings, outputs.out, target.name)
-        objects_s = time.perf_counter() - t
+        objects_s = lap()
         report = make_report(req, registered, target, index_before, run_settings)
-        report["stages_s"] = {"scan_import_s": round(target.import_s, 3), "objects_s": round(objects_s, 3)}
-        t = time.perf_counter()
+        report["stages_s"] = {"setup_s": round(setup_s, 3), "scan_import_s": round(target.import_s, 3),
+                              "target_s": round(target_s, 3),
+                              "register_s": round(register_s, 3), "objects_s": round(objects_s, 3),
+                              "report_s": round(lap(), 3)}
         write_outputs(outputs, rig, registered, target, body, report, progress)
-        report["stages_s"]["write_s"] = round(time.perf_counter() - t, 3)  # on stdout only: the file was written
+        report["stages_s"]["write_s"] = round(lap(), 3)  # on stdout only: the file was written
         return report
 
 

@@ -180,7 +180,7 @@ def extract_garment(scan, band, result) -> GarmentMesh | None:
     vertices, new_faces, used = _compact(scan.vertices, faces[kept])
     idx, w = blended_skin(vertices, new_faces, result.posed_vertices, st.skin_indices, st.skin_weights,
                           st.body.n_bones, ~arms)
-    skinning = st.pose(result.params.shape, result.params.pose).skinning
+    skinning = st.skinning(result.params.shape, result.params.pose)[2]
     rest = lbs.unskin_vertices(vertices, idx, w, skinning)
     return GarmentMesh(vertices, rest, new_faces, idx, w, vertex_colors(scan, used, kept, new_faces), kept)
 
@@ -230,6 +230,6 @@ def settle_under(result, garment: GarmentMesh | None, inside: float = INSIDE_M, 
     change = np.where(movable, new - d, 0.0)
     result.posed_vertices = np.asarray(result.posed_vertices, np.float64) + change[:, None] * normals
     result.displacement = np.asarray(result.displacement, np.float64) + change
-    skinning = st.pose(result.params.shape, result.params.pose).skinning
+    skinning = st.skinning(result.params.shape, result.params.pose)[2]
     result.rest_vertices = lbs.unskin_vertices(result.posed_vertices, st.skin_indices, st.skin_weights, skinning)
     return pulled

@@ -72,10 +72,16 @@ class SubTemplate:
     def pose(self, shape: np.ndarray, pose: Pose, rest_vertices: np.ndarray | None = None) -> PosedBody:
         """LBS of the sub-template (or of ``rest_vertices`` (N, 3) in its topology)."""
         rest = self.rest_vertices(shape) if rest_vertices is None else rest_vertices
-        frames = self.body.rest_frames(shape)
-        world, skinning = lbs.forward_kinematics(frames, self.body.parents, pose.matrices(), pose.translation)
+        frames, world, skinning = self.skinning(shape, pose)
         verts = lbs.skin_vertices(rest, self.skin_indices, self.skin_weights, skinning)
         return PosedBody(verts, world, skinning, rest, frames)
+
+    def skinning(self, shape: np.ndarray, pose: Pose) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(rest frames, world transforms, skinning transforms) of the joints: ``pose``'s
+        without posing a vertex (what unskinning a result needs)."""
+        frames = self.body.rest_frames(shape)
+        world, skinning = lbs.forward_kinematics(frames, self.body.parents, pose.matrices(), pose.translation)
+        return frames, world, skinning
 
     def normals(self, vertices: np.ndarray) -> np.ndarray:
         return vertex_normals(vertices, self.faces)
