@@ -521,7 +521,8 @@ QUICK_EXIT = ("register", "fit")  # commands whose every file is written, closed
 def main() -> None:
     argv = command_line(sys.argv)
     code = run(argv)
-    if code == 0 and argv[:1] and argv[0] in QUICK_EXIT and _bpy_module():
+    watched = sys.getprofile() is not None or sys.gettrace() is not None  # cProfile / coverage write at exit
+    if code == 0 and argv[:1] and argv[0] in QUICK_EXIT and _bpy_module() and not watched:
         quick_exit(code)
     sys.exit(code)
 

@@ -191,3 +191,14 @@ def test_quick_exit_flushes_and_removes_blenders_temp_folder():
     tempdir, tail = proc.stdout.splitlines()
     assert tail == "tail-without-newline"
     assert Path(tempdir).name.startswith("blender_") and not Path(tempdir).exists()
+
+
+def test_fit_under_cprofile_still_writes_the_profile(tmp_path):
+    """No quick exit while a profiler watches: ``python -m cProfile -o prof.out -m
+    shert_addon fit ...`` (the documented way to profile a command) gets its file."""
+    code = ("import sys, cProfile; sys.argv = ['shert', 'fit']; from shert_addon import cli; "
+            "cli.run = lambda argv: 0; cProfile.run('cli.main()', %r)" % str(tmp_path / "p.out"))
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT,
+                          env={**os.environ, "PYTHONPATH": str(ROOT)})
+    assert proc.returncode == 0, proc.stderr[-500:]
+    assert (tmp_path / "p.out").is_file()
