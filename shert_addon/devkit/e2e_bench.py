@@ -52,7 +52,7 @@ def _timed_run(cmd: list[str]) -> tuple[float, float, str]:
     reader.join()
     if proc.returncode != 0:
         raise RuntimeError(f"{' '.join(cmd[:4])} ... failed: {''.join(err)[-1500:]}")
-    return seconds, seconds - (done[0] - t) if done[0] > t else 0.0, "".join(out)
+    return seconds, (seconds - (done[0] - t)) if done[0] > t else 0.0, "".join(out)
 
 
 def _read_stdout(proc, out: list) -> None:
