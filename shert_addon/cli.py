@@ -537,8 +537,10 @@ def quick_exit(code: int) -> None:
     """End the process without the interpreter's teardown (bpy's and the large arrays':
     0.5-1 s of a 10k capture's register): stdout and stderr are flushed and Blender's session
     temp folder is removed, as its own exit would; the command's files are already closed."""
+    import logging
     import shutil
 
+    logging.shutdown()
     sys.stdout.flush()
     sys.stderr.flush()
     bpy = sys.modules.get("bpy")
