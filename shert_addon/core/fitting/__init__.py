@@ -18,6 +18,7 @@ from ..inputs.params import BodyParams
 from ..inputs.scan_checks import ScanFrame
 from .hands import fit_hand_closure
 from .initialise import FitError, PreparedScan, hypotheses, prepare
+from .limbs import KEYPOINT_DISAGREE_M, check_forearms
 from .optimise import FitState, Objective, StageSettings
 from .quality import assess
 from .diff_body import DiffBody
@@ -272,6 +273,11 @@ def _fit(scan_vertices, scan_faces, body, units, up, facing, landmarks, progress
     timings["fine"] = time.perf_counter() - t
 
     t = time.perf_counter()
+    report(0.85, "checking the forearms")
+    best, forearms, limb_notes = _check_limbs(obj, body, scan, best, b2s_w)
+    timings["limbs"] = time.perf_counter() - t
+
+    t = time.perf_counter()
     report(0.9, "checking the fit")
     params = state_to_params(body, best)
     params, closure = fit_hand_closure(body, params, scan.vertices, scan.faces, seed=seed)
@@ -279,13 +285,39 @@ def _fit(scan_vertices, scan_faces, body, units, up, facing, landmarks, progress
     t = time.perf_counter()
     score, warnings, details = assess(body, params, scan, best, coarse)
     details["hand_closure"] = closure
+    details["forearms"] = forearms
     timings["assess"] = time.perf_counter() - t
     timings["total"] = time.perf_counter() - t0
     details["start"] = best.name
     details["landmarks"] = lm_record
     details["garment"] = scan.garment  # the skirt detected here (SkirtBand or None), for the registration
     report(1.0, f"fitted (score {score:.2f})")
-    return FitResult(params, scan.frame, score, scan.notes + lm_record["notes"] + warnings, timings, details)
+    return FitResult(params, scan.frame, score, scan.notes + lm_record["notes"] + limb_notes + warnings, timings,
+                     details)
+
+
+def _check_limbs(obj: Objective, body, scan: PreparedScan, best: FitState, b2s_w: float
+                 ) -> tuple[FitState, dict, list[str]]:
+    """``limbs.check_forearms`` on the fitted state: a forearm the scan shows elsewhere is turned
+    there, its wrist keypoint dropped where it disagrees (``KEYPOINT_DISAGREE_M``), and the last
+    fine stage run again. Returns the state, {side: turn, gain} and notes."""
+    params, turned = check_forearms(body, state_to_params(body, best), scan.points)
+    if not turned:
+        return best, {}, []
+    notes, info = [], {}
+    for side, t in turned.items():
+        name = ("left" if side == ".L" else "right") + " forearm"
+        at = np.flatnonzero(obj.lm_idx == body.bone_index("wrist" + side))
+        dropped = bool(len(at) and np.linalg.norm(obj.lm_pts[at[0]] - t["wrist"]) > KEYPOINT_DISAGREE_M)
+        if dropped:
+            obj.lm_w[at[0]] = 0.0
+        info[side] = {"turn_deg": t["turn_deg"], "gain_cm": t["gain_cm"], "keypoint_dropped": dropped}
+        notes.append(f"forearm check: the {name} turned {t['turn_deg']:.0f} deg to where the scan shows it"
+                     + (" (its wrist keypoint disagreed and was dropped)" if dropped else ""))
+    state = params_to_state(body, params, best.name)
+    state = obj.run(state, StageSettings(iters=40, n_points=12000, sigma_cm=1.0, bones=1, shape=True, lr=0.6,
+                                         b2s_weight=b2s_w, b2s_gate_cm=2.5, n_body=7000, stop=STAGE_STOP))
+    return state, info, notes
 
 
 __all__ = ["EDITED_WEIGHT", "FitError", "FitResult", "diff_body", "fit_body", "params_to_state", "refit_body",
