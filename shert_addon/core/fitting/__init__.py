@@ -18,7 +18,7 @@ from ..inputs.params import BodyParams
 from ..inputs.scan_checks import ScanFrame
 from .hands import fit_hand_closure
 from .initialise import FitError, PreparedScan, hypotheses, prepare
-from .limbs import KEYPOINT_DISAGREE_M, check_forearms
+from .limbs import HELD_FOREARM_BONES, KEYPOINT_DISAGREE_M, check_forearms
 from .optimise import FitState, Objective, StageSettings
 from .quality import assess
 from .diff_body import DiffBody
@@ -300,7 +300,7 @@ def _check_limbs(obj: Objective, body, scan: PreparedScan, best: FitState, b2s_w
                  ) -> tuple[FitState, dict, list[str]]:
     """``limbs.check_forearms`` on the fitted state: a forearm the scan shows elsewhere is turned
     there, its wrist keypoint dropped where it disagrees (``KEYPOINT_DISAGREE_M``), and the last
-    fine stage run again. Returns the state, {side: turn, gain} and notes."""
+    fine stage run again with those forearms held. Returns the state, {side: turn, gain} and notes."""
     params, turned = check_forearms(body, state_to_params(body, best), scan.points)
     if not turned:
         return best, {}, []
@@ -314,9 +314,12 @@ def _check_limbs(obj: Objective, body, scan: PreparedScan, best: FitState, b2s_w
         info[side] = {"turn_deg": t["turn_deg"], "gain_cm": t["gain_cm"], "keypoint_dropped": dropped}
         notes.append(f"forearm check: the {name} turned {t['turn_deg']:.0f} deg to where the scan shows it"
                      + (" (its wrist keypoint disagreed and was dropped)" if dropped else ""))
+    # the turned forearms are held: the fit's own terms are what left them on the chest (dressed 100001)
+    held = tuple(body.bone_index(b + side) for side in turned for b in HELD_FOREARM_BONES)
     state = params_to_state(body, params, best.name)
     state = obj.run(state, StageSettings(iters=40, n_points=12000, sigma_cm=1.0, bones=1, shape=True, lr=0.6,
-                                         b2s_weight=b2s_w, b2s_gate_cm=2.5, n_body=7000, stop=STAGE_STOP))
+                                         b2s_weight=b2s_w, b2s_gate_cm=2.5, n_body=7000, stop=STAGE_STOP,
+                                         held=held))
     return state, info, notes
 
 

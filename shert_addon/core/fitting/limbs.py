@@ -11,8 +11,9 @@ scored by a local two-way truncated distance: the scan points around the elbow t
 nearest body vertex (the rest of the body fixed, the candidate forearm moved), plus the
 candidate forearm's vertices to the scan. A forearm lying on the chest explains no scan
 point of its own and is scored as such; one in free space is scored by its own distance.
-The best direction is taken when it beats the fitted one by ``MIN_GAIN_CM``; the caller
-refits with that wrist's keypoint dropped when it disagrees (``KEYPOINT_DISAGREE_M``).
+Only a forearm mostly off the scan (``MIN_OFF``) is searched, and the best direction is taken
+when it beats the fitted one by ``MIN_GAIN_CM``; the caller refits with that forearm held
+(``HELD_FOREARM_BONES``) and its wrist keypoint dropped when it disagrees (``KEYPOINT_DISAGREE_M``).
 """
 from __future__ import annotations
 
@@ -32,6 +33,7 @@ OFF_CM = 3.0  # a forearm vertex this far from the scan is off it
 MIN_OFF = 0.8  # only a forearm with at least this share of its vertices off the scan is searched
 KEYPOINT_DISAGREE_M = 0.08  # a wrist keypoint this far from the turned wrist is dropped
 FOREARM_BONES = ("lowerarm01", "lowerarm02", "wrist", "metacarpal")
+HELD_FOREARM_BONES = ("lowerarm01", "lowerarm02", "wrist")  # a turned forearm's bones, held by the refit after
 MAX_VERTICES = 400
 
 
@@ -128,4 +130,4 @@ def check_forearms(body, params: BodyParams, points: np.ndarray) -> tuple[BodyPa
     return BodyParams(params.body_model, params.shape, Pose(rotations, params.pose.translation)), out
 
 
-__all__ = ["check_forearms", "fibonacci_directions", "forearm_vertices", "local_energies", "shortest_turns"]
+__all__ = ["HELD_FOREARM_BONES", "check_forearms", "fibonacci_directions", "forearm_vertices", "local_energies", "shortest_turns"]

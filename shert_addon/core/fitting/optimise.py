@@ -45,7 +45,8 @@ class StageSettings:
     None: rigid), shape free, learning-rate scale, body->scan weight and gate (cm);
     correspondences refreshed ``every`` steps; ``stop`` (fraction or None): the stage ends
     at a refresh where the energy is not that fraction below the lowest of the refreshes
-    before it (the first, at step 0, not counted)."""
+    before it (the first, at step 0, not counted); ``held``: bone indices kept at their
+    rotations although the stage frees them."""
 
     iters: int = 40
     n_points: int = 3000
@@ -58,6 +59,7 @@ class StageSettings:
     every: int = 5
     n_body: int | None = 4000
     stop: float | None = None
+    held: tuple[int, ...] = ()
 
 
 class Adam:
@@ -255,7 +257,8 @@ class Objective:
         pts = self.points[self.order[: cfg.n_points]]
         pn = self.normals[self.order[: cfg.n_points]]
         sub = self.vertex_subset(cfg.n_body)
-        free = np.zeros(self.body.n_bones, bool) if cfg.bones is None else self.prior.stage_mask(cfg.bones)
+        free = np.zeros(self.body.n_bones, bool) if cfg.bones is None else self.prior.stage_mask(cfg.bones).copy()
+        free[list(cfg.held)] = False
         mask = free.astype(np.float64)[:, None]
         base_rot = np.asarray(state.rotations, dtype=np.float64)
         r0 = np.asarray(state.r0, dtype=np.float64)

@@ -1,0 +1,50 @@
+"""The per-forearm check of a fit (core/fitting/limbs.py): a forearm left off the scan is
+turned back onto it; a forearm on the scan is left alone."""
+import numpy as np
+
+from shert_addon.core.body.base import Pose
+from shert_addon.core.fitting import limbs
+from shert_addon.core.inputs.params import BodyParams
+from shert_addon.core.metrics.measures import sample_surface
+
+
+def test_directions_and_turns():
+    d = limbs.fibonacci_directions(200)
+    assert np.allclose(np.linalg.norm(d, axis=1), 1.0)
+    assert abs(d.mean(axis=0)).max() < 0.02  # spread over the whole sphere
+    a = np.array([0.0, 0.0, 1.0])
+    b = np.vstack([d[:5], -a])
+    turns = limbs.shortest_turns(a, b)
+    assert np.allclose(np.einsum("cab,b->ca", turns, a), b, atol=1e-9)
+    assert np.allclose(turns @ np.swapaxes(turns, 1, 2), np.eye(3), atol=1e-9)
+
+
+def _bent(body, shape, side: str, angle: float) -> np.ndarray:
+    """Rotations with the ``side`` elbow bent by ``angle`` (rad) about its local X axis, the arms down."""
+    rot = np.zeros((body.n_bones, 3))
+    for s, sign in ((".L", 1.0), (".R", -1.0)):
+        rot[body.bone_index("upperarm01" + s)] = [0.0, 0.0, sign * 1.2]
+    rot[body.bone_index("lowerarm01" + side)] = [angle, 0.0, 0.0]
+    return rot
+
+
+def _wrist(body, params, side):
+    return body.pose(params.shape, params.pose).joints[body.bone_index("wrist" + side)]
+
+
+def test_a_forearm_off_the_scan_is_turned_onto_it(anny_body):
+    body = anny_body
+    shape = body.default_shape().copy()
+    true = BodyParams(body.name, shape, Pose(_bent(body, shape, ".L", 1.3), np.zeros(3)))
+    posed = body.pose(shape, true.pose)
+    points, _ = sample_surface(posed.vertices, body.faces, 6000, seed=1)
+    start = BodyParams(body.name, shape, Pose(_bent(body, shape, ".L", 0.0), np.zeros(3)))
+    assert np.linalg.norm(_wrist(body, start, ".L") - _wrist(body, true, ".L")) > 0.15  # a wrong limb
+    new, info = limbs.check_forearms(body, start, points)
+    assert set(info) == {".L"}  # the right forearm is on the scan: untouched
+    assert info[".L"]["turn_deg"] > 40 and info[".L"]["off"] > limbs.MIN_OFF
+    assert np.linalg.norm(_wrist(body, new, ".L") - _wrist(body, true, ".L")) < 0.04
+    assert np.allclose(new.pose.rotations[body.bone_index("lowerarm01.R")], 0.0)
+    # the fitted forearm on the scan already: nothing moves
+    same, none = limbs.check_forearms(body, true, points)
+    assert none == {} and np.allclose(same.pose.rotations, true.pose.rotations)
