@@ -33,7 +33,7 @@ OFF_CM = 3.0  # a forearm vertex this far from the scan is off it
 MIN_OFF = 0.8  # only a forearm with at least this share of its vertices off the scan is searched
 KEYPOINT_DISAGREE_M = 0.08  # a wrist keypoint this far from the turned wrist is dropped
 FOREARM_BONES = ("lowerarm01", "lowerarm02", "wrist", "metacarpal")
-HELD_FOREARM_BONES = ("lowerarm01", "lowerarm02", "wrist")  # a turned forearm's bones, held by the refit after
+HELD_FOREARM_BONES = ("upperarm01", "upperarm02", "lowerarm01", "lowerarm02", "wrist")  # held by the refit after a turn
 MAX_VERTICES = 400
 
 
