@@ -27,6 +27,7 @@ N_DIRECTIONS = 400  # Fibonacci directions on the sphere (about 10 deg apart)
 MAX_TURN_DEG = 150.0  # candidates within this angle of the fitted forearm
 CLIP_CM = 5.0  # distances truncated here (the scan's other parts, holes)
 MIN_GAIN_CM = 0.4  # the local energy must fall by this much for a forearm to be turned
+MIN_EXPLAINED_CM = 0.05  # ... and its scan -> body part by this much (new surface explained)
 MIN_TURN_DEG = 15.0  # smaller turns are the grid's own step: the fit's next stage refines those
 OWN_CM = 1.5  # a scan point this close to the rest of the body is that part's surface
 OFF_CM = 3.0  # a forearm vertex this far from the scan is off it
@@ -67,8 +68,8 @@ def forearm_vertices(body, side: str) -> np.ndarray:
 
 
 def local_energies(elbow: np.ndarray, arm: np.ndarray, rest: np.ndarray, turns: np.ndarray,
-                   points: np.ndarray, radius: float) -> np.ndarray:
-    """(C,) mean truncated scan -> body plus body -> scan distance (cm) near the elbow (3,) with the
+                   points: np.ndarray, radius: float) -> tuple[np.ndarray, np.ndarray]:
+    """(C,) mean truncated scan -> body and (C,) body -> scan distances (cm) near the elbow (3,) with the
     forearm's vertices ``arm`` (F, 3) turned about it by each of ``turns`` (C, 3, 3); ``rest``
     (R, 3): the other body vertices; ``points`` (P, 3) the scan's samples. A forearm vertex whose
     nearest scan point lies within ``OWN_CM`` of the rest of the body (the torso's surface, not
@@ -76,7 +77,7 @@ def local_energies(elbow: np.ndarray, arm: np.ndarray, rest: np.ndarray, turns: 
     clip = CLIP_CM / 100.0
     near = points[np.linalg.norm(points - elbow, axis=1) < radius]
     if len(near) == 0:
-        return np.full(len(turns), 2.0 * CLIP_CM)
+        return np.zeros(len(turns)), np.full(len(turns), CLIP_CM)
     d_rest = np.minimum(cKDTree(rest).query(near, k=1, distance_upper_bound=clip)[0], clip)
     rel = near - elbow
     # scan points into each candidate's forearm frame (inverse turn), one tree for all candidates
@@ -88,14 +89,16 @@ def local_energies(elbow: np.ndarray, arm: np.ndarray, rest: np.ndarray, turns: 
     own = np.isfinite(d)
     own[own] = d_rest[at[own]] > OWN_CM / 100.0
     b2s = np.where(own, np.minimum(d, clip), clip)
-    return 100.0 * (s2b + b2s.reshape(len(turns), -1).mean(axis=1))
+    return 100.0 * s2b, 100.0 * b2s.reshape(len(turns), -1).mean(axis=1)
 
 
 def check_forearms(body, params: BodyParams, points: np.ndarray) -> tuple[BodyParams, dict]:
     """Turn each forearm of ``params`` (the scan's normalised frame) to the direction its local
-    energy (``local_energies``) is lowest, where that beats the fitted one by ``MIN_GAIN_CM``.
-    ``points`` (P, 3): the scan's surface samples (metres). Returns the new
-    params and, per side turned, {"turn_deg", "gain_cm", "wrist": new wrist (3,)}."""
+    energy (``local_energies``, both terms) is lowest. Only a forearm with ``MIN_OFF`` of its
+    vertices more than ``OFF_CM`` from the scan is searched, and a direction is taken when it
+    beats the fitted one by ``MIN_GAIN_CM`` (``MIN_EXPLAINED_CM`` of it scan -> body) and turns
+    it by at least ``MIN_TURN_DEG``. ``points`` (P, 3): the scan's surface samples (metres).
+    Returns the new params and, per side turned, {"turn_deg", "off", "gain_cm", "wrist": (3,)}."""
     if body.name != "anny":
         return params, {}
     rotations = np.asarray(params.pose.rotations, dtype=np.float64).copy()
@@ -116,10 +119,13 @@ def check_forearms(body, params: BodyParams, points: np.ndarray) -> tuple[BodyPa
         dirs = np.vstack([d0, dirs[dirs @ d0 > np.cos(np.radians(MAX_TURN_DEG))]])
         turns = shortest_turns(d0, dirs)
         reach = float(np.linalg.norm(arm - elbow, axis=1).max()) + 0.05
-        e = local_energies(elbow, arm, posed.vertices[keep], turns, points, reach)
+        s2b, b2s = local_energies(elbow, arm, posed.vertices[keep], turns, points, reach)
+        e = s2b + b2s
         best = int(np.argmin(e))
         turn = float(np.degrees(np.arccos(np.clip(dirs[best] @ d0, -1.0, 1.0))))
-        if e[0] - e[best] < MIN_GAIN_CM or turn < MIN_TURN_DEG:
+        # the turned forearm must explain scan surface the fitted body leaves unexplained: a forearm
+        # pressed to the chest in a tight suit (dressed 100007) has none, and is left to the fit
+        if e[0] - e[best] < MIN_GAIN_CM or turn < MIN_TURN_DEG or s2b[0] - s2b[best] < MIN_EXPLAINED_CM:
             continue
         world = posed.world_frames[j, :3, :3]
         local = rotvec_to_matrix(rotations[j]) @ world.T @ turns[best] @ world
