@@ -48,3 +48,24 @@ def test_a_forearm_off_the_scan_is_turned_onto_it(anny_body):
     # the fitted forearm on the scan already: nothing moves
     same, none = limbs.check_forearms(body, true, points)
     assert none == {} and np.allclose(same.pose.rotations, true.pose.rotations)
+
+
+def test_a_held_bone_keeps_its_rotation_through_a_stage(anny_body):
+    from shert_addon.core.fitting import diff_body, params_to_state
+    from shert_addon.core.fitting.optimise import Objective, StageSettings
+
+    body = anny_body
+    shape = body.default_shape().copy()
+    true = BodyParams(body.name, shape, Pose(_bent(body, shape, ".L", 1.0), np.zeros(3)))
+    points, faces = sample_surface(body.pose(shape, true.pose).vertices, body.faces, 3000, seed=2)
+    normals = np.zeros_like(points)
+    normals[:, 2] = 1.0  # any: the test asks only which bones move
+    obj = Objective(diff_body(body), points, normals, seed=0)
+    start = params_to_state(body, BodyParams(body.name, shape, Pose(_bent(body, shape, ".L", 0.0), np.zeros(3))))
+    held = body.bone_index("lowerarm01.L")
+    cfg = dict(iters=3, n_points=1000, sigma_cm=3.0, bones=1, shape=False, n_body=2000)
+    out = obj.run(start, StageSettings(**cfg, held=(held,)))
+    assert np.allclose(out.rotations[held], start.rotations[held])
+    assert not np.allclose(out.rotations[body.bone_index("lowerarm01.R")], start.rotations[body.bone_index("lowerarm01.R")])
+    free = obj.run(start, StageSettings(**cfg))
+    assert not np.allclose(free.rotations[held], start.rotations[held])
