@@ -2,9 +2,8 @@
 shows best, where the fit left it off the scan.
 
 A forearm crossed over the chest, or bent forward at the end of an outstretched arm, can
-end a fit 10-15 cm from its surface: the wrist keypoint of such a pose is often wrong (the
-detector's wrist in a crossed-arms render lies on the other forearm), the landmark term
-pulls toward it, and the data terms, gated at a few centimetres, no longer see the
+end a fit 10-15 cm from its surface: the wrist keypoint of such a pose is often wrong (14-16 cm
+on the dressed family's crossed and forward-bent forearms), the landmark term pulls toward it, and the data terms, gated at a few centimetres, no longer see the
 forearm's own surface. Here every forearm (forearm and palm vertices, fingers left out) is
 turned rigidly about its elbow to each of ``N_DIRECTIONS`` directions, and each candidate is
 scored by a local two-way truncated distance: the scan points around the elbow to the
