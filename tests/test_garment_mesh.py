@@ -294,3 +294,26 @@ def test_a_tight_skirt_is_not_kept_on_a_crouch(anny_body, anny_subtemplate):
     assert skirt_band(scan, settings, True, tight, anny_body, standing) is tight
     assert skirt_band(scan, settings, True, tight, anny_body, crouch) is None
     assert skirt_band(scan, settings, True, wide, anny_body, crouch) is wide  # a wide skirt's rule is unchanged
+
+
+def fused_or_skirted(skirt: bool):
+    """A toy 1.7 m person with thin lower legs to 0.5 m and then either a tight skirt (one
+    tube about the middle, the legs unseen inside it) or baggy trousers (two wide leg tubes
+    that touch in the middle: one outline, two loops) up to the hips at 0.8 m."""
+    lower = [tube(0.0, 0.52, 0.05, 0.05, cx) for cx in (HIP[0], -HIP[0])]
+    upper = [tube(0.5, 0.82, 0.17, 0.17)] if skirt else [tube(0.5, 0.82, 0.093, 0.093, cx) for cx in (HIP[0], -HIP[0])]
+    return join(*lower, *upper, tube(0.8, 1.7, 0.15, 0.15, n_along=36))
+
+
+def test_baggy_trousers_fused_below_the_crotch_are_not_a_tight_skirt(monkeypatch):
+    """Trousers whose legs make one outline pass the tight-skirt rule; their slices above the
+    hem still enclose two leg loops (a skirt's ring one), so no skirt is detected."""
+    from shert_addon.core.registration import garments
+
+    v, f = fused_or_skirted(skirt=True)
+    band = detect_skirt(v, f)
+    assert band is not None and band.tight and abs(band.z_bottom - 0.5) < 0.04
+    v, f = fused_or_skirted(skirt=False)
+    assert detect_skirt(v, f) is None
+    monkeypatch.setattr(garments, "LEG_LOOP_CELLS", 10 ** 6)  # without the loops' test: the false skirt
+    assert detect_skirt(v, f) is not None

@@ -31,6 +31,9 @@ AREA_RATIO = 1.5  # a skirt slice's hull area > this x the waist's (seen: skirts
 # trousers 0.5-0.85x below their crotch, which is at 0.39-0.48 of the height; the skirt's hem at 0.34-0.35): docs/benchmarks.md issue 23 item 6
 TIGHT_RATIO, TIGHT_JUMP, TIGHT_SLICES, TIGHT_HEM_MAX = 0.8, 2.5, 3, 0.37
 THIGH_UPRIGHT = 0.7  # ... kept only on a body whose thighs are within ~45 deg of vertical (a crouch's are not)
+# ... and not where a slice above its hem still shows two leg loops (baggy trousers fused below the crotch: one
+# outline, but two enclosed holes of similar size, one per leg; a tight skirt's ring encloses one): cells, share
+LEG_LOOP_CELLS, LEG_LOOP_BALANCE = 40, 0.5
 
 
 @dataclass
@@ -141,7 +144,8 @@ def detect_skirt(vertices: np.ndarray, faces: np.ndarray, n_points: int = 40_000
         a = int(np.argmax(skirt))  # the lowest skirt slice: the hem
     else:
         a = _tight_hem(ratio, zs, z_min + TIGHT_HEM_MAX * height)
-        if a is None:
+        if a is None or any(_two_leg_loops(p[np.abs(p[:, 2] - z) <= SLICE_M / 2, :2], origin, shape)
+                            for z in zs[a + 1:]):
             return None
     tight = not skirt.sum() >= max(3, 0.5 * len(skirt))
     z_top = z_min + BAND[1] * height + 0.06  # the garment joins the body at the hips
@@ -151,6 +155,24 @@ def detect_skirt(vertices: np.ndarray, faces: np.ndarray, n_points: int = 40_000
     # a wide skirt (a panel apart) does not cut the band into strips
     slices = ndimage.maximum_filter1d(np.stack(stack).astype(np.uint8), size=2 * NEIGHBOUR_SLICES + 1, axis=0) > 0
     return SkirtBand(float(zs[a]), float(z_top), float(zs[a]), origin, slices, tight)
+
+
+def _two_leg_loops(points_2d: np.ndarray, origin: np.ndarray, shape: tuple[int, int]) -> bool:
+    """A slice's points (P, 2) enclose two holes of similar size (``LEG_LOOP_CELLS`` cells or
+    more, the smaller at least ``LEG_LOOP_BALANCE`` x the larger): two legs, even where their
+    outlines touch (baggy trousers), where a skirt's one ring encloses one hole."""
+    grid = np.zeros(shape, bool)
+    ij = np.rint((points_2d - origin) / CELL_M).astype(np.int64)
+    ok = (ij >= 0).all(1) & (ij[:, 0] < shape[0]) & (ij[:, 1] < shape[1])
+    grid[ij[ok, 0], ij[ok, 1]] = True
+    grid = ndimage.binary_closing(grid, iterations=1, border_value=0)
+    background, _ = ndimage.label(~grid)  # 4-connected: a hole is closed by a diagonal wall
+    sizes = np.bincount(background.ravel())
+    outside = np.unique(np.concatenate([background[0], background[-1], background[:, 0], background[:, -1]]))
+    sizes[outside] = 0
+    sizes[0] = 0  # the outline itself
+    holes = np.sort(sizes[sizes >= LEG_LOOP_CELLS])[::-1]
+    return len(holes) >= 2 and holes[1] >= LEG_LOOP_BALANCE * holes[0]
 
 
 def _tight_hem(ratio: np.ndarray, zs: np.ndarray, z_max: float) -> int | None:
