@@ -91,6 +91,28 @@ def test_follow_pulls_back_a_step_that_would_fold_faces(plane):
     assert (face_normals(moved, f)[:, 2] >= np.cos(1.0) - 1e-6).all()
 
 
+def test_a_folded_face_drops_its_hits_and_the_change_is_solved_again_smoothly(plane):
+    """The pull-back of a folded face: its hits dropped and the smooth change solved again
+    ("resolve", the default) follows both levels of a 2 cm cliff with no face folded and a
+    smaller peak curvature than scaling the change down around it ("scale", the first
+    version, which gives up and leaves the far level unreached)."""
+    v, f, adj, lap = plane
+    n = np.tile([0.0, 0.0, 1.0], (len(v), 1))
+    sv, sf = grid(60, size=0.3)
+    sv[:, :2] -= 0.05
+    sv[:, 2] = np.where(sv[:, 0] > 0.1, 0.02, 0.0)
+    out = {}
+    for mode in ("scale", "resolve"):
+        d, on_scan, fig = follow_scan(v, n, np.zeros(len(v)), f, MeshTarget(sv, sf), np.ones(len(v), bool), lap, adj,
+                                      FollowSettings(max_turn=1.0, pullback=mode))
+        assert (face_normals(v + d[:, None] * n, f)[:, 2] >= np.cos(1.0) - 1e-6).all()
+        out[mode] = d, on_scan, np.abs(lap @ d).max()
+    d, on_scan, peak = out["resolve"]
+    np.testing.assert_allclose(d[v[:, 0] > 0.16], 0.02, atol=1e-3)  # the far level reached
+    assert np.abs(d[v[:, 0] < 0.04]).max() < 1e-3 and on_scan.mean() > 0.9
+    assert peak < 0.8 * out["scale"][2] and out["scale"][0][v[:, 0] > 0.16].mean() < 0.01
+
+
 def bumpy_sphere(n_rings, n_segments, amplitude=0.0, radius=0.15):
     v, f = uv_sphere(n_rings, n_segments, radius)
     if amplitude:

@@ -50,6 +50,10 @@ class FollowSettings:
     outlier: float = 0.004
     anchor_weight: float = 20.0
     parts: tuple[str, ...] = ("body",)
+    pullback: str = "resolve"  # "resolve": drop the hits around a folded face and solve again (the smooth
+    # change fills them), then a tapered scale-down; "scale": the change around it x0.3 (the first version)
+    taper_rings: int = 3  # a scale-down fades out over this many rings around the pulled-back vertices
+    resolves: int = 4  # "resolve": the solves without the dropped hits before the scale-down
 
 
 def _hits(target: Target, vertices: np.ndarray, normals: np.ndarray, s: FollowSettings, start: float = 1e-3):
@@ -84,6 +88,46 @@ def _bad_faces(vertices: np.ndarray, faces: np.ndarray, template_normals: np.nda
     area = np.linalg.norm(n, axis=1)
     cos = np.einsum("ij,ij->i", n, template_normals) / np.maximum(area, 1e-30)
     return (cos < np.cos(max_turn)) | (area > max_area * template_area) | (area < 1e-3 * template_area)
+
+
+def _taper(seed: np.ndarray, adjacency: sp.csr_matrix, rings: int) -> np.ndarray:
+    """(N,) 1 on the ``seed`` (N,) bool vertices, falling linearly to 0 over ``rings`` rings."""
+    out = seed.astype(np.float64)
+    grown = seed.copy()
+    for r in range(1, rings + 1):
+        nxt = dilate_vertex_mask(grown, adjacency, 1)
+        out[nxt & ~grown] = 1.0 - r / (rings + 1)
+        grown = nxt
+    return out
+
+
+def _pull_back(x, d, free, goal, w, faces, tn, ta, bad_before, lap, adjacency, s: FollowSettings, pos, pulled):
+    """The change ``x`` (K,) of the ``free`` vertices with no face it folds or stretches (never
+    one folded before), or None if it cannot be mended. ``pullback`` "resolve": the hits of
+    the vertices around such faces (one ring) are dropped and the smooth change solved again
+    (``resolves`` times at most), then, as "scale", the change around what is left is scaled down (x0.3,
+    6 times, then undone), tapered over ``taper_rings`` rings ("scale" alone: not tapered).
+    ``pulled`` [int]: the faces found, summed over the loops."""
+    n = len(d)
+    dropped = np.zeros(len(free), bool)
+    resolves = s.resolves if s.pullback == "resolve" else 0
+    rings = s.taper_rings if s.pullback == "resolve" else 0
+    for loop in range(16 + resolves):
+        trial = d.copy()
+        trial[free] += x
+        bad = _bad_faces(pos(trial), faces, tn, ta, s.max_turn) & ~bad_before
+        if not bad.any():
+            return x
+        pulled[0] += int(bad.sum())
+        seed = np.zeros(n, bool)
+        seed[faces[bad].ravel()] = True
+        if loop < resolves:
+            dropped |= dilate_vertex_mask(seed, adjacency, 1)[free]
+            x = _solve(free, goal, w * ~dropped, lap, s.smoothness)
+            continue
+        back = _taper(dilate_vertex_mask(seed, adjacency, 2), adjacency, rings)[free]
+        x = x * (1.0 - (0.7 if loop < resolves + 6 else 1.0) * back)  # scaled down, then (still folded) undone
+    return None
 
 
 def follow_scan(template_vertices: np.ndarray, template_normals: np.ndarray, displacement: np.ndarray,
@@ -127,21 +171,13 @@ def follow_scan(template_vertices: np.ndarray, template_normals: np.ndarray, dis
         # (vertices already on the scan stay anchors)
         w = w * ((np.abs(x - goal) < s.outlier) | anchor)
         x = _solve(free, goal, w, lap, s.smoothness)
-        trial = d.copy()
-        trial[free] += x
-        for loop in range(16):  # pull back what the step folded (never what was folded before)
-            bad = _bad_faces(pos(trial), faces, tn, ta, s.max_turn) & ~bad_before
-            if not bad.any():
-                break
-            seed = np.zeros(len(d), bool)
-            seed[faces[bad].ravel()] = True
-            back = dilate_vertex_mask(seed, adjacency, 2)[free]
-            pulled += int(bad.sum())
-            x[back] *= 0.3 if loop < 6 else 0.0  # scaled down, then (still folded) undone there
-            trial[free] = d[free] + x
-        else:
+        found = [0]
+        x = _pull_back(x, d, free, goal, w, faces, tn, ta, bad_before, lap, adjacency, s, pos, found)
+        pulled += found[0]
+        if x is None:
             break  # could not mend it: keep the displacement before this iteration
-        d = trial
+        d = d.copy()
+        d[free] += x
     tested = idx if counted is None else np.flatnonzero(counted)
     h1, ok1 = _hits(target, pos(d)[tested], template_normals[tested], s)
     on_scan = np.zeros(len(d), bool)
