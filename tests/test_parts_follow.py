@@ -35,7 +35,7 @@ def test_a_part_the_scan_covers_smoothly_keeps_the_scan_a_missing_or_noisy_one_t
     d = 0.015 + 0.005 * np.sin(20 * v[:, 1])  # a shoe or fist 1-2 cm off the template, smooth
     d = np.where(part == 3, 0.01 + rng.normal(0, 0.006, len(v)), d)  # the face: noise
     valid = part != 2  # hand.R: nothing sampled
-    valid &= ~((part == 4) & (v[:, 1] > 0.06))  # foot.L: only its top third sampled
+    valid &= ~((part == 4) & (v[:, 1] > 0.015))  # foot.L: only a sliver sampled (under a tenth)
     evidence = parts.part_evidence(d, valid, None, part, labels, vertex_areas(v, f), adj)
     assert set(evidence) == {"hand.L", "hand.R", "face", "foot.L"}  # the labels this body has
     assert evidence["hand.L"]["coverage"] > 0.95 and evidence["hand.L"]["noise_mm"] < 0.5
@@ -44,6 +44,11 @@ def test_a_part_the_scan_covers_smoothly_keeps_the_scan_a_missing_or_noisy_one_t
     source = {k: v["source"] for k, v in decision.items()}
     assert source == {"hand.L": "scan", "hand.R": "template", "face": "template", "foot.L": "template"}
     assert "coverage" in decision["hand.R"]["why"] and "noise" in decision["face"]["why"]
+    # a shoe seen over its top third only (a crouch's, under the cuffs) keeps the scan: nearer than a bare foot
+    third = (part != 4) | (v[:, 1] <= 0.06)
+    shoe = parts.decide_parts(parts.part_evidence(d, valid | ((part == 4) & third), None, part, labels,
+                                                  vertex_areas(v, f), adj))["foot.L"]
+    assert 0.2 < shoe["coverage"] < 0.4 and shoe["source"] == "scan"
     # an explicit list is obeyed whatever the evidence; "auto" beside it decides the rest
     assert parts.forced_labels(("hands",)) == (False, ("hand.L", "hand.R"))
     explicit = parts.decide_parts(evidence, *parts.forced_labels(("hands",))[::-1])

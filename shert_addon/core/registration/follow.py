@@ -53,6 +53,7 @@ class FollowSettings:
     pullback: str = "resolve"  # "resolve": drop the hits around a folded face and solve again (the smooth
     # change fills them), then a tapered scale-down; "scale": the change around it x0.3 (the first version)
     taper_rings: int = 3  # a scale-down fades out over this many rings around the pulled-back vertices
+    free_rings: int = 4  # the solve's free set: the vertices off the scan and this many rings around them
     resolves: int = 4  # "resolve": the solves without the dropped hits before the scale-down
 
 
@@ -160,7 +161,7 @@ def follow_scan(template_vertices: np.ndarray, template_normals: np.ndarray, dis
         if not off.any():
             break
         # the free set: the vertices off the scan and a few rings around them (anchored by their hits)
-        free = grow_vertex_set(idx[off], adjacency, 4)
+        free = grow_vertex_set(idx[off], adjacency, s.free_rings)
         free = free[movable[free]]
         at = np.searchsorted(idx, free)
         goal = h[at] * ok[at]

@@ -30,11 +30,13 @@ GROUPS = {"face": ("face",), "hands": ("hand.L", "hand.R"), "feet": ("foot.L", "
 @dataclass
 class PartEvidence:
     """Thresholds of the decision: the scan is kept when ``coverage >= min_coverage`` (feet:
-    ``min_foot_coverage``, their soles are never seen by a standing scan), ``noise_mm <=
+    ``min_foot_coverage``: their soles are never seen by a standing scan, and a shoe the scan
+    saw only in part is still closer than the template's bare foot: a crouch's shoes under
+    the trouser cuffs, 0.12-0.37 covered, docs/benchmarks.md issue 23 far points), ``noise_mm <=
     max_noise_mm`` and ``culled <= max_culled`` (1: the culled share only reported)."""
 
     min_coverage: float = 0.5
-    min_foot_coverage: float = 0.4
+    min_foot_coverage: float = 0.1
     max_noise_mm: float = 1.5
     max_culled: float = 1.0
 
