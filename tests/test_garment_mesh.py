@@ -317,3 +317,21 @@ def test_baggy_trousers_fused_below_the_crotch_are_not_a_tight_skirt(monkeypatch
     assert detect_skirt(v, f) is None
     monkeypatch.setattr(garments, "LEG_LOOP_CELLS", 10 ** 6)  # without the loops' test: the false skirt
     assert detect_skirt(v, f) is not None
+
+
+def test_the_garment_reaches_up_over_a_completed_body_above_its_top(skirted):
+    """Above the band's top the scan is the garment where the body does not sample it: far
+    from the body, or (``sampled``) nearest a completed body vertex, so a completed crotch
+    does not show above the garment's top edge."""
+    v, f, skirt_faces, _, band = skirted
+    centroids = v[f].mean(axis=1)
+    z = centroids[:, 2]
+    body = np.delete(centroids, skirt_faces, axis=0)  # a body as dense as the scan, on its torso and legs
+    torso = np.setdiff1d(np.flatnonzero((z > 0.8) & (z < band.z_top + gm.TOP_M)), skirt_faces)
+    none = np.zeros(len(body), bool)
+    plain = gm.garment_faces(v, f, band, body, none, body_faces=np.zeros((1, 3), int))
+    assert not plain[torso].any()  # the torso on the body: its own
+    sampled = ~((body[:, 2] > 0.8) & (body[:, 2] < 0.84))  # the body completed there
+    grown = gm.garment_faces(v, f, band, body, none, body_faces=np.zeros((1, 3), int), sampled=sampled)
+    assert grown[torso[z[torso] < 0.835]].all() and not grown[torso[z[torso] > 0.85]].any()
+    np.testing.assert_array_equal(grown[skirt_faces], plain[skirt_faces])

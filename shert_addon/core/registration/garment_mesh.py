@@ -54,11 +54,14 @@ class GarmentMesh:
 
 
 def garment_faces(scan_vertices: np.ndarray, scan_faces: np.ndarray, band, body_vertices: np.ndarray,
-                  arms: np.ndarray, body_faces: np.ndarray | None = None, margin_cells: int = 2) -> np.ndarray:
+                  arms: np.ndarray, body_faces: np.ndarray | None = None, margin_cells: int = 2,
+                  sampled: np.ndarray | None = None) -> np.ndarray:
     """(T,) bool: scan faces on the garment: centroid inside ``band`` (``SkirtBand.contains``),
     or up to ``TOP_M`` above its top, inside its top outline and more than ``UNEXPLAINED_M``
     from the body (``body_faces`` given: the skirt's part above the hips that the body does not
-    sample, e.g. a panel in front of the crotch); and nearest a body vertex
+    sample, e.g. a panel in front of the crotch; with ``sampled`` (N,) bool, also where the
+    nearest body vertex is not sampled from the scan: the completed crotch that would show
+    above the garment's top edge); and nearest a body vertex
     (``body_vertices`` (N, 3), posed on the scan) that is not on an arm or hand (``arms`` (N,)
     bool) within ``HAND_M``: a hand on the hip stays the body's, a wide skirt beside it does not."""
     centroids = np.asarray(scan_vertices, np.float64)[scan_faces].mean(axis=1)
@@ -70,8 +73,11 @@ def garment_faces(scan_vertices: np.ndarray, scan_faces: np.ndarray, band, body_
         under = np.c_[centroids[above, :2], np.full(len(above), band.z_top - 1e-3)]
         above = above[band.contains(under, margin_cells + 2)]
         if len(above):
-            dist, _ = tree.query(centroids[above], distance_upper_bound=UNEXPLAINED_M)  # farther: inf
-            on[above[dist > UNEXPLAINED_M]] = True
+            dist, nearest = tree.query(centroids[above])
+            unexplained = dist > UNEXPLAINED_M
+            if sampled is not None:
+                unexplained |= ~np.asarray(sampled, bool)[nearest]
+            on[above[unexplained]] = True
     if on.any():
         dist, nearest = tree.query(centroids[on], distance_upper_bound=HAND_M)  # farther: inf, index N
         near = np.isfinite(dist)
@@ -173,7 +179,9 @@ def extract_garment(scan, band, result) -> GarmentMesh | None:
     limbs, names = vertex_limbs(st.body.bone_names, st.skin_indices, st.skin_weights)
     arms = limb_mask(limbs, names, ("arm", "hand"))
     faces = np.asarray(scan.faces)
-    keep = largest_piece(faces, garment_faces(scan.vertices, faces, band, result.posed_vertices, arms, st.faces))
+    sampled = ~np.asarray(result.completed_mask, bool)
+    keep = largest_piece(faces, garment_faces(scan.vertices, faces, band, result.posed_vertices, arms, st.faces,
+                                              sampled=sampled))
     if keep.sum() < MIN_FACES:
         return None
     kept = np.flatnonzero(keep)
