@@ -49,6 +49,10 @@ def test_a_part_the_scan_covers_smoothly_keeps_the_scan_a_missing_or_noisy_one_t
     shoe = parts.decide_parts(parts.part_evidence(d, valid | ((part == 4) & third), None, part, labels,
                                                   vertex_areas(v, f), adj))["foot.L"]
     assert 0.2 < shoe["coverage"] < 0.4 and shoe["source"] == "scan"
+    rough = np.where(part == 4, d + rng.normal(0, 0.00095, len(v)), d)  # ... but not a partly seen one this rough
+    worn = parts.decide_parts(parts.part_evidence(rough, valid | ((part == 4) & third), None, part, labels,
+                                                  vertex_areas(v, f), adj))["foot.L"]
+    assert 1.1 < worn["noise_mm"] < 1.5 and worn["source"] == "template" and "noise" in worn["why"]
     # an explicit list is obeyed whatever the evidence; "auto" beside it decides the rest
     assert parts.forced_labels(("hands",)) == (False, ("hand.L", "hand.R"))
     explicit = parts.decide_parts(evidence, *parts.forced_labels(("hands",))[::-1])

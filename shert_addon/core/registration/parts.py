@@ -32,11 +32,15 @@ class PartEvidence:
     """Thresholds of the decision: the scan is kept when ``coverage >= min_coverage`` (feet:
     ``min_foot_coverage``: their soles are never seen by a standing scan, and a shoe the scan
     saw only in part is still closer than the template's bare foot: a crouch's shoes under
-    the trouser cuffs, 0.12-0.37 covered, docs/benchmarks.md issue 23 far points), ``noise_mm <=
+    the trouser cuffs, 0.12-0.37 covered, docs/benchmarks.md issue 23 far points; a foot covered
+    under ``partial_foot_coverage`` is kept only as smooth as ``partial_foot_noise_mm``: a
+    misplaced foot's few samples are rougher, 1.2 mm, and crumple), ``noise_mm <=
     max_noise_mm`` and ``culled <= max_culled`` (1: the culled share only reported)."""
 
     min_coverage: float = 0.5
     min_foot_coverage: float = 0.1
+    partial_foot_coverage: float = 0.4
+    partial_foot_noise_mm: float = 1.1
     max_noise_mm: float = 1.5
     max_culled: float = 1.0
 
@@ -95,8 +99,10 @@ def decide_parts(evidence: dict[str, dict], forced: tuple[str, ...] = (), auto: 
             source, why = "scan", "asked"
         elif e["coverage"] < (least := t.min_foot_coverage if label.startswith("foot") else t.min_coverage):
             source, why = "template", f"coverage {e['coverage']:.2f} < {least}"
-        elif not np.isfinite(e["noise_mm"]) or e["noise_mm"] > t.max_noise_mm:
-            source, why = "template", f"noise {e['noise_mm']:.2f} mm > {t.max_noise_mm}"
+        elif not np.isfinite(e["noise_mm"]) or e["noise_mm"] > (
+                most := t.partial_foot_noise_mm if label.startswith("foot") and e["coverage"] < t.partial_foot_coverage
+                else t.max_noise_mm):
+            source, why = "template", f"noise {e['noise_mm']:.2f} mm > {most}"
         elif e["culled"] > t.max_culled:
             source, why = "template", f"culled {e['culled']:.2f} > {t.max_culled}"
         else:
