@@ -11,9 +11,9 @@ agrees with the template normal by ``normal_agreement``), then solves for a smoo
 h_i the hit's offset, w_i 1 where a hit was found (0 elsewhere), L the graph Laplacian: one
 sparse SPD solve (``sparse_solve.solve_spd``), redone without the hits it misses by more
 than ``outlier`` (another surface). Faces the step folds (their normal turned more than
-``max_turn`` from the template face's) or stretches are pulled back (the change around
-them scaled down) until none is
-left. Vertices that end within ``on_scan`` of the scan count as sampled afterwards.
+``max_turn`` from the template face's) or stretches are pulled back until none is left: the
+hits around them dropped and the smooth change solved again (``pullback`` "resolve"), then
+the change around what still folds scaled down over a taper of rings. Vertices that end within ``on_scan`` of the scan count as sampled afterwards.
 """
 from __future__ import annotations
 
