@@ -294,3 +294,44 @@ def test_a_tight_skirt_is_not_kept_on_a_crouch(anny_body, anny_subtemplate):
     assert skirt_band(scan, settings, True, tight, anny_body, standing) is tight
     assert skirt_band(scan, settings, True, tight, anny_body, crouch) is None
     assert skirt_band(scan, settings, True, wide, anny_body, crouch) is wide  # a wide skirt's rule is unchanged
+
+
+def fused_or_skirted(skirt: bool):
+    """A toy 1.7 m person with thin lower legs to 0.5 m and then either a tight skirt (one
+    tube about the middle, the legs unseen inside it) or baggy trousers (two wide leg tubes
+    that touch in the middle: one outline, two loops) up to the hips at 0.8 m."""
+    lower = [tube(0.0, 0.52, 0.05, 0.05, cx) for cx in (HIP[0], -HIP[0])]
+    upper = [tube(0.5, 0.82, 0.17, 0.17)] if skirt else [tube(0.5, 0.82, 0.093, 0.093, cx) for cx in (HIP[0], -HIP[0])]
+    return join(*lower, *upper, tube(0.8, 1.7, 0.15, 0.15, n_along=36))
+
+
+def test_baggy_trousers_fused_below_the_crotch_are_not_a_tight_skirt(monkeypatch):
+    """Trousers whose legs make one outline pass the tight-skirt rule; their slices above the
+    hem still enclose two leg loops (a skirt's ring one), so no skirt is detected."""
+    from shert_addon.core.registration import garments
+
+    v, f = fused_or_skirted(skirt=True)
+    band = detect_skirt(v, f)
+    assert band is not None and band.tight and abs(band.z_bottom - 0.5) < 0.04
+    v, f = fused_or_skirted(skirt=False)
+    assert detect_skirt(v, f) is None
+    monkeypatch.setattr(garments, "LEG_LOOP_CELLS", 10 ** 6)  # without the loops' test: the false skirt
+    assert detect_skirt(v, f) is not None
+
+
+def test_the_garment_reaches_up_over_a_completed_body_above_its_top(skirted):
+    """Above the band's top the scan is the garment where the body does not sample it: far
+    from the body, or (``sampled``) nearest a completed body vertex, so a completed crotch
+    does not show above the garment's top edge."""
+    v, f, skirt_faces, _, band = skirted
+    centroids = v[f].mean(axis=1)
+    z = centroids[:, 2]
+    body = np.delete(centroids, skirt_faces, axis=0)  # a body as dense as the scan, on its torso and legs
+    torso = np.setdiff1d(np.flatnonzero((z > 0.8) & (z < band.z_top + gm.TOP_M)), skirt_faces)
+    none = np.zeros(len(body), bool)
+    plain = gm.garment_faces(v, f, band, body, none, body_faces=np.zeros((1, 3), int))
+    assert not plain[torso].any()  # the torso on the body: its own
+    sampled = ~((body[:, 2] > 0.8) & (body[:, 2] < 0.84))  # the body completed there
+    grown = gm.garment_faces(v, f, band, body, none, body_faces=np.zeros((1, 3), int), sampled=sampled)
+    assert grown[torso[z[torso] < 0.835]].all() and not grown[torso[z[torso] > 0.85]].any()
+    np.testing.assert_array_equal(grown[skirt_faces], plain[skirt_faces])

@@ -35,7 +35,7 @@ def test_a_part_the_scan_covers_smoothly_keeps_the_scan_a_missing_or_noisy_one_t
     d = 0.015 + 0.005 * np.sin(20 * v[:, 1])  # a shoe or fist 1-2 cm off the template, smooth
     d = np.where(part == 3, 0.01 + rng.normal(0, 0.006, len(v)), d)  # the face: noise
     valid = part != 2  # hand.R: nothing sampled
-    valid &= ~((part == 4) & (v[:, 1] > 0.06))  # foot.L: only its top third sampled
+    valid &= ~((part == 4) & (v[:, 1] > 0.015))  # foot.L: only a sliver sampled (under a tenth)
     evidence = parts.part_evidence(d, valid, None, part, labels, vertex_areas(v, f), adj)
     assert set(evidence) == {"hand.L", "hand.R", "face", "foot.L"}  # the labels this body has
     assert evidence["hand.L"]["coverage"] > 0.95 and evidence["hand.L"]["noise_mm"] < 0.5
@@ -44,6 +44,15 @@ def test_a_part_the_scan_covers_smoothly_keeps_the_scan_a_missing_or_noisy_one_t
     source = {k: v["source"] for k, v in decision.items()}
     assert source == {"hand.L": "scan", "hand.R": "template", "face": "template", "foot.L": "template"}
     assert "coverage" in decision["hand.R"]["why"] and "noise" in decision["face"]["why"]
+    # a shoe seen over its top third only (a crouch's, under the cuffs) keeps the scan: nearer than a bare foot
+    third = (part != 4) | (v[:, 1] <= 0.06)
+    shoe = parts.decide_parts(parts.part_evidence(d, valid | ((part == 4) & third), None, part, labels,
+                                                  vertex_areas(v, f), adj))["foot.L"]
+    assert 0.2 < shoe["coverage"] < 0.4 and shoe["source"] == "scan"
+    rough = np.where(part == 4, d + rng.normal(0, 0.00095, len(v)), d)  # ... but not a partly seen one this rough
+    worn = parts.decide_parts(parts.part_evidence(rough, valid | ((part == 4) & third), None, part, labels,
+                                                  vertex_areas(v, f), adj))["foot.L"]
+    assert 1.1 < worn["noise_mm"] < 1.5 and worn["source"] == "template" and "noise" in worn["why"]
     # an explicit list is obeyed whatever the evidence; "auto" beside it decides the rest
     assert parts.forced_labels(("hands",)) == (False, ("hand.L", "hand.R"))
     explicit = parts.decide_parts(evidence, *parts.forced_labels(("hands",))[::-1])
@@ -110,6 +119,28 @@ def test_fold_test_on_the_moved_faces_only_is_the_whole_mesh_test(plane, monkeyp
     np.testing.assert_array_equal(d, d_all)
     np.testing.assert_array_equal(on, on_all)
     assert fig == fig_all
+
+
+def test_a_folded_face_drops_its_hits_and_the_change_is_solved_again_smoothly(plane):
+    """The pull-back of a folded face: its hits dropped and the smooth change solved again
+    ("resolve", the default) follows both levels of a 2 cm cliff with no face folded and a
+    smaller peak curvature than scaling the change down around it ("scale", the first
+    version, which gives up and leaves the far level unreached)."""
+    v, f, adj, lap = plane
+    n = np.tile([0.0, 0.0, 1.0], (len(v), 1))
+    sv, sf = grid(60, size=0.3)
+    sv[:, :2] -= 0.05
+    sv[:, 2] = np.where(sv[:, 0] > 0.1, 0.02, 0.0)
+    out = {}
+    for mode in ("scale", "resolve"):
+        d, on_scan, fig = follow_scan(v, n, np.zeros(len(v)), f, MeshTarget(sv, sf), np.ones(len(v), bool), lap, adj,
+                                      FollowSettings(max_turn=1.0, pullback=mode))
+        assert (face_normals(v + d[:, None] * n, f)[:, 2] >= np.cos(1.0) - 1e-6).all()
+        out[mode] = d, on_scan, np.abs(lap @ d).max()
+    d, on_scan, peak = out["resolve"]
+    np.testing.assert_allclose(d[v[:, 0] > 0.16], 0.02, atol=1e-3)  # the far level reached
+    assert np.abs(d[v[:, 0] < 0.04]).max() < 1e-3 and on_scan.mean() > 0.9
+    assert peak < 0.8 * out["scale"][2] and out["scale"][0][v[:, 0] > 0.16].mean() < 0.01
 
 
 def bumpy_sphere(n_rings, n_segments, amplitude=0.0, radius=0.15):
