@@ -204,7 +204,9 @@ def _add_batch(sub) -> None:
 def _add_learned(sub) -> None:
     """train and learned-bench (source checkout only)."""
     t = sub.add_parser("train", help="train a learned stage on virtual-scanner subjects (+ your results)")
-    t.add_argument("network", choices=("completion", "refinement"))
+    t.add_argument("network", choices=("completion", "refinement", "completion-residual"),
+                   help="completion-residual: the learned correction to the biharmonic fill (dressed family, "
+                   "devkit/residual_train.py; --subjects, --steps, --seed, --threads, --cache apply)")
     t.add_argument("--out", required=True, help="weights file (.pt); also writes .ckpt, .log.json, .loss.png")
     t.add_argument("--steps", type=number(1, integer=True), help="default 900 (completion), 600 (refinement)")
     t.add_argument("--batch", type=number(1, integer=True), help="default 8 (completion), 6 (refinement)")
@@ -242,6 +244,8 @@ def _add_learned(sub) -> None:
     lb.add_argument("--scan-triangles", type=number(1000, integer=True), default=60_000)
     lb.add_argument("--sizes", default="5,9,15", help="patch sizes across, cm (comma-separated)")
     lb.add_argument("--patches", type=number(1, 20, integer=True), default=3, help="patches per size and scan")
+    lb.add_argument("--residual-weights", help="with --scans: the learned biharmonic correction's weights "
+                    "(default: the shipped assets/completion_residual.npz when present)")
 
 
 def _add_tools(sub) -> None:
@@ -437,6 +441,12 @@ def _train(args) -> dict:
     common = dict(resolution=args.resolution, width=args.width, seed=args.seed, results=args.results,
                   cache=args.cache, resume=not args.no_resume, device=args.device, threads=args.threads,
                   max_minutes=args.max_minutes)
+    if args.network == "completion-residual":
+        from .devkit import residual_train
+
+        keep = {k: v for k, v in (("n_subjects", args.subjects), ("steps", args.steps), ("cache", args.cache),
+                                  ("threads", args.threads)) if v is not None}
+        return residual_train.train_residual(args.out, seed=args.seed, **keep)
     if args.network != "completion":
         return learned_train.train_refinement(args.out, **given, **common)
     return learned_train.train_completion(args.out, **{**TRAIN_COMPLETION_DEFAULTS, **given}, **common,
@@ -452,7 +462,8 @@ def _learned_bench(args) -> dict:
         if args.family:
             cut_holes.write_family_folder(args.scans, args.family, args.split, args.n, args.seed, args.scan_triangles)
         sizes = tuple(float(v) for v in args.sizes.split(","))
-        return cut_holes.cut_hole_bench(args.scans, sizes, args.patches, args.weights, json_path=args.json)
+        return cut_holes.cut_hole_bench(args.scans, sizes, args.patches, args.weights, json_path=args.json,
+                                        residual=args.residual_weights)
     if args.stage == "refinement":
         return learned_bench.refinement_bench(args.weights, args.subjects or BENCH_SUBJECTS["refinement"],
                                               args.json, args.plot)

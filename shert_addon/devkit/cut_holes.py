@@ -139,12 +139,23 @@ class _Capture:
         return np.where(data.known, data.displacement, 0.0)
 
 
-def make_fills(weights: str | Path | None = None, learned: bool = True) -> dict:
-    """name -> completer (None: the template), each with the default dilation and replacement."""
+RESIDUAL_WEIGHTS = "completion_residual.npz"
+
+
+def make_fills(weights: str | Path | None = None, learned: bool = True, residual: str | Path | None = None) -> dict:
+    """name -> completer (None: the template), each with the default dilation and replacement;
+    "learned residual" (``core.learned.residual_fill``: the biharmonic fill plus its learned
+    correction) with ``residual`` weights, or the shipped ``assets/completion_residual.npz`` if present."""
+    from ..services.learned import default_weights
+
     fills = {"zero": None, **{m: ClassicalCompleter(CompletionSettings(m)) for m in CLASSICAL}}
+    residual = Path(residual) if residual else default_weights(RESIDUAL_WEIGHTS)
+    if residual.is_file():
+        from ..core.learned.residual_fill import ResidualCompleter
+
+        fills["learned residual"] = ResidualCompleter(residual, CompletionSettings())
     if learned:
         from ..core.learned.completion_net import LearnedCompleter
-        from ..services.learned import default_weights
 
         path = Path(weights) if weights else default_weights()
         fills["learned"] = LearnedCompleter(path, CompletionSettings())
@@ -204,7 +215,7 @@ def _stats(e: np.ndarray) -> dict:
 
 
 def cut_hole_bench(folder: str | Path, sizes_cm=PATCH_SIZES_CM, patches: int = 3, weights=None, seed: int = 0,
-                   json_path=None, learned: bool = True, progress=print) -> dict:
+                   json_path=None, learned: bool = True, progress=print, residual=None) -> dict:
     """Run the benchmark (module docstring) on every scan of ``folder``; ``json_path``: write
     the figures there. Returns per scan and size the figures, pooled summaries and the
     evidence rule's choice for each learned fill (``evidence.choose_completion`` on the pooled figures)."""
@@ -217,7 +228,7 @@ def cut_hole_bench(folder: str | Path, sizes_cm=PATCH_SIZES_CM, patches: int = 3
 
     body = load_body_model("anny")
     registrar = Registrar(build_subtemplate(body), RegistrationSettings(max_hole_fraction=0.95), _Capture())
-    fills = make_fills(weights, learned)
+    fills = make_fills(weights, learned, residual)
     rows, pooled, t0 = [], {s: {n: [] for n in fills} for s in sizes_cm}, time.perf_counter()
     for i, (name, scan_path, params_path) in enumerate(find_scans(folder)):
         scan = load_scan(scan_path)
@@ -234,7 +245,8 @@ def cut_hole_bench(folder: str | Path, sizes_cm=PATCH_SIZES_CM, patches: int = 3
                for s, v in pooled.items()}
     overall = {n: _stats(np.concatenate([e for s in sizes_cm for e in pooled[s][n]] or [np.zeros(0)])) for n in fills}
     out = {"folder": str(folder), "scans": len(rows), "sizes_cm": list(sizes_cm), "patches_per_size": patches,
-           "seed": seed, "weights": str(getattr(fills.get("learned"), "path", None)), "summary": overall,
+           "seed": seed, "weights": str(getattr(fills.get("learned"), "path", None)),
+           "residual_weights": fills["learned residual"].meta.get("path") if "learned residual" in fills else None, "summary": overall,
            "by_size": by_size,
            "choice": {n: choose_completion(overall, n) for n in fills if n.startswith("learned")} or None,
            "seconds": round(time.perf_counter() - t0, 1), "per_scan": rows}
