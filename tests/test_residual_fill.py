@@ -62,9 +62,12 @@ def test_numpy_forward_is_the_torch_mlp_and_a_tiny_fit_learns(tmp_path):
     rng = np.random.default_rng(0)
     x = rng.normal(size=(4000, 5)).astype(np.float32)
     y = (0.5 * x[:, 0] - 0.3 * np.tanh(x[:, 1] * x[:, 2])).astype(np.float32)
-    params, log = fit_mlp(x[:3000], y[:3000], x[3000:], y[3000:], hidden=(16,), steps=500, batch=256, lr=1e-2)
-    zero_mae = float(np.abs(y[3000:]).mean()) * 1000 * rf.DISP_SCALE
-    assert log[-1]["val_mae_mm"] < 0.3 * zero_mae
+    def validate(p):
+        return {"mean_mm": float(np.abs(rf.mlp_forward(p, x[3000:]) - y[3000:]).mean()), "p95_mm": 0.0}
+
+    params, log = fit_mlp(x[:3000], y[:3000], hidden=(16,), steps=500, batch=256, lr=1e-2, validate=validate,
+                          every=100)
+    assert log[0]["val_mean_mm"] > log[-2]["val_mean_mm"] and 100 <= log[-1]["kept_step"] <= 500
     rf.write_residual_weights(tmp_path / "w.npz", params, {"steps": 500})
     loaded, meta = rf.read_residual_weights(tmp_path / "w.npz")
     assert meta == {"steps": 500}

@@ -145,15 +145,18 @@ RESIDUAL_WEIGHTS = "completion_residual.npz"
 def make_fills(weights: str | Path | None = None, learned: bool = True, residual: str | Path | None = None) -> dict:
     """name -> completer (None: the template), each with the default dilation and replacement;
     "learned residual" (``core.learned.residual_fill``: the biharmonic fill plus its learned
-    correction) with ``residual`` weights, or the shipped ``assets/completion_residual.npz`` if present."""
+    correction) with ``residual`` weights (comma-separated files, each named by its
+    ``fill_name``), or the shipped ``assets/completion_residual.npz`` if present."""
     from ..services.learned import default_weights
 
     fills = {"zero": None, **{m: ClassicalCompleter(CompletionSettings(m)) for m in CLASSICAL}}
-    residual = Path(residual) if residual else default_weights(RESIDUAL_WEIGHTS)
-    if residual.is_file():
-        from ..core.learned.residual_fill import ResidualCompleter
+    from ..core.learned.residual_fill import ResidualCompleter
 
-        fills["learned residual"] = ResidualCompleter(residual, CompletionSettings())
+    paths = [Path(p) for p in str(residual).split(",")] if residual else [default_weights(RESIDUAL_WEIGHTS)]
+    for path in paths:
+        if path.is_file() or residual:
+            fill = ResidualCompleter(path, CompletionSettings())
+            fills[fill.meta.get("fill_name", "learned residual")] = fill
     if learned:
         from ..core.learned.completion_net import LearnedCompleter
 
@@ -246,7 +249,7 @@ def cut_hole_bench(folder: str | Path, sizes_cm=PATCH_SIZES_CM, patches: int = 3
     overall = {n: _stats(np.concatenate([e for s in sizes_cm for e in pooled[s][n]] or [np.zeros(0)])) for n in fills}
     out = {"folder": str(folder), "scans": len(rows), "sizes_cm": list(sizes_cm), "patches_per_size": patches,
            "seed": seed, "weights": str(getattr(fills.get("learned"), "path", None)),
-           "residual_weights": fills["learned residual"].meta.get("path") if "learned residual" in fills else None, "summary": overall,
+           "residual_weights": {n: f.meta.get("path") for n, f in fills.items() if hasattr(f, "smooth_sweeps")}, "summary": overall,
            "by_size": by_size,
            "choice": {n: choose_completion(overall, n) for n in fills if n.startswith("learned")} or None,
            "seconds": round(time.perf_counter() - t0, 1), "per_scan": rows}

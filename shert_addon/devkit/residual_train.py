@@ -69,9 +69,10 @@ def sns_components(st, known_other: np.ndarray, known: np.ndarray, rng: np.rando
     return out
 
 
-def sample_rows(st, data: list[dict], i: int, rng: np.random.Generator, settings: CompletionSettings
-                ) -> tuple[np.ndarray, np.ndarray]:
-    """(features (M, F), target (M,)) of one artificial hole set on sample ``i`` (module docstring)."""
+def sample_case(st, data: list[dict], i: int, rng: np.random.Generator, settings: CompletionSettings) -> dict:
+    """One artificial hole set on sample ``i`` (module docstring), restricted to its free
+    vertices: ``free`` (K,) indices, ``x`` (K, F) features, ``b`` (K,) biharmonic fill and
+    ``truth`` (K,) metres, ``rows`` (K,) bool: known to i and hidden by the mask (measured)."""
     from ..core.registration.completion import part_mask
 
     s = data[i]
@@ -82,21 +83,46 @@ def sample_rows(st, data: list[dict], i: int, rng: np.random.Generator, settings
                            int(rng.integers(1, 4)))
     known = s["known"] & ~hide
     feats, b, free = rf.fill_features(_input(st, s, known), settings, active=hide & s["known"])
-    rows = free & s["known"] & hide
-    return feats[rows], ((s["displacement"] - b) / rf.DISP_SCALE)[rows].astype(np.float32)
+    idx = np.flatnonzero(free)
+    return {"free": idx, "x": feats[idx], "b": b[idx], "truth": s["displacement"][idx].astype(np.float64),
+            "rows": (s["known"] & hide)[idx]}
 
 
-def make_rows(st, data, indices, masks: int, seed: int, settings, progress=None) -> tuple[np.ndarray, np.ndarray]:
-    xs, ys = [], []
-    for i in indices:
-        rng = np.random.default_rng([seed, int(data[i]["seed"])])
-        for _ in range(masks):
-            x, y = sample_rows(st, data, i, rng, settings)
-            xs.append(x)
-            ys.append(y)
-        if progress:
-            progress(f"rows of subject {data[i]['seed']}: {sum(len(y) for y in ys)} so far")
-    return np.concatenate(xs), np.concatenate(ys)
+def make_cases(st, data, indices, masks: int, seed: int, settings) -> list[dict]:
+    return [sample_case(st, data, i, np.random.default_rng([seed, int(data[i]["seed"]), m]), settings)
+            for i in indices for m in range(masks)]
+
+
+def rows_of(cases: list[dict]) -> tuple[np.ndarray, np.ndarray]:
+    """Training rows: (features (M, F), target (M,) = (truth - b) / DISP_SCALE)."""
+    x = np.concatenate([c["x"][c["rows"]] for c in cases])
+    y = np.concatenate([((c["truth"] - c["b"]) / rf.DISP_SCALE)[c["rows"]] for c in cases])
+    return x, y.astype(np.float32)
+
+
+def case_errors(cases: list[dict], adj, correction=None, sweeps: int = 4) -> dict:
+    """Pooled |fill - truth| (mm) on the measured rows: mean and p95 of b + the smoothed
+    ``correction(x)`` (units DISP_SCALE; None: the biharmonic fill itself)."""
+    errs = []
+    for c in cases:
+        out = c["b"].copy()
+        if correction is not None:
+            r = np.zeros(adj.shape[0])
+            free = np.zeros(adj.shape[0], bool)
+            free[c["free"]] = True
+            r[c["free"]] = correction(c["x"]) * rf.DISP_SCALE
+            out += rf.smooth_correction(adj, r, free, sweeps)[c["free"]]
+        errs.append(np.abs(out - c["truth"])[c["rows"]])
+    e = 1000.0 * np.concatenate(errs)
+    return {"mean_mm": round(float(e.mean()), 4), "p95_mm": round(float(np.percentile(e, 95)), 4)}
+
+
+def fit_blend(cases: list[dict]) -> float:
+    """The non-deep alternative: alpha of b + alpha (h - b) with the least mean |error| on
+    the training rows (a grid of 0..1)."""
+    x, y = rows_of(cases)
+    grid = np.linspace(0.0, 1.0, 21)
+    return float(grid[np.argmin([np.abs(y - a * x[:, 0]).mean() for a in grid])])
 
 
 def _mlp(torch, widths):
@@ -109,20 +135,30 @@ def _mlp(torch, widths):
     return net
 
 
-def fit_mlp(x, y, xv, yv, hidden=(64, 64), steps: int = 3000, batch: int = 4096, lr: float = 3e-3, seed: int = 0,
-            beta: float = 0.1, stream=None) -> tuple[dict, list]:
-    """Train the MLP on rows (x, y); returns (numpy params incl. mean / std, validation log)."""
+def _params(net, torch, mean, std) -> dict:
+    params = {"mean": mean.astype(np.float64), "std": std.astype(np.float64)}
+    for k, m in enumerate([m for m in net if isinstance(m, torch.nn.Linear)]):
+        params[f"W{k}"] = m.weight.detach().double().numpy().T.copy()
+        params[f"b{k}"] = m.bias.detach().double().numpy().copy()
+    return params
+
+
+def fit_mlp(x, y, hidden=(64, 64), steps: int = 3000, batch: int = 4096, lr: float = 3e-3, seed: int = 0,
+            beta: float = 0.1, weight_decay: float = 1e-4, validate=None, every: int = 250, stream=None
+            ) -> tuple[dict, list]:
+    """Train the MLP on rows (x, y) (AdamW, cosine schedule, Huber loss); ``validate``:
+    params -> {"mean_mm", "p95_mm"}, called every ``every`` steps; the params with the lowest
+    mean + p95 / 4 are returned (the last ones without ``validate``), with the log."""
     import torch
 
     torch.manual_seed(seed)
     mean, std = x.mean(axis=0), x.std(axis=0) + 1e-6
     net = _mlp(torch, (x.shape[1], *hidden, 1))
-    opt = torch.optim.Adam(net.parameters(), lr=lr)
+    opt = torch.optim.AdamW(net.parameters(), lr=lr, weight_decay=weight_decay)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, steps)
     tx, ty = torch.from_numpy((x - mean) / std).float(), torch.from_numpy(y).float()
-    vx, vy = torch.from_numpy((xv - mean) / std).float(), torch.from_numpy(yv).float()
     gen = torch.Generator().manual_seed(seed)
-    log = []
+    log, best, best_score = [], None, np.inf
     for step in range(1, steps + 1):
         idx = torch.randint(0, len(tx), (batch,), generator=gen)
         loss = torch.nn.functional.smooth_l1_loss(net(tx[idx])[:, 0], ty[idx], beta=beta)
@@ -130,26 +166,30 @@ def fit_mlp(x, y, xv, yv, hidden=(64, 64), steps: int = 3000, batch: int = 4096,
         loss.backward()
         opt.step()
         sched.step()
-        if step % 500 == 0 or step == steps:
-            with torch.no_grad():
-                err = (net(vx)[:, 0] - vy).abs()
-            log.append({"step": step, "train_huber": float(loss.detach()), "val_mae_mm": float(err.mean()) * 1000 * rf.DISP_SCALE,
-                        "val_p95_mm": float(torch.quantile(err[:200_000], 0.95)) * 1000 * rf.DISP_SCALE})
+        if step % every == 0 or step == steps:
+            params = _params(net, torch, mean, std)
+            entry = {"step": step, "train_huber": round(float(loss.detach()), 5)}
+            if validate is not None:
+                v = validate(params)
+                entry.update({"val_" + k: val for k, val in v.items()})
+                score = v["mean_mm"] + 0.25 * v["p95_mm"]
+                if score < best_score:
+                    best, best_score = (params, step), score
+            log.append(entry)
             if stream:
-                stream.write(json.dumps(log[-1]) + "\n")
+                stream.write(json.dumps(entry) + "\n")
                 stream.flush()
-    params = {"mean": mean, "std": std}
-    lin = [m for m in net if isinstance(m, torch.nn.Linear)]
-    for k, m in enumerate(lin):
-        params[f"W{k}"] = m.weight.detach().numpy().T.copy()
-        params[f"b{k}"] = m.bias.detach().numpy().copy()
-    return params, log
+    if best is None:
+        return _params(net, torch, mean, std), log
+    log.append({"kept_step": best[1]})
+    return best[0], log
 
 
-def train_residual(out: str | Path, n_subjects: int = 40, n_val: int = 6, masks: int = 4, steps: int = 3000,
+def train_residual(out: str | Path, n_subjects: int = 100, n_val: int = 10, masks: int = 12, steps: int = 3000,
                    hidden=(64, 64), cache: str | Path = "build/learned/residual_dressed", seed: int = 0,
-                   threads: int = 1, scan_triangles: int = 60_000, stream=None) -> dict:
-    """Data (cached), rows, MLP; writes ``out`` (.npz) and ``out``.log.json; returns a summary."""
+                   threads: int = 1, scan_triangles: int = 60_000, sweeps: int = 4, stream=None) -> dict:
+    """Data (cached), cases, MLP; writes ``out`` (.npz), ``out``.log.json and the non-deep
+    blend ``<out stem>_blend.npz``; returns a summary."""
     import torch
 
     from ..core.body import load_body_model
@@ -165,20 +205,33 @@ def train_residual(out: str | Path, n_subjects: int = 40, n_val: int = 6, masks:
                                 lambda m: stream.write(m + "\n"))
     t_data = time.perf_counter() - t0
     settings = CompletionSettings()
-    train, val = range(n_subjects - n_val), range(n_subjects - n_val, n_subjects)
-    x, y = make_rows(st, data, train, masks, seed, settings)
-    xv, yv = make_rows(st, data, val, 2, seed + 1, settings)
+    train = make_cases(st, data, range(n_subjects - n_val), masks, seed, settings)
+    val = make_cases(st, data, range(n_subjects - n_val, n_subjects), 3, seed + 1, settings)
+    x, y = rows_of(train)
     t_rows = time.perf_counter() - t0 - t_data
-    stream.write(f"{len(y)} training rows, {len(yv)} validation rows ({t_rows:.0f} s)\n")
-    params, log = fit_mlp(x, y, xv, yv, hidden, steps, seed=seed, stream=stream)
+    adj = st.adjacency
+    base = case_errors(val, adj)
+    alpha = fit_blend(train)
+    blend = case_errors(val, adj, lambda f: alpha * f[:, 0], 0)
+    stream.write(f"{len(y)} training rows from {len(train)} hole sets ({t_rows:.0f} s); validation: biharmonic "
+                 f"{base}, blend alpha {alpha} {blend}\n")
+    params, log = fit_mlp(x, y, hidden, steps, seed=seed, stream=stream,
+                          validate=lambda p: case_errors(val, adj, lambda f: rf.mlp_forward(p, f), sweeps))
     t_fit = time.perf_counter() - t0 - t_data - t_rows
-    base = {"val_mae_mm": float(np.abs(yv).mean()) * 1000 * rf.DISP_SCALE,
-            "val_p95_mm": float(np.percentile(np.abs(yv), 95)) * 1000 * rf.DISP_SCALE}
-    meta = {"kind": "completion-residual", "features": list(rf.FEATURES), "hidden": list(hidden), "steps": steps,
-            "family": "dressed (development split)", "seeds": f"0..{n_subjects - 1}", "validation_seeds": n_val,
-            "masks_per_subject": masks, "train_rows": int(len(y)), "smooth_sweeps": 4,
-            "settings": dataclasses.asdict(settings), "biharmonic_val": base, "final": log[-1],
+    meta = {"kind": "completion-residual", "fill_name": "learned residual", "features": list(rf.FEATURES),
+            "hidden": list(hidden), "steps": steps, "family": "dressed (development split)",
+            "seeds": f"0..{n_subjects - 1}", "validation_subjects": n_val, "masks_per_subject": masks,
+            "train_rows": int(len(y)), "smooth_sweeps": sweeps, "settings": dataclasses.asdict(settings),
+            "validation": {"biharmonic": base, "blend": blend, "residual": case_errors(
+                val, adj, lambda f: rf.mlp_forward(params, f), sweeps)}, "blend_alpha": alpha,
             "seconds": {"data": round(t_data, 1), "rows": round(t_rows, 1), "fit": round(t_fit, 1)}}
     rf.write_residual_weights(out, params, meta)
+    n = rf.N_FEATURES
+    w = np.zeros((n, 1))
+    w[0, 0] = alpha
+    rf.write_residual_weights(Path(out).with_name(Path(out).stem + "_blend.npz"),
+                              {"mean": np.zeros(n), "std": np.ones(n), "W0": w, "b0": np.zeros(1)},
+                              {"kind": "completion-residual", "fill_name": "learned blend", "blend_alpha": alpha,
+                               "smooth_sweeps": 0, "validation": {"biharmonic": base, "blend": blend}})
     Path(str(out) + ".log.json").write_text(json.dumps({"meta": meta, "log": log}, indent=1))
     return {"out": str(out), **meta}
