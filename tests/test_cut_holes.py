@@ -53,7 +53,7 @@ def test_bench_measures_every_fill_against_the_removed_surface(scan_folder, tmp_
     out = cut_holes.cut_hole_bench(scan_folder, sizes_cm=(9.0,), patches=2, json_path=tmp_path / "f.json",
                                    progress=None)
     assert out["scans"] == 2 and json.loads((tmp_path / "f.json").read_text())["scans"] == 2
-    fills = ("zero", "harmonic", "biharmonic", "learned", "learned detail")
+    fills = ("zero", "harmonic", "biharmonic", "learned", "learned detail", "learned residual")
     for row in out["per_scan"]:
         size = row["sizes"]["9.0"]
         assert size["patches"] >= 1 and size["vertices"] > 20

@@ -2,15 +2,18 @@
 the biharmonic fill (``core.learned.residual_fill``), trained self-supervised on the dressed
 family's development split (``residual_data``: held-out subjects and garments refused).
 
-Each training subject i gets, ``masks`` times, an artificial hole set: the real SNS hole
-pattern of another subject j (same sub-template topology; with probability 0.3 the union
-with a third), and with probability ``disc_p`` also 3 round patches of 5-15 cm (star pose)
-on its covered surface. The completer input is i's own SNS output with those vertices
-unknown; the rows are the vertices i knew and the mask hid that stay free after the
-default dilation and part replacement; the target is i's sampled displacement minus the
-biharmonic fill (units ``DISP_SCALE``). An MLP (torch, CPU) fits it with the Huber loss;
-its last layer starts at 0. The last ``n_val`` seeds validate (masks of their own draw).
-Deterministic by seed (torch's CPU kernels aside).
+Each training subject i gets ``masks`` artificial hole sets, each: 1-3 real SNS hole
+components of another subject j (same sub-template topology, 50-5000 vertices, lying on
+i's covered surface) and 1-3 round patches of 2.5-7.5 cm radius (star pose) centred on i's
+covered surface away from its holes and from face, hands and feet (as ``cut_holes`` picks
+its patches). The completer input is i's own SNS output with those vertices unknown; only
+the free components that hold a hidden vertex are solved (:func:`sample_case`); the rows
+are the vertices i knew and the mask hid; the target is i's sampled displacement minus the
+biharmonic fill (units ``DISP_SCALE``). An MLP (torch, CPU, one thread) fits it with the
+Huber loss, its last layer at 0 to start; the last ``n_val`` subjects validate through the
+smoothed fill (:func:`case_errors`), and the step with the best validation is kept. Beside
+it, the non-deep alternative: b + alpha (h - b), alpha fitted on the training rows
+(``<out>_blend.npz``, a one-layer weights file of the same format). Deterministic by seed.
 """
 from __future__ import annotations
 
@@ -185,7 +188,7 @@ def fit_mlp(x, y, hidden=(64, 64), steps: int = 3000, batch: int = 4096, lr: flo
     return best[0], log
 
 
-def train_residual(out: str | Path, n_subjects: int = 100, n_val: int = 10, masks: int = 12, steps: int = 3000,
+def train_residual(out: str | Path, n_subjects: int = 100, n_val: int = 10, masks: int = 8, steps: int = 3000,
                    hidden=(64, 64), cache: str | Path = "build/learned/residual_dressed", seed: int = 0,
                    threads: int = 1, scan_triangles: int = 60_000, sweeps: int = 4, stream=None) -> dict:
     """Data (cached), cases, MLP; writes ``out`` (.npz), ``out``.log.json and the non-deep
