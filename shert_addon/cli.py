@@ -222,6 +222,10 @@ def _add_learned(sub) -> None:
     t.add_argument("--threads", type=number(1, 256, integer=True), help="torch CPU threads")
     t.add_argument("--seed", type=number(0, integer=True), default=0)
     t.add_argument("--max-minutes", type=number(0, above=True), help="stop (resumably) after this long")
+    t.add_argument("--ensemble", type=number(1, 16, integer=True), default=1,
+                   help="completion-residual: average this many MLPs (seeds seed..seed+K-1) into one")
+    t.add_argument("--drop-features", default="", help="completion-residual: comma-separated features the "
+                   "model must not use (names: core/learned/residual_fill.py FEATURES)")
     t.add_argument("--family", choices=("mixed", "dressed"), default="mixed",
                    help="completion: mixed (tight + realistic subjects) or dressed (the dressed family's "
                    "development split)")
@@ -446,7 +450,8 @@ def _train(args) -> dict:
 
         keep = {k: v for k, v in (("n_subjects", args.subjects), ("steps", args.steps), ("cache", args.cache),
                                   ("threads", args.threads)) if v is not None}
-        return residual_train.train_residual(args.out, seed=args.seed, **keep)
+        return residual_train.train_residual(args.out, seed=args.seed, ensemble=args.ensemble,
+                                             drop=tuple(f for f in args.drop_features.split(",") if f), **keep)
     if args.network != "completion":
         return learned_train.train_refinement(args.out, **given, **common)
     return learned_train.train_completion(args.out, **{**TRAIN_COMPLETION_DEFAULTS, **given}, **common,

@@ -89,3 +89,15 @@ def test_training_refuses_held_out_dressed_subjects(anny_body, anny_subtemplate,
 
     with pytest.raises(ValueError, match="held-out"):
         build_vertex_dataset(anny_body, anny_subtemplate, [100_000], tmp_path, progress=None)
+
+
+def test_an_ensemble_merges_into_one_mlp_of_the_mean():
+    from shert_addon.devkit.residual_train import merge_ensemble
+
+    rng = np.random.default_rng(2)
+    members = [{"mean": np.ones(4), "std": np.full(4, 2.0), "W0": rng.normal(size=(4, 6)), "b0": rng.normal(size=6),
+                "W1": rng.normal(size=(6, 5)), "b1": rng.normal(size=5), "W2": rng.normal(size=(5, 1)),
+                "b2": rng.normal(size=1)} for _ in range(3)]
+    x = rng.normal(size=(50, 4))
+    want = np.mean([rf.mlp_forward(m, x) for m in members], axis=0)
+    np.testing.assert_allclose(rf.mlp_forward(merge_ensemble(members), x), want, atol=1e-12)

@@ -188,9 +188,34 @@ def fit_mlp(x, y, hidden=(64, 64), steps: int = 3000, batch: int = 4096, lr: flo
     return best[0], log
 
 
+def merge_ensemble(members: list[dict]) -> dict:
+    """One MLP (``residual_fill`` format) whose output is the mean of ``members`` (same
+    depth, same feature mean / std): the hidden layers side by side (block-diagonal), the
+    last layer stacked and divided by their number."""
+    k = len(members)
+    n = sum(1 for key in members[0] if key.startswith("W"))
+    out = {"mean": members[0]["mean"], "std": members[0]["std"]}
+    for i in range(n):
+        ws = [m[f"W{i}"] for m in members]
+        if i == 0:
+            out["W0"] = np.concatenate(ws, axis=1)
+        else:
+            out[f"W{i}"] = np.zeros((sum(w.shape[0] for w in ws), sum(w.shape[1] for w in ws)))
+            r = c = 0
+            for w in ws:
+                out[f"W{i}"][r:r + w.shape[0], c:c + w.shape[1]] = w
+                r, c = r + w.shape[0], c + w.shape[1]
+        out[f"b{i}"] = np.concatenate([m[f"b{i}"] for m in members])
+    last = np.concatenate([m[f"W{n - 1}"] for m in members], axis=0) / k
+    out[f"W{n - 1}"] = last
+    out[f"b{n - 1}"] = np.array([sum(m[f"b{n - 1}"][0] for m in members) / k])
+    return out
+
+
 def train_residual(out: str | Path, n_subjects: int = 100, n_val: int = 10, masks: int = 8, steps: int = 3000,
                    hidden=(64, 64), cache: str | Path = "build/learned/residual_dressed", seed: int = 0,
-                   threads: int = 1, scan_triangles: int = 60_000, sweeps: int = 4, stream=None) -> dict:
+                   threads: int = 1, scan_triangles: int = 60_000, sweeps: int = 4, ensemble: int = 1,
+                   drop: tuple[str, ...] = (), stream=None) -> dict:
     """Data (cached), cases, MLP; writes ``out`` (.npz), ``out``.log.json and the non-deep
     blend ``<out stem>_blend.npz``; returns a summary."""
     import torch
@@ -211,6 +236,10 @@ def train_residual(out: str | Path, n_subjects: int = 100, n_val: int = 10, mask
     train = make_cases(st, data, range(n_subjects - n_val), masks, seed, settings)
     val = make_cases(st, data, range(n_subjects - n_val, n_subjects), 3, seed + 1, settings)
     x, y = rows_of(train)
+    gone = [rf.FEATURES.index(f) for f in drop]  # features the model must not see: 0 in training, weights 0 after
+    x[:, gone] = 0.0
+    for c in val:
+        c["x"][:, gone] = 0.0
     t_rows = time.perf_counter() - t0 - t_data
     adj = st.adjacency
     base = case_errors(val, adj)
@@ -218,11 +247,19 @@ def train_residual(out: str | Path, n_subjects: int = 100, n_val: int = 10, mask
     blend = case_errors(val, adj, lambda f: alpha * f[:, 0], 0)
     stream.write(f"{len(y)} training rows from {len(train)} hole sets ({t_rows:.0f} s); validation: biharmonic "
                  f"{base}, blend alpha {alpha} {blend}\n")
-    params, log = fit_mlp(x, y, hidden, steps, seed=seed, stream=stream,
-                          validate=lambda p: case_errors(val, adj, lambda f: rf.mlp_forward(p, f), sweeps))
+    members, log = [], []
+    for m in range(ensemble):  # ``ensemble`` MLPs from seeds seed, seed + 1, ...: their mean
+        p, lg = fit_mlp(x, y, hidden, steps, seed=seed + m, stream=stream,
+                        validate=lambda q: case_errors(val, adj, lambda f: rf.mlp_forward(q, f), sweeps))
+        members.append(p)
+        log += [{"member": m, **e} for e in lg]
+    for p in members:
+        p["W0"][gone] = 0.0
+        p["mean"][gone], p["std"][gone] = 0.0, 1.0
+    params = members[0] if ensemble == 1 else merge_ensemble(members)
     t_fit = time.perf_counter() - t0 - t_data - t_rows
     meta = {"kind": "completion-residual", "fill_name": "learned residual", "features": list(rf.FEATURES),
-            "hidden": list(hidden), "steps": steps, "family": "dressed (development split)",
+            "hidden": list(hidden), "ensemble": ensemble, "dropped_features": list(drop), "steps": steps, "family": "dressed (development split)",
             "seeds": f"0..{n_subjects - 1}", "validation_subjects": n_val, "masks_per_subject": masks,
             "train_rows": int(len(y)), "smooth_sweeps": sweeps, "settings": dataclasses.asdict(settings),
             "validation": {"biharmonic": base, "blend": blend, "residual": case_errors(
