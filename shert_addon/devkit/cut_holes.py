@@ -15,8 +15,9 @@ parts the template replaces (face, hands, feet), and apart from each other. The 
 is registered again (same parameters), and every completer fills the same SNS output
 (default dilation and part replacement): zero (the template), harmonic, biharmonic and the
 learned one (as shipped, and "learned detail": the biharmonic fill plus the network's
-detail, ``LearnedCompleter(base="biharmonic")``). Measured per fill: the distance from each body vertex the cut hid (covered in
-the whole scan, a hole in the cut one, within the patch's radius + 2 cm of its centre) in
+detail, ``LearnedCompleter(base="biharmonic")``; "learned residual" and others: the
+biharmonic fill plus a learned correction, ``core.learned.residual_fill``). Measured per
+fill: the distance from each body vertex the cut hid (covered in the whole scan, a hole in the cut one, within the patch's radius + 2 cm of its centre) in
 the filled result to the removed scan patch (exact point-to-triangle), in mm: mean and p95
 per scan and size, and pooled per size and over all.
 """
@@ -249,7 +250,8 @@ def cut_hole_bench(folder: str | Path, sizes_cm=PATCH_SIZES_CM, patches: int = 3
     overall = {n: _stats(np.concatenate([e for s in sizes_cm for e in pooled[s][n]] or [np.zeros(0)])) for n in fills}
     out = {"folder": str(folder), "scans": len(rows), "sizes_cm": list(sizes_cm), "patches_per_size": patches,
            "seed": seed, "weights": str(getattr(fills.get("learned"), "path", None)),
-           "residual_weights": {n: f.meta.get("path") for n, f in fills.items() if hasattr(f, "smooth_sweeps")}, "summary": overall,
+           "residual_weights": {n: f.meta.get("path") for n, f in fills.items() if hasattr(f, "smooth_sweeps")},
+           "summary": overall,
            "by_size": by_size,
            "choice": {n: choose_completion(overall, n) for n in fills if n.startswith("learned")} or None,
            "seconds": round(time.perf_counter() - t0, 1), "per_scan": rows}

@@ -259,7 +259,8 @@ def train_residual(out: str | Path, n_subjects: int = 100, n_val: int = 10, mask
     params = members[0] if ensemble == 1 else merge_ensemble(members)
     t_fit = time.perf_counter() - t0 - t_data - t_rows
     meta = {"kind": "completion-residual", "fill_name": "learned residual", "features": list(rf.FEATURES),
-            "hidden": list(hidden), "ensemble": ensemble, "dropped_features": list(drop), "steps": steps, "family": "dressed (development split)",
+            "hidden": list(hidden), "ensemble": ensemble, "dropped_features": list(drop), "steps": steps,
+            "family": "dressed (development split)",
             "seeds": f"0..{n_subjects - 1}", "validation_subjects": n_val, "masks_per_subject": masks,
             "train_rows": int(len(y)), "smooth_sweeps": sweeps, "settings": dataclasses.asdict(settings),
             "validation": {"biharmonic": base, "blend": blend, "residual": case_errors(
