@@ -17,8 +17,8 @@ is registered again (same parameters), and every completer fills the same SNS ou
 learned one (as shipped, and "learned detail": the biharmonic fill plus the network's
 detail, ``LearnedCompleter(base="biharmonic")``; "learned residual" and others: the
 biharmonic fill plus a learned correction, ``core.learned.residual_fill``). Measured per
-fill: the distance from each body vertex the cut hid (covered in the whole scan, a hole in the cut one, within the patch's radius + 2 cm of its centre) in
-the filled result to the removed scan patch (exact point-to-triangle), in mm: mean and p95
+fill: the distance from each body vertex the cut hid (covered in the whole scan, a hole in
+the cut one, within the patch's radius + 2 cm of its centre) in the filled result to the removed scan patch (exact point-to-triangle), in mm: mean and p95
 per scan and size, and pooled per size and over all.
 """
 from __future__ import annotations
