@@ -234,11 +234,13 @@ def test_batch_interrupt_resume_and_a_broken_scan(batch_scans, tmp_path):
         deadline = time.time() + 240
         while not (out / "first" / "report.json").exists() and proc.poll() is None and time.time() < deadline:
             time.sleep(0.1)
+        running_when_signalled = proc.poll() is None
         proc.send_signal(signal.SIGINT)
         _, err = proc.communicate(timeout=240)
     finally:
         if proc.poll() is None:
             proc.kill()
+    assert running_when_signalled, f"the batch ended before the first scan's report was seen: {err}"
     assert proc.returncode == 2, err
     assert "interrupted" in one_error_line(subprocess.CompletedProcess([], 2, "", err))
     first = json.loads((out / "first" / "report.json").read_text())
