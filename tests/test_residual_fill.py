@@ -6,7 +6,7 @@ import pytest
 
 from shert_addon.core.learned import residual_fill as rf
 from shert_addon.core.mesh_ops import dilate_vertex_mask, vertex_normals
-from shert_addon.core.registration.completion import ClassicalCompleter, CompletionInput, CompletionSettings
+from shert_addon.core.registration.completion import ClassicalCompleter, CompletionInput, CompletionSettings, part_mask
 
 
 @pytest.fixture(scope="module")
@@ -43,7 +43,7 @@ def test_features_and_correction_stay_inside_the_hole(sample, tmp_path):
     feats, b, free = rf.fill_features(data, CompletionSettings())
     assert feats.shape == (len(b), rf.N_FEATURES) and np.isfinite(feats).all()
     adj = data.adjacency
-    hands = rf.part_mask(data.vertex_part, data.part_labels, ("hands",))
+    hands = part_mask(data.vertex_part, data.part_labels, ("hands",))
     far = ~dilate_vertex_mask(hole, adj, 3) & ~dilate_vertex_mask(hands, adj, 4)
     assert free[hole & ~hands].all() and not free[far].any() and not free[hands].any()
     assert (feats[free, 3] > 0).all() and (feats[far, 3] == 0).all()  # ring depth

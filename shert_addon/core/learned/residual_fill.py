@@ -25,29 +25,13 @@ from pathlib import Path
 import numpy as np
 from scipy.sparse.csgraph import connected_components
 
-from ..mesh_ops import dilate_vertex_mask
-from ..registration.completion import CompletionInput, CompletionSettings, part_mask, smooth_fill
+from ..registration.completion import CompletionInput, CompletionSettings, fill_constraints, smooth_fill
 
 DISP_SCALE = 0.02  # metres
 MAX_DEPTH = 40  # vertex rings
 N_FEATURES = 12
 FEATURES = ("harmonic-biharmonic", "biharmonic", "lap_biharmonic", "depth", "log_hole_size", "roughness",
             "nx", "ny", "nz", "x", "y", "z")
-
-
-def fixed_values(data: CompletionInput, settings: CompletionSettings) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(values (N,), fixed (N,) bool, parts (N,) bool) exactly as ``ClassicalCompleter`` sets them up."""
-    _, adj = data.operators()
-    known = data.known & ~dilate_vertex_mask(~data.known, adj, settings.dilate_rings)
-    values = np.where(known, data.displacement, 0.0)
-    parts = np.zeros(len(values), bool)
-    replace = data.parts_to_replace(settings)
-    if replace:
-        parts = part_mask(data.vertex_part, data.part_labels, replace)
-        band = dilate_vertex_mask(parts, adj, settings.blend_rings) & ~parts
-        known = (known & ~band) | parts
-        values = np.where(parts, 0.0, values)
-    return values, known, parts
 
 
 def _umbrella(adj, x: np.ndarray) -> np.ndarray:
@@ -76,7 +60,7 @@ def fill_features(data: CompletionInput, settings: CompletionSettings, active: n
     correction applies). ``active`` (N,) bool (training): only the free components holding
     an active vertex are solved, the others are held fixed (at 0) and come back not free."""
     lap, adj = data.operators()
-    values, fixed, parts = fixed_values(data, settings)
+    values, fixed, parts = fill_constraints(data, settings)
     if active is not None:
         n_comp, label = connected_components(adj[~fixed][:, ~fixed], directed=False)
         keep = np.zeros(n_comp, bool)

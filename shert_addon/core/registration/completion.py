@@ -121,6 +121,23 @@ def smooth_fill(laplacian: sp.csr_matrix, values: np.ndarray, fixed: np.ndarray,
     return x
 
 
+def fill_constraints(data: CompletionInput, settings: CompletionSettings) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(values (N,), fixed (N,) bool, replaced parts (N,) bool) of the classical fill: the
+    known vertices less ``dilate_rings`` rings at the holes' rims; a replaced part is the
+    template (d = 0) and a band of ``blend_rings`` around it blends freely."""
+    _, adj = data.operators()
+    known = data.known & ~dilate_vertex_mask(~data.known, adj, settings.dilate_rings)
+    values = np.where(known, data.displacement, 0.0)
+    parts = np.zeros(len(values), bool)
+    replace = data.parts_to_replace(settings)
+    if replace:
+        parts = part_mask(data.vertex_part, data.part_labels, replace)
+        band = dilate_vertex_mask(parts, adj, settings.blend_rings) & ~parts
+        known = (known & ~band) | parts
+        values = np.where(parts, 0.0, values)
+    return values, known, parts
+
+
 class ClassicalCompleter:
     """Harmonic / biharmonic hole filling with optional template replacement of parts."""
 
@@ -132,16 +149,8 @@ class ClassicalCompleter:
         s = self.settings
         if s.method not in ("biharmonic", "harmonic"):
             raise ValueError(f"unknown completion method {s.method!r}: use 'biharmonic' or 'harmonic'")
-        lap, adj = data.operators()
-        known = data.known & ~dilate_vertex_mask(~data.known, adj, s.dilate_rings)
-        values = np.where(known, data.displacement, 0.0)
-        replace = data.parts_to_replace(s)
-        if replace:
-            parts = part_mask(data.vertex_part, data.part_labels, replace)
-            # the part itself is the template (d = 0); a band around it blends freely
-            band = dilate_vertex_mask(parts, adj, s.blend_rings) & ~parts
-            known = (known & ~band) | parts
-            values = np.where(parts, 0.0, values)
+        lap, _ = data.operators()
+        values, known, _ = fill_constraints(data, s)
         return smooth_fill(lap, values, known, 2 if s.method == "biharmonic" else 1)
 
 
