@@ -228,8 +228,11 @@ def test_batch_interrupt_resume_and_a_broken_scan(batch_scans, tmp_path):
     args = ["batch", tmp_path / "m.csv", "--out", out, "--fit", "none", "--texture", "64", "--format", "obj"]
     env = dict(os.environ, PYTHONPATH=str(ROOT))
     # 1. one worker; Ctrl+C once the first scan is done: the running scan finishes, the rest waits
+    # Ctrl+C as at a terminal: a test run started in the background (``cmd &`` in a script)
+    # ignores SIGINT, and a child would inherit that (Python then installs no handler)
     proc = subprocess.Popen([sys.executable, "-m", "shert_addon", *map(str, args)], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True, env=env, cwd=ROOT)
+                            stderr=subprocess.PIPE, text=True, env=env, cwd=ROOT,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     try:
         deadline = time.time() + 240
         while not (out / "first" / "report.json").exists() and proc.poll() is None and time.time() < deadline:
