@@ -266,10 +266,8 @@ def _fit(scan_vertices, scan_faces, body, units, up, facing, landmarks, progress
     # 3. all body bones + shape, shrinking robust scale
     t = time.perf_counter()
     report(0.6, "fine fit")
-    for sigma, iters, n in ((3.0, 50, 6000), (1.5, 60, 10000), (1.0, 40, 12000)):
-        best = obj.run(best, StageSettings(iters=iters, n_points=n, sigma_cm=sigma, bones=1, shape=True,
-                                           lr=0.6 if sigma < 2 else 1.0, b2s_weight=b2s_w,
-                                           b2s_gate_cm=max(2.0 * sigma, 2.5), n_body=7000, stop=STAGE_STOP))
+    for sigma, iters, n in FINE_STAGES:
+        best = obj.run(best, fine_stage(sigma, iters, n, b2s_w))
     timings["fine"] = time.perf_counter() - t
 
     t = time.perf_counter()
@@ -317,10 +315,18 @@ def _check_limbs(obj: Objective, body, scan: PreparedScan, best: FitState, b2s_w
     # the turned forearms are held: the fit's own terms are what left them on the chest (dressed 100001)
     held = tuple(body.bone_index(b + side) for side in turned for b in HELD_FOREARM_BONES)
     state = params_to_state(body, params, best.name)
-    state = obj.run(state, StageSettings(iters=40, n_points=12000, sigma_cm=1.0, bones=1, shape=True, lr=0.6,
-                                         b2s_weight=b2s_w, b2s_gate_cm=2.5, n_body=7000, stop=STAGE_STOP,
-                                         held=held))
+    state = obj.run(state, fine_stage(*FINE_STAGES[-1], b2s_w, held=held))
     return state, info, notes
+
+
+FINE_STAGES = ((3.0, 50, 6000), (1.5, 60, 10000), (1.0, 40, 12000))  # (robust scale cm, steps, scan points)
+
+
+def fine_stage(sigma: float, iters: int, n_points: int, b2s_w: float, held: tuple[int, ...] = ()) -> StageSettings:
+    """A fine stage: every body bone and the shape free, at robust scale ``sigma`` (cm)."""
+    return StageSettings(iters=iters, n_points=n_points, sigma_cm=sigma, bones=1, shape=True,
+                         lr=0.6 if sigma < 2 else 1.0, b2s_weight=b2s_w, b2s_gate_cm=max(2.0 * sigma, 2.5),
+                         n_body=7000, stop=STAGE_STOP, held=held)
 
 
 __all__ = ["EDITED_WEIGHT", "FitError", "FitResult", "diff_body", "fit_body", "params_to_state", "refit_body",
