@@ -210,7 +210,6 @@ def follow_result(result, target: Target, settings: FollowSettings | None = None
     (``result.template_mask``), ``keep`` (N,) bool and ``result.excluded`` do not move."""
     import time
 
-    from ..body import lbs
     from ..metrics.measures import hole_fraction
 
     s = settings or FollowSettings()
@@ -229,9 +228,8 @@ def follow_result(result, target: Target, settings: FollowSettings | None = None
     d, on_scan, figures = follow_scan(result.template_posed, normals, displacement, st.faces, target, ~fixed,
                                       st.laplacian, st.adjacency, s, counted=~kept)
     final = result.posed_vertices + (d - displacement)[:, None] * normals
-    skinning = st.skinning(result.params.shape, result.params.pose)[2]
     result.posed_vertices = final
-    result.rest_vertices = lbs.unskin_vertices(final, st.skin_indices, st.skin_weights, skinning)
+    result.rest_vertices = st.unpose(final, result.params.shape, result.params.pose)
     result.displacement = d
     before = float(result.hole_fraction)
     result.hole_mask = result.hole_mask & ~on_scan

@@ -238,6 +238,5 @@ def settle_under(result, garment: GarmentMesh | None, inside: float = INSIDE_M, 
     change = np.where(movable, new - d, 0.0)
     result.posed_vertices = np.asarray(result.posed_vertices, np.float64) + change[:, None] * normals
     result.displacement = np.asarray(result.displacement, np.float64) + change
-    skinning = st.skinning(result.params.shape, result.params.pose)[2]
-    result.rest_vertices = lbs.unskin_vertices(result.posed_vertices, st.skin_indices, st.skin_weights, skinning)
+    result.rest_vertices = st.unpose(result.posed_vertices, result.params.shape, result.params.pose)
     return pulled

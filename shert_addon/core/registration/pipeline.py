@@ -269,10 +269,9 @@ def refine_result(result: RegistrationResult, refiner, target, colors: np.ndarra
         final, found = refined_without_shards(st, result.template_posed, result.posed_vertices, final,
                                               context.template_normals, max_stretch, ~keep)
         result.timings["refine_shard_faces"] = found
-    skinning = st.skinning(result.params.shape, result.params.pose)[2]
     result.displacement = np.einsum("ij,ij->i", final - result.template_posed, context.template_normals)
     result.posed_vertices = final
-    result.rest_vertices = lbs.unskin_vertices(final, st.skin_indices, st.skin_weights, skinning)
+    result.rest_vertices = st.unpose(final, result.params.shape, result.params.pose)
     result.refiner, result.refine_iterations = name or getattr(refiner, "name", type(refiner).__name__), int(iterations)
     result.timings["refine_s"] = time.perf_counter() - t
     return result

@@ -83,6 +83,11 @@ class SubTemplate:
         world, skinning = lbs.forward_kinematics(frames, self.body.parents, pose.matrices(), pose.translation)
         return frames, world, skinning
 
+    def unpose(self, vertices: np.ndarray, shape: np.ndarray, pose: Pose) -> np.ndarray:
+        """(N, 3) rest positions of posed ``vertices`` (N, 3) in this topology: LBS inverted
+        with ``pose``'s skinning transforms (no vertex of the template posed)."""
+        return lbs.unskin_vertices(vertices, self.skin_indices, self.skin_weights, self.skinning(shape, pose)[2])
+
     def normals(self, vertices: np.ndarray) -> np.ndarray:
         return vertex_normals(vertices, self.faces)
 
