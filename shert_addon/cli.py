@@ -528,7 +528,8 @@ def _check_devkit_files(args) -> None:
                                                     ("log", os.path.splitext(out)[0] + ".log.json"),
                                                     ("loss plot", os.path.splitext(out)[0] + ".loss.png")])
     elif args.command == "learned-bench":
-        check_files([("--weights", args.weights)], [("--json", args.json), ("--plot", args.plot)])
+        residual = [("--residual-weights", w) for w in (args.residual_weights or "").split(",") if w]
+        check_files([("--weights", args.weights), *residual], [("--json", args.json), ("--plot", args.plot)])
 
 
 QUICK_EXIT = ("register", "fit")  # commands whose every file is written, closed and renamed when run() returns

@@ -57,3 +57,11 @@ def test_swap_parts_command_checks_its_files(tmp_path):
 def test_animate_command_checks_its_files(tmp_path):
     assert_one_line_error(shert("animate", tmp_path / "r.blend", tmp_path / "m.npz", "--out", tmp_path / "a.glb"),
                           "result .blend")
+
+
+def test_learned_bench_json_may_not_replace_residual_weights(tmp_path):
+    weights = tmp_path / "w.npz"
+    weights.write_bytes(b"weights the user trained")
+    proc = shert("learned-bench", "--scans", tmp_path, "--residual-weights", weights, "--json", weights)
+    assert_one_line_error(proc, "--residual-weights")
+    assert weights.read_bytes() == b"weights the user trained"
