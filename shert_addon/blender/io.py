@@ -7,7 +7,11 @@ Y-up to Z-up rotation is undone. The pipeline detects the scan's up axis itself.
 ``file_axes=False`` keeps each importer's default conversion (OBJ and glTF: Y up ->
 Blender's Z up), i.e. what File > Import would show.
 
-Export uses each exporter's usual conventions (OBJ, glTF and FBX: Y up in the file).
+Export uses each exporter's usual conventions (OBJ, glTF and FBX: Y up in the file). A
+.glb / .gltf whose content the caller passes as arrays (``content``: the skeleton and mesh
+parts of ``core.outputs.gltf_writer``, e.g. ``services.result_file.result_content``) is
+written by that writer instead of Blender's exporter (no per-vertex Python; 10x faster on a
+result); with an export preset's options, or without ``content``, Blender's exporter.
 """
 from __future__ import annotations
 
@@ -23,6 +27,7 @@ import numpy as np
 from ..core.inputs.io_guard import check_destination
 from ..core.inputs.scan_checks import ScanError
 from ..core.inputs.scan_files import check_scan_file
+from ..core.outputs.gltf_writer import write_glb, write_gltf
 from .data_snapshot import data_snapshot, remove_created_since
 from .material import scan_texture
 from .mesh import mesh_arrays
@@ -231,11 +236,25 @@ def _pack_unsaved_images() -> None:
             img.pack()
 
 
-def _write(ext: str, target: Path, options: dict | None = None) -> None:
-    """Run the exporter for ``ext``; ``options`` override its keyword arguments (presets)."""
+def _write_arrays(ext: str, target: Path, content) -> None:
+    """Our own glTF writer on ``content`` (skeleton, parts); an OSError reads as the exporter's
+    failures do (a RuntimeError with the cause's line)."""
+    skeleton, parts = content
+    try:
+        (write_glb if ext == ".glb" else write_gltf)(target, skeleton, parts)
+    except OSError as err:
+        raise RuntimeError(f"{type(err).__name__}: {err}") from None
+
+
+def _write(ext: str, target: Path, options: dict | None = None, content=None) -> None:
+    """Run the exporter for ``ext``; ``options`` override its keyword arguments (presets);
+    ``content``: a .glb / .gltf written from these arrays by ``core.outputs.gltf_writer``
+    (only without ``options``: a preset's settings are Blender's exporter's)."""
     fp = str(target)
     options = options or {}
-    if ext == ".blend":
+    if ext in (".glb", ".gltf") and content is not None and not options:
+        _write_arrays(ext, target, content)
+    elif ext == ".blend":
         _pack_unsaved_images()
         bpy.ops.wm.save_as_mainfile(filepath=fp, copy=True, check_existing=False)
     elif ext in (".glb", ".gltf"):
@@ -257,12 +276,12 @@ def _write(ext: str, target: Path, options: dict | None = None) -> None:
         bpy.ops.export_scene.fbx(filepath=fp, **{**kwargs, **options})
 
 
-def _write_single(ext: str, path: Path, options: dict | None = None) -> None:
+def _write_single(ext: str, path: Path, options: dict | None = None, content=None) -> None:
     """Write beside the target under a temporary name (relative paths stay valid), then rename."""
     tmp = path.with_name(f".{path.stem}.{os.getpid()}.tmp{path.suffix}")
     try:
         try:
-            _write(ext, tmp, options)
+            _write(ext, tmp, options, content)
         except RuntimeError as err:
             raise ExportFileError(f"could not write {path.name}: {_one_line(err)}") from None
         if not tmp.is_file():
@@ -275,13 +294,13 @@ def _write_single(ext: str, path: Path, options: dict | None = None) -> None:
             tmp.unlink()
 
 
-def _write_staged(ext: str, path: Path, options: dict | None = None) -> None:
+def _write_staged(ext: str, path: Path, options: dict | None = None, content=None) -> None:
     """Write a multi-file format (.gltf + .bin + textures, .obj + .mtl) into a temporary
     folder beside the target, then move the files out, the main file last."""
     staging = Path(tempfile.mkdtemp(prefix=f".{path.stem}.", suffix=".tmp", dir=path.parent))
     try:
         try:
-            _write(ext, staging / path.name, options)
+            _write(ext, staging / path.name, options, content)
         except RuntimeError as err:
             raise ExportFileError(f"could not write {path.name}: {_one_line(err)}") from None
         produced = sorted(staging.iterdir(), key=lambda p: p.name == path.name)
@@ -300,13 +319,15 @@ def _write_staged(ext: str, path: Path, options: dict | None = None) -> None:
         shutil.rmtree(staging, ignore_errors=True)
 
 
-def export_objects(objects, path, options: dict | None = None) -> Path:
+def export_objects(objects, path, options: dict | None = None, content=None) -> Path:
     """Write ``objects`` (and their children) to ``path`` by extension: .glb/.gltf (with
     skins and textures), .obj (posed shape, textures copied beside it), .fbx (textures
     embedded, no leaf bones) or .blend (a copy of the whole current file, images packed;
     the open file keeps its own path). Files appear only when complete: they are written
     under temporary names in the same folder, then renamed. ``options`` override the
-    exporter's keyword arguments (``export_presets``). Returns the path."""
+    exporter's keyword arguments (``export_presets``). ``content``: the same objects as
+    arrays (skeleton, parts) for a .glb / .gltf written by ``core.outputs.gltf_writer``
+    (see the module docstring). Returns the path."""
     path = Path(path)
     ext = path.suffix.lower()
     if ext not in EXPORT_FORMATS:
@@ -324,9 +345,9 @@ def export_objects(objects, path, options: dict | None = None) -> Path:
         if ext != ".blend":
             _select_only(list(objects))
         if ext in _SINGLE_FILE:
-            _write_single(ext, path, options)
+            _write_single(ext, path, options, content)
         else:
-            _write_staged(ext, path, options)
+            _write_staged(ext, path, options, content)
     finally:
         _restore_selection(selected, active_name)
     return path

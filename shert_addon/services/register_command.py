@@ -34,6 +34,7 @@ from .landmark_files import (check_landmark_names, check_landmarks_near, landmar
                              load_landmarks)
 from .progress import console_progress
 from .registration import METRIC_SAMPLES, Registered, build_report, fit_report, register_scan
+from .result_file import result_content
 
 REFIT_ROUNDS = 2  # fit <-> SNS rounds after an automatic fit (docs/benchmarks.md: the realistic family)
 
@@ -270,9 +271,21 @@ def write_outputs(outputs: Outputs, rig, registered: Registered, target: Target,
                                  report["metrics"] if "p2s_cm" in report["metrics"] else None,
                                  scan_target=target.scan.target)  # the scan's BVH (SNS built it)
         others.append((outputs.preview, lambda p: write_png(p, picture)))
-    write_all((outputs.out, lambda p: export_objects([rig], p)), others)
+    content = result_file_content(registered, rig.name, target.name, outputs.out)
+    write_all((outputs.out, lambda p: export_objects([rig], p, content=content)), others)
     if outputs.params is not None:
         progress(1.0, f"fitted body parameters saved to {outputs.params.name}")
+
+
+def result_file_content(registered: Registered, rig_name: str, name: str, out: Path):
+    """The result's arrays for our own glTF writer (``services.result_file``) when ``out`` is a
+    .glb / .gltf, else None (Blender's exporters)."""
+    if out.suffix.lower() not in (".glb", ".gltf"):
+        return None
+    from ..blender.material import image_file_name
+
+    texture = registered.wait_texture()
+    return result_content(registered.result, rig_name, name, texture, image_file_name(f"{name}_shert_texture"))
 
 
 class _Laps:

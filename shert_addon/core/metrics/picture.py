@@ -50,17 +50,23 @@ def wrap_text(text: str, width_px: int, scale: int = 2) -> list[str]:
     return textwrap.wrap(text, max(1, width_px // (6 * scale))) or [""]
 
 
-def write_png(path, image: np.ndarray) -> Path:
-    """Write an (H, W, 3) uint8 image as an RGB PNG (8 bits, zlib level 6)."""
+def png_bytes(image: np.ndarray, level: int = 6) -> bytes:
+    """An (H, W, 3|4) uint8 image as the bytes of an 8-bit RGB / RGBA PNG (zlib ``level``)."""
     image = np.ascontiguousarray(image, np.uint8)
-    h, w = image.shape[:2]
-    raw = np.concatenate([np.zeros((h, 1), np.uint8), image.reshape(h, w * 3)], axis=1).tobytes()
+    h, w, c = image.shape
+    if c not in (3, 4):
+        raise ValueError(f"expected an (H, W, 3|4) image, got {image.shape}")
+    raw = np.concatenate([np.zeros((h, 1), np.uint8), image.reshape(h, w * c)], axis=1).tobytes()
 
     def chunk(tag: bytes, data: bytes) -> bytes:
         return struct.pack(">I", len(data)) + tag + data + struct.pack(">I", zlib.crc32(tag + data) & 0xFFFFFFFF)
 
-    png = (b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", w, h, 8, 2, 0, 0, 0))
-           + chunk(b"IDAT", zlib.compress(raw, 6)) + chunk(b"IEND", b""))
+    return (b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", w, h, 8, 2 if c == 3 else 6, 0, 0, 0))
+            + chunk(b"IDAT", zlib.compress(raw, level)) + chunk(b"IEND", b""))
+
+
+def write_png(path, image: np.ndarray) -> Path:
+    """Write an (H, W, 3) uint8 image as an RGB PNG (8 bits, zlib level 6)."""
     path = Path(path)
-    path.write_bytes(png)
+    path.write_bytes(png_bytes(image))
     return path
