@@ -55,13 +55,22 @@ def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     return out
 
 
+def _edge_length_columns(vertices: np.ndarray, faces: np.ndarray) -> list:
+    """[(M,) lengths of edges v1-v2, v2-v0, v0-v1]: ``np.linalg.norm``'s operations on
+    contiguous coordinate columns (the same bits, ~3x cheaper than (M, 3) strided passes)."""
+    vt = np.ascontiguousarray(np.asarray(vertices).T)
+    f = np.asarray(faces)
+    p = [[vt[k][np.ascontiguousarray(f[:, i])] for k in range(3)] for i in range(3)]  # corner i, coordinate k
+    out = []
+    for i, j in ((1, 2), (2, 0), (0, 1)):
+        d = [p[i][k] - p[j][k] for k in range(3)]
+        out.append(np.sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2]))
+    return out
+
+
 def edge_lengths(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     """(M, 3) lengths of edges (v1-v2, v2-v0, v0-v1), i.e. opposite each corner."""
-    v = vertices[faces]
-    return np.stack(
-        [np.linalg.norm(v[:, 1] - v[:, 2], axis=1),
-         np.linalg.norm(v[:, 2] - v[:, 0], axis=1),
-         np.linalg.norm(v[:, 0] - v[:, 1], axis=1)], axis=1)
+    return np.stack(_edge_length_columns(vertices, faces), axis=1)
 
 
 def unique_edges(faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -143,18 +152,20 @@ def vertex_mask_from_faces(faces: np.ndarray, face_mask: np.ndarray, n_vertices:
 
 def triangle_quality(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Per-face quality G = 2*sqrt(3)*area / (semi-perimeter * longest edge) (1 = equilateral)
-    and smallest interior angle in degrees. Both (M,)."""
-    lengths = edge_lengths(vertices, faces)
-    area = face_areas(vertices, faces)
-    semi = 0.5 * lengths.sum(axis=1)
-    longest = lengths.max(axis=1)
+    and smallest interior angle in degrees. Both (M,). By coordinate column: the same
+    operations in the same order as on (M, 3) arrays (the same bits); the smallest angle is
+    the arccos of the largest cosine (arccos decreases), one arccos a face instead of three."""
+    a, b, c = _edge_length_columns(vertices, faces)
+    n = _face_normal_columns(vertices, faces)
+    area = 0.5 * np.sqrt(n[0] * n[0] + n[1] * n[1] + n[2] * n[2])
+    semi = 0.5 * (a + b + c)
+    longest = np.maximum(np.maximum(a, b), c)
     g = 2.0 * np.sqrt(3.0) * area / np.maximum(semi * longest, 1e-30)
-    a, b, c = lengths[:, 0], lengths[:, 1], lengths[:, 2]
     # angle opposite each edge via the law of cosines
-    cos = np.stack([(b**2 + c**2 - a**2) / np.maximum(2 * b * c, 1e-30),
-                    (c**2 + a**2 - b**2) / np.maximum(2 * c * a, 1e-30),
-                    (a**2 + b**2 - c**2) / np.maximum(2 * a * b, 1e-30)], axis=1)
-    min_angle = np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))).min(axis=1)
+    cos = np.maximum(np.maximum((b**2 + c**2 - a**2) / np.maximum(2 * b * c, 1e-30),
+                                (c**2 + a**2 - b**2) / np.maximum(2 * c * a, 1e-30)),
+                     (a**2 + b**2 - c**2) / np.maximum(2 * a * b, 1e-30))
+    min_angle = np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
     return g, min_angle
 
 

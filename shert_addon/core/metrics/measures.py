@@ -124,17 +124,31 @@ def _subtriangle_centroids(s: int) -> np.ndarray:
 def _face_frames(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(centroid (M, 3), covering radius (M,): the largest centroid-corner distance, unit
     normal (M, 3), 0 for a degenerate face) of the triangles ``vertices[faces]``, ``_CHUNK``
-    faces at a time: a large scan's (M, 3, 3) corners are never held whole."""
+    faces at a time: a large scan's (M, 3, 3) corners are never held whole. Computed by
+    coordinate column (contiguous (M,) arrays: the same operations as on (M, 3, 3) corners
+    in the same order, so the same bits, about 3x cheaper than numpy's short-axis reductions)."""
     m = len(faces)
     centroid, radius, normal = np.empty((m, 3)), np.empty(m), np.empty((m, 3))
+    vt = np.ascontiguousarray(vertices.T)
     for i in range(0, m, _CHUNK):
-        tri = vertices[faces[i:i + _CHUNK]]
-        c = tri.mean(axis=1)
-        centroid[i:i + _CHUNK] = c
-        radius[i:i + _CHUNK] = np.sqrt(_dot(tri - c[:, None], tri - c[:, None]).max(axis=1))
-        n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-        length = np.linalg.norm(n, axis=1, keepdims=True)
-        normal[i:i + _CHUNK] = np.where(length > 0, n / np.maximum(length, 1e-300), 0.0)  # 0: h = 0, still valid
+        f = faces[i:i + _CHUNK]
+        p = [[vt[k][np.ascontiguousarray(f[:, c])] for k in range(3)] for c in range(3)]  # corner c, coordinate k
+        cen = [(p[0][k] + p[1][k] + p[2][k]) / 3.0 for k in range(3)]
+        far = None
+        for c in range(3):
+            d = [p[c][k] - cen[k] for k in range(3)]
+            r2 = d[0] * d[0] + d[1] * d[1] + d[2] * d[2]
+            far = r2 if far is None else np.maximum(far, r2)
+        a = [p[1][k] - p[0][k] for k in range(3)]
+        b = [p[2][k] - p[0][k] for k in range(3)]
+        n = [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
+        length = np.sqrt(n[0] * n[0] + n[1] * n[1] + n[2] * n[2])
+        ok = length > 0
+        safe = np.maximum(length, 1e-300)
+        for k in range(3):
+            centroid[i:i + _CHUNK, k] = cen[k]
+            normal[i:i + _CHUNK, k] = np.where(ok, n[k] / safe, 0.0)  # 0: h = 0, still valid
+        radius[i:i + _CHUNK] = np.sqrt(far)
     return centroid, radius, normal
 
 
@@ -165,8 +179,8 @@ def _triangle_proxies(vertices: np.ndarray, faces: np.ndarray, centroid: np.ndar
 
 def _morton_order(points: np.ndarray, bits: int = 10) -> np.ndarray:
     """(n,) permutation sorting points (n, 3) along a Z-order curve (cache-friendly queries)."""
-    lo = points.min(axis=0)
-    span = max(float((points.max(axis=0) - lo).max()), 1e-30)
+    lo = np.array([points[:, a].min() for a in range(3)])  # by column: numpy's axis-0 reduce is ~10x slower
+    span = max(float(max(points[:, a].max() - lo[a] for a in range(3))), 1e-30)
     grid = ((points - lo) / span * (2 ** bits - 1)).astype(np.uint64)
     if bits <= 10:  # bit b of axis a -> bit 3 b + a, by the usual magic-number spreading
         code = np.zeros(len(points), dtype=np.uint64)
@@ -189,7 +203,9 @@ class _SiteTree:
     def __init__(self, sites, owner, radius):
         o = _morton_order(sites)
         sites, owner, radius = sites[o], owner[o], radius[o]
-        self.tree, self.sites, self.owner = cKDTree(sites), sites, owner
+        # sliding-midpoint tree (about 3x quicker to build than the median-balanced default; the
+        # same neighbours, which the exact queries need: only the build's shape differs)
+        self.tree, self.sites, self.owner = cKDTree(sites, balanced_tree=False, compact_nodes=False), sites, owner
         self.site_radius = radius
         self.radius = float(radius.max())
         self.n = len(sites)

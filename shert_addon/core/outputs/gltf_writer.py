@@ -93,19 +93,23 @@ class _Binary:
         acc = {"bufferView": self.view(a.tobytes(), target), "componentType": _KINDS[a.dtype],
                "count": int(len(a)), "type": _TYPES[width]}
         if bounds and len(a):
-            flat = a.reshape(len(a), width)
-            acc["min"], acc["max"] = flat.min(axis=0).tolist(), flat.max(axis=0).tolist()
+            flat = a.reshape(len(a), width)  # a column at a time (numpy's axis-0 reduce is 10x slower)
+            acc["min"] = [float(flat[:, c].min()) for c in range(width)]
+            acc["max"] = [float(flat[:, c].max()) for c in range(width)]
         self.accessors.append(acc)
         return len(self.accessors) - 1
 
-    def data(self) -> bytes:
-        return b"".join(self.parts) + b"\0" * (-self.length % 4)
+    def chunks(self) -> list:
+        """The buffer's bytes in pieces (padded to 4), for writing without one big copy."""
+        return self.parts + [b"\0" * (-self.length % 4)]
 
 
 def split_vertices(faces: np.ndarray, corner_uvs: np.ndarray | None, n_vertices: int
                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
-    """glTF's one UV per vertex: (source vertex (V',) of each file vertex, in vertex order,
-    faces (F, 3) into them, UVs (V', 2) or None), a vertex split once per distinct UV it has."""
+    """glTF's one UV per vertex: (source vertex (V',) of each file vertex, faces (F, 3) into
+    them, UVs (V', 2) or None). The file's first ``n_vertices`` are the mesh's own, each with
+    the UV of one of its corners; a corner with another UV (a seam) gets an extra vertex per
+    distinct (vertex, UV), appended."""
     faces = np.asarray(faces, np.int64)
     if corner_uvs is None:
         return np.arange(n_vertices), faces, None
@@ -113,13 +117,20 @@ def split_vertices(faces: np.ndarray, corner_uvs: np.ndarray | None, n_vertices:
     uv = np.ascontiguousarray(np.asarray(corner_uvs, np.float32).reshape(-1, 2)) + np.float32(0.0)  # -0 -> 0
     bits = uv.view(np.uint32).astype(np.uint64)
     key = (bits[:, 0] << np.uint64(32)) | bits[:, 1]
-    order = np.lexsort((key, corner))
+    owner = np.full(n_vertices, -1, np.int64)
+    owner[corner] = np.arange(len(corner))  # one corner per vertex gives it its UV
+    remap = corner.copy()
+    seam = np.flatnonzero(key != key[owner[corner]])
+    order = seam[np.lexsort((key[seam], corner[seam]))]
     c, k = corner[order], key[order]
     first = np.ones(len(c), bool)
     first[1:] = (c[1:] != c[:-1]) | (k[1:] != k[:-1])
-    remap = np.empty(len(c), np.int64)
-    remap[order] = np.cumsum(first) - 1
-    return c[first], remap.reshape(-1, 3), uv[order[first]]
+    remap[order] = n_vertices + np.cumsum(first) - 1
+    uvs = np.zeros((n_vertices, 2), np.float32)
+    used = owner >= 0
+    uvs[used] = uv[owner[used]]
+    return (np.concatenate([np.arange(n_vertices), c[first]]), remap.reshape(-1, 3),
+            np.concatenate([uvs, uv[order[first]]]))
 
 
 def influence_sets(skin_indices: np.ndarray, skin_weights: np.ndarray, n_bones: int
@@ -138,8 +149,8 @@ def influence_sets(skin_indices: np.ndarray, skin_weights: np.ndarray, n_bones: 
     cols = np.arange(len(m.data)) - m.indptr[rows]
     joints, weights = np.zeros((n, slots), np.int64), np.zeros((n, slots))
     joints[rows, cols], weights[rows, cols] = m.indices, m.data
-    order = np.argsort(-weights, axis=1, kind="stable")
-    joints, weights = np.take_along_axis(joints, order, 1), np.take_along_axis(weights, order, 1)
+    order = (np.argsort(-weights, axis=1, kind="stable") + (slots * np.arange(n))[:, None]).ravel()
+    joints, weights = joints.ravel()[order].reshape(n, slots), weights.ravel()[order].reshape(n, slots)
     weights /= np.maximum(weights.sum(axis=1, keepdims=True), 1e-300)
     return joints, weights.astype(np.float32)
 
@@ -234,7 +245,14 @@ def _material(part: MeshPart, doc: dict, binary: _Binary | None, images: list) -
 def gltf_document(skeleton: Skeleton, parts: list[MeshPart], embed: bool = True
                   ) -> tuple[dict, bytes, list[tuple[str, bytes]]]:
     """(the glTF JSON, the binary buffer, [(PNG file name, bytes)] when not ``embed``ded) of
-    ``parts`` skinned on ``skeleton``: nodes are the bones (0..J-1), one per part, then the
+    ``parts`` skinned on ``skeleton`` (see ``_document``)."""
+    doc, chunks, images = _document(skeleton, parts, embed)
+    return doc, b"".join(chunks), images
+
+
+def _document(skeleton: Skeleton, parts: list[MeshPart], embed: bool = True
+              ) -> tuple[dict, list, list[tuple[str, bytes]]]:
+    """(the glTF JSON, the binary buffer's pieces, [(PNG file name, bytes)]): nodes are the bones (0..J-1), one per part, then the
     armature's (the scene's root, parent of the root bones and the parts)."""
     j = len(skeleton.bone_names)
     binary, images = _Binary(), []
@@ -257,24 +275,27 @@ def gltf_document(skeleton: Skeleton, parts: list[MeshPart], embed: bool = True
         nodes.append({"name": part.name, "mesh": len(meshes) - 1, "skin": 0})
     roots = [int(b) for b in np.flatnonzero(np.asarray(skeleton.parents) < 0)]
     nodes.append({"name": skeleton.name, "children": list(range(j, j + len(parts))) + roots})
-    data = binary.data()
+    chunks = binary.chunks()
     doc.update(scenes=[{"name": "Scene", "nodes": [len(nodes) - 1]}], nodes=nodes, meshes=meshes, skins=[skin],
-               accessors=binary.accessors, bufferViews=binary.views, buffers=[{"byteLength": len(data)}])
-    return doc, data, images
+               accessors=binary.accessors, bufferViews=binary.views,
+               buffers=[{"byteLength": sum(len(c) for c in chunks)}])
+    return doc, chunks, images
 
 
 def write_glb(path: Path | str, skeleton: Skeleton, parts: list[MeshPart]) -> Path:
     """Write ``parts`` on ``skeleton`` as one binary glTF file at ``path``; returns it."""
-    doc, data, _ = gltf_document(skeleton, parts, embed=True)
+    doc, chunks, _ = _document(skeleton, parts, embed=True)
+    size = doc["buffers"][0]["byteLength"]
     text = json.dumps(doc, separators=(",", ":")).encode("utf-8")
     text += b" " * (-len(text) % 4)
-    total = 12 + 8 + len(text) + 8 + len(data)
+    total = 12 + 8 + len(text) + 8 + size
     path = Path(path)
     with open(path, "wb") as fh:
         fh.write(GLB_MAGIC + struct.pack("<II", 2, total))
         fh.write(struct.pack("<II", len(text), JSON_CHUNK) + text)
-        fh.write(struct.pack("<II", len(data), BIN_CHUNK))
-        fh.write(data)
+        fh.write(struct.pack("<II", size, BIN_CHUNK))
+        for chunk in chunks:
+            fh.write(chunk)
     return path
 
 
