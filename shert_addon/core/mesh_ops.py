@@ -31,8 +31,9 @@ def face_normals(vertices: np.ndarray, faces: np.ndarray, normalize: bool = True
 
 
 def face_areas(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """(M,) triangle areas."""
-    return 0.5 * np.linalg.norm(face_normals(vertices, faces, normalize=False), axis=1)
+    """(M,) triangle areas (np.linalg.norm's operations on the normal's columns: the same bits)."""
+    x, y, z = _face_normal_columns(vertices, faces)
+    return 0.5 * np.sqrt(x * x + y * y + z * z)
 
 
 def vertex_areas(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:

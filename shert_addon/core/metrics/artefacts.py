@@ -16,6 +16,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial import cKDTree
 
+from ..mesh_ops import face_areas
 from .measures import sample_surface
 
 
@@ -31,9 +32,8 @@ def surface_variation(points: np.ndarray, tree: cKDTree, centres: np.ndarray, k:
 
 
 def _area(vertices: np.ndarray, faces: np.ndarray) -> float:
-    v = np.asarray(vertices, np.float64)
-    return float(0.5 * np.linalg.norm(np.cross(v[faces[:, 1]] - v[faces[:, 0]], v[faces[:, 2]] - v[faces[:, 0]]),
-                                      axis=1).sum())
+    """The total area (m^2): ``mesh_ops.face_areas`` (np.cross's and norm's bits, by column)."""
+    return float(face_areas(np.asarray(vertices, np.float64), np.asarray(faces)).sum())
 
 
 def artefact_figure(result_vertices: np.ndarray, result_faces: np.ndarray, scan_vertices: np.ndarray,
@@ -55,7 +55,8 @@ def artefact_figure(result_vertices: np.ndarray, result_faces: np.ndarray, scan_
         n = int(np.clip(_area(v, f) / spacing ** 2, k * 4, max_samples))
         samples[name], face = sample_surface(v, f, n, seed)
         owner = face if name == "result" else owner
-    trees = {name: cKDTree(p) for name, p in samples.items()}
+    # sliding-midpoint trees: quicker to build, the same (exact) neighbours
+    trees = {name: cKDTree(p, balanced_tree=False, compact_nodes=False) for name, p in samples.items()}
     # centres area-uniform on the result (its vertices crowd the hands and face), plus seam ones
     pick = rng.choice(len(samples["result"]), size=min(n_centres, len(samples["result"])), replace=False)
     on_seam = None

@@ -177,18 +177,27 @@ def _triangle_proxies(vertices: np.ndarray, faces: np.ndarray, centroid: np.ndar
     return np.concatenate(sites), owner, radius[owner] / split[owner]
 
 
+def _spread_table(bits: int) -> np.ndarray:
+    """(2**bits,) uint64: value i with bit b moved to bit 3 b (a Morton code's spacing)."""
+    i = np.arange(2 ** bits, dtype=np.uint64)
+    out = np.zeros_like(i)
+    for b in range(bits):
+        out |= ((i >> np.uint64(b)) & np.uint64(1)) << np.uint64(3 * b)
+    return out
+
+
+_SPREAD10 = _spread_table(10)
+
+
 def _morton_order(points: np.ndarray, bits: int = 10) -> np.ndarray:
     """(n,) permutation sorting points (n, 3) along a Z-order curve (cache-friendly queries)."""
     lo = np.array([points[:, a].min() for a in range(3)])  # by column: numpy's axis-0 reduce is ~10x slower
     span = max(float(max(points[:, a].max() - lo[a] for a in range(3))), 1e-30)
     grid = ((points - lo) / span * (2 ** bits - 1)).astype(np.uint64)
-    if bits <= 10:  # bit b of axis a -> bit 3 b + a, by the usual magic-number spreading
+    if bits <= 10:  # bit b of axis a -> bit 3 b + a, through a 1024-entry table
         code = np.zeros(len(points), dtype=np.uint64)
         for a in range(3):
-            x = grid[:, a].copy()
-            for shift, mask in ((16, 0x030000FF), (8, 0x0300F00F), (4, 0x030C30C3), (2, 0x09249249)):
-                x = (x | (x << np.uint64(shift))) & np.uint64(mask)
-            code |= x << np.uint64(a)
+            code |= _SPREAD10[grid[:, a]] << np.uint64(a)
         return np.argsort(code, kind="stable")
     code = np.zeros(len(points), dtype=np.uint64)
     for b in range(bits):
