@@ -243,7 +243,7 @@ def _write_arrays(ext: str, target: Path, content) -> None:
     try:
         (write_glb if ext == ".glb" else write_gltf)(target, skeleton, parts)
     except OSError as err:
-        raise RuntimeError(f"{type(err).__name__}: {err}") from None
+        raise RuntimeError(re.sub(r"^\[Errno \d+\]\s*", "", str(err))) from None
 
 
 def _write(ext: str, target: Path, options: dict | None = None, content=None) -> None:

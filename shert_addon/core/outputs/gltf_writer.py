@@ -140,7 +140,9 @@ def influence_sets(skin_indices: np.ndarray, skin_weights: np.ndarray, n_bones: 
     with zeros to whole sets of 4."""
     idx, w = np.asarray(skin_indices), np.asarray(skin_weights, np.float64)
     n, k = idx.shape
-    m = sp.csr_matrix((w.ravel(), idx.ravel(), np.arange(0, n * k + 1, k)), shape=(n, n_bones))
+    # copies: sum_duplicates sorts in place, and the arrays are the caller's (a sub-template's)
+    m = sp.csr_matrix((w.ravel().copy(), idx.ravel().astype(np.int64), np.arange(0, n * k + 1, k)),
+                      shape=(n, n_bones))
     m.sum_duplicates()
     m.eliminate_zeros()
     counts = np.diff(m.indptr)
