@@ -221,15 +221,27 @@ def test_blender_reads_it_back_posed_with_uvs_texture_morphs_and_garment(case, f
     keys = body_obj.data.shape_keys.key_blocks
     assert [k.name for k in keys][1:] == [m[0] for m in case["morphs"]]
     assert all(np.isclose(keys[name].value, value) for name, _, value in case["morphs"])
-    # the garment's colours
+    # the garment's colours (the importer keeps them per corner, 8-bit sRGB) and its material
     colors = garment.data.color_attributes
-    assert len(colors)
+    assert len(colors) and garment.data.materials
     values = np.empty(len(colors[0].data) * 4, np.float32)
     colors[0].data.foreach_get("color_srgb", values)
+    values = values.reshape(-1, 4)
     g = case["garment"]
-    _, vi = cKDTree(g["rest"]).query(np.array([v.co[:] for v in garment.data.vertices]))
-    if colors[0].domain == "POINT":
-        assert np.abs(values.reshape(-1, 4)[:, :3] - g["colors"][vi, :3]).max() < 2e-3
+    vi = _nearest(_evaluated(garment), case["garment_posed"])  # imported vertex -> garment vertex
+    if colors[0].domain == "CORNER":
+        loops = np.empty(len(garment.data.loops), np.int64)
+        garment.data.loops.foreach_get("vertex_index", loops)
+        expected = g["colors"][vi[loops], :3]
+    else:
+        expected = g["colors"][vi, :3]
+    assert np.abs(values[:, :3] - expected).max() < 4e-3
+
+
+def _nearest(got, expected):
+    from scipy.spatial import cKDTree
+
+    return cKDTree(expected).query(got)[1]
 
 
 def _pose_imported(rig, names, delta: np.ndarray) -> None:
@@ -329,3 +341,45 @@ def test_the_writer_leaves_its_arrays_as_they_were(anny_body):
     influence_sets(anny_body.skin_indices, anny_body.skin_weights.astype(np.float64), anny_body.n_bones)
     influence_sets(anny_body.skin_indices, anny_body.skin_weights, anny_body.n_bones)
     assert np.array_equal(idx, anny_body.skin_indices) and np.array_equal(w, anny_body.skin_weights)
+
+
+def test_the_run_content_is_the_scene_register_builds(anny_body, anny_subtemplate, tmp_path):
+    """``services.result_file.result_content`` (what ``register`` writes) describes the objects
+    ``scene.make_result_object`` builds: the rig's rest and posed bones, the result's rest
+    vertices, shape keys and texture, the kept garment; and its file reads back posed."""
+    from test_garment_mesh import toy_result
+
+    from shert_addon.services import scene
+    from shert_addon.services.register_command import result_file_content
+    from shert_addon.services.registration import Registered
+
+    result = toy_result(anny_body, anny_subtemplate)
+    rng = np.random.default_rng(5)
+    result.params.pose = Pose(rng.normal(0, 0.1, (anny_body.n_bones, 3)), np.array([0.0, 0.0, 0.95]))
+    st = anny_subtemplate
+    posed = st.pose(result.params.shape, result.params.pose)
+    result.posed_vertices, result.rest_vertices = posed.vertices, posed.rest_vertices
+    texture = rng.random((16, 16, 3)).astype(np.float32)
+    reset_scene()
+    rig = scene.posed_body_rig("anny", "", result.params)
+    obj = scene.make_result_object(Registered(result, texture, "image"), rig, "subject")
+    registered = Registered(result, texture, "image")
+    skeleton, parts = result_file_content(registered, rig.name, "subject", tmp_path / "r.glb")
+    assert result_file_content(registered, rig.name, "subject", tmp_path / "r.obj") is None
+    assert np.abs(arm.rest_matrices(rig, anny_body.bone_names) - skeleton.rest_frames).max() < 1e-5
+    flat = np.empty(len(rig.pose.bones) * 16, np.float32)
+    rig.pose.bones.foreach_get("matrix", flat)
+    order = [rig.pose.bones.find(n) for n in anny_body.bone_names]
+    assert np.abs(flat.reshape(-1, 4, 4).transpose(0, 2, 1)[order] - skeleton.world).max() < 1e-5
+    assert [p.name for p in parts] == [obj.name, "subject_shert_garment"]
+    co = np.empty(len(obj.data.vertices) * 3, np.float32)
+    obj.data.vertices.foreach_get("co", co)
+    assert np.abs(co.reshape(-1, 3) - parts[0].rest_vertices).max() < 1e-6
+    keys = obj.data.shape_keys.key_blocks
+    assert [k.name for k in keys][1:] == [m[0] for m in parts[0].morphs]
+    assert parts[0].material == obj.data.materials[0].name and parts[0].texture is texture
+    path = export_objects([rig], tmp_path / "r.glb", content=(skeleton, parts))
+    check_gltf_file(path)
+    _, skinned = _file_skinning(path)
+    source, _, _ = split_vertices(st.faces, st.corner_uvs, st.n_vertices)
+    assert np.abs(skinned[obj.name] - result.posed_vertices[source] @ Y_UP.T).max() < POSE_TOL_M
