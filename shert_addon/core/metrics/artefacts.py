@@ -16,8 +16,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial import cKDTree
 
-from ..mesh_ops import face_areas
-from .measures import sample_surface
+from .measures import face_areas_chunked, sample_surface
 
 
 def surface_variation(points: np.ndarray, tree: cKDTree, centres: np.ndarray, k: int) -> np.ndarray:
@@ -29,11 +28,6 @@ def surface_variation(points: np.ndarray, tree: cKDTree, centres: np.ndarray, k:
     cov = np.einsum("cki,ckj->cij", nb, nb) / k
     ev = np.linalg.eigvalsh(cov)  # ascending
     return ev[:, 0] / np.maximum(ev.sum(axis=1), 1e-30)
-
-
-def _area(vertices: np.ndarray, faces: np.ndarray) -> float:
-    """The total area (m^2): ``mesh_ops.face_areas`` (np.cross's and norm's bits, by column)."""
-    return float(face_areas(np.asarray(vertices, np.float64), np.asarray(faces)).sum())
 
 
 def artefact_figure(result_vertices: np.ndarray, result_faces: np.ndarray, scan_vertices: np.ndarray,
@@ -52,8 +46,9 @@ def artefact_figure(result_vertices: np.ndarray, result_faces: np.ndarray, scan_
     sv = np.asarray(scan_vertices, np.float64)
     samples, owner = {}, None
     for name, v, f in (("result", rv, result_faces), ("scan", sv, scan_faces)):
-        n = int(np.clip(_area(v, f) / spacing ** 2, k * 4, max_samples))
-        samples[name], face = sample_surface(v, f, n, seed)
+        areas = face_areas_chunked(v, f)  # once: the sample count's and the sampler's
+        n = int(np.clip(float(areas.sum()) / spacing ** 2, k * 4, max_samples))
+        samples[name], face = sample_surface(v, f, n, seed, areas)
         owner = face if name == "result" else owner
     # sliding-midpoint trees: quicker to build, the same (exact) neighbours
     trees = {name: cKDTree(p, balanced_tree=False, compact_nodes=False) for name, p in samples.items()}

@@ -33,19 +33,26 @@ ICON_HEIGHT = 1.758  # target body height (up-axis extent) of ICON's evaluation 
 _CHUNK = 1 << 18  # faces per chunk of the whole-mesh passes over large meshes
 
 
+def face_areas_chunked(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """(M,) ``mesh_ops.face_areas`` a chunk of faces at a time (the same values; a 2M-face
+    scan's whole-mesh temporaries are ~0.4 GB)."""
+    v = np.asarray(vertices, dtype=np.float64)
+    f = np.asarray(faces)
+    return np.concatenate([mesh_ops.face_areas(v, f[i:i + _CHUNK]) for i in range(0, len(f), _CHUNK)]
+                          or [np.zeros(0)])
+
+
 def sample_surface(vertices: np.ndarray, faces: np.ndarray, n_points: int,
-                   seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
-    """Area-uniform random points on a triangle mesh, deterministic by ``seed``.
+                   seed: int = 0, areas: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Area-uniform random points on a triangle mesh, deterministic by ``seed``; ``areas``
+    (M,): the faces' areas when the caller has them (``face_areas_chunked``).
 
     Returns ``points`` (n, 3) float64 and ``face_index`` (n,) int64.
     """
     v = np.asarray(vertices, dtype=np.float64)
     f = np.asarray(faces, dtype=np.int64)
     rng = np.random.default_rng(seed)
-    # the areas a chunk of faces at a time (the same values; a 2M-face scan's whole-mesh
-    # temporaries are ~0.4 GB)
-    cdf = np.cumsum(np.concatenate([mesh_ops.face_areas(v, f[i:i + _CHUNK]) for i in range(0, len(f), _CHUNK)]
-                                   or [np.zeros(0)]))
+    cdf = np.cumsum(face_areas_chunked(v, f) if areas is None else areas)
     if len(f) == 0 or cdf[-1] <= 0:
         raise ValueError("cannot sample a mesh without area")
     face = np.searchsorted(cdf, rng.random(n_points) * cdf[-1], side="right")
@@ -379,9 +386,10 @@ def icon_scale(vertices: np.ndarray, up_axis: int = 2) -> float:
     return float(ICON_HEIGHT / h)
 
 
-def _directed(src_v, src_f, dst_index: ClosestPointIndex, n_points: int, seed: int):
-    """Sample src; return (sample face (n,), distance to dst (n,), closest dst face (n,))."""
-    pts, sface = sample_surface(src_v, src_f, n_points, seed)
+def _directed(src_v, src_f, dst_index: ClosestPointIndex, n_points: int, seed: int, areas=None):
+    """Sample src (its face ``areas`` (M,) if known); return (sample face (n,), distance to
+    dst (n,), closest dst face (n,))."""
+    pts, sface = sample_surface(src_v, src_f, n_points, seed, areas)
     d, _, dface = dst_index.query(pts)
     return sface, d, dface
 
@@ -556,9 +564,11 @@ def mesh_quality(vertices: np.ndarray, faces: np.ndarray) -> dict:
     return {"g_avg": float(g.mean()), "theta_lt30_pct": float((min_angle < 30.0).mean() * 100.0)}
 
 
-def hole_fraction(vertex_hole_mask: np.ndarray, vertices: np.ndarray, faces: np.ndarray) -> float:
-    """Fraction in [0, 1] of the surface AREA made of faces touching a hole vertex."""
-    area = mesh_ops.face_areas(np.asarray(vertices, np.float64), faces)
+def hole_fraction(vertex_hole_mask: np.ndarray, vertices: np.ndarray, faces: np.ndarray,
+                  areas: np.ndarray | None = None) -> float:
+    """Fraction in [0, 1] of the surface AREA made of faces touching a hole vertex (``areas``
+    (M,): the faces' areas when the caller has them)."""
+    area = mesh_ops.face_areas(np.asarray(vertices, np.float64), faces) if areas is None else areas
     total = area.sum()
     return float(area[hole_face_mask(vertex_hole_mask, faces)].sum() / total) if total > 0 else 0.0
 
@@ -593,7 +603,8 @@ def registration_metrics(res_vertices, res_faces, gt_vertices, gt_faces, vertex_
     """
     gt_index = ClosestPointIndex(gt_vertices, gt_faces)
     res_index = ClosestPointIndex(res_vertices, res_faces)
-    rf, dr, _ = _directed(res_vertices, res_faces, gt_index, n_points, seed)
+    res_areas = face_areas_chunked(res_vertices, res_faces)  # once: the sampler's and the hole fraction's
+    rf, dr, _ = _directed(res_vertices, res_faces, gt_index, n_points, seed, res_areas)
     _, dg, gf = _directed(gt_vertices, gt_faces, res_index, n_points, seed + 1)
     cm = 100.0 * scale
     out = {"p2s_cm": float(dg.mean() * cm), "p2s_over_3cm_fraction": float((dg * cm > 3.0).mean()),
@@ -601,7 +612,7 @@ def registration_metrics(res_vertices, res_faces, gt_vertices, gt_faces, vertex_
     out["chamfer_cm"] = 0.5 * (out["p2s_cm"] + out["p2s_result_to_gt_cm"])
     out.update(mesh_quality(res_vertices, res_faces))
     if vertex_hole_mask is not None:
-        out["hole_fraction"] = hole_fraction(vertex_hole_mask, res_vertices, res_faces)
+        out["hole_fraction"] = hole_fraction(vertex_hole_mask, res_vertices, res_faces, res_areas)
         out["chamfer_cm_outside_holes"] = _outside_holes_cm(
             rf, dr, gf, dg, hole_face_mask(vertex_hole_mask, res_faces), scale)
     return out
