@@ -365,3 +365,78 @@ def _timing():
 
 if __name__ == "__main__":
     _timing()
+
+
+# ---------------------------------------------------------------------------
+# issue 26, third pass: the same figures, cheaper
+# ---------------------------------------------------------------------------
+
+def _reference_quality(v, f):
+    """triangle_quality and edge_lengths as they were: (M, 3) stacks, an arccos per corner."""
+    t = v[f]
+    lengths = np.stack([np.linalg.norm(t[:, 1] - t[:, 2], axis=1), np.linalg.norm(t[:, 2] - t[:, 0], axis=1),
+                        np.linalg.norm(t[:, 0] - t[:, 1], axis=1)], axis=1)
+    area = 0.5 * np.linalg.norm(np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0]), axis=1)
+    g = 2.0 * np.sqrt(3.0) * area / np.maximum(0.5 * lengths.sum(axis=1) * lengths.max(axis=1), 1e-30)
+    a, b, c = lengths.T
+    cos = np.stack([(b**2 + c**2 - a**2) / np.maximum(2 * b * c, 1e-30), (c**2 + a**2 - b**2) / np.maximum(2 * c * a, 1e-30),
+                    (a**2 + b**2 - c**2) / np.maximum(2 * a * b, 1e-30)], axis=1)
+    return lengths, area, g, np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))).min(axis=1)
+
+
+def _reference_frames(v, f):
+    """The index's face frames as they were, from (M, 3, 3) corners."""
+    tri = v[f]
+    c = tri.mean(axis=1)
+    radius = np.sqrt(metrics._dot(tri - c[:, None], tri - c[:, None]).max(axis=1))
+    n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    length = np.linalg.norm(n, axis=1, keepdims=True)
+    return c, radius, np.where(length > 0, n / np.maximum(length, 1e-300), 0.0)
+
+
+def _reference_morton(points):
+    lo = points.min(axis=0)
+    span = max(float((points.max(axis=0) - lo).max()), 1e-30)
+    grid = ((points - lo) / span * 1023).astype(np.uint64)
+    code = np.zeros(len(points), dtype=np.uint64)
+    for a in range(3):
+        x = grid[:, a].copy()
+        for shift, mask in ((16, 0x030000FF), (8, 0x0300F00F), (4, 0x030C30C3), (2, 0x09249249)):
+            x = (x | (x << np.uint64(shift))) & np.uint64(mask)
+        code |= x << np.uint64(a)
+    return np.argsort(code, kind="stable")
+
+
+def test_column_passes_give_the_same_bits_as_the_array_passes():
+    """Triangle quality, edge lengths, areas, the index's face frames and Morton order computed
+    by coordinate column (issue 26's cheaper metrics) equal the (M, 3)-array formulas bit for
+    bit, on a skewed mesh with degenerate and needle faces: report.json's figures do not move."""
+    rng = np.random.default_rng(9)
+    v, f = icosphere(3)
+    v = v * [1.0, 0.4, 1.7] + rng.normal(0, 0.02, v.shape)
+    f = np.concatenate([f, [[0, 0, 1], [2, 3, 3]]])  # two degenerate faces
+    v[5] = v[6] + 1e-9  # a needle
+    lengths, area, g, angle = _reference_quality(v, f)
+    g2, angle2 = mesh_ops.triangle_quality(v, f)
+    np.testing.assert_array_equal(mesh_ops.edge_lengths(v, f), lengths)
+    np.testing.assert_array_equal(mesh_ops.face_areas(v, f), area)
+    np.testing.assert_array_equal(g2, g)
+    np.testing.assert_array_equal(angle2, angle)
+    for a, b in zip(metrics._face_frames(v, f), _reference_frames(v, f)):
+        np.testing.assert_array_equal(a, b)
+    pts = rng.normal(size=(5000, 3)) * [1, 3, 0.2]
+    np.testing.assert_array_equal(metrics._morton_order(pts), _reference_morton(pts))
+
+
+def test_registration_metrics_exact_against_brute_force():
+    """The cheaper index still gives exact distances: the P2S of registration_metrics equals
+    the brute-force closest-triangle mean of the same samples (to float rounding)."""
+    rng = np.random.default_rng(4)
+    res_v, res_f = icosphere(3)
+    gt_v, gt_f = icosphere(2, 1.02)
+    gt_v = gt_v + rng.normal(0, 0.005, gt_v.shape)
+    m = metrics.registration_metrics(res_v, res_f, gt_v, gt_f, np.zeros(len(res_v), bool), n_points=400)
+    pts, _ = metrics.sample_surface(gt_v, gt_f, 400, 1)
+    assert np.isclose(m["p2s_cm"], brute_force(pts, res_v, res_f).mean() * 100, rtol=1e-10)
+    pts, _ = metrics.sample_surface(res_v, res_f, 400, 0)
+    assert np.isclose(m["p2s_result_to_gt_cm"], brute_force(pts, gt_v, gt_f).mean() * 100, rtol=1e-10)
