@@ -52,6 +52,12 @@ def test_register_writes_result_and_report(scan_files):
                  "--report", report)
     assert proc.returncode == 0, proc.stderr
     assert out.stat().st_size > 1_000_000
+    from shert_addon.core.inputs.gltf_file import check_gltf_file, read_gltf
+    from shert_addon.core.outputs.gltf_writer import GENERATOR
+
+    check_gltf_file(out)  # written from the run's arrays by our writer, not Blender's exporter
+    gltf, _ = read_gltf(out)
+    assert gltf["asset"]["generator"] == GENERATOR and gltf["images"] and len(gltf["skins"]) == 1
     r = json.loads(report.read_text())
     for key in ("body_model", "template_vertices", "scan_faces", "timings", "metrics"):
         assert key in r
