@@ -31,6 +31,7 @@ ICON_HEIGHT = 1.758  # target body height (up-axis extent) of ICON's evaluation 
 # ---------------------------------------------------------------------------
 
 _CHUNK = 1 << 18  # faces per chunk of the whole-mesh passes over large meshes
+SMALL_QUERY = 4096  # k-d tree queries of fewer points run on one thread
 
 
 def face_areas_chunked(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
@@ -295,7 +296,7 @@ class ClosestPointIndex:
     def _pass(self, p: np.ndarray, cls: _SiteTree, k: int, state) -> np.ndarray:
         """One k-nearest pass in class ``cls``; improves ``state`` in place, returns settled mask."""
         k = min(k, cls.n)
-        dist, site = cls.tree.query(p, k=k, workers=self.workers)
+        dist, site = cls.tree.query(p, k=k, workers=self._workers(len(p)))
         dist, site = dist.reshape(len(p), k), site.reshape(len(p), k)
         seed = np.flatnonzero(~np.isfinite(state[0]))
         if len(seed):
@@ -311,6 +312,11 @@ class ClosestPointIndex:
         if k >= cls.n:
             return np.ones(len(p), dtype=bool)
         return dist[:, -1] >= self._reach(cls, np.sqrt(state[0]))
+
+    def _workers(self, n: int) -> int:
+        """Threads for a k-d tree query of ``n`` points: one below ``SMALL_QUERY`` (starting
+        threads costs more than they save there; the answers are the same)."""
+        return 1 if n < SMALL_QUERY else self.workers
 
     @staticmethod
     def _reach(cls: _SiteTree, u: np.ndarray) -> np.ndarray:
@@ -334,7 +340,7 @@ class ClosestPointIndex:
 
     def _ball_k(self, p, cls, u, last_k):
         """Per-point k that surely spans the ball of radius u + R_c (0 where it is empty)."""
-        count = cls.tree.query_ball_point(p, self._reach(cls, u) * (1 + 1e-7), workers=self.workers,
+        count = cls.tree.query_ball_point(p, self._reach(cls, u) * (1 + 1e-7), workers=self._workers(len(p)),
                                           return_length=True)
         k = 2 ** np.ceil(np.log2(count + 1.0))
         k = np.where(count > 0, np.maximum(k, 2 * last_k), 0)
