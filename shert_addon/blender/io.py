@@ -253,11 +253,13 @@ def _write(ext: str, target: Path, options: dict | None = None, content=None) ->
     fp = str(target)
     options = options or {}
     if ext in (".glb", ".gltf") and content is not None and not options:
-        _write_arrays(ext, target, content)
+        _write_arrays(ext, target, content)  # register's result: our writer, ~10x quicker
     elif ext == ".blend":
         _pack_unsaved_images()
         bpy.ops.wm.save_as_mainfile(filepath=fp, copy=True, check_existing=False)
     elif ext in (".glb", ".gltf"):
+        # Blender's exporter: a preset's options, or objects given without their arrays (the
+        # N-panel's Export Result, the demo, animations, swapped parts: whatever the scene holds)
         kwargs = dict(export_format="GLB" if ext == ".glb" else "GLTF_SEPARATE",
                       use_selection=True, export_skins=True, export_materials="EXPORT",
                       export_image_format="AUTO", export_yup=True, export_apply=False,
