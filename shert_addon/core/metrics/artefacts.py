@@ -16,7 +16,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial import cKDTree
 
-from .measures import sample_surface
+from .measures import face_areas_chunked, sample_surface
 
 
 def surface_variation(points: np.ndarray, tree: cKDTree, centres: np.ndarray, k: int) -> np.ndarray:
@@ -28,12 +28,6 @@ def surface_variation(points: np.ndarray, tree: cKDTree, centres: np.ndarray, k:
     cov = np.einsum("cki,ckj->cij", nb, nb) / k
     ev = np.linalg.eigvalsh(cov)  # ascending
     return ev[:, 0] / np.maximum(ev.sum(axis=1), 1e-30)
-
-
-def _area(vertices: np.ndarray, faces: np.ndarray) -> float:
-    v = np.asarray(vertices, np.float64)
-    return float(0.5 * np.linalg.norm(np.cross(v[faces[:, 1]] - v[faces[:, 0]], v[faces[:, 2]] - v[faces[:, 0]]),
-                                      axis=1).sum())
 
 
 def artefact_figure(result_vertices: np.ndarray, result_faces: np.ndarray, scan_vertices: np.ndarray,
@@ -52,10 +46,12 @@ def artefact_figure(result_vertices: np.ndarray, result_faces: np.ndarray, scan_
     sv = np.asarray(scan_vertices, np.float64)
     samples, owner = {}, None
     for name, v, f in (("result", rv, result_faces), ("scan", sv, scan_faces)):
-        n = int(np.clip(_area(v, f) / spacing ** 2, k * 4, max_samples))
-        samples[name], face = sample_surface(v, f, n, seed)
+        areas = face_areas_chunked(v, f)  # once: the sample count's and the sampler's
+        n = int(np.clip(float(areas.sum()) / spacing ** 2, k * 4, max_samples))
+        samples[name], face = sample_surface(v, f, n, seed, areas)
         owner = face if name == "result" else owner
-    trees = {name: cKDTree(p) for name, p in samples.items()}
+    # sliding-midpoint trees: quicker to build, the same (exact) neighbours
+    trees = {name: cKDTree(p, balanced_tree=False, compact_nodes=False) for name, p in samples.items()}
     # centres area-uniform on the result (its vertices crowd the hands and face), plus seam ones
     pick = rng.choice(len(samples["result"]), size=min(n_centres, len(samples["result"])), replace=False)
     on_seam = None

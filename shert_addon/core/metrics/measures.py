@@ -31,21 +31,29 @@ ICON_HEIGHT = 1.758  # target body height (up-axis extent) of ICON's evaluation 
 # ---------------------------------------------------------------------------
 
 _CHUNK = 1 << 18  # faces per chunk of the whole-mesh passes over large meshes
+SMALL_QUERY = 4096  # k-d tree queries of fewer points run on one thread
+
+
+def face_areas_chunked(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """(M,) ``mesh_ops.face_areas`` a chunk of faces at a time (the same values; a 2M-face
+    scan's whole-mesh temporaries are ~0.4 GB)."""
+    v = np.asarray(vertices, dtype=np.float64)
+    f = np.asarray(faces)
+    return np.concatenate([mesh_ops.face_areas(v, f[i:i + _CHUNK]) for i in range(0, len(f), _CHUNK)]
+                          or [np.zeros(0)])
 
 
 def sample_surface(vertices: np.ndarray, faces: np.ndarray, n_points: int,
-                   seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
-    """Area-uniform random points on a triangle mesh, deterministic by ``seed``.
+                   seed: int = 0, areas: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Area-uniform random points on a triangle mesh, deterministic by ``seed``; ``areas``
+    (M,): the faces' areas when the caller has them (``face_areas_chunked``).
 
     Returns ``points`` (n, 3) float64 and ``face_index`` (n,) int64.
     """
     v = np.asarray(vertices, dtype=np.float64)
     f = np.asarray(faces, dtype=np.int64)
     rng = np.random.default_rng(seed)
-    # the areas a chunk of faces at a time (the same values; a 2M-face scan's whole-mesh
-    # temporaries are ~0.4 GB)
-    cdf = np.cumsum(np.concatenate([mesh_ops.face_areas(v, f[i:i + _CHUNK]) for i in range(0, len(f), _CHUNK)]
-                                   or [np.zeros(0)]))
+    cdf = np.cumsum(face_areas_chunked(v, f) if areas is None else areas)
     if len(f) == 0 or cdf[-1] <= 0:
         raise ValueError("cannot sample a mesh without area")
     face = np.searchsorted(cdf, rng.random(n_points) * cdf[-1], side="right")
@@ -124,17 +132,31 @@ def _subtriangle_centroids(s: int) -> np.ndarray:
 def _face_frames(vertices: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(centroid (M, 3), covering radius (M,): the largest centroid-corner distance, unit
     normal (M, 3), 0 for a degenerate face) of the triangles ``vertices[faces]``, ``_CHUNK``
-    faces at a time: a large scan's (M, 3, 3) corners are never held whole."""
+    faces at a time: a large scan's (M, 3, 3) corners are never held whole. Computed by
+    coordinate column (contiguous (M,) arrays: the same operations as on (M, 3, 3) corners
+    in the same order, so the same bits, about 3x cheaper than numpy's short-axis reductions)."""
     m = len(faces)
     centroid, radius, normal = np.empty((m, 3)), np.empty(m), np.empty((m, 3))
+    vt = np.ascontiguousarray(vertices.T)
     for i in range(0, m, _CHUNK):
-        tri = vertices[faces[i:i + _CHUNK]]
-        c = tri.mean(axis=1)
-        centroid[i:i + _CHUNK] = c
-        radius[i:i + _CHUNK] = np.sqrt(_dot(tri - c[:, None], tri - c[:, None]).max(axis=1))
-        n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-        length = np.linalg.norm(n, axis=1, keepdims=True)
-        normal[i:i + _CHUNK] = np.where(length > 0, n / np.maximum(length, 1e-300), 0.0)  # 0: h = 0, still valid
+        f = faces[i:i + _CHUNK]
+        p = [[vt[k][np.ascontiguousarray(f[:, c])] for k in range(3)] for c in range(3)]  # corner c, coordinate k
+        cen = [(p[0][k] + p[1][k] + p[2][k]) / 3.0 for k in range(3)]
+        far = None
+        for c in range(3):
+            d = [p[c][k] - cen[k] for k in range(3)]
+            r2 = d[0] * d[0] + d[1] * d[1] + d[2] * d[2]
+            far = r2 if far is None else np.maximum(far, r2)
+        a = [p[1][k] - p[0][k] for k in range(3)]
+        b = [p[2][k] - p[0][k] for k in range(3)]
+        n = [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
+        length = np.sqrt(n[0] * n[0] + n[1] * n[1] + n[2] * n[2])
+        ok = length > 0
+        safe = np.maximum(length, 1e-300)
+        for k in range(3):
+            centroid[i:i + _CHUNK, k] = cen[k]
+            normal[i:i + _CHUNK, k] = np.where(ok, n[k] / safe, 0.0)  # 0: h = 0, still valid
+        radius[i:i + _CHUNK] = np.sqrt(far)
     return centroid, radius, normal
 
 
@@ -163,18 +185,27 @@ def _triangle_proxies(vertices: np.ndarray, faces: np.ndarray, centroid: np.ndar
     return np.concatenate(sites), owner, radius[owner] / split[owner]
 
 
+def _spread_table(bits: int) -> np.ndarray:
+    """(2**bits,) uint64: value i with bit b moved to bit 3 b (a Morton code's spacing)."""
+    i = np.arange(2 ** bits, dtype=np.uint64)
+    out = np.zeros_like(i)
+    for b in range(bits):
+        out |= ((i >> np.uint64(b)) & np.uint64(1)) << np.uint64(3 * b)
+    return out
+
+
+_SPREAD10 = _spread_table(10)
+
+
 def _morton_order(points: np.ndarray, bits: int = 10) -> np.ndarray:
     """(n,) permutation sorting points (n, 3) along a Z-order curve (cache-friendly queries)."""
-    lo = points.min(axis=0)
-    span = max(float((points.max(axis=0) - lo).max()), 1e-30)
+    lo = np.array([points[:, a].min() for a in range(3)])  # by column: numpy's axis-0 reduce is ~10x slower
+    span = max(float(max(points[:, a].max() - lo[a] for a in range(3))), 1e-30)
     grid = ((points - lo) / span * (2 ** bits - 1)).astype(np.uint64)
-    if bits <= 10:  # bit b of axis a -> bit 3 b + a, by the usual magic-number spreading
+    if bits <= 10:  # bit b of axis a -> bit 3 b + a, through a 1024-entry table
         code = np.zeros(len(points), dtype=np.uint64)
         for a in range(3):
-            x = grid[:, a].copy()
-            for shift, mask in ((16, 0x030000FF), (8, 0x0300F00F), (4, 0x030C30C3), (2, 0x09249249)):
-                x = (x | (x << np.uint64(shift))) & np.uint64(mask)
-            code |= x << np.uint64(a)
+            code |= _SPREAD10[grid[:, a]] << np.uint64(a)
         return np.argsort(code, kind="stable")
     code = np.zeros(len(points), dtype=np.uint64)
     for b in range(bits):
@@ -189,7 +220,9 @@ class _SiteTree:
     def __init__(self, sites, owner, radius):
         o = _morton_order(sites)
         sites, owner, radius = sites[o], owner[o], radius[o]
-        self.tree, self.sites, self.owner = cKDTree(sites), sites, owner
+        # sliding-midpoint tree (about 3x quicker to build than the median-balanced default; the
+        # same neighbours, which the exact queries need: only the build's shape differs)
+        self.tree, self.sites, self.owner = cKDTree(sites, balanced_tree=False, compact_nodes=False), sites, owner
         self.site_radius = radius
         self.radius = float(radius.max())
         self.n = len(sites)
@@ -263,7 +296,7 @@ class ClosestPointIndex:
     def _pass(self, p: np.ndarray, cls: _SiteTree, k: int, state) -> np.ndarray:
         """One k-nearest pass in class ``cls``; improves ``state`` in place, returns settled mask."""
         k = min(k, cls.n)
-        dist, site = cls.tree.query(p, k=k, workers=self.workers)
+        dist, site = cls.tree.query(p, k=k, workers=self._workers(len(p)))
         dist, site = dist.reshape(len(p), k), site.reshape(len(p), k)
         seed = np.flatnonzero(~np.isfinite(state[0]))
         if len(seed):
@@ -279,6 +312,11 @@ class ClosestPointIndex:
         if k >= cls.n:
             return np.ones(len(p), dtype=bool)
         return dist[:, -1] >= self._reach(cls, np.sqrt(state[0]))
+
+    def _workers(self, n: int) -> int:
+        """Threads for a k-d tree query of ``n`` points: one below ``SMALL_QUERY`` (starting
+        threads costs more than they save there; the answers are the same)."""
+        return 1 if n < SMALL_QUERY else self.workers
 
     @staticmethod
     def _reach(cls: _SiteTree, u: np.ndarray) -> np.ndarray:
@@ -302,7 +340,7 @@ class ClosestPointIndex:
 
     def _ball_k(self, p, cls, u, last_k):
         """Per-point k that surely spans the ball of radius u + R_c (0 where it is empty)."""
-        count = cls.tree.query_ball_point(p, self._reach(cls, u) * (1 + 1e-7), workers=self.workers,
+        count = cls.tree.query_ball_point(p, self._reach(cls, u) * (1 + 1e-7), workers=self._workers(len(p)),
                                           return_length=True)
         k = 2 ** np.ceil(np.log2(count + 1.0))
         k = np.where(count > 0, np.maximum(k, 2 * last_k), 0)
@@ -354,9 +392,10 @@ def icon_scale(vertices: np.ndarray, up_axis: int = 2) -> float:
     return float(ICON_HEIGHT / h)
 
 
-def _directed(src_v, src_f, dst_index: ClosestPointIndex, n_points: int, seed: int):
-    """Sample src; return (sample face (n,), distance to dst (n,), closest dst face (n,))."""
-    pts, sface = sample_surface(src_v, src_f, n_points, seed)
+def _directed(src_v, src_f, dst_index: ClosestPointIndex, n_points: int, seed: int, areas=None):
+    """Sample src (its face ``areas`` (M,) if known); return (sample face (n,), distance to
+    dst (n,), closest dst face (n,))."""
+    pts, sface = sample_surface(src_v, src_f, n_points, seed, areas)
     d, _, dface = dst_index.query(pts)
     return sface, d, dface
 
@@ -531,9 +570,11 @@ def mesh_quality(vertices: np.ndarray, faces: np.ndarray) -> dict:
     return {"g_avg": float(g.mean()), "theta_lt30_pct": float((min_angle < 30.0).mean() * 100.0)}
 
 
-def hole_fraction(vertex_hole_mask: np.ndarray, vertices: np.ndarray, faces: np.ndarray) -> float:
-    """Fraction in [0, 1] of the surface AREA made of faces touching a hole vertex."""
-    area = mesh_ops.face_areas(np.asarray(vertices, np.float64), faces)
+def hole_fraction(vertex_hole_mask: np.ndarray, vertices: np.ndarray, faces: np.ndarray,
+                  areas: np.ndarray | None = None) -> float:
+    """Fraction in [0, 1] of the surface AREA made of faces touching a hole vertex (``areas``
+    (M,): the faces' areas when the caller has them)."""
+    area = mesh_ops.face_areas(np.asarray(vertices, np.float64), faces) if areas is None else areas
     total = area.sum()
     return float(area[hole_face_mask(vertex_hole_mask, faces)].sum() / total) if total > 0 else 0.0
 
@@ -568,7 +609,8 @@ def registration_metrics(res_vertices, res_faces, gt_vertices, gt_faces, vertex_
     """
     gt_index = ClosestPointIndex(gt_vertices, gt_faces)
     res_index = ClosestPointIndex(res_vertices, res_faces)
-    rf, dr, _ = _directed(res_vertices, res_faces, gt_index, n_points, seed)
+    res_areas = face_areas_chunked(res_vertices, res_faces)  # once: the sampler's and the hole fraction's
+    rf, dr, _ = _directed(res_vertices, res_faces, gt_index, n_points, seed, res_areas)
     _, dg, gf = _directed(gt_vertices, gt_faces, res_index, n_points, seed + 1)
     cm = 100.0 * scale
     out = {"p2s_cm": float(dg.mean() * cm), "p2s_over_3cm_fraction": float((dg * cm > 3.0).mean()),
@@ -576,7 +618,7 @@ def registration_metrics(res_vertices, res_faces, gt_vertices, gt_faces, vertex_
     out["chamfer_cm"] = 0.5 * (out["p2s_cm"] + out["p2s_result_to_gt_cm"])
     out.update(mesh_quality(res_vertices, res_faces))
     if vertex_hole_mask is not None:
-        out["hole_fraction"] = hole_fraction(vertex_hole_mask, res_vertices, res_faces)
+        out["hole_fraction"] = hole_fraction(vertex_hole_mask, res_vertices, res_faces, res_areas)
         out["chamfer_cm_outside_holes"] = _outside_holes_cm(
             rf, dr, gf, dg, hole_face_mask(vertex_hole_mask, res_faces), scale)
     return out
