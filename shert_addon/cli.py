@@ -224,8 +224,14 @@ def _add_learned(sub) -> None:
     t.add_argument("--max-minutes", type=number(0, above=True), help="stop (resumably) after this long")
     t.add_argument("--ensemble", type=number(1, 16, integer=True), default=1,
                    help="completion-residual: average this many MLPs (seeds seed..seed+K-1) into one")
-    t.add_argument("--drop-features", default="", help="completion-residual: comma-separated features the "
-                   "model must not use (names: core/learned/residual_fill.py FEATURES)")
+    t.add_argument("--drop-features", default="", help="completion-residual --recipe whole: comma-separated "
+                   "features the model must not use (names: core/learned/residual_fill.py FEATURES)")
+    t.add_argument("--recipe", choices=("cuts", "whole"), default="cuts",
+                   help="completion-residual: cuts (default: holes cut out of the scan and registered again, "
+                   "dressed + realistic development subjects) or whole (masks on the whole scan's SNS output, "
+                   "issue 24 next pass)")
+    t.add_argument("--realistic", type=number(0, 999, integer=True),
+                   help="completion-residual --recipe cuts: realistic subjects (seeds 1000..; default 20)")
     t.add_argument("--family", choices=("mixed", "dressed"), default="mixed",
                    help="completion: mixed (tight + realistic subjects) or dressed (the dressed family's "
                    "development split)")
@@ -448,10 +454,16 @@ def _train(args) -> dict:
     if args.network == "completion-residual":
         from .devkit import residual_train
 
-        keep = {k: v for k, v in (("n_subjects", args.subjects), ("steps", args.steps), ("cache", args.cache),
-                                  ("threads", args.threads)) if v is not None}
-        return residual_train.train_residual(args.out, seed=args.seed, ensemble=args.ensemble,
-                                             drop=tuple(f for f in args.drop_features.split(",") if f), **keep)
+        keep = {k: v for k, v in (("steps", args.steps), ("cache", args.cache), ("threads", args.threads))
+                if v is not None}
+        if args.recipe == "whole":
+            return residual_train.train_residual(args.out, seed=args.seed, ensemble=args.ensemble, **keep,
+                                                 drop=tuple(f for f in args.drop_features.split(",") if f),
+                                                 **({"n_subjects": args.subjects} if args.subjects else {}))
+        return residual_train.train_residual_cuts(args.out, seed=args.seed, **keep,
+                                                  **({"n_dressed": args.subjects} if args.subjects else {}),
+                                                  **({"n_realistic": args.realistic} if args.realistic is not None
+                                                     else {}))
     if args.network != "completion":
         return learned_train.train_refinement(args.out, **given, **common)
     return learned_train.train_completion(args.out, **{**TRAIN_COMPLETION_DEFAULTS, **given}, **common,

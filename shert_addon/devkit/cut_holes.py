@@ -176,6 +176,20 @@ def _sns(registrar, scan: ScanData, params):
     return capture.data, result.template_posed, vertex_normals(result.template_posed, result.faces)
 
 
+def cut_and_register(registrar, scan: ScanData, params, scan_index, sampled: np.ndarray, allowed: np.ndarray,
+                     blocked: np.ndarray, radius: float, patches: int, rng):
+    """Cut ``patches`` pieces of radius ``radius`` out of ``scan`` (centres: :func:`pick_centres`
+    on ``sampled`` (N, 3)) and register the cut scan: (its CompletionInput, the pieces (F,) bool
+    each, the centres on the scan (P, 3)), or None when no centre fits."""
+    centres = pick_centres(sampled, allowed, blocked, radius, patches, rng)
+    if not centres.size:
+        return None
+    _, q, face = scan_index.query(sampled[centres])
+    pieces = [patch_faces(scan.vertices, scan.faces, q[k], int(face[k]), radius) for k in range(len(centres))]
+    cut, _, _ = _sns(registrar, without_faces(scan, np.logical_or.reduce(pieces)), params)
+    return cut, pieces, q
+
+
 def bench_scan(registrar, scan: ScanData, params, fills: dict, sizes_cm, patches: int, rng) -> dict:
     """One scan's figures: {size: {"patches", "vertices", fill: {"mean_mm", "p95_mm"}}} plus
     the raw errors per size and fill (``errors``, mm), for pooling."""
@@ -187,12 +201,11 @@ def bench_scan(registrar, scan: ScanData, params, fills: dict, sizes_cm, patches
     out, errors = {}, {}
     for size in sizes_cm:
         radius = 0.005 * float(size)
-        centres = pick_centres(sampled, whole.known & ~parts, ~whole.known | parts, radius, patches, rng)
-        if not centres.size:
+        got = cut_and_register(registrar, scan, params, scan_index, sampled, whole.known & ~parts,
+                               ~whole.known | parts, radius, patches, rng)
+        if got is None:
             continue
-        _, q, face = scan_index.query(sampled[centres])
-        pieces = [patch_faces(scan.vertices, scan.faces, q[k], int(face[k]), radius) for k in range(len(centres))]
-        cut, _, _ = _sns(registrar, without_faces(scan, np.logical_or.reduce(pieces)), params)
+        cut, pieces, q = got
         hidden = whole.known & ~cut.known
         errs = {name: [] for name in fills}
         filled = {name: template + (np.zeros(len(template)) if f is None else f.complete(cut))[:, None] * normals

@@ -276,3 +276,119 @@ def train_residual(out: str | Path, n_subjects: int = 100, n_val: int = 10, mask
                                "smooth_sweeps": 0, "validation": {"biharmonic": base, "blend": blend}})
     Path(str(out) + ".log.json").write_text(json.dumps({"meta": meta, "log": log}, indent=1))
     return {"out": str(out), **meta}
+
+
+# --- issue 24, third pass: cut-and-re-registered holes (``residual_cuts``), hole-relative features, a guard
+
+def cut_case(st, subject: dict, k: int, settings: CompletionSettings, features) -> dict:
+    """Cut set ``k`` of ``subject`` (``residual_cuts``) as a case (keys of :func:`sample_case`):
+    the cut scan's SNS output filled, the whole scan's displacement the truth, the rows the
+    vertices the cut hid near a patch (the benchmark's)."""
+    data = CompletionInput(st.faces, st.corner_uvs, subject["star_vertices"].astype(np.float64),
+                           subject["star_normals"].astype(np.float64), subject["cut_disp"][k].astype(np.float64),
+                           subject["cut_known"][k], st.vertex_part, st.body.part_labels, st.laplacian, st.adjacency,
+                           replace=tuple(subject["cut_replace"][k]))
+    test = subject["test"][k]
+    feats, b, free = features(data, settings, active=test)
+    idx = np.flatnonzero(free)
+    return {"free": idx, "x": feats[idx], "b": b[idx], "truth": subject["whole_disp"][idx].astype(np.float64),
+            "rows": test[idx], "family": subject["family"]}
+
+
+def guard_ranges(x: np.ndarray, y: np.ndarray, q: float = 0.5) -> dict:
+    """The guard's arrays (``residual_fill.guard``): each feature's training range (the
+    ``q`` and 100 - ``q`` percentiles of the rows) and the correction's bound ``clip`` (the
+    99th percentile of |target|, units DISP_SCALE)."""
+    lo, hi = np.percentile(x, [q, 100.0 - q], axis=0)
+    return {"lo": lo.astype(np.float64), "hi": hi.astype(np.float64),
+            "clip": np.array([float(np.percentile(np.abs(y), 99.0))])}
+
+
+def _ratio(v: dict, base: dict) -> tuple[float, float]:
+    return v["mean_mm"] / max(base["mean_mm"], 1e-9), v["p95_mm"] / max(base["p95_mm"], 1e-9)
+
+
+def selection_score(val: dict, base: dict) -> float:
+    """Lower is better: the worse of the dressed mean / p95 ratios to biharmonic, plus twice
+    whatever the realistic ratios exceed 1 (no worse than biharmonic there)."""
+    d = _ratio(val["dressed"], base["dressed"])
+    score = max(d)
+    if "realistic" in val:
+        score += 2.0 * max(0.0, max(_ratio(val["realistic"], base["realistic"])) - 1.0)
+    return score
+
+
+def _huber(pred: np.ndarray, y: np.ndarray, beta: float = 0.1) -> float:
+    """Mean Huber loss of ``fit_mlp`` (smooth L1, ``beta``) over all rows."""
+    e = np.abs(pred - y)
+    return round(float(np.where(e < beta, 0.5 * e ** 2 / beta, e - 0.5 * beta).mean()), 6)
+
+
+def train_residual_cuts(out: str | Path, n_dressed: int = 90, n_realistic: int = 20, n_val: int = 10,
+                        n_val_realistic: int = 4, sets: int = 3, steps: int = 3000, hidden=(64, 64),
+                        cache: str | Path = "build/learned/residual_cuts", seed: int = 0, threads: int = 1,
+                        scan_triangles: int = 60_000, sweeps: int = 4, feature_set: str = "v2",
+                        realistic_first: int = 1000, stream=None, subtemplate=None) -> dict:
+    """The third-pass recipe (``residual_cuts`` data of dressed development seeds 0..n_dressed-1
+    and realistic seeds from ``realistic_first``; the last ``n_val`` / ``n_val_realistic`` of
+    each validate): fit, guard, the global scale (0.5-1.25) with the best
+    :func:`selection_score` on validation; writes ``out`` and ``out``.log.json."""
+    import torch
+
+    from ..core.body import load_body_model
+    from ..core.registration.subtemplate import build_subtemplate
+    from .residual_cuts import build_cut_dataset
+
+    stream = stream or sys.stderr
+    torch.set_num_threads(int(threads))
+    t0 = time.perf_counter()
+    st = subtemplate or build_subtemplate(load_body_model("anny"))
+    body = st.body
+    subjects = [("dressed", s) for s in range(n_dressed)] + \
+               [("realistic", s) for s in range(realistic_first, realistic_first + n_realistic)]
+    data = build_cut_dataset(subjects, cache, sets, scan_triangles, lambda m: stream.write(m + "\n"), body, st)
+    t_data = time.perf_counter() - t0
+    names, features = rf.FEATURE_SETS[feature_set]
+    settings = CompletionSettings()
+    is_val = [(d["family"] == "dressed" and d["seed"] >= n_dressed - n_val) or
+              (d["family"] == "realistic" and d["seed"] >= realistic_first + n_realistic - n_val_realistic)
+              for d in data]
+    cases = [(v, cut_case(st, d, k, settings, features)) for d, v in zip(data, is_val) for k in range(len(d["test"]))]
+    train = [c for v, c in cases if not v]
+    val = {fam: [c for v, c in cases if v and c["family"] == fam] for fam in ("dressed", "realistic")}
+    val = {k: v for k, v in val.items() if v}
+    x, y = rows_of(train)
+    t_rows = time.perf_counter() - t0 - t_data
+    adj = st.adjacency
+    base = {k: case_errors(v, adj) for k, v in val.items()}
+    stream.write(f"{len(y)} training rows from {len(train)} cut sets ({t_rows:.0f} s); validation biharmonic {base}\n")
+    ranges = guard_ranges(x, y)
+
+    def validate(params, scale=1.0):
+        p = {**params, **ranges}
+        return {k: case_errors(v, adj, lambda f: scale * rf.guarded_correction(p, f), sweeps) for k, v in val.items()}
+
+    def flat(params):
+        v = validate(params)
+        return {"mean_mm": round(selection_score(v, base), 4), "p95_mm": 0.0,
+                **{f"{k}_{m}": e[m] for k, e in v.items() for m in ("mean_mm", "p95_mm")}}
+
+    params, log = fit_mlp(x, y, hidden, steps, seed=seed, stream=stream, validate=flat)
+    params = {**params, **ranges}
+    huber = {"initial": _huber(np.zeros_like(y), y), "final": _huber(rf.mlp_forward(params, x.astype(np.float64)), y)}
+    scales = (0.5, 0.75, 1.0, 1.25)
+    by_scale = {sc: validate(params, sc) for sc in scales}
+    scale = min(scales, key=lambda sc: selection_score(by_scale[sc], base))
+    t_fit = time.perf_counter() - t0 - t_data - t_rows
+    meta = {"kind": "completion-residual", "fill_name": "learned residual", "recipe": "cuts", "feature_set": feature_set,
+            "features": list(names), "hidden": list(hidden), "steps": steps, "scale": scale,
+            "family": f"dressed development seeds 0..{n_dressed - 1} + realistic seeds "
+                      f"{realistic_first}..{realistic_first + n_realistic - 1}",
+            "validation_subjects": {"dressed": n_val, "realistic": n_val_realistic}, "sets_per_subject": sets,
+            "train_rows": int(len(y)), "train_huber": huber, "smooth_sweeps": sweeps,
+            "settings": dataclasses.asdict(settings), "guard_width": rf.GUARD_WIDTH, "validation": {"biharmonic": base, "residual": by_scale[scale],
+                                                          "by_scale": {str(k): v for k, v in by_scale.items()}},
+            "seconds": {"data": round(t_data, 1), "rows": round(t_rows, 1), "fit": round(t_fit, 1)}}
+    rf.write_residual_weights(out, params, meta)
+    Path(str(out) + ".log.json").write_text(json.dumps({"meta": meta, "log": log}, indent=1))
+    return {"out": str(out), **meta}

@@ -25,6 +25,7 @@ from pathlib import Path
 import numpy as np
 from scipy.sparse.csgraph import connected_components
 
+from ..mesh_ops import dilate_vertex_mask
 from ..registration.completion import CompletionInput, CompletionSettings, fill_constraints, smooth_fill
 
 DISP_SCALE = 0.02  # metres
@@ -54,12 +55,11 @@ def ring_depth(adj, fixed: np.ndarray, cap: int = MAX_DEPTH) -> np.ndarray:
     return depth
 
 
-def fill_features(data: CompletionInput, settings: CompletionSettings, active: np.ndarray | None = None
-                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(features (N, F) float32, biharmonic fill b (N,) metres, free (N,) bool: where the
-    correction applies). ``active`` (N,) bool (training): only the free components holding
-    an active vertex are solved, the others are held fixed (at 0) and come back not free."""
-    lap, adj = data.operators()
+def _constraints(data: CompletionInput, settings: CompletionSettings, active: np.ndarray | None):
+    """(values, fixed, parts) of the classical fill; ``active`` (N,) bool: only the free
+    components holding an active vertex stay free, the others are held fixed at 0 (and marked
+    as parts: neither data nor free)."""
+    _, adj = data.operators()
     values, fixed, parts = fill_constraints(data, settings)
     if active is not None:
         n_comp, label = connected_components(adj[~fixed][:, ~fixed], directed=False)
@@ -71,13 +71,26 @@ def fill_features(data: CompletionInput, settings: CompletionSettings, active: n
         values[idle] = 0.0
         parts = parts.copy()
         parts[idle] = True  # neither data nor free
+    return values, fixed, parts
+
+
+def _roughness(lap, adj, values, free, data_ok):
+    inner = data_ok & ((adj @ (~data_ok).astype(np.float64)) == 0)
+    rough = np.where(inner, np.abs(_umbrella(adj, values)), 0.0)
+    return smooth_fill(lap, rough, ~(free | (data_ok & ~inner)), 1) if inner.any() else rough
+
+
+def fill_features(data: CompletionInput, settings: CompletionSettings, active: np.ndarray | None = None
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(features (N, F) float32, biharmonic fill b (N,) metres, free (N,) bool: where the
+    correction applies). ``active`` (N,) bool (training): only the free components holding
+    an active vertex are solved, the others are held fixed (at 0) and come back not free."""
+    lap, adj = data.operators()
+    values, fixed, parts = _constraints(data, settings, active)
     b = smooth_fill(lap, values, fixed, 2)
     h = smooth_fill(lap, values, fixed, 1)
     free = ~fixed & ~parts
-    data_ok = fixed & ~parts
-    inner = data_ok & ((adj @ (~data_ok).astype(np.float64)) == 0)
-    rough = np.where(inner, np.abs(_umbrella(adj, values)), 0.0)
-    rough = smooth_fill(lap, rough, ~(free | (data_ok & ~inner)), 1) if inner.any() else rough
+    rough = _roughness(lap, adj, values, free, fixed & ~parts)
     n_comp, label = connected_components(adj[free][:, free], directed=False)
     size = np.zeros(len(values))
     size[free] = np.bincount(label, minlength=n_comp)[label]
@@ -87,6 +100,90 @@ def fill_features(data: CompletionInput, settings: CompletionSettings, active: n
     f = np.column_stack([(h - b) / s, b / s, 10.0 * _umbrella(adj, b) / s, ring_depth(adj, fixed) / 10.0,
                          np.log1p(size) / 5.0, 10.0 * rough / s, data.star_normals, pos])
     return f.astype(np.float32), b, free
+
+
+FEATURES_V2 = ("harmonic-biharmonic", "dilated-biharmonic", "biharmonic-rim", "lap_biharmonic", "depth",
+               "rim_distance", "log_hole_size", "roughness", "rim_mean", "rim_std", "curvature",
+               "nx", "ny", "nz", "arm", "leg", "torso")
+MORE_RINGS = 2  # the "dilated" fill: this many rings more at the rims (a rim the cut spoilt)
+
+
+def _rim_stats(adj, label: np.ndarray, free: np.ndarray, rim: np.ndarray, values: np.ndarray):
+    """(mean, std) (N,) of ``values`` over the ``rim`` vertices touching each free component
+    (``label``: its index per free vertex), 0 off ``free``."""
+    n_comp = int(label.max()) + 1 if label.size else 0
+    fi, ri = np.flatnonzero(free), np.flatnonzero(rim)
+    touch = (adj[fi][:, ri] > 0).astype(np.float64).tocoo()
+    import scipy.sparse as sp
+
+    m = sp.csr_matrix((np.ones(touch.nnz), (label[touch.row], touch.col)), shape=(n_comp, len(ri)))
+    m.data[:] = 1.0
+    m.sum_duplicates()
+    m.data[:] = 1.0
+    count = np.maximum(np.asarray(m.sum(axis=1)).ravel(), 1.0)
+    mu = (m @ values[ri]) / count
+    var = np.maximum((m @ values[ri] ** 2) / count - mu ** 2, 0.0)
+    mean, std = np.zeros(len(values)), np.zeros(len(values))
+    mean[fi], std[fi] = mu[label], np.sqrt(var)[label]
+    return mean, std
+
+
+def template_shape(data: CompletionInput, adj) -> tuple[np.ndarray, np.ndarray]:
+    """(curvature (N,) 1/m: the star template's umbrella along its normal over the squared mean
+    edge length, region (N, 3): arm / leg / torso of the star pose by bounding-box thresholds)."""
+    sv = data.star_vertices
+    coo = adj.tocoo()
+    edge = np.bincount(coo.row, weights=np.linalg.norm(sv[coo.col] - sv[coo.row], axis=1), minlength=len(sv))
+    edge = edge / np.maximum(np.bincount(coo.row, minlength=len(sv)), 1)
+    degree = np.maximum(np.asarray(adj.sum(axis=1)).ravel(), 1.0)
+    curv = -np.einsum("ij,ij->i", sv - (adj @ sv) / degree[:, None], data.star_normals) / np.maximum(edge, 1e-4) ** 2
+    lo, hi = sv.min(axis=0), sv.max(axis=0)
+    u = np.abs(sv[:, 0] - 0.5 * (lo[0] + hi[0])) / max(0.5 * (hi[0] - lo[0]), 1e-6)
+    w = (sv[:, 2] - lo[2]) / max(hi[2] - lo[2], 1e-6)
+    arm = (u > 0.22) & (w > 0.5)
+    leg = ~arm & (w < 0.47)
+    return curv, np.column_stack([arm, leg, ~arm & ~leg]).astype(np.float64)
+
+
+def fill_features_v2(data: CompletionInput, settings: CompletionSettings, active: np.ndarray | None = None
+                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``fill_features`` with features relative to the hole (``FEATURES_V2``, issue 24 third
+    pass): the fill's shape (harmonic and a fill with ``MORE_RINGS`` more rings dilated, minus
+    b), b less its rim's mean, rim distance (star pose, /5 cm), the rim's mean and spread,
+    the template's curvature and coarse body region; no position."""
+    from dataclasses import replace as _replace
+    from scipy.spatial import cKDTree
+
+    lap, adj = data.operators()
+    values, fixed, parts = _constraints(data, settings, active)
+    b = smooth_fill(lap, values, fixed, 2)
+    h = smooth_fill(lap, values, fixed, 1)
+    free = ~fixed & ~parts
+    data_ok = fixed & ~parts
+    v4, f4, _ = fill_constraints(data, _replace(settings, dilate_rings=settings.dilate_rings + MORE_RINGS))
+    grown = dilate_vertex_mask(free, adj, MORE_RINGS)
+    f4 = (f4 & grown) | ~grown  # only around the solved components; elsewhere as the main fill
+    b4 = smooth_fill(lap, np.where(grown, v4, values), f4 | parts, 2)
+    rough = _roughness(lap, adj, values, free, data_ok)
+    n_comp, label = connected_components(adj[free][:, free], directed=False)
+    size = np.zeros(len(values))
+    size[free] = np.bincount(label, minlength=n_comp)[label]
+    rim = data_ok & ((adj @ free.astype(np.float64)) > 0)
+    rim_mean, rim_std = _rim_stats(adj, label, free, rim, values)
+    sv = data.star_vertices
+    dist = np.zeros(len(values))
+    if data_ok.any() and free.any():
+        dist[free] = cKDTree(sv[data_ok]).query(sv[free])[0]
+    curv, region = template_shape(data, adj)
+    s = DISP_SCALE
+    f = np.column_stack([(h - b) / s, (b4 - b) / s, np.where(free, b - rim_mean, 0.0) / s,
+                         10.0 * _umbrella(adj, b) / s, ring_depth(adj, fixed) / 10.0, dist / 0.05,
+                         np.log1p(size) / 5.0, 10.0 * rough / s, rim_mean / s, 5.0 * rim_std / s,
+                         np.clip(curv / 20.0, -5.0, 5.0), data.star_normals, region])
+    return f.astype(np.float32), b, free
+
+
+FEATURE_SETS = {"v1": (FEATURES, fill_features), "v2": (FEATURES_V2, fill_features_v2)}
 
 
 def mlp_forward(params: dict, x: np.ndarray) -> np.ndarray:
@@ -109,6 +206,52 @@ def smooth_correction(adj, r: np.ndarray, free: np.ndarray, sweeps: int) -> np.n
     return r
 
 
+def guard(params: dict, x: np.ndarray) -> np.ndarray:
+    """(M,) factor in [0, 1] that shrinks the correction where rows ``x`` (M, F) leave the
+    training distribution: 1 inside every feature's training range [``lo``, ``hi``], falling
+    linearly to 0 at ``GUARD_WIDTH`` range widths outside it (the worst feature counts). No
+    ``lo`` / ``hi`` in ``params``: 1."""
+    if "lo" not in params:
+        return np.ones(len(x))
+    lo, hi = params["lo"], params["hi"]
+    width = np.maximum(hi - lo, 1e-6)
+    excess = np.maximum(np.maximum(lo - x, x - hi), 0.0) / width
+    return np.clip(1.0 - excess.max(axis=1) / GUARD_WIDTH, 0.0, 1.0)
+
+
+GUARD_WIDTH = 0.5
+
+
+def guarded_correction(params: dict, x: np.ndarray) -> np.ndarray:
+    """(M,) correction (units DISP_SCALE): the MLP's output times :func:`guard`, clipped to
+    +-``clip`` (the weights' bound; none when absent)."""
+    r = mlp_forward(params, x) * guard(params, x)
+    if "clip" in params:
+        r = np.clip(r, -float(params["clip"][0]), float(params["clip"][0]))
+    return r
+
+
+def check_weights(params: dict, n_features: int, path="") -> None:
+    """Raise ValueError, naming the file and the array, unless ``params`` is an MLP on
+    ``n_features`` features with one output."""
+    n = sum(1 for k in params if k.startswith("W"))
+    need = ["mean", "std"] + [f"{a}{i}" for i in range(n) for a in "Wb"]
+    missing = [k for k in need if k not in params]
+    if n == 0 or missing:
+        raise ValueError(f"{path}: not a residual-fill weights file (missing {missing or ['W0']})")
+    width = n_features
+    for k in ("mean", "std", "lo", "hi"):
+        if k in params and params[k].shape != (n_features,):
+            raise ValueError(f"{path}: {k} has shape {params[k].shape}, the features need ({n_features},)")
+    for i in range(n):
+        w, b = params[f"W{i}"], params[f"b{i}"]
+        if w.ndim != 2 or w.shape[0] != width or b.shape != (w.shape[1],):
+            raise ValueError(f"{path}: layer {i} has W{i} {w.shape}, b{i} {b.shape}; expected ({width}, k) and (k,)")
+        width = w.shape[1]
+    if width != 1:
+        raise ValueError(f"{path}: the last layer has {width} outputs, expected 1")
+
+
 def read_residual_weights(path: str | Path) -> tuple[dict, dict]:
     """(params, meta) of a residual-fill ``.npz``."""
     with np.load(Path(path), allow_pickle=False) as z:
@@ -128,19 +271,25 @@ class ResidualCompleter:
     name = "residual"
 
     def __init__(self, weights_path: str | Path | None, settings: CompletionSettings | None = None,
-                 smooth_sweeps: int | None = None, scale: float = 1.0):
+                 smooth_sweeps: int | None = None, scale: float | None = None):
         self.params, self.meta = read_residual_weights(weights_path) if weights_path else (None, {})
         self.meta["path"] = str(weights_path) if weights_path else None
+        names = self.meta.get("feature_set", "v1")
+        if names not in FEATURE_SETS:
+            raise ValueError(f"{weights_path}: unknown feature set {names!r} (known: {sorted(FEATURE_SETS)})")
+        self.features = FEATURE_SETS[names][1]
+        if self.params is not None:
+            check_weights(self.params, len(FEATURE_SETS[names][0]), weights_path)
         self.settings = settings or CompletionSettings()
         self.smooth_sweeps = int(self.meta.get("smooth_sweeps", 4) if smooth_sweeps is None else smooth_sweeps)
-        self.scale = float(scale)
+        self.scale = float(self.meta.get("scale", 1.0) if scale is None else scale)
 
     def complete(self, data: CompletionInput) -> np.ndarray:
         """(N,) completed displacement (metres)."""
-        feats, b, free = fill_features(data, self.settings)
+        feats, b, free = self.features(data, self.settings)
         if self.params is None or not free.any():
             return b
         r = np.zeros(len(b))
-        r[free] = mlp_forward(self.params, feats[free].astype(np.float64)) * DISP_SCALE * self.scale
+        r[free] = guarded_correction(self.params, feats[free].astype(np.float64)) * DISP_SCALE * self.scale
         _, adj = data.operators()
         return b + smooth_correction(adj, r, free, self.smooth_sweeps)
