@@ -60,7 +60,7 @@ def test_wrong_shapes_are_refused_in_one_clear_line(tmp_path):
     k = len(rf.FEATURES_V2)
     params.update(W0=np.zeros((k, 8)), mean=np.zeros(k), std=np.ones(k))  # v2-sized weights read as v1
     rf.write_residual_weights(tmp_path / "v2.npz", params, {})
-    with pytest.raises(ValueError, match=r"mean has shape \(17,\), the features need \(12,\)"):
+    with pytest.raises(ValueError, match=r"mean has shape \(16,\), the features need \(12,\)"):
         rf.ResidualCompleter(tmp_path / "v2.npz")
     rf.write_residual_weights(tmp_path / "ok.npz", params, {"feature_set": "v2"})
     assert rf.ResidualCompleter(tmp_path / "ok.npz").params["W0"].shape == (len(rf.FEATURES_V2), 8)

@@ -157,7 +157,8 @@ def make_fills(weights: str | Path | None = None, learned: bool = True, residual
     for path in paths:
         if path.is_file() or residual:
             fill = ResidualCompleter(path, CompletionSettings())
-            fills[fill.meta.get("fill_name", "learned residual")] = fill
+            name = fill.meta.get("fill_name", "learned residual")
+            fills[name if name not in fills else f"{name} ({path.stem})"] = fill
     if learned:
         from ..core.learned.completion_net import LearnedCompleter
 

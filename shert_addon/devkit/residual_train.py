@@ -14,6 +14,14 @@ Huber loss, its last layer at 0 to start; the last ``n_val`` subjects validate t
 smoothed fill (:func:`case_errors`), and the step with the best validation is kept. Beside
 it, the non-deep alternative: b + alpha (h - b), alpha fitted on the training rows
 (``<out>_blend.npz``, a one-layer weights file of the same format). Deterministic by seed.
+That is ``--recipe whole`` (issue 24, next pass).
+
+The default, ``--recipe cuts`` (third pass, :func:`train_residual_cuts`): the cases are
+holes cut out of the scans and registered again (``residual_cuts``: what the cut-hole
+benchmark measures) on dressed development subjects and realistic seeds outside the
+benchmark's, with the hole-relative features ("v2"), the realistic cases counted
+``realistic_weight`` times, a smaller MLP at a lower rate, and the guard's ranges stored
+with the weights; the global scale is chosen on validation.
 """
 from __future__ import annotations
 
@@ -72,7 +80,8 @@ def sns_components(st, known_other: np.ndarray, known: np.ndarray, rng: np.rando
     return out
 
 
-def sample_case(st, data: list[dict], i: int, rng: np.random.Generator, settings: CompletionSettings) -> dict:
+def sample_case(st, data: list[dict], i: int, rng: np.random.Generator, settings: CompletionSettings,
+                features=rf.fill_features) -> dict:
     """One artificial hole set on sample ``i`` (module docstring), restricted to its free
     vertices: ``free`` (K,) indices, ``x`` (K, F) features, ``b`` (K,) biharmonic fill and
     ``truth`` (K,) metres, ``rows`` (K,) bool: known to i and hidden by the mask (measured)."""
@@ -85,7 +94,7 @@ def sample_case(st, data: list[dict], i: int, rng: np.random.Generator, settings
     hide |= sns_components(st, data[int(rng.choice(others))]["known"], s["known"] & ~parts, rng,
                            int(rng.integers(1, 4)))
     known = s["known"] & ~hide
-    feats, b, free = rf.fill_features(_input(st, s, known), settings, active=hide & s["known"])
+    feats, b, free = features(_input(st, s, known), settings, active=hide & s["known"])
     idx = np.flatnonzero(free)
     return {"free": idx, "x": feats[idx], "b": b[idx], "truth": s["displacement"][idx].astype(np.float64),
             "rows": (s["known"] & hide)[idx]}
@@ -325,7 +334,8 @@ def _huber(pred: np.ndarray, y: np.ndarray, beta: float = 0.1) -> float:
 
 
 def train_residual_cuts(out: str | Path, n_dressed: int = 90, n_realistic: int = 20, n_val: int = 10,
-                        n_val_realistic: int = 4, sets: int = 3, steps: int = 3000, hidden=(64, 64),
+                        n_val_realistic: int = 4, sets: int = 3, steps: int = 1000, hidden=(32, 32),
+                        lr: float = 1e-3, every: int = 50, realistic_weight: int = 3, ensemble: int = 1,
                         cache: str | Path = "build/learned/residual_cuts", seed: int = 0, threads: int = 1,
                         scan_triangles: int = 60_000, sweeps: int = 4, feature_set: str = "v2",
                         realistic_first: int = 1000, stream=None, subtemplate=None) -> dict:
@@ -355,6 +365,7 @@ def train_residual_cuts(out: str | Path, n_dressed: int = 90, n_realistic: int =
               for d in data]
     cases = [(v, cut_case(st, d, k, settings, features)) for d, v in zip(data, is_val) for k in range(len(d["test"]))]
     train = [c for v, c in cases if not v]
+    train += [c for c in train if c["family"] == "realistic"] * (int(realistic_weight) - 1)
     val = {fam: [c for v, c in cases if v and c["family"] == fam] for fam in ("dressed", "realistic")}
     val = {k: v for k, v in val.items() if v}
     x, y = rows_of(train)
@@ -373,15 +384,20 @@ def train_residual_cuts(out: str | Path, n_dressed: int = 90, n_realistic: int =
         return {"mean_mm": round(selection_score(v, base), 4), "p95_mm": 0.0,
                 **{f"{k}_{m}": e[m] for k, e in v.items() for m in ("mean_mm", "p95_mm")}}
 
-    params, log = fit_mlp(x, y, hidden, steps, seed=seed, stream=stream, validate=flat)
-    params = {**params, **ranges}
+    members, log = [], []
+    for m in range(int(ensemble)):  # MLPs from seeds seed, seed + 1, ...: their mean (one MLP)
+        p, lg = fit_mlp(x, y, hidden, steps, lr=lr, seed=seed + m, stream=stream, validate=flat, every=every)
+        members.append(p)
+        log += [{"member": m, **e} for e in lg]
+    params = {**(members[0] if len(members) == 1 else merge_ensemble(members)), **ranges}
     huber = {"initial": _huber(np.zeros_like(y), y), "final": _huber(rf.mlp_forward(params, x.astype(np.float64)), y)}
     scales = (0.5, 0.75, 1.0, 1.25)
     by_scale = {sc: validate(params, sc) for sc in scales}
     scale = min(scales, key=lambda sc: selection_score(by_scale[sc], base))
     t_fit = time.perf_counter() - t0 - t_data - t_rows
     meta = {"kind": "completion-residual", "fill_name": "learned residual", "recipe": "cuts", "feature_set": feature_set,
-            "features": list(names), "hidden": list(hidden), "steps": steps, "scale": scale,
+            "features": list(names), "hidden": list(hidden), "steps": steps, "lr": lr, "ensemble": ensemble,
+            "realistic_weight": realistic_weight, "scale": scale,
             "family": f"dressed development seeds 0..{n_dressed - 1} + realistic seeds "
                       f"{realistic_first}..{realistic_first + n_realistic - 1}",
             "validation_subjects": {"dressed": n_val, "realistic": n_val_realistic}, "sets_per_subject": sets,

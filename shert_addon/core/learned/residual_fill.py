@@ -14,8 +14,15 @@ component, the known surface's roughness (mean |umbrella Laplacian| of the fixed
 filled harmonically into the hole), star-pose normal (3) and position (3, bounding-box
 centred, metres).
 
-Weights: an ``.npz`` (``W0, b0, W1, b1, ...``, ``mean``, ``std`` of the features, ``meta``
-json), read with numpy alone (Blender zips carry no torch).
+Feature sets (``FEATURE_SETS``, the weights' ``meta["feature_set"]``, "v1" when absent):
+"v1" above (issue 24, next pass); "v2" relative to the hole (:func:`fill_features_v2`,
+third pass). The guard (third pass): the correction is shrunk toward 0 where a row leaves
+the training range of any feature (``lo`` / ``hi``, :func:`guard`) and clipped to
++-``clip``; the weights' ``meta["scale"]`` multiplies it (chosen on validation).
+
+Weights: an ``.npz`` (``W0, b0, W1, b1, ...``, ``mean``, ``std`` of the features, optional
+``lo``, ``hi``, ``clip``, ``meta`` json), read with numpy alone (Blender zips carry no
+torch); shapes are checked on loading (:func:`check_weights`).
 """
 from __future__ import annotations
 
@@ -103,7 +110,7 @@ def fill_features(data: CompletionInput, settings: CompletionSettings, active: n
 
 
 FEATURES_V2 = ("harmonic-biharmonic", "dilated-biharmonic", "biharmonic-rim", "lap_biharmonic", "depth",
-               "rim_distance", "log_hole_size", "roughness", "rim_mean", "rim_std", "curvature",
+               "rim_distance", "roughness", "rim_mean", "rim_std", "curvature",
                "nx", "ny", "nz", "arm", "leg", "torso")
 MORE_RINGS = 2  # the "dilated" fill: this many rings more at the rims (a rim the cut spoilt)
 
@@ -128,9 +135,24 @@ def _rim_stats(adj, label: np.ndarray, free: np.ndarray, rim: np.ndarray, values
     return mean, std
 
 
+_SHAPES: dict = {}
+
+
 def template_shape(data: CompletionInput, adj) -> tuple[np.ndarray, np.ndarray]:
     """(curvature (N,) 1/m: the star template's umbrella along its normal over the squared mean
-    edge length, region (N, 3): arm / leg / torso of the star pose by bounding-box thresholds)."""
+    edge length, region (N, 3): arm / leg / torso of the star pose by bounding-box thresholds);
+    the last few templates' are kept (one subject's fills share them)."""
+    import hashlib
+
+    key = hashlib.sha1(np.ascontiguousarray(data.star_vertices, np.float32).tobytes()).hexdigest()
+    if key not in _SHAPES:
+        if len(_SHAPES) >= 4:
+            _SHAPES.pop(next(iter(_SHAPES)))
+        _SHAPES[key] = _template_shape(data, adj)
+    return _SHAPES[key]
+
+
+def _template_shape(data: CompletionInput, adj) -> tuple[np.ndarray, np.ndarray]:
     sv = data.star_vertices
     coo = adj.tocoo()
     edge = np.bincount(coo.row, weights=np.linalg.norm(sv[coo.col] - sv[coo.row], axis=1), minlength=len(sv))
@@ -150,7 +172,8 @@ def fill_features_v2(data: CompletionInput, settings: CompletionSettings, active
     """``fill_features`` with features relative to the hole (``FEATURES_V2``, issue 24 third
     pass): the fill's shape (harmonic and a fill with ``MORE_RINGS`` more rings dilated, minus
     b), b less its rim's mean, rim distance (star pose, /5 cm), the rim's mean and spread,
-    the template's curvature and coarse body region; no position."""
+    the template's curvature and coarse body region; no position and no hole size (with them
+    the MLP told the training holes apart and fitted each one's offset: it overfitted)."""
     from dataclasses import replace as _replace
     from scipy.spatial import cKDTree
 
@@ -165,9 +188,7 @@ def fill_features_v2(data: CompletionInput, settings: CompletionSettings, active
     f4 = (f4 & grown) | ~grown  # only around the solved components; elsewhere as the main fill
     b4 = smooth_fill(lap, np.where(grown, v4, values), f4 | parts, 2)
     rough = _roughness(lap, adj, values, free, data_ok)
-    n_comp, label = connected_components(adj[free][:, free], directed=False)
-    size = np.zeros(len(values))
-    size[free] = np.bincount(label, minlength=n_comp)[label]
+    _, label = connected_components(adj[free][:, free], directed=False)
     rim = data_ok & ((adj @ free.astype(np.float64)) > 0)
     rim_mean, rim_std = _rim_stats(adj, label, free, rim, values)
     sv = data.star_vertices
@@ -177,8 +198,7 @@ def fill_features_v2(data: CompletionInput, settings: CompletionSettings, active
     curv, region = template_shape(data, adj)
     s = DISP_SCALE
     f = np.column_stack([(h - b) / s, (b4 - b) / s, np.where(free, b - rim_mean, 0.0) / s,
-                         10.0 * _umbrella(adj, b) / s, ring_depth(adj, fixed) / 10.0, dist / 0.05,
-                         np.log1p(size) / 5.0, 10.0 * rough / s, rim_mean / s, 5.0 * rim_std / s,
+                         10.0 * _umbrella(adj, b) / s, ring_depth(adj, fixed) / 10.0, dist / 0.05, 10.0 * rough / s, rim_mean / s, 5.0 * rim_std / s,
                          np.clip(curv / 20.0, -5.0, 5.0), data.star_normals, region])
     return f.astype(np.float32), b, free
 
