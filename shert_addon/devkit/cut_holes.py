@@ -221,7 +221,7 @@ def bench_scan(registrar, scan: ScanData, params, fills: dict, sizes_cm, patches
             for name in fills:
                 errs[name].append(1000.0 * index.query(filled[name][test])[0])
         errors[size] = {name: np.concatenate(e) if e else np.zeros(0) for name, e in errs.items()}
-        out[str(size)] = {"patches": len(centres), "vertices": int(sum(counts)),
+        out[str(size)] = {"patches": len(pieces), "vertices": int(sum(counts)),
                           **{name: _stats(errors[size][name]) for name in fills}}
     return {"sizes": out, "errors": errors}
 
