@@ -30,6 +30,7 @@ import json
 from pathlib import Path
 
 import numpy as np
+import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components
 
 from ..mesh_ops import dilate_vertex_mask
@@ -121,12 +122,9 @@ def _rim_stats(adj, label: np.ndarray, free: np.ndarray, rim: np.ndarray, values
     n_comp = int(label.max()) + 1 if label.size else 0
     fi, ri = np.flatnonzero(free), np.flatnonzero(rim)
     touch = (adj[fi][:, ri] > 0).astype(np.float64).tocoo()
-    import scipy.sparse as sp
-
     m = sp.csr_matrix((np.ones(touch.nnz), (label[touch.row], touch.col)), shape=(n_comp, len(ri)))
-    m.data[:] = 1.0
     m.sum_duplicates()
-    m.data[:] = 1.0
+    m.data[:] = 1.0  # component x rim vertex: touches or not
     count = np.maximum(np.asarray(m.sum(axis=1)).ravel(), 1.0)
     mu = (m @ values[ri]) / count
     var = np.maximum((m @ values[ri] ** 2) / count - mu ** 2, 0.0)
