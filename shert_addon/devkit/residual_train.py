@@ -14,6 +14,14 @@ Huber loss, its last layer at 0 to start; the last ``n_val`` subjects validate t
 smoothed fill (:func:`case_errors`), and the step with the best validation is kept. Beside
 it, the non-deep alternative: b + alpha (h - b), alpha fitted on the training rows
 (``<out>_blend.npz``, a one-layer weights file of the same format). Deterministic by seed.
+That is ``--recipe whole`` (issue 24, next pass).
+
+The default, ``--recipe cuts`` (third pass, :func:`train_residual_cuts`): the cases are
+holes cut out of the scans and registered again (``residual_cuts``: what the cut-hole
+benchmark measures) on dressed development subjects and realistic seeds outside the
+benchmark's, with the hole-relative features ("v2"), the realistic cases counted
+``realistic_weight`` times, a smaller MLP at a lower rate, and the guard's ranges stored
+with the weights; the global scale is chosen on validation.
 """
 from __future__ import annotations
 
@@ -72,7 +80,8 @@ def sns_components(st, known_other: np.ndarray, known: np.ndarray, rng: np.rando
     return out
 
 
-def sample_case(st, data: list[dict], i: int, rng: np.random.Generator, settings: CompletionSettings) -> dict:
+def sample_case(st, data: list[dict], i: int, rng: np.random.Generator, settings: CompletionSettings,
+                features=rf.fill_features) -> dict:
     """One artificial hole set on sample ``i`` (module docstring), restricted to its free
     vertices: ``free`` (K,) indices, ``x`` (K, F) features, ``b`` (K,) biharmonic fill and
     ``truth`` (K,) metres, ``rows`` (K,) bool: known to i and hidden by the mask (measured)."""
@@ -85,7 +94,7 @@ def sample_case(st, data: list[dict], i: int, rng: np.random.Generator, settings
     hide |= sns_components(st, data[int(rng.choice(others))]["known"], s["known"] & ~parts, rng,
                            int(rng.integers(1, 4)))
     known = s["known"] & ~hide
-    feats, b, free = rf.fill_features(_input(st, s, known), settings, active=hide & s["known"])
+    feats, b, free = features(_input(st, s, known), settings, active=hide & s["known"])
     idx = np.flatnonzero(free)
     return {"free": idx, "x": feats[idx], "b": b[idx], "truth": s["displacement"][idx].astype(np.float64),
             "rows": (s["known"] & hide)[idx]}
@@ -274,5 +283,128 @@ def train_residual(out: str | Path, n_subjects: int = 100, n_val: int = 10, mask
                               {"mean": np.zeros(n), "std": np.ones(n), "W0": w, "b0": np.zeros(1)},
                               {"kind": "completion-residual", "fill_name": "learned blend", "blend_alpha": alpha,
                                "smooth_sweeps": 0, "validation": {"biharmonic": base, "blend": blend}})
+    Path(str(out) + ".log.json").write_text(json.dumps({"meta": meta, "log": log}, indent=1))
+    return {"out": str(out), **meta}
+
+
+# --- issue 24, third pass: cut-and-re-registered holes (``residual_cuts``), hole-relative features, a guard
+
+def cut_case(st, subject: dict, k: int, settings: CompletionSettings, features) -> dict:
+    """Cut set ``k`` of ``subject`` (``residual_cuts``) as a case (keys of :func:`sample_case`):
+    the cut scan's SNS output filled, the whole scan's displacement the truth, the rows the
+    vertices the cut hid near a patch (the benchmark's)."""
+    data = CompletionInput(st.faces, st.corner_uvs, subject["star_vertices"].astype(np.float64),
+                           subject["star_normals"].astype(np.float64), subject["cut_disp"][k].astype(np.float64),
+                           subject["cut_known"][k], st.vertex_part, st.body.part_labels, st.laplacian, st.adjacency,
+                           replace=tuple(subject["cut_replace"][k]))
+    test = subject["test"][k]
+    feats, b, free = features(data, settings, active=test)
+    idx = np.flatnonzero(free)
+    return {"free": idx, "x": feats[idx], "b": b[idx], "truth": subject["whole_disp"][idx].astype(np.float64),
+            "rows": test[idx], "family": subject["family"]}
+
+
+def guard_ranges(x: np.ndarray, y: np.ndarray, q: float = 0.5) -> dict:
+    """The guard's arrays (``residual_fill.guard``): each feature's training range (the
+    ``q`` and 100 - ``q`` percentiles of the rows) and the correction's bound ``clip`` (the
+    99th percentile of |target|, units DISP_SCALE)."""
+    lo, hi = np.percentile(x, [q, 100.0 - q], axis=0)
+    return {"lo": lo.astype(np.float64), "hi": hi.astype(np.float64),
+            "clip": np.array([float(np.percentile(np.abs(y), 99.0))])}
+
+
+def _ratio(v: dict, base: dict) -> tuple[float, float]:
+    return v["mean_mm"] / max(base["mean_mm"], 1e-9), v["p95_mm"] / max(base["p95_mm"], 1e-9)
+
+
+def selection_score(val: dict, base: dict) -> float:
+    """Lower is better: the worse of the dressed mean / p95 ratios to biharmonic, plus twice
+    whatever the realistic ratios exceed 1 (no worse than biharmonic there)."""
+    d = _ratio(val["dressed"], base["dressed"])
+    score = max(d)
+    if "realistic" in val:
+        score += 2.0 * max(0.0, max(_ratio(val["realistic"], base["realistic"])) - 1.0)
+    return score
+
+
+def _huber(pred: np.ndarray, y: np.ndarray, beta: float = 0.1) -> float:
+    """Mean Huber loss of ``fit_mlp`` (smooth L1, ``beta``) over all rows."""
+    e = np.abs(pred - y)
+    return round(float(np.where(e < beta, 0.5 * e ** 2 / beta, e - 0.5 * beta).mean()), 6)
+
+
+def train_residual_cuts(out: str | Path, n_dressed: int = 90, n_realistic: int = 20, n_val: int = 10,
+                        n_val_realistic: int = 4, sets: int = 3, steps: int = 1000, hidden=(32, 32),
+                        lr: float = 1e-3, every: int = 50, realistic_weight: int = 3, ensemble: int = 1,
+                        cache: str | Path = "build/learned/residual_cuts", seed: int = 0, threads: int = 1,
+                        scan_triangles: int = 60_000, sweeps: int = 4, feature_set: str = "v2",
+                        realistic_first: int = 1000, stream=None, subtemplate=None) -> dict:
+    """The third-pass recipe (``residual_cuts`` data of dressed development seeds 0..n_dressed-1
+    and realistic seeds from ``realistic_first``; the last ``n_val`` / ``n_val_realistic`` of
+    each validate): fit, guard, the global scale (0.5-1.25) with the best
+    :func:`selection_score` on validation; writes ``out`` and ``out``.log.json."""
+    import torch
+
+    from ..core.body import load_body_model
+    from ..core.registration.subtemplate import build_subtemplate
+    from .residual_cuts import build_cut_dataset
+
+    stream = stream or sys.stderr
+    torch.set_num_threads(int(threads))
+    t0 = time.perf_counter()
+    st = subtemplate or build_subtemplate(load_body_model("anny"))
+    body = st.body
+    subjects = [("dressed", s) for s in range(n_dressed)] + \
+               [("realistic", s) for s in range(realistic_first, realistic_first + n_realistic)]
+    data = build_cut_dataset(subjects, cache, sets, scan_triangles, lambda m: stream.write(m + "\n"), body, st)
+    t_data = time.perf_counter() - t0
+    names, features = rf.FEATURE_SETS[feature_set]
+    settings = CompletionSettings()
+    is_val = [(d["family"] == "dressed" and d["seed"] >= n_dressed - n_val) or
+              (d["family"] == "realistic" and d["seed"] >= realistic_first + n_realistic - n_val_realistic)
+              for d in data]
+    cases = [(v, cut_case(st, d, k, settings, features)) for d, v in zip(data, is_val) for k in range(len(d["test"]))]
+    train = [c for v, c in cases if not v]
+    train += [c for c in train if c["family"] == "realistic"] * (int(realistic_weight) - 1)
+    val = {fam: [c for v, c in cases if v and c["family"] == fam] for fam in ("dressed", "realistic")}
+    val = {k: v for k, v in val.items() if v}
+    x, y = rows_of(train)
+    t_rows = time.perf_counter() - t0 - t_data
+    adj = st.adjacency
+    base = {k: case_errors(v, adj) for k, v in val.items()}
+    stream.write(f"{len(y)} training rows from {len(train)} cut sets ({t_rows:.0f} s); validation biharmonic {base}\n")
+    ranges = guard_ranges(x, y)
+
+    def validate(params, scale=1.0):
+        p = {**params, **ranges}
+        return {k: case_errors(v, adj, lambda f: scale * rf.guarded_correction(p, f), sweeps) for k, v in val.items()}
+
+    def flat(params):
+        v = validate(params)
+        return {"mean_mm": round(selection_score(v, base), 4), "p95_mm": 0.0,
+                **{f"{k}_{m}": e[m] for k, e in v.items() for m in ("mean_mm", "p95_mm")}}
+
+    members, log = [], []
+    for m in range(int(ensemble)):  # MLPs from seeds seed, seed + 1, ...: their mean (one MLP)
+        p, lg = fit_mlp(x, y, hidden, steps, lr=lr, seed=seed + m, stream=stream, validate=flat, every=every)
+        members.append(p)
+        log += [{"member": m, **e} for e in lg]
+    params = {**(members[0] if len(members) == 1 else merge_ensemble(members)), **ranges}
+    huber = {"initial": _huber(np.zeros_like(y), y), "final": _huber(rf.mlp_forward(params, x.astype(np.float64)), y)}
+    scales = (0.5, 0.75, 1.0, 1.25)
+    by_scale = {sc: validate(params, sc) for sc in scales}
+    scale = min(scales, key=lambda sc: selection_score(by_scale[sc], base))
+    t_fit = time.perf_counter() - t0 - t_data - t_rows
+    meta = {"kind": "completion-residual", "fill_name": "learned residual", "recipe": "cuts", "feature_set": feature_set,
+            "features": list(names), "hidden": list(hidden), "steps": steps, "lr": lr, "ensemble": ensemble,
+            "realistic_weight": realistic_weight, "scale": scale,
+            "family": f"dressed development seeds 0..{n_dressed - 1} + realistic seeds "
+                      f"{realistic_first}..{realistic_first + n_realistic - 1}",
+            "validation_subjects": {"dressed": n_val, "realistic": n_val_realistic}, "sets_per_subject": sets,
+            "train_rows": int(len(y)), "train_huber": huber, "smooth_sweeps": sweeps,
+            "settings": dataclasses.asdict(settings), "guard_width": rf.GUARD_WIDTH, "validation": {"biharmonic": base, "residual": by_scale[scale],
+                                                          "by_scale": {str(k): v for k, v in by_scale.items()}},
+            "seconds": {"data": round(t_data, 1), "rows": round(t_rows, 1), "fit": round(t_fit, 1)}}
+    rf.write_residual_weights(out, params, meta)
     Path(str(out) + ".log.json").write_text(json.dumps({"meta": meta, "log": log}, indent=1))
     return {"out": str(out), **meta}
