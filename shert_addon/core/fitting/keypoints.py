@@ -11,6 +11,7 @@ poses); ``find_landmarks`` says which path ran. Pure numpy / scipy / embreex; ne
 from __future__ import annotations
 
 import itertools
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -71,16 +72,26 @@ def ring_views(vertices: np.ndarray, n_views: int = 8, size: int = 512) -> list[
 
 def render_views(target: MeshTarget, views: list[View]) -> list[np.ndarray]:
     """(S, S, 3) uint8 grey renders of the target (headlight shading |n . view|, white background)."""
-    images = []
-    for view in views:
-        rows, cols = np.mgrid[0:view.size, 0:view.size]
-        px = np.stack([cols.ravel(), rows.ravel()], 1).astype(np.float64)
-        origins, direction = view.ray(px)
-        t, face, normal = target.cast(origins, np.broadcast_to(direction, origins.shape))
-        shade = np.where(face >= 0, 0.25 + 0.7 * np.abs(normal @ direction), 1.0)
-        grey = (255 * shade.reshape(view.size, view.size)).astype(np.uint8)
-        images.append(np.repeat(grey[..., None], 3, axis=2))
-    return images
+    return [render_view(target, view) for view in views]
+
+
+def render_view(target: MeshTarget, view: View, margin_px: int = 2) -> np.ndarray:
+    """One (S, S, 3) uint8 render of ``render_views``. Rays are cast only inside the target's
+    vertices' projected bounding box (plus ``margin_px``): an orthographic ray outside it meets
+    no triangle, so the image is the same as casting every pixel (white there)."""
+    grey = np.full((view.size, view.size), 255, np.uint8)
+    uv = view.project(np.asarray(target.vertices, dtype=np.float64))
+    lo = np.clip(np.floor(uv.min(axis=0)).astype(int) - margin_px, 0, view.size)
+    hi = np.clip(np.ceil(uv.max(axis=0)).astype(int) + margin_px + 1, 0, view.size)
+    if (hi <= lo).any():
+        return np.repeat(grey[..., None], 3, axis=2)
+    rows, cols = np.mgrid[lo[1]:hi[1], lo[0]:hi[0]]
+    px = np.stack([cols.ravel(), rows.ravel()], 1).astype(np.float64)
+    origins, direction = view.ray(px)
+    t, face, normal = target.cast(origins, np.broadcast_to(direction, origins.shape))
+    shade = np.where(face >= 0, 0.25 + 0.7 * np.abs(normal @ direction), 1.0)
+    grey[lo[1]:hi[1], lo[0]:hi[0]] = (255 * shade.reshape(rows.shape)).astype(np.uint8)
+    return np.repeat(grey[..., None], 3, axis=2)
 
 
 def detector_available() -> bool:
@@ -272,8 +283,12 @@ def find_landmarks(vertices: np.ndarray, faces: np.ndarray, detector: str = "aut
         note = "keypoints: no detector installed (MediaPipe Pose model files not found), geometric start " \
                "(torso axis, facings x arm poses)" if detector == "auto" else "keypoints: off, geometric start"
         return Landmarks(method="geometric", notes=[note])
-    pose = keypoint_detector()
     target = target or MeshTarget(vertices, faces)
     views = ring_views(np.asarray(vertices), n_views, size)
-    detections = [pose(image) for image in render_views(target, views)]
+    # the renders in a thread (Embree and numpy release the GIL) while the models load and each
+    # finished view is detected: the same images and detections as one after the other
+    with ThreadPoolExecutor(1, thread_name_prefix="shert-render") as pool:
+        renders = [pool.submit(render_view, target, view) for view in views]
+        pose = keypoint_detector()
+        detections = [pose(done.result()) for done in renders]
     return landmarks_from_detections(views, detections)
