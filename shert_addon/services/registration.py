@@ -95,8 +95,8 @@ def register_scan(scan: ScanData, subtemplate: SubTemplate, params: BodyParams,
     registrar = Registrar(subtemplate, settings, completer)
     skirt = SkirtPolicy(band, scan.vertices, scan.faces, scan.oriented)
 
-    def sample(p: BodyParams) -> RegistrationResult:
-        return skirt.sample(registrar, target, p, progress)
+    def sample(p: BodyParams):  # an SNS pass; the rounds complete the one they keep (rounds.alternate)
+        return skirt.sample(registrar, target, p, progress, complete=False)
 
     result = sample(params)
     if result.garment and progress:

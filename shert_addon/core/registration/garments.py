@@ -226,16 +226,18 @@ class SkirtPolicy:
         self.band, self.vertices, self.faces, self.oriented = band, scan_vertices, scan_faces, oriented
         self._without = None
 
-    def sample(self, registrar, target, params, progress=None):
-        """``registrar.register`` of ``params`` onto ``target``, the garment's legs left out."""
+    def sample(self, registrar, target, params, progress=None, complete: bool = True):
+        """``registrar.register`` of ``params`` onto ``target``, the garment's legs left out
+        (``complete`` False: ``registrar.sample``, the pass before its completion)."""
         from .targets import MeshTarget
 
         exclude = None if self.band is None else legs_under(self.band, registrar.subtemplate, params)
         if exclude is None:
-            return registrar.register(target, params, progress)
-        if self._without is None:
-            on_garment = self.band.contains(self.vertices[self.faces].mean(axis=1), margin_cells=2)
-            self._without = MeshTarget(self.vertices, self.faces[~on_garment], oriented=self.oriented)
-        r = registrar.register(self._without, params, progress, exclude)
-        r.garment = "skirt"
-        return r
+            r = registrar.sample(target, params, progress)
+        else:
+            if self._without is None:
+                on_garment = self.band.contains(self.vertices[self.faces].mean(axis=1), margin_cells=2)
+                self._without = MeshTarget(self.vertices, self.faces[~on_garment], oriented=self.oriented)
+            r = registrar.sample(self._without, params, progress, exclude)
+            r.garment = "skirt"
+        return r.completed(progress) if complete else r

@@ -15,7 +15,8 @@ import numpy as np
 
 from ..body import lbs
 from .follow import FollowSettings
-from .completion import ClassicalCompleter, CompletionInput, CompletionSettings, Completer, part_mask, repair_shards
+from .completion import (ClassicalCompleter, CompletionInput, CompletionSettings, Completer, fill_constraints, part_mask,
+                         repair_shards, shard_region)
 from . import parts as part_rules
 from ..metrics.measures import hole_fraction
 from ..mesh_ops import vertex_areas, vertex_normals
@@ -110,6 +111,17 @@ class RegistrationResult:
     def faces(self) -> np.ndarray:
         return self.subtemplate.faces
 
+    def completed(self, progress: Progress | None = None) -> "RegistrationResult":
+        """Itself (a ``SampledPass`` completes on this call)."""
+        return self
+
+    def refit_pairs(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(base-mesh vertices (P,) SNS sampled and completion left, their positions (P, 3),
+        the posed template's normals there (P, 3)): what a fit <-> SNS round refits to."""
+        n0 = self.subtemplate.body.n_vertices
+        pairs = np.flatnonzero(~self.completed_mask[:n0])
+        return pairs, self.posed_vertices[pairs], self.subtemplate.normals(self.template_posed)[:n0][pairs]
+
     def hole_mask_uv(self, resolution: int = 1024) -> np.ndarray:
         """(R, R) bool: the SNS hole mask rasterised in the body's UV layout (row 0 = top)."""
         from ..texture.uvmap import UVRaster, rasterize_vertex_mask
@@ -172,6 +184,13 @@ class Registrar:
         posed by ``params``; e.g. ``MeshTarget(V, F)`` or ``ScanData.target``). ``exclude``
         (N,) bool: sub-template vertices not sampled (holes for completion: legs under a
         skirt, regions a user masked)."""
+        return self.sample(target, params, progress, exclude).completed(progress)
+
+    def sample(self, target: Target, params: BodyParams, progress: Progress | None = None,
+               exclude: np.ndarray | None = None) -> "SampledPass":
+        """The first half of ``register``: the posed sub-template, SNS, the hole fraction (a
+        CoverageError when too little is covered) and the parts' decision; ``completed()`` on
+        the returned pass does the rest (the fill, the shard repair, the unpose)."""
         report = progress or (lambda f, m: None)
         check_params(params)
         t_start = time.perf_counter()
@@ -195,24 +214,27 @@ class Registrar:
                       height=height, template=self._sns_template,
                       cast_mask=None if exclude is None else ~np.asarray(exclude, bool))
         timings["sns_s"] = time.perf_counter() - t
-        hole = sns.hole_mask
-        fraction = hole_fraction(hole, posed.vertices, st.faces)
+        fraction = hole_fraction(sns.hole_mask, posed.vertices, st.faces)
         if fraction > self.settings.max_hole_fraction:
             t_connect = self.settings.sns.t_connect
             raise CoverageError(1 - fraction, self.settings.max_hole_fraction,
                                 None if t_connect == DEFAULT_T_CONNECT else t_connect, sns.culled_by_size)
+        decision = self._decide_parts(sns, posed.vertices)
+        timings["total_s"] = time.perf_counter() - t_start
+        return SampledPass(self, self._sns_template, params, posed, normals, sns, fraction, decision,
+                           None if exclude is None else np.asarray(exclude, bool), timings)
 
+    def _complete(self, p: "SampledPass", progress: Progress | None = None) -> RegistrationResult:
+        """The second half of ``register`` on a pass of ``sample``."""
+        report = progress or (lambda f, m: None)
+        t_start = time.perf_counter()
+        timings = dict(p.timings)
+        st, sns, posed, normals, sns_template = self.subtemplate, p.sns, p.posed, p.normals, p.sns_template
         report(0.5, "completing holes")
         t = time.perf_counter()
-        sns_template = self._sns_template
-        decision = self._decide_parts(sns, posed.vertices)
-        replaced = part_rules.template_labels(decision)
-        template_mask = part_mask(st.vertex_part, st.body.part_labels, replaced)
-        data = CompletionInput(st.faces, st.corner_uvs, sns_template.star_vertices, sns_template.star_normals,
-                               sns.displacement, sns.vertex_valid, st.vertex_part, st.body.part_labels,
-                               st.laplacian, st.adjacency, replace=replaced)
-        displacement = self.completer.complete(data)
-        completed = hole | (np.abs(displacement - sns.displacement) > 1e-6)
+        template_mask = p.template_mask
+        displacement = self.completer.complete(p.completion_input())
+        completed = sns.hole_mask | (np.abs(displacement - sns.displacement) > 1e-6)
         timings["completion_s"] = time.perf_counter() - t
         if self.settings.sns.t_stretch is not None:
             t = time.perf_counter()
@@ -227,12 +249,75 @@ class Registrar:
         final = posed.vertices + displacement[:, None] * normals
         rest = lbs.unskin_vertices(final, st.skin_indices, st.skin_weights, posed.skinning)
         timings["unpose_s"] = time.perf_counter() - t
-        timings["total_s"] = time.perf_counter() - t_start
+        timings["total_s"] = timings["total_s"] + time.perf_counter() - t_start
         report(1.0, "registered")
-        return RegistrationResult(st, params, final, rest, posed.vertices, displacement, hole, completed,
-                                  fraction, timings, dict(sns.timings),
-                                  excluded=None if exclude is None else np.asarray(exclude, bool),
-                                  parts=decision, template_mask=template_mask)
+        result = RegistrationResult(st, p.params, final, rest, posed.vertices, displacement, sns.hole_mask, completed,
+                                    p.hole_fraction, timings, dict(sns.timings), excluded=p.excluded,
+                                    parts=p.parts, template_mask=template_mask)
+        result.garment = p.garment
+        return result
+
+
+@dataclass
+class SampledPass:
+    """One registration before its completion (``Registrar.sample``): the posed sub-template
+    ``posed`` and its vertex ``normals`` (N, 3), the SNS result, the hole fraction, the parts'
+    decision, the excluded vertices and the seconds so far. ``completed()`` gives the
+    RegistrationResult (made once); ``refit_pairs()`` what a fit <-> SNS round refits to, from
+    the SNS hits alone (no fill is solved for a pass a round replaces)."""
+
+    registrar: Registrar
+    sns_template: SNSTemplate
+    params: BodyParams
+    posed: object
+    normals: np.ndarray
+    sns: object
+    hole_fraction: float
+    parts: dict
+    excluded: np.ndarray | None
+    timings: dict[str, float]
+    garment: str | None = None
+    _result: RegistrationResult | None = None
+
+    @property
+    def subtemplate(self) -> SubTemplate:
+        return self.registrar.subtemplate
+
+    @property
+    def template_mask(self) -> np.ndarray:
+        """(N,) bool vertices of the parts the decision takes from the template."""
+        st = self.registrar.subtemplate
+        return part_mask(st.vertex_part, st.body.part_labels, part_rules.template_labels(self.parts))
+
+    def completion_input(self) -> CompletionInput:
+        st, sns = self.registrar.subtemplate, self.sns
+        return CompletionInput(st.faces, st.corner_uvs, self.sns_template.star_vertices,
+                               self.sns_template.star_normals, sns.displacement, sns.vertex_valid, st.vertex_part,
+                               st.body.part_labels, st.laplacian, st.adjacency,
+                               replace=part_rules.template_labels(self.parts))
+
+    def completed(self, progress: Progress | None = None) -> RegistrationResult:
+        if self._result is None:
+            self._result = self.registrar._complete(self, progress)
+        return self._result
+
+    def refit_pairs(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(body vertex indices (P,), their points on the scan (P, 3), the posed normals (P, 3)):
+        the base-mesh vertices the classical fill keeps (``fill_constraints``: sampled, off the
+        holes' dilated rims and the template parts' blend bands), less the shards' vertices and
+        two rings around them (``shard_region``: what the repair would move)."""
+        reg, sns = self.registrar, self.sns
+        st, tpl = reg.subtemplate, self.sns_template
+        n0 = st.body.n_vertices
+        _, fixed, replaced = fill_constraints(self.completion_input(), reg.settings.completion)
+        keep = fixed & ~replaced & ~sns.hole_mask
+        if reg.settings.sns.t_stretch is not None:
+            keep &= ~shard_region(sns.displacement, self.posed.vertices, self.normals, tpl.faces_t,
+                                  tpl.adjacency.pairs, tpl.posed_geom.longest_sq, tpl.posed_pair_cos, st.adjacency,
+                                  reg.settings.sns.t_stretch, movable=~self.template_mask)
+        pairs = np.flatnonzero(keep[:n0])
+        points = self.posed.vertices[pairs] + sns.displacement[pairs, None] * self.normals[pairs]
+        return pairs, points, self.normals[pairs]
 
 
 def refine_result(result: RegistrationResult, refiner, target, colors: np.ndarray | None, iterations: int,
