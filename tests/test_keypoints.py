@@ -104,3 +104,22 @@ def test_without_a_detector_the_geometric_path_is_said(monkeypatch):
     assert lm.method == "geometric" and not lm.points and "no detector" in lm.notes[0]
     with pytest.raises(FileNotFoundError, match="reinstall the add-on .*pip install --no-deps mediapipe"):
         kp.find_landmarks(np.zeros((3, 3)), np.array([[0, 1, 2]]), "mediapipe")
+
+
+def test_render_casts_only_inside_the_scan_but_gives_every_pixel(views):
+    """The renders cast rays inside the scan's projected bounding box only: the image is the
+    same, pixel for pixel, as casting all of them (white where nothing is hit)."""
+    from shert_addon.devkit.sns_bench import uv_sphere
+
+    v, f = uv_sphere(12, 24, 0.25)
+    target = MeshTarget(v + [0.2, -0.1, 1.1], f)
+    for view in views[:3]:
+        rows, cols = np.mgrid[0:view.size, 0:view.size]
+        origins, direction = view.ray(np.stack([cols.ravel(), rows.ravel()], 1).astype(np.float64))
+        _, face, normal = target.cast(origins, np.broadcast_to(direction, origins.shape))
+        shade = np.where(face >= 0, 0.25 + 0.7 * np.abs(normal @ direction), 1.0)
+        every = (255 * shade.reshape(view.size, view.size)).astype(np.uint8)
+        image = kp.render_view(target, view)
+        assert (every < 255).sum() > 1000  # the sphere is in the picture
+        np.testing.assert_array_equal(image[..., 0], every)
+        np.testing.assert_array_equal(image[..., 2], every)

@@ -87,3 +87,31 @@ def test_blender_rig_takes_the_refined_pose(addon, anny_body, misfit):
     np.testing.assert_allclose(now.shape, result.params.shape, atol=1e-6)
     deformed = bmesh.mesh_arrays(obj, evaluated=True)["vertices"]  # posed by the armature (rig at the origin)
     assert np.abs(deformed - result.posed_vertices).max() < 1e-3
+
+
+def test_a_pass_completes_as_register_and_its_refit_pairs_are_sns_hits(anny_subtemplate, misfit):
+    """``Registrar.sample`` then ``completed()`` is ``register``, bit for bit; a round that
+    does not complete the pass refits to the completed result's pairs, at their SNS hits
+    (the same points but where the shard repair moved them)."""
+    from shert_addon.core.registration.pipeline import Registrar
+    from shert_addon.core.registration.targets import MeshTarget
+
+    subject, start = misfit
+    target = MeshTarget(subject.scan.vertices, subject.scan.faces)
+    reg = Registrar(anny_subtemplate)
+    whole = reg.register(target, start)
+    sampled = reg.sample(target, start)
+    pairs, points, normals = sampled.refit_pairs()
+    done = sampled.completed()
+    assert sampled.completed() is done  # completed once
+    np.testing.assert_array_equal(done.posed_vertices, whole.posed_vertices)
+    np.testing.assert_array_equal(done.completed_mask, whole.completed_mask)
+    old_pairs, old_points, old_normals = done.refit_pairs()
+    # (a vertex the fill frees but leaves within 1e-6 m of its SNS value is a pair there too)
+    assert np.isin(pairs, old_pairs).all() and len(pairs) >= 0.99 * len(old_pairs)
+    at = np.searchsorted(old_pairs, pairs)
+    np.testing.assert_array_equal(normals, old_normals[at])
+    repaired = np.abs(done.displacement - sampled.sns.displacement)[pairs] > 1e-9
+    moved = np.linalg.norm(points - old_points[at], axis=1) > 1e-9
+    np.testing.assert_array_equal(moved, repaired)
+    assert repaired.mean() < 0.1

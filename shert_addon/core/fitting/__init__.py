@@ -198,6 +198,8 @@ def _detected_landmarks(body, scan: PreparedScan, keypoints: str) -> tuple[dict,
 STAGE_STOP = 0.002  # a coarse or fine stage ends when its energy falls by less than 0.2 % between refreshes
 SCOUT_ITERS, START_ITERS = 30, 30  # rigid steps scouting every start / aligning the best per facing
 # (10 scouting steps and 20 more on the best cost dressed 100009 0.26 cm: the second run restarts Adam)
+SCOUT_PRUNE_AT, SCOUT_PRUNE_RATIO = 10, np.inf  # a start whose energy at this step is this many times the best
+# start's there is not scouted further (np.inf: every start scouted to the end)
 CONTENDER_RATIO = 1.5  # a start whose energy is this many times the best one's is not refined further
 
 
@@ -206,11 +208,14 @@ def _scout_starts(obj: Objective, body, scan: PreparedScan, facing, b2s_w: float
     steps on few points (1,000 scan, 1,500 body: a cheap score), the best per facing (aligned
     on to ``START_ITERS`` when more) scored as before; the best three facings, less those
     ``CONTENDER_RATIO`` x worse than the best."""
-    scouts = []
-    for h in hypotheses(body, scan, facings=_facing_override(facing)):
-        s = FitState(h.rotation, np.zeros(3), h.translation, h.rotations, h.shape, h.name)
-        scouts.append(obj.run(s, StageSettings(iters=SCOUT_ITERS, n_points=1000, sigma_cm=6.0, b2s_weight=b2s_w,
-                                               b2s_gate_cm=8.0, n_body=1500, lr=2.0)))
+    cfg = StageSettings(iters=SCOUT_ITERS, n_points=1000, sigma_cm=6.0, b2s_weight=b2s_w, b2s_gate_cm=8.0,
+                        n_body=1500, lr=2.0)
+    stages = [obj.stage(FitState(h.rotation, np.zeros(3), h.translation, h.rotations, h.shape, h.name), cfg)
+              for h in hypotheses(body, scan, facings=_facing_override(facing))]
+    # every start to its refresh at step SCOUT_PRUNE_AT; those far above the best there stop (the others
+    # go on as if never paused: the same steps, the same states)
+    early = [_advance(stage, SCOUT_PRUNE_AT) for stage in stages]
+    scouts = [_finish(stage) for stage, e in zip(stages, early) if e <= SCOUT_PRUNE_RATIO * min(early)]
     scouts.sort(key=lambda s: s.energy)
     starts = []
     for s in _diverse(scouts, 4):
@@ -222,6 +227,23 @@ def _scout_starts(obj: Objective, body, scan: PreparedScan, facing, b2s_w: float
     starts.sort(key=lambda s: s.energy)
     starts = _diverse(starts, 3)
     return [s for s in starts if s.energy <= CONTENDER_RATIO * starts[0].energy]
+
+
+def _advance(stage, step: int) -> float:
+    """Run ``stage`` (``Objective.stage``) to its refresh at ``step``; the energy there (inf if it ended first)."""
+    for it, energy in stage:
+        if it >= step:
+            return energy
+    return np.inf
+
+
+def _finish(stage) -> FitState:
+    """Run ``stage`` to its end; its state."""
+    while True:
+        try:
+            next(stage)
+        except StopIteration as done:
+            return done.value
 
 
 def _fit(scan_vertices, scan_faces, body, units, up, facing, landmarks, progress, seed, keypoints) -> FitResult:

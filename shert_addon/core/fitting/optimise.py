@@ -254,6 +254,17 @@ class Objective:
     # -- one stage -------------------------------------------------------------------
     def run(self, state: FitState, cfg: StageSettings) -> FitState:
         """Minimise the energy over the stage's free variables; returns the updated state."""
+        stage = self.stage(state, cfg)
+        while True:
+            try:
+                next(stage)
+            except StopIteration as done:
+                return done.value
+
+    def stage(self, state: FitState, cfg: StageSettings):
+        """``run`` as a generator: yields (step, energy) at every correspondence refresh (before
+        its stop test), so a caller may drop a stage part-way (``core.fitting._scout_starts``);
+        its return value (``StopIteration.value``) is the state ``run`` returns."""
         pts = self.points[self.order[: cfg.n_points]]
         pn = self.normals[self.order[: cfg.n_points]]
         sub = self.vertex_subset(cfg.n_body)
@@ -311,6 +322,7 @@ class Objective:
             if it % cfg.every == 0:
                 if self.history is not None:
                     self.history.append((cfg.sigma_cm, it, energy))
+                yield it, energy
                 # the first refresh may raise the energy (pairs moved with the body): judged from the second on
                 if cfg.stop is not None and before is not None and energy > (1.0 - cfg.stop) * before:
                     break  # no longer falling: these variables are the stage's result

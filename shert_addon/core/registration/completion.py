@@ -154,28 +154,6 @@ class ClassicalCompleter:
         return smooth_fill(lap, values, known, 2 if s.method == "biharmonic" else 1)
 
 
-def shard_region(displacement: np.ndarray, posed_vertices: np.ndarray, normals: np.ndarray, faces_t: np.ndarray,
-                 pairs: np.ndarray, template_longest_sq: np.ndarray, template_pair_cos: np.ndarray,
-                 adjacency: sp.csr_matrix, max_stretch: float = 3.0, movable: np.ndarray | None = None
-                 ) -> np.ndarray:
-    """(N,) bool: the vertices ``repair_shards`` (same arguments) fills again in its first
-    round: those of the shards of ``posed_vertices + d * normals`` and two rings around them
-    (``movable`` ones only). No fill is solved: the test alone."""
-    verts = posed_vertices + np.asarray(displacement, np.float64)[:, None] * normals
-    with np.errstate(invalid="ignore"):
-        n, sq = face_geometry_columns(verts, faces_t)
-        bad = np.union1d(np.flatnonzero(stretched_faces(template_longest_sq, sq, max_stretch)),
-                         pairs[np.flatnonzero(folded_pairs(template_pair_cos, n, pairs))].ravel())
-    allowed = np.ones(len(verts), bool) if movable is None else np.asarray(movable, bool)
-    region = np.zeros(len(verts), bool)
-    on = np.unique(faces_t[:, bad]) if bad.size else np.zeros(0, np.int64)
-    on = on[allowed[on]]
-    if on.size:
-        grown = grow_vertex_set(on, adjacency, 2)
-        region[grown[allowed[grown]]] = True
-    return region
-
-
 def repair_shards(displacement: np.ndarray, posed_vertices: np.ndarray, normals: np.ndarray,
                   faces_t: np.ndarray, pairs: np.ndarray, template_longest_sq: np.ndarray,
                   template_pair_cos: np.ndarray, laplacian: sp.csr_matrix, adjacency: sp.csr_matrix,

@@ -16,7 +16,7 @@ import numpy as np
 from ..body import lbs
 from .follow import FollowSettings
 from .completion import (ClassicalCompleter, CompletionInput, CompletionSettings, Completer, fill_constraints, part_mask,
-                         repair_shards, shard_region)
+                         repair_shards)
 from . import parts as part_rules
 from ..metrics.measures import hole_fraction
 from ..mesh_ops import vertex_areas, vertex_normals
@@ -304,17 +304,14 @@ class SampledPass:
     def refit_pairs(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(body vertex indices (P,), their points on the scan (P, 3), the posed normals (P, 3)):
         the base-mesh vertices the classical fill keeps (``fill_constraints``: sampled, off the
-        holes' dilated rims and the template parts' blend bands), less the shards' vertices and
-        two rings around them (``shard_region``: what the repair would move)."""
+        holes' dilated rims and the template parts' blend bands: the pairs of the completed
+        result) at their SNS hits (a shard's vertices too, which the completed result has
+        repaired: docs/benchmarks.md "Issue 26, third pass" measured both)."""
         reg, sns = self.registrar, self.sns
-        st, tpl = reg.subtemplate, self.sns_template
+        st = reg.subtemplate
         n0 = st.body.n_vertices
         _, fixed, replaced = fill_constraints(self.completion_input(), reg.settings.completion)
         keep = fixed & ~replaced & ~sns.hole_mask
-        if reg.settings.sns.t_stretch is not None:
-            keep &= ~shard_region(sns.displacement, self.posed.vertices, self.normals, tpl.faces_t,
-                                  tpl.adjacency.pairs, tpl.posed_geom.longest_sq, tpl.posed_pair_cos, st.adjacency,
-                                  reg.settings.sns.t_stretch, movable=~self.template_mask)
         pairs = np.flatnonzero(keep[:n0])
         points = self.posed.vertices[pairs] + sns.displacement[pairs, None] * self.normals[pairs]
         return pairs, points, self.normals[pairs]
