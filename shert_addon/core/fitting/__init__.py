@@ -198,7 +198,7 @@ def _detected_landmarks(body, scan: PreparedScan, keypoints: str) -> tuple[dict,
 STAGE_STOP = 0.002  # a coarse or fine stage ends when its energy falls by less than 0.2 % between refreshes
 SCOUT_ITERS, START_ITERS = 30, 30  # rigid steps scouting every start / aligning the best per facing
 # (10 scouting steps and 20 more on the best cost dressed 100009 0.26 cm: the second run restarts Adam)
-SCOUT_PRUNE_AT, SCOUT_PRUNE_RATIO = 10, np.inf  # a start whose energy at this step is this many times the best
+SCOUT_PRUNE_AT, SCOUT_PRUNE_RATIO = 10, 2.0  # a start whose energy at this step is this many times the best
 # start's there is not scouted further (np.inf: every start scouted to the end)
 CONTENDER_RATIO = 1.5  # a start whose energy is this many times the best one's is not refined further
 
