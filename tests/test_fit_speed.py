@@ -155,3 +155,25 @@ def test_clustered_copy_fits_like_the_scan(anny_body, subject, monkeypatch):
     truth = anny_body.pose(subject.params.shape, subject.params.pose).joints[ji]
     fitted = res.frame.invert(anny_body.pose(res.params.shape, res.params.pose).joints[ji])
     assert np.linalg.norm(fitted - truth, axis=1).mean() < 0.03
+
+
+def test_scouting_drops_far_starts_and_the_others_run_as_if_never_paused(anny_body, subject):
+    """``Objective.stage`` paused at a refresh and resumed gives ``run``'s state bit for bit, even
+    with another start's stage run in between; the scouting's pruning keeps a start near the
+    best and drops one far above it."""
+    from shert_addon.core import fitting
+
+    cfg = StageSettings(iters=30, n_points=1000, sigma_cm=6.0, n_body=1500, lr=2.0)
+    near = _true_state(anny_body, subject)
+    far = _true_state(anny_body, subject)
+    far.t = far.t + [0.0, 0.0, 0.4]  # 40 cm up: a start the scan does not support
+    whole = _objective(anny_body, subject).run(near, cfg)
+    obj = _objective(anny_body, subject)
+    a, b = obj.stage(near, cfg), obj.stage(far, cfg)
+    e_near, e_far = fitting._advance(a, fitting.SCOUT_PRUNE_AT), fitting._advance(b, fitting.SCOUT_PRUNE_AT)
+    assert e_far > fitting.SCOUT_PRUNE_RATIO * e_near  # the far start would be dropped there
+    fitting._finish(b)
+    resumed = fitting._finish(a)
+    for x, y in ((resumed.delta, whole.delta), (resumed.t, whole.t), (resumed.rotations, whole.rotations)):
+        np.testing.assert_array_equal(x, y)
+    assert resumed.energy == whole.energy
