@@ -63,8 +63,8 @@ def refit_to_pairs(dbody, params: BodyParams, vertex_index: np.ndarray, points: 
             break
         _, g_r = robust_plane(r, nrm, sigma_cm)
         g_r /= n
-        g_x = np.zeros_like(tape.vertices)
-        np.add.at(g_x, inverse, 100.0 * g_r)
+        w = 100.0 * g_r  # summed per vertex by bincount (np.add.at's sums, several times faster)
+        g_x = np.stack([np.bincount(inverse, weights=w[:, c], minlength=len(unique)) for c in range(3)], axis=1)
         g_offset = 2.0 * offset * np.bincount(group_of, (g_r * nrm).sum(1), minlength=len(groups))
         g_shape, g_rot, g_t = dbody.backward(tape, g_x)
         _, g_prior = prior.energy(rotations)
