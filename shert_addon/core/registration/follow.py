@@ -24,7 +24,7 @@ import scipy.sparse as sp
 
 from ..mesh_ops import dilate_vertex_mask, face_normals, grow_vertex_set, vertex_normals
 from .sparse_solve import solve_spd
-from .targets import Target
+from .targets import MeshTarget, Target
 
 
 @dataclass
@@ -55,6 +55,14 @@ class FollowSettings:
     taper_rings: int = 3  # a scale-down fades out over this many rings around the pulled-back vertices
     free_rings: int = 4  # the solve's free set: the vertices off the scan and this many rings around them
     resolves: int = 4  # "resolve": the solves without the dropped hits before the scale-down
+    # the second phase (follow_closest.py): the vertices still off the scan moved in 3-D onto its closest point
+    closest: bool = True
+    closest_reach: float = 0.03  # metres: the farthest closest point taken
+    closest_agreement: float = 0.5  # min cos between the scan's face there and the result's vertex normal
+    closest_iterations: int = 3
+    claim_gap: float = 0.004  # metres: a target this near a vertex on the scan from elsewhere is claimed
+    claim_radius: float = 0.04  # metres (rest pose): "elsewhere" is farther than this from the vertex
+    max_stretch: float = 3.0  # the shard test's stretch (SNS's t_stretch)
 
 
 def _hits(target: Target, vertices: np.ndarray, normals: np.ndarray, s: FollowSettings, start: float = 1e-3):
@@ -79,7 +87,12 @@ def _solve(free: np.ndarray, target: np.ndarray, weight: np.ndarray, laplacian_c
     min sum w (x - target)^2 + lam |L x|^2 (the change is smooth; the sampled detail stays)."""
     lap = laplacian_csc[:, free]  # the fixed vertices' change is 0: their columns drop out
     a = (sp.diags(weight + 1e-9) + lam * (lap.T @ lap)).tocsc()
-    return solve_spd(a, weight * target)
+    return solve_spd(a, _column(weight, target) * target)
+
+
+def _column(values: np.ndarray, like: np.ndarray) -> np.ndarray:
+    """``values`` (K,) shaped to broadcast against ``like`` (K,) or (K, 3) (a 3-D change)."""
+    return values if like.ndim == 1 else values[:, None]
 
 
 def _bad_faces(vertices: np.ndarray, faces: np.ndarray, template_normals: np.ndarray, template_area: np.ndarray,
@@ -109,15 +122,20 @@ def _taper(seed: np.ndarray, adjacency: sp.csr_matrix, rings: int) -> np.ndarray
     return out
 
 
-def _pull_back(x, d, free, goal, w, faces, tn, ta, bad_before, lap, adjacency, s: FollowSettings, pos, pulled):
+def _pull_back(x, d, free, goal, w, faces, tn, ta, bad_before, lap, adjacency, s: FollowSettings, pos, pulled,
+               extra=None):
     """The change ``x`` (K,) of the ``free`` vertices with no face it folds or stretches (never
     one folded before), or None if it cannot be mended. ``pullback`` "resolve": the hits of
     the vertices around such faces (one ring) are dropped and the smooth change solved again
     (``resolves`` times at most), then, as "scale", the change around what is left is scaled down (x0.3,
     6 times, then undone), tapered over ``taper_rings`` rings ("scale" alone: not tapered).
-    ``pulled`` [int]: the faces found, summed over the loops."""
+    ``pulled`` [int]: the faces found, summed over the loops. ``d`` (N,) offsets and ``x``
+    (K,), or (N, 3) and (K, 3) changes (the closest-point phase); ``extra``: a further
+    test (vertices (N, 3) -> (M,) bool over all faces, e.g. the shard test), which tests
+    every face."""
     n = len(d)
-    near = _faces_touching(faces, free, n)  # only the faces with a free vertex move: the others keep their state
+    # only the faces with a free vertex move: the others keep their state
+    near = np.arange(len(faces)) if extra is not None else _faces_touching(faces, free, n)
     faces, tn, ta, bad_before = faces[near], tn[near], ta[near], bad_before[near]
     dropped = np.zeros(len(free), bool)
     resolves = s.resolves if s.pullback == "resolve" else 0
@@ -125,7 +143,11 @@ def _pull_back(x, d, free, goal, w, faces, tn, ta, bad_before, lap, adjacency, s
     for loop in range(16 + resolves):
         trial = d.copy()
         trial[free] += x
-        bad = _bad_faces(pos(trial), faces, tn, ta, s.max_turn) & ~bad_before
+        moved = pos(trial)
+        bad = _bad_faces(moved, faces, tn, ta, s.max_turn)
+        if extra is not None:
+            bad |= extra(moved)
+        bad &= ~bad_before
         if not bad.any():
             return x
         pulled[0] += int(bad.sum())
@@ -136,7 +158,7 @@ def _pull_back(x, d, free, goal, w, faces, tn, ta, bad_before, lap, adjacency, s
             x = _solve(free, goal, w * ~dropped, lap, s.smoothness)
             continue
         back = _taper(dilate_vertex_mask(seed, adjacency, 2), adjacency, rings)[free]
-        x = x * (1.0 - (0.7 if loop < resolves + 6 else 1.0) * back)  # scaled down, then (still folded) undone
+        x = x * _column(1.0 - (0.7 if loop < resolves + 6 else 1.0) * back, x)  # scaled down, then (still folded) undone
     return None
 
 
@@ -202,6 +224,21 @@ def follow_scan(template_vertices: np.ndarray, template_normals: np.ndarray, dis
     return d, on_scan, figures
 
 
+def _closest_phase(result, start: np.ndarray, target: MeshTarget, movable: np.ndarray, on_scan: np.ndarray,
+                   counted: np.ndarray, s: FollowSettings):
+    """``follow_closest.follow_closest`` on the first phase's result ``start`` (N, 3): the
+    vertices SNS sampled or the first phase put on the scan anchor it and claim their scan."""
+    from ..metrics.measures import ClosestPointIndex
+    from .follow_closest import follow_closest
+
+    st = result.subtemplate
+    index = ClosestPointIndex(np.asarray(target.vertices, np.float64), target.faces)
+    sampled = (on_scan | ~np.asarray(result.hole_mask, bool)) & counted
+    rest = st.rest_vertices(result.params.shape)
+    return follow_closest(result.template_posed, start, st.faces, index, target.oriented, movable, sampled, rest,
+                          st.laplacian, st.adjacency, s, counted=counted)
+
+
 def follow_result(result, target: Target, settings: FollowSettings | None = None, keep: np.ndarray | None = None):
     """Run :func:`follow_scan` on a ``pipeline.RegistrationResult`` in place: posed and rest
     vertices, the displacement (the offset along the template normal), the hole and
@@ -228,6 +265,11 @@ def follow_result(result, target: Target, settings: FollowSettings | None = None
     d, on_scan, figures = follow_scan(result.template_posed, normals, displacement, st.faces, target, ~fixed,
                                       st.laplacian, st.adjacency, s, counted=~kept)
     final = result.posed_vertices + (d - displacement)[:, None] * normals
+    if s.closest and isinstance(target, MeshTarget):
+        final, on_closest, more = _closest_phase(result, final, target, ~fixed, on_scan, ~kept, s)
+        on_scan |= on_closest
+        figures.update(more)
+        d = np.einsum("ij,ij->i", final - result.template_posed, normals)
     result.posed_vertices = final
     result.rest_vertices = st.unpose(final, result.params.shape, result.params.pose)
     result.displacement = d

@@ -1,0 +1,145 @@
+"""The follow step's second phase: move the vertices the normal casts left off the scan
+(armpits, a baggy crotch, hems and folds: the scan lies beside the vertex, not in front of
+it) onto the scan's closest point, in 3-D, smoothly and with no fold.
+
+Each iteration queries the closest scan point q of every movable vertex still off the scan
+(``ClosestPointIndex``); q is a target when it lies within ``closest_reach``, the scan's
+face there faces the way the result's vertex normal does (cos >= ``closest_agreement``: not
+the other side of a thin sleeve, not the other leg's facing thigh), and no vertex already on
+the scan that belongs elsewhere (more than ``claim_radius`` away in the rest pose) lies
+within ``claim_gap`` of q (that scan is claimed by another part). The change X (K, 3) of the
+free vertices (those off the scan and ``free_rings`` rings around them) solves the same
+smooth problem as the first phase, per coordinate,
+
+    min  sum_i w_i |X_i - (q_i - p_i)|^2 + lam * |L X|^2,   X = 0 on the fixed vertices,
+
+anchors (vertices on the scan) held at 0 with ``anchor_weight``; targets the smooth change
+misses by more than ``outlier`` are dropped. Faces it folds, turns, stretches or makes
+shards of (``mesh_ops.shard_mask``, SNS's test) are pulled back as in the first phase
+(``follow._pull_back``). A vertex counts as on the scan when its closest point is a target
+within ``on_scan``.
+"""
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from ..mesh_ops import face_geometry_columns, face_normals, face_pairs, grow_vertex_set, pair_cosines, shard_mask, \
+    unit_columns, vertex_normals
+
+
+def closest_targets(index, points: np.ndarray, normals: np.ndarray, reach: float, agreement: float,
+                    oriented: bool, claimed_by: np.ndarray | None, rest: np.ndarray, rest_points: np.ndarray,
+                    claim_gap: float, claim_radius: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(offset q - p (K, 3), distance (K,), acceptable (K,) bool, claimed (K,) bool: rejected
+    by the claim test alone) of the closest scan points q
+    of ``points`` (K, 3) with unit vertex normals (K, 3). ``index``: a ``ClosestPointIndex``
+    of the scan; ``claimed_by`` (S, 3): the result's vertices already on the scan, with their
+    rest positions ``rest`` (S, 3); ``rest_points`` (K, 3): the rest positions of ``points``."""
+    dist, q, face = index.query(points)
+    cos = np.einsum("ij,ij->i", index.face_normal[face], normals)
+    ok = (dist <= reach) & ((cos if oriented else np.abs(cos)) >= agreement)
+    far_part = np.zeros(len(points), bool)
+    if claimed_by is not None and len(claimed_by) and ok.any():
+        gap, who = cKDTree(claimed_by).query(q[ok], distance_upper_bound=claim_gap)
+        near = np.isfinite(gap)
+        rows = np.flatnonzero(ok)[near]
+        far_part[rows] = np.linalg.norm(rest[who[near]] - rest_points[rows], axis=1) > claim_radius
+    return q - points, dist, ok & ~far_part, far_part
+
+
+class ShardTest:
+    """SNS's shard test (a face stretched past ``max_stretch`` x the template's longest edge,
+    or a folded pair of faces) against the posed template (N, 3), faces (M, 3)."""
+
+    def __init__(self, template: np.ndarray, faces: np.ndarray, max_stretch: float = 3.0):
+        self.faces_t = np.ascontiguousarray(np.asarray(faces, np.int32).T)
+        self.pairs = face_pairs(faces)
+        n, sq = face_geometry_columns(template, self.faces_t)
+        self.longest = np.maximum(np.maximum(sq[0], sq[1]), sq[2])
+        self.pair_cos = pair_cosines(unit_columns(n), self.pairs)
+        self.max_stretch = max_stretch
+
+    def __call__(self, vertices: np.ndarray) -> np.ndarray:
+        """(M,) bool shards of ``vertices`` (N, 3)."""
+        with np.errstate(invalid="ignore"):
+            n, sq = face_geometry_columns(vertices, self.faces_t)
+            return shard_mask(self.longest, self.pair_cos, n, sq, self.pairs, self.max_stretch)
+
+
+def follow_closest(template_vertices: np.ndarray, start: np.ndarray, faces: np.ndarray, index, oriented: bool,
+                   movable: np.ndarray, on_scan: np.ndarray, rest: np.ndarray, laplacian, adjacency, s,
+                   counted: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, dict]:
+    """(vertices (N, 3), on_scan (N,) bool, figures) of the closest-point phase from the
+    result ``start`` (N, 3) (the first phase's), the posed template (N, 3), faces (M, 3), a
+    ``ClosestPointIndex`` of the scan (``oriented``: its winding is consistent). ``movable``
+    (N,) bool; ``on_scan`` (N,) bool: vertices already on the scan (anchors, and the claims);
+    ``rest`` (N, 3): the template's rest positions (the claim test's "elsewhere"); ``s``: a
+    ``follow.FollowSettings``; ``counted``: the vertices tested for ``on_scan`` at the end
+    (None: the movable ones). Figures: vertices moved, the mean and largest move (mm), faces
+    pulled back, targets rejected by the claim test (last iteration)."""
+    from .follow import _bad_faces, _pull_back, _solve
+
+    movable = np.asarray(movable, bool)
+    tn = face_normals(template_vertices, faces, normalize=False)
+    ta = np.linalg.norm(tn, axis=1)
+    tn = tn / np.maximum(ta, 1e-30)[:, None]
+    shards = ShardTest(template_vertices, faces, getattr(s, "max_stretch", 3.0))
+    lap = laplacian.tocsc()
+    base = np.asarray(start, np.float64)
+    total = np.zeros_like(base)
+    pos = lambda change: base + change  # noqa: E731
+    bad_before = _bad_faces(base, faces, tn, ta, s.max_turn) | shards(base)
+    claiming = np.asarray(on_scan, bool).copy()  # on the scan: their scan is taken (fixed vertices too)
+    anchored = claiming & movable
+    idx = np.flatnonzero(movable)
+    pulled, claimed = 0, 0
+    for _ in range(max(0, s.closest_iterations)):
+        now = pos(total)
+        off = idx[~anchored[idx]]
+        if not len(off):
+            break
+        normals = vertex_normals(now, faces)
+        claims = np.flatnonzero(claiming)
+        h, dist, ok, taken = closest_targets(index, now[off], normals[off], s.closest_reach, s.closest_agreement,
+                                             oriented, now[claims], rest[claims], rest[off], s.claim_gap,
+                                             s.claim_radius)
+        claimed = int(taken.sum())
+        anchored[off[ok & (dist <= 0.5 * s.on_scan)]] = True
+        claiming |= anchored
+        go = ok & (dist > 0.5 * s.on_scan)
+        if not go.any():
+            break
+        free = grow_vertex_set(off[go], adjacency, s.free_rings)
+        free = free[movable[free]]
+        goal = np.zeros((len(free), 3))
+        w = np.where(anchored[free], s.anchor_weight, 0.0)
+        at = np.searchsorted(free, off[go])
+        goal[at] = h[go]
+        w[at] = 1.0
+        x = _solve(free, goal, w, lap, s.smoothness)
+        w = w * ((np.linalg.norm(x - goal, axis=1) < s.outlier) | anchored[free])
+        x = _solve(free, goal, w, lap, s.smoothness)
+        found = [0]
+        x = _pull_back(x, total, free, goal, w, faces, tn, ta, bad_before, lap, adjacency, s, pos, found,
+                       extra=shards)
+        pulled += found[0]
+        if x is None:
+            break
+        total = total.copy()
+        total[free] += x
+    final = pos(total)
+    tested = idx if counted is None else np.flatnonzero(counted)
+    normals = vertex_normals(final, faces)
+    claims = np.flatnonzero(claiming)
+    _, dist, ok, _ = closest_targets(index, final[tested], normals[tested], s.closest_reach, s.closest_agreement,
+                                  oriented, final[claims], rest[claims], rest[tested], s.claim_gap, s.claim_radius)
+    on = np.zeros(len(base), bool)
+    on[tested[ok & (dist <= s.on_scan)]] = True
+    moved = np.linalg.norm(total, axis=1)
+    some = moved > 1e-4
+    figures = {"closest_moved": int(some.sum()),
+               "closest_mean_move_mm": round(float(moved[some].mean() * 1e3) if some.any() else 0.0, 3),
+               "closest_max_move_mm": round(float(moved.max() * 1e3), 2), "closest_pulled_back_faces": pulled,
+               "closest_claimed": claimed}
+    return final, on, figures
