@@ -3,7 +3,6 @@ import numpy as np
 import pytest
 
 from shert_addon.core.mesh_ops import face_normals, uniform_laplacian, vertex_adjacency
-from shert_addon.core.metrics.measures import ClosestPointIndex
 from shert_addon.core.registration.follow import FollowSettings, follow_scan
 from shert_addon.core.registration.follow_closest import ShardTest, follow_closest
 from shert_addon.core.registration.targets import MeshTarget
@@ -35,7 +34,7 @@ def plane():
 def closest(v, f, adj, lap, scan, start=None, movable=None, on_scan=None, rest=None, s=None):
     sv, sf = scan
     movable = np.ones(len(v), bool) if movable is None else movable
-    return follow_closest(v, v if start is None else start, f, ClosestPointIndex(sv, sf), True, movable,
+    return follow_closest(v, v if start is None else start, f, (sv, sf), True, movable,
                           np.zeros(len(v), bool) if on_scan is None else on_scan, v if rest is None else rest,
                           lap, adj, s or FollowSettings())
 
@@ -79,17 +78,18 @@ def test_a_target_across_a_thin_gap_or_claimed_by_another_part_is_rejected(plane
     assert on[:n].mean() > 0.9
 
 
-def test_a_deep_narrow_fold_is_followed_without_flipped_faces_or_shards(plane):
-    """A scan 1 cm above with a 2.5 cm deep, 6 mm wide groove: the closest points inside the
-    groove would stand faces on edge; no face turns past max_turn, none is a shard, and the
-    flat either side is reached."""
+def test_a_deep_fold_is_followed_without_flipped_faces_or_shards(plane):
+    """The result sunk 1.2 cm under a scan with a V fold 2 cm deep and 3 cm wide (walls at
+    53 degrees): the closest points on the two walls pull the vertices toward each other
+    over the fold's bottom. With a 1 rad turn limit the pull-back engages; no face turns past
+    it, none flips or is a shard, and the scan is reached almost everywhere."""
     v, f, adj, lap = plane
-    sv, sf = scan_grid(0.01, n=150)
-    groove = np.abs(sv[:, 0] - 0.1) < 0.003
-    sv[groove, 2] -= 0.025
-    s = FollowSettings(max_turn=1.0)
-    out, on, fig = closest(v, f, adj, lap, (sv, sf), start=v + [0, 0, 0.002], s=s)
+    sv, sf = scan_grid(0.01, n=200)
+    sv[:, 2] = 0.01 - 0.02 * np.clip(1 - np.abs(sv[:, 0] - 0.1) / 0.015, 0, None)
+    out, on, fig = closest(v, f, adj, lap, (sv, sf), start=v + [0, 0, -0.012], s=FollowSettings(closest_max_turn=1.0))
+    assert fig["closest_pulled_back_faces"] > 0
     assert (face_normals(out, f)[:, 2] >= np.cos(1.0) - 1e-6).all()
     assert not ShardTest(v, f)(out).any()
+    assert on.mean() > 0.85
     flat = np.abs(v[:, 0] - 0.1) > 0.03
-    np.testing.assert_allclose(out[flat, 2], 0.01, atol=1.5e-3)
+    np.testing.assert_allclose(out[flat, 2], 0.01, atol=2e-3)

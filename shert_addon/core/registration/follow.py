@@ -59,10 +59,16 @@ class FollowSettings:
     closest: bool = True
     closest_reach: float = 0.03  # metres: the farthest closest point taken
     closest_agreement: float = 0.5  # min cos between the scan's face there and the result's vertex normal
-    closest_iterations: int = 3
+    closest_iterations: int = 4
     claim_gap: float = 0.004  # metres: a target this near a vertex on the scan from elsewhere is claimed
     claim_radius: float = 0.04  # metres (rest pose): "elsewhere" is farther than this from the vertex
     max_stretch: float = 3.0  # the shard test's stretch (SNS's t_stretch)
+    closest_max_turn: float = 1.45  # radians: the second phase's face turn limit (< pi/2: never flipped; its
+    # faces may lie on the scan beside the template's, an armpit's wall)
+    closest_outlier: float = 0.01  # metres: the second phase's ``outlier``
+    closest_parts: tuple[str, ...] = ("body",)  # the part labels the second phase moves (not the template parts)
+    closest_smoothness: float = 0.5  # the second phase's lam
+    closest_step: float = 0.008  # metres: the longest move an iteration aims at (a target farther is met part way)
 
 
 def _hits(target: Target, vertices: np.ndarray, normals: np.ndarray, s: FollowSettings, start: float = 1e-3):
@@ -228,11 +234,10 @@ def _closest_phase(result, start: np.ndarray, target: MeshTarget, movable: np.nd
                    counted: np.ndarray, s: FollowSettings):
     """``follow_closest.follow_closest`` on the first phase's result ``start`` (N, 3): the
     vertices SNS sampled or the first phase put on the scan anchor it and claim their scan."""
-    from ..metrics.measures import ClosestPointIndex
     from .follow_closest import follow_closest
 
     st = result.subtemplate
-    index = ClosestPointIndex(np.asarray(target.vertices, np.float64), target.faces)
+    index = (target.vertices, target.faces)
     sampled = (on_scan | ~np.asarray(result.hole_mask, bool)) & counted
     rest = st.rest_vertices(result.params.shape)
     return follow_closest(result.template_posed, start, st.faces, index, target.oriented, movable, sampled, rest,
@@ -266,7 +271,9 @@ def follow_result(result, target: Target, settings: FollowSettings | None = None
                                       st.laplacian, st.adjacency, s, counted=~kept)
     final = result.posed_vertices + (d - displacement)[:, None] * normals
     if s.closest and isinstance(target, MeshTarget):
-        final, on_closest, more = _closest_phase(result, final, target, ~fixed, on_scan, ~kept, s)
+        reach = kept | ~np.isin(st.vertex_part, [st.body.part_labels.index(p) for p in s.closest_parts
+                                                 if p in st.body.part_labels])
+        final, on_closest, more = _closest_phase(result, final, target, ~reach, on_scan, ~kept, s)
         on_scan |= on_closest
         figures.update(more)
         d = np.einsum("ij,ij->i", final - result.template_posed, normals)

@@ -36,8 +36,8 @@ def closest_targets(index, points: np.ndarray, normals: np.ndarray, reach: float
     of ``points`` (K, 3) with unit vertex normals (K, 3). ``index``: a ``ClosestPointIndex``
     of the scan; ``claimed_by`` (S, 3): the result's vertices already on the scan, with their
     rest positions ``rest`` (S, 3); ``rest_points`` (K, 3): the rest positions of ``points``."""
-    dist, q, face = index.query(points)
-    cos = np.einsum("ij,ij->i", index.face_normal[face], normals)
+    dist, q, scan_normal = index.nearest(points, reach)
+    cos = np.einsum("ij,ij->i", scan_normal, normals)
     ok = (dist <= reach) & ((cos if oriented else np.abs(cos)) >= agreement)
     far_part = np.zeros(len(points), bool)
     if claimed_by is not None and len(claimed_by) and ok.any():
@@ -45,7 +45,31 @@ def closest_targets(index, points: np.ndarray, normals: np.ndarray, reach: float
         near = np.isfinite(gap)
         rows = np.flatnonzero(ok)[near]
         far_part[rows] = np.linalg.norm(rest[who[near]] - rest_points[rows], axis=1) > claim_radius
-    return q - points, dist, ok & ~far_part, far_part
+    return q - points, dist, ok & ~far_part, far_part, scan_normal
+
+
+class ExactScanPoints:
+    """The scan's exact closest points (a ``metrics.measures.ClosestPointIndex``, built on
+    first use) and its face normals there. Points whose nearest scan vertex (a KD-tree) lies
+    more than ``margin`` beyond the reach are not queried (they cannot be within it; far
+    points are the index's slow ones): distance inf."""
+
+    def __init__(self, vertices: np.ndarray, faces: np.ndarray, margin: float = 0.01):
+        self.vertices, self.faces, self._index = np.asarray(vertices, np.float64), faces, None
+        self.tree, self.margin = cKDTree(self.vertices), margin
+
+    def nearest(self, points: np.ndarray, reach: float = np.inf):
+        """(distance (K,), closest point (K, 3), unit scan normal there (K, 3)) of points (K, 3)."""
+        if self._index is None:
+            from ..metrics.measures import ClosestPointIndex
+
+            self._index = ClosestPointIndex(self.vertices, self.faces)
+        near = np.isfinite(self.tree.query(points, distance_upper_bound=reach + self.margin)[0])
+        dist, q, normal = np.full(len(points), np.inf), points.copy(), np.zeros_like(points)
+        if near.any():
+            dist[near], q[near], face = self._index.query(points[near])
+            normal[near] = self._index.face_normal[face]
+        return dist, q, normal
 
 
 class ShardTest:
@@ -67,19 +91,24 @@ class ShardTest:
             return shard_mask(self.longest, self.pair_cos, n, sq, self.pairs, self.max_stretch)
 
 
-def follow_closest(template_vertices: np.ndarray, start: np.ndarray, faces: np.ndarray, index, oriented: bool,
+def follow_closest(template_vertices: np.ndarray, start: np.ndarray, faces: np.ndarray, scan, oriented: bool,
                    movable: np.ndarray, on_scan: np.ndarray, rest: np.ndarray, laplacian, adjacency, s,
                    counted: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, dict]:
     """(vertices (N, 3), on_scan (N,) bool, figures) of the closest-point phase from the
-    result ``start`` (N, 3) (the first phase's), the posed template (N, 3), faces (M, 3), a
-    ``ClosestPointIndex`` of the scan (``oriented``: its winding is consistent). ``movable``
+    result ``start`` (N, 3) (the first phase's), the posed template (N, 3), faces (M, 3), the
+    scan ``scan`` (vertices (S, 3), faces (T, 3); ``oriented``: its winding is consistent):
+    its closest points by :class:`ExactScanPoints`. ``movable``
     (N,) bool; ``on_scan`` (N,) bool: vertices already on the scan (anchors, and the claims);
     ``rest`` (N, 3): the template's rest positions (the claim test's "elsewhere"); ``s``: a
     ``follow.FollowSettings``; ``counted``: the vertices tested for ``on_scan`` at the end
     (None: the movable ones). Figures: vertices moved, the mean and largest move (mm), faces
     pulled back, targets rejected by the claim test (last iteration)."""
+    import dataclasses
+
     from .follow import _bad_faces, _pull_back, _solve
 
+    s = dataclasses.replace(s, max_turn=s.closest_max_turn, outlier=s.closest_outlier,
+                            smoothness=s.closest_smoothness)
     movable = np.asarray(movable, bool)
     tn = face_normals(template_vertices, faces, normalize=False)
     ta = np.linalg.norm(tn, axis=1)
@@ -94,6 +123,7 @@ def follow_closest(template_vertices: np.ndarray, start: np.ndarray, faces: np.n
     anchored = claiming & movable
     idx = np.flatnonzero(movable)
     pulled, claimed = 0, 0
+    exact = ExactScanPoints(*scan)
     for _ in range(max(0, s.closest_iterations)):
         now = pos(total)
         off = idx[~anchored[idx]]
@@ -101,10 +131,11 @@ def follow_closest(template_vertices: np.ndarray, start: np.ndarray, faces: np.n
             break
         normals = vertex_normals(now, faces)
         claims = np.flatnonzero(claiming)
-        h, dist, ok, taken = closest_targets(index, now[off], normals[off], s.closest_reach, s.closest_agreement,
+        h, dist, ok, taken, _ = closest_targets(exact, now[off], normals[off], s.closest_reach, s.closest_agreement,
                                              oriented, now[claims], rest[claims], rest[off], s.claim_gap,
                                              s.claim_radius)
         claimed = int(taken.sum())
+        h = h * np.minimum(1.0, s.closest_step / np.maximum(dist, 1e-12))[:, None]  # met part way
         anchored[off[ok & (dist <= 0.5 * s.on_scan)]] = True
         claiming |= anchored
         go = ok & (dist > 0.5 * s.on_scan)
@@ -132,7 +163,7 @@ def follow_closest(template_vertices: np.ndarray, start: np.ndarray, faces: np.n
     tested = idx if counted is None else np.flatnonzero(counted)
     normals = vertex_normals(final, faces)
     claims = np.flatnonzero(claiming)
-    _, dist, ok, _ = closest_targets(index, final[tested], normals[tested], s.closest_reach, s.closest_agreement,
+    _, dist, ok, _, _ = closest_targets(exact, final[tested], normals[tested], s.closest_reach, s.closest_agreement,
                                   oriented, final[claims], rest[claims], rest[tested], s.claim_gap, s.claim_radius)
     on = np.zeros(len(base), bool)
     on[tested[ok & (dist <= s.on_scan)]] = True
