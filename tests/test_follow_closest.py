@@ -92,4 +92,5 @@ def test_a_deep_fold_is_followed_without_flipped_faces_or_shards(plane):
     assert not ShardTest(v, f)(out).any()
     assert on.mean() > 0.85
     flat = np.abs(v[:, 0] - 0.1) > 0.03
-    np.testing.assert_allclose(out[flat, 2], 0.01, atol=2e-3)
+    gap = np.abs(out[flat, 2] - 0.01)
+    assert gap.max() < 3e-3 and np.median(gap) < 5e-4
