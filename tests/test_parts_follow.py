@@ -103,7 +103,7 @@ def test_follow_pulls_back_a_step_that_would_fold_faces(plane):
 def test_fold_test_on_the_moved_faces_only_is_the_whole_mesh_test(plane, monkeypatch):
     """Each pull-back loop tests only the faces with a free vertex (the others keep the
     accepted state): the same result, bit for bit, as testing every face."""
-    from shert_addon.core.registration import follow
+    from shert_addon.core.registration import follow, follow_solve
 
     v, f, adj, lap = plane
     n = np.tile([0.0, 0.0, 1.0], (len(v), 1))
@@ -113,8 +113,8 @@ def test_fold_test_on_the_moved_faces_only_is_the_whole_mesh_test(plane, monkeyp
     movable = v[:, 1] < 0.15  # a part of the grid: the free set and its faces are a subset
     args = (v, n, np.zeros(len(v)), f, MeshTarget(sv, sf), movable, lap, adj, FollowSettings(max_turn=1.0))
     d, on, fig = follow_scan(*args)
-    assert fig["pulled_back_faces"] > 0 and len(follow._faces_touching(f, np.flatnonzero(movable), len(v))) < len(f)
-    monkeypatch.setattr(follow, "_faces_touching", lambda faces, vertices, n_vertices: np.arange(len(faces)))
+    assert fig["pulled_back_faces"] > 0 and len(follow_solve._faces_touching(f, np.flatnonzero(movable), len(v))) < len(f)
+    monkeypatch.setattr(follow_solve, "_faces_touching", lambda faces, vertices, n_vertices: np.arange(len(faces)))
     d_all, on_all, fig_all = follow_scan(*args)
     np.testing.assert_array_equal(d, d_all)
     np.testing.assert_array_equal(on, on_all)

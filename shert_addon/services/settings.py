@@ -231,6 +231,10 @@ SETTINGS: tuple[Setting, ...] = (
     _s("follow", "bool", "a final step that moves the result onto the scan where it lies within 3 cm (folds, hems, "
        "completed bands), without folding a face (--no-follow: off)", "Completion", _ALL, target="follow.enabled",
        label="Follow the scan", alias=("no_follow", False)),
+    _s("follow_closest", "bool", "the follow step's second phase: the vertices its normal casts leave off the scan "
+       "(armpits, hems, folds) moved in 3-D to the scan's closest point within 3 cm, same fold control "
+       "(--no-follow-closest: off)", "Completion", _ALL, target="follow.closest",
+       label="Follow to the closest point", alias=("no_follow_closest", False)),
     _s("refit", "int", "fit <-> SNS rounds: refit the body to the sampled pairs and sample again (default: 2 "
        "when the body is fitted here, 0 with given body parameters)", "Fit-SNS rounds", _ALL,
        target="refit_rounds", low=0, high=5, panel_default=2, label="Fit-SNS rounds"),

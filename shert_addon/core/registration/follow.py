@@ -20,10 +20,11 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-import scipy.sparse as sp
+import scipy.sparse as sp  # noqa: F401 (the signatures' types)
 
-from ..mesh_ops import dilate_vertex_mask, face_normals, grow_vertex_set, vertex_normals
-from .sparse_solve import solve_spd
+from ..mesh_ops import face_normals, grow_vertex_set, vertex_normals
+from .follow_closest import follow_closest
+from .follow_solve import _bad_faces, _pull_back, _solve
 from .targets import MeshTarget, Target
 
 
@@ -68,6 +69,7 @@ class FollowSettings:
     closest_outlier: float = 0.01  # metres: the second phase's ``outlier``
     closest_parts: tuple[str, ...] = ("body",)  # the part labels the second phase moves (not the template parts)
     closest_smoothness: float = 0.5  # the second phase's lam
+    closest_resolves: int = 4  # the second phase's ``resolves``
     closest_step: float = 0.008  # metres: the longest move an iteration aims at (a target farther is met part way)
 
 
@@ -85,87 +87,6 @@ def _hits(target: Target, vertices: np.ndarray, normals: np.ndarray, s: FollowSe
     best = d[np.argmin(np.abs(d), axis=0), np.arange(len(vertices))]
     valid = np.isfinite(best)
     return np.where(valid, best, 0.0).astype(np.float64), valid
-
-
-def _solve(free: np.ndarray, target: np.ndarray, weight: np.ndarray, laplacian_csc: sp.csc_matrix,
-           lam: float) -> np.ndarray:
-    """(K,) changes x of the free vertices' displacement (the rest fixed at 0):
-    min sum w (x - target)^2 + lam |L x|^2 (the change is smooth; the sampled detail stays)."""
-    lap = laplacian_csc[:, free]  # the fixed vertices' change is 0: their columns drop out
-    a = (sp.diags(weight + 1e-9) + lam * (lap.T @ lap)).tocsc()
-    return solve_spd(a, _column(weight, target) * target)
-
-
-def _column(values: np.ndarray, like: np.ndarray) -> np.ndarray:
-    """``values`` (K,) shaped to broadcast against ``like`` (K,) or (K, 3) (a 3-D change)."""
-    return values if like.ndim == 1 else values[:, None]
-
-
-def _bad_faces(vertices: np.ndarray, faces: np.ndarray, template_normals: np.ndarray, template_area: np.ndarray,
-               max_turn: float, max_area: float = 3.0) -> np.ndarray:
-    """(M,) faces turned more than ``max_turn`` from the template's, or grown past ``max_area``."""
-    n = face_normals(vertices, faces, normalize=False)
-    area = np.linalg.norm(n, axis=1)
-    cos = np.einsum("ij,ij->i", n, template_normals) / np.maximum(area, 1e-30)
-    return (cos < np.cos(max_turn)) | (area > max_area * template_area) | (area < 1e-3 * template_area)
-
-
-def _faces_touching(faces: np.ndarray, vertices: np.ndarray, n_vertices: int) -> np.ndarray:
-    """(K,) indices of the faces (M, 3) with a corner among ``vertices``."""
-    mark = np.zeros(n_vertices, bool)
-    mark[vertices] = True
-    return np.flatnonzero(mark[faces].any(axis=1))
-
-
-def _taper(seed: np.ndarray, adjacency: sp.csr_matrix, rings: int) -> np.ndarray:
-    """(N,) 1 on the ``seed`` (N,) bool vertices, falling linearly to 0 over ``rings`` rings."""
-    out = seed.astype(np.float64)
-    grown = seed.copy()
-    for r in range(1, rings + 1):
-        nxt = dilate_vertex_mask(grown, adjacency, 1)
-        out[nxt & ~grown] = 1.0 - r / (rings + 1)
-        grown = nxt
-    return out
-
-
-def _pull_back(x, d, free, goal, w, faces, tn, ta, bad_before, lap, adjacency, s: FollowSettings, pos, pulled,
-               extra=None):
-    """The change ``x`` (K,) of the ``free`` vertices with no face it folds or stretches (never
-    one folded before), or None if it cannot be mended. ``pullback`` "resolve": the hits of
-    the vertices around such faces (one ring) are dropped and the smooth change solved again
-    (``resolves`` times at most), then, as "scale", the change around what is left is scaled down (x0.3,
-    6 times, then undone), tapered over ``taper_rings`` rings ("scale" alone: not tapered).
-    ``pulled`` [int]: the faces found, summed over the loops. ``d`` (N,) offsets and ``x``
-    (K,), or (N, 3) and (K, 3) changes (the closest-point phase); ``extra``: a further
-    test (vertices (N, 3) -> (M,) bool over all faces, e.g. the shard test), which tests
-    every face."""
-    n = len(d)
-    # only the faces with a free vertex move: the others keep their state
-    near = np.arange(len(faces)) if extra is not None else _faces_touching(faces, free, n)
-    faces, tn, ta, bad_before = faces[near], tn[near], ta[near], bad_before[near]
-    dropped = np.zeros(len(free), bool)
-    resolves = s.resolves if s.pullback == "resolve" else 0
-    rings = s.taper_rings if s.pullback == "resolve" else 0
-    for loop in range(16 + resolves):
-        trial = d.copy()
-        trial[free] += x
-        moved = pos(trial)
-        bad = _bad_faces(moved, faces, tn, ta, s.max_turn)
-        if extra is not None:
-            bad |= extra(moved)
-        bad &= ~bad_before
-        if not bad.any():
-            return x
-        pulled[0] += int(bad.sum())
-        seed = np.zeros(n, bool)
-        seed[faces[bad].ravel()] = True
-        if loop < resolves:
-            dropped |= dilate_vertex_mask(seed, adjacency, 1)[free]
-            x = _solve(free, goal, w * ~dropped, lap, s.smoothness)
-            continue
-        back = _taper(dilate_vertex_mask(seed, adjacency, 2), adjacency, rings)[free]
-        x = x * _column(1.0 - (0.7 if loop < resolves + 6 else 1.0) * back, x)  # scaled down, then (still folded) undone
-    return None
 
 
 def follow_scan(template_vertices: np.ndarray, template_normals: np.ndarray, displacement: np.ndarray,
@@ -234,8 +155,6 @@ def _closest_phase(result, start: np.ndarray, target: MeshTarget, movable: np.nd
                    counted: np.ndarray, s: FollowSettings):
     """``follow_closest.follow_closest`` on the first phase's result ``start`` (N, 3): the
     vertices SNS sampled or the first phase put on the scan anchor it and claim their scan."""
-    from .follow_closest import follow_closest
-
     st = result.subtemplate
     index = (target.vertices, target.faces)
     sampled = (on_scan | ~np.asarray(result.hole_mask, bool)) & counted

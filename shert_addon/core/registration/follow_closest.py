@@ -21,11 +21,14 @@ within ``on_scan``.
 """
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 from scipy.spatial import cKDTree
 
 from ..mesh_ops import face_geometry_columns, face_normals, face_pairs, grow_vertex_set, pair_cosines, shard_mask, \
     unit_columns, vertex_normals
+from .follow_solve import _bad_faces, _pull_back, _solve
 
 
 def closest_targets(index, points: np.ndarray, normals: np.ndarray, reach: float, agreement: float,
@@ -103,12 +106,8 @@ def follow_closest(template_vertices: np.ndarray, start: np.ndarray, faces: np.n
     ``follow.FollowSettings``; ``counted``: the vertices tested for ``on_scan`` at the end
     (None: the movable ones). Figures: vertices moved, the mean and largest move (mm), faces
     pulled back, targets rejected by the claim test (last iteration)."""
-    import dataclasses
-
-    from .follow import _bad_faces, _pull_back, _solve
-
     s = dataclasses.replace(s, max_turn=s.closest_max_turn, outlier=s.closest_outlier,
-                            smoothness=s.closest_smoothness)
+                            smoothness=s.closest_smoothness, resolves=s.closest_resolves)
     movable = np.asarray(movable, bool)
     tn = face_normals(template_vertices, faces, normalize=False)
     ta = np.linalg.norm(tn, axis=1)
