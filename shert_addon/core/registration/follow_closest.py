@@ -16,7 +16,7 @@ smooth problem as the first phase, per coordinate,
 anchors (vertices on the scan) held at 0 with ``anchor_weight``; targets the smooth change
 misses by more than ``outlier`` are dropped. Faces it folds, turns, stretches or makes
 shards of (``mesh_ops.shard_mask``, SNS's test) are pulled back as in the first phase
-(``follow._pull_back``). A vertex counts as on the scan when its closest point is a target
+(``follow_solve._pull_back``). A vertex counts as on the scan when its closest point is a target
 within ``on_scan``.
 """
 from __future__ import annotations
@@ -33,10 +33,10 @@ from .follow_solve import _bad_faces, _pull_back, _solve
 
 def closest_targets(index, points: np.ndarray, normals: np.ndarray, reach: float, agreement: float,
                     oriented: bool, claimed_by: np.ndarray | None, rest: np.ndarray, rest_points: np.ndarray,
-                    claim_gap: float, claim_radius: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+                    claim_gap: float, claim_radius: float) -> tuple[np.ndarray, ...]:
     """(offset q - p (K, 3), distance (K,), acceptable (K,) bool, claimed (K,) bool: rejected
-    by the claim test alone) of the closest scan points q
-    of ``points`` (K, 3) with unit vertex normals (K, 3). ``index``: a ``ClosestPointIndex``
+    by the claim test alone, the scan's unit normal at q (K, 3)) of the closest scan points q
+    of ``points`` (K, 3) with unit vertex normals (K, 3). ``index``: an :class:`ExactScanPoints`
     of the scan; ``claimed_by`` (S, 3): the result's vertices already on the scan, with their
     rest positions ``rest`` (S, 3); ``rest_points`` (K, 3): the rest positions of ``points``."""
     dist, q, scan_normal = index.nearest(points, reach)
@@ -54,8 +54,9 @@ def closest_targets(index, points: np.ndarray, normals: np.ndarray, reach: float
 class ExactScanPoints:
     """The scan's exact closest points (a ``metrics.measures.ClosestPointIndex``, built on
     first use) and its face normals there. Points whose nearest scan vertex (a KD-tree) lies
-    more than ``margin`` beyond the reach are not queried (they cannot be within it; far
-    points are the index's slow ones): distance inf."""
+    more than ``margin`` beyond the reach are not queried (far points are the index's slow
+    ones): distance inf. On a scan whose faces span more than about 2 ``margin`` this may miss
+    a point within reach (a target fewer, never a wrong one)."""
 
     def __init__(self, vertices: np.ndarray, faces: np.ndarray, margin: float = 0.01):
         self.vertices, self.faces, self._index = np.asarray(vertices, np.float64), faces, None
