@@ -29,15 +29,46 @@ def directed_cm(src_vertices, src_faces, dst: ClosestPointIndex, n_points: int =
 
 
 def registration_distances(scan_vertices, scan_faces, result_vertices, result_faces,
-                           scan_index: ClosestPointIndex | None = None) -> dict:
+                           scan_index: ClosestPointIndex | None = None, face_region: np.ndarray | None = None,
+                           region_names: list[str] | None = None) -> dict:
     """scan -> result mean and median (``_p50``) (cm), the scan's share farther than
-    ``FAR_CM``, and result -> scan mean and median (cm)."""
+    ``FAR_CM``, and result -> scan mean and median (cm). With ``face_region`` (M,) int (an
+    index into ``region_names`` per result face) also ``far_by_part``: {region: share of the
+    scan's samples farther than ``FAR_CM`` whose closest result point lies on that region}
+    (the shares sum to ``far_fraction``)."""
     scan_index = scan_index if scan_index is not None else ClosestPointIndex(scan_vertices, scan_faces)
-    s2r = directed_cm(scan_vertices, scan_faces, ClosestPointIndex(result_vertices, result_faces))
+    points, _ = sample_surface(scan_vertices, scan_faces, N_POINTS, 0)
+    d, _, face = ClosestPointIndex(result_vertices, result_faces).query(points)
+    s2r = d * 100.0
     r2s = directed_cm(result_vertices, result_faces, scan_index, seed=1)
-    return {"scan_to_result_cm": float(s2r.mean()), "scan_to_result_p50_cm": float(np.median(s2r)),
-            "far_fraction": float((s2r > FAR_CM).mean()),
-            "result_to_scan_cm": float(r2s.mean()), "result_to_scan_p50_cm": float(np.median(r2s))}
+    out = {"scan_to_result_cm": float(s2r.mean()), "scan_to_result_p50_cm": float(np.median(s2r)),
+           "far_fraction": float((s2r > FAR_CM).mean()),
+           "result_to_scan_cm": float(r2s.mean()), "result_to_scan_p50_cm": float(np.median(r2s))}
+    if face_region is not None:
+        far = s2r > FAR_CM
+        counts = np.bincount(np.asarray(face_region)[face[far]], minlength=len(region_names))
+        out["far_by_part"] = {n: round(float(c) / len(s2r), 5) for n, c in zip(region_names, counts) if c}
+    return out
+
+
+#: the regions ``far_by_part`` reports: the decided parts, then the rest of the body by limb
+FAR_REGIONS = ("hand.L", "hand.R", "foot.L", "foot.R", "face", "head", "arms", "legs", "torso")
+
+
+def face_regions(subtemplate) -> np.ndarray:
+    """(M,) index into ``FAR_REGIONS`` per face of ``subtemplate`` (its first corner's part;
+    the "body" part split into arms, legs and torso by the corner's most weighted bone)."""
+    from ..core.body.limbs import vertex_limbs
+
+    st = subtemplate
+    labels = np.asarray(st.body.part_labels)[np.asarray(st.vertex_part)]
+    limbs, names = vertex_limbs(st.body.bone_names, st.skin_indices, st.skin_weights)
+    limb_word = np.array([("arms" if "arm" in n else "legs" if ("thigh" in n or "shin" in n) else "torso")
+                          for n in names] + ["torso"])
+    region = np.where(labels == "body", limb_word[limbs], labels)  # limbs -1 (torso) -> the appended "torso"
+    names, inverse = np.unique(region, return_inverse=True)
+    index = np.array([FAR_REGIONS.index(n) if n in FAR_REGIONS else FAR_REGIONS.index("torso") for n in names])
+    return index[inverse][np.asarray(st.faces)[:, 0]]
 
 
 def result_figures(scan_vertices, scan_faces, result, scan_index: ClosestPointIndex | None = None) -> dict:
@@ -49,7 +80,8 @@ def result_figures(scan_vertices, scan_faces, result, scan_index: ClosestPointIn
     from ..core.metrics.artefacts import artefact_figure, seam_band
 
     st = result.subtemplate
-    out = registration_distances(scan_vertices, scan_faces, result.posed_vertices, st.faces, scan_index)
+    out = registration_distances(scan_vertices, scan_faces, result.posed_vertices, st.faces, scan_index,
+                                 face_regions(st), list(FAR_REGIONS))
     art = artefact_figure(result.posed_vertices, st.faces, scan_vertices, scan_faces,
                           seam=seam_band(result.completed_mask, st.adjacency))
     out.update(hole_fraction=float(result.hole_fraction),

@@ -123,3 +123,47 @@ def forced_labels(replace: tuple[str, ...]) -> tuple[bool, tuple[str, ...]]:
 def template_labels(decision: dict[str, dict]) -> tuple[str, ...]:
     """The part labels the decision takes from the template."""
     return tuple(k for k, v in decision.items() if v["source"] == "template")
+
+
+@dataclass
+class PartResample:
+    """A second SNS over the parts that keep the scan, with culling fit for a shoe, a fist or a
+    hat: their surface lies centimetres off the template's bare foot, curled hand or head, so
+    the first SNS culls most of what its rays hit there (``culled`` 0.5-0.9 on the dressed
+    family's shoes) as stretched faces and small islands, and the fill leaves the sole and the
+    toe box 3-4 cm inside the shoe (the far points at the feet). Here the rays of those parts
+    are cast again; faces are culled only by ``t_angle`` and a loose area / edge test (no shard test: the
+    shards are repaired after completion, ``completion.repair_shards``), islands from
+    ``t_connect`` faces are kept, and a new sample is taken at a hole of the part only where
+    it is as smooth as ``max_roughness_mm`` against its sampled neighbours."""
+
+    t_connect: int = 30
+    t_area: float = 12.0
+    t_edge: float = 12.0
+    t_stretch: float | None = None
+    max_roughness_mm: float = 1.5
+
+
+def resample_kept_parts(run, decision: dict[str, dict], vertex_part: np.ndarray, part_labels: list[str],
+                        displacement: np.ndarray, valid: np.ndarray, adjacency: sp.csr_matrix,
+                        settings: PartResample | None = None) -> tuple[np.ndarray, np.ndarray, dict]:
+    """(displacement (N,), valid (N,), {part: new samples}) with the holes of the parts the
+    decision keeps from the scan sampled again. ``run(cast_mask, overrides) -> (d, valid)``
+    casts SNS on the vertices of ``cast_mask`` with the SNS settings changed by ``overrides``
+    (a dict). ``displacement`` / ``valid``: the first SNS's."""
+    s = settings or PartResample()
+    kept = [k for k, v in decision.items() if v.get("source") == "scan"]
+    index = [part_labels.index(k) for k in kept if k in part_labels]
+    on = np.isin(vertex_part, index)
+    if not on.any():
+        return displacement, valid, {}
+    d_new, v_new = run(on, {"t_connect": s.t_connect, "t_area": s.t_area, "t_edge": s.t_edge,
+                                   "t_stretch": s.t_stretch})
+    take = v_new & on & ~valid
+    d = np.where(take, d_new, displacement)
+    both = valid | take
+    rough = sample_roughness(d, both, adjacency)
+    take &= ~(rough > s.max_roughness_mm / 1000.0)  # NaN (no sampled neighbour) passes: an island's own
+    d = np.where(take, d_new, displacement)
+    counts = {k: int((take & (np.asarray(vertex_part) == part_labels.index(k))).sum()) for k in kept}
+    return d.astype(displacement.dtype), valid | take, {k: c for k, c in counts.items() if c}

@@ -8,7 +8,7 @@ Inputs and outputs are arrays (metres, Z up).
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Callable
 
 import numpy as np
@@ -71,6 +71,8 @@ class RegistrationSettings:
     refine_iterations: int = 0  # learned refinement passes after completion (paper stage 4; 0 = off)
     refine_weights: str | None = None  # the refinement network's weights (None: the shipped ones)
     follow: FollowSettings = field(default_factory=FollowSettings)  # the final follow step (follow.py)
+    # the parts kept from the scan (shoes, fists, hats) cast again with culling fit for them (parts.py); None: off
+    resample_parts: part_rules.PartResample | None = field(default_factory=part_rules.PartResample)
 
 
 @dataclass
@@ -166,6 +168,20 @@ class Registrar:
                                             st.adjacency)
         return part_rules.decide_parts(evidence, forced, auto)
 
+    def _resample_parts(self, target: Target, posed_vertices, normals, height: float, exclude, sns, decision):
+        """``parts.resample_kept_parts`` on this registration: SNS cast again on the kept parts."""
+        st = self.subtemplate
+
+        def run(on, overrides):
+            cast = on if exclude is None else on & ~np.asarray(exclude, bool)
+            again = run_sns(target, posed_vertices, normals, faces=st.faces,
+                            settings=replace(self.settings.sns, **overrides), height=height,
+                            template=self._sns_template, cast_mask=cast)
+            return again.displacement, again.vertex_valid
+
+        return part_rules.resample_kept_parts(run, decision, st.vertex_part, st.body.part_labels, sns.displacement,
+                                              sns.vertex_valid, st.adjacency, self.settings.resample_parts)
+
     def register(self, target: Target, params: BodyParams, progress: Progress | None = None,
                  exclude: np.ndarray | None = None) -> RegistrationResult:
         """Register ``target`` (a ``targets.Target`` in metres, Z up, aligned with the body
@@ -208,11 +224,19 @@ class Registrar:
         decision = self._decide_parts(sns, posed.vertices)
         replaced = part_rules.template_labels(decision)
         template_mask = part_mask(st.vertex_part, st.body.part_labels, replaced)
+        sampled_d, sampled = sns.displacement, sns.vertex_valid
+        if self.settings.resample_parts is not None:
+            sampled_d, sampled, resampled = self._resample_parts(target, posed.vertices, normals, height, exclude,
+                                                                 sns, decision)
+            for label, count in resampled.items():
+                decision[label]["resampled"] = count
+            hole = ~sampled
+            fraction = hole_fraction(hole, posed.vertices, st.faces)
         data = CompletionInput(st.faces, st.corner_uvs, sns_template.star_vertices, sns_template.star_normals,
-                               sns.displacement, sns.vertex_valid, st.vertex_part, st.body.part_labels,
+                               sampled_d, sampled, st.vertex_part, st.body.part_labels,
                                st.laplacian, st.adjacency, replace=replaced)
         displacement = self.completer.complete(data)
-        completed = hole | (np.abs(displacement - sns.displacement) > 1e-6)
+        completed = hole | (np.abs(displacement - sampled_d) > 1e-6)
         timings["completion_s"] = time.perf_counter() - t
         if self.settings.sns.t_stretch is not None:
             t = time.perf_counter()
