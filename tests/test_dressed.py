@@ -119,3 +119,22 @@ def test_wrong_limbs_and_the_target_table():
     rows[0]["far_fraction"] = 0.05
     s = summarise_capture(rows)
     assert s["refused"] == 1 and s["far_worst"] == 0.05 and s["subjects_over_3pct"] == 1 and s["wrong_limbs"] == 0
+
+
+def test_far_share_by_part_names_where_the_far_scan_is(anny_subtemplate):
+    """``far_by_part``: a scan with the left hand moved 10 cm off the result has its far points
+    at hand.L, the shares sum to the far fraction, and every face has a region."""
+    from shert_addon.devkit.capture_figures import FAR_REGIONS, face_regions, registration_distances
+
+    st = anny_subtemplate
+    region = face_regions(st)
+    assert region.shape == (len(st.faces),) and region.min() >= 0 and region.max() < len(FAR_REGIONS)
+    assert {FAR_REGIONS[i] for i in np.unique(region)} == set(FAR_REGIONS)  # limbs and torso split the body
+    posed = st.pose(st.body.default_shape(), Pose(np.zeros((st.body.n_bones, 3)), np.zeros(3))).vertices
+    scan = posed.copy()
+    hand = np.asarray(st.vertex_part) == st.body.part_labels.index("hand.L")
+    scan[hand] += (0.0, 0.0, 0.10)
+    out = registration_distances(scan, st.faces, posed, st.faces, None, region, list(FAR_REGIONS))
+    assert out["far_fraction"] > 0.005
+    assert sum(out["far_by_part"].values()) == pytest.approx(out["far_fraction"], abs=1e-4)
+    assert max(out["far_by_part"], key=out["far_by_part"].get) == "hand.L"

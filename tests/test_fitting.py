@@ -287,3 +287,25 @@ def test_hand_closure_follows_fists_and_open_hands(anny_body):
         else:
             assert max(closure.values()) == 0.0, closure
             np.testing.assert_array_equal(fitted.pose.rotations, open_params.pose.rotations)
+
+
+def test_hand_search_turns_the_wrist_and_the_forearm_to_a_turned_fist(anny_body):
+    """A scan whose fists are turned at the wrist and carried a few cm off by the forearm gets
+    the turn and the closure; the fitted hand lay beside it (the far points of dressed 100001)."""
+    from shert_addon.core.fitting.hands import fit_hand_closure
+    from shert_addon.devkit.realistic import fist_pose
+    from shert_addon.devkit.subjects import random_params
+
+    b = anny_body
+    start = random_params(b, 3)
+    rot = np.asarray(fist_pose(b, start).pose.rotations, dtype=np.float64).copy()
+    rot[b.bone_index("wrist.L")] += [0.5, 0.0, 0.3]
+    rot[b.bone_index("lowerarm01.L")] += [0.0, 0.0, 0.25]
+    truth = type(start)(start.body_model, start.shape, type(start.pose)(rot, start.pose.translation))
+    scan = b.pose(truth.shape, truth.pose).vertices
+    record = {}
+    fitted, closure = fit_hand_closure(b, start, scan, b.faces, record=record)
+    hand = np.flatnonzero(np.array(b.part_labels)[np.asarray(b.vertex_part)] == "hand.L")
+    err = lambda p: np.linalg.norm(b.pose(p.shape, p.pose).vertices[hand] - scan[hand], axis=1).mean()  # noqa: E731
+    assert err(start) > 0.03 and err(fitted) < 0.4 * err(start), (err(start), err(fitted))
+    assert closure["hand.L"] >= 0.75 and record["hand.L"]["wrist_deg"] > 10 and record["hand.L"]["gain_mm"] > 2

@@ -69,3 +69,45 @@ def test_a_held_bone_keeps_its_rotation_through_a_stage(anny_body):
     assert not np.allclose(out.rotations[body.bone_index("lowerarm01.R")], start.rotations[body.bone_index("lowerarm01.R")])
     free = obj.run(start, StageSettings(**cfg))
     assert not np.allclose(free.rotations[held], start.rotations[held])
+
+
+def test_the_forearm_check_names_smplx_bones_and_turns_its_forearm(smplx_body, monkeypatch):
+    """The check reads SMPL-X's joint names (left_elbow turns the forearm, left_wrist the
+    palm) and turns a SMPL-X forearm left off the scan back onto it."""
+    body = smplx_body
+    arm = limbs.arm_bones(body, ".L")
+    assert arm["elbow"] == "left_elbow" and arm["wrist"] == "left_wrist"
+    assert arm["held"] == ("left_shoulder", "left_elbow", "left_wrist")
+    assert limbs.arm_bones(body, ".R")["elbow"] == "right_elbow"
+    idx = limbs.forearm_vertices(body, ".L")
+    assert len(idx) > 100 and not np.intersect1d(idx, limbs.forearm_vertices(body, ".R")).size
+    # the fixture's made-up weights give the elbow joint the lower half of the upper arm too (the
+    # nearest joint), so fewer of its "forearm" vertices leave the scan than a real model's do
+    monkeypatch.setattr(limbs, "MIN_OFF", 0.5)
+    shape = body.default_shape().copy()
+
+    def bent(v):
+        rot = np.zeros((body.n_bones, 3))
+        rot[body.bone_index("left_elbow")] = v
+        return BodyParams(body.name, shape, Pose(rot, np.zeros(3)))
+
+    def wrist(p):
+        return body.pose(p.shape, p.pose).joints[body.bone_index("left_wrist")]
+
+    true, start = bent([0.0, 0.0, 1.5]), bent([0.0, 0.0, -1.0])
+    points, _ = sample_surface(body.pose(shape, true.pose).vertices, body.faces, 6000, seed=1)
+    assert np.linalg.norm(wrist(start) - wrist(true)) > 0.3
+    new, info = limbs.check_forearms(body, start, points)
+    assert set(info) == {".L"} and info[".L"]["turn_deg"] > 90
+    assert np.linalg.norm(wrist(new) - wrist(true)) < 0.04
+    same, none = limbs.check_forearms(body, true, points)  # on the scan already: nothing moves
+    assert none == {}
+
+
+def test_anny_arm_bones_are_the_forearm_checks_own(anny_body):
+    arm = limbs.arm_bones(anny_body, ".R")
+    assert arm["elbow"] == "lowerarm01.R" and arm["wrist"] == "wrist.R"
+    assert arm["held"] == tuple(b + ".R" for b in limbs.HELD_FOREARM_BONES)
+    # as before the SMPL-X map: the prefixes are matched on names stripped of their digits, so
+    # "lowerarm01" never matches and anny's scored "forearm" is the palm (wrist, metacarpals)
+    assert set(arm["forearm"]) == {"wrist.R"} | {f"metacarpal{k}.R" for k in range(1, 5)}

@@ -208,3 +208,39 @@ def test_report_has_the_parts_follow_and_artefact_blocks(anny_body, anny_subtemp
     obj.data.attributes[TEMPLATE_ATTRIBUTE].data.foreach_get("value", values)
     np.testing.assert_array_equal(values > 0.5, r_old.template_mask)
     assert dict(obj["shert_parts"]) == {k: v["source"] for k, v in r_old.parts.items()}
+
+
+def test_a_kept_part_takes_the_smooth_samples_a_second_cast_finds_at_its_holes(plane):
+    """``resample_kept_parts``: the holes of a part kept from the scan (a shoe whose first SNS
+    culled its toe box) take the second cast's samples where they are smooth; a part taken
+    from the template and the sampled vertices are not touched, and a rough sample is left out."""
+    v, f, adj, _ = plane
+    labels = ["body", "foot.L", "hand.L"]
+    part = np.select([v[:, 0] < 0.07, v[:, 0] < 0.14], [1, 2], 0).astype(np.int8)
+    shoe = 0.02 + 0.01 * v[:, 1]  # the shoe 2-2.2 cm off the bare foot, smooth
+    valid = (part == 0) | ((part == 1) & (v[:, 1] < 0.1))  # the first SNS: half the shoe, no hand
+    first = np.where(valid, shoe, 0.0)
+    second = shoe.copy()
+    spike = np.flatnonzero((part == 1) & (v[:, 1] > 0.15))[5]
+    second[spike] += 0.02  # one ray through a gap: 2 cm off its neighbours
+    asked = []
+
+    def run(cast, overrides):
+        asked.append((cast.copy(), overrides))
+        return second, cast.copy()  # every cast vertex sampled
+
+    decision = {"foot.L": {"source": "scan"}, "hand.L": {"source": "template"}}
+    d, ok, counts = parts.resample_kept_parts(run, decision, part, labels, first, valid, adj)
+    (cast, overrides), = asked
+    np.testing.assert_array_equal(cast, part == 1)  # only the kept part is cast again
+    assert overrides["t_stretch"] is None and overrides["t_connect"] < 500
+    hole = (part == 1) & ~valid
+    assert ok[hole].mean() > 0.95 and not ok[spike]  # the shoe's holes sampled, the spike left out
+    np.testing.assert_allclose(d[hole & ok], shoe[hole & ok])
+    np.testing.assert_array_equal(d[valid], first[valid])  # the first samples kept as they were
+    assert not ok[part == 2].any()  # the template's hand stays a hole
+    assert counts == {"foot.L": int((hole & ok).sum())}
+    # nothing kept from the scan: nothing cast
+    asked.clear()
+    same = parts.resample_kept_parts(run, {"foot.L": {"source": "template"}}, part, labels, first, valid, adj)
+    assert not asked and same[2] == {} and same[1] is valid

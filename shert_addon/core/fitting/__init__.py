@@ -18,7 +18,7 @@ from ..inputs.params import BodyParams
 from ..inputs.scan_checks import ScanFrame
 from .hands import fit_hand_closure
 from .initialise import FitError, PreparedScan, hypotheses, prepare
-from .limbs import HELD_FOREARM_BONES, KEYPOINT_DISAGREE_M, check_forearms
+from .limbs import KEYPOINT_DISAGREE_M, arm_bones, check_forearms
 from .optimise import FitState, Objective, StageSettings
 from .quality import assess
 from .diff_body import DiffBody
@@ -305,7 +305,7 @@ def _check_limbs(obj: Objective, body, scan: PreparedScan, best: FitState, b2s_w
     notes, info = [], {}
     for side, t in turned.items():
         name = ("left" if side == ".L" else "right") + " forearm"
-        at = np.flatnonzero(obj.lm_idx == body.bone_index("wrist" + side))
+        at = np.flatnonzero(obj.lm_idx == body.bone_index(arm_bones(body, side)["wrist"]))
         dropped = bool(len(at) and np.linalg.norm(obj.lm_pts[at[0]] - t["wrist"]) > KEYPOINT_DISAGREE_M)
         if dropped:
             obj.lm_w[at[0]] = 0.0
@@ -313,7 +313,7 @@ def _check_limbs(obj: Objective, body, scan: PreparedScan, best: FitState, b2s_w
         notes.append(f"forearm check: the {name} turned {t['turn_deg']:.0f} deg to where the scan shows it"
                      + (" (its wrist keypoint disagreed and was dropped)" if dropped else ""))
     # the turned forearms are held: the fit's own terms are what left them on the chest (dressed 100001)
-    held = tuple(body.bone_index(b + side) for side in turned for b in HELD_FOREARM_BONES)
+    held = tuple(body.bone_index(b) for side in turned for b in arm_bones(body, side)["held"])
     state = params_to_state(body, params, best.name)
     state = obj.run(state, fine_stage(*FINE_STAGES[-1], b2s_w, held=held))
     return state, info, notes

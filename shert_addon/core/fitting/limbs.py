@@ -12,7 +12,8 @@ candidate forearm's vertices to the scan. A forearm lying on the chest explains 
 point of its own and is scored as such; one in free space is scored by its own distance.
 Only a forearm mostly off the scan (``MIN_OFF``) is searched, and the best direction is taken
 when it beats the fitted one by ``MIN_GAIN_CM``; the caller refits with that forearm held
-(``HELD_FOREARM_BONES``) and its wrist keypoint dropped when it disagrees (``KEYPOINT_DISAGREE_M``).
+(``arm_bones``: "held") and its wrist keypoint dropped when it disagrees (``KEYPOINT_DISAGREE_M``).
+anny and SMPL-X bodies (``arm_bones`` names each one's arm bones).
 """
 from __future__ import annotations
 
@@ -34,6 +35,9 @@ MIN_OFF = 0.8  # only a forearm with at least this share of its vertices off the
 KEYPOINT_DISAGREE_M = 0.08  # a wrist keypoint this far from the turned wrist is dropped
 FOREARM_BONES = ("lowerarm01", "lowerarm02", "wrist", "metacarpal")
 HELD_FOREARM_BONES = ("upperarm01", "upperarm02", "lowerarm01", "lowerarm02", "wrist")  # held by the refit after a turn
+#: SMPL-X: the elbow joint turns the forearm, the wrist joint the palm (their vertices' heaviest bones)
+SMPLX_FOREARM_BONES = ("elbow", "wrist")
+SMPLX_HELD_BONES = ("shoulder", "elbow", "wrist")
 MAX_VERTICES = 400
 
 
@@ -57,11 +61,32 @@ def shortest_turns(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return rotvec_to_matrix(axis * np.arctan2(s, c)[:, None])
 
 
+def arm_bones(body, side: str) -> dict | None:
+    """The bones of the arm on ``side`` (".L" / ".R") by the body model's names: {"elbow": the
+    bone that turns the forearm about the elbow, "wrist": the hand's, "forearm": the forearm's
+    and palm's bones (fingers left out), "held": the bones a refit holds after a turn}; None
+    for a body without such bones. anny ("lowerarm01.L", ...) and SMPL-X ("left_elbow", ...)."""
+    if body.name == "smplx":
+        prefix = "left_" if side == ".L" else "right_"
+        names = dict(elbow=prefix + "elbow", wrist=prefix + "wrist",
+                     forearm=tuple(prefix + b for b in SMPLX_FOREARM_BONES),
+                     held=tuple(prefix + b for b in SMPLX_HELD_BONES))
+    else:  # the prefixes match names stripped of digits: "lowerarm01" never does, so this is the palm
+        names = dict(elbow="lowerarm01" + side, wrist="wrist" + side,
+                     forearm=tuple(n for n in body.bone_names if n.endswith(side) and n[:-len(side)].rstrip(
+                         "0123456789").startswith(FOREARM_BONES)),
+                     held=tuple(b + side for b in HELD_FOREARM_BONES))
+    bones = set(body.bone_names)
+    if names["elbow"] not in bones or names["wrist"] not in bones:
+        return None
+    names["held"] = tuple(b for b in names["held"] if b in bones)
+    return names
+
+
 def forearm_vertices(body, side: str) -> np.ndarray:
     """Body vertices whose heaviest bone is the forearm or palm of ``side`` (".L" / ".R")."""
-    names = [n for n in body.bone_names if n.endswith(side) and n[:-len(side)].rstrip("0123456789").startswith(
-        FOREARM_BONES)]
-    bones = [body.bone_index(n) for n in names]
+    arm = arm_bones(body, side)
+    bones = [body.bone_index(n) for n in (arm["forearm"] if arm else ()) if n in body.bone_names]
     dominant = np.asarray(body.skin_indices)[np.arange(body.n_vertices), np.argmax(np.asarray(body.skin_weights), 1)]
     return np.flatnonzero(np.isin(dominant, bones))
 
@@ -98,13 +123,14 @@ def check_forearms(body, params: BodyParams, points: np.ndarray) -> tuple[BodyPa
     beats the fitted one by ``MIN_GAIN_CM`` (``MIN_EXPLAINED_CM`` of it scan -> body) and turns
     it by at least ``MIN_TURN_DEG``. ``points`` (P, 3): the scan's surface samples (metres).
     Returns the new params and, per side turned, {"turn_deg", "off", "gain_cm", "wrist": (3,)}."""
-    if body.name != "anny":
+    if arm_bones(body, ".L") is None or arm_bones(body, ".R") is None:
         return params, {}
     rotations = np.asarray(params.pose.rotations, dtype=np.float64).copy()
     out = {}
     for side in (".L", ".R"):
         posed = body.pose(params.shape, Pose(rotations, params.pose.translation))
-        j, w = body.bone_index("lowerarm01" + side), body.bone_index("wrist" + side)
+        arm_names = arm_bones(body, side)
+        j, w = body.bone_index(arm_names["elbow"]), body.bone_index(arm_names["wrist"])
         elbow, wrist = posed.joints[j], posed.joints[w]
         idx = forearm_vertices(body, side)
         keep = np.ones(body.n_vertices, bool)
@@ -135,4 +161,4 @@ def check_forearms(body, params: BodyParams, points: np.ndarray) -> tuple[BodyPa
     return BodyParams(params.body_model, params.shape, Pose(rotations, params.pose.translation)), out
 
 
-__all__ = ["HELD_FOREARM_BONES", "check_forearms", "fibonacci_directions", "forearm_vertices", "local_energies", "shortest_turns"]
+__all__ = ["HELD_FOREARM_BONES", "arm_bones", "check_forearms", "fibonacci_directions", "forearm_vertices", "local_energies", "shortest_turns"]
