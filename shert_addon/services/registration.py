@@ -284,4 +284,5 @@ def fit_report(fit) -> dict:
             "frame": {"units": fit.frame.units, "up": fit.frame.up, "scale": fit.frame.scale},
             "landmarks": {"method": lm.get("method", "geometric"), "count": len(lm.get("points", {}))},
             "hand_closure": fit.details.get("hand_closure", {}),
+            "hand_turns": fit.details.get("hand_turns", {}),
             "timings": {k: round(float(v), 3) for k, v in fit.timings.items()}}

@@ -278,11 +278,13 @@ def _fit(scan_vertices, scan_faces, body, units, up, facing, landmarks, progress
     t = time.perf_counter()
     report(0.9, "checking the fit")
     params = state_to_params(body, best)
-    params, closure = fit_hand_closure(body, params, scan.vertices, scan.faces, seed=seed)
+    hand_turns: dict = {}
+    params, closure = fit_hand_closure(body, params, scan.vertices, scan.faces, seed=seed, record=hand_turns)
     timings["hands"] = time.perf_counter() - t
     t = time.perf_counter()
     score, warnings, details = assess(body, params, scan, best, coarse)
     details["hand_closure"] = closure
+    details["hand_turns"] = hand_turns  # per hand turned: closure, forearm and wrist turn (deg), gain (mm)
     details["forearms"] = forearms
     timings["assess"] = time.perf_counter() - t
     timings["total"] = time.perf_counter() - t0
