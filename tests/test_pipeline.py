@@ -207,4 +207,4 @@ def test_a_registration_indexes_the_scan_once(anny_subtemplate, subject):
     register_scan(scan, anny_subtemplate, subject.params, texture_resolution=256)
     built = index_builds_since(before)
     assert built["embree_bvh"] == 1
-    assert built.get("scan_kdtree", 0) <= 1 and "closest_point_index" not in built
+    assert built.get("scan_kdtree", 0) <= 1 and built.get("closest_point_index", 0) <= 1, built

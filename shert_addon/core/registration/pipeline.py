@@ -8,7 +8,7 @@ Inputs and outputs are arrays (metres, Z up).
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Callable
 
 import numpy as np
@@ -72,6 +72,8 @@ class RegistrationSettings:
     refine_iterations: int = 0  # learned refinement passes after completion (paper stage 4; 0 = off)
     refine_weights: str | None = None  # the refinement network's weights (None: the shipped ones)
     follow: FollowSettings = field(default_factory=FollowSettings)  # the final follow step (follow.py)
+    # the parts kept from the scan (shoes, fists, hats) cast again with culling fit for them (parts.py); None: off
+    resample_parts: part_rules.PartResample | None = field(default_factory=part_rules.PartResample)
 
 
 @dataclass
@@ -178,6 +180,29 @@ class Registrar:
                                             st.adjacency)
         return part_rules.decide_parts(evidence, forced, auto)
 
+    def _resample_parts(self, target: Target, posed_vertices, normals, height: float, exclude, sns, decision):
+        """``parts.resample_kept_parts`` on this registration: SNS cast again on the kept parts."""
+        st = self.subtemplate
+
+        def run(on, overrides):
+            cast = on if exclude is None else on & ~np.asarray(exclude, bool)
+            again = run_sns(target, posed_vertices, normals, faces=st.faces,
+                            settings=replace(self.settings.sns, **overrides), height=height,
+                            template=self._sns_template, cast_mask=cast)
+            return again.displacement, again.vertex_valid
+
+        return part_rules.resample_kept_parts(run, decision, st.vertex_part, st.body.part_labels, sns.displacement,
+                                              sns.vertex_valid, st.adjacency, self.settings.resample_parts)
+
+    def _with_parts_resampled(self, target: Target, posed_vertices, normals, height: float, exclude, sns, decision):
+        """``sns`` with the kept parts cast again (``_resample_parts``); the count per part in ``decision``."""
+        sampled_d, sampled, resampled = self._resample_parts(target, posed_vertices, normals, height, exclude,
+                                                             sns, decision)
+        for label, count in resampled.items():
+            decision[label]["resampled"] = count
+        positions = np.where(sampled[:, None], posed_vertices + sampled_d[:, None] * normals, posed_vertices)
+        return replace(sns, positions=positions, displacement=sampled_d, vertex_valid=sampled, hole_mask=~sampled)
+
     def register(self, target: Target, params: BodyParams, progress: Progress | None = None,
                  exclude: np.ndarray | None = None) -> RegistrationResult:
         """Register ``target`` (a ``targets.Target`` in metres, Z up, aligned with the body
@@ -220,6 +245,11 @@ class Registrar:
             raise CoverageError(1 - fraction, self.settings.max_hole_fraction,
                                 None if t_connect == DEFAULT_T_CONNECT else t_connect, sns.culled_by_size)
         decision = self._decide_parts(sns, posed.vertices)
+        if self.settings.resample_parts is not None:
+            t = time.perf_counter()
+            sns = self._with_parts_resampled(target, posed.vertices, normals, height, exclude, sns, decision)
+            fraction = hole_fraction(sns.hole_mask, posed.vertices, st.faces)
+            timings["resample_parts_s"] = time.perf_counter() - t
         timings["total_s"] = time.perf_counter() - t_start
         return SampledPass(self, self._sns_template, params, posed, normals, sns, fraction, decision,
                            None if exclude is None else np.asarray(exclude, bool), timings)
