@@ -220,9 +220,9 @@ class _SiteTree:
     def __init__(self, sites, owner, radius):
         o = _morton_order(sites)
         sites, owner, radius = sites[o], owner[o], radius[o]
-        # sliding-midpoint tree (about 3x quicker to build than the median-balanced default; the
-        # same neighbours, which the exact queries need: only the build's shape differs)
-        self.tree, self.sites, self.owner = cKDTree(sites, balanced_tree=False, compact_nodes=False), sites, owner
+        # the median-balanced default tree: a sliding-midpoint build is ~3x quicker but breaks ties
+        # between equidistant faces otherwise, which changed the dressed family's generated scans
+        self.tree, self.sites, self.owner = cKDTree(sites), sites, owner
         self.site_radius = radius
         self.radius = float(radius.max())
         self.n = len(sites)
