@@ -232,6 +232,8 @@ def _add_learned(sub) -> None:
                    "issue 24 next pass)")
     t.add_argument("--realistic", type=number(0, 999, integer=True),
                    help="completion-residual --recipe cuts: realistic subjects (seeds 1000..; default 20)")
+    t.add_argument("--extra-sets", type=number(0, 30, integer=True), default=0,
+                   help="completion-residual --recipe cuts: more cut sets per training subject (default 0)")
     t.add_argument("--family", choices=("mixed", "dressed"), default="mixed",
                    help="completion: mixed (tight + realistic subjects) or dressed (the dressed family's "
                    "development split)")
@@ -460,7 +462,7 @@ def _train(args) -> dict:
             return residual_train.train_residual(args.out, seed=args.seed, ensemble=args.ensemble, **keep,
                                                  drop=tuple(f for f in args.drop_features.split(",") if f),
                                                  **({"n_subjects": args.subjects} if args.subjects else {}))
-        return residual_train.train_residual_cuts(args.out, seed=args.seed, **keep,
+        return residual_train.train_residual_cuts(args.out, seed=args.seed, extra_sets=args.extra_sets, **keep,
                                                   **({"n_dressed": args.subjects} if args.subjects else {}),
                                                   **({"n_realistic": args.realistic} if args.realistic is not None
                                                      else {}))

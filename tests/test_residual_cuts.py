@@ -51,6 +51,27 @@ def test_training_command_runs_on_tiny_data_and_lowers_its_loss(anny_subtemplate
     assert fill.meta["feature_set"] == "v2" and "lo" in fill.params and fill.params["clip"][0] > 0
 
 
+def test_extra_sets_add_training_holes_only(anny_subtemplate, anny_body, tmp_path):
+    """``extra_sets``: the training subjects' stream-1 cut sets join the training rows; the
+    validation subject's are never asked for (no file here: asking would register a scan)."""
+    pytest.importorskip("torch")
+    from shert_addon.devkit import residual_cuts
+    from shert_addon.devkit.residual_train import train_residual_cuts
+
+    v, n = _star(anny_subtemplate, anny_body)
+    for seed in range(3):
+        np.savez_compressed(residual_cuts._file(tmp_path, "dressed", seed, 60_000, 1), **_fake_subject(v, n, seed))
+    kw = dict(n_dressed=3, n_realistic=0, n_val=1, sets=1, steps=20, hidden=(8,), cache=tmp_path,
+              subtemplate=anny_subtemplate)
+    plain = train_residual_cuts(tmp_path / "a.npz", **kw)
+    for seed in range(2):
+        np.savez_compressed(residual_cuts._file(tmp_path, "dressed", seed, 60_000, 1, stream=1),
+                            **_fake_subject(v, n, 10 + seed))
+    more = train_residual_cuts(tmp_path / "b.npz", extra_sets=1, **kw)
+    assert more["train_rows"] > plain["train_rows"]
+    assert more["validation"]["biharmonic"] == plain["validation"]["biharmonic"]
+
+
 def test_wrong_shapes_are_refused_in_one_clear_line(tmp_path):
     params = {"mean": np.zeros(rf.N_FEATURES), "std": np.ones(rf.N_FEATURES),
               "W0": np.zeros((rf.N_FEATURES + 3, 8)), "b0": np.zeros(8), "W1": np.zeros((8, 1)), "b1": np.zeros(1)}

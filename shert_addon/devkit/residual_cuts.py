@@ -43,8 +43,9 @@ def _subject(body, family: str, seed: int, scan_triangles: int):
     raise ValueError(f"unknown family {family!r}: dressed or realistic")
 
 
-def subject_cuts(registrar, scan, params, sets: int, rng: np.random.Generator) -> dict:
-    """The arrays of one subject (module docstring), ``sets`` cut sets."""
+def subject_cuts(registrar, scan, params, sets: int, rng: np.random.Generator, first_size: int = 0) -> dict:
+    """The arrays of one subject (module docstring), ``sets`` cut sets; set s has the size
+    ``SIZES_CM[(s + first_size) % 3]``."""
     from ..core.registration.completion import CompletionSettings, part_mask
     from ..core.metrics.measures import ClosestPointIndex
 
@@ -55,7 +56,7 @@ def subject_cuts(registrar, scan, params, sets: int, rng: np.random.Generator) -
     index = ClosestPointIndex(scan.vertices, scan.faces)
     disp, known, test, replace = [], [], [], []
     for s in range(sets):
-        radius = 0.005 * SIZES_CM[s % len(SIZES_CM)] * rng.uniform(0.8, 1.25)
+        radius = 0.005 * SIZES_CM[(s + first_size) % len(SIZES_CM)] * rng.uniform(0.8, 1.25)
         got = cut_holes.cut_and_register(registrar, scan, params, index, sampled, whole.known & ~parts,
                                          ~whole.known | parts, radius, 3, rng)
         if got is None:
@@ -74,8 +75,8 @@ def subject_cuts(registrar, scan, params, sets: int, rng: np.random.Generator) -
             "test": np.asarray(test, bool).reshape(-1, n), "cut_replace": json.dumps(replace)}
 
 
-def _file(cache: Path, family: str, seed: int, scan_triangles: int, sets: int) -> Path:
-    return cache / f"{family}{seed}_t{scan_triangles}_s{sets}_v{CUT_VERSION}.npz"
+def _file(cache: Path, family: str, seed: int, scan_triangles: int, sets: int, stream: int = 0) -> Path:
+    return cache / f"{family}{seed}_t{scan_triangles}_s{sets}_v{CUT_VERSION}{f'_r{stream}' if stream else ''}.npz"
 
 
 def load_cut_subject(path: Path) -> dict:
@@ -87,9 +88,10 @@ def load_cut_subject(path: Path) -> dict:
 
 
 def build_cut_dataset(subjects, cache: str | Path, sets: int = 3, scan_triangles: int = 60_000,
-                      progress=print, body=None, subtemplate=None) -> list[dict]:
+                      progress=print, body=None, subtemplate=None, stream: int = 0) -> list[dict]:
     """One dict per (family, seed) of ``subjects`` (keys above, plus ``family``, ``seed``), made
-    once and cached in ``cache``."""
+    once and cached in ``cache``. ``stream`` > 0: other cut sets of the same subjects (another
+    random stream, the sizes starting at ``seed % 3``; fourth pass: extra training holes)."""
     from ..core.body import load_body_model
     from ..core.inputs.scan import ScanData
     from ..core.registration.pipeline import Registrar, RegistrationSettings
@@ -99,7 +101,7 @@ def build_cut_dataset(subjects, cache: str | Path, sets: int = 3, scan_triangles
     cache.mkdir(parents=True, exist_ok=True)
     body, registrar, out, t0 = body, None, [], time.perf_counter()
     for family, seed in subjects:
-        path = _file(cache, family, int(seed), scan_triangles, sets)
+        path = _file(cache, family, int(seed), scan_triangles, sets, stream)
         if not path.is_file():
             if registrar is None:
                 body = body or load_body_model("anny")
@@ -108,7 +110,8 @@ def build_cut_dataset(subjects, cache: str | Path, sets: int = 3, scan_triangles
             subject = _subject(body, family, int(seed), scan_triangles)
             scan = ScanData.from_arrays({"vertices": subject.scan.vertices, "faces": subject.scan.faces}, orient=False)
             arrays = subject_cuts(registrar, scan, subject.params, sets,
-                                  np.random.default_rng([int(seed), 24_003, int(family == "realistic")]))
+                                  np.random.default_rng([int(seed), 24_003 + stream, int(family == "realistic")]),
+                                  int(seed) % 3 if stream else 0)
             tmp = path.with_name(path.stem + ".tmp.npz")
             np.savez_compressed(tmp, **arrays)
             tmp.replace(path)

@@ -338,11 +338,12 @@ def train_residual_cuts(out: str | Path, n_dressed: int = 90, n_realistic: int =
                         lr: float = 1e-3, every: int = 50, realistic_weight: int = 3, ensemble: int = 1,
                         cache: str | Path = "build/learned/residual_cuts", seed: int = 0, threads: int = 1,
                         scan_triangles: int = 60_000, sweeps: int = 4, feature_set: str = "v2",
-                        realistic_first: int = 1000, stream=None, subtemplate=None) -> dict:
+                        realistic_first: int = 1000, extra_sets: int = 0, stream=None, subtemplate=None) -> dict:
     """The third-pass recipe (``residual_cuts`` data of dressed development seeds 0..n_dressed-1
     and realistic seeds from ``realistic_first``; the last ``n_val`` / ``n_val_realistic`` of
     each validate): fit, guard, the global scale (0.5-1.25) with the best
-    :func:`selection_score` on validation; writes ``out`` and ``out``.log.json."""
+    :func:`selection_score` on validation; writes ``out`` and ``out``.log.json. ``extra_sets``:
+    that many more cut sets of each training subject (``build_cut_dataset`` stream 1)."""
     import torch
 
     from ..core.body import load_body_model
@@ -363,6 +364,11 @@ def train_residual_cuts(out: str | Path, n_dressed: int = 90, n_realistic: int =
     is_val = [(d["family"] == "dressed" and d["seed"] >= n_dressed - n_val) or
               (d["family"] == "realistic" and d["seed"] >= realistic_first + n_realistic - n_val_realistic)
               for d in data]
+    if extra_sets:  # more holes of the training subjects (the holes, not the vertices, are the sample size)
+        more = build_cut_dataset([(d["family"], d["seed"]) for d, v in zip(data, is_val) if not v], cache, extra_sets,
+                                 scan_triangles, lambda m: stream.write(m + "\n"), body, st, stream=1)
+        data, is_val = data + more, is_val + [False] * len(more)
+        t_data = time.perf_counter() - t0
     cases = [(v, cut_case(st, d, k, settings, features)) for d, v in zip(data, is_val) for k in range(len(d["test"]))]
     train = [c for v, c in cases if not v]
     train += [c for c in train if c["family"] == "realistic"] * (int(realistic_weight) - 1)
@@ -401,6 +407,7 @@ def train_residual_cuts(out: str | Path, n_dressed: int = 90, n_realistic: int =
             "family": f"dressed development seeds 0..{n_dressed - 1} + realistic seeds "
                       f"{realistic_first}..{realistic_first + n_realistic - 1}",
             "validation_subjects": {"dressed": n_val, "realistic": n_val_realistic}, "sets_per_subject": sets,
+            "extra_sets_per_training_subject": extra_sets,
             "train_rows": int(len(y)), "train_huber": huber, "smooth_sweeps": sweeps,
             "settings": dataclasses.asdict(settings), "guard_width": rf.GUARD_WIDTH, "validation": {"biharmonic": base, "residual": by_scale[scale],
                                                           "by_scale": {str(k): v for k, v in by_scale.items()}},
