@@ -2,20 +2,11 @@
 import numpy as np
 import pytest
 
+from grid_mesh import grid
 from shert_addon.core.mesh_ops import face_normals, uniform_laplacian, vertex_adjacency
 from shert_addon.core.registration.follow import FollowSettings, follow_scan
 from shert_addon.core.registration.follow_closest import ShardTest, follow_closest
 from shert_addon.core.registration.targets import MeshTarget
-
-
-def grid(n: int, size: float = 0.2, z: float = 0.0, flip: bool = False):
-    """A flat (n x n)-vertex grid of side ``size`` metres at height z, normals +z (-z: ``flip``)."""
-    x, y = np.meshgrid(np.linspace(0, size, n), np.linspace(0, size, n))
-    v = np.stack([x.ravel(), y.ravel(), np.full(n * n, z)], 1)
-    i = np.arange(n - 1)
-    a = (i[:, None] * n + i[None, :]).ravel()
-    faces = np.concatenate([np.stack([a, a + 1, a + n + 1], 1), np.stack([a, a + n + 1, a + n], 1)])
-    return v, (faces[:, ::-1] if flip else faces)
 
 
 def scan_grid(z, n=50, flip=False):

@@ -2,22 +2,13 @@
 import numpy as np
 import pytest
 
+from grid_mesh import grid
 from shert_addon.core.mesh_ops import face_normals, uniform_laplacian, vertex_adjacency, vertex_areas
 from shert_addon.core.metrics.artefacts import artefact_figure, seam_band
 from shert_addon.core.registration import parts
 from shert_addon.core.registration.follow import FollowSettings, follow_scan
 from shert_addon.core.registration.targets import MeshTarget
 from shert_addon.devkit.sns_bench import uv_sphere
-
-
-def grid(n: int, size: float = 0.2, z: float = 0.0):
-    """A flat (n x n)-vertex grid of side ``size`` metres at height z, normals +z."""
-    x, y = np.meshgrid(np.linspace(0, size, n), np.linspace(0, size, n))
-    v = np.stack([x.ravel(), y.ravel(), np.full(n * n, z)], 1)
-    i = np.arange(n - 1)
-    a = (i[:, None] * n + i[None, :]).ravel()
-    faces = np.concatenate([np.stack([a, a + 1, a + n + 1], 1), np.stack([a, a + n + 1, a + n], 1)])
-    return v, faces
 
 
 @pytest.fixture(scope="module")
