@@ -217,7 +217,8 @@ def baseline(inputs, tmp_path_factory) -> dict:
                           capture_output=True, text=True, timeout=WORK_TIMEOUT_S, cwd=ROOT,
                           env=dict(os.environ, PYTHONPATH=str(ROOT)))
     assert proc.returncode == 0, proc.stderr
-    assert "glTF" in proc.stderr and out.exists() and not (out.parent / "-").exists()
+    # Blender's own line (its OBJ importer's) on stderr; the .glb is our writer's (no Blender output)
+    assert "OBJ import" in proc.stderr and out.exists() and not (out.parent / "-").exists()
     return json.loads(proc.stdout)
 
 
