@@ -237,6 +237,7 @@ import numpy as np
 
 from shert_addon.core.body import load_body_model
 from shert_addon.core.registration.completion import CompletionSettings
+from shert_addon.core.registration.follow import FollowSettings
 from shert_addon.core.inputs.params import load_body_params
 from shert_addon.core.registration.pipeline import RegistrationSettings
 from shert_addon.core.inputs.scan import ScanData
@@ -249,7 +250,10 @@ tag = "hidden" if sys.argv[2:] == ["hide"] else "torch"
 body = load_body_model("anny")
 st = build_subtemplate(body)
 arrays = dict(np.load(folder / "scan.npz"))
-settings = RegistrationSettings(completion=CompletionSettings("learned"), refine_iterations=1)
+# the follow step off: its discrete choices (a hit taken or not, a closest point claimed or not)
+# turn the backends' 1e-6 m differences into mm at a few vertices; what is compared is the learned stages
+settings = RegistrationSettings(completion=CompletionSettings("learned"), refine_iterations=1,
+                                follow=FollowSettings(enabled=False))
 t = time.perf_counter()
 result = register_scan(ScanData.from_arrays(arrays), st, load_body_params(folder / "params.json", body), settings,
                        texture_resolution=None).result
