@@ -346,6 +346,24 @@ class ClosestPointIndex:
         k = np.where(count > 0, np.maximum(k, 2 * last_k), 0)
         return np.minimum(k, cls.n).astype(np.int64)
 
+    def may_lie_within(self, points: np.ndarray, bound: float, k: int = 16) -> np.ndarray:
+        """(n,) bool: False where the mesh is provably farther than ``bound`` from the point
+        (points (n, 3)): every site within ``bound`` + R of it (the k nearest) covers nothing
+        within ``bound`` (the plane bound lb_s above); a point with k such sites or more is
+        kept. A cheap test before :meth:`query` when only the near points' answers matter."""
+        p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+        k, limit = min(k, self.all.n), bound * (1 + 1e-9) + 1e-9  # rounding slack: never drop a point within
+        dist, site = self.all.tree.query(p, k=k, distance_upper_bound=limit + self.all.radius,
+                                         workers=self._workers(len(p)))
+        dist, site = dist.reshape(len(p), k), site.reshape(len(p), k)
+        rows, cols = np.nonzero(np.isfinite(dist))
+        s = site[rows, cols]
+        h2 = _dot(p[rows] - self.all.sites[s], self.face_normal[self.all.owner[s]]) ** 2
+        radial = np.sqrt(np.maximum(dist[rows, cols] ** 2 - h2, 0.0)) - self.all.site_radius[s]
+        out = np.isfinite(dist[:, -1])
+        out[rows[h2 + np.maximum(radial, 0.0) ** 2 <= limit * limit]] = True
+        return out
+
     def query(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Exact distance (n,), closest point (n, 3) and face index (n,) for points (n, 3)."""
         p = np.asarray(points, dtype=np.float64).reshape(-1, 3)

@@ -156,11 +156,12 @@ def _closest_phase(result, start: np.ndarray, target: MeshTarget, movable: np.nd
     """``follow_closest.follow_closest`` on the first phase's result ``start`` (N, 3): the
     vertices SNS sampled or the first phase put on the scan anchor it and claim their scan."""
     st = result.subtemplate
-    index = (target.vertices, target.faces)
     sampled = (on_scan | ~np.asarray(result.hole_mask, bool)) & counted
+    # tested at the end: the vertices whose masks it can change (a hole or completed one off the scan)
+    tested = counted & (np.asarray(result.hole_mask, bool) | np.asarray(result.completed_mask, bool)) & ~on_scan
     rest = st.rest_vertices(result.params.shape)
-    return follow_closest(result.template_posed, start, st.faces, index, target.oriented, movable, sampled, rest,
-                          st.laplacian, st.adjacency, s, counted=counted)
+    return follow_closest(result.template_posed, start, st.faces, target, target.oriented, movable, sampled, rest,
+                          st.laplacian, st.adjacency, s, counted=tested)
 
 
 def follow_result(result, target: Target, settings: FollowSettings | None = None, keep: np.ndarray | None = None):

@@ -24,6 +24,7 @@ from __future__ import annotations
 import dataclasses
 
 import numpy as np
+import scipy.sparse as sp
 from scipy.spatial import cKDTree
 
 from ..mesh_ops import face_geometry_columns, face_normals, face_pairs, grow_vertex_set, pair_cosines, shard_mask, \
@@ -33,13 +34,16 @@ from .follow_solve import _bad_faces, _pull_back, _solve
 
 def closest_targets(index, points: np.ndarray, normals: np.ndarray, reach: float, agreement: float,
                     oriented: bool, claimed_by: np.ndarray | None, rest: np.ndarray, rest_points: np.ndarray,
-                    claim_gap: float, claim_radius: float) -> tuple[np.ndarray, ...]:
+                    claim_gap: float, claim_radius: float, keys: np.ndarray | None = None,
+                    bound: float | None = None) -> tuple[np.ndarray, ...]:
     """(offset q - p (K, 3), distance (K,), acceptable (K,) bool, claimed (K,) bool: rejected
     by the claim test alone, the scan's unit normal at q (K, 3)) of the closest scan points q
     of ``points`` (K, 3) with unit vertex normals (K, 3). ``index``: an :class:`ExactScanPoints`
     of the scan; ``claimed_by`` (S, 3): the result's vertices already on the scan, with their
-    rest positions ``rest`` (S, 3); ``rest_points`` (K, 3): the rest positions of ``points``."""
-    dist, q, scan_normal = index.nearest(points, reach)
+    rest positions ``rest`` (S, 3); ``rest_points`` (K, 3): the rest positions of ``points``;
+    ``keys`` (K,): the points' vertex indices (``ExactScanPoints.nearest``'s answers kept);
+    ``bound``: only the points within it matter (None: ``reach``; the others may come back inf)."""
+    dist, q, scan_normal = index.nearest(points, reach, keys, bound)
     cos = np.einsum("ij,ij->i", scan_normal, normals)
     ok = (dist <= reach) & ((cos if oriented else np.abs(cos)) >= agreement)
     far_part = np.zeros(len(points), bool)
@@ -52,28 +56,68 @@ def closest_targets(index, points: np.ndarray, normals: np.ndarray, reach: float
 
 
 class ExactScanPoints:
-    """The scan's exact closest points (a ``metrics.measures.ClosestPointIndex``, built on
-    first use) and its face normals there. Points whose nearest scan vertex (a KD-tree) lies
-    more than ``margin`` beyond the reach are not queried (far points are the index's slow
-    ones): distance inf. On a scan whose faces span more than about 2 ``margin`` this may miss
-    a point within reach (a target fewer, never a wrong one)."""
+    """The scan's exact closest points and its face normals there: ``scan`` a
+    ``targets.MeshTarget`` (its ``closest_index()`` and ``vertex_tree``, shared with the
+    metrics and the texture lookup) or (vertices (S, 3), faces (T, 3)) (a
+    ``metrics.measures.ClosestPointIndex`` built on first use). Points whose nearest scan
+    vertex (a KD-tree) lies more than ``margin`` beyond the reach are not queried (far points
+    are the index's slow ones): distance inf. On a scan whose faces span more than about 2
+    ``margin`` this may miss a point within reach (a target fewer, never a wrong one).
+    ``n_keys``: points can be named by keys 0 .. n_keys - 1 (vertex indices): a point asked
+    for again at the same position (bit for bit) is answered from its last answer (the
+    index's answer depends on the point alone, so the answers are the same)."""
 
-    def __init__(self, vertices: np.ndarray, faces: np.ndarray, margin: float = 0.01):
-        self.vertices, self.faces, self._index = np.asarray(vertices, np.float64), faces, None
-        self.tree, self.margin = cKDTree(self.vertices), margin
+    def __init__(self, scan, margin: float = 0.01, n_keys: int = 0):
+        if isinstance(scan, tuple):
+            vertices, faces = scan
+            self._tree, self._index = cKDTree(np.asarray(vertices, np.float64)), None
+            self._build = lambda: _index_of(vertices, faces)  # noqa: E731
+        else:
+            self._tree, self._index, self._build = scan.vertex_tree, None, scan.closest_index
+        self.margin, self._reach = margin, None
+        self._pos = np.full((n_keys, 3), np.nan)  # the last asked position of each key (NaN: never)
+        self._bound = np.full(n_keys, -np.inf)  # the bound its answer holds to
+        self._answer = (np.full(n_keys, np.inf), np.zeros((n_keys, 3)), np.zeros((n_keys, 3)))
+        self.queried = 0  # points sent to the exact index so far
 
-    def nearest(self, points: np.ndarray, reach: float = np.inf):
-        """(distance (K,), closest point (K, 3), unit scan normal there (K, 3)) of points (K, 3)."""
-        if self._index is None:
-            from ..metrics.measures import ClosestPointIndex
+    def nearest(self, points: np.ndarray, reach: float = np.inf, keys: np.ndarray | None = None,
+                bound: float | None = None):
+        """(distance (K,), closest point (K, 3), unit scan normal there (K, 3)) of points
+        (K, 3), exact where the distance is at most ``bound`` (None: ``reach``); a point
+        provably farther (``ClosestPointIndex.may_lie_within``) is not queried: inf, the point
+        itself, 0. ``keys`` (K,) distinct ints below ``n_keys``: their names (answers kept)."""
+        points = np.ascontiguousarray(points, np.float64)
+        bound = reach if bound is None else bound
+        if keys is None:
+            return self._query(points, reach, bound)
+        if reach != self._reach:
+            self._pos[:], self._reach = np.nan, reach
+        same = (self._pos[keys].view(np.uint64) == points.view(np.uint64)).all(axis=1) & (self._bound[keys] >= bound)
+        ask = keys[~same]
+        if len(ask):
+            self._pos[ask], self._bound[ask] = points[~same], bound
+            for store, value in zip(self._answer, self._query(points[~same], reach, bound)):
+                store[ask] = value
+        return tuple(store[keys] for store in self._answer)
 
-            self._index = ClosestPointIndex(self.vertices, self.faces)
-        near = np.isfinite(self.tree.query(points, distance_upper_bound=reach + self.margin)[0])
+    def _query(self, points: np.ndarray, reach: float, bound: float):
+        near = np.isfinite(self._tree.query(points, distance_upper_bound=reach + self.margin)[0])
         dist, q, normal = np.full(len(points), np.inf), points.copy(), np.zeros_like(points)
         if near.any():
+            if self._index is None:
+                self._index = self._build()
+            if bound < reach:
+                near[near] = self._index.may_lie_within(points[near], bound)
             dist[near], q[near], face = self._index.query(points[near])
             normal[near] = self._index.face_normal[face]
+            self.queried += int(near.sum())
         return dist, q, normal
+
+
+def _index_of(vertices: np.ndarray, faces: np.ndarray):
+    from ..metrics.measures import ClosestPointIndex
+
+    return ClosestPointIndex(np.asarray(vertices, np.float64), faces)
 
 
 class ShardTest:
@@ -93,6 +137,28 @@ class ShardTest:
         with np.errstate(invalid="ignore"):
             n, sq = face_geometry_columns(vertices, self.faces_t)
             return shard_mask(self.longest, self.pair_cos, n, sq, self.pairs, self.max_stretch)
+
+    def around(self, touching: np.ndarray):
+        """(faces (K,) sorted: the faces ``touching`` (int indices) and their edge neighbours,
+        test: vertices (N, 3) -> (K,) bool shards among them) when only the corners of
+        ``touching`` move: no other face's test can change (the same bits as ``__call__``
+        on those faces)."""
+        mark = np.zeros(self.faces_t.shape[1], bool)
+        mark[touching] = True
+        moving = mark[self.pairs].any(axis=1)
+        mark[self.pairs[moving].ravel()] = True
+        near = np.flatnonzero(mark)
+        local = np.full(len(mark), -1, np.int64)
+        local[near] = np.arange(len(near))
+        pairs, pair_cos = local[self.pairs[moving]], self.pair_cos[moving]
+        faces_t, longest = np.ascontiguousarray(self.faces_t[:, near]), self.longest[near]
+
+        def test(vertices: np.ndarray) -> np.ndarray:
+            with np.errstate(invalid="ignore"):
+                n, sq = face_geometry_columns(vertices, faces_t)
+                return shard_mask(longest, pair_cos, n, sq, pairs, self.max_stretch)
+
+        return near, test
 
 
 def follow_closest(template_vertices: np.ndarray, start: np.ndarray, faces: np.ndarray, scan, oriented: bool,
@@ -123,17 +189,18 @@ def follow_closest(template_vertices: np.ndarray, start: np.ndarray, faces: np.n
     anchored = claiming & movable
     idx = np.flatnonzero(movable)
     pulled, claimed = 0, 0
-    exact = ExactScanPoints(*scan)
+    exact = ExactScanPoints(scan, n_keys=len(base))
+    incident = _incidence(faces, len(base))
     for _ in range(max(0, s.closest_iterations)):
         now = pos(total)
         off = idx[~anchored[idx]]
         if not len(off):
             break
-        normals = vertex_normals(now, faces)
+        normals = _normals_at(now, faces, incident, off)
         claims = np.flatnonzero(claiming)
         h, dist, ok, taken, _ = closest_targets(exact, now[off], normals[off], s.closest_reach, s.closest_agreement,
                                              oriented, now[claims], rest[claims], rest[off], s.claim_gap,
-                                             s.claim_radius)
+                                             s.claim_radius, keys=off)
         claimed = int(taken.sum())
         h = h * np.minimum(1.0, s.closest_step / np.maximum(dist, 1e-12))[:, None]  # met part way
         anchored[off[ok & (dist <= 0.5 * s.on_scan)]] = True
@@ -161,10 +228,11 @@ def follow_closest(template_vertices: np.ndarray, start: np.ndarray, faces: np.n
         total[free] += x
     final = pos(total)
     tested = idx if counted is None else np.flatnonzero(counted)
-    normals = vertex_normals(final, faces)
+    normals = _normals_at(final, faces, incident, tested)
     claims = np.flatnonzero(claiming)
     _, dist, ok, _, _ = closest_targets(exact, final[tested], normals[tested], s.closest_reach, s.closest_agreement,
-                                  oriented, final[claims], rest[claims], rest[tested], s.claim_gap, s.claim_radius)
+                                        oriented, final[claims], rest[claims], rest[tested], s.claim_gap,
+                                        s.claim_radius, keys=tested, bound=s.on_scan)
     on = np.zeros(len(base), bool)
     on[tested[ok & (dist <= s.on_scan)]] = True
     moved = np.linalg.norm(total, axis=1)
@@ -174,3 +242,16 @@ def follow_closest(template_vertices: np.ndarray, start: np.ndarray, faces: np.n
                "closest_max_move_mm": round(float(moved.max() * 1e3), 2), "closest_pulled_back_faces": pulled,
                "closest_claimed": claimed}
     return final, on, figures
+
+
+def _incidence(faces: np.ndarray, n: int) -> sp.csr_matrix:
+    """(N, M) vertex-face incidence (CSR: a row's faces in index order)."""
+    m = len(faces)
+    return sp.csr_matrix((np.ones(3 * m, bool), (np.asarray(faces).ravel(), np.repeat(np.arange(m), 3))), (n, m))
+
+
+def _normals_at(vertices: np.ndarray, faces: np.ndarray, incident: sp.csr_matrix, which: np.ndarray) -> np.ndarray:
+    """``mesh_ops.vertex_normals`` (N, 3), right (the same bits) at the vertices ``which``
+    alone: from the faces around them, summed in the same order."""
+    around = np.unique(incident[which].indices)
+    return vertex_normals(vertices, faces[around])

@@ -61,11 +61,14 @@ def _pull_back(x, d, free, goal, w, faces, tn, ta, bad_before, lap, adjacency, s
     6 times, then undone), tapered over ``taper_rings`` rings ("scale" alone: not tapered).
     ``pulled`` [int]: the faces found, summed over the loops. ``d`` (N,) offsets and ``x``
     (K,), or (N, 3) and (K, 3) changes (the closest-point phase); ``extra``: a further
-    test (vertices (N, 3) -> (M,) bool over all faces, e.g. the shard test), which tests
-    every face."""
+    test with ``around`` (e.g. ``follow_closest.ShardTest``: faces touching the free vertices
+    -> (those faces and the others whose test they can change, a test over them))."""
     n = len(d)
-    # only the faces with a free vertex move: the others keep their state
-    near = np.arange(len(faces)) if extra is not None else _faces_touching(faces, free, n)
+    # only the faces with a free vertex move: the others keep their state (none of them is bad
+    # but those bad before: the change accepted last had none)
+    near = _faces_touching(faces, free, n)
+    if extra is not None:
+        near, extra = extra.around(near)
     faces, tn, ta, bad_before = faces[near], tn[near], ta[near], bad_before[near]
     dropped = np.zeros(len(free), bool)
     resolves = s.resolves if s.pullback == "resolve" else 0
