@@ -24,7 +24,7 @@ import scipy.sparse as sp  # noqa: F401 (the signatures' types)
 
 from ..mesh_ops import face_normals, grow_vertex_set, vertex_normals
 from .follow_closest import follow_closest
-from .follow_solve import _bad_faces, _pull_back, _solve
+from .follow_solve import SmoothSolve, _bad_faces, _pull_back
 from .targets import MeshTarget, Target
 
 
@@ -126,13 +126,14 @@ def follow_scan(template_vertices: np.ndarray, template_normals: np.ndarray, dis
         goal = h[at] * ok[at]
         anchor = ok[at] & (np.abs(goal) <= 0.5 * s.on_scan)  # on the scan already: held firmly
         w = ok[at] * np.where(anchor, s.anchor_weight, 1.0)
-        x = _solve(free, goal, w, lap, s.smoothness)
+        solve = SmoothSolve(free, lap, s.smoothness)
+        x = solve(goal, w)
         # hits off the scan that the smooth change misses by more than ``outlier``: another surface
         # (vertices already on the scan stay anchors)
         w = w * ((np.abs(x - goal) < s.outlier) | anchor)
-        x = _solve(free, goal, w, lap, s.smoothness)
+        x = solve(goal, w)
         found = [0]
-        x = _pull_back(x, d, free, goal, w, faces, tn, ta, bad_before, lap, adjacency, s, pos, found)
+        x = _pull_back(x, d, free, goal, w, faces, tn, ta, bad_before, solve, adjacency, s, pos, found)
         pulled += found[0]
         if x is None:
             break  # could not mend it: keep the displacement before this iteration

@@ -29,7 +29,7 @@ from scipy.spatial import cKDTree
 
 from ..mesh_ops import face_geometry_columns, face_normals, face_pairs, grow_vertex_set, pair_cosines, shard_mask, \
     unit_columns, vertex_normals
-from .follow_solve import _bad_faces, _pull_back, _solve
+from .follow_solve import SmoothSolve, _bad_faces, _pull_back
 
 
 def closest_targets(index, points: np.ndarray, normals: np.ndarray, reach: float, agreement: float,
@@ -215,11 +215,12 @@ def follow_closest(template_vertices: np.ndarray, start: np.ndarray, faces: np.n
         at = np.searchsorted(free, off[go])
         goal[at] = h[go]
         w[at] = 1.0
-        x = _solve(free, goal, w, lap, s.smoothness)
+        solve = SmoothSolve(free, lap, s.smoothness)
+        x = solve(goal, w)
         w = w * ((np.linalg.norm(x - goal, axis=1) < s.outlier) | anchored[free])
-        x = _solve(free, goal, w, lap, s.smoothness)
+        x = solve(goal, w)
         found = [0]
-        x = _pull_back(x, total, free, goal, w, faces, tn, ta, bad_before, lap, adjacency, s, pos, found,
+        x = _pull_back(x, total, free, goal, w, faces, tn, ta, bad_before, solve, adjacency, s, pos, found,
                        extra=shards)
         pulled += found[0]
         if x is None:

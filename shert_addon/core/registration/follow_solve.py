@@ -8,16 +8,23 @@ import numpy as np
 import scipy.sparse as sp
 
 from ..mesh_ops import dilate_vertex_mask, face_normals
-from .sparse_solve import solve_spd
+from .sparse_solve import SamePatternSolver
 
 
-def _solve(free: np.ndarray, target: np.ndarray, weight: np.ndarray, laplacian_csc: sp.csc_matrix,
-           lam: float) -> np.ndarray:
-    """(K,) changes x of the free vertices' displacement (the rest fixed at 0):
-    min sum w (x - target)^2 + lam |L x|^2 (the change is smooth; the sampled detail stays)."""
-    lap = laplacian_csc[:, free]  # the fixed vertices' change is 0: their columns drop out
-    a = (sp.diags(weight + 1e-9) + lam * (lap.T @ lap)).tocsc()
-    return solve_spd(a, _column(weight, target) * target)
+class SmoothSolve:
+    """The smooth change of one free set (K,) int: x (K,) or (K, 3) minimising
+    sum w (x - target)^2 + lam |L x|^2, the other vertices' change 0 (the sampled detail
+    stays), for any weights (K,): L's free columns and L^T L formed once, one symbolic
+    factorisation for all the solves (``sparse_solve.SamePatternSolver``: the same bits as
+    factoring each afresh)."""
+
+    def __init__(self, free: np.ndarray, laplacian_csc: sp.csc_matrix, lam: float):
+        lap = laplacian_csc[:, free]  # the fixed vertices' change is 0: their columns drop out
+        self.free, self._b, self._solver = free, lam * (lap.T @ lap), SamePatternSolver()
+
+    def __call__(self, target: np.ndarray, weight: np.ndarray) -> np.ndarray:
+        a = (sp.diags(weight + 1e-9) + self._b).tocsc()
+        return self._solver.solve(a, _column(weight, target) * target)
 
 
 def _column(values: np.ndarray, like: np.ndarray) -> np.ndarray:
@@ -52,10 +59,11 @@ def _taper(seed: np.ndarray, adjacency: sp.csr_matrix, rings: int) -> np.ndarray
     return out
 
 
-def _pull_back(x, d, free, goal, w, faces, tn, ta, bad_before, lap, adjacency, s, pos, pulled,
+def _pull_back(x, d, free, goal, w, faces, tn, ta, bad_before, solve, adjacency, s, pos, pulled,
                extra=None):
     """The change ``x`` (K,) of the ``free`` vertices with no face it folds or stretches (never
-    one folded before), or None if it cannot be mended. ``pullback`` "resolve": the hits of
+    one folded before), or None if it cannot be mended; ``solve``: the free set's
+    :class:`SmoothSolve`. ``pullback`` "resolve": the hits of
     the vertices around such faces (one ring) are dropped and the smooth change solved again
     (``resolves`` times at most), then, as "scale", the change around what is left is scaled down (x0.3,
     6 times, then undone), tapered over ``taper_rings`` rings ("scale" alone: not tapered).
@@ -88,7 +96,7 @@ def _pull_back(x, d, free, goal, w, faces, tn, ta, bad_before, lap, adjacency, s
         seed[faces[bad].ravel()] = True
         if loop < resolves:
             dropped |= dilate_vertex_mask(seed, adjacency, 1)[free]
-            x = _solve(free, goal, w * ~dropped, lap, s.smoothness)
+            x = solve(goal, w * ~dropped)
             continue
         back = _taper(dilate_vertex_mask(seed, adjacency, 2), adjacency, rings)[free]
         x = x * _column(1.0 - (0.7 if loop < resolves + 6 else 1.0) * back, x)  # scaled down, then (still folded) undone

@@ -33,11 +33,7 @@ def solve_spd(a: sp.spmatrix, rhs: np.ndarray, use_qdldl: bool = True, symmetric
     rhs = np.ascontiguousarray(rhs, np.float64)
     if use_qdldl and _qdldl is not None:
         try:
-            factor = _qdldl.Solver(sp.triu(a, format="csc").astype(np.float64), upper=True)
-            if rhs.ndim == 1:
-                x = factor.solve(rhs)
-            else:
-                x = np.stack([factor.solve(np.ascontiguousarray(rhs[:, c])) for c in range(rhs.shape[1])], axis=1)
+            x = _solve_columns(_qdldl.Solver(sp.triu(a, format="csc").astype(np.float64), upper=True), rhs)
             if np.isfinite(x).all():
                 return x
         except (ValueError, RuntimeError):
@@ -47,3 +43,41 @@ def solve_spd(a: sp.spmatrix, rhs: np.ndarray, use_qdldl: bool = True, symmetric
     lu = spla.splu(sp.csc_matrix(a), permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
                    options=dict(SymmetricMode=True))
     return lu.solve(rhs)
+
+
+def _solve_columns(factor, rhs: np.ndarray) -> np.ndarray:
+    """x of a QDLDL factor for ``rhs`` (K,) or (K, C) (column by column)."""
+    if rhs.ndim == 1:
+        return factor.solve(rhs)
+    return np.stack([factor.solve(np.ascontiguousarray(rhs[:, c])) for c in range(rhs.shape[1])], axis=1)
+
+
+class SamePatternSolver:
+    """:func:`solve_spd` for a run of matrices that share one sparsity pattern (e.g. one
+    system under changing weights): QDLDL orders and factors symbolically for the first, then
+    only refactors numerically (qdldl's ``update``: the same bits as a fresh factorisation,
+    several times cheaper). A matrix of another pattern, or one QDLDL fails on, is solved
+    as :func:`solve_spd` would (a fresh factorisation; SuperLU where that fails)."""
+
+    def __init__(self):
+        self._factor, self._pattern = None, None
+
+    def solve(self, a: sp.spmatrix, rhs: np.ndarray) -> np.ndarray:
+        """x with ``a @ x = rhs`` (``a`` (K, K) sparse SPD, ``rhs`` (K,) or (K, C))."""
+        rhs = np.ascontiguousarray(rhs, np.float64)
+        if _qdldl is None:
+            return solve_spd(a, rhs)
+        upper = sp.triu(a, format="csc").astype(np.float64)
+        try:
+            if self._factor is not None and np.array_equal(upper.indptr, self._pattern[0]) \
+                    and np.array_equal(upper.indices, self._pattern[1]):
+                self._factor.update(upper, upper=True)
+            else:
+                self._factor, self._pattern = _qdldl.Solver(upper, upper=True), (upper.indptr, upper.indices)
+            x = _solve_columns(self._factor, rhs)
+            if np.isfinite(x).all():
+                return x
+        except (ValueError, RuntimeError):
+            pass
+        self._factor = None  # a failed factorisation is not reused
+        return solve_spd(a, rhs, use_qdldl=False)
