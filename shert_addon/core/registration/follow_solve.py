@@ -7,7 +7,7 @@ from __future__ import annotations
 import numpy as np
 import scipy.sparse as sp
 
-from ..mesh_ops import dilate_vertex_mask, face_normals
+from ..mesh_ops import face_normals, grow_vertex_set
 from .sparse_solve import SamePatternSolver
 
 
@@ -48,13 +48,20 @@ def _faces_touching(faces: np.ndarray, vertices: np.ndarray, n_vertices: int) ->
     return np.flatnonzero(mark[faces].any(axis=1))
 
 
-def _taper(seed: np.ndarray, adjacency: sp.csr_matrix, rings: int) -> np.ndarray:
-    """(N,) 1 on the ``seed`` (N,) bool vertices, falling linearly to 0 over ``rings`` rings."""
-    out = seed.astype(np.float64)
-    grown = seed.copy()
+def _near(seed: np.ndarray, adjacency: sp.csr_matrix, rings: int, free: np.ndarray) -> np.ndarray:
+    """(K,) bool: which of the ``free`` vertices (K,) sorted lie within ``rings`` rings of
+    ``seed`` (int indices): ``dilate_vertex_mask`` at the cost of the grown set alone."""
+    return np.isin(free, grow_vertex_set(seed, adjacency, rings), assume_unique=True)
+
+
+def _taper(seed: np.ndarray, adjacency: sp.csr_matrix, rings: int, free: np.ndarray) -> np.ndarray:
+    """(K,) at the ``free`` vertices (K,) sorted: 1 on ``seed`` (sorted unique int indices),
+    falling linearly to 0 over ``rings`` rings."""
+    out = np.isin(free, seed, assume_unique=True).astype(np.float64)
+    grown = seed
     for r in range(1, rings + 1):
-        nxt = dilate_vertex_mask(grown, adjacency, 1)
-        out[nxt & ~grown] = 1.0 - r / (rings + 1)
+        nxt = grow_vertex_set(grown, adjacency, 1)
+        out[np.isin(free, np.setdiff1d(nxt, grown, assume_unique=True), assume_unique=True)] = 1.0 - r / (rings + 1)
         grown = nxt
     return out
 
@@ -92,12 +99,11 @@ def _pull_back(x, d, free, goal, w, faces, tn, ta, bad_before, solve, adjacency,
         if not bad.any():
             return x
         pulled[0] += int(bad.sum())
-        seed = np.zeros(n, bool)
-        seed[faces[bad].ravel()] = True
+        seed = np.unique(faces[bad].ravel())
         if loop < resolves:
-            dropped |= dilate_vertex_mask(seed, adjacency, 1)[free]
+            dropped |= _near(seed, adjacency, 1, free)
             x = solve(goal, w * ~dropped)
             continue
-        back = _taper(dilate_vertex_mask(seed, adjacency, 2), adjacency, rings)[free]
+        back = _taper(grow_vertex_set(seed, adjacency, 2), adjacency, rings, free)
         x = x * _column(1.0 - (0.7 if loop < resolves + 6 else 1.0) * back, x)  # scaled down, then (still folded) undone
     return None
