@@ -89,6 +89,28 @@ def _hits(target: Target, vertices: np.ndarray, normals: np.ndarray, s: FollowSe
     return np.where(valid, best, 0.0).astype(np.float64), valid
 
 
+class _Casts:
+    """:func:`_hits` of the vertices (N) along their template normals (N, 3), kept: a vertex
+    asked for again at the same offset ``d`` (bit for bit) is answered from its last casts
+    (targets cast ray by ray: a ray's hit does not depend on the others in its batch)."""
+
+    def __init__(self, target: Target, template: np.ndarray, normals: np.ndarray, s: FollowSettings):
+        self.target, self.template, self.normals, self.s = target, template, normals, s
+        n = len(template)
+        self._d, self._asked = np.zeros(n), np.zeros(n, bool)
+        self._h, self._ok = np.zeros(n), np.zeros(n, bool)
+
+    def __call__(self, rows: np.ndarray, d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(signed distance (K,), valid (K,)) of :func:`_hits` at the vertices ``rows`` (K,)
+        offset by ``d`` (N,) along their normals."""
+        ask = rows[~(self._asked[rows] & (self._d[rows].view(np.uint64) == d[rows].view(np.uint64)))]
+        if len(ask):
+            points = self.template[ask] + d[ask, None] * self.normals[ask]
+            self._h[ask], self._ok[ask] = _hits(self.target, points, self.normals[ask], self.s)
+            self._d[ask], self._asked[ask] = d[ask], True
+        return self._h[rows], self._ok[rows]
+
+
 def follow_scan(template_vertices: np.ndarray, template_normals: np.ndarray, displacement: np.ndarray,
                 faces: np.ndarray, target: Target, movable: np.ndarray, laplacian: sp.csr_matrix,
                 adjacency: sp.csr_matrix, settings: FollowSettings | None = None,
@@ -110,12 +132,13 @@ def follow_scan(template_vertices: np.ndarray, template_normals: np.ndarray, dis
     idx = np.flatnonzero(movable)
     pos = lambda dd: template_vertices + dd[:, None] * template_normals  # noqa: E731
     bad_before = _bad_faces(pos(d), faces, tn, ta, s.max_turn)
-    h, ok = _hits(target, pos(d)[idx], template_normals[idx], s)  # the first iteration's casts too
+    casts = _Casts(target, template_vertices, template_normals, s)
+    h, ok = casts(idx, d)  # the first iteration's casts too
     on_before = ok & (np.abs(h) <= s.on_scan)
     pulled = 0
     for it in range(max(0, s.iterations)):
         if it:
-            h, ok = _hits(target, pos(d)[idx], template_normals[idx], s)
+            h, ok = casts(idx, d)  # cast again where the last iteration moved a vertex
         off = ok & (np.abs(h) > 0.5 * s.on_scan)
         if not off.any():
             break
@@ -140,7 +163,7 @@ def follow_scan(template_vertices: np.ndarray, template_normals: np.ndarray, dis
         d = d.copy()
         d[free] += x
     tested = idx if counted is None else np.flatnonzero(counted)
-    h1, ok1 = _hits(target, pos(d)[tested], template_normals[tested], s)
+    h1, ok1 = casts(tested, d)
     on_scan = np.zeros(len(d), bool)
     on_scan[tested[ok1 & (np.abs(h1) <= s.on_scan)]] = True
     moved = np.abs(d - displacement)

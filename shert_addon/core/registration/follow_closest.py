@@ -75,8 +75,8 @@ class ExactScanPoints:
         else:
             self._tree, self._index, self._build = scan.vertex_tree, None, scan.closest_index
         self.margin, self._reach = margin, None
-        self._pos = np.full((n_keys, 3), np.nan)  # the last asked position of each key (NaN: never)
-        self._bound = np.full(n_keys, -np.inf)  # the bound its answer holds to
+        self._pos = np.zeros((n_keys, 3))  # the last asked position of each key
+        self._bound = np.full(n_keys, -np.inf)  # the bound its answer holds to (-inf: never asked)
         self._answer = (np.full(n_keys, np.inf), np.zeros((n_keys, 3)), np.zeros((n_keys, 3)))
         self.queried = 0  # points sent to the exact index so far
 
@@ -91,7 +91,7 @@ class ExactScanPoints:
         if keys is None:
             return self._query(points, reach, bound)
         if reach != self._reach:
-            self._pos[:], self._reach = np.nan, reach
+            self._bound[:], self._reach = -np.inf, reach
         same = (self._pos[keys].view(np.uint64) == points.view(np.uint64)).all(axis=1) & (self._bound[keys] >= bound)
         ask = keys[~same]
         if len(ask):

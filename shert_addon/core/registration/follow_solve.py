@@ -14,17 +14,29 @@ from .sparse_solve import SamePatternSolver
 class SmoothSolve:
     """The smooth change of one free set (K,) int: x (K,) or (K, 3) minimising
     sum w (x - target)^2 + lam |L x|^2, the other vertices' change 0 (the sampled detail
-    stays), for any weights (K,): L's free columns and L^T L formed once, one symbolic
-    factorisation for all the solves (``sparse_solve.SamePatternSolver``: the same bits as
-    factoring each afresh)."""
+    stays), for any weights (K,): L's free columns, lam L^T L and the system's upper
+    triangle formed once (a new weight changes its diagonal alone), one symbolic
+    factorisation for all the solves (``sparse_solve.SamePatternSolver``); the same bits as
+    assembling and factoring each system afresh."""
 
     def __init__(self, free: np.ndarray, laplacian_csc: sp.csc_matrix, lam: float):
         lap = laplacian_csc[:, free]  # the fixed vertices' change is 0: their columns drop out
         self.free, self._b, self._solver = free, lam * (lap.T @ lap), SamePatternSolver()
+        self._upper = sp.triu(self._system(np.zeros(len(free))), format="csc").astype(np.float64)
+        cols = np.repeat(np.arange(len(free)), np.diff(self._upper.indptr))
+        self._diag = np.flatnonzero(self._upper.indices == cols)  # (K,): B's diagonal is > 0, so all there
+        self._b_diag = self._b.diagonal()
+
+    def _system(self, weight: np.ndarray) -> sp.csc_matrix:
+        return (sp.diags(weight + 1e-9) + self._b).tocsc()
 
     def __call__(self, target: np.ndarray, weight: np.ndarray) -> np.ndarray:
-        a = (sp.diags(weight + 1e-9) + self._b).tocsc()
-        return self._solver.solve(a, _column(weight, target) * target)
+        rhs = _column(weight, target) * target
+        if len(self._diag) != len(self.free):  # a free column without a Laplacian entry: assembled afresh
+            return self._solver.solve(self._system(weight), rhs)
+        upper = self._upper.copy()
+        upper.data[self._diag] = (weight + 1e-9) + self._b_diag  # scipy's sum, (w + 1e-9) + B_ii
+        return self._solver.solve(lambda: self._system(weight), rhs, upper=upper)
 
 
 def _column(values: np.ndarray, like: np.ndarray) -> np.ndarray:

@@ -62,22 +62,26 @@ class SamePatternSolver:
     def __init__(self):
         self._factor, self._pattern = None, None
 
-    def solve(self, a: sp.spmatrix, rhs: np.ndarray) -> np.ndarray:
-        """x with ``a @ x = rhs`` (``a`` (K, K) sparse SPD, ``rhs`` (K,) or (K, C))."""
+    def solve(self, a, rhs: np.ndarray, upper: sp.csc_matrix | None = None) -> np.ndarray:
+        """x with ``a @ x = rhs`` (``a`` (K, K) sparse SPD, ``rhs`` (K,) or (K, C)).
+        ``upper``: ``a``'s upper triangle (CSC, float64, as ``sp.triu(a, format="csc")``)
+        where the caller has it; ``a`` may then be a callable that makes ``a`` (only a
+        fallback needs it)."""
         rhs = np.ascontiguousarray(rhs, np.float64)
-        if _qdldl is None:
-            return solve_spd(a, rhs)
-        upper = sp.triu(a, format="csc").astype(np.float64)
-        try:
-            if self._factor is not None and np.array_equal(upper.indptr, self._pattern[0]) \
-                    and np.array_equal(upper.indices, self._pattern[1]):
-                self._factor.update(upper, upper=True)
-            else:
-                self._factor, self._pattern = _qdldl.Solver(upper, upper=True), (upper.indptr, upper.indices)
-            x = _solve_columns(self._factor, rhs)
-            if np.isfinite(x).all():
-                return x
-        except (ValueError, RuntimeError):
-            pass
-        self._factor = None  # a failed factorisation is not reused
-        return solve_spd(a, rhs, use_qdldl=False)
+        full = a if not callable(a) else None
+        if _qdldl is not None:
+            if upper is None:
+                upper = sp.triu(a, format="csc").astype(np.float64)
+            try:
+                if self._factor is not None and np.array_equal(upper.indptr, self._pattern[0]) \
+                        and np.array_equal(upper.indices, self._pattern[1]):
+                    self._factor.update(upper, upper=True)
+                else:
+                    self._factor, self._pattern = _qdldl.Solver(upper, upper=True), (upper.indptr, upper.indices)
+                x = _solve_columns(self._factor, rhs)
+                if np.isfinite(x).all():
+                    return x
+            except (ValueError, RuntimeError):
+                pass
+            self._factor = None  # a failed factorisation is not reused
+        return solve_spd(a() if full is None else full, rhs, use_qdldl=False)
