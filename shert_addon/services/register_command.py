@@ -235,9 +235,10 @@ def make_report(req: RegisterRequest, registered: Registered, target: Target, in
                 run_settings) -> dict:
     """report.json: the registration's figures, what was read and fitted, and the settings."""
     scan = target.scan
+    n_points = METRIC_SAMPLES[req.option("metrics")]
     report = build_report(registered.result, len(scan.faces), (scan.vertices, scan.faces), "scan", scan.frame,
-                          n_points=METRIC_SAMPLES[req.option("metrics")], repairs=scan.repairs,
-                          index_builds_before=index_before)
+                          n_points=n_points, repairs=scan.repairs, index_builds_before=index_before,
+                          reference_index=scan.target.closest_index() if n_points else None)  # the follow step's
     report["target"] = "sdf_grid" if target.grid is not None else "mesh_as_sdf" if req.sdf_mesh else "mesh"
     report["settings"] = settings.record(run_settings)
     if req.options.get("exclude_attribute") is not None:

@@ -191,9 +191,11 @@ METRIC_SAMPLES = {"full": 50_000, "fast": 10_000, "none": None}  # the ``metrics
 
 def build_report(result: RegistrationResult, scan_faces: int, reference: tuple[np.ndarray, np.ndarray],
                  reference_name: str, frame: ScanFrame | None = None, n_points: int | None = 50_000,
-                 repairs: list[str] | None = None, index_builds_before: dict[str, int] | None = None) -> dict:
+                 repairs: list[str] | None = None, index_builds_before: dict[str, int] | None = None,
+                 reference_index=None) -> dict:
     """report.json content: sizes, timings, metrics against ``reference`` (V, F) from
-    ``n_points`` exact samples each way (None: no distances, the rest kept); ``repairs``:
+    ``n_points`` exact samples each way (None: no distances, the rest kept; ``reference_index``:
+    its exact index if the run has one, e.g. the scan's, built by the follow step); ``repairs``:
     what was fixed on the scan (``ScanData.repairs``); with ``index_builds_before``
     (``targets.index_builds()`` at the start of the run) also ``scan_index_builds``, the
     acceleration structures the run built (metrics included)."""
@@ -201,7 +203,7 @@ def build_report(result: RegistrationResult, scan_faces: int, reference: tuple[n
     t_metrics = time.perf_counter()
     if n_points:
         m = metrics.registration_metrics(result.posed_vertices, st.faces, reference[0], reference[1],
-                                         result.hole_mask, n_points=n_points)
+                                         result.hole_mask, n_points=n_points, gt_index=reference_index)
         distances = {k: m[k] for k in ("p2s_cm", "p2s_over_3cm_fraction", "p2s_result_to_gt_cm", "chamfer_cm",
                                        "chamfer_cm_outside_holes")}
     else:

@@ -614,7 +614,8 @@ def distortion_fraction(template_vertices: np.ndarray, vertices: np.ndarray, fac
 
 
 def registration_metrics(res_vertices, res_faces, gt_vertices, gt_faces, vertex_hole_mask=None,
-                         n_points: int = 100_000, seed: int = 0, scale: float = 1.0) -> dict:
+                         n_points: int = 100_000, seed: int = 0, scale: float = 1.0,
+                         gt_index: ClosestPointIndex | None = None) -> dict:
     """All registration metrics in one pass (one tree per mesh, two samplings).
 
     Keys: ``p2s_cm`` (GT samples -> result surface: P2S as ICON and the SHERT paper
@@ -623,9 +624,11 @@ def registration_metrics(res_vertices, res_faces, gt_vertices, gt_faces, vertex_
     direction), ``chamfer_cm`` (mean of both), ``g_avg``, ``theta_lt30_pct`` (result mesh), and with a
     hole mask ``hole_fraction`` (area) and ``chamfer_cm_outside_holes``
     (see :func:`chamfer_cm_outside_holes`; project target < 0.5 cm).
-    Distances are cm x ``scale`` (e.g. ``icon_scale(gt_vertices)``).
+    Distances are cm x ``scale`` (e.g. ``icon_scale(gt_vertices)``). ``gt_index``: the GT
+    mesh's index when the caller has one (the scan's, shared with the follow step:
+    ``MeshTarget.closest_index()``, whose float32 vertices move a distance by < 1e-6 cm).
     """
-    gt_index = ClosestPointIndex(gt_vertices, gt_faces)
+    gt_index = gt_index if gt_index is not None else ClosestPointIndex(gt_vertices, gt_faces)
     res_index = ClosestPointIndex(res_vertices, res_faces)
     res_areas = face_areas_chunked(res_vertices, res_faces)  # once: the sampler's and the hole fraction's
     rf, dr, _ = _directed(res_vertices, res_faces, gt_index, n_points, seed, res_areas)
