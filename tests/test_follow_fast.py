@@ -103,14 +103,14 @@ def test_answers_are_kept_per_position_and_provably_far_points_skipped():
     near = np.isfinite(fc.ExactScanPoints(target).nearest(p2[:10], 0.03)[0]).sum()
     exact.nearest(p2, 0.03, keys)
     assert near > 0 and exact.queried == asked + near
-    d, q, normal = target.closest_index().query(p)
+    d, q, normal = metrics.target_index(target).query(p)
     bounded = fc.ExactScanPoints(target).nearest(p, 0.03, bound=0.002)
     within = d <= 0.002
     assert 10 < within.sum() < 400
     np.testing.assert_array_equal(bounded[0][within], d[within])
     np.testing.assert_array_equal(bounded[1][within], q[within])
     assert np.isinf(bounded[0][d > 0.02]).all()
-    keep = target.closest_index().may_lie_within(p, 0.002)
+    keep = metrics.target_index(target).may_lie_within(p, 0.002)
     assert keep[within].all() and (~keep).sum() > 0.5 * len(p)
 
 
@@ -128,7 +128,7 @@ def test_one_factorisation_per_pattern_gives_the_fresh_solves_bits():
 
 
 def test_the_scan_index_is_built_once_for_the_follow_step_and_the_metrics(plane):
-    """The follow step's exact index is the target's (``MeshTarget.closest_index``); the
+    """The follow step's exact index is the target's (``metrics.measures.target_index``); the
     metrics against the scan reuse it (only the result's own index is built) and give the
     figures a fresh float64 index gives, to 1e-6 cm."""
     sv, sf = fold_scan()
@@ -137,7 +137,7 @@ def test_the_scan_index_is_built_once_for_the_follow_step_and_the_metrics(plane)
     out, on, _ = run_closest(plane, target)
     assert index_builds().get("closest_point_index", 0) == before + 1
     v, f = plane[0], plane[1]
-    shared = metrics.registration_metrics(out, f, sv, sf, ~on, n_points=5000, gt_index=target.closest_index())
+    shared = metrics.registration_metrics(out, f, sv, sf, ~on, n_points=5000, gt_index=metrics.target_index(target))
     assert index_builds().get("closest_point_index", 0) == before + 2  # + the result's
     fresh = metrics.registration_metrics(out, f, sv, sf, ~on, n_points=5000)
     assert shared.keys() == fresh.keys()

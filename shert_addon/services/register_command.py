@@ -19,6 +19,7 @@ from ..core.inputs.scan import ScanData
 from ..core.inputs.scan_checks import ScanError
 from ..core.inputs.scan_orientation import orientation_problem
 from ..core.inputs.scan_sidecars import read_scan_inputs
+from ..core.metrics.measures import target_index
 from ..core.metrics.picture import write_png
 from ..core.metrics.preview import result_picture
 from ..core.registration.garments import DETECT
@@ -236,9 +237,10 @@ def make_report(req: RegisterRequest, registered: Registered, target: Target, in
     """report.json: the registration's figures, what was read and fitted, and the settings."""
     scan = target.scan
     n_points = METRIC_SAMPLES[req.option("metrics")]
+    on_mesh = target.grid is None and not req.sdf_mesh  # registered on the scan's mesh: its exact index is built
     report = build_report(registered.result, len(scan.faces), (scan.vertices, scan.faces), "scan", scan.frame,
                           n_points=n_points, repairs=scan.repairs, index_builds_before=index_before,
-                          reference_index=scan.target.closest_index() if n_points else None)  # the follow step's
+                          reference_index=target_index(scan.target) if n_points and on_mesh else None)
     report["target"] = "sdf_grid" if target.grid is not None else "mesh_as_sdf" if req.sdf_mesh else "mesh"
     report["settings"] = settings.record(run_settings)
     if req.options.get("exclude_attribute") is not None:

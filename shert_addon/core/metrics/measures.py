@@ -388,6 +388,14 @@ class ClosestPointIndex:
         return np.sqrt(d2)[out], q[out], face[out]
 
 
+def target_index(target: MeshTarget) -> ClosestPointIndex:
+    """The exact index of a ``MeshTarget``'s mesh (its vertices as the casts see them,
+    float32 widened to float64), built once per target and kept with it: the follow step's
+    closest points and the metrics against the scan share it."""
+    return target.cached("closest_point_index",
+                         lambda: ClosestPointIndex(target.vertices.astype(np.float64), target.faces))
+
+
 def closest_points(points: np.ndarray, vertices: np.ndarray,
                    faces: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Exact closest points on mesh (V, F) to ``points`` (n, 3).
@@ -626,7 +634,7 @@ def registration_metrics(res_vertices, res_faces, gt_vertices, gt_faces, vertex_
     (see :func:`chamfer_cm_outside_holes`; project target < 0.5 cm).
     Distances are cm x ``scale`` (e.g. ``icon_scale(gt_vertices)``). ``gt_index``: the GT
     mesh's index when the caller has one (the scan's, shared with the follow step:
-    ``MeshTarget.closest_index()``, whose float32 vertices move a distance by < 1e-6 cm).
+    ``target_index``, whose float32 vertices move a distance by < 1e-6 cm).
     """
     gt_index = gt_index if gt_index is not None else ClosestPointIndex(gt_vertices, gt_faces)
     res_index = ClosestPointIndex(res_vertices, res_faces)

@@ -57,8 +57,8 @@ def closest_targets(index, points: np.ndarray, normals: np.ndarray, reach: float
 
 class ExactScanPoints:
     """The scan's exact closest points and its face normals there: ``scan`` a
-    ``targets.MeshTarget`` (its ``closest_index()`` and ``vertex_tree``, shared with the
-    metrics and the texture lookup) or (vertices (S, 3), faces (T, 3)) (a
+    ``targets.MeshTarget`` (its ``metrics.measures.target_index`` and ``vertex_tree``, shared
+    with the metrics and the texture lookup) or (vertices (S, 3), faces (T, 3)) (a
     ``metrics.measures.ClosestPointIndex`` built on first use). Points whose nearest scan
     vertex (a KD-tree) lies more than ``margin`` beyond the reach are not queried (far points
     are the index's slow ones): distance inf. On a scan whose faces span more than about 2
@@ -73,7 +73,7 @@ class ExactScanPoints:
             self._tree, self._index = cKDTree(np.asarray(vertices, np.float64)), None
             self._build = lambda: _index_of(vertices, faces)  # noqa: E731
         else:
-            self._tree, self._index, self._build = scan.vertex_tree, None, scan.closest_index
+            self._tree, self._index, self._build = scan.vertex_tree, None, lambda: _target_index(scan)  # noqa: E731
         self.margin, self._reach = margin, None
         self._pos = np.zeros((n_keys, 3))  # the last asked position of each key
         self._bound = np.full(n_keys, -np.inf)  # the bound its answer holds to (-inf: never asked)
@@ -118,6 +118,12 @@ def _index_of(vertices: np.ndarray, faces: np.ndarray):
     from ..metrics.measures import ClosestPointIndex
 
     return ClosestPointIndex(np.asarray(vertices, np.float64), faces)
+
+
+def _target_index(target):
+    from ..metrics.measures import target_index
+
+    return target_index(target)
 
 
 class ShardTest:

@@ -83,7 +83,7 @@ class MeshTarget:
         self._scene.run(np.zeros((1, 3), _F32), np.array([[0, 0, 1]], _F32), dists=np.zeros(1, _F32), output=1)
         self.build_time = time.perf_counter() - t0
         self._vertex_tree = None
-        self._closest_index = None
+        self._cache: dict[str, object] = {}
         count_index_build("embree_bvh")
 
     @property
@@ -96,15 +96,13 @@ class MeshTarget:
             count_index_build("scan_kdtree")
         return self._vertex_tree
 
-    def closest_index(self):
-        """The mesh's exact closest-point index (a ``metrics.measures.ClosestPointIndex`` of
-        ``vertices`` as the casts see them, float32 widened to float64), built on first use and
-        kept: the follow step's closest points and the metrics against the scan share it."""
-        if self._closest_index is None:
-            from ..metrics.measures import ClosestPointIndex
-
-            self._closest_index = ClosestPointIndex(self.vertices.astype(np.float64), self.faces)
-        return self._closest_index
+    def cached(self, key: str, build: Callable[[], object]):
+        """``build()``, made on the first call for ``key`` and kept with the target (e.g. the
+        exact closest-point index that the follow step and the metrics share:
+        ``metrics.measures.target_index``)."""
+        if key not in self._cache:
+            self._cache[key] = build()
+        return self._cache[key]
 
     def cast(self, origins: np.ndarray, dirs: np.ndarray,
              max_dist: Optional[Union[float, np.ndarray]] = None):
