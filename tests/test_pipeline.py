@@ -6,7 +6,7 @@ from shert_addon.core.metrics import measures as metrics
 from shert_addon.core.body import Pose
 from shert_addon.core.inputs.params import BodyParams
 from shert_addon.core.registration.pipeline import Registrar, RegistrationError, RegistrationSettings
-from shert_addon.core.registration.targets import MeshTarget
+from shert_addon.core.registration.targets import MeshTarget, index_builds
 from shert_addon.devkit.subjects import make_subject
 
 
@@ -197,14 +197,46 @@ def test_embree_hits_are_the_exact_nearest_hits(anny_subtemplate, subject):
 
 
 def test_a_registration_indexes_the_scan_once(anny_subtemplate, subject):
-    """SNS and the texture lookup (rays and its nearest-vertex fallback) share one BVH."""
+    """SNS and the texture lookup (rays and its nearest-vertex fallback) share one BVH; the
+    follow step builds the scan's one exact index, and the report's metrics against the scan
+    reuse it (only the result's own is built) with the figures a fresh float64 index of the
+    scan gives (its float32 vertices move them by < 1e-6 cm)."""
     from shert_addon.core.inputs.scan import ScanData
-    from shert_addon.core.registration.targets import index_builds
-    from shert_addon.services.registration import index_builds_since, register_scan
+    from shert_addon.services.registration import build_report, index_builds_since, register_scan
 
     before = index_builds()
     scan = ScanData(subject.scan.vertices, subject.scan.faces, subject.scan.colors)
-    register_scan(scan, anny_subtemplate, subject.params, texture_resolution=256)
+    made = register_scan(scan, anny_subtemplate, subject.params, texture_resolution=256)
     built = index_builds_since(before)
     assert built["embree_bvh"] == 1
     assert built.get("scan_kdtree", 0) <= 1 and built.get("closest_point_index", 0) <= 1, built
+    assert made.result.follow["closest_moved"] > 0
+    reference = (scan.vertices, scan.faces)
+    report = build_report(made.result, len(scan.faces), reference, "scan", n_points=10_000,
+                          index_builds_before=before, reference_index=metrics.target_index(scan.target))
+    assert report["scan_index_builds"]["closest_point_index"] == 2, report["scan_index_builds"]  # the scan, the result
+    plain = build_report(made.result, len(scan.faces), reference, "scan", n_points=10_000)
+    for key in ("p2s_cm", "p2s_over_3cm_fraction", "p2s_result_to_gt_cm", "chamfer_cm_outside_holes"):
+        assert abs(report["metrics"][key] - plain["metrics"][key]) < 1e-6, key
+
+
+def test_the_follow_steps_last_test_on_the_vertices_it_can_change_is_the_whole_test(result, subject, monkeypatch):
+    """The closest-point phase tests for "on the scan" at the end only the vertices whose
+    masks that can change: the same masks, bit for bit, as testing every counted vertex."""
+    import copy
+
+    from shert_addon.core.registration import follow
+
+    def run():
+        r = copy.copy(result)
+        r.timings = dict(result.timings)
+        return follow.follow_result(r, MeshTarget(subject.scan.vertices, subject.scan.faces))
+
+    fast = run()
+    monkeypatch.setattr(follow, "_changeable", lambda result, counted, on_scan: counted)
+    plain = run()
+    assert fast.follow["hole_fraction"] < fast.follow["hole_fraction_before"]
+    np.testing.assert_array_equal(fast.posed_vertices, plain.posed_vertices)
+    np.testing.assert_array_equal(fast.hole_mask, plain.hole_mask)
+    np.testing.assert_array_equal(fast.completed_mask, plain.completed_mask)
+    assert fast.follow == plain.follow

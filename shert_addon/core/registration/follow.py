@@ -181,11 +181,16 @@ def _closest_phase(result, start: np.ndarray, target: MeshTarget, movable: np.nd
     vertices SNS sampled or the first phase put on the scan anchor it and claim their scan."""
     st = result.subtemplate
     sampled = (on_scan | ~np.asarray(result.hole_mask, bool)) & counted
-    # tested at the end: the vertices whose masks it can change (a hole or completed one off the scan)
-    tested = counted & (np.asarray(result.hole_mask, bool) | np.asarray(result.completed_mask, bool)) & ~on_scan
     rest = st.rest_vertices(result.params.shape)
     return follow_closest(result.template_posed, start, st.faces, target, target.oriented, movable, sampled, rest,
-                          st.laplacian, st.adjacency, s, counted=tested)
+                          st.laplacian, st.adjacency, s, counted=_changeable(result, counted, on_scan))
+
+
+def _changeable(result, counted: np.ndarray, on_scan: np.ndarray) -> np.ndarray:
+    """(N,) bool: the ``counted`` vertices whose masks the closest-point phase's on-scan test
+    can still change (in a hole or completed, and not on the scan after the first phase);
+    the others' test would change nothing."""
+    return counted & (np.asarray(result.hole_mask, bool) | np.asarray(result.completed_mask, bool)) & ~on_scan
 
 
 def follow_result(result, target: Target, settings: FollowSettings | None = None, keep: np.ndarray | None = None):
