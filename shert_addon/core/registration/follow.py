@@ -183,7 +183,8 @@ def _closest_phase(result, start: np.ndarray, target: MeshTarget, movable: np.nd
     sampled = (on_scan | ~np.asarray(result.hole_mask, bool)) & counted
     rest = st.rest_vertices(result.params.shape)
     return follow_closest(result.template_posed, start, st.faces, target, target.oriented, movable, sampled, rest,
-                          st.laplacian, st.adjacency, s, counted=_changeable(result, counted, on_scan))
+                          st.laplacian, st.adjacency, s, counted=_changeable(result, counted, on_scan),
+                          pairs=st.face_pairs)
 
 
 def _changeable(result, counted: np.ndarray, on_scan: np.ndarray) -> np.ndarray:

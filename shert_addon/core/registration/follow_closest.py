@@ -128,11 +128,13 @@ def _target_index(target):
 
 class ShardTest:
     """SNS's shard test (a face stretched past ``max_stretch`` x the template's longest edge,
-    or a folded pair of faces) against the posed template (N, 3), faces (M, 3)."""
+    or a folded pair of faces) against the posed template (N, 3), faces (M, 3); ``pairs``
+    (P, 2): their ``mesh_ops.face_pairs`` if known (the sub-template keeps them)."""
 
-    def __init__(self, template: np.ndarray, faces: np.ndarray, max_stretch: float = 3.0):
+    def __init__(self, template: np.ndarray, faces: np.ndarray, max_stretch: float = 3.0,
+                 pairs: np.ndarray | None = None):
         self.faces_t = np.ascontiguousarray(np.asarray(faces, np.int32).T)
-        self.pairs = face_pairs(faces)
+        self.pairs = face_pairs(faces) if pairs is None else pairs
         n, sq = face_geometry_columns(template, self.faces_t)
         self.longest = np.maximum(np.maximum(sq[0], sq[1]), sq[2])
         self.pair_cos = pair_cosines(unit_columns(n), self.pairs)
@@ -169,23 +171,25 @@ class ShardTest:
 
 def follow_closest(template_vertices: np.ndarray, start: np.ndarray, faces: np.ndarray, scan, oriented: bool,
                    movable: np.ndarray, on_scan: np.ndarray, rest: np.ndarray, laplacian, adjacency, s,
-                   counted: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, dict]:
+                   counted: np.ndarray | None = None, pairs: np.ndarray | None = None
+                   ) -> tuple[np.ndarray, np.ndarray, dict]:
     """(vertices (N, 3), on_scan (N,) bool, figures) of the closest-point phase from the
     result ``start`` (N, 3) (the first phase's), the posed template (N, 3), faces (M, 3), the
-    scan ``scan`` (vertices (S, 3), faces (T, 3); ``oriented``: its winding is consistent):
-    its closest points by :class:`ExactScanPoints`. ``movable``
+    scan ``scan`` (a ``MeshTarget``, or its vertices (S, 3) and faces (T, 3); ``oriented``: its
+    winding is consistent): its closest points by :class:`ExactScanPoints`. ``movable``
     (N,) bool; ``on_scan`` (N,) bool: vertices already on the scan (anchors, and the claims);
     ``rest`` (N, 3): the template's rest positions (the claim test's "elsewhere"); ``s``: a
     ``follow.FollowSettings``; ``counted``: the vertices tested for ``on_scan`` at the end
-    (None: the movable ones). Figures: vertices moved, the mean and largest move (mm), faces
-    pulled back, targets rejected by the claim test (last iteration)."""
+    (None: the movable ones); ``pairs``: the faces' ``face_pairs`` if known. Figures:
+    vertices moved, the mean and largest move (mm), faces pulled back, targets rejected by
+    the claim test (last iteration)."""
     s = dataclasses.replace(s, max_turn=s.closest_max_turn, outlier=s.closest_outlier,
                             smoothness=s.closest_smoothness, resolves=s.closest_resolves)
     movable = np.asarray(movable, bool)
     tn = face_normals(template_vertices, faces, normalize=False)
     ta = np.linalg.norm(tn, axis=1)
     tn = tn / np.maximum(ta, 1e-30)[:, None]
-    shards = ShardTest(template_vertices, faces, getattr(s, "max_stretch", 3.0))
+    shards = ShardTest(template_vertices, faces, getattr(s, "max_stretch", 3.0), pairs)
     lap = laplacian.tocsc()
     base = np.asarray(start, np.float64)
     total = np.zeros_like(base)
