@@ -7,7 +7,7 @@ from __future__ import annotations
 import numpy as np
 import scipy.sparse as sp
 
-from ..mesh_ops import face_normals, grow_vertex_set
+from ..mesh_ops import face_normals
 from .sparse_solve import SamePatternSolver
 
 
@@ -34,8 +34,9 @@ class SmoothSolve:
         rhs = _column(weight, target) * target
         if len(self._diag) != len(self.free):  # a free column without a Laplacian entry: assembled afresh
             return self._solver.solve(self._system(weight), rhs)
-        upper = self._upper.copy()
-        upper.data[self._diag] = (weight + 1e-9) + self._b_diag  # scipy's sum, (w + 1e-9) + B_ii
+        data = self._upper.data.copy()
+        data[self._diag] = (weight + 1e-9) + self._b_diag  # scipy's sum, (w + 1e-9) + B_ii
+        upper = sp.csc_matrix((data, self._upper.indices, self._upper.indptr), self._upper.shape)  # indices shared
         return self._solver.solve(lambda: self._system(weight), rhs, upper=upper)
 
 
@@ -60,22 +61,33 @@ def _faces_touching(faces: np.ndarray, vertices: np.ndarray, n_vertices: int) ->
     return np.flatnonzero(mark[faces].any(axis=1))
 
 
-def _near(seed: np.ndarray, adjacency: sp.csr_matrix, rings: int, free: np.ndarray) -> np.ndarray:
-    """(K,) bool: which of the ``free`` vertices (K,) sorted lie within ``rings`` rings of
-    ``seed`` (int indices): ``dilate_vertex_mask`` at the cost of the grown set alone."""
-    return np.isin(free, grow_vertex_set(seed, adjacency, rings), assume_unique=True)
+def _levels(seed: np.ndarray, adjacency: sp.csr_matrix, depth: int, n: int) -> np.ndarray:
+    """(N,) int8: each vertex's ring from ``seed`` (int indices; 0 on it) over the (N, N)
+    vertex adjacency (its non-zero entries, as ``mesh_ops.grow_vertex_set``), up to
+    ``depth``; -1 beyond. A breadth-first walk over the CSR rows of the fronts alone."""
+    level = np.full(n, -1, np.int8)
+    front = np.unique(seed)
+    level[front] = 0
+    ptr, idx, data = adjacency.indptr, adjacency.indices, adjacency.data
+    for r in range(1, depth + 1):
+        if not len(front):
+            break
+        count = ptr[front + 1] - ptr[front]
+        at = np.repeat(ptr[front] - np.cumsum(count) + count, count) + np.arange(int(count.sum()))
+        near = idx[at][data[at] != 0]
+        front = np.unique(near[level[near] < 0])
+        level[front] = r
+    return level
 
 
-def _taper(seed: np.ndarray, adjacency: sp.csr_matrix, rings: int, free: np.ndarray) -> np.ndarray:
-    """(K,) at the ``free`` vertices (K,) sorted: 1 on ``seed`` (sorted unique int indices),
-    falling linearly to 0 over ``rings`` rings."""
-    out = np.isin(free, seed, assume_unique=True).astype(np.float64)
-    grown = seed
+def _taper(levels: np.ndarray, inner: int, rings: int) -> np.ndarray:
+    """1 within ``inner`` rings (``levels`` from :func:`_levels`), falling linearly to 0 over
+    the ``rings`` rings beyond (ring ``inner`` + r: 1 - r / (rings + 1)); 0 farther."""
+    values = np.zeros(inner + rings + 2)  # [-1] (beyond): 0
+    values[:inner + 1] = 1.0
     for r in range(1, rings + 1):
-        nxt = grow_vertex_set(grown, adjacency, 1)
-        out[np.isin(free, np.setdiff1d(nxt, grown, assume_unique=True), assume_unique=True)] = 1.0 - r / (rings + 1)
-        grown = nxt
-    return out
+        values[inner + r] = 1.0 - r / (rings + 1)
+    return values[levels]
 
 
 def _pull_back(x, d, free, goal, w, faces, tn, ta, bad_before, solve, adjacency, s, pos, pulled,
@@ -91,6 +103,7 @@ def _pull_back(x, d, free, goal, w, faces, tn, ta, bad_before, solve, adjacency,
     test with ``around`` (e.g. ``follow_closest.ShardTest``: faces touching the free vertices
     -> (those faces and the others whose test they can change, a test over them))."""
     n = len(d)
+    adjacency = adjacency.tocsr()
     # only the faces with a free vertex move: the others keep their state (none of them is bad
     # but those bad before: the change accepted last had none)
     near = _faces_touching(faces, free, n)
@@ -111,11 +124,11 @@ def _pull_back(x, d, free, goal, w, faces, tn, ta, bad_before, solve, adjacency,
         if not bad.any():
             return x
         pulled[0] += int(bad.sum())
-        seed = np.unique(faces[bad].ravel())
+        seed = faces[bad].ravel()
         if loop < resolves:
-            dropped |= _near(seed, adjacency, 1, free)
+            dropped |= _levels(seed, adjacency, 1, n)[free] >= 0  # the bad faces' corners and one ring
             x = solve(goal, w * ~dropped)
             continue
-        back = _taper(grow_vertex_set(seed, adjacency, 2), adjacency, rings, free)
+        back = _taper(_levels(seed, adjacency, 2 + rings, n)[free], 2, rings)  # 2 rings, then the taper
         x = x * _column(1.0 - (0.7 if loop < resolves + 6 else 1.0) * back, x)  # scaled down, then (still folded) undone
     return None

@@ -73,8 +73,7 @@ class SamePatternSolver:
             if upper is None:
                 upper = sp.triu(a, format="csc").astype(np.float64)
             try:
-                if self._factor is not None and np.array_equal(upper.indptr, self._pattern[0]) \
-                        and np.array_equal(upper.indices, self._pattern[1]):
+                if self._factor is not None and _same_pattern(upper, self._pattern):
                     self._factor.update(upper, upper=True)
                 else:
                     self._factor, self._pattern = _qdldl.Solver(upper, upper=True), (upper.indptr, upper.indices)
@@ -85,3 +84,14 @@ class SamePatternSolver:
                 pass
             self._factor = None  # a failed factorisation is not reused
         return solve_spd(a() if full is None else full, rhs, use_qdldl=False)
+
+
+def _same_pattern(m: sp.csc_matrix, pattern: tuple[np.ndarray, np.ndarray]) -> bool:
+    """Whether ``m``'s (indptr, indices) are ``pattern``: the same memory (a caller that
+    shares one pattern's index arrays, never written), or equal arrays."""
+    def same(a, b):
+        return a.shape == b.shape and a.dtype == b.dtype and a.ctypes.data == b.ctypes.data and a.strides == b.strides
+
+    if same(m.indptr, pattern[0]) and same(m.indices, pattern[1]):
+        return True
+    return np.array_equal(m.indptr, pattern[0]) and np.array_equal(m.indices, pattern[1])
