@@ -18,6 +18,12 @@ misses by more than ``outlier`` are dropped. Faces it folds, turns, stretches or
 shards of (``mesh_ops.shard_mask``, SNS's test) are pulled back as in the first phase
 (``follow_solve._pull_back``). A vertex counts as on the scan when its closest point is a target
 within ``on_scan``.
+
+Its cost (issue 26, fourth pass; the same bits as the plain way, tests/test_follow_fast.py):
+the scan's exact index is the target's, shared with the metrics; a vertex's closest point is
+asked for once per position; the last test asks only where the scan may lie within
+``on_scan``; the shard and fold tests cover the faces that can change; each free set's system
+is formed and ordered once (``follow_solve.SmoothSolve``).
 """
 from __future__ import annotations
 

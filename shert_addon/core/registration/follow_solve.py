@@ -24,7 +24,7 @@ class SmoothSolve:
         self.free, self._b, self._solver = free, lam * (lap.T @ lap), SamePatternSolver()
         self._upper = sp.triu(self._system(np.zeros(len(free))), format="csc").astype(np.float64)
         cols = np.repeat(np.arange(len(free)), np.diff(self._upper.indptr))
-        self._diag = np.flatnonzero(self._upper.indices == cols)  # (K,): B's diagonal is > 0, so all there
+        self._diag = np.flatnonzero(self._upper.indices == cols)  # (K,) the diagonal entries
         self._b_diag = self._b.diagonal()
 
     def _system(self, weight: np.ndarray) -> sp.csc_matrix:
@@ -32,7 +32,7 @@ class SmoothSolve:
 
     def __call__(self, target: np.ndarray, weight: np.ndarray) -> np.ndarray:
         rhs = _column(weight, target) * target
-        if len(self._diag) != len(self.free):  # a free column without a Laplacian entry: assembled afresh
+        if len(self._diag) != len(self.free):  # (never: w + 1e-9 > 0 keeps every diagonal entry) assembled afresh
             return self._solver.solve(self._system(weight), rhs)
         data = self._upper.data.copy()
         data[self._diag] = (weight + 1e-9) + self._b_diag  # scipy's sum, (w + 1e-9) + B_ii
