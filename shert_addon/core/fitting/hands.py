@@ -64,10 +64,19 @@ def hand_cost(moved: np.ndarray, tree: cKDTree, scan_owned: np.ndarray, near: np
     (M, 3) to the scan samples (``tree``; a sample with ``scan_owned`` (P,) True belongs to the
     rest of the body and counts as ``CLIP_M``), plus the scan samples ``near`` (Q, 3) around
     the hand to the nearer of the candidate and the rest of the body (``near_rest`` (Q,))."""
+    return _with_near(_to_scan(moved, tree, scan_owned).mean(), moved, near, near_rest)
+
+
+def _to_scan(moved: np.ndarray, tree: cKDTree, scan_owned: np.ndarray) -> np.ndarray:
+    """(M,) clipped distances (m) of points ``moved`` (M, 3) to the scan samples not ``scan_owned``."""
     d, at = tree.query(moved, k=1, distance_upper_bound=CLIP_M)
     hit = np.isfinite(d)
     hit[hit] = ~scan_owned[at[hit]]
-    b2s = np.where(hit, np.minimum(d, CLIP_M), CLIP_M).mean()
+    return np.where(hit, np.minimum(d, CLIP_M), CLIP_M)
+
+
+def _with_near(b2s: float, moved: np.ndarray, near: np.ndarray, near_rest: np.ndarray) -> float:
+    """``hand_cost`` from its scan term ``b2s`` (the mean of ``_to_scan``): plus the near samples' term."""
     if not len(near):
         return float(b2s)
     d_hand = cKDTree(moved).query(near, k=1, distance_upper_bound=CLIP_M)[0]
@@ -124,13 +133,33 @@ class _HandScene:
         self.wrist_world = posed.world_frames[self.wrist_bone, :3, :3]
         self.by_closure = [self.pose(curled(body, rotations, side, c)).vertices[moving] for c in CLOSURES]
 
-    def cost(self, arm_turn: np.ndarray, wrist_turn: np.ndarray, k: int) -> float:
+    def moved(self, arm_turn: np.ndarray, wrist_turn: np.ndarray, k: int) -> np.ndarray:
+        """(M, 3) the moving vertices of a candidate, moved rigidly (the forearm about the elbow,
+        the hand about the moved wrist)."""
         v = self.by_closure[k]
         e, w = self.elbow, self.wrist
         moved = e + (v - e) @ arm_turn.T
         w2 = e + arm_turn @ (w - e)
         moved[self.is_hand] = w2 + (v[self.is_hand] - w) @ (wrist_turn @ arm_turn).T
-        return hand_cost(moved, self.tree, self.owned, self.near, self.near_rest)
+        return moved
+
+    def cost(self, arm_turn: np.ndarray, wrist_turn: np.ndarray, k: int) -> float:
+        return hand_cost(self.moved(arm_turn, wrist_turn, k), self.tree, self.owned, self.near, self.near_rest)
+
+    def best(self, candidates: list[tuple[np.ndarray, np.ndarray, int]]) -> tuple[float, int]:
+        """(cost, index) of the cheapest of ``candidates`` ((arm turn, wrist turn, closure index)
+        each), as ``min((cost(*c), i) ...)`` finds it (the first of equal costs), with the same
+        costs: every candidate's scan term (``hand_cost``'s first half) in one query, then the
+        whole cost in the order of that term, stopping where the term alone exceeds the best
+        whole cost (the other half is >= 0)."""
+        moved = np.stack([self.moved(*c) for c in candidates])
+        first = _to_scan(moved.reshape(-1, 3), self.tree, self.owned).reshape(len(candidates), -1).mean(axis=1)
+        found = (np.inf, -1)
+        for i in np.argsort(first, kind="stable"):
+            if first[i] > found[0]:
+                break
+            found = min(found, (_with_near(first[i], moved[i], self.near, self.near_rest), int(i)))
+        return found
 
     def rotations_of(self, arm_turn: np.ndarray, wrist_turn: np.ndarray, k: int) -> np.ndarray:
         """The bone rotations of a candidate (the forearm's and the wrist's local rotations, the fingers)."""
@@ -157,14 +186,15 @@ def _search_side(scene: _HandScene) -> tuple[np.ndarray, dict] | None:
     dirs = np.vstack([d0, dirs[dirs @ d0 > np.cos(np.radians(FOREARM_TURN_DEG))]])
     arm_turns = shortest_turns(d0, dirs)
     # 1. the forearm about its elbow, the hand open or closed
-    best = min(((scene.cost(t, eye, k), i, k) for i, t in enumerate(arm_turns) for k in (0, len(CLOSURES) - 1)))
-    arm, wrist, k = arm_turns[best[1]], eye, best[2]
+    # (candidates in the order (turn, closure): the first of equal costs wins, as min over (cost, i, k) tuples)
+    candidates = [(t, eye, k) for t in arm_turns for k in (0, len(CLOSURES) - 1)]
+    arm, wrist, k = candidates[scene.best(candidates)[1]]
     # 2, 3. the wrist's turn with every closure, then a finer grid around the best
     closures = range(len(CLOSURES))
     for step in (WRIST_STEP_RAD, WRIST_STEP_RAD / 2.0):
-        turns = _wrist_grid(step) @ wrist
-        c, i, k = min(((scene.cost(arm, t, kk), i, kk) for i, t in enumerate(turns) for kk in closures))
-        wrist, closures = turns[i], range(max(k - 1, 0), min(k + 2, len(CLOSURES)))
+        candidates = [(arm, t, kk) for t in _wrist_grid(step) @ wrist for kk in closures]
+        _, wrist, k = candidates[scene.best(candidates)[1]]
+        closures = range(max(k - 1, 0), min(k + 2, len(CLOSURES)))
     rotations = scene.rotations_of(arm, wrist, k)
     found = scene.true_cost(rotations)
     if fitted - found < MIN_GAIN_M or found > MAX_COST_M:
