@@ -158,7 +158,9 @@ class DiffBody:
         used = np.flatnonzero(d_phens != 0)  # the entries whose hat a shape value moves (~2 per group)
         if len(used):
             # d weight_w / d phens_e: the product of the row's other entries (which may be 0)
-            others = np.stack([np.prod(np.delete(terms, e, axis=1), axis=1) for e in used], 1)  # (W, U)
+            # (the rows' other entries gathered for every used entry at once: the same products, in the same order)
+            rest = np.arange(terms.shape[1] - 1)[None, :]
+            others = np.prod(terms[:, rest + (rest >= used[:, None])], axis=2)  # (W, U)
             d_entries = (self.projection.T @ (self.mask[:, used] * others)) * d_phens[used]  # (K, U)
             np.add.at(jac.T, self._src[used], d_entries.T)
         return weights @ self.projection, jac
