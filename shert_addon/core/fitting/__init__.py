@@ -288,8 +288,8 @@ def _fit(scan_vertices, scan_faces, body, units, up, facing, landmarks, progress
     # 3. all body bones + shape, shrinking robust scale
     t = time.perf_counter()
     report(0.6, "fine fit")
-    for sigma, iters, n in FINE_STAGES:
-        best = obj.run(best, fine_stage(sigma, iters, n, b2s_w))
+    for k, (sigma, iters, n) in enumerate(FINE_STAGES):
+        best = obj.run(best, fine_stage(sigma, iters, n, b2s_w, carry=k > 0))
     timings["fine"] = time.perf_counter() - t
 
     t = time.perf_counter()
@@ -346,11 +346,12 @@ def _check_limbs(obj: Objective, body, scan: PreparedScan, best: FitState, b2s_w
 FINE_STAGES = ((3.0, 50, 6000), (1.5, 60, 10000), (1.0, 40, 12000))  # (robust scale cm, steps, scan points)
 
 
-def fine_stage(sigma: float, iters: int, n_points: int, b2s_w: float, held: tuple[int, ...] = ()) -> StageSettings:
+def fine_stage(sigma: float, iters: int, n_points: int, b2s_w: float, held: tuple[int, ...] = (),
+               carry: bool = False) -> StageSettings:
     """A fine stage: every body bone and the shape free, at robust scale ``sigma`` (cm)."""
     return StageSettings(iters=iters, n_points=n_points, sigma_cm=sigma, bones=1, shape=True,
                          lr=0.6 if sigma < 2 else 1.0, b2s_weight=b2s_w, b2s_gate_cm=max(2.0 * sigma, 2.5),
-                         n_body=7000, stop=STAGE_STOP, held=held)
+                         n_body=7000, stop=STAGE_STOP, held=held, carry=carry)
 
 
 __all__ = ["EDITED_WEIGHT", "FitError", "FitResult", "diff_body", "fit_body", "params_to_state", "refit_body",

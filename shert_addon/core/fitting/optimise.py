@@ -46,7 +46,10 @@ class StageSettings:
     correspondences refreshed ``every`` steps; ``stop`` (fraction or None): the stage ends
     at a refresh where the energy is not that fraction below the lowest of the refreshes
     before it (the first, at step 0, not counted); ``held``: bone indices kept at their
-    rotations although the stage frees them."""
+    rotations although the stage frees them; ``carry``: Adam starts from the moments (and
+    bias-correction count) the previous stage of this objective ended with, where its
+    variables are the same (a fine stage after a fine stage): no restart's full-rate first
+    steps."""
 
     iters: int = 40
     n_points: int = 3000
@@ -60,6 +63,7 @@ class StageSettings:
     n_body: int | None = 4000
     stop: float | None = None
     held: tuple[int, ...] = ()
+    carry: bool = False
 
 
 class Adam:
@@ -69,13 +73,13 @@ class Adam:
 
     def __init__(self, groups: list[tuple[np.ndarray, float]], schedule=lambda i: 1.0):
         self.groups = [(p, float(lr)) for p, lr in groups]
-        self.schedule, self.i = schedule, 0
+        self.schedule, self.i, self.n0 = schedule, 0, 0  # n0: steps before this one (a carried start)
         self.m = [np.zeros_like(p) for p, _ in self.groups]
         self.v = [np.zeros_like(p) for p, _ in self.groups]
 
     def step(self, grads: list[np.ndarray]) -> None:
         b1, b2 = 0.9, 0.999
-        n = self.i + 1
+        n = self.i + 1 + self.n0
         for (p, base_lr), m, v, g in zip(self.groups, self.m, self.v, grads):
             lr = base_lr * self.schedule(self.i)
             m += (1 - b1) * (g - m)
@@ -165,6 +169,7 @@ class Objective:
         self.vlm_idx = np.array(sorted(vl), dtype=np.int64)
         self.vlm_pts = np.array([vl[i][0] for i in self.vlm_idx], dtype=np.float64).reshape(-1, 3)
         self.vlm_w = np.array([float(vl[i][1]) for i in self.vlm_idx])
+        self._moments = None  # (group shapes, Adam m, v, steps) at the end of the last stage
         self.steps = 0  # optimiser steps taken, all stages together
         self.history: list | None = None  # a list: (sigma, step, energy) at every refresh is appended
 
@@ -282,6 +287,10 @@ class Objective:
         if cfg.shape:
             groups.append((z, (0.05 if self.anny else 0.1) * cfg.lr))
         opt = Adam(groups, lambda i: 1.0 - 0.7 * i / max(cfg.iters, 1))
+        shapes = [p.shape for p, _ in groups]
+        if cfg.carry and self._moments is not None and self._moments[0] == shapes:
+            opt.m, opt.v = [m.copy() for m in self._moments[1]], [v.copy() for v in self._moments[2]]
+            opt.n0 = self._moments[3]
         rigid = not free.any() and not cfg.shape  # the body in its own frame is fixed
         shape, _ = shape_from_param(self.anny, z)
         # normals of a vertex subset: the rest mesh's (the stage's first shape) turned by each vertex's
@@ -342,6 +351,7 @@ class Objective:
                 if cfg.shape:
                     grads.append((g_shape + g_shape_reg) * dshape)
             opt.step(grads)
+        self._moments = (shapes, opt.m, opt.v, opt.n0 + opt.i)
         shape, _ = shape_from_param(self.anny, z)
         return FitState(state.r0, delta.copy(), t.copy(), base_rot + mask * var, shape, state.name, float(energy))
 
