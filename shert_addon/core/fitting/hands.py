@@ -11,8 +11,9 @@ about the elbow within ``FOREARM_TURN_DEG``, open or closed; (2) the wrist turne
 ``WRIST_STEP_RAD`` about its three axes with every closure (0 open .. 1 fist: the four fingers
 curled at every joint, the thumb folded less); (3) the same grid at half the step around
 the best. The candidates of a step are scored together (``_HandScene.best``: the same costs
-and choice as one at a time). The best is taken only when it beats the fitted hand by ``MIN_GAIN_M``. anny rig
-only (its finger bones curl about their local X axis); other bodies keep their hands.
+and choice as one at a time). The best is taken only when it beats the fitted hand by
+``MIN_GAIN_M``. anny rig only (its finger bones curl about their local X axis); other bodies
+keep their hands.
 """
 from __future__ import annotations
 
