@@ -20,6 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import scipy.sparse as sp
+import scipy.sparse.linalg  # noqa: F401  (sp.linalg)
 
 #: the parts decided one by one, by their body part labels (a body without a label skips it)
 DECIDED_PARTS = ("hand.L", "hand.R", "foot.L", "foot.R", "face", "head")
@@ -135,22 +136,37 @@ class PartResample:
     are cast again; faces are culled only by ``t_angle`` and a loose area / edge test (no shard test: the
     shards are repaired after completion, ``completion.repair_shards``), islands from
     ``t_connect`` faces are kept, and a new sample is taken at a hole of the part only where
-    it is as smooth as ``max_roughness_mm`` against its sampled neighbours."""
+    it is as smooth as ``max_roughness_mm`` against its sampled neighbours.
+
+    The kept parts of ``smooth_parts`` (the feet: a shoe over the template's toes) are cast
+    along their normals smoothed over ``smooth_scale_m`` (``smoothed_normals``) instead, every
+    vertex of them, and their first samples (along the template normals) are dropped; the
+    registration then places those vertices along the same smoothed normals, and the shard
+    repair after completion tests their faces for folds and for stretch beyond
+    ``smooth_stretch`` x the template's (a bare foot's toes and the gaps between them stretch
+    over a shoe's toe box by construction: at the default 3 x the repair shrank the whole
+    shoe back onto the bare foot, docs/benchmarks.md "Issue 23, fourth pass")."""
 
     t_connect: int = 30
     t_area: float = 12.0
     t_edge: float = 12.0
     t_stretch: float | None = None
     max_roughness_mm: float = 1.5
+    smooth_parts: tuple[str, ...] = ("foot.L", "foot.R")
+    smooth_scale_m: float = 0.03
+    smooth_stretch: float = 1000.0
 
 
 def resample_kept_parts(run, decision: dict[str, dict], vertex_part: np.ndarray, part_labels: list[str],
                         displacement: np.ndarray, valid: np.ndarray, adjacency: sp.csr_matrix,
-                        settings: PartResample | None = None) -> tuple[np.ndarray, np.ndarray, dict]:
+                        settings: PartResample | None = None, recast: np.ndarray | None = None
+                        ) -> tuple[np.ndarray, np.ndarray, dict]:
     """(displacement (N,), valid (N,), {part: new samples}) with the holes of the parts the
     decision keeps from the scan sampled again. ``run(cast_mask, overrides) -> (d, valid)``
     casts SNS on the vertices of ``cast_mask`` with the SNS settings changed by ``overrides``
-    (a dict). ``displacement`` / ``valid``: the first SNS's."""
+    (a dict). ``displacement`` / ``valid``: the first SNS's. ``recast`` (N,) bool: vertices
+    cast along other normals than the first SNS (``kept_smooth_mask``): their first samples are
+    dropped and they take the second cast's wherever it is smooth."""
     s = settings or PartResample()
     kept = [k for k, v in decision.items() if v.get("source") == "scan"]
     index = [part_labels.index(k) for k in kept if k in part_labels]
@@ -158,7 +174,11 @@ def resample_kept_parts(run, decision: dict[str, dict], vertex_part: np.ndarray,
     if not on.any():
         return displacement, valid, {}
     d_new, v_new = run(on, {"t_connect": s.t_connect, "t_area": s.t_area, "t_edge": s.t_edge,
-                                   "t_stretch": s.t_stretch})
+                            "t_stretch": s.t_stretch, "cull_canonical": recast is None or not np.any(recast)})
+    if recast is not None and np.any(recast):
+        recast = np.asarray(recast, bool) & on
+        valid = valid & ~recast
+        displacement = np.where(recast, 0.0, displacement).astype(displacement.dtype)
     take = v_new & on & ~valid
     d = np.where(take, d_new, displacement)
     both = valid | take
@@ -167,3 +187,51 @@ def resample_kept_parts(run, decision: dict[str, dict], vertex_part: np.ndarray,
     d = np.where(take, d_new, displacement)
     counts = {k: int((take & (np.asarray(vertex_part) == part_labels.index(k))).sum()) for k in kept}
     return d.astype(displacement.dtype), valid | take, {k: c for k, c in counts.items() if c}
+
+
+def smoothed_normals(vertices: np.ndarray, normals: np.ndarray, adjacency: sp.csr_matrix, mask: np.ndarray,
+                     scale_m: float = 0.02) -> np.ndarray:
+    """(N, 3) unit normals: ``normals`` with those of the ``mask`` vertices (N,) bool replaced by a
+    screened-Laplace smoothing of them over about ``scale_m`` metres, held to the given normals at
+    the vertices around the mask (so the field stays continuous there). A shoe or a hat stands
+    centimetres off the template's toes, fingers or ears, whose normals diverge: cast along them,
+    neighbouring rays part and the faces between them stretch into shards; along the smoothed
+    normals they stay nearly parallel at the scale of the part."""
+    mask = np.asarray(mask, bool)
+    out = np.asarray(normals, np.float64).copy()
+    if not mask.any():
+        return out.astype(normals.dtype)
+    a = sp.csr_matrix(adjacency, dtype=np.float64)
+    inside = np.flatnonzero(mask)
+    rows, cols = a[inside].nonzero()
+    edge = float(np.median(np.linalg.norm(vertices[inside[rows]] - vertices[cols], axis=1)))
+    lam = (scale_m / max(edge, 1e-6)) ** 2
+    a_uu = a[inside][:, inside]
+    degree = np.asarray(a[inside].sum(axis=1)).ravel()
+    system = sp.identity(len(inside), format="csc") + lam * (sp.diags(degree) - a_uu).tocsc()
+    boundary = a[inside][:, ~mask] @ out[~mask]  # (U, 3) sum of the neighbours' normals outside
+    rhs = out[inside] + lam * boundary
+    solve = sp.linalg.factorized(system)
+    smooth = np.stack([solve(rhs[:, k]) for k in range(3)], axis=1)
+    out[inside] = smooth / np.maximum(np.linalg.norm(smooth, axis=1, keepdims=True), 1e-12)
+    return out.astype(normals.dtype)
+
+
+def kept_smooth_mask(decision: dict[str, dict], vertex_part: np.ndarray, part_labels: list[str],
+                     settings: PartResample | None = None) -> np.ndarray:
+    """(N,) bool vertices of the kept parts cast along smoothed normals (``PartResample.smooth_parts``)."""
+    s = settings or PartResample()
+    index = [part_labels.index(k) for k in s.smooth_parts
+             if k in part_labels and decision.get(k, {}).get("source") == "scan"]
+    return np.isin(vertex_part, index)
+
+
+def stretch_allowance(longest_sq: np.ndarray, faces: np.ndarray, mask: np.ndarray | None, scale: float
+                      ) -> np.ndarray:
+    """(M,) the template faces' squared longest edges ``longest_sq``, times ``scale**2`` on the
+    faces (M, 3) with a corner in ``mask`` (N,) bool: what ``repair_shards`` tests a kept shoe's
+    faces against (``scale``: ``PartResample.smooth_stretch`` / the repair's own stretch)."""
+    if mask is None or not np.any(mask):
+        return longest_sq
+    m = np.asarray(mask, bool)[np.asarray(faces)].any(axis=1)
+    return np.where(m, longest_sq * np.float32(scale ** 2), longest_sq).astype(longest_sq.dtype)

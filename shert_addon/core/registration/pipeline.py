@@ -180,28 +180,38 @@ class Registrar:
                                             st.adjacency)
         return part_rules.decide_parts(evidence, forced, auto)
 
-    def _resample_parts(self, target: Target, posed_vertices, normals, height: float, exclude, sns, decision):
-        """``parts.resample_kept_parts`` on this registration: SNS cast again on the kept parts."""
+    def _resample_parts(self, target: Target, posed_vertices, normals, height: float, exclude, sns, decision,
+                        recast=None):
+        """``parts.resample_kept_parts`` on this registration: SNS cast again on the kept parts
+        (along ``normals``; ``recast``: the vertices whose normals were smoothed)."""
         st = self.subtemplate
 
         def run(on, overrides):
             cast = on if exclude is None else on & ~np.asarray(exclude, bool)
-            again = run_sns(target, posed_vertices, normals, faces=st.faces,
+            posed = posed_vertices if recast is None else posed_vertices.copy()  # a copy: the template takes
+            again = run_sns(target, posed, normals, faces=st.faces,  # these normals (set_posed)
                             settings=replace(self.settings.sns, **overrides), height=height,
                             template=self._sns_template, cast_mask=cast)
             return again.displacement, again.vertex_valid
 
         return part_rules.resample_kept_parts(run, decision, st.vertex_part, st.body.part_labels, sns.displacement,
-                                              sns.vertex_valid, st.adjacency, self.settings.resample_parts)
+                                              sns.vertex_valid, st.adjacency, self.settings.resample_parts, recast)
 
     def _with_parts_resampled(self, target: Target, posed_vertices, normals, height: float, exclude, sns, decision):
-        """``sns`` with the kept parts cast again (``_resample_parts``); the count per part in ``decision``."""
+        """(``sns`` with the kept parts cast again (``_resample_parts``), the normals the pass places
+        its vertices along (the kept feet's smoothed), the vertices with smoothed normals); the
+        count per part in ``decision``."""
+        st, s = self.subtemplate, self.settings.resample_parts
+        smooth = part_rules.kept_smooth_mask(decision, st.vertex_part, st.body.part_labels, s)
+        if smooth.any():
+            normals = part_rules.smoothed_normals(posed_vertices, normals, st.adjacency, smooth, s.smooth_scale_m)
         sampled_d, sampled, resampled = self._resample_parts(target, posed_vertices, normals, height, exclude,
-                                                             sns, decision)
+                                                             sns, decision, smooth if smooth.any() else None)
         for label, count in resampled.items():
             decision[label]["resampled"] = count
         positions = np.where(sampled[:, None], posed_vertices + sampled_d[:, None] * normals, posed_vertices)
-        return replace(sns, positions=positions, displacement=sampled_d, vertex_valid=sampled, hole_mask=~sampled)
+        sns = replace(sns, positions=positions, displacement=sampled_d, vertex_valid=sampled, hole_mask=~sampled)
+        return sns, normals, (smooth if smooth.any() else None)
 
     def register(self, target: Target, params: BodyParams, progress: Progress | None = None,
                  exclude: np.ndarray | None = None) -> RegistrationResult:
@@ -245,14 +255,16 @@ class Registrar:
             raise CoverageError(1 - fraction, self.settings.max_hole_fraction,
                                 None if t_connect == DEFAULT_T_CONNECT else t_connect, sns.culled_by_size)
         decision = self._decide_parts(sns, posed.vertices)
+        smooth = None
         if self.settings.resample_parts is not None:
             t = time.perf_counter()
-            sns = self._with_parts_resampled(target, posed.vertices, normals, height, exclude, sns, decision)
+            sns, normals, smooth = self._with_parts_resampled(target, posed.vertices, normals, height, exclude, sns,
+                                                              decision)
             fraction = hole_fraction(sns.hole_mask, posed.vertices, st.faces)
             timings["resample_parts_s"] = time.perf_counter() - t
         timings["total_s"] = time.perf_counter() - t_start
         return SampledPass(self, self._sns_template, params, posed, normals, sns, fraction, decision,
-                           None if exclude is None else np.asarray(exclude, bool), timings)
+                           None if exclude is None else np.asarray(exclude, bool), timings, smoothed=smooth)
 
     def _complete(self, p: "SampledPass", progress: Progress | None = None) -> RegistrationResult:
         """The second half of ``register`` on a pass of ``sample``."""
@@ -268,8 +280,13 @@ class Registrar:
         timings["completion_s"] = time.perf_counter() - t
         if self.settings.sns.t_stretch is not None:
             t = time.perf_counter()
+            longest_sq = sns_template.posed_geom.longest_sq
+            if p.smoothed is not None:  # a kept shoe's faces: folds and gross stretch only (parts.PartResample)
+                longest_sq = part_rules.stretch_allowance(longest_sq, st.faces, p.smoothed,
+                                                          self.settings.resample_parts.smooth_stretch
+                                                          / self.settings.sns.t_stretch)
             displacement, _ = repair_shards(displacement, posed.vertices, normals, sns_template.faces_t,
-                                            sns_template.adjacency.pairs, sns_template.posed_geom.longest_sq,
+                                            sns_template.adjacency.pairs, longest_sq,
                                             sns_template.posed_pair_cos, st.laplacian, st.adjacency,
                                             self.settings.sns.t_stretch, movable=~template_mask)
             timings["repair_shards_s"] = time.perf_counter() - t
@@ -307,6 +324,7 @@ class SampledPass:
     excluded: np.ndarray | None
     timings: dict[str, float]
     garment: str | None = None
+    smoothed: np.ndarray | None = None  # (N,) bool kept-part vertices placed along smoothed normals (parts.py)
     _result: RegistrationResult | None = None
 
     @property
