@@ -235,3 +235,24 @@ def stretch_allowance(longest_sq: np.ndarray, faces: np.ndarray, mask: np.ndarra
         return longest_sq
     m = np.asarray(mask, bool)[np.asarray(faces)].any(axis=1)
     return np.where(m, longest_sq * np.float32(scale ** 2), longest_sq).astype(longest_sq.dtype)
+
+
+def redecide_recast(decision: dict[str, dict], displacement: np.ndarray, valid: np.ndarray, vertex_part: np.ndarray,
+                    part_labels: list[str], areas: np.ndarray, adjacency: sp.csr_matrix,
+                    settings: PartResample | None = None, thresholds: PartEvidence | None = None) -> np.ndarray:
+    """The parts of ``smooth_parts`` kept from the scan, decided again (``decide_parts``) on the
+    samples their cast along smoothed normals left them (``displacement`` / ``valid`` (N,)): a
+    foot the first SNS saw as a shoe but whose recast is sparse or rough goes to the template
+    after all. Updates ``decision`` in place (``recast``: the new evidence; ``source`` / ``why``);
+    returns (N,) bool the vertices of the parts it sent to the template."""
+    s = settings or PartResample()
+    names = [k for k in s.smooth_parts if decision.get(k, {}).get("source") == "scan"]
+    evidence = part_evidence(displacement, valid, None, vertex_part, part_labels, areas, adjacency)
+    again = decide_parts({k: evidence[k] for k in names if k in evidence}, thresholds=thresholds)
+    out = np.zeros(len(valid), bool)
+    for k, e in again.items():
+        decision[k]["recast"] = {x: e[x] for x in ("coverage", "noise_mm", "distance_mm")}
+        if e["source"] == "template":
+            decision[k].update(source="template", why=f"after the recast: {e['why']}")
+            out |= np.asarray(vertex_part) == part_labels.index(k)
+    return out

@@ -209,6 +209,10 @@ class Registrar:
                                                              sns, decision, smooth if smooth.any() else None)
         for label, count in resampled.items():
             decision[label]["resampled"] = count
+        if smooth.any():  # the smoothed parts decided again on the samples they now hold (parts.redecide_recast)
+            areas = vertex_areas(posed_vertices, st.faces)
+            smooth &= ~part_rules.redecide_recast(decision, sampled_d, sampled, st.vertex_part, st.body.part_labels,
+                                                  areas, st.adjacency, s)
         positions = np.where(sampled[:, None], posed_vertices + sampled_d[:, None] * normals, posed_vertices)
         sns = replace(sns, positions=positions, displacement=sampled_d, vertex_valid=sampled, hole_mask=~sampled)
         return sns, normals, (smooth if smooth.any() else None)

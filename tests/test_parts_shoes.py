@@ -1,0 +1,94 @@
+"""Issue 23, fourth pass: a shoe over the template's bare foot is taken from the scan (cast
+along smoothed normals, its faces tested for folds, not shrunk back by the 3 x stretch test);
+a foot the scan shows only as noise goes to the template."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from shert_addon.core.mesh_ops import dilate_vertex_mask, vertex_normals
+from shert_addon.core.metrics.measures import ClosestPointIndex
+from shert_addon.core.registration import parts
+from shert_addon.core.registration.pipeline import Registrar, RegistrationSettings
+from shert_addon.core.registration.targets import MeshTarget
+from shert_addon.devkit.subjects import random_params
+
+
+def _shoe_scan(st, params, noise: float = 0.0, seed: int = 0):
+    """(scan vertices, faces, the shoe's vertices (N,) bool): the posed sub-template with its
+    left foot inside a shoe: the foot smoothed into a blob (no toes) and pushed 1.8 cm out along
+    smoothed normals, ramped in over the eight rings above the ankle's edge; ``noise`` (m):
+    a random offset per shoe vertex (a shredded scan)."""
+    posed = st.pose(params.shape, params.pose).vertices.astype(np.float64)
+    foot = np.asarray(st.vertex_part) == st.body.part_labels.index("foot.L")
+    ramp = np.zeros(len(posed))
+    inside = foot.copy()
+    for k in range(8):  # rings in from the ankle's edge
+        edge = inside & dilate_vertex_mask(~inside, st.adjacency, 1)
+        ramp[edge] = k / 8.0
+        inside &= ~edge
+    ramp[inside] = 1.0
+    blob = posed.copy()
+    deg = np.asarray(st.adjacency.sum(axis=1)).ravel()
+    for _ in range(200):  # the toes melted into a shoe's toe box
+        blob = np.where(foot[:, None], blob + 0.5 * ((st.adjacency @ blob) / deg[:, None] - blob), blob)
+    normals = parts.smoothed_normals(blob, vertex_normals(blob, st.faces), st.adjacency, foot, 0.03)
+    shoe = np.where(foot[:, None], ramp[:, None] * (blob + 0.018 * normals) + (1 - ramp[:, None]) * posed, posed)
+    if noise:
+        shoe[foot] += np.random.default_rng(seed).normal(0.0, noise, (int(foot.sum()), 3))
+    return shoe, st.faces, foot & (ramp > 0.5)
+
+
+@pytest.fixture(scope="module")
+def shoe_case(anny_body, anny_subtemplate):
+    params = random_params(anny_body, 5, pose_scale=0.3)
+    return anny_subtemplate, params, _shoe_scan(anny_subtemplate, params)
+
+
+def _shoe_distance_cm(result, scan_v, shoe):
+    """Mean distance (cm) from the scan's shoe vertices to the result."""
+    return float(ClosestPointIndex(result.posed_vertices, result.faces).query(scan_v[shoe])[0].mean() * 100.0)
+
+
+def test_a_shoe_is_taken_from_the_scan_not_shrunk_back_onto_the_bare_foot(shoe_case):
+    st, params, (scan_v, scan_f, shoe) = shoe_case
+    target = MeshTarget(scan_v, scan_f)
+    new = Registrar(st).register(target, params)
+    old = Registrar(st, RegistrationSettings(resample_parts=parts.PartResample(smooth_parts=()))).register(
+        target, params)
+    assert new.parts["foot.L"]["source"] == "scan" and old.parts["foot.L"]["source"] == "scan"
+    near_new, near_old = _shoe_distance_cm(new, scan_v, shoe), _shoe_distance_cm(old, scan_v, shoe)
+    assert near_new < 0.5 and near_new < 0.5 * near_old, (near_new, near_old)  # the shoe, not the bare foot
+    foot = np.asarray(st.vertex_part) == st.body.part_labels.index("foot.L")
+    assert new.hole_mask[foot].mean() < old.hole_mask[foot].mean()
+    print(near_new, near_old, new.hole_mask[foot].mean(), old.hole_mask[foot].mean())
+    right = np.asarray(st.vertex_part) == st.body.part_labels.index("foot.R")  # the bare foot: as before
+    assert np.abs(new.posed_vertices[right] - old.posed_vertices[right]).max() < 1e-3
+
+
+def test_a_shoe_the_scan_shows_as_noise_goes_to_the_template(shoe_case):
+    st, params, _ = shoe_case
+    scan_v, scan_f, _ = _shoe_scan(st, params, noise=0.004)
+    r = Registrar(st).register(MeshTarget(scan_v, scan_f), params)
+    print(r.parts["foot.L"])
+    assert r.parts["foot.L"]["source"] == "template", r.parts["foot.L"]
+    foot = np.asarray(st.vertex_part) == st.body.part_labels.index("foot.L")
+    assert r.template_mask[foot].all()
+    assert np.abs(r.displacement[foot]).max() < 1e-6  # the template's foot, not the noise
+
+
+def test_smoothed_normals_stay_at_the_edge_and_turn_parallel_inside():
+    from grid_mesh import grid
+    from shert_addon.core.mesh_ops import vertex_adjacency
+
+    v, f = grid(40)
+    adj = vertex_adjacency(f, len(v))
+    rng = np.random.default_rng(1)
+    n = np.tile([0.0, 0.0, 1.0], (len(v), 1)) + rng.normal(0, 0.5, (len(v), 3)) * (v[:, :1] > 0.1)
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    mask = v[:, 0] > 0.1
+    s = parts.smoothed_normals(v, n, adj, mask, 0.03)
+    np.testing.assert_array_equal(s[~mask], n[~mask])
+    np.testing.assert_allclose(np.linalg.norm(s, axis=1), 1.0, atol=1e-6)
+    deep = v[:, 0] > 0.15
+    assert np.degrees(np.arccos(np.clip(s[deep] @ [0, 0, 1.0], -1, 1))).max() < 15  # the scatter averaged away
