@@ -18,7 +18,8 @@ def _shoe_scan(st, params, noise: float = 0.0, seed: int = 0):
     """(scan vertices, faces, the shoe's vertices (N,) bool): the posed sub-template with its
     left foot inside a shoe: the foot smoothed into a blob (no toes) and pushed 1.8 cm out along
     smoothed normals, ramped in over the eight rings above the ankle's edge; ``noise`` (m):
-    a random offset per shoe vertex (a shredded scan)."""
+    a random offset per shoe vertex (a shredded scan: 4 mm reads 1.8 mm rough, over the 1.1 mm a
+    partly seen foot may be)."""
     posed = st.pose(params.shape, params.pose).vertices.astype(np.float64)
     foot = np.asarray(st.vertex_part) == st.body.part_labels.index("foot.L")
     ramp = np.zeros(len(posed))
@@ -61,7 +62,6 @@ def test_a_shoe_is_taken_from_the_scan_not_shrunk_back_onto_the_bare_foot(shoe_c
     assert near_new < 0.5 and near_new < 0.5 * near_old, (near_new, near_old)  # the shoe, not the bare foot
     foot = np.asarray(st.vertex_part) == st.body.part_labels.index("foot.L")
     assert new.hole_mask[foot].mean() < old.hole_mask[foot].mean()
-    print(near_new, near_old, new.hole_mask[foot].mean(), old.hole_mask[foot].mean())
     right = np.asarray(st.vertex_part) == st.body.part_labels.index("foot.R")  # the bare foot: as before
     assert np.abs(new.posed_vertices[right] - old.posed_vertices[right]).max() < 1e-3
 
@@ -70,7 +70,6 @@ def test_a_shoe_the_scan_shows_as_noise_goes_to_the_template(shoe_case):
     st, params, _ = shoe_case
     scan_v, scan_f, _ = _shoe_scan(st, params, noise=0.004)
     r = Registrar(st).register(MeshTarget(scan_v, scan_f), params)
-    print(r.parts["foot.L"])
     assert r.parts["foot.L"]["source"] == "template", r.parts["foot.L"]
     foot = np.asarray(st.vertex_part) == st.body.part_labels.index("foot.L")
     assert r.template_mask[foot].all()
@@ -92,3 +91,25 @@ def test_smoothed_normals_stay_at_the_edge_and_turn_parallel_inside():
     np.testing.assert_allclose(np.linalg.norm(s, axis=1), 1.0, atol=1e-6)
     deep = v[:, 0] > 0.15
     assert np.degrees(np.arccos(np.clip(s[deep] @ [0, 0, 1.0], -1, 1))).max() < 15  # the scatter averaged away
+
+
+def test_a_kept_foot_whose_recast_is_sparse_goes_to_the_template():
+    """``redecide_recast``: the feet cast along smoothed normals are decided again on what that
+    cast left them; a shoe sampled over the part stays the scan's, one left with a sliver goes to
+    the template (its vertices returned), and a part outside ``smooth_parts`` is not touched."""
+    from grid_mesh import grid
+    from shert_addon.core.mesh_ops import vertex_adjacency, vertex_areas
+
+    v, f = grid(40)
+    adj = vertex_adjacency(f, len(v))
+    labels = ["body", "foot.L", "foot.R", "hand.L"]
+    part = np.select([v[:, 0] < 0.05, v[:, 0] < 0.1, v[:, 0] < 0.15], [1, 2, 3], 0).astype(np.int8)
+    d = 0.02 + 0.005 * np.sin(20 * v[:, 1])  # a smooth shoe 2 cm off
+    valid = (part != 2) | (v[:, 1] < 0.012)  # foot.R: a sliver left after the recast
+    valid &= (part != 3) | (v[:, 1] < 0.012)  # hand.L as sparse, but not a smoothed part
+    decision = {k: {"source": "scan", "why": "sampled over the part"} for k in labels[1:]}
+    sent = parts.redecide_recast(decision, d, valid, part, labels, vertex_areas(v, f), adj)
+    assert decision["foot.L"]["source"] == "scan" and decision["foot.L"]["recast"]["coverage"] > 0.95
+    assert decision["foot.R"]["source"] == "template" and "after the recast" in decision["foot.R"]["why"]
+    assert decision["hand.L"] == {"source": "scan", "why": "sampled over the part"}
+    np.testing.assert_array_equal(sent, part == 2)
