@@ -155,6 +155,7 @@ class PartResample:
     smooth_parts: tuple[str, ...] = ("foot.L", "foot.R")
     smooth_scale_m: float = 0.03
     smooth_stretch: float = 1000.0
+    stretch_holes: bool = True  # False: the allowance only on faces whose corners all hold a sample
 
 
 def resample_kept_parts(run, decision: dict[str, dict], vertex_part: np.ndarray, part_labels: list[str],
@@ -226,14 +227,15 @@ def kept_smooth_mask(decision: dict[str, dict], vertex_part: np.ndarray, part_la
     return np.isin(vertex_part, index)
 
 
-def stretch_allowance(longest_sq: np.ndarray, faces: np.ndarray, mask: np.ndarray | None, scale: float
-                      ) -> np.ndarray:
+def stretch_allowance(longest_sq: np.ndarray, faces: np.ndarray, mask: np.ndarray | None, scale: float,
+                      every: bool = False) -> np.ndarray:
     """(M,) the template faces' squared longest edges ``longest_sq``, times ``scale**2`` on the
-    faces (M, 3) with a corner in ``mask`` (N,) bool: what ``repair_shards`` tests a kept shoe's
+    faces (M, 3) with a corner (``every``: all corners) in ``mask`` (N,) bool: what ``repair_shards`` tests a kept shoe's
     faces against (``scale``: ``PartResample.smooth_stretch`` / the repair's own stretch)."""
     if mask is None or not np.any(mask):
         return longest_sq
-    m = np.asarray(mask, bool)[np.asarray(faces)].any(axis=1)
+    corners = np.asarray(mask, bool)[np.asarray(faces)]
+    m = corners.all(axis=1) if every else corners.any(axis=1)
     return np.where(m, longest_sq * np.float32(scale ** 2), longest_sq).astype(longest_sq.dtype)
 
 

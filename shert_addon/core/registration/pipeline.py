@@ -286,9 +286,11 @@ class Registrar:
             t = time.perf_counter()
             longest_sq = sns_template.posed_geom.longest_sq
             if p.smoothed is not None:  # a kept shoe's faces: folds and gross stretch only (parts.PartResample)
-                longest_sq = part_rules.stretch_allowance(longest_sq, st.faces, p.smoothed,
-                                                          self.settings.resample_parts.smooth_stretch
-                                                          / self.settings.sns.t_stretch)
+                rs = self.settings.resample_parts
+                loose = p.smoothed if rs.stretch_holes else p.smoothed & ~sns.hole_mask
+                longest_sq = part_rules.stretch_allowance(longest_sq, st.faces, loose,
+                                                          rs.smooth_stretch / self.settings.sns.t_stretch,
+                                                          every=not rs.stretch_holes)
             displacement, _ = repair_shards(displacement, posed.vertices, normals, sns_template.faces_t,
                                             sns_template.adjacency.pairs, longest_sq,
                                             sns_template.posed_pair_cos, st.laplacian, st.adjacency,
