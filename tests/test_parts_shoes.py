@@ -113,3 +113,14 @@ def test_a_kept_foot_whose_recast_is_sparse_goes_to_the_template():
     assert decision["foot.R"]["source"] == "template" and "after the recast" in decision["foot.R"]["why"]
     assert decision["hand.L"] == {"source": "scan", "why": "sampled over the part"}
     np.testing.assert_array_equal(sent, part == 2)
+
+
+def test_the_stretch_allowance_covers_the_kept_faces_only():
+    """``stretch_allowance``: the faces with a corner (``every``: all corners) in the mask get
+    the larger allowance; the others keep the template's edge."""
+    faces = np.array([[0, 1, 2], [1, 2, 3], [3, 4, 5]])
+    longest = np.ones(3, np.float32)
+    mask = np.array([True, True, True, False, False, False])
+    np.testing.assert_allclose(parts.stretch_allowance(longest, faces, mask, 10.0), [100, 100, 1])
+    np.testing.assert_allclose(parts.stretch_allowance(longest, faces, mask, 10.0, every=True), [100, 1, 1])
+    assert parts.stretch_allowance(longest, faces, None, 10.0) is longest
