@@ -27,6 +27,9 @@ from .subtemplate import SubTemplate
 from .targets import Target
 
 DEFAULT_T_CONNECT = SNSSettings.t_connect
+#: metres: a vertex the shard repair moved farther than this is filled, not sampled (a hole);
+#: below it (the repair's fill settling a ring beside its region) it keeps its sample
+REPAIRED_M = 1e-4
 
 Progress = Callable[[float, str], None]
 
@@ -266,12 +269,21 @@ class Registrar:
         displacement = self.completer.complete(p.completion_input())
         completed = sns.hole_mask | (np.abs(displacement - sns.displacement) > 1e-6)
         timings["completion_s"] = time.perf_counter() - t
+        holes, fraction = sns.hole_mask, p.hole_fraction
         if self.settings.sns.t_stretch is not None:
             t = time.perf_counter()
+            filled = displacement
             displacement, _ = repair_shards(displacement, posed.vertices, normals, sns_template.faces_t,
                                             sns_template.adjacency.pairs, sns_template.posed_geom.longest_sq,
                                             sns_template.posed_pair_cos, st.laplacian, st.adjacency,
                                             self.settings.sns.t_stretch, movable=~template_mask)
+            # a repaired shard is filled, not sampled (as SNS's own shard test makes it a hole): the kept
+            # parts' second cast leaves its shards to this repair (docs/benchmarks.md "Issue 23, fourth pass")
+            repaired = np.abs(displacement - filled) > REPAIRED_M
+            if repaired.any():
+                completed = completed | repaired
+                holes = holes | repaired
+                fraction = hole_fraction(holes, posed.vertices, st.faces)
             timings["repair_shards_s"] = time.perf_counter() - t
 
         report(0.85, "unposing the result")
@@ -281,8 +293,8 @@ class Registrar:
         timings["unpose_s"] = time.perf_counter() - t
         timings["total_s"] = timings["total_s"] + time.perf_counter() - t_start
         report(1.0, "registered")
-        result = RegistrationResult(st, p.params, final, rest, posed.vertices, displacement, sns.hole_mask, completed,
-                                    p.hole_fraction, timings, dict(sns.timings), excluded=p.excluded,
+        result = RegistrationResult(st, p.params, final, rest, posed.vertices, displacement, holes, completed,
+                                    fraction, timings, dict(sns.timings), excluded=p.excluded,
                                     parts=p.parts, template_mask=template_mask)
         result.garment = p.garment
         return result

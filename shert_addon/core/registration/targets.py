@@ -254,7 +254,8 @@ class ImplicitTarget:
         Returns t (2, N) unsigned distances (inf = none), face (2, N) (always -1:
         an implicit surface has no faces) and unit hit normals (2, N, 3) (SDF gradient).  Crossings are refined linearly between the
         bracketing samples; without a crossing the sample of smallest |sdf| is
-        taken only if |sdf| < step.
+        taken only if |sdf| < step and it is a grazing touch inside the ray, not the
+        ray's origin (``_first_crossing``).
         """
         step = self._step(query_range)
         k = max(1, int(np.floor(query_range / step + 1e-6)))
@@ -274,8 +275,12 @@ class ImplicitTarget:
 
 def _first_crossing(f: np.ndarray, step: float) -> np.ndarray:
     """Distance of the first sign change along rows of samples f (N, S) taken
-    at 0, step, 2 step, ... (linear refinement); fallback: argmin |f| if
-    |f| < step; inf otherwise.  (N,) float32."""
+    at 0, step, 2 step, ... (linear refinement); fallback (a ray that grazes the
+    surface without crossing it): argmin |f| if |f| < step and the minimum lies
+    inside the row (not its origin, unless f is 0 there, nor its far end: a row
+    whose |f| only falls toward its origin points away from the surface, which
+    lies on the other side; docs/benchmarks.md "Issue 23, fourth pass"); inf
+    otherwise.  (N,) float32."""
     neg = f < 0
     change = neg[:, :-1] != neg[:, 1:]
     has = change.any(axis=1)
@@ -285,7 +290,8 @@ def _first_crossing(f: np.ndarray, step: float) -> np.ndarray:
     frac = fa / np.where(fa != fb, fa - fb, 1.0)
     t = (j + np.clip(frac, 0.0, 1.0)) * step
     jm = np.abs(f).argmin(axis=1)
-    near = np.abs(f[rows, jm]) < step
+    fm = np.abs(f[rows, jm])
+    near = (fm < step) & (((jm > 0) & (jm < f.shape[1] - 1)) | (fm == 0))
     return np.where(has, t, np.where(near, jm * step, np.inf)).astype(_F32)
 
 
