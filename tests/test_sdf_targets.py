@@ -7,7 +7,7 @@ import pytest
 
 from shert_addon.core.inputs import sdf
 from shert_addon.core.registration.pipeline import Registrar, RegistrationSettings
-from shert_addon.core.registration.targets import ImplicitTarget, MeshTarget
+from shert_addon.core.registration.targets import ImplicitTarget, MeshTarget, nearest_along_normals
 from shert_addon.devkit.sns_bench import uv_sphere
 from shert_addon.devkit.subjects import make_subject
 
@@ -65,13 +65,30 @@ def test_subject_as_sdf_registers_like_the_mesh(subject, anny_subtemplate):
     assert np.median(d) < 0.001
 
     # an analytic SDF (a callable): the grid's surface pushed out by 4 mm moves every sampled
-    # (not completed) vertex out along its template normal by 4 mm
-    # (SNS's own samples: the kept parts' second cast, without the shard test, takes samples whose
-    # shift is not the offset's: median 3.2 mm with it, 4.0 without; an open question, see
-    # docs/benchmarks.md "Issues 23, 24, 26: the third pass merged")
-    plain = Registrar(anny_subtemplate, RegistrationSettings(resample_parts=None))
-    implicit = plain.register(ImplicitTarget(grid), s.params)
-    offset = plain.register(ImplicitTarget(lambda p: grid(p) - 0.004, step=grid.spacing), s.params)
+    # (not completed) vertex out along its template normal by 4 mm, on the default path (the kept
+    # parts' second cast included: its shards, once repaired, count as completed), on every part
+    # (the head and face once snapped to 0 within a step of the surface: docs/benchmarks.md
+    # "Issue 23, fourth pass")
+    offset = registrar.register(ImplicitTarget(lambda p: grid(p) - 0.004, step=grid.spacing), s.params)
     sampled = ~implicit.completed_mask & ~offset.completed_mask
     shift = offset.displacement[sampled] - implicit.displacement[sampled]
     assert np.median(shift) == pytest.approx(0.004, abs=0.0007)
+    st = anny_subtemplate
+    for part in ("head", "hand.L", "foot.L"):
+        on = (st.vertex_part == st.body.part_labels.index(part))[sampled]
+        assert on.sum() > 500 and np.median(shift[on]) == pytest.approx(0.004, abs=0.0007), part
+
+
+def test_an_implicit_ray_near_the_surface_finds_it_on_its_own_side():
+    """A point 2 mm inside a plane, one grid step (6 mm) from nothing on its -n side: the cast
+    finds the plane at +2 mm, not the ray's origin on the side without a crossing."""
+    target = ImplicitTarget(lambda p: p[:, 2] - 0.002, step=0.006)
+    points = np.array([[0.0, 0.0, 0.0], [0.1, 0.0, 0.004], [0.2, 0.0, 0.002]])
+    normals = np.tile([0.0, 0.0, 1.0], (3, 1))
+    hits = nearest_along_normals(target, points, normals, 0.06, normal_agreement=0.0)
+    assert hits.valid.all()
+    assert hits.distance == pytest.approx([0.002, -0.002, 0.0], abs=1e-6)
+    # a ray grazing a sphere without crossing it still takes the touch (the fallback inside the ray)
+    ball = ImplicitTarget(lambda p: np.linalg.norm(p - [0.03, 0.0031, 0.0], axis=1) - 0.003, step=0.006)
+    t, _, _ = ball.cast_pair(np.zeros((1, 3)), np.array([[1.0, 0.0, 0.0]]), 0.06)
+    assert t[0, 0] == pytest.approx(0.03, abs=1e-6) and np.isinf(t[1, 0])
