@@ -23,13 +23,14 @@ from ..mesh_ops import vertex_areas, vertex_normals
 from ..inputs.params import BodyParams
 from ..inputs.scan_checks import ScanError
 from .sns import SNSSettings, SNSTemplate, run_sns
+from .sns_reach import ReachSettings, reach_further
 from .subtemplate import SubTemplate
 from .targets import Target
 
 DEFAULT_T_CONNECT = SNSSettings.t_connect
 #: metres: a vertex the shard repair moved farther than this is filled, not sampled (a hole);
-#: below it (the repair's fill settling a ring beside its region) it keeps its sample
-REPAIRED_M = 1e-4
+#: within it, it stays as near the scan as the follow step's ``on_scan`` counts as sampled
+REPAIRED_M = 0.002
 
 Progress = Callable[[float, str], None]
 
@@ -77,6 +78,8 @@ class RegistrationSettings:
     follow: FollowSettings = field(default_factory=FollowSettings)  # the final follow step (follow.py)
     # the parts kept from the scan (shoes, fists, hats) cast again with culling fit for them (parts.py); None: off
     resample_parts: part_rules.PartResample | None = field(default_factory=part_rules.PartResample)
+    # the body's holes beside samples near the range's edge cast again farther (sns_reach.py); None: off
+    reach: ReachSettings | None = None
 
 
 @dataclass
@@ -203,8 +206,23 @@ class Registrar:
                                                              sns, decision)
         for label, count in resampled.items():
             decision[label]["resampled"] = count
-        positions = np.where(sampled[:, None], posed_vertices + sampled_d[:, None] * normals, posed_vertices)
-        return replace(sns, positions=positions, displacement=sampled_d, vertex_valid=sampled, hole_mask=~sampled)
+        return _resampled(sns, posed_vertices, normals, sampled_d, sampled)
+
+    def _with_reach(self, target: Target, posed_vertices, normals, height: float, exclude, sns):
+        """``sns`` with the body's near-edge holes cast again farther (``sns_reach.reach_further``)."""
+        st, s = self.subtemplate, self.settings.reach
+
+        def run(cast, query_range):
+            cast = cast if exclude is None else cast & ~np.asarray(exclude, bool)
+            again = run_sns(target, posed_vertices, normals, faces=st.faces,
+                            settings=replace(self.settings.sns, query_range=query_range), height=height,
+                            template=self._sns_template, cast_mask=cast)
+            return again.displacement, again.vertex_valid
+
+        on = np.isin(st.vertex_part, [st.body.part_labels.index(k) for k in s.labels if k in st.body.part_labels])
+        d, valid, _ = reach_further(run, sns.displacement, sns.vertex_valid, st.adjacency, on,
+                                    self.settings.sns.range_for(posed_vertices, height), s)
+        return _resampled(sns, posed_vertices, normals, d, valid)
 
     def register(self, target: Target, params: BodyParams, progress: Progress | None = None,
                  exclude: np.ndarray | None = None) -> RegistrationResult:
@@ -253,6 +271,11 @@ class Registrar:
             sns = self._with_parts_resampled(target, posed.vertices, normals, height, exclude, sns, decision)
             fraction = hole_fraction(sns.hole_mask, posed.vertices, st.faces)
             timings["resample_parts_s"] = time.perf_counter() - t
+        if self.settings.reach is not None:
+            t = time.perf_counter()
+            sns = self._with_reach(target, posed.vertices, normals, height, exclude, sns)
+            fraction = hole_fraction(sns.hole_mask, posed.vertices, st.faces)
+            timings["reach_s"] = time.perf_counter() - t
         timings["total_s"] = time.perf_counter() - t_start
         return SampledPass(self, self._sns_template, params, posed, normals, sns, fraction, decision,
                            None if exclude is None else np.asarray(exclude, bool), timings)
@@ -298,6 +321,12 @@ class Registrar:
                                     parts=p.parts, template_mask=template_mask)
         result.garment = p.garment
         return result
+
+
+def _resampled(sns, posed_vertices: np.ndarray, normals: np.ndarray, d: np.ndarray, valid: np.ndarray):
+    """``sns`` (an ``SNSResult``) with displacement ``d`` (N,) at the ``valid`` (N,) vertices."""
+    positions = np.where(valid[:, None], posed_vertices + d[:, None] * normals, posed_vertices)
+    return replace(sns, positions=positions, displacement=d, vertex_valid=valid, hole_mask=~valid)
 
 
 @dataclass
