@@ -92,3 +92,15 @@ def test_an_implicit_ray_near_the_surface_finds_it_on_its_own_side():
     ball = ImplicitTarget(lambda p: np.linalg.norm(p - [0.03, 0.0031, 0.0], axis=1) - 0.003, step=0.006)
     t, _, _ = ball.cast_pair(np.zeros((1, 3)), np.array([[1.0, 0.0, 0.0]]), 0.06)
     assert t[0, 0] == pytest.approx(0.03, abs=1e-6) and np.isinf(t[1, 0])
+
+
+def test_an_unsigned_distance_within_half_a_step_is_taken_at_the_origin():
+    """An unsigned distance (no sign change) 2 mm beside the points, step 1 cm: the origin is the
+    touch (as before), while a signed one 2 mm away is found on its own side."""
+    points, normals = np.zeros((1, 3)), np.array([[0.0, 0.0, 1.0]])
+    unsigned = ImplicitTarget(lambda p: np.abs(p[:, 2] - 0.002), step=0.01)
+    hits = nearest_along_normals(unsigned, points, normals, 0.1)
+    assert hits.valid.all() and hits.distance[0] == pytest.approx(0.0)
+    signed = ImplicitTarget(lambda p: p[:, 2] - 0.002, step=0.01)
+    hits = nearest_along_normals(signed, points, normals, 0.1)
+    assert hits.valid.all() and hits.distance[0] == pytest.approx(0.002, abs=1e-6)

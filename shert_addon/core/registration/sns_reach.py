@@ -25,13 +25,15 @@ from .parts import sample_roughness
 class ReachSettings:
     """edge: share of the range the sampled neighbours' mean |d| must reach; factor: the longer
     range / the first; rings: the neighbourhood (edge rings) looked at and cast with the hole;
-    max_roughness_mm: the smoothness a new sample needs; labels: the parts it applies to."""
+    max_roughness_mm: the smoothness a new sample needs; labels: the parts it applies to;
+    passes: how many times (each reaches ``rings`` rings past the last one's samples)."""
 
     edge: float = 0.6
     factor: float = 1.8
     rings: int = 4
     max_roughness_mm: float = 3.0
     labels: tuple[str, ...] = ("body",)
+    passes: int = 3  # each pass reaches ``rings`` rings past the last one's samples
 
 
 def near_edge_holes(displacement: np.ndarray, valid: np.ndarray, adjacency: sp.csr_matrix, on: np.ndarray,
@@ -50,17 +52,21 @@ def near_edge_holes(displacement: np.ndarray, valid: np.ndarray, adjacency: sp.c
 def reach_further(run, displacement: np.ndarray, valid: np.ndarray, adjacency: sp.csr_matrix, on: np.ndarray,
                   query_range: float, settings: ReachSettings | None = None) -> tuple[np.ndarray, np.ndarray, int]:
     """(displacement (N,), valid (N,), new samples) with the near-edge holes of ``on`` (N,) bool
-    sampled again at ``settings.factor`` x ``query_range``. ``run(cast_mask, query_range) -> (d, valid)``
-    casts SNS on the vertices of ``cast_mask`` with that range."""
+    sampled again at ``settings.factor`` x ``query_range``, ``settings.passes`` times at most.
+    ``run(cast_mask, query_range) -> (d, valid)`` casts SNS on the vertices of ``cast_mask``
+    with that range."""
     s = settings or ReachSettings()
-    holes = near_edge_holes(displacement, valid, adjacency, on, query_range, s)
-    if not holes.any():
-        return displacement, valid, 0
-    cast = dilate_vertex_mask(holes, adjacency, s.rings) & on
-    d_new, v_new = run(cast, s.factor * query_range)
-    take = v_new & holes
-    d = np.where(take, d_new, displacement)
-    rough = sample_roughness(d, valid | take, adjacency)
-    take &= ~(rough > s.max_roughness_mm / 1000.0)
-    d = np.where(take, d_new, displacement)
-    return d.astype(displacement.dtype), valid | take, int(take.sum())
+    d, ok, count = displacement, np.asarray(valid, bool), 0
+    for _ in range(s.passes):
+        holes = near_edge_holes(d, ok, adjacency, on, query_range, s)
+        if not holes.any():
+            break
+        cast = dilate_vertex_mask(holes, adjacency, s.rings) & on
+        d_new, v_new = run(cast, s.factor * query_range)
+        take = v_new & holes
+        rough = sample_roughness(np.where(take, d_new, d), ok | take, adjacency)
+        take &= ~(rough > s.max_roughness_mm / 1000.0)  # NaN (no sampled neighbour) passes: an island's own
+        if not take.any():
+            break
+        d, ok, count = np.where(take, d_new, d), ok | take, count + int(take.sum())
+    return np.asarray(d, displacement.dtype), ok, count

@@ -263,7 +263,12 @@ class ImplicitTarget:
         p = np.asarray(points, _F32)
         nrm = np.asarray(normals, _F32)
         f = self._march(p, nrm, ts)
-        t = np.stack([_first_crossing(f[:, k:], step), _first_crossing(f[:, k::-1], step)])
+        # the origin itself is a grazing touch only where |f| is least there along the whole line
+        # and no sign changes beside it (an unsigned distance within half a step)
+        a = np.abs(f[:, k - 1:k + 2])
+        same = (np.sign(f[:, k - 1:k + 2]) == np.sign(f[:, k:k + 1])).all(axis=1)
+        origin = same & (a[:, 1] <= a[:, 0]) & (a[:, 1] <= a[:, 2])
+        t = np.stack([_first_crossing(f[:, k:], step, origin), _first_crossing(f[:, k::-1], step, origin)])
         t[t > query_range] = np.inf
         ng = np.zeros((2,) + p.shape, _F32)
         for side, sign in ((0, 1.0), (1, -1.0)):
@@ -273,14 +278,15 @@ class ImplicitTarget:
         return t, np.full(t.shape, -1, np.int32), ng
 
 
-def _first_crossing(f: np.ndarray, step: float) -> np.ndarray:
+def _first_crossing(f: np.ndarray, step: float, origin: np.ndarray | None = None) -> np.ndarray:
     """Distance of the first sign change along rows of samples f (N, S) taken
     at 0, step, 2 step, ... (linear refinement); fallback (a ray that grazes the
     surface without crossing it): argmin |f| if |f| < step and the minimum lies
-    inside the row (not its origin, unless f is 0 there, nor its far end: a row
-    whose |f| only falls toward its origin points away from the surface, which
-    lies on the other side; docs/benchmarks.md "Issue 23, fourth pass"); inf
-    otherwise.  (N,) float32."""
+    inside the row, not at its far end nor at its origin (a row whose |f| only
+    falls toward its origin points away from the surface, which lies on the
+    other side: docs/benchmarks.md "Issue 23, fourth pass"), unless f is 0 there
+    or ``origin`` (N,) bool says the origin is the touch; inf otherwise.
+    (N,) float32."""
     neg = f < 0
     change = neg[:, :-1] != neg[:, 1:]
     has = change.any(axis=1)
@@ -291,7 +297,8 @@ def _first_crossing(f: np.ndarray, step: float) -> np.ndarray:
     t = (j + np.clip(frac, 0.0, 1.0)) * step
     jm = np.abs(f).argmin(axis=1)
     fm = np.abs(f[rows, jm])
-    near = (fm < step) & (((jm > 0) & (jm < f.shape[1] - 1)) | (fm == 0))
+    at_origin = (fm == 0) if origin is None else (fm == 0) | origin
+    near = (fm < step) & (((jm > 0) & (jm < f.shape[1] - 1)) | ((jm == 0) & at_origin))
     return np.where(has, t, np.where(near, jm * step, np.inf)).astype(_F32)
 
 
