@@ -206,7 +206,8 @@ class Registrar:
                                                              sns, decision)
         for label, count in resampled.items():
             decision[label]["resampled"] = count
-        return _resampled(sns, posed_vertices, normals, sampled_d, sampled)
+        positions = np.where(sampled[:, None], posed_vertices + sampled_d[:, None] * normals, posed_vertices)
+        return replace(sns, positions=positions, displacement=sampled_d, vertex_valid=sampled, hole_mask=~sampled)
 
     def _with_reach(self, target: Target, posed_vertices, normals, height: float, exclude, sns):
         """``sns`` with the body's near-edge holes cast again farther (``sns_reach.reach_further``)."""
