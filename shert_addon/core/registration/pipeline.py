@@ -216,7 +216,7 @@ class Registrar:
         def run(cast, query_range):
             cast = cast if exclude is None else cast & ~np.asarray(exclude, bool)
             again = run_sns(target, posed_vertices, normals, faces=st.faces,
-                            settings=replace(self.settings.sns, query_range=query_range), height=height,
+                            settings=replace(self.settings.sns, query_range=query_range, t_connect=s.t_connect), height=height,
                             template=self._sns_template, cast_mask=cast)
             return again.displacement, again.vertex_valid
 

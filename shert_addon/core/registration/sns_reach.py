@@ -34,6 +34,7 @@ class ReachSettings:
     max_roughness_mm: float = 3.0
     labels: tuple[str, ...] = ("body",)
     passes: int = 3  # each pass reaches ``rings`` rings past the last one's samples
+    t_connect: int = 30  # the recast's smallest kept component (faces): its cast set is small islands
 
 
 def near_edge_holes(displacement: np.ndarray, valid: np.ndarray, adjacency: sp.csr_matrix, on: np.ndarray,
