@@ -23,10 +23,14 @@ from ..mesh_ops import vertex_areas, vertex_normals
 from ..inputs.params import BodyParams
 from ..inputs.scan_checks import ScanError
 from .sns import SNSSettings, SNSTemplate, run_sns
+from .sns_reach import ReachSettings, reach_further
 from .subtemplate import SubTemplate
 from .targets import Target
 
 DEFAULT_T_CONNECT = SNSSettings.t_connect
+#: metres: a vertex the shard repair moved farther than this is filled, not sampled (a hole);
+#: within it, it stays as near the scan as the follow step's ``on_scan`` counts as sampled
+REPAIRED_M = 0.002
 
 Progress = Callable[[float, str], None]
 
@@ -74,6 +78,8 @@ class RegistrationSettings:
     follow: FollowSettings = field(default_factory=FollowSettings)  # the final follow step (follow.py)
     # the parts kept from the scan (shoes, fists, hats) cast again with culling fit for them (parts.py); None: off
     resample_parts: part_rules.PartResample | None = field(default_factory=part_rules.PartResample)
+    # the body's holes beside samples near the range's edge cast again farther (sns_reach.py); None: off
+    reach: ReachSettings | None = None
 
 
 @dataclass
@@ -217,6 +223,22 @@ class Registrar:
         sns = replace(sns, positions=positions, displacement=sampled_d, vertex_valid=sampled, hole_mask=~sampled)
         return sns, normals, (smooth if smooth.any() else None)
 
+    def _with_reach(self, target: Target, posed_vertices, normals, height: float, exclude, sns):
+        """``sns`` with the body's near-edge holes cast again farther (``sns_reach.reach_further``)."""
+        st, s = self.subtemplate, self.settings.reach
+
+        def run(cast, query_range):
+            cast = cast if exclude is None else cast & ~np.asarray(exclude, bool)
+            again = run_sns(target, posed_vertices, normals, faces=st.faces,
+                            settings=replace(self.settings.sns, query_range=query_range, t_connect=s.t_connect), height=height,
+                            template=self._sns_template, cast_mask=cast)
+            return again.displacement, again.vertex_valid
+
+        on = np.isin(st.vertex_part, [st.body.part_labels.index(k) for k in s.labels if k in st.body.part_labels])
+        d, valid, _ = reach_further(run, sns.displacement, sns.vertex_valid, st.adjacency, on,
+                                    self.settings.sns.range_for(posed_vertices, height), s)
+        return _resampled(sns, posed_vertices, normals, d, valid)
+
     def register(self, target: Target, params: BodyParams, progress: Progress | None = None,
                  exclude: np.ndarray | None = None) -> RegistrationResult:
         """Register ``target`` (a ``targets.Target`` in metres, Z up, aligned with the body
@@ -266,6 +288,11 @@ class Registrar:
                                                               decision)
             fraction = hole_fraction(sns.hole_mask, posed.vertices, st.faces)
             timings["resample_parts_s"] = time.perf_counter() - t
+        if self.settings.reach is not None:
+            t = time.perf_counter()
+            sns = self._with_reach(target, posed.vertices, normals, height, exclude, sns)
+            fraction = hole_fraction(sns.hole_mask, posed.vertices, st.faces)
+            timings["reach_s"] = time.perf_counter() - t
         timings["total_s"] = time.perf_counter() - t_start
         return SampledPass(self, self._sns_template, params, posed, normals, sns, fraction, decision,
                            None if exclude is None else np.asarray(exclude, bool), timings, smoothed=smooth)
@@ -282,6 +309,7 @@ class Registrar:
         displacement = self.completer.complete(p.completion_input())
         completed = sns.hole_mask | (np.abs(displacement - sns.displacement) > 1e-6)
         timings["completion_s"] = time.perf_counter() - t
+        holes, fraction = sns.hole_mask, p.hole_fraction
         if self.settings.sns.t_stretch is not None:
             t = time.perf_counter()
             longest_sq = sns_template.posed_geom.longest_sq
@@ -291,10 +319,18 @@ class Registrar:
                 longest_sq = part_rules.stretch_allowance(longest_sq, st.faces, loose,
                                                           rs.smooth_stretch / self.settings.sns.t_stretch,
                                                           every=not rs.stretch_holes)
+            filled = displacement
             displacement, _ = repair_shards(displacement, posed.vertices, normals, sns_template.faces_t,
                                             sns_template.adjacency.pairs, longest_sq,
                                             sns_template.posed_pair_cos, st.laplacian, st.adjacency,
                                             self.settings.sns.t_stretch, movable=~template_mask)
+            # a repaired shard is filled, not sampled (as SNS's own shard test makes it a hole): the kept
+            # parts' second cast leaves its shards to this repair (docs/benchmarks.md "Issue 23, fourth pass")
+            repaired = np.abs(displacement - filled) > REPAIRED_M
+            if repaired.any():
+                completed = completed | repaired
+                holes = holes | repaired
+                fraction = hole_fraction(holes, posed.vertices, st.faces)
             timings["repair_shards_s"] = time.perf_counter() - t
 
         report(0.85, "unposing the result")
@@ -304,11 +340,17 @@ class Registrar:
         timings["unpose_s"] = time.perf_counter() - t
         timings["total_s"] = timings["total_s"] + time.perf_counter() - t_start
         report(1.0, "registered")
-        result = RegistrationResult(st, p.params, final, rest, posed.vertices, displacement, sns.hole_mask, completed,
-                                    p.hole_fraction, timings, dict(sns.timings), excluded=p.excluded,
+        result = RegistrationResult(st, p.params, final, rest, posed.vertices, displacement, holes, completed,
+                                    fraction, timings, dict(sns.timings), excluded=p.excluded,
                                     parts=p.parts, template_mask=template_mask)
         result.garment = p.garment
         return result
+
+
+def _resampled(sns, posed_vertices: np.ndarray, normals: np.ndarray, d: np.ndarray, valid: np.ndarray):
+    """``sns`` (an ``SNSResult``) with displacement ``d`` (N,) at the ``valid`` (N,) vertices."""
+    positions = np.where(valid[:, None], posed_vertices + d[:, None] * normals, posed_vertices)
+    return replace(sns, positions=positions, displacement=d, vertex_valid=valid, hole_mask=~valid)
 
 
 @dataclass
