@@ -43,8 +43,12 @@ def test_result_is_template_plus_normal_displacement(result, anny_subtemplate):
     from shert_addon.core.mesh_ops import vertex_normals
 
     n = vertex_normals(result.template_posed, anny_subtemplate.faces)
-    np.testing.assert_allclose(result.posed_vertices, result.template_posed + result.displacement[:, None] * n,
-                               atol=1e-9)
+    offset = result.posed_vertices - result.template_posed
+    np.testing.assert_allclose(result.displacement, np.einsum("ij,ij->i", offset, n), atol=1e-9)
+    # along the normal everywhere but on the kept feet, which are cast along smoothed normals (parts.py)
+    feet = np.isin(anny_subtemplate.vertex_part, [anny_subtemplate.body.part_labels.index(p) for p in
+                                                  ("foot.L", "foot.R") if result.parts[p]["source"] == "scan"])
+    np.testing.assert_allclose(offset[~feet], result.displacement[~feet, None] * n[~feet], atol=1e-9)
     assert np.isfinite(result.displacement).all()
     # the parts the evidence gave to the template (core/registration/parts.py) are the template's
     assert set(result.parts) == {"hand.L", "hand.R", "foot.L", "foot.R", "face", "head"}

@@ -91,9 +91,9 @@ def test_blender_rig_takes_the_refined_pose(addon, anny_body, misfit):
 
 def test_a_pass_completes_as_register_and_its_refit_pairs_are_sns_hits(anny_subtemplate, misfit):
     """``Registrar.sample`` then ``completed()`` is ``register``, bit for bit; a round that
-    does not complete the pass refits to the completed result's pairs, at their SNS hits
-    (the same points but where the shard repair moved them)."""
-    from shert_addon.core.registration.pipeline import Registrar
+    does not complete the pass refits to its own pairs at their SNS hits: the completed
+    result's, and the vertices its shard repair moves past ``REPAIRED_M``."""
+    from shert_addon.core.registration.pipeline import REPAIRED_M, Registrar
     from shert_addon.core.registration.targets import MeshTarget
 
     subject, start = misfit
@@ -107,13 +107,12 @@ def test_a_pass_completes_as_register_and_its_refit_pairs_are_sns_hits(anny_subt
     np.testing.assert_array_equal(done.posed_vertices, whole.posed_vertices)
     np.testing.assert_array_equal(done.completed_mask, whole.completed_mask)
     old_pairs, old_points, old_normals = done.refit_pairs()
+    # the completed result leaves out what its shard repair moved past REPAIRED_M (such a vertex
+    # is filled, not sampled); the rest are the pass's pairs, the repair's small moves included
     # (a vertex the fill frees but leaves within 1e-6 m of its SNS value is a pair there too)
-    assert np.isin(pairs, old_pairs).all() and len(pairs) >= 0.99 * len(old_pairs)
-    at = np.searchsorted(old_pairs, pairs)
-    np.testing.assert_array_equal(normals, old_normals[at])
-    repaired = np.abs(done.displacement - sampled.sns.displacement)[pairs] > 1e-9
-    moved = np.linalg.norm(points - old_points[at], axis=1) > 1e-9
-    np.testing.assert_array_equal(moved, repaired)
-    # a few: the shards' vertices, and the kept parts' second cast (shoes, cast without the shard
-    # test, parts.resample_kept_parts), which the repair smooths (here the feet: about 0.22)
-    assert repaired.mean() < 0.3, (repaired.mean(), sampled.parts)
+    assert np.isin(old_pairs, pairs).all() and len(old_pairs) >= 0.7 * len(pairs), sampled.parts
+    at = np.searchsorted(pairs, old_pairs)
+    np.testing.assert_allclose(old_normals, normals[at], atol=1e-12)
+    assert np.linalg.norm(old_points - points[at], axis=1).max() <= REPAIRED_M + 1e-6
+    far = np.linalg.norm(done.posed_vertices[pairs] - points, axis=1) > REPAIRED_M + 1e-6
+    assert far.any() and not np.isin(pairs[far], old_pairs).any()

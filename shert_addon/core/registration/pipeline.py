@@ -88,7 +88,8 @@ class RegistrationResult:
 
     posed_vertices (N, 3): on the scan, in the scan's pose; rest_vertices (N, 3): the same
     surface unposed by inverse LBS (what a Blender mesh bound to the armature stores);
-    displacement (N,) metres along the posed template normal; hole_mask (N,) SNS holes;
+    displacement (N,) metres along the posed template normal (its normal component where a vertex
+    moved along another direction: a kept shoe's smoothed normal, the follow step, refinement); hole_mask (N,) SNS holes;
     completed_mask (N,) vertices whose displacement came from completion or template
     replacement; hole_fraction: share of template surface area in SNS holes.
     """
@@ -336,6 +337,10 @@ class Registrar:
         report(0.85, "unposing the result")
         t = time.perf_counter()
         final = posed.vertices + displacement[:, None] * normals
+        if p.smoothed is not None:  # the kept feet moved along smoothed normals: keep the normal component
+            template_normals = vertex_normals(posed.vertices, st.faces)
+            displacement = np.where(p.smoothed, np.einsum("ij,ij->i", final - posed.vertices, template_normals),
+                                    displacement)
         rest = lbs.unskin_vertices(final, st.skin_indices, st.skin_weights, posed.skinning)
         timings["unpose_s"] = time.perf_counter() - t
         timings["total_s"] = timings["total_s"] + time.perf_counter() - t_start
@@ -410,7 +415,8 @@ class SampledPass:
         keep = fixed & ~replaced & ~sns.hole_mask
         pairs = np.flatnonzero(keep[:n0])
         points = self.posed.vertices[pairs] + sns.displacement[pairs, None] * self.normals[pairs]
-        return pairs, points, self.normals[pairs]
+        posed_normals = self.normals if self.smoothed is None else vertex_normals(self.posed.vertices, st.faces)
+        return pairs, points, posed_normals[pairs]
 
 
 def refine_result(result: RegistrationResult, refiner, target, colors: np.ndarray | None, iterations: int,
