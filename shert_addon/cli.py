@@ -204,9 +204,11 @@ def _add_batch(sub) -> None:
 def _add_learned(sub) -> None:
     """train and learned-bench (source checkout only)."""
     t = sub.add_parser("train", help="train a learned stage on virtual-scanner subjects (+ your results)")
-    t.add_argument("network", choices=("completion", "refinement", "completion-residual"),
+    t.add_argument("network", choices=("completion", "refinement", "completion-residual", "refinement-residual"),
                    help="completion-residual: the learned correction to the biharmonic fill (dressed family, "
-                   "devkit/residual_train.py; --subjects, --steps, --seed, --threads, --cache apply)")
+                   "devkit/residual_train.py; --subjects, --steps, --seed, --threads, --cache apply); "
+                   "refinement-residual: the learned correction on top of smoothing (dressed family, "
+                   "devkit/refine_residual_train.py; the same options, --out a .npz)")
     t.add_argument("--out", required=True, help="weights file (.pt); also writes .ckpt, .log.json, .loss.png")
     t.add_argument("--steps", type=number(1, integer=True), help="default 900 (completion), 600 (refinement)")
     t.add_argument("--batch", type=number(1, integer=True), help="default 8 (completion), 6 (refinement)")
@@ -248,7 +250,8 @@ def _add_learned(sub) -> None:
     lb.add_argument("--scans", metavar="DIR", help="cut-hole benchmark of the fills on DIR/<name>.<ply|obj|glb> "
                     "with DIR/<name>.json body parameters (devkit/cut_holes.py)")
     lb.add_argument("--family", choices=("dressed", "realistic"), help="with --scans: first write --n subjects of "
-                    "this family (true parameters) into DIR")
+                    "this family (true parameters) into DIR; with --stage refinement: dressed benchmarks the "
+                    "dressed family's held-out subjects (default: tight + realistic)")
     lb.add_argument("--split", choices=("dev", "heldout"), default="heldout", help="dressed family's split")
     lb.add_argument("--n", type=number(1, 500, integer=True), default=6, help="subjects --family writes")
     lb.add_argument("--seed", type=number(0, integer=True), help="first subject seed (default: the split's "
@@ -257,7 +260,9 @@ def _add_learned(sub) -> None:
     lb.add_argument("--sizes", default="5,9,15", help="patch sizes across, cm (comma-separated)")
     lb.add_argument("--patches", type=number(1, 20, integer=True), default=3, help="patches per size and scan")
     lb.add_argument("--residual-weights", help="with --scans: the learned biharmonic correction's weights "
-                    "(default: the shipped assets/completion_residual.npz when present)")
+                    "(default: the shipped assets/completion_residual.npz when present); with --stage "
+                    "refinement: the learned correction on top of smoothing's (default: the shipped "
+                    "assets/refinement_residual.npz when present)")
 
 
 def _add_tools(sub) -> None:
@@ -466,6 +471,12 @@ def _train(args) -> dict:
                                                   **({"n_dressed": args.subjects} if args.subjects else {}),
                                                   **({"n_realistic": args.realistic} if args.realistic is not None
                                                      else {}))
+    if args.network == "refinement-residual":
+        from .devkit import refine_residual_train
+
+        keep = {k: v for k, v in (("steps", args.steps), ("cache", args.cache), ("threads", args.threads),
+                                  ("n_dressed", args.subjects)) if v is not None}
+        return refine_residual_train.train_refine_residual(args.out, seed=args.seed, **keep)
     if args.network != "completion":
         return learned_train.train_refinement(args.out, **given, **common)
     return learned_train.train_completion(args.out, **{**TRAIN_COMPLETION_DEFAULTS, **given}, **common,
@@ -485,7 +496,8 @@ def _learned_bench(args) -> dict:
                                         residual=args.residual_weights)
     if args.stage == "refinement":
         return learned_bench.refinement_bench(args.weights, args.subjects or BENCH_SUBJECTS["refinement"],
-                                              args.json, args.plot)
+                                              args.json, args.plot, residual_weights=args.residual_weights,
+                                              family="dressed" if args.family == "dressed" else "mixed")
     return learned_bench.completion_bench(args.weights, args.subjects or BENCH_SUBJECTS["completion"], args.json,
                                           args.plot)
 

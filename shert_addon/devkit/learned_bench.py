@@ -161,21 +161,23 @@ def refinement_errors(case, positions_by_method: dict, smooth_iterations: int) -
     return out
 
 
-def _case_cached(body, st, seed: int, condition: str, sigma, triangles, scan_triangles: int, cache: Path):
+def _case_cached(body, st, seed: int, condition: str, sigma, triangles, scan_triangles: int, cache: Path,
+                 family: str = "mixed", allow_heldout: bool = True):
     """``refinement_data.make_case``, cached as arrays in ``cache`` (the registration is the slow part)."""
     from ..core.learned.refine_maps import make_context
     from ..core.inputs.scan import ScanData
     from .refinement_data import RefinementCase, make_case
 
     tag = f"{condition}{sigma if sigma is not None else triangles}"
-    path = cache / f"case{seed}_{tag}_t{scan_triangles}.npz"
+    prefix = "case" if family == "mixed" else f"{family}_case"
+    path = cache / f"{prefix}{seed}_{tag}_t{scan_triangles}.npz"
     if path.is_file():
         z = np.load(path)
         colors = z["colors"] if z["colors"].size else None
         target = ScanData.from_arrays({"vertices": z["scan_vertices"], "faces": z["scan_faces"]}, orient=False).target
         return RefinementCase(z["positions"], make_context(st, z["template"]), target, colors, z["gt_vertices"],
                               z["gt_faces"], json.loads(str(z["info"])))
-    case = make_case(body, st, seed, condition, scan_triangles, sigma, triangles)
+    case = make_case(body, st, seed, condition, scan_triangles, sigma, triangles, family, allow_heldout)
     cache.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.stem + ".tmp.npz")
     np.savez(tmp, positions=case.positions, template=case.context.template,
@@ -188,7 +190,8 @@ def _case_cached(body, st, seed: int, condition: str, sigma, triangles, scan_tri
 
 def refinement_bench(weights: str | Path | None = None, n_subjects: int = 8, json_path=None, plot=None,
                      scan_triangles: int = 30_000, iterations=(1, 2), strong_smoothing: int = 120,
-                     cache: str | Path = "build/learned/bench_refinement", cases_only: bool = False) -> dict:
+                     cache: str | Path = "build/learned/bench_refinement", cases_only: bool = False,
+                     family: str = "mixed", residual_weights: str | Path | None = None) -> dict:
     """Held-out refinement benchmark: subjects ``BENCH_SEED0 + i`` (both families), each scanned
     with dense depth noise of 0.3 % and 0.7 % of the body height and at about 3k triangles
     (``refinement_data.make_case``), registered with their true parameters. Compared: the
@@ -197,13 +200,22 @@ def refinement_bench(weights: str | Path | None = None, n_subjects: int = 8, jso
     one pass through the shard repair that ``refine_result`` applies ("refined x1 + repair":
     what ``register --refine 1`` gives).
     Also the CPU time of one refine call (the renders included). The registered cases are
-    cached in ``cache`` (``cases_only``: just fill it, e.g. while training)."""
+    cached in ``cache`` (``cases_only``: just fill it, e.g. while training).
+    ``family`` "dressed": the dressed family's held-out subjects (seeds from 100000: held-out
+    subjects and garments) instead. When the residual refiner's weights exist
+    (``residual_weights``, default the shipped ``refinement_residual.npz``; issue 24 fifth
+    pass): "residual x1" and "residual x1 + repair" too, and ``residual_choice``."""
     from ..core.body import load_body_model
     from ..core.learned.refine_maps import smoothed_surface
     from ..core.learned.refinement_net import LearnedRefiner
     from ..core.registration.subtemplate import build_subtemplate
-    from ..services.learned import REFINE_WEIGHTS_NAME, default_weights
+    from ..core.learned.residual_refine import ResidualRefiner
+    from ..services.learned import REFINE_RESIDUAL_NAME, REFINE_WEIGHTS_NAME, default_weights
+    from .dressed import SPLIT_SEEDS
 
+    seed0 = SPLIT_SEEDS["heldout"][0] if family == "dressed" else BENCH_SEED0
+    residual_weights = Path(residual_weights) if residual_weights else default_weights(REFINE_RESIDUAL_NAME)
+    residual = ResidualRefiner(residual_weights) if residual_weights.is_file() else None
     body = load_body_model("anny")
     st = build_subtemplate(body)
     weights = Path(weights) if weights else default_weights(REFINE_WEIGHTS_NAME)
@@ -211,7 +223,7 @@ def refinement_bench(weights: str | Path | None = None, n_subjects: int = 8, jso
     if cases_only:
         for i in range(n_subjects):
             for _, condition, sigma, triangles in REFINE_CONDITIONS:
-                _case_cached(body, st, BENCH_SEED0 + i, condition, sigma, triangles, scan_triangles, cache)
+                _case_cached(body, st, seed0 + i, condition, sigma, triangles, scan_triangles, cache, family)
         return {"cached": str(cache), "subjects": n_subjects}
     refiner = LearnedRefiner(weights)
     smooth = int(refiner.config["smooth_iterations"])
@@ -219,13 +231,14 @@ def refinement_bench(weights: str | Path | None = None, n_subjects: int = 8, jso
     from .evidence import choose_refinement
 
     names = ["none", "smoothed", f"smoothed x{strong_smoothing}"] + [f"refined x{k}" for k in iterations]
-    names += [f"refined x{iterations[0]} + repair"]
+    names += [f"refined x{iterations[0]} + repair"] + (["residual x1", "residual x1 + repair"] if residual else [])
+    unet_repaired = f"refined x{iterations[0]} + repair"
     rows, times = [], {k: [] for k in iterations}
     t0 = time.perf_counter()
     for i in range(n_subjects):
-        seed = BENCH_SEED0 + i
+        seed = seed0 + i
         for label, condition, sigma, triangles in REFINE_CONDITIONS:
-            case = _case_cached(body, st, seed, condition, sigma, triangles, scan_triangles, cache)
+            case = _case_cached(body, st, seed, condition, sigma, triangles, scan_triangles, cache, family)
             colors = None if case.colors is None else case.colors[:, :3]
             methods = {"none": case.positions,
                        "smoothed": smoothed_surface(case.context, case.positions, smooth)[0],
@@ -235,9 +248,13 @@ def refinement_bench(weights: str | Path | None = None, n_subjects: int = 8, jso
                 t = time.perf_counter()
                 methods[f"refined x{k}"] = refiner.refine(case.positions, case.context, case.target, colors, k)
                 times[k].append(time.perf_counter() - t)
-            methods[names[-1]] = refined_without_shards(st, case.context.template, case.positions,
-                                                        methods[f"refined x{iterations[0]}"],
-                                                        case.context.template_normals)[0]
+            methods[unet_repaired] = refined_without_shards(st, case.context.template, case.positions,
+                                                            methods[f"refined x{iterations[0]}"],
+                                                            case.context.template_normals)[0]
+            if residual:
+                methods["residual x1"] = residual.refine(case.positions, case.context, case.target)
+                methods["residual x1 + repair"] = refined_without_shards(
+                    st, case.context.template, case.positions, methods["residual x1"], case.context.template_normals)[0]
             errs = refinement_errors(case, methods, smooth)
             rows.append({"seed": seed, "family": case.info["family"], "condition": label,
                          **{f"{m}_{q}": round(e[q], 3) for m, e in errs.items() for q in QUANTITIES}})
@@ -251,14 +268,18 @@ def refinement_bench(weights: str | Path | None = None, n_subjects: int = 8, jso
     best = min(baselines, key=lambda m: allm[m]["mean_mm"])
     best_ref = min(names[3:], key=lambda m: allm[m]["mean_mm"])
     gain = 1.0 - allm[best_ref]["mean_mm"] / allm[best]["mean_mm"]
-    out = {"subjects": n_subjects, "seeds": f"{BENCH_SEED0}..{BENCH_SEED0 + n_subjects - 1}",
+    out = {"subjects": n_subjects, "family": family, "seeds": f"{seed0}..{seed0 + n_subjects - 1}",
            "cases": len(rows), "weights": str(weights),
            "weights_meta": {k: refiner.meta.get(k) for k in ("steps", "final", "data")},
            "smooth_iterations": smooth, "summary": summary, "best_baseline": best, "best_refined": best_ref,
            "refined_gain_vs_best_baseline": round(float(gain), 4),
            "normal_gain_vs_best_baseline": round(float(1.0 - allm[best_ref]["normal_deg"] /
                                                        min(allm[m]["normal_deg"] for m in baselines)), 4),
-           "choice": choose_refinement(allm, names[-1], baselines),
+           "choice": choose_refinement(allm, unet_repaired, baselines),
+           "residual_weights": str(residual_weights) if residual else None,
+           "residual_meta": {k: residual.meta.get(k) for k in ("family", "scale", "smooth_sweeps", "base_smooth")}
+           if residual else None,
+           "residual_choice": choose_refinement(allm, "residual x1 + repair", baselines) if residual else None,
            "refine_call_s": {f"x{k}": {"median": round(float(np.median(v)), 3), "max": round(float(np.max(v)), 3)}
                              for k, v in times.items()},
            "seconds": round(time.perf_counter() - t0, 1), "per_case": rows}

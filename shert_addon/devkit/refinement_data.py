@@ -85,14 +85,23 @@ class RefinementCase:
 
 
 def make_case(body, subtemplate, seed: int, condition: str, scan_triangles: int = 30_000,
-              sigma: float | None = None, triangles: int | None = None) -> RefinementCase:
-    """Subject ``seed`` degraded by ``condition`` and registered with its true parameters."""
+              sigma: float | None = None, triangles: int | None = None, family: str = "mixed",
+              allow_heldout: bool = False) -> RefinementCase:
+    """Subject ``seed`` degraded by ``condition`` and registered with its true parameters.
+    ``family`` "mixed": tight for even seeds, realistic for odd; "dressed": the dressed
+    family (``dressed.py``), whose held-out seeds are refused unless ``allow_heldout`` (the
+    benchmark)."""
     rng = np.random.default_rng([seed, 55_000, CONDITIONS.index(condition)])
-    family = "realistic" if seed % 2 else "tight"
-    if family == "realistic":
-        subject = make_realistic_subject(body, seed, scan_triangles=scan_triangles)
+    if family == "dressed":
+        subject = dressed_subject(body, seed, scan_triangles, allow_heldout)
+    elif family == "mixed":
+        family = "realistic" if seed % 2 else "tight"
+        if family == "realistic":
+            subject = make_realistic_subject(body, seed, scan_triangles=scan_triangles)
+        else:
+            subject = make_subject(body, seed, scan_triangles=scan_triangles)
     else:
-        subject = make_subject(body, seed, scan_triangles=scan_triangles)
+        raise ValueError(f"unknown family {family!r}: mixed or dressed")
     scan, info = degrade(subject, condition, rng, sigma, triangles)
     data = ScanData.from_arrays({"vertices": scan.vertices, "faces": scan.faces}, orient=False)
     # a skirt's legs come from the template, which can leave more than the default 60 % uncovered: data still
@@ -102,6 +111,20 @@ def make_case(body, subtemplate, seed: int, condition: str, scan_triangles: int 
     info = {"seed": int(seed), "family": family, **info}
     return RefinementCase(reg.posed_vertices, context, data.target, scan.colors, subject.gt_vertices,
                           subject.gt_faces, info)
+
+
+def dressed_subject(body, seed: int, scan_triangles: int, allow_heldout: bool = False):
+    """A dressed subject: the development split only (``completion_data._dressed`` refuses a
+    held-out seed, whose subjects and garments are never trained on) unless ``allow_heldout``."""
+    from .completion_data import _WARDROBES, _dressed
+    from .dressed import make_dressed_subject, split_of
+    from .makehuman import load_wardrobe
+
+    if not allow_heldout or split_of(seed) == "dev":
+        return _dressed(body, seed, scan_triangles)
+    if id(body) not in _WARDROBES:
+        _WARDROBES[id(body)] = load_wardrobe(body)
+    return make_dressed_subject(body, seed, scan_triangles, _WARDROBES[id(body)])
 
 
 def case_maps(case: RefinementCase, sampler: UVSampler, smooth_iterations: int) -> dict:

@@ -22,6 +22,7 @@ def default_weights(name: str = WEIGHTS_NAME) -> Path:
 
 
 REFINE_WEIGHTS_NAME = "refinement_unet.pt"
+REFINE_RESIDUAL_NAME = "refinement_residual.npz"  # the learned correction on top of smoothing (issue 24)
 _REFINERS: dict = {}
 WEIGHTS_NAMES = {"completion": WEIGHTS_NAME, "refinement": REFINE_WEIGHTS_NAME}
 
@@ -40,12 +41,13 @@ def make_refiner(weights: str | Path | None = None):
     while the file is unchanged (torch runs it where importable, else numpy); ``WeightsError``
     (ValueError, one line) when the file is missing, corrupt or of another network."""
     from ..core.learned.refinement_net import LearnedRefiner
+    from ..core.learned.residual_refine import ResidualRefiner
 
     path = Path(weights) if weights else default_weights(REFINE_WEIGHTS_NAME)
     key = (str(path.resolve()), path.stat().st_mtime_ns if path.is_file() else None)
     refiner = _REFINERS.get(key)
     if refiner is None:
-        refiner = LearnedRefiner(path)
+        refiner = ResidualRefiner(path) if path.suffix == ".npz" else LearnedRefiner(path)
         _REFINERS.clear()
         _REFINERS[key] = refiner
     return refiner
