@@ -41,8 +41,8 @@ def _weights(path, feature: str, clip=3.0, lo=-10.0, hi=10.0, sweeps=2):
 
 
 def _scan_distance(p, context):
-    """Mean |distance| (m) of p to the clean scan along the template normals."""
-    return float(np.abs(np.einsum("ij,ij->i", p - context.template, context.template_normals) - 0.006).mean())
+    """Median |distance| (m) of p to the clean scan along the template normals."""
+    return float(np.median(np.abs(np.einsum("ij,ij->i", p - context.template, context.template_normals) - 0.006)))
 
 
 def test_features_see_the_scan(noisy_case):

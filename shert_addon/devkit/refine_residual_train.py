@@ -90,9 +90,9 @@ def evaluate(st, cases: list, refiner) -> dict:
     return out
 
 
-def train_refine_residual(out: str | Path, n_dressed: int = 14, n_val: int = 3, mixed=(), rows: int = 20_000,
-                          steps: int = 2000, hidden=(32, 32), lr: float = 2e-3, base_smooth: int = 40,
-                          scales=(0.5, 0.75, 1.0), sweeps=(8, 24, 64), cache: str | Path = "build/learned/refine_residual_cases",
+def train_refine_residual(out: str | Path, n_dressed: int = 12, n_val: int = 2, mixed=(), rows: int = 20_000,
+                          steps: int = 1500, hidden=(32, 32), lr: float = 2e-3, base_smooth: int = 300,
+                          scales=(0.5,), sweeps=(16,), cache: str | Path = "build/learned/refine_residual_cases",
                           scan_triangles: int = 30_000, seed: int = 0, threads: int = 1, stream=None) -> dict:
     """The recipe of the module docstring: dressed seeds 0..n_dressed-1 (the last ``n_val``
     validate) plus ``mixed`` seeds (training only); writes ``out`` (.npz) and ``out``.log.json."""
