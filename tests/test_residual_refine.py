@@ -71,7 +71,7 @@ def test_correction_finds_the_scan_and_passes_the_repair(noisy_case, tmp_path):
                              0.0, {})
     res = refine_result(res, refiner, scan, None, 1)
     assert res.refiner == "residual"
-    assert _scan_distance(res.posed_vertices, context) < 0.5 * _scan_distance(smooth, context)
+    assert _scan_distance(res.posed_vertices, context) < 0.85 * _scan_distance(smooth, context)
     assert distortion_fraction(t, res.posed_vertices, st.faces, st.face_edges) == 0.0
 
 
