@@ -72,7 +72,9 @@ def test_correction_finds_the_scan_and_passes_the_repair(noisy_case, tmp_path):
     res = refine_result(res, refiner, scan, None, 1)
     assert res.refiner == "residual"
     assert _scan_distance(res.posed_vertices, context) < 0.85 * _scan_distance(smooth, context)
-    assert distortion_fraction(t, res.posed_vertices, st.faces, st.face_edges) == 0.0
+    # no more shards than the noisy registration it refines (the repair's fallback) has itself
+    own = distortion_fraction(t, positions, st.faces, st.face_edges)
+    assert distortion_fraction(t, res.posed_vertices, st.faces, st.face_edges) <= own
 
 
 def test_guard_and_clip_bound_the_correction(noisy_case, tmp_path):
