@@ -142,10 +142,12 @@ class PartResample:
     along their normals smoothed over ``smooth_scale_m`` (``smoothed_normals``) instead, every
     vertex of them, and their first samples (along the template normals) are dropped; the
     registration then places those vertices along the same smoothed normals, and the shard
-    repair after completion tests their faces for folds and for stretch beyond
-    ``smooth_stretch`` x the template's (a bare foot's toes and the gaps between them stretch
-    over a shoe's toe box by construction: at the default 3 x the repair shrank the whole
-    shoe back onto the bare foot, docs/benchmarks.md "Issue 23, fourth pass")."""
+    repair after completion tests their sampled faces (every corner holds a sample) for folds
+    and for stretch beyond ``smooth_stretch`` x the template's (a bare foot's toes and the gaps
+    between them stretch over a shoe's toe box by construction: at the default 3 x the repair
+    shrank the whole shoe back onto the bare foot, docs/benchmarks.md "Issue 23, fourth pass");
+    a face touching a hole keeps the 3 x test, so a filled sole or a shoe cut off at the scan's
+    floor is pulled back (``stretch_holes=True`` allows it the stretch too: measured worse)."""
 
     t_connect: int = 30
     t_area: float = 12.0
@@ -155,7 +157,7 @@ class PartResample:
     smooth_parts: tuple[str, ...] = ("foot.L", "foot.R")
     smooth_scale_m: float = 0.03
     smooth_stretch: float = 1000.0
-    stretch_holes: bool = True  # False: the allowance only on faces whose corners all hold a sample
+    stretch_holes: bool = False
 
 
 def resample_kept_parts(run, decision: dict[str, dict], vertex_part: np.ndarray, part_labels: list[str],
