@@ -292,8 +292,5 @@ def test_registration_without_torch_gives_the_torch_vertices(anny_body, anny_sub
     assert hidden["refiner"] == with_torch["refiner"] == "learned"
     a, b = np.load(tmp_path / "hidden.npy"), np.load(tmp_path / "torch.npy")
     assert a.shape == b.shape == (anny_subtemplate.n_vertices, 3)
-    gap = np.linalg.norm(a - b, axis=1)
-    print(f"max vertex difference {gap.max():.3g} m, {np.mean(gap > 1e-4):.2%} over 0.1 mm")
-    # the backends agree to ~1e-6 m; a discrete test downstream (the shard repair's 2 mm
-    # "repaired" mask, the kept parts' decisions) may flip on that at a few vertices of a part
-    assert np.mean(gap > 1e-4) < 0.01 and gap.max() < 0.01  # metres
+    print(f"max vertex difference {np.abs(a - b).max():.3g} m")
+    assert np.abs(a - b).max() < 1e-4  # metres

@@ -124,3 +124,33 @@ def test_the_stretch_allowance_covers_the_kept_faces_only():
     np.testing.assert_allclose(parts.stretch_allowance(longest, faces, mask, 10.0), [100, 100, 1])
     np.testing.assert_allclose(parts.stretch_allowance(longest, faces, mask, 10.0, every=True), [100, 1, 1])
     assert parts.stretch_allowance(longest, faces, None, 10.0) is longest
+
+
+def test_only_the_recast_feet_skip_the_star_space_culling():
+    """A kept hand beside a kept (smoothed) shoe is cast as without it: with the star-space
+    culling, in its own call; the recast foot alone without it."""
+    import scipy.sparse as sp
+
+    labels = ["body", "hand.L", "foot.L"]
+    vertex_part = np.repeat([0, 1, 2], 4)
+    n = len(vertex_part)
+    adjacency = sp.diags([np.ones(n - 1), np.ones(n - 1)], [-1, 1], format="csr")
+    decision = {"hand.L": {"source": "scan"}, "foot.L": {"source": "scan"}}
+    calls = []
+
+    def run(cast, overrides):
+        calls.append((cast.copy(), dict(overrides)))
+        return np.full(n, 0.01), cast.copy()
+
+    displacement, valid = np.zeros(n), np.zeros(n, bool)
+    foot = vertex_part == 2
+    parts.resample_kept_parts(run, decision, vertex_part, labels, displacement, valid, adjacency, recast=foot)
+    assert len(calls) == 2
+    (hand_cast, hand_over), (foot_cast, foot_over) = calls
+    np.testing.assert_array_equal(hand_cast, vertex_part == 1)
+    np.testing.assert_array_equal(foot_cast, foot)
+    assert "cull_canonical" not in hand_over and foot_over["cull_canonical"] is False
+    calls.clear()  # without a recast: one call, as before the shoes
+    parts.resample_kept_parts(run, decision, vertex_part, labels, displacement, valid, adjacency)
+    assert len(calls) == 1 and "cull_canonical" not in calls[0][1]
+    np.testing.assert_array_equal(calls[0][0], vertex_part > 0)

@@ -94,8 +94,15 @@ def test_weights_are_checked(tmp_path):
     path = tmp_path / "other.npz"
     rf.write_residual_weights(path, {"mean": np.zeros(3), "std": np.ones(3), "W0": np.zeros((3, 1)),
                                      "b0": np.zeros(1)}, {"kind": "completion-residual"})
-    with pytest.raises(ValueError, match="not refinement-residual"):
+    from shert_addon.core.learned.weights import WeightsError
+
+    with pytest.raises(WeightsError, match="not refinement-residual"):
         rr.ResidualRefiner(path)
+    with pytest.raises(WeightsError, match="no such weights file"):
+        rr.ResidualRefiner(tmp_path / "missing.npz")
+    (tmp_path / "broken.npz").write_bytes(b"not a zip")
+    with pytest.raises(WeightsError, match="not a readable weights .npz"):
+        rr.ResidualRefiner(tmp_path / "broken.npz")
     rf.write_residual_weights(path, {"mean": np.zeros(3), "std": np.ones(3), "W0": np.zeros((3, 1)),
                                      "b0": np.zeros(1)}, {"kind": rr.KIND})
     with pytest.raises(ValueError, match="shape"):
@@ -116,3 +123,10 @@ def test_training_refuses_held_out_subjects(dressed, mixed, tmp_path):
 
     with pytest.raises(ValueError, match="never train on it"):
         training_cases(None, None, dressed, mixed, tmp_path, 30_000, io.StringIO())
+
+
+def test_training_wants_an_npz_name(tmp_path):
+    from shert_addon.devkit.refine_residual_train import train_refine_residual
+
+    with pytest.raises(ValueError, match=r"\.npz file"):
+        train_refine_residual(tmp_path / "weights.pt")

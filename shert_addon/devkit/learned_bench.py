@@ -266,7 +266,7 @@ def refinement_bench(weights: str | Path | None = None, n_subjects: int = 8, jso
     allm = summary["all"]
     baselines = names[:3]
     best = min(baselines, key=lambda m: allm[m]["mean_mm"])
-    best_ref = min(names[3:], key=lambda m: allm[m]["mean_mm"])
+    best_ref = min([m for m in names[3:] if m.startswith("refined")], key=lambda m: allm[m]["mean_mm"])  # the U-Net
     gain = 1.0 - allm[best_ref]["mean_mm"] / allm[best]["mean_mm"]
     out = {"subjects": n_subjects, "family": family, "seeds": f"{seed0}..{seed0 + n_subjects - 1}",
            "cases": len(rows), "weights": str(weights),

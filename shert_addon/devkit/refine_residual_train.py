@@ -4,8 +4,8 @@
 Data: dressed development subjects (seeds 0..n-1; a held-out seed or garment is refused:
 ``refinement_data.dressed_subject``), each degraded twice as the refinement benchmark does
 (``refinement_data.make_case``: dense depth noise of 0.2-0.8 % of the body height, and a
-2k-6k-triangle scan), registered with the true parameters; optionally tight / realistic
-subjects (``mixed`` seeds, outside the benchmark's ``BENCH_SEED0..``). Cached per case in
+2k-6k-triangle scan), registered with the true parameters; optionally (from Python, no CLI
+flag) tight / realistic subjects (``mixed`` seeds, outside the benchmark's ``BENCH_SEED0..``). Cached per case in
 ``cache`` (the registration is the slow part: about a minute each on the shared CPU).
 
 Target: the clean surface's signed distance along the base smoothing's normals
@@ -96,6 +96,8 @@ def train_refine_residual(out: str | Path, n_dressed: int = 12, n_val: int = 2, 
                           scan_triangles: int = 30_000, seed: int = 0, threads: int = 1, stream=None) -> dict:
     """The recipe of the module docstring: dressed seeds 0..n_dressed-1 (the last ``n_val``
     validate) plus ``mixed`` seeds (training only); writes ``out`` (.npz) and ``out``.log.json."""
+    if Path(out).suffix != ".npz":  # np.savez would add it, and the refiner is chosen by the suffix
+        raise ValueError(f"{out}: the refinement-residual weights are an .npz file; name it so")
     import torch
 
     from ..core.body import load_body_model

@@ -169,7 +169,7 @@ class Objective:
         self.vlm_idx = np.array(sorted(vl), dtype=np.int64)
         self.vlm_pts = np.array([vl[i][0] for i in self.vlm_idx], dtype=np.float64).reshape(-1, 3)
         self.vlm_w = np.array([float(vl[i][1]) for i in self.vlm_idx])
-        self._moments = None  # (group shapes, Adam m, v, steps) at the end of the last stage
+        self._moments = None  # (variables' key, Adam m, v, steps) at the end of the last stage
         self.steps = 0  # optimiser steps taken, all stages together
         self.history: list | None = None  # a list: (sigma, step, energy) at every refresh is appended
 
@@ -287,7 +287,7 @@ class Objective:
         if cfg.shape:
             groups.append((z, (0.05 if self.anny else 0.1) * cfg.lr))
         opt = Adam(groups, lambda i: 1.0 - 0.7 * i / max(cfg.iters, 1))
-        shapes = [p.shape for p, _ in groups]
+        shapes = (tuple(p.shape for p, _ in groups), free.tobytes(), bool(cfg.shape))  # the same variables
         if cfg.carry and self._moments is not None and self._moments[0] == shapes:
             opt.m, opt.v = [m.copy() for m in self._moments[1]], [v.copy() for v in self._moments[2]]
             opt.n0 = self._moments[3]
@@ -351,7 +351,8 @@ class Objective:
                 if cfg.shape:
                     grads.append((g_shape + g_shape_reg) * dshape)
             opt.step(grads)
-        self._moments = (shapes, opt.m, opt.v, opt.n0 + opt.i)
+        if cfg.iters > 0:  # an evaluation (no step) leaves the last stage's moments as they were
+            self._moments = (shapes, opt.m, opt.v, opt.n0 + opt.i)
         shape, _ = shape_from_param(self.anny, z)
         return FitState(state.r0, delta.copy(), t.copy(), base_rot + mask * var, shape, state.name, float(energy))
 

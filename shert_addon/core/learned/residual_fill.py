@@ -27,6 +27,7 @@ torch); shapes are checked on loading (:func:`check_weights`).
 from __future__ import annotations
 
 import json
+import zipfile
 from pathlib import Path
 
 import numpy as np
@@ -271,10 +272,18 @@ def check_weights(params: dict, n_features: int, path="") -> None:
 
 
 def read_residual_weights(path: str | Path) -> tuple[dict, dict]:
-    """(params, meta) of a residual-fill ``.npz``."""
-    with np.load(Path(path), allow_pickle=False) as z:
-        params = {k: z[k].astype(np.float64) for k in z.files if k != "meta"}
-        meta = json.loads(str(z["meta"])) if "meta" in z.files else {}
+    """(params, meta) of a residual ``.npz`` (the fill's or the refinement's); a missing or
+    unreadable file is a ``weights.WeightsError`` saying which."""
+    from .weights import WeightsError
+
+    if not Path(path).is_file():
+        raise WeightsError(f"{path}: no such weights file (train one with `python -m shert_addon train ...`)")
+    try:
+        with np.load(Path(path), allow_pickle=False) as z:
+            params = {k: z[k].astype(np.float64) for k in z.files if k != "meta"}
+            meta = json.loads(str(z["meta"])) if "meta" in z.files else {}
+    except (OSError, ValueError, KeyError, zipfile.BadZipFile) as e:
+        raise WeightsError(f"{path}: not a readable weights .npz ({type(e).__name__}: {e})") from None
     return params, meta
 
 

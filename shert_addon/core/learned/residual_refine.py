@@ -30,6 +30,7 @@ import numpy as np
 from ..mesh_ops import laplacian_smooth, vertex_normals
 from ..registration.targets import nearest_along_normals
 from .refine_maps import REFINE_SCALE
+from .weights import WeightsError
 from .residual_fill import check_weights, guarded_correction, read_residual_weights, smooth_correction
 
 FEATURES = ("reg-s40", "s40-s120", "s40-base", "base", "scan_z", "scan_hit", "scan_cos", "scan_near",
@@ -115,7 +116,8 @@ class ResidualRefiner:
                  scale: float | None = None):
         self.params, self.meta = read_residual_weights(weights_path) if weights_path else (None, {})
         if weights_path and self.meta.get("kind") != KIND:
-            raise ValueError(f"{weights_path}: not refinement-residual weights (kind {self.meta.get('kind')!r})")
+            raise WeightsError(f"{weights_path}: not refinement-residual weights (kind {self.meta.get('kind')!r}); "
+                               "train them with `python -m shert_addon train refinement-residual`")
         if self.params is not None:
             check_weights(self.params, N_FEATURES, weights_path)
         self.meta["path"] = str(weights_path) if weights_path else None

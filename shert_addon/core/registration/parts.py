@@ -176,10 +176,17 @@ def resample_kept_parts(run, decision: dict[str, dict], vertex_part: np.ndarray,
     on = np.isin(vertex_part, index)
     if not on.any():
         return displacement, valid, {}
-    d_new, v_new = run(on, {"t_connect": s.t_connect, "t_area": s.t_area, "t_edge": s.t_edge,
-                            "t_stretch": s.t_stretch, "cull_canonical": recast is None or not np.any(recast)})
-    if recast is not None and np.any(recast):
-        recast = np.asarray(recast, bool) & on
+    overrides = {"t_connect": s.t_connect, "t_area": s.t_area, "t_edge": s.t_edge, "t_stretch": s.t_stretch}
+    recast = None if recast is None else np.asarray(recast, bool) & on
+    if recast is None or not recast.any():
+        recast = None
+        d_new, v_new = run(on, overrides)
+    else:  # the recast vertices without the star-space culling (their normals are not the star's), the rest with it
+        rest = on & ~recast
+        d_new, v_new = run(rest, overrides) if rest.any() else (displacement, np.zeros_like(valid))
+        d_re, v_re = run(recast, {**overrides, "cull_canonical": False})
+        d_new, v_new = np.where(recast, d_re, d_new), np.where(recast, v_re, v_new)
+    if recast is not None:
         valid = valid & ~recast
         displacement = np.where(recast, 0.0, displacement).astype(displacement.dtype)
     take = v_new & on & ~valid

@@ -88,10 +88,12 @@ class RegistrationResult:
 
     posed_vertices (N, 3): on the scan, in the scan's pose; rest_vertices (N, 3): the same
     surface unposed by inverse LBS (what a Blender mesh bound to the armature stores);
-    displacement (N,) metres along the posed template normal (its normal component where a vertex
-    moved along another direction: a kept shoe's smoothed normal, the follow step, refinement); hole_mask (N,) SNS holes;
-    completed_mask (N,) vertices whose displacement came from completion or template
-    replacement; hole_fraction: share of template surface area in SNS holes.
+    displacement (N,) metres along the posed template normal (its normal component where a
+    vertex moved along another direction: a kept shoe's smoothed normal, the follow step,
+    refinement); hole_mask (N,) SNS holes and the vertices the shard repair moved more than
+    ``REPAIRED_M``; completed_mask (N,) vertices whose displacement came from completion,
+    template replacement or that repair; hole_fraction: share of template surface area in
+    ``hole_mask``.
     """
 
     subtemplate: SubTemplate
