@@ -165,8 +165,9 @@ def test_register_fits_automatically_without_parameters(raw_scan):
     rounds = r["refit"]
     if "skipped" in rounds[0]:
         assert len(rounds) == 1 and rounds[0]["coverage"] >= 0.9
-        # the final follow step only adds sampled surface (vertices it put on the scan)
-        assert 1.0 - r["metrics"]["hole_fraction"] >= rounds[0]["coverage"] - 1e-3
+        # the final follow step only adds sampled surface (vertices it put on the scan); the
+        # shard repair before it may take some (a vertex it moves past REPAIRED_M is a hole)
+        assert r["metrics"]["hole_fraction"] <= r["follow"]["hole_fraction_before"] + 1e-4
         assert r["follow"]["hole_fraction"] == round(r["metrics"]["hole_fraction"], 4)
     else:
         assert 1 <= len(rounds) <= 2 and all("hole_fraction" in x for x in rounds)

@@ -171,9 +171,10 @@ def test_rounds_are_skipped_on_a_scan_the_first_sns_covers(anny_body, anny_subte
                       texture_resolution=None, progress=lambda f, m: notes.append(m)).result
     assert 1.0 - r.hole_fraction >= 0.9
     assert len(r.refit) == 1 and "skipped" in r.refit[0] and "covers" in r.refit[0]["skipped"]
-    # the coverage the decision saw (the first SNS); the final follow step only adds to it
-    assert r.refit[0]["coverage"] <= round(1.0 - r.hole_fraction, 4) + 1e-4
-    assert r.refit[0]["coverage"] == round(1.0 - r.follow["hole_fraction_before"], 4)
+    # the coverage the decision saw (the first SNS); the shard repair after it may only take
+    # from it (a vertex it moves past REPAIRED_M is a hole), the final follow step only adds
+    assert r.refit[0]["coverage"] >= round(1.0 - r.follow["hole_fraction_before"], 4) - 1e-4
+    assert r.hole_fraction <= r.follow["hole_fraction_before"] + 1e-4
     assert r.params is subject.params and not any(k.startswith("round") for k in r.timings)
     assert any("rounds skipped" in m for m in notes)
     report = build_report(r, len(scan.faces), (scan.vertices, scan.faces), "scan", n_points=2000)
