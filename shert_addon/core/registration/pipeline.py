@@ -284,7 +284,7 @@ class Registrar:
             raise CoverageError(1 - fraction, self.settings.max_hole_fraction,
                                 None if t_connect == DEFAULT_T_CONNECT else t_connect, sns.culled_by_size)
         decision = self._decide_parts(sns, posed.vertices)
-        smooth = None
+        smooth, template_normals = None, normals
         if self.settings.resample_parts is not None:
             t = time.perf_counter()
             sns, normals, smooth = self._with_parts_resampled(target, posed.vertices, normals, height, exclude, sns,
@@ -298,7 +298,8 @@ class Registrar:
             timings["reach_s"] = time.perf_counter() - t
         timings["total_s"] = time.perf_counter() - t_start
         return SampledPass(self, self._sns_template, params, posed, normals, sns, fraction, decision,
-                           None if exclude is None else np.asarray(exclude, bool), timings, smoothed=smooth)
+                           None if exclude is None else np.asarray(exclude, bool), timings, smoothed=smooth,
+                           template_normals=template_normals)
 
     def _complete(self, p: "SampledPass", progress: Progress | None = None) -> RegistrationResult:
         """The second half of ``register`` on a pass of ``sample``."""
@@ -340,8 +341,7 @@ class Registrar:
         t = time.perf_counter()
         final = posed.vertices + displacement[:, None] * normals
         if p.smoothed is not None:  # the kept feet moved along smoothed normals: keep the normal component
-            template_normals = vertex_normals(posed.vertices, st.faces)
-            displacement = np.where(p.smoothed, np.einsum("ij,ij->i", final - posed.vertices, template_normals),
+            displacement = np.where(p.smoothed, np.einsum("ij,ij->i", final - posed.vertices, p.template_normals),
                                     displacement)
         rest = lbs.unskin_vertices(final, st.skin_indices, st.skin_weights, posed.skinning)
         timings["unpose_s"] = time.perf_counter() - t
@@ -380,6 +380,7 @@ class SampledPass:
     timings: dict[str, float]
     garment: str | None = None
     smoothed: np.ndarray | None = None  # (N,) bool kept-part vertices placed along smoothed normals (parts.py)
+    template_normals: np.ndarray | None = None  # (N, 3) the posed template's normals (``normals`` but the smoothed)
     _result: RegistrationResult | None = None
 
     @property
@@ -417,8 +418,7 @@ class SampledPass:
         keep = fixed & ~replaced & ~sns.hole_mask
         pairs = np.flatnonzero(keep[:n0])
         points = self.posed.vertices[pairs] + sns.displacement[pairs, None] * self.normals[pairs]
-        posed_normals = self.normals if self.smoothed is None else vertex_normals(self.posed.vertices, st.faces)
-        return pairs, points, posed_normals[pairs]
+        return pairs, points, self.template_normals[pairs]
 
 
 def refine_result(result: RegistrationResult, refiner, target, colors: np.ndarray | None, iterations: int,
