@@ -98,7 +98,7 @@ class DiffBody:
         self.n_bones = body.n_bones
         self.faces = np.asarray(body.faces, dtype=np.int64)
         self._subsets: dict[bytes, tuple] = {}
-        self._last_rest = None
+        self._last_rest: list = []  # (key, sub, rest) of the last two calls, the newest first
         depth = np.zeros(self.n_bones, dtype=np.int64)
         for j in range(self.n_bones):  # J ~ 100 bones: metadata
             depth[j] = 0 if self.parents[j] < 0 else depth[self.parents[j]] + 1
@@ -205,14 +205,16 @@ class DiffBody:
 
     def rest(self, shape: np.ndarray, sub: np.ndarray | None = None):
         """Rest vertices (n, 3), heads (J, 3), frame rotations (J, 3, 3) and the coefficient
-        Jacobian (anny: (K, S); SMPL-X: None) for shape parameters (S,); the last one is
+        Jacobian (anny: (K, S); SMPL-X: None) for shape parameters (S,); the last two are
         memoised (stages that hold the shape pose it again every step). Read-only."""
         shape = np.asarray(shape, dtype=np.float64)
         key = (shape.tobytes(), None if sub is None else (id(sub), len(sub)))
-        if self._last_rest is not None and self._last_rest[0] == key and self._last_rest[1] is sub:
-            return self._last_rest[2]
+        for last in self._last_rest:
+            if last[0] == key and last[1] is sub:
+                return last[2]
         out = self._rest(shape, sub)
-        self._last_rest = (key, sub, out)
+        # the last two: a stage asks for the whole rest mesh (its normals) and then its subset's, every start
+        self._last_rest = [(key, sub, out)] + self._last_rest[:1]
         return out
 
     def _rest(self, shape: np.ndarray, sub: np.ndarray | None):

@@ -16,6 +16,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .pose.blas_threads import single_blas_thread
 from .pose.model_files import MEDIAPIPE_PIN, find_model_files, require_model_files
 from ..registration.targets import MeshTarget
 
@@ -285,10 +286,18 @@ def find_landmarks(vertices: np.ndarray, faces: np.ndarray, detector: str = "aut
         return Landmarks(method="geometric", notes=[note])
     target = target or MeshTarget(vertices, faces)
     views = ring_views(np.asarray(vertices), n_views, size)
-    # the renders in a thread (Embree and numpy release the GIL) while the models load and each
-    # finished view is detected: the same images and detections as one after the other
-    with ThreadPoolExecutor(1, thread_name_prefix="shert-render") as pool:
-        renders = [pool.submit(render_view, target, view) for view in views]
-        pose = keypoint_detector()
-        detections = [pose(done.result()) for done in renders]
-    return landmarks_from_detections(views, detections)
+    return landmarks_from_detections(views, detect_views(target, views))
+
+
+def detect_views(target: MeshTarget, views: list[View], pose=None) -> list[np.ndarray | None]:
+    """The detector's keypoints (33, 3) (or None) in each view's render, in three threads
+    (Embree and numpy's BLAS and copies release the GIL): the renders, the person detector of
+    view k + 1, and here the landmark model of view k, while the models load first (``pose``:
+    a loaded detector). The same images and detections as one after the other (separate
+    interpreters, each used by one thread); BLAS on one thread meanwhile (``pose.blas_threads``)."""
+    with single_blas_thread(), ThreadPoolExecutor(1, thread_name_prefix="shert-render") as render, \
+            ThreadPoolExecutor(1, thread_name_prefix="shert-detect") as detect:
+        renders = [render.submit(render_view, target, view) for view in views]
+        pose = pose or keypoint_detector()
+        found = [detect.submit(lambda done: pose.detect(done.result()), done) for done in renders]
+        return [pose.keypoints(done.result(), people.result()) for done, people in zip(renders, found)]

@@ -18,6 +18,9 @@ from .diff_body import DiffBody, rotvec_backward, rotvec_to_matrix_grad
 from .priors import PosePrior
 
 
+QUERY_WORKERS = 2  # threads per correspondence query (cKDTree: the same pairs as one; a 2-core machine's both)
+
+
 @dataclass
 class FitState:
     """Variables of one fit: R0 (3, 3) fixed start rotation, delta (3,) world rotvec,
@@ -164,6 +167,7 @@ class Objective:
         self.lm_w = np.array([float(w.get(int(i), 1.0)) for i in self.lm_idx])
         self.anny = self.body.name == "anny"
         self._subsets: dict[int, np.ndarray] = {}
+        self._rest_n = None  # (shape's bytes, rest vertex normals (N, 3)): ``rest_normals``
         # body vertex -> (point, weight): face landmarks (nose, ears) that orient the head
         vl = vertex_landmarks or {}
         self.vlm_idx = np.array(sorted(vl), dtype=np.int64)
@@ -183,8 +187,8 @@ class Objective:
         if n is None or n >= self.body.n_vertices:
             return None
         if n not in self._subsets:
-            labels = [self.body.part_labels[k] for k in self.body.vertex_part]
-            thin = np.array([l.startswith(("head", "face", "hand")) for l in labels])
+            thin_part = np.array([l.startswith(("head", "face", "hand")) for l in self.body.part_labels], bool)
+            thin = thin_part[np.asarray(self.body.vertex_part, dtype=np.int64)]  # per part, then per vertex
             w = np.where(thin, 1.0, 3.0)
             pick = self.rng.choice(self.body.n_vertices, size=n, replace=False, p=w / w.sum())
             self._subsets[n] = np.union1d(pick, self.vlm_idx)
@@ -195,7 +199,7 @@ class Objective:
         body->scan (nearest scan point within the gate, normals agreeing) pairs. The 8
         nearest are asked for only where the nearest one's normal disagrees (the same pairs)."""
         tree = cKDTree(x, balanced_tree=False, compact_nodes=False)
-        _, near = tree.query(pts, k=1)
+        _, near = tree.query(pts, k=1, workers=QUERY_WORKERS)
         ok = np.einsum("pd,pd->p", pn, nb[near]) > 0.2
         retry = np.flatnonzero(~ok)
         if len(retry):
@@ -207,7 +211,7 @@ class Objective:
             ok[retry[found]] = True
         has = np.flatnonzero(ok)
         s2b = (has, near[has])
-        d, j = self.tree.query(x, k=1, distance_upper_bound=gate_cm / 100.0)
+        d, j = self.tree.query(x, k=1, distance_upper_bound=gate_cm / 100.0, workers=QUERY_WORKERS)
         hit = np.flatnonzero(np.isfinite(d))
         good = hit[np.einsum("nd,nd->n", nb[hit], self.normals[j[hit]]) > 0.5]
         b2s = (good, self.points[j[good]], self.normals[j[good]])
@@ -256,6 +260,14 @@ class Objective:
         np.add.at(g, at, 100.0 * gd)
         return e, g
 
+    def rest_normals(self, shape: np.ndarray) -> np.ndarray:
+        """Vertex normals (N, 3) of the whole rest mesh of ``shape`` (S,); the last shape's kept (every
+        start scouted has the same). Read-only."""
+        key = np.asarray(shape, dtype=np.float64).tobytes()
+        if self._rest_n is None or self._rest_n[0] != key:
+            self._rest_n = (key, vertex_normals(self.db.rest(shape)[0], self.db.faces))
+        return self._rest_n[1]
+
     # -- one stage -------------------------------------------------------------------
     def run(self, state: FitState, cfg: StageSettings) -> FitState:
         """Minimise the energy over the stage's free variables; returns the updated state."""
@@ -295,7 +307,7 @@ class Objective:
         shape, _ = shape_from_param(self.anny, z)
         # normals of a vertex subset: the rest mesh's (the stage's first shape) turned by each vertex's
         # blended bone transform (no pose of the whole body); all vertices: the posed mesh's own
-        rest_n = None if sub is None else vertex_normals(self.db.rest(shape)[0], self.db.faces)[sub]
+        rest_n = None if sub is None else self.rest_normals(shape)[sub]
         static = None
         if rigid:
             tape = self.db.pose(shape, base_rot, sub=sub)

@@ -75,10 +75,14 @@ class BlazePose:
 
     def __call__(self, image: np.ndarray) -> np.ndarray | None:
         """(33, 3) keypoints (column px, row px, visibility) of one person, or None."""
-        image = np.asarray(image)
-        if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
-            raise ValueError(f"expected an (H, W, 3) uint8 RGB image, got {image.shape} {image.dtype}")
-        found = self.detect(image)
+        image = _checked(image)
+        return self.keypoints(image, self.detect(image))
+
+    def keypoints(self, image: np.ndarray, found: list[det.Detection]) -> np.ndarray | None:
+        """The second half of ``__call__``: the keypoints (33, 3) of the first of ``found``
+        (``detect(image)``'s people), or None. ``detect`` and this use separate interpreters: one
+        thread may detect the next image while another runs this on the last (``core.fitting.keypoints``)."""
+        image = _checked(image)
         if not found:
             return None
         h, w = image.shape[:2]
@@ -87,3 +91,10 @@ class BlazePose:
             return None
         return np.stack([points[:N_BODY_LANDMARKS, 0] * w, points[:N_BODY_LANDMARKS, 1] * h,
                          points[:N_BODY_LANDMARKS, 3]], 1)
+
+
+def _checked(image) -> np.ndarray:
+    image = np.asarray(image)
+    if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
+        raise ValueError(f"expected an (H, W, 3) uint8 RGB image, got {image.shape} {image.dtype}")
+    return image
