@@ -94,7 +94,7 @@ def test_correspondences_on_two_workers_are_the_pairs_of_one(anny_body, subject,
 
 
 @pytest.mark.skipif(model_files.find_model_files() is None, reason="MediaPipe Pose model files not found")
-def test_pipelined_detection_gives_the_detections_one_after_the_other(subject):
+def test_pipelined_detection_gives_the_detections_one_after_the_other(subject, monkeypatch):
     """The renders, the person detector and the landmark model in three threads: the same
     keypoints as the detector called on each render in turn."""
     v, f = subject.scan.vertices, subject.scan.faces
@@ -103,8 +103,10 @@ def test_pipelined_detection_gives_the_detections_one_after_the_other(subject):
     pose = kp.keypoint_detector()
     serial = [pose(kp.render_view(target, view)) for view in views]
     piped = kp.detect_views(target, views, pose)
+    monkeypatch.setattr(kp, "PIPELINED", False)
+    unpiped = kp.detect_views(target, views, pose)
     assert any(d is not None for d in serial)
-    for a, b in zip(serial, piped):
-        assert (a is None) == (b is None)
+    for a, b, c in zip(serial, piped, unpiped):
+        assert (a is None) == (b is None) == (c is None)
         if a is not None:
-            assert np.array_equal(a, b)
+            assert np.array_equal(a, b) and np.array_equal(a, c)

@@ -25,6 +25,7 @@ MP_JOINTS = {"shoulder": (11, 12), "elbow": (13, 14), "wrist": (15, 16), "hip": 
              "ankle": (27, 28)}
 MP_NOSE = 0
 MP_FACE = {"ear": (7, 8)}  # with the nose, they give the head's orientation (core/fitting: face_vertices)
+PIPELINED = True  # the detector of view k + 1 beside the landmark model of view k (False: one after the other)
 RENDER_PX = 512  # 256 or 384 px moved the landmarks enough to pick a wrong start (dressed 100000)
 INSTALL_HINT = (f"reinstall the add-on (its zip carries MediaPipe Pose's two model files), or in a checkout "
                 f"`pip install --no-deps {MEDIAPIPE_PIN}` (only the model files in its wheel are used; see the README)")
@@ -299,5 +300,7 @@ def detect_views(target: MeshTarget, views: list[View], pose=None) -> list[np.nd
             ThreadPoolExecutor(1, thread_name_prefix="shert-detect") as detect:
         renders = [render.submit(render_view, target, view) for view in views]
         pose = pose or keypoint_detector()
+        if not PIPELINED:
+            return [pose(done.result()) for done in renders]
         found = [detect.submit(lambda done: pose.detect(done.result()), done) for done in renders]
         return [pose.keypoints(done.result(), people.result()) for done, people in zip(renders, found)]
