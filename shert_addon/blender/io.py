@@ -31,6 +31,7 @@ from ..core.outputs.gltf_writer import write_glb, write_gltf
 from .data_snapshot import data_snapshot, remove_created_since
 from .material import scan_texture
 from .mesh import mesh_arrays
+from .ply_fast import quick_ply
 
 SCAN_FORMATS = (".obj", ".ply", ".stl", ".glb", ".gltf")
 EXPORT_FORMATS = (".blend", ".glb", ".gltf", ".obj", ".fbx")
@@ -172,6 +173,9 @@ def import_mesh_file(path, file_axes: bool = True, with_texture: bool = False, v
         check_scan_file(path)  # format, header counts and coordinates, before the importer reads the file
     except ScanError as exc:
         raise ScanFileError(str(exc)) from None
+    quick = quick_ply(path, with_texture) if ext == ".ply" and values is None else None
+    if quick is not None:  # a plain binary triangle PLY: the importer's arrays without a Blender mesh
+        return quick
     if bpy.context.object is not None and bpy.context.mode != "OBJECT":
         bpy.ops.object.mode_set(mode="OBJECT")
     selected = [o.name for o in bpy.context.selected_objects]

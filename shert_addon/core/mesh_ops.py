@@ -129,18 +129,28 @@ def laplacian_smooth(values: np.ndarray, adjacency: sp.csr_matrix, iterations: i
 
 
 def face_components(faces: np.ndarray) -> np.ndarray:
-    """(M,) label of the edge-connected component of each face."""
+    """(M,) label of the edge-connected component of each face, numbered in order of each
+    component's first face (scipy's ``connected_components`` numbering: a label depends on
+    the partition alone). Faces on one edge are chained in the order of one sort of the
+    corner edges' keys: the same partition as the face-edge incidence graph, without it."""
     from scipy.sparse.csgraph import connected_components
 
-    m = len(faces)
+    f = np.asarray(faces)
+    m = len(f)
     if m == 0:
         return np.zeros(0, dtype=np.int64)
-    _, face_edges = unique_edges(faces)
-    e = face_edges.ravel()
-    f = np.repeat(np.arange(m), 3)
-    incidence = sp.csr_matrix((np.ones_like(e), (f, e)), shape=(m, int(e.max()) + 1))
-    face_graph = incidence @ incidence.T
-    _, labels = connected_components(face_graph, directed=False)
+    start, end = f.ravel().astype(np.int64), f[:, [1, 2, 0]].ravel().astype(np.int64)
+    key = np.minimum(start, end)
+    key *= int(f.max()) + 1
+    key += np.maximum(start, end)
+    del start, end
+    order = np.argsort(key)
+    key = key[order]
+    same = np.flatnonzero(key[1:] == key[:-1])
+    del key
+    a, b = order[same] // 3, order[same + 1] // 3
+    graph = sp.coo_matrix((np.ones(len(a), np.int8), (a, b)), shape=(m, m))
+    _, labels = connected_components(graph, directed=False)
     return labels
 
 

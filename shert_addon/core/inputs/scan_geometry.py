@@ -65,8 +65,11 @@ def check_not_flat(vertices: np.ndarray, faces: np.ndarray, name: str = "scan") 
     order = np.argsort(-piece_area)
     covered = np.cumsum(piece_area[order]) / max(piece_area.sum(), 1e-300)
     big = order[: int(np.searchsorted(covered, 0.95)) + 1][:50]
+    used = np.zeros(len(v), bool)
     for piece in big:
-        points = v[np.unique(f[labels == piece])]
+        used[:] = False
+        used[f[labels == piece].ravel()] = True
+        points = v[used]  # the piece's vertices in index order (as np.unique gives them)
         if len(points) < 3:
             continue
         centred = points - points.mean(axis=0)

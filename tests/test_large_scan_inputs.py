@@ -1,0 +1,145 @@
+"""Issue 26, large scans: the quick binary PLY path gives Blender's importer's arrays bit for
+bit (or steps aside), and the quicker face components give the same labels."""
+from pathlib import Path
+
+import numpy as np
+import pytest
+import scipy.sparse as sp
+
+from shert_addon.core import mesh_ops
+from shert_addon.core.inputs.ply_triangles import read_ply_triangles
+
+RNG = np.random.default_rng(7)
+
+
+def write_ply(path: Path, v, f, colours=None, alpha=False, normals=False, extra="", count="uchar") -> Path:
+    props = "".join(f"property float {a}\n" for a in "xyz")
+    fields = [(a, "<f4") for a in "xyz"]
+    if normals:
+        props += "".join(f"property float n{a}\n" for a in "xyz")
+        fields += [(f"n{a}", "<f4") for a in "xyz"]
+    names = ["red", "green", "blue"] + (["alpha"] if alpha else [])
+    if colours is not None:
+        props += "".join(f"property uchar {c}\n" for c in names)
+        fields += [(c, "u1") for c in names]
+    if extra:
+        props += f"property float {extra}\n"
+        fields += [(extra, "<f4")]
+    rec = np.zeros(len(v), fields)
+    for k, a in enumerate("xyz"):
+        rec[a] = v[:, k]
+        if normals:
+            rec[f"n{a}"] = 1.0 if a == "z" else 0.0
+    if colours is not None:
+        for k, c in enumerate(names):
+            rec[c] = colours[:, k]
+    n_corners = len(f[0])
+    ct = {"uchar": "u1", "int": "<i4"}[count]
+    frec = np.zeros(len(f), [("n", ct), ("i", "<i4", n_corners)])
+    frec["n"], frec["i"] = n_corners, f
+    head = (f"ply\nformat binary_little_endian 1.0\nelement vertex {len(v)}\n{props}element face {len(f)}\n"
+            f"property list {count} int vertex_indices\nend_header\n")
+    path.write_bytes(head.encode() + rec.tobytes() + frec.tobytes())
+    return path
+
+
+def random_mesh(n=300, m=500):
+    """Random triangles of distinct vertices, no two on the same three vertices; a few loose vertices."""
+    v = RNG.normal(size=(n, 3)).astype(np.float32)
+    f = RNG.integers(0, n - 5, size=(m, 3))
+    f = f[(f[:, 0] != f[:, 1]) & (f[:, 1] != f[:, 2]) & (f[:, 0] != f[:, 2])]
+    _, first = np.unique(np.sort(f, axis=1), axis=0, return_index=True)
+    return v, f[np.sort(first)]
+
+
+def colours_for(n, channels):
+    c = RNG.integers(0, 256, size=(n, channels))
+    c[:256, 0] = np.arange(256)  # every byte value in red ...
+    c[:256, channels - 1] = np.arange(256)[::-1]  # ... and in the last channel
+    return c
+
+
+def test_plain_ply_is_read_without_blender(tmp_path):
+    v, f = random_mesh()
+    c = colours_for(len(v), 3)
+    data = read_ply_triangles(write_ply(tmp_path / "a.ply", v, f, c))
+    assert data is not None
+    assert data["vertices"].dtype == np.float64 and np.array_equal(data["vertices"], v.astype(np.float64))
+    assert data["faces"].dtype == np.int32 and np.array_equal(data["faces"], f)
+    assert np.array_equal(data["colour_bytes"], c)
+
+
+@pytest.mark.parametrize("make", [
+    lambda v, f: (v, np.concatenate([f, f[:1]])),  # a repeated face
+    lambda v, f: (v, np.concatenate([f, f[:1, ::-1]])),  # the same vertices, the other winding
+    lambda v, f: (v, np.concatenate([f, [[0, 0, 1]]])),  # a repeated vertex
+    lambda v, f: (v, np.concatenate([f, [[0, 1, len(v)]]])),  # out of range (the checks say so first)
+])
+def test_what_blender_would_change_goes_to_blender(tmp_path, make):
+    v, f = make(*random_mesh())
+    assert read_ply_triangles(write_ply(tmp_path / "b.ply", v, f)) is None
+
+
+def test_other_layouts_go_to_blender(tmp_path):
+    v, f = random_mesh(60, 80)
+    quads = np.concatenate([f, f[:, :1]], axis=1)
+    assert read_ply_triangles(write_ply(tmp_path / "q.ply", v, quads)) is None  # Blender triangulates
+    assert read_ply_triangles(write_ply(tmp_path / "s.ply", v, f, extra="s")) is None  # a UV coordinate
+    assert read_ply_triangles(write_ply(tmp_path / "t.ply", v, f, extra="quality")) is None
+    text = tmp_path / "c.ply"
+    text.write_text("ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\n"
+                    "property float z\nelement face 1\nproperty list uchar int vertex_indices\nend_header\n"
+                    "0 0 0\n1 0 0\n0 1 0\n3 0 1 2\n")
+    assert read_ply_triangles(text) is None
+    assert read_ply_triangles(write_ply(tmp_path / "i.ply", v, f, count="int")) is not None  # int counts: fine
+
+
+@pytest.mark.parametrize("layout", ["plain", "rgb", "rgba", "normals"])
+def test_quick_ply_equals_blenders_importer(tmp_path, layout, monkeypatch):
+    pytest.importorskip("bpy")
+    from shert_addon.blender import io as bio
+
+    v, f = random_mesh()
+    channels = {"rgb": 3, "rgba": 4}.get(layout)
+    path = write_ply(tmp_path / f"{layout}.ply", v, f, None if channels is None else colours_for(len(v), channels),
+                     alpha=layout == "rgba", normals=layout == "normals")
+    assert read_ply_triangles(path) is not None  # the quick path is taken
+    quick = bio.import_mesh_file(path, with_texture=True)
+    monkeypatch.setattr(bio, "quick_ply", lambda *a: None)
+    blender = bio.import_mesh_file(path, with_texture=True)
+    assert sorted(quick) == sorted(blender)
+    for key, value in blender.items():
+        if value is None:
+            assert quick[key] is None, key
+        else:
+            assert quick[key].dtype == value.dtype and np.array_equal(quick[key], value), key
+
+
+def incidence_components(faces):
+    """face_components as it was: connected components of the face-edge incidence graph."""
+    from scipy.sparse.csgraph import connected_components
+
+    m = len(faces)
+    _, face_edges = mesh_ops.unique_edges(faces)
+    e = face_edges.ravel()
+    inc = sp.csr_matrix((np.ones_like(e), (np.repeat(np.arange(m), 3), e)), shape=(m, int(e.max()) + 1))
+    return connected_components(inc @ inc.T, directed=False)[1]
+
+
+def test_face_components_label_as_before():
+    from grid_mesh import grid
+
+    pieces = []
+    offset = 0
+    for n in (4, 7, 3):  # three grids, shuffled together; one edge shared by three faces (non-manifold)
+        _, f = grid(n)
+        pieces.append(f + offset)
+        offset += int(f.max()) + 1
+    faces = np.concatenate(pieces + [[[0, 1, offset], [1, 0, offset + 1]]])  # two fins on the first grid's edge 0-1
+    faces = faces[RNG.permutation(len(faces))]
+    labels = mesh_ops.face_components(faces)
+    assert np.array_equal(labels, incidence_components(faces))
+    assert labels.max() == 2
+    # a face touching another at a vertex only is a piece of its own
+    touching = np.array([[0, 1, 2], [2, 3, 4]])
+    assert mesh_ops.face_components(touching).tolist() == [0, 1]
