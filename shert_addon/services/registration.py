@@ -85,6 +85,8 @@ def register_scan(scan: ScanData, subtemplate: SubTemplate, params: BodyParams,
     t = time.perf_counter()
     target = scan.target if target is None else target
     bvh_s = time.perf_counter() - t
+    if on_scan_mesh and settings.follow.enabled and settings.follow.closest:
+        metrics.prebuild_target_index(target)  # the follow step's and the metrics' exact index, built meanwhile
     source = scan.colour_source()
     if texture_resolution and source != "none":
         # the texture's layout work meanwhile, in its thread (the registration barely uses two cores)

@@ -206,6 +206,11 @@ def _morton_order(points: np.ndarray, bits: int = 10) -> np.ndarray:
         code = np.zeros(len(points), dtype=np.uint64)
         for a in range(3):
             code |= _SPREAD10[grid[:, a]] << np.uint64(a)
+        if len(points) < 1 << 34:  # the stable order as one sort of distinct keys (code, index): 2x quicker
+            code <<= np.uint64(34)
+            code |= np.arange(len(points), dtype=np.uint64)
+            code.sort()
+            return (code & np.uint64((1 << 34) - 1)).astype(np.int64)
         return np.argsort(code, kind="stable")
     code = np.zeros(len(points), dtype=np.uint64)
     for b in range(bits):
@@ -391,9 +396,33 @@ class ClosestPointIndex:
 def target_index(target: MeshTarget) -> ClosestPointIndex:
     """The exact index of a ``MeshTarget``'s mesh (its vertices as the casts see them,
     float32 widened to float64), built once per target and kept with it: the follow step's
-    closest points and the metrics against the scan share it."""
-    return target.cached("closest_point_index",
-                         lambda: ClosestPointIndex(target.vertices.astype(np.float64), target.faces))
+    closest points and the metrics against the scan share it. Started early by
+    ``prebuild_target_index``: its build is waited for."""
+    def build():
+        pending = target.cached(_PENDING, lambda: None)
+        return pending.result() if pending is not None else _index_of_target(target)
+
+    return target.cached("closest_point_index", build)
+
+
+_PENDING = "closest_point_index_pending"
+_PREBUILD = []  # the one thread that builds a scan's exact index while the registration goes on
+
+
+def prebuild_target_index(target: MeshTarget) -> None:
+    """Start ``target_index(target)``'s build in a background thread, if not built or started:
+    the k-d tree builds and the large array passes release the GIL, so on two cores it is
+    ready, or nearly, when the follow step asks (the same index, built once)."""
+    if not _PREBUILD:
+        from concurrent.futures import ThreadPoolExecutor
+
+        _PREBUILD.append(ThreadPoolExecutor(1, thread_name_prefix="shert-index"))
+    if not target.has_cached("closest_point_index"):
+        target.cached(_PENDING, lambda: _PREBUILD[0].submit(_index_of_target, target))
+
+
+def _index_of_target(target: MeshTarget) -> ClosestPointIndex:
+    return ClosestPointIndex(target.vertices.astype(np.float64), target.faces)
 
 
 def closest_points(points: np.ndarray, vertices: np.ndarray,

@@ -104,6 +104,10 @@ class MeshTarget:
             self._cache[key] = build()
         return self._cache[key]
 
+    def has_cached(self, key: str) -> bool:
+        """Whether ``cached(key, ...)`` was made."""
+        return key in self._cache
+
     def cast(self, origins: np.ndarray, dirs: np.ndarray,
              max_dist: Optional[Union[float, np.ndarray]] = None):
         """Nearest hits of K rays in one batched call.
