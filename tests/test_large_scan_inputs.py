@@ -143,3 +143,28 @@ def test_face_components_label_as_before():
     # a face touching another at a vertex only is a piece of its own
     touching = np.array([[0, 1, 2], [2, 3, 4]])
     assert mesh_ops.face_components(touching).tolist() == [0, 1]
+
+
+def test_prebuilt_scan_index_is_the_one_index():
+    from shert_addon.core.metrics import measures
+    from shert_addon.core.registration.targets import MeshTarget, index_builds
+
+    from grid_mesh import grid
+
+    v, f = grid(30, size=0.5)
+    v[:, 2] = 0.05 * np.sin(8 * v[:, 0])  # not flat: distances vary
+    target = MeshTarget(v, f)
+    before = index_builds().get("closest_point_index", 0)
+    measures.prebuild_target_index(target)
+    measures.prebuild_target_index(target)  # started once
+    index = measures.target_index(target)
+    assert measures.target_index(target) is index
+    assert index_builds().get("closest_point_index", 0) == before + 1
+    points = RNG.random((500, 3)) * [0.5, 0.5, 0.2] - [0, 0, 0.1]
+    fresh = measures.ClosestPointIndex(target.vertices.astype(np.float64), target.faces)
+    for a, b in zip(index.query(points), fresh.query(points)):
+        assert np.array_equal(a, b)
+    after = index_builds().get("closest_point_index", 0)  # the fresh one's counted too
+    measures.prebuild_target_index(target)  # built: nothing started again
+    assert measures.target_index(target) is index
+    assert index_builds().get("closest_point_index", 0) == after
