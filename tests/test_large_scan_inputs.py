@@ -75,8 +75,14 @@ def test_plain_ply_is_read_without_blender(tmp_path):
     lambda v, f: (v, np.concatenate([f, [[0, 0, 1]]])),  # a repeated vertex
     lambda v, f: (v, np.concatenate([f, [[0, 1, len(v)]]])),  # out of range (the checks say so first)
 ])
-def test_what_blender_would_change_goes_to_blender(tmp_path, make):
-    v, f = make(*random_mesh())
+@pytest.mark.parametrize("one_key", [True, False])
+def test_what_blender_would_change_goes_to_blender(tmp_path, make, one_key, monkeypatch):
+    from shert_addon.core.inputs import ply_triangles
+
+    monkeypatch.setattr(ply_triangles, "ONE_KEY_VERTICES", 2**21 if one_key else 0)  # 0: the lexsort path
+    v, f = random_mesh()
+    assert read_ply_triangles(write_ply(tmp_path / "ok.ply", v, f)) is not None
+    v, f = make(v, f)
     assert read_ply_triangles(write_ply(tmp_path / "b.ply", v, f)) is None
 
 

@@ -14,6 +14,7 @@ from .ply_file import FORMATS, read_header
 
 PLAIN = {"x", "y", "z", "nx", "ny", "nz"}  # read (coordinates) or ignored (normals) by both readers
 COLOURS = ("red", "green", "blue", "alpha")
+ONE_KEY_VERTICES = 2**21  # up to this many vertices a face's three indices pack into one int64 key
 
 
 def read_ply_triangles(path: Path | str) -> dict | None:
@@ -64,18 +65,22 @@ def read_ply_triangles(path: Path | str) -> dict | None:
 def _triangles(index: np.ndarray, n: int) -> np.ndarray | None:
     """(M, 3) int32 faces when every index is in range, no face has a repeated vertex and
     no two faces have the same three vertices (in any order); else None."""
-    if index.min() < 0 or index.max() >= n or n >= 2**21:  # 3 x 21 bits: one int64 key a face
+    if index.min() < 0 or index.max() >= n:
         return None
     faces = index.astype(np.int32)
     a, b, c = (faces[:, k].astype(np.int64) for k in range(3))
     if ((a == b) | (b == c) | (c == a)).any():
         return None
     lo, hi = np.minimum(np.minimum(a, b), c), np.maximum(np.maximum(a, b), c)
-    key = (lo << 42) | ((a + b + c - lo - hi) << 21) | hi
-    key.sort()
-    if (key[1:] == key[:-1]).any():
-        return None
-    return faces
+    mid = a + b + c - lo - hi
+    if n <= ONE_KEY_VERTICES:  # 3 x 21 bits: one int64 key a face, one sort
+        key = (lo << 42) | (mid << 21) | hi
+        key.sort()
+        return None if (key[1:] == key[:-1]).any() else faces
+    order = np.lexsort((hi, mid, lo))
+    lo, mid, hi = lo[order], mid[order], hi[order]
+    same = (lo[1:] == lo[:-1]) & (mid[1:] == mid[:-1]) & (hi[1:] == hi[:-1])
+    return None if same.any() else faces
 
 
 __all__ = ["read_ply_triangles"]
