@@ -174,3 +174,20 @@ def test_prebuilt_scan_index_is_the_one_index():
     measures.prebuild_target_index(target)  # built: nothing started again
     assert measures.target_index(target) is index
     assert index_builds().get("closest_point_index", 0) == after
+
+
+def test_colour_table_leaves_the_scene_as_it_was():
+    bpy = pytest.importorskip("bpy")
+    from shert_addon.blender import ply_fast
+
+    bpy.ops.mesh.primitive_cube_add()
+    cube = bpy.context.active_object
+    counts = (len(bpy.data.objects), len(bpy.data.meshes))
+    ply_fast.colour_table.cache_clear()
+    table = ply_fast.colour_table()
+    assert (len(bpy.data.objects), len(bpy.data.meshes)) == counts
+    assert bpy.context.view_layer.objects.active == cube and cube.select_get()
+    assert table.shape == (4, 256) and table[:, 0].tolist() == [0.0, 0.0, 0.0, 0.0]
+    assert np.all(np.diff(table[:3]) > 0) and np.abs(table[:3] - np.arange(256) / 255).max() < 1e-3
+    assert np.abs(table[3] - np.arange(256) / 255).max() < 1e-6  # alpha stays linear
+    bpy.data.objects.remove(cube)

@@ -46,6 +46,11 @@ def colour_table() -> np.ndarray:
     rec = np.zeros(256, [("p", "<f4", 3), ("c", "u1", 4)])
     rec["p"][:, 0] = np.arange(256)
     rec["c"] = values[:, None]
+    if bpy.context.object is not None and bpy.context.mode != "OBJECT":
+        bpy.ops.object.mode_set(mode="OBJECT")  # as import_mesh_file does before an importer
+    view_layer = bpy.context.view_layer
+    selected = {o.name for o in bpy.context.selected_objects}
+    active = view_layer.objects.active.name if view_layer.objects.active is not None else None
     before = data_snapshot()
     with tempfile.TemporaryDirectory(prefix="shert-ply-") as tmp:
         path = Path(tmp) / "colours.ply"
@@ -60,6 +65,9 @@ def colour_table() -> np.ndarray:
             mesh.vertices.foreach_get("co", x)
         finally:
             remove_created_since(before)
+            for o in view_layer.objects:  # the user's selection and active object as they were
+                o.select_set(o.name in selected)
+            view_layer.objects.active = view_layer.objects.get(active) if active else None
     byte = x.reshape(-1, 3)[:, 0].astype(np.int64)  # the importer keeps the vertex order; checked anyway
     table = np.empty((4, 256))
     table[:, byte] = buf.reshape(-1, 4).T.astype(np.float64)
