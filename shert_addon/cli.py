@@ -236,6 +236,12 @@ def _add_learned(sub) -> None:
                    help="completion-residual --recipe cuts: realistic subjects (seeds 1000..; default 20)")
     t.add_argument("--extra-sets", type=number(0, 30, integer=True), default=0,
                    help="completion-residual --recipe cuts: more cut sets per training subject (default 0)")
+    t.add_argument("--tail", type=number(0, 100), default=0.0,
+                   help="completion-residual --recipe cuts: weight of the tail loss (the mean error of each "
+                   "batch's worst 10 %%) beside the Huber loss (default 0)")
+    t.add_argument("--feature-set", choices=("v2", "v3"), default="v2",
+                   help="completion-residual --recipe cuts: v2 (default) or v3 (v2 plus the hole's inradius "
+                   "and each vertex's place in it)")
     t.add_argument("--family", choices=("mixed", "dressed"), default="mixed",
                    help="completion: mixed (tight + realistic subjects) or dressed (the dressed family's "
                    "development split)")
@@ -468,6 +474,7 @@ def _train(args) -> dict:
                                                  drop=tuple(f for f in args.drop_features.split(",") if f),
                                                  **({"n_subjects": args.subjects} if args.subjects else {}))
         return residual_train.train_residual_cuts(args.out, seed=args.seed, extra_sets=args.extra_sets, **keep,
+                                                  tail=args.tail, feature_set=args.feature_set,
                                                   **({"n_dressed": args.subjects} if args.subjects else {}),
                                                   **({"n_realistic": args.realistic} if args.realistic is not None
                                                      else {}))

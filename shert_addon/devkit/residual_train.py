@@ -156,11 +156,12 @@ def _params(net, torch, mean, std) -> dict:
 
 
 def fit_mlp(x, y, hidden=(64, 64), steps: int = 3000, batch: int = 4096, lr: float = 3e-3, seed: int = 0,
-            beta: float = 0.1, weight_decay: float = 1e-4, validate=None, every: int = 250, stream=None
-            ) -> tuple[dict, list]:
-    """Train the MLP on rows (x, y) (AdamW, cosine schedule, Huber loss); ``validate``:
-    params -> {"mean_mm", "p95_mm"}, called every ``every`` steps; the params with the lowest
-    mean + p95 / 4 are returned (the last ones without ``validate``), with the log."""
+            beta: float = 0.1, weight_decay: float = 1e-4, validate=None, every: int = 250, stream=None,
+            tail: float = 0.0, tail_q: float = 0.9) -> tuple[dict, list]:
+    """Train the MLP on rows (x, y) (AdamW, cosine schedule, Huber loss, plus ``tail`` times
+    :func:`tail_loss` of each batch); ``validate``: params -> {"mean_mm", "p95_mm"}, called every
+    ``every`` steps; the params with the lowest mean + p95 / 4 are returned (the last ones
+    without ``validate``), with the log."""
     import torch
 
     torch.manual_seed(seed)
@@ -173,7 +174,10 @@ def fit_mlp(x, y, hidden=(64, 64), steps: int = 3000, batch: int = 4096, lr: flo
     log, best, best_score = [], None, np.inf
     for step in range(1, steps + 1):
         idx = torch.randint(0, len(tx), (batch,), generator=gen)
-        loss = torch.nn.functional.smooth_l1_loss(net(tx[idx])[:, 0], ty[idx], beta=beta)
+        pred = net(tx[idx])[:, 0]
+        loss = torch.nn.functional.smooth_l1_loss(pred, ty[idx], beta=beta)
+        if tail:
+            loss = loss + tail * tail_loss(torch, pred - ty[idx], tail_q)
         opt.zero_grad()
         loss.backward()
         opt.step()
@@ -195,6 +199,14 @@ def fit_mlp(x, y, hidden=(64, 64), steps: int = 3000, batch: int = 4096, lr: flo
         return _params(net, torch, mean, std), log
     log.append({"kept_step": best[1]})
     return best[0], log
+
+
+def tail_loss(torch, e, q: float = 0.9):
+    """The batch's tail (issue 24, sixth pass): the mean |e| of its largest (1 - ``q``) share
+    of residual errors ``e`` (units DISP_SCALE; the conditional value at risk above the ``q``
+    quantile): its gradient moves only the rows the p95 is made of."""
+    k = max(1, int(round((1.0 - q) * e.numel())))
+    return torch.topk(e.abs(), k).values.mean()
 
 
 def merge_ensemble(members: list[dict]) -> dict:
@@ -338,12 +350,15 @@ def train_residual_cuts(out: str | Path, n_dressed: int = 90, n_realistic: int =
                         lr: float = 1e-3, every: int = 50, realistic_weight: int = 3, ensemble: int = 1,
                         cache: str | Path = "build/learned/residual_cuts", seed: int = 0, threads: int = 1,
                         scan_triangles: int = 60_000, sweeps: int = 4, feature_set: str = "v2",
-                        realistic_first: int = 1000, extra_sets: int = 0, stream=None, subtemplate=None) -> dict:
+                        realistic_first: int = 1000, extra_sets: int = 0, tail: float = 0.0, tail_q: float = 0.9,
+                        stream=None, subtemplate=None) -> dict:
     """The third-pass recipe (``residual_cuts`` data of dressed development seeds 0..n_dressed-1
     and realistic seeds from ``realistic_first``; the last ``n_val`` / ``n_val_realistic`` of
     each validate): fit, guard, the global scale (0.5-1.25) with the best
     :func:`selection_score` on validation; writes ``out`` and ``out``.log.json. ``extra_sets``:
-    that many more cut sets of each training subject (``build_cut_dataset`` stream 1)."""
+    that many more cut sets of each training subject (``build_cut_dataset`` stream 1).
+    ``tail`` > 0: the loss adds that times :func:`tail_loss` above the ``tail_q`` quantile;
+    ``feature_set``: "v2" (third pass) or "v3" (sixth pass: the hole's inradius too)."""
     import torch
 
     from ..core.body import load_body_model
@@ -392,7 +407,8 @@ def train_residual_cuts(out: str | Path, n_dressed: int = 90, n_realistic: int =
 
     members, log = [], []
     for m in range(int(ensemble)):  # MLPs from seeds seed, seed + 1, ...: their mean (one MLP)
-        p, lg = fit_mlp(x, y, hidden, steps, lr=lr, seed=seed + m, stream=stream, validate=flat, every=every)
+        p, lg = fit_mlp(x, y, hidden, steps, lr=lr, seed=seed + m, stream=stream, validate=flat, every=every,
+                        tail=tail, tail_q=tail_q)
         members.append(p)
         log += [{"member": m, **e} for e in lg]
     params = {**(members[0] if len(members) == 1 else merge_ensemble(members)), **ranges}
@@ -403,7 +419,7 @@ def train_residual_cuts(out: str | Path, n_dressed: int = 90, n_realistic: int =
     t_fit = time.perf_counter() - t0 - t_data - t_rows
     meta = {"kind": "completion-residual", "fill_name": "learned residual", "recipe": "cuts", "feature_set": feature_set,
             "features": list(names), "hidden": list(hidden), "steps": steps, "lr": lr, "ensemble": ensemble,
-            "realistic_weight": realistic_weight, "scale": scale,
+            "realistic_weight": realistic_weight, "scale": scale, "tail": tail, "tail_q": tail_q,
             "family": f"dressed development seeds 0..{n_dressed - 1} + realistic seeds "
                       f"{realistic_first}..{realistic_first + n_realistic - 1}",
             "validation_subjects": {"dressed": n_val, "realistic": n_val_realistic}, "sets_per_subject": sets,

@@ -16,7 +16,8 @@ centred, metres).
 
 Feature sets (``FEATURE_SETS``, the weights' ``meta["feature_set"]``, "v1" when absent):
 "v1" above (issue 24, next pass); "v2" relative to the hole (:func:`fill_features_v2`,
-third pass). The guard (third pass): the correction is shrunk toward 0 where a row leaves
+third pass); "v3" v2 plus the vertex's place in its hole and the hole's inradius
+(:func:`fill_features_v3`, sixth pass). The guard (third pass): the correction is shrunk toward 0 where a row leaves
 the training range of any feature (``lo`` / ``hi``, :func:`guard`) and clipped to
 +-``clip``; the weights' ``meta["scale"]`` multiplies it (chosen on validation).
 
@@ -202,7 +203,28 @@ def fill_features_v2(data: CompletionInput, settings: CompletionSettings, active
     return f.astype(np.float32), b, free
 
 
-FEATURE_SETS = {"v1": (FEATURES, fill_features), "v2": (FEATURES_V2, fill_features_v2)}
+FEATURES_V3 = FEATURES_V2 + ("rim_distance_rel", "hole_radius")
+
+
+def fill_features_v3(data: CompletionInput, settings: CompletionSettings, active: np.ndarray | None = None
+                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``fill_features_v2`` plus where a vertex lies in its hole and how big the hole is
+    (issue 24, sixth pass): the rim distance over its component's largest (0 at the rim, 1 at
+    the centre) and that largest rim distance (the hole's inradius, star pose, /5 cm)."""
+    f, b, free = fill_features_v2(data, settings, active)
+    _, adj = data.operators()
+    n_comp, label = connected_components(adj[free][:, free], directed=False)
+    dist = f[free, FEATURES_V2.index("rim_distance")].astype(np.float64)
+    radius = np.zeros(n_comp)
+    np.maximum.at(radius, label, dist)
+    rel, rad = np.zeros(len(b)), np.zeros(len(b))
+    rel[free] = dist / np.maximum(radius[label], 1e-6)
+    rad[free] = radius[label]
+    return np.column_stack([f, rel, rad]).astype(np.float32), b, free
+
+
+FEATURE_SETS = {"v1": (FEATURES, fill_features), "v2": (FEATURES_V2, fill_features_v2),
+                "v3": (FEATURES_V3, fill_features_v3)}
 
 
 def mlp_forward(params: dict, x: np.ndarray) -> np.ndarray:
