@@ -201,6 +201,16 @@ def _add_batch(sub) -> None:
     add_settings(bt, "batch", for_rows=True)
 
 
+def _add_residual_tail(t) -> None:
+    """train completion-residual's sixth-pass flags (issue 24: the completion's tail)."""
+    t.add_argument("--tail", type=number(0, 100), default=0.0,
+                   help="completion-residual --recipe cuts: weight of the tail loss (the mean error of each "
+                   "batch's worst 10 %%) beside the Huber loss (default 0)")
+    t.add_argument("--feature-set", choices=("v2", "v3"), default="v2",
+                   help="completion-residual --recipe cuts: v2 (default) or v3 (v2 plus the hole's inradius "
+                   "and each vertex's place in it)")
+
+
 def _add_learned(sub) -> None:
     """train and learned-bench (source checkout only)."""
     t = sub.add_parser("train", help="train a learned stage on virtual-scanner subjects (+ your results)")
@@ -236,12 +246,7 @@ def _add_learned(sub) -> None:
                    help="completion-residual --recipe cuts: realistic subjects (seeds 1000..; default 20)")
     t.add_argument("--extra-sets", type=number(0, 30, integer=True), default=0,
                    help="completion-residual --recipe cuts: more cut sets per training subject (default 0)")
-    t.add_argument("--tail", type=number(0, 100), default=0.0,
-                   help="completion-residual --recipe cuts: weight of the tail loss (the mean error of each "
-                   "batch's worst 10 %%) beside the Huber loss (default 0)")
-    t.add_argument("--feature-set", choices=("v2", "v3"), default="v2",
-                   help="completion-residual --recipe cuts: v2 (default) or v3 (v2 plus the hole's inradius "
-                   "and each vertex's place in it)")
+    _add_residual_tail(t)
     t.add_argument("--family", choices=("mixed", "dressed"), default="mixed",
                    help="completion: mixed (tight + realistic subjects) or dressed (the dressed family's "
                    "development split)")
