@@ -209,6 +209,9 @@ def _add_residual_tail(t) -> None:
     t.add_argument("--feature-set", choices=("v2", "v3"), default="v2",
                    help="completion-residual --recipe cuts: v2 (default) or v3 (v2 plus the hole's inradius "
                    "and each vertex's place in it)")
+    t.add_argument("--val-subjects", default="10,4", metavar="D,R",
+                   help="completion-residual --recipe cuts: the last D dressed and R realistic subjects validate "
+                   "(default 10,4)")
 
 
 def _add_learned(sub) -> None:
@@ -480,6 +483,8 @@ def _train(args) -> dict:
                                                  **({"n_subjects": args.subjects} if args.subjects else {}))
         return residual_train.train_residual_cuts(args.out, seed=args.seed, extra_sets=args.extra_sets, **keep,
                                                   tail=args.tail, feature_set=args.feature_set,
+                                                  **dict(zip(("n_val", "n_val_realistic"),
+                                                             (int(v) for v in args.val_subjects.split(",")))),
                                                   **({"n_dressed": args.subjects} if args.subjects else {}),
                                                   **({"n_realistic": args.realistic} if args.realistic is not None
                                                      else {}))

@@ -61,6 +61,10 @@ def test_bench_measures_every_fill_against_the_removed_surface(scan_folder, tmp_
             assert np.isfinite([size[name]["mean_mm"], size[name]["p95_mm"]]).all()
             assert size[name]["p95_mm"] >= size[name]["mean_mm"] > 0
         assert size["biharmonic"]["mean_mm"] < size["zero"]["mean_mm"]
+        # per patch (which holes make the tail): their vertices add up to the size's, each names a body part
+        assert 1 <= len(size["per_patch"]) <= size["patches"]
+        assert sum(p["vertices"] for p in size["per_patch"]) == size["vertices"]
+        assert all(p["part"] and p["biharmonic"]["p95_mm"] >= p["biharmonic"]["mean_mm"] > 0 for p in size["per_patch"])
     assert out["summary"]["biharmonic"]["p95_mm"] < out["summary"]["zero"]["p95_mm"]
     assert out["choice"]["learned"]["default"] in ("biharmonic", "learned")
 

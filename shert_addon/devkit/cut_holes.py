@@ -192,8 +192,8 @@ def cut_and_register(registrar, scan: ScanData, params, scan_index, sampled: np.
 
 
 def bench_scan(registrar, scan: ScanData, params, fills: dict, sizes_cm, patches: int, rng) -> dict:
-    """One scan's figures: {size: {"patches", "vertices", fill: {"mean_mm", "p95_mm"}}} plus
-    the raw errors per size and fill (``errors``, mm), for pooling."""
+    """One scan's figures: {size: {"patches", "vertices", fill: {"mean_mm", "p95_mm"}, "per_patch":
+    [{"vertices", "part", fill: {...}}]}} plus the raw errors per size and fill (``errors``, mm), for pooling."""
     st = registrar.subtemplate
     whole, template, normals = _sns(registrar, scan, params)
     sampled = template + np.where(whole.known, whole.displacement, 0.0)[:, None] * normals
@@ -211,7 +211,7 @@ def bench_scan(registrar, scan: ScanData, params, fills: dict, sizes_cm, patches
         errs = {name: [] for name in fills}
         filled = {name: template + (np.zeros(len(template)) if f is None else f.complete(cut))[:, None] * normals
                   for name, f in fills.items()}
-        counts = []
+        counts, per_patch = [], []
         for k, piece in enumerate(pieces):
             test = hidden & (np.linalg.norm(sampled - q[k], axis=1) < radius + MARGIN)
             counts.append(int(test.sum()))
@@ -220,10 +220,18 @@ def bench_scan(registrar, scan: ScanData, params, fills: dict, sizes_cm, patches
             index = ClosestPointIndex(scan.vertices, scan.faces[piece])
             for name in fills:
                 errs[name].append(1000.0 * index.query(filled[name][test])[0])
+            per_patch.append({"vertices": counts[-1], "part": _main_part(st, test),
+                              **{name: _stats(errs[name][-1]) for name in fills}})
         errors[size] = {name: np.concatenate(e) if e else np.zeros(0) for name, e in errs.items()}
         out[str(size)] = {"patches": len(pieces), "vertices": int(sum(counts)),
-                          **{name: _stats(errors[size][name]) for name in fills}}
+                          **{name: _stats(errors[size][name]) for name in fills}, "per_patch": per_patch}
     return {"sizes": out, "errors": errors}
+
+
+def _main_part(st, test: np.ndarray) -> str:
+    """The body part label most of the ``test`` (N,) bool vertices carry (which holes make the tail)."""
+    ids = np.bincount(st.vertex_part[test].astype(np.int64), minlength=len(st.body.part_labels))
+    return str(st.body.part_labels[int(np.argmax(ids))])
 
 
 def _stats(e: np.ndarray) -> dict:
