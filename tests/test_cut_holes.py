@@ -64,7 +64,7 @@ def test_bench_measures_every_fill_against_the_removed_surface(scan_folder, tmp_
         # per patch (which holes make the tail): their vertices add up to the size's, each names a body part
         assert 1 <= len(size["per_patch"]) <= size["patches"]
         assert sum(p["vertices"] for p in size["per_patch"]) == size["vertices"]
-        assert all(p["part"] and p["biharmonic"]["p95_mm"] >= p["biharmonic"]["mean_mm"] > 0 for p in size["per_patch"])
+        assert all(p["part"] and p["region"] in ("arm", "leg", "torso") and p["biharmonic"]["p95_mm"] >= p["biharmonic"]["mean_mm"] > 0 for p in size["per_patch"])
     assert out["summary"]["biharmonic"]["p95_mm"] < out["summary"]["zero"]["p95_mm"]
     assert out["choice"]["learned"]["default"] in ("biharmonic", "learned")
 

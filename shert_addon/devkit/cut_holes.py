@@ -193,7 +193,7 @@ def cut_and_register(registrar, scan: ScanData, params, scan_index, sampled: np.
 
 def bench_scan(registrar, scan: ScanData, params, fills: dict, sizes_cm, patches: int, rng) -> dict:
     """One scan's figures: {size: {"patches", "vertices", fill: {"mean_mm", "p95_mm"}, "per_patch":
-    [{"vertices", "part", fill: {...}}]}} plus the raw errors per size and fill (``errors``, mm), for pooling."""
+    [{"vertices", "part", "region", fill: {...}}]}} plus the raw errors per size and fill (``errors``, mm), for pooling."""
     st = registrar.subtemplate
     whole, template, normals = _sns(registrar, scan, params)
     sampled = template + np.where(whole.known, whole.displacement, 0.0)[:, None] * normals
@@ -220,7 +220,7 @@ def bench_scan(registrar, scan: ScanData, params, fills: dict, sizes_cm, patches
             index = ClosestPointIndex(scan.vertices, scan.faces[piece])
             for name in fills:
                 errs[name].append(1000.0 * index.query(filled[name][test])[0])
-            per_patch.append({"vertices": counts[-1], "part": _main_part(st, test),
+            per_patch.append({"vertices": counts[-1], "part": _main_part(st, test), "region": _region(whole, test),
                               **{name: _stats(errs[name][-1]) for name in fills}})
         errors[size] = {name: np.concatenate(e) if e else np.zeros(0) for name, e in errs.items()}
         out[str(size)] = {"patches": len(pieces), "vertices": int(sum(counts)),
@@ -232,6 +232,15 @@ def _main_part(st, test: np.ndarray) -> str:
     """The body part label most of the ``test`` (N,) bool vertices carry (which holes make the tail)."""
     ids = np.bincount(st.vertex_part[test].astype(np.int64), minlength=len(st.body.part_labels))
     return str(st.body.part_labels[int(np.argmax(ids))])
+
+
+def _region(data, test: np.ndarray) -> str:
+    """arm, leg or torso: the coarse star-pose region (``residual_fill.template_shape``) most
+    of the ``test`` (N,) bool vertices lie in."""
+    from ..core.learned.residual_fill import template_shape
+
+    _, region = template_shape(data, data.operators()[1])
+    return ("arm", "leg", "torso")[int(np.argmax(region[test].sum(axis=0)))]
 
 
 def _stats(e: np.ndarray) -> dict:
