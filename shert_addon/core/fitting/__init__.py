@@ -16,6 +16,7 @@ from ..body.base import BodyModel, Pose
 from ..body.lbs import matrix_to_rotvec, rotvec_to_matrix
 from ..inputs.params import BodyParams
 from ..inputs.scan_checks import ScanFrame
+from .hand_place import place_hands
 from .hands import fit_hand_closure
 from .initialise import FitError, PreparedScan, hypotheses, prepare
 from .limbs import KEYPOINT_DISAGREE_M, arm_bones, check_forearms
@@ -301,11 +302,14 @@ def _fit(scan_vertices, scan_faces, body, units, up, facing, landmarks, progress
     report(0.9, "checking the fit")
     params = state_to_params(body, best)
     hand_turns: dict = {}
+    hand_placed: dict = {}
+    params = place_hands(body, params, scan.vertices, scan.faces, seed=seed, record=hand_placed)
     params, closure = fit_hand_closure(body, params, scan.vertices, scan.faces, seed=seed, record=hand_turns)
     timings["hands"] = time.perf_counter() - t
     t = time.perf_counter()
     score, warnings, details = assess(body, params, scan, best, coarse)
     details["hand_closure"] = closure
+    details["hand_placed"] = hand_placed  # per hand moved onto the scan's: wrist move (cm), gain (mm), on-scan share
     details["hand_turns"] = hand_turns  # per hand turned: closure, forearm and wrist turn (deg), gain (mm)
     details["forearms"] = forearms
     timings["assess"] = time.perf_counter() - t
