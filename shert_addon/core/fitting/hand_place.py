@@ -12,7 +12,7 @@ whole arm (upper arm, forearm, hand) rigidly and is scored by ``hands.hand_cost`
 scan sampled around the arm (points the rest of the body explains are its own). The placement
 is tried only for a hand mostly off the scan (``OFF_SHARE``) and taken only when the body posed
 by it beats the fitted arm by ``MIN_GAIN_M``, puts the hand on the scan (``ON_SHARE``) and moves
-the wrist at least ``MIN_MOVE_M``; the hand search then runs from it. Two proposals: the best
+the hand at least ``MIN_MOVE_M``; the hand search then runs from it. Two proposals: the best
 wrist target of the grids (the hand keeps its turn on the forearm) and the hand (open, fist)
 moved by a trimmed ICP onto the samples no part explains, the ICP's taken only when it beats
 the grid's by ``MIN_GAIN_M``. anny rig only.
@@ -44,7 +44,7 @@ ON_M = 0.01  # a hand vertex this close to a scan sample of its own lies on the 
 OFF_SHARE = 0.5  # only a hand with less than this share of its vertices on the scan is moved ...
 ON_SHARE = 0.55  # ... and only to where at least this share is (hands on hips, a jacket's flap: kept)
 MIN_GAIN_M = 0.005  # the placed arm must beat the fitted one by this (summed mean distances); the ICP's the grid's
-MIN_MOVE_M = 0.015  # smaller wrist moves are left to the hand search's own turns
+MIN_MOVE_M = 0.015  # smaller moves (the hand's vertices, mean) are left to the hand search's own turns
 MIN_LONE = 30  # fewer unexplained samples around the hand: no hand to move onto
 ICP_FROM_M, ICP_TO_M, ICP_ITERS = 0.06, 0.015, 12  # the hand's ICP onto those samples: pair radius, iterations
 STRAIGHT = 0.995  # the shoulder-wrist distance is kept under this share of the arm's length
@@ -261,7 +261,7 @@ def _lone_proposals(scene: ArmScene) -> list[np.ndarray]:
 
 def place_arm(scene: ArmScene) -> tuple[np.ndarray, dict] | None:
     """The rotations that bring the scene's wrist onto the scan's hand (the cheapest of the grid's
-    and the ICP's proposals) and {"moved_cm", "gain_mm", "by"}, or None where the fitted arm is kept."""
+    and the ICP's proposals) and {"moved_cm" (the hand's vertices, mean), "gain_mm", "by", "on_scan" (before, after)}, or None where the fitted arm is kept."""
     fitted, share = scene.judge(scene.rotations)
     if fitted < FITTED_OK_M or share >= OFF_SHARE:
         return None
@@ -272,7 +272,8 @@ def place_arm(scene: ArmScene) -> tuple[np.ndarray, dict] | None:
     if costs[0] - costs[pick] < MIN_GAIN_M:  # the ICP's only where clearly better than the grid's
         pick = 0
     (by, rotations), (found, on) = proposals[pick], judged[pick]
-    moved = float(np.linalg.norm(scene.pose(rotations).joints[scene.wb] - scene.wrist))
+    moved = float(np.linalg.norm(scene.pose(rotations).vertices[scene.moving[scene.is_hand]]
+                                 - scene.by_closure[0][scene.is_hand], axis=1).mean())
     if fitted - found < MIN_GAIN_M or moved < MIN_MOVE_M or on < ON_SHARE:
         return None
     return rotations, {"moved_cm": round(100.0 * moved, 1), "gain_mm": round(1000.0 * (fitted - found), 2), "by": by,
