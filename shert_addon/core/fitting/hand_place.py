@@ -11,7 +11,8 @@ bends to (the IK solution nearest the fitted elbow). Each candidate, open or fis
 whole arm (upper arm, forearm, hand) rigidly and is scored by ``hands.hand_cost`` against the
 scan sampled around the arm (points the rest of the body explains are its own). The placement
 is tried only for a hand mostly off the scan (``OFF_SHARE``) and taken only when the body posed
-by it beats the fitted arm by ``MIN_GAIN_M``, puts the hand on the scan (``ON_SHARE``) and moves
+by it beats the fitted arm by ``MIN_GAIN_M``, puts the hand on the scan (``ON_SHARE``), keeps the forearm on its own surface
+(``FOREARM_WORSE_M``) and moves
 the hand at least ``MIN_MOVE_M``; the hand search then runs from it. Two proposals: the best
 wrist target of the grids (the hand keeps its turn on the forearm) and the hand (open, fist)
 moved by a trimmed ICP onto the samples no part explains, the ICP's taken only when it beats
@@ -42,6 +43,7 @@ CLOSURES = (0.0, 1.0)  # open hand or fist while placing (the hand search choose
 FITTED_OK_M = 0.006  # a fitted arm this close (the cost) is not moved
 ON_M = 0.01  # a hand vertex this close to a scan sample of its own lies on the scan
 OFF_SHARE = 0.5  # only a hand with less than this share of its vertices on the scan is moved ...
+FOREARM_WORSE_M = 0.003  # ... and not where the forearm leaves its own surface by more than this (mean)
 ON_SHARE = 0.55  # ... and only to where at least this share is (hands on hips, a jacket's flap: kept)
 MIN_GAIN_M = 0.005  # the placed arm must beat the fitted one by this (summed mean distances); the ICP's the grid's
 MIN_MOVE_M = 0.015  # smaller moves (the hand's vertices, mean) are left to the hand search's own turns
@@ -130,12 +132,15 @@ class ArmScene:
         self.tree = cKDTree(points)
         d_rest = cKDTree(posed.vertices[rest]).query(points, k=1)[0]
         self.owned = d_rest < OWN_M
+        self.anyone = np.zeros(len(points), dtype=bool)
         near = np.flatnonzero(~self.owned)
         near = near[np.linspace(0, len(near) - 1, min(MAX_NEAR, len(near))).astype(int)] if len(near) else near
         self.near, self.near_rest = points[near], d_rest[near]
         self.by_closure = [self.pose(curled(body, rotations, side, c)).vertices[moving] for c in CLOSURES]
         self.upper_tree = cKDTree(self.by_closure[0][self.is_upper])
         self.is_hand = np.isin(moving, hand)
+        lower_bones = [body.bone_index(n + side) for n in ("lowerarm01", "lowerarm02")]
+        self.forearm = np.setdiff1d(np.flatnonzero(np.isin(dominant, lower_bones)), hand)  # the forearm's skin
         centre = posed.vertices[hand].mean(axis=0)
         reach = float(np.linalg.norm(posed.vertices[hand] - centre, axis=1).max())
         d_arm = cKDTree(posed.vertices[np.setdiff1d(arm, hand)]).query(points, k=1)[0]
@@ -185,6 +190,11 @@ class ArmScene:
     def true_cost(self, rotations: np.ndarray) -> float:
         """The best over ``CLOSURES`` of ``hand_cost`` with the body posed by ``rotations``."""
         return self.judge(rotations)[0]
+
+    def forearm_off(self, rotations: np.ndarray) -> float:
+        """Mean clipped distance (m) of the forearm's vertices (all, the hand left out) to the scan
+        samples (any: the scene counts the fitted forearm's as the rest's), the body posed by ``rotations``."""
+        return float(_to_scan(self.pose(rotations).vertices[self.forearm], self.tree, self.anyone).mean())
 
     def judge(self, rotations: np.ndarray) -> tuple[float, float]:
         """(cost, on-scan share): the best over ``CLOSURES`` of ``hand_cost`` and of the share of
@@ -275,6 +285,9 @@ def place_arm(scene: ArmScene) -> tuple[np.ndarray, dict] | None:
     moved = float(np.linalg.norm(scene.pose(rotations).vertices[scene.moving[scene.is_hand]]
                                  - scene.by_closure[0][scene.is_hand], axis=1).mean())
     if fitted - found < MIN_GAIN_M or moved < MIN_MOVE_M or on < ON_SHARE:
+        return None
+    worse = scene.forearm_off(rotations) - scene.forearm_off(scene.rotations)
+    if worse > FOREARM_WORSE_M:  # the hand onto a fold at the cost of the forearm's own surface
         return None
     return rotations, {"moved_cm": round(100.0 * moved, 1), "gain_mm": round(1000.0 * (fitted - found), 2), "by": by,
                        "on_scan": [round(share, 2), round(on, 2)]}
