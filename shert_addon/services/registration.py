@@ -287,4 +287,5 @@ def fit_report(fit) -> dict:
             "landmarks": {"method": lm.get("method", "geometric"), "count": len(lm.get("points", {}))},
             "hand_closure": fit.details.get("hand_closure", {}),
             "hand_turns": fit.details.get("hand_turns", {}),
+            "hand_placed": fit.details.get("hand_placed", {}),
             "timings": {k: round(float(v), 3) for k, v in fit.timings.items()}}
