@@ -19,7 +19,7 @@ from .priors import PosePrior
 
 def refit_to_pairs(dbody, params: BodyParams, vertex_index: np.ndarray, points: np.ndarray,
                    normals: np.ndarray, *, iters: int = 60, sigma_cm: float = 3.0,
-                   stay_weight: float = 2.0) -> tuple[BodyParams, dict]:
+                   stay_weight: float = 2.0, max_pairs: int | None = None) -> tuple[BodyParams, dict]:
     """Minimise robust point-to-plane distances between body vertices ``vertex_index`` (P,)
     and ``points`` (P, 3) (metres; ``normals`` (P, 3) unit, the planes' normals) over the
     body bones of the fit's last stage, the root, the translation and the shape.
@@ -34,9 +34,13 @@ def refit_to_pairs(dbody, params: BodyParams, vertex_index: np.ndarray, points: 
     anny = body.name == "anny"
     shape0 = np.asarray(params.shape, dtype=np.float64)
     z0 = param_from_shape(anny, shape0)
-    unique, inverse = np.unique(np.asarray(vertex_index, dtype=np.int64), return_inverse=True)
-    pts = np.asarray(points, dtype=np.float64)
-    nrm = np.asarray(normals, dtype=np.float64)
+    vertex_index = np.asarray(vertex_index, dtype=np.int64)
+    pick = slice(None)
+    if max_pairs is not None and len(vertex_index) > max_pairs:
+        pick = slice(None, None, -(-len(vertex_index) // int(max_pairs)))  # every k-th pair
+    unique, inverse = np.unique(vertex_index[pick], return_inverse=True)
+    pts = np.asarray(points, dtype=np.float64)[pick]
+    nrm = np.asarray(normals, dtype=np.float64)[pick]
     # clothing: each bone's pairs may sit a common distance outside the body (its offset, >= 0)
     bone = np.asarray(body.skin_indices)[unique, np.argmax(np.asarray(body.skin_weights)[unique], axis=1)][inverse]
     groups, group_of = np.unique(bone, return_inverse=True)
@@ -60,6 +64,7 @@ def refit_to_pairs(dbody, params: BodyParams, vertex_index: np.ndarray, points: 
         r = (tape.vertices[inverse] - pts) * 100.0 + (offset ** 2)[group_of, None] * nrm
         dist_cm.append(float(np.sqrt((r * r).sum(1)).mean()))
         if it == iters:
+            moved = float(np.linalg.norm(tape.vertices - x0, axis=1).mean() * 100.0)
             break
         _, g_r = robust_plane(r, nrm, sigma_cm)
         g_r /= n
@@ -72,7 +77,8 @@ def refit_to_pairs(dbody, params: BodyParams, vertex_index: np.ndarray, points: 
         opt.step([mask * (g_rot + g_prior) + 2.0 * stay_weight * var, g_t,
                   (g_shape + g_shape_reg) * dshape + 20.0 * (z - z0), g_offset])
     new = BodyParams(params.body_model, shape_from_param(anny, z)[0], Pose(base + mask * var, t.copy()))
-    return new, {"start_cm": round(dist_cm[0], 3), "end_cm": round(dist_cm[-1], 3)}
+    return new, {"start_cm": round(dist_cm[0], 3), "end_cm": round(dist_cm[-1], 3), "moved_cm": round(moved, 3),
+                 "pairs_used": int(len(pts))}
 
 
 __all__ = ["refit_to_pairs"]

@@ -12,28 +12,33 @@ from .pipeline import RegistrationResult
 Progress = Callable[[float, str], None]
 
 
+#: the refit's pairs: every k-th of them, at most this many (docs/benchmarks.md "Issues 23 and 26, fifth
+#: pass": the refit's joints move by as much with a third of the pairs, at under half the time)
+MAX_PAIRS = 2500
+#: on a scan the first SNS covers well (``skip_coverage``), a refit that moves the paired body vertices
+#: by less than this (cm, mean) ends the rounds unsampled: the fit already matches the scan. Coverage
+#: alone said nothing of the joints (docs/benchmarks.md "Issues 23 and 26, fifth pass": realistic 3002
+#: and 3005 cover 91-95 % and their rounds take 0.09-0.43 cm off the joint error; their refits move 0.3-0.45 cm)
+MIN_MOVE_CM = 0.2
+
+
 def alternate(first, sample, rounds: int, progress: Progress | None = None,
-              skip_coverage: float | None = None) -> RegistrationResult:
+              skip_coverage: float | None = None, min_move_cm: float = MIN_MOVE_CM) -> RegistrationResult:
     """Fit <-> SNS alternation: refit the body to the SNS pairs of the latest pass
-    (``refit_pairs()``; ``fitting.refit``), ``sample`` again (params -> a pass), keep the new
-    pass unless the covered surface shrinks (by > 0.5 % of the body surface); stop when it grows
-    by less than 0.3 %, or after ``rounds``. A pass is a ``pipeline.SampledPass`` (SNS only: the
-    fill, the shard repair and the unpose run once, on the pass kept last, ``completed()``) or a
-    RegistrationResult. Skipped when the first SNS covers at least ``skip_coverage`` of the body
-    surface (None: never skipped): the fit already matches the scan. The returned result's
-    ``refit`` lists the rounds (pairs, mean pair distance before the refit in cm, hole fraction
-    after, kept), or why they were skipped, and its timings hold every round's (a pass's
-    completion under its own keys: ``completion_s``, ``round1_completion_s``, ...)."""
+    (``refit_pairs()``; ``fitting.refit``, on at most ``MAX_PAIRS`` of them), ``sample`` again
+    (params -> a pass), keep the new pass unless the covered surface shrinks (by > 0.5 % of the
+    body surface); stop when it grows by less than 0.3 %, or after ``rounds``. A pass is a
+    ``pipeline.SampledPass`` (SNS only: the fill, the shard repair and the unpose run once, on
+    the pass kept last, ``completed()``) or a RegistrationResult. When the first SNS covers at
+    least ``skip_coverage`` of the body surface (None: never), a refit that moves the paired body
+    vertices by less than ``min_move_cm`` (mean) is not sampled and ends the rounds, the pass
+    before it kept (the first: ``refit`` says "skipped"). The returned result's ``refit`` lists
+    the rounds (pairs, mean pair distance before the refit and how far the refit moved the
+    body, in cm, hole fraction after, kept), or why they were skipped, and its timings hold
+    every round's (a pass's completion under its own keys: ``completion_s``, ``round1_completion_s``, ...)."""
     history: list[dict] = []
     covered = 1.0 - float(first.hole_fraction)
-    if rounds > 0 and skip_coverage is not None and covered >= skip_coverage:
-        why = (f"the first SNS covers {100 * covered:.1f}% of the body surface (>= {100 * skip_coverage:.0f}%): "
-               "the fit already matches the scan")
-        if progress:
-            progress(0.5, f"fit <-> SNS rounds skipped: {why}")
-        result = first.completed(progress)
-        result.refit = [{"skipped": why, "coverage": round(covered, 4)}]
-        return result
+    trial = skip_coverage is not None and covered >= skip_coverage
     best, prefix, timings = first, "", dict(first.timings)
     for k in range(max(rounds, 0)):
         t = time.perf_counter()
@@ -41,16 +46,29 @@ def alternate(first, sample, rounds: int, progress: Progress | None = None,
         pairs, points, normals = best.refit_pairs()
         if progress:
             progress(0.5, f"refit {k + 1}: the body to {len(pairs)} SNS pairs")
-        params, info = refit_to_pairs(diff_body(st.body), best.params, pairs, points, normals)
+        params, info = refit_to_pairs(diff_body(st.body), best.params, pairs, points, normals, max_pairs=MAX_PAIRS)
         refit_s = time.perf_counter() - t
+        timings[f"round{k + 1}_refit_s"] = refit_s
+        entry = {"round": k + 1, "pairs": int(len(pairs)), "pair_cm": info["start_cm"], "moved_cm": info["moved_cm"],
+                 "refit_s": round(refit_s, 3)}
+        history.append(entry)
+        if trial and info["moved_cm"] < min_move_cm:
+            why = (f"the first SNS covers {100 * covered:.1f}% of the body surface (>= {100 * skip_coverage:.0f}%) "
+                   f"and the refit moves the body {info['moved_cm']:.2f} cm (< {min_move_cm:.2f}): "
+                   "the fit already matches the scan")
+            entry.update(kept=False, stopped=why)
+            if k == 0:
+                if progress:
+                    progress(0.5, f"fit <-> SNS rounds skipped: {why}")
+                history[:] = [{"skipped": why, "coverage": round(covered, 4), "moved_cm": info["moved_cm"],
+                               "refit_s": entry["refit_s"]}]
+            break
         candidate = sample(params)
         gain = best.hole_fraction - candidate.hole_fraction
         kept = gain > -0.005
-        history.append({"round": k + 1, "pairs": int(len(pairs)), "pair_cm": info["start_cm"],
-                        "hole_fraction": round(float(candidate.hole_fraction), 4), "kept": bool(kept),
-                        "refit_s": round(refit_s, 3), "sns_s": round(candidate.timings["total_s"], 3)})
-        timings.update({f"round{k + 1}_refit_s": refit_s,
-                        **{f"round{k + 1}_{key}": v for key, v in candidate.timings.items()}})
+        entry.update(hole_fraction=round(float(candidate.hole_fraction), 4), kept=bool(kept),
+                     sns_s=round(candidate.timings["total_s"], 3))
+        timings.update({f"round{k + 1}_{key}": v for key, v in candidate.timings.items()})
         if kept:
             best, prefix = candidate, f"round{k + 1}_"
         if not kept or gain < 0.003:
