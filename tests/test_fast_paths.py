@@ -175,7 +175,9 @@ def test_rounds_are_skipped_on_a_scan_the_first_sns_covers(anny_body, anny_subte
     # from it (a vertex it moves past REPAIRED_M is a hole), the final follow step only adds
     assert r.refit[0]["coverage"] >= round(1.0 - r.follow["hole_fraction_before"], 4) - 1e-4
     assert r.hole_fraction <= r.follow["hole_fraction_before"] + 1e-4
-    assert r.params is subject.params and not any(k.startswith("round") for k in r.timings)
+    # the first refit was made and moved the body too little to sample again (rounds.MIN_MOVE_CM)
+    assert r.refit[0]["moved_cm"] < 0.2 and "moves the body" in r.refit[0]["skipped"]
+    assert r.params is subject.params and [k for k in r.timings if k.startswith("round")] == ["round1_refit_s"]
     assert any("rounds skipped" in m for m in notes)
     report = build_report(r, len(scan.faces), (scan.vertices, scan.faces), "scan", n_points=2000)
     assert report["refit"] == r.refit

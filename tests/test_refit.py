@@ -8,6 +8,7 @@ from shert_addon.core.fitting.priors import joint_indices
 from shert_addon.core.fitting.refit import refit_to_pairs
 from shert_addon.core.inputs.params import BodyParams, Pose
 from shert_addon.core.registration.pipeline import RegistrationSettings
+from shert_addon.core.registration.rounds import MIN_MOVE_CM
 from shert_addon.core.inputs.scan import ScanData
 from shert_addon.devkit.subjects import make_subject, random_params
 from shert_addon.services.registration import build_report, register_scan
@@ -116,3 +117,77 @@ def test_a_pass_completes_as_register_and_its_refit_pairs_are_sns_hits(anny_subt
     assert np.linalg.norm(old_points - points[at], axis=1).max() <= REPAIRED_M + 1e-6
     far = np.linalg.norm(done.posed_vertices[pairs] - points, axis=1) > REPAIRED_M + 1e-6
     assert far.any() and not np.isin(pairs[far], old_pairs).any()
+
+
+def test_the_refit_on_every_kth_pair_lands_where_all_pairs_do(anny_body):
+    """``max_pairs``: the refit on every k-th pair (the rounds' ``MAX_PAIRS``) corrects the
+    misfit as the refit on all of them does, and says how far it moved the body."""
+    body = anny_body
+    truth = random_params(body, 11)
+    posed = body.pose(truth.shape, truth.pose)
+    from shert_addon.core.mesh_ops import vertex_normals
+
+    normals = vertex_normals(posed.vertices, body.faces)
+    idx = np.arange(0, body.n_vertices, 3)
+    start = _perturbed(body, truth)
+    whole, info_all = refit_to_pairs(diff_body(body), start, idx, posed.vertices[idx], normals[idx])
+    some, info = refit_to_pairs(diff_body(body), start, idx, posed.vertices[idx], normals[idx], max_pairs=1500)
+    assert info["pairs_used"] <= 1500 < info_all["pairs_used"] == len(idx)
+    assert _joint_error_cm(body, some, truth) < 0.4 * _joint_error_cm(body, start, truth)
+    assert _joint_error_cm(body, some, whole) < 0.3
+    assert abs(info["moved_cm"] - info_all["moved_cm"]) < 0.3 * info_all["moved_cm"] and info["moved_cm"] > 1.0
+    same, still = refit_to_pairs(diff_body(body), truth, idx, posed.vertices[idx], normals[idx], max_pairs=1500)
+    # at the truth the prior's pull alone moves it, by less than the rounds' MIN_MOVE_CM
+    assert still["moved_cm"] < MIN_MOVE_CM and _joint_error_cm(body, same, truth) < 0.2
+
+
+class _Pass:
+    """A stand-in for a ``SampledPass``: the body posed by ``params``, its pairs at ``truth``."""
+
+    def __init__(self, subtemplate, params, truth, hole_fraction):
+        from types import SimpleNamespace
+
+        body = subtemplate.body
+        self.subtemplate, self.params, self.hole_fraction = subtemplate, params, hole_fraction
+        self.timings = {"total_s": 0.0}
+        posed = body.pose(truth.shape, truth.pose)
+        from shert_addon.core.mesh_ops import vertex_normals
+
+        self._pairs = np.arange(0, body.n_vertices, 3)
+        self._points = posed.vertices[self._pairs]
+        self._normals = vertex_normals(posed.vertices, body.faces)[self._pairs]
+        self._done = SimpleNamespace(timings={}, refit=[], params=params)
+
+    def refit_pairs(self):
+        return self._pairs, self._points, self._normals
+
+    def completed(self, progress=None):
+        return self._done
+
+
+def test_a_covered_scan_keeps_its_rounds_when_the_refit_moves_the_body(anny_body, anny_subtemplate):
+    """The rounds on a scan the first SNS covers (>= ``skip_coverage``) stop only when the
+    refit barely moves the body: coverage says nothing of the joints (realistic 3002 and 3005
+    cover 91-95 % and their rounds take 0.09-0.43 cm off the joint error). A misfit body is
+    refit and sampled again; the body at its pairs is left as it is, the first pass kept."""
+    from shert_addon.core.registration.rounds import alternate
+
+    truth = random_params(anny_body, 11)
+    calls = []
+
+    def sample(p):
+        calls.append(p)
+        return _Pass(anny_subtemplate, p, truth, 0.04)
+
+    misfit = _Pass(anny_subtemplate, _perturbed(anny_body, truth), truth, 0.05)
+    ran = alternate(misfit, sample, 1, None, skip_coverage=0.9)
+    assert len(calls) == 1 and ran.refit[0]["round"] == 1 and ran.refit[0]["kept"]
+    assert ran.refit[0]["moved_cm"] > 1.0 and "round1_refit_s" in ran.timings
+    assert _joint_error_cm(anny_body, calls[0], truth) < 0.4 * _joint_error_cm(anny_body, misfit.params, truth)
+    fitted = _Pass(anny_subtemplate, truth, truth, 0.05)
+    skipped = alternate(fitted, sample, 2, None, skip_coverage=0.9)
+    assert len(calls) == 1 and skipped is fitted._done and skipped.params is truth  # not sampled, params untouched
+    assert len(skipped.refit) == 1 and "covers" in skipped.refit[0]["skipped"] and skipped.refit[0]["moved_cm"] < 0.2
+    # refit_always (no coverage policy): the same fitted pass goes through its round
+    again = alternate(fitted, sample, 1, None, skip_coverage=None)
+    assert len(calls) == 2 and again.refit[0]["round"] == 1

@@ -55,7 +55,7 @@ class RegisterClick:
 
     def message(self, result, obj) -> str:
         note = "; body pose refined by the refit" if any(r.get("kept") for r in result.refit) else ""
-        note += "; fit-SNS rounds skipped: the scan already covers 90% of the body" \
+        note += "; fit-SNS rounds skipped: the scan already covers 90% of the body and the refit barely moves it" \
             if any("coverage" in r for r in result.refit) else ""
         note += f"; {self.excluded} scan faces left out (SHERT exclude)" if self.excluded else ""
         return (f"Registered {self.scan_name} -> {obj.name} in {time.perf_counter() - self.start:.1f} s "
