@@ -5,6 +5,8 @@ from __future__ import annotations
 import time
 from typing import Callable
 
+import numpy as np
+
 from ..fitting import diff_body
 from ..fitting.refit import refit_to_pairs
 from .pipeline import RegistrationResult
@@ -15,6 +17,10 @@ Progress = Callable[[float, str], None]
 #: the refit's pairs: every k-th of them, at most this many (docs/benchmarks.md "Issues 23 and 26, fifth
 #: pass": the refit's joints move by as much with a third of the pairs, at under half the time)
 MAX_PAIRS = 2500
+#: the parts whose pairs the refit leaves out: the scalp, under hair, hoods and hats, whose cloth lies
+#: off the head by uneven depths and tips it (the face and the neck hold the head; docs/benchmarks.md
+#: "Issues 23 and 26, fifth pass": realistic joints after one refit 1.57 -> 1.49 cm, mean of 5)
+LEFT_OUT_PARTS = ("head",)
 #: on a scan the first SNS covers well (``skip_coverage``), a refit that moves the paired body vertices
 #: by less than this (cm, mean) ends the rounds unsampled: the fit already matches the scan. Coverage
 #: alone said nothing of the joints (docs/benchmarks.md "Issues 23 and 26, fifth pass": realistic 3002
@@ -43,7 +49,7 @@ def alternate(first, sample, rounds: int, progress: Progress | None = None,
     for k in range(max(rounds, 0)):
         t = time.perf_counter()
         st = best.subtemplate
-        pairs, points, normals = best.refit_pairs()
+        pairs, points, normals = refit_pairs(best)
         if progress:
             progress(0.5, f"refit {k + 1}: the body to {len(pairs)} SNS pairs")
         params, info = refit_to_pairs(diff_body(st.body), best.params, pairs, points, normals, max_pairs=MAX_PAIRS)
@@ -81,4 +87,13 @@ def alternate(first, sample, rounds: int, progress: Progress | None = None,
     return result
 
 
-__all__ = ["alternate"]
+def refit_pairs(sampled) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A pass's ``refit_pairs()`` less those on the body's ``LEFT_OUT_PARTS``."""
+    pairs, points, normals = sampled.refit_pairs()
+    body = sampled.subtemplate.body
+    out = [i for i, name in enumerate(body.part_labels) if name in LEFT_OUT_PARTS]
+    keep = ~np.isin(np.asarray(body.vertex_part)[pairs], out)
+    return pairs[keep], points[keep], normals[keep]
+
+
+__all__ = ["alternate", "refit_pairs"]
