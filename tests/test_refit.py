@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from shert_addon.core.fitting import diff_body
-from shert_addon.core.fitting.priors import joint_indices
+from shert_addon.core.fitting.priors import joint_bones as joint_bones_of, joint_indices
 from shert_addon.core.fitting.refit import refit_to_pairs
 from shert_addon.core.inputs.params import BodyParams, Pose
 from shert_addon.core.registration.pipeline import RegistrationSettings
@@ -191,3 +191,29 @@ def test_a_covered_scan_keeps_its_rounds_when_the_refit_moves_the_body(anny_body
     # refit_always (no coverage policy): the same fitted pass goes through its round
     again = alternate(fitted, sample, 1, None, skip_coverage=None)
     assert len(calls) == 2 and again.refit[0]["round"] == 1
+
+
+def test_the_rounds_refit_leaves_a_hood_on_the_scalp_out(anny_body, anny_subtemplate):
+    """Pairs on the scalp lie on hair, hoods and hats, off the head by uneven depths: the
+    rounds' refit leaves them out (``rounds.LEFT_OUT_PARTS``), so a hood standing off the back
+    of the head does not tip it; the same refit on every pair does."""
+    from shert_addon.core.registration.rounds import alternate, refit_pairs
+
+    body = anny_body
+    truth = random_params(body, 11)
+    hood = _Pass(anny_subtemplate, truth, truth, 0.2)
+    scalp = np.asarray(body.vertex_part)[hood._pairs] == body.part_labels.index("head")
+    # the hood: the scalp's surface hangs 3 cm to one side (-y) of the head
+    hood._points = hood._points + scalp[:, None] * np.array([0.0, -0.03, 0.0])
+    pairs, _, _ = refit_pairs(hood)
+    assert scalp.any() and np.array_equal(pairs, hood._pairs[~scalp])
+    head = [list(joint_bones_of(body)).index(n) for n in ("head", "neck")]
+    ran = alternate(hood, lambda p: _Pass(anny_subtemplate, p, truth, 0.19), 1, None)
+    tipped, _ = refit_to_pairs(diff_body(body), truth, *hood.refit_pairs())
+    ji = joint_indices(body)
+    true_j = body.pose(truth.shape, truth.pose).joints[ji][head]
+
+    def err(p):  # cm, the worse of the head and the neck
+        return float(np.linalg.norm(body.pose(p.shape, p.pose).joints[ji][head] - true_j, axis=1).max() * 100)
+
+    assert err(ran.params) < 0.5 * err(tipped) and err(tipped) > 0.5, (err(ran.params), err(tipped))
