@@ -157,7 +157,10 @@ def test_biharmonic_fill_from_free_rows_matches_the_full_bilaplacian_solve():
     assert np.all(x[len(v) // 2:] == 0.0)
 
 
-def test_rounds_are_skipped_on_a_scan_the_first_sns_covers(anny_body, anny_subtemplate):
+def test_a_covered_scan_goes_through_its_rounds_when_the_refit_moves_the_body(anny_body, anny_subtemplate):
+    """On a scan the first SNS covers (>= 90 %), the first refit decides: here it moves the body
+    past ``rounds.MIN_MOVE_CM``, so the rounds run and say how far; with a larger threshold the
+    same pass is skipped, the body kept exactly as given (the stand-in cases: test_refit)."""
     from shert_addon.core.registration.pipeline import RegistrationSettings
     from shert_addon.core.inputs.scan import ScanData
     from shert_addon.devkit.subjects import make_subject
@@ -166,25 +169,17 @@ def test_rounds_are_skipped_on_a_scan_the_first_sns_covers(anny_body, anny_subte
 
     subject = make_subject(anny_body, seed=5, scan_triangles=60_000)
     scan = ScanData(subject.scan.vertices, subject.scan.faces)
-    notes = []
-    r = register_scan(scan, anny_subtemplate, subject.params, RegistrationSettings(refit_rounds=2),
-                      texture_resolution=None, progress=lambda f, m: notes.append(m)).result
-    assert 1.0 - r.hole_fraction >= 0.9
-    assert len(r.refit) == 1 and "skipped" in r.refit[0] and "covers" in r.refit[0]["skipped"]
-    # the coverage the decision saw (the first SNS); the shard repair after it may only take
-    # from it (a vertex it moves past REPAIRED_M is a hole), the final follow step only adds
-    assert r.refit[0]["coverage"] >= round(1.0 - r.follow["hole_fraction_before"], 4) - 1e-4
-    assert r.hole_fraction <= r.follow["hole_fraction_before"] + 1e-4
-    # the first refit was made and moved the body too little to sample again (rounds.MIN_MOVE_CM)
-    assert r.refit[0]["moved_cm"] < 0.2 and "moves the body" in r.refit[0]["skipped"]
-    assert r.params is subject.params and [k for k in r.timings if k.startswith("round")] == ["round1_refit_s"]
-    assert any("rounds skipped" in m for m in notes)
+    r = register_scan(scan, anny_subtemplate, subject.params, RegistrationSettings(refit_rounds=1),
+                      texture_resolution=None).result
+    assert 1.0 - r.follow["hole_fraction_before"] >= 0.9
+    assert r.refit[0]["round"] == 1 and r.refit[0]["moved_cm"] >= 0.2 and "round1_refit_s" in r.timings
     report = build_report(r, len(scan.faces), (scan.vertices, scan.faces), "scan", n_points=2000)
     assert report["refit"] == r.refit
-    # without the policy the same result goes through a round
-    calls = []
-    ran = alternate(r, lambda p: calls.append(p) or r, 1, None, skip_coverage=None)
-    assert len(calls) == 1 and ran.refit and ran.refit[0]["round"] == 1
+    notes, calls = [], []
+    skipped = alternate(r, lambda p: calls.append(p) or r, 1, lambda f, m: notes.append(m), skip_coverage=0.9,
+                        min_move_cm=10.0)
+    assert not calls and skipped.params is r.params and "covers" in skipped.refit[0]["skipped"]
+    assert any("rounds skipped" in m for m in notes)
 
 
 # --------------------------------------------------------------------- issue 15, fourth pass

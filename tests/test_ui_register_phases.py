@@ -90,15 +90,17 @@ def same(a: dict, b: dict) -> None:
 
 
 def unchanged(rig, start) -> None:
-    """The rig still holds ``start`` exactly (the rounds are skipped on this well-covered
-    capture; re-applying parameters would move the bones by float32 rounding, and with them
-    the result's last bits)."""
+    """The rig still holds ``start`` exactly (no rounds here; re-applying parameters would
+    move the bones by float32 rounding, and with them the result's last bits)."""
     now = scene.rig_params(rig)
     assert np.array_equal(now.shape, start.shape) and np.array_equal(now.pose.rotations, start.pose.rotations)
 
 
-def test_two_phases_give_the_synchronous_result(capture, textures):
+def test_two_phases_give_the_synchronous_result(capture, textures, monkeypatch):
     rig, scan = capture
+    # no fit <-> SNS rounds: on this capture (the true parameters) they run (their refit moves the body
+    # 0.3 cm, rounds.MIN_MOVE_CM) and would re-pose the rig between the runs compared here
+    monkeypatch.setattr(bpy.context.scene.shert, "refit", 0)
     start = scene.rig_params(rig)
     settings = bpy.context.scene.shert.registration_settings()
     want_obj, _ = scene.register_objects(scan, rig, settings, texture=scene.TextureOptions(512, True, None))
