@@ -96,11 +96,18 @@ def unchanged(rig, start) -> None:
     assert np.array_equal(now.shape, start.shape) and np.array_equal(now.pose.rotations, start.pose.rotations)
 
 
-def test_two_phases_give_the_synchronous_result(capture, textures, monkeypatch):
-    rig, scan = capture
+def test_two_phases_give_the_synchronous_result(capture, textures):
     # no fit <-> SNS rounds: on this capture (the true parameters) they run (their refit moves the body
     # 0.3 cm, rounds.MIN_MOVE_CM) and would re-pose the rig between the runs compared here
-    monkeypatch.setattr(bpy.context.scene.shert, "refit", 0)
+    props = bpy.context.scene.shert
+    rounds, props.refit = props.refit, 0
+    try:
+        two_phases_give_the_synchronous_result(*capture, textures)
+    finally:
+        props.refit = rounds
+
+
+def two_phases_give_the_synchronous_result(rig, scan, textures):
     start = scene.rig_params(rig)
     settings = bpy.context.scene.shert.registration_settings()
     want_obj, _ = scene.register_objects(scan, rig, settings, texture=scene.TextureOptions(512, True, None))
