@@ -62,12 +62,14 @@ def alternate(first, sample, rounds: int, progress: Progress | None = None,
             why = (f"the first SNS covers {100 * covered:.1f}% of the body surface (>= {100 * skip_coverage:.0f}%) "
                    f"and the refit moves the body {info['moved_cm']:.2f} cm (< {min_move_cm:.2f}): "
                    "the fit already matches the scan")
-            entry.update(kept=False, stopped=why)
-            if k == 0:
+            history.pop()  # not sampled: said on the round before it, or as the rounds' skip
+            if history:
+                history[-1]["stopped"] = f"round {k + 1}: {why}"
+            else:
                 if progress:
                     progress(0.5, f"fit <-> SNS rounds skipped: {why}")
-                history[:] = [{"skipped": why, "coverage": round(covered, 4), "moved_cm": info["moved_cm"],
-                               "refit_s": entry["refit_s"]}]
+                history.append({"skipped": why, "coverage": round(covered, 4), "moved_cm": info["moved_cm"],
+                                "refit_s": entry["refit_s"]})
             break
         candidate = sample(params)
         gain = best.hole_fraction - candidate.hole_fraction
