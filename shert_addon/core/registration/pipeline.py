@@ -18,6 +18,7 @@ from .follow import FollowSettings
 from .completion import (ClassicalCompleter, CompletionInput, CompletionSettings, Completer, fill_constraints, part_mask,
                          repair_shards)
 from . import parts as part_rules
+from . import soles as sole_rules
 from ..metrics.measures import hole_fraction
 from ..mesh_ops import vertex_areas, vertex_normals
 from ..inputs.params import BodyParams
@@ -80,6 +81,8 @@ class RegistrationSettings:
     resample_parts: part_rules.PartResample | None = field(default_factory=part_rules.PartResample)
     # the body's holes beside samples near the range's edge cast again farther (sns_reach.py); None: off
     reach: ReachSettings | None = None
+    # a kept shoe cut off at the scan's floor gets a flat sole on it (soles.py); None: off
+    soles: sole_rules.SoleSettings | None = field(default_factory=sole_rules.SoleSettings)
 
 
 @dataclass
@@ -299,7 +302,44 @@ class Registrar:
         timings["total_s"] = time.perf_counter() - t_start
         return SampledPass(self, self._sns_template, params, posed, normals, sns, fraction, decision,
                            None if exclude is None else np.asarray(exclude, bool), timings, smoothed=smooth,
-                           template_normals=template_normals)
+                           template_normals=template_normals, soles=self._sole_planes(target, sns, decision))
+
+    def _sole_planes(self, target: Target, sns, decision: dict) -> dict[str, float]:
+        """{kept foot label: the z of the plane its cut shoe stands on} (``soles.sole_plane``; a
+        target without vertices, an SDF, or soles off: none)."""
+        st, s = self.subtemplate, self.settings.soles
+        scan = getattr(target, "vertices", None)
+        feet = [k for k in ("foot.L", "foot.R") if decision.get(k, {}).get("source") == "scan"
+                and k in st.body.part_labels]
+        if s is None or scan is None or not feet:
+            return {}
+        from scipy.spatial import cKDTree
+
+        tree, out = cKDTree(scan), {}
+        for k in feet:
+            on = sns.vertex_valid & (st.vertex_part == st.body.part_labels.index(k))
+            plane = sole_rules.sole_plane(scan, sns.positions[on], s, tree)
+            if plane is not None:
+                out[k] = plane
+                decision[k]["sole_z"] = round(plane, 4)
+        return out
+
+    def _flat_soles(self, p: "SampledPass", final: np.ndarray, completed: np.ndarray
+                    ) -> tuple[np.ndarray, np.ndarray]:
+        """(positions (N, 3), (N,) bool the vertices moved) with the completed soles of the
+        pass's cut shoes flat on their planes (``soles.flatten_sole``). The SNS samples stay
+        fixed, a shard the repair refilled among them too (freed, a bare toe's shards spread
+        into spikes over the floor: docs/benchmarks.md "Issue 23, fifth pass")."""
+        st = self.subtemplate
+        moved = np.zeros(len(final), bool)
+        for label, plane in p.soles.items():
+            foot = st.vertex_part == st.body.part_labels.index(label)
+            before = final
+            final, on = sole_rules.flatten_sole(final, p.posed.vertices, p.template_normals, p.sns.vertex_valid, foot,
+                                                completed, plane, st.laplacian, st.adjacency, self.settings.soles)
+            moved |= np.any(np.abs(final - before) > 1e-9, axis=1)
+            p.parts[label]["sole_vertices"] = int(on.sum())
+        return final, moved
 
     def _complete(self, p: "SampledPass", progress: Progress | None = None) -> RegistrationResult:
         """The second half of ``register`` on a pass of ``sample``."""
@@ -340,8 +380,10 @@ class Registrar:
         report(0.85, "unposing the result")
         t = time.perf_counter()
         final = posed.vertices + displacement[:, None] * normals
-        if p.smoothed is not None:  # the kept feet moved along smoothed normals: keep the normal component
-            displacement = np.where(p.smoothed, np.einsum("ij,ij->i", final - posed.vertices, p.template_normals),
+        final, sole = self._flat_soles(p, final, completed)
+        if p.smoothed is not None or sole.any():  # the kept feet moved along smoothed normals, the soles in 3-D:
+            moved = sole if p.smoothed is None else p.smoothed | sole  # keep the normal component
+            displacement = np.where(moved, np.einsum("ij,ij->i", final - posed.vertices, p.template_normals),
                                     displacement)
         rest = lbs.unskin_vertices(final, st.skin_indices, st.skin_weights, posed.skinning)
         timings["unpose_s"] = time.perf_counter() - t
@@ -381,6 +423,7 @@ class SampledPass:
     garment: str | None = None
     smoothed: np.ndarray | None = None  # (N,) bool kept-part vertices placed along smoothed normals (parts.py)
     template_normals: np.ndarray | None = None  # (N, 3) the posed template's normals (``normals`` but the smoothed)
+    soles: dict = field(default_factory=dict)  # {kept foot label: z of its cut shoe's floor} (soles.py)
     _result: RegistrationResult | None = None
 
     @property
