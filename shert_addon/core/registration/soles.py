@@ -13,7 +13,8 @@ sole is made what a shoe's is: flat, on the plane of the lowest scan points unde
    that end below the plane or less than ``snap_m`` above it are fixed on the plane (their
    height only), and the offsets of the completed region around the foot are filled again,
    each axis biharmonically, between them and the samples; a completed vertex that still
-   ends below the plane joins the sole, and the fill is redone (``rounds``). The positions
+   ends below the plane joins the sole, and the fill is redone (``rounds``); a completed
+   vertex left below it at the end is lifted onto it. The positions
    are moved in 3-D (not along the normals, whose tilt would throw the toes sideways).
 """
 from __future__ import annotations
@@ -32,15 +33,18 @@ class SoleSettings:
     """radius_m: scan vertices this near the foot's samples define its plane; touch_m: the
     samples must come down to this near the plane (the shoe cut there); snap_m: a completed
     down-facing vertex this near above the plane is put on it; min_down: -n_z of a sole
-    vertex's normal; rings: the refilled region is the completed vertices within this many
+    vertex's normal (snap_m 1.5 cm and min_down 0.3 flattened the bare toes too: twice the folded
+    faces on held-out 100009, docs/benchmarks.md "Issue 23, fifth pass"); rings: the refilled region is the completed vertices within this many
     rings of the foot; rounds: fills redone with the vertices still below the plane added."""
 
     radius_m: float = 0.02
     touch_m: float = 0.02
-    snap_m: float = 0.015
-    min_down: float = 0.3
+    snap_m: float = 0.005
+    min_down: float = 0.5
     rings: int = 4
     rounds: int = 3
+    horizontal: bool = True
+    lift: bool = True
 
 
 def sole_plane(scan_vertices: np.ndarray, samples: np.ndarray, s: SoleSettings | None = None,
@@ -82,7 +86,7 @@ def flatten_sole(final: np.ndarray, posed: np.ndarray, template_normals: np.ndar
     out = final.copy()
     base = posed  # offsets from the template (a fill of the positions keeps the bare toes all the same)
     offset = final - base
-    for axis in (0, 1):  # the horizontal offsets: smooth between the sides (the sole widens with the shoe)
+    for axis in (0, 1) if s.horizontal else ():  # the horizontal offsets: smooth between the sides (the sole widens with the shoe)
         out[:, axis] = base[:, axis] + smooth_fill(laplacian, offset[:, axis], ~free)
     for _ in range(max(int(s.rounds), 1)):
         values = np.where(sole, plane_z - base[:, 2], offset[:, 2])
@@ -91,4 +95,9 @@ def flatten_sole(final: np.ndarray, posed: np.ndarray, template_normals: np.ndar
         if not below.any():
             break
         sole |= below
+    # what is still below (a shard the repair refilled among the samples, the last round's
+    # overshoot: millimetres) is lifted onto the plane
+    if s.lift:
+        lift = dilate_vertex_mask(foot, adjacency, s.rings) & completed & (out[:, 2] < plane_z)
+        out[lift, 2] = plane_z
     return out, sole
