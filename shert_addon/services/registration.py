@@ -264,9 +264,12 @@ def garment_record(result: RegistrationResult) -> dict:
     return block
 def parts_report(parts: dict) -> dict:
     """report.json's "parts": per part label "scan" or "template", why, and the evidence
-    (``core.registration.parts``: coverage, noise_mm, culled, distance_mm)."""
+    (``core.registration.parts``: coverage, noise_mm, culled, distance_mm); a kept foot whose shoe
+    the scan leaves open at the floor also its sole's plane and vertices (``soles.py``: sole_z m,
+    sole_vertices)."""
     keys = ("source", "why", "coverage", "noise_mm", "culled", "distance_mm")
-    return {label: {k: (None if isinstance(v.get(k), float) and not np.isfinite(v[k]) else v.get(k)) for k in keys}
+    return {label: {k: (None if isinstance(v.get(k), float) and not np.isfinite(v[k]) else v.get(k))
+                    for k in keys + tuple(k for k in ("sole_z", "sole_vertices") if k in v)}
             for label, v in parts.items()}
 
 
