@@ -48,6 +48,12 @@ def test_result_is_template_plus_normal_displacement(result, anny_subtemplate):
     # along the normal everywhere but on the kept feet, which are cast along smoothed normals (parts.py)
     feet = np.isin(anny_subtemplate.vertex_part, [anny_subtemplate.body.part_labels.index(p) for p in
                                                   ("foot.L", "foot.R") if result.parts[p]["source"] == "scan"])
+    # and around a flat sole (soles.py: its fill moves the completed vertices within 4 rings in 3-D)
+    from shert_addon.core.mesh_ops import dilate_vertex_mask
+
+    soled = np.isin(anny_subtemplate.vertex_part, [anny_subtemplate.body.part_labels.index(p) for p in
+                                                   ("foot.L", "foot.R") if "sole_z" in result.parts[p]])
+    feet |= dilate_vertex_mask(soled, anny_subtemplate.adjacency, 4)
     np.testing.assert_allclose(offset[~feet], result.displacement[~feet, None] * n[~feet], atol=1e-9)
     assert np.isfinite(result.displacement).all()
     # the parts the evidence gave to the template (core/registration/parts.py) are the template's

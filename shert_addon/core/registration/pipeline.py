@@ -93,7 +93,7 @@ class RegistrationResult:
     surface unposed by inverse LBS (what a Blender mesh bound to the armature stores);
     displacement (N,) metres along the posed template normal (its normal component where a
     vertex moved along another direction: a kept shoe's smoothed normal, the follow step,
-    refinement); hole_mask (N,) SNS holes and the vertices the shard repair moved more than
+    refinement; a flat sole's vertices, moved in 3-D: ``soles.py``); hole_mask (N,) SNS holes and the vertices the shard repair moved more than
     ``REPAIRED_M``; completed_mask (N,) vertices whose displacement came from completion,
     template replacement or that repair; hole_fraction: share of template surface area in
     ``hole_mask``.
@@ -302,11 +302,13 @@ class Registrar:
         timings["total_s"] = time.perf_counter() - t_start
         return SampledPass(self, self._sns_template, params, posed, normals, sns, fraction, decision,
                            None if exclude is None else np.asarray(exclude, bool), timings, smoothed=smooth,
-                           template_normals=template_normals, soles=self._sole_planes(target, sns, decision))
+                           template_normals=template_normals,
+                           soles=self._sole_planes(target, sns, decision, template_normals))
 
-    def _sole_planes(self, target: Target, sns, decision: dict) -> dict[str, float]:
+    def _sole_planes(self, target: Target, sns, decision: dict, template_normals: np.ndarray) -> dict[str, float]:
         """{kept foot label: the z of the plane its cut shoe stands on} (``soles.sole_plane``; a
-        target without vertices, an SDF, or soles off: none)."""
+        foot whose sole the scan saw (``soles.sole_seen``), a target without vertices, an SDF, or
+        soles off: none)."""
         st, s = self.subtemplate, self.settings.soles
         scan = getattr(target, "vertices", None)
         feet = [k for k in ("foot.L", "foot.R") if decision.get(k, {}).get("source") == "scan"
@@ -317,8 +319,10 @@ class Registrar:
 
         tree, out = cKDTree(scan), {}
         for k in feet:
-            on = sns.vertex_valid & (st.vertex_part == st.body.part_labels.index(k))
-            plane = sole_rules.sole_plane(scan, sns.positions[on], s, tree)
+            foot = st.vertex_part == st.body.part_labels.index(k)
+            if sole_rules.sole_seen(sns.vertex_valid, foot, template_normals, s):
+                continue
+            plane = sole_rules.sole_plane(scan, sns.positions[sns.vertex_valid & foot], s, tree)
             if plane is not None:
                 out[k] = plane
                 decision[k]["sole_z"] = round(plane, 4)

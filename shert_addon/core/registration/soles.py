@@ -30,7 +30,9 @@ from .completion import smooth_fill
 
 @dataclass
 class SoleSettings:
-    """radius_m: scan vertices this near the foot's samples define its plane; touch_m: the
+    """radius_m: scan vertices this near the foot's samples define its plane; max_seen: a foot
+    whose down-facing vertices (template normal n_z < -``min_down``) are sampled over more than
+    this share has a sole the scan saw (a bare foot) and is left alone; touch_m: the
     samples must come down to this near the plane (the shoe cut there); snap_m: a completed
     down-facing vertex this near above the plane is put on it; min_down: -n_z of a sole
     vertex's normal (snap_m 1.5 cm and min_down 0.3 flattened the bare toes too: twice the folded
@@ -38,6 +40,7 @@ class SoleSettings:
     rings of the foot; rounds: fills redone with the vertices still below the plane added."""
 
     radius_m: float = 0.02
+    max_seen: float = 0.5
     touch_m: float = 0.02
     snap_m: float = 0.005
     min_down: float = 0.5
@@ -45,6 +48,15 @@ class SoleSettings:
     rounds: int = 3
     horizontal: bool = True
     lift: bool = True
+
+
+def sole_seen(sampled: np.ndarray, foot: np.ndarray, template_normals: np.ndarray,
+              s: SoleSettings | None = None) -> bool:
+    """Whether the scan saw the foot's (``foot`` (N,) bool) sole: more than ``max_seen`` of its
+    down-facing vertices (``template_normals`` (N, 3)) ``sampled`` (N,) bool."""
+    s = s or SoleSettings()
+    down = foot & (template_normals[:, 2] < -s.min_down)
+    return bool(down.any()) and float(sampled[down].mean()) > s.max_seen
 
 
 def sole_plane(scan_vertices: np.ndarray, samples: np.ndarray, s: SoleSettings | None = None,
