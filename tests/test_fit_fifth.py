@@ -3,6 +3,8 @@ what the plain path gives: subset posing, the rest memo, the vertex subset, corr
 queries on several workers, the pose models pipelined over the views."""
 from __future__ import annotations
 
+import sys
+
 import numpy as np
 import pytest
 
@@ -27,9 +29,11 @@ def _shape_pose(body, seed=2):
         rng.normal(scale=0.3, size=(body.n_bones, 3))
 
 
-def test_subset_posing_and_its_gradients_equal_the_whole_body_at_those_vertices(anny_body):
+def test_subset_posing_and_its_gradients_equal_the_whole_body_at_those_vertices(anny_body, monkeypatch):
     """The fit poses only its vertex subset: vertices and heads equal the whole body's at those
-    vertices, and a loss on them has the same shape and rotation gradients either way."""
+    vertices, and a loss on them has the same shape and rotation gradients either way (float64
+    basis: the float32 one's sums differ in their last bits, ``test_fit_sixth``)."""
+    monkeypatch.setattr(sys.modules[DiffBody.__module__], "BASIS_FLOAT32", False)
     shape, rot = _shape_pose(anny_body)
     db = DiffBody(anny_body)
     sub = np.sort(np.random.default_rng(3).choice(anny_body.n_vertices, 3000, replace=False))

@@ -200,6 +200,8 @@ SCOUT_ITERS, START_ITERS = 30, 30  # rigid steps scouting every start / aligning
 # (10 scouting steps and 20 more on the best cost dressed 100009 0.26 cm: the second run restarts Adam)
 SCOUT_PRUNE_AT, SCOUT_PRUNE_RATIO = 10, 2.0  # a start whose energy at this step is this many times the best
 # start's there is not scouted further (np.inf: every start scouted to the end)
+SCOUT_PRUNE_FACING = False  # True: within a facing only its best start there is scouted on (off: on dressed
+# 100003 the best facing's arms-A start was behind its arms-down one at step 10 and won by step 30; +0.39 cm)
 CONTENDER_RATIO = 1.5  # a start whose energy is this many times the best one's is not refined further
 
 
@@ -210,12 +212,14 @@ def _scout_starts(obj: Objective, body, scan: PreparedScan, facing, b2s_w: float
     ``CONTENDER_RATIO`` x worse than the best."""
     cfg = StageSettings(iters=SCOUT_ITERS, n_points=1000, sigma_cm=6.0, b2s_weight=b2s_w, b2s_gate_cm=8.0,
                         n_body=1500, lr=2.0)
+    hyps = hypotheses(body, scan, facings=_facing_override(facing))
     stages = [obj.stage(FitState(h.rotation, np.zeros(3), h.translation, h.rotations, h.shape, h.name), cfg)
-              for h in hypotheses(body, scan, facings=_facing_override(facing))]
+              for h in hyps]
     # every start to its refresh at step SCOUT_PRUNE_AT; those far above the best there stop (the others
     # go on as if never paused: the same steps, the same states)
-    early = [_advance(stage, SCOUT_PRUNE_AT) for stage in stages]
-    scouts = [_finish(stage) for stage, e in zip(stages, early) if e <= SCOUT_PRUNE_RATIO * min(early)]
+    early = np.array([_advance(stage, SCOUT_PRUNE_AT) for stage in stages])
+    keep = _scouts_kept(early, [h.name.split(",")[0] for h in hyps])
+    scouts = [_finish(stage) for stage, k in zip(stages, keep) if k]
     scouts.sort(key=lambda s: s.energy)
     starts = []
     for s in _diverse(scouts, 4):
@@ -227,6 +231,20 @@ def _scout_starts(obj: Objective, body, scan: PreparedScan, facing, b2s_w: float
     starts.sort(key=lambda s: s.energy)
     starts = _diverse(starts, 3)
     return [s for s in starts if s.energy <= CONTENDER_RATIO * starts[0].energy]
+
+
+def _scouts_kept(early: np.ndarray, facings: list[str]) -> np.ndarray:
+    """(H,) bool: the starts scouted on from their energies ``early`` (H,) at ``SCOUT_PRUNE_AT``:
+    within ``SCOUT_PRUNE_RATIO`` of the best, and (``SCOUT_PRUNE_FACING``) the best of their facing."""
+    keep = early <= SCOUT_PRUNE_RATIO * early.min()
+    if SCOUT_PRUNE_FACING:
+        names = np.array(facings)
+        best = {f: early[names == f].min() for f in set(facings)}
+        first = np.zeros(len(early), bool)
+        for f in best:  # 4 facings: metadata
+            first[np.flatnonzero((names == f) & (early == best[f]))[:1]] = True
+        keep &= first
+    return keep
 
 
 def _advance(stage, step: int) -> float:
@@ -343,6 +361,9 @@ def _check_limbs(obj: Objective, body, scan: PreparedScan, best: FitState, b2s_w
     return state, info, notes
 
 
+CARRY_STOP = STAGE_STOP  # a carried fine stage's stop fraction (0.005 raised dressed 100000-100003's
+# joint errors by -0.03..+0.12 cm, median +0.08: the 0.2 % of the other stages kept)
+FINE_N_BODY = 7000  # body vertices posed in a fine stage (of 12,164 (anny) or 10,475 (SMPL-X))
 FINE_STAGES = ((3.0, 50, 6000), (1.5, 60, 10000), (1.0, 40, 12000))  # (robust scale cm, steps, scan points)
 
 
@@ -351,7 +372,7 @@ def fine_stage(sigma: float, iters: int, n_points: int, b2s_w: float, held: tupl
     """A fine stage: every body bone and the shape free, at robust scale ``sigma`` (cm)."""
     return StageSettings(iters=iters, n_points=n_points, sigma_cm=sigma, bones=1, shape=True,
                          lr=0.6 if sigma < 2 else 1.0, b2s_weight=b2s_w, b2s_gate_cm=max(2.0 * sigma, 2.5),
-                         n_body=7000, stop=STAGE_STOP, held=held, carry=carry)
+                         n_body=FINE_N_BODY, stop=CARRY_STOP if carry else STAGE_STOP, held=held, carry=carry)
 
 
 __all__ = ["EDITED_WEIGHT", "FitError", "FitResult", "diff_body", "fit_body", "params_to_state", "refit_body",
