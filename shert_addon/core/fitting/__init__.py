@@ -363,7 +363,7 @@ def _check_limbs(obj: Objective, body, scan: PreparedScan, best: FitState, b2s_w
 
 CARRY_STOP = STAGE_STOP  # a carried fine stage's stop fraction (0.005 raised dressed 100000-100003's
 # joint errors by -0.03..+0.12 cm, median +0.08: the 0.2 % of the other stages kept)
-FINE_N_BODY = 7000  # body vertices posed in a fine stage (of 12,164 (anny) or 10,475 (SMPL-X))
+FINE_N_BODY = 7000  # body vertices posed in a fine stage (5,000 raised dressed 100000-100003 by -0.02..+0.13 cm)
 FINE_STAGES = ((3.0, 50, 6000), (1.5, 60, 10000), (1.0, 40, 12000))  # (robust scale cm, steps, scan points)
 
 
