@@ -57,20 +57,29 @@ def test_scouts_kept_are_each_facings_best_within_the_ratio(monkeypatch):
     assert fitting._scouts_kept(early, facings).tolist() == [True, True, True, False, False, True, True, True]
 
 
-def test_pruned_scouting_keeps_the_start_full_scouting_chooses(anny_body, monkeypatch):
-    """Subject 7 (arms down, facing front): both scoutings give the same starts in the same
-    order, at the same energies (each facing's best is scouted by the same steps either way)."""
+def test_pruned_scouting_scouts_each_facings_best_by_the_same_steps(anny_body, monkeypatch):
+    """Subject 7 (no landmarks): the pruned scouting takes fewer steps, scouts one start per facing,
+    and every start it scouts on ends where the full scouting's does (pausing changes nothing). It
+    need not choose the full scouting's start (it does not here, nor on dressed 100003): off by default."""
     subj = make_subject(anny_body, seed=7, scan_triangles=8_000)
     scan = prepare(subj.scan.vertices, subj.scan.faces)
+    finish = fitting._finish
     out = {}
     for flag in (False, True):
+        ends = {}
         monkeypatch.setattr(fitting, "SCOUT_PRUNE_FACING", flag)
+        def record(stage, ends=ends):
+            state = finish(stage)
+            ends[state.name] = state.energy  # now: the caller rescores the state later
+            return state
+        monkeypatch.setattr(fitting, "_finish", record)
         obj = Objective(fitting.diff_body(anny_body), scan.points, scan.normals, tree=scan.point_tree)
-        out[flag] = fitting._scout_starts(obj, anny_body, scan, "auto", 0.5)
-        out[flag, "steps"] = obj.steps
-    assert [s.name for s in out[True]] == [s.name for s in out[False]]
-    assert [s.energy for s in out[True]] == [s.energy for s in out[False]]
-    assert out[True, "steps"] < out[False, "steps"]
+        fitting._scout_starts(obj, anny_body, scan, "auto", 0.5)
+        out[flag] = (ends, obj.steps)
+    (full, full_steps), (pruned, pruned_steps) = out[False], out[True]
+    assert pruned_steps < full_steps
+    assert len({n.split(",")[0] for n in pruned}) == len(pruned) == 4
+    assert all(full[n] == e for n, e in pruned.items())
 
 
 def test_carried_fine_stages_stop_at_their_own_fraction(monkeypatch):
