@@ -36,10 +36,13 @@ def _random_pose(body, seed):
 
 
 @pytest.mark.parametrize("model", ["anny", "smplx"])
-def test_diff_body_poses_as_the_model_and_its_gradients_are_exact(model, anny_body, smplx_body):
+def test_diff_body_poses_as_the_model_and_its_gradients_are_exact(model, anny_body, smplx_body, monkeypatch):
     """DiffBody's vertices and heads equal BodyModel.pose; its hand-written gradients of a
     random linear functional equal central differences in shape, rotations and translation
-    (shape: with the rest frames' orientations held, which by design carry no gradient)."""
+    (shape: with the rest frames' orientations held, which by design carry no gradient). The
+    float64 basis: 1e-6 differences of float32 products are noise (float32: ``test_fit_sixth``)."""
+    import sys
+    monkeypatch.setattr(sys.modules[DiffBody.__module__], "BASIS_FLOAT32", False)
     body = anny_body if model == "anny" else smplx_body
     shape, pose = _random_pose(body, 3)
     db = DiffBody(body)
