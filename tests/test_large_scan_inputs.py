@@ -191,3 +191,51 @@ def test_colour_table_leaves_the_scene_as_it_was():
     assert np.all(np.diff(table[:3]) > 0) and np.abs(table[:3] - np.arange(256) / 255).max() < 1e-3
     assert np.abs(table[3] - np.arange(256) / 255).max() < 1e-6  # alpha stays linear
     bpy.data.objects.remove(cube)
+
+
+def test_a_failed_run_leaves_no_index_build_behind(anny_body, anny_subtemplate, monkeypatch):
+    """The scan's exact index builds in a background thread (``prebuild_target_index``): when the
+    registration fails meanwhile, ``register_scan`` raises the run's own error only once that
+    build has ended (a running one is waited for, a queued one cancelled and forgotten)."""
+    import threading
+
+    from shert_addon.core.inputs.scan import ScanData
+    from shert_addon.core.metrics import measures
+    from shert_addon.devkit.subjects import make_subject
+    from shert_addon.services import registration
+
+    s = make_subject(anny_body, seed=6, scan_triangles=20_000)
+    scan = ScanData(s.scan.vertices, s.scan.faces, s.scan.colors)
+    started, release = threading.Event(), threading.Event()
+
+    def slow_build(target):
+        started.set()
+        release.wait(2.0)  # still building when the run fails
+        return "index"
+
+    def failing_band(*args, **kwargs):
+        assert started.wait(5.0)
+        raise RuntimeError("the run failed")
+
+    monkeypatch.setattr(measures, "_index_of_target", slow_build)
+    monkeypatch.setattr(registration, "skirt_band", failing_band)
+    with pytest.raises(RuntimeError, match="the run failed"):
+        registration.register_scan(scan, anny_subtemplate, s.params, texture_resolution=None)
+    pending = scan.target.cached(measures._PENDING, lambda: None)
+    assert pending is not None and pending.done() and not pending.cancelled()
+    assert measures.target_index(scan.target) == "index"  # the finished build is the one index
+
+    # a build still queued behind another is cancelled and forgotten: target_index builds anew
+    monkeypatch.setattr(measures, "_index_of_target", lambda target: "fresh")
+    v, f = random_mesh(40, 60)
+    from shert_addon.core.registration.targets import MeshTarget
+
+    queued = MeshTarget(v, f)
+    block = threading.Event()
+    busy = measures._PREBUILD[0].submit(block.wait, 5.0)
+    with pytest.raises(KeyError):
+        with measures.prebuilt_index(queued):
+            raise KeyError("failed")
+    block.set()
+    busy.result()
+    assert not queued.has_cached(measures._PENDING) and measures.target_index(queued) == "fresh"

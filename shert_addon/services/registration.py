@@ -85,42 +85,42 @@ def register_scan(scan: ScanData, subtemplate: SubTemplate, params: BodyParams,
     t = time.perf_counter()
     target = scan.target if target is None else target
     bvh_s = time.perf_counter() - t
-    if on_scan_mesh and settings.follow.enabled and settings.follow.closest:
-        metrics.prebuild_target_index(target)  # the follow step's and the metrics' exact index, built meanwhile
-    source = scan.colour_source()
-    if texture_resolution and source != "none":
-        # the texture's layout work meanwhile, in its thread (the registration barely uses two cores)
-        TEXTURE_THREAD.submit(prepare_texture_lookup, subtemplate.faces, subtemplate.corner_uvs,
-                              subtemplate.n_vertices, int(texture_resolution), target if on_scan_mesh else None)
-    band = skirt_band(scan, settings, on_scan_mesh, band, subtemplate.body, params)
-    completer, refiner = learned_stages(settings, completer)
-    registrar = Registrar(subtemplate, settings, completer)
-    skirt = SkirtPolicy(band, scan.vertices, scan.faces, scan.oriented)
+    # the follow step's and the metrics' exact index, built meanwhile (a failed run waits for its thread)
+    with metrics.prebuilt_index(target, on_scan_mesh and settings.follow.enabled and settings.follow.closest):
+        source = scan.colour_source()
+        if texture_resolution and source != "none":
+            # the texture's layout work meanwhile, in its thread (the registration barely uses two cores)
+            TEXTURE_THREAD.submit(prepare_texture_lookup, subtemplate.faces, subtemplate.corner_uvs,
+                                  subtemplate.n_vertices, int(texture_resolution), target if on_scan_mesh else None)
+        band = skirt_band(scan, settings, on_scan_mesh, band, subtemplate.body, params)
+        completer, refiner = learned_stages(settings, completer)
+        registrar = Registrar(subtemplate, settings, completer)
+        skirt = SkirtPolicy(band, scan.vertices, scan.faces, scan.oriented)
 
-    def sample(p: BodyParams):  # an SNS pass; the rounds complete the one they keep (rounds.alternate)
-        return skirt.sample(registrar, target, p, progress, complete=False)
+        def sample(p: BodyParams):  # an SNS pass; the rounds complete the one they keep (rounds.alternate)
+            return skirt.sample(registrar, target, p, progress, complete=False)
 
-    result = sample(params)
-    if result.garment and progress:
-        progress(0.15, "a skirt or dress: the legs under it come from the body model")
-    result = alternate(result, sample, settings.refit_rounds, progress, settings.refit_skip_coverage)
-    from .learned import completer_name
+        result = sample(params)
+        if result.garment and progress:
+            progress(0.15, "a skirt or dress: the legs under it come from the body model")
+        result = alternate(result, sample, settings.refit_rounds, progress, settings.refit_skip_coverage)
+        from .learned import completer_name
 
-    result.completer = completer_name(completer)
-    result.timings["bvh_build_s"] = bvh_s
-    follow_result(result, target, settings.follow)
-    if refiner is not None:
-        if progress:
-            progress(0.88, f"refining ({settings.refine_iterations} pass(es))")
-        colors = scan.colors[:, :3] if source == "vertex_colors" else None
-        refine_result(result, refiner, scan.target, colors, settings.refine_iterations, keep=result.excluded,
-                      max_stretch=settings.sns.t_stretch)
-    if band is not None:
-        keep_garment(result, scan, band, settings.garment == "garment")
-    made = with_texture(result, scan, source, texture_resolution, progress)
-    if not texture_async:
-        made.wait_texture()
-    return made
+        result.completer = completer_name(completer)
+        result.timings["bvh_build_s"] = bvh_s
+        follow_result(result, target, settings.follow)
+        if refiner is not None:
+            if progress:
+                progress(0.88, f"refining ({settings.refine_iterations} pass(es))")
+            colors = scan.colors[:, :3] if source == "vertex_colors" else None
+            refine_result(result, refiner, scan.target, colors, settings.refine_iterations, keep=result.excluded,
+                          max_stretch=settings.sns.t_stretch)
+        if band is not None:
+            keep_garment(result, scan, band, settings.garment == "garment")
+        made = with_texture(result, scan, source, texture_resolution, progress)
+        if not texture_async:
+            made.wait_texture()
+        return made
 
 
 def keep_garment(result: RegistrationResult, scan: ScanData, band, as_mesh: bool) -> None:

@@ -17,6 +17,9 @@ Contents
 """
 from __future__ import annotations
 
+from concurrent.futures import wait
+from contextlib import contextmanager
+
 import numpy as np
 from scipy.spatial import cKDTree
 
@@ -419,6 +422,25 @@ def prebuild_target_index(target: MeshTarget) -> None:
         _PREBUILD.append(ThreadPoolExecutor(1, thread_name_prefix="shert-index"))
     if not target.has_cached("closest_point_index"):
         target.cached(_PENDING, lambda: _PREBUILD[0].submit(_index_of_target, target))
+
+
+@contextmanager
+def prebuilt_index(target: MeshTarget, on: bool = True):
+    """``prebuild_target_index(target)`` (``on``) for the ``with`` block; where the block fails,
+    the build is cancelled if not started, else waited for: the index thread never outlives a
+    failed run (nor queues the next run's build behind a stale one). A cancelled build is
+    forgotten (``target_index`` builds anew); a finished one, or its error, stays for it."""
+    if on:
+        prebuild_target_index(target)
+    try:
+        yield
+    except BaseException:
+        pending = target.cached(_PENDING, lambda: None) if on else None
+        if pending is not None and pending.cancel():
+            target.forget(_PENDING)
+        elif pending is not None:
+            wait([pending])  # returns once the build ended; its error, if any, is not this run's
+        raise
 
 
 def _index_of_target(target: MeshTarget) -> ClosestPointIndex:

@@ -108,6 +108,10 @@ class MeshTarget:
         """Whether ``cached(key, ...)`` was made."""
         return key in self._cache
 
+    def forget(self, key: str) -> None:
+        """Drop what ``cached(key, ...)`` made (none: nothing)."""
+        self._cache.pop(key, None)
+
     def cast(self, origins: np.ndarray, dirs: np.ndarray,
              max_dist: Optional[Union[float, np.ndarray]] = None):
         """Nearest hits of K rays in one batched call.
