@@ -239,8 +239,8 @@ SETTINGS: tuple[Setting, ...] = (
        "when the body is fitted here, 0 with given body parameters)", "Fit-SNS rounds", _ALL,
        target="refit_rounds", low=0, high=5, panel_default=2, label="Fit-SNS rounds"),
     _s("refit_always", "bool", "run the rounds even when the first sampling covers 90% of the body or more and "
-       "the first refit moves the body less than 0.2 cm (by default they stop there: the fit already matches the "
-       "scan)", "Fit-SNS rounds", _ALL,
+       "a refit moves the body less than 0.2 cm (by default they stop at that refit, unsampled: the fit already "
+       "matches the scan)", "Fit-SNS rounds", _ALL,
        target="refit_skip_coverage", default=False, label="Rounds on covered scans"),
     _s("refine", "int", "learned refinement passes after completion (paper stage 4; 0: off)", "Refinement", _ALL,
        target="refine_iterations", low=0, high=10, panel_high=5, label="Refinement passes"),
