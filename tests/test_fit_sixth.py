@@ -88,3 +88,14 @@ def test_carried_fine_stages_stop_at_their_own_fraction(monkeypatch):
     assert fitting.fine_stage(1.5, 60, 10_000, 0.5, carry=True).stop == fitting.CARRY_STOP
     assert fitting.fine_stage(3.0, 50, 6_000, 0.5).stop == fitting.STAGE_STOP
     assert fitting.fine_stage(1.0, 40, 12_000, 0.5, held=(3,)).stop == fitting.STAGE_STOP  # the forearm rerun
+
+
+def test_the_rest_memo_follows_the_basis_switch(anny_body, monkeypatch):
+    """``DiffBody.rest`` memoises its last two shapes; turning ``BASIS_FLOAT32`` off on a live
+    DiffBody gives float64's rest vertices at once, not the float32 ones memoised before."""
+    shape, _ = _shape_pose(anny_body)
+    monkeypatch.setattr(dbm, "BASIS_FLOAT32", True)
+    db = DiffBody(anny_body)
+    db.rest(shape)
+    monkeypatch.setattr(dbm, "BASIS_FLOAT32", False)
+    assert np.array_equal(db.rest(shape)[0], DiffBody(anny_body).rest(shape)[0])

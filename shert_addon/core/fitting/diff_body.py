@@ -214,7 +214,7 @@ class DiffBody:
         Jacobian (anny: (K, S); SMPL-X: None) for shape parameters (S,); the last two are
         memoised (stages that hold the shape pose it again every step). Read-only."""
         shape = np.asarray(shape, dtype=np.float64)
-        key = (shape.tobytes(), None if sub is None else (id(sub), len(sub)))
+        key = (shape.tobytes(), None if sub is None else (id(sub), len(sub)), BASIS_FLOAT32)  # the basis too
         for last in self._last_rest:
             if last[0] == key and last[1] is sub:
                 return last[2]
