@@ -327,7 +327,7 @@ def _fit(scan_vertices, scan_faces, body, units, up, facing, landmarks, progress
     t = time.perf_counter()
     score, warnings, details = assess(body, params, scan, best, coarse)
     details["hand_closure"] = closure
-    details["hand_placed"] = hand_placed  # per hand moved onto the scan's: wrist move (cm), gain (mm), on-scan share
+    details["hand_placed"] = hand_placed  # per hand moved onto the scan's: its move (cm), gain (mm), by, on-scan
     details["hand_turns"] = hand_turns  # per hand turned: closure, forearm and wrist turn (deg), gain (mm)
     details["forearms"] = forearms
     timings["assess"] = time.perf_counter() - t

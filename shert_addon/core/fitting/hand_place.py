@@ -297,7 +297,8 @@ def place_hands(body, params: BodyParams, vertices: np.ndarray, faces: np.ndarra
                 record: dict | None = None) -> BodyParams:
     """``place_arm`` on each side: params with the arms whose hand was moved onto the scan's
     (vertices (S, 3) metres in the frame of ``params``, faces (T, 3)); ``record`` receives per
-    hand placed {"moved_cm", "gain_mm"}. Bodies without anny's arm bones come back unchanged."""
+    hand placed ``place_arm``'s {"moved_cm", "gain_mm", "by", "on_scan"}. Bodies without anny's
+    arm bones come back unchanged."""
     needed = ("upperarm01.L", "lowerarm01.L", "wrist.L", "finger2-1.L")
     if not ENABLED or body.name != "anny" or any(n not in body.bone_names for n in needed):
         return params
