@@ -239,3 +239,20 @@ def test_a_failed_run_leaves_no_index_build_behind(anny_body, anny_subtemplate, 
     block.set()
     busy.result()
     assert not queued.has_cached(measures._PENDING) and measures.target_index(queued) == "fresh"
+
+
+def test_an_index_build_that_fails_raises_its_error_where_the_index_is_asked_for(monkeypatch):
+    """The background build's exception is the caller's (each time it asks), never a hang or None."""
+    from shert_addon.core.metrics import measures
+    from shert_addon.core.registration.targets import MeshTarget
+
+    def broken(target):
+        raise MemoryError("no memory for the index")
+
+    monkeypatch.setattr(measures, "_index_of_target", broken)
+    v, f = random_mesh(40, 60)
+    target = MeshTarget(v, f)
+    measures.prebuild_target_index(target)
+    for _ in range(2):
+        with pytest.raises(MemoryError, match="no memory for the index"):
+            measures.target_index(target)
