@@ -25,6 +25,8 @@ class SmoothSolve:
         self._upper = sp.triu(self._system(np.zeros(len(free))), format="csc").astype(np.float64)
         cols = np.repeat(np.arange(len(free)), np.diff(self._upper.indptr))
         self._diag = np.flatnonzero(self._upper.indices == cols)  # (K,) the diagonal entries
+        # w + 1e-9 > 0 keeps every diagonal entry stored, so a new weight never changes the pattern
+        assert len(self._diag) == len(free), "the system's diagonal must be stored in full"
         self._b_diag = self._b.diagonal()
 
     def _system(self, weight: np.ndarray) -> sp.csc_matrix:
@@ -32,8 +34,6 @@ class SmoothSolve:
 
     def __call__(self, target: np.ndarray, weight: np.ndarray) -> np.ndarray:
         rhs = _column(weight, target) * target
-        if len(self._diag) != len(self.free):  # (never: w + 1e-9 > 0 keeps every diagonal entry) assembled afresh
-            return self._solver.solve(self._system(weight), rhs)
         data = self._upper.data.copy()
         data[self._diag] = (weight + 1e-9) + self._b_diag  # scipy's sum, (w + 1e-9) + B_ii
         upper = sp.csc_matrix((data, self._upper.indices, self._upper.indptr), self._upper.shape)  # indices shared

@@ -24,7 +24,6 @@ from ..mesh_ops import vertex_areas, vertex_normals
 from ..inputs.params import BodyParams
 from ..inputs.scan_checks import ScanError
 from .sns import SNSSettings, SNSTemplate, run_sns
-from .sns_reach import ReachSettings, reach_further
 from .subtemplate import SubTemplate
 from .targets import Target
 
@@ -79,8 +78,6 @@ class RegistrationSettings:
     follow: FollowSettings = field(default_factory=FollowSettings)  # the final follow step (follow.py)
     # the parts kept from the scan (shoes, fists, hats) cast again with culling fit for them (parts.py); None: off
     resample_parts: part_rules.PartResample | None = field(default_factory=part_rules.PartResample)
-    # the body's holes beside samples near the range's edge cast again farther (sns_reach.py); None: off
-    reach: ReachSettings | None = None
     # a kept shoe cut off at the scan's floor gets a flat sole on it (soles.py); None: off
     soles: sole_rules.SoleSettings | None = field(default_factory=sole_rules.SoleSettings)
 
@@ -229,22 +226,6 @@ class Registrar:
         sns = replace(sns, positions=positions, displacement=sampled_d, vertex_valid=sampled, hole_mask=~sampled)
         return sns, normals, (smooth if smooth.any() else None)
 
-    def _with_reach(self, target: Target, posed_vertices, normals, height: float, exclude, sns):
-        """``sns`` with the body's near-edge holes cast again farther (``sns_reach.reach_further``)."""
-        st, s = self.subtemplate, self.settings.reach
-
-        def run(cast, query_range):
-            cast = cast if exclude is None else cast & ~np.asarray(exclude, bool)
-            again = run_sns(target, posed_vertices, normals, faces=st.faces,
-                            settings=replace(self.settings.sns, query_range=query_range, t_connect=s.t_connect), height=height,
-                            template=self._sns_template, cast_mask=cast)
-            return again.displacement, again.vertex_valid
-
-        on = np.isin(st.vertex_part, [st.body.part_labels.index(k) for k in s.labels if k in st.body.part_labels])
-        d, valid, _ = reach_further(run, sns.displacement, sns.vertex_valid, st.adjacency, on,
-                                    self.settings.sns.range_for(posed_vertices, height), s)
-        return _resampled(sns, posed_vertices, normals, d, valid)
-
     def register(self, target: Target, params: BodyParams, progress: Progress | None = None,
                  exclude: np.ndarray | None = None) -> RegistrationResult:
         """Register ``target`` (a ``targets.Target`` in metres, Z up, aligned with the body
@@ -294,11 +275,6 @@ class Registrar:
                                                               decision)
             fraction = hole_fraction(sns.hole_mask, posed.vertices, st.faces)
             timings["resample_parts_s"] = time.perf_counter() - t
-        if self.settings.reach is not None:
-            t = time.perf_counter()
-            sns = self._with_reach(target, posed.vertices, normals, height, exclude, sns)
-            fraction = hole_fraction(sns.hole_mask, posed.vertices, st.faces)
-            timings["reach_s"] = time.perf_counter() - t
         timings["total_s"] = time.perf_counter() - t_start
         return SampledPass(self, self._sns_template, params, posed, normals, sns, fraction, decision,
                            None if exclude is None else np.asarray(exclude, bool), timings, smoothed=smooth,
@@ -398,12 +374,6 @@ class Registrar:
                                     parts=p.parts, template_mask=template_mask)
         result.garment = p.garment
         return result
-
-
-def _resampled(sns, posed_vertices: np.ndarray, normals: np.ndarray, d: np.ndarray, valid: np.ndarray):
-    """``sns`` (an ``SNSResult``) with displacement ``d`` (N,) at the ``valid`` (N,) vertices."""
-    positions = np.where(valid[:, None], posed_vertices + d[:, None] * normals, posed_vertices)
-    return replace(sns, positions=positions, displacement=d, vertex_valid=valid, hole_mask=~valid)
 
 
 @dataclass
