@@ -27,8 +27,7 @@ from scipy.spatial import cKDTree
 
 from ..body.lbs import rotvec_to_matrix, matrix_to_rotvec
 from ..inputs.params import BodyParams, Pose
-from ..metrics.measures import sample_surface
-from .hands import CLIP_M, _local, _to_scan, curled, hand_cost
+from .hands import CLIP_M, OWN_M, _local, _to_scan, curled, hand_cost, owned_samples
 from .limbs import forearm_vertices, shortest_turns
 
 ENABLED = True  # False: the fitted arms are kept (the hand search alone, as before)
@@ -36,7 +35,6 @@ REACH_M = 0.10  # wrist targets within this distance of the fitted wrist
 GRID_M = 0.025  # the first grid's step (open hand); then GRID_M / 2 and / 4 around the best (+-1 step), open or fist
 SAMPLES = 6000  # scan samples on the faces around the arm
 AROUND_M = 0.05  # scan faces this close to the arm reached by any target are sampled
-OWN_M = 0.015  # a scan sample this close to the rest of the body is that part's
 MAX_MOVING = 700  # arm vertices scored (evenly subsampled)
 MAX_NEAR = 1500  # scan samples scored (evenly subsampled)
 CLOSURES = (0.0, 1.0)  # open hand or fist while placing (the hand search chooses the closure after)
@@ -128,10 +126,8 @@ class ArmScene:
         self.ok = len(local) >= 20
         if not self.ok:
             return
-        points, _ = sample_surface(vertices, faces[local], SAMPLES, seed)
-        self.tree = cKDTree(points)
-        d_rest = cKDTree(posed.vertices[rest]).query(points, k=1)[0]
-        self.owned = d_rest < OWN_M
+        points, self.tree, d_rest, self.owned = owned_samples(vertices, faces[local], SAMPLES, seed,
+                                                              posed.vertices[rest])
         self.anyone = np.zeros(len(points), dtype=bool)
         near = np.flatnonzero(~self.owned)
         near = near[np.linspace(0, len(near) - 1, min(MAX_NEAR, len(near))).astype(int)] if len(near) else near

@@ -69,6 +69,15 @@ def hand_cost(moved: np.ndarray, tree: cKDTree, scan_owned: np.ndarray, near: np
     return _with_near(_to_scan(moved, tree, scan_owned).mean(), moved, near, near_rest)
 
 
+def owned_samples(vertices: np.ndarray, faces: np.ndarray, count: int, seed: int, rest: np.ndarray):
+    """``count`` points sampled on the scan's ``faces`` (F, 3) of ``vertices`` (V, 3), their
+    k-d tree, each point's distance (m) to the ``rest`` (R, 3) of the body (its vertices not
+    moved), and whether that rest explains it (closer than ``OWN_M``)."""
+    points, _ = sample_surface(vertices, faces, count, seed)
+    d_rest = cKDTree(rest).query(points, k=1)[0]
+    return points, cKDTree(points), d_rest, d_rest < OWN_M
+
+
 def _to_scan(moved: np.ndarray, tree: cKDTree, scan_owned: np.ndarray) -> np.ndarray:
     """(M,) clipped distances (m) of points ``moved`` (M, 3) to the scan samples not ``scan_owned``."""
     d, at = tree.query(moved, k=1, distance_upper_bound=CLIP_M)
@@ -121,10 +130,8 @@ class _HandScene:
         self.ok = len(local) >= 20
         if not self.ok:
             return
-        points, _ = sample_surface(vertices, faces[local], HAND_SAMPLES, seed)
-        self.tree = cKDTree(points)
-        d_rest = cKDTree(posed.vertices[rest]).query(points, k=1)[0]
-        self.owned = d_rest < OWN_M
+        points, self.tree, d_rest, self.owned = owned_samples(vertices, faces[local], HAND_SAMPLES, seed,
+                                                              posed.vertices[rest])
         in_reach = (np.linalg.norm(points - centre, axis=1) < reach + SEARCH_M) & ~self.owned
         near = np.flatnonzero(in_reach)
         near = near[np.linspace(0, len(near) - 1, min(MAX_NEAR, len(near))).astype(int)] if len(near) else near
