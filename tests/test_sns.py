@@ -368,3 +368,37 @@ def test_large_ray_batches_split_over_threads_give_the_same_hits(monkeypatch):
     assert (split[1] >= 0).mean() > 0.2
     for a, b in zip(split, whole):
         np.testing.assert_array_equal(a, b)
+
+
+def test_outlier_shard_holes_are_narrower_and_fill_without_folds():
+    """A ridge on a flat target (one column of the target 3 cm up, the rest 2 mm): the faces
+    beside it are shards. "rings" makes every vertex of those faces a hole (three columns);
+    "outliers" only the ridge column, whose displacement stands out. Both holes filled
+    biharmonically (completion's fill) leave no shard, and the narrower one keeps the flat
+    sampled columns beside the ridge as sampled."""
+    from shert_addon.core.mesh_ops import distorted_face_mask, face_pairs, uniform_laplacian
+    from shert_addon.core.registration.completion import smooth_fill
+
+    V, F = _grid(30)
+    N = np.tile([0.0, 0.0, 1.0], (len(V), 1))
+    col = np.round(V[:, 0] / 0.01).astype(int)
+    target_v = V + np.where(col == 15, 0.03, 0.002)[:, None] * N
+    target_v[:, 1] += 1e-4  # keep rays off the target's vertices and edges
+    tpl = sns.SNSTemplate(F, V, N, V, N)
+    target = targets.MeshTarget(target_v, F)
+    base = dict(query_range=0.05, t_connect=0, cull_canonical=False)
+    rings = sns.run_sns(target, settings=sns.SNSSettings(**base), template=tpl)
+    narrow = sns.run_sns(target, settings=sns.SNSSettings(**base, shard_holes="outliers"), template=tpl)
+    row = np.round(V[:, 1] / 0.01).astype(int)
+    interior = (np.minimum(col, row) > 1) & (np.maximum(col, row) < 28)  # rays at the rims miss
+    assert rings.hole_mask[interior & (col == 14)].all()  # the sampled column beside the ridge lost
+    assert narrow.hole_mask[interior & (col == 15)].all()  # the ridge itself is still a hole
+    assert not narrow.hole_mask[interior & (col != 15)].any()
+    assert narrow.hole_mask[interior].sum() < rings.hole_mask[interior].sum() / 2
+    pairs, lap = face_pairs(F), uniform_laplacian(F, len(V))
+    for res in (rings, narrow):
+        rim = np.where(interior, res.displacement, 0.002)  # the plane where the rims' rays miss
+        d = smooth_fill(lap, rim, res.vertex_valid & interior | ~interior)
+        filled = V + d[:, None] * N
+        assert not distorted_face_mask(V, filled, F, pairs).any()
+        assert np.abs(d[interior] - 0.002).max() < 1e-6  # the ridge is gone, the plane redone

@@ -21,7 +21,8 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components
 
-from ..mesh_ops import face_components, face_geometry_columns, face_pairs, pair_cosines, shard_mask, vertex_mask_from_faces
+from ..mesh_ops import (face_components, face_geometry_columns, face_pairs, pair_cosines, shard_mask,
+                        vertex_adjacency, vertex_mask_from_faces)
 from .targets import Target, nearest_along_normals
 
 _F32 = np.float32
@@ -216,6 +217,9 @@ class SNSSettings:
     star space; t_stretch: also make holes of shards (``mesh_ops.distorted_face_mask``:
     the longest edge stretched more than t_stretch x the template face's, or a fold
     against a neighbour; posed space): every vertex of a shard face is invalid (None = off).
+    shard_holes: which vertices of a shard face become holes: "rings" every one (each fold a
+    hole two rings wide), "outliers" only the one whose displacement is farthest from its
+    sampled neighbours' mean (the shard face and that vertex's ring are dropped).
     """
     query_range_rel: float = 0.1 / 1.7
     query_range: Optional[float] = None
@@ -229,6 +233,7 @@ class SNSSettings:
     edge_ratio_tolerance: float = 2.0
     cull_canonical: bool = True
     t_stretch: Optional[float] = 3.0
+    shard_holes: str = "rings"
 
     def range_for(self, P: np.ndarray, height: Optional[float] = None) -> float:
         """Ray range in metres for posed vertices P (N, 3)."""
@@ -262,6 +267,12 @@ class SNSTemplate:
         self.posed_vertices = self.posed_normals = self.posed_geom = None
         if posed_vertices is not None:
             self.set_posed(posed_vertices, posed_normals)
+
+    def vertex_adjacency(self):
+        """(N, N) sparse 0/1 vertex adjacency, built on first use."""
+        if getattr(self, "_vertex_adjacency", None) is None:
+            self._vertex_adjacency = vertex_adjacency(self.faces, self.n_vertices)
+        return self._vertex_adjacency
 
     def set_posed(self, posed_vertices, posed_normals) -> None:
         """Replace the posed template (N, 3) and its unit normals (N, 3)."""
@@ -329,7 +340,10 @@ def run_sns(target: Target, posed_vertices=None, posed_normals=None, star_vertic
         with np.errstate(invalid="ignore"):
             shard = shard_mask(tpl.posed_geom.longest_sq, tpl.posed_pair_cos, sampled[0], sampled[1],
                                tpl.adjacency.pairs, s.t_stretch)
-        shard_vertices = vertex_mask_from_faces(F, shard, len(P))
+        if s.shard_holes == "outliers":
+            shard_vertices = shard_outlier_vertices(tpl, shard, nan_d)
+        else:
+            shard_vertices = vertex_mask_from_faces(F, shard, len(P))
         ft = tpl.faces_t
         keep &= ~(shard_vertices[ft[0]] | shard_vertices[ft[1]] | shard_vertices[ft[2]])
     lap("cull_distortion")
@@ -346,6 +360,23 @@ def run_sns(target: Target, posed_vertices=None, posed_normals=None, star_vertic
     lap("finalize")
     tm["total"] = sum(tm.values())
     return SNSResult(pos, d, keep, vv, ~vv, r, tm, culled_by_size, valid)
+
+
+def shard_outlier_vertices(tpl: "SNSTemplate", shard: np.ndarray, nan_d: np.ndarray) -> np.ndarray:
+    """(N,) bool: of each shard face (``shard`` (M,) bool), the vertex whose displacement
+    ``nan_d`` (N,) metres (NaN = not sampled) is farthest from the mean of its sampled
+    neighbours' (a vertex with none counts as farthest)."""
+    adj = tpl.vertex_adjacency()
+    ok = np.isfinite(nan_d)
+    d0 = np.where(ok, nan_d, 0.0).astype(np.float64)
+    count = adj @ ok.astype(np.float64)
+    mean = (adj @ d0) / np.maximum(count, 1.0)
+    dev = np.where(ok & (count > 0), np.abs(d0 - mean), np.inf)
+    corners = tpl.faces[shard]  # (K, 3)
+    pick = corners[np.arange(len(corners)), np.argmax(dev[corners], axis=1)]
+    out = np.zeros(tpl.n_vertices, bool)
+    out[pick] = True
+    return out
 
 
 _CULL_THREAD = ThreadPoolExecutor(1, thread_name_prefix="shert-sns-cull")
