@@ -219,7 +219,8 @@ class SNSSettings:
     against a neighbour; posed space): every vertex of a shard face is invalid (None = off).
     shard_holes: which vertices of a shard face become holes: "rings" every one (each fold a
     hole two rings wide), "outliers" only the one whose displacement is farthest from its
-    sampled neighbours' mean (the shard face and that vertex's ring are dropped).
+    sampled neighbours' mean (the shard face and that vertex's ring are dropped), and every
+    other vertex of the face whose own such deviation is at least shard_outlier_ratio x it.
     """
     query_range_rel: float = 0.1 / 1.7
     query_range: Optional[float] = None
@@ -234,6 +235,7 @@ class SNSSettings:
     cull_canonical: bool = True
     t_stretch: Optional[float] = 3.0
     shard_holes: str = "rings"
+    shard_outlier_ratio: float = 1.0
 
     def range_for(self, P: np.ndarray, height: Optional[float] = None) -> float:
         """Ray range in metres for posed vertices P (N, 3)."""
@@ -341,7 +343,7 @@ def run_sns(target: Target, posed_vertices=None, posed_normals=None, star_vertic
             shard = shard_mask(tpl.posed_geom.longest_sq, tpl.posed_pair_cos, sampled[0], sampled[1],
                                tpl.adjacency.pairs, s.t_stretch)
         if s.shard_holes == "outliers":
-            shard_vertices = shard_outlier_vertices(tpl, shard, nan_d)
+            shard_vertices = shard_outlier_vertices(tpl, shard, nan_d, s.shard_outlier_ratio)
         else:
             shard_vertices = vertex_mask_from_faces(F, shard, len(P))
         ft = tpl.faces_t
@@ -362,10 +364,12 @@ def run_sns(target: Target, posed_vertices=None, posed_normals=None, star_vertic
     return SNSResult(pos, d, keep, vv, ~vv, r, tm, culled_by_size, valid)
 
 
-def shard_outlier_vertices(tpl: "SNSTemplate", shard: np.ndarray, nan_d: np.ndarray) -> np.ndarray:
+def shard_outlier_vertices(tpl: "SNSTemplate", shard: np.ndarray, nan_d: np.ndarray,
+                           ratio: float = 1.0) -> np.ndarray:
     """(N,) bool: of each shard face (``shard`` (M,) bool), the vertex whose displacement
     ``nan_d`` (N,) metres (NaN = not sampled) is farthest from the mean of its sampled
-    neighbours' (a vertex with none counts as farthest)."""
+    neighbours' (a vertex with none counts as farthest), and the face's others that are at
+    least ``ratio`` x as far."""
     adj = tpl.vertex_adjacency()
     ok = np.isfinite(nan_d)
     d0 = np.where(ok, nan_d, 0.0).astype(np.float64)
@@ -373,9 +377,13 @@ def shard_outlier_vertices(tpl: "SNSTemplate", shard: np.ndarray, nan_d: np.ndar
     mean = (adj @ d0) / np.maximum(count, 1.0)
     dev = np.where(ok & (count > 0), np.abs(d0 - mean), np.inf)
     corners = tpl.faces[shard]  # (K, 3)
-    pick = corners[np.arange(len(corners)), np.argmax(dev[corners], axis=1)]
+    dev_c = dev[corners]
+    top = dev_c.max(axis=1, keepdims=True)
+    with np.errstate(invalid="ignore"):
+        pick = (dev_c >= ratio * top) | np.isinf(dev_c) & np.isinf(top)
+    pick[np.arange(len(corners)), np.argmax(dev_c, axis=1)] = True
     out = np.zeros(tpl.n_vertices, bool)
-    out[pick] = True
+    out[corners[pick]] = True
     return out
 
 
