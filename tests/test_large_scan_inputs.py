@@ -121,6 +121,27 @@ def test_quick_ply_equals_blenders_importer(tmp_path, layout, monkeypatch):
             assert quick[key].dtype == value.dtype and np.array_equal(quick[key], value), key
 
 
+def test_colours_go_to_blender_when_its_table_fails(tmp_path, monkeypatch):
+    """A colour table Blender cannot give (its importer failing on the probe) hands the file to
+    the importer: the same arrays, not a raw error."""
+    pytest.importorskip("bpy")
+    from shert_addon.blender import io as bio
+    from shert_addon.blender import ply_fast
+
+    v, f = random_mesh()
+    path = write_ply(tmp_path / "rgb.ply", v, f, colours_for(len(v), 3))
+    expected = bio.import_mesh_file(path, with_texture=False)
+
+    def broken():
+        raise RuntimeError("Error: PLY import failed")
+
+    monkeypatch.setattr(ply_fast, "colour_table", broken)
+    assert ply_fast.quick_ply(path, False) is None
+    got = bio.import_mesh_file(path, with_texture=False)
+    for key, value in expected.items():
+        assert (got[key] is None) if value is None else np.array_equal(got[key], value), key
+
+
 def incidence_components(faces):
     """face_components as it was: connected components of the face-edge incidence graph."""
     from scipy.sparse.csgraph import connected_components

@@ -18,14 +18,18 @@ from .data_snapshot import data_snapshot, remove_created_since
 
 
 def quick_ply(path: Path, with_texture: bool) -> dict | None:
-    """``import_mesh_file``'s dict for ``path`` (checked), or None where the importer is needed."""
+    """``import_mesh_file``'s dict for ``path`` (checked), or None where the importer is needed
+    (a layout it would change, or colours whose table Blender could not give)."""
     data = read_ply_triangles(path)
     if data is None:
         return None
     out = dict(vertices=data["vertices"], faces=data["faces"], corner_uvs=None, vertex_colors=None)
     raw = data["colour_bytes"]
     if raw is not None:
-        table = colour_table()
+        try:
+            table = colour_table()
+        except (RuntimeError, StopIteration, IndexError):  # no table from Blender: its importer reads the file
+            return None
         colours = np.ones((len(raw), 4))
         for k in range(raw.shape[1]):
             colours[:, k] = table[k if k < 3 else 3][raw[:, k]]
