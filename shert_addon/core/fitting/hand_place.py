@@ -28,7 +28,7 @@ from scipy.spatial import cKDTree
 from ..body.lbs import rotvec_to_matrix, matrix_to_rotvec
 from ..inputs.params import BodyParams, Pose
 from .hands import CLIP_M, OWN_M, _local, _to_scan, curled, hand_cost, owned_samples
-from .limbs import forearm_vertices, shortest_turns
+from .limbs import dominant_bones, forearm_vertices, shortest_turns
 
 ENABLED = True  # False: the fitted arms are kept (the hand search alone, as before)
 REACH_M = 0.10  # wrist targets within this distance of the fitted wrist
@@ -48,11 +48,6 @@ MIN_MOVE_M = 0.015  # smaller moves (the hand's vertices, mean) are left to the 
 MIN_LONE = 30  # fewer unexplained samples around the hand: no hand to move onto
 ICP_FROM_M, ICP_TO_M, ICP_ITERS = 0.06, 0.015, 12  # the hand's ICP onto those samples: pair radius, iterations
 STRAIGHT = 0.995  # the shoulder-wrist distance is kept under this share of the arm's length
-
-
-def _dominant(body) -> np.ndarray:
-    """(V,) each vertex's heaviest bone."""
-    return np.asarray(body.skin_indices)[np.arange(body.n_vertices), np.argmax(np.asarray(body.skin_weights), 1)]
 
 
 def two_bone_ik(shoulder: np.ndarray, elbow: np.ndarray, wrist: np.ndarray, targets: np.ndarray
@@ -108,7 +103,7 @@ class ArmScene:
         self.body, self.side, self.rotations = body, side, rotations
         self.pose = lambda r: body.pose(params.shape, Pose(r, params.pose.translation))  # noqa: E731
         posed = self.pose(rotations)
-        dominant = _dominant(body)
+        dominant = dominant_bones(body)
         upper_bones = [body.bone_index(n + side) for n in ("upperarm01", "upperarm02")]
         hand = np.flatnonzero(labels == f"hand{side}")
         fore = np.union1d(hand, forearm_vertices(body, side))

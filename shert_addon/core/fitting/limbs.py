@@ -83,12 +83,16 @@ def arm_bones(body, side: str) -> dict | None:
     return names
 
 
+def dominant_bones(body) -> np.ndarray:
+    """(V,) int each body vertex's heaviest bone."""
+    return np.asarray(body.skin_indices)[np.arange(body.n_vertices), np.argmax(np.asarray(body.skin_weights), 1)]
+
+
 def forearm_vertices(body, side: str) -> np.ndarray:
     """Body vertices whose heaviest bone is the forearm or palm of ``side`` (".L" / ".R")."""
     arm = arm_bones(body, side)
     bones = [body.bone_index(n) for n in (arm["forearm"] if arm else ()) if n in body.bone_names]
-    dominant = np.asarray(body.skin_indices)[np.arange(body.n_vertices), np.argmax(np.asarray(body.skin_weights), 1)]
-    return np.flatnonzero(np.isin(dominant, bones))
+    return np.flatnonzero(np.isin(dominant_bones(body), bones))
 
 
 def local_energies(elbow: np.ndarray, arm: np.ndarray, rest: np.ndarray, turns: np.ndarray,
@@ -161,4 +165,4 @@ def check_forearms(body, params: BodyParams, points: np.ndarray) -> tuple[BodyPa
     return BodyParams(params.body_model, params.shape, Pose(rotations, params.pose.translation)), out
 
 
-__all__ = ["HELD_FOREARM_BONES", "arm_bones", "check_forearms", "fibonacci_directions", "forearm_vertices", "local_energies", "shortest_turns"]
+__all__ = ["HELD_FOREARM_BONES", "arm_bones", "check_forearms", "dominant_bones", "fibonacci_directions", "forearm_vertices", "local_energies", "shortest_turns"]
